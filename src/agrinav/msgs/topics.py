@@ -1,0 +1,33 @@
+"""Topic names and their message types: the one place they are spelled."""
+
+from agrinav.msgs import types as t
+
+TOPICS: dict[str, type] = {
+    "/scan": t.LaserScan,
+    "/imu": t.Imu,
+    "/odom": t.Odometry,
+    "/fix": t.NavSatFix,
+    "/camera/image": t.Image,
+    "/camera/camera_info": t.CameraInfo,
+    "/crop_row_state": t.CropRowState,
+    "/row_centerline": t.RowCenterline,
+    "/localization/pose": t.PoseWithCovarianceStamped,
+    "/gnss/status": t.GnssStatus,
+    "/cmd_vel": t.Twist,
+    "/weeddet/detections": t.Detection2DArray,
+    "/spray/command": t.SprayCommand,
+    "/ground_truth/pose": t.PoseWithCovarianceStamped,
+}
+
+SCAN = "/scan"
+IMU = "/imu"
+ODOM = "/odom"
+FIX = "/fix"
+CROP_ROW_STATE = "/crop_row_state"
+ROW_CENTERLINE = "/row_centerline"
+LOCALIZATION_POSE = "/localization/pose"
+GNSS_STATUS = "/gnss/status"
+CMD_VEL = "/cmd_vel"
+DETECTIONS = "/weeddet/detections"
+SPRAY_COMMAND = "/spray/command"
+GROUND_TRUTH = "/ground_truth/pose"
