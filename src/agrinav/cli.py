@@ -1,0 +1,163 @@
+"""The ``agrinav`` command line.
+
+    agrinav sim [--scenario NAME|FILE] [--set key=value ...] [--out DIR]   closed-loop simulation + report
+    agrinav scenarios                                                     list shipped scenarios
+    agrinav config [--scenario NAME] [--set ...]                          print the resolved scenario
+    agrinav bench nav|rows|ekf|detection|all [--out docs]                  benchmarks -> docs/
+    agrinav train | eval | detect | export                                detection (see each --help)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+
+from agrinav import __version__
+from agrinav.config import ConfigError
+
+EPILOG = "Docs: README.md and docs/ in the repository. Every run writes its outputs under --out."
+
+
+def _setup_logging(level: str, log_file: str | None = None) -> None:
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if log_file:
+        handlers.append(logging.FileHandler(log_file))
+    logging.basicConfig(level=getattr(logging, level.upper()), handlers=handlers, force=True,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def _add_sim(sub) -> None:
+    p = sub.add_parser(
+        "sim", help="run a closed-loop scenario and write metrics, figures and report.html",
+        description="Run a scenario closed loop in simulated time: simulated field, LiDAR, IMU, wheel "
+        "odometry and GNSS -> row detection, row EKF, CVTR EKF + GNSS outage bridge, pure pursuit -> "
+        "/cmd_vel -> vehicle. Writes metrics.json, series.npz, scenario.yaml, PNG figures and "
+        "report.html under --out.",
+        epilog="Examples:\n  agrinav sim\n  agrinav sim --scenario curved --out out/curved\n"
+        "  agrinav sim --set seed=3 --set 'gnss.outages=[[10, 40]]' --set vehicle.wheel_slip=0.2",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="spec", help="shipped scenario name or a YAML file (default: spec; "
+                   "see `agrinav scenarios`)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. field.row_spacing_m=0.3 (repeatable; values are YAML)")
+    p.add_argument("--out", default=None, help="output directory (default: out/<scenario name>)")
+    p.add_argument("--no-report", action="store_true", help="write metrics.json and series only (no figures/HTML)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sim)
+
+
+def cmd_sim(args) -> int:
+    from agrinav.scenario import load_scenario
+
+    sc = load_scenario(args.scenario, args.overrides)  # ConfigError is reported by main()
+    from agrinav.simjob import run_scenario
+
+    out = args.out or f"out/{sc.name}"
+    logging.getLogger("agrinav").info("running scenario %s (seed %d, %.0f s) -> %s", sc.name, sc.seed,
+                                      sc.duration_s, out)
+    res = run_scenario(sc, out, progress=not args.quiet, report=not args.no_report,
+                       command="agrinav " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    m = res.metrics
+    L, R, C, G, T = m["localization"], m["rows"], m["control"], m["gnss"], m["timing"]
+    print(f"scenario {sc.name} (seed {sc.seed}, {sc.duration_s:.0f} s simulated in {T['wall_s']:.2f} s, "
+          f"{T['real_time_factor']:.0f}x real time)")
+    print(f"  localization: drift at outage end {L['drift_at_outage_end_m']:.3f} m, RMSE {L['rmse_m']:.3f} m, "
+          f"max {L['max_error_m']:.3f} m, mean NEES {L['nees_mean']:.2f}")
+    print(f"  rows: confidence min {R['confidence_min']:.3f}, both rows detected in {100 * R['detection_rate']:.1f} % "
+          f"of scans, detection {T['row_detect_ms_median']:.3f} ms/scan (median)")
+    print(f"  control: cross-track RMS {100 * C['cross_track_rms_m']:.2f} cm, max {100 * C['cross_track_max_m']:.2f} cm,"
+          f" mean speed {C['speed_mean_mps']:.3f} m/s")
+    print(f"  gnss: outage detected at {G['outage_detected_s']:.2f} s, re-acquired at {G['reacquired_s']:.2f} s")
+    if m["safety"]["stop_reasons"]:
+        print(f"  stops: {m['safety']['stop_reasons']}")
+    print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html"))
+    return 0
+
+
+def _add_scenarios(sub) -> None:
+    p = sub.add_parser("scenarios", help="list the shipped scenarios")
+    p.set_defaults(func=cmd_scenarios)
+    p = sub.add_parser("config", help="print a scenario with every default resolved (YAML)")
+    p.add_argument("--scenario", default="spec")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_config)
+
+
+def cmd_scenarios(args) -> int:
+    from agrinav.scenario import available_scenarios, load_scenario
+
+    for name in available_scenarios():
+        print(f"{name:16s} {load_scenario(name).description}")
+    return 0
+
+
+def cmd_config(args) -> int:
+    import yaml
+
+    from agrinav import config
+    from agrinav.scenario import load_scenario
+
+    print(yaml.safe_dump(config.to_dict(load_scenario(args.scenario, args.overrides)), sort_keys=False), end="")
+    return 0
+
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="run benchmarks and write their results into docs/",
+                       description="Benchmarks (speed and accuracy targets). Results go to --out "
+                       "(default docs/) as JSON and Markdown, with the machine noted.")
+    p.add_argument("what", choices=["nav", "rows", "ekf", "detection", "all"], help="which benchmark")
+    p.add_argument("--out", default="docs", help="directory for the results (default: docs)")
+    p.add_argument("--seeds", type=int, default=20, help="seeds per navigation scenario (default 20)")
+    p.add_argument("--nees-seeds", type=int, default=50, help="seeds for the NEES consistency run (default 50)")
+    p.add_argument("--quick", action="store_true", help="a small, fast version (for smoke tests)")
+    p.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    from agrinav.bench import runner
+
+    return runner.run(args.what, out_dir=args.out, seeds=args.seeds, nees_seeds=args.nees_seeds, quick=args.quick)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="agrinav", description=__doc__.split("\n\n")[0] + " Autonomous paddy-field "
+                                "tractor: LiDAR row following, GNSS-outage-robust localization, rice-vs-weed "
+                                "detection.", epilog=EPILOG)
+    p.add_argument("--version", action="version", version=f"agrinav {__version__}")
+    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"],
+                   help="log level on stderr (default: warning)")
+    p.add_argument("--log-file", default=None, help="also write the log to this file")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    _add_sim(sub)
+    _add_scenarios(sub)
+    _add_bench(sub)
+    try:
+        from agrinav.perception import cli as perception_cli
+    except ImportError as e:  # perception extras missing: the navigation commands still work
+        logging.getLogger("agrinav").debug("detection commands unavailable: %s", e)
+    else:
+        perception_cli.register(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.log_level, args.log_file)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as e:
+        print(f"agrinav: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("agrinav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

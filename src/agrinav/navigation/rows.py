@@ -1,0 +1,644 @@
+"""LiDAR-only crop-row detection: LaserScan -> left/right row lines, centerline, width, confidence.
+
+Spec section "LiDAR-Only Crop Row Navigation": each scan is converted to Cartesian points in
+base_link, split into left (y > 0) and right (y < 0), filtered by the expected row spacing,
+K-means clustered within each side, and each side's row is fitted by RANSAC (100 iterations,
+0.05 m inlier threshold). The centerline is the bisector of the two lines.
+
+Line convention (the same as :class:`agrinav.msgs.RowLine`, REP-103 base_link, x forward, y left)::
+
+    n = (-sin(phi), cos(phi)),     row points p satisfy   n . p = d
+
+``d`` is the signed perpendicular distance from base_link to the row (m, + to the left, so the
+left row has d > 0 and the right row d < 0); ``phi`` is the row direction relative to the heading
+(rad, + counter-clockwise), folded into (-pi/2, pi/2] so that the row direction points forward.
+At forward distance x the row lies at ``y(x) = (d + x sin(phi)) / cos(phi)``.
+
+Pipeline (:func:`detect_rows_from_points`), all vectorised numpy:
+
+1. **Scan -> points.** Beam i has bearing ``angle_min + i * angle_increment`` and gives
+   ``(r cos a, r sin a)``. NaN, inf, non-positive and out-of-[range_min, range_max] beams are
+   dropped and counted (``n_invalid_beams``); points farther than ``max_range_m`` or outside
+   ``min_forward_m <= x <= max_forward_m`` are left out of the fit (not counted as invalid).
+2. **Reference lines.** From the ``prior`` (e.g. the row tracker's state) when given; otherwise
+   both rows are assumed parallel at angle ``phi0`` with ``d = +-expected_row_spacing_m / 2``,
+   where ``phi0`` maximises the sharpness ``sum_b count_b^2`` of the histogram of the lateral
+   coordinate ``u = n(phi0) . p`` (a projection-profile search over ``|phi0| <= max_row_angle_rad``,
+   coarse then fine). With ``phi0 = 0`` this is exactly the spec's y > 0 / y < 0 split.
+3. **Left/right split and spacing filter.** A point is on the left if it lies left of the reference
+   centerline; it is kept for the left row if ``|n_l . p - d_l| <= spacing_tolerance_m`` (the
+   band of the expected row; the adjacent rows one spacing further out fall outside it).
+4. **K-means** (Lloyd, ``kmeans_clusters`` centroids, ``kmeans_iters`` iterations) on the lateral
+   coordinate ``u = n . p`` of each side's points; the cluster with at least ``min_inliers``
+   members whose centroid is nearest the expected ``d`` is the row; clusters whose centroids lie
+   within ``kmeans_merge_m`` of it join it (a clean row split in two halves stays whole). The
+   default K = 2 separates the row from one other group (weeds in the corridor, a neighbouring row
+   leaking into the band); with a single group K-means just halves it and the merge rejoins it.
+5. **RANSAC.** ``ransac_iterations`` two-point hypotheses drawn from a fixed table seeded by
+   ``seed`` (deterministic: the same scan gives the same lines), scored all at once on an
+   (N x iterations) residual matrix with the MSAC cost ``sum_i min(r_i^2, t^2)``
+   (t = ``ransac_inlier_threshold_m``); the best hypothesis' inliers (``|r| < t``) are refitted by
+   total least squares ``refit_iterations`` times. A line needs ``min_inliers`` inliers.
+6. **Centerline** = the bisector of the two lines, with ``delta = phi_l - phi_r``::
+
+       centerline_angle  = (phi_l + phi_r) / 2
+       centerline_offset = (d_l + d_r) / (2 cos(delta / 2))
+       row_width         = (d_l - d_r) / cos(delta / 2)    (measured along the centerline normal)
+
+   With one line only, the centerline is that line shifted by half the assumed width (the prior's
+   width, else ``expected_row_spacing_m``) toward the corridor and ``row_width`` is that width.
+
+**Confidence** in [0, 1] (:func:`row_confidence`). Per side, the support
+``q = min(1, inliers / full_support_inliers)``. With both lines::
+
+    confidence = sqrt(q_l q_r) * ramp(|row_width - expected_row_spacing_m|, width_tolerance_m)
+                               * ramp(|phi_l - phi_r|, angle_tolerance_rad)
+    ramp(e, tol) = 1 for e <= tol, falling linearly to 0 at e = 2 tol
+
+With one line ``confidence = 0.5 q`` (a corridor seen from one side is never more than half sure);
+with none it is 0.
+
+Bad input never raises: non-finite or out-of-range beams are dropped and counted, and an empty or
+unusable scan gives a :class:`RowDetection` with no lines and confidence 0, with a logged warning.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agrinav.config import check
+
+logger = logging.getLogger("agrinav.navigation.rows")
+
+__all__ = [
+    "RowDetectorParams",
+    "LineFit",
+    "RowPrior",
+    "RowDetection",
+    "scan_to_points",
+    "estimate_row_angle",
+    "kmeans_1d",
+    "fit_line_tls",
+    "fit_line_ransac",
+    "centerline_from_lines",
+    "row_confidence",
+    "detect_rows",
+    "detect_rows_from_points",
+    "detect_rows_from_scan",
+]
+
+
+@dataclass
+class RowDetectorParams:
+    """Parameters of the LiDAR crop-row detector (units in the comments)."""
+
+    expected_row_spacing_m: float = 0.76  # distance between the two rows of the corridor (m); spec: 0.76
+    spacing_tolerance_m: float = 0.30  # half-width of the band around each expected row line (m)
+    max_range_m: float = 8.0  # returns farther than this are not used (m)
+    min_forward_m: float = -0.5  # keep points with x >= this (m, base_link; negative = behind)
+    max_forward_m: float = 4.0  # keep points with x <= this (m, base_link)
+    kmeans_clusters: int = 2  # K-means centroids per side (row + one other group)
+    kmeans_iters: int = 5  # Lloyd iterations
+    kmeans_merge_m: float = 0.10  # clusters with centroids this close to the row's join it (m)
+    ransac_iterations: int = 100  # RANSAC hypotheses per side; spec: 100
+    ransac_inlier_threshold_m: float = 0.05  # RANSAC inlier distance (m); spec: 0.05
+    refit_iterations: int = 2  # total-least-squares refits on the inlier set
+    min_inliers: int = 10  # a row line needs at least this many inliers
+    full_support_inliers: int = 40  # inliers at which a side's support reaches 1 (confidence)
+    max_row_angle_rad: float = 0.785  # |phi| limit for the prior-free search and hypotheses (rad, 45 deg)
+    angle_search_coarse_step_rad: float = 0.05  # prior-free search, coarse step (rad)
+    angle_search_fine_step_rad: float = 0.01  # prior-free search, fine step around the coarse best (rad)
+    width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
+    angle_tolerance_rad: float = 0.05  # confidence: left/right angle gap with no penalty; 0 at twice (rad)
+    seed: int = 0  # seed of the RANSAC hypothesis table (deterministic results)
+
+    def validate(self) -> None:
+        check(self.expected_row_spacing_m > 0, "expected_row_spacing_m", "must be > 0")
+        check(self.spacing_tolerance_m > 0, "spacing_tolerance_m", "must be > 0")
+        check(self.max_range_m > 0, "max_range_m", "must be > 0")
+        check(self.max_forward_m > self.min_forward_m, "max_forward_m", "must be > min_forward_m")
+        check(self.kmeans_clusters >= 1, "kmeans_clusters", "must be >= 1")
+        check(self.kmeans_iters >= 0, "kmeans_iters", "must be >= 0")
+        check(self.kmeans_merge_m >= 0, "kmeans_merge_m", "must be >= 0")
+        check(self.ransac_iterations >= 1, "ransac_iterations", "must be >= 1")
+        check(self.ransac_inlier_threshold_m > 0, "ransac_inlier_threshold_m", "must be > 0")
+        check(self.refit_iterations >= 0, "refit_iterations", "must be >= 0")
+        check(self.min_inliers >= 2, "min_inliers", "must be >= 2")
+        check(self.full_support_inliers >= 1, "full_support_inliers", "must be >= 1")
+        check(0 < self.max_row_angle_rad < math.pi / 2, "max_row_angle_rad", "must be in (0, pi/2)")
+        check(self.angle_search_coarse_step_rad > 0, "angle_search_coarse_step_rad", "must be > 0")
+        check(self.angle_search_fine_step_rad > 0, "angle_search_fine_step_rad", "must be > 0")
+        check(self.width_tolerance_m > 0, "width_tolerance_m", "must be > 0")
+        check(self.angle_tolerance_rad > 0, "angle_tolerance_rad", "must be > 0")
+        check(self.seed >= 0, "seed", "must be >= 0")
+
+
+@dataclass
+class LineFit:
+    """One fitted row line: ``n . p = d`` with ``n = (-sin phi, cos phi)``."""
+
+    d: float  # signed perpendicular distance base_link -> row (m, + left)
+    phi: float  # row direction relative to heading (rad, in (-pi/2, pi/2])
+    inliers: int  # RANSAC inliers of the final fit
+    rms: float  # RMS perpendicular residual of the inliers (m)
+    n_points: int  # points handed to RANSAC (the chosen K-means cluster)
+    covariance: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))  # fit cov of (d, phi)
+    extent: tuple[float, float] = (0.0, 0.0)  # inliers' span along the row direction (m)
+
+    def lateral_at(self, x: float) -> float:
+        """y of the row at forward distance x: ``(d + x sin phi) / cos phi``."""
+        return (self.d + x * math.sin(self.phi)) / math.cos(self.phi)
+
+
+@dataclass
+class RowPrior:
+    """Expected row lines, e.g. from the row tracker. Each side ``(d, phi)`` or None."""
+
+    left: tuple[float, float] | None = None
+    right: tuple[float, float] | None = None
+    row_width: float | None = None  # assumed width when only one side is given (m)
+
+    @classmethod
+    def from_detection(cls, det: "RowDetection") -> "RowPrior":
+        left = (det.left.d, det.left.phi) if det.left is not None else None
+        right = (det.right.d, det.right.phi) if det.right is not None else None
+        width = det.row_width if (left is not None and right is not None) else None
+        return cls(left, right, width)
+
+
+@dataclass
+class RowDetection:
+    """Result of one scan. Centerline fields are meaningful only when ``confidence > 0``."""
+
+    left: LineFit | None = None
+    right: LineFit | None = None
+    centerline_offset: float = 0.0  # signed distance base_link -> centerline (m, + centre is left)
+    centerline_angle: float = 0.0  # centerline direction relative to heading (rad)
+    row_width: float = 0.0  # distance between the lines along the centerline normal (m)
+    confidence: float = 0.0  # [0, 1], see module docstring
+    n_invalid_beams: int = 0  # NaN / inf / non-positive / out-of-[range_min, range_max] beams
+    n_points: int = 0  # points inside the range and forward window
+    reference_angle: float = 0.0  # phi0 used for the split (rad): prior or prior-free search
+    used_prior: bool = False
+
+
+# ---------------------------------------------------------------- caches
+
+_TRIG_CACHE: dict[tuple[float, float, int], tuple[np.ndarray, np.ndarray]] = {}
+_TABLE_CACHE: dict[tuple[int, int], np.ndarray] = {}
+_ANGLE_GRID_CACHE: dict[tuple[float, float], np.ndarray] = {}
+
+
+def _beam_trig(angle_min: float, angle_increment: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    key = (angle_min, angle_increment, n)
+    hit = _TRIG_CACHE.get(key)
+    if hit is None:
+        a = angle_min + angle_increment * np.arange(n)
+        hit = (np.cos(a), np.sin(a))
+        if len(_TRIG_CACHE) > 16:
+            _TRIG_CACHE.clear()
+        _TRIG_CACHE[key] = hit
+    return hit
+
+
+def _hypothesis_table(seed: int, iterations: int) -> np.ndarray:
+    """(iterations, 2) uniforms in [0, 1) from ``np.random.default_rng(seed)``, cached."""
+    key = (seed, iterations)
+    tab = _TABLE_CACHE.get(key)
+    if tab is None:
+        tab = np.random.default_rng(seed).random((iterations, 2))
+        if len(_TABLE_CACHE) > 16:
+            _TABLE_CACHE.clear()
+        _TABLE_CACHE[key] = tab
+    return tab
+
+
+def _fold_angle(phi):
+    """Fold a line direction into (-pi/2, pi/2] (a line's direction is defined modulo pi)."""
+    return phi - np.pi * np.ceil((phi - np.pi / 2) / np.pi)
+
+
+# ---------------------------------------------------------------- stages
+
+
+def scan_to_points(
+    ranges,
+    angle_min: float,
+    angle_increment: float,
+    range_min: float = 0.0,
+    range_max: float = math.inf,
+) -> tuple[np.ndarray, int]:
+    """LaserScan ranges -> (N, 2) points in the scan frame and the number of dropped beams.
+
+    Beam i: bearing ``a_i = angle_min + i * angle_increment``, point ``(r_i cos a_i, r_i sin a_i)``.
+    A beam is dropped (and counted) if r is NaN/inf, r <= 0, r < range_min or r > range_max.
+    """
+    try:
+        r = np.asarray(ranges, dtype=float).ravel()
+    except (TypeError, ValueError):
+        logger.warning("scan ranges are not numeric; scan ignored")
+        return np.zeros((0, 2)), 0
+    n = r.size
+    if not (math.isfinite(angle_min) and math.isfinite(angle_increment)):
+        logger.warning("scan angle_min/angle_increment not finite; %d beams dropped", n)
+        return np.zeros((0, 2)), n
+    lo = range_min if (range_min is not None and math.isfinite(range_min) and range_min > 0) else 0.0
+    hi = range_max if (range_max is not None and not math.isnan(range_max) and range_max > 0) else math.inf
+    with np.errstate(invalid="ignore"):
+        ok = (r > 0.0) & (r >= lo) & (r <= hi) & np.isfinite(r)
+    c, s = _beam_trig(float(angle_min), float(angle_increment), n)
+    rv = r[ok]
+    xy = np.empty((rv.size, 2))
+    xy[:, 0] = rv * c[ok]
+    xy[:, 1] = rv * s[ok]
+    return xy, int(n - rv.size)
+
+
+def estimate_row_angle(xy: np.ndarray, params: RowDetectorParams) -> float:
+    """Prior-free row direction ``phi0``: the angle whose lateral histogram is sharpest.
+
+    For candidate angles ``theta`` the lateral coordinates ``u = -x sin(theta) + y cos(theta)``
+    of the points with ``|u| <= expected_row_spacing_m`` are binned (coarse: bins of
+    2 t, fine: bins of t, t = ransac_inlier_threshold_m) and ``score(theta) = sum_b count_b^2``
+    is maximised, first on a coarse grid over ``|theta| <= max_row_angle_rad``, then on a fine grid
+    around the coarse best. Parallel rows become sharp peaks only at their true direction.
+    Returns 0.0 for fewer than 3 points.
+    """
+    if xy.shape[0] < 3:
+        return 0.0
+    amax = params.max_row_angle_rad
+    coarse = _angle_grid(amax, params.angle_search_coarse_step_rad)
+    best = _sharpest(xy, coarse, 2.0 * params.ransac_inlier_threshold_m, params.expected_row_spacing_m)
+    half = params.angle_search_coarse_step_rad
+    fine = best + _angle_grid(half, params.angle_search_fine_step_rad)
+    fine = fine[np.abs(fine) <= amax]
+    if fine.size == 0:
+        return float(best)
+    return float(_sharpest(xy, fine, params.ransac_inlier_threshold_m, params.expected_row_spacing_m))
+
+
+def _angle_grid(half_range: float, step: float) -> np.ndarray:
+    key = (half_range, step)
+    g = _ANGLE_GRID_CACHE.get(key)
+    if g is None:
+        k = int(math.floor(half_range / step + 1e-9))
+        g = step * np.arange(-k, k + 1)
+        if len(_ANGLE_GRID_CACHE) > 16:
+            _ANGLE_GRID_CACHE.clear()
+        _ANGLE_GRID_CACHE[key] = g
+    return g
+
+
+def _sharpest(xy: np.ndarray, thetas: np.ndarray, bin_m: float, half_width: float) -> float:
+    nb = int(math.ceil(2.0 * half_width / bin_m))
+    # (2, A) projection matrix; U is (N, A)
+    proj = np.stack((-np.sin(thetas), np.cos(thetas)))
+    u = xy @ proj
+    idx = np.floor((u + half_width) * (1.0 / bin_m)).astype(np.int64)
+    idx[(idx < 0) | (idx >= nb)] = nb  # overflow bin, discarded
+    idx += np.arange(thetas.size) * (nb + 1)
+    counts = np.bincount(idx.ravel(), minlength=thetas.size * (nb + 1)).reshape(thetas.size, nb + 1)
+    c = counts[:, :nb].astype(np.float64)
+    score = np.einsum("ab,ab->a", c, c)
+    # ties (e.g. symmetric clouds) go to the smallest |theta|
+    top = np.flatnonzero(score == score.max())
+    return float(thetas[top[np.argmin(np.abs(thetas[top]))]])
+
+
+def kmeans_1d(u: np.ndarray, k: int, iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lloyd's K-means on scalars. Returns (labels, centroids, counts).
+
+    Centroids start evenly spaced over [min(u), max(u)]; each iteration assigns every value to
+    the nearest centroid and moves each non-empty centroid to the mean of its members.
+    """
+    n = u.size
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+    k = max(1, min(int(k), n))
+    cen = np.linspace(u.min(), u.max(), k) if k > 1 else np.array([u.mean()])
+    lab = np.zeros(n, np.int64)
+    for _ in range(max(1, iters)):
+        if k > 1:
+            lab = np.abs(u[:, None] - cen[None, :]).argmin(1)
+        cnt = np.bincount(lab, minlength=k)
+        sums = np.bincount(lab, weights=u, minlength=k)
+        new = np.where(cnt > 0, sums / np.maximum(cnt, 1), cen)
+        if np.array_equal(new, cen):
+            break
+        cen = new
+    if k > 1:
+        lab = np.abs(u[:, None] - cen[None, :]).argmin(1)
+    cnt = np.bincount(lab, minlength=k)
+    return lab, cen, cnt
+
+
+def fit_line_tls(xy: np.ndarray) -> tuple[float, float]:
+    """Total-least-squares line through points: returns (d, phi) in the module's convention.
+
+    With centroid m and scatter S, the direction is the major axis:
+    ``phi = atan2(2 S_xy, S_xx - S_yy) / 2`` folded into (-pi/2, pi/2]; ``d = n(phi) . m``.
+    """
+    m = xy.mean(0)
+    q = xy - m
+    sxx = float(q[:, 0] @ q[:, 0])
+    syy = float(q[:, 1] @ q[:, 1])
+    sxy = float(q[:, 0] @ q[:, 1])
+    phi = float(_fold_angle(0.5 * math.atan2(2.0 * sxy, sxx - syy)))
+    d = -m[0] * math.sin(phi) + m[1] * math.cos(phi)
+    return d, phi
+
+
+def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None:
+    """RANSAC (MSAC score) + TLS refit of one row line; None if under ``min_inliers`` inliers.
+
+    All ``ransac_iterations`` hypotheses are scored at once: for hypothesis h through points
+    ``p_i, p_j`` with normal ``n_h`` and offset ``c_h = n_h . p_i`` the residual matrix is
+    ``R[k, h] = n_h . p_k - c_h`` (N x iterations); cost_h = ``sum_k min(R[k,h]^2, t^2)``.
+    Hypotheses with ``|phi_h| > max_row_angle_rad`` or coincident points are discarded.
+    """
+    n = xy.shape[0]
+    if n < max(2, params.min_inliers):
+        return None
+    thr = params.ransac_inlier_threshold_m
+    tab = _hypothesis_table(params.seed, params.ransac_iterations)
+    i = np.minimum((tab[:, 0] * n).astype(np.int64), n - 1)
+    j = (i + 1 + np.minimum((tab[:, 1] * (n - 1)).astype(np.int64), n - 2)) % n
+    p1 = xy[i]
+    t = xy[j] - p1
+    norm = np.hypot(t[:, 0], t[:, 1])
+    good = norm > 1e-9
+    norm = np.where(good, norm, 1.0)
+    # normal (-t_y, t_x)/|t|; sign is irrelevant for the residual
+    nx = -t[:, 1] / norm
+    ny = t[:, 0] / norm
+    # |phi_h| <= amax  <=>  |t_y| <= tan(amax) |t_x|   (direction folded to forward)
+    good &= np.abs(t[:, 1]) <= math.tan(params.max_row_angle_rad) * np.abs(t[:, 0])
+    if not good.any():
+        return None
+    c = nx * p1[:, 0] + ny * p1[:, 1]
+    r = xy[:, :1] * nx + xy[:, 1:] * ny - c  # (N, H)
+    r *= r
+    np.minimum(r, thr * thr, out=r)
+    cost = r.sum(0)
+    cost[~good] = np.inf
+    best = int(np.argmin(cost))
+    inl = r[:, best] < thr * thr
+    if int(inl.sum()) < params.min_inliers:
+        return None
+    d, phi = fit_line_tls(xy[inl])
+    for _ in range(params.refit_iterations):
+        res = xy[:, 1] * math.cos(phi) - xy[:, 0] * math.sin(phi) - d
+        new = np.abs(res) < thr
+        if int(new.sum()) < params.min_inliers:
+            break
+        if np.array_equal(new, inl):
+            break
+        inl = new
+        d, phi = fit_line_tls(xy[inl])
+    if abs(phi) > params.max_row_angle_rad:
+        return None
+    sphi, cphi = math.sin(phi), math.cos(phi)
+    pin = xy[inl]
+    res = pin[:, 1] * cphi - pin[:, 0] * sphi - d
+    k = pin.shape[0]
+    rms = float(math.sqrt(float(res @ res) / k))
+    s = pin[:, 0] * cphi + pin[:, 1] * sphi  # along-row coordinate
+    s_mean = float(s.mean())
+    ss = float(((s - s_mean) ** 2).sum())
+    sigma2 = max(float(res @ res) / max(k - 2, 1), 1e-8)
+    var_phi = sigma2 / max(ss, 1e-9)
+    # d at the origin = d_c - s_mean * dphi (first order), d_c the offset at the centroid
+    cov = np.array(
+        [
+            [sigma2 / k + s_mean * s_mean * var_phi, -s_mean * var_phi],
+            [-s_mean * var_phi, var_phi],
+        ]
+    )
+    return LineFit(
+        d=float(d),
+        phi=float(phi),
+        inliers=int(k),
+        rms=rms,
+        n_points=int(n),
+        covariance=cov,
+        extent=(float(s.min()), float(s.max())),
+    )
+
+
+def centerline_from_lines(d_l: float, phi_l: float, d_r: float, phi_r: float) -> tuple[float, float, float]:
+    """Bisector of two row lines: (centerline_offset, centerline_angle, row_width).
+
+    ``delta = phi_l - phi_r``; offset ``(d_l + d_r) / (2 cos(delta/2))``, angle
+    ``(phi_l + phi_r) / 2``, width ``(d_l - d_r) / cos(delta/2)``.
+    """
+    half = 0.5 * (phi_l - phi_r)
+    ch = math.cos(half)
+    if ch < 1e-6:
+        ch = 1e-6
+    return (d_l + d_r) / (2.0 * ch), 0.5 * (phi_l + phi_r), (d_l - d_r) / ch
+
+
+def _ramp(err: float, tol: float) -> float:
+    return float(min(1.0, max(0.0, 2.0 - err / tol)))
+
+
+def row_confidence(
+    left: LineFit | None, right: LineFit | None, row_width: float, params: RowDetectorParams
+) -> float:
+    """Detection confidence in [0, 1] (definition in the module docstring)."""
+    if left is None and right is None:
+        return 0.0
+    full = float(params.full_support_inliers)
+    if left is None or right is None:
+        one = left if left is not None else right
+        return 0.5 * min(1.0, one.inliers / full)
+    q = math.sqrt(min(1.0, left.inliers / full) * min(1.0, right.inliers / full))
+    w = _ramp(abs(row_width - params.expected_row_spacing_m), params.width_tolerance_m)
+    a = _ramp(abs(left.phi - right.phi), params.angle_tolerance_rad)
+    return float(q * w * a)
+
+
+# ---------------------------------------------------------------- pipeline
+
+
+def _valid_side(side) -> tuple[float, float] | None:
+    if side is None:
+        return None
+    try:
+        d, phi = float(side[0]), float(side[1])
+    except (TypeError, ValueError, IndexError):
+        return None
+    if not (math.isfinite(d) and math.isfinite(phi)) or abs(phi) >= math.pi / 2:
+        return None
+    return d, phi
+
+
+def _reference_lines(
+    pts: np.ndarray, params: RowDetectorParams, prior
+) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float], bool]:
+    """(left ref, right ref, centre ref) as (d, phi), and whether the prior was used."""
+    half = 0.5 * params.expected_row_spacing_m
+    if isinstance(prior, RowDetection):
+        prior = RowPrior.from_detection(prior)
+    left = right = None
+    width = 2.0 * half
+    if prior is not None:
+        left = _valid_side(getattr(prior, "left", None))
+        right = _valid_side(getattr(prior, "right", None))
+        w = getattr(prior, "row_width", None)
+        if w is not None and math.isfinite(w) and w > 0:
+            width = float(w)
+        if left is None and right is None:
+            logger.warning("row prior has no usable line; using the prior-free reference")
+    if left is not None and right is not None:
+        c, a, _ = centerline_from_lines(left[0], left[1], right[0], right[1])
+        return left, right, (c, a), True
+    if left is not None:
+        return left, (left[0] - width, left[1]), (left[0] - 0.5 * width, left[1]), True
+    if right is not None:
+        return (right[0] + width, right[1]), right, (right[0] + 0.5 * width, right[1]), True
+    phi0 = estimate_row_angle(pts, params)
+    return (half, phi0), (-half, phi0), (0.0, phi0), False
+
+
+def _lateral(pts: np.ndarray, phi: float) -> np.ndarray:
+    return pts[:, 1] * math.cos(phi) - pts[:, 0] * math.sin(phi)
+
+
+def _side_cluster(pts: np.ndarray, ref: tuple[float, float], params: RowDetectorParams) -> np.ndarray:
+    """Spacing filter + K-means on one side's points; returns the row cluster's points."""
+    d0, phi0 = ref
+    u = _lateral(pts, phi0)
+    band = np.abs(u - d0) <= params.spacing_tolerance_m
+    pts, u = pts[band], u[band]
+    if u.size < params.min_inliers:
+        return pts
+    lab, cen, cnt = kmeans_1d(u, params.kmeans_clusters, params.kmeans_iters)
+    big = cnt >= params.min_inliers
+    if not big.any():
+        big = cnt > 0
+    dist = np.where(big, np.abs(cen - d0), np.inf)
+    row = int(np.argmin(dist))
+    keep = np.abs(cen - cen[row]) <= params.kmeans_merge_m
+    return pts[keep[lab]]
+
+
+def _empty(n_invalid: int, n_points: int = 0, reason: str = "") -> RowDetection:
+    if reason:
+        logger.warning("row detection: %s; no rows detected", reason)
+    return RowDetection(n_invalid_beams=int(n_invalid), n_points=int(n_points))
+
+
+def detect_rows_from_points(
+    xy,
+    params: RowDetectorParams | None = None,
+    prior: RowPrior | RowDetection | None = None,
+    n_invalid_beams: int = 0,
+) -> RowDetection:
+    """Detect the left/right rows in (N, 2) base_link points (x forward, y left, metres).
+
+    Rows of ``xy`` with a non-finite coordinate are dropped and added to ``n_invalid_beams``.
+    ``prior``: expected lines (e.g. the tracker's state) used for the split and the spacing band;
+    without it the row direction is searched (see :func:`estimate_row_angle`).
+    """
+    params = params or RowDetectorParams()
+    try:
+        pts = np.asarray(xy, dtype=float)
+    except (TypeError, ValueError):
+        return _empty(n_invalid_beams, reason="points are not numeric")
+    if pts.size == 0:
+        return _empty(n_invalid_beams, reason="empty scan")
+    if pts.ndim != 2 or pts.shape[1] < 2:
+        return _empty(n_invalid_beams, reason=f"points must be (N, 2), got shape {pts.shape}")
+    pts = pts[:, :2]
+    fin = np.isfinite(pts).all(1)
+    if not fin.all():
+        n_invalid_beams += int((~fin).sum())
+        pts = pts[fin]
+    x, y = pts[:, 0], pts[:, 1]
+    win = (x >= params.min_forward_m) & (x <= params.max_forward_m) & (x * x + y * y <= params.max_range_m**2)
+    pts = pts[win]
+    n_pts = pts.shape[0]
+    if n_pts < params.min_inliers:
+        return _empty(n_invalid_beams, n_pts, reason=f"only {n_pts} usable points")
+
+    ref_l, ref_r, ref_c, used_prior = _reference_lines(pts, params, prior)
+    uc = _lateral(pts, ref_c[1]) - ref_c[0]
+    left = fit_line_ransac(_side_cluster(pts[uc > 0], ref_l, params), params)
+    right = fit_line_ransac(_side_cluster(pts[uc < 0], ref_r, params), params)
+
+    det = RowDetection(
+        left=left,
+        right=right,
+        n_invalid_beams=int(n_invalid_beams),
+        n_points=int(n_pts),
+        reference_angle=float(ref_c[1]),
+        used_prior=used_prior,
+    )
+    if left is not None and right is not None:
+        det.centerline_offset, det.centerline_angle, det.row_width = centerline_from_lines(
+            left.d, left.phi, right.d, right.phi
+        )
+    elif left is not None or right is not None:
+        width = params.expected_row_spacing_m
+        pw = getattr(prior, "row_width", None) if prior is not None else None
+        if isinstance(prior, RowDetection) and prior.left is not None and prior.right is not None:
+            pw = prior.row_width
+        if pw is not None and math.isfinite(pw) and pw > 0:
+            width = float(pw)
+        one = left if left is not None else right
+        sign = -1.0 if left is not None else 1.0
+        det.centerline_offset = one.d + sign * 0.5 * width
+        det.centerline_angle = one.phi
+        det.row_width = width
+    else:
+        logger.debug("row detection: no line with %d inliers in %d points", params.min_inliers, n_pts)
+    det.confidence = row_confidence(left, right, det.row_width, params)
+    return det
+
+
+def detect_rows(
+    ranges,
+    angle_min: float,
+    angle_increment: float,
+    params: RowDetectorParams | None = None,
+    range_min: float = 0.0,
+    range_max: float = math.inf,
+    prior: RowPrior | RowDetection | None = None,
+) -> RowDetection:
+    """Detect the crop rows in one LaserScan's ranges (scan frame taken as base_link)."""
+    params = params or RowDetectorParams()
+    xy, n_bad = scan_to_points(ranges, angle_min, angle_increment, range_min, range_max)
+    if xy.shape[0] == 0:
+        return _empty(n_bad, reason="no valid beams in scan")
+    return detect_rows_from_points(xy, params, prior, n_invalid_beams=n_bad)
+
+
+def detect_rows_from_scan(
+    scan, params: RowDetectorParams | None = None, prior: RowPrior | RowDetection | None = None
+) -> RowDetection:
+    """:func:`detect_rows` on an :class:`agrinav.msgs.LaserScan` (uses its range_min/range_max).
+
+    A ``range_max`` of 0 (unset) means no upper limit. If ``angle_max`` disagrees with
+    ``angle_min + (len(ranges) - 1) * angle_increment`` by more than one increment a warning is
+    logged and the per-beam formula ``angle_min + i * angle_increment`` is trusted.
+    """
+    try:
+        ranges = np.asarray(scan.ranges, dtype=float).ravel()
+        amin, inc = float(scan.angle_min), float(scan.angle_increment)
+        rmin, rmax = float(scan.range_min), float(scan.range_max)
+    except (AttributeError, TypeError, ValueError):
+        return _empty(0, reason="malformed LaserScan")
+    n = ranges.size
+    amax = float(getattr(scan, "angle_max", math.nan))
+    if n > 1 and math.isfinite(amax) and math.isfinite(inc) and abs(amin + (n - 1) * inc - amax) > abs(inc) * 1.01:
+        logger.warning(
+            "LaserScan angle_max %.4f does not match %d beams from %.4f by %.5f", amax, n, amin, inc
+        )
+    if not rmax > 0:
+        rmax = math.inf
+    return detect_rows(ranges, amin, inc, params, rmin, rmax, prior)

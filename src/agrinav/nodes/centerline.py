@@ -1,0 +1,86 @@
+"""row_centerline node: centerline computation + pure-pursuit lane following.
+
+Subscribes ``/crop_row_state`` and ``/localization/pose``; publishes ``/row_centerline`` and
+``/cmd_vel`` for every row state, and a watchdog timer publishes a zero ``/cmd_vel`` whenever row
+states stop arriving or the localization becomes invalid (the tractor stops; it never coasts on a
+stale command).
+"""
+
+from __future__ import annotations
+
+import math
+
+from agrinav.msgs import CropRowState, Header, PoseWithCovarianceStamped, RowCenterline, Twist
+from agrinav.msgs import topics
+from agrinav.navigation import control
+from agrinav.navigation.control import ControllerParams
+from agrinav.runtime.node import Node
+
+
+class CenterlineNode(Node):
+    def __init__(self, params: ControllerParams | None = None, watchdog_hz: float = 10.0):
+        super().__init__("row_centerline")
+        self.params = params or ControllerParams()
+        self.pub_centerline = self.create_publisher(RowCenterline, topics.ROW_CENTERLINE)
+        self.pub_cmd = self.create_publisher(Twist, topics.CMD_VEL)
+        self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
+        self.create_subscription(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE, self.on_pose)
+        self.create_timer(1.0 / watchdog_hz, self.on_watchdog)
+        self.last_rows_ok_t = -math.inf  # stamp of the last usable row state
+        self.last_rows_t = -math.inf
+        self.last_pose_t = -math.inf
+        self.position_std = math.inf
+        self.last_command: control.Command | None = None
+        self.stop_reasons: dict[str, int] = {}
+
+    # -- inputs
+    def on_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        cov = msg.pose.covariance
+        var = float(cov[0] + cov[7])
+        if not math.isfinite(var) or var < 0:
+            self.logger.warning("pose with invalid covariance at t=%.3f ignored", msg.header.stamp)
+            return
+        self.last_pose_t = msg.header.stamp
+        self.position_std = math.sqrt(var)
+
+    def _localization(self, t: float) -> tuple[bool, str]:
+        return control.localization_valid(t - self.last_pose_t, self.position_std, self.params)
+
+    def on_rows(self, msg: CropRowState) -> None:
+        t = msg.header.stamp
+        if t < self.last_rows_t:
+            self.logger.warning("row state stamp %.3f older than %.3f: ignored", t, self.last_rows_t)
+            return
+        self.last_rows_t = t
+        usable = (not msg.lost) and msg.confidence >= self.params.min_confidence and math.isfinite(
+            msg.centerline_offset) and math.isfinite(msg.centerline_angle)
+        if usable:
+            self.last_rows_ok_t = t
+        lateral, heading = control.centerline_errors(msg.centerline_offset, msg.centerline_angle)
+        self.pub_centerline.publish(RowCenterline(
+            header=Header(t, "base_link"), lateral_offset=lateral, heading_error=heading,
+            row_width=msg.row_width, confidence=msg.confidence, valid=usable))
+        loc_ok, loc_reason = self._localization(t)
+        cmd = control.follow_row(msg.centerline_offset, msg.centerline_angle, msg.confidence,
+                                 t - self.last_rows_ok_t, loc_ok, loc_reason, self.params)
+        self._send(cmd)
+
+    def on_watchdog(self) -> None:
+        t = self.now()
+        loc_ok, loc_reason = self._localization(t)
+        rows_age = t - self.last_rows_ok_t
+        if (self.params.require_localization and not loc_ok) or rows_age > self.params.row_lost_timeout_s:
+            reason = f"stop: localization invalid ({loc_reason})" if not loc_ok else "stop: rows lost"
+            self._send(control.Command(0.0, 0.0, reason))
+
+    def _send(self, cmd: control.Command) -> None:
+        if cmd.v == 0.0 and cmd.w == 0.0 and cmd.reason != "following":
+            key = cmd.reason.split(" (")[0]
+            self.stop_reasons[key] = self.stop_reasons.get(key, 0) + 1
+            if self.last_command is None or self.last_command.reason != cmd.reason:
+                self.logger.warning("%s", cmd.reason)
+        self.last_command = cmd
+        tw = Twist()
+        tw.linear.x = cmd.v
+        tw.angular.z = cmd.w
+        self.pub_cmd.publish(tw)

@@ -1,0 +1,204 @@
+"""Losses for the dense detectors: VariFocal, focal, class-weighted BCE, SmoothL1 and GIoU.
+
+All classification losses act element-wise on logits :math:`x` [N, C] (one sigmoid per class
+column; column c is label c+1, so column 0 = rice, column 1 = weed) with :math:`p = \\sigma(x)`.
+
+**VariFocal loss** (Zhang et al., VarifocalNet, CVPR 2021, eq. 2; the published form, as in
+mmdetection's ``varifocal_loss`` with ``iou_weighted=True``): with IoU-aware target :math:`q`,
+
+.. math::
+    \\mathrm{VFL}(p, q) = \\begin{cases} -q\\,[q \\log p + (1-q) \\log(1-p)] & q > 0 \\\\
+                                     -\\alpha\\, p^{\\gamma} \\log(1-p) & q = 0 \\end{cases}
+
+:math:`\\alpha = 0.75,\\ \\gamma = 2`. For a positive anchor, :math:`q` is the IoU between its
+*decoded predicted box* and its assigned ground-truth box (detached) in the ground-truth class
+column and 0 in the other columns; negatives have :math:`q = 0` everywhere; ignored anchors are
+left out. Positives are weighted by :math:`q` itself and are *not* down-weighted by a focal term.
+
+**Focal loss** (Lin et al. 2017): ``torchvision.ops.sigmoid_focal_loss``,
+:math:`-\\alpha_t (1-p_t)^\\gamma \\log p_t`.
+
+**Class-weighted BCE** (spec, lightweight model):
+:math:`L_{cls} = -\\sum_i w_{c_i} [y_i \\log \\hat y_i + (1-y_i) \\log(1-\\hat y_i)]` where i runs over
+(anchor, class-column) elements and :math:`w_{c}` is the weight of column c (rice 1, weed 3).
+
+**SmoothL1** on encoded deltas :math:`d = t_{pred} - t_{gt}`:
+:math:`0.5 d^2/\\beta` if :math:`|d| < \\beta`, else :math:`|d| - 0.5\\beta` (spec: :math:`\\beta = 1`).
+
+**GIoU loss** on decoded boxes: :math:`1 - \\mathrm{GIoU}`,
+:math:`\\mathrm{GIoU} = \\mathrm{IoU} - |u \\setminus (\\tilde x \\cup x)| / |u|`
+(``torchvision.ops.generalized_box_iou_loss``).
+
+Every term is summed over elements and divided by the number of positive anchors in the batch
+(at least 1), the RetinaNet / VFNet normalisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torchvision.ops import generalized_box_iou_loss, sigmoid_focal_loss
+
+from agrinav.config import check
+
+from .box_coder import BoxCoder
+from .matcher import BETWEEN_THRESHOLDS, Matcher, match_anchors
+
+CLS_LOSSES = ("vfl", "focal", "bce")
+
+
+@dataclass
+class DenseLossParams:
+    """Loss of a dense anchor-based detector."""
+
+    cls_loss: str = "vfl"  # one of vfl | focal | bce; classification loss
+    class_weights: tuple[float, ...] = (1.0, 1.0)  # 1; weight per class column (rice, weed)
+    vfl_alpha: float = 0.75  # 1; VariFocal negative weight alpha
+    vfl_gamma: float = 2.0  # 1; VariFocal negative exponent gamma
+    focal_alpha: float = 0.25  # 1; focal-loss alpha (torchvision default)
+    focal_gamma: float = 2.0  # 1; focal-loss gamma
+    smooth_l1_beta: float = 1.0  # delta units; SmoothL1 quadratic/linear switch (spec: 1)
+    cls_weight: float = 1.0  # 1; weight of the classification term
+    smooth_l1_weight: float = 1.0  # 1; weight of the SmoothL1 term (the spec's lambda)
+    giou_weight: float = 1.0  # 1; weight of the GIoU term (0 disables it)
+
+    def validate(self) -> None:
+        check(self.cls_loss in CLS_LOSSES, "cls_loss", f"must be one of {', '.join(CLS_LOSSES)}")
+        check(len(self.class_weights) > 0 and all(w >= 0 for w in self.class_weights), "class_weights",
+              "need non-negative weights")
+        check(0.0 <= self.vfl_alpha, "vfl_alpha", "must be >= 0")
+        check(self.vfl_gamma >= 0, "vfl_gamma", "must be >= 0")
+        check(0.0 <= self.focal_alpha <= 1.0 or self.focal_alpha < 0, "focal_alpha", "must be in [0, 1] (or < 0 off)")
+        check(self.focal_gamma >= 0, "focal_gamma", "must be >= 0")
+        check(self.smooth_l1_beta > 0, "smooth_l1_beta", "must be > 0")
+        for k in ("cls_weight", "smooth_l1_weight", "giou_weight"):
+            check(getattr(self, k) >= 0, k, "must be >= 0")
+
+
+def varifocal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.75, gamma: float = 2.0,
+                   reduction: str = "none") -> Tensor:
+    """VariFocal loss of ``logits`` against IoU-aware targets ``targets`` (same shape, in [0, 1])."""
+    p = torch.sigmoid(logits)
+    targets = targets.to(logits.dtype)
+    pos = targets > 0
+    # positives: weight q (no focal down-weighting); negatives: alpha * p^gamma (gradient flows through p)
+    weight = torch.where(pos, targets, alpha * p.pow(gamma))
+    loss = F.binary_cross_entropy_with_logits(logits, targets, reduction="none") * weight
+    return _reduce(loss, reduction)
+
+
+def weighted_bce_loss(logits: Tensor, targets: Tensor, class_weights: Tensor | None = None,
+                      reduction: str = "none") -> Tensor:
+    """Binary cross-entropy with a weight per class column (last dimension)."""
+    loss = F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), reduction="none")
+    if class_weights is not None:
+        loss = loss * class_weights.to(loss)
+    return _reduce(loss, reduction)
+
+
+def focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0,
+               reduction: str = "none") -> Tensor:
+    """``torchvision.ops.sigmoid_focal_loss`` (binary targets)."""
+    return sigmoid_focal_loss(logits, targets.to(logits.dtype), alpha=alpha, gamma=gamma, reduction=reduction)
+
+
+def giou_loss(pred: Tensor, target: Tensor, reduction: str = "none") -> Tensor:
+    """1 - GIoU of paired xyxy boxes (``torchvision.ops.generalized_box_iou_loss``)."""
+    return generalized_box_iou_loss(pred, target, reduction=reduction)
+
+
+def elementwise_box_iou(a: Tensor, b: Tensor) -> Tensor:
+    """IoU of paired boxes a[i], b[i] (xyxy) -> [N]; the diagonal of ``torchvision.ops.box_iou``."""
+    lt = torch.maximum(a[:, :2], b[:, :2])
+    rb = torch.minimum(a[:, 2:], b[:, 2:])
+    wh = (rb - lt).clamp(min=0)
+    inter = wh[:, 0] * wh[:, 1]
+    area_a = (a[:, 2] - a[:, 0]).clamp(min=0) * (a[:, 3] - a[:, 1]).clamp(min=0)
+    area_b = (b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)
+    return inter / (area_a + area_b - inter).clamp(min=1e-9)
+
+
+def _reduce(loss: Tensor, reduction: str) -> Tensor:
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    raise ValueError(f"unknown reduction {reduction!r}")
+
+
+def classification_loss(logits: Tensor, targets: Tensor, params: DenseLossParams) -> Tensor:
+    """Summed classification loss of the chosen kind with per-column class weights.
+
+    ``targets`` holds q (IoU) for VFL and 0/1 for focal and BCE.
+    """
+    w = torch.as_tensor(params.class_weights, dtype=logits.dtype, device=logits.device)
+    if w.numel() != logits.shape[-1]:
+        raise ValueError(f"class_weights has {w.numel()} entries for {logits.shape[-1]} class columns")
+    if params.cls_loss == "vfl":
+        loss = varifocal_loss(logits, targets, params.vfl_alpha, params.vfl_gamma)
+    elif params.cls_loss == "focal":
+        loss = focal_loss(logits, targets, params.focal_alpha, params.focal_gamma)
+    else:
+        loss = weighted_bce_loss(logits, targets)
+    return (loss * w).sum()
+
+
+def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder, matcher: Matcher,
+                         params: DenseLossParams) -> dict[str, Tensor]:
+    """Total loss of a dense detector's raw outputs against ground truth.
+
+    ``outputs``: "cls_logits" [B, N, C], "bbox_regression" [B, N, 4], "anchors" [N, 4] (input px).
+    ``targets``: per image {"boxes": [G, 4] xyxy input px, "labels": [G] in 1..C}.
+    Returns {"loss", "cls", "smooth_l1", "giou", "num_pos"} (num_pos detached, for logging).
+
+    .. math:: L = (w_{cls} L_{cls} + w_{l1} L_{SmoothL1} + w_{giou} L_{GIoU}) / \\max(1, N_{pos})
+    """
+    cls_logits = outputs["cls_logits"]
+    reg = outputs["bbox_regression"]
+    anchors = outputs["anchors"].to(reg)
+    num_classes = cls_logits.shape[-1]
+    cls_total = cls_logits.new_zeros(())
+    l1_total = reg.new_zeros(())
+    giou_total = reg.new_zeros(())
+    num_pos = 0
+    for b, tgt in enumerate(targets):
+        boxes = torch.as_tensor(tgt["boxes"], dtype=reg.dtype, device=reg.device).reshape(-1, 4)
+        labels = torch.as_tensor(tgt["labels"], dtype=torch.int64, device=reg.device).reshape(-1)
+        if labels.numel() and (labels.min() < 1 or labels.max() > num_classes):
+            raise ValueError(f"labels must be in 1..{num_classes}, got {labels.unique().tolist()}")
+        matches = match_anchors(boxes, anchors, matcher)
+        pos = torch.nonzero(matches >= 0, as_tuple=False).squeeze(1)
+        valid = matches != BETWEEN_THRESHOLDS
+        num_pos += int(pos.numel())
+        cls_target = torch.zeros_like(cls_logits[b])
+        if pos.numel():
+            gt = boxes[matches[pos]]
+            cols = labels[matches[pos]] - 1
+            deltas = reg[b, pos]
+            target_deltas = box_coder.encode(gt, anchors[pos])
+            l1_total = l1_total + F.smooth_l1_loss(deltas, target_deltas, beta=params.smooth_l1_beta,
+                                                   reduction="sum")
+            if params.giou_weight > 0 or params.cls_loss == "vfl":
+                decoded = box_coder.decode(deltas, anchors[pos])
+                if params.giou_weight > 0:
+                    giou_total = giou_total + giou_loss(decoded, gt, reduction="sum")
+            if params.cls_loss == "vfl":
+                q = elementwise_box_iou(decoded.detach(), gt).clamp(min=0.0, max=1.0)
+                cls_target[pos, cols] = q
+            else:
+                cls_target[pos, cols] = 1.0
+        cls_total = cls_total + classification_loss(cls_logits[b][valid], cls_target[valid], params)
+    norm = float(max(1, num_pos))
+    cls_term = cls_total / norm
+    l1_term = l1_total / norm
+    giou_term = giou_total / norm
+    total = params.cls_weight * cls_term + params.smooth_l1_weight * l1_term + params.giou_weight * giou_term
+    # keep the graph connected to the regression output even without positives
+    total = total + 0.0 * reg.sum()
+    return {"loss": total, "cls": cls_term.detach(), "smooth_l1": l1_term.detach(), "giou": giou_term.detach(),
+            "num_pos": torch.tensor(float(num_pos))}

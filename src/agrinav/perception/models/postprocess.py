@@ -1,0 +1,98 @@
+"""Inference post-processing shared by every detector (spec: per-class thresholds + NMS 0.45).
+
+Per image, with class-column logits :math:`x` [N, C] and deltas [N, 4]:
+
+1. :math:`s_{nc} = \\sigma(x_{nc})` (scores in [0, 1]); column c is label c + 1 (1 = rice, 2 = weed).
+2. keep (anchor, class) pairs with :math:`s_{nc} > \\tau_{c+1}` (:math:`\\tau_{rice} = 0.25`,
+   :math:`\\tau_{weed} = 0.15`); an anchor may survive for both classes.
+3. keep the ``pre_nms_top_k`` highest-scoring pairs (bounds the cost of an untrained model),
+4. decode their boxes (:class:`BoxCoder`), clip to the image (``torchvision.ops.clip_boxes_to_image``)
+   and drop boxes narrower or shorter than ``min_box_size`` px,
+5. class-wise NMS at IoU 0.45 (``torchvision.ops.batched_nms``), then the ``max_detections`` best.
+
+Returns {"boxes": [D, 4] xyxy input px, "scores": [D], "labels": [D] int64} per image, sorted by score.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+from torchvision.ops import batched_nms, clip_boxes_to_image, remove_small_boxes
+
+from agrinav.config import check
+
+from .box_coder import BoxCoder
+
+log = logging.getLogger("agrinav.perception.models.postprocess")
+
+DEFAULT_SCORE_THRESHOLDS = {1: 0.25, 2: 0.15}
+
+
+@dataclass
+class PostprocessParams:
+    """Detection post-processing."""
+
+    score_thresholds: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_SCORE_THRESHOLDS))  # 1; per label
+    nms_iou: float = 0.45  # IoU; class-wise NMS overlap threshold
+    max_detections: int = 100  # count; detections kept per image after NMS
+    pre_nms_top_k: int = 1000  # count; best (anchor, class) pairs kept before NMS
+    min_box_size: float = 1e-2  # px; decoded boxes thinner than this are dropped
+
+    def validate(self) -> None:
+        check(all(0.0 <= v <= 1.0 for v in self.score_thresholds.values()), "score_thresholds",
+              "thresholds must be in [0, 1]")
+        check(0.0 < self.nms_iou <= 1.0, "nms_iou", "must be in (0, 1]")
+        check(self.max_detections > 0, "max_detections", "must be > 0")
+        check(self.pre_nms_top_k > 0, "pre_nms_top_k", "must be > 0")
+        check(self.min_box_size >= 0, "min_box_size", "must be >= 0")
+
+
+def _thresholds(score_thresholds: dict | float | None, num_classes: int, device) -> Tensor:
+    if score_thresholds is None:
+        score_thresholds = DEFAULT_SCORE_THRESHOLDS
+    if isinstance(score_thresholds, (int, float)):
+        return torch.full((num_classes,), float(score_thresholds), device=device)
+    out = torch.full((num_classes,), 0.05, device=device)
+    for label, tau in score_thresholds.items():
+        label = int(label)
+        if not 1 <= label <= num_classes:
+            raise ValueError(f"score threshold for label {label}, but labels are 1..{num_classes}")
+        out[label - 1] = float(tau)
+    missing = set(range(1, num_classes + 1)) - {int(k) for k in score_thresholds}
+    if missing:
+        log.debug("no score threshold for labels %s, using 0.05", sorted(missing))
+    return out
+
+
+def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors: Tensor,
+                           image_size: tuple[int, int], box_coder: BoxCoder,
+                           score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
+                           max_detections: int = 100, pre_nms_top_k: int = 1000,
+                           min_box_size: float = 1e-2) -> list[dict]:
+    """Detections per image from raw head outputs ``cls_logits`` [B, N, C], ``bbox_regression`` [B, N, 4].
+
+    ``anchors`` [N, 4] in input pixels, ``image_size`` (H, W) of the network input.
+    """
+    B, N, C = cls_logits.shape
+    taus = _thresholds(score_thresholds, C, cls_logits.device)
+    results = []
+    for b in range(B):
+        scores = torch.sigmoid(cls_logits[b].detach())
+        keep = scores > taus[None, :]
+        idx = torch.nonzero(keep, as_tuple=False)  # [M, 2] (anchor, column)
+        s = scores[idx[:, 0], idx[:, 1]]
+        if s.numel() > pre_nms_top_k:
+            s, order = s.topk(pre_nms_top_k)
+            idx = idx[order]
+        a_idx, cols = idx[:, 0], idx[:, 1]
+        boxes = box_coder.decode(bbox_regression[b].detach()[a_idx], anchors[a_idx].to(bbox_regression))
+        boxes = clip_boxes_to_image(boxes, (int(image_size[0]), int(image_size[1])))
+        if min_box_size > 0 and boxes.numel():
+            ok = remove_small_boxes(boxes, min_box_size)
+            boxes, s, cols = boxes[ok], s[ok], cols[ok]
+        kept = batched_nms(boxes, s, cols, nms_iou)[:max_detections]
+        results.append({"boxes": boxes[kept], "scores": s[kept], "labels": (cols[kept] + 1).to(torch.int64)})
+    return results

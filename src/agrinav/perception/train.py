@@ -1,0 +1,825 @@
+"""Detector training: recipes as typed configs, resumable runs, per-epoch logs and plots.
+
+One run lives in one ``out`` directory::
+
+    out/
+      config.yaml        the resolved TrainConfig (after --set overrides)
+      last.pt            atomic checkpoint: model + optimizer + scheduler + epoch + RNG states + history
+      best.pt            best model so far (``agrinav.perception.models.save_model`` format, loadable by eval/export)
+      model.pt           final model (same format; = best.pt when ``select`` picks the best epoch)
+      train_log.csv      one row per epoch: lr, train loss (+ components), val loss, val AP50 / AP, time
+      train_curves.png   train / val loss and val mAP per epoch
+      skipped.json       samples skipped with --skip-bad (file and reason)
+      summary.json       what the run did (epochs, best epoch, stop reason, final metrics)
+
+Resume exactness. Every epoch starts by re-seeding Python's, NumPy's and torch's global generators
+from ``(seed, epoch)`` and draws its (oversampled) index order from a generator seeded the same way,
+so the batches, augmentations and dropout of epoch *e* do not depend on what ran before. Together with
+the model / optimizer / scheduler states in ``last.pt`` (written at the end of every epoch with
+``tmp + os.replace``) a run killed at any point and restarted with ``--resume`` produces bit-identical
+weights to an uninterrupted run on the same CPU (``tests/test_train.py`` kills a subprocess to check).
+
+Learning-rate schedules are stepped once per iteration (so cosine schedules are smooth within an epoch):
+
+- ``cosine``:           lr(t) = min_lr + (lr0 - min_lr) (1 + cos(pi t / T)) / 2,  T = epochs x iters/epoch
+- ``cosine_restarts``:  the same within each cycle of ``restart_epochs`` (x ``restart_mult`` per cycle)
+  (SGDR, ``torch.optim.lr_scheduler.CosineAnnealingWarmRestarts``)
+- ``step``:             lr = lr0 x gamma^(number of ``step_epochs`` milestones passed)
+- ``constant``:         lr = lr0
+optionally preceded by ``warmup_iters`` of linear warm-up from ``warmup_factor x lr0``.
+
+Early stopping ("stop when validation loss diverges from training loss"): after every epoch the
+validation loss is compared with its best so far; when it has not improved by ``min_delta`` for
+``patience`` consecutive epochs the run stops (``patience = 0`` disables it).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import logging
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from agrinav import config as cfglib
+from agrinav.config import ConfigError, check
+
+log = logging.getLogger("agrinav.perception.train")
+
+CLASS_NAMES = {1: "rice", 2: "weed"}
+MODEL_NAMES = ("weeddet", "lightweight", "lightweight_ds", "retinanet")
+
+
+class TrainInputError(ValueError):
+    """Bad training input (a corrupt image, a bad annotation, an empty dataset); the message names the file."""
+
+
+# --------------------------------------------------------------------------------------------- config
+
+
+@dataclass
+class ModelParams:
+    name: str = "lightweight"  # build_model name: weeddet | lightweight | lightweight_ds | retinanet
+    input_size: int = 192  # px, square network input on CPU (images are resized to it)
+    input_size_gpu: int | None = None  # px, network input when training on CUDA (None = input_size)
+    options: dict = field(default_factory=dict)  # extra build_model keyword arguments (architecture knobs)
+    init: str | None = None  # path or "bundled": start from these weights (fine-tuning); None = random init
+
+    def validate(self) -> None:
+        check(self.name in MODEL_NAMES, "name", f"unknown model {self.name!r} (known: {', '.join(MODEL_NAMES)})")
+        check(32 <= self.input_size <= 4096, "input_size", "must be within 32..4096 px")
+        check(self.input_size_gpu is None or 32 <= self.input_size_gpu <= 4096, "input_size_gpu", "must be within 32..4096 px")
+
+
+@dataclass
+class DataParams:
+    train: list[str] = field(default_factory=lambda: ["synthetic:0:200"])  # dataset specs, concatenated
+    val: list[str] = field(default_factory=list)  # validation specs; empty = split val_fraction off each train set
+    val_fraction: float = 0.1  # fraction of each training set held out for validation when val is empty
+    weed_oversample: float = 5.0  # sampling weight of weed-containing images (1 = no oversampling)
+    augment: bool = True  # training augmentation of the data layer (flip, shift, brightness, blur, CLAHE ...)
+    num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
+    preflight: bool = True  # decode every image and check every box before the first epoch
+
+    def validate(self) -> None:
+        check(len(self.train) > 0, "train", "give at least one training dataset spec")
+        check(0.0 <= self.val_fraction < 1.0, "val_fraction", "must be in [0, 1)")
+        check(self.weed_oversample >= 1.0, "weed_oversample", "must be >= 1 (1 = off)")
+        check(self.num_workers >= 0, "num_workers", "must be >= 0")
+
+
+@dataclass
+class OptimParams:
+    name: str = "adam"  # sgd | adam | adamw
+    lr: float = 5e-4  # initial learning rate
+    momentum: float = 0.9  # SGD momentum (Adam: beta1)
+    weight_decay: float = 1e-4  # L2 weight decay
+    clip_norm: float = 1.0  # max gradient L2 norm (0 = no clipping)
+
+    def validate(self) -> None:
+        check(self.name in ("sgd", "adam", "adamw"), "name", "must be sgd, adam or adamw")
+        check(self.lr > 0, "lr", "must be > 0")
+        check(0.0 <= self.momentum < 1.0, "momentum", "must be in [0, 1)")
+        check(self.weight_decay >= 0, "weight_decay", "must be >= 0")
+        check(self.clip_norm >= 0, "clip_norm", "must be >= 0 (0 = off)")
+
+
+@dataclass
+class ScheduleParams:
+    name: str = "cosine"  # cosine | cosine_restarts | step | constant
+    step_epochs: list[int] = field(default_factory=lambda: [9])  # step: epochs after which lr *= gamma
+    gamma: float = 0.1  # step: multiplicative factor
+    restart_epochs: int = 4  # cosine_restarts: length of the first cycle, epochs (T_0)
+    restart_mult: int = 1  # cosine_restarts: cycle length multiplier (T_mult)
+    min_lr: float = 0.0  # floor of the cosine schedules
+    warmup_iters: int = 0  # iterations of linear warm-up (0 = none)
+    warmup_factor: float = 0.001  # warm-up starts at this fraction of lr
+
+    def validate(self) -> None:
+        check(self.name in ("cosine", "cosine_restarts", "step", "constant"), "name",
+              "must be cosine, cosine_restarts, step or constant")
+        check(all(e > 0 for e in self.step_epochs), "step_epochs", "epochs must be > 0")
+        check(0 < self.gamma <= 1, "gamma", "must be in (0, 1]")
+        check(self.restart_epochs >= 1, "restart_epochs", "must be >= 1")
+        check(self.restart_mult >= 1, "restart_mult", "must be >= 1")
+        check(self.min_lr >= 0, "min_lr", "must be >= 0")
+        check(self.warmup_iters >= 0, "warmup_iters", "must be >= 0")
+        check(0 < self.warmup_factor <= 1, "warmup_factor", "must be in (0, 1]")
+
+
+@dataclass
+class EarlyStopParams:
+    patience: int = 3  # epochs without a val-loss improvement before stopping (0 = never stop early)
+    min_delta: float = 0.0  # improvement smaller than this does not count (loss units)
+
+    def validate(self) -> None:
+        check(self.patience >= 0, "patience", "must be >= 0")
+        check(self.min_delta >= 0, "min_delta", "must be >= 0")
+
+
+@dataclass
+class EvalParams:
+    every: int = 1  # compute val loss and val mAP every N epochs (and always after the last)
+    map: bool = True  # compute val mAP (COCOeval) as well as val loss
+    score_threshold: float = 0.01  # detections kept for mAP (low: the PR curve needs the tail)
+    max_detections: int = 100  # per image, for mAP
+    select: str = "val_map50"  # which epoch becomes best.pt / model.pt: val_map50 | val_loss | last
+
+    def validate(self) -> None:
+        check(self.every >= 1, "every", "must be >= 1")
+        check(0 <= self.score_threshold < 1, "score_threshold", "must be in [0, 1)")
+        check(self.max_detections >= 1, "max_detections", "must be >= 1")
+        check(self.select in ("val_map50", "val_loss", "last"), "select", "must be val_map50, val_loss or last")
+
+
+@dataclass
+class TrainConfig:
+    recipe: str = "lightweight"  # a name for the recipe, stored with the weights
+    model: ModelParams = field(default_factory=ModelParams)
+    data: DataParams = field(default_factory=DataParams)
+    optim: OptimParams = field(default_factory=OptimParams)
+    schedule: ScheduleParams = field(default_factory=ScheduleParams)
+    early_stop: EarlyStopParams = field(default_factory=EarlyStopParams)
+    eval: EvalParams = field(default_factory=EvalParams)
+    epochs: int = 12  # training epochs (one epoch = len(train set) oversampled draws)
+    batch_size: int = 4  # images per step on CPU
+    batch_size_gpu: int | None = None  # images per step on CUDA (None = batch_size)
+    seed: int = 0  # seeds init, sampling and augmentation
+    device: str = "auto"  # auto | cpu | cuda
+    threads: int = 0  # torch CPU threads (0 = leave torch's default)
+    max_iters_per_epoch: int = 0  # cap on steps per epoch (0 = a full epoch); for smoke tests
+    progress: bool = True  # tqdm progress bars on stderr
+
+    def validate(self) -> None:
+        check(self.epochs >= 1, "epochs", "must be >= 1")
+        check(self.batch_size >= 1, "batch_size", "must be >= 1")
+        check(self.batch_size_gpu is None or self.batch_size_gpu >= 1, "batch_size_gpu", "must be >= 1")
+        check(self.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda")
+        check(self.threads >= 0, "threads", "must be >= 0")
+        check(self.max_iters_per_epoch >= 0, "max_iters_per_epoch", "must be >= 0")
+
+
+def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
+    """Load a :class:`TrainConfig` from YAML plus ``key=value`` overrides (ConfigError names the key)."""
+    return cfglib.load(TrainConfig, path, list(overrides))
+
+
+def shipped_config(name: str) -> Path:
+    """Path of a shipped recipe (``train_weeddet``, ``train_baseline``, ``train_lightweight``, ``train_bundled``)."""
+    here = Path(__file__).resolve().parent.parent / "configs"
+    p = here / (name if name.endswith(".yaml") else f"{name}.yaml")
+    if not p.is_file():
+        raise ConfigError("", f"{p}: no such shipped config")
+    return p
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+@dataclass
+class PreparedData:
+    train_sets: list  # list[DetectionDataset]
+    val_sets: list  # list[DetectionDataset]
+    skipped: list[dict]  # {"file": ..., "reason": ...}
+
+
+def _dataset_error_types() -> tuple:
+    from agrinav.perception import data as dl
+
+    return (getattr(dl, "DatasetError", TrainInputError), TrainInputError)
+
+
+def _sample_file(ds, i: int) -> str:
+    s = ds.samples[i]
+    return str(s.path) if getattr(s, "path", None) is not None else f"{ds.name}#{s.image_id}"
+
+
+def check_sample(ds, i: int, decode: bool = True) -> str | None:
+    """Problem with sample ``i`` of ``ds`` (one line) or None: image decodes, sizes agree, boxes valid."""
+    s = ds.samples[i]
+    try:
+        if decode:
+            img = ds.load_image(i)
+            if img is None or img.ndim != 3 or img.shape[2] != 3:
+                return f"image is not an HxWx3 RGB array (got shape {getattr(img, 'shape', None)})"
+            h, w = img.shape[:2]
+            if (int(s.width), int(s.height)) != (w, h):
+                return f"annotation says {s.width}x{s.height} px but the image is {w}x{h} px"
+    except _dataset_error_types() as e:
+        return str(e)
+    except Exception as e:  # a decoder failure the data layer did not wrap
+        return f"cannot read image: {type(e).__name__}: {e}"
+    boxes = np.asarray(s.boxes, dtype=np.float64).reshape(-1, 4) if len(s.boxes) else np.zeros((0, 4))
+    labels = np.asarray(s.labels).reshape(-1)
+    if len(boxes) != len(labels):
+        return f"{len(boxes)} boxes but {len(labels)} labels"
+    bad = [int(v) for v in labels if int(v) not in CLASS_NAMES]
+    if bad:
+        return f"unknown class label {bad[0]} (known: 1 = rice, 2 = weed)"
+    if len(boxes):
+        if not np.isfinite(boxes).all():
+            return "a box has a non-finite coordinate"
+        tol = 1.0
+        W, H = float(s.width), float(s.height)
+        out = (boxes[:, 0] < -tol) | (boxes[:, 1] < -tol) | (boxes[:, 2] > W + tol) | (boxes[:, 3] > H + tol)
+        if out.any():
+            b = boxes[np.argmax(out)]
+            return f"box [{b[0]:.1f}, {b[1]:.1f}, {b[2]:.1f}, {b[3]:.1f}] lies outside the {W:.0f}x{H:.0f} px image"
+        degenerate = (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1])
+        if degenerate.any():
+            b = boxes[np.argmax(degenerate)]
+            return f"box [{b[0]:.1f}, {b[1]:.1f}, {b[2]:.1f}, {b[3]:.1f}] has x2 <= x1 or y2 <= y1"
+    return None
+
+
+def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = "train") -> tuple[Any, list[dict]]:
+    """``open_dataset(spec)`` plus a preflight check of every sample.
+
+    Without ``skip_bad`` the first problem raises :class:`TrainInputError` naming the file; with it bad
+    samples are dropped and returned as ``[{"file", "reason"}]``. An empty result is always an error.
+    """
+    from agrinav.perception import data as dl
+
+    try:
+        ds = dl.open_dataset(spec, skip_bad=skip_bad)
+    except _dataset_error_types() as e:
+        raise TrainInputError(f"{role} dataset {spec!r}: {e}") from None
+    skipped = [dict(x) if isinstance(x, dict) else {"file": str(x), "reason": "skipped by the data layer"}
+               for x in (getattr(ds, "skipped", None) or [])]
+    if len(ds) == 0:
+        raise TrainInputError(f"{role} dataset {spec!r} holds no images" + (
+            f" ({len(skipped)} skipped as bad)" if skipped else ""))
+    if preflight:
+        keep = []
+        for i in range(len(ds)):
+            problem = check_sample(ds, i, decode=True)
+            if problem is None:
+                keep.append(i)
+                continue
+            f = _sample_file(ds, i)
+            if not skip_bad:
+                raise TrainInputError(f"{f}: {problem}")
+            log.warning("skipping %s: %s", f, problem)
+            skipped.append({"file": f, "reason": problem})
+        if len(keep) < len(ds):
+            if not keep:
+                raise TrainInputError(f"{role} dataset {spec!r}: every image is bad ({len(skipped)} skipped)")
+            ds = ds.subset(keep)
+    return ds, skipped
+
+
+def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
+    """Open the train / val datasets of ``cfg`` (splitting val off train when no val spec is given)."""
+    from agrinav.perception import data as dl
+
+    train_sets, val_sets, skipped = [], [], []
+    for spec in cfg.data.train:
+        ds, sk = open_checked(spec, skip_bad, cfg.data.preflight, "train")
+        skipped += sk
+        if not cfg.data.val and cfg.data.val_fraction > 0 and len(ds) >= 2:
+            vf = cfg.data.val_fraction
+            parts = dl.split_dataset(ds, fractions=(1.0 - vf, vf, 0.0), seed=cfg.seed)
+            tr, va = parts[0], parts[1]
+            if len(va) == 0 or len(tr) == 0:
+                tr, va = ds, None
+            train_sets.append(tr)
+            if va is not None:
+                val_sets.append(va)
+        else:
+            train_sets.append(ds)
+    for spec in cfg.data.val:
+        ds, sk = open_checked(spec, skip_bad, cfg.data.preflight, "val")
+        skipped += sk
+        val_sets.append(ds)
+    return PreparedData(train_sets, val_sets, skipped)
+
+
+def sampling_weights(datasets: Sequence, weed_factor: float, seed: int) -> np.ndarray:
+    """Per-image sampling weights of the concatenated ``datasets``: weed images get ``weed_factor``.
+
+    Uses the data layer's ``oversample_sampler`` (a WeightedRandomSampler, whose weights are read, or an
+    index list, whose repeat counts become weights).
+    """
+    from agrinav.perception import data as dl
+
+    out = []
+    for ds in datasets:
+        n = len(ds)
+        if weed_factor <= 1.0:
+            out.append(np.ones(n))
+            continue
+        sampler = dl.oversample_sampler(ds, weed_factor=weed_factor, seed=seed)
+        w = getattr(sampler, "weights", None)
+        if w is not None:
+            w = np.asarray(w.detach().cpu().numpy() if hasattr(w, "detach") else w, dtype=np.float64)
+        else:
+            idx = np.asarray(list(sampler), dtype=np.int64)
+            w = np.bincount(idx, minlength=n).astype(np.float64)
+        if len(w) != n:
+            raise RuntimeError(f"oversample_sampler returned {len(w)} weights for {n} images")
+        out.append(w)
+    w = np.concatenate(out) if out else np.zeros(0)
+    return w / w.sum() if w.sum() > 0 else w
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def resolve_device(name: str = "auto"):
+    import torch
+
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device", "CUDA was asked for but torch sees no CUDA device")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    return (int(seed) * 1_000_003 + int(epoch) * 7_919 + 12_345) % (2**31 - 1)
+
+
+def rng_states() -> dict:
+    import torch
+
+    st = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def set_rng_states(st: dict) -> None:
+    import torch
+
+    random.setstate(st["python"])
+    np.random.set_state(st["numpy"])
+    torch.set_rng_state(st["torch"])
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    """``torch.save`` to ``path.tmp`` then ``os.replace`` (a reader never sees a half-written file)."""
+    import torch
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def make_optimizer(params, p: OptimParams):
+    import torch
+
+    params = [q for q in params if q.requires_grad]
+    if p.name == "sgd":
+        return torch.optim.SGD(params, lr=p.lr, momentum=p.momentum, weight_decay=p.weight_decay)
+    if p.name == "adam":
+        return torch.optim.Adam(params, lr=p.lr, betas=(p.momentum, 0.999), weight_decay=p.weight_decay)
+    return torch.optim.AdamW(params, lr=p.lr, betas=(p.momentum, 0.999), weight_decay=p.weight_decay)
+
+
+def make_scheduler(opt, p: ScheduleParams, epochs: int, iters_per_epoch: int):
+    """Per-iteration LR scheduler for the recipe (see the module docstring for the formulas)."""
+    from torch.optim import lr_scheduler as L
+
+    total = max(1, epochs * iters_per_epoch)
+    if p.name == "cosine":
+        main = L.CosineAnnealingLR(opt, T_max=max(1, total - p.warmup_iters), eta_min=p.min_lr)
+    elif p.name == "cosine_restarts":
+        main = L.CosineAnnealingWarmRestarts(opt, T_0=max(1, p.restart_epochs * iters_per_epoch),
+                                             T_mult=p.restart_mult, eta_min=p.min_lr)
+    elif p.name == "step":
+        main = L.MultiStepLR(opt, milestones=[max(0, e * iters_per_epoch - p.warmup_iters) for e in p.step_epochs],
+                             gamma=p.gamma)
+    else:
+        main = L.ConstantLR(opt, factor=1.0, total_iters=0)
+    if p.warmup_iters > 0:
+        warm = L.LinearLR(opt, start_factor=p.warmup_factor, end_factor=1.0, total_iters=p.warmup_iters)
+        return L.SequentialLR(opt, [warm, main], milestones=[p.warmup_iters])
+    return main
+
+
+class _TorchView:
+    """Index a list of TorchDetectionDataset as one dataset; errors name the file (TrainInputError)."""
+
+    def __init__(self, datasets: Sequence, torch_sets: Sequence):
+        self.datasets = list(datasets)
+        self.torch_sets = list(torch_sets)
+        self.offsets = np.cumsum([0] + [len(d) for d in self.torch_sets])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def locate(self, i: int) -> tuple[int, int]:
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return k, int(i - self.offsets[k])
+
+    def __getitem__(self, i: int):
+        k, j = self.locate(int(i))
+        try:
+            return self.torch_sets[k][j]
+        except _dataset_error_types() as e:
+            raise TrainInputError(str(e)) from None
+        except Exception as e:
+            raise TrainInputError(f"{_sample_file(self.datasets[k], j)}: cannot prepare sample: "
+                                  f"{type(e).__name__}: {e}") from e
+
+
+def _torch_sets(datasets, size, train: bool, augment: bool):
+    from agrinav.perception import data as dl
+
+    return [dl.TorchDetectionDataset(d, size=size, train=train, augment=augment) for d in datasets]
+
+
+def _targets_to(targets, device):
+    out = []
+    for t in targets:
+        d = dict(t)
+        for k in ("boxes", "labels"):
+            if k in d and hasattr(d[k], "to"):
+                d[k] = d[k].to(device)
+        out.append(d)
+    return out
+
+
+def _loader(view, indices, batch_size, num_workers, shuffle_seed: int | None = None):
+    import torch
+    from torch.utils.data import DataLoader
+
+    from agrinav.perception import data as dl
+
+    collate = getattr(dl, "collate", None) or getattr(dl.TorchDetectionDataset, "collate")
+    g = torch.Generator()
+    g.manual_seed(0 if shuffle_seed is None else shuffle_seed)
+    return DataLoader(view, batch_size=batch_size, sampler=list(int(i) for i in indices), collate_fn=collate,
+                      num_workers=num_workers, generator=g,
+                      worker_init_fn=(lambda wid: seed_everything((shuffle_seed or 0) + 1 + wid)) if num_workers else None)
+
+
+def build_from_config(cfg: TrainConfig, input_size: int):
+    """Build the model of ``cfg`` (seeded), optionally initialised from ``cfg.model.init``."""
+    import torch
+
+    from agrinav.perception import models
+
+    seed_everything(cfg.seed)
+    kwargs = dict(cfg.model.options)
+    kwargs.setdefault("num_classes", 2)
+    kwargs["input_size"] = input_size
+    model = models.build_model(cfg.model.name, **kwargs)
+    if cfg.model.init:
+        src, _ = models.load_model(cfg.model.init)
+        missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
+        log.info("initialised from %s (%d missing, %d unexpected keys)", cfg.model.init, len(missing), len(unexpected))
+        del src
+    torch.manual_seed(cfg.seed)
+    return model
+
+
+def weights_meta(cfg: TrainConfig, input_size: int, extra: dict | None = None) -> dict:
+    from agrinav.perception import data as dl
+
+    meta = {
+        "input_size": int(input_size),
+        "class_names": dict(CLASS_NAMES),
+        "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD],
+                          "scale": "RGB uint8 / 255, then (x - mean) / std"},
+        "score_thresholds": {"1": 0.25, "2": 0.15},
+        "nms_iou": 0.45,
+        "recipe": cfg.recipe,
+        "training": cfglib.to_dict(cfg),
+    }
+    if extra:
+        meta.update(extra)
+    return meta
+
+
+# ------------------------------------------------------------------------------------------ loop
+
+
+def _epoch_loss(model, view, indices, batch_size, device, num_workers) -> dict[str, float]:
+    """Mean loss components over ``indices`` with the model in eval mode (no gradient)."""
+    import torch
+
+    model.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    with torch.no_grad():
+        for images, targets in _loader(view, indices, batch_size, num_workers):
+            out = model(images.to(device))
+            losses = model.loss(out, _targets_to(targets, device))
+            b = images.shape[0]
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * b
+            n += b
+    return {k: v / max(1, n) for k, v in sums.items()}
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].plot(ep, [h["train_loss"] for h in history], "o-", label="train loss")
+    vl = [(h["epoch"], h["val_loss"]) for h in history if h.get("val_loss") is not None]
+    if vl:
+        ax[0].plot(*zip(*vl), "s-", label="val loss")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("loss")
+    ax[0].legend()
+    ax[0].grid(alpha=0.3)
+    vm = [(h["epoch"], h["val_ap50"]) for h in history if h.get("val_ap50") is not None]
+    if vm:
+        ax[1].plot(*zip(*vm), "o-", label="val AP50 (COCO)")
+    va = [(h["epoch"], h["val_ap"]) for h in history if h.get("val_ap") is not None]
+    if va:
+        ax[1].plot(*zip(*va), "s-", label="val AP@[.5:.95]")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("mAP")
+    ax[1].set_ylim(0, 1)
+    ax[1].legend()
+    ax[1].grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_csv(history: list[dict], path: Path) -> None:
+    keys: list[str] = []
+    for h in history:
+        for k in h:
+            if k not in keys:
+                keys.append(k)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    for h in history:
+        w.writerow({k: ("" if h.get(k) is None else h[k]) for k in keys})
+    atomic_write_text(path, buf.getvalue())
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: str | None = None,
+          skip_bad: bool = False, stop_after_epoch: int | None = None) -> dict:
+    """Train ``cfg`` into ``out_dir``; returns the run summary (also written to summary.json).
+
+    ``resume`` continues from ``out_dir/last.pt`` exactly where it stopped. ``stop_after_epoch`` ends
+    the run (as if interrupted) after that many completed epochs. Raises :class:`TrainInputError` for
+    bad data and :class:`ConfigError` for a bad config, before any training step.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from agrinav.perception import models
+    from agrinav.perception.evaluate import evaluate_model
+
+    out = Path(out_dir)
+    ckpt_path = out / "last.pt"
+    if resume and not ckpt_path.is_file():
+        raise TrainInputError(f"{ckpt_path}: nothing to resume (no checkpoint in {out})")
+    if not resume and ckpt_path.is_file():
+        raise TrainInputError(f"{out} already holds a run ({ckpt_path}); pass --resume to continue it "
+                              f"or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    dev = resolve_device(device or cfg.device)
+    on_gpu = dev.type == "cuda"
+    size = (cfg.model.input_size_gpu or cfg.model.input_size) if on_gpu else cfg.model.input_size
+    batch = (cfg.batch_size_gpu or cfg.batch_size) if on_gpu else cfg.batch_size
+
+    prepared = prepare_data(cfg, skip_bad=skip_bad or False)
+    if prepared.skipped:
+        atomic_write_text(out / "skipped.json", json.dumps(prepared.skipped, indent=2))
+        log.warning("skipped %d bad samples (listed in %s)", len(prepared.skipped), out / "skipped.json")
+    train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, size, True, cfg.data.augment))
+    val_view = _TorchView(prepared.val_sets, _torch_sets(prepared.val_sets, size, False, False)) if prepared.val_sets else None
+    weights = sampling_weights(prepared.train_sets, cfg.data.weed_oversample, cfg.seed)
+    n_train = len(train_view)
+    iters = math.ceil(n_train / batch)
+    if cfg.max_iters_per_epoch:
+        iters = min(iters, cfg.max_iters_per_epoch)
+    draws = min(n_train, iters * batch)
+
+    model = build_from_config(cfg, size).to(dev)
+    opt = make_optimizer(model.parameters(), cfg.optim)
+    sched = make_scheduler(opt, cfg.schedule, cfg.epochs, iters)
+    history: list[dict] = []
+    start_epoch = 0
+    best = {"epoch": None, "value": None, "metric": cfg.eval.select}
+    es = {"best_val_loss": None, "bad_epochs": 0}
+    stop_reason = None
+    cfg_dict = cfglib.to_dict(cfg)
+    if resume:
+        ck = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        if ck.get("config") != cfg_dict:
+            diff = [k for k in set(ck.get("config", {})) | set(cfg_dict)
+                    if ck.get("config", {}).get(k) != cfg_dict.get(k)]
+            log.warning("resuming with a config that differs from the checkpoint's in %s; the result will not "
+                        "equal an uninterrupted run", ", ".join(sorted(diff)))
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        start_epoch = int(ck["epoch"])
+        history = list(ck.get("history", []))
+        best = dict(ck.get("best", best))
+        es = dict(ck.get("early_stop", es))
+        stop_reason = ck.get("stop_reason")
+        set_rng_states(ck["rng"])
+        log.info("resuming %s at epoch %d/%d", out, start_epoch + 1, cfg.epochs)
+    atomic_write_text(out / "config.yaml", _yaml_dump(cfg_dict))
+    meta_base = {"train_sets": [d.name for d in prepared.train_sets], "val_sets": [d.name for d in prepared.val_sets],
+                 "train_images": n_train, "device": str(dev)}
+    log.info("training %s (%s) on %s: %d train images (%d val), %d x %d px, batch %d, %d iters/epoch, %d epochs",
+             cfg.recipe, cfg.model.name, dev, n_train, len(val_view) if val_view else 0, size, size, batch, iters,
+             cfg.epochs)
+    interactive = sys.stderr.isatty()
+
+    epoch = start_epoch
+    while epoch < cfg.epochs and stop_reason is None:
+        t0 = time.time()
+        es_seed = epoch_seed(cfg.seed, epoch)
+        seed_everything(es_seed)
+        g = torch.Generator()
+        g.manual_seed(es_seed)
+        idx = torch.multinomial(torch.as_tensor(weights, dtype=torch.double), draws, replacement=True, generator=g)
+        model.train()
+        sums: dict[str, float] = {}
+        seen = 0
+        nonfinite = 0
+        bar = tqdm(_loader(train_view, idx.tolist(), batch, cfg.data.num_workers, es_seed), total=iters,
+                   desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not cfg.progress, leave=False, file=sys.stderr,
+                   mininterval=0.5 if interactive else 30.0, dynamic_ncols=True)
+        for it, (images, targets) in enumerate(bar):
+            if it >= iters:
+                break
+            outputs = model(images.to(dev))
+            losses = model.loss(outputs, _targets_to(targets, dev))
+            loss = losses["loss"]
+            opt.zero_grad(set_to_none=True)
+            if not torch.isfinite(loss):
+                nonfinite += 1
+                log.warning("epoch %d iter %d: non-finite loss %s, step skipped", epoch + 1, it, float(loss))
+                if nonfinite > max(3, iters // 4):
+                    raise FloatingPointError(f"training diverged: {nonfinite} non-finite losses in epoch {epoch + 1}; "
+                                             f"lower optim.lr or raise schedule.warmup_iters")
+                sched.step()
+                continue
+            loss.backward()
+            if cfg.optim.clip_norm > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_norm)
+            opt.step()
+            sched.step()
+            b = images.shape[0]
+            seen += b
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) * b
+            if cfg.progress:
+                bar.set_postfix(loss=f"{sums['loss'] / max(1, seen):.4f}", lr=f"{opt.param_groups[0]['lr']:.2e}")
+        bar.close()
+        row: dict[str, Any] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"],
+                               "train_loss": sums.get("loss", float("nan")) / max(1, seen)}
+        for k, v in sums.items():
+            if k != "loss":
+                row[f"train_{k}"] = v / max(1, seen)
+        last = epoch + 1 == cfg.epochs or (stop_after_epoch is not None and epoch + 1 >= stop_after_epoch)
+        row["val_loss"] = row["val_ap50"] = row["val_ap"] = None
+        if val_view is not None and ((epoch + 1) % cfg.eval.every == 0 or last):
+            vl = _epoch_loss(model, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers)
+            row["val_loss"] = vl.get("loss")
+            if cfg.eval.map:
+                m, _ = evaluate_model(model, prepared.val_sets, size=size, device=dev, batch_size=batch,
+                                      score_threshold=cfg.eval.score_threshold,
+                                      max_detections=cfg.eval.max_detections, progress=False)
+                row["val_ap50"] = m["AP50"]
+                row["val_ap"] = m["AP"]
+                row["val_weed_ap50"] = m["per_class"]["weed"]["AP50"]
+                row["val_rice_ap50"] = m["per_class"]["rice"]["AP50"]
+        row["time_s"] = round(time.time() - t0, 2)
+        history.append(row)
+        log.info("epoch %d/%d: train loss %.4f, val loss %s, val AP50 %s (%.1f s)", epoch + 1, cfg.epochs,
+                 row["train_loss"], _fmt(row["val_loss"]), _fmt(row["val_ap50"]), row["time_s"])
+
+        # best model
+        metric = {"val_map50": row.get("val_ap50"), "val_loss": row.get("val_loss"), "last": epoch + 1}[cfg.eval.select]
+        if metric is None and cfg.eval.select != "last":
+            metric = None
+        better = metric is not None and (best["value"] is None or (
+            metric < best["value"] if cfg.eval.select == "val_loss" else metric >= best["value"]))
+        if better or (best["epoch"] is None and last):
+            best = {"epoch": epoch + 1, "value": metric, "metric": cfg.eval.select}
+            models.save_model(model, out / "best.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch + 1,
+                                                                              "val": _val_summary(row)}))
+        # early stop on diverging validation loss
+        if cfg.early_stop.patience and row["val_loss"] is not None:
+            vlv = float(row["val_loss"])
+            if es["best_val_loss"] is None or vlv < es["best_val_loss"] - cfg.early_stop.min_delta:
+                es = {"best_val_loss": vlv, "bad_epochs": 0}
+            else:
+                es["bad_epochs"] += 1
+                if es["bad_epochs"] >= cfg.early_stop.patience:
+                    stop_reason = (f"early stop: val loss {vlv:.4f} has not improved on {es['best_val_loss']:.4f} "
+                                   f"for {es['bad_epochs']} epochs")
+                    log.info(stop_reason)
+        epoch += 1
+        atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                           "epoch": epoch, "history": history, "best": best, "early_stop": es,
+                           "stop_reason": stop_reason, "rng": rng_states(), "config": cfg_dict,
+                           "model_name": cfg.model.name, "input_size": size}, ckpt_path)
+        _write_csv(history, out / "train_log.csv")
+        try:
+            _plot(history, out / "train_curves.png")
+        except Exception as e:  # a plot must never stop a run
+            log.warning("could not draw train_curves.png: %s", e)
+        if stop_after_epoch is not None and epoch >= stop_after_epoch and epoch < cfg.epochs:
+            log.info("stopping after epoch %d as asked (resume with --resume)", epoch)
+            return {"out": str(out), "epochs_done": epoch, "interrupted": True, "history": history}
+
+    # final model
+    finished = epoch >= cfg.epochs or stop_reason is not None
+    if cfg.eval.select == "last" or best["epoch"] is None:
+        models.save_model(model, out / "model.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch,
+                                                                           "val": _val_summary(history[-1] if history else {})}))
+    else:
+        import shutil
+
+        shutil.copyfile(out / "best.pt", out / "model.pt")
+    summary = {"out": str(out), "recipe": cfg.recipe, "model": cfg.model.name, "device": str(dev), "input_size": size,
+               "epochs_done": epoch, "finished": finished, "stop_reason": stop_reason, "best": best,
+               "skipped": len(prepared.skipped), "train_images": n_train,
+               "val_images": len(val_view) if val_view else 0, "history": history}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_json_default))
+    return summary
+
+
+def _val_summary(row: dict) -> dict:
+    return {k: row.get(k) for k in ("val_loss", "val_ap50", "val_ap", "val_weed_ap50", "val_rice_ap50") if k in row}
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.4f}"
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
+
+
+def _yaml_dump(d: dict) -> str:
+    import yaml
+
+    return yaml.safe_dump(d, sort_keys=False)

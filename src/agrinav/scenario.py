@@ -1,0 +1,102 @@
+"""Scenario: one closed-loop simulation run, described by a YAML file plus ``--set`` overrides.
+
+A scenario composes the parameter dataclasses of every module (each owns its defaults; see
+docs/CONFIG.md for the generated list). Shipped scenarios live in ``agrinav/configs/scenarios``;
+``load_scenario("spec")`` finds them by name, or a path is given. Loading is strict (unknown keys,
+wrong types, out-of-range values and cross-field errors such as an outage outside the run are
+refused with a :class:`~agrinav.config.ConfigError` naming the dotted key).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from agrinav import config
+from agrinav.config import ConfigError, check
+from agrinav.navigation.control import ControllerParams
+from agrinav.navigation.gnss import GnssMonitorParams
+from agrinav.navigation.localization import LocalizationParams
+from agrinav.navigation.row_tracker import RowTrackerParams
+from agrinav.navigation.rows import RowDetectorParams
+from agrinav.sim.field import FieldParams
+from agrinav.sim.sensors import GnssParams, ImuParams, LidarParams, OdomParams
+from agrinav.sim.vehicle import VehicleParams
+from agrinav.sim.world import WorldParams
+
+
+@dataclass
+class Scenario:
+    name: str = "spec"  # shown in the report
+    description: str = ""
+    duration_s: float = 60.0  # simulated time (s)
+    seed: int = 0  # seeds the field and every sensor's noise
+    field: FieldParams = field(default_factory=FieldParams)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    lidar: LidarParams = field(default_factory=LidarParams)
+    imu: ImuParams = field(default_factory=ImuParams)
+    odom: OdomParams = field(default_factory=OdomParams)
+    gnss: GnssParams = field(default_factory=GnssParams)
+    rows: RowDetectorParams = field(default_factory=RowDetectorParams)
+    row_tracker: RowTrackerParams = field(default_factory=RowTrackerParams)
+    localization: LocalizationParams = field(default_factory=LocalizationParams)
+    gnss_monitor: GnssMonitorParams = field(default_factory=GnssMonitorParams)
+    control: ControllerParams = field(default_factory=ControllerParams)
+
+    def validate(self) -> None:
+        check(math.isfinite(self.duration_s) and self.duration_s > 0, "duration_s", "must be > 0")
+        check(self.seed >= 0, "seed", "must be >= 0")
+        for i, iv in enumerate(self.gnss.outages):
+            key = f"gnss.outages[{i}]"
+            check(len(iv) == 2, key, f"expected [start_s, end_s], got {list(iv)!r}")
+            start, end = iv
+            check(0.0 <= start < end, key, f"expected 0 <= start_s < end_s, got {list(iv)!r}")
+            check(end <= self.duration_s, key,
+                  f"outage [{start}, {end}] ends after the run (duration_s = {self.duration_s})")
+        for i, jump in enumerate(self.gnss.multipath_jumps):
+            key = f"gnss.multipath_jumps[{i}]"
+            check(len(jump) == 3, key, f"expected [t_s, dx_m, dy_m], got {list(jump)!r}")
+            check(0.0 <= jump[0] <= self.duration_s, key,
+                  f"jump time {jump[0]} is outside the run [0, {self.duration_s}]")
+
+    def world_params(self) -> WorldParams:
+        return WorldParams(field=self.field, vehicle=self.vehicle, lidar=self.lidar, imu=self.imu,
+                           odom=self.odom, gnss=self.gnss)
+
+
+def scenario_dir() -> Path:
+    return Path(str(resources.files("agrinav") / "configs" / "scenarios"))
+
+
+def available_scenarios() -> list[str]:
+    return sorted(p.stem for p in scenario_dir().glob("*.yaml"))
+
+
+def resolve_scenario_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        if not p.is_file():
+            raise ConfigError("", f"{p}: no such scenario file")
+        return p
+    cand = scenario_dir() / f"{name_or_path}.yaml"
+    if not cand.is_file():
+        raise ConfigError("", f"unknown scenario {name_or_path!r} (shipped: {', '.join(available_scenarios())})")
+    return cand
+
+
+def load_scenario(name_or_path: str = "spec", overrides: list[str] | None = None) -> Scenario:
+    """Load a shipped scenario by name, or a YAML file, then apply ``key=value`` overrides."""
+    data = config.load_yaml(resolve_scenario_path(name_or_path))
+    config.apply_overrides(data, overrides or [])
+    sc = config.from_dict(Scenario, data, "")
+    # Derived settings (documented in docs/CONFIG.md):
+    # - the run's cruise speed is vehicle.speed_mps; the controller follows it
+    sc.control.speed_mps = sc.vehicle.speed_mps
+    # - the row detector expects the field's row spacing unless rows.expected_row_spacing_m is given
+    rows = data.get("rows")
+    if not (isinstance(rows, dict) and "expected_row_spacing_m" in rows):
+        sc.rows.expected_row_spacing_m = sc.field.row_spacing_m
+    config.validate(sc)
+    return sc

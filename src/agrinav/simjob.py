@@ -1,0 +1,240 @@
+"""The main job: run a scenario closed loop in simulated time, then measure and report it.
+
+``run_scenario`` wires the simulator node and the navigation nodes on an in-process executor,
+records every topic the report needs into 1-D series, computes ``metrics.json`` and, unless told
+not to, writes the figures and ``report.html`` under ``out_dir``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agrinav import __version__, config
+from agrinav.geo import LocalFrame
+from agrinav.msgs import topics, yaw_from_quaternion
+from agrinav.nodes.centerline import CenterlineNode
+from agrinav.nodes.localization import LocalizationNode
+from agrinav.nodes.row_detection import RowDetectionNode
+from agrinav.report import metrics as M
+from agrinav.runtime.executor import Executor
+from agrinav.scenario import Scenario
+from agrinav.sim.node import SimulatorNode
+from agrinav.sim.world import World
+
+log = logging.getLogger("agrinav.sim")
+
+# The spec's reported numbers, shown beside ours in the report (metric key, spec text, target).
+SPEC_TABLE = [
+    ("localization.drift_at_outage_end_m", "2.46 m (20 s outage)", "<= 0.20 m (median of 20 seeds)", 0.20),
+    ("rows.confidence_min", "> 0.9 throughout", ">= 0.9", 0.9),
+    ("control.cross_track_max_m", "within +-0.3 m", "<= 0.3 m", 0.3),
+    ("control.cross_track_rms_m", "not reported", "<= 0.025 m", 0.025),
+    ("control.speed_mean_mps", "0.33 m/s nominal", "", None),
+    ("gnss.outage_detected_s", "~17 s (outage at 15 s)", "<= 17 s", 17.0),
+    ("gnss.reacquired_s", "~35 s", "<= 36 s", 36.0),
+    ("timing.real_time_factor", "not reported (ROS Noetic, real time)", ">= 50x", 50.0),
+]
+
+
+def machine_description() -> str:
+    import os
+
+    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs, {platform.system()}, Python {platform.python_version()}".replace("  ", " ")
+
+
+class Recorder:
+    """Taps topics on the executor and accumulates the series the metrics and figures use."""
+
+    def __init__(self, ex: Executor, world: World, frame: LocalFrame):
+        self.world = world
+        self.frame = frame
+        self.ex = ex
+        self.s: dict[str, list] = {}
+        ex.tap(topics.LOCALIZATION_POSE, self.on_pose)
+        ex.tap(topics.GNSS_STATUS, self.on_gnss)
+        ex.tap(topics.CROP_ROW_STATE, self.on_rows)
+        ex.tap(topics.ROW_CENTERLINE, self.on_centerline)
+        ex.tap(topics.CMD_VEL, self.on_cmd)
+        self._dist = 0.0
+        self._last_xy: tuple[float, float] | None = None
+
+    def _add(self, **kv) -> None:
+        for k, v in kv.items():
+            self.s.setdefault(k, []).append(v)
+
+    def _truth(self, t: float):
+        gt = self.world.ground_truth(t)
+        p = gt.pose.pose
+        return p.position.x, p.position.y, yaw_from_quaternion(p.orientation)
+
+    def on_pose(self, msg) -> None:
+        t = msg.header.stamp
+        p = msg.pose.pose
+        c = msg.pose.covariance
+        tx, ty, tyaw = self._truth(t)
+        if self._last_xy is not None:
+            self._dist += math.hypot(tx - self._last_xy[0], ty - self._last_xy[1])
+        self._last_xy = (tx, ty)
+        self._add(**{"pose.t": t, "pose.x": p.position.x, "pose.y": p.position.y,
+                     "pose.yaw": yaw_from_quaternion(p.orientation), "pose.var_x": c[0], "pose.var_y": c[7],
+                     "pose.cov_xy": c[1], "pose.var_yaw": c[35], "truth.x": tx, "truth.y": ty, "truth.yaw": tyaw,
+                     "truth.distance": self._dist})
+
+    def on_gnss(self, msg) -> None:
+        self._add(**{"gnss.t": msg.header.stamp, "gnss.status": msg.status,
+                     "gnss.time_since_fix": min(msg.time_since_last_fix, 1e6), "gnss.q_inflation": msg.q_inflation})
+
+    def on_rows(self, msg) -> None:
+        self._add(**{"rows.t": msg.header.stamp, "rows.left_d": msg.left.distance, "rows.right_d": msg.right.distance,
+                     "rows.confidence": msg.confidence, "rows.width": msg.row_width,
+                     "rows.left_detected": int(msg.left.detected), "rows.right_detected": int(msg.right.detected),
+                     "rows.lost": int(msg.lost)})
+
+    def on_centerline(self, msg) -> None:
+        t = msg.header.stamp
+        tx, ty, tyaw = self._truth(t)
+        off, heading = self.world.field.corridor_offset(tx, ty)
+        self._add(**{"cl.t": t, "cl.lateral_offset": msg.lateral_offset, "cl.heading_error": msg.heading_error,
+                     "cl.row_width": msg.row_width, "cl.valid": int(msg.valid),
+                     "cl.true_cross_track": float(off),
+                     "cl.true_heading_error": math.atan2(math.sin(tyaw - heading), math.cos(tyaw - heading))})
+
+    def on_cmd(self, msg) -> None:
+        self._add(**{"cmd.t": self.ex.now(), "cmd.v": msg.linear.x, "cmd.w": msg.angular.z})
+
+    def series(self, loc_node: LocalizationNode) -> dict[str, np.ndarray]:
+        out = {k: np.asarray(v, dtype=float) for k, v in self.s.items()}
+        fixes = loc_node.fix_log
+        out["fix.t"] = np.array([f[0] for f in fixes], float)
+        out["fix.x"] = np.array([f[1] for f in fixes], float)
+        out["fix.y"] = np.array([f[2] for f in fixes], float)
+        out["fix.accepted"] = np.array([f[3] for f in fixes], float)
+        fld = self.world.field
+        out["field.x"] = np.asarray(fld.plants_x, float)
+        out["field.y"] = np.asarray(fld.plants_y, float)
+        out["field.kind"] = np.asarray(fld.kind, float)
+        out["field.height"] = np.asarray(fld.height, float)
+        return out
+
+
+@dataclass
+class RunResult:
+    metrics: dict
+    series: dict
+    out_dir: Path | None
+
+
+def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool = False,
+                 report: bool = True, command: str = "") -> RunResult:
+    """Run ``sc`` closed loop; write metrics.json (+ series.npz, figures, report.html) to ``out_dir``."""
+    world = World(sc.world_params(), seed=sc.seed)
+    frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
+    ex = Executor()
+    sim = SimulatorNode(world)
+    rows = RowDetectionNode(sc.rows, sc.row_tracker)
+    loc = LocalizationNode(sc.localization, sc.gnss_monitor, frame)
+    ctl = CenterlineNode(sc.control)
+    rec = Recorder(ex, world, frame)
+    for n in (sim, rows, loc, ctl):
+        ex.add_node(n)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(sc.duration_s, 1), unit="sim s", desc=f"sim {sc.name}", leave=False,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}<{remaining}]")
+    last = [0.0]
+
+    def on_event(t: float) -> None:
+        if t - last[0] >= 0.5:
+            bar.update(round(t - last[0], 1))
+            last[0] = round(t, 1)
+
+    wall0 = time.perf_counter()
+    ex.run_until(sc.duration_s, on_event if bar is not None else None)
+    wall = time.perf_counter() - wall0
+    if bar is not None:
+        bar.update(max(0.0, round(sc.duration_s - last[0], 1)))
+        bar.close()
+
+    series = rec.series(loc)
+    scd = config.to_dict(sc)
+    metrics = {
+        "scenario": {"name": sc.name, "seed": sc.seed, "duration_s": sc.duration_s},
+        "localization": M.localization_metrics(series, scd),
+        "rows": M.row_metrics(series),
+        "control": M.control_metrics(series),
+        "gnss": M.gnss_metrics(series, scd),
+        "timing": {
+            "wall_s": wall,
+            "real_time_factor": sc.duration_s / wall if wall > 0 else math.inf,
+            "row_detect_ms_median": float(np.median(rows.detect_ms)) if rows.detect_ms else math.nan,
+            "row_detect_ms_p95": float(np.percentile(rows.detect_ms, 95)) if rows.detect_ms else math.nan,
+            "machine": machine_description(),
+        },
+        "safety": {"stop_reasons": dict(ctl.stop_reasons)},
+        "messages": dict(ex.message_counts),
+        "agrinav_version": __version__,
+    }
+    result = RunResult(metrics, series, Path(out_dir) if out_dir else None)
+    if out_dir is not None:
+        write_outputs(result, sc, report=report, command=command)
+    return result
+
+
+def spec_rows(metrics: dict) -> list[dict]:
+    rows = []
+    for key, spec, target, bound in SPEC_TABLE:
+        group, name = key.split(".", 1)
+        v = metrics.get(group, {}).get(name, math.nan)
+        ok = None
+        if bound is not None and isinstance(v, (int, float)) and math.isfinite(v):
+            ok = v >= bound if key in ("rows.confidence_min", "timing.real_time_factor") else v <= bound
+        rows.append({"metric": key, "spec": spec, "measured": _fmt(v), "target": target, "pass": ok})
+    return rows
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _json_safe(o):
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, (np.floating, np.integer)):
+        return _json_safe(o.item())
+    return o
+
+
+def write_outputs(result: RunResult, sc: Scenario, report: bool = True, command: str = "") -> None:
+    out = result.out_dir
+    assert out is not None
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(_json_safe(result.metrics), indent=2, sort_keys=True) + "\n")
+    scd = config.to_dict(sc)
+    import yaml
+
+    (out / "scenario.yaml").write_text(yaml.safe_dump(scd, sort_keys=False))
+    np.savez_compressed(out / "series.npz", **result.series)
+    if report:
+        from agrinav.report.figures import make_figures
+        from agrinav.report.html import write_report
+
+        scd["_command"] = command
+        figs = make_figures(result.series, scd, out)
+        write_report(out, result.metrics, figs, scd, spec_rows(result.metrics))

@@ -1,0 +1,249 @@
+"""Figures and HTML report of an ``agrinav sim`` run, from fake recorder series."""
+
+from __future__ import annotations
+
+import logging
+import re
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agrinav.report.figures import FIGURE_NAMES, drift_at, make_figures
+from agrinav.report.html import flatten_metrics, format_value, write_report
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+SCENARIO = {
+    "name": "outage_20s",
+    "seed": 7,
+    "duration_s": 60.0,
+    "field": {"row_spacing_m": 0.76, "rows": 6, "length_m": 25.0},
+    "gnss": {"rate_hz": 1.0, "cep_m": 0.5, "outages": [[15.0, 35.0]], "multipath_jumps": [[45.0, 3.0, -2.0]]},
+    "_command": ["agrinav", "sim", "--scenario", "outage_20s", "--out", "runs/x"],
+}
+
+
+def fake_series(duration: float = 60.0, seed: int = 0) -> dict[str, np.ndarray]:
+    """A plausible run: 0.33 m/s along +x in a 0.76 m corridor, 20 s outage, one multipath jump."""
+    rng = np.random.default_rng(seed)
+    s: dict[str, np.ndarray] = {}
+    t = np.arange(0.0, duration, 0.05)
+    gx = 0.33 * t
+    gy = 0.03 * np.sin(0.3 * t)
+    in_out = (t >= 15) & (t <= 35)
+    drift = np.where(in_out, 0.12 * (t - 15), np.where(t > 35, 2.4 * np.exp(-(t - 35) / 2), 0.0))
+    s.update({"pose.t": t, "pose.x": gx + drift, "pose.y": gy + 0.2 * drift, "pose.yaw": np.zeros_like(t),
+              "pose.var_x": 0.05 + 0.02 * drift**2, "pose.var_y": 0.05 + 0.02 * drift**2,
+              "truth.x": gx, "truth.y": gy, "truth.yaw": np.zeros_like(t)})
+    ft = np.arange(0.0, duration, 1.0)
+    ft = ft[(ft < 15) | (ft > 35)]
+    fxs = 0.33 * ft + rng.normal(0, 0.3, ft.size)
+    fys = rng.normal(0, 0.3, ft.size)
+    acc = np.ones(ft.size)
+    j = ft >= 45
+    fxs[j] += 3.0
+    fys[j] -= 2.0
+    acc[j & (ft < 48)] = 0
+    s.update({"fix.t": ft, "fix.x": fxs, "fix.y": fys, "fix.accepted": acc})
+    gt = np.arange(0.0, duration, 0.1)
+    status = np.where((gt >= 15) & (gt < 17), 1, np.where((gt >= 17) & (gt < 35), 2, 0))
+    tsf = np.where((gt >= 15) & (gt < 35), gt - 15, gt % 1.0)
+    tsf[0] = np.inf  # no fix yet
+    qinf = np.where(status == 2, 1 + 0.5 * tsf, 1.0)
+    s.update({"gnss.t": gt, "gnss.status": status, "gnss.time_since_fix": tsf, "gnss.q_inflation": qinf})
+    rt = np.arange(0.0, duration, 0.1)
+    conf = 0.95 + 0.03 * np.sin(rt)
+    lost = ((rt > 50) & (rt < 51)).astype(float)
+    conf[lost > 0] = 0.2
+    s.update({"rows.t": rt, "rows.left_d": 0.38 - gy[::2][: rt.size], "rows.right_d": -0.38 - gy[::2][: rt.size],
+              "rows.confidence": conf, "rows.width": np.full(rt.size, 0.76),
+              "rows.left_detected": (rng.random(rt.size) > 0.05).astype(float),
+              "rows.right_detected": (rng.random(rt.size) > 0.05).astype(float), "rows.lost": lost})
+    valid = 1.0 - lost
+    s.update({"cl.t": rt, "cl.lateral_offset": gy[::2][: rt.size] + rng.normal(0, 0.02, rt.size),
+              "cl.heading_error": rng.normal(0, 0.02, rt.size), "cl.row_width": 0.76 + rng.normal(0, 0.01, rt.size),
+              "cl.valid": valid, "cl.true_cross_track": gy[::2][: rt.size]})
+    s.update({"cmd.t": rt, "cmd.v": np.full(rt.size, 0.33), "cmd.w": rng.normal(0, 0.05, rt.size)})
+    xs = np.arange(-1.0, 25.0, 0.2)
+    ys = (np.arange(6) - 2.5) * 0.76
+    px, py = np.meshgrid(xs, ys)
+    px, py = px.ravel(), py.ravel()
+    kind = np.zeros(px.size)
+    wx = rng.uniform(-1, 25, 60)
+    wy = rng.uniform(-2.3, 2.3, 60)
+    s.update({"field.x": np.r_[px, wx], "field.y": np.r_[py, wy], "field.kind": np.r_[kind, np.ones(60)],
+              "field.height": np.r_[rng.uniform(0.3, 0.6, px.size), rng.uniform(0.1, 0.4, 60)]})
+    return s
+
+
+METRICS = {
+    "localization": {"drift_at_outage_end_m": 2.4, "rmse_m": 0.81, "max_error_m": 2.41, "nees_mean": 1.9},
+    "rows": {"confidence_min": 0.2, "detection_rate": 0.95},
+    "control": {"cross_track_rms_m": 0.021, "cross_track_max_m": 0.031},
+    "gnss": {"outage_detected_s": 17.0, "reacquired_s": 35.0},
+    "timing": {"real_time_factor": 12.5, "row_detect_ms_median": 0.42, "machine": "2-core CPU dev machine"},
+    "weird": {"a<b": 1.0, "list": [1, 2, 3], "nan": float("nan"), "flag": True},
+}
+
+SPEC_TABLE = [
+    {"metric": "Drift at outage end", "spec": "2.46 m", "measured": "2.40 m", "target": "<= 2.46 m", "pass": True},
+    {"metric": "Row confidence min", "spec": "> 0.9", "measured": "0.20", "target": "> 0.9", "pass": False},
+    {"metric": "Outage detected <at>", "spec": "~17 s", "measured": "17.0 s", "target": "", "pass": None},
+]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Path]]:
+    out = tmp_path_factory.mktemp("run")
+    figs = make_figures(fake_series(), SCENARIO, out, strict=True)
+    return out, figs
+
+
+def test_all_figures_written_as_small_pngs(run_dir: tuple[Path, dict[str, Path]]) -> None:
+    out, figs = run_dir
+    assert list(figs) == list(FIGURE_NAMES)
+    for name, path in figs.items():
+        assert path.parent == out and path.name == f"{name}.png"
+        data = path.read_bytes()
+        assert data[:8] == PNG_MAGIC
+        assert 5_000 < len(data) < 300_000, (name, len(data))
+
+
+def test_png_size_and_dpi(run_dir: tuple[Path, dict[str, Path]]) -> None:
+    from PIL import Image
+
+    for path in run_dir[1].values():
+        with Image.open(path) as im:
+            w, h = im.size
+            assert 600 < w < 1400 and 250 < h < 1600, (path.name, im.size)
+            assert round(im.info["dpi"][0]) == 110
+
+
+def test_missing_keys_skip_that_figure_only(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    s = fake_series(duration=20.0)
+    for k in [k for k in s if k.startswith("cmd.")]:
+        del s[k]
+    del s["rows.confidence"]
+    s["field.x"] = np.array([])  # empty counts as missing
+    with caplog.at_level(logging.WARNING, logger="agrinav.report.figures"):
+        figs = make_figures(s, SCENARIO, tmp_path, strict=True)
+    assert set(figs) == {"position", "gnss_status", "centerline"}
+    assert not (tmp_path / "controller.png").exists()
+    msgs = " ".join(r.getMessage() for r in caplog.records)
+    for name in ("controller", "crop_rows", "field_map"):
+        assert f"figure {name} skipped" in msgs
+
+
+def test_optional_series_and_no_scenario(tmp_path: Path) -> None:
+    s = fake_series(duration=20.0)
+    for k in ("pose.var_x", "pose.var_y", "fix.t", "fix.accepted", "truth.x", "cl.true_cross_track",
+              "gnss.q_inflation", "rows.lost", "field.height", "field.kind"):
+        del s[k]
+    s["cl.valid"] = s["cl.valid"][:-3]  # wrong length: ignored, not fatal
+    figs = make_figures(s, None, tmp_path, strict=True)
+    assert set(figs) == set(FIGURE_NAMES)
+
+
+def test_empty_series_never_crashes(tmp_path: Path) -> None:
+    assert make_figures({}, {}, tmp_path) == {}
+    s = {"pose.t": np.arange(5.0), "pose.x": np.arange(4.0), "pose.y": np.arange(5.0)}
+    assert make_figures(s, {"gnss": {"outages": [["bad"]]}}, tmp_path) == {}
+
+
+def test_drift_at_interpolates() -> None:
+    t = np.array([0.0, 1.0, 2.0])
+    e = np.array([0.0, 1.0, 3.0])
+    assert drift_at(t, e, 1.5) == pytest.approx(2.0)
+    assert np.isnan(drift_at(t, e, 5.0))
+
+
+class _Collect(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.imgs: list[str] = []
+        self.external: list[str] = []
+        self.rows: list[list[str]] = []
+        self._row: list[str] | None = None
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = dict(attrs)
+        if tag == "img":
+            self.imgs.append(a.get("src") or "")
+        for key in ("src", "href"):
+            v = a.get(key) or ""
+            if re.match(r"^(https?:)?//", v):
+                self.external.append(v)
+        if tag == "link":
+            self.external.append(a.get("href") or "")
+        if tag == "tr":
+            self._row = []
+        if tag in ("td", "th") and self._row is not None:
+            self._cell = []
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._row is not None and self._cell is not None:
+            self._row.append("".join(self._cell).strip())
+            self._cell = None
+        if tag == "tr" and self._row is not None:
+            self.rows.append(self._row)
+            self._row = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def test_report_has_spec_rows_figures_and_metrics(run_dir: tuple[Path, dict[str, Path]]) -> None:
+    out, figs = run_dir
+    path = write_report(out, METRICS, figs, SCENARIO, SPEC_TABLE)
+    assert path == out / "report.html"
+    text = path.read_text(encoding="utf-8")
+    p = _Collect()
+    p.feed(text)
+    assert sorted(p.imgs) == sorted(f"{n}.png" for n in FIGURE_NAMES)
+    for src in p.imgs:
+        assert (out / src).is_file()
+    assert p.external == []
+    rows = {r[0]: r for r in p.rows if r}
+    assert rows["Drift at outage end"][1:4] == ["2.46 m", "2.40 m", "<= 2.46 m"]
+    assert "PASS" in rows["Drift at outage end"][4]
+    assert "FAIL" in rows["Row confidence min"][4]
+    assert "Outage detected <at>" in rows  # parser unescapes: text survived escaping intact
+    assert 'class="fail"' in text and 'class="pass"' in text
+    assert rows["localization.drift_at_outage_end_m"][1] == "2.4"
+    assert rows["timing.real_time_factor"][1] == "12.5"
+    assert rows["weird.list"][1] == "[1, 2, 3]"
+    assert "2-core CPU dev machine" in text
+    assert "agrinav sim --scenario outage_20s --out runs/x" in text
+    assert "Measured vs the spec" in text
+    assert "[15.0, 35.0]" in text or "15.0" in text
+
+
+def test_report_escapes_html(tmp_path: Path) -> None:
+    metrics = {"x<script>alert(1)</script>": {"a<b": "<b>bold</b>"}}
+    scen = {"name": "<i>evil</i>", "_command": "agrinav sim --name '<x>'"}
+    spec = [{"metric": "m<1>", "spec": "<2", "measured": "&3", "target": ">4", "pass": None}]
+    text = write_report(tmp_path, metrics, {}, scen, spec).read_text(encoding="utf-8")
+    assert "<script>" not in text and "<i>evil" not in text and "<b>bold" not in text
+    assert "x&lt;script&gt;alert(1)&lt;/script&gt;.a&lt;b" in text
+    assert "m&lt;1&gt;" in text and "&amp;3" in text
+    assert "&lt;i&gt;evil&lt;/i&gt;" in text
+
+
+def test_report_without_figures_notes_missing(tmp_path: Path) -> None:
+    text = write_report(tmp_path, {}, {}, {}, []).read_text(encoding="utf-8")
+    assert "<img" not in text
+    assert "not produced" in text
+
+
+def test_flatten_and_format() -> None:
+    flat = flatten_metrics({"a": {"b": 1, "c": {"d": 2.5}}, "e": [1, 2]})
+    assert flat == {"a.b": 1, "a.c.d": 2.5, "e": [1, 2]}
+    assert format_value(0.123456789) == "0.1235"
+    assert format_value(float("nan")) == "n/a"
+    assert format_value(None) == "n/a"
+    assert format_value(True) == "true"
+    assert format_value(12345678.0) == "1.235e+07"
