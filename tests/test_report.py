@@ -152,6 +152,35 @@ def test_empty_series_never_crashes(tmp_path: Path) -> None:
     assert make_figures(s, {"gnss": {"outages": [["bad"]]}}, tmp_path) == {}
 
 
+def test_long_field_without_outage(tmp_path: Path) -> None:
+    """Stretched whole-field panel (field 30x longer than wide) and a zoom on the path start."""
+    s = fake_series(duration=30.0)
+    rng = np.random.default_rng(3)
+    s["field.x"] = rng.uniform(0, 300, 3000)
+    s["field.y"] = rng.uniform(-4, 4, 3000)
+    s["field.kind"] = (rng.random(3000) < 0.1).astype(float)
+    s["field.height"] = rng.uniform(0.1, 0.6, 3000)
+    figs = make_figures(s, {"name": "long", "gnss": {"outages": []}}, tmp_path, strict=True)
+    assert set(figs) == set(FIGURE_NAMES)
+    assert figs["field_map"].stat().st_size < 300_000
+
+
+def test_failing_figure_is_logged_not_raised(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                             caplog: pytest.LogCaptureFixture) -> None:
+    from agrinav.report import figures as F
+
+    def boom(series: object, scenario: object) -> None:
+        raise RuntimeError("kaput")
+
+    monkeypatch.setattr(F, "FIGURES", {"controller": boom, "gnss_status": F.fig_gnss_status})
+    with caplog.at_level(logging.WARNING, logger="agrinav.report.figures"):
+        figs = make_figures(fake_series(duration=10.0), SCENARIO, tmp_path)
+    assert set(figs) == {"gnss_status"}
+    assert any("figure controller skipped" in r.getMessage() for r in caplog.records)
+    with pytest.raises(RuntimeError):
+        make_figures(fake_series(duration=10.0), SCENARIO, tmp_path, strict=True)
+
+
 def test_drift_at_interpolates() -> None:
     t = np.array([0.0, 1.0, 2.0])
     e = np.array([0.0, 1.0, 3.0])
@@ -219,7 +248,9 @@ def test_report_has_spec_rows_figures_and_metrics(run_dir: tuple[Path, dict[str,
     assert "2-core CPU dev machine" in text
     assert "agrinav sim --scenario outage_20s --out runs/x" in text
     assert "Measured vs the spec" in text
-    assert "[15.0, 35.0]" in text or "15.0" in text
+    assert "15.0-35.0 s (20.0 s)" in text
+    assert "t = 45.0 s: dx = +3.00 m, dy = -2.00 m" in text
+    assert rows["seed"][1] == "7"
 
 
 def test_report_escapes_html(tmp_path: Path) -> None:
@@ -247,3 +278,8 @@ def test_flatten_and_format() -> None:
     assert format_value(None) == "n/a"
     assert format_value(True) == "true"
     assert format_value(12345678.0) == "1.235e+07"
+    assert format_value(17.0) == "17.0" and format_value(-3.0) == "-3.0" and format_value(17) == "17"
+    assert format_value(np.float32(0.5)) == "0.5" and format_value(np.int64(3)) == "3"
+    assert format_value(np.array([1.5, 2.0])) == "[1.5, 2.0]"
+    assert format_value(np.bool_(False)) == "false"
+    assert format_value(float("inf")) == "inf"

@@ -64,6 +64,8 @@ unusable scan gives a :class:`RowDetection` with no lines and confidence 0, with
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -112,6 +114,7 @@ class RowDetectorParams:
     max_row_angle_rad: float = 0.785  # |phi| limit for the prior-free search and hypotheses (rad, 45 deg)
     angle_search_coarse_step_rad: float = 0.05  # prior-free search, coarse step (rad)
     angle_search_fine_step_rad: float = 0.01  # prior-free search, fine step around the coarse best (rad)
+    angle_search_max_points: int = 300  # prior-free search uses at most this many points (even stride)
     width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
     angle_tolerance_rad: float = 0.05  # confidence: left/right angle gap with no penalty; 0 at twice (rad)
     seed: int = 0  # seed of the RANSAC hypothesis table (deterministic results)
@@ -132,6 +135,7 @@ class RowDetectorParams:
         check(0 < self.max_row_angle_rad < math.pi / 2, "max_row_angle_rad", "must be in (0, pi/2)")
         check(self.angle_search_coarse_step_rad > 0, "angle_search_coarse_step_rad", "must be > 0")
         check(self.angle_search_fine_step_rad > 0, "angle_search_fine_step_rad", "must be > 0")
+        check(self.angle_search_max_points >= 3, "angle_search_max_points", "must be >= 3")
         check(self.width_tolerance_m > 0, "width_tolerance_m", "must be > 0")
         check(self.angle_tolerance_rad > 0, "angle_tolerance_rad", "must be > 0")
         check(self.seed >= 0, "seed", "must be >= 0")
@@ -266,10 +270,14 @@ def estimate_row_angle(xy: np.ndarray, params: RowDetectorParams) -> float:
     2 t, fine: bins of t, t = ransac_inlier_threshold_m) and ``score(theta) = sum_b count_b^2``
     is maximised, first on a coarse grid over ``|theta| <= max_row_angle_rad``, then on a fine grid
     around the coarse best. Parallel rows become sharp peaks only at their true direction.
+    At most ``angle_search_max_points`` points (an even stride through the scan) are used.
     Returns 0.0 for fewer than 3 points.
     """
     if xy.shape[0] < 3:
         return 0.0
+    m = params.angle_search_max_points
+    if xy.shape[0] > m:
+        xy = xy[:: int(math.ceil(xy.shape[0] / m))]
     amax = params.max_row_angle_rad
     coarse = _angle_grid(amax, params.angle_search_coarse_step_rad)
     best = _sharpest(xy, coarse, 2.0 * params.ransac_inlier_threshold_m, params.expected_row_spacing_m)
@@ -295,14 +303,17 @@ def _angle_grid(half_range: float, step: float) -> np.ndarray:
 
 def _sharpest(xy: np.ndarray, thetas: np.ndarray, bin_m: float, half_width: float) -> float:
     nb = int(math.ceil(2.0 * half_width / bin_m))
-    # (2, A) projection matrix; U is (N, A)
-    proj = np.stack((-np.sin(thetas), np.cos(thetas)))
+    na = thetas.size
+    inv = 1.0 / bin_m
+    # bins 1..nb cover |u| <= half_width; 0 and nb + 1 collect everything outside (discarded)
+    proj = np.stack((-np.sin(thetas) * inv, np.cos(thetas) * inv))
     u = xy @ proj
-    idx = np.floor((u + half_width) * (1.0 / bin_m)).astype(np.int64)
-    idx[(idx < 0) | (idx >= nb)] = nb  # overflow bin, discarded
-    idx += np.arange(thetas.size) * (nb + 1)
-    counts = np.bincount(idx.ravel(), minlength=thetas.size * (nb + 1)).reshape(thetas.size, nb + 1)
-    c = counts[:, :nb].astype(np.float64)
+    u += half_width * inv + 1.0
+    np.clip(u, 0.0, nb + 1.0, out=u)
+    idx = u.astype(np.int64)
+    idx += np.arange(na) * (nb + 2)
+    counts = np.bincount(idx.ravel(), minlength=na * (nb + 2)).reshape(na, nb + 2)
+    c = counts[:, 1 : nb + 1].astype(np.float64)
     score = np.einsum("ab,ab->a", c, c)
     # ties (e.g. symmetric clouds) go to the smallest |theta|
     top = np.flatnonzero(score == score.max())
@@ -310,30 +321,58 @@ def _sharpest(xy: np.ndarray, thetas: np.ndarray, bin_m: float, half_width: floa
 
 
 def kmeans_1d(u: np.ndarray, k: int, iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Lloyd's K-means on scalars. Returns (labels, centroids, counts).
+    """Lloyd's K-means on scalars. Returns (labels, centroids ascending, counts).
 
     Centroids start evenly spaced over [min(u), max(u)]; each iteration assigns every value to
-    the nearest centroid and moves each non-empty centroid to the mean of its members.
+    the nearest centroid and moves each non-empty centroid to the mean of its members. In 1-D the
+    clusters are contiguous runs of the sorted values split at the midpoints between centroids,
+    so one iteration is a ``searchsorted`` plus prefix sums (O(K log N)); it stops early once the
+    centroids no longer move.
     """
     n = u.size
     if n == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
     k = max(1, min(int(k), n))
-    cen = np.linspace(u.min(), u.max(), k) if k > 1 else np.array([u.mean()])
-    lab = np.zeros(n, np.int64)
+    su = np.sort(u)
+    lo, hi = float(su[0]), float(su[-1])
+    if k == 1 or hi <= lo:
+        return np.zeros(n, np.int64), np.array([float(su.mean())]), np.array([n], np.int64)
+    # the iterations touch only K numbers: plain Python on the sorted list and its prefix sums
+    sl = su.tolist()
+    cs = [0.0]
+    cs.extend(itertools.accumulate(sl))
+    c = [lo + (hi - lo) * i / (k - 1.0) for i in range(k)]
     for _ in range(max(1, iters)):
-        if k > 1:
-            lab = np.abs(u[:, None] - cen[None, :]).argmin(1)
-        cnt = np.bincount(lab, minlength=k)
-        sums = np.bincount(lab, weights=u, minlength=k)
-        new = np.where(cnt > 0, sums / np.maximum(cnt, 1), cen)
-        if np.array_equal(new, cen):
+        edges = [0] + [bisect.bisect_right(sl, 0.5 * (c[i] + c[i + 1])) for i in range(k - 1)] + [n]
+        new = [
+            (cs[edges[i + 1]] - cs[edges[i]]) / (edges[i + 1] - edges[i]) if edges[i + 1] > edges[i] else c[i]
+            for i in range(k)
+        ]
+        new.sort()
+        if new == c:
             break
-        cen = new
-    if k > 1:
-        lab = np.abs(u[:, None] - cen[None, :]).argmin(1)
+        c = new
+    cen = np.array(c)
+    mids = 0.5 * (cen[1:] + cen[:-1])
+    lab = np.searchsorted(mids, u, side="left")
     cnt = np.bincount(lab, minlength=k)
     return lab, cen, cnt
+
+
+def _tls_from_moments(mom: np.ndarray) -> tuple[float, float, float, float, float]:
+    """(d, phi, mean_x, mean_y, n) of the TLS line from the 3x3 moment matrix of [x, y, 1]."""
+    k = mom[2, 2]
+    mx, my = mom[0, 2] / k, mom[1, 2] / k
+    sxx = mom[0, 0] - k * mx * mx
+    syy = mom[1, 1] - k * my * my
+    sxy = mom[0, 1] - k * mx * my
+    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    if phi > math.pi / 2:
+        phi -= math.pi
+    elif phi <= -math.pi / 2:
+        phi += math.pi
+    d = -mx * math.sin(phi) + my * math.cos(phi)
+    return d, phi, mx, my, k
 
 
 def fit_line_tls(xy: np.ndarray) -> tuple[float, float]:
@@ -342,13 +381,8 @@ def fit_line_tls(xy: np.ndarray) -> tuple[float, float]:
     With centroid m and scatter S, the direction is the major axis:
     ``phi = atan2(2 S_xy, S_xx - S_yy) / 2`` folded into (-pi/2, pi/2]; ``d = n(phi) . m``.
     """
-    m = xy.mean(0)
-    q = xy - m
-    sxx = float(q[:, 0] @ q[:, 0])
-    syy = float(q[:, 1] @ q[:, 1])
-    sxy = float(q[:, 0] @ q[:, 1])
-    phi = float(_fold_angle(0.5 * math.atan2(2.0 * sxy, sxx - syy)))
-    d = -m[0] * math.sin(phi) + m[1] * math.cos(phi)
+    xyh = np.column_stack((xy[:, 0], xy[:, 1], np.ones(xy.shape[0])))
+    d, phi, *_ = _tls_from_moments(xyh.T @ xyh)
     return d, phi
 
 
@@ -357,61 +391,68 @@ def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None
 
     All ``ransac_iterations`` hypotheses are scored at once: for hypothesis h through points
     ``p_i, p_j`` with normal ``n_h`` and offset ``c_h = n_h . p_i`` the residual matrix is
-    ``R[k, h] = n_h . p_k - c_h`` (N x iterations); cost_h = ``sum_k min(R[k,h]^2, t^2)``.
+    ``R[k, h] = n_h . p_k - c_h`` (N x iterations, one matrix product of the homogeneous points
+    ``[x, y, 1]`` with ``[n_h; -c_h]``); cost_h = ``sum_k min(R[k,h]^2, t^2)``.
     Hypotheses with ``|phi_h| > max_row_angle_rad`` or coincident points are discarded.
+    The fit covariance of (d, phi) is the first-order TLS one: ``var(phi) = s2 / sum (s_k - s_mean)^2``,
+    ``var(d) = s2 / k + s_mean^2 var(phi)``, ``cov(d, phi) = -s_mean var(phi)`` with ``s`` the
+    inliers' along-row coordinate and ``s2`` their residual variance.
     """
     n = xy.shape[0]
     if n < max(2, params.min_inliers):
         return None
     thr = params.ransac_inlier_threshold_m
+    t2 = thr * thr
     tab = _hypothesis_table(params.seed, params.ransac_iterations)
     i = np.minimum((tab[:, 0] * n).astype(np.int64), n - 1)
     j = (i + 1 + np.minimum((tab[:, 1] * (n - 1)).astype(np.int64), n - 2)) % n
     p1 = xy[i]
     t = xy[j] - p1
-    norm = np.hypot(t[:, 0], t[:, 1])
-    good = norm > 1e-9
-    norm = np.where(good, norm, 1.0)
-    # normal (-t_y, t_x)/|t|; sign is irrelevant for the residual
-    nx = -t[:, 1] / norm
-    ny = t[:, 0] / norm
+    tx, ty = t[:, 0], t[:, 1]
+    norm = np.sqrt(tx * tx + ty * ty)
     # |phi_h| <= amax  <=>  |t_y| <= tan(amax) |t_x|   (direction folded to forward)
-    good &= np.abs(t[:, 1]) <= math.tan(params.max_row_angle_rad) * np.abs(t[:, 0])
+    good = (norm > 1e-9) & (np.abs(ty) <= math.tan(params.max_row_angle_rad) * np.abs(tx))
     if not good.any():
         return None
-    c = nx * p1[:, 0] + ny * p1[:, 1]
-    r = xy[:, :1] * nx + xy[:, 1:] * ny - c  # (N, H)
+    norm[~good] = 1.0
+    hyp = np.empty((3, tx.size))
+    hyp[0] = -ty / norm
+    hyp[1] = tx / norm
+    hyp[2] = -(hyp[0] * p1[:, 0] + hyp[1] * p1[:, 1])
+    xyh = np.empty((n, 3))
+    xyh[:, :2] = xy
+    xyh[:, 2] = 1.0
+    r = xyh @ hyp  # (N, H) signed residuals
     r *= r
-    np.minimum(r, thr * thr, out=r)
+    np.minimum(r, t2, out=r)
     cost = r.sum(0)
     cost[~good] = np.inf
     best = int(np.argmin(cost))
-    inl = r[:, best] < thr * thr
-    if int(inl.sum()) < params.min_inliers:
+    inl = r[:, best] < t2
+    if int(np.count_nonzero(inl)) < params.min_inliers:
         return None
-    d, phi = fit_line_tls(xy[inl])
+    sel = xyh[inl]
+    d, phi, mx, my, k = _tls_from_moments(sel.T @ sel)
     for _ in range(params.refit_iterations):
-        res = xy[:, 1] * math.cos(phi) - xy[:, 0] * math.sin(phi) - d
+        res = xyh @ np.array([-math.sin(phi), math.cos(phi), -d])
         new = np.abs(res) < thr
-        if int(new.sum()) < params.min_inliers:
-            break
-        if np.array_equal(new, inl):
+        if int(np.count_nonzero(new)) < params.min_inliers or np.array_equal(new, inl):
             break
         inl = new
-        d, phi = fit_line_tls(xy[inl])
+        sel = xyh[inl]
+        d, phi, mx, my, k = _tls_from_moments(sel.T @ sel)
     if abs(phi) > params.max_row_angle_rad:
         return None
+    mom = sel.T @ sel
     sphi, cphi = math.sin(phi), math.cos(phi)
-    pin = xy[inl]
-    res = pin[:, 1] * cphi - pin[:, 0] * sphi - d
-    k = pin.shape[0]
-    rms = float(math.sqrt(float(res @ res) / k))
-    s = pin[:, 0] * cphi + pin[:, 1] * sphi  # along-row coordinate
-    s_mean = float(s.mean())
-    ss = float(((s - s_mean) ** 2).sum())
-    sigma2 = max(float(res @ res) / max(k - 2, 1), 1e-8)
-    var_phi = sigma2 / max(ss, 1e-9)
-    # d at the origin = d_c - s_mean * dphi (first order), d_c the offset at the centroid
+    h = np.array([-sphi, cphi, -d])
+    rss = max(float(h @ mom @ h), 0.0)
+    k = int(sel.shape[0])
+    s = sel[:, 0] * cphi + sel[:, 1] * sphi  # along-row coordinate of the inliers
+    s_mean = mx * cphi + my * sphi
+    ss = max(float(s @ s) - k * s_mean * s_mean, 1e-9)
+    sigma2 = max(rss / max(k - 2, 1), 1e-8)
+    var_phi = sigma2 / ss
     cov = np.array(
         [
             [sigma2 / k + s_mean * s_mean * var_phi, -s_mean * var_phi],
@@ -421,8 +462,8 @@ def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None
     return LineFit(
         d=float(d),
         phi=float(phi),
-        inliers=int(k),
-        rms=rms,
+        inliers=k,
+        rms=math.sqrt(rss / k),
         n_points=int(n),
         covariance=cov,
         extent=(float(s.min()), float(s.max())),

@@ -507,42 +507,51 @@ def fig_field_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     ally = np.concatenate([fy, p["y"], path_y])
     span_x = float(np.nanmax(allx) - np.nanmin(allx)) + 1.0
     span_y = float(np.nanmax(ally) - np.nanmin(ally)) + 1.0
-    whole_h = float(np.clip(11.0 * span_y / span_x, 1.6, 7.0))
+    # Whole-field panel: equal aspect unless the field is so long that it would be a sliver; then the
+    # y axis is stretched and the title says by how much (the zoom panel is always equal-aspect).
+    axes_w = 9.3  # in, approximate width of the map axes
+    equal_h = axes_w * span_y / span_x
+    equal_whole = equal_h >= 1.6
+    whole_h = float(np.clip(equal_h, 1.6, 7.0)) if equal_whole else 2.6
+    stretch = whole_h / equal_h
     fig = Figure(figsize=(11.0, whole_h + 5.6), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     ax_all, ax_zoom = fig.subplots(2, 1, height_ratios=[whole_h, 5.0])
     zx0, zx1, zy0, zy1, what = _zoom_window(path_x, path_y, p["t"], outages)
 
     for ax, zoom in ((ax_all, False), (ax_zoom, True)):
-        scale = 28.0 if zoom else 4.0
+        scale = 28.0 if zoom else float(np.clip(4.0 * 2000.0 / max(fx.size, 1), 0.5, 4.0))
         # Draw only plants inside the window on the zoom panel (smaller, faster PNG).
         inside = ((fx >= zx0 - 1) & (fx <= zx1 + 1) & (fy >= zy0 - 1) & (fy <= zy1 + 1)) if zoom \
             else np.ones(fx.size, bool)
         for m, colour, label in ((~weed & inside, CROP_COLOUR, "rice (crop)"), (weed & inside, WEED_COLOUR, "weed")):
             if m.any():
-                ax.scatter(fx[m], fy[m], s=scale * hn[m] * (1.0 if colour == CROP_COLOUR else 2.5), c=colour, marker="o" if colour == CROP_COLOUR else "^",
-                           lw=0, alpha=0.75, label=label, rasterized=True)
+                crop = colour == CROP_COLOUR
+                ax.scatter(fx[m], fy[m], s=scale * hn[m] * (1.0 if crop else 2.5), c=colour,
+                           marker="o" if crop else "^", lw=0, alpha=0.75 if zoom else 0.6, label=label, rasterized=True, zorder=1)
         if fix is not None:
             gx, gy, acc = fix
             if acc.any():
-                ax.plot(gx[acc], gy[acc], ".", color=FIX_OK_COLOUR, ms=5 if zoom else 3,
+                ax.plot(gx[acc], gy[acc], ".", color=FIX_OK_COLOUR, ms=5 if zoom else 2, zorder=2,
                         label="GNSS fix (accepted)")
             if (~acc).any():
-                ax.plot(gx[~acc], gy[~acc], "x", color=FIX_BAD_COLOUR, ms=7 if zoom else 4, mew=1.4,
+                ax.plot(gx[~acc], gy[~acc], "x", color=FIX_BAD_COLOUR, ms=7 if zoom else 4, mew=1.4, zorder=2,
                         label="GNSS fix (rejected)")
         for i, (t0, t1) in enumerate(outages):
             seg = (p["t"] >= t0) & (p["t"] <= t1)
             if seg.any():
                 ax.plot(path_x[seg], path_y[seg], color=OUTAGE_COLOUR, lw=7 if zoom else 5, alpha=0.3,
-                        solid_capstyle="round", label="path during GNSS outage" if i == 0 else None)
+                        solid_capstyle="round", zorder=3, label="path during GNSS outage" if i == 0 else None)
         if tx is not None:
-            ax.plot(tx, ty, color=TRUTH_COLOUR, lw=1.2 if zoom else 0.9, label="true path")
-        ax.plot(p["x"], p["y"], color=EST_COLOUR, lw=1.2 if zoom else 0.9, ls="--", label="EKF estimate")
-        ax.set_aspect("equal", adjustable="datalim")
+            ax.plot(tx, ty, color=TRUTH_COLOUR, lw=1.2, zorder=4, label="true path")
+        ax.plot(p["x"], p["y"], color=EST_COLOUR, lw=1.2, ls="--", zorder=4, label="EKF estimate")
+        if zoom or equal_whole:
+            ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x (east) [m]")
         ax.set_ylabel("y (north) [m]")
         ax.grid(True, alpha=0.3, lw=0.6)
-    ax_all.set_title(_title(scenario, "Field map (whole field)"))
+    ax_all.set_title(_title(scenario, "Field map (whole field)" if equal_whole
+                            else f"Field map (whole field, y scale stretched {stretch:.0f}x)"))
     ax_all.add_patch(Rectangle((zx0, zy0), zx1 - zx0, zy1 - zy0, fill=False, ec="#333333", lw=1.0, ls="--"))
     ax_zoom.set_xlim(zx0, zx1)
     ax_zoom.set_ylim(zy0, zy1)

@@ -107,7 +107,10 @@ def flatten_metrics(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def format_value(v: Any) -> str:
-    """Plain-text rendering of a metric leaf: 4 significant digits for reals, "n/a" for None/NaN."""
+    """Plain-text rendering of a metric leaf: 4 significant digits for reals, "n/a" for None/NaN.
+
+    Integers stay exact; sequences and mappings are rendered element-wise.
+    """
     if v is None:
         return "n/a"
     if isinstance(v, bool):
@@ -124,7 +127,9 @@ def format_value(v: Any) -> str:
             return "n/a"
         if math.isinf(f):
             return "inf" if f > 0 else "-inf"
-        return f"{f:.4g}"
+        txt = f"{f:.4g}"
+        # Keep a float looking like a float: 17.0 -> "17.0", not "17".
+        return txt + ".0" if txt.lstrip("-").isdigit() else txt
     if isinstance(v, Mapping):
         return "{" + ", ".join(f"{k}: {format_value(x)}" for k, x in v.items()) + "}"
     if isinstance(v, (list, tuple)):

@@ -80,3 +80,52 @@ class SimulatorNode(Node):
 
     def _on_truth_timer(self) -> None:
         self.pub_truth.publish(self.world.ground_truth(self.now()))
+
+
+def benchmark(duration_s: float = 60.0, seed: int = 0, repeats: int = 3, scans: int = 2000) -> dict:
+    """Measure the simulator's cost (the numbers in docs/SIMULATION.md).
+
+    Returns ``lidar_scan_ms`` (mean wall time of one default 1080-beam scan, ``LidarSensor.measure``,
+    vehicle driving down the corridor, median of ``repeats``), ``run_cpu_s`` (process CPU time of a
+    ``duration_s`` open-loop run of SimulatorNode on the in-process Executor, no other nodes, best of
+    ``repeats``), the message counts of that run and ``realtime_factor`` = duration_s / run_cpu_s.
+    Run: ``python -m agrinav.sim.node``.
+    """
+    import time
+
+    import numpy as np
+
+    from agrinav.runtime.executor import Executor
+    from agrinav.sim.world import WorldParams
+
+    per_scan = []
+    for _ in range(repeats):
+        world = World(WorldParams(), seed=seed)
+        rng = np.random.default_rng(seed)
+        t0 = time.perf_counter()
+        for i in range(scans):
+            world.lidar.measure(0.0, 0.3 * 0.1 * i % 30.0, 0.0, 0.0, rng)
+        per_scan.append((time.perf_counter() - t0) / scans * 1e3)
+    cpu = []
+    counts: dict = {}
+    for _ in range(repeats):
+        ex = Executor()
+        ex.add_node(SimulatorNode(World(WorldParams(), seed=seed)))
+        t0 = time.process_time()
+        ex.run_until(duration_s)
+        cpu.append(time.process_time() - t0)
+        counts = dict(ex.message_counts)
+    run_cpu = min(cpu)
+    return {
+        "lidar_scan_ms": sorted(per_scan)[len(per_scan) // 2],
+        "run_duration_s": duration_s,
+        "run_cpu_s": run_cpu,
+        "realtime_factor": duration_s / run_cpu if run_cpu > 0 else float("inf"),
+        "message_counts": counts,
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import json
+
+    print(json.dumps(benchmark(), indent=2))

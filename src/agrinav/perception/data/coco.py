@@ -1,0 +1,258 @@
+"""COCO JSON import/export (categories 1 rice, 2 weed), WeedCOCO agricultural context kept in meta.
+
+COCO boxes are ``bbox = [x, y, w, h]`` with (x, y) the top-left corner in pixel-edge coordinates;
+internally ``[x1, y1, x2, y2] = [x, y, x + w, y + h]`` (no +1/-1), ``area = w * h``.
+
+WeedCOCO (Weed-AI) adds a top-level ``agcontexts`` list referenced by ``image["agcontext_id"]``
+(``crop_type``, ``bbch_growth_range``, ``camera_height`` in mm, ``camera_angle`` in degrees,
+``lighting``, ...) and names categories ``"crop: <species>"`` / ``"weed: <species>"``. On reading,
+the context goes into ``Sample.meta`` as ``crop``, ``growth_stage``, ``camera_height_m``,
+``camera_angle_deg``, ``lighting`` plus the raw ``agcontext``; :func:`write_coco` writes the reverse
+(one agcontext per distinct combination) and the full meta in ``image["agrinav_meta"]``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from .sample import (CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes,
+                     image_size, map_class, to_jsonable)
+from .voc import ReadParams
+
+log = logging.getLogger("agrinav.perception.data.coco")
+
+CATEGORIES = [{"id": 1, "name": "rice", "supercategory": "plant"},
+              {"id": 2, "name": "weed", "supercategory": "plant"}]
+_JSON_NAMES = ("annotations.json", "_annotations.coco.json", "instances.json", "coco.json")
+
+
+def find_coco_json(path: str | Path) -> Path:
+    """A COCO json file, or a folder holding annotations.json (or Roboflow's _annotations.coco.json)."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    if p.is_dir():
+        for n in _JSON_NAMES:
+            if (p / n).is_file():
+                return p / n
+        js = sorted(p.glob("*.json"))
+        if len(js) == 1:
+            return js[0]
+        raise DatasetError(p, f"no COCO annotation file ({' / '.join(_JSON_NAMES)}) in this folder")
+    raise DatasetError(p, "no such COCO file or folder")
+
+
+def _agcontext_meta(ag: dict) -> dict:
+    meta: dict = {"agcontext": ag}
+    if ag.get("crop_type") is not None:
+        meta["crop"] = ag["crop_type"]
+    if ag.get("bbch_growth_range") not in (None, "na"):
+        meta["growth_stage"] = ag["bbch_growth_range"]
+    h = ag.get("camera_height")
+    if isinstance(h, (int, float)):
+        meta["camera_height_m"] = float(h) / 1000.0  # WeedCOCO: millimetres
+    a = ag.get("camera_angle")
+    if isinstance(a, (int, float)):
+        meta["camera_angle_deg"] = float(a)
+    if ag.get("lighting") is not None:
+        meta["lighting"] = ag["lighting"]
+    return meta
+
+
+def _resolve_image(base: Path, file_name: str) -> Path | None:
+    for c in (base / file_name, base / "images" / file_name, base / "images" / Path(file_name).name,
+              base / Path(file_name).name):
+        if c.is_file():
+            return c
+    return None
+
+
+def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, skip_bad: bool = False,
+              params: ReadParams | None = None, name: str | None = None) -> DetectionDataset:
+    """Read a COCO / WeedCOCO detection json (images relative to the json's folder or its images/).
+
+    Box rules as for VOC (:func:`agrinav.perception.data.sample.clean_boxes`); images with no valid
+    box are excluded unless ``params.keep_empty``; category names map by the default class mapping
+    or ``class_map`` (an unknown name used by an annotation is bad input); crowd annotations are
+    dropped (``ignored_crowd``). Bad input raises DatasetError naming the json/image file, or with
+    ``skip_bad=True`` skips that image (listed in ``dataset.skipped``).
+    """
+    params = params or ReadParams()
+    params.validate()
+    jpath = find_coco_json(path)
+    base = jpath.parent
+    try:
+        data = json.loads(jpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(jpath, f"not valid JSON ({e})") from None
+    for key in ("images", "annotations", "categories"):
+        if not isinstance(data.get(key), list):
+            raise DatasetError(jpath, f"missing or non-list top-level field {key!r}")
+    report = DropReport()
+    skipped: list[tuple[str, str]] = []
+
+    cat_label: dict[int, tuple[bool, int | None, str]] = {}
+    for c in data["categories"]:
+        if "id" not in c or "name" not in c:
+            raise DatasetError(jpath, f"category without id/name: {c!r}")
+        known, lab = map_class(str(c["name"]), class_map)
+        cat_label[int(c["id"])] = (known, lab, str(c["name"]))
+    agcontexts = {a.get("id"): a for a in data.get("agcontexts", []) if isinstance(a, dict)}
+
+    by_image: dict = {}
+    for k, a in enumerate(data["annotations"]):
+        if "image_id" not in a:
+            raise DatasetError(jpath, f"annotation {k} has no image_id")
+        by_image.setdefault(a["image_id"], []).append(a)
+
+    stems = [Path(str(im.get("file_name", ""))).stem for im in data["images"]]
+    unique_stems = len(set(stems)) == len(stems)
+    samples: list[Sample] = []
+    for im in data["images"]:
+        try:
+            s = _coco_sample(im, by_image.get(im.get("id"), []), jpath, base, cat_label, agcontexts,
+                             class_map, params, report, unique_stems)
+        except DatasetError as e:
+            if not skip_bad:
+                raise
+            skipped.append((e.file, e.problem))
+            report.add(e.file, "skipped_bad", e.problem)
+            log.warning("skipped %s: %s", e.file, e.problem)
+            continue
+        if s is not None:
+            samples.append(s)
+    if not samples:
+        raise DatasetError(jpath, f"no usable samples ({len(data['images'])} images; {report.summary()})")
+    return DetectionDataset(samples, name=name or f"coco:{jpath.parent.name}/{jpath.name}",
+                            class_names=CLASS_NAMES, skipped=skipped, report=report)
+
+
+def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcontexts, class_map,
+                 params: ReadParams, report: DropReport, unique_stems: bool) -> Sample | None:
+    for key in ("id", "file_name"):
+        if key not in im:
+            raise DatasetError(jpath, f"image entry without {key!r}: {im!r}"[:300])
+    fname = str(im["file_name"])
+    img_path = _resolve_image(base, fname)
+    if img_path is None:
+        raise DatasetError(base / fname, "image file not found")
+    width, height = im.get("width"), im.get("height")
+    if params.check_images or not width or not height:
+        iw, ih = image_size(img_path)
+        if not width or not height:
+            report.add(img_path, "size_from_image", f"{iw}x{ih}")
+            width, height = iw, ih
+        elif (iw, ih) != (int(width), int(height)) and (ih, iw) != (int(width), int(height)):
+            raise DatasetError(img_path, f"image is {iw}x{ih} px but {jpath.name} says {width}x{height}")
+    width, height = int(width), int(height)
+    boxes, labels = [], []
+    for a in anns:
+        cid = a.get("category_id")
+        if cid not in cat_label:
+            raise DatasetError(jpath, f"annotation {a.get('id')} of {fname} has unknown category_id {cid!r}")
+        known, lab, cname = cat_label[cid]
+        if not known:
+            raise DatasetError(jpath, f"unknown class name {cname!r} (category {cid}) used by {fname}; "
+                                      f"map it with class_map or use skip_bad")
+        if lab is None:
+            report.add(img_path, "ignored_class", cname)
+            continue
+        if lab not in CLASS_NAMES:
+            raise DatasetError(jpath, f"class {cname!r} maps to label {lab}, not one of {sorted(CLASS_NAMES)}")
+        if a.get("iscrowd", 0):
+            report.add(img_path, "ignored_crowd", f"annotation {a.get('id')}")
+            continue
+        bb = a.get("bbox")
+        if not isinstance(bb, (list, tuple)) or len(bb) != 4:
+            raise DatasetError(jpath, f"annotation {a.get('id')} of {fname} has no valid bbox: {bb!r}")
+        try:
+            x, y, w, h = (float(v) for v in bb)
+        except (TypeError, ValueError):
+            raise DatasetError(jpath, f"annotation {a.get('id')} of {fname}: bbox not numeric {bb!r}") from None
+        boxes.append([x, y, x + w, y + h])
+        labels.append(lab)
+    boxes_a, labels_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
+                                              np.asarray(labels, np.int64), width, height, img_path,
+                                              report, params.min_box_size_px)
+    if problems:
+        raise DatasetError(img_path, "; ".join(problems))
+    if len(boxes_a) == 0 and not params.keep_empty:
+        report.add(img_path, "no_valid_box", "image excluded")
+        return None
+    meta: dict = {"source": "coco"}
+    ag = agcontexts.get(im.get("agcontext_id"))
+    if ag is not None:
+        meta.update(_agcontext_meta(ag))
+    if isinstance(im.get("agrinav_meta"), dict):
+        meta.update(im["agrinav_meta"])
+    image_id = im.get("agrinav_image_id") or (Path(fname).stem if unique_stems else str(im["id"]))
+    return Sample(image_id=str(image_id), path=img_path, image=None, width=width, height=height,
+                  boxes=boxes_a, labels=labels_a, meta=meta)
+
+
+def _agcontext_of(meta: dict) -> dict:
+    h = meta.get("camera_height_m")
+    return {
+        "crop_type": meta.get("crop", "other"),
+        "bbch_growth_range": meta.get("growth_stage", "na"),
+        "camera_height": int(round(float(h) * 1000)) if isinstance(h, (int, float)) else None,
+        "camera_angle": meta.get("camera_angle_deg"),
+        "lighting": meta.get("lighting"),
+    }
+
+
+def write_coco(dataset: DetectionDataset, path: str | Path, copy_images: bool = True,
+               image_format: str = "png", images_dir: str = "images") -> Path:
+    """Write ``path`` (a .json file) with images under ``path.parent/images_dir``.
+
+    In-memory images are always written (as ``image_format``); file-backed images are copied
+    when ``copy_images`` else referenced by a path relative to the json's folder.
+    """
+    from PIL import Image
+
+    jpath = Path(path)
+    if jpath.suffix.lower() != ".json":
+        jpath = jpath / "annotations.json"
+    jpath.parent.mkdir(parents=True, exist_ok=True)
+    idir = jpath.parent / images_dir
+    images, annotations = [], []
+    contexts: dict[str, int] = {}
+    agcontexts = []
+    ann_id = 1
+    for i, s in enumerate(dataset.samples, start=1):
+        if s.image is not None:
+            idir.mkdir(parents=True, exist_ok=True)
+            fname = f"{images_dir}/{s.image_id}.{image_format}"
+            Image.fromarray(s.image).save(jpath.parent / fname)
+        elif copy_images:
+            idir.mkdir(parents=True, exist_ok=True)
+            fname = f"{images_dir}/{s.image_id}{Path(s.path).suffix}"
+            shutil.copy2(s.path, jpath.parent / fname)
+        else:
+            import os
+
+            fname = os.path.relpath(Path(s.path).resolve(), jpath.parent.resolve())
+        ctx = _agcontext_of(s.meta)
+        key = json.dumps(to_jsonable(ctx), sort_keys=True)
+        if key not in contexts:
+            contexts[key] = len(agcontexts)
+            agcontexts.append({"id": len(agcontexts), **to_jsonable(ctx)})
+        images.append({"id": i, "file_name": fname, "width": int(s.width), "height": int(s.height),
+                       "agcontext_id": contexts[key], "agrinav_image_id": s.image_id,
+                       "agrinav_meta": to_jsonable({k: v for k, v in s.meta.items() if k != "agcontext"})})
+        for b, lab in zip(s.boxes.astype(float), s.labels):
+            w, h = float(b[2] - b[0]), float(b[3] - b[1])
+            annotations.append({"id": ann_id, "image_id": i, "category_id": int(lab),
+                                "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h,
+                                "iscrowd": 0, "segmentation": []})
+            ann_id += 1
+    out = {"info": {"description": f"AgriNav export of {dataset.name}", "version": "1.0"},
+           "licenses": [], "categories": CATEGORIES, "agcontexts": agcontexts,
+           "images": images, "annotations": annotations}
+    jpath.write_text(json.dumps(out))
+    return jpath

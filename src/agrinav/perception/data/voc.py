@@ -1,0 +1,428 @@
+"""Pascal VOC XML: the spec's three-stage pipeline (WeedDet "Data Pipeline").
+
+Stage 1 - :func:`consolidate`: archives (zip/tar) or folders -> flat ``images/`` + ``annotations/``
+matched by basename (``abc.jpg`` <-> ``abc.xml``); unmatched files are reported, not copied.
+
+Stage 2 - :func:`read_voc` / :func:`parse_voc_xml`: coordinates are cast to float; boxes are cleaned by
+:func:`agrinav.perception.data.sample.clean_boxes` (partly outside -> clipped to the image; width or
+height <= 1 px -> dropped as degenerate; wholly outside -> bad input); images left with no valid box
+are excluded (spec: "to prevent learning from negative-only samples"; ``ReadParams.keep_empty``
+keeps them). Everything dropped is counted and listed in ``dataset.report``.
+
+Bad input (a corrupt image, XML that does not parse or lacks a field, a box wholly outside the image,
+an image whose size differs from the XML's, an unknown class name) raises :class:`DatasetError`
+naming the file and the problem; with ``skip_bad=True`` the whole file is skipped instead and listed
+in ``dataset.skipped`` as (file, reason) - a file with one bad record is not trusted for the rest.
+
+Stage 3 (pairing, resizing to 600x1000 / 192 / 512 with boxes scaled) is
+:class:`agrinav.perception.data.TorchDetectionDataset`.
+
+Coordinates are taken as pixel-edge coordinates as written (no 1-based shift; Roboflow's exports are
+0-based); :func:`write_voc` writes them back unchanged, so a round trip is exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import tarfile
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Iterable
+from xml.etree import ElementTree as ET
+
+import numpy as np
+
+from agrinav.config import check
+
+from .sample import (IMAGE_EXTENSIONS, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes,
+                     image_size, map_class, to_jsonable, CLASS_NAMES)
+
+log = logging.getLogger("agrinav.perception.data.voc")
+
+ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tar.xz", ".txz")
+
+
+@dataclasses.dataclass
+class ReadParams:
+    """Stage-2 rules shared by the VOC, COCO and CWFID readers."""
+
+    min_box_size_px: float = 1.0  # px; a box with width or height <= this is degenerate and dropped (spec)
+    keep_empty: bool = False  # keep images with no valid box as negatives (spec: exclude them)
+    check_images: bool = True  # read each image header while indexing (catches non-images early)
+
+    def validate(self) -> None:
+        check(self.min_box_size_px >= 0, "min_box_size_px", "must be >= 0")
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 1: consolidate
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class ConsolidateReport:
+    """Result of :func:`consolidate`."""
+
+    dst_dir: str
+    matched: int = 0
+    unmatched_images: list[str] = dataclasses.field(default_factory=list)
+    unmatched_annotations: list[str] = dataclasses.field(default_factory=list)
+    duplicates: list[str] = dataclasses.field(default_factory=list)  # same basename seen twice: first kept
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def is_archive(path: str | Path) -> bool:
+    name = str(path).lower()
+    return Path(path).is_file() and name.endswith(ARCHIVE_SUFFIXES)
+
+
+def _extract(archive: Path, into: Path) -> None:
+    """Extract a zip/tar archive refusing members that would land outside ``into``."""
+    into = into.resolve()
+    try:
+        if archive.name.lower().endswith(".zip"):
+            with zipfile.ZipFile(archive) as z:
+                for m in z.infolist():
+                    target = (into / m.filename).resolve()
+                    if not str(target).startswith(str(into)):
+                        raise DatasetError(archive, f"archive member {m.filename!r} escapes the target folder")
+                z.extractall(into)
+        else:
+            with tarfile.open(archive) as t:
+                t.extractall(into, filter="data")
+    except DatasetError:
+        raise
+    except (zipfile.BadZipFile, tarfile.TarError, OSError, EOFError) as e:
+        raise DatasetError(archive, f"cannot extract archive ({type(e).__name__}: {e})") from None
+
+
+def _walk_files(root: Path) -> list[Path]:
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "__MACOSX")
+        for f in sorted(filenames):
+            if not f.startswith("."):
+                out.append(Path(dirpath) / f)
+    return out
+
+
+def _index_pairs(files: Iterable[Path], report: ConsolidateReport | None = None):
+    """Group files by basename: returns (pairs {stem: (image, xml)}, lone images, lone xmls)."""
+    images: dict[str, Path] = {}
+    xmls: dict[str, Path] = {}
+    for f in files:
+        suf = f.suffix.lower()
+        table = images if suf in IMAGE_EXTENSIONS else xmls if suf == ".xml" else None
+        if table is None:
+            continue
+        if f.stem in table:
+            if report is not None:
+                report.duplicates.append(str(f))
+            log.warning("duplicate basename %s (keeping %s)", f, table[f.stem])
+            continue
+        table[f.stem] = f
+    pairs = {k: (images[k], xmls[k]) for k in sorted(set(images) & set(xmls))}
+    lone_images = [images[k] for k in sorted(set(images) - set(xmls))]
+    lone_xmls = [xmls[k] for k in sorted(set(xmls) - set(images))]
+    return pairs, lone_images, lone_xmls
+
+
+def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Path,
+                link: bool = False) -> ConsolidateReport:
+    """Stage 1: archives or folders -> ``dst_dir/images`` + ``dst_dir/annotations`` by basename.
+
+    Each source may be a folder (searched recursively) or a zip/tar archive (extracted to a
+    temporary folder first). An image and an XML with the same basename form a pair; everything
+    unpaired is listed in the returned report (also written to ``dst_dir/consolidate_report.json``).
+    ``link=True`` symlinks instead of copying (folders only).
+    """
+    if isinstance(src_paths, (str, Path)):
+        src_paths = [src_paths]
+    dst = Path(dst_dir)
+    report = ConsolidateReport(dst_dir=str(dst))
+    files: list[Path] = []
+    with tempfile.TemporaryDirectory(prefix="agrinav_voc_") as tmp:
+        for i, src in enumerate(src_paths):
+            src = Path(src)
+            if is_archive(src):
+                into = Path(tmp) / f"{i:03d}"
+                into.mkdir()
+                _extract(src, into)
+                files += _walk_files(into)
+            elif src.is_dir():
+                files += _walk_files(src)
+            else:
+                raise DatasetError(src, "not a folder or a zip/tar archive")
+        pairs, lone_img, lone_xml = _index_pairs(files, report)
+        (dst / "images").mkdir(parents=True, exist_ok=True)
+        (dst / "annotations").mkdir(parents=True, exist_ok=True)
+        for stem, (img, xml) in pairs.items():
+            for f, sub in ((img, "images"), (xml, "annotations")):
+                target = dst / sub / f.name
+                if target.exists() or target.is_symlink():
+                    target.unlink()
+                if link and not str(f).startswith(tmp):
+                    target.symlink_to(f.resolve())
+                else:
+                    shutil.copy2(f, target)
+        report.matched = len(pairs)
+        report.unmatched_images = [str(p) for p in lone_img]
+        report.unmatched_annotations = [str(p) for p in lone_xml]
+    if report.unmatched_images or report.unmatched_annotations:
+        log.warning("consolidate: %d pairs, %d images without XML, %d XML without image",
+                    report.matched, len(report.unmatched_images), len(report.unmatched_annotations))
+    (dst / "consolidate_report.json").write_text(json.dumps(report.to_dict(), indent=1))
+    return report
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 2: parse
+# --------------------------------------------------------------------------------------------
+
+
+def _text(el: ET.Element, tag: str, file: Path, required: bool = True) -> str | None:
+    child = el.find(tag)
+    if child is None or child.text is None or not child.text.strip():
+        if required:
+            raise DatasetError(file, f"missing field <{tag}> in <{el.tag}>")
+        return None
+    return child.text.strip()
+
+
+def _number(el: ET.Element, tag: str, file: Path) -> float:
+    s = _text(el, tag, file)
+    try:
+        return float(s)
+    except ValueError:
+        raise DatasetError(file, f"field <{tag}> in <{el.tag}> is not a number: {s!r}") from None
+
+
+@dataclasses.dataclass
+class VocRecord:
+    """Raw contents of one VOC XML file (before box cleaning)."""
+
+    filename: str | None
+    width: int | None
+    height: int | None
+    names: list[str]
+    boxes: np.ndarray  # (K, 4) float64 as written
+    meta: dict
+
+
+def parse_voc_xml(xml_path: str | Path) -> VocRecord:
+    """Parse one VOC XML file; DatasetError naming the file if it is malformed or lacks a field."""
+    p = Path(xml_path)
+    try:
+        root = ET.parse(p).getroot()
+    except ET.ParseError as e:
+        raise DatasetError(p, f"XML does not parse ({e})") from None
+    except OSError as e:
+        raise DatasetError(p, f"cannot read ({e})") from None
+    if root.tag != "annotation":
+        raise DatasetError(p, f"root element is <{root.tag}>, expected <annotation>")
+    filename = _text(root, "filename", p, required=False)
+    width = height = None
+    size = root.find("size")
+    if size is not None:
+        w = _text(size, "width", p, required=False)
+        h = _text(size, "height", p, required=False)
+        try:
+            width = int(float(w)) if w else None
+            height = int(float(h)) if h else None
+        except ValueError:
+            raise DatasetError(p, f"<size> is not numeric: width={w!r} height={h!r}") from None
+        if not width or not height:
+            width = height = None
+    names, boxes = [], []
+    for k, obj in enumerate(root.findall("object")):
+        name = _text(obj, "name", p)
+        bb = obj.find("bndbox")
+        if bb is None:
+            raise DatasetError(p, f"object {k} ({name!r}) has no <bndbox>")
+        boxes.append([_number(bb, t, p) for t in ("xmin", "ymin", "xmax", "ymax")])
+        names.append(name)
+    meta: dict = {}
+    m = root.find("agrinav_meta")
+    if m is not None and m.text:
+        try:
+            meta = json.loads(m.text)
+        except json.JSONDecodeError:
+            log.warning("%s: <agrinav_meta> is not JSON; ignored", p)
+    return VocRecord(filename, width, height, names, np.asarray(boxes, dtype=np.float64).reshape(-1, 4), meta)
+
+
+def _find_pairs(root: Path) -> tuple[dict[str, tuple[Path, Path]], list[Path], list[Path]]:
+    if (root / "annotations").is_dir() and (root / "images").is_dir():
+        files = _walk_files(root / "images") + _walk_files(root / "annotations")
+    elif (root / "Annotations").is_dir() and (root / "JPEGImages").is_dir():  # VOC devkit layout
+        files = _walk_files(root / "JPEGImages") + _walk_files(root / "Annotations")
+    else:
+        files = _walk_files(root)
+    return _index_pairs(files)
+
+
+def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, skip_bad: bool = False,
+             params: ReadParams | None = None, name: str | None = None) -> DetectionDataset:
+    """Read a VOC folder (consolidated ``images/`` + ``annotations/``, devkit layout, or a folder of
+    mixed image/XML files matched by basename) or a zip/tar archive (consolidated to a temporary
+    folder that lives until the process exits).
+
+    Returns a :class:`DetectionDataset` with ``report`` (drops, clips, exclusions, unmatched files)
+    and ``skipped`` (bad files skipped with ``skip_bad=True``). Raises :class:`DatasetError` for bad
+    input without ``skip_bad``, and always for an empty result.
+    """
+    params = params or ReadParams()
+    params.validate()
+    root = Path(root)
+    if is_archive(root):
+        tmp = Path(tempfile.mkdtemp(prefix="agrinav_voc_"))
+        import atexit
+
+        atexit.register(shutil.rmtree, tmp, True)
+        consolidate([root], tmp)
+        src_name = root.name
+        root = tmp
+    elif root.is_dir():
+        src_name = root.name
+    else:
+        raise DatasetError(root, "no such VOC folder or archive")
+    pairs, lone_img, lone_xml = _find_pairs(root)
+    report = DropReport()
+    skipped: list[tuple[str, str]] = []
+    claimed: set[Path] = set()
+    for f in lone_xml:
+        # the XML's <filename> may still name an image in the folder
+        try:
+            rec = parse_voc_xml(f)
+        except DatasetError:
+            rec = None
+        cands = ([f.parent / rec.filename, f.parent.parent / "images" / rec.filename]
+                 if rec and rec.filename else [])
+        found = next((c for c in cands if c.is_file()), None)
+        if found is not None and found not in {p[0] for p in pairs.values()}:
+            pairs[f.stem] = (found, f)
+            claimed.add(found)
+        else:
+            report.add(f, "unmatched_annotation", "no image with the same basename")
+    for f in lone_img:
+        if f not in claimed:
+            report.add(f, "unmatched_image", "no XML with the same basename")
+    samples: list[Sample] = []
+    for stem in sorted(pairs):
+        img_path, xml_path = pairs[stem]
+        try:
+            s = _voc_sample(stem, img_path, xml_path, class_map, params, report)
+        except DatasetError as e:
+            if not skip_bad:
+                raise
+            skipped.append((e.file, e.problem))
+            report.add(e.file, "skipped_bad", e.problem)
+            log.warning("skipped %s: %s", e.file, e.problem)
+            continue
+        if s is not None:
+            samples.append(s)
+    if not samples:
+        raise DatasetError(root, f"no usable samples ({len(pairs)} image/XML pairs; {report.summary()})")
+    if report.counts:
+        log.info("%s: %d samples; %s", src_name, len(samples), report.summary())
+    return DetectionDataset(samples, name=name or f"voc:{src_name}", class_names=CLASS_NAMES,
+                            skipped=skipped, report=report)
+
+
+def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: ReadParams,
+                report: DropReport) -> Sample | None:
+    rec = parse_voc_xml(xml_path)
+    width, height = rec.width, rec.height
+    if params.check_images or width is None:
+        iw, ih = image_size(img_path)
+        if width is None:
+            report.add(xml_path, "size_from_image", f"{iw}x{ih}")
+            width, height = iw, ih
+        elif (iw, ih) != (width, height) and (ih, iw) != (width, height):
+            raise DatasetError(img_path, f"image is {iw}x{ih} px but {xml_path.name} says {width}x{height}")
+    labels = []
+    keep = []
+    for k, n in enumerate(rec.names):
+        known, lab = map_class(n, class_map)
+        if not known:
+            raise DatasetError(xml_path, f"unknown class name {n!r} (object {k}); map it with class_map "
+                                         f"or use skip_bad")
+        if lab is None:
+            report.add(xml_path, "ignored_class", n)
+            continue
+        if lab not in CLASS_NAMES:
+            raise DatasetError(xml_path, f"class {n!r} maps to label {lab}, not one of {sorted(CLASS_NAMES)}")
+        labels.append(lab)
+        keep.append(k)
+    boxes, labels, problems = clean_boxes(rec.boxes[keep], np.asarray(labels, np.int64), width, height,
+                                          xml_path, report, params.min_box_size_px)
+    if problems:
+        raise DatasetError(xml_path, "; ".join(problems))
+    if len(boxes) == 0 and not params.keep_empty:
+        report.add(xml_path, "no_valid_box", "image excluded")
+        return None
+    meta = {"source": "voc", "annotation": str(xml_path), **rec.meta}
+    return Sample(image_id=stem, path=img_path, image=None, width=int(width), height=int(height),
+                  boxes=boxes, labels=labels, meta=meta)
+
+
+# --------------------------------------------------------------------------------------------
+# write
+# --------------------------------------------------------------------------------------------
+
+
+def _fmt(v: float) -> str:
+    return f"{float(v):.2f}".rstrip("0").rstrip(".")
+
+
+def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str = "png") -> Path:
+    """Write ``dst_dir/images/<id>.<ext>`` + ``dst_dir/annotations/<id>.xml`` (consolidated layout).
+
+    In-memory images are encoded as ``image_format`` (png or jpg); file-backed images are copied.
+    Box coordinates are written as floats with up to two decimals; ``meta`` goes into an
+    ``<agrinav_meta>`` JSON element that other VOC readers ignore.
+    """
+    from PIL import Image
+
+    dst = Path(dst_dir)
+    (dst / "images").mkdir(parents=True, exist_ok=True)
+    (dst / "annotations").mkdir(parents=True, exist_ok=True)
+    names = dataset.class_names
+    for i, s in enumerate(dataset.samples):
+        if s.image is not None:
+            fname = f"{s.image_id}.{image_format}"
+            Image.fromarray(s.image).save(dst / "images" / fname)
+        else:
+            fname = f"{s.image_id}{Path(s.path).suffix}"
+            shutil.copy2(s.path, dst / "images" / fname)
+        root = ET.Element("annotation")
+        ET.SubElement(root, "folder").text = "images"
+        ET.SubElement(root, "filename").text = fname
+        size = ET.SubElement(root, "size")
+        ET.SubElement(size, "width").text = str(s.width)
+        ET.SubElement(size, "height").text = str(s.height)
+        ET.SubElement(size, "depth").text = "3"
+        ET.SubElement(root, "segmented").text = "0"
+        for b, lab in zip(s.boxes, s.labels):
+            o = ET.SubElement(root, "object")
+            ET.SubElement(o, "name").text = names.get(int(lab), str(int(lab)))
+            ET.SubElement(o, "pose").text = "Unspecified"
+            ET.SubElement(o, "truncated").text = "0"
+            ET.SubElement(o, "difficult").text = "0"
+            bb = ET.SubElement(o, "bndbox")
+            for tag, v in zip(("xmin", "ymin", "xmax", "ymax"), b):
+                ET.SubElement(bb, tag).text = _fmt(v)
+        meta = {k: v for k, v in s.meta.items() if k not in ("annotation",)}
+        if meta:
+            ET.SubElement(root, "agrinav_meta").text = json.dumps(to_jsonable(meta))
+        ET.indent(root)
+        ET.ElementTree(root).write(dst / "annotations" / f"{s.image_id}.xml", encoding="utf-8",
+                                   xml_declaration=True)
+    return dst

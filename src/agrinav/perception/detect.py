@@ -1,0 +1,246 @@
+"""Run a trained detector on image files: boxes as JSON and annotated images.
+
+Models are named by a path to weights saved with ``agrinav.perception.models.save_model`` (``best.pt``,
+``model.pt``), a training checkpoint (``last.pt``), ``"bundled"`` (``src/agrinav/weights/bundled.pt``) or
+an ONNX file written by ``agrinav export`` (its raw head outputs are decoded by the same
+``postprocess`` as the PyTorch model; the architecture is read from the ONNX metadata).
+
+Pre-processing (the same as the data layer's evaluation transform): RGB uint8 image, resized to the
+model's square input (bilinear, no letterbox), ``x = (v / 255 - mean) / std`` with the ImageNet mean and
+std. Boxes come back in the original image's pixels: ``x_orig = x_in * W / S``, ``y_orig = y_in * H / S``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+log = logging.getLogger("agrinav.perception.detect")
+
+CLASS_NAMES = {1: "rice", 2: "weed"}
+COLORS_RGB = {1: (40, 200, 40), 2: (230, 40, 40)}
+
+
+class DetectError(ValueError):
+    """A model or image that cannot be used; the message names the file."""
+
+
+def _norm_constants():
+    from agrinav.perception import data as dl
+
+    return (np.asarray(dl.IMAGENET_MEAN, dtype=np.float32).reshape(3, 1, 1),
+            np.asarray(dl.IMAGENET_STD, dtype=np.float32).reshape(3, 1, 1))
+
+
+def preprocess(image: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
+    """HxWx3 uint8 RGB -> float32 [3,S,S] normalised network input."""
+    import cv2
+
+    h, w = (size, size) if isinstance(size, int) else size
+    img = cv2.resize(image, (int(w), int(h)), interpolation=cv2.INTER_LINEAR)
+    x = img.astype(np.float32).transpose(2, 0, 1) / 255.0
+    mean, std = _norm_constants()
+    return (x - mean) / std
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file as HxWx3 uint8 RGB; DetectError naming the file if it cannot be decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    p = Path(path)
+    if not p.is_file():
+        raise DetectError(f"{p}: no such image file")
+    try:
+        with Image.open(p) as im:
+            im.load()
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise DetectError(f"{p}: cannot decode image ({e})") from None
+
+
+@dataclass
+class LoadedDetector:
+    """A detector ready to run: the PyTorch model (for ``postprocess`` and, without ``session``, inference)."""
+
+    model: Any
+    meta: dict
+    input_size: int
+    source: str
+    session: Any = None  # onnxruntime.InferenceSession when the model is an ONNX file
+    output_names: list[str] = field(default_factory=list)
+    device: Any = None
+
+    def raw_outputs(self, images):
+        """Raw head outputs dict for a [B,3,S,S] float tensor (PyTorch or onnxruntime)."""
+        import torch
+
+        if self.session is None:
+            self.model.eval()
+            with torch.no_grad():
+                return self.model(images.to(self.device or "cpu"))
+        res = self.session.run(None, {self.session.get_inputs()[0].name: images.cpu().numpy().astype(np.float32)})
+        return {k: torch.from_numpy(np.asarray(v)) for k, v in zip(self.output_names, res)}
+
+    def batch_predictor(self, score_threshold: float | None = None, max_detections: int = 100,
+                        nms_iou: float = 0.45):
+        """Callable images -> postprocessed detections (input pixels); a single ``score_threshold`` or the
+        deployment thresholds (rice 0.25, weed 0.15) when None."""
+        thr = ({1: score_threshold, 2: score_threshold} if score_threshold is not None
+               else {int(k): float(v) for k, v in self.meta.get("score_thresholds", {"1": 0.25, "2": 0.15}).items()})
+
+        def run(images):
+            import torch
+
+            with torch.no_grad():
+                outs = self.raw_outputs(images)
+                if self.session is not None and "anchors" not in outs:
+                    outs["anchors"] = self._anchors(images)
+                return self.model.postprocess(outs, score_thresholds=thr, nms_iou=nms_iou,
+                                              max_detections=max_detections)
+
+        return run
+
+    def _anchors(self, images):
+        import torch
+
+        with torch.no_grad():
+            return self.model(torch.zeros_like(images[:1]).to(self.device or "cpu"))["anchors"].cpu()
+
+    def predict(self, image: np.ndarray, score_threshold: float | None = None, max_detections: int = 100) -> dict:
+        """Detections of one HxWx3 uint8 RGB image in its own pixels (numpy arrays)."""
+        import torch
+
+        h, w = image.shape[:2]
+        x = torch.from_numpy(preprocess(image, self.input_size))[None]
+        d = self.batch_predictor(score_threshold, max_detections)(x)[0]
+        s = self.input_size
+        b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([w / s, h / s, w / s, h / s])
+        b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
+        b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
+        return {"boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
+                "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)}
+
+
+def _load_checkpoint(path: Path, device):
+    """A training checkpoint (last.pt) -> (model, meta)."""
+    import torch
+
+    from agrinav.perception import models
+    from agrinav.perception.train import TrainConfig, build_from_config, weights_meta
+    from agrinav import config as cfglib
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = cfglib.from_dict(TrainConfig, ck["config"])
+    cfg.model.init = None
+    model = build_from_config(cfg, int(ck["input_size"]))
+    model.load_state_dict(ck["model"])
+    return model, weights_meta(cfg, int(ck["input_size"]), {"epoch": ck.get("epoch")})
+
+
+def load_detector(spec: str | Path, device=None) -> LoadedDetector:
+    """Load ``spec`` (weights path, checkpoint, "bundled" or .onnx) as a :class:`LoadedDetector`."""
+    import torch
+
+    from agrinav.perception import models
+
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    spec_s = str(spec)
+    if spec_s.endswith(".onnx"):
+        return load_onnx_detector(spec_s)
+    if spec_s != "bundled" and not Path(spec_s).is_file():
+        raise DetectError(f"{spec_s}: no such model file (give a .pt / .onnx path or 'bundled')")
+    try:
+        model, meta = models.load_model(spec_s)
+    except Exception as first:
+        if spec_s == "bundled":
+            raise DetectError(f"bundled model: cannot load ({first})") from None
+        try:
+            model, meta = _load_checkpoint(Path(spec_s), dev)
+        except Exception:
+            raise DetectError(f"{spec_s}: not a model file saved by agrinav ({type(first).__name__}: {first})") from None
+    meta = dict(meta or {})
+    size = int(meta.get("input_size") or getattr(model, "config", {}).get("input_size", 512))
+    model.to(dev).eval()
+    return LoadedDetector(model=model, meta=meta, input_size=size, source=spec_s, device=dev)
+
+
+def load_onnx_detector(path: str | Path, threads: int = 0) -> LoadedDetector:
+    """An ONNX file from ``agrinav export``: the session plus a PyTorch twin (built from the metadata) whose
+    ``postprocess`` decodes the raw outputs."""
+    import onnx
+    import onnxruntime as ort
+
+    from agrinav.perception import models
+
+    p = Path(path)
+    if not p.is_file():
+        raise DetectError(f"{p}: no such ONNX file")
+    try:
+        proto = onnx.load(str(p), load_external_data=False)
+    except Exception as e:
+        raise DetectError(f"{p}: not an ONNX model ({e})") from None
+    props = {x.key: x.value for x in proto.metadata_props}
+    if "agrinav" not in props:
+        raise DetectError(f"{p}: ONNX file has no agrinav metadata (export it with `agrinav export`)")
+    meta = json.loads(props["agrinav"])
+    twin = models.build_model(meta["model_name"], **meta["model_config"]).eval()
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
+    return LoadedDetector(model=twin, meta=meta, input_size=int(meta["input_size"]), source=str(p), session=sess,
+                          output_names=[o.name for o in sess.get_outputs()])
+
+
+def annotate(image: np.ndarray, det: dict, class_names: dict[int, str] | None = None) -> np.ndarray:
+    """Draw detections on a copy of an RGB image (rice green, weed red, with class and score)."""
+    import cv2
+
+    names = class_names or CLASS_NAMES
+    out = np.ascontiguousarray(image.copy())
+    th = max(1, int(round(max(image.shape[:2]) / 400)))
+    for b, s, lab in zip(det["boxes"], det["scores"], det["labels"]):
+        c = COLORS_RGB.get(int(lab), (255, 255, 0))
+        x1, y1, x2, y2 = [int(round(v)) for v in b]
+        cv2.rectangle(out, (x1, y1), (x2, y2), c, th)
+        txt = f"{names.get(int(lab), lab)} {s:.2f}"
+        cv2.putText(out, txt, (x1, max(10, y1 - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.4 * th, c, th, cv2.LINE_AA)
+    return out
+
+
+def detections_json(path: str, det: dict, class_names: dict[int, str] | None = None) -> dict:
+    names = class_names or CLASS_NAMES
+    return {"image": str(path),
+            "labels": [int(v) for v in det["labels"]],
+            "names": [names.get(int(v), str(v)) for v in det["labels"]],
+            "scores": [round(float(v), 5) for v in det["scores"]],
+            "xyxy": [[round(float(c), 2) for c in b] for b in det["boxes"]]}
+
+
+def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
+               score_threshold: float | None = None, device=None) -> list[dict]:
+    """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
+    ``detections.json`` with all of them. Uses the deployment thresholds unless ``score_threshold``."""
+    from PIL import Image
+
+    det = load_detector(model_spec, device=device)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = [(p, read_image(p)) for p in images]  # fail before writing anything
+    results = []
+    names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
+    for p, img in arrays:
+        d = det.predict(img, score_threshold=score_threshold)
+        doc = detections_json(str(p), d, names)
+        doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
+        stem = Path(p).stem
+        (out / f"{stem}.json").write_text(json.dumps(doc, indent=2))
+        Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png")
+        results.append(doc)
+    (out / "detections.json").write_text(json.dumps(results, indent=2))
+    return results

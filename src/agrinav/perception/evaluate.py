@@ -1,0 +1,424 @@
+"""Detection metrics: COCO AP (pycocotools), VOC AP50, and the relaxed IoU 0.25 figures of the spec.
+
+Everything is computed from two lists with one entry per image::
+
+    ground truth   {"image_id", "width", "height", "boxes" (K,4) xyxy px, "labels" (K,) in {1, 2}}
+    predictions    {"image_id", "boxes" (D,4) xyxy px, "scores" (D,), "labels" (D,)}
+
+Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
+
+- ``AP``   COCO AP averaged over IoU 0.50:0.05:0.95 and over classes (pycocotools ``COCOeval``,
+  101-point interpolated precision, ``maxDets`` = ``max_detections``, area range "all").
+- ``AP50`` / ``AP75`` / ``AP25``: the same at a single IoU threshold (0.5, 0.75, and the relaxed 0.25).
+- ``per_class.<name>.{AP, AP50, AP75, AP25, AP50_voc, num_gt, num_pred}``; ``AP50_voc`` is the
+  PASCAL VOC 2010+ all-point AP: precision made monotone, ``AP = sum_i (r_i - r_{i-1}) p_interp(r_i)``,
+  detections greedily matched by descending score to the unmatched GT of the same class with the highest
+  IoU >= 0.5.
+- ``mAP50_voc``: mean of the per-class ``AP50_voc``.
+- ``relaxed``: the spec's cross-dataset diagnosis ("at a relaxed IoU threshold of 0.25, 5.6 percent of
+  predictions overlap with ground-truth boxes"; "precision at IoU 0.5 was 0.4 percent"), over predictions
+  at or above the deployment thresholds (rice 0.25, weed 0.15):
+  ``fraction_pred_iou25`` = share whose best IoU with a same-class GT is >= 0.25,
+  ``fraction_pred_iou25_any_class`` = the same with GT of any class, ``precision50`` = share matched
+  one-to-one at IoU 0.5 (greedy, by score), ``recall50`` = share of GT so matched, ``num_pred``.
+
+``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
+spec's number. They answer different questions: the first penalises duplicates and misses, the second
+only asks whether a prediction lands on some plant.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+log = logging.getLogger("agrinav.perception.evaluate")
+
+CLASS_NAMES = {1: "rice", 2: "weed"}
+DEPLOY_THRESHOLDS = {1: 0.25, 2: 0.15}
+IOU_THRESHOLDS = np.round(np.concatenate([[0.25], np.linspace(0.5, 0.95, 10)]), 2)
+
+
+# ------------------------------------------------------------------------------------------ pure metrics
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU of xyxy boxes, (N,4) x (M,4) -> (N,M); |A n B| / |A u B| (continuous coordinates)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    wh = np.clip(rb - lt, 0, None)
+    inter = wh[..., 0] * wh[..., 1]
+    area_a = np.clip(a[:, 2] - a[:, 0], 0, None) * np.clip(a[:, 3] - a[:, 1], 0, None)
+    area_b = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def _greedy_match(gt_boxes, pred_boxes, pred_scores, iou_thr: float) -> tuple[np.ndarray, int]:
+    """True-positive flags of predictions (in descending score order) and the GT count, for one image+class."""
+    order = np.argsort(-np.asarray(pred_scores), kind="stable")
+    tp = np.zeros(len(order), dtype=bool)
+    if len(gt_boxes) == 0 or len(order) == 0:
+        return tp, len(gt_boxes)
+    iou = box_iou(np.asarray(pred_boxes)[order], gt_boxes)
+    taken = np.zeros(len(gt_boxes), dtype=bool)
+    for i in range(len(order)):
+        cand = np.where(~taken, iou[i], -1.0)
+        j = int(np.argmax(cand))
+        if cand[j] >= iou_thr:
+            taken[j] = True
+            tp[i] = True
+    return tp, len(gt_boxes)
+
+
+def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
+    """PASCAL VOC 2010+ all-point interpolated AP of a PR curve (recall ascending)."""
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    idx = np.where(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: float = 0.5):
+    """(recall, precision, scores, n_gt) of class ``label`` over the dataset, VOC matching."""
+    pmap = {p["image_id"]: p for p in preds}
+    flags, scores, n_gt = [], [], 0
+    for g in gts:
+        gl = np.asarray(g["labels"]).reshape(-1)
+        gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)[gl == label]
+        p = pmap.get(g["image_id"])
+        if p is not None and len(p["labels"]):
+            pl = np.asarray(p["labels"]).reshape(-1)
+            pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)[pl == label]
+            ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)[pl == label]
+        else:
+            pb, ps = np.zeros((0, 4)), np.zeros(0)
+        tp, ng = _greedy_match(gb, pb, ps, iou_thr)
+        n_gt += ng
+        flags.append(tp)
+        scores.append(np.sort(ps)[::-1])
+    flags = np.concatenate(flags) if flags else np.zeros(0, bool)
+    scores = np.concatenate(scores) if scores else np.zeros(0)
+    order = np.argsort(-scores, kind="stable")
+    flags, scores = flags[order], scores[order]
+    ctp = np.cumsum(flags)
+    cfp = np.cumsum(~flags)
+    recall = ctp / max(1, n_gt)
+    precision = ctp / np.maximum(1, ctp + cfp)
+    return recall, precision, scores, n_gt
+
+
+def _coco_eval(gts, preds, class_names, max_detections: int):
+    """Run COCOeval at IoU {0.25, 0.50, ..., 0.95}; returns the precision array [T,R,K] (area all, maxDets last)."""
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    cat_ids = sorted(class_names)
+    images, anns = [], []
+    id_of = {}
+    for i, g in enumerate(gts):
+        id_of[g["image_id"]] = i + 1
+        images.append({"id": i + 1, "width": int(g["width"]), "height": int(g["height"]),
+                       "file_name": str(g["image_id"])})
+        for b, lab in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), np.asarray(g["labels"]).reshape(-1)):
+            w, h = float(b[2] - b[0]), float(b[3] - b[1])
+            anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": int(lab),
+                         "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h, "iscrowd": 0})
+    dets = []
+    for p in preds:
+        iid = id_of.get(p["image_id"])
+        if iid is None:
+            continue
+        for b, s, lab in zip(np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4),
+                             np.asarray(p["scores"]).reshape(-1), np.asarray(p["labels"]).reshape(-1)):
+            dets.append({"image_id": iid, "category_id": int(lab), "score": float(s),
+                         "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])]})
+    coco = COCO()
+    coco.dataset = {"images": images, "annotations": anns,
+                    "categories": [{"id": c, "name": class_names[c]} for c in cat_ids]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco.createIndex()
+        if not dets:
+            return np.full((len(IOU_THRESHOLDS), 101, len(cat_ids)), -1.0)
+        dt = coco.loadRes(dets)
+        ev = COCOeval(coco, dt, "bbox")
+        ev.params.iouThrs = IOU_THRESHOLDS.copy()
+        ev.params.maxDets = [1, 10, int(max_detections)]
+        ev.params.catIds = cat_ids
+        ev.evaluate()
+        ev.accumulate()
+    # precision: [T, R, K, A, M]; area index 0 = all, maxDets index -1
+    return ev.eval["precision"][:, :, :, 0, -1]
+
+
+def _ap(prec_tr: np.ndarray) -> float | None:
+    """Mean over recall thresholds (and any leading axes) of valid (> -1) precision, None if no GT."""
+    v = prec_tr[prec_tr > -1]
+    return float(v.mean()) if v.size else None
+
+
+def _mean(vals) -> float | None:
+    v = [x for x in vals if x is not None]
+    return float(np.mean(v)) if v else None
+
+
+def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THRESHOLDS) -> dict:
+    """The spec's relaxed-IoU diagnosis over predictions at or above the deployment thresholds."""
+    gmap = {g["image_id"]: g for g in gts}
+    n = hit_same = hit_any = 0
+    tp50 = 0
+    n_gt = sum(len(np.asarray(g["labels"]).reshape(-1)) for g in gts)
+    for p in preds:
+        g = gmap.get(p["image_id"])
+        if g is None:
+            continue
+        pl = np.asarray(p["labels"]).reshape(-1)
+        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
+        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
+        keep = np.ones(len(pl), bool) if not thresholds else np.array(
+            [s >= thresholds.get(int(lab), 0.0) for s, lab in zip(ps, pl)], dtype=bool)
+        pl, ps, pb = pl[keep], ps[keep], pb[keep]
+        gl = np.asarray(g["labels"]).reshape(-1)
+        gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+        n += len(pl)
+        if len(pl) == 0 or len(gl) == 0:
+            continue
+        iou = box_iou(pb, gb)
+        same = pl[:, None] == gl[None, :]
+        hit_any += int((iou.max(axis=1) >= 0.25).sum())
+        hit_same += int((np.where(same, iou, 0.0).max(axis=1) >= 0.25).sum())
+        for lab in np.unique(pl):
+            tp, _ = _greedy_match(gb[gl == lab], pb[pl == lab], ps[pl == lab], 0.5)
+            tp50 += int(tp.sum())
+    return {"num_pred": n, "fraction_pred_iou25": hit_same / n if n else None,
+            "fraction_pred_iou25_any_class": hit_any / n if n else None,
+            "precision50": tp50 / n if n else None, "recall50": tp50 / n_gt if n_gt else None,
+            "thresholds": {str(k): v for k, v in (thresholds or {}).items()}}
+
+
+def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
+                    max_detections: int = 100) -> dict:
+    """All metrics of the module docstring for one dataset (pure; no files)."""
+    class_names = dict(class_names or CLASS_NAMES)
+    cats = sorted(class_names)
+    prec = _coco_eval(gts, preds, class_names, max_detections)  # [T, R, K]
+    t25 = 0
+    t50 = int(np.where(np.isclose(IOU_THRESHOLDS, 0.5))[0][0])
+    t75 = int(np.where(np.isclose(IOU_THRESHOLDS, 0.75))[0][0])
+    coco_t = slice(1, len(IOU_THRESHOLDS))  # 0.50:0.95
+    per_class = {}
+    for k, c in enumerate(cats):
+        rec, pr, _, n_gt = voc_pr(gts, preds, c, 0.5)
+        n_pred = sum(int((np.asarray(p["labels"]).reshape(-1) == c).sum()) for p in preds)
+        # COCOeval reports -1 for a class without GT; AP over [.5:.95] = mean over thresholds of per-threshold AP
+        ap_t = [_ap(prec[t, :, k]) for t in range(coco_t.start, coco_t.stop)]
+        per_class[class_names[c]] = {
+            "AP": _mean(ap_t) if n_gt else None,
+            "AP50": _ap(prec[t50, :, k]) if n_gt else None,
+            "AP75": _ap(prec[t75, :, k]) if n_gt else None,
+            "AP25": _ap(prec[t25, :, k]) if n_gt else None,
+            "AP50_voc": voc_ap(rec, pr) if n_gt else None,
+            "num_gt": int(n_gt),
+            "num_pred": int(n_pred),
+        }
+    out = {
+        "AP": _mean(v["AP"] for v in per_class.values()),
+        "AP50": _mean(v["AP50"] for v in per_class.values()),
+        "AP75": _mean(v["AP75"] for v in per_class.values()),
+        "AP25": _mean(v["AP25"] for v in per_class.values()),
+        "mAP50_voc": _mean(v["AP50_voc"] for v in per_class.values()),
+        "per_class": per_class,
+        "relaxed": relaxed_overlap(gts, preds),
+        "num_images": len(gts),
+        "max_detections": int(max_detections),
+    }
+    if not preds or all(len(np.asarray(p["labels"]).reshape(-1)) == 0 for p in preds):
+        for key in ("AP", "AP50", "AP75", "AP25", "mAP50_voc"):
+            if out[key] is not None:
+                out[key] = 0.0
+        for v in per_class.values():
+            for key in ("AP", "AP50", "AP75", "AP25", "AP50_voc"):
+                if v["num_gt"]:
+                    v[key] = 0.0
+    return out
+
+
+# ------------------------------------------------------------------------------------------ model runs
+
+
+def ground_truth(datasets: Sequence) -> list[dict]:
+    """Ground-truth entries (original image pixels) of one or more DetectionDatasets."""
+    out = []
+    for k, ds in enumerate(datasets):
+        for s in ds.samples:
+            out.append({"image_id": f"{k}:{s.image_id}", "width": int(s.width), "height": int(s.height),
+                        "boxes": np.asarray(s.boxes, dtype=np.float64).reshape(-1, 4),
+                        "labels": np.asarray(s.labels, dtype=np.int64).reshape(-1)})
+    return out
+
+
+def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int = 4,
+                     progress: bool = False) -> list[dict]:
+    """Run ``predictor(images[B,3,H,W]) -> list[{"boxes","scores","labels"}]`` (input pixels) over datasets.
+
+    Boxes are scaled back to each image's original pixels (the data layer resizes without letterboxing).
+    """
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from agrinav.perception import data as dl
+
+    collate = getattr(dl, "collate", None) or getattr(dl.TorchDetectionDataset, "collate")
+    out = []
+    for k, ds in enumerate(datasets):
+        tds = dl.TorchDetectionDataset(ds, size=size, train=False, augment=False)
+        loader = DataLoader(tds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=0)
+        n = 0
+        for images, targets in tqdm(loader, desc=f"eval {getattr(ds, 'name', k)}", disable=not progress,
+                                    leave=False):
+            with torch.no_grad():
+                dets = predictor(images)
+            H, W = images.shape[-2:]
+            for t, d, j in zip(targets, dets, range(n, n + len(dets))):
+                s = ds.samples[j]
+                oh, ow = t.get("orig_size", (s.height, s.width))
+                sx, sy = float(ow) / float(W), float(oh) / float(H)
+                b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([sx, sy, sx, sy])
+                b[:, [0, 2]] = b[:, [0, 2]].clip(0, float(ow))
+                b[:, [1, 3]] = b[:, [1, 3]].clip(0, float(oh))
+                out.append({"image_id": f"{k}:{s.image_id}", "boxes": b,
+                            "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
+                            "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)})
+            n += len(dets)
+    return out
+
+
+def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detections: int = 100,
+                    nms_iou: float = 0.45):
+    """Callable running ``model`` then its ``postprocess`` with one low threshold for both classes."""
+    import torch
+
+    dev = torch.device(device) if device is not None else next(model.parameters()).device
+
+    def run(images):
+        model.eval()
+        with torch.no_grad():
+            outs = model(images.to(dev))
+            return model.postprocess(outs, score_thresholds={1: score_threshold, 2: score_threshold},
+                                     nms_iou=nms_iou, max_detections=max_detections)
+
+    return run
+
+
+def evaluate_model(model, datasets, size: int | None = None, device=None, batch_size: int = 4,
+                   score_threshold: float = 0.01, max_detections: int = 100, progress: bool = False,
+                   predictor=None) -> tuple[dict, list[dict]]:
+    """(metrics, predictions) of a Detector (or any ``predictor``) on one or more DetectionDatasets."""
+    if not isinstance(datasets, (list, tuple)):
+        datasets = [datasets]
+    if size is None:
+        size = int(getattr(model, "config", {}).get("input_size", 512))
+    was_training = bool(getattr(model, "training", False))
+    pred_fn = predictor or torch_predictor(model, device, score_threshold, max_detections)
+    try:
+        preds = predict_datasets(pred_fn, datasets, size, batch_size, progress)
+    finally:
+        if was_training:
+            model.train()
+    gts = ground_truth(datasets)
+    return compute_metrics(gts, preds, CLASS_NAMES, max_detections), preds
+
+
+# ------------------------------------------------------------------------------------------ outputs
+
+
+def plot_pr_curves(gts, preds, path: Path, class_names: dict[int, str] | None = None) -> None:
+    """Precision-recall curves per class at IoU 0.5 (solid) and 0.25 (dashed), VOC matching."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    class_names = dict(class_names or CLASS_NAMES)
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    colors = {1: "tab:green", 2: "tab:red"}
+    for c, name in sorted(class_names.items()):
+        for thr, style in ((0.5, "-"), (0.25, "--")):
+            rec, pr, _, n_gt = voc_pr(gts, preds, c, thr)
+            if n_gt == 0:
+                continue
+            ap = voc_ap(rec, pr)
+            ax.plot(np.concatenate([[0], rec]), np.concatenate([[1], pr]), style, color=colors.get(c),
+                    label=f"{name} IoU {thr:g} (AP {ap:.3f}, {n_gt} GT)")
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _jsonable(o: Any):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    return o
+
+
+def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | None = None) -> Path:
+    """metrics.json, pr_curves.png and predictions.json under ``out_dir``; returns the metrics path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = dict(metrics)
+    if extra:
+        doc.update(extra)
+    (out / "metrics.json").write_text(json.dumps(_jsonable(doc), indent=2))
+    plot_pr_curves(gts, preds, out / "pr_curves.png")
+    (out / "predictions.json").write_text(json.dumps(_jsonable([
+        {"image_id": p["image_id"], "boxes": p["boxes"], "scores": p["scores"], "labels": p["labels"]}
+        for p in preds])))
+    return out / "metrics.json"
+
+
+def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
+             device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
+             max_detections: int = 100, progress: bool = True) -> dict:
+    """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs."""
+    from agrinav.perception.detect import load_detector
+    from agrinav.perception.train import open_checked, resolve_device
+
+    dev = resolve_device(device)
+    ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval")
+    det = load_detector(model_spec, device=dev)
+    size = int(size or det.input_size)
+    metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
+                                    score_threshold=score_threshold, max_detections=max_detections,
+                                    progress=progress, predictor=det.batch_predictor(score_threshold, max_detections))
+    gts = ground_truth([ds])
+    extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
+             "score_threshold": score_threshold, "skipped": skipped}
+    write_outputs(out_dir, metrics, gts, preds, extra)
+    return {**metrics, **extra}

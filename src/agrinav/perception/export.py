@@ -1,0 +1,297 @@
+"""ONNX export (opset 17), an output check against PyTorch, INT8 quantisation and onnxruntime speed.
+
+What is exported. The network's **raw head outputs**, not decoded boxes: the ONNX graph maps
+``images`` float32 [B,3,S,S] (RGB, ``(v/255 - mean)/std`` with the ImageNet mean/std) to every tensor the
+PyTorch ``forward`` returns, under the same names: ``cls_logits`` [B,N,2] (column 0 = rice = label 1,
+column 1 = weed = label 2; apply a sigmoid for scores), ``bbox_regression`` [B,N,4] (box deltas relative
+to the anchors, decoded as in the model's ``postprocess``) and ``anchors`` [N,4] (xyxy, input pixels, a
+constant). Post-processing (sigmoid, per-class thresholds rice 0.25 / weed 0.15, box decoding, NMS at
+IoU 0.45, top 100) stays outside the graph: it is the model's own ``postprocess``, which
+``agrinav detect`` / ``agrinav eval`` apply to the onnxruntime outputs
+(:func:`agrinav.perception.detect.load_onnx_detector`), so ONNX and PyTorch share one decoder. The
+architecture name, build kwargs, input size, normalisation and thresholds are stored as JSON in the ONNX
+``metadata_props["agrinav"]`` and in a ``<file>.json`` sidecar report.
+
+Check. After export, onnxruntime and PyTorch run the same inputs (random images and synthetic paddy
+images); the maximum absolute difference per output is reported and export fails
+(:class:`ExportError`) above ``tolerance`` (default 1e-3 on logits / deltas).
+
+INT8. ``onnxruntime.quantization``: static QDQ (per-channel int8 weights, uint8 activations, calibration
+by MinMax over synthetic paddy images, Conv/MatMul/Gemm only so the anchor constant stays float) or
+dynamic (int8 weights, activations quantised at run time). The accuracy loss is measured: COCO AP50 of the
+float and the int8 model on a small synthetic set from an unseen seed, and both speeds.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("agrinav.perception.export")
+
+OPSET = 17
+
+
+class ExportError(RuntimeError):
+    """Export failed or the exported model disagrees with PyTorch beyond the tolerance."""
+
+
+def _wrapper(model, keys: list[str]):
+    """Dict outputs -> tuple in a fixed key order (the ONNX exporter needs a tuple)."""
+    import torch
+
+    class Flat(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, images):
+            out = self.m(images)
+            return tuple(out[k] for k in keys)
+
+    return Flat(model).eval()
+
+
+def tensor_output_keys(model, size: int) -> list[str]:
+    import torch
+
+    with torch.no_grad():
+        out = model.eval()(torch.zeros(1, 3, size, size))
+    return [k for k, v in out.items() if isinstance(v, torch.Tensor)]
+
+
+def onnx_meta(model, meta: dict, size: int, keys: list[str]) -> dict:
+    from agrinav.perception import data as dl
+
+    cfg = dict(getattr(model, "config", {}) or {})
+    cfg["input_size"] = int(size)
+    return {"model_name": getattr(model, "name", meta.get("model_name")), "model_config": cfg,
+            "input_size": int(size), "input": "images", "outputs": keys,
+            "class_names": {str(k): v for k, v in (meta.get("class_names") or {1: "rice", 2: "weed"}).items()},
+            "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD]},
+            "score_thresholds": meta.get("score_thresholds", {"1": 0.25, "2": 0.15}),
+            "nms_iou": meta.get("nms_iou", 0.45), "postprocess": "outside the graph (model.postprocess)"}
+
+
+def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, opset: int = OPSET) -> dict:
+    """Export ``model`` (raw head outputs) to ``path``; returns the agrinav metadata written into it."""
+    import onnx
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.cpu().eval()
+    keys = tensor_output_keys(model, size)
+    x = torch.zeros(1, 3, size, size)
+    with torch.no_grad():
+        ref = model(x)
+    batched = [k for k in keys if ref[k].dim() >= 1 and ref[k].shape[0] == 1 and k != "anchors"]
+    dyn = {"images": {0: "batch"}, **{k: {0: "batch"} for k in batched}}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(_wrapper(model, keys), (x,), str(path), opset_version=opset, input_names=["images"],
+                              output_names=keys, dynamic_axes=dyn, do_constant_folding=True, dynamo=False)
+    except TypeError:  # an exporter without the legacy path
+        torch.onnx.export(_wrapper(model, keys), (x,), str(path), opset_version=opset, input_names=["images"],
+                          output_names=keys, dynamic_shapes=None)
+    except Exception as e:
+        raise ExportError(f"torch.onnx.export failed for {getattr(model, 'name', 'model')}: {e}") from e
+    m = onnx_meta(model, meta or {}, size, keys)
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = "agrinav", json.dumps(m)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+    return m
+
+
+def _check_inputs(size: int, n_random: int = 2, n_synthetic: int = 2, seed: int = 0) -> list[np.ndarray]:
+    """Inputs for the check: standard-normal noise and normalised synthetic paddy images."""
+    from agrinav.perception.detect import preprocess
+
+    rng = np.random.default_rng(seed)
+    xs = [rng.standard_normal((1, 3, size, size)).astype(np.float32) for _ in range(n_random)]
+    if n_synthetic:
+        try:
+            from agrinav.perception import data as dl
+
+            ds = dl.open_dataset(f"synthetic:{9000 + seed}:{n_synthetic}")
+            xs += [preprocess(ds.load_image(i), size)[None] for i in range(len(ds))]
+        except Exception as e:  # the check still runs on noise
+            log.warning("synthetic check images unavailable: %s", e)
+    return xs
+
+
+def check_onnx(model, path: str | Path, size: int, tolerance: float = 1e-3, threads: int = 0) -> dict:
+    """Max |onnxruntime - PyTorch| per output over a few inputs; ExportError above ``tolerance``."""
+    import onnxruntime as ort
+    import torch
+
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    model = model.cpu().eval()
+    diffs = {k: 0.0 for k in names}
+    scale = {k: 0.0 for k in names}
+    xs = _check_inputs(size)
+    for x in xs:
+        with torch.no_grad():
+            ref = model(torch.from_numpy(x))
+        got = sess.run(None, {"images": x})
+        for k, g in zip(names, got):
+            r = ref[k].detach().cpu().numpy()
+            if r.shape != np.asarray(g).shape:
+                raise ExportError(f"{path}: output {k} has shape {np.asarray(g).shape}, PyTorch gives {r.shape}")
+            diffs[k] = max(diffs[k], float(np.max(np.abs(r - g))) if r.size else 0.0)
+            scale[k] = max(scale[k], float(np.max(np.abs(r))) if r.size else 0.0)
+    worst = max(diffs.values()) if diffs else 0.0
+    rep = {"max_abs_diff": worst, "max_abs_diff_per_output": diffs, "max_abs_value_per_output": scale,
+           "tolerance": tolerance, "inputs": len(xs)}
+    if worst > tolerance:
+        raise ExportError(f"{path}: onnxruntime differs from PyTorch by {worst:.3g} (> tolerance {tolerance:g}) "
+                          f"in {max(diffs, key=diffs.get)}")
+    return rep
+
+
+class _CalibReader:
+    def __init__(self, arrays: list[np.ndarray]):
+        self.arrays = list(arrays)
+        self.i = 0
+
+    def get_next(self):
+        if self.i >= len(self.arrays):
+            return None
+        self.i += 1
+        return {"images": self.arrays[self.i - 1]}
+
+    def rewind(self):
+        self.i = 0
+
+
+def calibration_arrays(spec: str, size: int) -> list[np.ndarray]:
+    from agrinav.perception import data as dl
+    from agrinav.perception.detect import preprocess
+
+    ds = dl.open_dataset(spec)
+    return [preprocess(ds.load_image(i), size)[None].astype(np.float32) for i in range(len(ds))]
+
+
+def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "static",
+                  calib: str = "synthetic:777:32") -> dict:
+    """INT8 copy of an exported model (``static`` QDQ with calibration on ``calib``, or ``dynamic``)."""
+    import onnx
+    from onnxruntime import quantization as q
+
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(dst.stem + ".prep.onnx")
+    try:
+        q.shape_inference.quant_pre_process(str(src), str(tmp), skip_symbolic_shape=True)
+        base = tmp
+    except Exception as e:
+        log.warning("quant_pre_process failed (%s); quantising the model as exported", e)
+        base = src
+    ops = ["Conv", "MatMul", "Gemm"]
+    try:
+        if mode == "static":
+            reader = _CalibReader(calibration_arrays(calib, size))
+            q.quantize_static(str(base), str(dst), reader, quant_format=q.QuantFormat.QDQ, per_channel=True,
+                              activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8,
+                              op_types_to_quantize=ops, calibrate_method=q.CalibrationMethod.MinMax)
+        elif mode == "dynamic":
+            q.quantize_dynamic(str(base), str(dst), weight_type=q.QuantType.QInt8, op_types_to_quantize=ops)
+        else:
+            raise ExportError(f"unknown int8 mode {mode!r} (static or dynamic)")
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    # carry the agrinav metadata over
+    meta = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
+    proto = onnx.load(str(dst))
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        e = proto.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.save(proto, str(dst))
+    return {"mode": mode, "calibration": calib if mode == "static" else None, "file": str(dst),
+            "size_bytes": dst.stat().st_size}
+
+
+def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50, warmup: int = 5,
+             batch: int = 1) -> dict:
+    """onnxruntime inference speed (raw outputs, no post-processing) on this CPU."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(0).standard_normal((batch, 3, size, size)).astype(np.float32)
+    name = sess.get_inputs()[0].name
+    for _ in range(warmup):
+        sess.run(None, {name: x})
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        sess.run(None, {name: x})
+        ts.append(time.perf_counter() - t)
+    ts = np.asarray(ts)
+    return {"fps": float(batch / ts.mean()), "ms_mean": float(ts.mean() * 1e3), "ms_p50": float(np.median(ts) * 1e3),
+            "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, size, size]}
+
+
+def ap50_of(model_spec: str, dataset_spec: str, size: int | None = None) -> dict:
+    """COCO AP / AP50 of a model spec (.pt, bundled or .onnx) on a dataset spec (score threshold 0.01)."""
+    from agrinav.perception import data as dl
+    from agrinav.perception.detect import load_detector
+    from agrinav.perception.evaluate import evaluate_model
+
+    det = load_detector(model_spec)
+    ds = dl.open_dataset(dataset_spec)
+    m, _ = evaluate_model(det.model, [ds], size=size or det.input_size, predictor=det.batch_predictor(0.01, 100))
+    return {"AP": m["AP"], "AP50": m["AP50"], "rice_AP50": m["per_class"]["rice"]["AP50"],
+            "weed_AP50": m["per_class"]["weed"]["AP50"]}
+
+
+def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx", int8: bool = False,
+               int8_mode: str = "static", size: int | None = None, tolerance: float = 1e-3, opset: int = OPSET,
+               calib: str = "synthetic:777:32", eval_set: str = "synthetic:4242:40", fps_runs: int = 30,
+               threads: int = 2) -> dict:
+    """The ``export`` command: ONNX file + check (+ INT8 copy with its accuracy loss); report in ``<out>.json``."""
+    from agrinav.perception.detect import load_detector
+
+    if fmt != "onnx":
+        raise ExportError(f"unknown export format {fmt!r} (only onnx)")
+    det = load_detector(model_spec)
+    size = int(size or det.input_size)
+    out = Path(out) if out else Path("runs/export") / (
+        ("bundled" if model_spec == "bundled" else Path(model_spec).stem) + f"_{size}.onnx")
+    t = time.time()
+    m = export_onnx(det.model, out, size, det.meta, opset)
+    rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": size,
+                           "export_s": round(time.time() - t, 2), "outputs": m["outputs"]}
+    rep["check"] = check_onnx(det.model, out, size, tolerance)
+    rep["fps_fp32"] = onnx_fps(out, size, threads=threads, runs=fps_runs)
+    log.info("exported %s -> %s (max |ort - torch| = %.2e, %.1f FPS)", model_spec, out,
+             rep["check"]["max_abs_diff"], rep["fps_fp32"]["fps"])
+    if int8:
+        q_path = out.with_name(out.stem + "_int8.onnx")
+        rep["int8"] = quantize_int8(out, q_path, size, int8_mode, calib)
+        rep["int8"]["fps"] = onnx_fps(q_path, size, threads=threads, runs=fps_runs)
+        if eval_set:
+            before = ap50_of(str(out), eval_set, size)
+            after = ap50_of(str(q_path), eval_set, size)
+            rep["int8"]["accuracy"] = {"eval_set": eval_set, "fp32": before, "int8": after,
+                                       "AP50_loss": (before["AP50"] or 0.0) - (after["AP50"] or 0.0)}
+    Path(str(out) + ".json").write_text(json.dumps(rep, indent=2))
+    return rep

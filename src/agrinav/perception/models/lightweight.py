@@ -1,0 +1,86 @@
+"""Lightweight CNN-FPN (spec section "Lightweight CNN-FPN") and its ~1.68 M-parameter variant.
+
+``lightweight`` (spec layout): 5-stage 3x3 conv + BN + ReLU backbone (32/64/128/256/512 ch, each
+stage stride 2; ``convs_per_stage`` 3x3 convs per stage, default 2), FPN on stages 3-5 at 256 ch
+(1x1 laterals + top-down add + 3x3 output convs), a shared head with three 3x3 256-ch convs per
+branch, anchors 28/56/112 px x ratios 0.5/1/2 at every level (9 per cell), assignment IoU >= 0.5 /
+< 0.4, class-weighted BCE (rice 1, weed 3) + lambda 1.0 SmoothL1 on positives (no GIoU).
+Its real size is far above the spec's "1.68 M" (docs/MODELS.md).
+
+``lightweight_ds``: the closest layout to 1.68 M: the same stages, channels, pyramid levels,
+anchors-per-cell and head depth, with every 3x3 conv but the first made depthwise-separable
+(3x3 depthwise + 1x1 pointwise), the FPN and the head at 128 channels, and GroupNorm in the shared
+head. Defaults to focal classification loss (weights rice 1, weed 3) + SmoothL1 + GIoU and to
+per-level octave anchors (base_scale 4: 32-51 px at P3 ... 128-203 px at P5) sized for 256-512 px input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agrinav.config import check
+
+from .backbones import LightweightBackbone
+from .detector import DenseDetector, DenseDetectorParams, make_params
+from .fpn import FPN
+from .heads import DenseHead, retina_tower
+from .layers import NORMS
+
+SPEC_ANCHOR_SIZES = ((28.0, 56.0, 112.0),) * 3
+
+
+@dataclass
+class LightweightParams(DenseDetectorParams):
+    """Lightweight CNN-FPN architecture (defaults: the spec's layout)."""
+
+    input_size: object = 192  # px; nominal input (spec: 192 CPU / 512 GPU)
+    anchor_sizes: object = SPEC_ANCHOR_SIZES  # px; spec: 28/56/112 at every level
+    cls_loss: str = "bce"  # vfl | focal | bce (spec: class-weighted BCE)
+    class_weights: tuple[float, ...] = (1.0, 3.0)  # 1; (rice, weed) classification weights (spec)
+    giou_weight: float = 0.0  # 1; spec: SmoothL1 only
+    channels: tuple[int, ...] = (32, 64, 128, 256, 512)  # channels of stages 1-5
+    convs_per_stage: int = 2  # count; 3x3 convs per stage (first has stride 2)
+    separable: bool = False  # depthwise-separable 3x3 convs (all but the first conv)
+    fpn_channels: int = 256  # channels of P3-P5
+    fpn_output_convs: bool = True  # 3x3 conv after each top-down sum
+    head_channels: int = 256  # channels of the head towers
+    head_convs: int = 3  # count; 3x3 convs per head branch
+    head_norm: str = "gn"  # bn | gn | none; normalisation in the shared head
+    head_separable: bool = False  # depthwise-separable head convs
+
+    def validate(self) -> None:
+        super().validate()
+        check(len(self.channels) == 5 and all(c > 0 for c in self.channels), "channels", "need 5 positive widths")
+        check(self.convs_per_stage >= 1, "convs_per_stage", "must be >= 1")
+        check(self.fpn_channels > 0, "fpn_channels", "must be > 0")
+        check(self.head_channels > 0, "head_channels", "must be > 0")
+        check(self.head_convs >= 0, "head_convs", "must be >= 0")
+        check(self.head_norm in NORMS, "head_norm", f"must be one of {NORMS}")
+
+
+LIGHTWEIGHT_DEFAULTS: dict = {}
+
+LIGHTWEIGHT_DS_DEFAULTS: dict = {
+    "input_size": 256,
+    "separable": True,
+    "head_separable": True,
+    "fpn_channels": 128,
+    "head_channels": 128,
+    "anchor_sizes": None,
+    "anchor_base_scale": 4.0,
+    "cls_loss": "focal",
+    "giou_weight": 1.0,
+}
+
+
+def build_lightweight(name: str = "lightweight", **kwargs) -> DenseDetector:
+    defaults = LIGHTWEIGHT_DS_DEFAULTS if name == "lightweight_ds" else LIGHTWEIGHT_DEFAULTS
+    p = make_params(LightweightParams, defaults, kwargs)
+    backbone = LightweightBackbone(p.channels, p.convs_per_stage, p.separable)
+    fpn = FPN(list(backbone.out_channels), p.fpn_channels, output_convs=p.fpn_output_convs, separable=p.separable)
+    A = p.anchor_params().num_anchors_per_location
+    c = p.head_channels if p.head_convs > 0 else p.fpn_channels
+    head = DenseHead(retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable),
+                     retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable),
+                     c, A, p.num_classes)
+    return DenseDetector(name, p, backbone, fpn, head, backbone.strides)

@@ -1,0 +1,121 @@
+"""Pure pursuit and the centerline node: hand-computed geometry and the safety stops."""
+
+import math
+
+import pytest
+from hypothesis import given, strategies as st
+
+from agrinav.msgs import CropRowState, Header, PoseWithCovarianceStamped
+from agrinav.msgs import topics
+from agrinav.navigation import control
+from agrinav.navigation.control import ControllerParams
+from agrinav.nodes.centerline import CenterlineNode
+from agrinav.runtime.node import Recorder
+
+
+def test_curvature_hand_computed():
+    # centerline 0.1 m to the left, parallel to the heading, look-ahead 1 m:
+    # goal g = (sqrt(1 - 0.01), 0.1) -> kappa = 2 * 0.1 / 1 = 0.2
+    assert control.pure_pursuit_curvature(0.1, 0.0, 1.0) == pytest.approx(0.2)
+    # on the centerline but rotated by a: goal g = (cos a, sin a) -> kappa = 2 sin a
+    a = 0.1
+    assert control.pure_pursuit_curvature(0.0, a, 1.0) == pytest.approx(2 * math.sin(a))
+
+
+@given(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5))
+def test_steers_towards_centerline(c, a):
+    k = control.pure_pursuit_curvature(c, a, 1.0)
+    g_y = c * math.cos(a) + math.sqrt(1 - c * c) * math.sin(a)
+    assert math.copysign(1.0, k) == math.copysign(1.0, g_y) or abs(g_y) < 1e-12
+
+
+def test_errors_are_vehicle_relative():
+    e, h = control.centerline_errors(0.2, -0.1)
+    assert (e, h) == (-0.2, 0.1)
+
+
+def test_follow_row_stops_when_rows_lost_or_localization_invalid():
+    p = ControllerParams(speed_mps=0.3)
+    ok = control.follow_row(0.0, 0.0, 1.0, 0.0, True, "ok", p)
+    assert ok.v == pytest.approx(0.3) and ok.reason == "following"
+    lost = control.follow_row(0.0, 0.0, 1.0, p.row_lost_timeout_s + 0.01, True, "ok", p)
+    assert (lost.v, lost.w) == (0.0, 0.0) and "rows lost" in lost.reason
+    bad = control.follow_row(0.0, 0.0, 1.0, 0.0, False, "no pose", p)
+    assert (bad.v, bad.w) == (0.0, 0.0) and "localization" in bad.reason
+    nan = control.follow_row(math.nan, 0.0, 1.0, 0.0, True, "ok", p)
+    assert (nan.v, nan.w) == (0.0, 0.0)
+
+
+def test_low_confidence_slows_down():
+    p = ControllerParams(speed_mps=0.3, min_confidence=0.3, slow_down_confidence=0.6)
+    half = control.follow_row(0.0, 0.0, 0.45, 0.0, True, "ok", p)
+    assert half.v == pytest.approx(0.15)
+
+
+def test_localization_valid():
+    p = ControllerParams(max_position_std_m=1.0, pose_timeout_s=0.5)
+    assert control.localization_valid(0.1, 0.5, p)[0]
+    assert not control.localization_valid(0.6, 0.5, p)[0]
+    assert not control.localization_valid(0.1, 1.5, p)[0]
+    assert not control.localization_valid(0.1, math.nan, p)[0]
+
+
+def _pose(t, var=0.01):
+    m = PoseWithCovarianceStamped(header=Header(t, "map"))
+    m.pose.covariance[0] = m.pose.covariance[7] = var
+    return m
+
+
+def _rows(t, offset=0.05, conf=0.95, lost=False):
+    return CropRowState(header=Header(t, "base_link"), centerline_offset=offset, centerline_angle=0.0,
+                        row_width=0.76, confidence=conf, lost=lost)
+
+
+def test_centerline_node_publishes_and_stops():
+    node = CenterlineNode(ControllerParams(speed_mps=0.3))
+    rec = Recorder()
+    node.attach(rec)
+    rec.t = 1.0
+    rec.feed(topics.LOCALIZATION_POSE, _pose(1.0))
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.0, offset=0.05))
+    cl = rec.last(topics.ROW_CENTERLINE)
+    assert cl.valid and cl.lateral_offset == pytest.approx(-0.05)
+    cmd = rec.last(topics.CMD_VEL)
+    assert cmd.linear.x == pytest.approx(0.3) and cmd.angular.z > 0  # centre is left -> turn left
+    # rows lost: after the timeout the command is zero
+    rec.feed(topics.LOCALIZATION_POSE, _pose(1.5))
+    rec.t = 1.6
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.6, lost=True))
+    assert rec.last(topics.CMD_VEL).linear.x == 0.0
+    # watchdog: no row state at all for a while -> stop
+    rec.t = 3.0
+    for _p, cb in rec.timers:
+        cb()
+    assert rec.last(topics.CMD_VEL).linear.x == 0.0
+    assert node.stop_reasons
+
+
+def test_centerline_node_stops_without_localization():
+    node = CenterlineNode(ControllerParams(speed_mps=0.3))
+    rec = Recorder()
+    node.attach(rec)
+    rec.t = 1.0
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.0))
+    assert rec.last(topics.CMD_VEL).linear.x == 0.0
+    # a huge covariance is invalid localization too
+    rec.feed(topics.LOCALIZATION_POSE, _pose(1.0, var=100.0))
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.05))
+    assert rec.last(topics.CMD_VEL).linear.x == 0.0
+
+
+def test_centerline_node_ignores_backwards_stamps(caplog):
+    node = CenterlineNode(ControllerParams(speed_mps=0.3))
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.LOCALIZATION_POSE, _pose(2.0))
+    rec.feed(topics.CROP_ROW_STATE, _rows(2.0))
+    n = len(rec.published[topics.CMD_VEL])
+    with caplog.at_level("WARNING"):
+        rec.feed(topics.CROP_ROW_STATE, _rows(1.0))
+    assert len(rec.published[topics.CMD_VEL]) == n
+    assert "older" in caplog.text
