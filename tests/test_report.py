@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agrinav.report.figures import FIGURE_NAMES, drift_at, make_figures
-from agrinav.report.html import flatten_metrics, format_value, write_report
+from agrinav.report.figures import FIGURE_NAMES, FIGURES, drift_at, make_figures
+from agrinav.report.html import FIGURE_CAPTIONS, REPORT_FIGURES, flatten_metrics, format_value, write_report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -19,7 +19,8 @@ SCENARIO = {
     "name": "outage_20s",
     "seed": 7,
     "duration_s": 60.0,
-    "field": {"row_spacing_m": 0.76, "rows": 6, "length_m": 25.0},
+    "vehicle": {"speed_mps": 0.33, "max_speed_mps": 1.0},
+    "field": {"row_spacing_m": 0.76, "row_count": 6, "row_length_m": 25.0},
     "gnss": {"rate_hz": 1.0, "cep_m": 0.5, "outages": [[15.0, 35.0]], "multipath_jumps": [[45.0, 3.0, -2.0]]},
     "_command": ["agrinav", "sim", "--scenario", "outage_20s", "--out", "runs/x"],
 }
@@ -251,6 +252,10 @@ def test_report_has_spec_rows_figures_and_metrics(run_dir: tuple[Path, dict[str,
     assert "15.0-35.0 s (20.0 s)" in text
     assert "t = 45.0 s: dx = +3.00 m, dy = -2.00 m" in text
     assert rows["seed"][1] == "7"
+    assert rows["vehicle.speed_mps"][1] == "0.33" and rows["field.row_count"][1] == "6"
+    summary = text[text.index('id="scenario"'):text.index('id="spec"')]
+    assert "max_speed_mps" not in summary  # not a key parameter; listed under all parameters only
+    assert "vehicle.max_speed_mps" in text
 
 
 def test_report_escapes_html(tmp_path: Path) -> None:
@@ -268,6 +273,11 @@ def test_report_without_figures_notes_missing(tmp_path: Path) -> None:
     text = write_report(tmp_path, {}, {}, {}, []).read_text(encoding="utf-8")
     assert "<img" not in text
     assert "not produced" in text
+
+
+def test_figure_names_agree() -> None:
+    assert tuple(FIGURES) == FIGURE_NAMES == REPORT_FIGURES
+    assert set(FIGURE_CAPTIONS) == set(FIGURE_NAMES)
 
 
 def test_flatten_and_format() -> None:

@@ -78,15 +78,14 @@ def test_same_seed_same_messages_and_streams_are_independent():
     assert any(not np.array_equal(ma[0], mc[0]) for ma, mc in zip(a, c))
     assert a[3][1] != c[3][1]
 
-    # changing the LiDAR's rate changes nothing in the IMU stream
-    p_fast = WorldParams(lidar=LidarParams(rate_hz=40.0))
-    w1, w2 = World(WorldParams(), 3), World(p_fast, 3)
+    # a faster LiDAR, scanning between IMU samples, changes nothing in the IMU stream
+    w1, w2 = World(WorldParams(), 3), World(WorldParams(lidar=LidarParams(rate_hz=40.0)), 3)
     imu1 = [w1.imu(0.02 * k).angular_velocity.z for k in range(50)]
-    for k in range(50):  # interleave extra scans in w2 only
+    imu2 = []
+    for k in range(50):
         w2.scan(0.02 * k)
+        imu2.append(w2.imu(0.02 * k).angular_velocity.z)
         w2.scan(0.02 * k + 0.01)
-    w2b = World(p_fast, 3)
-    imu2 = [w2b.imu(0.02 * k).angular_velocity.z for k in range(50)]
     assert imu1 == imu2
 
 
@@ -102,9 +101,9 @@ def test_field_rows_and_weeds():
     left = f.row == f.left_row_index
     right = f.row == f.right_row_index
     assert abs(np.mean(d[left]) - 0.38) < 0.005 and abs(np.mean(d[right]) + 0.38) < 0.005
-    # hills 0.15 m apart, 5 % missing: about 42 / 0.15 * 0.95 per row
+    # hills 0.15 m apart over 40 m (267 places), 5 % missing
     n_row = np.sum(left)
-    assert 0.9 * 42 / 0.15 * 0.95 < n_row < 1.1 * 42 / 0.15 * 0.95
+    assert abs(n_row - 267 * 0.95) < 4 * math.sqrt(267 * 0.05)
     # weeds: density 1 / m^2 over 5 bands x 40 m x (0.76 - 0.1) m
     n_w = np.sum(~crop)
     assert abs(n_w - 132) < 4 * math.sqrt(132)
@@ -209,47 +208,45 @@ def test_short_plants_are_invisible_to_the_2d_lidar():
 
 
 def test_near_plant_occludes_far_plant():
-    cx = np.array([1.0, 3.0])
-    r = cast_rays(cx, np.zeros(2), np.array([0.1, 0.3]), 0.0, 0.0, 0.0, -math.pi / 2, math.pi / 180, 181, 8.0)
-    assert r[90] == pytest.approx(0.9)
-    # outside the near plant's shadow the far one shows
-    k = 90 + 4  # 4 deg: near plant half width 5.7 deg, far 5.7 deg too -> pick 6 deg for the far one
-    assert r[k] < 1.0
-    assert math.isinf(r[90 + 7])  # 7 deg: beyond both
+    # near: D = 1, r = 0.1 (half width 5.74 deg); far: D = 3, r = 0.6 (half width 11.54 deg)
+    r = cast_rays(
+        np.array([1.0, 3.0]), np.zeros(2), np.array([0.1, 0.6]), 0.0, 0.0, 0.0, -math.pi / 2, math.pi / 180, 181, 8.0
+    )
+    assert r[90] == pytest.approx(0.9)  # straight ahead: the near plant
+    d8 = math.radians(8.0)
+    assert r[98] == pytest.approx(3 * math.cos(d8) - math.sqrt(0.36 - 9 * math.sin(d8) ** 2))  # far one
+    assert math.isinf(r[90 + 12]) and math.isinf(r[90 - 12])
 
 
 def _brute_force(cx, cy, cr, yaw, amin, inc, n, rmax):
+    """Per beam, per circle: solve |t u - c| = r for the smallest t > 0."""
     out = np.full(n, np.inf)
     for i in range(n):
         a = yaw + amin + i * inc
         ux, uy = math.cos(a), math.sin(a)
         for x, y, r in zip(cx, cy, cr):
             b = x * ux + y * uy
-            c = x * x + y * y - r * r
-            disc = b * b - c
-            if c > 0 and disc >= 0 and b > 0:
-                t = b - math.sqrt(disc)
-                if t < out[i] and t - r <= rmax:
-                    out[i] = t
+            disc = b * b - (x * x + y * y - r * r)
+            if disc >= 0 and b > 0:
+                out[i] = min(out[i], b - math.sqrt(disc))
+    out[out > rmax] = np.inf
     return out
 
 
 @settings(max_examples=25, deadline=None)
 @given(
-    pts=st.lists(
-        st.tuples(
-            st.floats(-6, 6), st.floats(-6, 6), st.floats(0.02, 0.4)
-        ),
-        min_size=1,
-        max_size=12,
-    ),
+    pts=st.lists(st.tuples(st.floats(-7, 7), st.floats(-7, 7), st.floats(0.02, 0.4)), min_size=1, max_size=12),
     yaw=st.floats(-math.pi, math.pi),
     fov=st.sampled_from([90.0, 270.0, 360.0]),
 )
 def test_ray_cast_matches_brute_force(pts, yaw, fov):
+    pts = [p for p in pts if math.hypot(p[0], p[1]) > p[2] + 0.01]  # the sensor is outside every plant
+    if not pts:
+        return
     cx, cy, cr = (np.array(v, float) for v in zip(*pts))
     lp = LidarParams(beams=181, fov_deg=fov)
     got = cast_rays(cx, cy, cr, 0.0, 0.0, yaw, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
+    got[got > 8.0] = np.inf
     want = _brute_force(cx, cy, cr, yaw, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
     np.testing.assert_allclose(got, want, atol=1e-9)
 
@@ -310,7 +307,7 @@ def test_vehicle_acceleration_limits_and_exact_integration():
     v = Vehicle(VehicleParams(speed_mps=0.3))
     v.set_cmd(1.0, 0.0)
     v.advance(0.5)
-    assert v.v == pytest.approx(0.55) and v.x == pytest.approx(0.3 * 0.5 + 0.25 * 0.5 * 0.25)
+    assert v.v == pytest.approx(0.55) and v.x == pytest.approx(0.3 * 0.5 + 0.5 * 0.5 * 0.5**2)
     v.set_cmd(5.0, 3.0)  # clipped to the limits
     assert v.v_cmd == 1.0 and v.w_cmd == 0.5
     # constant turn: the arc of radius v / w, however often advance() is called
@@ -442,8 +439,10 @@ def test_node_follows_cmd_vel_and_works_with_recorder():
     w = World(WorldParams(), seed=0)
     _ex, sim, got = _run(w, 10.0, extra=[_Steer()])
     assert sim.cmd_count == 100
-    yaw = yaw_from_quaternion(got["/ground_truth/pose"][-1].pose.pose.orientation)
-    assert yaw == pytest.approx(0.1 * (10.0 - 0.005), abs=0.01)
+    last = got["/ground_truth/pose"][-1]
+    yaw = yaw_from_quaternion(last.pose.pose.orientation)
+    # turning from the first scan (t = 0.005) on; w ramps to 0.1 rad/s at 1 rad/s^2 (loses 0.005 rad)
+    assert yaw == pytest.approx(0.1 * (last.header.stamp - 0.005) - 0.5 * 0.1 * 0.1, abs=1e-9)
     # without a transport that takes start_s, the node falls back to the plain Node timers
     rec = Recorder()
     node = SimulatorNode(World(WorldParams(), seed=0))

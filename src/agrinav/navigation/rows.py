@@ -195,6 +195,7 @@ class RowDetection:
 _TRIG_CACHE: dict[tuple[float, float, int], tuple[np.ndarray, np.ndarray]] = {}
 _TABLE_CACHE: dict[tuple[int, int], np.ndarray] = {}
 _ANGLE_GRID_CACHE: dict[tuple[float, float], np.ndarray] = {}
+_PAIR_CACHE: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _beam_trig(angle_min: float, angle_increment: float, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -250,10 +251,9 @@ def scan_to_points(
     if not (math.isfinite(angle_min) and math.isfinite(angle_increment)):
         logger.warning("scan angle_min/angle_increment not finite; %d beams dropped", n)
         return np.zeros((0, 2)), n
-    lo = range_min if (range_min is not None and math.isfinite(range_min) and range_min > 0) else 0.0
-    hi = range_max if (range_max is not None and not math.isnan(range_max) and range_max > 0) else math.inf
-    with np.errstate(invalid="ignore"):
-        ok = (r > 0.0) & (r >= lo) & (r <= hi) & np.isfinite(r)
+    lo = float(range_min) if (range_min is not None and range_min == range_min and range_min > 0) else 0.0
+    hi = float(range_max) if (range_max is not None and range_max == range_max and range_max > 0) else math.inf
+    ok = (r > 0.0) & (r >= lo) & (r <= hi) & (r < math.inf)
     c, s = _beam_trig(float(angle_min), float(angle_increment), n)
     rv = r[ok]
     xy = np.empty((rv.size, 2))
@@ -398,16 +398,40 @@ def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None
     ``var(d) = s2 / k + s_mean^2 var(phi)``, ``cov(d, phi) = -s_mean var(phi)`` with ``s`` the
     inliers' along-row coordinate and ``s2`` their residual variance.
     """
-    n = xy.shape[0]
+    xy = np.asarray(xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[0] < max(2, params.min_inliers):
+        return None
+    xyh = np.empty((xy.shape[0], 3))
+    xyh[:, :2] = xy[:, :2]
+    xyh[:, 2] = 1.0
+    return _ransac_h(xyh, params)
+
+
+def _hypothesis_pairs(seed: int, iterations: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), i != j, of the RANSAC hypotheses for n points (cached)."""
+    key = (seed, iterations, n)
+    hit = _PAIR_CACHE.get(key)
+    if hit is None:
+        tab = _hypothesis_table(seed, iterations)
+        i = np.minimum((tab[:, 0] * n).astype(np.int64), n - 1)
+        j = (i + 1 + np.minimum((tab[:, 1] * (n - 1)).astype(np.int64), n - 2)) % n
+        hit = (i, j)
+        if len(_PAIR_CACHE) > 512:
+            _PAIR_CACHE.clear()
+        _PAIR_CACHE[key] = hit
+    return hit
+
+
+def _ransac_h(xyh: np.ndarray, params: RowDetectorParams) -> LineFit | None:
+    """:func:`fit_line_ransac` on homogeneous points ``[x, y, 1]`` (N, 3)."""
+    n = xyh.shape[0]
     if n < max(2, params.min_inliers):
         return None
     thr = params.ransac_inlier_threshold_m
     t2 = thr * thr
-    tab = _hypothesis_table(params.seed, params.ransac_iterations)
-    i = np.minimum((tab[:, 0] * n).astype(np.int64), n - 1)
-    j = (i + 1 + np.minimum((tab[:, 1] * (n - 1)).astype(np.int64), n - 2)) % n
-    p1 = xy[i]
-    t = xy[j] - p1
+    i, j = _hypothesis_pairs(params.seed, params.ransac_iterations, n)
+    p1 = xyh[i]
+    t = xyh[j] - p1
     tx, ty = t[:, 0], t[:, 1]
     norm = np.sqrt(tx * tx + ty * ty)
     # |phi_h| <= amax  <=>  |t_y| <= tan(amax) |t_x|   (direction folded to forward)
@@ -416,19 +440,17 @@ def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None
         return None
     norm[~good] = 1.0
     hyp = np.empty((3, tx.size))
-    hyp[0] = -ty / norm
-    hyp[1] = tx / norm
+    np.divide(-ty, norm, out=hyp[0])
+    np.divide(tx, norm, out=hyp[1])
     hyp[2] = -(hyp[0] * p1[:, 0] + hyp[1] * p1[:, 1])
-    xyh = np.empty((n, 3))
-    xyh[:, :2] = xy
-    xyh[:, 2] = 1.0
-    r = xyh @ hyp  # (N, H) signed residuals
-    r *= r
-    np.minimum(r, t2, out=r)
-    cost = r.sum(0)
+    # (N, H) residual matrix in float32 (scoring only; the refit below is float64)
+    r = xyh.astype(np.float32) @ hyp.astype(np.float32)
+    np.abs(r, out=r)
+    np.minimum(r, np.float32(thr), out=r)
+    cost = np.einsum("ij,ij->j", r, r)
     cost[~good] = np.inf
     best = int(np.argmin(cost))
-    inl = r[:, best] < t2
+    inl = r[:, best] < thr
     if int(np.count_nonzero(inl)) < params.min_inliers:
         return None
     sel = xyh[inl]
@@ -446,11 +468,12 @@ def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None
     mom = sel.T @ sel
     sphi, cphi = math.sin(phi), math.cos(phi)
     h = np.array([-sphi, cphi, -d])
+    g = np.array([cphi, sphi, 0.0])
     rss = max(float(h @ mom @ h), 0.0)
     k = int(sel.shape[0])
-    s = sel[:, 0] * cphi + sel[:, 1] * sphi  # along-row coordinate of the inliers
+    s = sel @ g  # along-row coordinate of the inliers
     s_mean = mx * cphi + my * sphi
-    ss = max(float(s @ s) - k * s_mean * s_mean, 1e-9)
+    ss = max(float(g @ mom @ g) - k * s_mean * s_mean, 1e-9)
     sigma2 = max(rss / max(k - 2, 1), 1e-8)
     var_phi = sigma2 / ss
     cov = np.array(
@@ -550,28 +573,83 @@ def _lateral(pts: np.ndarray, phi: float) -> np.ndarray:
     return pts[:, 1] * math.cos(phi) - pts[:, 0] * math.sin(phi)
 
 
-def _side_cluster(pts: np.ndarray, ref: tuple[float, float], params: RowDetectorParams) -> np.ndarray:
-    """Spacing filter + K-means on one side's points; returns the row cluster's points."""
+def _side_cluster(
+    pts: np.ndarray, ref: tuple[float, float], params: RowDetectorParams, u: np.ndarray | None = None
+) -> np.ndarray:
+    """Spacing filter + K-means on one side's points; returns the row cluster's points.
+
+    ``u``: the points' lateral coordinate ``n(phi_ref) . p`` when already computed.
+    """
     d0, phi0 = ref
-    u = _lateral(pts, phi0)
+    if u is None:
+        u = pts[:, 1] * math.cos(phi0) - pts[:, 0] * math.sin(phi0)
     band = np.abs(u - d0) <= params.spacing_tolerance_m
     pts, u = pts[band], u[band]
     if u.size < params.min_inliers:
         return pts
     lab, cen, cnt = kmeans_1d(u, params.kmeans_clusters, params.kmeans_iters)
-    big = cnt >= params.min_inliers
-    if not big.any():
-        big = cnt > 0
-    dist = np.where(big, np.abs(cen - d0), np.inf)
-    row = int(np.argmin(dist))
-    keep = np.abs(cen - cen[row]) <= params.kmeans_merge_m
-    return pts[keep[lab]]
+    c, n = cen.tolist(), cnt.tolist()
+    big = [m >= params.min_inliers for m in n]
+    if not any(big):
+        big = [m > 0 for m in n]
+    row = min((abs(ci - d0), i) for i, ci in enumerate(c) if big[i])[1]
+    keep = [abs(ci - c[row]) <= params.kmeans_merge_m for ci in c]
+    if all(keep):
+        return pts
+    return pts[np.array(keep)[lab]]
 
 
 def _empty(n_invalid: int, n_points: int = 0, reason: str = "") -> RowDetection:
     if reason:
         logger.warning("row detection: %s; no rows detected", reason)
     return RowDetection(n_invalid_beams=int(n_invalid), n_points=int(n_points))
+
+
+def _detect_core(pts: np.ndarray, params: RowDetectorParams, prior, n_invalid: int) -> RowDetection:
+    """The pipeline on finite, windowed (N, 2) points."""
+    n_pts = pts.shape[0]
+    if n_pts < params.min_inliers:
+        return _empty(n_invalid, n_pts, reason=f"only {n_pts} usable points")
+    ref_l, ref_r, ref_c, used_prior = _reference_lines(pts, params, prior)
+    xyh = np.empty((n_pts, 3))
+    xyh[:, :2] = pts
+    xyh[:, 2] = 1.0
+    uc = pts[:, 1] * math.cos(ref_c[1]) - pts[:, 0] * math.sin(ref_c[1])
+    is_left = uc > ref_c[0]
+    is_right = ~is_left
+    shared = ref_l[1] == ref_c[1] == ref_r[1]  # one lateral coordinate serves all three lines
+    left = _ransac_h(_side_cluster(xyh[is_left], ref_l, params, uc[is_left] if shared else None), params)
+    right = _ransac_h(_side_cluster(xyh[is_right], ref_r, params, uc[is_right] if shared else None), params)
+
+    det = RowDetection(
+        left=left,
+        right=right,
+        n_invalid_beams=int(n_invalid),
+        n_points=int(n_pts),
+        reference_angle=float(ref_c[1]),
+        used_prior=used_prior,
+    )
+    if left is not None and right is not None:
+        det.centerline_offset, det.centerline_angle, det.row_width = centerline_from_lines(
+            left.d, left.phi, right.d, right.phi
+        )
+    elif left is not None or right is not None:
+        width = params.expected_row_spacing_m
+        if isinstance(prior, RowDetection):
+            pw = prior.row_width if (prior.left is not None and prior.right is not None) else None
+        else:
+            pw = getattr(prior, "row_width", None) if prior is not None else None
+        if pw is not None and math.isfinite(pw) and pw > 0:
+            width = float(pw)
+        one = left if left is not None else right
+        sign = -1.0 if left is not None else 1.0
+        det.centerline_offset = one.d + sign * 0.5 * width
+        det.centerline_angle = one.phi
+        det.row_width = width
+    else:
+        logger.debug("row detection: no line with %d inliers in %d points", params.min_inliers, n_pts)
+    det.confidence = row_confidence(left, right, det.row_width, params)
+    return det
 
 
 def detect_rows_from_points(
@@ -582,9 +660,11 @@ def detect_rows_from_points(
 ) -> RowDetection:
     """Detect the left/right rows in (N, 2) base_link points (x forward, y left, metres).
 
-    Rows of ``xy`` with a non-finite coordinate are dropped and added to ``n_invalid_beams``.
-    ``prior``: expected lines (e.g. the tracker's state) used for the split and the spacing band;
-    without it the row direction is searched (see :func:`estimate_row_angle`).
+    Rows of ``xy`` with a non-finite coordinate are dropped and added to ``n_invalid_beams``;
+    points outside ``max_range_m`` or the forward window are left out. ``prior``: expected lines
+    (e.g. the tracker's state, or the previous :class:`RowDetection`) used for the split and the
+    spacing band; without it the row direction is searched (see :func:`estimate_row_angle`).
+    Use this entry for point clouds on irregular bearings (no LaserScan grid).
     """
     params = params or RowDetectorParams()
     try:
@@ -602,44 +682,7 @@ def detect_rows_from_points(
         pts = pts[fin]
     x, y = pts[:, 0], pts[:, 1]
     win = (x >= params.min_forward_m) & (x <= params.max_forward_m) & (x * x + y * y <= params.max_range_m**2)
-    pts = pts[win]
-    n_pts = pts.shape[0]
-    if n_pts < params.min_inliers:
-        return _empty(n_invalid_beams, n_pts, reason=f"only {n_pts} usable points")
-
-    ref_l, ref_r, ref_c, used_prior = _reference_lines(pts, params, prior)
-    uc = _lateral(pts, ref_c[1]) - ref_c[0]
-    left = fit_line_ransac(_side_cluster(pts[uc > 0], ref_l, params), params)
-    right = fit_line_ransac(_side_cluster(pts[uc < 0], ref_r, params), params)
-
-    det = RowDetection(
-        left=left,
-        right=right,
-        n_invalid_beams=int(n_invalid_beams),
-        n_points=int(n_pts),
-        reference_angle=float(ref_c[1]),
-        used_prior=used_prior,
-    )
-    if left is not None and right is not None:
-        det.centerline_offset, det.centerline_angle, det.row_width = centerline_from_lines(
-            left.d, left.phi, right.d, right.phi
-        )
-    elif left is not None or right is not None:
-        width = params.expected_row_spacing_m
-        pw = getattr(prior, "row_width", None) if prior is not None else None
-        if isinstance(prior, RowDetection) and prior.left is not None and prior.right is not None:
-            pw = prior.row_width
-        if pw is not None and math.isfinite(pw) and pw > 0:
-            width = float(pw)
-        one = left if left is not None else right
-        sign = -1.0 if left is not None else 1.0
-        det.centerline_offset = one.d + sign * 0.5 * width
-        det.centerline_angle = one.phi
-        det.row_width = width
-    else:
-        logger.debug("row detection: no line with %d inliers in %d points", params.min_inliers, n_pts)
-    det.confidence = row_confidence(left, right, det.row_width, params)
-    return det
+    return _detect_core(np.ascontiguousarray(pts[win]), params, prior, n_invalid_beams)
 
 
 def detect_rows(
@@ -651,12 +694,42 @@ def detect_rows(
     range_max: float = math.inf,
     prior: RowPrior | RowDetection | None = None,
 ) -> RowDetection:
-    """Detect the crop rows in one LaserScan's ranges (scan frame taken as base_link)."""
+    """Detect the crop rows in one LaserScan's ranges (scan frame taken as base_link).
+
+    Beam i points at ``angle_min + i * angle_increment``; beams that are NaN, inf, <= 0 or outside
+    [range_min, range_max] are dropped and counted in ``n_invalid_beams``. See the module
+    docstring for the pipeline and :func:`detect_rows_from_points` for ``prior``.
+    """
     params = params or RowDetectorParams()
-    xy, n_bad = scan_to_points(ranges, angle_min, angle_increment, range_min, range_max)
-    if xy.shape[0] == 0:
+    try:
+        r = np.asarray(ranges, dtype=float).ravel()
+    except (TypeError, ValueError):
+        return _empty(0, reason="scan ranges are not numeric")
+    n = r.size
+    if n == 0:
+        return _empty(0, reason="empty scan")
+    try:
+        amin, inc = float(angle_min), float(angle_increment)
+    except (TypeError, ValueError):
+        amin = inc = math.nan
+    if not (math.isfinite(amin) and math.isfinite(inc)):
+        return _empty(n, reason="angle_min/angle_increment not finite")
+    lo = float(range_min) if (range_min is not None and range_min == range_min and range_min > 0) else 0.0
+    hi = float(range_max) if (range_max is not None and range_max == range_max and range_max > 0) else math.inf
+    ok = (r > 0.0) & (r >= lo) & (r <= hi) & (r < math.inf)
+    n_valid = int(np.count_nonzero(ok))
+    n_bad = n - n_valid
+    if n_valid == 0:
         return _empty(n_bad, reason="no valid beams in scan")
-    return detect_rows_from_points(xy, params, prior, n_invalid_beams=n_bad)
+    c, s = _beam_trig(amin, inc, n)
+    use = ok & (r <= params.max_range_m)
+    rv, cv, sv = r[use], c[use], s[use]
+    x = rv * cv
+    w = (x >= params.min_forward_m) & (x <= params.max_forward_m)
+    pts = np.empty((int(np.count_nonzero(w)), 2))
+    pts[:, 0] = x[w]
+    pts[:, 1] = rv[w] * sv[w]
+    return _detect_core(pts, params, prior, n_bad)
 
 
 def detect_rows_from_scan(

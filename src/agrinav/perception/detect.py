@@ -69,7 +69,7 @@ class LoadedDetector:
 
     model: Any
     meta: dict
-    input_size: int
+    input_size: Any  # S (square) or (h, w)
     source: str
     session: Any = None  # onnxruntime.InferenceSession when the model is an ONNX file
     output_names: list[str] = field(default_factory=list)
@@ -98,18 +98,25 @@ class LoadedDetector:
 
             with torch.no_grad():
                 outs = self.raw_outputs(images)
-                if self.session is not None and "anchors" not in outs:
-                    outs["anchors"] = self._anchors(images)
+                if self.session is not None:
+                    for k, v in self._static_outputs(images).items():
+                        outs.setdefault(k, v)
                 return self.model.postprocess(outs, score_thresholds=thr, nms_iou=nms_iou,
                                               max_detections=max_detections)
 
         return run
 
-    def _anchors(self, images):
+    def _static_outputs(self, images) -> dict:
+        """Outputs the ONNX graph does not carry (e.g. ``image_size``), from the PyTorch twin at this size."""
         import torch
 
-        with torch.no_grad():
-            return self.model(torch.zeros_like(images[:1]).to(self.device or "cpu"))["anchors"].cpu()
+        key = tuple(images.shape[-2:])
+        cache = self.__dict__.setdefault("_static_cache", {})
+        if key not in cache:
+            with torch.no_grad():
+                ref = self.model(torch.zeros(1, 3, *key))
+            cache[key] = {k: v for k, v in ref.items() if k not in self.output_names}
+        return cache[key]
 
     def predict(self, image: np.ndarray, score_threshold: float | None = None, max_detections: int = 100) -> dict:
         """Detections of one HxWx3 uint8 RGB image in its own pixels (numpy arrays)."""
@@ -118,12 +125,19 @@ class LoadedDetector:
         h, w = image.shape[:2]
         x = torch.from_numpy(preprocess(image, self.input_size))[None]
         d = self.batch_predictor(score_threshold, max_detections)(x)[0]
-        s = self.input_size
-        b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([w / s, h / s, w / s, h / s])
+        sh, sw = x.shape[-2:]
+        b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([w / sw, h / sh, w / sw, h / sh])
         b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
         b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
         return {"boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
                 "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)}
+
+
+def _size(v):
+    """Stored size (int or [h, w]) -> int or (h, w) tuple."""
+    if isinstance(v, (list, tuple)):
+        return (int(v[0]), int(v[1])) if int(v[0]) != int(v[1]) else int(v[0])
+    return int(v)
 
 
 def _load_checkpoint(path: Path, device):
@@ -137,9 +151,9 @@ def _load_checkpoint(path: Path, device):
     ck = torch.load(path, map_location="cpu", weights_only=False)
     cfg = cfglib.from_dict(TrainConfig, ck["config"])
     cfg.model.init = None
-    model = build_from_config(cfg, int(ck["input_size"]))
+    model = build_from_config(cfg, ck["input_size"])
     model.load_state_dict(ck["model"])
-    return model, weights_meta(cfg, int(ck["input_size"]), {"epoch": ck.get("epoch")})
+    return model, weights_meta(cfg, ck["input_size"], {"epoch": ck.get("epoch")})
 
 
 def load_detector(spec: str | Path, device=None) -> LoadedDetector:
@@ -164,7 +178,7 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
         except Exception:
             raise DetectError(f"{spec_s}: not a model file saved by agrinav ({type(first).__name__}: {first})") from None
     meta = dict(meta or {})
-    size = int(meta.get("input_size") or getattr(model, "config", {}).get("input_size", 512))
+    size = _size(meta.get("input_size") or getattr(model, "config", {}).get("input_size", 512))
     model.to(dev).eval()
     return LoadedDetector(model=model, meta=meta, input_size=size, source=spec_s, device=dev)
 
@@ -193,7 +207,7 @@ def load_onnx_detector(path: str | Path, threads: int = 0) -> LoadedDetector:
     if threads:
         so.intra_op_num_threads = threads
     sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
-    return LoadedDetector(model=twin, meta=meta, input_size=int(meta["input_size"]), source=str(p), session=sess,
+    return LoadedDetector(model=twin, meta=meta, input_size=_size(meta["input_size"]), source=str(p), session=sess,
                           output_names=[o.name for o in sess.get_outputs()])
 
 

@@ -330,7 +330,9 @@ def evaluate_model(model, datasets, size: int | None = None, device=None, batch_
     if not isinstance(datasets, (list, tuple)):
         datasets = [datasets]
     if size is None:
-        size = int(getattr(model, "config", {}).get("input_size", 512))
+        size = getattr(model, "config", {}).get("input_size", 512)
+    if isinstance(size, list):
+        size = tuple(size)
     was_training = bool(getattr(model, "training", False))
     pred_fn = predictor or torch_predictor(model, device, score_threshold, max_detections)
     try:
@@ -413,7 +415,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     dev = resolve_device(device)
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval")
     det = load_detector(model_spec, device=dev)
-    size = int(size or det.input_size)
+    size = size or det.input_size
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
                                     score_threshold=score_threshold, max_detections=max_detections,
                                     progress=progress, predictor=det.batch_predictor(score_threshold, max_detections))

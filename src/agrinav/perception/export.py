@@ -58,11 +58,22 @@ def _wrapper(model, keys: list[str]):
     return Flat(model).eval()
 
 
-def tensor_output_keys(model, size: int) -> list[str]:
+def _hw(size) -> tuple[int, int]:
+    if isinstance(size, (list, tuple)):
+        return int(size[0]), int(size[1])
+    return int(size), int(size)
+
+
+def _plain(size):
+    h, w = _hw(size)
+    return h if h == w else [h, w]
+
+
+def tensor_output_keys(model, size) -> list[str]:
     import torch
 
     with torch.no_grad():
-        out = model.eval()(torch.zeros(1, 3, size, size))
+        out = model.eval()(torch.zeros(1, 3, *_hw(size)))
     return [k for k, v in out.items() if isinstance(v, torch.Tensor)]
 
 
@@ -70,9 +81,9 @@ def onnx_meta(model, meta: dict, size: int, keys: list[str]) -> dict:
     from agrinav.perception import data as dl
 
     cfg = dict(getattr(model, "config", {}) or {})
-    cfg["input_size"] = int(size)
+    cfg["input_size"] = _plain(size)
     return {"model_name": getattr(model, "name", meta.get("model_name")), "model_config": cfg,
-            "input_size": int(size), "input": "images", "outputs": keys,
+            "input_size": _plain(size), "input": "images", "outputs": keys,
             "class_names": {str(k): v for k, v in (meta.get("class_names") or {1: "rice", 2: "weed"}).items()},
             "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD]},
             "score_thresholds": meta.get("score_thresholds", {"1": 0.25, "2": 0.15}),
@@ -88,7 +99,7 @@ def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, op
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.cpu().eval()
     keys = tensor_output_keys(model, size)
-    x = torch.zeros(1, 3, size, size)
+    x = torch.zeros(1, 3, *_hw(size))
     with torch.no_grad():
         ref = model(x)
     batched = [k for k in keys if ref[k].dim() >= 1 and ref[k].shape[0] == 1 and k != "anchors"]
@@ -118,7 +129,7 @@ def _check_inputs(size: int, n_random: int = 2, n_synthetic: int = 2, seed: int 
     from agrinav.perception.detect import preprocess
 
     rng = np.random.default_rng(seed)
-    xs = [rng.standard_normal((1, 3, size, size)).astype(np.float32) for _ in range(n_random)]
+    xs = [rng.standard_normal((1, 3, *_hw(size))).astype(np.float32) for _ in range(n_random)]
     if n_synthetic:
         try:
             from agrinav.perception import data as dl
@@ -236,7 +247,7 @@ def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    x = np.random.default_rng(0).standard_normal((batch, 3, size, size)).astype(np.float32)
+    x = np.random.default_rng(0).standard_normal((batch, 3, *_hw(size))).astype(np.float32)
     name = sess.get_inputs()[0].name
     for _ in range(warmup):
         sess.run(None, {name: x})
@@ -247,7 +258,7 @@ def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50
         ts.append(time.perf_counter() - t)
     ts = np.asarray(ts)
     return {"fps": float(batch / ts.mean()), "ms_mean": float(ts.mean() * 1e3), "ms_p50": float(np.median(ts) * 1e3),
-            "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, size, size]}
+            "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, *_hw(size)]}
 
 
 def ap50_of(model_spec: str, dataset_spec: str, size: int | None = None) -> dict:
@@ -273,12 +284,12 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     if fmt != "onnx":
         raise ExportError(f"unknown export format {fmt!r} (only onnx)")
     det = load_detector(model_spec)
-    size = int(size or det.input_size)
+    size = size or det.input_size
     out = Path(out) if out else Path("runs/export") / (
-        ("bundled" if model_spec == "bundled" else Path(model_spec).stem) + f"_{size}.onnx")
+        ("bundled" if model_spec == "bundled" else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size)))
     t = time.time()
     m = export_onnx(det.model, out, size, det.meta, opset)
-    rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": size,
+    rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": _plain(size),
                            "export_s": round(time.time() - t, 2), "outputs": m["outputs"]}
     rep["check"] = check_onnx(det.model, out, size, tolerance)
     rep["fps_fp32"] = onnx_fps(out, size, threads=threads, runs=fps_runs)

@@ -67,18 +67,40 @@ class TrainInputError(ValueError):
 # --------------------------------------------------------------------------------------------- config
 
 
+def _size_ok(size) -> bool:
+    if isinstance(size, int):
+        return 32 <= size <= 4096
+    return isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(v, int) and 32 <= v <= 4096 for v in size)
+
+
+def plain_size(size):
+    """Config size -> int (square) or [h, w] list (as stored in weights meta and model configs)."""
+    if isinstance(size, (list, tuple)):
+        h, w = int(size[0]), int(size[1])
+        return h if h == w else [h, w]
+    return int(size)
+
+
+def size_hw(size) -> tuple[int, int]:
+    """S or [h, w] -> (h, w)."""
+    if isinstance(size, (list, tuple)):
+        return int(size[0]), int(size[1])
+    return int(size), int(size)
+
+
 @dataclass
 class ModelParams:
     name: str = "lightweight"  # build_model name: weeddet | lightweight | lightweight_ds | retinanet
-    input_size: int = 192  # px, square network input on CPU (images are resized to it)
-    input_size_gpu: int | None = None  # px, network input when training on CUDA (None = input_size)
+    input_size: int | list[int] = 192  # px, network input on CPU: S (square) or [h, w]; images are resized to it
+    input_size_gpu: int | list[int] | None = None  # px, network input when training on CUDA (None = input_size)
     options: dict = field(default_factory=dict)  # extra build_model keyword arguments (architecture knobs)
     init: str | None = None  # path or "bundled": start from these weights (fine-tuning); None = random init
 
     def validate(self) -> None:
         check(self.name in MODEL_NAMES, "name", f"unknown model {self.name!r} (known: {', '.join(MODEL_NAMES)})")
-        check(32 <= self.input_size <= 4096, "input_size", "must be within 32..4096 px")
-        check(self.input_size_gpu is None or 32 <= self.input_size_gpu <= 4096, "input_size_gpu", "must be within 32..4096 px")
+        check(_size_ok(self.input_size), "input_size", "must be S or [h, w] with sides in 32..4096 px")
+        check(self.input_size_gpu is None or _size_ok(self.input_size_gpu), "input_size_gpu",
+              "must be S or [h, w] with sides in 32..4096 px")
 
 
 @dataclass
@@ -262,6 +284,15 @@ def check_sample(ds, i: int, decode: bool = True) -> str | None:
     return None
 
 
+def _skip_entry(x) -> dict:
+    """The data layer's skipped entry ((file, reason) tuple, dict or str) -> {"file", "reason"}."""
+    if isinstance(x, dict):
+        return {"file": str(x.get("file", "")), "reason": str(x.get("reason", x.get("problem", "")))}
+    if isinstance(x, (list, tuple)) and len(x) >= 2:
+        return {"file": str(x[0]), "reason": str(x[1])}
+    return {"file": str(x), "reason": "skipped by the data layer"}
+
+
 def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = "train") -> tuple[Any, list[dict]]:
     """``open_dataset(spec)`` plus a preflight check of every sample.
 
@@ -274,8 +305,7 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
         ds = dl.open_dataset(spec, skip_bad=skip_bad)
     except _dataset_error_types() as e:
         raise TrainInputError(f"{role} dataset {spec!r}: {e}") from None
-    skipped = [dict(x) if isinstance(x, dict) else {"file": str(x), "reason": "skipped by the data layer"}
-               for x in (getattr(ds, "skipped", None) or [])]
+    skipped = [_skip_entry(x) for x in (getattr(ds, "skipped", None) or [])]
     if len(ds) == 0:
         raise TrainInputError(f"{role} dataset {spec!r} holds no images" + (
             f" ({len(skipped)} skipped as bad)" if skipped else ""))
@@ -514,7 +544,7 @@ def build_from_config(cfg: TrainConfig, input_size: int):
     seed_everything(cfg.seed)
     kwargs = dict(cfg.model.options)
     kwargs.setdefault("num_classes", 2)
-    kwargs["input_size"] = input_size
+    kwargs["input_size"] = plain_size(input_size)
     model = models.build_model(cfg.model.name, **kwargs)
     if cfg.model.init:
         src, _ = models.load_model(cfg.model.init)
@@ -529,7 +559,7 @@ def weights_meta(cfg: TrainConfig, input_size: int, extra: dict | None = None) -
     from agrinav.perception import data as dl
 
     meta = {
-        "input_size": int(input_size),
+        "input_size": plain_size(input_size),
         "class_names": dict(CLASS_NAMES),
         "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD],
                           "scale": "RGB uint8 / 255, then (x - mean) / std"},
@@ -638,15 +668,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
         torch.set_num_threads(cfg.threads)
     dev = resolve_device(device or cfg.device)
     on_gpu = dev.type == "cuda"
-    size = (cfg.model.input_size_gpu or cfg.model.input_size) if on_gpu else cfg.model.input_size
+    size = plain_size((cfg.model.input_size_gpu or cfg.model.input_size) if on_gpu else cfg.model.input_size)
+    tsize = size if isinstance(size, int) else tuple(size)
     batch = (cfg.batch_size_gpu or cfg.batch_size) if on_gpu else cfg.batch_size
 
     prepared = prepare_data(cfg, skip_bad=skip_bad or False)
     if prepared.skipped:
         atomic_write_text(out / "skipped.json", json.dumps(prepared.skipped, indent=2))
         log.warning("skipped %d bad samples (listed in %s)", len(prepared.skipped), out / "skipped.json")
-    train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, size, True, cfg.data.augment))
-    val_view = _TorchView(prepared.val_sets, _torch_sets(prepared.val_sets, size, False, False)) if prepared.val_sets else None
+    train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, tsize, True, cfg.data.augment))
+    val_view = _TorchView(prepared.val_sets, _torch_sets(prepared.val_sets, tsize, False, False)) if prepared.val_sets else None
     weights = sampling_weights(prepared.train_sets, cfg.data.weed_oversample, cfg.seed)
     n_train = len(train_view)
     iters = math.ceil(n_train / batch)
@@ -684,8 +715,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
     meta_base = {"train_sets": [d.name for d in prepared.train_sets], "val_sets": [d.name for d in prepared.val_sets],
                  "train_images": n_train, "device": str(dev)}
     log.info("training %s (%s) on %s: %d train images (%d val), %d x %d px, batch %d, %d iters/epoch, %d epochs",
-             cfg.recipe, cfg.model.name, dev, n_train, len(val_view) if val_view else 0, size, size, batch, iters,
-             cfg.epochs)
+             cfg.recipe, cfg.model.name, dev, n_train, len(val_view) if val_view else 0, *size_hw(size)[::-1], batch,
+             iters, cfg.epochs)
     interactive = sys.stderr.isatty()
 
     epoch = start_epoch
@@ -741,7 +772,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
             vl = _epoch_loss(model, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers)
             row["val_loss"] = vl.get("loss")
             if cfg.eval.map:
-                m, _ = evaluate_model(model, prepared.val_sets, size=size, device=dev, batch_size=batch,
+                m, _ = evaluate_model(model, prepared.val_sets, size=tsize, device=dev, batch_size=batch,
                                       score_threshold=cfg.eval.score_threshold,
                                       max_detections=cfg.eval.max_detections, progress=False)
                 row["val_ap50"] = m["AP50"]

@@ -64,6 +64,15 @@ FIGURE_CAPTIONS: dict[str, str] = {
     ),
 }
 
+#: Scenario parameters shown in the summary when present (flattened keys of the Scenario dataclass).
+KEY_PARAMETERS: tuple[str, ...] = (
+    "vehicle.speed_mps", "vehicle.wheel_slip", "vehicle.slip_start_s",
+    "field.row_spacing_m", "field.row_count", "field.row_length_m", "field.row_curvature_radius_m",
+    "field.gap_length_m", "field.gap_start_m",
+    "imu.orientation_noise_rad", "imu.yaw_bias_rad", "imu.gyro_bias_initial_rps",
+    "odom.velocity_noise_mps", "gnss.rate_hz", "gnss.cep_m", "gnss.degraded", "lidar.rate_hz",
+)
+
 _CSS = """
 body { font-family: -apple-system, "Segoe UI", Roboto, Helvetica, Arial, sans-serif; color: #222;
        max-width: 1100px; margin: 1.5em auto; padding: 0 1em; line-height: 1.4; }
@@ -164,15 +173,15 @@ def _scenario_summary(scenario: Mapping[str, Any]) -> list[tuple[str, str]]:
     except (TypeError, ValueError, IndexError):
         jtxt = format_value(jumps)
     rows.append(("multipath jumps", jtxt or "none"))
-    # Other key parameters: the scalar leaves one level down (e.g. gnss.rate_hz, field.row_spacing_m).
-    for section, value in scenario.items():
-        if str(section).startswith("_") or not isinstance(value, Mapping):
-            continue
-        for k, v in value.items():
-            if section == "gnss" and k in ("outages", "multipath_jumps"):
-                continue
-            if isinstance(v, (numbers.Real, str, bool)) or v is None:
-                rows.append((f"{section}.{k}", format_value(v)))
+    # Key parameters: the spec experiment's (Experimental Setup) where the scenario has them, else
+    # the scalar leaves one level down (the full list is in "All scenario parameters").
+    flat = flatten_metrics({k: v for k, v in scenario.items() if not str(k).startswith("_")})
+    keys = [k for k in KEY_PARAMETERS if k in flat]
+    if not keys:
+        keys = [k for k, v in flat.items() if k.count(".") == 1 and not k.startswith("gnss.outages")
+                and not k.startswith("gnss.multipath_jumps")
+                and (isinstance(v, (numbers.Real, str, bool)) or v is None)][:20]
+    rows.extend((k, format_value(flat[k])) for k in keys)
     return rows
 
 
@@ -249,7 +258,7 @@ def _provenance(metrics: Mapping[str, Any], scenario: Mapping[str, Any]) -> list
         version = "unknown"
     rows = [("agrinav version", str(version))]
     cmd = scenario.get("_command")
-    if cmd is not None:
+    if cmd:
         if isinstance(cmd, (list, tuple)):
             cmd = shlex.join(str(c) for c in cmd)
         rows.append(("command line", str(cmd)))

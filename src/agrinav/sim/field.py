@@ -66,7 +66,7 @@ class FieldParams:
     missing_plant_prob: float = 0.05  # probability that a hill is missing [0, 1]
     weed_density_per_m2: float = 1.0  # weeds per square metre of inter-row ground (1/m^2)
     weed_height_min_m: float = 0.05  # weed heights are uniform in [min, max] (m)
-    weed_height_max_m: float = 0.35
+    weed_height_max_m: float = 0.35  # upper end of the weed height range (m)
     weed_radius_m: float = 0.025  # mean weed radius (m)
     weed_radius_jitter_m: float = 0.01  # weed radius varies uniformly by +/- this (m)
     weed_row_clearance_m: float = 0.05  # no weed centre closer than this to a row line (m)

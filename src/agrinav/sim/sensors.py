@@ -324,8 +324,8 @@ class OdomParams:
     phase_s: float = 0.003  # time of the first message after start (s)
     velocity_noise_mps: float = 0.02  # sigma of the forward and lateral velocity noise (m/s)
     yaw_rate_noise_rps: float = 0.01  # sigma of the yaw-rate noise (rad/s)
-    frame_id: str = "odom"
-    child_frame_id: str = "base_link"
+    frame_id: str = "odom"  # frame of the dead-reckoned pose (starts at the origin)
+    child_frame_id: str = "base_link"  # frame of the twist (the vehicle body)
 
     def validate(self) -> None:
         _check_rate(self)
@@ -398,8 +398,8 @@ class GnssParams:
     cep_m: float = 0.5  # horizontal CEP (m); sigma per axis = cep_m / 1.1774
     vertical_sigma_factor: float = 2.0  # vertical sigma = this x horizontal sigma
     correlation_time_s: float = 0.0  # Gauss-Markov time constant of the error (s); 0 = white
-    datum_lat_deg: float = 10.0  # map-frame origin (a Mekong-delta paddy), WGS84 (deg)
-    datum_lon_deg: float = 105.7
+    datum_lat_deg: float = 10.0  # map-frame origin, WGS84 (deg, north positive; a Mekong-delta paddy)
+    datum_lon_deg: float = 105.7  # (deg, east positive)
     datum_alt_m: float = 2.0  # (m, ellipsoidal)
     outages: list[tuple[float, float]] = field(default_factory=list)  # [start_s, end_s): no fix
     publish_no_fix_in_outage: bool = False  # inside an outage, publish status NO_FIX messages instead of nothing

@@ -52,8 +52,8 @@ class VehicleParams:
     wheel_slip: float = 0.0  # longitudinal slip s in [0, 1): ground speed = (1 - s) * wheel speed
     slip_start_s: float = 0.0  # simulated time from which the slip applies (s)
     cmd_timeout_s: float = 0.0  # stop (decelerate to 0) if no command for this long (s); 0 = hold last
-    initial_x_m: float = 0.0  # initial pose in map (m); the corridor starts at (0, 0) heading +x
-    initial_y_m: float = 0.0
+    initial_x_m: float = 0.0  # initial pose in map (m, east); the corridor starts at (0, 0) heading +x
+    initial_y_m: float = 0.0  # (m, north)
     initial_yaw_rad: float = 0.0  # (rad, ENU, 0 = east)
     initial_lateral_offset_m: float = 0.0  # added to the initial pose, to its left (m)
     initial_heading_error_rad: float = 0.0  # added to the initial yaw (rad, + counter-clockwise)

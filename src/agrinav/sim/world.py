@@ -57,7 +57,7 @@ class WorldParams:
     gnss: GnssParams = dc_field(default_factory=GnssParams)
     truth_rate_hz: float = 50.0  # /ground_truth/pose messages per second (Hz)
     truth_phase_s: float = 0.009  # time of the first ground-truth message after start (s)
-    truth_frame_id: str = "map"
+    truth_frame_id: str = "map"  # frame of /ground_truth/pose
 
     def validate(self) -> None:
         check(self.truth_rate_hz > 0, "truth_rate_hz", "must be > 0")

@@ -10,7 +10,8 @@ pooling), which is the point of the change.
 
 **Lightweight CNN** (spec table): five stages, each ending 2x coarser with twice the channels,
 32/64/128/256/512 at strides 2/4/8/16/32. A stage is a 3x3 stride-2 conv + BN + ReLU followed by
-``convs_per_stage - 1`` 3x3 stride-1 conv + BN + ReLU (default 2 convs per stage); stages 3-5 feed
+``convs_per_stage - 1`` 3x3 stride-1 conv + BN + ReLU (an int, or one count per stage; default 2
+per stage for ``lightweight``, (2, 2, 3, 4, 2) for ``lightweight_ds``); stages 3-5 feed
 the FPN. ``separable=True`` makes every conv but the first (3->32, which stays dense, as in
 MobileNet) a depthwise 3x3 + pointwise 1x1 pair.
 """
@@ -73,6 +74,17 @@ class DetResNet50(nn.Module):
         return [c3, c4, c5]
 
 
+def stage_conv_counts(convs_per_stage) -> tuple[int, ...]:
+    """An int (same for all 5 stages) or 5 ints -> 5 ints, each >= 1."""
+    if isinstance(convs_per_stage, int):
+        counts = (convs_per_stage,) * 5
+    else:
+        counts = tuple(int(n) for n in convs_per_stage)
+    if len(counts) != 5 or min(counts) < 1:
+        raise ValueError(f"convs_per_stage must be an int >= 1 or 5 such ints, got {convs_per_stage!r}")
+    return counts
+
+
 class LightweightBackbone(nn.Module):
     """Five stride-2 stages; returns the outputs of stages 3, 4 and 5 (strides 8/16/32)."""
 
@@ -84,11 +96,12 @@ class LightweightBackbone(nn.Module):
         if len(channels) != 5:
             raise ValueError("the lightweight backbone has exactly 5 stages")
         self.out_channels = tuple(channels[2:])
+        per_stage = stage_conv_counts(convs_per_stage)
         stages = []
         cin = 3
-        for i, c in enumerate(channels):
+        for i, (c, n) in enumerate(zip(channels, per_stage)):
             blocks = [conv_block(cin, c, stride=2, norm=norm, separable=separable and i > 0)]
-            blocks += [conv_block(c, c, stride=1, norm=norm, separable=separable) for _ in range(convs_per_stage - 1)]
+            blocks += [conv_block(c, c, stride=1, norm=norm, separable=separable) for _ in range(n - 1)]
             stages.append(nn.Sequential(*blocks))
             cin = c
         self.stages = nn.ModuleList(stages)

@@ -9,8 +9,8 @@ Its real size is far above the spec's "1.68 M" (docs/MODELS.md).
 
 ``lightweight_ds``: the closest layout to 1.68 M: the same stages, channels, pyramid levels,
 anchors-per-cell and head depth, with every 3x3 conv but the first made depthwise-separable
-(3x3 depthwise + 1x1 pointwise), the FPN and the head at 128 channels, and GroupNorm in the shared
-head. Defaults to focal classification loss (weights rice 1, weed 3) + SmoothL1 + GIoU and to
+(3x3 depthwise + 1x1 pointwise), FPN and head kept at 256 channels, and 2/2/3/4/2 convs in stages
+1-5 (the extra depth at strides 8 and 16, where ResNet puts it too): 1,674,454 parameters. Defaults to focal classification loss (weights rice 1, weed 3) + SmoothL1 + GIoU and to
 per-level octave anchors (base_scale 4: 32-51 px at P3 ... 128-203 px at P5) sized for 256-512 px input.
 """
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from agrinav.config import check
 
-from .backbones import LightweightBackbone
+from .backbones import LightweightBackbone, stage_conv_counts
 from .detector import DenseDetector, DenseDetectorParams, make_params
 from .fpn import FPN
 from .heads import DenseHead, retina_tower
@@ -39,7 +39,7 @@ class LightweightParams(DenseDetectorParams):
     class_weights: tuple[float, ...] = (1.0, 3.0)  # 1; (rice, weed) classification weights (spec)
     giou_weight: float = 0.0  # 1; spec: SmoothL1 only
     channels: tuple[int, ...] = (32, 64, 128, 256, 512)  # channels of stages 1-5
-    convs_per_stage: int = 2  # count; 3x3 convs per stage (first has stride 2)
+    convs_per_stage: object = 2  # count; 3x3 convs per stage (first has stride 2): an int or 5 ints
     separable: bool = False  # depthwise-separable 3x3 convs (all but the first conv)
     fpn_channels: int = 256  # channels of P3-P5
     fpn_output_convs: bool = True  # 3x3 conv after each top-down sum
@@ -51,7 +51,10 @@ class LightweightParams(DenseDetectorParams):
     def validate(self) -> None:
         super().validate()
         check(len(self.channels) == 5 and all(c > 0 for c in self.channels), "channels", "need 5 positive widths")
-        check(self.convs_per_stage >= 1, "convs_per_stage", "must be >= 1")
+        try:
+            stage_conv_counts(self.convs_per_stage)
+        except ValueError as e:
+            check(False, "convs_per_stage", str(e))
         check(self.fpn_channels > 0, "fpn_channels", "must be > 0")
         check(self.head_channels > 0, "head_channels", "must be > 0")
         check(self.head_convs >= 0, "head_convs", "must be >= 0")
@@ -63,9 +66,8 @@ LIGHTWEIGHT_DEFAULTS: dict = {}
 LIGHTWEIGHT_DS_DEFAULTS: dict = {
     "input_size": 256,
     "separable": True,
+    "convs_per_stage": (2, 2, 3, 4, 2),
     "head_separable": True,
-    "fpn_channels": 128,
-    "head_channels": 128,
     "anchor_sizes": None,
     "anchor_base_scale": 4.0,
     "cls_loss": "focal",

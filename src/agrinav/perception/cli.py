@@ -1,0 +1,244 @@
+"""Detection subcommands: ``train``, ``eval``, ``detect``, ``export``.
+
+The top-level ``agrinav`` CLI calls :func:`register` with its ``add_subparsers()`` object; each
+subcommand stores its handler as ``args.func`` (``handler(args) -> int`` exit code). Standalone:
+``python -m agrinav.perception.cli train --config ...``.
+
+Exit codes: 0 success; 2 bad input (config, dataset, image, model file), with one line on stderr naming
+the file / key and the problem; 1 an export whose check failed or another runtime failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("agrinav.perception.cli")
+
+DATASET_HELP = ("dataset spec: voc:PATH, coco:PATH (annotations json or folder), cwfid:PATH[:train|test], "
+                "synthetic:SEED:COUNT[:SIZE]")
+MODEL_HELP = "weights file (best.pt / model.pt / last.pt), an exported .onnx, or 'bundled'"
+
+
+def _input_errors() -> tuple:
+    from agrinav.config import ConfigError
+    from agrinav.perception.detect import DetectError
+    from agrinav.perception.train import TrainInputError
+
+    errs = [ConfigError, TrainInputError, DetectError]
+    try:
+        from agrinav.perception.data import DatasetError
+
+        errs.append(DatasetError)
+    except Exception:  # data layer missing: its errors cannot occur
+        pass
+    return tuple(errs)
+
+
+def _fail(cmd: str, msg: str, code: int) -> int:
+    msg = " ".join(str(msg).split())
+    print(f"agrinav {cmd}: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _guard(cmd: str, fn, args) -> int:
+    try:
+        return fn(args)
+    except _input_errors() as e:
+        return _fail(cmd, e, 2)
+    except KeyboardInterrupt:
+        return _fail(cmd, "interrupted", 130)
+    except Exception as e:
+        from agrinav.perception.export import ExportError
+
+        if isinstance(e, ExportError):
+            return _fail(cmd, e, 1)
+        raise
+
+
+def _setup_logging(verbose: bool = False) -> None:
+    root = logging.getLogger("agrinav")
+    if not root.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
+        root.addHandler(h)
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+# ------------------------------------------------------------------------------------------ handlers
+
+
+def cmd_train(args) -> int:
+    from agrinav.perception.train import load_config, train
+
+    _setup_logging(getattr(args, "verbose", False))
+    cfg = load_config(args.config, args.set or [])
+    out = args.out or str(Path("runs") / "train" / Path(args.config).stem)
+    summary = train(cfg, out, resume=args.resume, device=args.device, skip_bad=args.skip_bad,
+                    stop_after_epoch=getattr(args, "stop_after_epoch", None))
+    best = summary.get("best", {})
+    print(f"trained {summary.get('epochs_done')} epochs -> {out}/model.pt"
+          + (f" (best epoch {best.get('epoch')}, {best.get('metric')} {best.get('value')})" if best else "")
+          + (f"; {summary['stop_reason']}" if summary.get("stop_reason") else "")
+          + (f"; skipped {summary['skipped']} bad samples (see {out}/skipped.json)" if summary.get("skipped") else ""))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from agrinav.perception.evaluate import run_eval
+
+    _setup_logging(getattr(args, "verbose", False))
+    m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
+                 batch_size=args.batch_size, score_threshold=args.score_threshold,
+                 max_detections=args.max_detections, progress=not args.quiet)
+
+    def f(v):
+        return "n/a" if v is None else f"{v:.4f}"
+
+    pc = m["per_class"]
+    print(f"AP {f(m['AP'])}  AP50 {f(m['AP50'])}  AP75 {f(m['AP75'])}  AP25 {f(m['AP25'])}  "
+          f"rice AP50 {f(pc['rice']['AP50'])}  weed AP50 {f(pc['weed']['AP50'])}  "
+          f"(VOC mAP50 {f(m['mAP50_voc'])}; {m['num_images']} images) -> {Path(args.out) / 'metrics.json'}"
+          + (f"; skipped {len(m['skipped'])} bad samples" if m.get("skipped") else ""))
+    return 0
+
+
+def cmd_detect(args) -> int:
+    from agrinav.perception.detect import run_detect
+
+    _setup_logging(getattr(args, "verbose", False))
+    res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold)
+    for r in res:
+        n_r = sum(1 for v in r["labels"] if v == 1)
+        n_w = sum(1 for v in r["labels"] if v == 2)
+        print(f"{r['image']}: {n_r} rice, {n_w} weed")
+    print(f"-> {args.out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from agrinav.perception.export import run_export
+
+    _setup_logging(getattr(args, "verbose", False))
+    rep = run_export(args.model, args.out, args.format, int8=args.int8, int8_mode=args.int8_mode, size=args.size,
+                     tolerance=args.tolerance, opset=args.opset, calib=args.calib, eval_set=args.eval_set,
+                     threads=args.threads)
+    print(f"{rep['onnx']}: opset {rep['opset']}, input {rep['input_size']}, "
+          f"max |onnxruntime - torch| = {rep['check']['max_abs_diff']:.2e} (tolerance {rep['check']['tolerance']:g}), "
+          f"{rep['fps_fp32']['fps']:.1f} FPS")
+    if "int8" in rep:
+        q = rep["int8"]
+        acc = q.get("accuracy")
+        print(f"{q['file']}: int8 {q['mode']}, {q['fps']['fps']:.1f} FPS"
+              + (f", AP50 {acc['fp32']['AP50']:.4f} -> {acc['int8']['AP50']:.4f} on {acc['eval_set']}" if acc else ""))
+    print(f"report: {rep['onnx']}.json")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ parsers
+
+
+def register(subparsers) -> None:
+    """Add ``train``, ``eval``, ``detect`` and ``export`` to an argparse subparsers object."""
+    fmt = argparse.RawDescriptionHelpFormatter
+
+    p = subparsers.add_parser(
+        "train", help="train a rice/weed detector from a recipe config", formatter_class=fmt,
+        description="Train a rice/weed detector. Recipes ship in agrinav/configs/: train_weeddet.yaml (WeedDet, "
+                    "SGD 0.01, cosine warm restarts, 600x1000), train_baseline.yaml (torchvision RetinaNet, "
+                    "SGD 0.001, StepLR), train_lightweight.yaml (1.68M CNN-FPN, Adam 5e-4, cosine), "
+                    "train_bundled.yaml (the bundled model).",
+        epilog="Writes config.yaml, last.pt (resumable checkpoint), best.pt, model.pt, train_log.csv, "
+               "train_curves.png, summary.json under --out.\n"
+               "Example: agrinav train --config src/agrinav/configs/train_lightweight.yaml --set epochs=2 "
+               "--set data.train=[synthetic:0:64]")
+    p.add_argument("--config", required=True, help="recipe YAML (TrainConfig); unknown keys are refused")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                   help="override a config value, e.g. --set optim.lr=0.001 --set data.train=[voc:/data/rice] "
+                        "(repeatable)")
+    p.add_argument("--out", help="run directory (default runs/train/<config name>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
+                   help="where to train (default: the config's device, normally auto = CUDA if available)")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip corrupt images / bad annotations (counted, listed in skipped.json) instead of "
+                        "stopping with an error")
+    p.add_argument("--stop-after-epoch", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=lambda a: _guard("train", cmd_train, a))
+
+    p = subparsers.add_parser(
+        "eval", help="evaluate a detector: COCO AP, VOC AP50, relaxed IoU 0.25", formatter_class=fmt,
+        description="Evaluate a detector on a dataset with pycocotools COCOeval (AP@[.5:.95], AP50, AP75, per "
+                    "class), VOC all-point AP50 per class and the relaxed IoU 0.25 figures (AP25 and the share "
+                    "of predictions overlapping a ground-truth box at IoU >= 0.25).",
+        epilog="Writes metrics.json (keys AP, AP50, AP75, AP25, mAP50_voc, per_class.<name>.{AP,AP50,AP75,AP25,"
+               "AP50_voc}, relaxed.*), pr_curves.png and predictions.json under --out.\n"
+               "Example: agrinav eval --model bundled --dataset synthetic:999:200 --out runs/eval")
+    p.add_argument("--model", required=True, help=MODEL_HELP)
+    p.add_argument("--dataset", required=True, help=DATASET_HELP)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--size", type=int, default=None, help="network input size, px (default: the model's)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where to run")
+    p.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
+    p.add_argument("--score-threshold", type=float, default=0.01,
+                   help="lowest score kept for the PR curve (default 0.01; deployment uses rice 0.25 / weed 0.15)")
+    p.add_argument("--max-detections", type=int, default=100, help="detections per image (COCO maxDets)")
+    p.add_argument("--skip-bad", action="store_true", help="skip bad samples (counted, listed in metrics.json)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=lambda a: _guard("eval", cmd_eval, a))
+
+    p = subparsers.add_parser(
+        "detect", help="detect rice and weeds in image files", formatter_class=fmt,
+        description="Run a detector on images with the deployment thresholds (rice 0.25, weed 0.15, NMS 0.45).",
+        epilog="Writes <image>.json ({labels, names, scores, xyxy} in image pixels), <image>_det.png and "
+               "detections.json under --out.\nExample: agrinav detect field.jpg --model bundled --out runs/detect")
+    p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
+    p.add_argument("--model", default="bundled", help=MODEL_HELP + " (default bundled)")
+    p.add_argument("--out", default="runs/detect", help="output directory (default runs/detect)")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="one threshold for both classes instead of rice 0.25 / weed 0.15")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))
+
+    p = subparsers.add_parser(
+        "export", help="export a detector to ONNX (optionally INT8), checked against PyTorch", formatter_class=fmt,
+        description="Export the raw head outputs (cls_logits, bbox_regression, anchors) to ONNX opset 17 with "
+                    "torch.onnx.export; post-processing (sigmoid, thresholds, box decoding, NMS) stays outside "
+                    "the graph. The file is checked against PyTorch (max abs diff; fails above --tolerance). "
+                    "--int8 adds an onnxruntime-quantised copy and measures its AP50 loss and speed.",
+        epilog="Example: agrinav export --model bundled --format onnx --int8 --out runs/export/bundled.onnx")
+    p.add_argument("--model", required=True, help=MODEL_HELP)
+    p.add_argument("--format", default="onnx", choices=["onnx"], help="export format (onnx)")
+    p.add_argument("--out", default=None, help="output .onnx file (default runs/export/<model>_<size>.onnx)")
+    p.add_argument("--size", type=int, default=None, help="input size, px (default: the model's)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--tolerance", type=float, default=1e-3, help="max |onnxruntime - torch| allowed (default 1e-3)")
+    p.add_argument("--int8", action="store_true", help="also write <out>_int8.onnx (onnxruntime quantisation)")
+    p.add_argument("--int8-mode", choices=["static", "dynamic"], default="static",
+                   help="static QDQ with calibration (default) or dynamic")
+    p.add_argument("--calib", default="synthetic:777:32", help="calibration dataset spec for static INT8")
+    p.add_argument("--eval-set", default="synthetic:4242:40", help="dataset for the fp32-vs-int8 AP50 check ('' = skip)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads for the speed measurement")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=lambda a: _guard("export", cmd_export, a))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="agrinav", description="AgriNav detection commands")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

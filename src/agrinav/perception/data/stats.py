@@ -1,0 +1,103 @@
+"""Dataset statistics and the spec's "Dataset Split Statistics" table (Table tab:dataset).
+
+``python -m agrinav.perception.data.stats SPEC [SPEC ...] [--split 0.8,0.1,0.1] [--seed 0] [--out DIR]``
+prints the table and, with ``--out``, writes ``DIR/stats.json`` and ``DIR/stats.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .sample import CLASS_NAMES, RICE, WEED, DetectionDataset
+
+
+def ratio_text(weed: int, rice: int) -> str:
+    """The spec's "Ratio W:R" column: ``1:6.7`` = 6.7 rice boxes per weed box."""
+    if weed == 0:
+        return "n/a (no weed)"
+    return f"1:{rice / weed:.1f}"
+
+
+def dataset_stats(dataset: DetectionDataset) -> dict:
+    """Counts for one dataset (all integers/floats, JSON-ready)."""
+    labels = [s.labels for s in dataset.samples]
+    all_labels = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+    boxes = np.concatenate([s.boxes for s in dataset.samples]) if dataset.samples else np.zeros((0, 4))
+    wh = boxes[:, 2:4] - boxes[:, 0:2] if len(boxes) else np.zeros((0, 2))
+    n_rice = int(np.sum(all_labels == RICE))
+    n_weed = int(np.sum(all_labels == WEED))
+    out = {
+        "name": dataset.name,
+        "images": len(dataset),
+        "boxes": {CLASS_NAMES[RICE]: n_rice, CLASS_NAMES[WEED]: n_weed},
+        "images_with": {CLASS_NAMES[RICE]: int(sum(s.has_rice for s in dataset.samples)),
+                        CLASS_NAMES[WEED]: int(sum(s.has_weed for s in dataset.samples))},
+        "ratio_weed_to_rice": ratio_text(n_weed, n_rice),
+        "rice_per_weed": (n_rice / n_weed) if n_weed else None,
+        "boxes_per_image": float(len(all_labels) / max(len(dataset), 1)),
+        "box_size_px_median": [float(v) for v in np.median(wh, axis=0)] if len(wh) else None,
+        "skipped_files": len(dataset.skipped),
+        "dropped": dict(dataset.report.counts),
+    }
+    return out
+
+
+def stats_table(datasets: dict[str, DetectionDataset]) -> str:
+    """Markdown table like the spec's: Split | Images | Rice boxes | Weed boxes | Ratio W:R, plus Total.
+
+    The Total row sums the rows; pass disjoint splits for it to mean anything.
+    """
+    rows = ["| Split | Images | Rice boxes | Weed boxes | Ratio W:R |", "|---|---:|---:|---:|---:|"]
+    ti = tr = tw = 0
+    for name, d in datasets.items():
+        st = dataset_stats(d)
+        r, w = st["boxes"]["rice"], st["boxes"]["weed"]
+        rows.append(f"| {name} | {st['images']:,} | {r:,} | {w:,} | {ratio_text(w, r)} |")
+        ti, tr, tw = ti + st["images"], tr + r, tw + w
+    if len(datasets) > 1:
+        rows.append(f"| **Total** | **{ti:,}** | **{tr:,}** | **{tw:,}** | **{ratio_text(tw, tr)}** |")
+    return "\n".join(rows)
+
+
+def save_stats(datasets: dict[str, DetectionDataset], out_dir: str | Path, title: str = "") -> str:
+    """Write ``stats.json`` (per-split :func:`dataset_stats`) and ``stats.md`` (the table); return the table."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = stats_table(datasets)
+    (out / "stats.json").write_text(json.dumps({k: dataset_stats(d) for k, d in datasets.items()}, indent=1))
+    (out / "stats.md").write_text((f"## {title}\n\n" if title else "") + table + "\n")
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    from . import open_dataset
+    from .splits import split_dataset
+
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data.stats", description=__doc__)
+    ap.add_argument("specs", nargs="+", help="dataset specs (voc:PATH, coco:PATH, cwfid:PATH[:train|test], "
+                                             "synthetic:SEED:COUNT[:SIZE])")
+    ap.add_argument("--split", default=None, help="fractions, e.g. 0.8,0.1,0.1 (split each spec)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-bad", action="store_true")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    datasets: dict[str, DetectionDataset] = {}
+    for spec in a.specs:
+        d = open_dataset(spec, skip_bad=a.skip_bad)
+        if a.split:
+            fr = tuple(float(v) for v in a.split.split(","))
+            for part in split_dataset(d, fr, seed=a.seed):
+                datasets[part.name] = part
+        else:
+            datasets[d.name] = d
+    table = save_stats(datasets, a.out) if a.out else stats_table(datasets)
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
