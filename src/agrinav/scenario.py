@@ -10,7 +10,8 @@ refused with a :class:`~agrinav.config.ConfigError` naming the dotted key).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as _field
 from importlib import resources
 from pathlib import Path
 
@@ -33,17 +34,17 @@ class Scenario:
     description: str = ""
     duration_s: float = 60.0  # simulated time (s)
     seed: int = 0  # seeds the field and every sensor's noise
-    field: FieldParams = field(default_factory=FieldParams)
-    vehicle: VehicleParams = field(default_factory=VehicleParams)
-    lidar: LidarParams = field(default_factory=LidarParams)
-    imu: ImuParams = field(default_factory=ImuParams)
-    odom: OdomParams = field(default_factory=OdomParams)
-    gnss: GnssParams = field(default_factory=GnssParams)
-    rows: RowDetectorParams = field(default_factory=RowDetectorParams)
-    row_tracker: RowTrackerParams = field(default_factory=RowTrackerParams)
-    localization: LocalizationParams = field(default_factory=LocalizationParams)
-    gnss_monitor: GnssMonitorParams = field(default_factory=GnssMonitorParams)
-    control: ControllerParams = field(default_factory=ControllerParams)
+    field: FieldParams = _field(default_factory=FieldParams)
+    vehicle: VehicleParams = _field(default_factory=VehicleParams)
+    lidar: LidarParams = _field(default_factory=LidarParams)
+    imu: ImuParams = _field(default_factory=ImuParams)
+    odom: OdomParams = _field(default_factory=OdomParams)
+    gnss: GnssParams = _field(default_factory=GnssParams)
+    rows: RowDetectorParams = _field(default_factory=RowDetectorParams)
+    row_tracker: RowTrackerParams = _field(default_factory=RowTrackerParams)
+    localization: LocalizationParams = _field(default_factory=LocalizationParams)
+    gnss_monitor: GnssMonitorParams = _field(default_factory=GnssMonitorParams)
+    control: ControllerParams = _field(default_factory=ControllerParams)
 
     def validate(self) -> None:
         check(math.isfinite(self.duration_s) and self.duration_s > 0, "duration_s", "must be > 0")

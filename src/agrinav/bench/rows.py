@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from agrinav.navigation.rows import (
+    LineFit,
     RowDetection,
     RowDetectorParams,
     RowPrior,
@@ -58,21 +59,14 @@ class PaddyScanParams:
     max_heading_rad: float = math.radians(5.0)  # vehicle heading relative to the rows, uniform +- (rad)
 
 
-def synth_paddy_scan(rng: np.random.Generator, p: PaddyScanParams | None = None):
-    """One synthetic LaserScan of a paddy corridor by ray casting against circular rice hills.
+def make_paddy_field(rng: np.random.Generator, p: PaddyScanParams | None = None,
+                     x_min: float = -9.0, x_max: float = 9.0) -> np.ndarray:
+    """Rice hills (and a few weeds) of a straight paddy corridor: (M, 3) array of world x, y, radius.
 
-    The corridor centerline is the world line y = 0; the vehicle (scanner at base_link) sits at
-    lateral offset ``e`` with heading ``psi`` relative to the rows. Returns
-    ``(ranges, angle_min, angle_increment, truth)`` where ``truth`` holds the ground-truth
-    ``centerline_offset = -e`` and ``centerline_angle = -psi`` in base_link (the line
-    convention of :mod:`agrinav.navigation.rows`), and the near-face lines of the two rows.
-    No-return beams are ``inf``; ``dropout_fraction`` of the beams are ``NaN``.
+    The corridor centerline is the world line y = 0; rows at ``(k + 1/2) * row_spacing_m``.
     """
     p = p or PaddyScanParams()
-    e = rng.uniform(-p.max_offset_m, p.max_offset_m)
-    psi = rng.uniform(-p.max_heading_rad, p.max_heading_rad)
-    reach = p.range_max_m + 0.5
-    xs = np.arange(-reach, reach, p.hill_spacing_m) + rng.uniform(0, p.hill_spacing_m)
+    xs = np.arange(x_min, x_max, p.hill_spacing_m) + rng.uniform(0, p.hill_spacing_m)
     k = np.arange(-p.rows_per_side, p.rows_per_side)
     row_y = (k + 0.5) * p.row_spacing_m
     cx = np.repeat(xs[None, :], row_y.size, 0).ravel()
@@ -82,14 +76,27 @@ def synth_paddy_scan(rng: np.random.Generator, p: PaddyScanParams | None = None)
     rad = np.clip(rng.normal(p.hill_radius_m, p.hill_radius_sigma_m, cx.size), 0.01, None)
     keep = rng.random(cx.size) >= p.missing_hill_fraction
     cx, cy, rad = cx[keep], cy[keep], rad[keep]
-    nw = int(rng.integers(0, p.weeds_max + 1))
+    nw = int(rng.integers(0, p.weeds_max + 1)) * max(1, int(round((x_max - x_min) / 18.0)))
     if nw:
-        cx = np.concatenate([cx, rng.uniform(0.5, 4.0, nw)])
+        cx = np.concatenate([cx, rng.uniform(x_min, x_max, nw)])
         cy = np.concatenate([cy, rng.uniform(-0.15, 0.15, nw)])
         rad = np.concatenate([rad, np.full(nw, 0.02)])
-    # world -> base_link: translate by (0, e), rotate by -psi
+    return np.column_stack((cx, cy, rad))
+
+
+def cast_scan(field: np.ndarray, x: float, e: float, psi: float, rng: np.random.Generator,
+              p: PaddyScanParams | None = None) -> tuple[np.ndarray, float, float]:
+    """Ray-cast one LaserScan from world pose (x, e, psi) against the circles of ``field``.
+
+    Returns ``(ranges, angle_min, angle_increment)``; no-return beams are ``inf``,
+    ``dropout_fraction`` of the beams ``NaN``, ranges carry ``range_sigma_m`` noise.
+    """
+    p = p or PaddyScanParams()
+    near = np.abs(field[:, 0] - x) <= p.range_max_m + 0.5
+    cx, cy, rad = field[near, 0], field[near, 1], field[near, 2]
+    # world -> base_link: translate by (x, e), rotate by -psi
     c, s = math.cos(psi), math.sin(psi)
-    wx, wy = cx, cy - e
+    wx, wy = cx - x, cy - e
     bx = c * wx + s * wy
     by = -s * wx + c * wy
     inc = p.fov_rad / p.n_beams
@@ -105,15 +112,35 @@ def synth_paddy_scan(rng: np.random.Generator, p: PaddyScanParams | None = None)
     r = r + rng.normal(0, p.range_sigma_m, r.size)
     r[r > p.range_max_m] = np.inf
     r[rng.random(r.size) < p.dropout_fraction] = np.nan
+    return r, amin, inc
+
+
+def paddy_truth(e: float, psi: float, p: PaddyScanParams | None = None) -> dict:
+    """Ground truth in base_link for lateral offset ``e`` and heading ``psi`` relative to the rows.
+
+    ``centerline_offset = -e``, ``centerline_angle = phi = -psi`` (line convention of
+    :mod:`agrinav.navigation.rows`); ``left_d`` / ``right_d``: the near faces of the two rows
+    (row centre -+ hill radius), which is what a 2-D scanner sees.
+    """
+    p = p or PaddyScanParams()
     half = 0.5 * p.row_spacing_m - p.hill_radius_m
-    truth = {
-        "centerline_offset": -e,
-        "centerline_angle": -psi,
-        "left_d": half - e,
-        "right_d": -half - e,
-        "phi": -psi,
-    }
-    return r, amin, inc, truth
+    return {"centerline_offset": -e, "centerline_angle": -psi, "left_d": half - e,
+            "right_d": -half - e, "phi": -psi}
+
+
+def synth_paddy_scan(rng: np.random.Generator, p: PaddyScanParams | None = None):
+    """One synthetic LaserScan of a paddy corridor at a random pose (fresh field each call).
+
+    The vehicle sits at lateral offset ``e ~ U(+-max_offset_m)`` with heading
+    ``psi ~ U(+-max_heading_rad)`` relative to the rows. Returns
+    ``(ranges, angle_min, angle_increment, truth)`` with ``truth`` from :func:`paddy_truth`.
+    """
+    p = p or PaddyScanParams()
+    e = rng.uniform(-p.max_offset_m, p.max_offset_m)
+    psi = rng.uniform(-p.max_heading_rad, p.max_heading_rad)
+    field = make_paddy_field(rng, p)
+    r, amin, inc = cast_scan(field, 0.0, e, psi, rng, p)
+    return r, amin, inc, paddy_truth(e, psi, p)
 
 
 # ---------------------------------------------------------------- scikit-learn baseline
@@ -173,8 +200,6 @@ def sklearn_detect_rows(
     if lines[0] is not None and lines[1] is not None:
         (dl, pl, il), (dr, pr, ir) = lines
         det.centerline_offset, det.centerline_angle, det.row_width = centerline_from_lines(dl, pl, dr, pr)
-        from agrinav.navigation.rows import LineFit
-
         det.left = LineFit(dl, pl, il, 0.0, il)
         det.right = LineFit(dr, pr, ir, 0.0, ir)
         det.confidence = row_confidence(det.left, det.right, det.row_width, params)
@@ -222,9 +247,13 @@ def bench_row_detection(n_scans: int = 200, seed: int = 0, n_sklearn: int | None
     """Median time per scan and accuracy of ours vs the scikit-learn pipeline, in one run.
 
     ``n_scans`` synthetic scans (:func:`synth_paddy_scan`, seed ``seed``). Ours is timed
-    without a prior (prior-free angle search, the slowest path) and with the true lines of the
-    previous scan's vehicle pose as prior (tracking mode); each scan is timed as the best of 3 calls
-    for ours (steady state) and one call for scikit-learn (``n_sklearn`` scans, default all).
+    without a prior (prior-free corridor search, the default and slowest path; best of 3 calls per
+    scan) and with a prior (tracking mode: the true lines plus N(0, 3 cm) / N(0, 0.02 rad) noise,
+    as an EKF would give; one call per scan); scikit-learn with one call per scan on the first
+    ``n_sklearn`` scans (default all), once limited to one thread (``threadpoolctl``; on tiny
+    inputs this is scikit-learn's fastest setting and the number the ratio uses) and once with its
+    default thread pool (``sklearn_default_threads_median_ms``, which suffers badly from OpenMP
+    contention when the machine is busy).
     """
     rng = np.random.default_rng(seed)
     scans = [synth_paddy_scan(rng) for _ in range(n_scans)]
@@ -242,9 +271,13 @@ def bench_row_detection(n_scans: int = 200, seed: int = 0, n_sklearn: int | None
     ]
     it = iter(noisy)
     trk, t_trk = _timed(lambda r, a, i: detect_rows(r, a, i, params, prior=next(it)), scans, repeats=1)
+    from threadpoolctl import threadpool_limits
+
     sk_scans = scans[: (n_sklearn or n_scans)]
     sklearn_detect_rows(*sk_scans[0][:3], params)  # warm the import
-    sk, t_sk = _timed(lambda r, a, i: sklearn_detect_rows(r, a, i, params), sk_scans, repeats=1)
+    with threadpool_limits(1):
+        sk, t_sk = _timed(lambda r, a, i: sklearn_detect_rows(r, a, i, params), sk_scans, repeats=1)
+    _, t_sk_thr = _timed(lambda r, a, i: sklearn_detect_rows(r, a, i, params), sk_scans, repeats=1)
     med_ours, med_sk = float(np.median(t_ours)), float(np.median(t_sk))
     return {
         "n_scans": n_scans,
@@ -256,6 +289,7 @@ def bench_row_detection(n_scans: int = 200, seed: int = 0, n_sklearn: int | None
         "ours_with_prior_median_ms": float(np.median(t_trk)),
         "sklearn_median_ms": med_sk,
         "sklearn_p95_ms": float(np.percentile(t_sk, 95)),
+        "sklearn_default_threads_median_ms": float(np.median(t_sk_thr)),
         "speedup_sklearn_over_ours": med_sk / med_ours,
         "ours_accuracy": _errors(ours, scans),
         "ours_with_prior_accuracy": _errors(trk, scans),

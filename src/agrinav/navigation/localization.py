@@ -52,6 +52,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -190,7 +191,7 @@ class LocalizationParams:
 # ====================================================================== results
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class GateResult:
     """Outcome of one measurement update.
 
@@ -203,11 +204,9 @@ class GateResult:
     mahalanobis2: float = math.nan
     threshold: float = math.inf
     reason: str = ""
-    innovation: tuple[float, ...] = ()
-    innovation_covariance: tuple[tuple[float, ...], ...] = ()
-
-    def __bool__(self) -> bool:
-        return self.accepted
+    innovation: Sequence[float] = ()  # nu = z - h(x) (yaw wrapped)
+    innovation_covariance: Sequence[Sequence[float]] = ()  # S = H P H^T + R
+    measurement_covariance: Sequence[Sequence[float]] = ()  # R as used (GNSS only)
 
 
 @dataclass(frozen=True)
@@ -387,7 +386,20 @@ class CvtrEkf:
         self._gate_odom = {m: _chi2_threshold(p.odom_gate_probability, m) for m in (2, 3)}
         r_gnss = p.gnss_std_m**2
         self._R_gnss_default = [[r_gnss, 0.0], [0.0, r_gnss]]
+        self._R_imu_default = [[p.imu_yaw_std_rad**2, 0.0], [0.0, p.imu_yaw_rate_std_rps**2]]
+        sv, sw = p.odom_velocity_std_mps**2, p.odom_yaw_rate_std_rps**2
+        self._R_odom_default = {2: [[sv, 0.0], [0.0, sv]], 3: [[sv, 0.0, 0.0], [0.0, sv, 0.0], [0.0, 0.0, sw]]}
         self._history: deque = deque()
+        self._lag = p.lag_buffer_s
+        self._noise_cache: dict = {}
+        self._noise_last: dict = {}
+        self._handlers = {
+            "predict": self._predict_only,
+            "imu": self._update_imu,
+            "odom": self._update_odom,
+            "gnss": self._update_gnss,
+            "reset_position": self._reset_position,
+        }
         self.reset(t0, x0, P0)
 
     # ------------------------------------------------------------------ state access
@@ -543,11 +555,13 @@ class CvtrEkf:
 
     # ------------------------------------------------------------------ dispatch, lag buffer
     def _dispatch(self, kind: str, t: float, args: tuple) -> GateResult:
+        if self._t is not None and not self._lag and math.isfinite(t) and t >= self._t:  # the common case
+            return self._handlers[kind](t, *args)
         status = self._check_stamp(t, kind)
         if status == "bad":
             return GateResult(False, reason="non-finite stamp")
         if status == "late":
-            if self.params.lag_buffer_s > 0 and t >= self._t - self.params.lag_buffer_s and self._can_rewind(t):
+            if self._lag and t >= self._t - self._lag and self._can_rewind(t):
                 return self._insert_late(kind, t, args)
             self.rejected["stamp"] += 1
             log.warning(
@@ -591,23 +605,16 @@ class CvtrEkf:
         self.accepted = dict(accepted)
 
     def _run(self, kind: str, t: float, args: tuple, record: bool) -> GateResult:
-        if record and self.params.lag_buffer_s > 0:
+        if record and self._lag:
             self._history.append((t, kind, args, self._q_scale, self._snapshot()))
-            horizon = t - self.params.lag_buffer_s
+            horizon = t - self._lag
             while len(self._history) > 1 and self._history[1][0] < horizon:
                 self._history.popleft()
-        if kind == "predict":
-            self._predict_to(t)
-            return GateResult(True)
-        if kind == "imu":
-            return self._update_imu(t, *args)
-        if kind == "odom":
-            return self._update_odom(t, *args)
-        if kind == "gnss":
-            return self._update_gnss(t, *args)
-        if kind == "reset_position":
-            return self._reset_position(t, *args)
-        raise ValueError(kind)
+        return self._handlers[kind](t, *args)
+
+    def _predict_only(self, t: float) -> GateResult:
+        self._predict_to(t)
+        return GateResult(True)
 
     def _can_rewind(self, t: float) -> bool:
         return bool(self._history) and self._history[0][0] <= t
@@ -630,8 +637,34 @@ class CvtrEkf:
 
     # ------------------------------------------------------------------ noise checks
     def _noise(self, R, defaults: list, what: str) -> list | None:
-        """R as a list of rows; None -> defaults; all zeros -> defaults ("not provided");
-        NaN/inf, a variance <= 0 or above ``max_variance``, or not positive definite -> None (rejected)."""
+        """R as a list of rows (validated, cached by value); see :meth:`_check_noise`."""
+        if R is None:
+            return defaults
+        last = self._noise_last.get(what)
+        if last is not None and last[0] is R and type(R) is list and last[1] == R:  # same object, unchanged
+            return last[2]
+        try:
+            key = (what, R.tobytes(), R.shape) if isinstance(R, np.ndarray) else (what, tuple(map(tuple, R)))
+        except TypeError:  # a flat vector of variances, or junk
+            try:
+                key = (what, tuple(R))
+            except TypeError:
+                key = None
+        hit = self._noise_cache.get(key) if key is not None else None
+        if hit is not None:
+            if type(R) is list:
+                self._noise_last[what] = (R, [r[:] if isinstance(r, list) else r for r in R], hit)
+            return hit
+        out = self._check_noise(R, defaults, what)
+        if out is not None and key is not None:
+            if len(self._noise_cache) > 256:
+                self._noise_cache.clear()
+            self._noise_cache[key] = out
+            if type(R) is list:
+                self._noise_last[what] = (R, [r[:] if isinstance(r, list) else r for r in R], out)
+        return out
+
+    def _check_noise(self, R, defaults: list, what: str) -> list | None:
         m = len(defaults)
         if R is None:
             return [row[:] for row in defaults]
@@ -668,35 +701,48 @@ class CvtrEkf:
     def _finite(self, values: tuple, what: str) -> tuple | None:
         """The values as floats, or None (logged) when one is missing, non-numeric, NaN or inf."""
         try:
-            out = tuple(float(v) for v in values)
+            out = tuple([float(v) for v in values])
+            ok = all([math.isfinite(v) for v in out])
         except (TypeError, ValueError):
-            out = None
-        if out is not None and all(math.isfinite(v) for v in out):
+            ok = False
+        if ok:
             return out
         self.rejected["input"] += 1
         log.warning("%s rejected: non-finite value in %r", what, values)
         return None
 
     # ------------------------------------------------------------------ generic update
-    def _innovation(self, H: list, nu: list, R: list):
-        """(PH^T columns, S, S^-1, d2) for sparse H rows [(index, coeff), ...]."""
+    def _innovation(self, H, nu: list, R: list):
+        """(P H^T columns, S, S^-1, d2). ``H``: a tuple of state indices (a selector) or a list of
+        sparse rows [(index, coeff), ...]; R is symmetric (checked by :meth:`_noise`)."""
         P = self._P
-        PH = []
-        for row in H:
-            if len(row) == 1 and row[0][1] == 1.0:
-                PH.append(P[row[0][0]])  # symmetric P: column i = row i
-            else:
+        m = len(H)
+        if isinstance(H, tuple):  # selector: P H^T columns are rows of the symmetric P
+            PH = [P[i] for i in H]
+            if m == 2:
+                i, j = H
+                s00 = P[i][i] + R[0][0]
+                s01 = P[i][j] + R[0][1]
+                s11 = P[j][j] + R[1][1]
+                S = [[s00, s01], [s01, s11]]
+                det = s00 * s11 - s01 * s01
+                if not (s00 > 0 and det > 0):
+                    return PH, S, None, math.inf
+                Si = [[s11 / det, -s01 / det], [-s01 / det, s00 / det]]
+                n0, n1 = nu
+                return PH, S, Si, (s11 * n0 * n0 - 2.0 * s01 * n0 * n1 + s00 * n1 * n1) / det
+            S = [[P[i][j] + R[a][b] for b, j in enumerate(H)] for a, i in enumerate(H)]
+        else:
+            PH = []
+            for row in H:
                 col = [0.0] * self.n
                 for i, c in row:
-                    Pi = P[i]
-                    col = [a + c * b for a, b in zip(col, Pi)]
+                    col = [u + c * w for u, w in zip(col, P[i])]
                 PH.append(col)
-        m = len(H)
-        S = [[0.0] * m for _ in range(m)]
-        for a in range(m):
-            for b in range(a, m):
-                v = sum(c * PH[a][i] for i, c in H[b]) + 0.5 * (R[a][b] + R[b][a])
-                S[a][b] = S[b][a] = v
+            S = [[0.0] * m for _ in range(m)]
+            for a in range(m):
+                for b in range(a, m):
+                    S[a][b] = S[b][a] = sum(c * PH[a][i] for i, c in H[b]) + R[a][b]
         Si = _inverse(S)
         if Si is None:
             return PH, S, None, math.inf
@@ -745,14 +791,13 @@ class CvtrEkf:
     def _update_imu(self, t, yaw, yaw_rate, R) -> GateResult:
         if yaw is None and yaw_rate is None:
             return GateResult(False, reason="empty IMU measurement")
-        keep = [i for i, v in enumerate((yaw, yaw_rate)) if v is not None]
-        vals = self._finite(tuple((yaw, yaw_rate)[i] for i in keep), "IMU")
+        keep = (0, 1) if yaw is not None and yaw_rate is not None else (0,) if yaw is not None else (1,)
+        vals = self._finite(tuple([(yaw, yaw_rate)[i] for i in keep]), "IMU")
         if vals is None:
             return GateResult(False, reason="non-finite measurement")
         yaw = vals[0] if yaw is not None else None
         yaw_rate = vals[-1] if yaw_rate is not None else None
-        p = self.params
-        Rl = self._noise(R, [[p.imu_yaw_std_rad**2, 0.0], [0.0, p.imu_yaw_rate_std_rps**2]], "IMU")
+        Rl = self._noise(R, self._R_imu_default, "IMU")
         if Rl is None:
             self.rejected["input"] += 1
             return GateResult(False, reason="absurd covariance")
@@ -760,13 +805,13 @@ class CvtrEkf:
         x = self._x
         H, nu = [], []
         if yaw is not None:
-            H.append([(PSI, 1.0)])
+            H.append(PSI)
             nu.append(wrap_angle(yaw - x[PSI]))
         if yaw_rate is not None:
-            H.append([(YAW_RATE, 1.0)])
+            H.append(YAW_RATE)
             nu.append(yaw_rate - x[YAW_RATE])
-        Rm = [[Rl[a][b] for b in keep] for a in keep]
-        res = self._gated_update(H, nu, Rm, self._gate_imu[len(H)], "imu")
+        Rm = Rl if len(keep) == 2 else [[Rl[keep[0]][keep[0]]]]
+        res = self._gated_update(tuple(H), nu, Rm, self._gate_imu[len(H)], "imu")
         if res.accepted:
             self.last_imu_t = t
         return res
@@ -786,10 +831,8 @@ class CvtrEkf:
             return GateResult(False, reason="non-finite measurement")
         v_x, v_y = vals[0], vals[1]
         p = self.params
-        sv, sw = p.odom_velocity_std_mps**2, p.odom_yaw_rate_std_rps**2
         m = len(vals)
-        defaults = [[sv, 0.0], [0.0, sv]] if m == 2 else [[sv, 0.0, 0.0], [0.0, sv, 0.0], [0.0, 0.0, sw]]
-        Rl = self._noise(R, defaults, "odometry")
+        Rl = self._noise(R, self._R_odom_default[m], "odometry")
         if Rl is None:
             self.rejected["input"] += 1
             return GateResult(False, reason="absurd covariance")
@@ -806,7 +849,7 @@ class CvtrEkf:
             H = [[(i, k), (ODOM_SCALE, x[i])] for i in idx]
             nu = [z - k * x[i] for z, i in zip(vals, idx)]
         else:
-            H = [[(i, 1.0)] for i in idx]
+            H = idx
             nu = [z - x[i] for z, i in zip(vals, idx)]
         res = self._gated_update(H, nu, Rl, self._gate_odom[m], "odom")
         if res.accepted:
@@ -842,11 +885,15 @@ class CvtrEkf:
             return GateResult(False, reason="absurd covariance")
         self._predict_to(t)
         x = self._x
-        H = [[(X, 1.0)], [(Y, 1.0)]]
+        H = (X, Y)
         nu = [fx - x[X], fy - x[Y]]
         PH, S, Si, d2 = self._innovation(H, nu, Rl)
         thr = self._gate_gnss if gate else math.inf
-        info = dict(innovation=tuple(nu), innovation_covariance=tuple(tuple(r) for r in S))
+        info = dict(
+            innovation=tuple(nu),
+            innovation_covariance=tuple(tuple(r) for r in S),
+            measurement_covariance=tuple(tuple(r) for r in Rl),
+        )
         reason = ""
         if Si is None:
             reason = "innovation covariance not positive definite"
@@ -876,6 +923,12 @@ class CvtrEkf:
 
     def _count_fix(self, accepted: bool) -> None:
         self.consecutive_rejected_fixes = 0 if accepted else self.consecutive_rejected_fixes + 1
+
+    def reject_fix(self, t: float, reason: str) -> None:
+        """Count a fix that a caller (the outage bridge) decided not to fuse after :meth:`check_gnss`."""
+        self.rejected["gnss"] += 1
+        self._count_fix(False)
+        log.info("GNSS fix at t=%.3f not fused: %s", t, reason)
 
     def reset_position(self, t: float, x: float, y: float, R=None) -> GateResult:
         """Re-initialise the position to a fix (x, y) with covariance R, dropping its correlations.
@@ -910,18 +963,17 @@ class CvtrEkf:
     # ------------------------------------------------------------------ gated update
     def _gated_update(self, H, nu, R, threshold, sensor: str) -> GateResult:
         PH, S, Si, d2 = self._innovation(H, nu, R)
-        info = dict(innovation=tuple(nu), innovation_covariance=tuple(tuple(r) for r in S))
         if Si is None:
             self.rejected[sensor] += 1
             log.warning("%s update rejected: innovation covariance not positive definite", sensor)
-            return GateResult(False, d2, threshold, "innovation covariance not positive definite", **info)
+            return GateResult(False, d2, threshold, "innovation covariance not positive definite", nu, S)
         if d2 > threshold:
             self.rejected[sensor] += 1
             log.info("%s update rejected by the gate: d2 %.1f > %.1f", sensor, d2, threshold)
-            return GateResult(False, d2, threshold, f"chi-square gate: d2 {d2:.1f} > {threshold:.1f}", **info)
+            return GateResult(False, d2, threshold, f"chi-square gate: d2 {d2:.1f} > {threshold:.1f}", nu, S)
         self._apply(PH, S, Si, nu)
         self.accepted[sensor] += 1
-        return GateResult(True, d2, threshold, "", **info)
+        return GateResult(True, d2, threshold, "", nu, S)
 
 
 # ====================================================================== message covariance helpers

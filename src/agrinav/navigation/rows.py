@@ -20,11 +20,15 @@ Pipeline (:func:`detect_rows_from_points`), all vectorised numpy:
    ``(r cos a, r sin a)``. NaN, inf, non-positive and out-of-[range_min, range_max] beams are
    dropped and counted (``n_invalid_beams``); points farther than ``max_range_m`` or outside
    ``min_forward_m <= x <= max_forward_m`` are left out of the fit (not counted as invalid).
-2. **Reference lines.** From the ``prior`` (e.g. the row tracker's state) when given; otherwise
-   both rows are assumed parallel at angle ``phi0`` with ``d = +-expected_row_spacing_m / 2``,
-   where ``phi0`` maximises the sharpness ``sum_b count_b^2`` of the histogram of the lateral
-   coordinate ``u = n(phi0) . p`` (a projection-profile search over ``|phi0| <= max_row_angle_rad``,
-   coarse then fine). With ``phi0 = 0`` this is exactly the spec's y > 0 / y < 0 split.
+2. **Reference lines.** From the ``prior`` (e.g. the row tracker's state, or the previous
+   detection) when given. Otherwise a prior-free corridor search (:func:`estimate_corridor`):
+   for candidate directions ``theta`` (``|theta| <= max_row_angle_rad``, step
+   ``angle_search_coarse_step_rad``) the lateral coordinates ``u = n(theta) . p`` are histogrammed
+   and the direction and pair of row positions ``v_l > 0 > v_r`` with
+   ``|v_l - v_r - expected_row_spacing_m| <= width_tolerance_m`` that put the most points on the two
+   row bands win. With ``theta = 0`` and ``v = +-spacing/2`` this reduces to the spec's fixed
+   y > 0 / y < 0 split and ``|y|`` band; the search keeps it working at heading errors of tens of
+   degrees and off-centre positions (the real TerraSentia frames have up to 39 deg).
 3. **Left/right split and spacing filter.** A point is on the left if it lies left of the reference
    centerline; it is kept for the left row if ``|n_l . p - d_l| <= spacing_tolerance_m`` (the
    band of the expected row; the adjacent rows one spacing further out fall outside it).
@@ -36,9 +40,11 @@ Pipeline (:func:`detect_rows_from_points`), all vectorised numpy:
    leaking into the band); with a single group K-means just halves it and the merge rejoins it.
 5. **RANSAC.** ``ransac_iterations`` two-point hypotheses drawn from a fixed table seeded by
    ``seed`` (deterministic: the same scan gives the same lines), scored all at once on an
-   (N x iterations) residual matrix with the MSAC cost ``sum_i min(r_i^2, t^2)``
-   (t = ``ransac_inlier_threshold_m``); the best hypothesis' inliers (``|r| < t``) are refitted by
-   total least squares ``refit_iterations`` times. A line needs ``min_inliers`` inliers.
+   (N x iterations) residual matrix (one product of the homogeneous points with the hypotheses'
+   line coefficients) with the MSAC cost ``sum_i min(r_i^2, t^2)`` (t = ``ransac_inlier_threshold_m``);
+   hypotheses further than ``max_angle_deviation_rad`` from the reference direction are discarded.
+   The best hypothesis' inliers (``|r| < t``) are refitted by total least squares up to
+   ``refit_iterations`` times. A line needs ``min_inliers`` inliers.
 6. **Centerline** = the bisector of the two lines, with ``delta = phi_l - phi_r``::
 
        centerline_angle  = (phi_l + phi_r) / 2
@@ -82,6 +88,7 @@ __all__ = [
     "RowPrior",
     "RowDetection",
     "scan_to_points",
+    "estimate_corridor",
     "estimate_row_angle",
     "kmeans_1d",
     "fit_line_tls",
@@ -113,8 +120,10 @@ class RowDetectorParams:
     full_support_inliers: int = 40  # inliers at which a side's support reaches 1 (confidence)
     max_row_angle_rad: float = 0.785  # |phi| limit for the prior-free search and hypotheses (rad, 45 deg)
     angle_search_coarse_step_rad: float = 0.05  # prior-free search, coarse step (rad)
-    angle_search_fine_step_rad: float = 0.01  # prior-free search, fine step around the coarse best (rad)
+    angle_search_fine_step_rad: float = 0.0  # prior-free search, fine step around the coarse best (rad; 0: none)
     angle_search_max_points: int = 300  # prior-free search uses at most this many points (even stride)
+    corridor_bin_m: float = 0.05  # prior-free search: lateral histogram bin (m)
+    max_angle_deviation_rad: float = 0.30  # RANSAC hypotheses within this of the reference angle (rad)
     width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
     angle_tolerance_rad: float = 0.05  # confidence: left/right angle gap with no penalty; 0 at twice (rad)
     seed: int = 0  # seed of the RANSAC hypothesis table (deterministic results)
@@ -134,8 +143,10 @@ class RowDetectorParams:
         check(self.full_support_inliers >= 1, "full_support_inliers", "must be >= 1")
         check(0 < self.max_row_angle_rad < math.pi / 2, "max_row_angle_rad", "must be in (0, pi/2)")
         check(self.angle_search_coarse_step_rad > 0, "angle_search_coarse_step_rad", "must be > 0")
-        check(self.angle_search_fine_step_rad > 0, "angle_search_fine_step_rad", "must be > 0")
+        check(self.angle_search_fine_step_rad >= 0, "angle_search_fine_step_rad", "must be >= 0 (0: no fine stage)")
         check(self.angle_search_max_points >= 3, "angle_search_max_points", "must be >= 3")
+        check(self.corridor_bin_m > 0, "corridor_bin_m", "must be > 0")
+        check(self.max_angle_deviation_rad > 0, "max_angle_deviation_rad", "must be > 0")
         check(self.width_tolerance_m > 0, "width_tolerance_m", "must be > 0")
         check(self.angle_tolerance_rad > 0, "angle_tolerance_rad", "must be > 0")
         check(self.seed >= 0, "seed", "must be >= 0")
@@ -195,6 +206,8 @@ class RowDetection:
 _TRIG_CACHE: dict[tuple[float, float, int], tuple[np.ndarray, np.ndarray]] = {}
 _TABLE_CACHE: dict[tuple[int, int], np.ndarray] = {}
 _ANGLE_GRID_CACHE: dict[tuple[float, float], np.ndarray] = {}
+_CORRIDOR_CACHE: dict[tuple[float, float, float], tuple] = {}
+_PROJ_CACHE: dict[tuple, np.ndarray] = {}
 _PAIR_CACHE: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 
@@ -262,31 +275,44 @@ def scan_to_points(
     return xy, int(n - rv.size)
 
 
-def estimate_row_angle(xy: np.ndarray, params: RowDetectorParams) -> float:
-    """Prior-free row direction ``phi0``: the angle whose lateral histogram is sharpest.
+def estimate_corridor(xy: np.ndarray, params: RowDetectorParams) -> tuple[float, float, float]:
+    """Prior-free corridor: ``(phi0, d_left0, d_right0)`` from a projection-profile search.
 
-    For candidate angles ``theta`` the lateral coordinates ``u = -x sin(theta) + y cos(theta)``
-    of the points with ``|u| <= expected_row_spacing_m`` are binned (coarse: bins of
-    2 t, fine: bins of t, t = ransac_inlier_threshold_m) and ``score(theta) = sum_b count_b^2``
-    is maximised, first on a coarse grid over ``|theta| <= max_row_angle_rad``, then on a fine grid
-    around the coarse best. Parallel rows become sharp peaks only at their true direction.
+    For candidate directions ``theta`` the lateral coordinates ``u = -x sin(theta) + y cos(theta)``
+    are binned (bin b = ``corridor_bin_m``) into a histogram ``h_theta`` over
+    ``|u| <= expected_row_spacing_m + width_tolerance_m``, smoothed with the kernel [1, 2, 1]
+    (a row band of +-1.5 b that still peaks on the row's own bin). A corridor hypothesis is a pair of bin centres ``v_l > 0 > v_r`` (base_link between
+    the rows) with ``|v_l - v_r - expected_row_spacing_m| <= width_tolerance_m``; its score is
+    ``hs_theta(v_l) + hs_theta(v_r)``, the points on the two row bands. The best (theta, pair) is
+    taken on a coarse angle grid over ``|theta| <= max_row_angle_rad``, then refined on a fine grid
+    around it. Parallel rows at the expected spacing line up only at their true direction.
     At most ``angle_search_max_points`` points (an even stride through the scan) are used.
-    Returns 0.0 for fewer than 3 points.
+    With fewer than 3 points: ``(0, +s/2, -s/2)``.
     """
+    half = 0.5 * params.expected_row_spacing_m
     if xy.shape[0] < 3:
-        return 0.0
+        return 0.0, half, -half
     m = params.angle_search_max_points
     if xy.shape[0] > m:
         xy = xy[:: int(math.ceil(xy.shape[0] / m))]
     amax = params.max_row_angle_rad
     coarse = _angle_grid(amax, params.angle_search_coarse_step_rad)
-    best = _sharpest(xy, coarse, 2.0 * params.ransac_inlier_threshold_m, params.expected_row_spacing_m)
-    half = params.angle_search_coarse_step_rad
-    fine = best + _angle_grid(half, params.angle_search_fine_step_rad)
+    best, vl, vr, score = _corridor_scores(xy, coarse, params)
+    if params.angle_search_fine_step_rad <= 0:
+        return (best, vl, vr) if score > 0 else (0.0, half, -half)
+    fine = best + _angle_grid(params.angle_search_coarse_step_rad, params.angle_search_fine_step_rad)
     fine = fine[np.abs(fine) <= amax]
     if fine.size == 0:
-        return float(best)
-    return float(_sharpest(xy, fine, params.ransac_inlier_threshold_m, params.expected_row_spacing_m))
+        fine = np.array([best])
+    theta, vl, vr, score = _corridor_scores(xy, fine, params)
+    if score <= 0:
+        return 0.0, half, -half
+    return theta, vl, vr
+
+
+def estimate_row_angle(xy: np.ndarray, params: RowDetectorParams) -> float:
+    """The row direction ``phi0`` of :func:`estimate_corridor`."""
+    return estimate_corridor(xy, params)[0]
 
 
 def _angle_grid(half_range: float, step: float) -> np.ndarray:
@@ -301,23 +327,59 @@ def _angle_grid(half_range: float, step: float) -> np.ndarray:
     return g
 
 
-def _sharpest(xy: np.ndarray, thetas: np.ndarray, bin_m: float, half_width: float) -> float:
-    nb = int(math.ceil(2.0 * half_width / bin_m))
+def _corridor_pairs(params: RowDetectorParams) -> tuple:
+    """(nb, half_range, bin, left bins, right bins, bin centres) of the corridor template (cached)."""
+    b = params.corridor_bin_m
+    s = params.expected_row_spacing_m
+    tol = params.width_tolerance_m
+    key = (b, s, tol)
+    hit = _CORRIDOR_CACHE.get(key)
+    if hit is None:
+        nb = int(math.ceil(2.0 * (s + tol) / b))
+        u0 = nb * b / 2.0
+        centres = -u0 + b * (np.arange(nb) + 0.5)
+        lb, rb = np.meshgrid(np.arange(nb), np.arange(nb), indexing="ij")
+        w = centres[lb] - centres[rb]
+        ok = (centres[lb] > 0) & (centres[rb] < 0) & (np.abs(w - s) <= tol + 1e-9)
+        # order the pairs by |centre| so that ties go to the most central corridor
+        cen = np.abs(centres[lb] + centres[rb])[ok]
+        order = np.argsort(cen, kind="stable")
+        hit = (nb, u0, b, lb[ok][order], rb[ok][order], centres)
+        if len(_CORRIDOR_CACHE) > 16:
+            _CORRIDOR_CACHE.clear()
+        _CORRIDOR_CACHE[key] = hit
+    return hit
+
+
+def _corridor_scores(xy: np.ndarray, thetas: np.ndarray, params: RowDetectorParams) -> tuple[float, float, float, float]:
+    nb, u0, b, lbin, rbin, centres = _corridor_pairs(params)
     na = thetas.size
-    inv = 1.0 / bin_m
-    # bins 1..nb cover |u| <= half_width; 0 and nb + 1 collect everything outside (discarded)
-    proj = np.stack((-np.sin(thetas) * inv, np.cos(thetas) * inv))
-    u = xy @ proj
-    u += half_width * inv + 1.0
+    inv = 1.0 / b
+    # bins 1..nb cover |u| <= u0; 0 and nb + 1 collect everything outside (discarded)
+    key = (thetas.size, float(thetas[0]), float(thetas[-1]), b, u0)
+    proj = _PROJ_CACHE.get(key)
+    if proj is None:
+        proj = np.stack((-np.sin(thetas) * inv, np.cos(thetas) * inv, np.full(na, u0 * inv + 1.0)))
+        if len(_PROJ_CACHE) > 64:
+            _PROJ_CACHE.clear()
+        _PROJ_CACHE[key] = proj
+    u = xy @ proj[:2]
+    u += proj[2]
     np.clip(u, 0.0, nb + 1.0, out=u)
-    idx = u.astype(np.int64)
+    idx = u.astype(np.intp)
     idx += np.arange(na) * (nb + 2)
-    counts = np.bincount(idx.ravel(), minlength=na * (nb + 2)).reshape(na, nb + 2)
-    c = counts[:, 1 : nb + 1].astype(np.float64)
-    score = np.einsum("ab,ab->a", c, c)
-    # ties (e.g. symmetric clouds) go to the smallest |theta|
-    top = np.flatnonzero(score == score.max())
-    return float(thetas[top[np.argmin(np.abs(thetas[top]))]])
+    h = np.bincount(idx.ravel(), minlength=na * (nb + 2)).reshape(na, nb + 2)
+    hs = h[:, :-2] + 2 * h[:, 1:-1] + h[:, 2:]  # hs[:, k]: [1, 2, 1]-weighted band around bin k + 1
+    score = hs[:, lbin] + hs[:, rbin]  # (A, pairs)
+    flat = int(np.argmax(score))
+    # ties over angles: smallest |theta| (np.argmax takes the first of equal maxima)
+    a, k = divmod(flat, lbin.size)
+    best = score[a, k]
+    ties = np.flatnonzero(score.max(1) == best)
+    if ties.size > 1:
+        a = int(ties[np.argmin(np.abs(thetas[ties]))])
+        k = int(np.argmax(score[a]))
+    return float(thetas[a]), float(centres[lbin[k]]), float(centres[rbin[k]]), float(best)
 
 
 def kmeans_1d(u: np.ndarray, k: int, iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -386,14 +448,18 @@ def fit_line_tls(xy: np.ndarray) -> tuple[float, float]:
     return d, phi
 
 
-def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None:
+def fit_line_ransac(
+    xy: np.ndarray, params: RowDetectorParams, phi_ref: float | None = None
+) -> LineFit | None:
     """RANSAC (MSAC score) + TLS refit of one row line; None if under ``min_inliers`` inliers.
 
     All ``ransac_iterations`` hypotheses are scored at once: for hypothesis h through points
     ``p_i, p_j`` with normal ``n_h`` and offset ``c_h = n_h . p_i`` the residual matrix is
     ``R[k, h] = n_h . p_k - c_h`` (N x iterations, one matrix product of the homogeneous points
     ``[x, y, 1]`` with ``[n_h; -c_h]``); cost_h = ``sum_k min(R[k,h]^2, t^2)``.
-    Hypotheses with ``|phi_h| > max_row_angle_rad`` or coincident points are discarded.
+    Hypotheses with ``|phi_h| > max_row_angle_rad``, with ``|phi_h - phi_ref| > max_angle_deviation_rad``
+    (when a reference direction ``phi_ref`` is given), or through coincident points are discarded,
+    and so is a final line outside these limits.
     The fit covariance of (d, phi) is the first-order TLS one: ``var(phi) = s2 / sum (s_k - s_mean)^2``,
     ``var(d) = s2 / k + s_mean^2 var(phi)``, ``cov(d, phi) = -s_mean var(phi)`` with ``s`` the
     inliers' along-row coordinate and ``s2`` their residual variance.
@@ -404,7 +470,7 @@ def fit_line_ransac(xy: np.ndarray, params: RowDetectorParams) -> LineFit | None
     xyh = np.empty((xy.shape[0], 3))
     xyh[:, :2] = xy[:, :2]
     xyh[:, 2] = 1.0
-    return _ransac_h(xyh, params)
+    return _ransac_h(xyh, params, phi_ref)
 
 
 def _hypothesis_pairs(seed: int, iterations: int, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -422,7 +488,7 @@ def _hypothesis_pairs(seed: int, iterations: int, n: int) -> tuple[np.ndarray, n
     return hit
 
 
-def _ransac_h(xyh: np.ndarray, params: RowDetectorParams) -> LineFit | None:
+def _ransac_h(xyh: np.ndarray, params: RowDetectorParams, phi_ref: float | None = None) -> LineFit | None:
     """:func:`fit_line_ransac` on homogeneous points ``[x, y, 1]`` (N, 3)."""
     n = xyh.shape[0]
     if n < max(2, params.min_inliers):
@@ -436,6 +502,9 @@ def _ransac_h(xyh: np.ndarray, params: RowDetectorParams) -> LineFit | None:
     norm = np.sqrt(tx * tx + ty * ty)
     # |phi_h| <= amax  <=>  |t_y| <= tan(amax) |t_x|   (direction folded to forward)
     good = (norm > 1e-9) & (np.abs(ty) <= math.tan(params.max_row_angle_rad) * np.abs(tx))
+    if phi_ref is not None:
+        cr, sr = math.cos(phi_ref), math.sin(phi_ref)
+        good &= np.abs(ty * cr - tx * sr) <= math.tan(params.max_angle_deviation_rad) * np.abs(tx * cr + ty * sr)
     if not good.any():
         return None
     norm[~good] = 1.0
@@ -464,6 +533,8 @@ def _ransac_h(xyh: np.ndarray, params: RowDetectorParams) -> LineFit | None:
         sel = xyh[inl]
         d, phi, mx, my, k = _tls_from_moments(sel.T @ sel)
     if abs(phi) > params.max_row_angle_rad:
+        return None
+    if phi_ref is not None and abs(_fold_angle(phi - phi_ref)) > params.max_angle_deviation_rad:
         return None
     mom = sel.T @ sel
     sphi, cphi = math.sin(phi), math.cos(phi)
@@ -565,12 +636,8 @@ def _reference_lines(
         return left, (left[0] - width, left[1]), (left[0] - 0.5 * width, left[1]), True
     if right is not None:
         return (right[0] + width, right[1]), right, (right[0] + 0.5 * width, right[1]), True
-    phi0 = estimate_row_angle(pts, params)
-    return (half, phi0), (-half, phi0), (0.0, phi0), False
-
-
-def _lateral(pts: np.ndarray, phi: float) -> np.ndarray:
-    return pts[:, 1] * math.cos(phi) - pts[:, 0] * math.sin(phi)
+    phi0, dl, dr = estimate_corridor(pts, params)
+    return (dl, phi0), (dr, phi0), (0.5 * (dl + dr), phi0), False
 
 
 def _side_cluster(
@@ -618,8 +685,10 @@ def _detect_core(pts: np.ndarray, params: RowDetectorParams, prior, n_invalid: i
     is_left = uc > ref_c[0]
     is_right = ~is_left
     shared = ref_l[1] == ref_c[1] == ref_r[1]  # one lateral coordinate serves all three lines
-    left = _ransac_h(_side_cluster(xyh[is_left], ref_l, params, uc[is_left] if shared else None), params)
-    right = _ransac_h(_side_cluster(xyh[is_right], ref_r, params, uc[is_right] if shared else None), params)
+    left = _ransac_h(_side_cluster(xyh[is_left], ref_l, params, uc[is_left] if shared else None), params, ref_l[1])
+    right = _ransac_h(
+        _side_cluster(xyh[is_right], ref_r, params, uc[is_right] if shared else None), params, ref_r[1]
+    )
 
     det = RowDetection(
         left=left,
@@ -663,7 +732,7 @@ def detect_rows_from_points(
     Rows of ``xy`` with a non-finite coordinate are dropped and added to ``n_invalid_beams``;
     points outside ``max_range_m`` or the forward window are left out. ``prior``: expected lines
     (e.g. the tracker's state, or the previous :class:`RowDetection`) used for the split and the
-    spacing band; without it the row direction is searched (see :func:`estimate_row_angle`).
+    spacing band; without it the row direction is searched (see :func:`estimate_corridor`).
     Use this entry for point clouds on irregular bearings (no LaserScan grid).
     """
     params = params or RowDetectorParams()

@@ -3,9 +3,10 @@
 What is exported. The network's **raw head outputs**, not decoded boxes: the ONNX graph maps
 ``images`` float32 [B,3,S,S] (RGB, ``(v/255 - mean)/std`` with the ImageNet mean/std) to every tensor the
 PyTorch ``forward`` returns, under the same names: ``cls_logits`` [B,N,2] (column 0 = rice = label 1,
-column 1 = weed = label 2; apply a sigmoid for scores), ``bbox_regression`` [B,N,4] (box deltas relative
-to the anchors, decoded as in the model's ``postprocess``) and ``anchors`` [N,4] (xyxy, input pixels, a
-constant). Post-processing (sigmoid, per-class thresholds rice 0.25 / weed 0.15, box decoding, NMS at
+column 1 = weed = label 2; apply a sigmoid for scores) and ``bbox_regression`` [B,N,4] (box deltas
+relative to the anchors, decoded as in the model's ``postprocess``). The anchors [N,4] (xyxy, input
+pixels) are a constant of the input size and do not go into the graph; export writes them next to it as
+``<file>.anchors.npy`` for consumers outside AgriNav. Post-processing (sigmoid, per-class thresholds rice 0.25 / weed 0.15, box decoding, NMS at
 IoU 0.45, top 100) stays outside the graph: it is the model's own ``postprocess``, which
 ``agrinav detect`` / ``agrinav eval`` apply to the onnxruntime outputs
 (:func:`agrinav.perception.detect.load_onnx_detector`), so ONNX and PyTorch share one decoder. The
@@ -70,11 +71,12 @@ def _plain(size):
 
 
 def tensor_output_keys(model, size) -> list[str]:
+    """Forward outputs that go into the graph: batched tensors (the constant ``anchors`` stays outside)."""
     import torch
 
     with torch.no_grad():
         out = model.eval()(torch.zeros(1, 3, *_hw(size)))
-    return [k for k, v in out.items() if isinstance(v, torch.Tensor)]
+    return [k for k, v in out.items() if isinstance(v, torch.Tensor) and k != "anchors" and v.dim() >= 1]
 
 
 def onnx_meta(model, meta: dict, size: int, keys: list[str]) -> dict:
@@ -102,8 +104,7 @@ def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, op
     x = torch.zeros(1, 3, *_hw(size))
     with torch.no_grad():
         ref = model(x)
-    batched = [k for k in keys if ref[k].dim() >= 1 and ref[k].shape[0] == 1 and k != "anchors"]
-    dyn = {"images": {0: "batch"}, **{k: {0: "batch"} for k in batched}}
+    dyn = {"images": {0: "batch"}, **{k: {0: "batch"} for k in keys}}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -121,7 +122,15 @@ def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, op
     entry.key, entry.value = "agrinav", json.dumps(m)
     onnx.checker.check_model(proto)
     onnx.save(proto, str(path))
+    if isinstance(ref.get("anchors"), torch.Tensor):
+        np.save(anchors_path(path), ref["anchors"].detach().cpu().numpy().astype(np.float32))
     return m
+
+
+def anchors_path(onnx_path: str | Path) -> Path:
+    """``model.onnx`` -> ``model.anchors.npy``: the [N,4] xyxy anchors (input px) the deltas refer to."""
+    p = Path(onnx_path)
+    return p.with_name(p.stem + ".anchors.npy")
 
 
 def _check_inputs(size: int, n_random: int = 2, n_synthetic: int = 2, seed: int = 0) -> list[np.ndarray]:

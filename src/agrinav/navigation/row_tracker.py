@@ -1,0 +1,432 @@
+"""Per-row 2-state EKF (spec "LiDAR-IMU EKF Row Following"): each crop row tracked as x = [d, phi].
+
+State and sign convention (the same as :mod:`agrinav.navigation.rows` and
+:class:`agrinav.msgs.RowLine`, REP-103 base_link, x forward, y left): the row is the line
+``n . p = d`` with ``n = (-sin phi, cos phi)``; ``d`` is the *signed* perpendicular distance from
+base_link (m, + left: the left row has d > 0, the right row d < 0), ``phi`` the row direction
+relative to the heading (rad, + counter-clockwise).
+
+**Prediction** from wheel-odometry increments ``u = [dX, dY, dpsi]`` (the motion since the last
+prediction, expressed in the *previous* body frame: forward, left, yaw)::
+
+    d'   = d - dY cos(phi) + dX sin(phi)          (spec equation, verbatim)
+    phi' = phi - dpsi
+
+    F = df/dx = [[1, dY sin(phi) + dX cos(phi)],
+                 [0, 1                        ]]
+    G = df/du = [[sin(phi), -cos(phi),  0],
+                 [0,         0,        -1]]
+    P' = F P F^T + G M G^T + Q_row
+
+This is exact geometry, for the left and the right row alike: the new origin is ``p0 = (dX, dY)``
+in the old frame, so the distance to the line becomes ``d - n . p0 = d + dX sin(phi) - dY cos(phi)``,
+and rotating the frame by ``dpsi`` leaves the distance unchanged and turns the row direction by
+``-dpsi``. The spec's equation therefore agrees with REP-103 for both rows *because d is signed*;
+with an unsigned distance for the right row (``|d_R| = -d_R``) the dX and dY terms would flip sign
+for that row only. ``M = diag(s_t^2, s_t^2, s_r^2)`` is the odometry noise with
+``s_t = odom_translation_noise_frac * ds`` and
+``s_r = odom_rotation_noise_frac * |dpsi| + odom_rotation_noise_per_m_rad * ds`` (``ds = |(dX, dY)|``),
+and ``Q_row = diag(row_noise_d_m^2, row_noise_phi_rad^2) * ds`` is the row's own irregularity
+(a random walk per metre travelled).
+
+**Update** with a RANSAC line ``z = [d_meas, phi_meas]`` (H = I)::
+
+    y = z - x,   S = P + R,   m^2 = y^T S^-1 y   (rejected if m^2 > gate_mahalanobis_sq)
+    K = P S^-1,  x <- x + K y,  P <- (I - K) P (I - K)^T + K R K^T       (Joseph form)
+
+``R = diag(measurement_sigma_d_m^2, measurement_sigma_phi_rad^2)`` plus the line's own fit
+covariance when ``use_fit_covariance``. After ``max_gated_rejections`` consecutive gated-out
+measurements the row is re-initialised from the measurement (the track had locked onto something
+else). A row with no accepted measurement for more than ``max_prediction_s`` (stamp time) is
+reported lost (``tracked = False``) and the next measurement re-initialises it; in between the
+filter runs prediction-only through occlusions.
+
+Bad input (non-finite or implausibly large odometry increments, stamps going backwards, NaN lines)
+is rejected with a log line and leaves the state unchanged.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agrinav.config import check
+from agrinav.msgs.types import CropRowState, Header, RowLine
+from agrinav.navigation.rows import LineFit, RowDetection, RowPrior, centerline_from_lines
+
+logger = logging.getLogger("agrinav.navigation.row_tracker")
+
+__all__ = ["RowTrackerParams", "RowEkf", "RowTracker"]
+
+
+@dataclass
+class RowTrackerParams:
+    """Parameters of the per-row EKF (units in the comments)."""
+
+    row_noise_d_m: float = 0.02  # row lateral random walk per sqrt(metre) travelled (m / sqrt(m))
+    row_noise_phi_rad: float = 0.02  # row direction random walk per sqrt(metre) travelled (rad / sqrt(m))
+    odom_translation_noise_frac: float = 0.05  # std of dX, dY as a fraction of the step length (wheel slip)
+    odom_rotation_noise_frac: float = 0.05  # std of dpsi as a fraction of |dpsi|
+    odom_rotation_noise_per_m_rad: float = 0.005  # std of dpsi per metre travelled (heading drift, rad/m)
+    measurement_sigma_d_m: float = 0.03  # std of a RANSAC line's distance (m)
+    measurement_sigma_phi_rad: float = 0.02  # std of a RANSAC line's angle (rad)
+    use_fit_covariance: bool = True  # add the line fit's own covariance to R
+    gate_mahalanobis_sq: float = 13.82  # squared Mahalanobis gate on the innovation (chi2, 2 dof, 99.9 %)
+    max_gated_rejections: int = 5  # consecutive gated-out lines after which the row is re-initialised
+    max_prediction_s: float = 1.0  # prediction-only limit: no accepted line for longer -> row lost (s)
+    max_step_m: float = 2.0  # odometry increments longer than this are rejected as bad input (m)
+    max_step_rad: float = 1.0  # odometry yaw increments larger than this are rejected (rad)
+    default_row_width_m: float = 0.76  # width assumed for the centerline before both rows were seen (m)
+
+    def validate(self) -> None:
+        check(self.row_noise_d_m >= 0, "row_noise_d_m", "must be >= 0")
+        check(self.row_noise_phi_rad >= 0, "row_noise_phi_rad", "must be >= 0")
+        check(self.odom_translation_noise_frac >= 0, "odom_translation_noise_frac", "must be >= 0")
+        check(self.odom_rotation_noise_frac >= 0, "odom_rotation_noise_frac", "must be >= 0")
+        check(self.odom_rotation_noise_per_m_rad >= 0, "odom_rotation_noise_per_m_rad", "must be >= 0")
+        check(self.measurement_sigma_d_m > 0, "measurement_sigma_d_m", "must be > 0")
+        check(self.measurement_sigma_phi_rad > 0, "measurement_sigma_phi_rad", "must be > 0")
+        check(self.gate_mahalanobis_sq > 0, "gate_mahalanobis_sq", "must be > 0")
+        check(self.max_gated_rejections >= 1, "max_gated_rejections", "must be >= 1")
+        check(self.max_prediction_s > 0, "max_prediction_s", "must be > 0")
+        check(self.max_step_m > 0, "max_step_m", "must be > 0")
+        check(self.max_step_rad > 0, "max_step_rad", "must be > 0")
+        check(self.default_row_width_m > 0, "default_row_width_m", "must be > 0")
+
+
+def _symmetrize(p: np.ndarray) -> np.ndarray:
+    return 0.5 * (p + p.T)
+
+
+class RowEkf:
+    """EKF over one row line, state ``x = [d, phi]`` (see the module docstring for the equations)."""
+
+    def __init__(self, params: RowTrackerParams | None = None, name: str = "row"):
+        self.params = params or RowTrackerParams()
+        self.name = name
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = np.zeros(2)
+        self.P = np.eye(2)
+        self.initialized = False
+        self.t_meas = -math.inf  # stamp of the last accepted measurement (s)
+        self.t_now = -math.inf  # latest stamp seen (s)
+        self.rejections = 0  # consecutive gated-out measurements
+        self.accepted = 0
+        self.gated = 0
+
+    # ------------------------------------------------------------ status
+
+    @property
+    def time_since_measurement(self) -> float:
+        if not self.initialized or not math.isfinite(self.t_meas):
+            return math.inf
+        return max(0.0, self.t_now - self.t_meas)
+
+    @property
+    def tracked(self) -> bool:
+        return self.initialized and self.time_since_measurement <= self.params.max_prediction_s
+
+    @property
+    def lost(self) -> bool:
+        return not self.tracked
+
+    # ------------------------------------------------------------ models
+
+    @staticmethod
+    def motion(x: np.ndarray, dx: float, dy: float, dpsi: float) -> np.ndarray:
+        """The spec's row motion model ``f(x, u)``: ``[d - dY cos phi + dX sin phi, phi - dpsi]``."""
+        d, phi = float(x[0]), float(x[1])
+        return np.array([d - dy * math.cos(phi) + dx * math.sin(phi), phi - dpsi])
+
+    @staticmethod
+    def jacobian(x: np.ndarray, dx: float, dy: float) -> np.ndarray:
+        """``F = [[1, dY sin phi + dX cos phi], [0, 1]]``."""
+        phi = float(x[1])
+        return np.array([[1.0, dy * math.sin(phi) + dx * math.cos(phi)], [0.0, 1.0]])
+
+    def process_noise(self, dx: float, dy: float, dpsi: float) -> np.ndarray:
+        """``G M G^T + Q_row`` for one odometry increment."""
+        p = self.params
+        ds = math.hypot(dx, dy)
+        phi = float(self.x[1])
+        st = p.odom_translation_noise_frac * ds
+        sr = p.odom_rotation_noise_frac * abs(dpsi) + p.odom_rotation_noise_per_m_rad * ds
+        g = np.array([[math.sin(phi), -math.cos(phi), 0.0], [0.0, 0.0, -1.0]])
+        m = np.diag([st * st, st * st, sr * sr])
+        q_row = np.diag([p.row_noise_d_m**2 * ds, p.row_noise_phi_rad**2 * ds])
+        return g @ m @ g.T + q_row
+
+    def measurement_noise(self, line: LineFit | None = None) -> np.ndarray:
+        p = self.params
+        r = np.diag([p.measurement_sigma_d_m**2, p.measurement_sigma_phi_rad**2])
+        if p.use_fit_covariance and line is not None:
+            c = np.asarray(line.covariance, dtype=float)
+            if c.shape == (2, 2) and np.isfinite(c).all():
+                r = r + _symmetrize(c)
+        return r
+
+    # ------------------------------------------------------------ steps
+
+    def initialize(self, z, R: np.ndarray, t: float) -> None:
+        self.x = np.array([float(z[0]), float(z[1])])
+        self.P = _symmetrize(np.array(R, dtype=float))
+        self.initialized = True
+        self.t_meas = t
+        self.t_now = max(self.t_now, t)
+        self.rejections = 0
+
+    def predict(self, dx: float, dy: float, dpsi: float) -> bool:
+        """Propagate through one odometry increment. Returns False (state unchanged) on bad input."""
+        try:
+            dx, dy, dpsi = float(dx), float(dy), float(dpsi)
+        except (TypeError, ValueError):
+            logger.warning("%s: non-numeric odometry increment rejected", self.name)
+            return False
+        if not (math.isfinite(dx) and math.isfinite(dy) and math.isfinite(dpsi)):
+            logger.warning("%s: non-finite odometry increment (%r, %r, %r) rejected", self.name, dx, dy, dpsi)
+            return False
+        if math.hypot(dx, dy) > self.params.max_step_m or abs(dpsi) > self.params.max_step_rad:
+            logger.warning("%s: implausible odometry increment (%.3f, %.3f, %.3f) rejected", self.name, dx, dy, dpsi)
+            return False
+        if not self.initialized:
+            return True
+        F = self.jacobian(self.x, dx, dy)
+        Q = self.process_noise(dx, dy, dpsi)
+        self.x = self.motion(self.x, dx, dy, dpsi)
+        self.P = _symmetrize(F @ self.P @ F.T + Q)
+        return True
+
+    def advance_time(self, t: float) -> bool:
+        """Note the stamp ``t`` without a measurement (prediction-only). False if t is bad."""
+        if not self._check_stamp(t):
+            return False
+        self.t_now = max(self.t_now, t)
+        return True
+
+    def _check_stamp(self, t: float) -> bool:
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            logger.warning("%s: non-numeric stamp rejected", self.name)
+            return False
+        if not math.isfinite(t):
+            logger.warning("%s: non-finite stamp %r rejected", self.name, t)
+            return False
+        if t < self.t_now - 1e-9:
+            logger.warning("%s: stamp %.6f before the last one %.6f rejected", self.name, t, self.t_now)
+            return False
+        return True
+
+    def update(self, z, t: float, R: np.ndarray | None = None, line: LineFit | None = None) -> bool:
+        """Fuse a measured line ``z = [d, phi]`` at stamp ``t``. Returns whether it was accepted.
+
+        ``R`` defaults to :meth:`measurement_noise` of ``line``. A lost or uninitialised row is
+        (re-)initialised from the measurement without gating.
+        """
+        if not self._check_stamp(t):
+            return False
+        t = float(t)
+        try:
+            z = np.array([float(z[0]), float(z[1])])
+        except (TypeError, ValueError, IndexError):
+            logger.warning("%s: malformed measurement rejected", self.name)
+            return False
+        if not np.isfinite(z).all() or abs(z[1]) >= math.pi / 2:
+            logger.warning("%s: measurement %s rejected (non-finite or |phi| >= pi/2)", self.name, z)
+            return False
+        R = self.measurement_noise(line) if R is None else np.asarray(R, dtype=float)
+        if R.shape != (2, 2) or not np.isfinite(R).all():
+            logger.warning("%s: measurement covariance rejected", self.name)
+            return False
+        if not self.initialized or self.lost_at(t):
+            self.initialize(z, R, t)
+            self.accepted += 1
+            return True
+        self.t_now = max(self.t_now, t)
+        y = z - self.x
+        S = self.P + R
+        try:
+            S_inv = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            logger.warning("%s: singular innovation covariance; measurement rejected", self.name)
+            return False
+        m2 = float(y @ S_inv @ y)
+        if not m2 <= self.params.gate_mahalanobis_sq:
+            self.rejections += 1
+            self.gated += 1
+            if self.rejections >= self.params.max_gated_rejections:
+                logger.warning(
+                    "%s: %d consecutive measurements gated out (m2 %.1f); re-initialising", self.name, self.rejections, m2
+                )
+                self.initialize(z, R, t)
+                self.accepted += 1
+                return True
+            logger.info("%s: measurement gated out (m2 %.1f > %.1f)", self.name, m2, self.params.gate_mahalanobis_sq)
+            return False
+        K = self.P @ S_inv
+        IK = np.eye(2) - K
+        self.x = self.x + K @ y
+        self.P = _symmetrize(IK @ self.P @ IK.T + K @ R @ K.T)
+        self.t_meas = t
+        self.rejections = 0
+        self.accepted += 1
+        return True
+
+    def lost_at(self, t: float) -> bool:
+        """Whether the row counts as lost at stamp ``t``."""
+        if not self.initialized or not math.isfinite(self.t_meas):
+            return True
+        return (t - self.t_meas) > self.params.max_prediction_s
+
+    def row_line(self, detected: bool = False, inliers: int = 0) -> RowLine:
+        """The state as an :class:`agrinav.msgs.RowLine`."""
+        return RowLine(
+            distance=float(self.x[0]),
+            angle=float(self.x[1]),
+            covariance=self.P.reshape(4).copy(),
+            detected=bool(detected),
+            tracked=self.tracked,
+            inliers=int(inliers),
+            time_since_measurement=self.time_since_measurement,
+        )
+
+
+class RowTracker:
+    """Left and right :class:`RowEkf` fed by :class:`~agrinav.navigation.rows.RowDetection` s.
+
+    Per scan: ``predict(dX, dY, dpsi)`` with the odometry since the previous scan, then
+    ``update(detection, t)``. ``prior()`` gives the detector its expected lines for the next scan.
+    """
+
+    def __init__(self, params: RowTrackerParams | None = None):
+        self.params = params or RowTrackerParams()
+        self.left = RowEkf(self.params, "left row")
+        self.right = RowEkf(self.params, "right row")
+        self.last_detection: RowDetection | None = None
+        self.row_width = self.params.default_row_width_m  # last measured width (m)
+        self.t_now = -math.inf
+
+    def reset(self) -> None:
+        self.left.reset()
+        self.right.reset()
+        self.last_detection = None
+        self.row_width = self.params.default_row_width_m
+        self.t_now = -math.inf
+
+    def predict(self, dx: float, dy: float, dpsi: float) -> bool:
+        """Propagate both rows through one odometry increment (previous body frame)."""
+        vals = (dx, dy, dpsi)
+        try:
+            ok = all(math.isfinite(float(v)) for v in vals)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            logger.warning("row tracker: bad odometry increment %r rejected", vals)
+            return False
+        a = self.left.predict(dx, dy, dpsi)
+        b = self.right.predict(dx, dy, dpsi)
+        return a and b
+
+    def update(self, detection: RowDetection | None, t: float) -> tuple[bool, bool]:
+        """Fuse one scan's detection at stamp ``t``: (left accepted, right accepted).
+
+        A side without a line runs prediction-only. A bad stamp (non-finite, or earlier than the
+        last one) rejects the whole update and leaves the state unchanged.
+        """
+        try:
+            tf = float(t)
+        except (TypeError, ValueError):
+            tf = math.nan
+        if not math.isfinite(tf) or tf < self.t_now - 1e-9:
+            logger.warning("row tracker: stamp %r rejected (last %.6f)", t, self.t_now)
+            return False, False
+        self.t_now = tf
+        self.last_detection = detection
+        out = []
+        for ekf, side in ((self.left, "left"), (self.right, "right")):
+            line = getattr(detection, side, None) if detection is not None else None
+            if line is None:
+                ekf.advance_time(tf)
+                out.append(False)
+            else:
+                accepted = ekf.update((line.d, line.phi), tf, line=line)
+                if not accepted:
+                    ekf.advance_time(tf)
+                out.append(accepted)
+        if (
+            detection is not None
+            and detection.left is not None
+            and detection.right is not None
+            and out[0]
+            and out[1]
+            and math.isfinite(detection.row_width)
+            and detection.row_width > 0
+        ):
+            self.row_width = float(detection.row_width)
+        return out[0], out[1]
+
+    # ------------------------------------------------------------ outputs
+
+    def _side_line(self, ekf: RowEkf, side: str) -> RowLine:
+        det = self.last_detection
+        line = getattr(det, side, None) if det is not None else None
+        return ekf.row_line(detected=line is not None, inliers=line.inliers if line is not None else 0)
+
+    def left_line(self) -> RowLine:
+        return self._side_line(self.left, "left")
+
+    def right_line(self) -> RowLine:
+        return self._side_line(self.right, "right")
+
+    def centerline(self) -> tuple[float, float, float] | None:
+        """(offset, angle, width) of the tracked corridor, or None when neither row is tracked.
+
+        Both rows tracked: the bisector (:func:`~agrinav.navigation.rows.centerline_from_lines`);
+        one row: that row shifted by half the last measured width toward the corridor.
+        """
+        lt, rt = self.left.tracked, self.right.tracked
+        if lt and rt:
+            return centerline_from_lines(self.left.x[0], self.left.x[1], self.right.x[0], self.right.x[1])
+        if lt:
+            return float(self.left.x[0]) - 0.5 * self.row_width, float(self.left.x[1]), self.row_width
+        if rt:
+            return float(self.right.x[0]) + 0.5 * self.row_width, float(self.right.x[1]), self.row_width
+        return None
+
+    def prior(self) -> RowPrior | None:
+        """The tracked lines as a :class:`~agrinav.navigation.rows.RowPrior` for the next scan."""
+        left = (float(self.left.x[0]), float(self.left.x[1])) if self.left.tracked else None
+        right = (float(self.right.x[0]), float(self.right.x[1])) if self.right.tracked else None
+        if left is None and right is None:
+            return None
+        return RowPrior(left, right, self.row_width)
+
+    @property
+    def lost(self) -> bool:
+        """No usable corridor: neither row is tracked."""
+        return not (self.left.tracked or self.right.tracked)
+
+    def crop_row_state(self, stamp: float | None = None, frame_id: str = "base_link") -> CropRowState:
+        """The tracker as an :class:`agrinav.msgs.CropRowState`.
+
+        ``confidence`` is the last detection's (:func:`~agrinav.navigation.rows.row_confidence`),
+        0 when lost; ``lost`` is True when neither row is tracked.
+        """
+        cl = self.centerline()
+        det = self.last_detection
+        conf = float(det.confidence) if (det is not None and cl is not None) else 0.0
+        st = CropRowState(
+            header=Header(stamp=float(self.t_now if stamp is None else stamp), frame_id=frame_id),
+            left=self.left_line(),
+            right=self.right_line(),
+            confidence=conf,
+            lost=cl is None,
+        )
+        if cl is not None:
+            st.centerline_offset, st.centerline_angle, st.row_width = (float(v) for v in cl)
+        return st

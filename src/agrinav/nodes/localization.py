@@ -1,0 +1,96 @@
+"""ekf_localization node (with the gnss_outage_bridge core): CVTR EKF over /imu, /odom and /fix.
+
+Subscribes ``/imu`` (absolute yaw + yaw rate), ``/odom`` (body twist) and ``/fix`` (NavSatFix,
+converted to the local ENU "map" frame about ``frame``'s datum); publishes
+``/localization/pose`` (PoseWithCovarianceStamped in ``map``) after every IMU sample and
+``/gnss/status`` at ``status_rate_hz`` and on every change. Every input is validated here and in the
+cores: a NaN, an absurd covariance or a stamp going backwards is rejected with a log line and
+leaves the filter untouched.
+"""
+
+from __future__ import annotations
+
+import math
+
+from agrinav.geo import LocalFrame
+from agrinav.msgs import GnssStatus, Header, Imu, NavSatFix, Odometry, PoseWithCovarianceStamped
+from agrinav.msgs import quaternion_from_yaw, topics, yaw_from_quaternion
+from agrinav.navigation.gnss import GnssMonitorParams, GnssOutageBridge
+from agrinav.navigation.localization import CvtrEkf, LocalizationParams, gnss_noise, imu_noise, odom_noise
+from agrinav.runtime.node import Node
+
+
+class LocalizationNode(Node):
+    def __init__(self, params: LocalizationParams | None = None, monitor: GnssMonitorParams | None = None,
+                 frame: LocalFrame | None = None, status_rate_hz: float = 10.0):
+        super().__init__("ekf_localization")
+        self.params = params or LocalizationParams()
+        self.bridge = GnssOutageBridge(CvtrEkf(self.params), monitor)
+        self.frame = frame  # None: the datum is the first valid fix
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE)
+        self.pub_status = self.create_publisher(GnssStatus, topics.GNSS_STATUS)
+        self.create_subscription(Imu, topics.IMU, self.on_imu)
+        self.create_subscription(Odometry, topics.ODOM, self.on_odom)
+        self.create_subscription(NavSatFix, topics.FIX, self.on_fix)
+        self._status_period = 1.0 / status_rate_hz
+        self._last_status_t = -math.inf
+        self._last_status = None
+        self.fix_log: list[tuple[float, float, float, int]] = []  # (t, east, north, accepted)
+
+    @property
+    def ekf(self) -> CvtrEkf:
+        return self.bridge.ekf
+
+    # -- inputs
+    def on_imu(self, msg: Imu) -> None:
+        t = msg.header.stamp
+        q = msg.orientation
+        yaw = yaw_from_quaternion(q) if msg.orientation_covariance[0] != -1.0 else None
+        R = imu_noise(self.params, msg.orientation_covariance, msg.angular_velocity_covariance)
+        self.bridge.imu(t, yaw, msg.angular_velocity.z, R)
+        self._publish(t)
+
+    def on_odom(self, msg: Odometry) -> None:
+        tw = msg.twist.twist
+        R = odom_noise(self.params, msg.twist.covariance, True)
+        self.bridge.odom(msg.header.stamp, tw.linear.x, tw.linear.y, tw.angular.z, R)
+
+    def on_fix(self, msg: NavSatFix) -> None:
+        t = msg.header.stamp
+        if msg.status < NavSatFix.STATUS_FIX:
+            self.logger.info("fix at t=%.3f has status NO_FIX: not used", t)
+            self.bridge.tick(t)
+            return
+        if not all(math.isfinite(v) for v in (msg.latitude, msg.longitude)) or abs(msg.latitude) > 90 or abs(
+                msg.longitude) > 180:
+            self.logger.warning("fix at t=%.3f rejected: latitude/longitude %r/%r invalid", t, msg.latitude,
+                                msg.longitude)
+            self.bridge.monitor.on_fix(t, False)
+            return
+        if self.frame is None:
+            self.frame = LocalFrame(msg.latitude, msg.longitude, msg.altitude if math.isfinite(msg.altitude) else 0.0)
+            self.logger.info("map datum set from the first fix: %.7f, %.7f", msg.latitude, msg.longitude)
+        e, n, _u = self.frame.to_enu(msg.latitude, msg.longitude, msg.altitude if math.isfinite(msg.altitude) else 0.0)
+        R = gnss_noise(self.params, msg.position_covariance, msg.position_covariance_type)
+        res = self.bridge.fix(t, e, n, R)
+        self.fix_log.append((t, e, n, int(bool(res.accepted))))
+        if not res.accepted:
+            self.logger.info("fix at t=%.3f not fused: %s", t, res.reason)
+
+    # -- outputs
+    def _publish(self, t: float) -> None:
+        ekf = self.ekf
+        if ekf.t is None:
+            return
+        x = ekf.state
+        msg = PoseWithCovarianceStamped(header=Header(ekf.t, "map"))
+        p = msg.pose.pose
+        p.position.x, p.position.y = float(x[0]), float(x[1])
+        p.orientation = quaternion_from_yaw(float(x[2]))
+        msg.pose.covariance = ekf.pose_covariance_ros()
+        self.pub_pose.publish(msg)
+        status = self.bridge.status
+        if t - self._last_status_t >= self._status_period - 1e-9 or status != self._last_status:
+            self._last_status_t = t
+            self._last_status = status
+            self.pub_status.publish(self.bridge.monitor.status_message(t, "map"))

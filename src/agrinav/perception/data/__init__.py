@@ -1,0 +1,88 @@
+"""Detection data: readers (VOC, COCO, CWFID), synthetic paddy images, splits, augmentation, torch glue.
+
+Contract (see also docs/DATASETS.md): labels 1 = rice (protected crop), 2 = weed; boxes
+[x1, y1, x2, y2] float pixels, origin top-left; images H x W x 3 uint8 RGB.
+
+``open_dataset(spec)`` spec strings:
+  ``voc:PATH``                      consolidated images/ + annotations/, a mixed folder, or a zip/tar
+  ``coco:PATH``                     a COCO json, or a folder with annotations.json + images
+  ``cwfid:PATH[:train|test]``       CWFID (image 28 in test only: 39 train / 21 test)
+  ``synthetic:SEED:COUNT[:SIZE[:VIEW]]``  synthetic paddy images (VIEW top|oblique|mixed)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .sample import (CLASS_NAMES, IMAGENET_MEAN, IMAGENET_STD, LIGHTWEIGHT_CPU_SIZE, LIGHTWEIGHT_GPU_SIZE, RICE,
+                     WEED, WEEDDET_SIZE, DatasetError, DetectionDataset, DropReport, Sample, default_label,
+                     map_class, merge)
+from .voc import ConsolidateReport, ReadParams, consolidate, parse_voc_xml, read_voc, write_voc
+from .coco import read_coco, write_coco
+from .cwfid import CWFID_CITATION, cwfid_split, read_cwfid
+from .splits import split_dataset, split_indices
+from .stats import dataset_stats, save_stats, stats_table
+
+__all__ = [
+    "CLASS_NAMES", "IMAGENET_MEAN", "IMAGENET_STD", "WEEDDET_SIZE", "LIGHTWEIGHT_CPU_SIZE", "LIGHTWEIGHT_GPU_SIZE",
+    "RICE", "WEED", "DatasetError", "DetectionDataset", "DropReport", "Sample", "default_label", "map_class",
+    "merge", "ConsolidateReport", "ReadParams", "consolidate", "parse_voc_xml", "read_voc", "write_voc",
+    "read_coco", "write_coco", "CWFID_CITATION", "cwfid_split", "read_cwfid", "split_dataset", "split_indices",
+    "dataset_stats", "save_stats", "stats_table", "open_dataset", "TorchDetectionDataset", "collate",
+    "oversample_sampler", "AugmentParams", "build_transforms", "SyntheticPaddyParams", "generate",
+]
+
+
+def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = None,
+                 params: ReadParams | None = None) -> DetectionDataset:
+    """Open a dataset from a spec string (see the module docstring). Errors are DatasetError."""
+    if not isinstance(spec, str) or ":" not in spec:
+        raise DatasetError(None, f"dataset spec {spec!r} must look like voc:PATH, coco:PATH, "
+                                 f"cwfid:PATH[:train|test] or synthetic:SEED:COUNT[:SIZE]")
+    kind, rest = spec.split(":", 1)
+    kind = kind.strip().lower()
+    if kind == "voc":
+        return read_voc(rest, class_map=class_map, skip_bad=skip_bad, params=params, name=spec)
+    if kind == "coco":
+        return read_coco(rest, class_map=class_map, skip_bad=skip_bad, params=params, name=spec)
+    if kind == "cwfid":
+        split = None
+        path = rest
+        head, _, tail = rest.rpartition(":")
+        if head and tail in ("train", "test", "all"):
+            path, split = head, (None if tail == "all" else tail)
+        ds = read_cwfid(path, split=split, skip_bad=skip_bad, params=params)
+        ds.name = spec
+        return ds
+    if kind == "synthetic":
+        from .synthetic import generate
+
+        parts = rest.split(":")
+        try:
+            seed, count = int(parts[0]), int(parts[1])
+            size = int(parts[2]) if len(parts) > 2 and parts[2] else 256
+        except (ValueError, IndexError):
+            raise DatasetError(None, f"synthetic spec {spec!r} must be synthetic:SEED:COUNT[:SIZE[:VIEW]]") from None
+        view = parts[3] if len(parts) > 3 else "mixed"
+        if view not in ("top", "oblique", "mixed"):
+            raise DatasetError(None, f"synthetic view {view!r} must be top, oblique or mixed")
+        ds = generate(seed, count, size=size, view=view)
+        ds.name = spec
+        return ds
+    raise DatasetError(None, f"unknown dataset kind {kind!r} in {spec!r} (voc, coco, cwfid, synthetic)")
+
+
+def __getattr__(name):  # torch-dependent parts load lazily (importing torch costs ~1 s)
+    if name in ("TorchDetectionDataset", "collate", "oversample_sampler", "sample_weights"):
+        from . import torch_dataset
+
+        return getattr(torch_dataset, name)
+    if name in ("AugmentParams", "build_transforms", "CLAHE", "Shift", "RandomShift"):
+        from . import augment
+
+        return getattr(augment, name)
+    if name in ("SyntheticPaddyParams", "generate", "save_mosaic", "render_image"):
+        from . import synthetic
+
+        return getattr(synthetic, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,174 @@
+"""Detector models: shapes, parameter counts, config rebuild, checkpoints, post-processing, overfit."""
+
+import math
+
+import pytest
+import torch
+from torchvision.ops import box_iou
+
+from agrinav.config import ConfigError
+from agrinav.perception import models
+from agrinav.perception.models import build_model, load_model, save_model
+from agrinav.perception.models.box_coder import BoxCoder
+from agrinav.perception.models.postprocess import postprocess_detections
+
+torch.set_num_threads(2)
+
+# measured with agrinav.perception.models.parameter_table() (2 class columns)
+EXPECTED_PARAMS = {"weeddet": 26_429_254, "lightweight": 10_381_078, "lightweight_ds": 1_674_454,
+                   "retinanet": 32_221_814}
+
+
+@pytest.fixture(scope="module")
+def built():
+    torch.manual_seed(0)
+    return {name: build_model(name).eval() for name in models.MODEL_NAMES}
+
+
+def _expected_anchors(name: str, size: int) -> int:
+    if name == "retinanet":  # P3-P7, torchvision's stride-2 convs: ceil halvings
+        n, s = 0, math.ceil(size / 8)
+        for _ in range(5):
+            n += s * s
+            s = math.ceil(s / 2)
+        return 9 * n
+    return 9 * sum(math.ceil(size / s) ** 2 for s in (8, 16, 32))
+
+
+@pytest.mark.parametrize("size", [192, 256])
+@pytest.mark.parametrize("name", models.MODEL_NAMES)
+def test_output_shapes(built, name, size):
+    m = built[name]
+    with torch.no_grad():
+        out = m(torch.randn(2, 3, size, size))
+    n = _expected_anchors(name, size)
+    assert out["cls_logits"].shape == (2, n, 2)
+    assert out["bbox_regression"].shape == (2, n, 4)
+    assert out["anchors"].shape == (n, 4)
+    assert tuple(out["image_size"]) == (size, size)
+    dets = m.postprocess(out)
+    assert len(dets) == 2
+    for d in dets:
+        assert d["boxes"].shape[1] == 4 and d["labels"].dtype == torch.int64
+        assert set(d["labels"].tolist()) <= {1, 2}
+        assert d["scores"].numel() == 0 or (0 <= float(d["scores"].min()) and float(d["scores"].max()) <= 1)
+
+
+def test_parameter_counts(built):
+    for name, expected in EXPECTED_PARAMS.items():
+        assert sum(p.numel() for p in built[name].parameters()) == expected, name
+    # the spec's "1.68 M" is met only by the separable layout
+    assert abs(EXPECTED_PARAMS["lightweight_ds"] - 1.68e6) <= 0.05 * 1.68e6
+    assert EXPECTED_PARAMS["lightweight"] > 3 * 1.68e6
+    # even one 3x3 conv per stage is far above 1.68 M
+    assert sum(p.numel() for p in build_model("lightweight", convs_per_stage=1).parameters()) == 7_236_438
+    table = models.parameter_table(("lightweight_ds",))
+    assert table[0]["total"] == EXPECTED_PARAMS["lightweight_ds"]
+    assert table[0]["backbone"] + table[0]["fpn"] + table[0]["head"] == table[0]["total"]
+
+
+def test_config_rebuilds_same_model(built):
+    for name in ("weeddet", "lightweight_ds", "retinanet"):
+        m = built[name]
+        twin = build_model(m.name, **m.config)
+        assert twin.config == m.config
+        assert list(twin.state_dict()) == list(m.state_dict())
+
+
+def test_options_override_and_validate():
+    m = build_model("lightweight", input_size=256, anchor_sizes=[16, 32, 64], cls_loss="focal")
+    assert m.config["input_size"] == 256 and m.config["cls_loss"] == "focal"
+    assert m.anchor_generator.params.level_sizes() == [(16.0, 32.0, 64.0)] * 3
+    with pytest.raises(ConfigError) as e:
+        build_model("lightweight", no_such_option=1)
+    assert e.value.key == "no_such_option"
+    with pytest.raises(ConfigError) as e:
+        build_model("weeddet", cls_loss="hinge")
+    assert e.value.key == "cls_loss"
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("yolo")
+
+
+def test_save_load_round_trip(built, tmp_path):
+    m = built["lightweight_ds"]
+    path = save_model(m, tmp_path / "m.pt", {"epochs": 3, "recipe": {"lr": 5e-4}, "path": tmp_path})
+    raw = torch.load(path, weights_only=True)  # plain state_dict + meta
+    assert raw["name"] == "lightweight_ds" and "state_dict" in raw
+    m2, meta = load_model(path)
+    assert meta["epochs"] == 3 and meta["recipe"] == {"lr": 5e-4}
+    assert meta["class_names"] == {1: "rice", 2: "weed"} and meta["input_size"] == 256
+    assert not m2.training
+    x = torch.randn(1, 3, 128, 128)
+    with torch.no_grad():
+        torch.testing.assert_close(m2(x)["cls_logits"], m(x)["cls_logits"])
+
+
+def test_load_errors(tmp_path, monkeypatch):
+    monkeypatch.setattr(models, "BUNDLED_PATH", tmp_path / "weights" / "bundled.pt")
+    with pytest.raises(models.ModelError, match="bundled detector weights not found at .*bundled.pt"):
+        load_model("bundled")
+    with pytest.raises(models.ModelError, match="no such checkpoint"):
+        load_model(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(models.ModelError, match="cannot read"):
+        load_model(bad)
+    with pytest.raises(TypeError, match="meta.obj"):
+        save_model(build_model("lightweight_ds"), tmp_path / "x.pt", {"obj": object()})
+
+
+def _logit(p):
+    return math.log(p / (1 - p))
+
+
+def test_postprocess_per_class_thresholds_and_nms():
+    neg = -20.0
+    anchors = torch.tensor([[0.0, 0, 20, 20],  # rice at 0.2: below tau_rice 0.25 -> dropped
+                            [40.0, 0, 60, 20],  # weed at 0.2: above tau_weed 0.15 -> kept
+                            [80.0, 0, 100, 20],  # weed 0.9
+                            [81.0, 0, 101, 20],  # weed 0.8, IoU 0.9 with the previous -> suppressed
+                            [80.0, 1, 100, 21],  # rice 0.7 on the same spot -> kept (class-wise NMS)
+                            [-10.0, -10, 10, 10]])  # rice 0.95, clipped to the image
+    logits = torch.full((1, 6, 2), neg)
+    logits[0, 0, 0] = _logit(0.2)
+    logits[0, 1, 1] = _logit(0.2)
+    logits[0, 2, 1] = _logit(0.9)
+    logits[0, 3, 1] = _logit(0.8)
+    logits[0, 4, 0] = _logit(0.7)
+    logits[0, 5, 0] = _logit(0.95)
+    d = postprocess_detections(logits, torch.zeros(1, 6, 4), anchors, (64, 128), BoxCoder())[0]
+    assert d["labels"].tolist() == [1, 2, 1, 2]
+    torch.testing.assert_close(d["scores"], torch.tensor([0.95, 0.9, 0.7, 0.2]))
+    torch.testing.assert_close(d["boxes"][0], torch.tensor([0.0, 0.0, 10.0, 10.0]))
+    torch.testing.assert_close(d["boxes"][3], anchors[1])
+    # a single threshold and max_detections
+    d = postprocess_detections(logits, torch.zeros(1, 6, 4), anchors, (64, 128), BoxCoder(),
+                               score_thresholds=0.5, max_detections=2)[0]
+    assert d["scores"].tolist() == pytest.approx([0.95, 0.9])
+
+
+def test_overfit_one_image_lightweight_ds():
+    torch.manual_seed(0)
+    m = build_model("lightweight_ds", input_size=128)
+    img = torch.randn(1, 3, 128, 128, generator=torch.Generator().manual_seed(0))
+    boxes = torch.tensor([[10.0, 12, 50, 60], [70, 20, 100, 44], [30, 80, 60, 118]])
+    labels = torch.tensor([1, 2, 2])
+    targets = [{"boxes": boxes, "labels": labels}]
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    history = []
+    for _ in range(60):
+        losses = m.loss(m(img), targets)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        history.append(float(losses["loss"].detach()))
+    assert history[-1] < 0.2 * history[0]
+    # refresh BatchNorm running statistics for the final weights, then detect in eval mode
+    with torch.no_grad():
+        for _ in range(30):
+            m(img)
+    det = m.predict(img)[0]
+    iou = box_iou(boxes, det["boxes"])
+    for g in range(3):
+        hit = (iou[g] > 0.5) & (det["labels"] == labels[g])
+        assert hit.any(), f"gt box {g} not detected"
