@@ -216,6 +216,17 @@ def test_large_heading_found_without_prior_and_with_prior():
     assert det3.used_prior and det3.right.d == pytest.approx(det.right.d, abs=1e-9)
 
 
+def test_wrong_prior_falls_back_to_prior_free():
+    xy = corridor_points(0.38, -0.38, 0.0)
+    wrong = RowPrior((1.14, 0.0), (0.38, 0.0))  # one row spacing to the left: the left band is empty
+    det = detect_rows_from_points(xy, prior=wrong)
+    assert not det.used_prior
+    assert det.left.d == pytest.approx(0.38, abs=1e-9) and det.right.d == pytest.approx(-0.38, abs=1e-9)
+    stuck = detect_rows_from_points(xy, RowDetectorParams(prior_fallback=False), prior=wrong)
+    assert stuck.used_prior and stuck.left is None
+    assert stuck.right.d == pytest.approx(0.38, abs=1e-9)  # the real left row, taken for the right one
+
+
 def test_estimate_corridor_finds_direction_and_rows():
     phi = 0.2
     xy = corridor_points(0.30, -0.45, phi, n=200)

@@ -63,30 +63,23 @@ class Recorder:
         ex.tap(topics.CROP_ROW_STATE, self.on_rows)
         ex.tap(topics.ROW_CENTERLINE, self.on_centerline)
         ex.tap(topics.CMD_VEL, self.on_cmd)
-        self._dist = 0.0
-        self._last_xy: tuple[float, float] | None = None
+        ex.tap(topics.GROUND_TRUTH, self.on_truth)
 
     def _add(self, **kv) -> None:
         for k, v in kv.items():
             self.s.setdefault(k, []).append(v)
 
-    def _truth(self, t: float):
-        gt = self.world.ground_truth(t)
-        p = gt.pose.pose
-        return p.position.x, p.position.y, yaw_from_quaternion(p.orientation)
+    def on_truth(self, msg) -> None:
+        p = msg.pose.pose
+        self._add(**{"gt.t": msg.header.stamp, "gt.x": p.position.x, "gt.y": p.position.y,
+                     "gt.yaw": yaw_from_quaternion(p.orientation)})
 
     def on_pose(self, msg) -> None:
-        t = msg.header.stamp
         p = msg.pose.pose
         c = msg.pose.covariance
-        tx, ty, tyaw = self._truth(t)
-        if self._last_xy is not None:
-            self._dist += math.hypot(tx - self._last_xy[0], ty - self._last_xy[1])
-        self._last_xy = (tx, ty)
-        self._add(**{"pose.t": t, "pose.x": p.position.x, "pose.y": p.position.y,
+        self._add(**{"pose.t": msg.header.stamp, "pose.x": p.position.x, "pose.y": p.position.y,
                      "pose.yaw": yaw_from_quaternion(p.orientation), "pose.var_x": c[0], "pose.var_y": c[7],
-                     "pose.cov_xy": c[1], "pose.var_yaw": c[35], "truth.x": tx, "truth.y": ty, "truth.yaw": tyaw,
-                     "truth.distance": self._dist})
+                     "pose.cov_xy": c[1], "pose.var_yaw": c[35]})
 
     def on_gnss(self, msg) -> None:
         self._add(**{"gnss.t": msg.header.stamp, "gnss.status": msg.status,
@@ -99,19 +92,30 @@ class Recorder:
                      "rows.lost": int(msg.lost)})
 
     def on_centerline(self, msg) -> None:
-        t = msg.header.stamp
-        tx, ty, tyaw = self._truth(t)
-        off, heading = self.world.field.corridor_offset(tx, ty)
-        self._add(**{"cl.t": t, "cl.lateral_offset": msg.lateral_offset, "cl.heading_error": msg.heading_error,
-                     "cl.row_width": msg.row_width, "cl.valid": int(msg.valid),
-                     "cl.true_cross_track": float(off),
-                     "cl.true_heading_error": math.atan2(math.sin(tyaw - heading), math.cos(tyaw - heading))})
+        self._add(**{"cl.t": msg.header.stamp, "cl.lateral_offset": msg.lateral_offset,
+                     "cl.heading_error": msg.heading_error, "cl.row_width": msg.row_width,
+                     "cl.valid": int(msg.valid)})
 
     def on_cmd(self, msg) -> None:
         self._add(**{"cmd.t": self.ex.now(), "cmd.v": msg.linear.x, "cmd.w": msg.angular.z})
 
     def series(self, loc_node: LocalizationNode) -> dict[str, np.ndarray]:
         out = {k: np.asarray(v, dtype=float) for k, v in self.s.items()}
+        # ground truth (published at the simulator's truth rate) interpolated at the pose and
+        # centerline stamps; yaw is unwrapped first
+        gt_t, gt_yaw = out.pop("gt.t"), np.unwrap(out.pop("gt.yaw"))
+        gt_x, gt_y = out.pop("gt.x"), out.pop("gt.y")
+        t = out["pose.t"]
+        out["truth.x"], out["truth.y"] = np.interp(t, gt_t, gt_x), np.interp(t, gt_t, gt_y)
+        out["truth.yaw"] = np.angle(np.exp(1j * np.interp(t, gt_t, gt_yaw)))
+        out["truth.distance"] = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(out["truth.x"]),
+                                                                          np.diff(out["truth.y"])))])
+        tc = out["cl.t"]
+        cx, cy = np.interp(tc, gt_t, gt_x), np.interp(tc, gt_t, gt_y)
+        off, heading = self.world.field.corridor_offset(cx, cy)
+        yaw_c = np.interp(tc, gt_t, gt_yaw)
+        out["cl.true_cross_track"] = np.asarray(off, float)
+        out["cl.true_heading_error"] = np.angle(np.exp(1j * (yaw_c - np.asarray(heading, float))))
         fixes = loc_node.fix_log
         out["fix.t"] = np.array([f[0] for f in fixes], float)
         out["fix.x"] = np.array([f[1] for f in fixes], float)

@@ -89,7 +89,7 @@ class LocalizationParams:
 
     # -- process noise Q_base: spectral densities (variance growth per second)
     q_position: float = 1e-5  # x and y (m^2/s): unmodelled position motion (lateral skid, Euler error)
-    q_heading: float = 1e-6  # psi (rad^2/s): unmodelled heading motion
+    q_heading: float = 1e-8  # psi (rad^2/s): unmodelled heading motion
     q_velocity_x: float = 2e-3  # v_x random walk (m^2/s^3): longitudinal acceleration
     q_velocity_y: float = 1e-4  # v_y random walk (m^2/s^3): lateral velocity (a unicycle has none)
     q_yaw_rate: float = 2e-3  # psi_dot random walk (rad^2/s^3): yaw acceleration

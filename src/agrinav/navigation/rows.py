@@ -28,7 +28,9 @@ Pipeline (:func:`detect_rows_from_points`), all vectorised numpy:
    ``|v_l - v_r - expected_row_spacing_m| <= width_tolerance_m`` that put the most points on the two
    row bands win. With ``theta = 0`` and ``v = +-spacing/2`` this reduces to the spec's fixed
    y > 0 / y < 0 split and ``|y|`` band; the search keeps it working at heading errors of tens of
-   degrees and off-centre positions (the real TerraSentia frames have up to 39 deg).
+   degrees and off-centre positions (the real TerraSentia frames have up to 39 deg). If a
+   prior-guided fit misses a row and ``prior_fallback`` is set, the scan is re-fitted prior-free
+   and the result with more rows is kept (a stale prior must not hide rows that are there).
 3. **Left/right split and spacing filter.** A point is on the left if it lies left of the reference
    centerline; it is kept for the left row if ``|n_l . p - d_l| <= spacing_tolerance_m`` (the
    band of the expected row; the adjacent rows one spacing further out fall outside it).
@@ -126,6 +128,7 @@ class RowDetectorParams:
     max_angle_deviation_rad: float = 0.30  # RANSAC hypotheses within this of the reference angle (rad)
     width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
     angle_tolerance_rad: float = 0.05  # confidence: left/right angle gap with no penalty; 0 at twice (rad)
+    prior_fallback: bool = True  # if the prior-guided fit misses a row, retry prior-free and keep the better
     seed: int = 0  # seed of the RANSAC hypothesis table (deterministic results)
 
     def validate(self) -> None:
@@ -666,6 +669,19 @@ def _side_cluster(
     return pts[np.array(keep)[lab]]
 
 
+def _fit_sides(pts, xyh, ref_l, ref_r, ref_c, params) -> tuple[LineFit | None, LineFit | None]:
+    """Left/right split at the reference centerline, then spacing band + K-means + RANSAC per side."""
+    uc = pts[:, 1] * math.cos(ref_c[1]) - pts[:, 0] * math.sin(ref_c[1])
+    is_left = uc > ref_c[0]
+    is_right = ~is_left
+    shared = ref_l[1] == ref_c[1] == ref_r[1]  # one lateral coordinate serves all three lines
+    left = _ransac_h(_side_cluster(xyh[is_left], ref_l, params, uc[is_left] if shared else None), params, ref_l[1])
+    right = _ransac_h(
+        _side_cluster(xyh[is_right], ref_r, params, uc[is_right] if shared else None), params, ref_r[1]
+    )
+    return left, right
+
+
 def _empty(n_invalid: int, n_points: int = 0, reason: str = "") -> RowDetection:
     if reason:
         logger.warning("row detection: %s; no rows detected", reason)
@@ -677,18 +693,17 @@ def _detect_core(pts: np.ndarray, params: RowDetectorParams, prior, n_invalid: i
     n_pts = pts.shape[0]
     if n_pts < params.min_inliers:
         return _empty(n_invalid, n_pts, reason=f"only {n_pts} usable points")
-    ref_l, ref_r, ref_c, used_prior = _reference_lines(pts, params, prior)
     xyh = np.empty((n_pts, 3))
     xyh[:, :2] = pts
     xyh[:, 2] = 1.0
-    uc = pts[:, 1] * math.cos(ref_c[1]) - pts[:, 0] * math.sin(ref_c[1])
-    is_left = uc > ref_c[0]
-    is_right = ~is_left
-    shared = ref_l[1] == ref_c[1] == ref_r[1]  # one lateral coordinate serves all three lines
-    left = _ransac_h(_side_cluster(xyh[is_left], ref_l, params, uc[is_left] if shared else None), params, ref_l[1])
-    right = _ransac_h(
-        _side_cluster(xyh[is_right], ref_r, params, uc[is_right] if shared else None), params, ref_r[1]
-    )
+    ref_l, ref_r, ref_c, used_prior = _reference_lines(pts, params, prior)
+    left, right = _fit_sides(pts, xyh, ref_l, ref_r, ref_c, params)
+    if used_prior and params.prior_fallback and (left is None or right is None):
+        # the prior may be stale or wrong: retry prior-free and keep whichever sees more rows
+        ref2 = _reference_lines(pts, params, None)
+        l2, r2 = _fit_sides(pts, xyh, *ref2[:3], params)
+        if (l2 is not None) + (r2 is not None) > (left is not None) + (right is not None):
+            left, right, ref_c, used_prior = l2, r2, ref2[2], False
 
     det = RowDetection(
         left=left,

@@ -250,6 +250,14 @@ def fig_position(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Figu
                 ax.plot(fix["t"][~a], fix[k][~a], "x", color=FIX_BAD_COLOUR, ms=6, mew=1.5,
                         label="GNSS fix (rejected by gate)")
         ax.set_ylabel(f"{k} [m] ({'east' if k == 'x' else 'north'})")
+        # scale to the positions, not to the +-2 sigma band (huge before the first fix)
+        vals = [p[k]] + ([truth] if truth is not None else []) + ([fix[k]] if fix is not None else [])
+        vals = np.concatenate([np.asarray(v, float).ravel() for v in vals])
+        vals = vals[np.isfinite(vals)]
+        if vals.size:
+            lo, hi = float(vals.min()), float(vals.max())
+            pad = max(0.5, 0.08 * (hi - lo))
+            ax.set_ylim(lo - pad, hi + pad)
     _legend(axes[0])
     axes[0].set_title(_title(scenario, "EKF-fused position vs ground truth" if has_truth else "EKF-fused position"))
     if not has_truth:

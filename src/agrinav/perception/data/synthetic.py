@@ -450,21 +450,23 @@ class _Ground:
         self.px_m = cam.F / self.t  # px per metre (horizontal) at each pixel
         self.x0, self.x1 = float(self.X.min()), float(self.X.max())
         self.z0, self.z1 = float(self.Z.min()), float(self.Z.max())
+        self.Xn = ((self.X - self.x0) / (self.x1 - self.x0 + 1e-9)).astype(np.float32)
+        self.Zn = ((self.Z - self.z0) / (self.z1 - self.z0 + 1e-9)).astype(np.float32)
 
     def field(self, rng, cell_m: float) -> np.ndarray:
         """Smooth N(0,1)-ish random field with correlation length ~cell_m on the ground, sampled per pixel."""
         nx = int(min(max((self.x1 - self.x0) / cell_m, 1), 400)) + 3
         nz = int(min(max((self.z1 - self.z0) / cell_m, 1), 400)) + 3
-        g = rng.standard_normal((nz, nx)).astype(np.float32)
-        mx = ((self.X - self.x0) / (self.x1 - self.x0 + 1e-9) * (nx - 3) + 1).astype(np.float32)
-        mz = ((self.Z - self.z0) / (self.z1 - self.z0 + 1e-9) * (nz - 3) + 1).astype(np.float32)
+        g = rng.standard_normal((nz, nx), dtype=np.float32)
+        mx = self.Xn * np.float32(nx - 3) + np.float32(1)
+        mz = self.Zn * np.float32(nz - 3) + np.float32(1)
         return cv2.remap(g, mx, mz, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
 def _background(rng, cam: PinholeCamera, gr: _Ground, flooded: bool, yaw: float) -> tuple[np.ndarray, dict]:
     H, W = cam.H, cam.W
     soil = _hsv(rng.uniform(8, 22), rng.uniform(40, 120), rng.uniform(45, 120))
-    tex = 0.6 * gr.field(rng, rng.uniform(0.05, 0.15)) + 0.4 * gr.field(rng, rng.uniform(0.01, 0.03))
+    tex = 0.6 * gr.field(rng, rng.uniform(0.05, 0.15)) + 0.4 * gr.field(rng, rng.uniform(0.015, 0.03))
     img = np.empty((H, W, 3), np.float32)
     img[:] = soil
     img *= (1.0 + 0.12 * tex)[..., None]
@@ -482,12 +484,15 @@ def _background(rng, cam: PinholeCamera, gr: _Ground, flooded: bool, yaw: float)
         patches = np.clip(0.5 + 0.5 * gr.field(rng, rng.uniform(0.3, 1.0)), 0, 1)
         refl = np.clip(fres * 2.0 + rng.uniform(0.05, 0.35) * patches, 0, 0.85).astype(np.float32)
         lam = rng.uniform(0.03, 0.1)  # ripple wavelength, m
-        ripple = np.sin(2 * np.pi * (gr.Z / lam) + 2.0 * gr.field(rng, 0.2)).astype(np.float32)
+        th = rng.uniform(0, np.pi)
+        ripple = np.sin(2 * np.pi * ((gr.X * math.cos(th) + gr.Z * math.sin(th)) / lam)
+                        + 3.0 * gr.field(rng, rng.uniform(0.08, 0.2))).astype(np.float32)
         ripple *= np.clip(1.0 - (1.0 / gr.px_m) / (lam / 2.0), 0, 1).astype(np.float32)
-        refl = np.clip(refl * (1.0 + 0.35 * ripple), 0, 0.9)
+        ripple *= np.clip(0.5 + 0.5 * gr.field(rng, 0.25), 0, 1)  # calm and rippled patches
+        refl = np.clip(refl * (1.0 + rng.uniform(0.05, 0.35) * ripple), 0, 0.9)
         img = img * (1 - refl[..., None]) + sky * refl[..., None]
         if rng.random() < 0.35:  # sun glint specks
-            n = int(rng.integers(5, 60))
+            n = int(rng.integers(3, 30))
             ys, xs = rng.integers(0, H, n), rng.integers(0, W, n)
             for x, y in zip(xs, ys):
                 cv2.circle(img, (int(x), int(y)), int(rng.integers(0, 2)), (255, 255, 250), -1, cv2.LINE_AA)

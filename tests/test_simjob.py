@@ -1,0 +1,69 @@
+"""End to end: a short closed-loop scenario, its metrics at relaxed bounds, and its outputs."""
+
+import json
+import math
+
+import pytest
+
+from agrinav.scenario import load_scenario
+from agrinav.simjob import run_scenario
+
+REQUIRED = [
+    "localization.drift_at_outage_end_m", "localization.rmse_m", "localization.max_error_m",
+    "localization.nees_mean", "rows.confidence_min", "rows.detection_rate", "control.cross_track_rms_m",
+    "control.cross_track_max_m", "gnss.outage_detected_s", "gnss.reacquired_s", "timing.real_time_factor",
+    "timing.row_detect_ms_median",
+]
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    sc = load_scenario("spec", ["duration_s=25", "gnss.outages=[[12, 20]]", "seed=1"])
+    return run_scenario(sc, out, report=True), out
+
+
+def test_metrics_keys_and_relaxed_bounds(short_run):
+    res, out = short_run
+    m = json.loads((out / "metrics.json").read_text())
+    for key in REQUIRED:
+        group, name = key.split(".", 1)
+        assert name in m[group], key
+    L, R, C, G = m["localization"], m["rows"], m["control"], m["gnss"]
+    assert L["drift_at_outage_end_m"] < 0.6
+    assert L["rmse_m"] < 0.5
+    assert R["confidence_min"] > 0.7 and R["detection_rate"] > 0.9
+    assert C["cross_track_rms_m"] < 0.05 and C["cross_track_max_m"] < 0.15
+    assert 12.0 < G["outage_detected_s"] <= 15.0  # 2 s switch after the last fix before 12 s
+    assert 20.0 <= G["reacquired_s"] <= 23.0
+    assert C["speed_mean_mps"] == pytest.approx(0.3, abs=0.03)
+
+
+def test_outputs_written(short_run):
+    _res, out = short_run
+    for name in ("report.html", "metrics.json", "series.npz", "scenario.yaml", "position.png", "gnss_status.png",
+                 "crop_rows.png", "centerline.png", "controller.png", "field_map.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    html = (out / "report.html").read_text()
+    assert "drift_at_outage_end_m" in html and "2.46" in html  # our number beside the spec's
+
+
+def test_deterministic_for_a_seed():
+    sc = load_scenario("spec", ["duration_s=6", "gnss.outages=[]", "seed=4"])
+    a = run_scenario(sc, None, report=False).metrics
+    b = run_scenario(load_scenario("spec", ["duration_s=6", "gnss.outages=[]", "seed=4"]), None, report=False).metrics
+    for g in ("localization", "rows", "control"):
+        for k, v in a[g].items():
+            if isinstance(v, float) and math.isfinite(v):
+                assert b[g][k] == v, (g, k)
+
+
+def test_lost_rows_stop_the_tractor():
+    # rows end 6 m into the run: past their end the rows are lost and the tractor must stop
+    sc = load_scenario("spec", ["duration_s=40", "gnss.outages=[]", "field.row_length_m=8", "field.row_start_m=-2"])
+    res = run_scenario(sc, None, report=False)
+    s = res.series
+    assert "stop: rows lost" in res.metrics["safety"]["stop_reasons"]
+    assert abs(s["cmd.v"][-1]) < 1e-9
+    # it stopped near the end of the rows, not far beyond
+    assert s["truth.x"][-1] < 8.0
