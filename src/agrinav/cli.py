@@ -82,6 +82,8 @@ def _add_scenarios(sub) -> None:
     p = sub.add_parser("config", help="print a scenario with every default resolved (YAML)")
     p.add_argument("--scenario", default="spec")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--doc", action="store_true", help="print the Markdown reference of every parameter "
+                   "(docs/CONFIG.md) instead")
     p.set_defaults(func=cmd_config)
 
 
@@ -99,6 +101,11 @@ def cmd_config(args) -> int:
     from agrinav import config
     from agrinav.scenario import load_scenario
 
+    if args.doc:
+        from agrinav.configdoc import config_markdown
+
+        print(config_markdown(), end="")
+        return 0
     print(yaml.safe_dump(config.to_dict(load_scenario(args.scenario, args.overrides)), sort_keys=False), end="")
     return 0
 

@@ -99,5 +99,8 @@ def load_scenario(name_or_path: str = "spec", overrides: list[str] | None = None
     rows = data.get("rows")
     if not (isinstance(rows, dict) and "expected_row_spacing_m" in rows):
         sc.rows.expected_row_spacing_m = sc.field.row_spacing_m
+    tracker = data.get("row_tracker")
+    if not (isinstance(tracker, dict) and "default_row_width_m" in tracker):
+        sc.row_tracker.default_row_width_m = sc.rows.expected_row_spacing_m
     config.validate(sc)
     return sc
