@@ -12,7 +12,15 @@ from agrinav.perception.models import build_model, load_model, save_model
 from agrinav.perception.models.box_coder import BoxCoder
 from agrinav.perception.models.postprocess import postprocess_detections
 
-torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: robust timing when other processes load the 2-core machine."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
 
 # measured with agrinav.perception.models.parameter_table() (2 class columns)
 EXPECTED_PARAMS = {"weeddet": 26_429_254, "lightweight": 10_381_078, "lightweight_ds": 1_674_454,

@@ -305,3 +305,16 @@ def test_tracker_with_detector_on_a_simulated_drive():
             assert state.confidence > 0.9
     assert max(errs) < 0.05
     assert float(np.median(errs)) < 0.01
+
+
+def test_confidence_decays_through_missed_scans_instead_of_halving():
+    p = RowTrackerParams(max_prediction_s=1.0)
+    trk = RowTracker(p)
+    trk.update(det(fit(0.38, 0.0), fit(-0.38, 0.0)), 1.0)
+    assert trk.confidence() == 1.0
+    trk.update(det(fit(0.38, 0.0), None), 1.1)  # one row missed for one scan: 0.5 now, 0.9 decayed
+    assert trk.confidence() == pytest.approx(0.9)
+    trk.update(det(None, None), 1.5)  # nothing fitted: decayed by half the prediction limit
+    assert trk.confidence() == pytest.approx(0.5)
+    trk.update(det(None, None), 2.2)  # past the limit: lost, confidence 0
+    assert trk.confidence() == 0.0 and trk.crop_row_state().lost

@@ -231,17 +231,19 @@ def bench_outage_drift(
     estimate_odom_scale: bool = False,
     loc_params: LocalizationParams | None = None,
     seed0: int = 0,
+    **stream: float,
 ) -> dict:
     """Position error at the end of a GNSS outage (the spec's e = |p_est - p_true| at t = outage end).
 
     Each seed drives ``outage[1]`` s (fixes stop at ``outage[0]``); the error is taken at the last
     odometry stamp before ``outage[1]``. Returns drifts (m), median, p90, max, the filter's
-    position std there (m), and the mean NEES (x, y) at that instant over the seeds.
+    position std there (m), and the mean NEES (x, y) at that instant over the seeds. Extra keyword
+    arguments override :class:`StreamParams` fields (e.g. ``yaw_rate_amp_rps=0`` for a straight drive).
     """
     lp = loc_params or LocalizationParams(estimate_odom_scale=estimate_odom_scale)
     drifts, stds, ests, covs, trus, scales = [], [], [], [], [], []
     for s in range(seed0, seed0 + n_seeds):
-        sp = StreamParams(duration_s=outage[1], wheel_slip=wheel_slip, outages=[outage])
+        sp = StreamParams(duration_s=outage[1], wheel_slip=wheel_slip, outages=[outage], **stream)
         run = run_bridge(synthetic_stream(sp, s), lp)
         e = run["est"][-1]
         tr = run["truth"][-1]

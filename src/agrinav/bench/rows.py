@@ -247,9 +247,9 @@ def bench_row_detection(n_scans: int = 200, seed: int = 0, n_sklearn: int | None
     """Median time per scan and accuracy of ours vs the scikit-learn pipeline, in one run.
 
     ``n_scans`` synthetic scans (:func:`synth_paddy_scan`, seed ``seed``). Ours is timed
-    without a prior (prior-free corridor search, the default and slowest path; best of 3 calls per
-    scan) and with a prior (tracking mode: the true lines plus N(0, 3 cm) / N(0, 0.02 rad) noise,
-    as an EKF would give; one call per scan); scikit-learn with one call per scan on the first
+    without a prior (prior-free corridor search, the default and slowest path) and with a prior
+    (tracking mode: the true lines plus N(0, 3 cm) / N(0, 0.02 rad) noise, as an EKF would give); every pipeline is timed with one call per scan
+    (``time.perf_counter``, after one warm-up call); scikit-learn on the first
     ``n_sklearn`` scans (default all), once limited to one thread (``threadpoolctl``; on tiny
     inputs this is scikit-learn's fastest setting and the number the ratio uses) and once with its
     default thread pool (``sklearn_default_threads_median_ms``, which suffers badly from OpenMP
@@ -260,7 +260,7 @@ def bench_row_detection(n_scans: int = 200, seed: int = 0, n_sklearn: int | None
     params = RowDetectorParams()
     # warm caches / imports
     detect_rows(scans[0][0], scans[0][1], scans[0][2], params)
-    ours, t_ours = _timed(lambda r, a, i: detect_rows(r, a, i, params), scans, repeats=3)
+    ours, t_ours = _timed(lambda r, a, i: detect_rows(r, a, i, params), scans, repeats=1)
     priors = [RowPrior((t["left_d"], t["phi"]), (t["right_d"], t["phi"])) for *_, t in scans]
     # tracking mode: the prior is a noisy version of the truth (as an EKF would give)
     prng = np.random.default_rng(seed + 1)
@@ -323,7 +323,8 @@ def terrasentia_params(**overrides) -> RowDetectorParams:
 
 
 def eval_terrasentia(path: str | os.PathLike | None = None, params: RowDetectorParams | None = None,
-                     x_eval_m: float = 0.5, correct_m: float = 0.10, use_prior: bool = False) -> dict:
+                     x_eval_m: float = 0.5, correct_m: float = 0.10, use_prior: bool = False,
+                     fixed_prior: RowPrior | None = None) -> dict:
     """Score our detector on ``field1.jsonl`` against the hand-labelled left/right lines.
 
     Per frame and side: the lateral offset error ``|y_det(x) - y_label(x)|`` at ``x = x_eval_m``
@@ -331,6 +332,8 @@ def eval_terrasentia(path: str | os.PathLike | None = None, params: RowDetectorP
     frame-sides with a line; ``correct_rate``: fraction with a line within ``correct_m`` at
     ``x_eval_m``; ``both_rate``: frames with both lines. ``use_prior``: feed the previous frame's
     detection as prior (the frames are 10 recording steps apart, so this is a weak tracking mode).
+    ``fixed_prior``: the same prior on every frame (e.g. ``RowPrior((0.305, 0), (-0.305, 0))`` with
+    ``prior_fallback=False`` reproduces the spec's fixed y > 0 / y < 0 split and |y| band).
     Points closer than 0.05 m (zero readings) are dropped as invalid. Path default:
     ``$AGRINAV_DATA_DIR/terrasentia_rows/field1.jsonl``, else ``/work/shared/data/...``.
     """
@@ -340,7 +343,7 @@ def eval_terrasentia(path: str | os.PathLike | None = None, params: RowDetectorP
     params = params or terrasentia_params()
     recs = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
     off, ang, det_n, corr_n, both_n, conf, times = [], [], 0, 0, 0, [], []
-    prior = None
+    prior = fixed_prior
     for rec in recs:
         xy = np.asarray(rec["points"], float)
         near = np.hypot(xy[:, 0], xy[:, 1]) < 0.05
@@ -348,7 +351,7 @@ def eval_terrasentia(path: str | os.PathLike | None = None, params: RowDetectorP
         det = detect_rows_from_points(xy[~near], params, prior=prior, n_invalid_beams=int(near.sum()))
         times.append((time.perf_counter() - t0) * 1e3)
         if use_prior:
-            prior = det if det.confidence > 0 else None
+            prior = det if det.confidence > 0 else fixed_prior
         conf.append(det.confidence)
         both_n += det.left is not None and det.right is not None
         for side in ("left", "right"):
@@ -368,6 +371,7 @@ def eval_terrasentia(path: str | os.PathLike | None = None, params: RowDetectorP
         "frames": n,
         "x_eval_m": x_eval_m,
         "use_prior": use_prior,
+        "fixed_prior": None if fixed_prior is None else [fixed_prior.left, fixed_prior.right],
         "expected_row_spacing_m": params.expected_row_spacing_m,
         "detection_rate": det_n / (2 * n),
         "correct_rate": corr_n / (2 * n),

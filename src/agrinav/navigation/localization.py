@@ -5,18 +5,19 @@ State (map frame: x east, y north, REP-103/105; velocities in base_link)::
     x = [x, y, psi, v_x, v_y, psi_dot]            (6 states, the spec model)
     x = [x, y, psi, v_x, v_y, psi_dot, k]         (7 states with ``estimate_odom_scale``)
 
-Prediction over dt (velocities and yaw rate constant, k a random walk)::
+Prediction over dt (velocities and yaw rate constant, k a random walk; k = 1 in the 6-state model)::
 
-    x   += (v_x cos psi - v_y sin psi) dt
-    y   += (v_x sin psi + v_y cos psi) dt
+    x   += k (v_x cos psi - v_y sin psi) dt
+    y   += k (v_x sin psi + v_y cos psi) dt
     psi += psi_dot dt                               (wrapped to [-pi, pi))
     P    = F P F^T + s * Q_base(dt),   Q_base(dt) = diag(q) dt
 
 with the analytic Jacobian F = I + G, whose only non-zero entries are::
 
-    G[x, psi] = -(v_x sin psi + v_y cos psi) dt    G[x, v_x] = cos psi dt    G[x, v_y] = -sin psi dt
-    G[y, psi] =  (v_x cos psi - v_y sin psi) dt    G[y, v_x] = sin psi dt    G[y, v_y] =  cos psi dt
+    G[x, psi] = -k (v_x sin psi + v_y cos psi) dt  G[x, v_x] = k cos psi dt  G[x, v_y] = -k sin psi dt
+    G[y, psi] =  k (v_x cos psi - v_y sin psi) dt  G[y, v_x] = k sin psi dt  G[y, v_y] =  k cos psi dt
     G[psi, psi_dot] = dt
+    G[x, k] = (v_x cos psi - v_y sin psi) dt       G[y, k] = (v_x sin psi + v_y cos psi) dt   (7 states)
 
 ``s`` is the dead-reckoning inflation factor set by :meth:`CvtrEkf.set_q_scale` (the GNSS outage
 bridge supplies ``1 + 0.5 t_DR``, see :mod:`agrinav.navigation.gnss`).
@@ -26,7 +27,7 @@ its stamp::
 
     IMU   z = [psi, psi_dot]                       (either part may be missing)
     odom  z = [v_x, v_y(, psi_dot)]                (6 states)
-          z = k [v_x, v_y(, psi_dot)]              (7 states: the wheels report k times the ground twist)
+          z = [v_x, v_y(, psi_dot / k)]            (7 states: v is the wheel velocity, psi_dot the ground yaw rate)
     GNSS  z = [x, y]                               (chi-square gated)
 
 Update (Joseph form, valid for any gain, evaluated as a symmetric rank-2m correction)::
@@ -38,11 +39,16 @@ Update (Joseph form, valid for any gain, evaluated as a symmetric rank-2m correc
 The second line is the first one expanded (no optimality of K assumed); ``a + b`` with ``b = a^T``
 summed entrywise keeps P exactly symmetric in floating point.
 
-Wheel slip. Paddy mud makes the wheels turn more than the tractor moves. With slip s the ground
-twist is (1 - s) times the wheel twist, so the odometry scale ``k = 1 / (1 - s)`` (20 % slip:
-k = 1.25; k < 1 is a skid). k is observable from GNSS while moving (GNSS sees the ground speed,
-odometry k times it) and from the gyro while turning (the gyro sees the ground yaw rate); during
-an outage it is held (a slow random walk), so dead reckoning uses the ground speed odom / k.
+Wheel slip. Paddy mud makes the wheels turn more than the tractor moves. With longitudinal slip s
+the ground twist is (1 - s) times the wheel twist. With ``estimate_odom_scale`` the state carries
+the odometry scale ``k = ground / wheel = 1 - s`` (20 % slip: k = 0.8; k > 1 is a skid) and
+v_x, v_y become the WHEEL velocities, so the odometry measurement stays linear and the ground
+velocity is k v (see :meth:`CvtrEkf.ground_twist`). k is observable from GNSS while moving (GNSS
+sees k v, odometry v) and from the gyro while turning (gyro psi_dot, odometry psi_dot / k); during
+an outage it is held (a slow random walk), so dead reckoning keeps using the learnt ground speed.
+(Writing the model with ground velocities and z = v / k, or z = k' v, makes the odometry update
+bilinear in two uncertain states; the EKF then biases k by several per cent while both are
+uncertain - measured, see docs/LOCALIZATION.md.)
 
 Everything here is pure: no ROS, no simulator, no wall clock. Time is the measurement stamp.
 """
@@ -99,8 +105,8 @@ class LocalizationParams:
     init_heading_std_rad: float = math.pi  # psi (rad): unknown until the first IMU yaw
     init_velocity_std_mps: float = 1.0  # v_x, v_y (m/s)
     init_yaw_rate_std_rps: float = 0.5  # psi_dot (rad/s)
-    init_odom_scale: float = 1.0  # k at start (no slip)
-    init_odom_scale_std: float = 0.3  # k (dimensionless): covers slip up to ~40 % and skids
+    init_odom_scale: float = 1.0  # k = ground / wheel speed at start (no slip)
+    init_odom_scale_std: float = 0.3  # k (dimensionless): covers slip up to ~60 % and skids
     # -- measurement noise defaults (1 sigma), used when a measurement has no covariance
     imu_yaw_std_rad: float = 0.01  # AHRS yaw (rad): spec IMU sigma 0.01 rad
     imu_yaw_rate_std_rps: float = 0.005  # gyro z (rad/s)
@@ -114,9 +120,10 @@ class LocalizationParams:
     max_speed_mps: float = 3.0  # plausibility: |odom speed| and fix-to-fix ground speed above this are rejected (m/s)
     max_variance: float = UNUSED_VARIANCE  # a measurement variance above this (or NaN, or <= 0) is absurd: rejected
     # -- odometry scale (wheel slip) state
-    estimate_odom_scale: bool = False  # add state k (wheel twist = k * ground twist); False = the 6-state spec model
-    odom_scale_min: float = 0.5  # k is clamped to [min, max] (k < 1: skid, k = 2: 50 % slip)
-    odom_scale_max: float = 3.0
+    estimate_odom_scale: bool = False  # add state k (ground twist = k * wheel twist); False = the 6-state spec model
+    odom_scale_min: float = 0.2  # k is clamped to [min, max] (k = 0.2: 80 % slip)
+    odom_scale_max: float = 1.5  # (k > 1: the wheels skid, e.g. braking downhill)
+    odom_scale_min_yaw_rate_rps: float = 0.02  # with k: the odometry yaw rate is fused only while |psi_dot| >= this (rad/s)
     # -- timing
     max_predict_step_s: float = 0.1  # a longer prediction is split into equal Euler steps of at most this (s)
     lag_buffer_s: float = 0.0  # measurements up to this much older than the filter time are fused by
@@ -157,6 +164,7 @@ class LocalizationParams:
             "init_odom_scale",
             "must be within [odom_scale_min, odom_scale_max]",
         )
+        check(self.odom_scale_min_yaw_rate_rps >= 0, "odom_scale_min_yaw_rate_rps", "must be >= 0")
         check(self.max_predict_step_s > 0, "max_predict_step_s", "must be > 0")
         check(self.lag_buffer_s >= 0, "lag_buffer_s", "must be >= 0 (0 = no lag buffer)")
         for k in ("health_gnss_timeout_s", "health_imu_timeout_s", "health_odom_timeout_s", "health_max_position_std_m"):
@@ -224,9 +232,10 @@ def cvtr_transition(x, dt: float) -> np.ndarray:
     """f(x, dt): the CVTR prediction of a 6- or 7-element state (psi wrapped)."""
     out = np.array(x, dtype=float)
     psi, vx, vy = out[PSI], out[VX], out[VY]
+    k = out[ODOM_SCALE] if out.size == 7 else 1.0
     c, s = math.cos(psi), math.sin(psi)
-    out[X] += (vx * c - vy * s) * dt
-    out[Y] += (vx * s + vy * c) * dt
+    out[X] += k * (vx * c - vy * s) * dt
+    out[Y] += k * (vx * s + vy * c) * dt
     out[PSI] = wrap_angle(psi + out[YAW_RATE] * dt)
     return out
 
@@ -235,15 +244,19 @@ def cvtr_jacobian(x, dt: float) -> np.ndarray:
     """F = df/dx at x (analytic), n x n for a 6- or 7-element state."""
     n = len(x)
     psi, vx, vy = float(x[PSI]), float(x[VX]), float(x[VY])
+    k = float(x[ODOM_SCALE]) if n == 7 else 1.0
     c, s = math.cos(psi), math.sin(psi)
     F = np.eye(n)
-    F[X, PSI] = -(vx * s + vy * c) * dt
-    F[X, VX] = c * dt
-    F[X, VY] = -s * dt
-    F[Y, PSI] = (vx * c - vy * s) * dt
-    F[Y, VX] = s * dt
-    F[Y, VY] = c * dt
+    F[X, PSI] = -k * (vx * s + vy * c) * dt
+    F[X, VX] = k * c * dt
+    F[X, VY] = -k * s * dt
+    F[Y, PSI] = k * (vx * c - vy * s) * dt
+    F[Y, VX] = k * s * dt
+    F[Y, VY] = k * c * dt
     F[PSI, YAW_RATE] = dt
+    if n == 7:
+        F[X, ODOM_SCALE] = (vx * c - vy * s) * dt
+        F[Y, ODOM_SCALE] = (vx * s + vy * c) * dt
     return F
 
 
@@ -253,35 +266,50 @@ def _propagate(x: list, P: list, dt: float, qdt: list) -> list:
     Only rows/columns x, y, psi of P change: with F = I + G, (F P)_r = P_r + sum_c G[r,c] P_c for
     r in {x, y, psi}; then the same on the columns. The 3x3 block is computed on its upper
     triangle and mirrored, the off-diagonal blocks are mirrored, so the result is exactly symmetric.
+    A 7th state k scales the velocity in the position rows (see the module docstring).
     """
     psi, vx, vy = x[2], x[3], x[4]
     c, s = math.cos(psi), math.sin(psi)
-    x[0] += (vx * c - vy * s) * dt
-    x[1] += (vx * s + vy * c) * dt
+    gx = vx * c - vy * s  # wheel/ground velocity in map, per unit k
+    gy = vx * s + vy * c
+    n = len(P)
+    k = x[6] if n == 7 else 1.0
+    kdt = k * dt
+    x[0] += k * gx * dt
+    x[1] += k * gy * dt
     x[2] = wrap_angle(psi + x[5] * dt)
-    a02 = -(vx * s + vy * c) * dt
-    a03 = c * dt
-    a04 = -s * dt
-    a12 = (vx * c - vy * s) * dt
-    a13 = s * dt
-    a14 = c * dt
+    a02 = -gy * kdt
+    a03 = c * kdt
+    a04 = -s * kdt
+    a12 = gx * kdt
+    a13 = s * kdt
+    a14 = c * kdt
     P0, P1, P2, P3, P4, P5 = P[0], P[1], P[2], P[3], P[4], P[5]
     # rows x, y, psi of M = F P
     M0 = [p0 + a02 * p2 + a03 * p3 + a04 * p4 for p0, p2, p3, p4 in zip(P0, P2, P3, P4)]
     M1 = [p1 + a12 * p2 + a13 * p3 + a14 * p4 for p1, p2, p3, p4 in zip(P1, P2, P3, P4)]
     M2 = [p2 + dt * p5 for p2, p5 in zip(P2, P5)]
+    if n == 7:
+        P6 = P[6]
+        a06, a16 = gx * dt, gy * dt
+        M0 = [m + a06 * p6 for m, p6 in zip(M0, P6)]
+        M1 = [m + a16 * p6 for m, p6 in zip(M1, P6)]
     # columns x, y, psi of M F^T (upper triangle of the 3x3 block, then mirror)
     n00 = M0[0] + a02 * M0[2] + a03 * M0[3] + a04 * M0[4]
     n01 = M0[1] + a12 * M0[2] + a13 * M0[3] + a14 * M0[4]
-    n02 = M0[2] + dt * M0[5]
     n11 = M1[1] + a12 * M1[2] + a13 * M1[3] + a14 * M1[4]
+    if n == 7:
+        n00 += a06 * M0[6]
+        n01 += a16 * M0[6]
+        n11 += a16 * M1[6]
+    n02 = M0[2] + dt * M0[5]
     n12 = M1[2] + dt * M1[5]
     n22 = M2[2] + dt * M2[5]
     M0[0], M0[1], M0[2] = n00 + qdt[0], n01, n02
     M1[0], M1[1], M1[2] = n01, n11 + qdt[1], n12
     M2[0], M2[1], M2[2] = n02, n12, n22 + qdt[2]
     out = [M0, M1, M2]
-    for r in range(3, len(P)):
+    for r in range(3, n):
         row = P[r][:]
         row[0], row[1], row[2] = M0[r], M1[r], M2[r]
         row[r] += qdt[r]
@@ -458,8 +486,24 @@ class CvtrEkf:
 
     @property
     def odom_scale(self) -> float:
-        """Odometry scale k (1.0 without the slip state); slip s = 1 - 1/k."""
+        """Odometry scale k = ground / wheel speed (1.0 without the slip state); slip s = 1 - k."""
         return self._x[ODOM_SCALE] if self.n == 7 else 1.0
+
+    def ground_twist(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground twist (v_x, v_y, psi_dot) in base_link and its 3x3 covariance.
+
+        6 states: the state entries. 7 states: (k v_x, k v_y, psi_dot), covariance J P J^T.
+        """
+        x, P = self._x, np.array(self._P)
+        if self.n == 6:
+            idx = [VX, VY, YAW_RATE]
+            return np.array([x[VX], x[VY], x[YAW_RATE]]), P[np.ix_(idx, idx)]
+        k = x[ODOM_SCALE]
+        J = np.zeros((3, 7))
+        J[0, VX] = J[1, VY] = k
+        J[0, ODOM_SCALE], J[1, ODOM_SCALE] = x[VX], x[VY]
+        J[2, YAW_RATE] = 1.0
+        return np.array([k * x[VX], k * x[VY], x[YAW_RATE]]), J @ P @ J.T
 
     @property
     def q_scale(self) -> float:
@@ -484,13 +528,13 @@ class CvtrEkf:
         return c.ravel()
 
     def twist_covariance_ros(self) -> np.ndarray:
-        """36-element covariance over (v_x, v_y, v_z, w_x, w_y, w_z) in base_link; unestimated axes 1e6."""
-        P = self._P
+        """36-element covariance of the GROUND twist over (v_x, v_y, v_z, w_x, w_y, w_z); unestimated axes 1e6."""
+        _, C = self.ground_twist()
         c = np.zeros((6, 6))
         idx = (0, 1, 5)
-        for i, a in enumerate((VX, VY, YAW_RATE)):
-            for j, b in enumerate((VX, VY, YAW_RATE)):
-                c[idx[i], idx[j]] = P[a][b]
+        for i in range(3):
+            for j in range(3):
+                c[idx[i], idx[j]] = C[i][j]
         c[2, 2] = c[3, 3] = c[4, 4] = UNUSED_VARIANCE
         return c.ravel()
 
@@ -821,7 +865,7 @@ class CvtrEkf:
         """Fuse a wheel-odometry twist in base_link: v_x, v_y (m/s) and optionally the yaw rate (rad/s).
 
         ``R``: 2x2 over (v_x, v_y) or 3x3 over (v_x, v_y, yaw_rate); None = defaults. With the
-        odometry-scale state the model is z = k [v_x, v_y, psi_dot] (what the wheels report).
+        odometry-scale state v_x, v_y are the wheel velocities (z = v) and z_yaw_rate = psi_dot / k.
         """
         return self._dispatch("odom", t, (v_x, v_y, yaw_rate, R))
 
@@ -837,17 +881,23 @@ class CvtrEkf:
             self.rejected["input"] += 1
             return GateResult(False, reason="absurd covariance")
         speed = math.hypot(v_x, v_y)
-        if speed > p.max_speed_mps * (self.params.odom_scale_max if self.n == 7 else 1.0):
+        if speed > p.max_speed_mps:
             self.rejected["odom"] += 1
             log.warning("odometry at t=%.3f rejected: speed %.2f m/s above max_speed_mps", t, speed)
             return GateResult(False, reason="implausible speed")
         self._predict_to(t)
         x = self._x
         idx = (VX, VY, YAW_RATE)[:m]
-        if self.n == 7:
+        if self.n == 7 and m == 3 and abs(x[YAW_RATE]) < p.odom_scale_min_yaw_rate_rps:
+            # not turning: psi_dot / k carries no information on k, and fusing it biases k upwards
+            # (errors in variables: a noisy psi_dot estimate against an odometry rate of ~0)
+            m, idx, vals = 2, idx[:2], vals[:2]
+            Rl = [Rl[0][:2], Rl[1][:2]]
+        if self.n == 7 and m == 3:
+            # wheel velocities are states (linear); the wheel yaw rate is the ground yaw rate / k
             k = x[ODOM_SCALE]
-            H = [[(i, k), (ODOM_SCALE, x[i])] for i in idx]
-            nu = [z - k * x[i] for z, i in zip(vals, idx)]
+            H = [[(VX, 1.0)], [(VY, 1.0)], [(YAW_RATE, 1.0 / k), (ODOM_SCALE, -x[YAW_RATE] / (k * k))]]
+            nu = [vals[0] - x[VX], vals[1] - x[VY], vals[2] - x[YAW_RATE] / k]
         else:
             H = idx
             nu = [z - x[i] for z, i in zip(vals, idx)]

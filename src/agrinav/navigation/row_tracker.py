@@ -310,6 +310,7 @@ class RowTracker:
         self.last_detection: RowDetection | None = None
         self.row_width = self.params.default_row_width_m  # last measured width (m)
         self.t_now = -math.inf
+        self._both_conf, self._both_t = 0.0, -math.inf  # last scan that fitted both rows
 
     def reset(self) -> None:
         self.left.reset()
@@ -317,6 +318,7 @@ class RowTracker:
         self.last_detection = None
         self.row_width = self.params.default_row_width_m
         self.t_now = -math.inf
+        self._both_conf, self._both_t = 0.0, -math.inf
 
     def predict(self, dx: float, dy: float, dpsi: float) -> bool:
         """Propagate both rows through one odometry increment (previous body frame)."""
@@ -347,6 +349,8 @@ class RowTracker:
             return False, False
         self.t_now = tf
         self.last_detection = detection
+        if detection is not None and detection.left is not None and detection.right is not None:
+            self._both_conf, self._both_t = float(detection.confidence), tf
         out = []
         for ekf, side in ((self.left, "left"), (self.right, "right")):
             line = getattr(detection, side, None) if detection is not None else None
@@ -406,6 +410,21 @@ class RowTracker:
             return None
         return RowPrior(left, right, self.row_width)
 
+    def confidence(self) -> float:
+        """Confidence in [0, 1] of the tracked corridor.
+
+        ``max(c_now, c_both (1 - (t - t_both) / max_prediction_s))``: ``c_now`` is this scan's
+        :func:`~agrinav.navigation.rows.row_confidence` (0.5 q at most with one line, 0 with none),
+        ``c_both`` that of the last scan that fitted both rows, at ``t_both``. A row missed for a
+        scan or two (a gap, an occlusion, clutter) therefore lowers the confidence gradually, by the
+        fraction of the prediction-only limit used, instead of halving it at once.
+        """
+        det = self.last_detection
+        now = float(det.confidence) if det is not None else 0.0
+        age = self.t_now - self._both_t
+        decayed = self._both_conf * max(0.0, 1.0 - age / self.params.max_prediction_s) if math.isfinite(age) else 0.0
+        return max(now, decayed)
+
     @property
     def lost(self) -> bool:
         """No usable corridor: neither row is tracked."""
@@ -418,8 +437,7 @@ class RowTracker:
         0 when lost; ``lost`` is True when neither row is tracked.
         """
         cl = self.centerline()
-        det = self.last_detection
-        conf = float(det.confidence) if (det is not None and cl is not None) else 0.0
+        conf = self.confidence() if cl is not None else 0.0
         st = CropRowState(
             header=Header(stamp=float(self.t_now if stamp is None else stamp), frame_id=frame_id),
             left=self.left_line(),

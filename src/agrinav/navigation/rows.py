@@ -32,7 +32,8 @@ Pipeline (:func:`detect_rows_from_points`), all vectorised numpy:
    prior-guided fit misses a row and ``prior_fallback`` is set, the scan is re-fitted prior-free
    and the result with more rows is kept (a stale prior must not hide rows that are there).
 3. **Left/right split and spacing filter.** A point is on the left if it lies left of the reference
-   centerline; it is kept for the left row if ``|n_l . p - d_l| <= spacing_tolerance_m`` (the
+   centerline; it is kept for the left row if ``|n_l . p - d_l| <= b`` with
+   ``b = min(spacing_tolerance_m, 0.45 expected_row_spacing_m)`` (:func:`band_half_width`; the
    band of the expected row; the adjacent rows one spacing further out fall outside it).
 4. **K-means** (Lloyd, ``kmeans_clusters`` centroids, ``kmeans_iters`` iterations) on the lateral
    coordinate ``u = n . p`` of each side's points; the cluster with at least ``min_inliers``
@@ -123,7 +124,7 @@ class RowDetectorParams:
     max_row_angle_rad: float = 0.785  # |phi| limit for the prior-free search and hypotheses (rad, 45 deg)
     angle_search_coarse_step_rad: float = 0.05  # prior-free search, coarse step (rad)
     angle_search_fine_step_rad: float = 0.0  # prior-free search, fine step around the coarse best (rad; 0: none)
-    angle_search_max_points: int = 300  # prior-free search uses at most this many points (even stride)
+    angle_search_max_points: int = 250  # prior-free search uses at most this many points (even stride)
     corridor_bin_m: float = 0.05  # prior-free search: lateral histogram bin (m)
     max_angle_deviation_rad: float = 0.30  # RANSAC hypotheses within this of the reference angle (rad)
     width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
@@ -224,6 +225,15 @@ def _beam_trig(angle_min: float, angle_increment: float, n: int) -> tuple[np.nda
             _TRIG_CACHE.clear()
         _TRIG_CACHE[key] = hit
     return hit
+
+
+def band_half_width(params: "RowDetectorParams") -> float:
+    """Half-width of the band kept around each expected row line (m).
+
+    Never wider than 0.45 x the row spacing, so that on narrow rows (e.g. 0.30 m) the band does not
+    reach the neighbouring row one spacing further out.
+    """
+    return min(params.spacing_tolerance_m, 0.45 * params.expected_row_spacing_m)
 
 
 def _hypothesis_table(seed: int, iterations: int) -> np.ndarray:
@@ -391,22 +401,31 @@ def kmeans_1d(u: np.ndarray, k: int, iters: int) -> tuple[np.ndarray, np.ndarray
     Centroids start evenly spaced over [min(u), max(u)]; each iteration assigns every value to
     the nearest centroid and moves each non-empty centroid to the mean of its members. In 1-D the
     clusters are contiguous runs of the sorted values split at the midpoints between centroids,
-    so one iteration is a ``searchsorted`` plus prefix sums (O(K log N)); it stops early once the
-    centroids no longer move.
+    so one iteration is a ``bisect`` plus prefix sums (O(K log N)); it stops early once the
+    centroids no longer move. A value exactly on a midpoint goes to the lower cluster.
     """
-    n = u.size
-    if n == 0:
+    u = np.asarray(u, dtype=float).ravel()
+    if u.size == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+    c, mids, cnt = _kmeans_1d_runs(u, k, iters)
+    lab = np.searchsorted(np.array(mids), u, side="left") if mids else np.zeros(u.size, np.int64)
+    return lab, np.array(c), np.array(cnt, np.int64)
+
+
+def _kmeans_1d_runs(u: np.ndarray, k: int, iters: int) -> tuple[list[float], list[float], list[int]]:
+    """K-means core of :func:`kmeans_1d`: (centroids, midpoints between them, counts) as lists."""
+    n = u.size
     k = max(1, min(int(k), n))
     su = np.sort(u)
     lo, hi = float(su[0]), float(su[-1])
     if k == 1 or hi <= lo:
-        return np.zeros(n, np.int64), np.array([float(su.mean())]), np.array([n], np.int64)
+        return [float(su.mean())], [], [n]
     # the iterations touch only K numbers: plain Python on the sorted list and its prefix sums
     sl = su.tolist()
     cs = [0.0]
     cs.extend(itertools.accumulate(sl))
     c = [lo + (hi - lo) * i / (k - 1.0) for i in range(k)]
+    edges: list[int] = []
     for _ in range(max(1, iters)):
         edges = [0] + [bisect.bisect_right(sl, 0.5 * (c[i] + c[i + 1])) for i in range(k - 1)] + [n]
         new = [
@@ -417,11 +436,9 @@ def kmeans_1d(u: np.ndarray, k: int, iters: int) -> tuple[np.ndarray, np.ndarray
         if new == c:
             break
         c = new
-    cen = np.array(c)
-    mids = 0.5 * (cen[1:] + cen[:-1])
-    lab = np.searchsorted(mids, u, side="left")
-    cnt = np.bincount(lab, minlength=k)
-    return lab, cen, cnt
+    mids = [0.5 * (c[i] + c[i + 1]) for i in range(k - 1)]
+    edges = [0] + [bisect.bisect_right(sl, m) for m in mids] + [n]
+    return c, mids, [edges[i + 1] - edges[i] for i in range(k)]
 
 
 def _tls_from_moments(mom: np.ndarray) -> tuple[float, float, float, float, float]:
@@ -627,9 +644,12 @@ def _reference_lines(
     if prior is not None:
         left = _valid_side(getattr(prior, "left", None))
         right = _valid_side(getattr(prior, "right", None))
-        w = getattr(prior, "row_width", None)
-        if w is not None and math.isfinite(w) and w > 0:
-            width = float(w)
+        try:
+            w = float(getattr(prior, "row_width", None))
+        except (TypeError, ValueError):
+            w = math.nan
+        if math.isfinite(w) and w > 0:
+            width = w
         if left is None and right is None:
             logger.warning("row prior has no usable line; using the prior-free reference")
     if left is not None and right is not None:
@@ -653,20 +673,25 @@ def _side_cluster(
     d0, phi0 = ref
     if u is None:
         u = pts[:, 1] * math.cos(phi0) - pts[:, 0] * math.sin(phi0)
-    band = np.abs(u - d0) <= params.spacing_tolerance_m
-    pts, u = pts[band], u[band]
-    if u.size < params.min_inliers:
-        return pts
-    lab, cen, cnt = kmeans_1d(u, params.kmeans_clusters, params.kmeans_iters)
-    c, n = cen.tolist(), cnt.tolist()
+    band = np.abs(u - d0) <= band_half_width(params)
+    ub = u[band]
+    if ub.size < params.min_inliers:
+        return pts[band]
+    c, mids, n = _kmeans_1d_runs(ub, params.kmeans_clusters, params.kmeans_iters)
     big = [m >= params.min_inliers for m in n]
     if not any(big):
         big = [m > 0 for m in n]
     row = min((abs(ci - d0), i) for i, ci in enumerate(c) if big[i])[1]
     keep = [abs(ci - c[row]) <= params.kmeans_merge_m for ci in c]
     if all(keep):
-        return pts
-    return pts[np.array(keep)[lab]]
+        return pts[band]
+    # the kept clusters are a contiguous run a..b of the sorted centroids: (mids[a-1], mids[b]]
+    a, b = keep.index(True), len(keep) - 1 - keep[::-1].index(True)
+    if a > 0:
+        band &= u > mids[a - 1]
+    if b < len(c) - 1:
+        band &= u <= mids[b]
+    return pts[band]
 
 
 def _fit_sides(pts, xyh, ref_l, ref_r, ref_c, params) -> tuple[LineFit | None, LineFit | None]:
@@ -723,8 +748,12 @@ def _detect_core(pts: np.ndarray, params: RowDetectorParams, prior, n_invalid: i
             pw = prior.row_width if (prior.left is not None and prior.right is not None) else None
         else:
             pw = getattr(prior, "row_width", None) if prior is not None else None
-        if pw is not None and math.isfinite(pw) and pw > 0:
-            width = float(pw)
+        try:
+            pw = float(pw)
+        except (TypeError, ValueError):
+            pw = math.nan
+        if math.isfinite(pw) and pw > 0:
+            width = pw
         one = left if left is not None else right
         sign = -1.0 if left is not None else 1.0
         det.centerline_offset = one.d + sign * 0.5 * width

@@ -106,15 +106,31 @@ class ModelParams:
 @dataclass
 class DataParams:
     train: list[str] = field(default_factory=lambda: ["synthetic:0:200"])  # dataset specs, concatenated
+    train_weights: list[float] = field(default_factory=list)  # sampling weight per train spec (empty = all 1)
     val: list[str] = field(default_factory=list)  # validation specs; empty = split val_fraction off each train set
     val_fraction: float = 0.1  # fraction of each training set held out for validation when val is empty
     weed_oversample: float = 5.0  # sampling weight of weed-containing images (1 = no oversampling)
     augment: bool = True  # training augmentation of the data layer (flip, shift, brightness, blur, CLAHE ...)
+    augment_params: dict = field(default_factory=dict)  # AugmentParams overrides, e.g. {hue: 0.0, blur_p: 0.1}
     num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
     preflight: bool = True  # decode every image and check every box before the first epoch
 
     def validate(self) -> None:
         check(len(self.train) > 0, "train", "give at least one training dataset spec")
+        check(not self.train_weights or len(self.train_weights) == len(self.train), "train_weights",
+              "give one weight per train spec (or none)")
+        check(all(w > 0 for w in self.train_weights), "train_weights", "weights must be > 0")
+        if self.augment_params:
+            from agrinav.perception.data.augment import AugmentParams
+
+            known = {f.name for f in dataclasses.fields(AugmentParams)}
+            bad = sorted(set(self.augment_params) - known)
+            check(not bad, f"augment_params.{bad[0]}" if bad else "augment_params",
+                  f"unknown augmentation parameter (known: {', '.join(sorted(known))})")
+            try:
+                AugmentParams(**self.augment_params).validate()
+            except ConfigError as e:
+                raise ConfigError(f"augment_params.{e.key}", e.message) from None
         check(0.0 <= self.val_fraction < 1.0, "val_fraction", "must be in [0, 1)")
         check(self.weed_oversample >= 1.0, "weed_oversample", "must be >= 1 (1 = off)")
         check(self.num_workers >= 0, "num_workers", "must be >= 0")
@@ -233,6 +249,7 @@ class PreparedData:
     train_sets: list  # list[DetectionDataset]
     val_sets: list  # list[DetectionDataset]
     skipped: list[dict]  # {"file": ..., "reason": ...}
+    train_weights: list[float] = field(default_factory=list)  # sampling weight per train set
 
 
 def _dataset_error_types() -> tuple:
@@ -328,13 +345,23 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
     return ds, skipped
 
 
+def expand_spec(spec: str, key: str = "data") -> str:
+    """Expand ``$VAR`` / ``${VAR}`` in a dataset spec; ConfigError naming ``key`` if a variable is unset."""
+    import re
+
+    for var in re.findall(r"\$\{?([A-Za-z_][A-Za-z0-9_]*)\}?", spec):
+        if var not in os.environ:
+            raise ConfigError(key, f"{spec!r} uses ${var}, which is not set in the environment")
+    return os.path.expandvars(spec)
+
+
 def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     """Open the train / val datasets of ``cfg`` (splitting val off train when no val spec is given)."""
     from agrinav.perception import data as dl
 
     train_sets, val_sets, skipped = [], [], []
-    for spec in cfg.data.train:
-        ds, sk = open_checked(spec, skip_bad, cfg.data.preflight, "train")
+    for k, spec in enumerate(cfg.data.train):
+        ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train")
         skipped += sk
         if not cfg.data.val and cfg.data.val_fraction > 0 and len(ds) >= 2:
             vf = cfg.data.val_fraction
@@ -347,15 +374,17 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
                 val_sets.append(va)
         else:
             train_sets.append(ds)
-    for spec in cfg.data.val:
-        ds, sk = open_checked(spec, skip_bad, cfg.data.preflight, "val")
+    for k, spec in enumerate(cfg.data.val):
+        ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val")
         skipped += sk
         val_sets.append(ds)
-    return PreparedData(train_sets, val_sets, skipped)
+    return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights))
 
 
-def sampling_weights(datasets: Sequence, weed_factor: float, seed: int) -> np.ndarray:
-    """Per-image sampling weights of the concatenated ``datasets``: weed images get ``weed_factor``.
+def sampling_weights(datasets: Sequence, weed_factor: float, seed: int,
+                     dataset_weights: Sequence[float] | None = None) -> np.ndarray:
+    """Per-image sampling probabilities of the concatenated ``datasets``: weed images get ``weed_factor``,
+    and every image of dataset k is further multiplied by ``dataset_weights[k]`` (default 1).
 
     Uses the data layer's ``oversample_sampler`` (a WeightedRandomSampler, whose weights are read, or an
     index list, whose repeat counts become weights).
@@ -378,6 +407,8 @@ def sampling_weights(datasets: Sequence, weed_factor: float, seed: int) -> np.nd
         if len(w) != n:
             raise RuntimeError(f"oversample_sampler returned {len(w)} weights for {n} images")
         out.append(w)
+    if dataset_weights:
+        out = [w * float(dataset_weights[k]) for k, w in enumerate(out)]
     w = np.concatenate(out) if out else np.zeros(0)
     return w / w.sum() if w.sum() > 0 else w
 
@@ -504,10 +535,15 @@ class _TorchView:
                                   f"{type(e).__name__}: {e}") from e
 
 
-def _torch_sets(datasets, size, train: bool, augment: bool):
+def _torch_sets(datasets, size, train: bool, augment: bool, augment_params: dict | None = None):
     from agrinav.perception import data as dl
 
-    return [dl.TorchDetectionDataset(d, size=size, train=train, augment=augment) for d in datasets]
+    kw = {}
+    if augment_params:
+        from agrinav.perception.data.augment import AugmentParams
+
+        kw["params"] = AugmentParams(**augment_params)
+    return [dl.TorchDetectionDataset(d, size=size, train=train, augment=augment, **kw) for d in datasets]
 
 
 def _targets_to(targets, device):
@@ -676,9 +712,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
     if prepared.skipped:
         atomic_write_text(out / "skipped.json", json.dumps(prepared.skipped, indent=2))
         log.warning("skipped %d bad samples (listed in %s)", len(prepared.skipped), out / "skipped.json")
-    train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, tsize, True, cfg.data.augment))
+    train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, tsize, True, cfg.data.augment,
+                                                             cfg.data.augment_params))
     val_view = _TorchView(prepared.val_sets, _torch_sets(prepared.val_sets, tsize, False, False)) if prepared.val_sets else None
-    weights = sampling_weights(prepared.train_sets, cfg.data.weed_oversample, cfg.seed)
+    weights = sampling_weights(prepared.train_sets, cfg.data.weed_oversample, cfg.seed, prepared.train_weights)
     n_train = len(train_view)
     iters = math.ceil(n_train / batch)
     if cfg.max_iters_per_epoch:
@@ -759,7 +796,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) * b
             if cfg.progress:
-                bar.set_postfix(loss=f"{sums['loss'] / max(1, seen):.4f}", lr=f"{opt.param_groups[0]['lr']:.2e}")
+                bar.set_postfix(loss=f"{sums['loss'] / max(1, seen):.4f}", lr=f"{opt.param_groups[0]['lr']:.2e}",
+                                refresh=False)
         bar.close()
         row: dict[str, Any] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"],
                                "train_loss": sums.get("loss", float("nan")) / max(1, seen)}

@@ -137,6 +137,8 @@ class DropReport:
       ``size_from_image``    XML had no/zero <size>; the image header's size was used
       ``unmatched_image``    an image with no annotation file (not a sample)
       ``unmatched_annotation`` an annotation with no image (not a sample)
+      ``duplicate_basename`` a second file with a basename already seen (first kept)
+      ``ignored_crowd``      COCO iscrowd annotation (not a plant box)
       ``skipped_bad``        a bad file skipped because skip_bad=True (see DetectionDataset.skipped)
     """
 

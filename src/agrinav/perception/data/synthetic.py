@@ -67,6 +67,7 @@ class SyntheticPaddyParams:
     oblique_pitch_deg: tuple[float, float] = (58.0, 75.0)  # deg below horizon for the oblique view
     hfov_deg: tuple[float, float] = (48.0, 62.0)  # deg, horizontal field of view
     # rows
+    rice: bool = True  # draw the rice hills (False: weed/clutter-only scenes, for tests)
     row_spacing_m: tuple[float, float] = (0.26, 0.33)  # m between rice rows
     hill_spacing_m: tuple[float, float] = (0.15, 0.22)  # m between hills along a row
     row_yaw_deg: tuple[float, float] = (-12.0, 12.0)  # deg, row direction vs. camera forward
@@ -407,12 +408,21 @@ def _render(polys: list, W: int, H: int):
     col = np.empty((y1 - y0, x1 - x0, 3), np.float32)
     col[:] = polys[0][1]
     alpha = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    off = np.array([x0, y0], np.float64)
+    off = np.array([x0 + 0.5, y0 + 0.5], np.float64)  # pixel-edge coords -> OpenCV's pixel-centre coords
     for q, c in polys:
         pts = np.clip(np.round((q - off) * 16.0), -(1 << 20), 1 << 20).astype(np.int32)
         cv2.fillPoly(col, [pts], (float(c[0]), float(c[1]), float(c[2])), lineType=cv2.LINE_AA, shift=4)
         cv2.fillPoly(alpha, [pts], 255, lineType=cv2.LINE_AA, shift=4)
     return x0, y0, col, alpha
+
+
+def tight_box(x0: int, y0: int, alpha: np.ndarray, threshold: int = 64):
+    """Pixel-edge box [x1, y1, x2, y2] of the patch pixels with alpha > threshold, or None."""
+    rows = np.nonzero(alpha.max(axis=1) > threshold)[0]
+    if len(rows) == 0:
+        return None
+    cols = np.nonzero(alpha.max(axis=0) > threshold)[0]
+    return [int(x0 + cols[0]), int(y0 + rows[0]), int(x0 + cols[-1] + 1), int(y0 + rows[-1] + 1)]
 
 
 def _composite(img: np.ndarray, x0: int, y0: int, col: np.ndarray, alpha: np.ndarray, strength: float = 1.0):
@@ -601,7 +611,8 @@ def _place_plants(rng, cam: PinholeCamera, gr: _Ground, p: SyntheticPaddyParams)
             jit = rng.normal(0, p.hill_jitter_m, 2)
             qq, aa = qk + jit[0], aj + j * hs + jit[1]
             hills.append((qq, aa))
-            plants.append(("rice", world(qq, aa)))
+            if p.rice:
+                plants.append(("rice", world(qq, aa)))
     # row centre lines in the image (two points on each projected line; the lines are straight)
     rows_px = []
     a_lo, a_hi = max(amin, -20.0), min(amax, 20.0)
@@ -755,10 +766,10 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
         if r is None:
             continue
         x0, y0, col, alpha = r
-        ys, xs = np.nonzero(alpha > 64)
-        if len(xs) == 0:
+        box = tight_box(x0, y0, alpha)
+        if box is None:
             continue
-        bx1, by1, bx2, by2 = x0 + xs.min(), y0 + ys.min(), x0 + xs.max() + 1, y0 + ys.max() + 1
+        bx1, by1, bx2, by2 = box
         if bx2 - bx1 < p.min_box_px or by2 - by1 < p.min_box_px:
             continue  # too small to label: do not draw it either
         if flooded:  # mirror image in the water (drawn first, faint)
@@ -790,17 +801,29 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
                   meta=meta)
 
 
+def _render_one(args) -> Sample:
+    return render_image(*args)
+
+
 def generate(seed: int, count: int, size: int = 256, view: str = "mixed",
-             params: SyntheticPaddyParams | None = None, start: int = 0) -> DetectionDataset:
+             params: SyntheticPaddyParams | None = None, start: int = 0, workers: int = 1) -> DetectionDataset:
     """``count`` synthetic paddy images (indices start .. start+count-1) as an in-memory dataset.
 
+    ``workers`` > 1 draws in that many processes (same images: each depends only on (seed, index)).
     Memory: size * size * 3 bytes per image (1000 images at 256 px: ~197 MB).
     """
     p = params or SyntheticPaddyParams()
     p.validate()
     if count < 0 or size < 32:
         raise ValueError("count must be >= 0 and size >= 32")
-    samples = [render_image(seed, start + i, size, view, p) for i in range(count)]
+    idx = list(range(start, start + count))
+    if workers and workers > 1 and count >= 2 * workers:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            samples = list(ex.map(_render_one, [(seed, i, size, view, p) for i in idx], chunksize=16))
+    else:
+        samples = [render_image(seed, i, size, view, p) for i in idx]
     return DetectionDataset(samples, name=f"synthetic:{seed}:{count}:{size}" + ("" if view == "mixed" else f":{view}"),
                             class_names=CLASS_NAMES)
 

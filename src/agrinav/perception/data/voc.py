@@ -286,15 +286,23 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
         import atexit
 
         atexit.register(shutil.rmtree, tmp, True)
-        consolidate([root], tmp)
+        crep = consolidate([root], tmp)
         src_name = root.name
         root = tmp
     elif root.is_dir():
         src_name = root.name
+        crep = None
     else:
         raise DatasetError(root, "no such VOC folder or archive")
     pairs, lone_img, lone_xml = _find_pairs(root)
     report = DropReport()
+    if crep is not None:  # what consolidating the archive left out
+        for f in crep.unmatched_images:
+            report.add(f, "unmatched_image", "no XML with the same basename (in the archive)")
+        for f in crep.unmatched_annotations:
+            report.add(f, "unmatched_annotation", "no image with the same basename (in the archive)")
+        for f in crep.duplicates:
+            report.add(f, "duplicate_basename", "same basename seen before in the archive; first kept")
     skipped: list[tuple[str, str]] = []
     claimed: set[Path] = set()
     for f in lone_xml:

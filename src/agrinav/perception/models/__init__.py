@@ -130,10 +130,10 @@ def load_model(path: str | Path = "bundled", map_location: str | torch.device = 
     return model, dict(ckpt.get("meta") or {})
 
 
-def parameter_table(models=MODEL_NAMES, **overrides) -> list[dict]:
-    """Parameter counts per model and component (see :mod:`.benchmark`)."""
+def parameter_table(models=MODEL_NAMES) -> list[dict]:
+    """Parameter counts per model and component; names or (label, name, kwargs) (see :mod:`.benchmark`)."""
     from .benchmark import parameter_table as _pt
-    return _pt(models, **overrides)
+    return _pt(models)
 
 
 def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_ds", "retinanet"), n=10,

@@ -1,0 +1,188 @@
+"""Measurements behind docs/MODELS.md: parameter counts, layer tables, anchor coverage, CPU latency.
+
+Every number in the doc comes from one of these functions:
+
+* :func:`parameter_table` - parameters per model and component;
+* :func:`layer_table` - output shape and parameters of each block for one input size;
+* :func:`coverage_table` - fraction of ground-truth boxes whose best anchor IoU >= 0.5, per anchor
+  layout and input size, on a dataset spec such as ``"synthetic:0:200"`` (boxes scaled as the data
+  layer's resize does: x * S / W, y * S / H);
+* :func:`latency_table` - CPU forward latency (eval, ``no_grad``, ``torch.set_num_threads(threads)``).
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+from typing import Iterable, Sequence
+
+import torch
+from torch import nn
+
+from .anchors import AnchorGenerator, AnchorParams, anchor_coverage
+from .layers import count_parameters
+
+log = logging.getLogger("agrinav.perception.models.benchmark")
+
+# anchor layouts compared in docs/MODELS.md (name -> AnchorParams kwargs); strides 8/16/32
+ANCHOR_LAYOUTS: dict[str, dict] = {
+    "spec 28/56/112 every level": {"sizes": ((28.0, 56.0, 112.0),) * 3},
+    "spec sizes x S/192 every level": {"scale_with_input": 192.0, "sizes": ((28.0, 56.0, 112.0),) * 3},
+    "octave base 2 (16-102 px)": {"base_scale": 2.0},
+    "octave base 3 (24-152 px)": {"base_scale": 3.0},
+    "octave base 4 RetinaNet (32-203 px)": {"base_scale": 4.0},
+    "octave base 6 WeedDet (48-305 px)": {"base_scale": 6.0},
+}
+
+
+def _model_specs(models) -> list[tuple[str, str, dict]]:
+    out = []
+    for m in models:
+        if isinstance(m, str):
+            out.append((m, m, {}))
+        else:
+            label, name, kw = m
+            out.append((label, name, dict(kw)))
+    return out
+
+
+def parameter_table(models: Iterable = ("weeddet", "lightweight", "lightweight_ds", "retinanet")) -> list[dict]:
+    """[{"model", "backbone", "fpn", "head", "total"}]; ``models`` are names or (label, name, kwargs)."""
+    from . import build_model
+
+    rows = []
+    for label, name, kw in _model_specs(models):
+        m = build_model(name, **kw)
+        rows.append({"model": label, **m.component_parameters()})
+    return rows
+
+
+def layer_table(name: str, size: int = 192, **kwargs) -> list[dict]:
+    """[{"block", "out_shape", "params"}] for the main blocks of ``build_model(name, **kwargs)``."""
+    from . import build_model
+
+    m = build_model(name, **kwargs).eval()
+    blocks: list[tuple[str, nn.Module]] = []
+    if name == "retinanet":
+        body = m.model.backbone.body
+        blocks += [(f"backbone.{n}", c) for n, c in body.named_children()]
+        blocks += [(f"fpn.inner_blocks.{i}", c) for i, c in enumerate(m.model.backbone.fpn.inner_blocks)]
+        blocks += [(f"fpn.layer_blocks.{i}", c) for i, c in enumerate(m.model.backbone.fpn.layer_blocks)]
+        blocks += [("fpn.extra_blocks (P6, P7)", m.model.backbone.fpn.extra_blocks)]
+        blocks += [("head.classification_head", m.model.head.classification_head),
+                   ("head.regression_head", m.model.head.regression_head)]
+    else:
+        bb = m.backbone
+        if hasattr(bb, "stages"):
+            blocks += [(f"backbone.stage{i + 1}", s) for i, s in enumerate(bb.stages)]
+        else:
+            blocks += [("backbone.stem", bb.stem)] + [(f"backbone.layer{i}", getattr(bb, f"layer{i}")) for i in range(1, 5)]
+        blocks += [(f"fpn.lateral.{i}", c) for i, c in enumerate(m.fpn.lateral)]
+        if m.fpn.output is not None:
+            blocks += [(f"fpn.output.{i}", c) for i, c in enumerate(m.fpn.output)]
+        blocks += [("head.cls_tower", m.head.cls_tower), ("head.reg_tower", m.head.reg_tower),
+                   ("head.cls_out", m.head.cls_out), ("head.reg_out", m.head.reg_out)]
+    shapes: dict[str, list] = {}
+    hooks = []
+    for label, mod in blocks:
+        def hook(_m, _i, out, label=label):
+            t = out if isinstance(out, torch.Tensor) else None
+            if isinstance(out, (list, tuple)) and out and isinstance(out[0], torch.Tensor):
+                t = out[0]
+            if t is not None:
+                shapes.setdefault(label, []).append(list(t.shape[1:]))
+        hooks.append(mod.register_forward_hook(hook))
+    with torch.no_grad():
+        m(torch.zeros(1, 3, size, size))
+    for h in hooks:
+        h.remove()
+    rows = []
+    for label, mod in blocks:
+        s = shapes.get(label, [])
+        rows.append({"block": label, "out_shape": s[0] if len(s) == 1 else s, "params": count_parameters(mod)})
+    return rows
+
+
+def coverage_table(dataset: str = "synthetic:0:200", sizes: Sequence[int] = (192, 256, 512),
+                   layouts: dict[str, dict] | None = None, iou_threshold: float = 0.5) -> list[dict]:
+    """Anchor coverage per layout and input size: [{"layout", "size", "n", "covered", "rice", "weed",
+    "median_best_iou"}], boxes from ``open_dataset(dataset)`` scaled to a square ``size`` input."""
+    from agrinav.perception.data import open_dataset
+
+    ds = open_dataset(dataset)
+    layouts = ANCHOR_LAYOUTS if layouts is None else layouts
+    rows = []
+    for size in sizes:
+        boxes, labels = [], []
+        for s in ds.samples:
+            b = torch.as_tensor(s.boxes, dtype=torch.float32).reshape(-1, 4).clone()
+            b[:, 0::2] *= size / float(s.width)
+            b[:, 1::2] *= size / float(s.height)
+            boxes.append(b)
+            labels.append(torch.as_tensor(s.labels, dtype=torch.int64))
+        for name, kw in layouts.items():
+            kw = dict(kw)
+            ref = kw.pop("scale_with_input", None)
+            if ref:  # sizes given for a reference input, scaled to this one
+                kw["sizes"] = tuple(tuple(x * size / ref for x in lvl) for lvl in kw["sizes"])
+            anchors = AnchorGenerator(AnchorParams(**kw)).for_image_size(size, size)
+            cov = anchor_coverage(boxes, anchors, labels, iou_threshold)
+            rows.append({"layout": name, "size": size, "n": cov["n"], "covered": cov["covered"],
+                         "rice": cov["by_label"].get(1, float("nan")), "weed": cov["by_label"].get(2, float("nan")),
+                         "median_best_iou": cov["median_best_iou"]})
+    return rows
+
+
+def latency_table(sizes: Sequence[int] = (512,),
+                  models: Iterable = ("weeddet", "lightweight", "lightweight_ds", "retinanet"),
+                  n: int = 10, threads: int = 2, warmup: int = 2) -> list[dict]:
+    """CPU forward latency, one image: [{"model", "size", "params", "threads", "n", "median_ms", "mean_ms",
+    "min_ms", "postprocess_ms"}]. Eval mode, ``torch.no_grad``, ``torch.set_num_threads(threads)``
+    (restored afterwards). Post-processing time is measured on the same untrained outputs."""
+    from . import build_model
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    rows = []
+    try:
+        for label, name, kw in _model_specs(models):
+            torch.manual_seed(0)
+            m = build_model(name, **kw).eval()
+            for size in sizes:
+                x = torch.randn(1, 3, size, size)
+                with torch.no_grad():
+                    for _ in range(warmup):
+                        out = m(x)
+                    times, post = [], []
+                    for _ in range(n):
+                        t0 = time.perf_counter()
+                        out = m(x)
+                        t1 = time.perf_counter()
+                        m.postprocess(out)
+                        t2 = time.perf_counter()
+                        times.append((t1 - t0) * 1e3)
+                        post.append((t2 - t1) * 1e3)
+                rows.append({"model": label, "size": int(size), "params": count_parameters(m), "threads": threads,
+                             "n": n, "median_ms": statistics.median(times), "mean_ms": statistics.fmean(times),
+                             "min_ms": min(times), "postprocess_ms": statistics.median(post)})
+                log.info("latency %s @%d: %.1f ms", label, size, rows[-1]["median_ms"])
+    finally:
+        torch.set_num_threads(old)
+    return rows
+
+
+def markdown(rows: list[dict], floatfmt: str = "{:.3f}") -> str:
+    """A list of dicts as a Markdown table."""
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    def fmt(v):
+        if isinstance(v, float):
+            return floatfmt.format(v)
+        if isinstance(v, int) and not isinstance(v, bool):
+            return f"{v:,}"
+        return str(v)
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)

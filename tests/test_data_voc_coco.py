@@ -1,0 +1,322 @@
+"""VOC / COCO / CWFID readers, writers, bad input, splits and statistics."""
+
+import json
+import os
+import tarfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from agrinav.perception.data import (DatasetError, DetectionDataset, ReadParams, Sample, consolidate, cwfid_split,
+                                     default_label, open_dataset, read_coco, read_cwfid, read_voc, split_dataset,
+                                     stats_table, write_coco, write_voc)
+from agrinav.perception.data.stats import save_stats
+
+
+def _xml(filename, w, h, objects, size=True):
+    objs = "".join(
+        f"<object><name>{n}</name><bndbox><xmin>{b[0]}</xmin><ymin>{b[1]}</ymin>"
+        f"<xmax>{b[2]}</xmax><ymax>{b[3]}</ymax></bndbox></object>" for n, b in objects)
+    sz = f"<size><width>{w}</width><height>{h}</height><depth>3</depth></size>" if size else ""
+    return f"<annotation><filename>{filename}</filename>{sz}{objs}</annotation>"
+
+
+def _make_voc(root: Path, items: dict, w=100, h=80, layout="consolidated"):
+    """items: stem -> list of (name, box). Writes images/ + annotations/ (or a flat folder)."""
+    img_dir = root / "images" if layout == "consolidated" else root
+    ann_dir = root / "annotations" if layout == "consolidated" else root
+    img_dir.mkdir(parents=True, exist_ok=True)
+    ann_dir.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for stem, objs in items.items():
+        Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(img_dir / f"{stem}.png")
+        (ann_dir / f"{stem}.xml").write_text(_xml(f"{stem}.png", w, h, objs))
+    return root
+
+
+def test_parse_floats_degenerate_and_clip_rules(tmp_path):
+    _make_voc(tmp_path, {
+        "a": [("rice", (10.5, 20.25, 30.75, 40.0)), ("weed", (5, 5, 6, 50)), ("Rice", (-5, 10, 50, 60))],
+        "b": [("weed", (1, 1, 1.9, 2))],  # only a degenerate box: image excluded
+    })
+    ds = read_voc(tmp_path)
+    assert len(ds) == 1
+    s = ds[0]
+    assert s.boxes.dtype == np.float32 and s.labels.tolist() == [1, 1]
+    assert s.boxes.tolist() == [[10.5, 20.25, 30.75, 40.0], [0.0, 10.0, 50.0, 60.0]]
+    c = ds.report.counts
+    assert c["degenerate_box"] == 2 and c["clipped_box"] == 1 and c["no_valid_box"] == 1
+    assert any(f.endswith("b.xml") and r == "no_valid_box" for f, r, _ in ds.report.entries)
+    keep = read_voc(tmp_path, params=ReadParams(keep_empty=True))
+    assert len(keep) == 2
+
+
+def test_box_outside_image_is_bad_input(tmp_path):
+    _make_voc(tmp_path, {"ok": [("rice", (1, 1, 20, 20))], "bad": [("weed", (120, 10, 150, 30))]})
+    with pytest.raises(DatasetError) as e:
+        read_voc(tmp_path)
+    assert "bad.xml" in str(e.value) and "outside" in e.value.problem
+    ds = read_voc(tmp_path, skip_bad=True)
+    assert [s.image_id for s in ds] == ["ok"]
+    assert len(ds.skipped) == 1 and ds.skipped[0][0].endswith("bad.xml") and "outside" in ds.skipped[0][1]
+    assert ds.report.counts["skipped_bad"] == 1
+
+
+def test_unknown_class_error_class_map_and_skip(tmp_path):
+    _make_voc(tmp_path, {"x": [("rice", (1, 1, 20, 20)), ("tractor_tyre", (30, 30, 60, 60))],
+                         "y": [("weed", (1, 1, 20, 20))]})
+    with pytest.raises(DatasetError) as e:
+        read_voc(tmp_path)
+    assert "x.xml" in str(e.value) and "tractor_tyre" in str(e.value)
+    ds = read_voc(tmp_path, class_map={"tractor_tyre": 2})
+    assert sorted(ds[0].labels.tolist()) == [1, 2]
+    ds = read_voc(tmp_path, class_map={"Tractor Tyre": None})  # ignore on purpose (normalised match)
+    assert ds.report.counts["ignored_class"] == 1 and ds[0].labels.tolist() == [1]
+    ds = read_voc(tmp_path, skip_bad=True)
+    assert [s.image_id for s in ds] == ["y"] and "tractor_tyre" in ds.skipped[0][1]
+
+
+@pytest.mark.parametrize("name,label", [("rice", 1), ("Rice", 1), ("crop", 1), ("crop: oryza sativa", 1),
+                                        ("weed", 2), ("Weed", 2), ("Echinochloa crus-galli", 2),
+                                        ("monochoria_vaginalis", 2), ("Cyperus difformis", 2), ("sedge", 2),
+                                        ("weed: unspecified", 2), ("tractor", None)])
+def test_default_class_mapping(name, label):
+    assert default_label(name) == label
+
+
+def test_missing_fields(tmp_path):
+    _make_voc(tmp_path, {"a": [("rice", (1, 1, 20, 20))]})
+    (tmp_path / "annotations" / "a.xml").write_text(
+        "<annotation><filename>a.png</filename><size><width>100</width><height>80</height></size>"
+        "<object><name>rice</name><bndbox><xmin>1</xmin><ymin>1</ymin><xmax>20</xmax></bndbox></object>"
+        "</annotation>")
+    with pytest.raises(DatasetError) as e:
+        read_voc(tmp_path)
+    assert "a.xml" in str(e.value) and "<ymax>" in e.value.problem
+    (tmp_path / "annotations" / "a.xml").write_text(
+        "<annotation><object><name>rice</name></object></annotation>")
+    with pytest.raises(DatasetError, match="bndbox"):
+        read_voc(tmp_path)
+    (tmp_path / "annotations" / "a.xml").write_text("<annotation><object>")
+    with pytest.raises(DatasetError, match="does not parse"):
+        read_voc(tmp_path)
+    # a missing <size> is filled from the image header, and reported
+    (tmp_path / "annotations" / "a.xml").write_text(_xml("a.png", 0, 0, [("rice", (1, 1, 20, 20))], size=False))
+    ds = read_voc(tmp_path)
+    assert (ds[0].width, ds[0].height) == (100, 80) and ds.report.counts["size_from_image"] == 1
+
+
+def test_corrupt_and_truncated_images(tmp_path):
+    _make_voc(tmp_path, {"good": [("rice", (1, 1, 20, 20))], "junk": [("weed", (1, 1, 20, 20))]})
+    (tmp_path / "images" / "junk.png").write_bytes(b"this is not a png")
+    with pytest.raises(DatasetError) as e:
+        read_voc(tmp_path)
+    assert "junk.png" in str(e.value) and "corrupt" in e.value.problem
+    ds = read_voc(tmp_path, skip_bad=True)
+    assert len(ds) == 1 and ds.skipped[0][0].endswith("junk.png")
+    # truncated after the header: indexing passes, loading names the file
+    data = (tmp_path / "images" / "good.png").read_bytes()
+    (tmp_path / "images" / "good.png").write_bytes(data[: len(data) // 3])
+    ds = read_voc(tmp_path, skip_bad=True)
+    with pytest.raises(DatasetError) as e:
+        ds.load_image(0)
+    assert "good.png" in str(e.value)
+
+
+def test_size_mismatch_is_bad_input(tmp_path):
+    _make_voc(tmp_path, {"a": [("rice", (1, 1, 20, 20))]})
+    (tmp_path / "annotations" / "a.xml").write_text(_xml("a.png", 640, 480, [("rice", (1, 1, 20, 20))]))
+    with pytest.raises(DatasetError, match="640x480"):
+        read_voc(tmp_path)
+
+
+def test_empty_dataset(tmp_path):
+    (tmp_path / "images").mkdir()
+    (tmp_path / "annotations").mkdir()
+    with pytest.raises(DatasetError, match="no usable samples"):
+        read_voc(tmp_path)
+    _make_voc(tmp_path, {"only": [("weed", (500, 500, 600, 600))]})
+    with pytest.raises(DatasetError, match="no usable samples"):
+        read_voc(tmp_path, skip_bad=True)
+    with pytest.raises(DatasetError):
+        open_dataset("synthetic:1:0:64")
+
+
+def test_consolidate_archives_and_folders(tmp_path):
+    src = _make_voc(tmp_path / "src1", {"a": [("rice", (1, 1, 20, 20))], "b": [("weed", (2, 2, 30, 30))]},
+                    layout="flat")
+    (src / "lonely.jpg").write_bytes((src / "a.png").read_bytes())
+    (src / "orphan.xml").write_text(_xml("orphan.png", 100, 80, [("rice", (1, 1, 5, 5))]))
+    z = tmp_path / "export.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for f in sorted(src.iterdir()):
+            zf.write(f, f"train/{f.name}")
+    src2 = _make_voc(tmp_path / "src2", {"c": [("rice", (3, 3, 40, 40))]})
+    t = tmp_path / "more.tar.gz"
+    with tarfile.open(t, "w:gz") as tf:
+        tf.add(src2, arcname="valid")
+    rep = consolidate([z, t, tmp_path / "src2"], tmp_path / "flat")
+    assert rep.matched == 3
+    assert [Path(p).name for p in rep.unmatched_images] == ["lonely.jpg"]
+    assert [Path(p).name for p in rep.unmatched_annotations] == ["orphan.xml"]
+    assert len(rep.duplicates) == 2  # c.png / c.xml seen in both the tar and the folder
+    assert sorted(p.name for p in (tmp_path / "flat" / "images").iterdir()) == ["a.png", "b.png", "c.png"]
+    assert json.loads((tmp_path / "flat" / "consolidate_report.json").read_text())["matched"] == 3
+    ds = open_dataset(f"voc:{tmp_path / 'flat'}")
+    assert sorted(s.image_id for s in ds) == ["a", "b", "c"]
+    # reading straight from an archive consolidates it first; unmatched files are reported
+    dz = read_voc(z)
+    assert len(dz) == 2 and dz.report.counts["unmatched_image"] == 1 and dz.report.counts["unmatched_annotation"] == 1
+    with pytest.raises(DatasetError):
+        consolidate([tmp_path / "nope.txt"], tmp_path / "x")
+
+
+def _small_dataset():
+    rng = np.random.default_rng(1)
+    samples = []
+    for i in range(4):
+        img = rng.integers(0, 255, (60, 90, 3), dtype=np.uint8)
+        boxes = np.array([[10.5, 20.0, 30.25, 40.0], [50, 5, 89, 59.5]], np.float32)[: 1 + i % 2]
+        labels = np.array([1, 2])[: 1 + i % 2]
+        samples.append(Sample(f"s{i}", None, img, 90, 60, boxes, labels,
+                              meta={"source": "test", "crop": "rice", "growth_stage": "tillering",
+                                    "camera_height_m": 1.2, "camera_angle_deg": 60.0, "lighting": "overcast"}))
+    return DetectionDataset(samples, name="small")
+
+
+def test_write_voc_round_trip(tmp_path):
+    ds = _small_dataset()
+    write_voc(ds, tmp_path / "voc")
+    back = read_voc(tmp_path / "voc")
+    assert [s.image_id for s in back] == [s.image_id for s in ds]
+    for a, b in zip(ds, back):
+        assert np.array_equal(a.boxes, b.boxes) and np.array_equal(a.labels, b.labels)
+        assert b.meta["lighting"] == "overcast"
+        assert np.array_equal(back.load_image(int(a.image_id[1:])), a.image)
+
+
+def test_coco_round_trip_and_bbox_convention(tmp_path):
+    ds = _small_dataset()
+    path = write_coco(ds, tmp_path / "coco" / "annotations.json")
+    data = json.loads(path.read_text())
+    assert [c["name"] for c in data["categories"]] == ["rice", "weed"]
+    first = data["annotations"][0]
+    assert first["bbox"] == [10.5, 20.0, 19.75, 20.0] and first["area"] == pytest.approx(19.75 * 20.0)
+    ag = data["agcontexts"][data["images"][0]["agcontext_id"]]
+    assert ag["camera_height"] == 1200 and ag["crop_type"] == "rice"
+    back = open_dataset(f"coco:{tmp_path / 'coco'}")  # folder form
+    for a, b in zip(ds, back):
+        assert a.image_id == b.image_id
+        assert np.allclose(a.boxes, b.boxes) and np.array_equal(a.labels, b.labels)
+        assert b.meta["camera_angle_deg"] == 60.0 and b.meta["growth_stage"] == "tillering"
+
+
+def test_read_weedcoco_context_and_categories(tmp_path):
+    Image.fromarray(np.zeros((50, 80, 3), np.uint8)).save(tmp_path / "im1.jpg")
+    data = {
+        "images": [{"id": 7, "file_name": "im1.jpg", "width": 80, "height": 50, "agcontext_id": 0}],
+        "annotations": [{"id": 1, "image_id": 7, "category_id": 0, "bbox": [10, 10, 20, 5]},
+                        {"id": 2, "image_id": 7, "category_id": 1, "bbox": [40, 5, 30, 40]}],
+        "categories": [{"id": 0, "name": "crop: oryza sativa"}, {"id": 1, "name": "weed: cyperus iria"},
+                       {"id": 2, "name": "unused thing"}],
+        "agcontexts": [{"id": 0, "crop_type": "rice", "bbch_growth_range": {"min": 13, "max": 21},
+                        "camera_height": 1500, "camera_angle": 90, "lighting": "natural"}],
+    }
+    (tmp_path / "weedcoco.json").write_text(json.dumps(data))
+    ds = read_coco(tmp_path / "weedcoco.json")
+    s = ds[0]
+    assert s.boxes.tolist() == [[10, 10, 30, 15], [40, 5, 70, 45]] and s.labels.tolist() == [1, 2]
+    assert s.meta["crop"] == "rice" and s.meta["camera_height_m"] == 1.5 and s.meta["lighting"] == "natural"
+    assert s.meta["growth_stage"] == {"min": 13, "max": 21}
+    data["annotations"][0]["category_id"] = 2  # an unknown name that is now used
+    (tmp_path / "weedcoco.json").write_text(json.dumps(data))
+    with pytest.raises(DatasetError, match="unused thing"):
+        read_coco(tmp_path / "weedcoco.json")
+    del data["annotations"][1]["bbox"]
+    data["annotations"][0]["category_id"] = 0
+    (tmp_path / "weedcoco.json").write_text(json.dumps(data))
+    with pytest.raises(DatasetError, match="bbox"):
+        read_coco(tmp_path / "weedcoco.json")
+    (tmp_path / "weedcoco.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="JSON"):
+        read_coco(tmp_path / "weedcoco.json")
+
+
+def test_open_dataset_specs(tmp_path):
+    ds = open_dataset("synthetic:3:4:64")
+    assert len(ds) == 4 and ds[0].image.shape == (64, 64, 3) and ds.name == "synthetic:3:4:64"
+    assert all(s.meta["view"] == "top" for s in open_dataset("synthetic:3:2:64:top"))
+    for bad in ("nonsense", "foo:bar", "synthetic:x:1", "synthetic:1:2:64:sideways"):
+        with pytest.raises(DatasetError):
+            open_dataset(bad)
+    with pytest.raises(DatasetError, match="no such"):
+        open_dataset(f"voc:{tmp_path / 'missing'}")
+
+
+def _counted(rice_weed):
+    samples = []
+    for i, (r, w) in enumerate(rice_weed):
+        labels = [1] * r + [2] * w
+        boxes = [[0, 0, 5, 5]] * len(labels)
+        samples.append(Sample(f"i{i}", None, np.zeros((8, 8, 3), np.uint8), 8, 8, np.array(boxes, np.float32).reshape(-1, 4),
+                              np.array(labels, np.int64)))
+    return DetectionDataset(samples, name="counted")
+
+
+def test_split_is_seeded_disjoint_and_stratified():
+    rng = np.random.default_rng(0)
+    spec = [(int(rng.integers(1, 4)), int(rng.random() < 0.3)) for _ in range(200)]
+    ds = _counted(spec)
+    tr, va, te = split_dataset(ds, (0.8, 0.1, 0.1), seed=5)
+    ids = [s.image_id for d in (tr, va, te) for s in d]
+    assert len(ids) == len(set(ids)) == 200
+    assert (len(tr), len(va), len(te)) == (160, 20, 20)
+    frac = [np.mean([s.has_weed for s in d]) for d in (tr, va, te)]
+    assert max(frac) - min(frac) < 0.06  # weed-image share preserved in every split
+    again = split_dataset(ds, (0.8, 0.1, 0.1), seed=5)
+    assert [s.image_id for s in again[1]] == [s.image_id for s in va]
+    assert [s.image_id for s in split_dataset(ds, seed=6)[1]] != [s.image_id for s in va]
+    with pytest.raises(DatasetError):
+        split_dataset(ds, (0.5, 0.6))
+
+
+def test_stats_table_matches_spec_layout(tmp_path):
+    a = _counted([(67, 10)])
+    b = _counted([(5, 0), (3, 0)])
+    table = stats_table({"Train": a, "Test": b})
+    lines = table.splitlines()
+    assert lines[0] == "| Split | Images | Rice boxes | Weed boxes | Ratio W:R |"
+    assert lines[2] == "| Train | 1 | 67 | 10 | 1:6.7 |"
+    assert "n/a" in lines[3]
+    assert lines[4] == "| **Total** | **3** | **75** | **10** | **1:7.5** |"
+    save_stats({"Train": a}, tmp_path)
+    js = json.loads((tmp_path / "stats.json").read_text())
+    assert js["Train"]["boxes"] == {"rice": 67, "weed": 10} and (tmp_path / "stats.md").is_file()
+
+
+CWFID = os.environ.get("AGRINAV_DATA_DIR")
+
+
+@pytest.mark.skipif(not CWFID or not (Path(CWFID) / "cwfid").is_dir(),
+                    reason="needs the CWFID copy: set AGRINAV_DATA_DIR (CI: /work/shared/data) with cwfid/ in it")
+def test_cwfid_reader_and_split_quirk():
+    root = Path(CWFID) / "cwfid"
+    sp = cwfid_split(root)
+    assert len(sp["train"]) == 39 and len(sp["test"]) == 21
+    assert 28 in sp["test"] and 28 not in sp["train"] and not set(sp["train"]) & set(sp["test"])
+    tr = open_dataset(f"cwfid:{root}:train")
+    te = open_dataset(f"cwfid:{root}:test")
+    assert (len(tr), len(te)) == (39, 21)
+    assert "cwfid_028" in {s.image_id for s in te} and "cwfid_028" not in {s.image_id for s in tr}
+    allds = read_cwfid(root)
+    labels = np.concatenate([s.labels for s in allds])
+    assert int(np.sum(labels == 1)) == 162  # every crop (carrot) polygon -> label 1
+    assert int(np.sum(labels == 2)) + allds.report.counts["degenerate_box"] == 332
+    for s in allds:
+        assert (s.width, s.height) == (1296, 966)
+        assert np.all(s.boxes[:, :2] >= 0) and np.all(s.boxes[:, 2] <= 1295) and np.all(s.boxes[:, 3] <= 965)
+        assert np.all(s.boxes[:, 2:] > s.boxes[:, :2])
+    assert allds.load_image(0).shape == (966, 1296, 3)

@@ -1,0 +1,286 @@
+"""Training: configs, a tiny run, exact resume (in process and after killing a subprocess), bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+torch = pytest.importorskip("torch")
+
+from agrinav.config import ConfigError  # noqa: E402
+from agrinav.perception import cli  # noqa: E402
+from agrinav.perception.train import (TrainConfig, load_config, sampling_weights, shipped_config,  # noqa: E402
+                                      train)
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "recipe": "tiny",
+    "model": {"name": "lightweight_ds", "input_size": 96,
+              "options": {"channels": [8, 8, 16, 16, 32], "convs_per_stage": 1, "separable": False,
+                          "fpn_channels": 16, "head_channels": 16, "head_convs": 1, "head_norm": "bn",
+                          "head_separable": False}},
+    "data": {"train": ["synthetic:0:8:96"], "val": ["synthetic:1:4:96"], "augment_params": {"hue": 0.0}},
+    "optim": {"name": "adam", "lr": 0.002},
+    "schedule": {"name": "cosine", "warmup_iters": 2},
+    "eval": {"map": False},
+    "epochs": 3,
+    "batch_size": 4,
+    "seed": 3,
+    "threads": 1,
+    "progress": False,
+}
+
+
+def tiny_cfg(**over) -> TrainConfig:
+    from agrinav import config as cfglib
+
+    d = json.loads(json.dumps(TINY))
+    d.update(over)
+    return cfglib.from_dict(TrainConfig, d)
+
+
+def write_tiny(path: Path, **over) -> Path:
+    d = json.loads(json.dumps(TINY))
+    d.update(over)
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+def state(path: Path) -> dict:
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    return ck["model"] if "model" in ck else ck["state_dict"]
+
+
+def assert_same_weights(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"weights differ in {k}"
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """An uninterrupted 3-epoch tiny run (the reference for the resume tests)."""
+    out = tmp_path_factory.mktemp("full")
+    summary = train(tiny_cfg(), out)
+    return out, summary
+
+
+# ------------------------------------------------------------------------------------------ configs
+
+
+def test_shipped_recipes_load_and_match_the_spec():
+    w = load_config(shipped_config("train_weeddet"))
+    assert (w.model.name, w.optim.name, w.optim.lr, w.optim.momentum, w.optim.weight_decay) == (
+        "weeddet", "sgd", 0.01, 0.9, 1e-4)
+    assert (w.batch_size, w.optim.clip_norm, w.schedule.name, w.model.input_size) == (
+        2, 1.0, "cosine_restarts", [600, 1000])
+    b = load_config(shipped_config("train_baseline"))
+    assert (b.model.name, b.optim.lr, b.schedule.name, b.schedule.step_epochs, b.schedule.gamma, b.epochs) == (
+        "retinanet", 0.001, "step", [9], 0.1, 12)
+    lw = load_config(shipped_config("train_lightweight"))
+    assert (lw.optim.name, lw.optim.lr, lw.schedule.name, lw.optim.weight_decay, lw.optim.clip_norm, lw.epochs) == (
+        "adam", 5e-4, "cosine", 1e-4, 1.0, 12)
+    assert (lw.batch_size, lw.batch_size_gpu, lw.model.input_size, lw.model.input_size_gpu) == (4, 16, 192, 512)
+    assert lw.data.weed_oversample == 5.0
+    assert load_config(shipped_config("train_bundled")).model.input_size == 512
+
+
+def test_unknown_key_is_refused_naming_it(tmp_path):
+    with pytest.raises(ConfigError) as e:
+        load_config(write_tiny(tmp_path / "c.yaml"), ["optim.lrr=0.1"])
+    assert e.value.key == "optim.lrr"
+    with pytest.raises(ConfigError) as e:
+        load_config(write_tiny(tmp_path / "c.yaml"), ["schedule.name=linear"])
+    assert e.value.key == "schedule.name"
+    with pytest.raises(ConfigError) as e:
+        load_config(write_tiny(tmp_path / "c.yaml"), ["data.augment_params={hue_p: 0.1}"])
+    assert e.value.key == "data.augment_params.hue_p"
+
+
+def test_cli_config_error_exit_2(tmp_path, capsys):
+    rc = cli.main(["train", "--config", str(write_tiny(tmp_path / "c.yaml")), "--set", "epochs=0",
+                   "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "epochs" in err[0]
+
+
+def test_weed_images_are_oversampled_five_times():
+    from agrinav.perception.data import open_dataset
+
+    ds = open_dataset("synthetic:0:12:64")
+    w = sampling_weights([ds], 5.0, 0)
+    weed = np.array([s.has_weed for s in ds.samples])
+    assert weed.any() and (~weed).any()
+    assert np.allclose(w[weed] / w[~weed].max(), 5.0)
+    w2 = sampling_weights([ds, ds], 1.0, 0, [1.0, 3.0])
+    assert np.allclose(w2[len(ds):], 3 * w2[:len(ds)])
+
+
+# ------------------------------------------------------------------------------------------ training
+
+
+def test_tiny_run_writes_logs_checkpoints_and_a_loadable_model(full_run):
+    from agrinav.perception.detect import load_detector
+
+    out, summary = full_run
+    assert summary["epochs_done"] == 3 and summary["finished"]
+    for f in ("config.yaml", "last.pt", "best.pt", "model.pt", "train_log.csv", "train_curves.png", "summary.json"):
+        assert (out / f).is_file(), f
+    rows = (out / "train_log.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("epoch,lr,train_loss") and len(rows) == 4
+    hist = summary["history"]
+    assert all(np.isfinite(h["train_loss"]) and np.isfinite(h["val_loss"]) for h in hist)
+    det = load_detector(out / "model.pt")
+    assert det.input_size == 96 and det.meta["recipe"] == "tiny"
+    d = det.predict(np.zeros((120, 80, 3), np.uint8), score_threshold=0.0)
+    assert d["boxes"].shape[1] == 4 and (d["boxes"][:, [0, 2]] <= 80 + 1e-6).all()
+
+
+def test_refuses_to_overwrite_a_run_and_to_resume_nothing(full_run, tmp_path):
+    from agrinav.perception.train import TrainInputError
+
+    out, _ = full_run
+    with pytest.raises(TrainInputError, match="--resume"):
+        train(tiny_cfg(), out)
+    with pytest.raises(TrainInputError, match="nothing to resume"):
+        train(tiny_cfg(), tmp_path / "empty", resume=True)
+
+
+def test_resume_in_process_equals_uninterrupted(full_run, tmp_path):
+    out, _ = full_run
+    part = train(tiny_cfg(), tmp_path, stop_after_epoch=1)
+    assert part["interrupted"] and part["epochs_done"] == 1
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["epoch"] == 1
+    done = train(tiny_cfg(), tmp_path, resume=True)
+    assert done["epochs_done"] == 3 and [h["epoch"] for h in done["history"]] == [1, 2, 3]
+    assert_same_weights(state(out / "last.pt"), state(tmp_path / "last.pt"))
+    ref = [h["train_loss"] for h in json.loads((out / "summary.json").read_text())["history"]]
+    assert [h["train_loss"] for h in done["history"]] == ref
+
+
+def test_resume_after_killing_the_process_is_exact(full_run, tmp_path):
+    """Kill a CLI training subprocess after its first checkpoint, resume it, compare with the reference."""
+    ref_out, _ = full_run
+    cfg = write_tiny(tmp_path / "tiny.yaml")
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # polled every 10 ms: the kill lands after epoch 1's checkpoint, well before epoch 3 ends
+    proc = subprocess.Popen([sys.executable, "-m", "agrinav.perception.cli", "train", "--config", str(cfg),
+                             "--out", str(run)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ck = run / "last.pt"
+    t0 = time.time()
+    try:
+        while not ck.exists():
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            assert time.time() - t0 < 120, "no checkpoint after 120 s"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stderr.close()
+    done_epochs = torch.load(ck, weights_only=False)["epoch"]
+    assert 1 <= done_epochs < 3, f"killed after {done_epochs} epochs: the run was not interrupted"
+    assert proc.returncode == -signal.SIGKILL
+    rc = cli.main(["train", "--config", str(cfg), "--out", str(run), "--resume"])
+    assert rc == 0
+    s = json.loads((run / "summary.json").read_text())
+    assert s["epochs_done"] == 3 and [h["epoch"] for h in s["history"]] == [1, 2, 3]
+    assert_same_weights(state(ref_out / "last.pt"), state(run / "last.pt"))
+
+
+# ------------------------------------------------------------------------------------------ bad input
+
+
+def _png(path: Path, w: int = 64, h: int = 48) -> None:
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(path)
+
+
+def _xml(path: Path, fname: str, objects, w: int = 64, h: int = 48, size: bool = True) -> None:
+    objs = "".join(
+        f"<object><name>{n}</name><bndbox><xmin>{b[0]}</xmin><ymin>{b[1]}</ymin><xmax>{b[2]}</xmax>"
+        f"<ymax>{b[3]}</ymax></bndbox></object>" if b is not None else f"<object><name>{n}</name></object>"
+        for n, b in objects)
+    sz = f"<size><width>{w}</width><height>{h}</height><depth>3</depth></size>" if size else ""
+    path.write_text(f"<annotation><filename>{fname}</filename>{sz}{objs}</annotation>")
+
+
+def voc_set(root: Path, bad: str | None) -> Path:
+    """Three good samples plus one with the problem ``bad``."""
+    (root / "images").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    for i in range(3):
+        _png(root / "images" / f"ok{i}.png")
+        _xml(root / "annotations" / f"ok{i}.xml", f"ok{i}.png", [("rice", (5, 5, 30, 30)), ("weed", (30, 10, 60, 40))])
+    if bad == "corrupt":
+        (root / "images" / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not a png")
+        _xml(root / "annotations" / "bad.xml", "bad.png", [("rice", (5, 5, 30, 30))])
+    elif bad == "missing_field":
+        _png(root / "images" / "bad.png")
+        _xml(root / "annotations" / "bad.xml", "bad.png", [("rice", None)])
+    elif bad == "outside":
+        _png(root / "images" / "bad.png")
+        _xml(root / "annotations" / "bad.xml", "bad.png", [("rice", (100, 100, 140, 140))])
+    elif bad == "unknown_class":
+        _png(root / "images" / "bad.png")
+        _xml(root / "annotations" / "bad.xml", "bad.png", [("tractor", (5, 5, 30, 30))])
+    return root
+
+
+BAD_CASES = {"corrupt": "bad.png", "missing_field": "bad.xml", "outside": "bad.xml", "unknown_class": "bad.xml"}
+
+
+@pytest.mark.parametrize("bad", sorted(BAD_CASES))
+def test_bad_training_input_gives_one_line_naming_the_file(tmp_path, capsys, bad):
+    root = voc_set(tmp_path / "voc", bad)
+    cfg = write_tiny(tmp_path / "c.yaml", data={"train": [f"voc:{root}"], "val_fraction": 0.0})
+    rc = cli.main(["train", "--config", str(cfg), "--out", str(tmp_path / "o"), "--set", "epochs=1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("agrinav train: error:")
+    assert BAD_CASES[bad] in err[0]
+
+
+@pytest.mark.parametrize("bad", ["corrupt", "unknown_class"])
+def test_skip_bad_counts_and_lists_the_skips(tmp_path, capsys, bad):
+    root = voc_set(tmp_path / "voc", bad)
+    out = tmp_path / "o"
+    cfg = write_tiny(tmp_path / "c.yaml", data={"train": [f"voc:{root}"], "val_fraction": 0.0})
+    rc = cli.main(["train", "--config", str(cfg), "--out", str(out), "--set", "epochs=1", "--skip-bad"])
+    assert rc == 0
+    skipped = json.loads((out / "skipped.json").read_text())
+    assert len(skipped) == 1 and BAD_CASES[bad] in skipped[0]["file"] and skipped[0]["reason"]
+    assert json.loads((out / "summary.json").read_text())["train_images"] == 3
+    assert "skipped 1 bad samples" in capsys.readouterr().out
+
+
+def test_empty_dataset_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "voc" / "images").mkdir(parents=True)
+    (tmp_path / "voc" / "annotations").mkdir()
+    cfg = write_tiny(tmp_path / "c.yaml", data={"train": [f"voc:{tmp_path / 'voc'}"]})
+    rc = cli.main(["train", "--config", str(cfg), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "voc" in err[0] and ("no usable samples" in err[0] or "no images" in err[0])
+
+
+def test_unset_environment_variable_in_a_spec_is_named(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("AGRINAV_NO_SUCH_DIR", raising=False)
+    cfg = write_tiny(tmp_path / "c.yaml", data={"train": ["cwfid:${AGRINAV_NO_SUCH_DIR}/cwfid:train"]})
+    rc = cli.main(["train", "--config", str(cfg), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "data.train[0]" in err and "AGRINAV_NO_SUCH_DIR" in err
