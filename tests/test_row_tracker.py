@@ -314,7 +314,7 @@ def test_confidence_decays_through_missed_scans_instead_of_halving():
     assert trk.confidence() == 1.0
     trk.update(det(fit(0.38, 0.0), None), 1.1)  # one row missed for one scan: 0.5 now, 0.9 decayed
     assert trk.confidence() == pytest.approx(0.9)
-    trk.update(det(None, None), 1.5)  # nothing fitted: decayed by half the prediction limit
+    trk.update(RowDetection(), 1.5)  # nothing fitted: decayed by half the prediction limit
     assert trk.confidence() == pytest.approx(0.5)
-    trk.update(det(None, None), 2.2)  # past the limit: lost, confidence 0
+    trk.update(RowDetection(), 2.2)  # past the limit: lost, confidence 0
     assert trk.confidence() == 0.0 and trk.crop_row_state().lost
