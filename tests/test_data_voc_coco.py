@@ -320,3 +320,17 @@ def test_cwfid_reader_and_split_quirk():
         assert np.all(s.boxes[:, :2] >= 0) and np.all(s.boxes[:, 2] <= 1295) and np.all(s.boxes[:, 3] <= 965)
         assert np.all(s.boxes[:, 2:] > s.boxes[:, :2])
     assert allds.load_image(0).shape == (966, 1296, 3)
+
+
+def test_command_line(tmp_path, capsys):
+    from agrinav.perception.data.__main__ import main
+
+    assert main(["synth", "2", "3", "--size", "64", "--out", str(tmp_path / "syn")]) == 0
+    assert main(["consolidate", str(tmp_path / "syn"), "--out", str(tmp_path / "flat")]) == 0
+    rep = json.loads((tmp_path / "flat" / "read_report.json").read_text())
+    assert rep["samples"] == 3
+    assert main(["stats", f"voc:{tmp_path / 'flat'}", "--split", "0.34,0.33,0.33", "--out", str(tmp_path / "st")]) == 0
+    out = capsys.readouterr().out
+    assert "| Split | Images | Rice boxes | Weed boxes | Ratio W:R |" in out and "**Total**" in out
+    assert json.loads((tmp_path / "st" / "stats.json").read_text())
+    assert main(["frobnicate"]) == 2

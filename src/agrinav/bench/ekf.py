@@ -451,20 +451,36 @@ def bench_ekf_step_cost(n_steps: int = 20000, seed: int = 0, estimate_odom_scale
 
 
 def main() -> None:  # pragma: no cover - manual benchmark entry point
+    """Print every number quoted in docs/LOCALIZATION.md as JSON."""
     import json
+
+    def drift(**kw):
+        r = bench_outage_drift(**kw)
+        r.pop("drifts_m")
+        return r
 
     res = {
         "bench_ekf_vs_filterpy": bench_ekf_vs_filterpy(),
         "bench_ekf_step_cost": bench_ekf_step_cost(),
-        "bench_ekf_step_cost.odom_scale": bench_ekf_step_cost(estimate_odom_scale=True),
-        "bench_outage_drift": bench_outage_drift(),
-        "bench_outage_drift.slip20.scale": bench_outage_drift(wheel_slip=0.2, estimate_odom_scale=True),
-        "bench_outage_drift.slip20.no_scale": bench_outage_drift(wheel_slip=0.2, estimate_odom_scale=False),
-        "bench_consistency": bench_consistency(),
+        "bench_ekf_step_cost(estimate_odom_scale=True)": bench_ekf_step_cost(estimate_odom_scale=True),
+        "bench_outage_drift()": drift(),
+        "bench_outage_drift(yaw_rate_amp_rps=0)": drift(yaw_rate_amp_rps=0.0),
+        "bench_outage_drift(wheel_slip=0.2)": drift(wheel_slip=0.2),
+        "bench_outage_drift(wheel_slip=0.2, estimate_odom_scale=True)": drift(wheel_slip=0.2, estimate_odom_scale=True),
+        "bench_outage_drift(wheel_slip=0.2, estimate_odom_scale=True, yaw_rate_amp_rps=0)": drift(
+            wheel_slip=0.2, estimate_odom_scale=True, yaw_rate_amp_rps=0.0
+        ),
+        "bench_outage_drift(outage=(60, 80), wheel_slip=0.2, estimate_odom_scale=True, yaw_rate_amp_rps=0)": drift(
+            outage=(60.0, 80.0), wheel_slip=0.2, estimate_odom_scale=True, yaw_rate_amp_rps=0.0
+        ),
+        "bench_outage_drift(outage=(60, 80), wheel_slip=0.2, estimate_odom_scale=True)": drift(
+            outage=(60.0, 80.0), wheel_slip=0.2, estimate_odom_scale=True
+        ),
+        "bench_consistency()": bench_consistency(),
+        "bench_consistency(estimate_odom_scale=True, wheel_slip=0.2)": bench_consistency(
+            loc_params=LocalizationParams(estimate_odom_scale=True), wheel_slip=0.2
+        ),
     }
-    for v in res.values():
-        if isinstance(v, dict):
-            v.pop("drifts_m", None)
     print(json.dumps(res, indent=1, default=float))
 
 

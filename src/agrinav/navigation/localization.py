@@ -27,7 +27,8 @@ its stamp::
 
     IMU   z = [psi, psi_dot]                       (either part may be missing)
     odom  z = [v_x, v_y(, psi_dot)]                (6 states)
-          z = [v_x, v_y(, psi_dot / k)]            (7 states: v is the wheel velocity, psi_dot the ground yaw rate)
+          z = [v_x, v_y(, psi_dot / k)]            (7 states: v is the wheel velocity, psi_dot the ground
+                                                    yaw rate; the yaw-rate part only while turning)
     GNSS  z = [x, y]                               (chi-square gated)
 
 Update (Joseph form, valid for any gain, evaluated as a symmetric rank-2m correction)::
@@ -47,8 +48,10 @@ velocity is k v (see :meth:`CvtrEkf.ground_twist`). k is observable from GNSS wh
 sees k v, odometry v) and from the gyro while turning (gyro psi_dot, odometry psi_dot / k); during
 an outage it is held (a slow random walk), so dead reckoning keeps using the learnt ground speed.
 (Writing the model with ground velocities and z = v / k, or z = k' v, makes the odometry update
-bilinear in two uncertain states; the EKF then biases k by several per cent while both are
-uncertain - measured, see docs/LOCALIZATION.md.)
+bilinear in two uncertain states; in development runs the EKF then biased k by a few per cent
+while both were uncertain. Likewise the odometry yaw rate is fused with k only while
+|psi_dot| >= ``odom_scale_min_yaw_rate_rps``: on a straight drive psi_dot / k against a noisy
+psi_dot estimate biases k upwards, errors in variables.)
 
 Everything here is pure: no ROS, no simulator, no wall clock. Time is the measurement stamp.
 """
@@ -599,7 +602,11 @@ class CvtrEkf:
 
     # ------------------------------------------------------------------ dispatch, lag buffer
     def _dispatch(self, kind: str, t: float, args: tuple) -> GateResult:
-        if self._t is not None and not self._lag and math.isfinite(t) and t >= self._t:  # the common case
+        try:
+            fast = self._t is not None and not self._lag and t >= self._t and math.isfinite(t)
+        except TypeError:
+            fast = False
+        if fast:  # the common case: a new stamp, no lag buffer
             return self._handlers[kind](t, *args)
         status = self._check_stamp(t, kind)
         if status == "bad":
@@ -807,6 +814,16 @@ class CvtrEkf:
             W = [
                 [k0 * h00 + k1 * h01 - p for k0, k1, p in zip(K0, K1, P0)],
                 [k0 * h01 + k1 * h11 - q for k0, k1, q in zip(K0, K1, P1)],
+            ]
+        elif m == 3:
+            P0, P1, P2 = PH
+            K = [[p * Si[0][a] + q * Si[1][a] + u * Si[2][a] for p, q, u in zip(P0, P1, P2)] for a in range(3)]
+            K0, K1, K2 = K
+            n0, n1, n2 = nu
+            self._x = [xk + k0 * n0 + k1 * n1 + k2 * n2 for xk, k0, k1, k2 in zip(self._x, K0, K1, K2)]
+            W = [
+                [0.5 * (k0 * S[0][a] + k1 * S[1][a] + k2 * S[2][a]) - p for k0, k1, k2, p in zip(K0, K1, K2, PH[a])]
+                for a in range(3)
             ]
         else:
             K = [[sum(PH[b][r] * Si[b][a] for b in range(m)) for r in range(self.n)] for a in range(m)]

@@ -114,6 +114,7 @@ class DataParams:
     augment_params: dict = field(default_factory=dict)  # AugmentParams overrides, e.g. {hue: 0.0, blur_p: 0.1}
     num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
     preflight: bool = True  # decode every image and check every box before the first epoch
+    cache_max_side: int = 0  # keep file images decoded in memory, downscaled to this longest side, px (0 = off)
 
     def validate(self) -> None:
         check(len(self.train) > 0, "train", "give at least one training dataset spec")
@@ -134,6 +135,7 @@ class DataParams:
         check(0.0 <= self.val_fraction < 1.0, "val_fraction", "must be in [0, 1)")
         check(self.weed_oversample >= 1.0, "weed_oversample", "must be >= 1 (1 = off)")
         check(self.num_workers >= 0, "num_workers", "must be >= 0")
+        check(self.cache_max_side == 0 or self.cache_max_side >= 32, "cache_max_side", "must be 0 (off) or >= 32 px")
 
 
 @dataclass
@@ -345,6 +347,36 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
     return ds, skipped
 
 
+def cache_images(ds, max_side: int):
+    """In-memory copy of ``ds`` with file images decoded once and downscaled (INTER_AREA) to at most
+    ``max_side`` px on the longer side; boxes scale with them (x' = x * w'/w, y' = y * h'/h).
+
+    Decoding a 1296 x 966 PNG on every draw costs more than a training step of a small model on this
+    CPU; the augmentation / resize of the data layer then runs on the cached copy.
+    """
+    import cv2
+
+    from agrinav.perception import data as dl
+
+    out = []
+    for i, s in enumerate(ds.samples):
+        img = ds.load_image(i)
+        h, w = img.shape[:2]
+        f = min(1.0, float(max_side) / max(h, w))
+        if f < 1.0:
+            nw, nh = max(1, int(round(w * f))), max(1, int(round(h * f)))
+            img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+        else:
+            nw, nh = w, h
+        sx, sy = nw / w, nh / h
+        boxes = np.asarray(s.boxes, np.float32).reshape(-1, 4) * np.array([sx, sy, sx, sy], np.float32)
+        out.append(dl.Sample(image_id=s.image_id, path=s.path, image=np.ascontiguousarray(img), width=nw, height=nh,
+                             boxes=boxes, labels=np.asarray(s.labels).copy(),
+                             meta={**dict(s.meta or {}), "cache_scale": [sx, sy]}))
+    return dl.DetectionDataset(out, name=ds.name, class_names=getattr(ds, "class_names", None),
+                               skipped=getattr(ds, "skipped", None))
+
+
 def expand_spec(spec: str, key: str = "data") -> str:
     """Expand ``$VAR`` / ``${VAR}`` in a dataset spec; ConfigError naming ``key`` if a variable is unset."""
     import re
@@ -363,6 +395,8 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     for k, spec in enumerate(cfg.data.train):
         ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train")
         skipped += sk
+        if cfg.data.cache_max_side:
+            ds = cache_images(ds, cfg.data.cache_max_side)
         if not cfg.data.val and cfg.data.val_fraction > 0 and len(ds) >= 2:
             vf = cfg.data.val_fraction
             parts = dl.split_dataset(ds, fractions=(1.0 - vf, vf, 0.0), seed=cfg.seed)
@@ -377,6 +411,8 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     for k, spec in enumerate(cfg.data.val):
         ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val")
         skipped += sk
+        if cfg.data.cache_max_side:
+            ds = cache_images(ds, cfg.data.cache_max_side)
         val_sets.append(ds)
     return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights))
 

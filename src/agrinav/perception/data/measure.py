@@ -1,6 +1,6 @@
 """Reproduce the numbers in docs/DATASETS.md.
 
-    python -m agrinav.perception.data.measure --out OUT [--count 1000] [--cwfid $AGRINAV_DATA_DIR/cwfid]
+    python -m agrinav.perception.data measure --out OUT [--count 1000] [--cwfid $AGRINAV_DATA_DIR/cwfid]
         [--mosaic docs/img/synthetic_mosaic.png]
 
 Writes ``OUT/datasets.json`` (everything below) and ``OUT/synthetic_stats.md`` / ``OUT/cwfid_stats.md``
@@ -44,7 +44,7 @@ def _ap(ds, mode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data.measure")
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data measure")
     ap.add_argument("--out", required=True)
     ap.add_argument("--count", type=int, default=1000)
     ap.add_argument("--cwfid", default=os.path.join(os.environ.get("AGRINAV_DATA_DIR", ""), "cwfid"))
@@ -91,7 +91,3 @@ def main(argv: list[str] | None = None) -> int:
     (out / "datasets.json").write_text(json.dumps(res, indent=1, default=str))
     print(json.dumps(res, indent=1, default=str))
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

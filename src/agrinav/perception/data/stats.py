@@ -1,6 +1,6 @@
 """Dataset statistics and the spec's "Dataset Split Statistics" table (Table tab:dataset).
 
-``python -m agrinav.perception.data.stats SPEC [SPEC ...] [--split 0.8,0.1,0.1] [--seed 0] [--out DIR]``
+``python -m agrinav.perception.data stats SPEC [SPEC ...] [--split 0.8,0.1,0.1] [--seed 0] [--out DIR]``
 prints the table and, with ``--out``, writes ``DIR/stats.json`` and ``DIR/stats.md``.
 """
 
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     from . import open_dataset
     from .splits import split_dataset
 
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data.stats", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data stats", description=__doc__)
     ap.add_argument("specs", nargs="+", help="dataset specs (voc:PATH, coco:PATH, cwfid:PATH[:train|test], "
                                              "synthetic:SEED:COUNT[:SIZE])")
     ap.add_argument("--split", default=None, help="fractions, e.g. 0.8,0.1,0.1 (split each spec)")
@@ -97,7 +97,3 @@ def main(argv: list[str] | None = None) -> int:
     table = save_stats(datasets, a.out) if a.out else stats_table(datasets)
     print(table)
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

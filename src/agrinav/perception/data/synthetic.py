@@ -8,8 +8,8 @@ P = (X, Y, Z) (X right, Y up, Z forward) relative to the camera centre C = (0, h
     u = W/2 + F x_c / z_c,   v = H/2 + F y_c / z_c,   F = (W/2) / tan(hfov/2)
 
 with f = (0, -sin phi, cos phi) (optical axis), d = (0, -cos phi, -sin phi) (image down),
-r = (1, 0, 0). Plants are built in 3-D (metres) and projected, so perspective, foreshortening,
-occlusion order and water reflections (the mirror image Y -> -Y) come out of one model.
+r = (1, 0, 0). Plants are built in 3-D (metres) and projected, so perspective, foreshortening and
+occlusion order come out of one model.
 
 * Rice: transplanted hills on a grid of rows (row spacing ~0.3 m, hill spacing ~0.18 m, a few missing
   hills), each a clump of thin, tapered, arching grass-like leaves.
@@ -18,7 +18,8 @@ occlusion order and water reflections (the mirror image Y -> -Y) come out of one
   clusters), grass (barnyard-grass-like: RESEMBLES rice - fewer, wider (x1.6-2.6), lighter, more
   spreading leaves with a pale midrib - and grows off-row).
 * Green clutter that is NOT labelled: duckweed mats and specks, algae scum and filaments, straw,
-  plant reflections on water, plant and boom shadows.
+  plant reflections on water (oblique view: the plant's patch mirrored about its base row; in the top
+  view the mirror image lies under the plant and is not drawn), plant and boom shadows.
 * Backgrounds: flooded (muddy or sky-reflecting water with ripples, Fresnel sky reflection, sun glint,
   visible submerged soil) or muddy (wet soil texture, puddles, clods, tyre tracks).
 * Lighting: sunny, overcast, low sun (warm, long shadows), dark (dusk) and overexposed, plus blur,
@@ -373,12 +374,11 @@ _CIRCLE = np.stack([np.cos(np.linspace(0, 2 * np.pi, 10, endpoint=False)),
                     np.sin(np.linspace(0, 2 * np.pi, 10, endpoint=False))], axis=1)
 
 
-def _project_parts(cam: PinholeCamera, parts: list, base_world: np.ndarray, mirror: bool = False) -> list:
+def _project_parts(cam: PinholeCamera, parts: list, base_world: np.ndarray) -> list:
     """Project a plant's parts -> list of (polygon (m, 2) px, rgb); parts behind the camera are dropped."""
-    flip = np.array([1.0, -1.0, 1.0]) if mirror else np.ones(3)
     out = []
     for kind, geom, *rest in parts:
-        P = (geom + base_world) * flip
+        P = geom + base_world
         if kind == "poly":
             n, m, _ = P.shape
             uv, zc = cam.project(P.reshape(-1, 3))
@@ -431,6 +431,20 @@ def _composite(img: np.ndarray, x0: int, y0: int, col: np.ndarray, alpha: np.nda
     reg = img[y0:y0 + h, x0:x0 + w]
     reg *= 1.0 - a
     reg += col * a
+
+
+def _blend(img: np.ndarray, x0: int, y0: int, col: np.ndarray, alpha: np.ndarray, strength: float):
+    """Alpha-blend a patch that may lie partly outside the image."""
+    H, W = img.shape[:2]
+    h, w = alpha.shape
+    xa, ya = max(x0, 0), max(y0, 0)
+    xb, yb = min(x0 + w, W), min(y0 + h, H)
+    if xb <= xa or yb <= ya:
+        return
+    a = (alpha[ya - y0:yb - y0, xa - x0:xb - x0].astype(np.float32) * (strength / 255.0))[..., None]
+    reg = img[ya:yb, xa:xb]
+    reg *= 1.0 - a
+    reg += col[ya - y0:yb - y0, xa - x0:xb - x0] * a
 
 
 def _darken(img: np.ndarray, x0: int, y0: int, alpha: np.ndarray, strength: float):
@@ -673,8 +687,8 @@ def _lighting(rng, img: np.ndarray, mode: str, p: SyntheticPaddyParams) -> np.nd
     elif mode == "dark":
         img *= rng.uniform(0.25, 0.5)
     elif mode == "overexposed":
-        img *= rng.uniform(1.6, 2.3)
-        img += rng.uniform(0, 25)
+        img *= rng.uniform(1.5, 2.0)
+        img += rng.uniform(0, 15)
     gamma = rng.uniform(0.85, 1.15)
     np.clip(img, 0, 255, out=img)
     img[:] = 255.0 * (img / 255.0) ** gamma
@@ -756,7 +770,10 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
         kind, base = plants[int(idx)]
         if bz[idx] < 0.1:
             continue
-        reach = 0.3 * cam.F / bz[idx]  # no plant part reaches further than ~0.3 m from its base
+        # no plant part reaches further than this from its base (m): rice leaf length x ~0.9, weeds 0.35 m
+        r_m = (0.9 * (p.rice_leaf_len_seedling_m[1] if stage == "seedling" else p.rice_leaf_len_tillering_m[1])
+               if kind == "rice" else 0.35)
+        reach = r_m * cam.F / bz[idx]
         if not (-reach <= buv[idx, 0] <= W + reach and -reach <= buv[idx, 1] <= H + reach):
             continue
         zc0 = bz[idx:idx + 1]
@@ -772,16 +789,15 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
         bx1, by1, bx2, by2 = box
         if bx2 - bx1 < p.min_box_px or by2 - by1 < p.min_box_px:
             continue  # too small to label: do not draw it either
-        if flooded:  # mirror image in the water (drawn first, faint)
-            rr = _render(_project_parts(cam, parts, base, mirror=True), W, H)
-            if rr is not None:
-                _composite(img, rr[0], rr[1], rr[2] * 0.55, cv2.GaussianBlur(rr[3], (3, 3), 0.8),
-                           strength=rng.uniform(0.2, 0.45))
+        if flooded and v == "oblique":  # mirror image in the water: the patch flipped about the base row
+            vb = int(round(buv[idx, 1]))
+            _blend(img, x0, 2 * vb - (y0 + alpha.shape[0]), col[::-1] * 0.55, cv2.blur(alpha[::-1], (3, 3)),
+                   rng.uniform(0.2, 0.45))
         if sunny:
             plant_px = 0.25 * cam.F / zc0[0]
             dx = int(round(math.cos(sun_az) * sun_len * plant_px))
             dy = int(round(math.sin(sun_az) * sun_len * plant_px * (1.0 if v == "top" else 0.5)))
-            _darken(img, x0 + dx, y0 + dy, cv2.GaussianBlur(alpha, (5, 5), 1.5), rng.uniform(0.25, 0.5))
+            _darken(img, x0 + dx, y0 + dy, cv2.blur(alpha, (5, 5)), rng.uniform(0.25, 0.5))
         _composite(img, x0, y0, col, alpha)
         boxes.append([bx1, by1, bx2, by2])
         labels.append(RICE if kind == "rice" else WEED)

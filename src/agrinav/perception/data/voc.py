@@ -434,3 +434,28 @@ def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str 
         ET.ElementTree(root).write(dst / "annotations" / f"{s.image_id}.xml", encoding="utf-8",
                                    xml_declaration=True)
     return dst
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agrinav.perception.data consolidate SRC [SRC ...] --out DST``: Stage 1, then a Stage-2 check."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data consolidate", description=consolidate.__doc__)
+    ap.add_argument("src", nargs="+", help="folders or zip/tar archives (e.g. Roboflow VOC exports)")
+    ap.add_argument("--out", required=True, help="destination folder (gets images/ and annotations/)")
+    ap.add_argument("--skip-bad", action="store_true", help="skip bad files (listed) instead of failing")
+    a = ap.parse_args(argv)
+    rep = consolidate(a.src, a.out)
+    print(f"stage 1: {rep.matched} pairs; {len(rep.unmatched_images)} images without XML, "
+          f"{len(rep.unmatched_annotations)} XML without image, {len(rep.duplicates)} duplicate basenames "
+          f"(details: {Path(a.out) / 'consolidate_report.json'})")
+    try:
+        ds = read_voc(a.out, skip_bad=a.skip_bad)
+    except DatasetError as e:
+        print(f"stage 2: {e}")
+        return 1
+    (Path(a.out) / "read_report.json").write_text(json.dumps(
+        {"samples": len(ds), "skipped": ds.skipped, **ds.report.to_dict()}, indent=1))
+    print(f"stage 2: {len(ds)} samples; {ds.report.summary()}; {len(ds.skipped)} bad files skipped "
+          f"(details: {Path(a.out) / 'read_report.json'})")
+    return 0

@@ -1,0 +1,62 @@
+"""``python -m agrinav.perception.data COMMAND ...``
+
+  consolidate SRC [SRC ...] --out DST [--skip-bad]   VOC Stage 1 (+ a Stage-2 check), reports written to DST
+  stats SPEC [SPEC ...] [--split 0.8,0.1,0.1] [--out DIR]   the spec's statistics table (text, JSON, Markdown)
+  synth SEED COUNT --out DST [--size 256] [--view mixed] [--format voc|coco] [--mosaic PNG]   export synthetic images
+  measure --out OUT [--count 1000] [--mosaic PNG]    reproduce the numbers in docs/DATASETS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _synth(argv: list[str]) -> int:
+    from .coco import write_coco
+    from .synthetic import generate, save_mosaic
+    from .voc import write_voc
+
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data synth")
+    ap.add_argument("seed", type=int)
+    ap.add_argument("count", type=int)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--view", default="mixed", choices=("top", "oblique", "mixed"))
+    ap.add_argument("--format", default="voc", choices=("voc", "coco"))
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--mosaic", default=None)
+    a = ap.parse_args(argv)
+    ds = generate(a.seed, a.count, a.size, view=a.view, workers=a.workers)
+    if a.format == "voc":
+        write_voc(ds, a.out)
+    else:
+        write_coco(ds, f"{a.out}/annotations.json")
+    if a.mosaic:
+        save_mosaic(ds, a.mosaic)
+    print(f"wrote {len(ds)} images to {a.out} ({a.format})")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "consolidate":
+        from .voc import main as run
+    elif cmd == "stats":
+        from .stats import main as run
+    elif cmd == "measure":
+        from .measure import main as run
+    elif cmd == "synth":
+        run = _synth
+    else:
+        print(f"unknown command {cmd!r}\n{__doc__}", file=sys.stderr)
+        return 2
+    return run(rest)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
