@@ -304,9 +304,8 @@ def bench_consistency(
             continue
         for label, dims in (("xypsi", (0, 1, 2)), ("xy", (0, 1))):
             st = nees_statistics(est[:, m], cov[:, m], tru[:, m], dims=dims)
-            out[f"{name}.{label}"] = {
-                k: st[k] for k in ("band", "fraction_in_band", "fraction_below", "fraction_above", "time_average", "dof")
-            }
+            keys = ("band", "fraction_in_band", "fraction_below", "fraction_above", "time_average", "dof")
+            out[f"{name}.{label}"] = {k: st[k] for k in keys}
     return out
 
 

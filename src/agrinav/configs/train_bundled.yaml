@@ -20,11 +20,12 @@ model:
     head_separable: true
     anchor_base_scale: 3.0
 data:
-  train: ["synthetic:0:800", "cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
-  train_weights: [1.0, 8.0]
+  train: ["synthetic:0:1000", "cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
+  train_weights: [1.0, 8.0]      # a CWFID image is drawn 8x as often as a synthetic one (~27 % of draws)
+  cache_max_side: 768            # decode CWFID's 1296 x 966 PNGs once, keep them at 768 px
   val_fraction: 0.1
   weed_oversample: 5.0
-  augment_params: {hue: 0.0}
+  augment_params: {hue: 0.0}     # torchvision's hue jitter costs ~0.1-0.8 s per image on this CPU
 optim:
   name: adam
   lr: 0.001
@@ -37,8 +38,9 @@ schedule:
 early_stop:
   patience: 0
 eval:
+  every: 2
   select: val_map50
-epochs: 16
+epochs: 14
 batch_size: 8
 seed: 0
-threads: 2
+threads: 1   # one thread: with other work on the 2 cores, 2 OpenMP threads ran 4x slower

@@ -105,7 +105,7 @@ class LidarOdometryParams:
     band_m: float = 0.08  # points within this of a fitted row line belong to that row (m)
     max_shift_m: float = 0.15  # largest plausible |dx_along| between two scans (m); larger: rejected
     search_window_m: float = 0.06  # coarse search covers the prior +- this (m); keep < half the hill spacing
-    search_step_m: float = 0.003  # coarse search grid step (m)
+    search_step_m: float = 0.005  # coarse search grid step (m)
     match_gate_m: float = 0.015  # along-row gate of a hill match around the current shift (m)
     lateral_gate_m: float = 0.03  # lateral gate of a hill match (m)
     trim_sigma: float = 3.0  # after the first fit, matches with |residual| > this x their sigma are dropped
@@ -122,7 +122,7 @@ class LidarOdometryParams:
     lidar_x_m: float = 0.0  # LiDAR position ahead of base_link (m); bearings are taken from there
     hill_radius_m: float = 0.04  # nominal rice-hill radius at LiDAR height (m); centre range = mean range + pi/4 x this
     range_noise_m: float = 0.01  # LiDAR range noise sigma (m)
-    hill_radius_sigma_m: float = 0.002  # sigma of the hill-centre range error not from noise (m)
+    hill_radius_sigma_m: float = 0.001  # sigma of the hill-centre range error not from noise (m)
     hill_sigma_floor_m: float = 0.0003  # floor on a hill centre's along-row sigma (m)
     estimate_rotation: bool = True  # with two rows, fit the residual rotation eps jointly with the shift
     dpsi_sigma_rad: float = 0.001  # sigma of predicted_dpsi per update (rad): one-row variance term
@@ -177,38 +177,69 @@ class GroundMotion:
 
 @dataclass
 class Hills:
-    """Hill centres of one scan in its base_link (one entry per hill)."""
+    """Hill centres of one scan in its own base_link (one entry per hill).
 
-    xy: np.ndarray  # (H, 2) centres (m)
+    All arrays are sorted by ``key = u + 1e4 * side``, ``u`` and ``l`` being the along-row and
+    lateral coordinates along this scan's row direction ``phi`` (what the next scan is matched
+    against).
+    """
+
+    xy: np.ndarray  # (H, 2) centres in base_link (m)
     side: np.ndarray  # (H,) 0 = left row, 1 = right row
-    var_u: np.ndarray  # (H,) along-row variance of the centre (m^2)
-    phi: float  # reference row direction used for var_u (rad)
+    var_u: np.ndarray  # (H,) along-row variance of each centre (m^2)
+    phi: float  # row direction used for u, l (rad; the centerline angle with two rows)
     rows: tuple[bool, bool]  # (left line present, right line present)
+    key: np.ndarray  # (H,) sorted u + 1e4 * side (m)
+    l: np.ndarray  # (H,) lateral coordinate n . xy (m)
+    var_key: np.ndarray  # (H,) the same as var_u (m^2)
+
+    @property
+    def count(self) -> int:
+        return int(self.side.size)
 
 
 def _line_ok(line) -> bool:
     if line is None:
         return False
     try:
-        return math.isfinite(float(line.d)) and math.isfinite(float(line.phi))
+        return math.isfinite(float(line.d)) and math.isfinite(float(line.phi)) and abs(float(line.phi)) < math.pi
     except (TypeError, ValueError, AttributeError):
         return False
 
 
 def _empty_hills(phi: float = 0.0, rows=(False, False)) -> Hills:
-    return Hills(np.zeros((0, 2)), np.zeros(0, np.int8), np.zeros(0), phi, rows)
+    z = np.zeros(0)
+    return Hills(np.zeros((0, 2)), np.zeros(0, np.int8), z, phi, rows, z, z, z)
 
 
-def extract_hills(points_xy: np.ndarray, detection, params: LidarOdometryParams) -> Hills:
-    """Hill centres (and their along-row variances) of one scan; see steps 1-2 of the module docstring.
+def estimate_beam_increment(points_xy: np.ndarray, lidar_x_m: float = 0.0) -> float:
+    """LiDAR angular step (rad) from one scan's points: the median positive bearing step (0 if none)."""
+    pts = np.asarray(points_xy, dtype=float)
+    if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] < 2:
+        return 0.0
+    ok = np.isfinite(pts[:, :2]).all(1)
+    b = np.sort(np.arctan2(pts[ok, 1], pts[ok, 0] - lidar_x_m))
+    db = b[1:] - b[:-1]
+    db = db[db > 1e-9]
+    return float(np.median(db)) if db.size else 0.0
 
-    ``points_xy``: (N, 2) base_link points in scan order (e.g. from
-    :func:`agrinav.navigation.rows.scan_to_points`); non-finite rows are dropped.
-    ``detection``: a :class:`agrinav.navigation.rows.RowDetection` (its ``left``/``right`` lines).
+
+def extract_hills(
+    points_xy: np.ndarray, detection, params: LidarOdometryParams, beam_increment_rad: float | None = None
+) -> Hills:
+    """Hill centres (and their along-row variances) of one scan; steps 1-2 of the module docstring.
+
+    ``points_xy``: (N, 2) base_link points in scan (bearing) order, e.g. from
+    :func:`agrinav.navigation.rows.scan_to_points`; non-finite rows are dropped, points out of
+    bearing order are sorted. ``detection``: a :class:`agrinav.navigation.rows.RowDetection` (only its
+    ``left``/``right`` lines are used). ``beam_increment_rad``: the LiDAR's angular step (default:
+    ``params.beam_increment_rad``, or estimated from the points if that is 0).
     """
     p = params
-    left = detection.left if detection is not None and _line_ok(getattr(detection, "left", None)) else None
-    right = detection.right if detection is not None and _line_ok(getattr(detection, "right", None)) else None
+    left = getattr(detection, "left", None)
+    right = getattr(detection, "right", None)
+    left = left if _line_ok(left) else None
+    right = right if _line_ok(right) else None
     rows = (left is not None, right is not None)
     if left is not None and right is not None:
         phi = 0.5 * (float(left.phi) + float(right.phi))
@@ -222,89 +253,113 @@ def extract_hills(points_xy: np.ndarray, detection, params: LidarOdometryParams)
         return _empty_hills(phi, rows)
     if pts.ndim != 2 or pts.shape[0] < p.min_hill_points or pts.shape[1] < 2:
         return _empty_hills(phi, rows)
-    x = pts[:, 0] - p.lidar_x_m
+    xb = pts[:, 0]
     y = pts[:, 1]
-    fin = np.isfinite(x) & np.isfinite(y)
+    fin = np.isfinite(xb) & np.isfinite(y)
     if not fin.all():
-        x, y = x[fin], y[fin]
+        xb, y = xb[fin], y[fin]
+    x = xb - p.lidar_x_m if p.lidar_x_m != 0.0 else xb
     b = np.arctan2(y, x)
-    r = np.hypot(x, y)
-    db = np.diff(b)
-    if db.size and not (db > 0).all():
-        order = np.argsort(b, kind="stable")
-        x, y, b, r = x[order], y[order], b[order], r[order]
-        db = np.diff(b)
     n_pts = b.size
     if n_pts < p.min_hill_points:
         return _empty_hills(phi, rows)
-    inc = p.beam_increment_rad
-    if inc <= 0:
-        pos = db[db > 0]
-        if pos.size == 0:
+    if not (b[1:] > b[:-1]).all():
+        order = np.argsort(b, kind="stable")
+        xb, y, x, b = xb[order], y[order], x[order], b[order]
+    inc = p.beam_increment_rad if beam_increment_rad is None else float(beam_increment_rad)
+    if not inc > 0:
+        inc = estimate_beam_increment(np.column_stack((x, y)))
+        if not inc > 0:
             return _empty_hills(phi, rows)
-        inc = float(np.median(pos))
+    # points of each row band, left row first
+    idx_parts = []
+    for line in (left, right):
+        if line is None:
+            idx_parts.append(np.zeros(0, np.intp))
+            continue
+        sp, cp = math.sin(float(line.phi)), math.cos(float(line.phi))
+        w = cp * y
+        w -= sp * xb
+        w -= float(line.d)
+        idx_parts.append(np.flatnonzero(np.abs(w) < p.band_m))
+    n_left = idx_parts[0].size
+    idx = np.concatenate(idx_parts) if n_left and idx_parts[1].size else idx_parts[0] if n_left else idx_parts[1]
+    m = idx.size
+    if m < p.min_hill_points:
+        return _empty_hills(phi, rows)
+    bs = b[idx]
+    xs, ys = x[idx], y[idx]
+    rs = np.sqrt(xs * xs + ys * ys)
     gap = p.beam_gap * inc
     jump = p.range_jump_m
+    dr = rs[1:] - rs[:-1]
+    brk = ((bs[1:] - bs[:-1]) > gap) | (dr > jump) | (dr < -jump)
+    if 0 < n_left < m:
+        brk[n_left - 1] = True
+    starts = np.flatnonzero(np.concatenate(([True], brk)))
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:]
+    ends[-1] = m
+    cnt = ends - starts
+    keep = cnt >= p.min_hill_points
+    if not keep.all():
+        starts, ends, cnt = starts[keep], ends[keep], cnt[keep]
+        if starts.size == 0:
+            return _empty_hills(phi, rows)
+    last = ends - 1
+    i0, i1 = idx[starts], idx[last]
+    b0, b1 = bs[starts], bs[last]
+    r0, r1 = rs[starts], rs[last]
+    # silhouette test at both ends: the neighbouring beam must be missing or far behind
+    ip = i0 - 1
+    ip[ip < 0] = 0
+    inx = i1 + 1
+    inx[inx > n_pts - 1] = n_pts - 1
+    xp, yp, xn, yn = x[ip], y[ip], x[inx], y[inx]
+    near = 1.5 * inc
+    bad0 = (i0 > 0) & (b0 - b[ip] < near) & (xp * xp + yp * yp < (r0 + jump) ** 2)
+    bad1 = (i1 < n_pts - 1) & (b[inx] - b1 < near) & (xn * xn + yn * yn < (r1 + jump) ** 2)
+    cs = np.concatenate(([0.0], np.cumsum(rs)))
+    rmean = (cs[ends] - cs[starts]) / cnt
     lim = p.half_fov_rad - p.fov_margin_rad
-    sb2 = inc * inc / 24.0
-    xs, ys, sides, vus = [], [], [], []
-    xl = x + p.lidar_x_m  # base_link x
-    for side, line in ((0, left), (1, right)):
-        if line is None:
-            continue
-        sp, cp = math.sin(line.phi), math.cos(line.phi)
-        idx = np.flatnonzero(np.abs(cp * y - sp * xl - line.d) < p.band_m)
-        if idx.size < p.min_hill_points:
-            continue
-        bs = b[idx]
-        rs = r[idx]
-        brk = (np.diff(bs) > gap) | (np.abs(np.diff(rs)) > jump)
-        starts = np.flatnonzero(np.concatenate(([True], brk)))
-        ends = np.concatenate((starts[1:], [idx.size]))  # exclusive
-        cnt = ends - starts
-        keep = cnt >= p.min_hill_points
-        if not keep.any():
-            continue
-        f, l, cnt = starts[keep], ends[keep] - 1, cnt[keep]
-        i0, i1 = idx[f], idx[l]
-        # silhouette test at both ends: the neighbouring beam must be missing or far behind
-        ip = np.maximum(i0 - 1, 0)
-        inx = np.minimum(i1 + 1, n_pts - 1)
-        bad0 = (i0 > 0) & (b[i0] - b[ip] < 1.5 * inc) & (r[ip] < r[i0] + jump)
-        bad1 = (i1 < n_pts - 1) & (b[inx] - b[i1] < 1.5 * inc) & (r[inx] < r[i1] + jump)
-        cs = np.concatenate(([0.0], np.cumsum(rs)))
-        rmean = (cs[l + 1] - cs[f]) / cnt
-        width = rmean * (bs[l] - bs[f])
-        ok = ~bad0 & ~bad1 & (width <= p.max_hill_width_m) & (bs[f] > -lim) & (bs[l] < lim)
-        if not ok.any():
-            continue
-        bc = 0.5 * (bs[f] + bs[l])[ok]
-        rc = rmean[ok] + 0.25 * math.pi * p.hill_radius_m
-        cb, sbc = np.cos(bc), np.sin(bc)
-        th_s = sbc * math.cos(phi) - cb * math.sin(phi)  # sin(bearing - phi)
-        var_rc = p.range_noise_m**2 / cnt[ok] + p.hill_radius_sigma_m**2
-        vus.append((rc * th_s) ** 2 * sb2 + (1.0 - th_s * th_s) * var_rc + p.hill_sigma_floor_m**2)
-        xs.append(p.lidar_x_m + rc * cb)
-        ys.append(rc * sbc)
-        sides.append(np.full(bc.size, side, np.int8))
-    if not xs:
+    ok = ~(bad0 | bad1) & (rmean * (b1 - b0) <= p.max_hill_width_m) & (b0 > -lim) & (b1 < lim)
+    if not ok.any():
         return _empty_hills(phi, rows)
-    return Hills(
-        np.column_stack((np.concatenate(xs), np.concatenate(ys))),
-        np.concatenate(sides),
-        np.concatenate(vus),
-        phi,
-        rows,
-    )
+    bc = 0.5 * (b0[ok] + b1[ok])
+    rq = 0.25 * math.pi * p.hill_radius_m
+    rm = rmean[ok]
+    a2 = p.hill_radius_m / (rm + rq)
+    rc = rm * (1.0 + a2 * a2 / 6.0) + rq  # mean hit range -> centre range (see the module docstring)
+    cnt = cnt[ok]
+    side = (starts[ok] >= n_left).astype(np.int8)
+    cb, sb = np.cos(bc), np.sin(bc)
+    cphi, sphi = math.cos(phi), math.sin(phi)
+    sin_rel = sb * cphi - cb * sphi  # sin(bearing - phi)
+    s2 = sin_rel * sin_rel
+    var_u = (rc * rc * s2) * (inc * inc / 24.0) + (1.0 - s2) * (
+        p.range_noise_m**2 / cnt + p.hill_radius_sigma_m**2
+    ) + p.hill_sigma_floor_m**2
+    hx = rc * cb
+    if p.lidar_x_m != 0.0:
+        hx += p.lidar_x_m
+    hy = rc * sb
+    u = hx * cphi + hy * sphi
+    lat = hy * cphi - hx * sphi
+    key = u + _SIDE_OFFSET * side
+    order = np.argsort(key)
+    xy = np.empty((order.size, 2))
+    xy[:, 0] = hx[order]
+    xy[:, 1] = hy[order]
+    var_u = var_u[order]
+    return Hills(xy, side[order], var_u, phi, rows, key[order], lat[order], var_u)
 
 
 def _nearest(ref: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Index of the nearest value in the sorted array ``ref`` (size >= 1) for every value of ``q``."""
+    """Index of the nearest value in the sorted array ``ref`` (size >= 2) for every value of ``q``."""
     j = np.searchsorted(ref, q)
-    np.clip(j, 1, ref.size - 1, out=j) if ref.size > 1 else np.clip(j, 0, 0, out=j)
-    if ref.size > 1:
-        left_closer = (q - ref[j - 1]) < (ref[j] - q)
-        j -= left_closer
+    np.minimum(j, ref.size - 1, out=j)
+    np.maximum(j, 1, out=j)
+    j -= (q - ref[j - 1]) < (ref[j] - q)
     return j
 
 
@@ -320,13 +375,14 @@ class LidarOdometry:
         self.params = params if params is not None else LidarOdometryParams()
         self.params.validate()
         self.last_reject_reason = ""
+        self.beam_increment_rad = self.params.beam_increment_rad  # estimated once if 0
         self.reset()
 
     def reset(self) -> None:
         """Forget the reference scan."""
         self._ref: Hills | None = None
         self._ref_t = math.nan
-        self._acc = [0.0, 0.0, 0.0]  # predicted pose of the current scan in the reference frame (x, y, psi)
+        self._acc = (0.0, 0.0, 0.0)  # predicted pose of the current scan in the reference frame (x, y, psi)
 
     def _reject(self, reason: str, *args) -> None:
         self.last_reject_reason = reason % args if args else reason
@@ -340,7 +396,7 @@ class LidarOdometry:
         predicted_dx: float = 0.0,
         predicted_dpsi: float = 0.0,
     ) -> GroundMotion | None:
-        """Process one scan; see the class and module docstrings."""
+        """Process one scan (stamp ``t``, base_link points, its row detection, predicted motion since the last call)."""
         p = self.params
         try:
             t = float(t)
@@ -356,37 +412,46 @@ class LidarOdometry:
             pdx = 0.0
         if not math.isfinite(pdpsi):
             pdpsi = 0.0
-        # accumulate the prediction since the reference (midpoint heading)
+        if self._ref is not None:
+            if not t > self._ref_t:
+                self.reset()
+                self._reject("stamp %.3f not after the reference: reset", t)
+            elif t - self._ref_t > p.max_interval_s:
+                self.reset()
+                self._reject("reference %.3f s old: reset", t - self._ref_t)
+        # predicted pose of this scan in the reference frame (midpoint heading)
         ax, ay, apsi = self._acc
         mid = apsi + 0.5 * pdpsi
         ax += pdx * math.cos(mid)
         ay += pdx * math.sin(mid)
         apsi += pdpsi
-        self._acc = [ax, ay, apsi]
+        self._acc = (ax, ay, apsi)
 
-        if self._ref is not None and not (t > self._ref_t):
-            self._reject("stamp %.3f not after the reference %.3f: reset", t, self._ref_t)
-            self.reset()
-        elif self._ref is not None and t - self._ref_t > p.max_interval_s:
-            self._reject("reference %.3f s old: reset", t - self._ref_t)
-            self.reset()
-            ax = ay = apsi = 0.0
-
+        inc = self.beam_increment_rad
+        if not inc > 0:
+            try:
+                inc = estimate_beam_increment(points_xy, p.lidar_x_m)
+            except (TypeError, ValueError):
+                inc = 0.0
+            if inc > 0:
+                self.beam_increment_rad = inc
+            else:
+                self._reject("cannot estimate the beam increment")
+                return None
         try:
-            cur = extract_hills(points_xy, detection, p)
+            cur = extract_hills(points_xy, detection, p, inc)
         except (TypeError, ValueError, AttributeError) as exc:  # malformed detection
             self._reject("bad input: %s", exc)
             return None
-        if cur.xy.shape[0] < p.min_matches:
+        if cur.count < p.min_matches:
             if self._ref is None:
-                self._acc = [0.0, 0.0, 0.0]
-            self._reject("only %d hills in this scan", cur.xy.shape[0])
+                self._acc = (0.0, 0.0, 0.0)
+            self._reject("only %d hills in this scan", cur.count)
             return None
         ref, ref_t = self._ref, self._ref_t
-        # the current scan becomes the reference for the next one
-        self._ref, self._ref_t, self._acc = cur, t, [0.0, 0.0, 0.0]
+        self._ref, self._ref_t, self._acc = cur, t, (0.0, 0.0, 0.0)  # this scan is the next reference
         if ref is None:
-            self._reject("first scan (reference stored)")
+            self._reject("first scan with hills (reference stored)")
             return None
         return self._estimate(t, t - ref_t, ref, cur, ax, ay, apsi)
 
@@ -396,112 +461,122 @@ class LidarOdometry:
         if abs(phi) > p.max_row_angle_rad:
             self._reject("row angle %.2f rad beyond max_row_angle_rad", phi)
             return None
+        both = ref.rows[0] and ref.rows[1] and cur.rows[0] and cur.rows[1]
         common = [s for s in (0, 1) if ref.rows[s] and cur.rows[s]]
         if not common:
             self._reject("no row seen in both scans")
             return None
-        ce, se = math.cos(phi), math.sin(phi)
-        # reference hills: u, l in the reference frame
-        rm = np.isin(ref.side, common) if len(common) == 1 else np.ones(ref.side.size, bool)
-        rxy = ref.xy[rm]
-        r_side = ref.side[rm]
-        ur = rxy[:, 0] * ce + rxy[:, 1] * se
-        lr = rxy[:, 1] * ce - rxy[:, 0] * se
-        keyr = ur + _SIDE_OFFSET * r_side
-        order = np.argsort(keyr)
-        keyr, lr, vr = keyr[order], lr[order], ref.var_u[rm][order]
-        # current hills rotated by the predicted heading change
-        cm = np.isin(cur.side, common) if len(common) == 1 else np.ones(cur.side.size, bool)
-        cxy = cur.xy[cm]
-        c_side = cur.side[cm]
-        ca, sa = math.cos(apsi), math.sin(apsi)
-        qx = ca * cxy[:, 0] - sa * cxy[:, 1]
-        qy = sa * cxy[:, 0] + ca * cxy[:, 1]
-        uc = qx * ce + qy * se
-        lc = qy * ce - qx * se
-        keyc = uc + _SIDE_OFFSET * c_side
-        vc = cur.var_u[cm]
-        n_c = keyc.size
-        if n_c < p.min_matches or keyr.size < p.min_matches:
-            self._reject("too few hills in the common rows (%d, %d)", keyr.size, n_c)
+        keyr, lr, vr = ref.key, ref.l, ref.var_key
+        c_side = cur.side
+        if not both:
+            # hills of a row the other scan lacks can never match (their key is 1e4 m away): drop them
+            sel_c = c_side == common[0]
+            n_r = int(np.count_nonzero(ref.side == common[0]))
+            if not sel_c.all():
+                c_side = c_side[sel_c]
+                cxy, vc = cur.xy[sel_c], cur.var_u[sel_c]
+            else:
+                cxy, vc = cur.xy, cur.var_u
+        else:
+            n_r = ref.count
+            cxy, vc = cur.xy, cur.var_u
+        n_c = c_side.size
+        if n_c < p.min_matches or n_r < p.min_matches or keyr.size < 2:
+            self._reject("too few hills in the common rows (%d, %d)", n_r, n_c)
             return None
+        ce, se = math.cos(phi), math.sin(phi)
+        ca, sa = math.cos(apsi), math.sin(apsi)
+        # current hills rotated by the predicted heading change, along/across the reference row direction
+        x, y = cxy[:, 0], cxy[:, 1]
+        cu, su = ca * ce + sa * se, ce * sa - ca * se  # e . R(apsi) = (cos(apsi - phi), sin(apsi - phi))
+        uc = cu * x - su * y
+        lc = su * x + cu * y
+        keyc = uc + _SIDE_OFFSET * c_side
         s0 = ax * ce + ay * se  # prior along-row shift
         l0 = ay * ce - ax * se  # prior lateral shift
-        # coarse search over s
+        # coarse search over s: truncated quadratic cost of the nearest-neighbour residuals
         k = int(math.floor(p.search_window_m / p.search_step_m + 1e-9))
         cand = s0 + p.search_step_m * np.arange(-k, k + 1)
         q = (keyc[None, :] + cand[:, None]).ravel()
-        j = _nearest(keyr, q)
-        res = keyr[j] - q
-        g2 = p.match_gate_m**2
-        cost = np.minimum(res * res, g2).reshape(cand.size, n_c).sum(1)
-        s = float(cand[int(np.argmin(cost))])
+        res = keyr[_nearest(keyr, q)] - q
+        res *= res
+        np.minimum(res, p.match_gate_m**2, out=res)
+        s = float(cand[int(np.argmin(res.reshape(cand.size, n_c).sum(1)))])
         eps = 0.0
-        two_rows = len(common) == 2 and p.estimate_rotation
-        fit_rot = False
-        gate = p.match_gate_m
-        sel = None
+        fit_two = False
         var_s0 = math.inf
+        g2 = p.match_gate_m**2
+        t2 = p.trim_sigma**2
+        m = None
         for it in range(p.iterations):
-            pred = keyc + s - eps * lc
+            pred = keyc + s
+            if eps != 0.0:
+                pred -= eps * lc
             j = _nearest(keyr, pred)
             res = keyr[j] - pred
             var = vr[j] + vc
-            m = (np.abs(res) < gate) & (np.abs(lr[j] - lc - l0) < p.lateral_gate_m)
+            r2 = res * res
+            dl = lr[j] - lc - l0
+            mm = (r2 < g2) & (dl < p.lateral_gate_m) & (dl > -p.lateral_gate_m)
             if it > 0:
-                m &= res * res < (p.trim_sigma**2) * var
-            # one reference hill may take one current hill only: keep the closest
-            if m.sum() < p.min_matches:
-                self._reject("only %d hill matches", int(m.sum()))
+                mm &= r2 < t2 * var
+            n_m = int(np.count_nonzero(mm))
+            if n_m < p.min_matches:
+                self._reject("only %d hill matches", n_m)
                 return None
-            jm = j[m]
-            if np.unique(jm).size != jm.size:
-                mi = np.flatnonzero(m)
-                o = np.lexsort((np.abs(res[mi]), jm))
-                first = np.concatenate(([True], jm[o][1:] != jm[o][:-1]))
-                m = np.zeros_like(m)
-                m[mi[o][first]] = True
-            sel = m
-            w = 1.0 / var[m]
-            dlt = (keyr[j] - keyc)[m]  # u_ref - u_cur
-            lm = lc[m]
-            fit_rot = two_rows and np.unique(c_side[m]).size == 2
-            if fit_rot:
-                # minimise sum w (dlt - s + eps l)^2
-                sw, swl, swll = w.sum(), (w * lm).sum(), (w * lm * lm).sum()
-                swd, swdl = (w * dlt).sum(), (w * dlt * lm).sum()
-                det = sw * swll - swl * swl
-                if det <= 0:
-                    fit_rot = False
-                else:
-                    s = (swll * swd - swl * swdl) / det
-                    eps = (swl * swd - sw * swdl) / det
-                    var_s0 = swll / det
-            if not fit_rot:
+            jm = j[mm]
+            dup = jm[1:] == jm[:-1]  # current hills are in key order, so j is (nearly) monotone
+            if dup.any():
+                # one reference hill takes one current hill: keep the closer of each duplicate pair
+                mi = np.flatnonzero(mm)
+                a, b = mi[:-1][dup], mi[1:][dup]
+                mm[np.where(r2[a] > r2[b], a, b)] = False
+                n_m = int(np.count_nonzero(mm))
+                if n_m < p.min_matches:
+                    self._reject("only %d hill matches", n_m)
+                    return None
+                jm = j[mm]
+            m = mm
+            w = 1.0 / var[mm]
+            dlt = keyr[jm] - keyc[mm]  # u_ref - u_cur
+            sw = w.sum()
+            swd = float(w @ dlt)
+            fit_two = False
+            if both and p.estimate_rotation:
+                sm = c_side[mm]
+                if sm.any() and not sm.all():
+                    lm = lc[mm]
+                    wl = w * lm
+                    swl, swll, swdl = wl.sum(), float(wl @ lm), float(wl @ dlt)
+                    det = sw * swll - swl * swl
+                    if det > 1e-12 * sw * swll:
+                        s = (swll * swd - swl * swdl) / det
+                        eps = (swl * swd - sw * swdl) / det
+                        var_s0 = swll / det
+                        fit_two = True
+            if not fit_two:
                 eps = 0.0
-                sw = w.sum()
-                s = float((w * dlt).sum() / sw)
+                s = swd / sw
                 var_s0 = 1.0 / sw
-        m = sel
-        n_m = int(m.sum())
-        # matched fraction of the hills that could have matched
-        frac = n_m / max(1, min(n_c, keyr.size))
+        # final statistics on the last matched set
+        frac = n_m / max(1, min(n_c, n_r))
         if frac < p.min_match_fraction:
             self._reject("matched fraction %.2f below min_match_fraction", frac)
             return None
-        if abs(s) > p.max_shift_m:
+        if not abs(s) <= p.max_shift_m:
             self._reject("shift %.3f m beyond max_shift_m", s)
             return None
-        w = 1.0 / (vr[j] + vc)[m]
-        resid = (keyr[j] - keyc)[m] - s + eps * lc[m]
-        chi2 = float((w * resid * resid).sum())
-        dof = n_m - (2 if fit_rot else 1)
+        resid = dlt - s
+        if fit_two:
+            resid += eps * lm
+        chi2 = float(w @ (resid * resid))
+        dof = n_m - (2 if fit_two else 1)
         if dof < 1:
             self._reject("no residual degrees of freedom")
             return None
         var_s = var_s0 * max(1.0, chi2 / dof)
-        if not fit_rot:
-            var_s += (p.dpsi_sigma_rad * float(np.mean(np.abs(lc[m])))) ** 2
+        if not fit_two:
+            var_s += (p.dpsi_sigma_rad * float(np.abs(lc[m]).mean())) ** 2
         cosang = math.cos(phi - 0.5 * apsi)
         speed = s / (cosang * dt)
         var_v = max(var_s / (cosang * dt) ** 2, p.speed_sigma_floor_mps**2)
@@ -512,13 +587,8 @@ class LidarOdometry:
             speed=float(speed),
             variance=float(var_v),
             n_matches=n_m,
-            quality=QUALITY_TWO_ROWS if fit_rot or (len(common) == 2 and not p.estimate_rotation) else QUALITY_ONE_ROW,
+            quality=QUALITY_TWO_ROWS if both else QUALITY_ONE_ROW,
             dx_variance=float(var_s),
             dpsi_correction=float(eps),
-            rms_residual=float(math.sqrt(chi2 / float(w.sum()))),
+            rms_residual=float(math.sqrt(chi2 / sw)),
         )
-
-
-def bench_lidar_odometry(duration_s: float = 30.0, seed: int = 0, slip: float = 0.2, **kw):
-    """See the bench section (defined below)."""
-    raise NotImplementedError

@@ -126,7 +126,7 @@ class LocalizationParams:
     estimate_odom_scale: bool = False  # add state k (ground twist = k * wheel twist); False = the 6-state spec model
     odom_scale_min: float = 0.2  # k is clamped to [min, max] (k = 0.2: 80 % slip)
     odom_scale_max: float = 1.5  # (k > 1: the wheels skid, e.g. braking downhill)
-    odom_scale_min_yaw_rate_rps: float = 0.02  # with k: the odometry yaw rate is fused only while |psi_dot| >= this (rad/s)
+    odom_scale_min_yaw_rate_rps: float = 0.02  # with k: odometry yaw rate fused only while |psi_dot| >= this (rad/s)
     # -- timing
     max_predict_step_s: float = 0.1  # a longer prediction is split into equal Euler steps of at most this (s)
     lag_buffer_s: float = 0.0  # measurements up to this much older than the filter time are fused by
@@ -170,7 +170,12 @@ class LocalizationParams:
         check(self.odom_scale_min_yaw_rate_rps >= 0, "odom_scale_min_yaw_rate_rps", "must be >= 0")
         check(self.max_predict_step_s > 0, "max_predict_step_s", "must be > 0")
         check(self.lag_buffer_s >= 0, "lag_buffer_s", "must be >= 0 (0 = no lag buffer)")
-        for k in ("health_gnss_timeout_s", "health_imu_timeout_s", "health_odom_timeout_s", "health_max_position_std_m"):
+        for k in (
+            "health_gnss_timeout_s",
+            "health_imu_timeout_s",
+            "health_odom_timeout_s",
+            "health_max_position_std_m",
+        ):
             check(getattr(self, k) > 0, k, "must be > 0")
         check(self.health_max_rejected_fixes >= 1, "health_max_rejected_fixes", "must be >= 1")
 

@@ -150,8 +150,11 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
                     "categories": [{"id": c, "name": class_names[c]} for c in cat_ids]}
     with contextlib.redirect_stdout(io.StringIO()):
         coco.createIndex()
-        if not dets:
-            return np.full((len(IOU_THRESHOLDS), 101, len(cat_ids)), -1.0)
+        if not dets:  # nothing detected: precision 0 where a class has GT, -1 (undefined) where it has none
+            has_gt = np.array([any(a["category_id"] == c for a in anns) for c in cat_ids])
+            out = np.full((len(IOU_THRESHOLDS), 101, len(cat_ids)), -1.0)
+            out[:, :, has_gt] = 0.0
+            return out
         dt = coco.loadRes(dets)
         ev = COCOeval(coco, dt, "bbox")
         ev.params.iouThrs = IOU_THRESHOLDS.copy()
@@ -244,14 +247,6 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
         "num_images": len(gts),
         "max_detections": int(max_detections),
     }
-    if not preds or all(len(np.asarray(p["labels"]).reshape(-1)) == 0 for p in preds):
-        for key in ("AP", "AP50", "AP75", "AP25", "mAP50_voc"):
-            if out[key] is not None:
-                out[key] = 0.0
-        for v in per_class.values():
-            for key in ("AP", "AP50", "AP75", "AP25", "AP50_voc"):
-                if v["num_gt"]:
-                    v[key] = 0.0
     return out
 
 

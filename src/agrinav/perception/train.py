@@ -216,7 +216,7 @@ class TrainConfig:
     batch_size_gpu: int | None = None  # images per step on CUDA (None = batch_size)
     seed: int = 0  # seeds init, sampling and augmentation
     device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch CPU threads (0 = leave torch's default)
+    threads: int = 0  # torch / OpenCV CPU threads (0 = leave the defaults; 1 is fastest on a shared 2-core CPU)
     max_iters_per_epoch: int = 0  # cap on steps per epoch (0 = a full epoch); for smoke tests
     progress: bool = True  # tqdm progress bars on stderr
 
@@ -723,10 +723,6 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
     bad data and :class:`ConfigError` for a bad config, before any training step.
     """
     import torch
-    from tqdm import tqdm
-
-    from agrinav.perception import models
-    from agrinav.perception.evaluate import evaluate_model
 
     out = Path(out_dir)
     ckpt_path = out / "last.pt"
@@ -736,8 +732,29 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
         raise TrainInputError(f"{out} already holds a run ({ckpt_path}); pass --resume to continue it "
                               f"or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
+    threads_before = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+        try:
+            import cv2
+
+            cv2.setNumThreads(cfg.threads)
+        except Exception:  # cv2 is optional here
+            pass
+    try:
+        return _train(cfg, out, ckpt_path, resume, device, skip_bad, stop_after_epoch)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: str | None, skip_bad: bool,
+           stop_after_epoch: int | None) -> dict:
+    import torch
+    from tqdm import tqdm
+
+    from agrinav.perception import models
+    from agrinav.perception.evaluate import evaluate_model
+
     dev = resolve_device(device or cfg.device)
     on_gpu = dev.type == "cuda"
     size = plain_size((cfg.model.input_size_gpu or cfg.model.input_size) if on_gpu else cfg.model.input_size)

@@ -39,6 +39,8 @@ class TorchDetectionDataset(Dataset):
         s = self.dataset.samples[i]
         arr = self.dataset.load_image(i)
         h, w = arr.shape[:2]
+        if s.image is not None:  # never let a transform touch the shared in-memory image
+            arr = arr.copy()
         img = tv_tensors.Image(torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).contiguous())
         target = {
             "boxes": tv_tensors.BoundingBoxes(torch.from_numpy(s.boxes.copy()), format="XYXY", canvas_size=(h, w)),

@@ -186,3 +186,69 @@ def markdown(rows: list[dict], floatfmt: str = "{:.3f}") -> str:
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     lines += ["| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def short_training_comparison(variants: dict[str, tuple[str, dict]] | None = None,
+                              train: str = "synthetic:100:160", val: str = "synthetic:900:40", size: int = 256,
+                              steps: int = 600, batch_size: int = 4, lr: float = 1e-3, seed: int = 0,
+                              threads: int = 1) -> list[dict]:
+    """Train each variant for ``steps`` Adam steps (no augmentation, cosine LR, clip 1.0) and report val AP50.
+
+    A quick, like-for-like check that a loss/anchor option trains, not a substitute for the training
+    recipe (agrinav.perception.train). Returns [{"variant", "model", "steps", "final_loss", "AP50",
+    "AP50_rice", "AP50_weed", "seconds"}], AP from ``agrinav.perception.evaluate.evaluate_model``
+    with score threshold 0.01.
+    """
+    from torch.utils.data import DataLoader
+
+    from agrinav.perception.data import TorchDetectionDataset, collate, open_dataset
+    from agrinav.perception.evaluate import evaluate_model
+
+    from . import build_model
+
+    if variants is None:
+        variants = {
+            "lightweight_ds focal (default)": ("lightweight_ds", {}),
+            "lightweight_ds bce (spec loss)": ("lightweight_ds", {"cls_loss": "bce", "giou_weight": 0.0}),
+            "lightweight_ds vfl": ("lightweight_ds", {"cls_loss": "vfl"}),
+            "lightweight_ds focal, spec anchors": ("lightweight_ds", {"anchor_sizes": [[28, 56, 112]] * 3}),
+        }
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    tr_ds, va_ds = open_dataset(train), open_dataset(val)
+    tr = TorchDetectionDataset(tr_ds, size, train=True, augment=False)
+    rows = []
+    try:
+        for label, (name, kw) in variants.items():
+            torch.manual_seed(seed)
+            m = build_model(name, input_size=size, **kw)
+            opt = torch.optim.Adam(m.parameters(), lr=lr, weight_decay=1e-4)
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+            g = torch.Generator().manual_seed(seed)
+            loader = DataLoader(tr, batch_size=batch_size, shuffle=True, collate_fn=collate, generator=g,
+                                drop_last=True)
+            t0 = time.perf_counter()
+            step, recent = 0, []
+            m.train()
+            while step < steps:
+                for images, targets in loader:
+                    losses = m.loss(m(images), targets)
+                    opt.zero_grad()
+                    losses["loss"].backward()
+                    torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)
+                    opt.step()
+                    sched.step()
+                    recent = (recent + [float(losses["loss"].detach())])[-50:]
+                    step += 1
+                    if step >= steps:
+                        break
+            metrics, _ = evaluate_model(m, va_ds, size=size, batch_size=8)
+            pc = metrics.get("per_class", {})
+            rows.append({"variant": label, "model": name, "steps": steps,
+                         "final_loss": statistics.fmean(recent), "AP50": metrics.get("AP50"),
+                         "AP50_rice": (pc.get("rice") or {}).get("AP50"), "AP50_weed": (pc.get("weed") or {}).get("AP50"),
+                         "seconds": time.perf_counter() - t0})
+            log.info("%s: %s", label, rows[-1])
+    finally:
+        torch.set_num_threads(old)
+    return rows

@@ -1,0 +1,190 @@
+"""Metrics on hand-made cases, the eval and detect commands."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agrinav.perception import cli
+from agrinav.perception.evaluate import box_iou, compute_metrics, relaxed_overlap, voc_ap
+
+
+def gt_case():
+    """Two images, rice and weed boxes."""
+    return [
+        {"image_id": "a", "width": 200, "height": 100,
+         "boxes": np.array([[10, 10, 50, 60], [100, 20, 160, 80]], float), "labels": np.array([1, 2])},
+        {"image_id": "b", "width": 200, "height": 100,
+         "boxes": np.array([[20, 30, 70, 90], [120, 10, 190, 70], [5, 5, 25, 25]], float),
+         "labels": np.array([1, 1, 2])},
+    ]
+
+
+def as_predictions(gts, shift_frac=0.0, score=0.9):
+    out = []
+    for g in gts:
+        b = g["boxes"].copy()
+        w = b[:, 2] - b[:, 0]
+        b[:, [0, 2]] += (shift_frac * w)[:, None]
+        out.append({"image_id": g["image_id"], "boxes": b, "scores": np.full(len(b), score),
+                    "labels": g["labels"].copy()})
+    return out
+
+
+def test_predictions_equal_to_ground_truth_score_one():
+    gts = gt_case()
+    m = compute_metrics(gts, as_predictions(gts))
+    for k in ("AP", "AP50", "AP75", "AP25", "mAP50_voc"):
+        assert m[k] == pytest.approx(1.0), k
+    for name in ("rice", "weed"):
+        assert m["per_class"][name]["AP50"] == pytest.approx(1.0)
+        assert m["per_class"][name]["AP50_voc"] == pytest.approx(1.0)
+    assert m["per_class"]["rice"]["num_gt"] == 3 and m["per_class"]["weed"]["num_gt"] == 2
+    assert m["relaxed"]["fraction_pred_iou25"] == 1.0 and m["relaxed"]["precision50"] == 1.0
+
+
+def test_shifted_boxes_score_lower_and_relaxed_iou_sees_them():
+    gts = gt_case()
+    # a shift by 0.4 box widths: IoU = 0.6 / 1.4 = 0.43 -> misses at 0.5, hits at 0.25
+    m = compute_metrics(gts, as_predictions(gts, shift_frac=0.4))
+    assert m["AP50"] == pytest.approx(0.0) and m["mAP50_voc"] == pytest.approx(0.0)
+    assert m["AP25"] == pytest.approx(1.0)
+    assert m["relaxed"]["fraction_pred_iou25"] == 1.0 and m["relaxed"]["precision50"] == 0.0
+    small = compute_metrics(gts, as_predictions(gts, shift_frac=0.1))  # IoU 0.82: AP50 kept, AP75 kept, AP drops
+    assert small["AP50"] == pytest.approx(1.0) and small["AP"] < 1.0
+
+
+def test_wrong_class_false_positive_and_missing_class():
+    gts = gt_case()
+    preds = as_predictions(gts)
+    # an extra high-scoring weed box on empty ground halves nothing but lowers weed precision
+    preds[0]["boxes"] = np.vstack([preds[0]["boxes"], [[170, 80, 199, 99]]])
+    preds[0]["scores"] = np.append(preds[0]["scores"], 0.99)
+    preds[0]["labels"] = np.append(preds[0]["labels"], 2)
+    m = compute_metrics(gts, preds)
+    assert m["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
+    assert 0.3 < m["per_class"]["weed"]["AP50_voc"] < 1.0
+    only_rice = [dict(g, boxes=g["boxes"][g["labels"] == 1], labels=g["labels"][g["labels"] == 1]) for g in gts]
+    m2 = compute_metrics(only_rice, as_predictions(only_rice))
+    assert m2["per_class"]["weed"]["AP50"] is None and m2["AP50"] == pytest.approx(1.0)
+
+
+def test_no_predictions_is_zero_not_an_error():
+    gts = gt_case()
+    m = compute_metrics(gts, [{"image_id": g["image_id"], "boxes": np.zeros((0, 4)), "scores": np.zeros(0),
+                               "labels": np.zeros(0, int)} for g in gts])
+    assert m["AP50"] == 0.0 and m["per_class"]["weed"]["AP50"] == 0.0 and m["relaxed"]["num_pred"] == 0
+
+
+def test_relaxed_overlap_counts_predictions_above_deploy_thresholds():
+    gts = [{"image_id": "a", "width": 100, "height": 100, "boxes": np.array([[0, 0, 40, 40]], float),
+            "labels": np.array([1])}]
+    preds = [{"image_id": "a", "boxes": np.array([[10, 10, 50, 50], [60, 60, 90, 90], [0, 0, 40, 40]], float),
+              "scores": np.array([0.9, 0.9, 0.2]), "labels": np.array([1, 1, 1])}]  # last one under rice 0.25
+    r = relaxed_overlap(gts, preds)
+    assert r["num_pred"] == 2 and r["fraction_pred_iou25"] == 0.5 and r["precision50"] == 0.0
+
+
+def test_voc_ap_of_a_known_curve():
+    # 2 GT; detections TP, FP, TP -> precision 1, 0.5, 0.667 at recall 0.5, 0.5, 1 -> AP = 0.5*1 + 0.5*0.667
+    rec = np.array([0.5, 0.5, 1.0])
+    prec = np.array([1.0, 0.5, 2 / 3])
+    assert voc_ap(rec, prec) == pytest.approx(0.5 + 0.5 * 2 / 3)
+
+
+boxes = st.tuples(st.floats(0, 80), st.floats(0, 80), st.floats(1, 40), st.floats(1, 40)).map(
+    lambda t: [t[0], t[1], t[0] + t[2], t[1] + t[3]])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(boxes, min_size=1, max_size=6), st.lists(boxes, min_size=1, max_size=6))
+def test_box_iou_properties(a, b):
+    a, b = np.array(a), np.array(b)
+    iou = box_iou(a, b)
+    assert iou.shape == (len(a), len(b))
+    assert (iou >= -1e-12).all() and (iou <= 1 + 1e-9).all()
+    assert np.allclose(iou, box_iou(b, a).T)
+    assert np.allclose(np.diag(box_iou(a, a)), 1.0)
+
+
+# ------------------------------------------------------------------------------------------ commands
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    from agrinav.perception.models import build_model, save_model
+
+    torch.manual_seed(0)
+    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
+                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
+    p = tmp_path_factory.mktemp("m") / "tiny.pt"
+    save_model(m, p, {"input_size": 96, "recipe": "test"})
+    return p
+
+
+def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, capsys):
+    out = tmp_path / "eval"
+    rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q"])
+    assert rc == 0, capsys.readouterr().err
+    m = json.loads((out / "metrics.json").read_text())
+    for k in ("AP", "AP50", "AP75", "AP25"):
+        assert k in m and (m[k] is None or 0.0 <= m[k] <= 1.0)
+    assert set(m["per_class"]) == {"rice", "weed"} and "AP50" in m["per_class"]["weed"]
+    assert "fraction_pred_iou25" in m["relaxed"]
+    assert (out / "pr_curves.png").stat().st_size > 1000
+    assert len(json.loads((out / "predictions.json").read_text())) == 3
+    assert "AP50" in capsys.readouterr().out
+
+
+def test_eval_bad_model_and_dataset_are_one_line_errors(tiny_model, tmp_path, capsys):
+    rc = cli.main(["eval", "--model", str(tmp_path / "nope.pt"), "--dataset", "synthetic:5:2:96",
+                   "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "nope.pt" in err[0]
+    rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "voc:" + str(tmp_path / "missing"),
+                   "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "missing" in err[0]
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    rc = cli.main(["eval", "--model", str(junk), "--dataset", "synthetic:5:2:96", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "junk.pt" in err[0]
+
+
+def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, capsys):
+    from PIL import Image
+
+    from agrinav.perception.data import open_dataset
+
+    ds = open_dataset("synthetic:7:2:96")
+    paths = []
+    for i in range(2):
+        p = tmp_path / f"img{i}.png"
+        Image.fromarray(ds.load_image(i)).save(p)
+        paths.append(str(p))
+    out = tmp_path / "det"
+    rc = cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out), "--score-threshold", "0.0"])
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads((out / "img0.json").read_text())
+    assert set(doc) >= {"labels", "names", "scores", "xyxy"}
+    assert len(doc["labels"]) == len(doc["names"]) == len(doc["scores"]) == len(doc["xyxy"]) > 0
+    assert all(n in ("rice", "weed") for n in doc["names"])
+    assert all(0 <= v <= 96 for b in doc["xyxy"] for v in b)
+    assert Image.open(out / "img1_det.png").size == (96, 96)
+    assert len(json.loads((out / "detections.json").read_text())) == 2
+
+
+def test_detect_corrupt_image_is_a_one_line_error(tiny_model, tmp_path, capsys):
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"\xff\xd8\xff not really a jpeg")
+    rc = cli.main(["detect", str(bad), "--model", str(tiny_model), "--out", str(tmp_path / "d")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "bad.jpg" in err[0]
+    assert not (tmp_path / "d" / "bad.json").exists()
