@@ -5,32 +5,37 @@ Wheel odometry measures WHEEL speed; in paddy mud the ground speed is ``(1 - s)`
 two corridor rows are static landmarks (every ~0.15 m along a row, radius ~0.04 m), so their shift
 between consecutive scans measures the true displacement over ground, whatever the wheels do.
 
-Method (:class:`LidarOdometry`, all vectorised numpy):
+Method (:class:`LidarOdometry`, vectorised numpy, ~0.2 ms per scan):
 
 1. **Row points.** The points within ``band_m`` of each fitted row line ``n . p = d``
    (``n = (-sin phi, cos phi)``, from :func:`agrinav.navigation.rows.detect_rows_from_scan`) belong
    to that row. Each point has a bearing ``b`` and range ``r`` seen from the LiDAR at
-   ``(lidar_x_m, 0)`` in base_link; points must come in scan (bearing) order.
+   ``(lidar_x_m, 0)`` in base_link; points are expected in scan (bearing) order (else sorted).
 2. **Hills.** In bearing order a row's points split into runs (one hill each) wherever the
-   bearing step exceeds ``beam_gap`` beam increments or the range steps by more than
+   bearing step exceeds ``beam_gap`` beam increments ``inc`` or the range steps by more than
    ``range_jump_m``. A run is kept as a hill if it has ``min_hill_points`` returns, spans at most
-   ``max_hill_width_m``, does not touch the edge of the field of view, and both its ends are
-   *silhouette* edges: the neighbouring beam has no return or hits something farther than
-   ``range_jump_m`` behind (a hill partly hidden behind a nearer plant is dropped). The hill centre::
+   ``max_hill_width_m``, does not touch the edge of the field of view (``half_fov_rad``), and both
+   its ends are *silhouette* edges: the neighbouring beam has no return or hits something at least
+   ``background_jump_m`` farther (a hill partly hidden behind a nearer plant, or split by range
+   noise, is dropped). With the half angular width ``a = (b_last - b_first + inc) / 2`` (each end
+   beam lies on average ``inc / 2`` inside its tangent ray) and the mean hit range ``h``::
 
-       b_c = (b_first + b_last) / 2                 (the tangent rays are symmetric about the centre)
-       r_c = mean(r) + (pi / 4) hill_radius_m       (mean depth of a circle's visible face)
-       c   = (lidar_x_m, 0) + r_c (cos b_c, sin b_c)
+       b_c = (b_first + b_last) / 2             the two tangent rays are symmetric about the centre
+       h   = D (sin a / a - pi a / 4)           mean range to a circle's visible face, beams uniform in angle
+       D   = h / (sin a / a - pi a / 4)         centre range;  hill radius = D sin a (kept if in
+                                                [min_hill_radius_m, max_hill_radius_m])
+       c   = (lidar_x_m, 0) + D (cos b_c, sin b_c)
 
-   Raw hit points are *not* matched directly: consecutive scans sample different surface points,
-   so point-to-point matching on the dense face of a hill carries no information about the shift
-   except at the hill's ends (a 1-D ICP on them converges slowly and stays biased toward the
-   odometry prior). The tangent-midpoint centre is free of that and of the viewpoint bias of a
-   hit-point centroid. Its along-row variance, with ``theta`` = bearing relative to the row::
+   Raw hit points are *not* matched: consecutive scans sample different surface points, so
+   point-to-point matching on the dense face of a hill carries no information about the shift
+   except at the hill's ends (a 1-D ICP on the points converges slowly and stays biased toward the
+   odometry prior: measured 2 mm of a 6 mm prior error left after 10 iterations). The tangent
+   midpoint is free of that and of the viewpoint bias of a hit-point centroid, and measuring each
+   hill's radius from its width removes the error a nominal radius makes as the view angle
+   changes (it grows with speed). Along-row variance of a centre, ``theta`` = bearing - phi::
 
-       sigma_u^2 = (r_c sigma_b sin theta)^2 + (sigma_rc cos theta)^2 + hill_sigma_floor_m^2
-       sigma_b^2 = inc^2 / 24      (each end beam lies uniformly within one increment ``inc`` of a tangent)
-       sigma_rc^2 = range_noise_m^2 / n_returns + hill_radius_sigma_m^2
+       sigma_u^2  = D^2 sin^2(theta) inc^2 / 24 + cos^2(theta) sigma_D^2 + hill_sigma_floor_m^2
+       sigma_D^2  = range_noise_m^2 / n_returns + (pi D / 4)^2 inc^2 / 24 + hill_radius_sigma_m^2
 
 3. **Motion model.** The reference scan's hills are kept in its base_link. The current hills
    ``q`` are rotated by the predicted heading change ``apsi`` (sum of ``predicted_dpsi`` since the
@@ -39,34 +44,41 @@ Method (:class:`LidarOdometry`, all vectorised numpy):
    ``u = e . R(apsi) q``, ``l = n . R(apsi) q``. A static hill then satisfies, to first order in a
    residual rotation ``eps`` of the prediction::
 
-       u_ref - u_cur = s - eps l            s = e . D   (D: the vehicle's displacement in the reference frame)
+       u_ref - u_cur = s - eps l          s = e . D   (D: the vehicle's displacement in the reference frame)
 
+   The lateral displacement does not enter ``u``, so curved rows and lateral motion need no model.
 4. **Matching.** Coarse: the shift ``s`` on a grid ``s0 +- search_window_m`` (``s0`` = the
    odometry prior ``e . (accumulated predicted_dx)``) minimising the truncated cost
    ``sum_i min(r_i^2, match_gate_m^2)`` of the nearest-neighbour residuals (``np.searchsorted`` on
-   the sorted reference ``u``, per row). The window is below half the hill spacing, so the prior
-   only needs to be within ~0.06 m (40 % slip at 0.5 m/s is 0.02 m per scan). Fine: ``iterations``
-   rounds of nearest-neighbour matching (gates ``match_gate_m`` along, ``lateral_gate_m`` across,
-   then ``trim_sigma`` x sigma_i around the fit) and weighted least squares with
-   ``w_i = 1 / (sigma_u,ref^2 + sigma_u,cur^2)``::
+   the sorted reference ``u``; both rows in one array, the right row offset by 1e4 m). The window
+   is below half the hill spacing, so the prior only has to be within ~0.06 m of the truth (40 %
+   slip at 1 m/s is 0.04 m per scan). Fine: ``iterations`` rounds of nearest-neighbour matching
+   (gates ``match_gate_m`` along, ``lateral_gate_m`` across, then ``trim_sigma`` x sigma_i around
+   the fit; one reference hill per current hill) and regularised weighted least squares, with
+   ``w_i = 1 / (sigma_u,ref^2 + sigma_u,cur^2)`` and ``sigma_eps^2 = dpsi_sigma_rad^2 x`` (number of
+   predictions since the reference)::
 
-       minimise  sum_i w_i (u_ref,i - u_cur,i - s + eps l_i)^2     (both rows: s and eps; one row: s)
+       minimise  sum_i w_i (u_ref,i - u_cur,i - s + eps l_i)^2 + eps^2 / sigma_eps^2
 
+   With two rows (``l`` of both signs) ``eps`` is well determined; with one row the prior keeps it
+   near 0 and its uncertainty goes into ``var_s``. (``estimate_rotation=False``: eps = 0 and
+   ``sigma_eps^2 lbar^2`` is added to ``var_s``, ``lbar`` the weighted mean ``l``.)
 5. **Result.** ``dx_along = s`` (m along the reference row direction), and the forward ground
    speed, for a vehicle moving along its heading (chord direction ``apsi / 2``)::
 
        speed = s / (cos(phi - apsi / 2) dt)
 
-   Variance: ``var_s = (A^T W A)^-1_ss * max(1, chi^2 / (m - p))`` (the weighted LS covariance,
-   inflated by the residual spread when the matches scatter more than modelled), plus
-   ``(dpsi_sigma_rad * mean l)^2`` with one row (its rotation is not observable), then
-   ``var_speed = max(var_s / (cos^2 dt^2), speed_sigma_floor_mps^2)``.
+   Variance: ``var_s = [(A^T W A + P)^-1]_ss * max(1, chi^2 / (m - 1))`` (the weighted LS
+   covariance, inflated when the m matches scatter more than modelled), then
+   ``var_speed = max(var_s / (cos^2(phi - apsi / 2) dt^2), speed_sigma_floor_mps^2)``.
 
 ``update`` returns None (and logs the reason at debug level, kept in ``last_reject_reason``) when
-there is not enough structure: no row lines, too few hills, too few or too small a fraction of
-matches, an ambiguous or out-of-range shift. A scan with usable hills becomes the next reference
-even when its match failed; a scan without them leaves the reference in place (the predicted
-motion accumulates) until ``max_interval_s``.
+there is not enough structure: no row lines, fewer than ``min_matches`` hills or matches, too
+small a fraction matched, an out-of-range shift. A scan with enough hills becomes the next
+reference even when its match failed; a scan without them leaves the reference in place (the
+predicted motion accumulates) until ``max_interval_s``. Errors of consecutive estimates are
+negatively correlated (a hill centre's error enters two consecutive differences with opposite
+signs), so integrated displacement drifts less than independent errors would.
 """
 
 from __future__ import annotations
@@ -87,13 +99,15 @@ __all__ = [
     "Hills",
     "LidarOdometry",
     "extract_hills",
+    "estimate_beam_increment",
+    "lidar_odometry_table",
     "QUALITY_TWO_ROWS",
     "QUALITY_ONE_ROW",
     "bench_lidar_odometry",
 ]
 
-QUALITY_TWO_ROWS = "two_rows"  # both rows matched; residual rotation estimated
-QUALITY_ONE_ROW = "one_row"  # one row only; rotation from the prediction (variance inflated)
+QUALITY_TWO_ROWS = "two_rows"  # both rows seen in both scans: residual rotation observable
+QUALITY_ONE_ROW = "one_row"  # one row only: rotation from its prior (variance inflated accordingly)
 
 _SIDE_OFFSET = 1.0e4  # added to the right row's u so one sorted array serves both rows (m)
 
@@ -110,22 +124,27 @@ class LidarOdometryParams:
     lateral_gate_m: float = 0.03  # lateral gate of a hill match (m)
     trim_sigma: float = 3.0  # after the first fit, matches with |residual| > this x their sigma are dropped
     iterations: int = 3  # match + weighted-least-squares rounds after the coarse search
-    min_matches: int = 4  # fewer matched hills (both rows together): no estimate
+    min_matches: int = 6  # fewer matched hills (both rows together): no estimate
     min_match_fraction: float = 0.4  # matched / hills seen in both scans' common rows below this: no estimate
     min_hill_points: int = 3  # a hill needs at least this many returns
     max_hill_width_m: float = 0.12  # a run longer than this across the beams is not one hill (m)
     beam_gap: float = 2.5  # a bearing step larger than this many beam increments ends a hill
-    range_jump_m: float = 0.05  # a range step larger than this between neighbouring beams ends a hill (m)
-    beam_increment_rad: float = 0.0  # LiDAR angular step (rad); 0 = estimated per scan from the points
+    range_jump_m: float = 0.07  # a range step above this between neighbouring beams ends a hill (m); >= ~5 sqrt(2) range noise
+    background_jump_m: float = 0.10  # a hill end is a silhouette if the next beam has no return or hits >= this farther (m)
+    beam_increment_rad: float = 0.0  # LiDAR angular step (rad); 0 = the median bearing step of the first usable scan
     half_fov_rad: float = 2.3562  # half the LiDAR field of view (rad, 135 deg); hills touching its edge are dropped
     fov_margin_rad: float = 0.01  # hills with a bearing beyond half_fov_rad - this are dropped (rad)
     lidar_x_m: float = 0.0  # LiDAR position ahead of base_link (m); bearings are taken from there
-    hill_radius_m: float = 0.04  # nominal rice-hill radius at LiDAR height (m); centre range = mean range + pi/4 x this
+    radius_from_width: bool = True  # each hill's radius from its angular width (else the nominal hill_radius_m)
+    min_hill_radius_m: float = 0.01  # hills whose radius (from the width) is below this are dropped (m)
+    max_hill_radius_m: float = 0.08  # ... or above this (m)
+    hill_radius_m: float = 0.04  # nominal rice-hill radius at LiDAR height (m), used if not radius_from_width
+    hill_radius_sigma_nominal_m: float = 0.006  # spread of the true radii about hill_radius_m (m), ditto
     range_noise_m: float = 0.01  # LiDAR range noise sigma (m)
-    hill_radius_sigma_m: float = 0.001  # sigma of the hill-centre range error not from noise (m)
-    hill_sigma_floor_m: float = 0.0003  # floor on a hill centre's along-row sigma (m)
-    estimate_rotation: bool = True  # with two rows, fit the residual rotation eps jointly with the shift
-    dpsi_sigma_rad: float = 0.001  # sigma of predicted_dpsi per update (rad): one-row variance term
+    hill_radius_sigma_m: float = 0.0005  # sigma of the hill-centre range error not modelled otherwise (m)
+    hill_sigma_floor_m: float = 0.0002  # floor on a hill centre's along-row sigma (m)
+    estimate_rotation: bool = True  # fit the residual rotation eps (prior sigma dpsi_sigma_rad) jointly with the shift
+    dpsi_sigma_rad: float = 0.002  # sigma of predicted_dpsi per update (rad): prior of eps
     speed_sigma_floor_mps: float = 0.002  # floor on the reported speed sigma (m/s)
     max_row_angle_rad: float = 0.5  # rows farther than this from the heading: no estimate (rad)
     max_interval_s: float = 0.5  # a reference older than this is dropped (s)
@@ -145,11 +164,15 @@ class LidarOdometryParams:
         check(self.max_hill_width_m > 0, "max_hill_width_m", "must be > 0")
         check(self.beam_gap > 1.0, "beam_gap", "must be > 1 (beam increments)")
         check(self.range_jump_m > 0, "range_jump_m", "must be > 0")
+        check(self.background_jump_m > 0, "background_jump_m", "must be > 0")
         check(self.beam_increment_rad >= 0, "beam_increment_rad", "must be >= 0 (0 = estimate)")
         check(0 < self.half_fov_rad <= math.pi, "half_fov_rad", "must be in (0, pi]")
         check(0 <= self.fov_margin_rad < self.half_fov_rad, "fov_margin_rad", "must be in [0, half_fov_rad)")
         check(math.isfinite(self.lidar_x_m), "lidar_x_m", "must be finite")
+        check(self.min_hill_radius_m >= 0, "min_hill_radius_m", "must be >= 0")
+        check(self.max_hill_radius_m > self.min_hill_radius_m, "max_hill_radius_m", "must be > min_hill_radius_m")
         check(self.hill_radius_m >= 0, "hill_radius_m", "must be >= 0")
+        check(self.hill_radius_sigma_nominal_m >= 0, "hill_radius_sigma_nominal_m", "must be >= 0")
         check(self.range_noise_m >= 0, "range_noise_m", "must be >= 0")
         check(self.hill_radius_sigma_m >= 0, "hill_radius_sigma_m", "must be >= 0")
         check(self.hill_sigma_floor_m > 0, "hill_sigma_floor_m", "must be > 0")
@@ -171,7 +194,7 @@ class GroundMotion:
     n_matches: int  # matched hills (both rows)
     quality: str  # QUALITY_TWO_ROWS or QUALITY_ONE_ROW
     dx_variance: float  # variance of dx_along (m^2)
-    dpsi_correction: float  # fitted residual rotation eps of the predicted heading change (rad; 0 with one row)
+    dpsi_correction: float  # eps: true heading change ~ sum(predicted_dpsi) + this (rad; 0 if not estimate_rotation)
     rms_residual: float  # weighted RMS of the match residuals (m)
 
 
@@ -317,28 +340,43 @@ def extract_hills(
     inx[inx > n_pts - 1] = n_pts - 1
     xp, yp, xn, yn = x[ip], y[ip], x[inx], y[inx]
     near = 1.5 * inc
-    bad0 = (i0 > 0) & (b0 - b[ip] < near) & (xp * xp + yp * yp < (r0 + jump) ** 2)
-    bad1 = (i1 < n_pts - 1) & (b[inx] - b1 < near) & (xn * xn + yn * yn < (r1 + jump) ** 2)
+    bg = p.background_jump_m
+    bad0 = (i0 > 0) & (b0 - b[ip] < near) & (xp * xp + yp * yp < (r0 + bg) ** 2)
+    bad1 = (i1 < n_pts - 1) & (b[inx] - b1 < near) & (xn * xn + yn * yn < (r1 + bg) ** 2)
     cs = np.concatenate(([0.0], np.cumsum(rs)))
     rmean = (cs[ends] - cs[starts]) / cnt
     lim = p.half_fov_rad - p.fov_margin_rad
     ok = ~(bad0 | bad1) & (rmean * (b1 - b0) <= p.max_hill_width_m) & (b0 > -lim) & (b1 < lim)
     if not ok.any():
         return _empty_hills(phi, rows)
-    bc = 0.5 * (b0[ok] + b1[ok])
-    rq = 0.25 * math.pi * p.hill_radius_m
+    b0, b1 = b0[ok], b1[ok]
+    bc = 0.5 * (b0 + b1)
     rm = rmean[ok]
-    a2 = p.hill_radius_m / (rm + rq)
-    rc = rm * (1.0 + a2 * a2 / 6.0) + rq  # mean hit range -> centre range (see the module docstring)
     cnt = cnt[ok]
     side = (starts[ok] >= n_left).astype(np.int8)
+    sb2 = inc * inc / 24.0  # variance of the tangent midpoint / half width (rad^2)
+    if p.radius_from_width:
+        # half angular width a (each end beam lies on average inc / 2 inside its tangent) and
+        # mean hit range  h = D (sin a / a - pi a / 4)  ->  centre range D, hill radius D sin a
+        a = 0.5 * (b1 - b0 + inc)
+        rc = rm / (np.sin(a) / a - 0.25 * math.pi * a)
+        radius = rc * np.sin(a)
+        good = (radius >= p.min_hill_radius_m) & (radius <= p.max_hill_radius_m)
+        if not good.all():
+            b0, b1, bc, rm, cnt, side, rc, a = (v[good] for v in (b0, b1, bc, rm, cnt, side, rc, a))
+            if bc.size == 0:
+                return _empty_hills(phi, rows)
+        var_rc = p.range_noise_m**2 / cnt + (0.25 * math.pi * rc) ** 2 * sb2 + p.hill_radius_sigma_m**2
+    else:
+        rq = 0.25 * math.pi * p.hill_radius_m
+        a = p.hill_radius_m / (rm + rq)
+        rc = rm * (1.0 + a * a / 6.0) + rq  # mean hit range -> centre range, nominal radius
+        var_rc = p.range_noise_m**2 / cnt + (0.25 * math.pi * p.hill_radius_sigma_nominal_m) ** 2
     cb, sb = np.cos(bc), np.sin(bc)
     cphi, sphi = math.cos(phi), math.sin(phi)
     sin_rel = sb * cphi - cb * sphi  # sin(bearing - phi)
     s2 = sin_rel * sin_rel
-    var_u = (rc * rc * s2) * (inc * inc / 24.0) + (1.0 - s2) * (
-        p.range_noise_m**2 / cnt + p.hill_radius_sigma_m**2
-    ) + p.hill_sigma_floor_m**2
+    var_u = (rc * rc * s2) * sb2 + (1.0 - s2) * var_rc + p.hill_sigma_floor_m**2
     hx = rc * cb
     if p.lidar_x_m != 0.0:
         hx += p.lidar_x_m
@@ -383,6 +421,7 @@ class LidarOdometry:
         self._ref: Hills | None = None
         self._ref_t = math.nan
         self._acc = (0.0, 0.0, 0.0)  # predicted pose of the current scan in the reference frame (x, y, psi)
+        self._n_pred = 0  # predictions accumulated in _acc
 
     def _reject(self, reason: str, *args) -> None:
         self.last_reject_reason = reason % args if args else reason
@@ -426,6 +465,8 @@ class LidarOdometry:
         ay += pdx * math.sin(mid)
         apsi += pdpsi
         self._acc = (ax, ay, apsi)
+        self._n_pred += 1
+        n_pred = self._n_pred
 
         inc = self.beam_increment_rad
         if not inc > 0:
@@ -446,16 +487,17 @@ class LidarOdometry:
         if cur.count < p.min_matches:
             if self._ref is None:
                 self._acc = (0.0, 0.0, 0.0)
+                self._n_pred = 0
             self._reject("only %d hills in this scan", cur.count)
             return None
         ref, ref_t = self._ref, self._ref_t
-        self._ref, self._ref_t, self._acc = cur, t, (0.0, 0.0, 0.0)  # this scan is the next reference
+        self._ref, self._ref_t, self._acc, self._n_pred = cur, t, (0.0, 0.0, 0.0), 0  # the next reference
         if ref is None:
             self._reject("first scan with hills (reference stored)")
             return None
-        return self._estimate(t, t - ref_t, ref, cur, ax, ay, apsi)
+        return self._estimate(t, t - ref_t, ref, cur, ax, ay, apsi, n_pred)
 
-    def _estimate(self, t, dt, ref: Hills, cur: Hills, ax, ay, apsi) -> GroundMotion | None:
+    def _estimate(self, t, dt, ref: Hills, cur: Hills, ax, ay, apsi, n_pred) -> GroundMotion | None:
         p = self.params
         phi = ref.phi
         if abs(phi) > p.max_row_angle_rad:
@@ -503,8 +545,10 @@ class LidarOdometry:
         np.minimum(res, p.match_gate_m**2, out=res)
         s = float(cand[int(np.argmin(res.reshape(cand.size, n_c).sum(1)))])
         eps = 0.0
-        fit_two = False
         var_s0 = math.inf
+        sig_eps2 = p.dpsi_sigma_rad**2 * max(1, n_pred)  # prior variance of the residual rotation (rad^2)
+        fit_rot = p.estimate_rotation and sig_eps2 > 0
+        p_eps = 1.0 / sig_eps2 if fit_rot else 0.0
         g2 = p.match_gate_m**2
         t2 = p.trim_sigma**2
         m = None
@@ -539,23 +583,18 @@ class LidarOdometry:
             m = mm
             w = 1.0 / var[mm]
             dlt = keyr[jm] - keyc[mm]  # u_ref - u_cur
+            lm = lc[mm]
             sw = w.sum()
             swd = float(w @ dlt)
-            fit_two = False
-            if both and p.estimate_rotation:
-                sm = c_side[mm]
-                if sm.any() and not sm.all():
-                    lm = lc[mm]
-                    wl = w * lm
-                    swl, swll, swdl = wl.sum(), float(wl @ lm), float(wl @ dlt)
-                    det = sw * swll - swl * swl
-                    if det > 1e-12 * sw * swll:
-                        s = (swll * swd - swl * swdl) / det
-                        eps = (swl * swd - sw * swdl) / det
-                        var_s0 = swll / det
-                        fit_two = True
-            if not fit_two:
-                eps = 0.0
+            if fit_rot:
+                # minimise sum w (dlt - s + eps l)^2 + eps^2 / sigma_eps^2  (regressors 1, -l)
+                wl = w * lm
+                swl, swll, swdl = wl.sum(), float(wl @ lm) + p_eps, float(wl @ dlt)
+                det = sw * swll - swl * swl
+                s = (swll * swd - swl * swdl) / det
+                eps = (swl * swd - sw * swdl) / det
+                var_s0 = swll / det
+            else:
                 s = swd / sw
                 var_s0 = 1.0 / sw
         # final statistics on the last matched set
@@ -566,17 +605,14 @@ class LidarOdometry:
         if not abs(s) <= p.max_shift_m:
             self._reject("shift %.3f m beyond max_shift_m", s)
             return None
-        resid = dlt - s
-        if fit_two:
-            resid += eps * lm
+        resid = dlt - s + eps * lm
         chi2 = float(w @ (resid * resid))
-        dof = n_m - (2 if fit_two else 1)
-        if dof < 1:
-            self._reject("no residual degrees of freedom")
-            return None
+        dof = n_m - 1  # the rotation is mostly fixed by its prior
         var_s = var_s0 * max(1.0, chi2 / dof)
-        if not fit_two:
-            var_s += (p.dpsi_sigma_rad * float(np.abs(lc[m]).mean())) ** 2
+        if not fit_rot:
+            # eps fixed at 0: its prior spread moves every match by -eps l
+            lbar = float(w @ lm) / sw
+            var_s += sig_eps2 * lbar * lbar
         cosang = math.cos(phi - 0.5 * apsi)
         speed = s / (cosang * dt)
         var_v = max(var_s / (cosang * dt) ** 2, p.speed_sigma_floor_mps**2)
@@ -592,3 +628,153 @@ class LidarOdometry:
             dpsi_correction=float(eps),
             rms_residual=float(math.sqrt(chi2 / sw)),
         )
+
+
+# ---------------------------------------------------------------- benchmark (simulator drive)
+
+
+def bench_lidar_odometry(
+    duration_s: float = 30.0,
+    seed: int = 0,
+    slip: float = 0.2,
+    curvature_radius_m: float = 0.0,
+    speed_mps: float | None = None,
+    params: LidarOdometryParams | None = None,
+    world_params=None,
+) -> dict:
+    """Drive the simulator open loop and score :class:`LidarOdometry` against the true motion.
+
+    ``agrinav.sim.world.World`` (``WorldParams`` defaults, or ``world_params``) with
+    ``vehicle.wheel_slip = slip`` and ``field.row_curvature_radius_m = curvature_radius_m``; on
+    curved rows the yaw rate is commanded to ``speed / R`` so the vehicle follows the corridor
+    (slip scales speed and yaw rate alike, so the path curvature is unchanged). Wheel odometry
+    (20 Hz) is integrated into the predicted motion between scans as the row-detection node does
+    (twist held to the scan stamp); each 10 Hz scan goes through ``scan_to_points`` and
+    ``detect_rows_from_scan(scan, RowDetectorParams())``. Truth: the true base_link poses at the
+    two scan stamps, speed = |displacement| / dt.
+
+    Returns a dict: scan and estimate counts, ``fraction_estimated``; speed error (estimate - truth)
+    mean / std / median |.| / max |.| (m/s); ``bias_relative`` = mean error / mean true speed; the
+    same for the wheel odometry's speed; the normalised error ``z = error / sqrt(variance)``:
+    mean, std, ``nees`` = mean z^2 (1 for an honest variance), fraction |z| > 3; mean reported
+    sigma; ``ms_per_update`` median and mean (wall clock of ``update`` only, this machine).
+
+    (The simulator is imported inside this function; the estimator above does not depend on it.)
+    """
+    import copy
+    import time
+
+    from agrinav.navigation.rows import RowDetectorParams, detect_rows_from_scan, scan_to_points
+    from agrinav.sim.world import World, WorldParams
+
+    wp = copy.deepcopy(world_params) if world_params is not None else WorldParams()
+    wp.vehicle.wheel_slip = float(slip)
+    wp.field.row_curvature_radius_m = float(curvature_radius_m)
+    if speed_mps is not None:
+        wp.vehicle.speed_mps = float(speed_mps)
+    world = World(wp, seed)
+    v0 = wp.vehicle.speed_mps
+    if curvature_radius_m > 0:
+        world.set_cmd(v0, v0 / curvature_radius_m, t=0.0)
+    odo = LidarOdometry(params)
+    det_params = RowDetectorParams()
+    lp, op = wp.lidar, wp.odom
+    events = [(op.phase_s + k / op.rate_hz, 0) for k in range(int(duration_s * op.rate_hz))]
+    events += [(lp.phase_s + k / lp.rate_hz, 1) for k in range(int(duration_s * lp.rate_hz))]
+    events.sort()
+    inc_x = inc_psi = 0.0
+    inc_t = None
+    twist = (0.0, 0.0, 0.0)
+
+    def integrate(t):
+        nonlocal inc_x, inc_psi, inc_t
+        if inc_t is None:
+            inc_t = t
+            return
+        dt = t - inc_t
+        if dt <= 0:
+            return
+        mid = inc_psi + 0.5 * twist[2] * dt
+        inc_x += (twist[0] * math.cos(mid) - twist[1] * math.sin(mid)) * dt
+        inc_psi += twist[2] * dt
+        inc_t = t
+
+    poses = {}
+    rows = []  # (estimate, truth, sigma, n_matches, two_rows, wheel speed)
+    ms = []
+    n_scans = 0
+    for t, kind in events:
+        if kind == 0:
+            msg = world.odom(t)
+            tw = msg.twist.twist
+            integrate(t)
+            twist = (tw.linear.x, tw.linear.y, tw.angular.z)
+            continue
+        scan = world.scan(t)
+        n_scans += 1
+        integrate(t)
+        pdx, pdpsi = inc_x, inc_psi
+        inc_x = inc_psi = 0.0
+        veh = world.vehicle
+        poses[round(t, 6)] = (veh.x, veh.y, veh.yaw)
+        pts, _ = scan_to_points(scan.ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
+        det = detect_rows_from_scan(scan, det_params)
+        t0 = time.perf_counter()
+        g = odo.update(t, pts, det, pdx, pdpsi)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        if g is None:
+            continue
+        x0, y0, yaw0 = poses[round(t - g.dt, 6)]
+        dxm, dym = veh.x - x0, veh.y - y0
+        forward = dxm * math.cos(yaw0) + dym * math.sin(yaw0)  # sign: forward or reverse
+        truth = math.copysign(math.hypot(dxm, dym), forward) / g.dt
+        rows.append((g.speed, truth, math.sqrt(g.variance), g.n_matches, g.quality == QUALITY_TWO_ROWS, pdx * lp.rate_hz))
+    out = {
+        "duration_s": float(duration_s),
+        "seed": int(seed),
+        "slip": float(slip),
+        "curvature_radius_m": float(curvature_radius_m),
+        "n_scans": n_scans,
+        "n_estimates": len(rows),
+        "fraction_estimated": len(rows) / max(1, n_scans - 1),
+        "ms_per_update_median": float(np.median(ms)) if ms else math.nan,
+        "ms_per_update_mean": float(np.mean(ms)) if ms else math.nan,
+    }
+    if not rows:
+        return out
+    r = np.array(rows, dtype=float)
+    err = r[:, 0] - r[:, 1]
+    werr = r[:, 5] - r[:, 1]
+    z = err / r[:, 2]
+    out.update(
+        {
+            "true_speed_mean_mps": float(r[:, 1].mean()),
+            "speed_error_mean_mps": float(err.mean()),
+            "speed_error_std_mps": float(err.std()),
+            "speed_error_median_abs_mps": float(np.median(np.abs(err))),
+            "speed_error_max_abs_mps": float(np.abs(err).max()),
+            "bias_relative": float(err.mean() / r[:, 1].mean()) if r[:, 1].mean() != 0 else math.nan,
+            "wheel_speed_error_mean_mps": float(werr.mean()),
+            "wheel_speed_error_std_mps": float(werr.std()),
+            "z_mean": float(z.mean()),
+            "z_std": float(z.std()),
+            "nees": float((z * z).mean()),
+            "fraction_abs_z_above_3": float((np.abs(z) > 3).mean()),
+            "sigma_mean_mps": float(r[:, 2].mean()),
+            "n_matches_mean": float(r[:, 3].mean()),
+            "fraction_two_rows": float(r[:, 4].mean()),
+        }
+    )
+    return out
+
+
+def lidar_odometry_table(
+    seeds=(0, 1, 2, 3, 4), slips=(0.0, 0.2, 0.4), radii=(0.0, 30.0), duration_s: float = 30.0
+) -> list[dict]:
+    """:func:`bench_lidar_odometry` over seeds x slips x row curvature radii (0 = straight)."""
+    return [
+        bench_lidar_odometry(duration_s, seed, slip, radius)
+        for radius in radii
+        for slip in slips
+        for seed in seeds
+    ]

@@ -5,8 +5,8 @@ Models are named by a path to weights saved with ``agrinav.perception.models.sav
 an ONNX file written by ``agrinav export`` (its raw head outputs are decoded by the same
 ``postprocess`` as the PyTorch model; the architecture is read from the ONNX metadata).
 
-Pre-processing (the same as the data layer's evaluation transform): RGB uint8 image, resized to the
-model's square input (bilinear, no letterbox), ``x = (v / 255 - mean) / std`` with the ImageNet mean and
+Pre-processing is the data layer's evaluation transform: RGB uint8 image, resized to the model's
+input (antialiased bilinear, no letterbox), ``x = (v / 255 - mean) / std`` with the ImageNet mean and
 std. Boxes come back in the original image's pixels: ``x_orig = x_in * W / S``, ``y_orig = y_in * H / S``.
 """
 
@@ -30,22 +30,27 @@ class DetectError(ValueError):
     """A model or image that cannot be used; the message names the file."""
 
 
-def _norm_constants():
-    from agrinav.perception import data as dl
-
-    return (np.asarray(dl.IMAGENET_MEAN, dtype=np.float32).reshape(3, 1, 1),
-            np.asarray(dl.IMAGENET_STD, dtype=np.float32).reshape(3, 1, 1))
+_TRANSFORMS: dict = {}
 
 
 def preprocess(image: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
-    """HxWx3 uint8 RGB -> float32 [3,S,S] normalised network input."""
-    import cv2
+    """HxWx3 uint8 RGB -> float32 [3,h,w] network input: the data layer's evaluation transform
+    (``build_transforms(size, train=False)``: antialiased bilinear resize, /255, ImageNet normalisation),
+    so detection sees exactly what evaluation and training saw."""
+    import torch
+    from torchvision import tv_tensors
 
-    h, w = (size, size) if isinstance(size, int) else size
-    img = cv2.resize(image, (int(w), int(h)), interpolation=cv2.INTER_LINEAR)
-    x = img.astype(np.float32).transpose(2, 0, 1) / 255.0
-    mean, std = _norm_constants()
-    return (x - mean) / std
+    from agrinav.perception.data.augment import build_transforms
+
+    key = size if isinstance(size, int) else tuple(int(v) for v in size)
+    if key not in _TRANSFORMS:
+        _TRANSFORMS[key] = build_transforms(key, train=False, augment=False)
+    h, w = image.shape[:2]
+    img = tv_tensors.Image(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous())
+    target = {"boxes": tv_tensors.BoundingBoxes(torch.zeros((0, 4)), format="XYXY", canvas_size=(h, w)),
+              "labels": torch.zeros(0, dtype=torch.int64)}
+    out, _ = _TRANSFORMS[key](img, target)
+    return out.as_subclass(torch.Tensor).numpy().astype(np.float32)
 
 
 def read_image(path: str | Path) -> np.ndarray:

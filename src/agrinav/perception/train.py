@@ -691,7 +691,8 @@ def _plot(history: list[dict], path: Path) -> None:
     ax[1].set_xlabel("epoch")
     ax[1].set_ylabel("mAP")
     ax[1].set_ylim(0, 1)
-    ax[1].legend()
+    if vm or va:
+        ax[1].legend()
     ax[1].grid(alpha=0.3)
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")

@@ -1,0 +1,306 @@
+"""Detection benchmark: bundled-model accuracy, onnxruntime speed, ExGR baseline, model latency.
+
+``bench_detection(out_dir="docs")`` measures, on the machine it runs on:
+
+- accuracy of the model (default ``"bundled"``) on a synthetic test set from a seed no training run
+  uses (``synthetic:999:200``) and, when ``$AGRINAV_DATA_DIR`` is set, on the CWFID test split
+  (21 images, image 28 in test only): COCO AP / AP50 / AP75 / AP25 per class, VOC AP50, the relaxed
+  IoU 0.25 share (:mod:`agrinav.perception.evaluate`), detections at score >= 0.01;
+- onnxruntime frames per second at 512 x 512 input (raw head outputs; ``threads`` intra-op threads,
+  batch 1, after warm-up) and end to end (pre-processing + onnxruntime + post-processing), for the
+  float model and its static INT8 copy (with the INT8 AP50 loss on the first 50 synthetic test images);
+- the ExGR colour-index baseline (``agrinav.perception.data.exgr.exgr_baseline``, modes ``all_weed``
+  and ``row``) against the CNN on the same synthetic images;
+- the models helper's ``latency_table`` (PyTorch CPU latency of every architecture) when available.
+
+Writes ``<out_dir>/bench_detection.json`` and ``<out_dir>/BENCH_DETECTION.md``. The 1-minute load average
+before and after is recorded: on a shared CPU it explains slow runs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("agrinav.perception.bench")
+
+SPEC_NUMBERS = {
+    "lightweight_192_cpu": {"mAP50": 0.124, "rice_AP50": 0.247, "weed_AP50": 0.0,
+                            "source": "spec Table 'Lightweight Model Detection Results' (VOC mAP@0.5, own test split)"},
+    "weeddet_authors_public": {"AP50": 0.104, "source": "AgriNav authors' public WeedDet validation AP50 (ANCHORS.md)"},
+    "weeddet_cross_dataset": {"mAP50": "< 0.01", "precision50": 0.004, "fraction_pred_iou25": 0.056,
+                              "source": "spec 'Issues with mAP validation' (1,347 images, other annotation style)"},
+}
+
+
+def _summary(m: dict) -> dict:
+    pc = m["per_class"]
+    return {"AP": m["AP"], "AP50": m["AP50"], "AP75": m["AP75"], "AP25": m["AP25"], "mAP50_voc": m["mAP50_voc"],
+            "rice_AP50": pc["rice"]["AP50"], "weed_AP50": pc["weed"]["AP50"],
+            "rice_AP50_voc": pc["rice"]["AP50_voc"], "weed_AP50_voc": pc["weed"]["AP50_voc"],
+            "num_images": m["num_images"], "num_gt": {k: v["num_gt"] for k, v in pc.items()},
+            "relaxed": m["relaxed"]}
+
+
+def _load() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
+def e2e_fps(det, size: int = 512, runs: int = 30, warmup: int = 3, image_hw=(512, 512)) -> dict:
+    """Frames/s of preprocess (from an HxWx3 uint8 frame) + inference + postprocess (deployment thresholds)."""
+    import torch
+
+    from agrinav.perception.detect import preprocess
+
+    frame = np.random.default_rng(0).integers(0, 255, (*image_hw, 3), dtype=np.uint8)
+    run = det.batch_predictor(None, 100)
+    for _ in range(warmup):
+        run(torch.from_numpy(preprocess(frame, size))[None])
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        run(torch.from_numpy(preprocess(frame, size))[None])
+        ts.append(time.perf_counter() - t)
+    ts = np.asarray(ts)
+    return {"fps": float(1.0 / ts.mean()), "ms_mean": float(ts.mean() * 1e3), "ms_p50": float(np.median(ts) * 1e3),
+            "frame": list(image_hw), "input": size}
+
+
+def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthetic: str = "synthetic:999:200",
+                    fps_size: int = 512, threads: int = 2, fps_runs: int = 50, int8: bool = True,
+                    latency: bool = True, cwfid: bool = True) -> dict:
+    """Run the benchmark (module docstring); returns the results dict (also written as JSON + Markdown)."""
+    import onnxruntime as ort
+    import torch
+
+    from agrinav.perception import data as dl
+    from agrinav.perception.detect import load_detector, load_onnx_detector
+    from agrinav.perception.evaluate import compute_metrics, evaluate_model, ground_truth
+    from agrinav.perception.export import check_onnx, export_onnx, onnx_fps, quantize_int8
+
+    t_start = time.time()
+    res: dict = {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                             "cpu_count": os.cpu_count(), "torch": torch.__version__, "onnxruntime": ort.__version__,
+                             "load_avg_1min_start": _load()},
+                 "model": model, "spec": SPEC_NUMBERS}
+    det = load_detector(model)
+    size = det.input_size
+    res["model_meta"] = {k: det.meta.get(k) for k in ("recipe", "input_size", "epoch", "val", "train_sets")}
+    res["model_meta"]["name"] = det.model.name
+    res["model_meta"]["parameters"] = int(sum(p.numel() for p in det.model.parameters()))
+    res["model_meta"]["config"] = det.model.config
+
+    # accuracy on synthetic
+    ds = dl.open_dataset(synthetic)
+    t = time.time()
+    m, preds = evaluate_model(det.model, [ds], size=size, predictor=det.batch_predictor(0.01, 100))
+    res["synthetic"] = {"dataset": synthetic, **_summary(m), "eval_s": round(time.time() - t, 1)}
+    log.info("synthetic %s: AP50 %.4f", synthetic, m["AP50"] or 0.0)
+
+    # CWFID test split
+    data_dir = os.environ.get("AGRINAV_DATA_DIR")
+    if cwfid and data_dir and (Path(data_dir) / "cwfid").is_dir():
+        spec = f"cwfid:{Path(data_dir) / 'cwfid'}:test"
+        cds = dl.open_dataset(spec)
+        mc, _ = evaluate_model(det.model, [cds], size=size, predictor=det.batch_predictor(0.01, 100))
+        res["cwfid_test"] = {"dataset": "cwfid:$AGRINAV_DATA_DIR/cwfid:test", **_summary(mc)}
+        log.info("CWFID test: weed AP50 %.4f", mc["per_class"]["weed"]["AP50"] or 0.0)
+    else:
+        res["cwfid_test"] = {"not_measured": "AGRINAV_DATA_DIR is not set (or has no cwfid/)"}
+
+    # ExGR baseline on the same synthetic images
+    from agrinav.perception.data.exgr import exgr_baseline
+
+    gts = ground_truth([ds])
+    res["exgr_vs_cnn"] = {"dataset": synthetic, "cnn": {"AP50": m["AP50"], "rice_AP50": m["per_class"]["rice"]["AP50"],
+                                                         "weed_AP50": m["per_class"]["weed"]["AP50"]}}
+    for mode in ("all_weed", "row"):
+        dets = exgr_baseline(ds, mode=mode)
+        p = [{"image_id": g["image_id"], "boxes": np.asarray(d["boxes"], float).reshape(-1, 4),
+              "scores": np.asarray(d["scores"], float).reshape(-1), "labels": np.asarray(d["labels"]).reshape(-1)}
+             for g, d in zip(gts, dets)]
+        me = compute_metrics(gts, p)
+        res["exgr_vs_cnn"][f"exgr_{mode}"] = {"AP50": me["AP50"], "rice_AP50": me["per_class"]["rice"]["AP50"],
+                                              "weed_AP50": me["per_class"]["weed"]["AP50"]}
+
+    # onnxruntime speed at fps_size, fp32 and int8
+    with tempfile.TemporaryDirectory() as tmp:
+        f32 = Path(tmp) / f"model_{fps_size}.onnx"
+        export_onnx(det.model, f32, fps_size, det.meta)
+        chk = check_onnx(det.model, f32, fps_size)
+        onnx_res = {"input": [1, 3, fps_size, fps_size], "threads": threads, "max_abs_diff_vs_torch": chk["max_abs_diff"],
+                    "fp32": onnx_fps(f32, fps_size, threads=threads, runs=fps_runs),
+                    "fp32_1thread": onnx_fps(f32, fps_size, threads=1, runs=max(10, fps_runs // 2))}
+        od = load_onnx_detector(f32, threads=threads)
+        onnx_res["fp32_end_to_end"] = e2e_fps(od, fps_size, runs=max(10, fps_runs // 2))
+        if int8:
+            q = Path(tmp) / f"model_{fps_size}_int8.onnx"
+            quantize_int8(f32, q, fps_size, mode="static", calib="synthetic:777:32")
+            onnx_res["int8_static"] = onnx_fps(q, fps_size, threads=threads, runs=fps_runs)
+            # accuracy loss at the model's own input size
+            f32s = Path(tmp) / "model_native.onnx"
+            qs = Path(tmp) / "model_native_int8.onnx"
+            export_onnx(det.model, f32s, size, det.meta)
+            quantize_int8(f32s, qs, size, mode="static", calib="synthetic:777:32")
+            sub = ds.subset(range(min(50, len(ds))))
+            a, _ = evaluate_model(None, [sub], size=size, predictor=load_onnx_detector(f32s).batch_predictor(0.01, 100))
+            b, _ = evaluate_model(None, [sub], size=size, predictor=load_onnx_detector(qs).batch_predictor(0.01, 100))
+            onnx_res["int8_accuracy"] = {"dataset": f"{synthetic} (first {len(sub)} images)", "fp32_AP50": a["AP50"],
+                                         "int8_AP50": b["AP50"], "AP50_loss": (a["AP50"] or 0) - (b["AP50"] or 0),
+                                         "fp32_weed_AP50": a["per_class"]["weed"]["AP50"],
+                                         "int8_weed_AP50": b["per_class"]["weed"]["AP50"]}
+    res["onnxruntime"] = onnx_res
+    log.info("onnxruntime %dx%d: %.1f FPS fp32", fps_size, fps_size, onnx_res["fp32"]["fps"])
+
+    if latency:
+        try:
+            from agrinav.perception.models import latency_table
+
+            res["latency_table"] = latency_table(sizes=(512,), n=3, threads=threads)
+        except Exception as e:  # optional: the models helper's table
+            res["latency_table"] = {"not_measured": f"{type(e).__name__}: {e}"}
+    res["machine"]["load_avg_1min_end"] = _load()
+    res["bench_s"] = round(time.time() - t_start, 1)
+    targets = {
+        "synthetic_mAP50>=0.90": (res["synthetic"]["AP50"] or 0) >= 0.90,
+        "cwfid_weed_AP50>=0.6": (res["cwfid_test"].get("weed_AP50") or 0) >= 0.6 if "weed_AP50" in res["cwfid_test"] else None,
+        f"onnxruntime_{fps_size}x{fps_size}_fps>=30": onnx_res["fp32"]["fps"] >= 30.0,
+    }
+    res["targets_met"] = targets
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_detection.json").write_text(json.dumps(_plain(res), indent=2))
+    (out / "BENCH_DETECTION.md").write_text(markdown(res))
+    return res
+
+
+def _plain(o):
+    if isinstance(o, dict):
+        return {str(k): _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return o
+
+
+def _f(v, nd: int = 3) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, str):
+        return v
+    return f"{v:.{nd}f}"
+
+
+def markdown(res: dict) -> str:
+    """The benchmark as a Markdown page."""
+    s, c, o = res["synthetic"], res["cwfid_test"], res["onnxruntime"]
+    mm = res["model_meta"]
+    lines = [
+        "# Detection benchmark",
+        "",
+        f"Generated by `agrinav.perception.bench.bench_detection()` on a {res['machine']['cpu_count']}-core CPU "
+        f"({res['machine']['processor']}; torch {res['machine']['torch']}, onnxruntime {res['machine']['onnxruntime']}; "
+        f"1-min load average {res['machine']['load_avg_1min_start']} at start, "
+        f"{res['machine']['load_avg_1min_end']} at end: other jobs shared the CPU). Took {res['bench_s']} s.",
+        "",
+        f"Model: `{res['model']}` = {mm['name']} ({mm['parameters']:,} parameters), input {mm['input_size']}, "
+        f"recipe `{mm.get('recipe')}`, epoch {mm.get('epoch')}.",
+        "",
+        "## Accuracy (COCO AP via pycocotools; detections with score >= 0.01, 100 per image)",
+        "",
+        "| test set | images | AP@[.5:.95] | AP50 | AP75 | AP25 | rice AP50 | weed AP50 | VOC mAP50 | preds at IoU>=0.25 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in ((f"`{s['dataset']}`", s), ("CWFID test (`cwfid:$AGRINAV_DATA_DIR/cwfid:test`)", c)):
+        if "not_measured" in r:
+            lines.append(f"| {name} | not measured: {r['not_measured']} | | | | | | | | |")
+            continue
+        lines.append(f"| {name} | {r['num_images']} | {_f(r['AP'])} | {_f(r['AP50'])} | {_f(r['AP75'])} | "
+                     f"{_f(r['AP25'])} | {_f(r['rice_AP50'])} | {_f(r['weed_AP50'])} | {_f(r['mAP50_voc'])} | "
+                     f"{_f(r['relaxed']['fraction_pred_iou25'])} |")
+    lines += [
+        "",
+        "\"preds at IoU>=0.25\": share of detections at the deployment thresholds (rice 0.25, weed 0.15) whose best "
+        "IoU with a ground-truth box of the same class is >= 0.25 (the spec's relaxed figure; its WeedDet: 0.056).",
+        "",
+        "## Speed (onnxruntime, CPU, batch 1)",
+        "",
+        "| model | input | threads | FPS | ms / frame (mean) | ms (p90) |",
+        "|---|---|---|---|---|---|",
+        f"| fp32 raw outputs | {o['input'][2]}x{o['input'][3]} | {o['threads']} | {_f(o['fp32']['fps'], 1)} | "
+        f"{_f(o['fp32']['ms_mean'], 1)} | {_f(o['fp32']['ms_p90'], 1)} |",
+        f"| fp32 raw outputs | {o['input'][2]}x{o['input'][3]} | 1 | {_f(o['fp32_1thread']['fps'], 1)} | "
+        f"{_f(o['fp32_1thread']['ms_mean'], 1)} | {_f(o['fp32_1thread']['ms_p90'], 1)} |",
+        f"| fp32 end to end (512x512 frame: resize + normalise + onnxruntime + decode + NMS) | "
+        f"{o['fp32_end_to_end']['input']} | {o['threads']} | {_f(o['fp32_end_to_end']['fps'], 1)} | "
+        f"{_f(o['fp32_end_to_end']['ms_mean'], 1)} | |",
+    ]
+    if "int8_static" in o:
+        lines.append(f"| int8 static QDQ raw outputs | {o['input'][2]}x{o['input'][3]} | {o['threads']} | "
+                     f"{_f(o['int8_static']['fps'], 1)} | {_f(o['int8_static']['ms_mean'], 1)} | "
+                     f"{_f(o['int8_static']['ms_p90'], 1)} |")
+    lines += ["", f"ONNX vs PyTorch max abs difference: {o['max_abs_diff_vs_torch']:.2e}."]
+    if "int8_accuracy" in o:
+        a = o["int8_accuracy"]
+        lines += ["", f"INT8 accuracy ({a['dataset']}): AP50 {_f(a['fp32_AP50'])} (fp32) -> {_f(a['int8_AP50'])} "
+                      f"(int8), loss {_f(a['AP50_loss'])}; weed AP50 {_f(a['fp32_weed_AP50'])} -> {_f(a['int8_weed_AP50'])}."]
+    e = res["exgr_vs_cnn"]
+    lines += ["", f"## ExGR colour baseline vs CNN (`{e['dataset']}`, COCO AP50)", "",
+              "| detector | mAP50 | rice AP50 | weed AP50 |", "|---|---|---|---|"]
+    for k, lab in (("cnn", "CNN (this model)"), ("exgr_all_weed", "ExGR, every blob a weed"),
+                   ("exgr_row", "ExGR + crop-row lines (blob on a row = rice)")):
+        r = e[k]
+        lines.append(f"| {lab} | {_f(r['AP50'])} | {_f(r['rice_AP50'])} | {_f(r['weed_AP50'])} |")
+    lt = res.get("latency_table")
+    if isinstance(lt, list) and lt:
+        keys = list(lt[0].keys())
+        lines += ["", "## PyTorch CPU latency per architecture (`agrinav.perception.models.latency_table`)", "",
+                  "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+        for r in lt:
+            lines.append("| " + " | ".join(_f(r[k], 2) if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
+    elif isinstance(lt, dict):
+        lines += ["", f"PyTorch latency table: {lt.get('not_measured')}"]
+    sp = res["spec"]
+    lines += ["", "## The spec's numbers, for comparison (not measured here)", "",
+              f"- Lightweight CNN-FPN at 192x192 on CPU: mAP50 {sp['lightweight_192_cpu']['mAP50']}, rice AP50 "
+              f"{sp['lightweight_192_cpu']['rice_AP50']}, weed AP50 {sp['lightweight_192_cpu']['weed_AP50']} (their data).",
+              f"- The authors' public WeedDet: val AP50 ~{sp['weeddet_authors_public']['AP50']}.",
+              f"- WeedDet across datasets: mAP50 {sp['weeddet_cross_dataset']['mAP50']}, precision at IoU 0.5 "
+              f"{sp['weeddet_cross_dataset']['precision50']}, predictions overlapping GT at IoU 0.25: "
+              f"{sp['weeddet_cross_dataset']['fraction_pred_iou25']}.",
+              "", "## Targets", ""]
+    for k, v in res["targets_met"].items():
+        lines.append(f"- {k}: {'met' if v else ('not measured' if v is None else 'NOT met')}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agrinav.perception.bench [--out docs] [--model bundled]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.bench", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="docs", help="where bench_detection.json and BENCH_DETECTION.md go")
+    ap.add_argument("--model", default="bundled", help="weights path, .onnx or 'bundled'")
+    ap.add_argument("--synthetic", default="synthetic:999:200", help="synthetic test set spec")
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    ap.add_argument("--no-latency", action="store_true", help="skip the per-architecture PyTorch latency table")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    res = bench_detection(a.out, a.model, a.synthetic, threads=a.threads, latency=not a.no_latency)
+    print(json.dumps(res["targets_met"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
