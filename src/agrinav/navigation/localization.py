@@ -1055,10 +1055,16 @@ def _diag_or_none(cov, index: int) -> float | None:
     """cov[index] of a flattened ROS covariance, or None when missing (-1 sentinel, zeros, absent)."""
     if cov is None:
         return None
-    c = np.asarray(cov, dtype=float).reshape(-1)
-    if c.size == 0 or c[0] == -1.0 or not np.any(c):
+    if getattr(cov, "ndim", 1) != 1:
+        cov = np.asarray(cov, dtype=float).reshape(-1)
+    if len(cov) <= index:
         return None
-    return float(c[index])
+    first, value = float(cov[0]), float(cov[index])
+    if first == -1.0:
+        return None
+    if value == 0.0 and not np.any(np.asarray(cov, dtype=float)):  # all zeros: not provided
+        return None
+    return value
 
 
 def imu_noise(params: LocalizationParams, orientation_covariance, angular_velocity_covariance) -> list:
