@@ -143,3 +143,4 @@ def test_anchor_coverage_counts():
     assert cov["n"] == 2
     assert cov["covered"] == pytest.approx(0.5)
     assert cov["by_label"] == {1: 1.0, 2: 0.0}
+    assert cov["uncovered_outside_1to2"] == 0.0  # the uncovered box is square, just small

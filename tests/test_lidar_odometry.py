@@ -206,11 +206,17 @@ def test_rotation_is_compensated_and_residual_rotation_estimated():
     assert g is not None, lo.last_reject_reason
     assert abs(g.dx_along - truth) < 0.0015
     assert abs(g.dpsi_correction) < 0.001
-    # a wrong heading prediction (by +4 mrad): the fit finds eps ~ -4 mrad and the shift is still right
+    # a heading prediction wrong by +4 mrad: the shift is still right (two rows: eps barely couples to s) ...
     lo, g2 = run_pair(field, pose0, pose1, 0.05, dpsi + 0.004)
     assert g2 is not None, lo.last_reject_reason
     assert abs(g2.dx_along - truth) < 0.0015
-    assert g2.dpsi_correction == pytest.approx(-0.004, abs=0.0015)
+    assert g2.dpsi_correction < -0.001  # pulled toward the truth, shrunk by the 1 mrad prior
+    # ... and with a loose prior on the rotation the fit finds eps ~ -4 mrad
+    loose = LidarOdometryParams(dpsi_sigma_rad=0.02)
+    lo, g2 = run_pair(field, pose0, pose1, 0.05, dpsi + 0.004, params=loose)
+    assert g2 is not None, lo.last_reject_reason
+    assert abs(g2.dx_along - truth) < 0.0015
+    assert g2.dpsi_correction == pytest.approx(-0.004, abs=0.001)
     # without compensating the rotation at all the answer is off (the test can fail)
     lo, g3 = run_pair(field, pose0, pose1, 0.05, 0.0, params=LidarOdometryParams(estimate_rotation=False))
     assert g3 is None or abs(g3.dx_along - truth) > 0.003

@@ -101,6 +101,7 @@ __all__ = [
     "extract_hills",
     "estimate_beam_increment",
     "lidar_odometry_table",
+    "format_lidar_odometry_table",
     "QUALITY_TWO_ROWS",
     "QUALITY_ONE_ROW",
     "bench_lidar_odometry",
@@ -124,7 +125,7 @@ class LidarOdometryParams:
     lateral_gate_m: float = 0.03  # lateral gate of a hill match (m)
     trim_sigma: float = 3.0  # after the first fit, matches with |residual| > this x their sigma are dropped
     iterations: int = 3  # match + weighted-least-squares rounds after the coarse search
-    min_matches: int = 6  # fewer matched hills (both rows together): no estimate
+    min_matches: int = 4  # fewer matched hills (both rows together): no estimate
     min_match_fraction: float = 0.4  # matched / hills seen in both scans' common rows below this: no estimate
     min_hill_points: int = 3  # a hill needs at least this many returns
     max_hill_width_m: float = 0.12  # a run longer than this across the beams is not one hill (m)
@@ -144,7 +145,7 @@ class LidarOdometryParams:
     hill_radius_sigma_m: float = 0.0005  # sigma of the hill-centre range error not modelled otherwise (m)
     hill_sigma_floor_m: float = 0.0002  # floor on a hill centre's along-row sigma (m)
     estimate_rotation: bool = True  # fit the residual rotation eps (prior sigma dpsi_sigma_rad) jointly with the shift
-    dpsi_sigma_rad: float = 0.002  # sigma of predicted_dpsi per update (rad): prior of eps
+    dpsi_sigma_rad: float = 0.001  # sigma of predicted_dpsi per update (rad): prior of eps
     speed_sigma_floor_mps: float = 0.002  # floor on the reported speed sigma (m/s)
     max_row_angle_rad: float = 0.5  # rows farther than this from the heading: no estimate (rad)
     max_interval_s: float = 0.5  # a reference older than this is dropped (s)
@@ -651,13 +652,16 @@ def bench_lidar_odometry(
     (20 Hz) is integrated into the predicted motion between scans as the row-detection node does
     (twist held to the scan stamp); each 10 Hz scan goes through ``scan_to_points`` and
     ``detect_rows_from_scan(scan, RowDetectorParams())``. Truth: the true base_link poses at the
-    two scan stamps, speed = |displacement| / dt.
+    two scan stamps, speed = |displacement| / dt (signed: + forward).
 
     Returns a dict: scan and estimate counts, ``fraction_estimated``; speed error (estimate - truth)
     mean / std / median |.| / max |.| (m/s); ``bias_relative`` = mean error / mean true speed; the
     same for the wheel odometry's speed; the normalised error ``z = error / sqrt(variance)``:
     mean, std, ``nees`` = mean z^2 (1 for an honest variance), fraction |z| > 3; mean reported
-    sigma; ``ms_per_update`` median and mean (wall clock of ``update`` only, this machine).
+    sigma; ``ms_per_update`` median and mean (wall clock of ``update`` only, this machine);
+    ``distance_true_m`` and the integrated distance error of the estimates (``distance_error_m``) and
+    of the wheel odometry (``wheel_distance_error_m``) over the estimated intervals (the dead-reckoning
+    drift along the row each would cause).
 
     (The simulator is imported inside this function; the estimator above does not depend on it.)
     """
@@ -728,7 +732,9 @@ def bench_lidar_odometry(
         dxm, dym = veh.x - x0, veh.y - y0
         forward = dxm * math.cos(yaw0) + dym * math.sin(yaw0)  # sign: forward or reverse
         truth = math.copysign(math.hypot(dxm, dym), forward) / g.dt
-        rows.append((g.speed, truth, math.sqrt(g.variance), g.n_matches, g.quality == QUALITY_TWO_ROWS, pdx * lp.rate_hz))
+        rows.append(
+            (g.speed, truth, math.sqrt(g.variance), g.n_matches, g.quality == QUALITY_TWO_ROWS, pdx * lp.rate_hz, g.dt)
+        )
     out = {
         "duration_s": float(duration_s),
         "seed": int(seed),
@@ -763,6 +769,9 @@ def bench_lidar_odometry(
             "sigma_mean_mps": float(r[:, 2].mean()),
             "n_matches_mean": float(r[:, 3].mean()),
             "fraction_two_rows": float(r[:, 4].mean()),
+            "distance_true_m": float((r[:, 1] * r[:, 6]).sum()),
+            "distance_error_m": float((err * r[:, 6]).sum()),
+            "wheel_distance_error_m": float((werr * r[:, 6]).sum()),
         }
     )
     return out
@@ -778,3 +787,41 @@ def lidar_odometry_table(
         for slip in slips
         for seed in seeds
     ]
+
+
+def format_lidar_odometry_table(results: list[dict]) -> str:
+    """Markdown table of :func:`bench_lidar_odometry` results (speeds in mm/s), one row per run, plus means."""
+    head = (
+        "| R (m) | slip | seed | estimated | err mean | err std | median abs | max abs | bias rel | "
+        "wheel err mean | wheel err std | sigma mean | z mean | z std | NEES | abs z > 3 | matches | ms/update |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    keys = [
+        ("fraction_estimated", "{:.3f}", 1.0),
+        ("speed_error_mean_mps", "{:+.2f}", 1e3),
+        ("speed_error_std_mps", "{:.2f}", 1e3),
+        ("speed_error_median_abs_mps", "{:.2f}", 1e3),
+        ("speed_error_max_abs_mps", "{:.1f}", 1e3),
+        ("bias_relative", "{:+.2%}", 1.0),
+        ("wheel_speed_error_mean_mps", "{:+.1f}", 1e3),
+        ("wheel_speed_error_std_mps", "{:.1f}", 1e3),
+        ("sigma_mean_mps", "{:.2f}", 1e3),
+        ("z_mean", "{:+.2f}", 1.0),
+        ("z_std", "{:.2f}", 1.0),
+        ("nees", "{:.2f}", 1.0),
+        ("fraction_abs_z_above_3", "{:.3f}", 1.0),
+        ("n_matches_mean", "{:.1f}", 1.0),
+        ("ms_per_update_median", "{:.3f}", 1.0),
+    ]
+
+    def line(r, label):
+        cells = [fmt.format(r.get(k, math.nan) * sc) for k, fmt, sc in keys]
+        return "| " + label + " | " + " | ".join(cells) + " |\n"
+
+    out = head
+    for r in results:
+        out += line(r, f"{r['curvature_radius_m']:g} | {r['slip']:g} | {r['seed']}")
+    if results:
+        mean = {k: float(np.mean([r.get(k, math.nan) for r in results])) for k, _, _ in keys}
+        out += line(mean, "all | all | mean")
+    return out

@@ -153,8 +153,16 @@ def anchor_coverage(boxes: Sequence[Tensor], anchors: Tensor, labels: Sequence[T
         if labels is not None:
             labs.append(torch.as_tensor(labels[i], dtype=torch.int64).reshape(-1))
     best_t = torch.cat(best) if best else torch.zeros(0)
+    all_b = torch.cat([torch.as_tensor(b, dtype=torch.float32).reshape(-1, 4) for b in boxes]) if boxes else \
+        torch.zeros(0, 4)
+    miss = best_t < iou_threshold
+    ar = (all_b[:, 3] - all_b[:, 1]).clamp(min=1e-6) / (all_b[:, 2] - all_b[:, 0]).clamp(min=1e-6)
+    odd = (ar < 0.5) | (ar > 2.0)
     out = {
         "n": int(best_t.numel()),
+        # of the boxes not covered: the fraction whose aspect ratio h/w lies outside [1/2, 2]
+        "uncovered_outside_1to2": float(odd[miss].float().mean()) if bool(miss.any()) else float("nan"),
+        "outside_1to2": float(odd.float().mean()) if best_t.numel() else float("nan"),
         "covered": float((best_t >= iou_threshold).float().mean()) if best_t.numel() else float("nan"),
         "median_best_iou": float(best_t.median()) if best_t.numel() else float("nan"),
     }

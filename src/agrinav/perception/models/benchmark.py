@@ -130,7 +130,8 @@ def coverage_table(dataset: str = "synthetic:0:200", sizes: Sequence[int] = (192
             cov = anchor_coverage(boxes, anchors, labels, iou_threshold)
             rows.append({"layout": name, "size": size, "n": cov["n"], "covered": cov["covered"],
                          "rice": cov["by_label"].get(1, float("nan")), "weed": cov["by_label"].get(2, float("nan")),
-                         "median_best_iou": cov["median_best_iou"]})
+                         "median_best_iou": cov["median_best_iou"],
+                         "uncovered_outside_1to2": cov["uncovered_outside_1to2"], "outside_1to2": cov["outside_1to2"]})
     return rows
 
 
