@@ -249,6 +249,10 @@ class GnssOutageBridge:
         self.tick(t)
         return self.ekf.update_odom(t, v_x, v_y, yaw_rate, R)
 
+    def ground_speed(self, t: float, speed: float, variance: float | None = None) -> GateResult:
+        self.tick(t)
+        return self.ekf.update_ground_speed(t, speed, variance)
+
     def fix(self, t: float, x: float, y: float, R=None) -> GateResult:
         """Offer a GNSS fix (map frame, m). Returns whether it was fused and why not."""
         p = self.params

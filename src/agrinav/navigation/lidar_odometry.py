@@ -29,7 +29,7 @@ Method (:class:`LidarOdometry`, vectorised numpy, ~0.2 ms per scan):
    Raw hit points are *not* matched: consecutive scans sample different surface points, so
    point-to-point matching on the dense face of a hill carries no information about the shift
    except at the hill's ends (a 1-D ICP on the points converges slowly and stays biased toward the
-   odometry prior: measured 2 mm of a 6 mm prior error left after 10 iterations). The tangent
+   odometry prior). The tangent
    midpoint is free of that and of the viewpoint bias of a hit-point centroid, and measuring each
    hill's radius from its width removes the error a nominal radius makes as the view angle
    changes (it grows with speed). Along-row variance of a centre, ``theta`` = bearing - phi::
@@ -102,6 +102,7 @@ __all__ = [
     "estimate_beam_increment",
     "lidar_odometry_table",
     "format_lidar_odometry_table",
+    "lidar_odometry_stress",
     "QUALITY_TWO_ROWS",
     "QUALITY_ONE_ROW",
     "bench_lidar_odometry",
@@ -642,6 +643,7 @@ def bench_lidar_odometry(
     speed_mps: float | None = None,
     params: LidarOdometryParams | None = None,
     world_params=None,
+    left_row_only: bool = False,
 ) -> dict:
     """Drive the simulator open loop and score :class:`LidarOdometry` against the true motion.
 
@@ -652,7 +654,8 @@ def bench_lidar_odometry(
     (20 Hz) is integrated into the predicted motion between scans as the row-detection node does
     (twist held to the scan stamp); each 10 Hz scan goes through ``scan_to_points`` and
     ``detect_rows_from_scan(scan, RowDetectorParams())``. Truth: the true base_link poses at the
-    two scan stamps, speed = |displacement| / dt (signed: + forward).
+    two scan stamps, speed = |displacement| / dt (signed: + forward). ``left_row_only`` drops the
+    right line from every detection (one-row operation).
 
     Returns a dict: scan and estimate counts, ``fraction_estimated``; speed error (estimate - truth)
     mean / std / median |.| / max |.| (m/s); ``bias_relative`` = mean error / mean true speed; the
@@ -723,6 +726,8 @@ def bench_lidar_odometry(
         poses[round(t, 6)] = (veh.x, veh.y, veh.yaw)
         pts, _ = scan_to_points(scan.ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
         det = detect_rows_from_scan(scan, det_params)
+        if left_row_only:
+            det.right = None  # as if the right row were not detected (one-row operation)
         t0 = time.perf_counter()
         g = odo.update(t, pts, det, pdx, pdpsi)
         ms.append((time.perf_counter() - t0) * 1e3)
@@ -824,4 +829,40 @@ def format_lidar_odometry_table(results: list[dict]) -> str:
     if results:
         mean = {k: float(np.mean([r.get(k, math.nan) for r in results])) for k, _, _ in keys}
         out += line(mean, "all | all | mean")
+    return out
+
+
+def lidar_odometry_stress(duration_s: float = 30.0, seed: int = 1) -> dict[str, dict]:
+    """:func:`bench_lidar_odometry` (slip 0.2 unless named) on harder worlds; name -> result dict.
+
+    Cases: a 2 m gap in all rows; 1 m/s wheel speed with 40 % slip (0.04 m prior error per scan);
+    5 weeds/m^2 all taller than the LiDAR plane; 30 % missing hills; 0.15 m lateral start offset;
+    rows curved at R = 15 m; driving in reverse; 2 cm range noise with the default (1 cm) parameters
+    and with parameters set for it.
+    """
+    from agrinav.sim.world import WorldParams
+
+    def world(**kw):
+        wp = WorldParams()
+        for key, value in kw.items():
+            section, name = key.split("__")
+            setattr(getattr(wp, section), name, value)
+        return wp
+
+    noisy = LidarOdometryParams(range_noise_m=0.02, range_jump_m=0.14, background_jump_m=0.14)
+    cases = {
+        "gap_2m": dict(world_params=world(field__gap_length_m=2.0, field__gap_start_m=3.0)),
+        "1.0mps_slip0.4": dict(speed_mps=1.0, slip=0.4),
+        "weeds_5_per_m2_tall": dict(world_params=world(field__weed_density_per_m2=5.0, field__weed_height_min_m=0.2)),
+        "missing_30pct": dict(world_params=world(field__missing_plant_prob=0.3)),
+        "offset_0.15m": dict(world_params=world(vehicle__initial_lateral_offset_m=0.15)),
+        "curved_R15": dict(curvature_radius_m=15.0),
+        "reverse": dict(speed_mps=-0.3, world_params=world(vehicle__initial_x_m=20.0)),
+        "noise_2cm_default_params": dict(world_params=world(lidar__range_noise_m=0.02)),
+        "noise_2cm_matched_params": dict(world_params=world(lidar__range_noise_m=0.02), params=noisy),
+    }
+    out = {}
+    for name, kw in cases.items():
+        kw.setdefault("slip", 0.2)
+        out[name] = bench_lidar_odometry(duration_s=duration_s, seed=seed, **kw)
     return out

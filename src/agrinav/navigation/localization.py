@@ -120,6 +120,8 @@ class LocalizationParams:
     gnss_gate_probability: float = 0.999  # chi-square gate on GNSS fixes (2 dof): 13.8 at 0.999
     imu_gate_probability: float = 0.0  # chi-square gate on IMU updates; 0 = off
     odom_gate_probability: float = 0.0  # chi-square gate on odometry updates; 0 = off
+    ground_speed_std_mps: float = 0.01  # LiDAR ground speed (m/s) when the message gives no variance
+    ground_speed_gate_probability: float = 0.999  # chi-square gate on ground-speed updates (1 dof); 0 = off
     max_speed_mps: float = 3.0  # plausibility: |odom speed| and fix-to-fix ground speed above this are rejected (m/s)
     max_variance: float = UNUSED_VARIANCE  # a measurement variance above this (or NaN, or <= 0) is absurd: rejected
     # -- odometry scale (wheel slip) state
@@ -139,6 +141,8 @@ class LocalizationParams:
     health_max_rejected_fixes: int = 3  # "GNSS fixes rejected" after this many rejections in a row
 
     def validate(self) -> None:
+        check(self.ground_speed_std_mps > 0, "ground_speed_std_mps", "must be > 0")
+        check(0.0 <= self.ground_speed_gate_probability < 1.0, "ground_speed_gate_probability", "must be in [0, 1)")
         for k in ("q_position", "q_heading", "q_velocity_x", "q_velocity_y", "q_yaw_rate", "q_odom_scale"):
             v = getattr(self, k)
             check(math.isfinite(v) and v >= 0, k, "must be a finite spectral density >= 0")
@@ -420,6 +424,7 @@ class CvtrEkf:
         self._gate_gnss = _chi2_threshold(p.gnss_gate_probability, 2)
         self._gate_imu = {m: _chi2_threshold(p.imu_gate_probability, m) for m in (1, 2)}
         self._gate_odom = {m: _chi2_threshold(p.odom_gate_probability, m) for m in (2, 3)}
+        self._gate_ground_speed = _chi2_threshold(p.ground_speed_gate_probability, 1)
         r_gnss = p.gnss_std_m**2
         self._R_gnss_default = [[r_gnss, 0.0], [0.0, r_gnss]]
         self._R_imu_default = [[p.imu_yaw_std_rad**2, 0.0], [0.0, p.imu_yaw_rate_std_rps**2]]
@@ -433,6 +438,7 @@ class CvtrEkf:
             "predict": self._predict_only,
             "imu": self._update_imu,
             "odom": self._update_odom,
+            "ground_speed": self._update_ground_speed,
             "gnss": self._update_gnss,
             "reset_position": self._reset_position,
         }
@@ -467,8 +473,8 @@ class CvtrEkf:
         self.last_gnss_t: float | None = None  # last ACCEPTED fix
         self._last_fix: tuple[float, float, float, float] | None = None  # (t, x, y, trace R) of the last accepted fix
         self.consecutive_rejected_fixes = 0
-        self.rejected = {"imu": 0, "odom": 0, "gnss": 0, "stamp": 0, "input": 0}
-        self.accepted = {"imu": 0, "odom": 0, "gnss": 0}
+        self.rejected = {"imu": 0, "odom": 0, "ground_speed": 0, "gnss": 0, "stamp": 0, "input": 0}
+        self.accepted = {"imu": 0, "odom": 0, "ground_speed": 0, "gnss": 0}
         self._history.clear()
 
     @property
@@ -927,6 +933,42 @@ class CvtrEkf:
         if res.accepted:
             self.last_odom_t = t
         return res
+
+    # ------------------------------------------------------------------ ground speed (LiDAR)
+    def update_ground_speed(self, t: float, speed: float, variance: float | None = None) -> GateResult:
+        """Fuse a forward GROUND speed (m/s) measured without the wheels, e.g. by LiDAR odometry.
+
+        Unlike wheel odometry it is not affected by slip: with the odometry-scale state the model
+        is z = k v_x (v_x is the wheel velocity, k = ground / wheel), so together with the wheels'
+        z = v_x it makes k observable without GNSS; in the 6-state model z = v_x.
+        ``variance`` (m^2/s^2) defaults to ``ground_speed_std_mps``^2.
+        """
+        return self._dispatch("ground_speed", t, (speed, variance))
+
+    def _update_ground_speed(self, t, speed, variance) -> GateResult:
+        vals = self._finite((speed,), "ground speed")
+        if vals is None:
+            return GateResult(False, reason="non-finite measurement")
+        p = self.params
+        var = p.ground_speed_std_mps**2 if variance is None else variance
+        Rl = self._noise([[var]], [[p.ground_speed_std_mps**2]], "ground_speed")
+        if Rl is None:
+            self.rejected["input"] += 1
+            return GateResult(False, reason="absurd covariance")
+        if abs(vals[0]) > p.max_speed_mps:
+            self.rejected["ground_speed"] += 1
+            log.warning("ground speed at t=%.3f rejected: %.2f m/s above max_speed_mps", t, vals[0])
+            return GateResult(False, reason="implausible speed")
+        self._predict_to(t)
+        x = self._x
+        if self.n == 7:
+            k = x[ODOM_SCALE]
+            H = [[(VX, k), (ODOM_SCALE, x[VX])]]
+            nu = [vals[0] - k * x[VX]]
+        else:
+            H = [[(VX, 1.0)]]
+            nu = [vals[0] - x[VX]]
+        return self._gated_update(H, nu, Rl, self._gate_ground_speed, "ground_speed")
 
     # ------------------------------------------------------------------ GNSS
     def update_gnss(self, t: float, x: float, y: float, R=None, gate: bool = True) -> GateResult:
