@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agrinav.bench.lidar_odometry import bench_lidar_odometry
 from agrinav.config import ConfigError
 from agrinav.navigation.lidar_odometry import (
     QUALITY_ONE_ROW,
@@ -17,7 +18,6 @@ from agrinav.navigation.lidar_odometry import (
     GroundMotion,
     LidarOdometry,
     LidarOdometryParams,
-    bench_lidar_odometry,
     estimate_beam_increment,
     extract_hills,
 )

@@ -180,3 +180,35 @@ def test_overfit_one_image_lightweight_ds():
     for g in range(3):
         hit = (iou[g] > 0.5) & (det["labels"] == labels[g])
         assert hit.any(), f"gt box {g} not detected"
+
+
+def test_onnx_export_matches_pytorch(built, tmp_path):
+    """The raw outputs export to ONNX (anchors become a constant) and onnxruntime agrees with PyTorch."""
+    import warnings
+
+    import numpy as np
+    import onnxruntime as ort
+
+    m = built["lightweight_ds"]
+
+    class Flat(torch.nn.Module):
+        def __init__(self, model):
+            super().__init__()
+            self.model = model
+
+        def forward(self, x):
+            o = self.model(x)
+            return o["cls_logits"], o["bbox_regression"], o["anchors"]
+
+    flat = Flat(m).eval()
+    x = torch.randn(1, 3, 128, 128)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(flat, (x,), str(tmp_path / "m.onnx"), opset_version=17, input_names=["images"],
+                          dynamo=False)
+    flat.eval()  # reference in eval mode (BatchNorm running statistics), as exported
+    got = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"images": x.numpy()})
+    with torch.no_grad():
+        ref = flat(x)
+    for g, r in zip(got, ref):
+        np.testing.assert_allclose(g, r.numpy(), atol=1e-4)

@@ -42,7 +42,9 @@ class Scenario:
     gnss: GnssParams = _field(default_factory=GnssParams)
     rows: RowDetectorParams = _field(default_factory=RowDetectorParams)
     row_tracker: RowTrackerParams = _field(default_factory=RowTrackerParams)
-    localization: LocalizationParams = _field(default_factory=LocalizationParams)
+    # the stack estimates wheel slip (7th state, observable through /odom/lidar); the core's own
+    # default is the spec's 6-state model
+    localization: LocalizationParams = _field(default_factory=lambda: LocalizationParams(estimate_odom_scale=True))
     gnss_monitor: GnssMonitorParams = _field(default_factory=GnssMonitorParams)
     control: ControllerParams = _field(default_factory=ControllerParams)
 

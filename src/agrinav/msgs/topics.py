@@ -6,6 +6,7 @@ TOPICS: dict[str, type] = {
     "/scan": t.LaserScan,
     "/imu": t.Imu,
     "/odom": t.Odometry,
+    "/odom/lidar": t.Odometry,
     "/fix": t.NavSatFix,
     "/camera/image": t.Image,
     "/camera/camera_info": t.CameraInfo,
@@ -22,6 +23,7 @@ TOPICS: dict[str, type] = {
 SCAN = "/scan"
 IMU = "/imu"
 ODOM = "/odom"
+LIDAR_ODOM = "/odom/lidar"  # forward ground speed measured by LiDAR odometry (twist.linear.x, covariance[0])
 FIX = "/fix"
 CROP_ROW_STATE = "/crop_row_state"
 ROW_CENTERLINE = "/row_centerline"

@@ -120,6 +120,7 @@ class LocalizationParams:
     gnss_gate_probability: float = 0.999  # chi-square gate on GNSS fixes (2 dof): 13.8 at 0.999
     imu_gate_probability: float = 0.0  # chi-square gate on IMU updates; 0 = off
     odom_gate_probability: float = 0.0  # chi-square gate on odometry updates; 0 = off
+    use_ground_speed: bool = True  # fuse the LiDAR ground speed (/odom/lidar) when it is published
     ground_speed_std_mps: float = 0.01  # LiDAR ground speed (m/s) when the message gives no variance
     ground_speed_gate_probability: float = 0.999  # chi-square gate on ground-speed updates (1 dof); 0 = off
     max_speed_mps: float = 3.0  # plausibility: |odom speed| and fix-to-fix ground speed above this are rejected (m/s)

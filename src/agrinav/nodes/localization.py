@@ -1,6 +1,7 @@
 """ekf_localization node (with the gnss_outage_bridge core): CVTR EKF over /imu, /odom and /fix.
 
-Subscribes ``/imu`` (absolute yaw + yaw rate), ``/odom`` (body twist) and ``/fix`` (NavSatFix,
+Subscribes ``/imu`` (absolute yaw + yaw rate), ``/odom`` (body twist), ``/odom/lidar`` (forward
+ground speed from LiDAR odometry, slip-free; ``localization.use_ground_speed``) and ``/fix`` (NavSatFix,
 converted to the local ENU "map" frame about ``frame``'s datum); publishes
 ``/localization/pose`` (PoseWithCovarianceStamped in ``map``) after every IMU sample and
 ``/gnss/status`` at ``status_rate_hz`` and on every change. Every input is validated here and in the
@@ -31,6 +32,7 @@ class LocalizationNode(Node):
         self.pub_status = self.create_publisher(GnssStatus, topics.GNSS_STATUS)
         self.create_subscription(Imu, topics.IMU, self.on_imu)
         self.create_subscription(Odometry, topics.ODOM, self.on_odom)
+        self.create_subscription(Odometry, topics.LIDAR_ODOM, self.on_ground_speed)
         self.create_subscription(NavSatFix, topics.FIX, self.on_fix)
         self._status_period = 1.0 / status_rate_hz
         self._last_status_t = -math.inf
@@ -54,6 +56,13 @@ class LocalizationNode(Node):
         tw = msg.twist.twist
         R = odom_noise(self.params, msg.twist.covariance, True)
         self.bridge.odom(msg.header.stamp, tw.linear.x, tw.linear.y, tw.angular.z, R)
+
+    def on_ground_speed(self, msg: Odometry) -> None:
+        """Forward ground speed from LiDAR odometry (twist.linear.x, variance twist.covariance[0])."""
+        if not self.params.use_ground_speed:
+            return
+        var = float(msg.twist.covariance[0])
+        self.bridge.ground_speed(msg.header.stamp, msg.twist.twist.linear.x, var if var > 0 else None)
 
     def on_fix(self, msg: NavSatFix) -> None:
         t = msg.header.stamp

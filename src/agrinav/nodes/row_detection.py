@@ -4,6 +4,11 @@ Subscribes ``/scan`` and ``/odom``; publishes ``/crop_row_state`` once per scan.
 node integrates the wheel odometry twist into the increment [dX, dY, dpsi] (in the body frame of the
 previous scan) that drives the row EKF's prediction; the twist of the last odometry message is held
 up to the scan's stamp. The tracked rows are the detector's prior for the next scan.
+
+From the same scan, LiDAR odometry (``navigation/lidar_odometry.py``) measures the along-row shift
+of the rice hills and publishes the vehicle's forward GROUND speed on ``/odom/lidar``
+(nav_msgs/Odometry: ``twist.twist.linear.x`` and its variance ``twist.covariance[0]``; the other
+axes are marked unused with variance 1e6). Wheel slip does not affect it.
 """
 
 from __future__ import annotations
@@ -13,8 +18,10 @@ import time
 
 from agrinav.msgs import CropRowState, LaserScan, Odometry
 from agrinav.msgs import topics
+from agrinav.msgs import Header
+from agrinav.navigation.lidar_odometry import LidarOdometry, LidarOdometryParams
 from agrinav.navigation.row_tracker import RowTracker, RowTrackerParams
-from agrinav.navigation.rows import RowDetectorParams, detect_rows_from_scan
+from agrinav.navigation.rows import RowDetectorParams, detect_rows_from_scan, scan_to_points
 from agrinav.runtime.node import Node
 
 
@@ -44,11 +51,14 @@ class OdometryIncrement:
 
 
 class RowDetectionNode(Node):
-    def __init__(self, detector: RowDetectorParams | None = None, tracker: RowTrackerParams | None = None):
+    def __init__(self, detector: RowDetectorParams | None = None, tracker: RowTrackerParams | None = None,
+                 lidar_odometry: LidarOdometryParams | None = None, publish_ground_speed: bool = True):
         super().__init__("lidar_row_detection")
         self.detector_params = detector or RowDetectorParams()
         self.tracker = RowTracker(tracker or RowTrackerParams())
+        self.odometry = LidarOdometry(lidar_odometry) if publish_ground_speed else None
         self.pub = self.create_publisher(CropRowState, topics.CROP_ROW_STATE)
+        self.pub_speed = self.create_publisher(Odometry, topics.LIDAR_ODOM)
         self.create_subscription(LaserScan, topics.SCAN, self.on_scan)
         self.create_subscription(Odometry, topics.ODOM, self.on_odom)
         self.increment = OdometryIncrement()
@@ -79,10 +89,26 @@ class RowDetectionNode(Node):
         if inc.t is not None and t > inc.t:
             inc.integrate(t, *self._twist)
         self.tracker.predict(inc.dx, inc.dy, inc.dpsi)
-        inc.reset(t if inc.t is not None else None)
         t0 = time.perf_counter()
         det = detect_rows_from_scan(scan, self.detector_params, prior=self.tracker.prior())
         self.detect_ms.append((time.perf_counter() - t0) * 1e3)
         self.last_detection = det
         self.tracker.update(det, t)
         self.pub.publish(self.tracker.crop_row_state(t, "base_link"))
+        if self.odometry is not None:
+            self._ground_speed(scan, det, inc.dx, inc.dpsi)
+        inc.reset(t if inc.t is not None else None)
+
+    def _ground_speed(self, scan: LaserScan, det, dx: float, dpsi: float) -> None:
+        xy, _bad = scan_to_points(scan.ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
+        motion = self.odometry.update(scan.header.stamp, xy, det, dx, dpsi)
+        if motion is None:
+            return
+        c = math.cos(det.centerline_angle) if det.confidence > 0 else 1.0
+        msg = Odometry(header=Header(scan.header.stamp, "odom"), child_frame_id="base_link")
+        msg.twist.twist.linear.x = motion.speed / max(c, 0.5)  # along-row speed -> forward speed
+        cov = msg.twist.covariance
+        cov[:] = 0.0
+        cov[0] = motion.variance / max(c, 0.5) ** 2
+        cov[7] = cov[14] = cov[21] = cov[28] = cov[35] = 1e6  # not measured
+        self.pub_speed.publish(msg)
