@@ -45,9 +45,19 @@ SPEC_TABLE = [
 
 
 def machine_description() -> str:
+    """CPU model, core count, OS and Python version (for benchmark provenance)."""
     import os
 
-    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs, {platform.system()}, Python {platform.python_version()}".replace("  ", " ")
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} CPUs, {platform.system()}, Python {platform.python_version()}"
 
 
 class Recorder:

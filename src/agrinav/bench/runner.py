@@ -6,6 +6,7 @@
 - ``rows``: row detection speed against a scikit-learn KMeans + RANSACRegressor pipeline, and
   accuracy on the real TerraSentia scans when ``AGRINAV_DATA_DIR`` is set.
 - ``ekf``: our CVTR EKF against filterpy's ExtendedKalmanFilter (same model, same data).
+- ``lidar``: LiDAR odometry ground-speed error against the simulator's truth (seeds x slip x curvature).
 - ``detection``: the bundled detector (see agrinav.perception.bench).
 """
 
@@ -178,8 +179,24 @@ def bench_ekf(out_dir: Path, quick: bool = False) -> dict:
     return res
 
 
+def bench_lidar(out_dir: Path, quick: bool = False) -> dict:
+    from agrinav.bench import lidar_odometry as blo
+
+    rows = blo.lidar_odometry_table(seeds=(0,) if quick else (0, 1, 2, 3, 4),
+                                    duration_s=10.0 if quick else 30.0)
+    res = {"machine": machine_description(), "runs": rows}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "bench_lidar_odometry.json").write_text(json.dumps(_json_safe(res), indent=1, default=str) + "\n")
+    (out_dir / "BENCH_LIDAR_ODOMETRY.md").write_text(
+        "# LiDAR odometry benchmark\n\nProduced by `agrinav bench lidar` on: " + res["machine"]
+        + ". Speeds in mm/s; see LIDAR_ODOMETRY.md for the columns.\n\n" + blo.format_lidar_odometry_table(rows))
+    return res
+
+
 def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50, quick: bool = False) -> int:
     out = Path(out_dir)
+    if what in ("lidar", "all"):
+        bench_lidar(out, quick)
     if what in ("rows", "all"):
         r = bench_rows(out, quick)
         print(json.dumps(_json_safe(r["synthetic"]), indent=1, default=str))
