@@ -42,7 +42,9 @@ def fit(d: float, phi: float, inliers: int = 80) -> LineFit:
 
 def det(left=None, right=None) -> RowDetection:
     return RowDetection(left=left, right=right, confidence=1.0 if (left and right) else 0.5,
-                        row_width=(left.d - right.d) if (left and right) else 0.0)
+                        row_width=(left.d - right.d) if (left and right) else 0.0,
+                        support_left=min(1.0, left.inliers / 40) if left else 0.0,
+                        support_right=min(1.0, right.inliers / 40) if right else 0.0)
 
 
 # ---------------------------------------------------------------- prediction
@@ -311,10 +313,23 @@ def test_confidence_decays_through_missed_scans_instead_of_halving():
     p = RowTrackerParams(max_prediction_s=1.0)
     trk = RowTracker(p)
     trk.update(det(fit(0.38, 0.0), fit(-0.38, 0.0)), 1.0)
-    assert trk.confidence() == 1.0
-    trk.update(det(fit(0.38, 0.0), None), 1.1)  # one row missed for one scan: 0.5 now, 0.9 decayed
-    assert trk.confidence() == pytest.approx(0.9)
-    trk.update(RowDetection(), 1.5)  # nothing fitted: decayed by half the prediction limit
-    assert trk.confidence() == pytest.approx(0.5)
-    trk.update(RowDetection(), 2.2)  # past the limit: lost, confidence 0
+    assert trk.confidence() == pytest.approx(1.0)
+    # right row missed for one scan: its confidence decays as 1 - (0.1 / 1.0)^2, the corridor's as the
+    # geometric mean, instead of the detector's 0.5 for a one-sided scan
+    trk.update(det(fit(0.38, 0.0), None), 1.1)
+    assert trk.side_confidence("right") == pytest.approx(0.99)
+    assert trk.confidence() == pytest.approx(math.sqrt(0.99))
+    trk.update(RowDetection(), 1.5)  # nothing fitted: left 0.4 s, right 0.5 s of prediction
+    assert trk.confidence() == pytest.approx(math.sqrt((1 - 0.4**2) * (1 - 0.5**2)))
+    trk.update(RowDetection(), 2.2)  # past the limit on both sides: lost, confidence 0
     assert trk.confidence() == 0.0 and trk.crop_row_state().lost
+
+
+def test_gated_out_line_counts_as_missing_for_confidence():
+    trk = RowTracker(RowTrackerParams(max_prediction_s=1.0))
+    for k in range(5):
+        trk.update(det(fit(0.38, 0.0), fit(-0.38, 0.0)), 1.0 + 0.1 * k)
+    # a wildly wrong left line (e.g. fitted through a weed) is gated out by the row EKF
+    ok_left, ok_right = trk.update(det(fit(0.05, 0.4), fit(-0.38, 0.0)), 1.5)
+    assert not ok_left and ok_right
+    assert trk.confidence() == pytest.approx(math.sqrt(1 - 0.1**2))

@@ -3,6 +3,7 @@
     agrinav sim [--scenario NAME|FILE] [--set key=value ...] [--out DIR]   closed-loop simulation + report
     agrinav scenarios                                                     list shipped scenarios
     agrinav config [--scenario NAME] [--set ...]                          print the resolved scenario
+    agrinav replay BAG [--mask-fix A:B] [--out DIR]                        replay a recorded bag through the EKF
     agrinav bench nav|rows|ekf|lidar|detection|all [--out docs]            benchmarks -> docs/
     agrinav train | eval | detect | export                                detection (see each --help)
 """
@@ -140,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_scenarios(sub)
     _add_bench(sub)
+    from agrinav import replay
+
+    replay.register(sub)
     try:
         from agrinav.perception import cli as perception_cli
     except ImportError as e:  # perception extras missing: the navigation commands still work

@@ -176,10 +176,17 @@ def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams) -> dict:
     ex = Executor()
     yaws: list[tuple[float, float]] = []
     fixes: list[tuple[float, float, float, float]] = []
+    acc: list[tuple[float, float, float]] = []
+    tilt: list[tuple[float, float]] = []
 
     def on_imu(m: Imu) -> None:
+        a = m.linear_acceleration
+        acc.append((a.x, a.y, a.z))
         if m.orientation_covariance[0] != -1.0:
             yaws.append((m.header.stamp, yaw_from_quaternion(m.orientation)))
+            q = m.orientation
+            tilt.append((math.atan2(2 * (q.w * q.x + q.y * q.z), 1 - 2 * (q.x * q.x + q.y * q.y)),
+                         math.asin(max(-1.0, min(1.0, 2 * (q.w * q.y - q.z * q.x))))))
 
     ex.tap(topics.IMU, on_imu)
     ex.tap(topics.FIX, lambda m: fixes.append((m.header.stamp, m.latitude, m.longitude, float(m.status))))
@@ -189,6 +196,10 @@ def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams) -> dict:
     player.run(ex)
     fx = np.array([f for f in fixes if f[3] >= 0 and math.isfinite(f[1]) and math.isfinite(f[2])], float)
     out: dict[str, Any] = {"imu_samples_with_yaw": len(yaws), "fixes": int(len(fx)), "offset_rad": math.nan}
+    # mounting check: in base_link a level vehicle reads gravity on +z and roll, pitch ~ 0
+    out["mounting_check"] = {
+        "mean_acceleration_base_mps2": np.mean(acc, axis=0).tolist() if acc else None,
+        "mean_roll_pitch_deg": np.degrees(np.mean(tilt, axis=0)).tolist() if tilt else None}
     if len(fx) < 2:
         out["fix_period_s"] = math.nan
         return out
@@ -273,7 +284,8 @@ def _fix_summary(run: dict) -> dict:
             "rejected": int(len(f) - f[:, 3].sum()) if len(f) else 0,
             "accepted_fraction": float(f[:, 3].mean()) if len(f) else math.nan,
             "ekf_rejected": dict(ekf.rejected), "ekf_accepted": dict(ekf.accepted),
-            "position_resets": node.bridge.position_resets}
+            "position_resets": node.bridge.position_resets,
+            "final_odom_scale": ekf.odom_scale}  # k = ground / wheel speed at the end (1 in the 6-state model)
 
 
 def _fix_residuals(run: dict) -> dict:
@@ -284,7 +296,8 @@ def _fix_residuals(run: dict) -> dict:
         return {"rms_m": math.nan, "median_m": math.nan, "p95_m": math.nan}
     x, y = np.interp(acc[:, 0], P[:, 0], P[:, 1]), np.interp(acc[:, 0], P[:, 0], P[:, 2])
     r = np.hypot(acc[:, 1] - x, acc[:, 2] - y)
-    return {"rms_m": float(np.sqrt(np.mean(r**2))), "median_m": float(np.median(r)), "p95_m": float(np.percentile(r, 95))}
+    return {"rms_m": float(np.sqrt(np.mean(r**2))), "median_m": float(np.median(r)),
+            "p95_m": float(np.percentile(r, 95))}
 
 
 def _heading_check(run: dict, p: ReplayParams) -> dict:
@@ -321,9 +334,12 @@ def outage_metrics(ref: dict, masked: dict, outage: tuple[float, float]) -> dict
     after = f[(f[:, 0] > b) & (f[:, 3] > 0)] if len(f) else f
     reacq = float(after[0, 0] - b) if len(after) else math.nan
     rej_after = int(np.sum((f[:, 0] > b) & (f[:, 3] == 0) & (f[:, 0] <= (after[0, 0] if len(after) else math.inf))))
-    post = (M[:, 0] > te) & (M[:, 0] <= te + 30.0)
-    d_post = np.hypot(M[post, 1] - np.interp(M[post, 0], R[:, 0], R[:, 1]),
-                      M[post, 2] - np.interp(M[post, 0], R[:, 0], R[:, 2]))
+
+    def deviation_at(t: float) -> float:
+        if t > M[-1, 0] or t > R[-1, 0]:
+            return math.nan
+        return float(math.hypot(np.interp(t, M[:, 0], M[:, 1]) - np.interp(t, R[:, 0], R[:, 1]),
+                                np.interp(t, M[:, 0], M[:, 2]) - np.interp(t, R[:, 0], R[:, 2])))
     return {
         "start_s": a, "end_s": b, "duration_s": b - a, "distance_m": dist,
         "fixes_masked": int(masked["stats"]["masked"].get(topics.FIX, 0)),
@@ -333,7 +349,7 @@ def outage_metrics(ref: dict, masked: dict, outage: tuple[float, float]) -> dict
         "ekf_position_std_m": std, "drift_over_std": drift / std if std > 0 else math.nan,
         "reference_position_std_m": ref_std,
         "reacquired_after_s": reacq, "fixes_rejected_before_reacquisition": rej_after,
-        "max_deviation_30s_after_m": float(d_post.max()) if d_post.size else math.nan,
+        "deviation_10s_after_m": deviation_at(te + 10.0), "deviation_30s_after_m": deviation_at(te + 30.0),
     }
 
 
@@ -472,6 +488,13 @@ def plot_tracks(ref: dict, masked: dict | None, outage, path: Path, p: ReplayPar
         ax2.plot(R[:, 0], _std_major(R[:, 4], R[:, 5], R[:, 6]), c="tab:blue", ls=":",
                  label="reference EKF position std, 1 sigma (m)")
         ax2.axvspan(outage[0], outage[1], color="0.85", label="/fix masked")
+        lo, hi = outage[0] - 30.0, outage[1] + 60.0  # around the outage (the initial std is 100 m)
+        win = (M[:, 0] >= lo) & (M[:, 0] <= hi)
+        if win.any():
+            top = max(float(np.max(np.hypot(M[win, 1] - rx[win], M[win, 2] - ry[win]))),
+                      float(np.max(_std_major(M[win, 4], M[win, 5], M[win, 6]))))
+            ax2.set_xlim(lo, hi)
+            ax2.set_ylim(0.0, 1.15 * top + 0.1)
         ax2.set_xlabel("time since the first message (s)")
         ax2.set_ylabel("m")
         ax2.set_title("Drift against the reference track")
@@ -578,7 +601,8 @@ def cmd_replay(args) -> int:
     if "outage" in m:
         o = m["outage"]
         print(f"  /fix masked {o['start_s']:.0f}-{o['end_s']:.0f} s ({o['distance_m']:.0f} m driven): drift "
-              f"{o['drift_m']:.2f} m at the end (EKF std {o['ekf_position_std_m']:.2f} m), max {o['max_drift_m']:.2f} m; "
+              f"{o['drift_m']:.2f} m at the end (EKF std {o['ekf_position_std_m']:.2f} m), "
+              f"max {o['max_drift_m']:.2f} m; "
               f"re-acquired {o['reacquired_after_s']:.1f} s after")
     print(f"  outputs: {out}/metrics.json" + ("" if args.no_plot else f", {out}/tracks.png"))
     return 0

@@ -60,9 +60,12 @@ def _get(m: dict, key: str) -> float:
 
 
 def _run_one(args: tuple[str, int]) -> dict:
+    import logging
+
     from agrinav.scenario import load_scenario
     from agrinav.simjob import run_scenario
 
+    logging.disable(logging.WARNING)  # hundreds of runs: keep stderr to the progress bar
     name, seed = args
     sc = load_scenario(name, [f"seed={seed}"])
     res = run_scenario(sc, out_dir=None, report=False)

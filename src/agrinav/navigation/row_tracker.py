@@ -55,7 +55,14 @@ import numpy as np
 
 from agrinav.config import check
 from agrinav.msgs.types import CropRowState, Header, RowLine
-from agrinav.navigation.rows import LineFit, RowDetection, RowPrior, centerline_from_lines
+from agrinav.navigation.rows import (
+    LineFit,
+    RowDetection,
+    RowDetectorParams,
+    RowPrior,
+    centerline_from_lines,
+    corridor_confidence,
+)
 
 logger = logging.getLogger("agrinav.navigation.row_tracker")
 
@@ -303,14 +310,15 @@ class RowTracker:
     ``update(detection, t)``. ``prior()`` gives the detector its expected lines for the next scan.
     """
 
-    def __init__(self, params: RowTrackerParams | None = None):
+    def __init__(self, params: RowTrackerParams | None = None, detector: RowDetectorParams | None = None):
         self.params = params or RowTrackerParams()
+        self.detector = detector or RowDetectorParams()  # spacing and tolerances of the corridor confidence
         self.left = RowEkf(self.params, "left row")
         self.right = RowEkf(self.params, "right row")
         self.last_detection: RowDetection | None = None
         self.row_width = self.params.default_row_width_m  # last measured width (m)
         self.t_now = -math.inf
-        self._both_conf, self._both_t = 0.0, -math.inf  # last scan that fitted both rows
+        self._support = {"left": 0.0, "right": 0.0}  # RANSAC support of each row's last accepted line
 
     def reset(self) -> None:
         self.left.reset()
@@ -318,7 +326,7 @@ class RowTracker:
         self.last_detection = None
         self.row_width = self.params.default_row_width_m
         self.t_now = -math.inf
-        self._both_conf, self._both_t = 0.0, -math.inf
+        self._support = {"left": 0.0, "right": 0.0}
 
     def predict(self, dx: float, dy: float, dpsi: float) -> bool:
         """Propagate both rows through one odometry increment (previous body frame)."""
@@ -349,8 +357,6 @@ class RowTracker:
             return False, False
         self.t_now = tf
         self.last_detection = detection
-        if detection is not None and detection.left is not None and detection.right is not None:
-            self._both_conf, self._both_t = float(detection.confidence), tf
         out = []
         for ekf, side in ((self.left, "left"), (self.right, "right")):
             line = getattr(detection, side, None) if detection is not None else None
@@ -372,6 +378,10 @@ class RowTracker:
             and detection.row_width > 0
         ):
             self.row_width = float(detection.row_width)
+        if out[0]:
+            self._support["left"] = float(detection.support_left)
+        if out[1]:
+            self._support["right"] = float(detection.support_right)
         return out[0], out[1]
 
     # ------------------------------------------------------------ outputs
@@ -410,20 +420,39 @@ class RowTracker:
             return None
         return RowPrior(left, right, self.row_width)
 
+    def side_confidence(self, side: str) -> float:
+        """Confidence of one tracked row: its RANSAC support when this scan's line was accepted,
+        else the support of its last accepted line times ``1 - (t_pred / max_prediction_s)^2``
+        (t_pred = time since that line; the decay is slow at first, like the predicted row's
+        growing lateral uncertainty, and reaches 0 when the row is lost)."""
+        ekf = self.left if side == "left" else self.right
+        if not ekf.tracked:
+            return 0.0
+        age = ekf.time_since_measurement
+        return self._support[side] * max(0.0, 1.0 - (age / self.params.max_prediction_s) ** 2)
+
     def confidence(self) -> float:
         """Confidence in [0, 1] of the tracked corridor.
 
-        ``max(c_now, c_both (1 - (t - t_both) / max_prediction_s))``: ``c_now`` is this scan's
-        :func:`~agrinav.navigation.rows.row_confidence` (0.5 q at most with one line, 0 with none),
-        ``c_both`` that of the last scan that fitted both rows, at ``t_both``. A row missed for a
-        scan or two (a gap, an occlusion, clutter) therefore lowers the confidence gradually, by the
-        fraction of the prediction-only limit used, instead of halving it at once.
+        With c_l, c_r the :meth:`side_confidence` of each row::
+
+            c = max( sqrt(c_l c_r) * ramp(width) * ramp(angle gap),   0.5 max(c_l, c_r) )
+
+        where width and angle gap are those of the TRACKED lines
+        (:func:`~agrinav.navigation.rows.corridor_confidence`, the detector's two-row formula), and
+        0.5 max(...) is the detector's rating of a corridor seen from one side. A line rejected by
+        the row EKF's gate counts as missing, and a row missed for a scan or two (a gap, a weed
+        occluding it) lowers the confidence gradually instead of halving it at once.
         """
-        det = self.last_detection
-        now = float(det.confidence) if det is not None else 0.0
-        age = self.t_now - self._both_t
-        decayed = self._both_conf * max(0.0, 1.0 - age / self.params.max_prediction_s) if math.isfinite(age) else 0.0
-        return max(now, decayed)
+        c_l, c_r = self.side_confidence("left"), self.side_confidence("right")
+        if c_l <= 0.0 and c_r <= 0.0:
+            return 0.0
+        one_sided = 0.5 * max(c_l, c_r)
+        if c_l <= 0.0 or c_r <= 0.0:
+            return one_sided
+        (dl, pl), (dr, pr) = self.left.x, self.right.x
+        _off, _ang, width = centerline_from_lines(float(dl), float(pl), float(dr), float(pr))
+        return max(corridor_confidence(c_l, c_r, width, float(pl), float(pr), self.detector), one_sided)
 
     @property
     def lost(self) -> bool:

@@ -126,7 +126,7 @@ class RowDetectorParams:
     angle_search_fine_step_rad: float = 0.0  # prior-free search, fine step around the coarse best (rad; 0: none)
     angle_search_max_points: int = 250  # prior-free search uses at most this many points (even stride)
     corridor_bin_m: float = 0.05  # prior-free search: lateral histogram bin (m)
-    max_angle_deviation_rad: float = 0.30  # RANSAC hypotheses within this of the reference angle (rad)
+    max_angle_deviation_rad: float = 0.10  # RANSAC hypotheses within this of the reference angle (rad)
     width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
     angle_tolerance_rad: float = 0.05  # confidence: left/right angle gap with no penalty; 0 at twice (rad)
     prior_fallback: bool = True  # if the prior-guided fit misses a row, retry prior-free and keep the better
@@ -203,6 +203,8 @@ class RowDetection:
     n_points: int = 0  # points inside the range and forward window
     reference_angle: float = 0.0  # phi0 used for the split (rad): prior or prior-free search
     used_prior: bool = False
+    support_left: float = 0.0  # min(1, inliers / full_support_inliers) of each side (0 without a line)
+    support_right: float = 0.0
 
 
 # ---------------------------------------------------------------- caches
@@ -611,9 +613,20 @@ def row_confidence(
     if left is None or right is None:
         one = left if left is not None else right
         return 0.5 * min(1.0, one.inliers / full)
-    q = math.sqrt(min(1.0, left.inliers / full) * min(1.0, right.inliers / full))
+    return corridor_confidence(min(1.0, left.inliers / full), min(1.0, right.inliers / full), row_width,
+                               left.phi, right.phi, params)
+
+
+def corridor_confidence(q_left: float, q_right: float, row_width: float, phi_left: float, phi_right: float,
+                        params: RowDetectorParams) -> float:
+    """``sqrt(q_l q_r) * ramp(|width - spacing|, width_tol) * ramp(|phi_l - phi_r|, angle_tol)``.
+
+    The two-row confidence of the module docstring, for any pair of lines: the detector applies it
+    to this scan's fitted lines, the row tracker to its tracked lines with this scan's support.
+    """
+    q = math.sqrt(max(q_left, 0.0) * max(q_right, 0.0))
     w = _ramp(abs(row_width - params.expected_row_spacing_m), params.width_tolerance_m)
-    a = _ramp(abs(left.phi - right.phi), params.angle_tolerance_rad)
+    a = _ramp(abs(phi_left - phi_right), params.angle_tolerance_rad)
     return float(q * w * a)
 
 
@@ -762,6 +775,9 @@ def _detect_core(pts: np.ndarray, params: RowDetectorParams, prior, n_invalid: i
     else:
         logger.debug("row detection: no line with %d inliers in %d points", params.min_inliers, n_pts)
     det.confidence = row_confidence(left, right, det.row_width, params)
+    full = float(params.full_support_inliers)
+    det.support_left = min(1.0, left.inliers / full) if left is not None else 0.0
+    det.support_right = min(1.0, right.inliers / full) if right is not None else 0.0
     return det
 
 

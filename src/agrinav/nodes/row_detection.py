@@ -55,7 +55,7 @@ class RowDetectionNode(Node):
                  lidar_odometry: LidarOdometryParams | None = None, publish_ground_speed: bool = True):
         super().__init__("lidar_row_detection")
         self.detector_params = detector or RowDetectorParams()
-        self.tracker = RowTracker(tracker or RowTrackerParams())
+        self.tracker = RowTracker(tracker or RowTrackerParams(), self.detector_params)
         self.odometry = LidarOdometry(lidar_odometry) if publish_ground_speed else None
         self.pub = self.create_publisher(CropRowState, topics.CROP_ROW_STATE)
         self.pub_speed = self.create_publisher(Odometry, topics.LIDAR_ODOM)

@@ -435,8 +435,8 @@ class _Builder:
             fixes_accepted=int(m.fixes_accepted), fixes_rejected=int(m.fixes_rejected))
 
     def SprayCommand(self, m: T.SprayCommand):
-        return self.c["agrinav_msgs/msg/SprayCommand"](header=self.header(m.header),
-                                                       nozzle_open=[bool(v) for v in m.nozzle_open],
+        nozzles = np.array([bool(v) for v in m.nozzle_open], dtype=bool)  # bool[] must be a numpy array
+        return self.c["agrinav_msgs/msg/SprayCommand"](header=self.header(m.header), nozzle_open=nozzles,
                                                        reasons=[str(s) for s in m.reasons])
 
 
@@ -785,7 +785,8 @@ class BagRecorder:
         storage: "mcap" (default) or "sqlite3".
         topic_map: our topic -> topic name in the bag (default: the same name).
         time_offset_s: added to every stamp and receive time written, e.g. ``player.offset_s`` to restore
-            the absolute times of a replayed bag (None or 0: executor time as is).
+            the absolute times of a replayed bag (create the recorder after ``player.play(ex)``, then
+            ``player.run(ex)``); None or 0: executor time as is.
 
     The receive (log) time of each message is the executor time at publication; header stamps are
     written as they are. A message whose receive time would be negative is written at 0.
