@@ -67,3 +67,18 @@ def test_lost_rows_stop_the_tractor():
     assert abs(s["cmd.v"][-1]) < 1e-9
     # it stopped near the end of the rows, not far beyond
     assert s["truth.x"][-1] < 8.0
+
+
+def test_record_bag_of_a_run(tmp_path):
+    from agrinav.runtime.bag import BagPlayer
+
+    sc = load_scenario("spec", ["duration_s=3", "gnss.outages=[]"])
+    res = run_scenario(sc, tmp_path, report=False, record_bag=True)
+    player = BagPlayer([tmp_path / "bag"])
+    try:
+        topics_in_bag = player.topics()
+    finally:
+        player.close()
+    for topic in ("/scan", "/imu", "/odom", "/fix", "/crop_row_state", "/cmd_vel", "/localization/pose"):
+        assert topic in topics_in_bag, topic
+        assert topics_in_bag[topic][1] == res.metrics["messages"][topic], topic

@@ -46,6 +46,8 @@ def _add_sim(sub) -> None:
     p.add_argument("--out", default=None, help="output directory (default: out/<scenario name>)")
     p.add_argument("--no-report", action="store_true", help="write metrics.json and series only (no figures/HTML)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--record", action="store_true", help="also record every topic as a ROS 2 bag (MCAP) in "
+                   "<out>/bag (about 6 MB per simulated minute); replay it with `agrinav replay`")
     p.set_defaults(func=cmd_sim)
 
 
@@ -59,7 +61,7 @@ def cmd_sim(args) -> int:
     logging.getLogger("agrinav").info("running scenario %s (seed %d, %.0f s) -> %s", sc.name, sc.seed,
                                       sc.duration_s, out)
     res = run_scenario(sc, out, progress=not args.quiet, report=not args.no_report,
-                       command="agrinav " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+                       command="agrinav " + " ".join(shlex.quote(a) for a in sys.argv[1:]), record_bag=args.record)
     m = res.metrics
     L, R, C, G, T = m["localization"], m["rows"], m["control"], m["gnss"], m["timing"]
     print(f"scenario {sc.name} (seed {sc.seed}, {sc.duration_s:.0f} s simulated in {T['wall_s']:.2f} s, "
@@ -73,7 +75,8 @@ def cmd_sim(args) -> int:
     print(f"  gnss: outage detected at {G['outage_detected_s']:.2f} s, re-acquired at {G['reacquired_s']:.2f} s")
     if m["safety"]["stop_reasons"]:
         print(f"  stops: {m['safety']['stop_reasons']}")
-    print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html"))
+    print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html")
+          + (f", {out}/bag" if args.record else ""))
     return 0
 
 

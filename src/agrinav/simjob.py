@@ -147,8 +147,11 @@ class RunResult:
 
 
 def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool = False,
-                 report: bool = True, command: str = "") -> RunResult:
-    """Run ``sc`` closed loop; write metrics.json (+ series.npz, figures, report.html) to ``out_dir``."""
+                 report: bool = True, command: str = "", record_bag: bool = False) -> RunResult:
+    """Run ``sc`` closed loop; write metrics.json (+ series.npz, figures, report.html) to ``out_dir``.
+
+    ``record_bag``: also write every topic of the run as a ROS 2 bag (MCAP) to ``out_dir/bag``.
+    """
     world = World(sc.world_params(), seed=sc.seed)
     frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
     ex = Executor()
@@ -159,6 +162,20 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
     rec = Recorder(ex, world, frame)
     for n in (sim, rows, loc, ctl):
         ex.add_node(n)
+    recorder = None
+    if record_bag:
+        if out_dir is None:
+            raise ValueError("record_bag needs an out_dir")
+        from agrinav.runtime.bag import BagRecorder
+
+        bag_path = Path(out_dir) / "bag"
+        if bag_path.exists():
+            import shutil
+
+            shutil.rmtree(bag_path)
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        recorder = BagRecorder(ex, bag_path, [t for t in topics.TOPICS if not t.startswith(("/camera", "/weeddet",
+                                                                                              "/spray"))])
 
     bar = None
     if progress:
@@ -176,6 +193,8 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
     wall0 = time.perf_counter()
     ex.run_until(sc.duration_s, on_event if bar is not None else None)
     wall = time.perf_counter() - wall0
+    if recorder is not None:
+        recorder.close()
     if bar is not None:
         bar.update(max(0.0, round(sc.duration_s - last[0], 1)))
         bar.close()
