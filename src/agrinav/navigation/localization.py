@@ -362,30 +362,46 @@ def _inverse(S: list) -> list | None:
 
 
 def _rank_update(P: list, K: list, W: list) -> list:
-    """P + K W^T + W K^T for m = len(K) gain/correction columns, exactly symmetric."""
+    """P + K W^T + W K^T for m = len(K) gain/correction columns, exactly symmetric.
+
+    Only the upper triangle is computed and mirrored (explicit loops over 28 instead of 49
+    elements for n = 7 measured about 2x faster than full-matrix list comprehensions).
+    """
     m = len(K)
+    n = len(P)
+    out = [r[:] for r in P]
     if m == 1:
         (K0,), (W0,) = K, W
-        return [
-            [p + (k0 * w0c + k0c * w0) for p, w0c, k0c in zip(Pr, W0, K0)] for Pr, k0, w0 in zip(P, K0, W0)
-        ]
+        for i in range(n):
+            k0, w0 = K0[i], W0[i]
+            Pi, oi = P[i], out[i]
+            for j in range(i, n):
+                v = Pi[j] + (k0 * W0[j] + K0[j] * w0)
+                oi[j] = v
+                out[j][i] = v
+        return out
     if m == 2:
         K0, K1 = K
         W0, W1 = W
-        return [
-            [p + ((k0 * w0c + k1 * w1c) + (k0c * w0 + k1c * w1)) for p, w0c, w1c, k0c, k1c in zip(Pr, W0, W1, K0, K1)]
-            for Pr, k0, k1, w0, w1 in zip(P, K0, K1, W0, W1)
-        ]
+        for i in range(n):
+            k0, k1, w0, w1 = K0[i], K1[i], W0[i], W1[i]
+            Pi, oi = P[i], out[i]
+            for j in range(i, n):
+                v = Pi[j] + ((k0 * W0[j] + k1 * W1[j]) + (K0[j] * w0 + K1[j] * w1))
+                oi[j] = v
+                out[j][i] = v
+        return out
     if m == 3:
         K0, K1, K2 = K
         W0, W1, W2 = W
-        return [
-            [
-                p + ((k0 * w0c + k1 * w1c + k2 * w2c) + (k0c * w0 + k1c * w1 + k2c * w2))
-                for p, w0c, w1c, w2c, k0c, k1c, k2c in zip(Pr, W0, W1, W2, K0, K1, K2)
-            ]
-            for Pr, k0, k1, k2, w0, w1, w2 in zip(P, K0, K1, K2, W0, W1, W2)
-        ]
+        for i in range(n):
+            k0, k1, k2, w0, w1, w2 = K0[i], K1[i], K2[i], W0[i], W1[i], W2[i]
+            Pi, oi = P[i], out[i]
+            for j in range(i, n):
+                v = Pi[j] + ((k0 * W0[j] + k1 * W1[j] + k2 * W2[j]) + (K0[j] * w0 + K1[j] * w1 + K2[j] * w2))
+                oi[j] = v
+                out[j][i] = v
+        return out
     Kn, Wn = np.asarray(K), np.asarray(W)
     T = Kn.T @ Wn
     return (np.asarray(P) + (T + T.T)).tolist()
