@@ -39,7 +39,9 @@ def test_row_node_survives_garbage_scans(ranges, caplog):
     rec.feed(topics.SCAN, _scan(0.1, _corridor_ranges()))
     good = rec.last(topics.CROP_ROW_STATE)
     assert not good.lost and good.confidence > 0.5
-    rec.feed(topics.SCAN, _scan(0.2, ranges))
+    with caplog.at_level("WARNING"):
+        rec.feed(topics.SCAN, _scan(0.2, ranges))
+    assert caplog.records, "a garbage scan must be logged"
     st = rec.last(topics.CROP_ROW_STATE)
     assert st is not None
     assert not st.left.detected and not st.right.detected  # nothing fitted on garbage
