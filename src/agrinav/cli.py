@@ -133,9 +133,9 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="agrinav", description=__doc__.split("\n\n")[0] + " Autonomous paddy-field "
-                                "tractor: LiDAR row following, GNSS-outage-robust localization, rice-vs-weed "
-                                "detection.", epilog=EPILOG)
+    p = argparse.ArgumentParser(prog="agrinav", description="AgriNav: an autonomous paddy-field tractor - LiDAR row "
+                                "following through GNSS outages, rice-vs-weed detection. Start with `agrinav sim` "
+                                "(the closed-loop simulation and its report).", epilog=EPILOG)
     p.add_argument("--version", action="version", version=f"agrinav {__version__}")
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"],
                    help="log level on stderr (default: warning)")

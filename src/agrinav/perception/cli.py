@@ -60,12 +60,17 @@ def _guard(cmd: str, fn, args) -> int:
 
 
 def _setup_logging(verbose: bool = False) -> None:
-    root = logging.getLogger("agrinav")
-    if not root.handlers:
+    """Show the detection commands' INFO lines (epoch summaries, skips): through the root handlers the
+    top-level ``agrinav`` CLI installed, or through our own stderr handler when run standalone."""
+    root = logging.getLogger()
+    log_ = logging.getLogger("agrinav.perception")
+    level = logging.DEBUG if verbose or (root.handlers and root.level <= logging.DEBUG) else logging.INFO
+    if not root.handlers and not logging.getLogger("agrinav").handlers and not log_.handlers:
         h = logging.StreamHandler(sys.stderr)
         h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
-        root.addHandler(h)
-    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+        log_.addHandler(h)
+        log_.propagate = False
+    log_.setLevel(level)
 
 
 # ------------------------------------------------------------------------------------------ handlers
