@@ -49,7 +49,7 @@ def test_ground_speed_six_state_measures_vx():
 def test_bad_ground_speed_rejected(speed, var, caplog):
     ekf = CvtrEkf(LocalizationParams(), t0=0.0, x0=[0, 0, 0, 0.3, 0, 0])
     ekf.update_ground_speed(0.1, 0.3, 1e-4)
-    x, P = ekf.state.copy(), ekf.covariance.copy()
+    x = ekf.state.copy()
     with caplog.at_level("INFO"):
         r = ekf.update_ground_speed(0.2, speed, var)
     assert not r.accepted

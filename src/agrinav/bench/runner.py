@@ -126,6 +126,21 @@ def bench_nav(out_dir: Path, seeds: int = 20, nees_seeds: int = 50, quick: bool 
             entry["nees"] = {"runs": N, "mean": float(np.mean(nees)), "band_95": [float(lo), float(hi)],
                              "inside": bool(lo <= np.mean(nees) <= hi), "per_run": nees.tolist()}
         result["scenarios"][name] = entry
+    # Timing pass: the accuracy runs above share the cores between workers, so the real-time
+    # factor is measured separately, one run at a time in this process.
+    timing_runs = [_run_one(("spec", s)) for s in range(2 if quick else 5)]
+    rtf = [r["timing.real_time_factor"] for r in timing_runs]
+    det = [r["timing.row_detect_ms_median"] for r in timing_runs]
+    result["timing"] = {"scenario": "spec", "runs": len(rtf), "real_time_factor_median": float(np.median(rtf)),
+                        "real_time_factor_min": float(np.min(rtf)), "row_detect_ms_median": float(np.median(det)),
+                        "note": "sequential runs in one process, after the accuracy runs"}
+    spec = result["scenarios"].get("spec")
+    if spec is not None:
+        for c in spec["targets"]:
+            if c["metric"] == "timing.real_time_factor":
+                c["value"] = result["timing"]["real_time_factor_median"]
+                c["statistic"] = f"median of {len(rtf)} sequential runs"
+                c["pass"] = bool(c["value"] >= 50.0)
     result["wall_s"] = time.perf_counter() - t0
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench_navigation.json").write_text(json.dumps(_json_safe(result), indent=1) + "\n")
@@ -144,6 +159,13 @@ def nav_markdown(r: dict) -> str:
              f"Produced by `agrinav bench nav --seeds {r['seeds']}` on: {r['machine']} "
              f"(total {r['wall_s']:.0f} s). Each scenario runs closed loop over seeds 0..{r['seeds'] - 1}; "
              "the median and the worst seed are shown. Scenario files: `src/agrinav/configs/scenarios/`.", ""]
+    if "timing" in r:
+        tm = r["timing"]
+        lines += [f"Timing (closed loop, spec scenario, {tm['runs']} sequential runs in one process): real-time "
+                  f"factor median {tm['real_time_factor_median']:.1f}x (worst {tm['real_time_factor_min']:.1f}x), "
+                  f"row detection {tm['row_detect_ms_median']:.3f} ms per scan (median). The per-scenario "
+                  "`timing.*` rows below come from the parallel accuracy runs (two workers on two cores) and "
+                  "are slower.", ""]
     for name, e in r["scenarios"].items():
         lines += [f"## {name}", "", "| target | statistic | measured | pass |", "|---|---|---|---|"]
         for c in e["targets"]:

@@ -516,7 +516,6 @@ def _ransac_h(xyh: np.ndarray, params: RowDetectorParams, phi_ref: float | None 
     if n < max(2, params.min_inliers):
         return None
     thr = params.ransac_inlier_threshold_m
-    t2 = thr * thr
     i, j = _hypothesis_pairs(params.seed, params.ransac_iterations, n)
     p1 = xyh[i]
     t = xyh[j] - p1

@@ -12,7 +12,6 @@ Contract (see also docs/DATASETS.md): labels 1 = rice (protected crop), 2 = weed
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from .sample import (CLASS_NAMES, IMAGENET_MEAN, IMAGENET_STD, LIGHTWEIGHT_CPU_SIZE, LIGHTWEIGHT_GPU_SIZE, RICE,
                      WEED, WEEDDET_SIZE, DatasetError, DetectionDataset, DropReport, Sample, default_label,
