@@ -188,3 +188,16 @@ def test_detect_corrupt_image_is_a_one_line_error(tiny_model, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "bad.jpg" in err[0]
     assert not (tmp_path / "d" / "bad.json").exists()
+
+
+def test_bundled_model_loads_and_detects():
+    from agrinav.perception.detect import load_detector
+    from agrinav.perception.models import BUNDLED_PATH
+
+    if not BUNDLED_PATH.is_file():
+        pytest.skip(f"no bundled weights at {BUNDLED_PATH}")
+    det = load_detector("bundled")
+    assert det.input_size == 512 and det.meta["recipe"] == "bundled"
+    assert sum(p.numel() for p in det.model.parameters()) < 2_000_000
+    d = det.predict(np.full((300, 400, 3), 90, np.uint8))
+    assert d["boxes"].shape[1] == 4 and set(d["labels"].tolist()) <= {1, 2}

@@ -46,7 +46,8 @@ def preprocess(image: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
     if key not in _TRANSFORMS:
         _TRANSFORMS[key] = build_transforms(key, train=False, augment=False)
     h, w = image.shape[:2]
-    img = tv_tensors.Image(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous())
+    arr = image if image.flags.writeable and image.flags.c_contiguous else np.array(image, copy=True, order="C")
+    img = tv_tensors.Image(torch.from_numpy(arr).permute(2, 0, 1).contiguous())
     target = {"boxes": tv_tensors.BoundingBoxes(torch.zeros((0, 4)), format="XYXY", canvas_size=(h, w)),
               "labels": torch.zeros(0, dtype=torch.int64)}
     out, _ = _TRANSFORMS[key](img, target)
