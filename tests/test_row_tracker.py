@@ -333,3 +333,14 @@ def test_gated_out_line_counts_as_missing_for_confidence():
     ok_left, ok_right = trk.update(det(fit(0.05, 0.4), fit(-0.38, 0.0)), 1.5)
     assert not ok_left and ok_right
     assert trk.confidence() == pytest.approx(math.sqrt(1 - 0.1**2))
+
+
+def test_short_segment_line_weighs_less_in_angle():
+    ekf = RowEkf(RowTrackerParams(measurement_end_sigma_m=0.05))
+    long_line = LineFit(d=0.38, phi=0.0, inliers=80, rms=0.01, n_points=80, covariance=np.zeros((2, 2)),
+                        extent=(-0.5, 3.5))
+    short_line = LineFit(d=0.38, phi=0.0, inliers=80, rms=0.01, n_points=80, covariance=np.zeros((2, 2)),
+                         extent=(-0.3, 0.3))
+    r_long, r_short = ekf.measurement_noise(long_line), ekf.measurement_noise(short_line)
+    assert r_short[1, 1] - r_long[1, 1] == pytest.approx((0.05 / 0.6) ** 2 - (0.05 / 4.0) ** 2)
+    assert r_short[0, 0] == r_long[0, 0]

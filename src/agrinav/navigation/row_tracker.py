@@ -81,6 +81,7 @@ class RowTrackerParams:
     measurement_sigma_d_m: float = 0.03  # std of a RANSAC line's distance (m)
     measurement_sigma_phi_rad: float = 0.02  # std of a RANSAC line's angle (rad)
     use_fit_covariance: bool = True  # add the line fit's own covariance to R
+    measurement_end_sigma_m: float = 0.05  # short-segment term: angle variance += (this / inlier extent)^2 (m)
     gate_mahalanobis_sq: float = 13.82  # squared Mahalanobis gate on the innovation (chi2, 2 dof, 99.9 %)
     max_gated_rejections: int = 5  # consecutive gated-out lines after which the row is re-initialised
     max_prediction_s: float = 1.0  # prediction-only limit: no accepted line for longer -> row lost (s)
@@ -96,6 +97,7 @@ class RowTrackerParams:
         check(self.odom_rotation_noise_per_m_rad >= 0, "odom_rotation_noise_per_m_rad", "must be >= 0")
         check(self.measurement_sigma_d_m > 0, "measurement_sigma_d_m", "must be > 0")
         check(self.measurement_sigma_phi_rad > 0, "measurement_sigma_phi_rad", "must be > 0")
+        check(self.measurement_end_sigma_m >= 0, "measurement_end_sigma_m", "must be >= 0")
         check(self.gate_mahalanobis_sq > 0, "gate_mahalanobis_sq", "must be > 0")
         check(self.max_gated_rejections >= 1, "max_gated_rejections", "must be >= 1")
         check(self.max_prediction_s > 0, "max_prediction_s", "must be > 0")
@@ -169,12 +171,24 @@ class RowEkf:
         return g @ m @ g.T + q_row
 
     def measurement_noise(self, line: LineFit | None = None) -> np.ndarray:
+        """R of a RANSAC line: the fixed sigmas, the fit's own covariance, and a short-segment term.
+
+        The fit covariance treats every hit point as independent, but the points come in clumps
+        (about ten per rice hill), so a line fitted to a short segment (a weed next to the scanner
+        hiding the rest of the row) has a far worse angle than it claims. Its angle variance is
+        therefore raised by ``(measurement_end_sigma_m / extent)^2``: the angle error of a segment
+        of length ``extent`` whose two ends are each uncertain by ``measurement_end_sigma_m``.
+        """
         p = self.params
         r = np.diag([p.measurement_sigma_d_m**2, p.measurement_sigma_phi_rad**2])
-        if p.use_fit_covariance and line is not None:
-            c = np.asarray(line.covariance, dtype=float)
-            if c.shape == (2, 2) and np.isfinite(c).all():
-                r = r + _symmetrize(c)
+        if line is not None:
+            if p.use_fit_covariance:
+                c = np.asarray(line.covariance, dtype=float)
+                if c.shape == (2, 2) and np.isfinite(c).all():
+                    r = r + _symmetrize(c)
+            extent = float(line.extent[1] - line.extent[0]) if line.extent is not None else 0.0
+            if math.isfinite(extent) and p.measurement_end_sigma_m > 0:
+                r[1, 1] += (p.measurement_end_sigma_m / max(extent, 0.1)) ** 2
         return r
 
     # ------------------------------------------------------------ steps
