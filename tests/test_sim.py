@@ -425,7 +425,7 @@ class _Steer(Node):
 def test_node_publishes_right_counts_and_stamps_in_60s():
     w = World(WorldParams(), seed=0)
     ex, sim, got = _run(w, 60.0)
-    assert ex.message_counts == {"/scan": 600, "/imu": 3000, "/odom": 1200, "/fix": 60, "/ground_truth/pose": 3000}
+    assert ex.message_counts == {"/scan": 600, "/imu": 3000, "/odom": 1200, "/fix": 60, "/ground_truth/pose": 1200}
     for topic, rate, phase in (("/scan", 10, 0.005), ("/imu", 50, 0.001), ("/odom", 20, 0.003), ("/fix", 1, 0.007)):
         st_ = np.array([m.header.stamp for m in got[topic]])
         np.testing.assert_allclose(st_, phase + np.arange(st_.size) / rate, atol=1e-9)
@@ -447,7 +447,7 @@ def test_node_follows_cmd_vel_and_works_with_recorder():
     rec = Recorder()
     node = SimulatorNode(World(WorldParams(), seed=0))
     node.attach(rec)
-    assert [round(p, 6) for p, _cb in rec.timers] == [0.1, 0.02, 0.05, 1.0, 0.02]
+    assert [round(p, 6) for p, _cb in rec.timers] == [0.1, 0.02, 0.05, 1.0, 0.05]
     rec.t = 0.5
     for _p, cb in rec.timers:
         cb()

@@ -55,7 +55,7 @@ class WorldParams:
     imu: ImuParams = dc_field(default_factory=ImuParams)
     odom: OdomParams = dc_field(default_factory=OdomParams)
     gnss: GnssParams = dc_field(default_factory=GnssParams)
-    truth_rate_hz: float = 50.0  # /ground_truth/pose messages per second (Hz)
+    truth_rate_hz: float = 20.0  # /ground_truth/pose messages per second (Hz); metrics interpolate between them
     truth_phase_s: float = 0.009  # time of the first ground-truth message after start (s)
     truth_frame_id: str = "map"  # frame of /ground_truth/pose
 

@@ -117,13 +117,16 @@ class AnchorGenerator:
         feature_sizes = tuple((int(h), int(w)) for h, w in feature_sizes)
         if len(feature_sizes) != len(self.params.strides):
             raise ValueError(f"expected {len(self.params.strides)} feature levels, got {len(feature_sizes)}")
+        if torch.jit.is_tracing():  # ONNX export: build the anchors inside the trace (a cached tensor is no output)
+            anchors = torch.cat([self.level_anchors(i, h, w) for i, (h, w) in enumerate(feature_sizes)])
+            return anchors.to(device=device, dtype=dtype)
         key = (feature_sizes, str(device), dtype)
         if key not in self._cache:
             if len(self._cache) > 8:
                 self._cache.clear()
             anchors = torch.cat([self.level_anchors(i, h, w) for i, (h, w) in enumerate(feature_sizes)])
             self._cache[key] = anchors.to(device=device, dtype=dtype)
-        return self._cache[key]
+        return self._cache[key].clone()  # callers may modify their copy
 
     def for_image_size(self, height: int, width: int) -> Tensor:
         """Anchors for an input image of (height, width), assuming ceil-divided feature sizes."""
