@@ -118,6 +118,7 @@ class RowDetectorParams:
     kmeans_merge_m: float = 0.10  # clusters with centroids this close to the row's join it (m)
     ransac_iterations: int = 100  # RANSAC hypotheses per side; spec: 100
     ransac_inlier_threshold_m: float = 0.05  # RANSAC inlier distance (m); spec: 0.05
+    ransac_score_points: int = 160  # hypotheses are scored on at most this many points (even stride)
     refit_iterations: int = 2  # total-least-squares refits on the inlier set
     min_inliers: int = 10  # a row line needs at least this many inliers
     full_support_inliers: int = 40  # inliers at which a side's support reaches 1 (confidence)
@@ -142,6 +143,7 @@ class RowDetectorParams:
         check(self.kmeans_merge_m >= 0, "kmeans_merge_m", "must be >= 0")
         check(self.ransac_iterations >= 1, "ransac_iterations", "must be >= 1")
         check(self.ransac_inlier_threshold_m > 0, "ransac_inlier_threshold_m", "must be > 0")
+        check(self.ransac_score_points >= 2, "ransac_score_points", "must be >= 2")
         check(self.refit_iterations >= 0, "refit_iterations", "must be >= 0")
         check(self.min_inliers >= 2, "min_inliers", "must be >= 2")
         check(self.full_support_inliers >= 1, "full_support_inliers", "must be >= 1")
@@ -533,14 +535,17 @@ def _ransac_h(xyh: np.ndarray, params: RowDetectorParams, phi_ref: float | None 
     np.divide(-ty, norm, out=hyp[0])
     np.divide(tx, norm, out=hyp[1])
     hyp[2] = -(hyp[0] * p1[:, 0] + hyp[1] * p1[:, 1])
-    # (N, H) residual matrix in float32 (scoring only; the refit below is float64)
-    r = xyh.astype(np.float32) @ hyp.astype(np.float32)
+    # (N, H) residual matrix in float32 (scoring only; the refit below is float64). Hypotheses are
+    # scored on at most ransac_score_points points (an even stride through the side's points);
+    # the inliers of the winner are then taken from all points.
+    stride = max(1, -(-n // params.ransac_score_points))
+    r = xyh[::stride].astype(np.float32) @ hyp.astype(np.float32)
     np.abs(r, out=r)
     np.minimum(r, np.float32(thr), out=r)
     cost = np.einsum("ij,ij->j", r, r)
     cost[~good] = np.inf
     best = int(np.argmin(cost))
-    inl = r[:, best] < thr
+    inl = np.abs(xyh @ hyp[:, best]) < thr
     if int(np.count_nonzero(inl)) < params.min_inliers:
         return None
     sel = xyh[inl]

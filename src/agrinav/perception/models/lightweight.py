@@ -10,9 +10,10 @@ Its real size is far above the spec's "1.68 M" (docs/MODELS.md).
 ``lightweight_ds``: the closest layout to 1.68 M: the same stages, channels, pyramid levels,
 anchors-per-cell and head depth, with every 3x3 conv but the first made depthwise-separable
 (3x3 depthwise + 1x1 pointwise), FPN and head kept at 256 channels, and 2/2/3/4/2 convs in stages
-1-5 (the extra depth at strides 8 and 16, where ResNet puts it too): 1,674,454 parameters. Defaults to focal classification loss (weights rice 1, weed 3) + SmoothL1 + GIoU and to
-per-level octave anchors, base_scale 3 (24/30/38 px at P3, 48/60/76 at P4, 96/121/152 at P5): the layout
-with the best measured anchor coverage across 192-512 px inputs (docs/MODELS.md).
+1-5 (the extra depth at strides 8 and 16, where ResNet puts it too): 1,674,454 parameters.
+Defaults to focal classification loss (weights rice 1, weed 3) + SmoothL1 + GIoU and to per-level
+octave anchors, base_scale 3 (24/30/38 px at P3, 48/60/76 at P4, 96/121/152 at P5): of the layouts
+measured, the one whose anchor coverage stays high across 192-512 px inputs (docs/MODELS.md).
 """
 
 from __future__ import annotations
