@@ -162,13 +162,11 @@ class RowEkf:
         """``G M G^T + Q_row`` for one odometry increment."""
         p = self.params
         ds = math.hypot(dx, dy)
-        phi = float(self.x[1])
         st = p.odom_translation_noise_frac * ds
         sr = p.odom_rotation_noise_frac * abs(dpsi) + p.odom_rotation_noise_per_m_rad * ds
-        g = np.array([[math.sin(phi), -math.cos(phi), 0.0], [0.0, 0.0, -1.0]])
-        m = np.diag([st * st, st * st, sr * sr])
-        q_row = np.diag([p.row_noise_d_m**2 * ds, p.row_noise_phi_rad**2 * ds])
-        return g @ m @ g.T + q_row
+        # G = [[sin phi, -cos phi, 0], [0, 0, -1]], M = diag(st^2, st^2, sr^2): G M G^T = diag(st^2, sr^2),
+        # independent of phi
+        return np.diag([st * st + p.row_noise_d_m**2 * ds, sr * sr + p.row_noise_phi_rad**2 * ds])
 
     def measurement_noise(self, line: LineFit | None = None) -> np.ndarray:
         """R of a RANSAC line: the fixed sigmas, the fit's own covariance, and a short-segment term.
@@ -216,10 +214,14 @@ class RowEkf:
             return False
         if not self.initialized:
             return True
-        F = self.jacobian(self.x, dx, dy)
         Q = self.process_noise(dx, dy, dpsi)
-        self.x = self.motion(self.x, dx, dy, dpsi)
-        self.P = _symmetrize(F @ self.P @ F.T + Q)
+        d, phi = float(self.x[0]), float(self.x[1])
+        c, sn = math.cos(phi), math.sin(phi)
+        a = dy * sn + dx * c  # F = [[1, a], [0, 1]] (jacobian())
+        (p00, p01), (_p10, p11) = self.P.tolist()
+        self.x = np.array([d - dy * c + dx * sn, phi - dpsi])  # motion()
+        q01 = p01 + a * p11  # F P F^T + Q, written out for the 2x2 case
+        self.P = np.array([[p00 + 2.0 * a * p01 + a * a * p11 + Q[0, 0], q01], [q01, p11 + Q[1, 1]]])
         return True
 
     def advance_time(self, t: float) -> bool:
@@ -271,11 +273,11 @@ class RowEkf:
         self.t_now = max(self.t_now, t)
         y = z - self.x
         S = self.P + R
-        try:
-            S_inv = np.linalg.inv(S)
-        except np.linalg.LinAlgError:
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        if not (det > 0.0 and S[0, 0] > 0.0):
             logger.warning("%s: singular innovation covariance; measurement rejected", self.name)
             return False
+        S_inv = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
         m2 = float(y @ S_inv @ y)
         if not m2 <= self.params.gate_mahalanobis_sq:
             self.rejections += 1
