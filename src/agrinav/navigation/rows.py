@@ -127,7 +127,7 @@ class RowDetectorParams:
     angle_search_fine_step_rad: float = 0.0  # prior-free search, fine step around the coarse best (rad; 0: none)
     angle_search_max_points: int = 250  # prior-free search uses at most this many points (even stride)
     corridor_bin_m: float = 0.05  # prior-free search: lateral histogram bin (m)
-    max_angle_deviation_rad: float = 0.10  # RANSAC hypotheses within this of the reference angle (rad)
+    max_angle_deviation_rad: float = 0.30  # RANSAC hypotheses within this of the reference angle (rad)
     width_tolerance_m: float = 0.15  # confidence: width error with no penalty; 0 at twice this (m)
     angle_tolerance_rad: float = 0.05  # confidence: left/right angle gap with no penalty; 0 at twice (rad)
     prior_fallback: bool = True  # if the prior-guided fit misses a row, retry prior-free and keep the better
