@@ -361,15 +361,17 @@ def _inverse(S: list) -> list | None:
     return np.linalg.inv(np.asarray(S)).tolist()
 
 
-def _rank_update(P: list, K: list, W: list) -> list:
+def _rank_update(P: list, K: list, W: list, in_place: bool = False) -> list:
     """P + K W^T + W K^T for m = len(K) gain/correction columns, exactly symmetric.
+
+    ``in_place`` overwrites ``P`` (K and W must not alias its rows).
 
     Only the upper triangle is computed and mirrored (explicit loops over 28 instead of 49
     elements for n = 7 measured about 2x faster than full-matrix list comprehensions).
     """
     m = len(K)
     n = len(P)
-    out = [r[:] for r in P]
+    out = P if in_place else [r[:] for r in P]
     if m == 1:
         (K0,), (W0,) = K, W
         for i in range(n):
@@ -859,7 +861,7 @@ class CvtrEkf:
             W = [
                 [0.5 * sum(K[b][r] * S[b][a] for b in range(m)) - PH[a][r] for r in range(self.n)] for a in range(m)
             ]
-        self._P = _rank_update(self._P, K, W)
+        self._P = _rank_update(self._P, K, W, in_place=True)  # K, W are fresh lists, not rows of P
         self._x[PSI] = wrap_angle(self._x[PSI])
         if self.n == 7:
             k = self._x[ODOM_SCALE]
