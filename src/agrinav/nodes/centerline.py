@@ -31,6 +31,7 @@ class CenterlineNode(Node):
         self.last_pose_t = -math.inf
         self.position_std = math.inf
         self.last_command: control.Command | None = None
+        self.started = False  # True once the tractor has followed the rows
         self.stop_reasons: dict[str, int] = {}
 
     # -- inputs
@@ -74,11 +75,15 @@ class CenterlineNode(Node):
             self._send(control.Command(0.0, 0.0, reason))
 
     def _send(self, cmd: control.Command) -> None:
-        if cmd.v == 0.0 and cmd.w == 0.0 and cmd.reason != "following":
+        if cmd.reason == "following":
+            self.started = True
+        elif cmd.v == 0.0 and cmd.w == 0.0:
+            if not self.started:  # never followed yet: waiting for inputs is not a fault
+                cmd = control.Command(0.0, 0.0, "stop: waiting for rows and localization")
             key = cmd.reason.split(" (")[0]
             self.stop_reasons[key] = self.stop_reasons.get(key, 0) + 1
             if self.last_command is None or self.last_command.reason != cmd.reason:
-                self.logger.warning("%s", cmd.reason)
+                (self.logger.warning if self.started else self.logger.info)("%s", cmd.reason)
         self.last_command = cmd
         tw = Twist()
         tw.linear.x = cmd.v
