@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sample import (CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes,
+from .sample import (CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
                      image_size, map_class, to_jsonable)
 from .voc import ReadParams
 
@@ -112,20 +112,12 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
 
     stems = [Path(str(im.get("file_name", ""))).stem for im in data["images"]]
     unique_stems = len(set(stems)) == len(stems)
-    samples: list[Sample] = []
-    for im in data["images"]:
-        try:
-            s = _coco_sample(im, by_image.get(im.get("id"), []), jpath, base, cat_label, agcontexts,
-                             class_map, params, report, unique_stems)
-        except DatasetError as e:
-            if not skip_bad:
-                raise
-            skipped.append((e.file, e.problem))
-            report.add(e.file, "skipped_bad", e.problem)
-            log.warning("skipped %s: %s", e.file, e.problem)
-            continue
-        if s is not None:
-            samples.append(s)
+    samples, skipped_here = collect_samples(
+        data["images"],
+        lambda im: _coco_sample(im, by_image.get(im.get("id"), []), jpath, base, cat_label, agcontexts,
+                                class_map, params, report, unique_stems),
+        skip_bad, report, log)
+    skipped.extend(skipped_here)
     if not samples:
         raise DatasetError(jpath, f"no usable samples ({len(data['images'])} images; {report.summary()})")
     return DetectionDataset(samples, name=name or f"coco:{jpath.parent.name}/{jpath.name}",

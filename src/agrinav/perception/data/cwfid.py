@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .sample import RICE, WEED, CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, image_size
+from .sample import RICE, WEED, CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples, image_size
 from .voc import ReadParams
 
 log = logging.getLogger("agrinav.perception.data.cwfid")
@@ -73,19 +73,7 @@ def read_cwfid(root: str | Path, split: str | None = None, skip_bad: bool = Fals
     else:
         raise DatasetError(root, f"unknown CWFID split {split!r} (use train or test)")
     report = DropReport()
-    skipped: list[tuple[str, str]] = []
-    samples = []
-    for n in numbers:
-        try:
-            s = _cwfid_sample(root, n, params, report)
-        except DatasetError as e:
-            if not skip_bad:
-                raise
-            skipped.append((e.file, e.problem))
-            report.add(e.file, "skipped_bad", e.problem)
-            continue
-        if s is not None:
-            samples.append(s)
+    samples, skipped = collect_samples(numbers, lambda n: _cwfid_sample(root, n, params, report), skip_bad, report, log)
     if not samples:
         raise DatasetError(root, f"no usable CWFID samples ({report.summary()})")
     return DetectionDataset(samples, name=f"cwfid:{split or 'all'}", class_names=CLASS_NAMES,

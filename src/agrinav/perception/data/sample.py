@@ -291,6 +291,28 @@ class DetectionDataset:
         return dataset_stats(self)
 
 
+def collect_samples(items: Iterable, make_sample, skip_bad: bool, report: "DropReport",
+                    log: logging.Logger | None = None) -> tuple[list["Sample"], list[tuple[str, str]]]:
+    """Build samples with ``make_sample(item)`` (None = nothing usable in that item), the one way every
+    reader treats bad files: a :class:`DatasetError` propagates, or with ``skip_bad`` the file is
+    skipped, counted in ``report`` as ``skipped_bad`` and listed in the returned ``skipped``."""
+    samples: list[Sample] = []
+    skipped: list[tuple[str, str]] = []
+    for item in items:
+        try:
+            s = make_sample(item)
+        except DatasetError as e:
+            if not skip_bad:
+                raise
+            skipped.append((e.file, e.problem))
+            report.add(e.file, "skipped_bad", e.problem)
+            (log or logging.getLogger("agrinav.perception.data")).warning("skipped %s: %s", e.file, e.problem)
+            continue
+        if s is not None:
+            samples.append(s)
+    return samples, skipped
+
+
 def merge(datasets: Sequence[DetectionDataset], name: str | None = None) -> DetectionDataset:
     """Concatenate datasets (e.g. several Roboflow exports); image_ids must stay unique."""
     samples: list[Sample] = []

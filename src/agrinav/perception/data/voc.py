@@ -39,7 +39,7 @@ import numpy as np
 
 from agrinav.config import check
 
-from .sample import (IMAGE_EXTENSIONS, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes,
+from .sample import (IMAGE_EXTENSIONS, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
                      image_size, map_class, to_jsonable, CLASS_NAMES)
 
 log = logging.getLogger("agrinav.perception.data.voc")
@@ -322,20 +322,9 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
     for f in lone_img:
         if f not in claimed:
             report.add(f, "unmatched_image", "no XML with the same basename")
-    samples: list[Sample] = []
-    for stem in sorted(pairs):
-        img_path, xml_path = pairs[stem]
-        try:
-            s = _voc_sample(stem, img_path, xml_path, class_map, params, report)
-        except DatasetError as e:
-            if not skip_bad:
-                raise
-            skipped.append((e.file, e.problem))
-            report.add(e.file, "skipped_bad", e.problem)
-            log.warning("skipped %s: %s", e.file, e.problem)
-            continue
-        if s is not None:
-            samples.append(s)
+    samples, skipped_here = collect_samples(
+        sorted(pairs), lambda stem: _voc_sample(stem, *pairs[stem], class_map, params, report), skip_bad, report, log)
+    skipped.extend(skipped_here)
     if not samples:
         raise DatasetError(root, f"no usable samples ({len(pairs)} image/XML pairs; {report.summary()})")
     if report.counts:
