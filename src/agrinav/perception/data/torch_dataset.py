@@ -39,7 +39,7 @@ class TorchDetectionDataset(Dataset):
         s = self.dataset.samples[i]
         arr = self.dataset.load_image(i)
         h, w = arr.shape[:2]
-        if s.image is not None:  # never let a transform touch the shared in-memory image
+        if s.image is not None or not arr.flags.writeable:  # never let a transform touch a shared image
             arr = arr.copy()
         img = tv_tensors.Image(torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).contiguous())
         target = {
