@@ -274,7 +274,8 @@ def cvtr_jacobian(x, dt: float) -> np.ndarray:
 
 
 def _propagate(x: list, P: list, dt: float, qdt: list) -> list:
-    """One Euler step in place on ``x`` (list); returns the new P (list of rows) = F P F^T + diag(qdt).
+    """One Euler step in place on ``x`` (list); returns the new P (list of rows) = F P F^T + diag(qdt)
+    (reusing, and so overwriting, the old P's rows below psi).
 
     Only rows/columns x, y, psi of P change: with F = I + G, (F P)_r = P_r + sum_c G[r,c] P_c for
     r in {x, y, psi}; then the same on the columns. The 3x3 block is computed on its upper
@@ -322,8 +323,8 @@ def _propagate(x: list, P: list, dt: float, qdt: list) -> list:
     M1[0], M1[1], M1[2] = n01, n11 + qdt[1], n12
     M2[0], M2[1], M2[2] = n02, n12, n22 + qdt[2]
     out = [M0, M1, M2]
-    for r in range(3, n):
-        row = P[r][:]
+    for r in range(3, n):  # rows of the velocity states are updated in place (P is not kept)
+        row = P[r]
         row[0], row[1], row[2] = M0[r], M1[r], M2[r]
         row[r] += qdt[r]
         out.append(row)
@@ -616,10 +617,11 @@ class CvtrEkf:
         dt = t - self._t
         if dt <= 0.0:
             return
-        steps = max(1, math.ceil(dt / self.params.max_predict_step_s - 1e-9))
+        max_step = self.params.max_predict_step_s
+        steps = 1 if dt <= max_step else math.ceil(dt / max_step - 1e-9)
         h = dt / steps
-        s = self._q_scale
-        qdt = [q * h * s for q in self._q]
+        hs = h * self._q_scale
+        qdt = [q * hs for q in self._q]
         x, P = self._x, self._P
         for _ in range(steps):
             P = _propagate(x, P, h, qdt)
@@ -782,8 +784,8 @@ class CvtrEkf:
     def _finite(self, values: tuple, what: str) -> tuple | None:
         """The values as floats, or None (logged) when one is missing, non-numeric, NaN or inf."""
         try:
-            out = tuple([float(v) for v in values])
-            ok = all([math.isfinite(v) for v in out])
+            out = tuple(map(float, values))
+            ok = all(map(math.isfinite, out))
         except (TypeError, ValueError):
             ok = False
         if ok:
@@ -836,15 +838,19 @@ class CvtrEkf:
         if m == 2:
             (a, b), (_, d) = Si
             P0, P1 = PH
-            K = [[p * a + q * b for p, q in zip(P0, P1)], [p * b + q * d for p, q in zip(P0, P1)]]
             n0, n1 = nu
-            self._x = [xk + k0 * n0 + k1 * n1 for xk, k0, k1 in zip(self._x, K[0], K[1])]
             h00, h01, h11 = 0.5 * S[0][0], 0.5 * S[0][1], 0.5 * S[1][1]
-            K0, K1 = K
-            W = [
-                [k0 * h00 + k1 * h01 - p for k0, k1, p in zip(K0, K1, P0)],
-                [k0 * h01 + k1 * h11 - q for k0, k1, q in zip(K0, K1, P1)],
-            ]
+            K0, K1, W0, W1 = [], [], [], []
+            x = self._x
+            for r, (p, q) in enumerate(zip(P0, P1)):  # K = P H^T S^-1, W = K S / 2 - P H^T, x += K nu
+                k0 = p * a + q * b
+                k1 = p * b + q * d
+                K0.append(k0)
+                K1.append(k1)
+                W0.append(k0 * h00 + k1 * h01 - p)
+                W1.append(k0 * h01 + k1 * h11 - q)
+                x[r] += k0 * n0 + k1 * n1
+            K, W = (K0, K1), (W0, W1)
         elif m == 3:
             P0, P1, P2 = PH
             K = [[p * Si[0][a] + q * Si[1][a] + u * Si[2][a] for p, q, u in zip(P0, P1, P2)] for a in range(3)]
@@ -882,8 +888,12 @@ class CvtrEkf:
     def _update_imu(self, t, yaw, yaw_rate, R) -> GateResult:
         if yaw is None and yaw_rate is None:
             return GateResult(False, reason="empty IMU measurement")
-        keep = (0, 1) if yaw is not None and yaw_rate is not None else (0,) if yaw is not None else (1,)
-        vals = self._finite(tuple([(yaw, yaw_rate)[i] for i in keep]), "IMU")
+        if yaw is not None and yaw_rate is not None:
+            keep = (0, 1)
+            vals = self._finite((yaw, yaw_rate), "IMU")
+        else:
+            keep = (0,) if yaw is not None else (1,)
+            vals = self._finite((yaw,) if yaw is not None else (yaw_rate,), "IMU")
         if vals is None:
             return GateResult(False, reason="non-finite measurement")
         yaw = vals[0] if yaw is not None else None
