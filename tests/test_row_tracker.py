@@ -309,38 +309,42 @@ def test_tracker_with_detector_on_a_simulated_drive():
     assert float(np.median(errs)) < 0.01
 
 
-def test_confidence_decays_through_missed_scans_instead_of_halving():
-    p = RowTrackerParams(max_prediction_s=1.0)
+def test_confidence_follows_the_predicted_rows_uncertainty():
+    p = RowTrackerParams(max_prediction_s=1.0, confidence_sigma_m=0.05)
     trk = RowTracker(p)
     trk.update(det(fit(0.38, 0.0), fit(-0.38, 0.0)), 1.0)
     assert trk.confidence() == pytest.approx(1.0)
-    # right row missed for one scan: its confidence decays as 1 - (0.1 / 1.0)^2, the corridor's as the
-    # geometric mean, instead of the detector's 0.5 for a one-sided scan
+    # right row missed for a scan: predicted, still well known -> the corridor keeps its confidence
+    trk.predict(0.03, 0.0, 0.0)
     trk.update(det(fit(0.38, 0.0), None), 1.1)
-    assert trk.side_confidence("right") == pytest.approx(0.99)
-    assert trk.confidence() == pytest.approx(math.sqrt(0.99))
-    trk.update(RowDetection(), 1.5)  # nothing fitted: left 0.4 s, right 0.5 s of prediction
-    assert trk.confidence() == pytest.approx(math.sqrt((1 - 0.4**2) * (1 - 0.5**2)))
-    trk.update(RowDetection(), 2.2)  # past the limit on both sides: lost, confidence 0
+    assert trk.side_confidence("right") == pytest.approx(1.0)
+    assert trk.confidence() == pytest.approx(1.0)
+    # a row whose lateral std exceeds the tolerance loses confidence: ramp to 0 at twice it
+    trk.right.P[0, 0] = 0.075**2
+    assert trk.side_confidence("right") == pytest.approx(0.5)
+    assert trk.confidence() == pytest.approx(math.sqrt(0.5))
+    trk.update(RowDetection(), 2.2)  # past the prediction limit on both sides: lost, confidence 0
     assert trk.confidence() == 0.0 and trk.crop_row_state().lost
+
+
+def test_one_row_lost_gives_a_one_sided_corridor():
+    trk = RowTracker(RowTrackerParams(max_prediction_s=1.0))
+    trk.update(det(fit(0.38, 0.0), fit(-0.38, 0.0)), 1.0)
+    for k in range(1, 13):
+        trk.update(det(fit(0.38, 0.0), None), 1.0 + 0.1 * k)
+    assert trk.side_confidence("right") == 0.0 and not trk.lost
+    assert trk.confidence() == pytest.approx(0.5)  # the detector's rating of a one-sided corridor
 
 
 def test_gated_out_line_counts_as_missing_for_confidence():
     trk = RowTracker(RowTrackerParams(max_prediction_s=1.0))
     for k in range(5):
         trk.update(det(fit(0.38, 0.0), fit(-0.38, 0.0)), 1.0 + 0.1 * k)
-    # a wildly wrong left line (e.g. fitted through a weed) is gated out by the row EKF
+    # a wildly wrong left line (e.g. fitted through a weed) is gated out by the row EKF:
+    # the row is predicted instead, and the corridor keeps the confidence of its tracked lines
     ok_left, ok_right = trk.update(det(fit(0.05, 0.4), fit(-0.38, 0.0)), 1.5)
     assert not ok_left and ok_right
-    assert trk.confidence() == pytest.approx(math.sqrt(1 - 0.1**2))
-
-
-def test_short_segment_line_weighs_less_in_angle():
-    ekf = RowEkf(RowTrackerParams(measurement_end_sigma_m=0.05))
-    long_line = LineFit(d=0.38, phi=0.0, inliers=80, rms=0.01, n_points=80, covariance=np.zeros((2, 2)),
-                        extent=(-0.5, 3.5))
-    short_line = LineFit(d=0.38, phi=0.0, inliers=80, rms=0.01, n_points=80, covariance=np.zeros((2, 2)),
-                         extent=(-0.3, 0.3))
-    r_long, r_short = ekf.measurement_noise(long_line), ekf.measurement_noise(short_line)
-    assert r_short[1, 1] - r_long[1, 1] == pytest.approx((0.05 / 0.6) ** 2 - (0.05 / 4.0) ** 2)
-    assert r_short[0, 0] == r_long[0, 0]
+    assert trk.left.time_since_measurement == pytest.approx(0.1)
+    assert trk.confidence() == pytest.approx(1.0)
+    st = trk.crop_row_state()
+    assert st.left.distance == pytest.approx(0.38, abs=0.01)  # not pulled towards the outlier

@@ -62,6 +62,7 @@ from agrinav.navigation.rows import (
     RowPrior,
     centerline_from_lines,
     corridor_confidence,
+    ramp,
 )
 
 logger = logging.getLogger("agrinav.navigation.row_tracker")
@@ -85,6 +86,7 @@ class RowTrackerParams:
     gate_mahalanobis_sq: float = 13.82  # squared Mahalanobis gate on the innovation (chi2, 2 dof, 99.9 %)
     max_gated_rejections: int = 5  # consecutive gated-out lines after which the row is re-initialised
     max_prediction_s: float = 1.0  # prediction-only limit: no accepted line for longer -> row lost (s)
+    confidence_sigma_m: float = 0.05  # a tracked row loses confidence once its lateral std exceeds this (0 at twice) (m)
     max_step_m: float = 2.0  # odometry increments longer than this are rejected as bad input (m)
     max_step_rad: float = 1.0  # odometry yaw increments larger than this are rejected (rad)
     default_row_width_m: float = 0.76  # width assumed for the centerline before both rows were seen (m)
@@ -101,6 +103,7 @@ class RowTrackerParams:
         check(self.gate_mahalanobis_sq > 0, "gate_mahalanobis_sq", "must be > 0")
         check(self.max_gated_rejections >= 1, "max_gated_rejections", "must be >= 1")
         check(self.max_prediction_s > 0, "max_prediction_s", "must be > 0")
+        check(self.confidence_sigma_m > 0, "confidence_sigma_m", "must be > 0")
         check(self.max_step_m > 0, "max_step_m", "must be > 0")
         check(self.max_step_rad > 0, "max_step_rad", "must be > 0")
         check(self.default_row_width_m > 0, "default_row_width_m", "must be > 0")
@@ -437,15 +440,19 @@ class RowTracker:
         return RowPrior(left, right, self.row_width)
 
     def side_confidence(self, side: str) -> float:
-        """Confidence of one tracked row: its RANSAC support when this scan's line was accepted,
-        else the support of its last accepted line times ``1 - (t_pred / max_prediction_s)^2``
-        (t_pred = time since that line; the decay is slow at first, like the predicted row's
-        growing lateral uncertainty, and reaches 0 when the row is lost)."""
+        """Confidence of one tracked row: the RANSAC support of its last accepted line times
+        ``ramp(sigma_d, confidence_sigma_m)``, where ``sigma_d = sqrt(P_dd)`` is the row's current
+        lateral std (1 while it is below the tolerance, 0 at twice it); 0 once the row is lost.
+
+        So a row that is measured, or predicted through a short occlusion while its predicted
+        position is still good to a few centimetres, keeps its confidence; a row predicted for long
+        (or after a large odometry step) loses it as its uncertainty grows.
+        """
         ekf = self.left if side == "left" else self.right
         if not ekf.tracked:
             return 0.0
-        age = ekf.time_since_measurement
-        return self._support[side] * max(0.0, 1.0 - (age / self.params.max_prediction_s) ** 2)
+        sigma_d = math.sqrt(max(float(ekf.P[0, 0]), 0.0))
+        return self._support[side] * ramp(sigma_d, self.params.confidence_sigma_m)
 
     def confidence(self) -> float:
         """Confidence in [0, 1] of the tracked corridor.
@@ -457,8 +464,8 @@ class RowTracker:
         where width and angle gap are those of the TRACKED lines
         (:func:`~agrinav.navigation.rows.corridor_confidence`, the detector's two-row formula), and
         0.5 max(...) is the detector's rating of a corridor seen from one side. A line rejected by
-        the row EKF's gate counts as missing, and a row missed for a scan or two (a gap, a weed
-        occluding it) lowers the confidence gradually instead of halving it at once.
+        the row EKF's gate counts as missing: that row is predicted, and its confidence follows its
+        predicted uncertainty instead of the corridor's halving at once.
         """
         c_l, c_r = self.side_confidence("left"), self.side_confidence("right")
         if c_l <= 0.0 and c_r <= 0.0:

@@ -603,7 +603,8 @@ def centerline_from_lines(d_l: float, phi_l: float, d_r: float, phi_r: float) ->
     return (d_l + d_r) / (2.0 * ch), 0.5 * (phi_l + phi_r), (d_l - d_r) / ch
 
 
-def _ramp(err: float, tol: float) -> float:
+def ramp(err: float, tol: float) -> float:
+    """1 for err <= tol, falling linearly to 0 at err = 2 tol (the confidence ramps)."""
     return float(min(1.0, max(0.0, 2.0 - err / tol)))
 
 
@@ -629,8 +630,8 @@ def corridor_confidence(q_left: float, q_right: float, row_width: float, phi_lef
     to this scan's fitted lines, the row tracker to its tracked lines with this scan's support.
     """
     q = math.sqrt(max(q_left, 0.0) * max(q_right, 0.0))
-    w = _ramp(abs(row_width - params.expected_row_spacing_m), params.width_tolerance_m)
-    a = _ramp(abs(phi_left - phi_right), params.angle_tolerance_rad)
+    w = ramp(abs(row_width - params.expected_row_spacing_m), params.width_tolerance_m)
+    a = ramp(abs(phi_left - phi_right), params.angle_tolerance_rad)
     return float(q * w * a)
 
 
