@@ -118,4 +118,19 @@ def test_centerline_node_ignores_backwards_stamps(caplog):
     with caplog.at_level("WARNING"):
         rec.feed(topics.CROP_ROW_STATE, _rows(1.0))
     assert len(rec.published[topics.CMD_VEL]) == n
-    assert "older" in caplog.text
+    assert "not after" in caplog.text
+
+
+def test_centerline_node_stops_on_a_nan_pose():
+    node = CenterlineNode(ControllerParams(speed_mps=0.3))
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.LOCALIZATION_POSE, _pose(1.0))
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.0))
+    assert rec.last(topics.CMD_VEL).linear.x > 0
+    bad = _pose(1.02)
+    bad.pose.pose.position.x = math.nan
+    rec.feed(topics.LOCALIZATION_POSE, bad)
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.05))
+    assert rec.last(topics.CMD_VEL).linear.x == 0.0
+    assert "localization invalid" in node.last_command.reason

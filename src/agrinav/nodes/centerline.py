@@ -38,8 +38,15 @@ class CenterlineNode(Node):
     def on_pose(self, msg: PoseWithCovarianceStamped) -> None:
         cov = msg.pose.covariance
         var = float(cov[0] + cov[7])
-        if not math.isfinite(var) or var < 0:
-            self.logger.warning("pose with invalid covariance at t=%.3f ignored", msg.header.stamp)
+        pos = msg.pose.pose.position
+        if not math.isfinite(msg.header.stamp):
+            self.logger.warning("pose with a non-finite stamp ignored")
+            return
+        if not (math.isfinite(var) and var >= 0 and math.isfinite(pos.x) and math.isfinite(pos.y)):
+            # a broken pose is not just ignored: it invalidates the localization until a good one comes
+            self.logger.warning("pose at t=%.3f is non-finite or has an invalid covariance: localization invalid",
+                                msg.header.stamp)
+            self.position_std = math.inf
             return
         self.last_pose_t = msg.header.stamp
         self.position_std = math.sqrt(var)
@@ -49,8 +56,8 @@ class CenterlineNode(Node):
 
     def on_rows(self, msg: CropRowState) -> None:
         t = msg.header.stamp
-        if t < self.last_rows_t:
-            self.logger.warning("row state stamp %.3f older than %.3f: ignored", t, self.last_rows_t)
+        if not math.isfinite(t) or t < self.last_rows_t:
+            self.logger.warning("row state stamp %r not after %.3f: ignored", t, self.last_rows_t)
             return
         self.last_rows_t = t
         usable = (not msg.lost) and msg.confidence >= self.params.min_confidence and math.isfinite(
