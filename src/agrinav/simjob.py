@@ -63,9 +63,8 @@ def machine_description() -> str:
 class Recorder:
     """Taps topics on the executor and accumulates the series the metrics and figures use."""
 
-    def __init__(self, ex: Executor, world: World, frame: LocalFrame):
+    def __init__(self, ex: Executor, world: World):
         self.world = world
-        self.frame = frame
         self.ex = ex
         self.s: dict[str, list] = {}
         ex.tap(topics.LOCALIZATION_POSE, self.on_pose)
@@ -159,7 +158,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
     rows = RowDetectionNode(sc.rows, sc.row_tracker)
     loc = LocalizationNode(sc.localization, sc.gnss_monitor, frame)
     ctl = CenterlineNode(sc.control)
-    rec = Recorder(ex, world, frame)
+    rec = Recorder(ex, world)
     for n in (sim, rows, loc, ctl):
         ex.add_node(n)
     recorder = None

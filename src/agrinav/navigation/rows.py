@@ -207,6 +207,8 @@ class RowDetection:
     used_prior: bool = False
     support_left: float = 0.0  # min(1, inliers / full_support_inliers) of each side (0 without a line)
     support_right: float = 0.0
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # the scan's finite points
+    # in base_link, in beam order, before the range/forward window (shared, not copied; LiDAR odometry)
 
 
 # ---------------------------------------------------------------- caches
@@ -816,7 +818,9 @@ def detect_rows_from_points(
         pts = pts[fin]
     x, y = pts[:, 0], pts[:, 1]
     win = (x >= params.min_forward_m) & (x <= params.max_forward_m) & (x * x + y * y <= params.max_range_m**2)
-    return _detect_core(np.ascontiguousarray(pts[win]), params, prior, n_invalid_beams)
+    det = _detect_core(np.ascontiguousarray(pts[win]), params, prior, n_invalid_beams)
+    det.points = pts
+    return det
 
 
 def detect_rows(
@@ -835,35 +839,10 @@ def detect_rows(
     docstring for the pipeline and :func:`detect_rows_from_points` for ``prior``.
     """
     params = params or RowDetectorParams()
-    try:
-        r = np.asarray(ranges, dtype=float).ravel()
-    except (TypeError, ValueError):
-        return _empty(0, reason="scan ranges are not numeric")
-    n = r.size
-    if n == 0:
-        return _empty(0, reason="empty scan")
-    try:
-        amin, inc = float(angle_min), float(angle_increment)
-    except (TypeError, ValueError):
-        amin = inc = math.nan
-    if not (math.isfinite(amin) and math.isfinite(inc)):
-        return _empty(n, reason="angle_min/angle_increment not finite")
-    lo = float(range_min) if (range_min is not None and range_min == range_min and range_min > 0) else 0.0
-    hi = float(range_max) if (range_max is not None and range_max == range_max and range_max > 0) else math.inf
-    ok = (r > 0.0) & (r >= lo) & (r <= hi) & (r < math.inf)
-    n_valid = int(np.count_nonzero(ok))
-    n_bad = n - n_valid
-    if n_valid == 0:
+    xy, n_bad = scan_to_points(ranges, angle_min, angle_increment, range_min, range_max)
+    if xy.shape[0] == 0:
         return _empty(n_bad, reason="no valid beams in scan")
-    c, s = _beam_trig(amin, inc, n)
-    use = ok & (r <= params.max_range_m)
-    rv, cv, sv = r[use], c[use], s[use]
-    x = rv * cv
-    w = (x >= params.min_forward_m) & (x <= params.max_forward_m)
-    pts = np.empty((int(np.count_nonzero(w)), 2))
-    pts[:, 0] = x[w]
-    pts[:, 1] = rv[w] * sv[w]
-    return _detect_core(pts, params, prior, n_bad)
+    return detect_rows_from_points(xy, params, prior, n_invalid_beams=n_bad)
 
 
 def detect_rows_from_scan(

@@ -21,7 +21,7 @@ from agrinav.msgs import topics
 from agrinav.msgs import Header
 from agrinav.navigation.lidar_odometry import LidarOdometry, LidarOdometryParams
 from agrinav.navigation.row_tracker import RowTracker, RowTrackerParams
-from agrinav.navigation.rows import RowDetectorParams, detect_rows_from_scan, scan_to_points
+from agrinav.navigation.rows import RowDetectorParams, detect_rows_from_scan
 from agrinav.runtime.node import Node
 
 
@@ -100,8 +100,7 @@ class RowDetectionNode(Node):
         inc.reset(t if inc.t is not None else None)
 
     def _ground_speed(self, scan: LaserScan, det, dx: float, dpsi: float) -> None:
-        xy, _bad = scan_to_points(scan.ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
-        motion = self.odometry.update(scan.header.stamp, xy, det, dx, dpsi)
+        motion = self.odometry.update(scan.header.stamp, det.points, det, dx, dpsi)
         if motion is None:
             return
         c = math.cos(det.centerline_angle) if det.confidence > 0 else 1.0
