@@ -817,7 +817,7 @@ def detect_rows_from_points(
         n_invalid_beams += int((~fin).sum())
         pts = pts[fin]
     x, y = pts[:, 0], pts[:, 1]
-    win = (x >= params.min_forward_m) & (x <= params.max_forward_m) & (x * x + y * y <= params.max_range_m**2)
+    win = (x >= params.min_forward_m) & (x <= params.max_forward_m) & (np.hypot(x, y) <= params.max_range_m)
     det = _detect_core(np.ascontiguousarray(pts[win]), params, prior, n_invalid_beams)
     det.points = pts
     return det

@@ -433,29 +433,36 @@ def _composite(img: np.ndarray, x0: int, y0: int, col: np.ndarray, alpha: np.nda
     reg += col * a
 
 
-def _blend(img: np.ndarray, x0: int, y0: int, col: np.ndarray, alpha: np.ndarray, strength: float):
-    """Alpha-blend a patch that may lie partly outside the image."""
+def _overlap(img: np.ndarray, x0: int, y0: int, shape: tuple[int, int]):
+    """(image slices, patch slices) of a patch of ``shape`` at (x0, y0), clipped to the image; None if outside."""
     H, W = img.shape[:2]
-    h, w = alpha.shape
+    h, w = shape
     xa, ya = max(x0, 0), max(y0, 0)
     xb, yb = min(x0 + w, W), min(y0 + h, H)
     if xb <= xa or yb <= ya:
+        return None
+    return (slice(ya, yb), slice(xa, xb)), (slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
+
+
+def _blend(img: np.ndarray, x0: int, y0: int, col: np.ndarray, alpha: np.ndarray, strength: float):
+    """Alpha-blend a patch that may lie partly outside the image."""
+    ov = _overlap(img, x0, y0, alpha.shape)
+    if ov is None:
         return
-    a = (alpha[ya - y0:yb - y0, xa - x0:xb - x0].astype(np.float32) * (strength / 255.0))[..., None]
-    reg = img[ya:yb, xa:xb]
+    im, pa = ov
+    a = (alpha[pa].astype(np.float32) * (strength / 255.0))[..., None]
+    reg = img[im]
     reg *= 1.0 - a
-    reg += col[ya - y0:yb - y0, xa - x0:xb - x0] * a
+    reg += col[pa] * a
 
 
 def _darken(img: np.ndarray, x0: int, y0: int, alpha: np.ndarray, strength: float):
-    H, W = img.shape[:2]
-    h, w = alpha.shape
-    xa, ya = max(x0, 0), max(y0, 0)
-    xb, yb = min(x0 + w, W), min(y0 + h, H)
-    if xb <= xa or yb <= ya:
+    ov = _overlap(img, x0, y0, alpha.shape)
+    if ov is None:
         return
-    a = alpha[ya - y0:yb - y0, xa - x0:xb - x0].astype(np.float32) * (strength / 255.0)
-    img[ya:yb, xa:xb] *= (1.0 - a)[..., None]
+    im, pa = ov
+    a = alpha[pa].astype(np.float32) * (strength / 255.0)
+    img[im] *= (1.0 - a)[..., None]
 
 
 # --------------------------------------------------------------------------------------------
