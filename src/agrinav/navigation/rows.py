@@ -816,11 +816,16 @@ def detect_rows_from_points(
     if not fin.all():
         n_invalid_beams += int((~fin).sum())
         pts = pts[fin]
-    x, y = pts[:, 0], pts[:, 1]
-    win = (x >= params.min_forward_m) & (x <= params.max_forward_m) & (np.hypot(x, y) <= params.max_range_m)
-    det = _detect_core(np.ascontiguousarray(pts[win]), params, prior, n_invalid_beams)
+    det = _detect_core(np.ascontiguousarray(pts[_window(pts, params)]), params, prior, n_invalid_beams)
     det.points = pts
     return det
+
+
+def _window(pts: np.ndarray, params: RowDetectorParams) -> np.ndarray:
+    """Mask of the finite points within ``max_range_m`` and the forward window used for the fit."""
+    x, y = pts[:, 0], pts[:, 1]
+    with np.errstate(over="ignore"):  # absurd ranges overflow to inf, which the window drops
+        return (x >= params.min_forward_m) & (x <= params.max_forward_m) & (x * x + y * y <= params.max_range_m**2)
 
 
 def detect_rows(
@@ -842,7 +847,9 @@ def detect_rows(
     xy, n_bad = scan_to_points(ranges, angle_min, angle_increment, range_min, range_max)
     if xy.shape[0] == 0:
         return _empty(n_bad, reason="no valid beams in scan")
-    return detect_rows_from_points(xy, params, prior, n_invalid_beams=n_bad)
+    det = _detect_core(xy[_window(xy, params)], params, prior, n_bad)  # xy is finite by construction
+    det.points = xy
+    return det
 
 
 def detect_rows_from_scan(
