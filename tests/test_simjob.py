@@ -42,25 +42,54 @@ def test_metrics_keys_and_relaxed_bounds(short_run):
 def test_outputs_written(short_run):
     _res, out = short_run
     for name in ("report.html", "metrics.json", "series.npz", "scenario.yaml", "position.png", "gnss_status.png",
-                 "crop_rows.png", "centerline.png", "controller.png", "field_map.png"):
+                 "crop_rows.png", "centerline.png", "controller.png", "field_map.png", "spray_map.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     html = (out / "report.html").read_text()
     assert "drift_at_outage_end_m" in html and "2.46" in html  # our number beside the spec's
+
+
+def test_spraying_path_runs_in_the_main_job(short_run):
+    res, _ = short_run
+    sp = res.metrics["spray"]
+    assert sp["enabled"] and sp["model"] == "bundled"
+    assert sp["frames"] == 50 and sp["frames_used"] == 50  # 2 Hz for 25 s, none dropped
+    assert sp["commands"] == 500 and sum(sp["reasons"].values()) == pytest.approx(1.0)
+    assert sp["rice_plants_seen"] > 50 and sp["weeds_seen"] > 3
+    assert sp["rice_plants_sprayed"] == 0  # the veto, with the real detector on rendered frames
+
+
+def test_oracle_detector_sprays_weeds_and_never_rice():
+    # true boxes as detections: every weed clear of rice is sprayable, rice never is
+    sc = load_scenario("spec", ["duration_s=30", "gnss.outages=[]", "seed=2", "detection.model=oracle",
+                                "field.weed_density_per_m2=4"])
+    sp = run_scenario(sc, None, report=False).metrics["spray"]
+    assert sp["rice_plants_sprayed"] == 0
+    assert sp["weeds_under_boom"] >= 6 and sp["weeds_sprayed"] >= 3
+    assert 0.0 < sp["sprayed_fraction"] < 0.2  # spot spraying, not broadcast
+
+
+def test_blind_spraying_path_sprays_nothing():
+    sc = load_scenario("spec", ["duration_s=12", "gnss.outages=[]", "detection.model=oracle",
+                                "camera_sim.rate_hz=0.05"])  # one frame at 13 ms, then nothing
+    sp = run_scenario(sc, None, report=False).metrics["spray"]
+    assert sp["frames"] == 1 and sp["sprayed_fraction"] == 0.0
+    assert sp["reasons"].get("closed: perception stale", 0) > 0.8
 
 
 def test_deterministic_for_a_seed():
     sc = load_scenario("spec", ["duration_s=6", "gnss.outages=[]", "seed=4"])
     a = run_scenario(sc, None, report=False).metrics
     b = run_scenario(load_scenario("spec", ["duration_s=6", "gnss.outages=[]", "seed=4"]), None, report=False).metrics
-    for g in ("localization", "rows", "control"):
+    for g in ("localization", "rows", "control", "spray"):
         for k, v in a[g].items():
-            if isinstance(v, float) and math.isfinite(v):
+            if isinstance(v, float) and math.isfinite(v) and not k.startswith("detector_ms"):  # wall-clock times
                 assert b[g][k] == v, (g, k)
 
 
 def test_lost_rows_stop_the_tractor():
     # rows end 6 m into the run: past their end the rows are lost and the tractor must stop
-    sc = load_scenario("spec", ["duration_s=40", "gnss.outages=[]", "field.row_length_m=8", "field.row_start_m=-2"])
+    sc = load_scenario("spec", ["duration_s=40", "gnss.outages=[]", "field.row_length_m=8", "field.row_start_m=-2",
+                                "detection.enabled=false"])
     res = run_scenario(sc, None, report=False)
     s = res.series
     assert "stop: rows lost" in res.metrics["safety"]["stop_reasons"]
@@ -72,7 +101,7 @@ def test_lost_rows_stop_the_tractor():
 def test_record_bag_of_a_run(tmp_path):
     from agrinav.runtime.bag import BagPlayer
 
-    sc = load_scenario("spec", ["duration_s=3", "gnss.outages=[]"])
+    sc = load_scenario("spec", ["duration_s=3", "gnss.outages=[]", "detection.enabled=false"])
     res = run_scenario(sc, tmp_path, report=False, record_bag=True)
     player = BagPlayer([tmp_path / "bag"])
     try:

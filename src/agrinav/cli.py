@@ -4,7 +4,7 @@
     agrinav scenarios                                                     list shipped scenarios
     agrinav config [--scenario NAME] [--set ...]                          print the resolved scenario
     agrinav replay BAG [--mask-fix A:B] [--out DIR]                        replay a recorded bag through the EKF
-    agrinav bench nav|rows|ekf|lidar|detection|all [--out docs]            benchmarks -> docs/
+    agrinav bench nav|rows|ekf|lidar|detection|spray|all [--out docs]            benchmarks -> docs/
     agrinav train | eval | detect | export                                detection (see each --help)
 """
 
@@ -118,7 +118,7 @@ def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="run benchmarks and write their results into docs/",
                        description="Benchmarks (speed and accuracy targets). Results go to --out "
                        "(default docs/) as JSON and Markdown, with the machine noted.")
-    p.add_argument("what", choices=["nav", "rows", "ekf", "lidar", "detection", "all"], help="which benchmark")
+    p.add_argument("what", choices=["nav", "rows", "ekf", "lidar", "detection", "spray", "all"], help="which benchmark")
     p.add_argument("--out", default="docs", help="directory for the results (default: docs)")
     p.add_argument("--seeds", type=int, default=20, help="seeds per navigation scenario (default 20)")
     p.add_argument("--nees-seeds", type=int, default=50, help="seeds for the NEES consistency run (default 50)")

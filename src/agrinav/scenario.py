@@ -17,11 +17,15 @@ from pathlib import Path
 
 from agrinav import config
 from agrinav.config import ConfigError, check
+from agrinav.fusion.camera import CameraParams
 from agrinav.navigation.control import ControllerParams
 from agrinav.navigation.gnss import GnssMonitorParams
 from agrinav.navigation.localization import LocalizationParams
 from agrinav.navigation.row_tracker import RowTrackerParams
 from agrinav.navigation.rows import RowDetectorParams
+from agrinav.nodes.spray import SprayNodeParams
+from agrinav.nodes.weed_detection import WeedDetectionParams
+from agrinav.sim.camera import CameraSensorParams
 from agrinav.sim.field import FieldParams
 from agrinav.sim.sensors import GnssParams, ImuParams, LidarParams, OdomParams
 from agrinav.sim.vehicle import VehicleParams
@@ -47,6 +51,11 @@ class Scenario:
     localization: LocalizationParams = _field(default_factory=lambda: LocalizationParams(estimate_odom_scale=True))
     gnss_monitor: GnssMonitorParams = _field(default_factory=GnssMonitorParams)
     control: ControllerParams = _field(default_factory=ControllerParams)
+    # the spraying path: camera (calibration shared by the simulated camera and the boom), detector, boom
+    camera: CameraParams = _field(default_factory=CameraParams)
+    camera_sim: CameraSensorParams = _field(default_factory=CameraSensorParams)
+    detection: WeedDetectionParams = _field(default_factory=WeedDetectionParams)
+    spray: SprayNodeParams = _field(default_factory=SprayNodeParams)
 
     def validate(self) -> None:
         check(math.isfinite(self.duration_s) and self.duration_s > 0, "duration_s", "must be > 0")

@@ -41,6 +41,8 @@ SPEC_TABLE = [
     ("gnss.outage_detected_s", "~17 s (outage at 15 s)", "<= 17 s", 17.0),
     ("gnss.reacquired_s", "~35 s", "<= 36 s", 36.0),
     ("timing.real_time_factor", "not reported (ROS Noetic, real time)", ">= 50x", 50.0),
+    ("spray.rice_plants_sprayed", "not measured (hardcoded rice veto)", "0", 0.0),
+    ("spray.weed_hit_rate", "not measured", "", None),
 ]
 
 
@@ -105,6 +107,12 @@ class Recorder:
                      "cl.heading_error": msg.heading_error, "cl.row_width": msg.row_width,
                      "cl.valid": int(msg.valid)})
 
+    def tap_spray(self) -> None:
+        self.ex.tap(topics.SPRAY_COMMAND, self.on_spray)
+
+    def on_spray(self, msg) -> None:
+        self._add(**{"spray.t": msg.header.stamp, "spray.open": [float(o) for o in msg.nozzle_open]})
+
     def on_cmd(self, msg) -> None:
         self._add(**{"cmd.t": self.ex.now(), "cmd.v": msg.linear.x, "cmd.w": msg.angular.z})
 
@@ -161,6 +169,21 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
     rec = Recorder(ex, world)
     for n in (sim, rows, loc, ctl):
         ex.add_node(n)
+    cam_node = det_node = spray_node = None
+    if sc.detection.enabled:  # the spraying path: simulated camera -> detector -> boom (rice veto last)
+        from agrinav.nodes.spray import SprayNode
+        from agrinav.nodes.weed_detection import WeedDetectionNode
+        from agrinav.sim.camera import CameraSensor, SimCameraNode
+
+        cam_node = SimCameraNode(world, CameraSensor(world.field, sc.camera, sc.camera_sim, seed=sc.seed))
+        if sc.detection.model == "oracle":  # the camera's true boxes, score 1: isolates geometry from detection
+            det_node = WeedDetectionNode(lambda image: cam_node.last_truth_detections())
+        else:
+            det_node = WeedDetectionNode.from_params(sc.detection)
+        spray_node = SprayNode(sc.spray, sc.camera)
+        for n in (cam_node, det_node, spray_node):
+            ex.add_node(n)
+        rec.tap_spray()
     recorder = None
     if record_bag:
         if out_dir is None:
@@ -214,6 +237,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
             "machine": machine_description(),
         },
         "safety": {"stop_reasons": dict(ctl.stop_reasons)},
+        "spray": _spray_metrics(sc, series, cam_node, det_node, spray_node),
         "messages": dict(ex.message_counts),
         "agrinav_version": __version__,
     }
@@ -221,6 +245,29 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
     if out_dir is not None:
         write_outputs(result, sc, report=report, command=command)
     return result
+
+
+def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -> dict:
+    """The spraying path's metrics (report.spray), or {"enabled": False} when it did not run."""
+    if cam_node is None:
+        return {"enabled": False}
+    from agrinav.report.spray import plant_footprints, spray_metrics
+
+    fps = plant_footprints(cam_node.truth, sc.camera, series["pose.t"], series["truth.x"], series["truth.y"],
+                           series["truth.yaw"])
+    series["plant.id"] = np.array(sorted(fps), float)
+    series["plant.label"] = np.array([fps[i][0] for i in sorted(fps)], float)
+    series["plant.quad"] = np.array([fps[i][1] for i in sorted(fps)], float).reshape(-1, 4, 2)
+    m = spray_metrics(series, fps, sc.spray.boom)
+    total = max(1, sum(spray_node.reason_counts.values()))
+    lat = det_node.latency_ms
+    m.update({"enabled": True, "model": sc.detection.model, "frames": cam_node.frame,
+              "frames_used": spray_node.frames_used, "frames_dropped": dict(spray_node.frames_dropped),
+              "images_rejected": dict(det_node.rejected), "map_clears": spray_node.map_clears,
+              "reasons": {k: v / total for k, v in sorted(spray_node.reason_counts.items())},
+              "detector_ms_median": float(np.median(lat)) if lat else math.nan,
+              "detector_ms_p95": float(np.percentile(lat, 95)) if lat else math.nan})
+    return m
 
 
 def spec_rows(metrics: dict) -> list[dict]:

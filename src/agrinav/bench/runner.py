@@ -8,6 +8,8 @@
 - ``ekf``: our CVTR EKF against filterpy's ExtendedKalmanFilter (same model, same data).
 - ``lidar``: LiDAR odometry ground-speed error against the simulator's truth (seeds x slip x curvature).
 - ``detection``: the bundled detector (see agrinav.perception.bench).
+- ``spray``: detector + discrimination + rice veto on synthetic frames: rice plants sprayed, weeds hit
+  (see agrinav.bench.spray).
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def _run_one(args: tuple[str, int]) -> dict:
 
     logging.disable(logging.WARNING)  # hundreds of runs: keep stderr to the progress bar
     name, seed = args
-    sc = load_scenario(name, [f"seed={seed}"])
+    # navigation only: the spraying path (camera rendering + CNN) has its own benchmark (bench spray)
+    sc = load_scenario(name, [f"seed={seed}", "detection.enabled=false"])
     res = run_scenario(sc, out_dir=None, report=False)
     out = {k: _get(res.metrics, k) for k in NAV_COLUMNS}
     out["localization.drift_at_each_outage_end_m"] = res.metrics["localization"]["drift_at_each_outage_end_m"]
@@ -235,5 +238,11 @@ def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50,
         from agrinav.perception import bench as pbench
 
         pbench.bench_detection(out_dir=out)
+    if what in ("spray", "all"):
+        from agrinav.bench import spray as bspray
+
+        r = bspray.bench_spray(dataset="synthetic:999:20" if quick else "synthetic:999:200")
+        bspray.write(r, out)
+        print(bspray.spray_markdown(r))
     print(f"results written to {out}/")
     return 0

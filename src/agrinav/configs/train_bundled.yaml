@@ -11,7 +11,7 @@ model:
   input_size: 512
   options:
     channels: [16, 32, 64, 128, 256]
-    convs_per_stage: 1
+    convs_per_stage: [1, 2, 2, 2, 1]
     separable: false
     fpn_channels: 64
     head_channels: 64
@@ -20,8 +20,8 @@ model:
     head_separable: true
     anchor_base_scale: 3.0
 data:
-  train: ["synthetic:0:1000", "cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
-  train_weights: [1.0, 8.0]      # a CWFID image is drawn 8x as often as a synthetic one (~27 % of draws)
+  train: ["synthetic:0:3000", "cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
+  train_weights: [1.0, 16.0]     # a CWFID image is drawn 16x as often as a synthetic one (~19 % of draws)
   cache_max_side: 768            # decode CWFID's 1296 x 966 PNGs once, keep them at 768 px
   val_fraction: 0.1
   weed_oversample: 5.0
@@ -38,9 +38,9 @@ schedule:
 early_stop:
   patience: 0
 eval:
-  every: 2
+  every: 3
   select: val_map50
-epochs: 14
+epochs: 28
 batch_size: 8
 seed: 0
-threads: 1   # one thread: with other work on the 2 cores, 2 OpenMP threads ran 4x slower
+threads: 2   # both cores (an otherwise idle machine; with other work on them, 1 thread is faster)

@@ -13,6 +13,7 @@ TOPICS: dict[str, type] = {
     "/crop_row_state": t.CropRowState,
     "/row_centerline": t.RowCenterline,
     "/localization/pose": t.PoseWithCovarianceStamped,
+    "/odometry/local": t.Odometry,
     "/gnss/status": t.GnssStatus,
     "/cmd_vel": t.Twist,
     "/weeddet/detections": t.Detection2DArray,
@@ -28,8 +29,11 @@ FIX = "/fix"
 CROP_ROW_STATE = "/crop_row_state"
 ROW_CENTERLINE = "/row_centerline"
 LOCALIZATION_POSE = "/localization/pose"
+LOCAL_ODOM = "/odometry/local"  # continuous pose in "odom" (REP-105): the EKF's ground twist integrated
 GNSS_STATUS = "/gnss/status"
 CMD_VEL = "/cmd_vel"
+CAMERA_IMAGE = "/camera/image"
+CAMERA_INFO = "/camera/camera_info"
 DETECTIONS = "/weeddet/detections"
 SPRAY_COMMAND = "/spray/command"
 GROUND_TRUTH = "/ground_truth/pose"

@@ -4,7 +4,10 @@ Subscribes ``/imu`` (absolute yaw + yaw rate), ``/odom`` (body twist), ``/odom/l
 ground speed from LiDAR odometry, slip-free; ``localization.use_ground_speed``) and ``/fix`` (NavSatFix,
 converted to the local ENU "map" frame about ``frame``'s datum); publishes
 ``/localization/pose`` (PoseWithCovarianceStamped in ``map``) after every IMU sample and
-``/gnss/status`` at ``status_rate_hz`` and on every change. Every input is validated here and in the
+``/gnss/status`` at ``status_rate_hz`` and on every change, and ``/odometry/local`` (Odometry in
+``odom``, REP-105): the EKF's ground twist integrated from the origin, continuous by construction -
+no GNSS correction ever makes it jump, so it is the frame for short-range work such as placing a
+spray target seen a few seconds earlier. Every input is validated here and in the
 cores: a NaN, an absurd covariance or a stamp going backwards is rejected with a log line and
 leaves the filter untouched.
 """
@@ -30,6 +33,8 @@ class LocalizationNode(Node):
         self.frame = frame  # None: the datum is the first valid fix
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE)
         self.pub_status = self.create_publisher(GnssStatus, topics.GNSS_STATUS)
+        self.pub_local = self.create_publisher(Odometry, topics.LOCAL_ODOM)
+        self._local: list[float] | None = None  # [t, x, y] of the odom-frame pose
         self.create_subscription(Imu, topics.IMU, self.on_imu)
         self.create_subscription(Odometry, topics.ODOM, self.on_odom)
         self.create_subscription(Odometry, topics.LIDAR_ODOM, self.on_ground_speed)
@@ -87,6 +92,26 @@ class LocalizationNode(Node):
             self.logger.info("fix at t=%.3f not fused: %s", t, res.reason)
 
     # -- outputs
+    def _publish_local(self, t: float, yaw: float) -> None:
+        """Integrate the ground twist into the odom-frame pose (midpoint yaw) and publish it."""
+        tw, _ = self.ekf.ground_twist()
+        if not (math.isfinite(yaw) and all(math.isfinite(float(v)) for v in tw)):
+            return  # a broken state publishes nothing: consumers go stale and stop
+        if self._local is None:
+            self._local = [t, 0.0, 0.0, yaw]
+        t0, lx, ly, yaw0 = self._local
+        dt = t - t0
+        if dt > 0:
+            ym = yaw0 + 0.5 * math.atan2(math.sin(yaw - yaw0), math.cos(yaw - yaw0))
+            c, s = math.cos(ym), math.sin(ym)
+            self._local = [t, lx + (c * tw[0] - s * tw[1]) * dt, ly + (s * tw[0] + c * tw[1]) * dt, yaw]
+        out = Odometry(header=Header(t, "odom"), child_frame_id="base_link")
+        out.pose.pose.position.x, out.pose.pose.position.y = self._local[1], self._local[2]
+        out.pose.pose.orientation = quaternion_from_yaw(yaw)
+        out.twist.twist.linear.x, out.twist.twist.linear.y = float(tw[0]), float(tw[1])
+        out.twist.twist.angular.z = float(tw[2])
+        self.pub_local.publish(out)
+
     def _publish(self, t: float) -> None:
         ekf = self.ekf
         if ekf.t is None:
@@ -98,6 +123,7 @@ class LocalizationNode(Node):
         p.orientation = quaternion_from_yaw(float(x[2]))
         msg.pose.covariance = ekf.pose_covariance_ros()
         self.pub_pose.publish(msg)
+        self._publish_local(ekf.t, float(x[2]))
         status = self.bridge.status
         if t - self._last_status_t >= self._status_period - 1e-9 or status != self._last_status:
             self._last_status_t = t

@@ -88,16 +88,20 @@ class LoadedDetector:
         if self.session is None:
             self.model.eval()
             with torch.no_grad():
-                return self.model(images.to(self.device or "cpu"))
+                return self.model(images.to(self.device or "cpu", memory_format=torch.channels_last))
         res = self.session.run(None, {self.session.get_inputs()[0].name: images.cpu().numpy().astype(np.float32)})
         return {k: torch.from_numpy(np.asarray(v)) for k, v in zip(self.output_names, res)}
 
-    def batch_predictor(self, score_threshold: float | None = None, max_detections: int = 100,
+    def batch_predictor(self, score_threshold: float | dict | None = None, max_detections: int = 100,
                         nms_iou: float = 0.45):
-        """Callable images -> postprocessed detections (input pixels); a single ``score_threshold`` or the
-        deployment thresholds (rice 0.25, weed 0.15) when None."""
-        thr = ({1: score_threshold, 2: score_threshold} if score_threshold is not None
-               else {int(k): float(v) for k, v in self.meta.get("score_thresholds", {"1": 0.25, "2": 0.15}).items()})
+        """Callable images -> postprocessed detections (input pixels); ``score_threshold``: one value for
+        both classes, a {label: threshold} dict, or None for the deployment thresholds (rice 0.25, weed 0.15)."""
+        if isinstance(score_threshold, dict):
+            thr = {int(k): float(v) for k, v in score_threshold.items()}
+        elif score_threshold is not None:
+            thr = {1: score_threshold, 2: score_threshold}
+        else:
+            thr = {int(k): float(v) for k, v in self.meta.get("score_thresholds", {"1": 0.25, "2": 0.15}).items()}
 
         def run(images):
             import torch
@@ -124,7 +128,8 @@ class LoadedDetector:
             cache[key] = {k: v for k, v in ref.items() if k not in self.output_names}
         return cache[key]
 
-    def predict(self, image: np.ndarray, score_threshold: float | None = None, max_detections: int = 100) -> dict:
+    def predict(self, image: np.ndarray, score_threshold: float | dict | None = None,
+                max_detections: int = 100) -> dict:
         """Detections of one HxWx3 uint8 RGB image in its own pixels (numpy arrays)."""
         import torch
 
@@ -185,7 +190,8 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
             raise DetectError(f"{spec_s}: not a model file saved by agrinav ({type(first).__name__}: {first})") from None
     meta = dict(meta or {})
     size = _size(meta.get("input_size") or getattr(model, "config", {}).get("input_size", 512))
-    model.to(dev).eval()
+    # NHWC weights and inputs: about 1.4-1.7x faster convolutions on CPU (same numbers to float rounding)
+    model.to(dev, memory_format=torch.channels_last).eval()
     return LoadedDetector(model=model, meta=meta, input_size=size, source=spec_s, device=dev)
 
 

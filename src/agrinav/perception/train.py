@@ -218,6 +218,7 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     threads: int = 0  # torch / OpenCV CPU threads (0 = leave the defaults; 1 is fastest on a shared 2-core CPU)
     max_iters_per_epoch: int = 0  # cap on steps per epoch (0 = a full epoch); for smoke tests
+    channels_last: bool = True  # NHWC memory format for model and batches (convs ~1.4x faster on CPU, docs/MODEL_CARD.md)
     progress: bool = True  # tqdm progress bars on stderr
 
     def validate(self) -> None:
@@ -648,7 +649,14 @@ def weights_meta(cfg: TrainConfig, input_size: int, extra: dict | None = None) -
 # ------------------------------------------------------------------------------------------ loop
 
 
-def _epoch_loss(model, view, indices, batch_size, device, num_workers) -> dict[str, float]:
+def _to_device(images, device, channels_last: bool):
+    """A batch on ``device``, in NHWC memory order when ``channels_last``."""
+    import torch
+
+    return images.to(device, memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+
+
+def _epoch_loss(model, view, indices, batch_size, device, num_workers, channels_last: bool = False) -> dict[str, float]:
     """Mean loss components over ``indices`` with the model in eval mode (no gradient)."""
     import torch
 
@@ -657,7 +665,7 @@ def _epoch_loss(model, view, indices, batch_size, device, num_workers) -> dict[s
     n = 0
     with torch.no_grad():
         for images, targets in _loader(view, indices, batch_size, num_workers):
-            out = model(images.to(device))
+            out = model(_to_device(images, device, channels_last))
             losses = model.loss(out, _targets_to(targets, device))
             b = images.shape[0]
             for k, v in losses.items():
@@ -777,6 +785,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     draws = min(n_train, iters * batch)
 
     model = build_from_config(cfg, size).to(dev)
+    if cfg.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     opt = make_optimizer(model.parameters(), cfg.optim)
     sched = make_scheduler(opt, cfg.schedule, cfg.epochs, iters)
     history: list[dict] = []
@@ -828,7 +838,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         for it, (images, targets) in enumerate(bar):
             if it >= iters:
                 break
-            outputs = model(images.to(dev))
+            outputs = model(_to_device(images, dev, cfg.channels_last))
             losses = model.loss(outputs, _targets_to(targets, dev))
             loss = losses["loss"]
             opt.zero_grad(set_to_none=True)
@@ -861,7 +871,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         last = epoch + 1 == cfg.epochs or (stop_after_epoch is not None and epoch + 1 >= stop_after_epoch)
         row["val_loss"] = row["val_ap50"] = row["val_ap"] = None
         if val_view is not None and ((epoch + 1) % cfg.eval.every == 0 or last):
-            vl = _epoch_loss(model, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers)
+            vl = _epoch_loss(model, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers,
+                             cfg.channels_last)
             row["val_loss"] = vl.get("loss")
             if cfg.eval.map:
                 m, _ = evaluate_model(model, prepared.val_sets, size=tsize, device=dev, batch_size=batch,

@@ -48,6 +48,7 @@ FIGURE_NAMES: tuple[str, ...] = (
     "centerline",
     "controller",
     "field_map",
+    "spray_map",
 )
 
 DPI = 110  # dots per inch of every PNG
@@ -572,6 +573,59 @@ def fig_field_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     return fig
 
 
+def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Figure:
+    """Top-down spray map: plant footprints (rice / weeds, sprayed ones filled) and the opened patches."""
+    from matplotlib.collections import PolyCollection
+
+    from agrinav.spray.boom import BoomParams, nozzle_footprints
+    from agrinav.spray.geometry import overlaps, transform
+
+    quads = np.asarray(series.get("plant.quad", np.zeros((0, 4, 2))), float).reshape(-1, 4, 2)
+    labels = np.asarray(series.get("plant.label", np.zeros(0)), float)
+    if len(quads) == 0 or len(labels) != len(quads):
+        raise MissingSeries("no plant footprints (the spraying path did not run)")
+    st = _get(series, "spray.t")
+    opened = np.asarray(series.get("spray.open", np.zeros((0, 1))), float).reshape(len(st), -1) > 0.5
+    p = _group(series, "pose", ("x",))
+    tx = _optional(series, "truth.x", p["t"].size)
+    ty = _optional(series, "truth.y", p["t"].size)
+    tyaw = _optional(series, "truth.yaw", p["t"].size)
+    if tx is None or ty is None or tyaw is None:
+        raise MissingSeries("truth pose")
+    bp = dict(scenario.get("spray", {}).get("boom", {})) if isinstance(scenario.get("spray"), Mapping) else {}
+    boom = BoomParams(**{k: v for k, v in bp.items() if k in BoomParams.__dataclass_fields__})
+    ti, ki = np.nonzero(opened)
+    yaw_u = np.unwrap(tyaw)
+    px, py, pyaw = (np.interp(st[ti], p["t"], v) for v in (tx, ty, yaw_u))
+    patches = transform(nozzle_footprints(boom)[ki], px[:, None], py[:, None], pyaw[:, None]) if len(ti) else \
+        np.zeros((0, 4, 2))
+    hit = overlaps(quads, patches).any(axis=1) if len(patches) else np.zeros(len(quads), bool)
+    rice, weed = labels == 1, labels == 2
+    fig = Figure(figsize=(11.0, 4.8), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for m, colour, label in ((rice & ~hit, CROP_COLOUR, "rice footprint"), (rice & hit, "#ff00ff", "rice SPRAYED"),
+                             (weed & ~hit, WEED_COLOUR, "weed, not sprayed"), (weed & hit, WEED_COLOUR, "weed, sprayed")):
+        if m.any():
+            ax.add_collection(PolyCollection(quads[m], closed=True, facecolors=colour if (m & hit).any() else "none",
+                                             edgecolors=colour, alpha=0.55 if (m & hit).any() else 0.8, lw=0.8,
+                                             label=f"{label} ({int(m.sum())})"))
+    if len(patches):
+        ax.add_collection(PolyCollection(patches, closed=True, facecolors="#1f77b4", edgecolors="none", alpha=0.25,
+                                         label="sprayed ground"))
+    ax.plot(tx, ty, color=TRUTH_COLOUR, lw=1.0, label="true path (base_link)")
+    ax.set_xlim(float(np.min(quads[..., 0])) - 0.3, float(np.max(quads[..., 0])) + 0.3)
+    ax.set_ylim(float(np.min(quads[..., 1])) - 0.3, float(np.max(quads[..., 1])) + 0.3)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (east) [m]")
+    ax.set_ylabel("y (north) [m]")
+    ax.grid(True, alpha=0.3, lw=0.6)
+    ax.set_title(_title(scenario, f"Spray map: {int((rice & hit).sum())} rice plants sprayed, "
+                                  f"{int((weed & hit).sum())} of {int(weed.sum())} weeds seen sprayed"))
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9, ncol=3)
+    return fig
+
+
 def save_png(fig: Figure, path: str | Path, dpi: int = DPI) -> Path:
     """Render ``fig`` with Agg and write it as a 256-colour palette PNG (3-4x smaller than RGBA, same look).
 
@@ -594,6 +648,7 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, Any]], Figure]] = {
     "centerline": fig_centerline,
     "controller": fig_controller,
     "field_map": fig_field_map,
+    "spray_map": fig_spray_map,
 }
 
 

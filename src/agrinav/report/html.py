@@ -30,7 +30,8 @@ logger = logging.getLogger("agrinav.report.html")
 
 #: Figure names in report order (same as agrinav.report.figures.FIGURE_NAMES; kept here so the
 #: report does not import matplotlib).
-REPORT_FIGURES: tuple[str, ...] = ("position", "gnss_status", "crop_rows", "centerline", "controller", "field_map")
+REPORT_FIGURES: tuple[str, ...] = ("position", "gnss_status", "crop_rows", "centerline", "controller", "field_map",
+                                   "spray_map")
 
 FIGURE_CAPTIONS: dict[str, str] = {
     "position": (
@@ -61,6 +62,11 @@ FIGURE_CAPTIONS: dict[str, str] = {
         "Top-down field map (map frame, x east, y north): rice plants (green) and weeds (brown), marker size by "
         "plant height, true path (black), EKF estimate (dashed blue), GNSS fixes and the path segment during the "
         "GNSS outage (red). Top: whole field; bottom: zoom on the dashed box."
+    ),
+    "spray_map": (
+        "The spraying path against ground truth: every plant the camera saw, as its true box projected onto the "
+        "ground (rice green, weeds brown; filled = touched by spray; magenta = rice sprayed, which must never "
+        "happen), and the ground the open nozzles covered (blue), placed with the true pose."
     ),
 }
 

@@ -760,19 +760,41 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
     mode = LIGHTING[int(rng.choice(len(LIGHTING), p=lp / lp.sum()))]
     pal = _Palette(rng)
     plants, rows_px, yaw, row_info = _place_plants(rng, cam, gr, p)
+    out, boxes, labels, kinds, bg_info, clutter, _ = render_scene(rng, cam, gr, plants, v, flooded, stage, mode, pal, p,
+                                                               yaw)
+    meta = {
+        "source": "synthetic", "seed": int(seed), "index": int(index), "crop": "rice", "growth_stage": stage,
+        "view": v, "camera_height_m": round(cam.h, 3), "camera_angle_deg": round(cam.pitch_deg, 2),
+        "camera_hfov_deg": round(math.degrees(2 * math.atan(cam.W / 2 / cam.F)), 2), "lighting": mode,
+        **bg_info, **clutter, **row_info, "rows_px": rows_px, "box_kinds": kinds,
+    }
+    return Sample(image_id=f"synth_{seed}_{index:05d}", path=None, image=out, width=size, height=size,
+                  boxes=np.asarray(boxes, np.float32).reshape(-1, 4), labels=np.asarray(labels, np.int64),
+                  meta=meta)
+
+
+def render_scene(rng, cam: PinholeCamera, gr: "_Ground", plants: list, view: str, flooded: bool, stage: str,
+                 mode: str, pal: "_Palette", p: SyntheticPaddyParams, yaw: float = 0.0, plant_rngs=None):
+    """Draw a scene: background, clutter, ``plants`` [(kind, base_world)], lighting and camera effects.
+
+    ``plant_rngs`` (one Generator per plant) draws each plant's shape from its own stream, so that a
+    plant looks the same in every frame of a moving camera; None draws every shape from ``rng``.
+    Returns (image, boxes, labels, kinds, background info, clutter info, indices of the drawn plants).
+    """
+    v = view
     img, bg_info = _background(rng, cam, gr, flooded, yaw)
     clutter = _clutter(rng, img, cam, gr, flooded, p, pal)
     sunny = mode in ("sunny", "low_sun")
     sun_az = rng.uniform(0, 2 * np.pi)
     sun_len = rng.uniform(0.15, 0.4) * (2.5 if mode == "low_sun" else 1.0)
     # painter's order: far to near (oblique); random for the top view
-    H = W = size
+    H, W = cam.H, cam.W
     if plants:
         buv, bz = cam.project(np.stack([b for _, b in plants]))
     else:
         buv, bz = np.zeros((0, 2)), np.zeros(0)
     order = np.argsort(-bz, kind="stable") if v == "oblique" else rng.permutation(len(plants))
-    boxes, labels, kinds = [], [], []
+    boxes, labels, kinds, drawn = [], [], [], []
     for idx in order:
         kind, base = plants[int(idx)]
         if bz[idx] < 0.1:
@@ -784,7 +806,8 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
         if not (-reach <= buv[idx, 0] <= W + reach and -reach <= buv[idx, 1] <= H + reach):
             continue
         zc0 = bz[idx:idx + 1]
-        parts = _BUILDERS[kind](rng, pal, stage, p)
+        prng = rng if plant_rngs is None else plant_rngs[int(idx)]
+        parts = _BUILDERS[kind](prng, pal, stage, p)
         polys = _project_parts(cam, parts, base)
         r = _render(polys, W, H)
         if r is None:
@@ -809,19 +832,12 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
         boxes.append([bx1, by1, bx2, by2])
         labels.append(RICE if kind == "rice" else WEED)
         kinds.append(kind)
+        drawn.append(int(idx))
     if sunny and rng.random() < p.boom_shadow_p:
         _boom_shadow(rng, img, rng.uniform(0.3, 0.55))
     img = _lighting(rng, img, mode, p)
     out = _finish(rng, img, mode, p)
-    meta = {
-        "source": "synthetic", "seed": int(seed), "index": int(index), "crop": "rice", "growth_stage": stage,
-        "view": v, "camera_height_m": round(cam.h, 3), "camera_angle_deg": round(cam.pitch_deg, 2),
-        "camera_hfov_deg": round(math.degrees(2 * math.atan(cam.W / 2 / cam.F)), 2), "lighting": mode,
-        **bg_info, **clutter, **row_info, "rows_px": rows_px, "box_kinds": kinds,
-    }
-    return Sample(image_id=f"synth_{seed}_{index:05d}", path=None, image=out, width=size, height=size,
-                  boxes=np.asarray(boxes, np.float32).reshape(-1, 4), labels=np.asarray(labels, np.int64),
-                  meta=meta)
+    return out, boxes, labels, kinds, bg_info, clutter, drawn
 
 
 def _render_one(args) -> Sample:
@@ -889,3 +905,30 @@ def save_mosaic(dataset: DetectionDataset, path: str | Path, n: int = 12, cols: 
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(canvas).save(path)
     return path
+
+
+def render_view(rng, size: int, hfov_deg: float, height_m: float, pitch_deg: float, plants: list,
+                plant_rngs: list | None = None, flooded: bool = True, stage: str = "seedling",
+                lighting: str = "overcast", palette_seed: int | None = None,
+                params: SyntheticPaddyParams | None = None):
+    """The view of a given camera over given plants (for simulators): image, boxes, labels, drawn indices.
+
+    ``plants``: [(kind, X, Z)] with kind in KINDS and (X right, Z forward) the plant's base on the ground
+    in metres, relative to the point under the camera (the module's scene frame). ``plant_rngs``: one
+    Generator per plant, so each plant keeps its shape from frame to frame; ``palette_seed`` fixes the
+    plant colours of a whole run. Boxes are exact, as for the dataset images.
+    """
+    p = params or SyntheticPaddyParams()
+    check(stage in ("seedling", "tillering"), "growth_stage", "must be seedling or tillering")
+    check(lighting in LIGHTING, "lighting", f"must be one of {', '.join(LIGHTING)}")
+    bad = sorted({k for k, _, _ in plants} - set(KINDS))
+    check(not bad, "plants", f"unknown plant kind(s) {bad} (known: {', '.join(KINDS)})")
+    cam = PinholeCamera(size, size, hfov_deg, height_m, pitch_deg)
+    gr = _Ground(cam)
+    pal = _Palette(np.random.default_rng(palette_seed) if palette_seed is not None else rng)
+    scene = [(k, np.array([float(x), 0.0, float(z)])) for k, x, z in plants]
+    view = "top" if pitch_deg >= 80.0 else "oblique"
+    out, boxes, labels, _, _, _, drawn = render_scene(rng, cam, gr, scene, view, flooded, stage, lighting, pal, p,
+                                                      0.0, plant_rngs)
+    return (out, np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(labels, np.int64),
+            np.asarray(drawn, np.int64))

@@ -1,0 +1,155 @@
+"""``agrinav bench spray``: what the detector + discrimination + rice veto would spray, frame by frame.
+
+On synthetic paddy images, whose camera (height, pitch, field of view) is known, every ground cell
+the camera sees (``cell_m`` x ``cell_m``, one nozzle swath by one spray patch, within ``max_range_m``
+of the camera) is decided by :func:`~agrinav.spray.discrimination.spray_command` from the detector's
+boxes projected onto the ground. The ground truth's boxes, projected the same way, score it:
+
+- ``rice_plants_sprayed``: rice plants whose footprint touches an opened cell (the safety number; the
+  spec asks for "the acceptable false-spray-on-rice rate" and never states one),
+- ``weeds_hit``: weeds whose footprint touches an opened cell,
+- ``sprayed_fraction``: opened cells / seen cells (herbicide relative to broadcast spraying),
+- the same for the *oracle* (the ground-truth boxes as detections): the most the veto geometry allows.
+
+Swept: the detector's rice threshold (what the veto gets to see: 0.25 is the spec's deployment
+threshold), the weed gate (0.5 spec) and the veto margin.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+RICE_THRESHOLDS = (0.25, 0.1, 0.05)
+WEED_GATES = (0.15, 0.3, 0.5)
+MARGINS = (0.0, 0.05)
+
+
+def frame_camera(meta: dict, width: int, height: int):
+    """The GroundCamera of a synthetic image (camera at base_link's origin, ``meta`` from the generator)."""
+    from agrinav.fusion.camera import CameraParams, GroundCamera
+
+    return GroundCamera(CameraParams(width=width, height=height, hfov_deg=float(meta["camera_hfov_deg"]), x_m=0.0,
+                                     z_m=float(meta["camera_height_m"]), pitch_deg=float(meta["camera_angle_deg"])))
+
+
+def ground_cells(view: np.ndarray, cell_m: float, max_range_m: float) -> np.ndarray:
+    """(N, 4, 2) square cells of a grid (origin at 0, 0) that lie wholly inside ``view`` within range."""
+    from agrinav.spray import geometry
+
+    x0, x1 = max(0.0, view[:, 0].min()), min(max_range_m, view[:, 0].max())
+    y0, y1 = view[:, 1].min(), view[:, 1].max()
+    xs = np.arange(math.floor(x0 / cell_m), math.ceil(x1 / cell_m)) * cell_m
+    ys = np.arange(math.floor(y0 / cell_m), math.ceil(y1 / cell_m)) * cell_m
+    if len(xs) == 0 or len(ys) == 0:
+        return np.zeros((0, 4, 2))
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    cells = geometry.rectangles(gx.ravel(), gx.ravel() + cell_m, gy.ravel(), gy.ravel() + cell_m)
+    return cells[geometry.contains(view[None], cells)[0]]
+
+
+def _score(cells, opened, gt_fp, gt_labels) -> dict:
+    from agrinav.spray import geometry
+
+    hit = geometry.overlaps(gt_fp, cells[opened]).any(axis=1) if opened.any() and len(gt_fp) else \
+        np.zeros(len(gt_fp), bool)
+    return {"rice": int((gt_labels == 1).sum()), "rice_sprayed": int((hit & (gt_labels == 1)).sum()),
+            "weeds": int((gt_labels == 2).sum()), "weeds_hit": int((hit & (gt_labels == 2)).sum()),
+            "cells": int(len(cells)), "cells_sprayed": int(opened.sum()),
+            "frames_rice_sprayed": int((hit & (gt_labels == 1)).any())}
+
+
+def _add(acc: dict, d: dict) -> None:
+    for k, v in d.items():
+        acc[k] = acc.get(k, 0) + v
+
+
+def _rates(acc: dict, frames: int) -> dict:
+    return {"rice_plants": acc["rice"], "rice_plants_sprayed": acc["rice_sprayed"],
+            "rice_sprayed_rate": acc["rice_sprayed"] / max(1, acc["rice"]),
+            "weeds": acc["weeds"], "weeds_hit": acc["weeds_hit"], "weed_hit_rate": acc["weeds_hit"] / max(1, acc["weeds"]),
+            "sprayed_fraction": acc["cells_sprayed"] / max(1, acc["cells"]),
+            "frames": frames, "frames_with_rice_sprayed": acc["frames_rice_sprayed"]}
+
+
+def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell_m: float = 0.10,
+                max_range_m: float = 3.0, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    from agrinav.perception.detect import load_detector
+    from agrinav.perception.train import open_checked
+    from agrinav.simjob import machine_description
+    from agrinav.spray.discrimination import DiscriminationParams, GroundDetections, spray_command
+
+    ds, _ = open_checked(dataset, False, preflight=False, role="eval")
+    det = load_detector(model)
+    configs = list(itertools.product(RICE_THRESHOLDS, WEED_GATES, MARGINS))
+    accs = {c: {} for c in configs}
+    oracle = {m: {} for m in MARGINS}
+    frames = 0
+    for i in tqdm(range(len(ds.samples)), desc="spray bench", disable=not progress, leave=False):
+        s = ds.samples[i]
+        img = ds.load_image(i)
+        cam = frame_camera(s.meta, s.width, s.height)
+        view = cam.image_footprint()
+        if not np.isfinite(view).all():
+            continue
+        cells = ground_cells(view, cell_m, max_range_m)
+        if len(cells) == 0:
+            continue
+        frames += 1
+        gt_fp = cam.box_footprints(np.asarray(s.boxes, np.float64))
+        gt_labels = np.asarray(s.labels, np.int64)
+        pred = det.predict(img, score_threshold=0.01, max_detections=300)
+        p_fp = cam.box_footprints(pred["boxes"])
+        for m in MARGINS:
+            opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
+                                      DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
+            _add(oracle[m], _score(cells, opened, gt_fp, gt_labels))
+        for rice_thr, gate, m in configs:
+            keep = ((pred["labels"] == 1) & (pred["scores"] >= rice_thr)) | (pred["labels"] == 2)
+            g = GroundDetections(p_fp[keep], pred["labels"][keep], pred["scores"][keep])
+            opened, _ = spray_command(cells, view[None], g, DiscriminationParams(weed_gate=gate, rice_margin_m=m))
+            _add(accs[(rice_thr, gate, m)], _score(cells, opened, gt_fp, gt_labels))
+    rows = [{"rice_threshold": r, "weed_gate": g, "rice_margin_m": m, **_rates(accs[(r, g, m)], frames)}
+            for r, g, m in configs]
+    return {"machine": machine_description(), "model": model, "dataset": dataset, "cell_m": cell_m,
+            "max_range_m": max_range_m, "frames": frames, "rows": rows,
+            "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS]}
+
+
+def spray_markdown(r: dict) -> str:
+    def pct(v):
+        return f"{100 * v:.1f} %"
+
+    lines = ["# Spraying benchmark: detector + discrimination + rice veto", "",
+             f"Produced by `agrinav bench spray` on: {r['machine']}. Model `{r['model']}`, dataset "
+             f"`{r['dataset']}` ({r['frames']} frames), ground cells {r['cell_m']} m, range {r['max_range_m']} m. "
+             "Columns: see SPRAYING.md.", "",
+             "| detector rice threshold | weed gate | veto margin m | rice plants sprayed | weeds hit | area sprayed |"
+             " frames with rice sprayed |",
+             "|---|---|---|---|---|---|---|"]
+    for row in r["rows"]:
+        lines.append(f"| {row['rice_threshold']} | {row['weed_gate']} | {row['rice_margin_m']} | "
+                     f"{row['rice_plants_sprayed']} / {row['rice_plants']} ({pct(row['rice_sprayed_rate'])}) | "
+                     f"{row['weeds_hit']} / {row['weeds']} ({pct(row['weed_hit_rate'])}) | "
+                     f"{pct(row['sprayed_fraction'])} | {row['frames_with_rice_sprayed']} / {row['frames']} |")
+    lines += ["", "Oracle (ground-truth boxes as detections, gate 0.5):", "",
+              "| veto margin m | rice plants sprayed | weeds hit | area sprayed |", "|---|---|---|---|"]
+    for row in r["oracle"]:
+        lines.append(f"| {row['rice_margin_m']} | {row['rice_plants_sprayed']} / {row['rice_plants']} | "
+                     f"{row['weeds_hit']} / {row['weeds']} ({pct(row['weed_hit_rate'])}) | "
+                     f"{pct(row['sprayed_fraction'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(r: dict, out_dir: Path) -> None:
+    from agrinav.simjob import _json_safe
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "bench_spray.json").write_text(json.dumps(_json_safe(r), indent=1, default=str) + "\n")
+    (out_dir / "BENCH_SPRAY.md").write_text(spray_markdown(r))

@@ -1,0 +1,98 @@
+"""weed_detection node: /camera/image -> rice / weed boxes on /weeddet/detections.
+
+The detector is injected as ``predict(image HxWx3 uint8 RGB) -> {"boxes" (N, 4) xyxy px, "scores",
+"labels"}`` in the image's own pixels (``LoadedDetector.predict`` with its deployment thresholds, rice
+0.25 / weed 0.15), so the node needs no deep-learning import itself. The output's header is the
+image's header (stamp = time of exposure). A malformed image (wrong encoding, shape or size, a
+non-finite value in the output) produces no message at all: downstream, no message means no spray.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from agrinav.config import check
+from agrinav.msgs import BoundingBox2D, Detection2D, Detection2DArray, Image, ObjectHypothesisWithPose, topics
+from agrinav.runtime.node import Node
+
+Predict = Callable[[np.ndarray], dict]
+
+
+@dataclass
+class WeedDetectionParams:
+    """The detector the node runs and the scores it publishes at."""
+
+    enabled: bool = True  # run the camera -> detector -> spray boom path in the simulation
+    model: str = "bundled"  # "bundled", a .pt weights / checkpoint path, an .onnx file; "oracle" (simulation: true boxes)
+    rice_threshold: float = 0.05  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
+    weed_threshold: float = 0.15  # weed boxes at or above this are published (spec tau_weed 0.15)
+    max_detections: int = 300  # per image, after NMS
+
+    def validate(self) -> None:
+        check(0.0 <= self.rice_threshold <= 0.25, "rice_threshold",
+              "must be in [0, 0.25]: the rice veto may see more rice than the spec's tau_rice, never less")
+        check(0.0 <= self.weed_threshold <= 1.0, "weed_threshold", "must be in [0, 1]")
+        check(self.max_detections >= 1, "max_detections", "must be >= 1")
+
+
+def image_problem(msg: Image) -> str | None:
+    """Why an Image message cannot be run through the detector, or None."""
+    if msg.encoding != "rgb8":
+        return f"encoding {msg.encoding!r} (need rgb8)"
+    a = msg.data
+    if not isinstance(a, np.ndarray) or a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        return "data is not an HxWx3 uint8 array"
+    if a.shape[0] != msg.height or a.shape[1] != msg.width or a.shape[0] < 8 or a.shape[1] < 8:
+        return f"data shape {a.shape[:2]} does not match height x width {msg.height} x {msg.width} (or < 8 px)"
+    return None
+
+
+def to_detection_array(header, det: dict) -> Detection2DArray:
+    """Detector output -> Detection2DArray (class ids "1" rice / "2" weed; header = the image's)."""
+    out = Detection2DArray(header=header)
+    for box, score, label in zip(np.asarray(det["boxes"]).reshape(-1, 4), np.asarray(det["scores"]).reshape(-1),
+                                 np.asarray(det["labels"]).reshape(-1)):
+        out.detections.append(Detection2D(header=header, bbox=BoundingBox2D.from_xyxy(*map(float, box)),
+                                          results=[ObjectHypothesisWithPose(str(int(label)), float(score))]))
+    return out
+
+
+class WeedDetectionNode(Node):
+    def __init__(self, predict: Predict):
+        super().__init__("weed_detection")
+        self.predict = predict
+        self.pub = self.create_publisher(Detection2DArray, topics.DETECTIONS)
+        self.create_subscription(Image, topics.CAMERA_IMAGE, self.on_image)
+        self.latency_ms: list[float] = []
+        self.rejected: dict[str, int] = {}
+
+    @classmethod
+    def from_params(cls, params: WeedDetectionParams | None = None) -> "WeedDetectionNode":
+        """A node running the saved detector ``params.model`` at ``params``' thresholds."""
+        from agrinav.perception.detect import load_detector
+
+        p = params or WeedDetectionParams()
+        p.validate()
+        det = load_detector(p.model)
+        thr = {1: p.rice_threshold, 2: p.weed_threshold}
+        return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections))
+
+    def _reject(self, why: str, t) -> None:
+        self.rejected[why] = self.rejected.get(why, 0) + 1
+        self.logger.warning("image at t=%r not processed: %s", t, why)
+
+    def on_image(self, msg: Image) -> None:
+        why = image_problem(msg)
+        if why is not None:
+            return self._reject(why, msg.header.stamp)
+        t0 = time.perf_counter()
+        det = self.predict(msg.data)
+        self.latency_ms.append((time.perf_counter() - t0) * 1e3)
+        arrays = [np.asarray(det[k], dtype=np.float64) for k in ("boxes", "scores")]
+        if not all(np.isfinite(a).all() for a in arrays):
+            return self._reject("non-finite detector output", msg.header.stamp)
+        self.pub.publish(to_detection_array(msg.header, det))

@@ -1,0 +1,91 @@
+"""Spraying metrics of a simulated run, scored against the simulator's ground truth (docs/METRICS.md).
+
+A plant's ground footprint is its true image box (from the simulated camera) projected onto the
+ground with the camera's calibration and the TRUE pose at that frame, taken from the frame in which the
+plant's box centre was closest to the image centre (least perspective stretch). This is the same
+footprint definition the detector's boxes get on the way to the boom, and covers the leaves, not
+only the hill's base.
+
+At each /spray/command the nozzles' patches (``BoomParams`` geometry, no look-ahead) are placed with
+the TRUE pose; a plant is *sprayed* when its footprint touches an open patch.
+
+- ``rice_plants_sprayed`` (the safety number, target 0) / ``rice_plants_seen``,
+- ``weeds_under_boom``: weeds whose footprint centre passed within the boom's swath,
+  ``weeds_sprayed`` and ``weed_hit_rate`` = sprayed / under boom,
+- ``sprayed_fraction``: open nozzle-commands / all nozzle-commands while moving (herbicide relative to
+  spraying the whole swath), ``commands``, ``reasons`` (share of nozzle-commands per reason).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def plant_footprints(frames, camera, truth_t, truth_x, truth_y, truth_yaw):
+    """{plant id: (label, (4, 2) footprint in map)} from the simulated camera's per-frame truth.
+
+    ``frames``: [(t, boxes (N, 4), labels (N,), plant ids (N,))]; ``camera``: CameraParams.
+    """
+    from agrinav.fusion.camera import GroundCamera
+    from agrinav.spray.geometry import transform
+
+    cam = GroundCamera(camera)
+    best: dict[int, tuple[float, int, np.ndarray]] = {}
+    yaw_u = np.unwrap(truth_yaw)
+    for t, boxes, labels, ids in frames:
+        if len(ids) == 0:
+            continue
+        x, y, yaw = (float(np.interp(t, truth_t, v)) for v in (truth_x, truth_y, yaw_u))
+        fp = transform(cam.box_footprints(boxes), x, y, yaw)
+        c = np.column_stack([(boxes[:, 0] + boxes[:, 2]) / 2 - cam.cx, (boxes[:, 1] + boxes[:, 3]) / 2 - cam.cy])
+        dist = np.hypot(c[:, 0], c[:, 1])
+        for k, pid in enumerate(ids.tolist()):
+            if pid not in best or dist[k] < best[pid][0]:
+                best[pid] = (float(dist[k]), int(labels[k]), fp[k])
+    return {pid: (lab, quad) for pid, (_, lab, quad) in best.items()}
+
+
+def spray_metrics(series: dict, footprints: dict, boom) -> dict:
+    """Truth-scored spraying metrics (see the module docstring); ``boom``: BoomParams."""
+    from agrinav.spray.boom import nozzle_footprints, nozzle_offsets
+    from agrinav.spray.geometry import overlaps, transform
+
+    t = series.get("spray.t", np.zeros(0))
+    opened = np.asarray(series.get("spray.open", np.zeros((0, boom.nozzle_count))), bool).reshape(len(t), -1)
+    ids = np.array(sorted(footprints), np.int64)
+    labels = np.array([footprints[i][0] for i in ids], np.int64)
+    quads = np.array([footprints[i][1] for i in ids], np.float64).reshape(-1, 4, 2)
+    out = {"commands": int(len(t)), "rice_plants_seen": int((labels == 1).sum()),
+           "weeds_seen": int((labels == 2).sum())}
+    if len(t) == 0:
+        return {**out, "rice_plants_sprayed": 0, "weeds_under_boom": 0, "weeds_sprayed": 0,
+                "weed_hit_rate": math.nan, "sprayed_fraction": math.nan}
+    pt = series["pose.t"]
+    yaw_u = np.unwrap(series["truth.yaw"])
+    tx, ty, tyaw = (np.interp(t, pt, v) for v in (series["truth.x"], series["truth.y"], yaw_u))
+    local = nozzle_footprints(boom)  # (K, 4, 2) in base_link, no look-ahead
+    ti, ki = np.nonzero(opened)
+    patches = transform(local[ki], tx[ti, None], ty[ti, None], tyaw[ti, None]) if len(ti) else np.zeros((0, 4, 2))
+    hit = overlaps(quads, patches).any(axis=1) if len(patches) and len(quads) else np.zeros(len(quads), bool)
+    # weeds whose footprint centre passed under the boom: in base_link at some command, |x - x_boom| within
+    # half a patch and |y| within the swath
+    centres = quads.mean(axis=1)
+    under = np.zeros(len(quads), bool)
+    half_swath = nozzle_offsets(boom).max() + boom.nozzle_spacing_m / 2
+    for k in range(0, len(t), 2):
+        dx, dy = centres[:, 0] - tx[k], centres[:, 1] - ty[k]
+        c, s = math.cos(tyaw[k]), math.sin(tyaw[k])
+        xb, yb = c * dx + s * dy, -s * dx + c * dy
+        under |= (np.abs(xb - boom.x_m) <= boom.footprint_length_m) & (np.abs(yb) <= half_swath)
+    weeds = labels == 2
+    out.update({
+        "rice_plants_sprayed": int((hit & (labels == 1)).sum()),
+        "rice_plant_ids_sprayed": [int(i) for i in ids[hit & (labels == 1)]],
+        "weeds_under_boom": int((under & weeds).sum()),
+        "weeds_sprayed": int((hit & weeds).sum()),
+        "weed_hit_rate": float((hit & weeds & under).sum() / max(1, (under & weeds).sum())),
+        "sprayed_fraction": float(opened.mean()),
+    })
+    return out

@@ -1,0 +1,75 @@
+"""Convex quadrilaterals on the ground: overlap within a margin, containment, rigid transforms.
+
+Every footprint here (a nozzle's spray patch, a plant's projected box, the camera's view) is a convex
+quadrilateral given as its 4 corners in order, shape (..., 4, 2), metres.
+
+Overlap uses the separating-axis theorem: two convex polygons are disjoint iff, on some edge normal n
+of either polygon, their projections ``[min P.n, max P.n]`` do not overlap. With a margin ``m`` we call
+them *apart* only if some axis shows a gap larger than ``m``: a gap g on any axis proves that the
+polygons are at least g apart, so "not apart" is conservative - it may flag pairs that are slightly more
+than ``m`` apart near a corner, never miss a pair that is closer than ``m``. That is the right side to
+err on for the rice veto. A quadrilateral with a NaN corner (its box left the ground plane) overlaps
+everything, for the same reason.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _normals(q: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) polygons -> (N, 4, 2) unit edge normals."""
+    e = np.roll(q, -1, axis=1) - q
+    n = np.stack([-e[..., 1], e[..., 0]], axis=-1)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    return n / np.where(norm > 0, norm, 1.0)
+
+
+def overlaps(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """(N, 4, 2) x (M, 4, 2) -> (N, M) bool: True where a_i and b_j come closer than ``margin`` (or touch)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4, 2)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4, 2)
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), dtype=bool)
+    axes_a = _normals(a)  # (N, 4, 2)
+    axes_b = _normals(b)  # (M, 4, 2)
+    axes = np.concatenate([np.broadcast_to(axes_a[:, None], (len(a), len(b), 4, 2)),
+                           np.broadcast_to(axes_b[None, :], (len(a), len(b), 4, 2))], axis=2)  # (N, M, 8, 2)
+    pa = np.einsum("nkd,nmad->nmak", a, axes)  # (N, M, 8, 4): corners of a on each axis
+    pb = np.einsum("mkd,nmad->nmak", b, axes)
+    gap = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1))  # (N, M, 8)
+    apart = np.any(gap > margin, axis=-1)
+    bad = ~np.isfinite(a).all(axis=(1, 2))[:, None] | ~np.isfinite(b).all(axis=(1, 2))[None, :]
+    return ~apart | bad
+
+
+def contains(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) outer x (M, 4, 2) inner -> (N, M) bool: every corner of inner_j lies inside outer_i.
+
+    ``outer`` must be convex; its corners may run either way round. NaN corners contain nothing.
+    """
+    outer = np.asarray(outer, dtype=np.float64).reshape(-1, 4, 2)
+    inner = np.asarray(inner, dtype=np.float64).reshape(-1, 4, 2)
+    if len(outer) == 0 or len(inner) == 0:
+        return np.zeros((len(outer), len(inner)), dtype=bool)
+    e = np.roll(outer, -1, axis=1) - outer  # (N, 4, 2)
+    rel = inner[None, :, :, None, :] - outer[:, None, None, :, :]  # (N, M, 4 inner corners, 4 edges, 2)
+    cross = e[:, None, None, :, 0] * rel[..., 1] - e[:, None, None, :, 1] * rel[..., 0]
+    inside = np.all(cross >= -1e-12, axis=(2, 3)) | np.all(cross <= 1e-12, axis=(2, 3))
+    finite = np.isfinite(outer).all(axis=(1, 2))[:, None] & np.isfinite(inner).all(axis=(1, 2))[None, :]
+    return inside & finite
+
+
+def transform(q: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """Points or quadrilaterals (..., 2) in a frame at pose (x, y, yaw) -> the parent frame."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    q = np.asarray(q, dtype=np.float64)
+    return np.stack([x + c * q[..., 0] - s * q[..., 1], y + s * q[..., 0] + c * q[..., 1]], axis=-1)
+
+
+def rectangles(x_min, x_max, y_min, y_max) -> np.ndarray:
+    """Axis-aligned rectangles -> (N, 4, 2) quadrilaterals (counter-clockwise)."""
+    x0, x1, y0, y1 = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (x_min, x_max, y_min, y_max))
+    x0, x1, y0, y1 = np.broadcast_arrays(x0, x1, y0, y1)
+    return np.stack([np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1),
+                     np.stack([x0, y1], -1)], axis=1)

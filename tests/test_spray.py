@@ -1,0 +1,306 @@
+"""The spraying path: ground geometry, camera projection, discrimination + rice veto, and the two nodes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agrinav.fusion.camera import CameraParams, GroundCamera
+from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Header, Image, ObjectHypothesisWithPose,
+                          Odometry, quaternion_from_yaw, topics)
+from agrinav.nodes.spray import LOCALIZATION_INVALID, PERCEPTION_STALE, SprayNode, SprayNodeParams
+from agrinav.nodes.weed_detection import WeedDetectionNode
+from agrinav.runtime.node import Recorder
+from agrinav.spray import geometry
+from agrinav.spray.boom import BoomParams, nozzle_footprints, nozzle_offsets
+from agrinav.spray.discrimination import (NO_WEED, SPRAY, UNOBSERVED, VETO, DiscriminationParams, GroundDetections,
+                                          rice_veto, spray_command, validate_detections)
+
+R = geometry.rectangles
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+def test_overlaps_separating_axes_and_margin():
+    a = R(0, 1, 0, 1)
+    b = R([1.05, 0.5, 2.0, -1.0], [2.0, 0.6, 3.0, -0.01], [0.0, 0.5, 2.0, 0.0], [1.0, 0.6, 3.0, 1.0])
+    assert geometry.overlaps(a, b, 0.0).tolist() == [[False, True, False, False]]
+    assert geometry.overlaps(a, b, 0.1).tolist() == [[True, True, False, True]]
+    # a diamond off the square's corner: apart only along the diagonal axis (the diamond's edge normal)
+    square = np.array([[[1.35, 1.35], [1.85, 1.35], [1.85, 1.85], [1.35, 1.85]]])
+    rot = geometry.transform(square - 1.6, 1.3, 1.3, math.pi / 4)  # a diamond centred at (1.3, 1.3)
+    assert rot[..., 0].min() < 1.0 and rot[..., 1].min() < 1.0  # the x and y projections overlap ...
+    assert not geometry.overlaps(a, rot, 0.0)[0, 0]  # ... only the diamond's edge normal separates them
+    assert geometry.overlaps(a, rot, 0.2)[0, 0]  # gap 0.6 / sqrt(2) - 0.354 = 0.07
+    assert geometry.overlaps(a, rot + np.array([-0.2, -0.2]), 0.0)[0, 0]
+
+
+def test_nan_quadrilateral_overlaps_everything_and_contains_nothing():
+    nan = np.full((1, 4, 2), np.nan)
+    far = R(100, 101, 100, 101)
+    assert geometry.overlaps(far, nan).all() and geometry.overlaps(nan, far).all()
+    assert not geometry.contains(nan, far).any() and not geometry.contains(far, nan).any()
+
+
+def test_contains_either_orientation():
+    outer = R(0, 2, 0, 2)
+    inner = R([0.5, 1.5], [1.0, 2.5], [0.5, 0.5], [1.0, 1.0])
+    assert geometry.contains(outer, inner).tolist() == [[True, False]]
+    assert geometry.contains(outer[:, ::-1], inner).tolist() == [[True, False]]  # clockwise outer
+
+
+# ------------------------------------------------------------------------------------------ camera
+
+
+def test_nadir_camera_axes_and_round_trip():
+    cam = GroundCamera(CameraParams(width=400, height=300, hfov_deg=60, x_m=1.0, y_m=0.2, z_m=1.5, pitch_deg=90))
+    centre = cam.pixel_to_ground(np.array([[200.0, 150.0]]))[0]
+    assert centre == pytest.approx([1.0, 0.2])
+    left, top = cam.pixel_to_ground(np.array([[0.0, 150.0], [200.0, 0.0]]))
+    assert left[1] > 0.2 and left[1] - 0.2 == pytest.approx(1.5 * math.tan(math.radians(30)))  # image left = +y
+    assert top[0] > 1.0  # image top = forward
+    uv = np.array([[13.0, 17.0], [390.0, 280.0]])
+    assert cam.ground_to_pixel(cam.pixel_to_ground(uv)) == pytest.approx(uv)
+
+
+def test_oblique_camera_rays_above_horizon_miss_the_ground():
+    cam = GroundCamera(CameraParams(width=200, height=200, hfov_deg=90, z_m=1.0, pitch_deg=20))
+    g = cam.pixel_to_ground(np.array([[100.0, 0.0], [100.0, 199.0]]))
+    assert np.isnan(g[0]).all()  # 45 deg above the axis, 25 deg above the horizon
+    assert np.isfinite(g[1]).all() and g[1, 0] > 0
+    assert np.isnan(cam.image_footprint()).any()
+
+
+def test_camera_from_camera_info():
+    from agrinav.msgs import CameraInfo
+
+    info = CameraInfo(width=640, height=480, k=np.array([500.0, 0, 320, 0, 500, 240, 0, 0, 1]))
+    cam = GroundCamera.from_camera_info(info, CameraParams(x_m=0.5, z_m=1.0))
+    assert cam.fx == 500 and cam.cy == 240
+    assert cam.pixel_to_ground(np.array([[320.0, 240.0]]))[0] == pytest.approx([0.5, 0.0])
+
+
+# ------------------------------------------------------------------------------------------ boom + discrimination
+
+
+def test_boom_layout_and_lead():
+    p = BoomParams(nozzle_count=4, nozzle_spacing_m=0.2, x_m=0.5, footprint_length_m=0.1, valve_delay_s=0.1)
+    assert nozzle_offsets(p).tolist() == pytest.approx([0.3, 0.1, -0.1, -0.3])
+    fp = nozzle_footprints(p, speed_mps=1.0)
+    assert fp[:, :, 0].min() == pytest.approx(0.45) and fp[:, :, 0].max() == pytest.approx(0.65)  # 0.55 + 0.1
+    assert nozzle_footprints(p, speed_mps=-1.0)[:, :, 0].max() == pytest.approx(0.55)  # reversing: no lead
+
+
+def _scene():
+    nozzles = R(0.0, 0.1, [0.0, 0.1, 0.2, 0.3], [0.1, 0.2, 0.3, 0.4])
+    observed = R(-1, 1, -0.05, 0.35)  # nozzle 3 sticks out of the camera's view
+    det = GroundDetections(np.concatenate([R(0.02, 0.08, 0.02, 0.08), R(0.02, 0.08, 0.12, 0.18),
+                                           R(0.02, 0.08, 0.32, 0.38), R(0.0, 0.1, 0.225, 0.28)]),
+                           np.array([2, 2, 2, 1]), np.array([0.9, 0.3, 0.9, 0.05]))
+    return nozzles, observed, det
+
+
+def test_spray_command_rules():
+    nozzles, observed, det = _scene()
+    opened, reasons = spray_command(nozzles, observed, det, DiscriminationParams(weed_gate=0.5, rice_margin_m=0.0))
+    # 0: weed 0.9 -> spray; 1: weed 0.3 below the gate; 2: only a (low-score) rice; 3: unobserved
+    assert opened.tolist() == [True, False, False, False]
+    assert reasons == [SPRAY, NO_WEED, NO_WEED, UNOBSERVED]
+    opened, reasons = spray_command(nozzles, observed, det, DiscriminationParams(weed_gate=0.2, rice_margin_m=0.0))
+    assert opened.tolist() == [True, True, False, False]
+    # a rice plant at score 0.05 still vetoes the nozzle next to it once the margin reaches it
+    opened, reasons = spray_command(nozzles, observed, det, DiscriminationParams(weed_gate=0.2, rice_margin_m=0.06))
+    assert opened.tolist() == [True, False, False, False] and reasons[1] == VETO
+
+
+def test_rice_veto_only_closes():
+    nozzles = R(0, 0.1, [0.0, 0.1], [0.1, 0.2])
+    rice = R(0.0, 0.1, 0.15, 0.16)
+    out, reasons = rice_veto(nozzles, np.array([False, True]), [NO_WEED, SPRAY], rice, 0.0)
+    assert out.tolist() == [False, False] and reasons == [NO_WEED, VETO]
+    out, _ = rice_veto(nozzles, np.array([False, False]), [NO_WEED, NO_WEED], np.zeros((0, 4, 2)), 0.0)
+    assert not out.any()
+    with pytest.raises(ValueError):
+        rice_veto(nozzles, np.array([True]), [SPRAY], rice, 0.0)
+
+
+def _rect_distance(a, b) -> float:
+    """Exact distance between two axis-aligned rectangles given as quads."""
+    ax0, ay0, ax1, ay1 = a[:, 0].min(), a[:, 1].min(), a[:, 0].max(), a[:, 1].max()
+    bx0, by0, bx1, by1 = b[:, 0].min(), b[:, 1].min(), b[:, 0].max(), b[:, 1].max()
+    dx = max(0.0, bx0 - ax1, ax0 - bx1)
+    dy = max(0.0, by0 - ay1, ay0 - by1)
+    return math.hypot(dx, dy)
+
+
+def test_no_open_nozzle_ever_comes_near_rice_random_scenes():
+    rng = np.random.default_rng(7)
+    params = DiscriminationParams(weed_gate=0.3, rice_margin_m=0.04)
+    opened_any = 0
+    for _ in range(200):
+        nozzles = nozzle_footprints(BoomParams(nozzle_count=12), speed_mps=rng.uniform(0, 2))
+        n = rng.integers(0, 12)
+        c = rng.uniform([-0.3, -0.7], [0.3, 0.7], size=(n, 2))
+        h = rng.uniform(0.01, 0.08, size=(n, 2))
+        fp = R(c[:, 0] - h[:, 0], c[:, 0] + h[:, 0], c[:, 1] - h[:, 1], c[:, 1] + h[:, 1]) if n else np.zeros((0, 4, 2))
+        det = GroundDetections(fp, rng.integers(1, 3, size=n), rng.uniform(0, 1, size=n))
+        opened, reasons = spray_command(nozzles, R(-1, 1, -1, 1), det, params)
+        opened_any += int(opened.sum())
+        for k in np.flatnonzero(opened):
+            assert reasons[k] == SPRAY
+            for r in det.rice():
+                assert _rect_distance(nozzles[k], r) > params.rice_margin_m
+    assert opened_any > 50  # the test exercised open valves, not only closed ones
+
+
+def test_malformed_detections_are_named():
+    fp = R([0.0, 0.0], [0.1, 0.1], [0.0, 0.0], [0.1, 0.1])
+    assert validate_detections([1, 2], [0.5, 0.5], fp) is None
+    assert "unknown class" in validate_detections([1, 7], [0.5, 0.5], fp)
+    assert "score" in validate_detections([1, 2], [0.5, 1.5], fp)
+    assert "score" in validate_detections([1, 2], [0.5, float("nan")], fp)
+    nan_fp = fp.copy()
+    nan_fp[1] = np.nan
+    assert "ground" in validate_detections([1, 2], [0.5, 0.5], nan_fp)
+    assert validate_detections([2, 1], [0.5, 0.5], nan_fp) is None  # an off-ground rice box still vetoes
+
+
+# ------------------------------------------------------------------------------------------ nodes
+
+CAM = CameraParams(width=200, height=200, hfov_deg=70, x_m=1.0, z_m=1.0, pitch_deg=90)
+BOOM = BoomParams(nozzle_count=8, nozzle_spacing_m=0.1, x_m=0.0, footprint_length_m=0.1, valve_delay_s=0.0,
+                  rate_hz=20)
+
+
+def _pose(t, x, y=0.0, yaw=0.0):
+    msg = Odometry(header=Header(t, "odom"))
+    msg.pose.pose.position.x = x
+    msg.pose.pose.position.y = y
+    msg.pose.pose.orientation = quaternion_from_yaw(yaw)
+    return msg
+
+
+def _dets(t, items):
+    """items: (x, y) ground point in base_link at time t -> a 6 px box around its pixel, label, score."""
+    cam = GroundCamera(CAM)
+    out = Detection2DArray(header=Header(t, "camera"))
+    for (x, y), label, score in items:
+        u, v = cam.ground_to_pixel(np.array([[x, y]]))[0]
+        out.detections.append(Detection2D(bbox=BoundingBox2D.from_xyxy(u - 3, v - 3, u + 3, v + 3),
+                                          results=[ObjectHypothesisWithPose(str(label), score)]))
+    return out
+
+
+def _drive(node_params, frames, t_end=2.0, speed=0.5, pose_ok=lambda t: True):
+    """Drive forward at ``speed`` along +x; frames: {t: items}; returns (times, open arrays, reasons)."""
+    node = SprayNode(node_params, CAM)
+    rec = Recorder()
+    node.attach(rec)
+    out = []
+    for i in range(int(t_end * 100) + 1):
+        t = i / 100.0
+        rec.t = t
+        if pose_ok(t):
+            rec.feed(topics.LOCAL_ODOM, _pose(t, speed * t))
+        if round(t * 100) in frames:
+            rec.feed(topics.DETECTIONS, _dets(t, frames[round(t * 100)]))
+        if i % 5 == 0:
+            node.on_timer()
+            cmd = rec.last(topics.SPRAY_COMMAND)
+            out.append((t, np.array(cmd.nozzle_open), list(cmd.reasons)))
+    return node, out
+
+
+def _frames_every(dt, items_at, t_end=2.0):
+    """A frame every ``dt`` s; ``items_at(t)`` -> detections in base_link at that time."""
+    return {round(k * dt * 100): items_at(k * dt) for k in range(int(t_end / dt) + 1)}
+
+
+def test_spray_node_opens_over_a_weed_when_the_boom_reaches_it():
+    # a weed at world (1.0, 0.05): seen by the camera ahead, reached by the boom (x = 0) after 2 s at 0.5 m/s
+    weed_world = (0.9, 0.05)
+    frames = _frames_every(0.1, lambda t: [((weed_world[0] - 0.5 * t, weed_world[1]), 2, 0.9)]
+                           if abs(weed_world[0] - 0.5 * t - 1.0) < 0.55 else [])
+    params = SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=0.03))
+    node, out = _drive(params, frames, t_end=2.4)
+    opened_at = [t for t, o, _ in out if o.any()]
+    assert opened_at, "the nozzle over the weed never opened"
+    assert min(opened_at) == pytest.approx(weed_world[0] / 0.5 - 0.1, abs=0.11)
+    which = {int(k) for t, o, _ in out for k in np.flatnonzero(o)}
+    assert which == {3}  # y = 0.05 lies under nozzle 3 (offsets 0.35 ... -0.35)
+    assert node.frames_used > 5
+
+
+def test_spray_node_vetoes_a_weed_next_to_rice():
+    weed, rice = (0.9, 0.05), (0.9, 0.09)
+    frames = _frames_every(0.1, lambda t: [((weed[0] - 0.5 * t, weed[1]), 2, 0.95),
+                                           ((rice[0] - 0.5 * t, rice[1]), 1, 0.26)]
+                           if abs(weed[0] - 0.5 * t - 1.0) < 0.55 else [])
+    params = SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=0.03))
+    _, out = _drive(params, frames, t_end=2.4)
+    assert not any(o.any() for _, o, _ in out)
+    assert any(VETO in r for _, _, r in out)
+
+
+def test_spray_node_closes_everything_without_perception_or_localization():
+    weed = (0.9, 0.05)
+    items = lambda t: [((weed[0] - 0.5 * t, weed[1]), 2, 0.95)]  # noqa: E731
+    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5)
+    # the camera stops at t = 1.0 s, before the boom reaches the weed
+    frames = {k: v for k, v in _frames_every(0.1, items).items() if k <= 100}
+    _, out = _drive(params, frames, t_end=2.4)
+    assert not any(o.any() for t, o, _ in out if t > 1.0 + params.max_frame_age_s)
+    assert any(r[0] == PERCEPTION_STALE for _, _, r in out)
+    # localization stops at t = 1.5 s
+    frames = _frames_every(0.1, items, t_end=2.4)
+    _, out = _drive(params, frames, t_end=2.4, pose_ok=lambda t: t < 1.5)
+    assert all(not o.any() and r[0] == LOCALIZATION_INVALID for t, o, r in out if t > 1.5 + params.max_pose_age_s)
+
+
+def test_spray_node_drops_malformed_frames_and_clears_on_pose_jump():
+    node = SprayNode(SprayNodeParams(boom=BOOM, max_frame_age_s=0.5), CAM)
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.LOCAL_ODOM, _pose(0.0, 0.0))
+    rec.feed(topics.LOCAL_ODOM, _pose(0.1, 0.05))
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 7, 0.9)]))  # unknown class id
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 1.7)]))  # score out of range
+    rec.feed(topics.DETECTIONS, _dets(5.0, [((1.0, 0.0), 2, 0.9)]))  # no pose at that stamp
+    assert node.frames_used == 0 and sum(node.frames_dropped.values()) == 3
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))
+    assert node.frames_used == 1 and len(node.map.frames) == 1
+    rec.feed(topics.LOCAL_ODOM, _pose(0.2, 0.6))  # 0.55 m in 0.1 s at 0.5 m/s: a jump
+    assert node.map_clears == 1 and len(node.map.frames) == 0
+    bad = _pose(0.3, float("nan"))
+    rec.feed(topics.LOCAL_ODOM, bad)
+    rec.t = 0.3
+    node.on_timer()
+    assert rec.last(topics.SPRAY_COMMAND).reasons == [LOCALIZATION_INVALID] * BOOM.nozzle_count
+
+
+def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
+    calls = []
+
+    def predict(img):
+        calls.append(img.shape)
+        return {"boxes": np.array([[1.0, 2.0, 11.0, 22.0]]), "scores": np.array([0.8]), "labels": np.array([2])}
+
+    node = WeedDetectionNode(predict)
+    rec = Recorder()
+    node.attach(rec)
+    img = np.zeros((32, 48, 3), np.uint8)
+    rec.feed(topics.CAMERA_IMAGE, Image(header=Header(3.25, "camera"), height=32, width=48, data=img))
+    msg = rec.last(topics.DETECTIONS)
+    assert msg.header.stamp == 3.25 and msg.header.frame_id == "camera"
+    d = msg.detections[0]
+    assert d.bbox.xyxy() == pytest.approx((1.0, 2.0, 11.0, 22.0))
+    assert d.results[0].class_id == "2" and d.results[0].score == pytest.approx(0.8)
+    for bad in (Image(header=Header(4.0, "camera"), height=32, width=48, encoding="bgr8", data=img),
+                Image(header=Header(4.0, "camera"), height=30, width=48, data=img),
+                Image(header=Header(4.0, "camera"), height=32, width=48, data=img.astype(np.float32))):
+        rec.feed(topics.CAMERA_IMAGE, bad)
+    assert len(rec.published[topics.DETECTIONS]) == 1 and len(calls) == 1
+    assert sum(node.rejected.values()) == 3
