@@ -304,3 +304,41 @@ def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
         rec.feed(topics.CAMERA_IMAGE, bad)
     assert len(rec.published[topics.DETECTIONS]) == 1 and len(calls) == 1
     assert sum(node.rejected.values()) == 3
+
+
+def test_local_odometry_is_continuous_while_gnss_corrects_the_map_pose():
+    from agrinav.geo import LocalFrame
+    from agrinav.msgs import Imu, NavSatFix
+    from agrinav.nodes.localization import LocalizationNode
+
+    frame = LocalFrame(10.0, 105.7, 2.0)
+    node = LocalizationNode(frame=frame)
+    rec = Recorder()
+    node.attach(rec)
+    v = 0.5
+    for k in range(0, 1000):  # 20 s of IMU at 50 Hz, odometry at 25 Hz, a fix each second 0.4 m off the track
+        t = round(0.02 * k, 6)
+        rec.t = t
+        imu = Imu(header=Header(t, "imu_link"), orientation=quaternion_from_yaw(0.0))
+        imu.orientation_covariance[:] = np.diag([1e-4] * 3).ravel()
+        imu.angular_velocity_covariance[:] = np.diag([2.5e-5] * 3).ravel()
+        rec.feed(topics.IMU, imu)
+        if k % 2 == 0:
+            od = Odometry(header=Header(t, "odom"))
+            od.twist.twist.linear.x = v
+            od.twist.covariance[:] = np.diag([4e-4, 4e-4, 1e-6, 1e-6, 1e-6, 1e-4]).ravel()
+            rec.feed(topics.ODOM, od)
+        if k % 50 == 0:
+            lat, lon, alt = frame.to_geodetic(v * t + (0.4 if k >= 500 else 0.0), 0.0, 0.0)
+            f = NavSatFix(header=Header(t, "gnss_link"), latitude=lat, longitude=lon, altitude=alt)
+            f.position_covariance[:] = np.diag([0.01, 0.01, 0.04]).ravel()
+            rec.feed(topics.FIX, f)
+    local = rec.published[topics.LOCAL_ODOM]
+    pose = rec.published[topics.LOCALIZATION_POSE]
+    assert local[-1].header.frame_id == "odom" and len(local) == len(pose)
+    lx = np.array([m.pose.pose.position.x for m in local])
+    px = np.array([m.pose.pose.position.x for m in pose])
+    steps_local, steps_map = np.diff(lx), np.diff(px)
+    assert steps_map.max() > 0.05  # the fixes 0.4 m ahead pull the map pose forward in jumps ...
+    assert steps_local.max() < 2 * v * 0.02 and steps_local.min() > -1e-9  # ... the odom pose only moves at v
+    assert lx[-1] == pytest.approx(v * 0.02 * 999, rel=0.05)

@@ -94,7 +94,8 @@ class LocalizationNode(Node):
     # -- outputs
     def _publish_local(self, t: float, yaw: float) -> None:
         """Integrate the ground twist into the odom-frame pose (midpoint yaw) and publish it."""
-        tw, _ = self.ekf.ground_twist()
+        x, k = self.ekf.state, self.ekf.odom_scale  # ground twist = (k v_x, k v_y, psi_dot)
+        tw = (k * float(x[3]), k * float(x[4]), float(x[5]))
         if not (math.isfinite(yaw) and all(math.isfinite(float(v)) for v in tw)):
             return  # a broken state publishes nothing: consumers go stale and stop
         if self._local is None:

@@ -15,6 +15,7 @@ A plant at base_link (x, y) is at X = -(y - y_cam), Z = x - x_cam.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,7 @@ class SimCameraNode(Node):
         self.create_timer(1.0 / sensor.params.rate_hz, self._on_timer)
         self.frame = 0
         self.truth: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []  # (t, boxes, labels, plant ids)
+        self.render_ms: list[float] = []  # wall time of each frame's rendering
 
     def attach(self, transport) -> None:
         import inspect
@@ -122,7 +124,9 @@ class SimCameraNode(Node):
         t = self.now()
         self.world.advance(t)
         veh = self.world.vehicle
+        t0 = time.perf_counter()
         img, boxes, labels, ids = self.sensor.render(self.frame, veh.x, veh.y, veh.yaw)
+        self.render_ms.append((time.perf_counter() - t0) * 1e3)
         self.frame += 1
         self.truth.append((t, boxes, labels, ids))
         self.pub.publish(Image(header=Header(t, "camera"), height=img.shape[0], width=img.shape[1], data=img))
