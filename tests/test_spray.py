@@ -10,13 +10,15 @@ import pytest
 from agrinav.fusion.camera import CameraParams, GroundCamera
 from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Header, Image, ObjectHypothesisWithPose,
                           Odometry, quaternion_from_yaw, topics)
-from agrinav.nodes.spray import LOCALIZATION_INVALID, PERCEPTION_STALE, SprayNode, SprayNodeParams
+from agrinav.config import ConfigError
+from agrinav.nodes.spray import LOCALIZATION_INVALID, PERCEPTION_STALE, REVERSING, SprayNode, SprayNodeParams
 from agrinav.nodes.weed_detection import WeedDetectionNode
 from agrinav.runtime.node import Recorder
 from agrinav.spray import geometry
 from agrinav.spray.boom import BoomParams, nozzle_footprints, nozzle_offsets
 from agrinav.spray.discrimination import (NO_WEED, SPRAY, UNOBSERVED, VETO, DiscriminationParams, GroundDetections,
-                                          rice_veto, spray_command, validate_detections)
+                                          rice_veto, sort_boxes, spray_command)
+from agrinav.spray.ground_map import GroundMap, GroundMapParams
 
 R = geometry.rectangles
 
@@ -87,16 +89,23 @@ def test_camera_from_camera_info():
 
 
 def test_boom_layout_and_lead():
-    p = BoomParams(nozzle_count=4, nozzle_spacing_m=0.2, x_m=0.5, footprint_length_m=0.1, valve_delay_s=0.1)
+    p = BoomParams(nozzle_count=4, nozzle_spacing_m=0.2, x_m=0.5, footprint_length_m=0.1, valve_delay_s=0.1,
+                   rate_hz=10.0)
     assert nozzle_offsets(p).tolist() == pytest.approx([0.3, 0.1, -0.1, -0.3])
-    fp = nozzle_footprints(p, speed_mps=1.0)
-    assert fp[:, :, 0].min() == pytest.approx(0.45) and fp[:, :, 0].max() == pytest.approx(0.65)  # 0.55 + 0.1
-    assert nozzle_footprints(p, speed_mps=-1.0)[:, :, 0].max() == pytest.approx(0.55)  # reversing: no lead
+    fp = nozzle_footprints(p, speed_mps=1.0)  # T = 0.1 s delay + 0.1 s until the next command
+    assert fp[:, :, 0].min() == pytest.approx(0.45) and fp[:, :, 0].max() == pytest.approx(0.75)
+    fp = nozzle_footprints(p, speed_mps=1.0, pose_age_s=0.05)
+    assert fp[:, :, 0].max() == pytest.approx(0.80)
+    back = nozzle_footprints(p, speed_mps=-1.0)  # reversing: stretched backwards instead
+    assert back[:, :, 0].min() == pytest.approx(0.25) and back[:, :, 0].max() == pytest.approx(0.55)
+    turn = nozzle_footprints(p, yaw_rate_rps=0.5)  # outer nozzles sweep 0.5 * 0.3 * 0.2 = 0.03 m each way
+    assert turn[0, :, 0].min() == pytest.approx(0.42) and turn[0, :, 0].max() == pytest.approx(0.58)
+    assert turn[1, :, 0].max() == pytest.approx(0.56)
 
 
 def _scene():
     nozzles = R(0.0, 0.1, [0.0, 0.1, 0.2, 0.3], [0.1, 0.2, 0.3, 0.4])
-    observed = R(-1, 1, -0.05, 0.35)  # nozzle 3 sticks out of the camera's view
+    observed = R(-1, 1, -0.1, 0.35)  # nozzle 3 sticks out of the camera's view
     det = GroundDetections(np.concatenate([R(0.02, 0.08, 0.02, 0.08), R(0.02, 0.08, 0.12, 0.18),
                                            R(0.02, 0.08, 0.32, 0.38), R(0.0, 0.1, 0.225, 0.28)]),
                            np.array([2, 2, 2, 1]), np.array([0.9, 0.3, 0.9, 0.05]))
@@ -156,16 +165,51 @@ def test_no_open_nozzle_ever_comes_near_rice_random_scenes():
     assert opened_any > 50  # the test exercised open valves, not only closed ones
 
 
-def test_malformed_detections_are_named():
-    fp = R([0.0, 0.0], [0.1, 0.1], [0.0, 0.0], [0.1, 0.1])
-    assert validate_detections([1, 2], [0.5, 0.5], fp) is None
-    assert "unknown class" in validate_detections([1, 7], [0.5, 0.5], fp)
-    assert "score" in validate_detections([1, 2], [0.5, 1.5], fp)
-    assert "score" in validate_detections([1, 2], [0.5, float("nan")], fp)
-    nan_fp = fp.copy()
-    nan_fp[1] = np.nan
-    assert "ground" in validate_detections([1, 2], [0.5, 0.5], nan_fp)
-    assert validate_detections([2, 1], [0.5, 0.5], nan_fp) is None  # an off-ground rice box still vetoes
+def test_sort_boxes_reads_rice_first_and_names_problems():
+    boxes = np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50]], float)
+    fb = sort_boxes(boxes, [[("2", 0.9)], [("2", 0.55), ("1", 0.45)], [("1", 0.06)]], 100, 100)
+    assert fb.problem is None
+    assert fb.rice.tolist() == [False, True, True]  # a rice hypothesis outweighs a higher weed one
+    assert fb.weed_score.tolist() == pytest.approx([0.9, 0.0, 0.0])
+    fb = sort_boxes(boxes, [[("2", 0.9)], [("7", 0.9)], [("1", 0.5)]], 100, 100)
+    assert "unknown class" in fb.problem and fb.rice.tolist() == [False, True, True]  # unknown: veto only
+    assert "score" in sort_boxes(boxes, [[("2", 1.5)], [("1", 0.5)], [("1", 0.5)]], 100, 100).problem
+    assert "score" in sort_boxes(boxes, [[("2", float("nan"))], [], [("1", 0.5)]], 100, 100).problem
+    assert "without a class" in sort_boxes(boxes, [[("2", 0.5)], [], [("1", 0.5)]], 100, 100).problem
+    out = sort_boxes(np.array([[90, 90, 130, 120]], float), [[("1", 0.5)]], 100, 100)
+    assert "outside the image" in out.problem and out.boxes[0].tolist() == [90, 90, 100, 100]  # clipped, kept
+    nan = sort_boxes(np.array([[np.nan, 0, 1, 1]]), [[("2", 0.5)]], 100, 100)
+    assert "non-finite" in nan.problem and np.isnan(nan.boxes).all()
+
+
+def test_grow_offsets_every_edge():
+    q = geometry.transform(R(0, 1, 0, 2), 3.0, -1.0, 0.7)  # a rotated rectangle
+    g = geometry.grow(q, 0.1)
+    assert geometry.contains(g, q).all() and not geometry.contains(q, g).any()
+    assert geometry.overlaps(g, geometry.grow(q, 0.0), 0.0).all()
+    for i in range(4):  # each grown edge lies 0.1 out from the original edge's line
+        e = q[0, (i + 1) % 4] - q[0, i]
+        n = np.array([e[1], -e[0]]) / np.linalg.norm(e)
+        assert abs(abs(np.dot(g[0, i] - q[0, i], n)) - 0.1) < 1e-9
+
+
+def test_ground_map_keeps_covered_rice_and_drops_the_future():
+    gm = GroundMap(GroundMapParams(memory_s=2.0))
+    view = R(-1, 1, -1, 1)[0]
+    rice = GroundDetections(R(0, 0.1, 0, 0.1), np.array([1]), np.array([0.3]))
+    weed = GroundDetections(R(0.2, 0.3, 0, 0.1), np.array([2]), np.array([0.9]))
+    gm.add_frame(0.0, (0, 0, 0), view, rice)
+    for t in np.arange(0.5, 6.0, 0.5):  # later frames of the same ground miss the rice
+        gm.add_frame(float(t), (0, 0, 0), view, weed)
+        gm.prune(float(t))
+    assert (gm.det.labels == 1).sum() == 1  # still vetoing while the ground is observed
+    gm.prune(20.0)  # no frame covers it any more
+    assert len(gm.det) == 0 and len(gm.frames) == 0
+    gm.add_frame(30.0, (0, 0, 0), view, rice)
+    gm.prune(29.0)  # the clock went back: what is stamped later is dropped
+    assert len(gm.frames) == 0 and len(gm.det) == 0
+    gm.add_vetoes(1.0, (0.5, 0.0, 0.0), np.concatenate([R(0, 0.1, 0, 0.1), np.full((1, 4, 2), np.nan)]))
+    assert len(gm.det) == 1 and len(gm.frames) == 0 and gm.det.footprints[0, 0, 0] == pytest.approx(0.5)
 
 
 # ------------------------------------------------------------------------------------------ nodes
@@ -175,11 +219,13 @@ BOOM = BoomParams(nozzle_count=8, nozzle_spacing_m=0.1, x_m=0.0, footprint_lengt
                   rate_hz=20)
 
 
-def _pose(t, x, y=0.0, yaw=0.0):
-    msg = Odometry(header=Header(t, "odom"))
+def _pose(t, x, y=0.0, yaw=0.0, v=0.5, w=0.0, frame="odom"):
+    msg = Odometry(header=Header(t, frame))
     msg.pose.pose.position.x = x
     msg.pose.pose.position.y = y
     msg.pose.pose.orientation = quaternion_from_yaw(yaw)
+    msg.twist.twist.linear.x = v
+    msg.twist.twist.angular.z = w
     return msg
 
 
@@ -220,7 +266,7 @@ def _frames_every(dt, items_at, t_end=2.0):
 
 
 def test_spray_node_opens_over_a_weed_when_the_boom_reaches_it():
-    # a weed at world (1.0, 0.05): seen by the camera ahead, reached by the boom (x = 0) after 2 s at 0.5 m/s
+    # a weed at odom (0.9, 0.05): seen by the camera ahead, reached by the boom (x = 0) after ~1.7 s at 0.5 m/s
     weed_world = (0.9, 0.05)
     frames = _frames_every(0.1, lambda t: [((weed_world[0] - 0.5 * t, weed_world[1]), 2, 0.9)]
                            if abs(weed_world[0] - 0.5 * t - 1.0) < 0.55 else [])
@@ -260,25 +306,112 @@ def test_spray_node_closes_everything_without_perception_or_localization():
     assert all(not o.any() and r[0] == LOCALIZATION_INVALID for t, o, r in out if t > 1.5 + params.max_pose_age_s)
 
 
-def test_spray_node_drops_malformed_frames_and_clears_on_pose_jump():
-    node = SprayNode(SprayNodeParams(boom=BOOM, max_frame_age_s=0.5), CAM)
+def _node(params=None):
+    node = SprayNode(params or SprayNodeParams(boom=BOOM, max_frame_age_s=0.5), CAM)
     rec = Recorder()
     node.attach(rec)
-    rec.feed(topics.LOCAL_ODOM, _pose(0.0, 0.0))
-    rec.feed(topics.LOCAL_ODOM, _pose(0.1, 0.05))
-    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 7, 0.9)]))  # unknown class id
-    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 1.7)]))  # score out of range
-    rec.feed(topics.DETECTIONS, _dets(5.0, [((1.0, 0.0), 2, 0.9)]))  # no pose at that stamp
-    assert node.frames_used == 0 and sum(node.frames_dropped.values()) == 3
+    return node, rec
+
+
+def test_spray_node_drops_malformed_frames_but_keeps_their_rice():
+    node, rec = _node()
+    for t, x in ((0.0, 0.0), (0.1, 0.05)):
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, x))
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 7, 0.9)]))  # unknown class id: vetoes only
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.3), 2, 1.7), ((1.0, -0.2), 1, 0.3)]))  # bad score + rice
+    assert node.frames_used == 0 and sum(node.frames_dropped.values()) == 2
+    assert len(node.map.frames) == 0 and (node.map.det.labels == 1).sum() == 2 and (node.map.det.labels == 2).sum() == 0
+    rec.feed(topics.DETECTIONS, _dets(5.0, [((1.0, 0.0), 2, 0.9)]))  # stamped after now
+    rec.feed(topics.DETECTIONS, _dets(0.0 - 0.2, [((1.0, 0.0), 2, 0.9)]))  # before the pose history
+    assert node.frames_used == 0 and sum(node.frames_dropped.values()) == 4
     rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))
     assert node.frames_used == 1 and len(node.map.frames) == 1
+
+
+def test_spray_node_clears_on_jumps_gaps_and_time_going_back():
+    node, rec = _node()
+    for t, x in ((0.0, 0.0), (0.1, 0.05)):
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, x))
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))
+    rec.t = 0.2
     rec.feed(topics.LOCAL_ODOM, _pose(0.2, 0.6))  # 0.55 m in 0.1 s at 0.5 m/s: a jump
     assert node.map_clears == 1 and len(node.map.frames) == 0
-    bad = _pose(0.3, float("nan"))
-    rec.feed(topics.LOCAL_ODOM, bad)
+    rec.feed(topics.DETECTIONS, _dets(0.2, [((1.0, 0.0), 2, 0.9)]))
     rec.t = 0.3
+    rec.feed(topics.LOCAL_ODOM, _pose(0.3, 0.65, yaw=0.05))  # 2.9 deg in 0.1 s with yaw rate 0
+    assert node.map_clears == 2
+    rec.feed(topics.DETECTIONS, _dets(0.3, [((1.0, 0.0), 2, 0.9)]))
+    rec.t = 1.6
+    rec.feed(topics.LOCAL_ODOM, _pose(1.6, 1.3, yaw=0.05))  # a 1.3 s gap: the history is broken
+    assert node.map_clears == 3
+    rec.feed(topics.DETECTIONS, _dets(1.6, [((1.0, 0.0), 2, 0.9)]))
+    rec.t = 1.0  # the clock went backwards
+    node.on_timer()
+    assert node.map_clears == 4 and not node.poses and rec.last(topics.SPRAY_COMMAND).reasons[0] == LOCALIZATION_INVALID
+
+
+def test_spray_node_refuses_bad_local_poses():
+    node, rec = _node()
+    rec.t = 0.5
+    rec.feed(topics.LOCAL_ODOM, _pose(0.4, 0.0))
+    assert node.pose_valid
+    bads = (_pose(0.42, float("nan")), _pose(0.44, 0.02, frame="map"), _pose(0.9, 0.0))  # NaN, wrong frame, future
+    for k, bad in enumerate(bads):
+        rec.feed(topics.LOCAL_ODOM, _pose(0.41 + 0.02 * k, 0.005 + 0.01 * k))
+        assert node.pose_valid
+        rec.feed(topics.LOCAL_ODOM, bad)
+        assert not node.pose_valid
+    zero_q = _pose(0.48, 0.04)
+    zero_q.pose.pose.orientation.w = 0.0
+    rec.feed(topics.LOCAL_ODOM, _pose(0.47, 0.035))
+    assert node.pose_valid
+    rec.feed(topics.LOCAL_ODOM, zero_q)
+    assert not node.pose_valid
     node.on_timer()
     assert rec.last(topics.SPRAY_COMMAND).reasons == [LOCALIZATION_INVALID] * BOOM.nozzle_count
+
+
+def test_spray_node_closes_while_reversing():
+    weed = (0.2, 0.05)
+    node, rec = _node(SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=0.0)))
+    for i in range(60):  # reversing at 0.5 m/s from x = 1.0: the boom passes back over the weed
+        t = i * 0.02
+        rec.t = t
+        x = 1.0 - 0.5 * t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, x, v=-0.5))
+        rec.feed(topics.DETECTIONS, _dets(t, [((weed[0] - x, weed[1]), 2, 0.95)] if abs(weed[0] - x - 1.0) < 0.5 else []))
+        node.on_timer()
+        cmd = rec.last(topics.SPRAY_COMMAND)
+        assert not any(cmd.nozzle_open) and cmd.reasons[0] == REVERSING
+
+
+def test_boom_wider_than_the_view_is_refused():
+    with pytest.raises(ConfigError, match="nozzle_count"):
+        SprayNode(SprayNodeParams(boom=BoomParams(nozzle_count=14)), CAM)  # 1.4 m + margins > 1.4 m view
+    with pytest.raises(ConfigError, match="horizon"):
+        SprayNode(SprayNodeParams(), CameraParams(pitch_deg=20, hfov_deg=90))
+
+
+def test_sim_camera_renders_plants_on_the_correct_side():
+    from agrinav.sim.camera import CameraSensor
+    from agrinav.sim.field import Field, FieldParams
+
+    fld = Field.generate(FieldParams(row_count=2, row_length_m=0.1, weed_density_per_m2=0.0), seed=0)
+    fld.plants_x = np.array([1.5, 1.0])  # one hill left of the vehicle, one right (base_link = map here)
+    fld.plants_y = np.array([0.35, -0.30])
+    for name in ("radius", "height", "kind", "row"):
+        setattr(fld, name, getattr(fld, name)[:2])
+    sensor = CameraSensor(fld, CameraParams(), seed=0)
+    img, boxes, labels, ids = sensor.render(0, 0.0, 0.0, 0.0)
+    cam = GroundCamera(CameraParams())
+    fp = cam.box_footprints(boxes)
+    for k, pid in enumerate(ids):
+        lo, hi = fp[k, :, 1].min(), fp[k, :, 1].max()
+        assert lo <= fld.plants_y[pid] <= hi  # the box projects back over the plant's base
+        assert fp[k, :, 0].min() <= fld.plants_x[pid] <= fp[k, :, 0].max()
+    assert sorted(ids.tolist()) == [0, 1]
 
 
 def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
@@ -304,6 +437,20 @@ def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
         rec.feed(topics.CAMERA_IMAGE, bad)
     assert len(rec.published[topics.DETECTIONS]) == 1 and len(calls) == 1
     assert sum(node.rejected.values()) == 3
+
+
+@pytest.mark.parametrize("out", [
+    {"boxes": np.zeros((2, 4)), "scores": np.array([0.5]), "labels": np.array([1, 2])},  # lengths differ
+    {"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([np.nan])},
+    {"boxes": np.zeros((3, 4)), "scores": np.full(3, 0.1), "labels": np.ones(3)},  # reached the cap of 3
+])
+def test_weed_detection_node_publishes_nothing_for_suspect_output(out):
+    node = WeedDetectionNode(lambda img: out, max_detections=3)
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.CAMERA_IMAGE, Image(header=Header(1.0, "camera"), height=16, width=16,
+                                        data=np.zeros((16, 16, 3), np.uint8)))
+    assert topics.DETECTIONS not in rec.published and sum(node.rejected.values()) == 1
 
 
 def test_local_odometry_is_continuous_while_gnss_corrects_the_map_pose():

@@ -93,7 +93,11 @@ class LocalizationNode(Node):
 
     # -- outputs
     def _publish_local(self, t: float, yaw: float) -> None:
-        """Integrate the ground twist into the odom-frame pose (midpoint yaw) and publish it."""
+        """Integrate the ground twist into the odom-frame pose and publish it.
+
+        Heading too is integrated (from psi_dot, starting at the EKF's first heading), so no yaw or
+        position correction of the EKF ever makes this pose jump; positions use the midpoint heading.
+        """
         x, k = self.ekf.state, self.ekf.odom_scale  # ground twist = (k v_x, k v_y, psi_dot)
         tw = (k * float(x[3]), k * float(x[4]), float(x[5]))
         if not (math.isfinite(yaw) and all(math.isfinite(float(v)) for v in tw)):
@@ -103,12 +107,13 @@ class LocalizationNode(Node):
         t0, lx, ly, yaw0 = self._local
         dt = t - t0
         if dt > 0:
-            ym = yaw0 + 0.5 * math.atan2(math.sin(yaw - yaw0), math.cos(yaw - yaw0))
+            ym = yaw0 + 0.5 * tw[2] * dt
             c, s = math.cos(ym), math.sin(ym)
-            self._local = [t, lx + (c * tw[0] - s * tw[1]) * dt, ly + (s * tw[0] + c * tw[1]) * dt, yaw]
+            yaw1 = math.atan2(math.sin(yaw0 + tw[2] * dt), math.cos(yaw0 + tw[2] * dt))
+            self._local = [t, lx + (c * tw[0] - s * tw[1]) * dt, ly + (s * tw[0] + c * tw[1]) * dt, yaw1]
         out = Odometry(header=Header(t, "odom"), child_frame_id="base_link")
         out.pose.pose.position.x, out.pose.pose.position.y = self._local[1], self._local[2]
-        out.pose.pose.orientation = quaternion_from_yaw(yaw)
+        out.pose.pose.orientation = quaternion_from_yaw(self._local[3])
         out.twist.twist.linear.x, out.twist.twist.linear.y = float(tw[0]), float(tw[1])
         out.twist.twist.angular.z = float(tw[2])
         self.pub_local.publish(out)

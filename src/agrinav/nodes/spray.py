@@ -1,18 +1,21 @@
 """spray_boom node: detections on the ground -> one valve state per nozzle, rice veto last.
 
 Subscribes ``/weeddet/detections`` (Detection2DArray, header = the image's header) and
-``/odometry/local`` (the localization's continuous odom-frame pose: a GNSS correction never moves a
-target seen seconds ago); publishes ``/spray/command`` (SprayCommand, one ``nozzle_open`` and one reason
-per nozzle) at ``boom.rate_hz``.
+``/odometry/local`` (Odometry in ``odom``: the localization's continuous pose, so that a GNSS
+correction never moves a target seen seconds ago); publishes ``/spray/command`` (SprayCommand, one
+``nozzle_open`` and one reason per nozzle) at ``boom.rate_hz``.
 
-Per detection message: the pose at the image's stamp (interpolated from the pose history) places the
-frame's ground footprint and its detections' footprints (``GroundCamera``) in the world; a frame
-without a pose, or with a malformed detection (unknown class, bad score, a weed box off the ground), is
-dropped whole - its ground stays unobserved. Per command: every nozzle is closed when the localization
-is invalid or stale or the last frame is older than ``max_frame_age_s``; otherwise
-:func:`~agrinav.spray.discrimination.spray_command` decides, and it applies the rice veto last. A pose
-that jumps (a GNSS correction after an outage) clears the map: targets placed with the old pose could
-be off by the jump (the odom frame should never jump; this guards a reset).
+Per detection message: the pose at the image's stamp (interpolated in the pose history, extrapolated
+at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
+in the odom frame. Boxes are read rice-first (:func:`~agrinav.spray.discrimination.sort_boxes`): any
+rice hypothesis makes a box rice. A malformed frame adds its placeable rice as vetoes and nothing
+else: its ground stays unobserved. A frame without a pose is dropped.
+
+Per command: every nozzle is closed when the local pose is missing, stale, from the future or
+malformed, when the vehicle reverses, or when the last frame is older than ``max_frame_age_s``;
+otherwise :func:`~agrinav.spray.discrimination.spray_command` decides, and it applies the rice veto
+last. The ground memory is cleared when the pose history breaks: a gap longer than
+``max_pose_age_s``, a position or heading step the twist cannot explain, or time going backwards.
 """
 
 from __future__ import annotations
@@ -23,19 +26,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agrinav.config import check
+from agrinav.config import ConfigError, check
 from agrinav.fusion.camera import CameraParams, GroundCamera
 from agrinav.msgs import Detection2DArray, Header, Odometry, SprayCommand
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.runtime.node import Node
 from agrinav.spray import geometry
 from agrinav.spray.boom import BoomParams, nozzle_footprints
-from agrinav.spray.discrimination import (DiscriminationParams, GroundDetections, spray_command,
-                                          validate_detections)
+from agrinav.spray.discrimination import (RICE, WEED, DiscriminationParams, GroundDetections, sort_boxes,
+                                          spray_command)
 from agrinav.spray.ground_map import GroundMap, GroundMapParams
 
 LOCALIZATION_INVALID = "closed: localization invalid"
 PERCEPTION_STALE = "closed: perception stale"
+REVERSING = "closed: reversing"
+EPS_S = 1e-6  # s; stamps later than now by more than this are "from the future"
 
 
 @dataclass
@@ -45,38 +50,32 @@ class SprayNodeParams:
     boom: BoomParams = field(default_factory=BoomParams)
     discrimination: DiscriminationParams = field(default_factory=DiscriminationParams)
     ground_map: GroundMapParams = field(default_factory=GroundMapParams)
-    max_pose_age_s: float = 0.2  # s; older localization closes every nozzle
+    max_pose_age_s: float = 0.2  # s; an older local pose closes every nozzle (and a longer gap clears the map)
+    max_extrapolation_s: float = 0.05  # s; a frame stamped this far outside the pose history is still placed
     max_frame_age_s: float = 1.0  # s; no detection message for this long closes every nozzle
-    max_pose_jump_m: float = 0.05  # m; a pose step this much beyond the motion since the last pose clears the map
+    max_pose_jump_m: float = 0.05  # m; a position step this much beyond the twist's motion clears the map
+    max_yaw_jump_rad: float = 0.01  # rad; a heading step this much beyond the yaw rate's clears the map
+    reverse_speed_mps: float = -0.01  # m/s; below this forward speed every nozzle is closed
 
     def validate(self) -> None:
         for k in ("boom", "discrimination", "ground_map"):
             getattr(self, k).validate()
         check(self.max_pose_age_s > 0, "max_pose_age_s", "must be > 0 s")
+        check(0 <= self.max_extrapolation_s <= self.max_pose_age_s, "max_extrapolation_s",
+              "must be in [0, max_pose_age_s]")
         check(self.max_frame_age_s > 0, "max_frame_age_s", "must be > 0 s")
         check(self.max_pose_jump_m > 0, "max_pose_jump_m", "must be > 0 m")
+        check(self.max_yaw_jump_rad > 0, "max_yaw_jump_rad", "must be > 0 rad")
+        check(self.reverse_speed_mps <= 0, "reverse_speed_mps", "must be <= 0 m/s")
 
 
-def detections_arrays(msg: Detection2DArray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(boxes (N, 4) xyxy px, labels (N,), scores (N,)) of a Detection2DArray; best hypothesis per box.
-
-    A class id that is not an integer becomes -1 (malformed: the frame is dropped downstream).
-    """
-    boxes, labels, scores = [], [], []
+def detection_hypotheses(msg: Detection2DArray) -> tuple[np.ndarray, list[list[tuple[str, float]]]]:
+    """(boxes (N, 4) xyxy px, every (class id, score) hypothesis of each box) of a Detection2DArray."""
+    boxes, hyps = [], []
     for d in msg.detections:
-        if not d.results:
-            labels.append(-1)
-            scores.append(float("nan"))
-        else:
-            best = max(d.results, key=lambda h: h.score if math.isfinite(h.score) else -math.inf)
-            try:
-                labels.append(int(best.class_id))
-            except (TypeError, ValueError):
-                labels.append(-1)
-            scores.append(float(best.score))
         boxes.append(d.bbox.xyxy())
-    return (np.asarray(boxes, np.float64).reshape(-1, 4), np.asarray(labels, np.int64),
-            np.asarray(scores, np.float64))
+        hyps.append([(str(h.class_id), float(h.score)) for h in d.results])
+    return np.asarray(boxes, np.float64).reshape(-1, 4), hyps
 
 
 class SprayNode(Node):
@@ -88,10 +87,15 @@ class SprayNode(Node):
         self.params.validate()
         self.camera = GroundCamera(camera or CameraParams())
         self.view = self.camera.image_footprint()
+        if not np.isfinite(self.view).all():
+            raise ConfigError("camera.pitch_deg", "the horizon is in the camera's view: its ground footprint is "
+                                                  "unbounded, so nothing could ever count as observed")
+        self._check_boom_fits()
         self.map = GroundMap(self.params.ground_map)
-        self.poses: deque[tuple[float, float, float, float]] = deque(maxlen=400)  # (t, x, y, yaw), valid only
+        self.poses: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=400)  # t x y yaw v w
         self.pose_valid = False
         self.last_frame_t = -math.inf
+        self.last_now = -math.inf
         self.pub = self.create_publisher(SprayCommand, topics.SPRAY_COMMAND)
         self.create_subscription(Detection2DArray, topics.DETECTIONS, self.on_detections)
         self.create_subscription(Odometry, topics.LOCAL_ODOM, self.on_pose)
@@ -102,92 +106,139 @@ class SprayNode(Node):
         self.commands = 0
         self.map_clears = 0
 
+    def _check_boom_fits(self) -> None:
+        """Refuse a boom whose swath plus the veto margin is wider than the camera's view of the ground."""
+        margin = self.params.discrimination.rice_margin_m
+        local = geometry.grow(nozzle_footprints(self.params.boom), margin)
+        c = self.view.mean(axis=0)  # slide the boom to the middle of the view: only the lateral fit matters
+        moved = local + np.array([c[0] - self.params.boom.x_m, 0.0])
+        if not geometry.contains(self.view[None], moved).all():
+            raise ConfigError("spray.boom.nozzle_count",
+                              f"the boom's {self.params.boom.swath_m:.2f} m swath plus the {margin:.2f} m rice margin "
+                              f"on each side does not fit in the camera's view of the ground "
+                              f"({np.ptp(self.view[:, 1]):.2f} m across): the veto would be blind at the boom's ends")
+
+    def _clear(self, why: str, t: float) -> None:
+        self.logger.info("spray map cleared at t=%.3f: %s", t, why)
+        self.map.clear()
+        self.map_clears += 1
+
+    def _now(self) -> float:
+        """The transport's clock; if it went backwards, everything remembered is cleared."""
+        now = self.now()
+        if now < self.last_now - EPS_S:
+            self._clear(f"time went backwards ({self.last_now:.3f} -> {now:.3f})", now)
+            self.poses.clear()
+            self.pose_valid = False
+            self.last_frame_t = -math.inf
+        self.last_now = now
+        return now
+
     # -- inputs
+    def _invalid_pose(self, why: str, t) -> None:
+        self.logger.warning("local pose at t=%r refused (%s): nozzles closed", t, why)
+        self.pose_valid = False
+
     def on_pose(self, msg: Odometry) -> None:
+        now = self._now()
         t = msg.header.stamp
         p = msg.pose.pose.position
-        yaw = yaw_from_quaternion(msg.pose.pose.orientation)
-        if not (math.isfinite(t) and math.isfinite(p.x) and math.isfinite(p.y) and math.isfinite(yaw)):
-            self.logger.warning("odometry at t=%r is non-finite: nozzles closed", t)
-            self.pose_valid = False
-            return
+        q = msg.pose.pose.orientation
+        qn = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+        v, w = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
+        if not all(math.isfinite(a) for a in (t, p.x, p.y, qn, v, w)):
+            return self._invalid_pose("non-finite", t)
+        if abs(qn - 1.0) > 1e-3:
+            return self._invalid_pose(f"quaternion norm {qn:.4f}", t)
+        if msg.header.frame_id != "odom":
+            return self._invalid_pose(f"frame {msg.header.frame_id!r}, need 'odom'", t)
+        if t > now + EPS_S:
+            return self._invalid_pose(f"stamp {t:.3f} is after now {now:.3f}", t)
         if self.poses and t <= self.poses[-1][0]:
             return
+        yaw = yaw_from_quaternion(q)
         if self.poses:
-            t0, x0, y0, _ = self.poses[-1]
-            v = self._speed()
+            t0, x0, y0, yaw0, v0, w0 = self.poses[-1]
+            dt = t - t0
             step = math.hypot(p.x - x0, p.y - y0)
-            if step > abs(v) * (t - t0) + self.params.max_pose_jump_m and t - t0 < 1.0:
-                self.logger.info("pose jumped %.3f m at t=%.2f: spray map cleared", step, t)
-                self.map.clear()
-                self.map_clears += 1
+            dyaw = math.atan2(math.sin(yaw - yaw0), math.cos(yaw - yaw0))
+            if dt > self.params.max_pose_age_s:
+                self._clear(f"local pose gap of {dt:.2f} s", t)
                 self.poses.clear()
-        self.poses.append((t, p.x, p.y, yaw))
+            elif step > max(abs(v), abs(v0)) * dt + self.params.max_pose_jump_m:
+                self._clear(f"local pose jumped {step:.3f} m", t)
+                self.poses.clear()
+            elif abs(dyaw - 0.5 * (w + w0) * dt) > self.params.max_yaw_jump_rad:
+                self._clear(f"local heading jumped {math.degrees(dyaw):.2f} deg", t)
+                self.poses.clear()
+        self.poses.append((t, p.x, p.y, yaw, v, w))
         self.pose_valid = True
 
-    def _speed(self) -> float:
-        """Forward speed from the last two poses (m/s; 0 with fewer)."""
-        if len(self.poses) < 2:
-            return 0.0
-        (t0, x0, y0, _), (t1, x1, y1, yaw) = self.poses[-2], self.poses[-1]
-        if t1 <= t0:
-            return 0.0
-        return ((x1 - x0) * math.cos(yaw) + (y1 - y0) * math.sin(yaw)) / (t1 - t0)
-
     def pose_at(self, t: float) -> tuple[float, float, float] | None:
-        """Pose (x, y, yaw) at stamp ``t``, interpolated; None outside the history (+- max_pose_age_s)."""
+        """Pose (x, y, yaw) at stamp ``t``: interpolated, or extrapolated with the end's twist up to
+        ``max_extrapolation_s`` outside the history; None beyond."""
         if not self.poses:
             return None
         ts = np.fromiter((q[0] for q in self.poses), float, len(self.poses))
-        tol = self.params.max_pose_age_s
+        tol = self.params.max_extrapolation_s
         if t < ts[0] - tol or t > ts[-1] + tol:
             return None
         i = int(np.searchsorted(ts, t))
         if i <= 0 or i >= len(ts):
-            q = self.poses[0 if i <= 0 else -1]
-            return q[1], q[2], q[3]
-        (ta, xa, ya, ha), (tb, xb, yb, hb) = self.poses[i - 1], self.poses[i]
-        w = (t - ta) / (tb - ta)
+            t0, x0, y0, h0, v0, w0 = self.poses[0 if i <= 0 else -1]
+            dt = t - t0
+            hm = h0 + 0.5 * w0 * dt
+            return x0 + v0 * math.cos(hm) * dt, y0 + v0 * math.sin(hm) * dt, h0 + w0 * dt
+        (ta, xa, ya, ha, *_), (tb, xb, yb, hb, *_) = self.poses[i - 1], self.poses[i]
+        a = (t - ta) / (tb - ta)
         dh = math.atan2(math.sin(hb - ha), math.cos(hb - ha))
-        return xa + w * (xb - xa), ya + w * (yb - ya), ha + w * dh
+        return xa + a * (xb - xa), ya + a * (yb - ya), ha + a * dh
 
-    def _drop(self, why: str, t: float) -> None:
+    def _drop(self, why: str, t) -> None:
         self.frames_dropped[why] = self.frames_dropped.get(why, 0) + 1
         self.logger.warning("detections at t=%r dropped (ground stays unobserved): %s", t, why)
 
     def on_detections(self, msg: Detection2DArray) -> None:
+        now = self._now()
         t = msg.header.stamp
         if not math.isfinite(t):
             return self._drop("non-finite stamp", t)
+        if t > now + EPS_S:
+            return self._drop("stamp after now", t)
         if not self.pose_valid:
             return self._drop("localization invalid", t)
         pose = self.pose_at(t)
         if pose is None:
             return self._drop("no pose at the image stamp", t)
-        boxes, labels, scores = detections_arrays(msg)
-        if not np.isfinite(boxes).all():
-            return self._drop("non-finite box", t)
-        footprints = self.camera.box_footprints(boxes)
-        why = validate_detections(labels, scores, footprints)
-        if why is not None:
-            return self._drop(why, t)
+        boxes, hyps = detection_hypotheses(msg)
+        cam = self.camera.params
+        fb = sort_boxes(boxes, hyps, cam.width, cam.height)
+        footprints = self.camera.box_footprints(fb.boxes)
+        if fb.problem is not None:
+            self.map.add_vetoes(t, pose, footprints[fb.rice])
+            return self._drop(fb.problem, t)
+        labels = np.where(fb.rice, RICE, WEED)
+        scores = np.where(fb.rice, 1.0, fb.weed_score)
         self.map.add_frame(t, pose, self.view, GroundDetections(footprints, labels, scores))
         self.last_frame_t = max(self.last_frame_t, t)
         self.frames_used += 1
 
     # -- output
     def on_timer(self) -> None:
-        now = self.now()
+        now = self._now()
         k = self.params.boom.nozzle_count
         self.map.prune(now)
         last = self.poses[-1] if self.poses else None
-        if not self.pose_valid or last is None or now - last[0] > self.params.max_pose_age_s:
+        age = now - last[0] if last is not None else math.inf
+        if not self.pose_valid or last is None or not (-EPS_S <= age <= self.params.max_pose_age_s):
             opened, reasons = np.zeros(k, bool), [LOCALIZATION_INVALID] * k
         elif now - self.last_frame_t > self.params.max_frame_age_s:
             opened, reasons = np.zeros(k, bool), [PERCEPTION_STALE] * k
+        elif last[4] < self.params.reverse_speed_mps:
+            opened, reasons = np.zeros(k, bool), [REVERSING] * k
         else:
-            t_pose, x, y, yaw = last
-            local = nozzle_footprints(self.params.boom, self._speed(), now - t_pose)
+            t_pose, x, y, yaw, v, w = last
+            local = nozzle_footprints(self.params.boom, v, age, w)
             nozzles = geometry.transform(local, x, y, yaw)
             opened, reasons = spray_command(nozzles, self.map.frames, self.map.det, self.params.discrimination)
         for r in reasons:

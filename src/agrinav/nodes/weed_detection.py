@@ -4,7 +4,8 @@ The detector is injected as ``predict(image HxWx3 uint8 RGB) -> {"boxes" (N, 4) 
 "labels"}`` in the image's own pixels (``LoadedDetector.predict`` with its deployment thresholds, rice
 0.25 / weed 0.15), so the node needs no deep-learning import itself. The output's header is the
 image's header (stamp = time of exposure). A malformed image (wrong encoding, shape or size, a
-non-finite value in the output) produces no message at all: downstream, no message means no spray.
+non-finite value or mismatched lengths in the output, an output that reached the detection cap and
+so may have lost low-score rice) produces no message at all: downstream, no message means no spray.
 """
 
 from __future__ import annotations
@@ -62,9 +63,10 @@ def to_detection_array(header, det: dict) -> Detection2DArray:
 
 
 class WeedDetectionNode(Node):
-    def __init__(self, predict: Predict):
+    def __init__(self, predict: Predict, max_detections: int | None = None):
         super().__init__("weed_detection")
         self.predict = predict
+        self.max_detections = max_detections  # the detector's cap; an output that reaches it is not published
         self.pub = self.create_publisher(Detection2DArray, topics.DETECTIONS)
         self.create_subscription(Image, topics.CAMERA_IMAGE, self.on_image)
         self.latency_ms: list[float] = []
@@ -79,7 +81,8 @@ class WeedDetectionNode(Node):
         p.validate()
         det = load_detector(p.model)
         thr = {1: p.rice_threshold, 2: p.weed_threshold}
-        return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections))
+        return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections),
+                   max_detections=p.max_detections)
 
     def _reject(self, why: str, t) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
@@ -92,7 +95,14 @@ class WeedDetectionNode(Node):
         t0 = time.perf_counter()
         det = self.predict(msg.data)
         self.latency_ms.append((time.perf_counter() - t0) * 1e3)
-        arrays = [np.asarray(det[k], dtype=np.float64) for k in ("boxes", "scores")]
-        if not all(np.isfinite(a).all() for a in arrays):
+        boxes = np.asarray(det["boxes"], dtype=np.float64).reshape(-1, 4)
+        scores = np.asarray(det["scores"], dtype=np.float64).reshape(-1)
+        labels = np.asarray(det["labels"], dtype=np.float64).reshape(-1)
+        if not (len(boxes) == len(scores) == len(labels)):
+            return self._reject("detector output arrays differ in length", msg.header.stamp)
+        if not (np.isfinite(boxes).all() and np.isfinite(scores).all() and np.isfinite(labels).all()):
             return self._reject("non-finite detector output", msg.header.stamp)
+        if self.max_detections is not None and len(scores) >= self.max_detections:
+            # the cap drops the lowest scores first - low-score rice the veto must see: no output, no spray
+            return self._reject("detection cap reached", msg.header.stamp)
         self.pub.publish(to_detection_array(msg.header, det))

@@ -577,15 +577,15 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     """Top-down spray map: plant footprints (rice / weeds, sprayed ones filled) and the opened patches."""
     from matplotlib.collections import PolyCollection
 
-    from agrinav.spray.boom import BoomParams, nozzle_footprints
-    from agrinav.spray.geometry import overlaps, transform
+    from agrinav.report.spray import sprayed_patches
+    from agrinav.spray.boom import BoomParams
+    from agrinav.spray.geometry import overlaps
 
     quads = np.asarray(series.get("plant.quad", np.zeros((0, 4, 2))), float).reshape(-1, 4, 2)
     labels = np.asarray(series.get("plant.label", np.zeros(0)), float)
     if len(quads) == 0 or len(labels) != len(quads):
         raise MissingSeries("no plant footprints (the spraying path did not run)")
-    st = _get(series, "spray.t")
-    opened = np.asarray(series.get("spray.open", np.zeros((0, 1))), float).reshape(len(st), -1) > 0.5
+    _get(series, "spray.t")
     p = _group(series, "pose", ("x",))
     tx = _optional(series, "truth.x", p["t"].size)
     ty = _optional(series, "truth.y", p["t"].size)
@@ -594,11 +594,7 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
         raise MissingSeries("truth pose")
     bp = dict(scenario.get("spray", {}).get("boom", {})) if isinstance(scenario.get("spray"), Mapping) else {}
     boom = BoomParams(**{k: v for k, v in bp.items() if k in BoomParams.__dataclass_fields__})
-    ti, ki = np.nonzero(opened)
-    yaw_u = np.unwrap(tyaw)
-    px, py, pyaw = (np.interp(st[ti], p["t"], v) for v in (tx, ty, yaw_u))
-    patches = transform(nozzle_footprints(boom)[ki], px[:, None], py[:, None], pyaw[:, None]) if len(ti) else \
-        np.zeros((0, 4, 2))
+    patches = sprayed_patches(series, boom)
     hit = overlaps(quads, patches).any(axis=1) if len(patches) else np.zeros(len(quads), bool)
     rice, weed = labels == 1, labels == 2
     fig = Figure(figsize=(11.0, 4.8), dpi=DPI, layout="constrained")

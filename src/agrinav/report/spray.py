@@ -6,14 +6,17 @@ plant's box centre was closest to the image centre (least perspective stretch). 
 footprint definition the detector's boxes get on the way to the boom, and covers the leaves, not
 only the hill's base.
 
-At each /spray/command the nozzles' patches (``BoomParams`` geometry, no look-ahead) are placed with
-the TRUE pose; a plant is *sprayed* when its footprint touches an open patch.
+Liquid commanded at t lands from t + valve_delay_s until the next command lands: each open nozzle's
+patch (``BoomParams`` geometry) is placed with the TRUE pose at t + valve_delay_s and stretched
+forward by the true distance driven in one command period; a plant is *sprayed* when its footprint
+touches such a patch.
 
 - ``rice_plants_sprayed`` (the safety number, target 0) / ``rice_plants_seen``,
-- ``weeds_under_boom``: weeds whose footprint centre passed within the boom's swath,
+- ``weeds_under_boom``: weeds whose footprint centre passed within the boom's swath (within one patch
+  length of the nozzle line, laterally inside the swath, at some command),
   ``weeds_sprayed`` and ``weed_hit_rate`` = sprayed / under boom,
-- ``sprayed_fraction``: open nozzle-commands / all nozzle-commands while moving (herbicide relative to
-  spraying the whole swath), ``commands``, ``reasons`` (share of nozzle-commands per reason).
+- ``sprayed_fraction``: open nozzle-commands / all nozzle-commands of the run (herbicide relative to
+  spraying the whole swath all the time), ``commands``.
 """
 
 from __future__ import annotations
@@ -47,10 +50,33 @@ def plant_footprints(frames, camera, truth_t, truth_x, truth_y, truth_yaw):
     return {pid: (lab, quad) for pid, (_, lab, quad) in best.items()}
 
 
+def sprayed_patches(series: dict, boom) -> np.ndarray:
+    """(M, 4, 2) ground patches (map frame) the open nozzles covered, placed with the TRUE pose (see above)."""
+    from agrinav.spray.boom import nozzle_offsets
+    from agrinav.spray.geometry import rectangles, transform
+
+    t = series.get("spray.t", np.zeros(0))
+    opened = np.asarray(series.get("spray.open", np.zeros((0, boom.nozzle_count))), bool).reshape(len(t), -1)
+    ti, ki = np.nonzero(opened)
+    if len(ti) == 0:
+        return np.zeros((0, 4, 2))
+    pt = series["pose.t"]
+    yaw_u = np.unwrap(series["truth.yaw"])
+    tl = t[ti] + boom.valve_delay_s  # when the liquid lands
+    tx, ty, tyaw = (np.interp(tl, pt, v) for v in (series["truth.x"], series["truth.y"], yaw_u))
+    tx1, ty1 = (np.interp(tl + 1.0 / boom.rate_hz, pt, v) for v in (series["truth.x"], series["truth.y"]))
+    period_m = np.hypot(tx1 - tx, ty1 - ty)  # driven while one command holds the valve
+    y = nozzle_offsets(boom)
+    half = boom.footprint_length_m / 2.0
+    local = rectangles(boom.x_m - half, boom.x_m + half + period_m, y[ki] - boom.nozzle_spacing_m / 2,
+                       y[ki] + boom.nozzle_spacing_m / 2)
+    return transform(local, tx[:, None], ty[:, None], tyaw[:, None])
+
+
 def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     """Truth-scored spraying metrics (see the module docstring); ``boom``: BoomParams."""
-    from agrinav.spray.boom import nozzle_footprints, nozzle_offsets
-    from agrinav.spray.geometry import overlaps, transform
+    from agrinav.spray.boom import nozzle_offsets
+    from agrinav.spray.geometry import overlaps
 
     t = series.get("spray.t", np.zeros(0))
     opened = np.asarray(series.get("spray.open", np.zeros((0, boom.nozzle_count))), bool).reshape(len(t), -1)
@@ -62,15 +88,13 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     if len(t) == 0:
         return {**out, "rice_plants_sprayed": 0, "weeds_under_boom": 0, "weeds_sprayed": 0,
                 "weed_hit_rate": math.nan, "sprayed_fraction": math.nan}
+    patches = sprayed_patches(series, boom)
     pt = series["pose.t"]
     yaw_u = np.unwrap(series["truth.yaw"])
     tx, ty, tyaw = (np.interp(t, pt, v) for v in (series["truth.x"], series["truth.y"], yaw_u))
-    local = nozzle_footprints(boom)  # (K, 4, 2) in base_link, no look-ahead
-    ti, ki = np.nonzero(opened)
-    patches = transform(local[ki], tx[ti, None], ty[ti, None], tyaw[ti, None]) if len(ti) else np.zeros((0, 4, 2))
     hit = overlaps(quads, patches).any(axis=1) if len(patches) and len(quads) else np.zeros(len(quads), bool)
     # weeds whose footprint centre passed under the boom: in base_link at some command, |x - x_boom| within
-    # half a patch and |y| within the swath
+    # one patch length and |y| within the swath
     centres = quads.mean(axis=1)
     under = np.zeros(len(quads), bool)
     half_swath = nozzle_offsets(boom).max() + boom.nozzle_spacing_m / 2

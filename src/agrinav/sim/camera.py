@@ -65,9 +65,12 @@ class CameraSensor:
         g = np.random.default_rng([self.seed, 71])
         draws = g.choice(3, size=len(field), p=kp / kp.sum())
         self.kinds = np.where(field.kind == KIND_CROP, "rice", np.asarray(WEED_KINDS)[draws])
-        # generous culling radius: the view's ground half-diagonal plus the longest leaf
-        half_w = camera.z_m * math.tan(math.radians(camera.hfov_deg) / 2.0)
-        self.cull_m = math.hypot(half_w, half_w) + 0.5 if camera.pitch_deg >= 80 else 6.0
+        # culling radius about the point under the camera: the farthest corner of the view's ground
+        # footprint plus the longest leaf (views that reach the horizon: 8 m)
+        from agrinav.fusion.camera import GroundCamera
+
+        view = GroundCamera(camera).image_footprint() - np.array([camera.x_m, camera.y_m])
+        self.cull_m = float(np.hypot(view[:, 0], view[:, 1]).max()) + 0.5 if np.isfinite(view).all() else 8.0
 
     def render(self, frame: int, x: float, y: float, yaw: float):
         """(image HxWx3 uint8, boxes (N, 4), labels (N,), field plant indices (N,)) at pose (x, y, yaw)."""

@@ -2,12 +2,15 @@
 
 Nozzle k (k = 0 at the boom's left end) sprays the ground patch
 
-    x in [x_m - L/2, x_m + L/2 + v * (valve_delay_s + pose age)],   y in [y_k - s/2, y_k + s/2],
+    x in [x_m - L/2 - back_k, x_m + L/2 + lead_k],   y in [y_k - s/2, y_k + s/2],
     y_k = ((K - 1) / 2 - k) * s
+    T = valve_delay_s + pose_age + 1 / rate_hz
+    lead_k = max(v, 0) T + |w| |y_k| T,   back_k = max(-v, 0) T + |w| |y_k| T
 
-with K nozzles at spacing s, along-track patch length L and the vehicle's forward speed v: the patch
-is stretched forward by the distance travelled between the command and liquid reaching the ground, so
-a command covers both where the nozzle is and where it will be when it sprays.
+with K nozzles at spacing s, along-track patch length L, forward speed v and yaw rate w: a command
+placed with a pose ``pose_age`` old holds its valve until the next command (1 / rate_hz) takes
+effect a valve delay later, so the patch covers everywhere the nozzle can be over until then, also
+at the outer nozzles of a turning boom.
 """
 
 from __future__ import annotations
@@ -51,12 +54,13 @@ def nozzle_offsets(p: BoomParams) -> np.ndarray:
     return ((p.nozzle_count - 1) / 2.0 - k) * p.nozzle_spacing_m
 
 
-def nozzle_footprints(p: BoomParams, speed_mps: float = 0.0, pose_age_s: float = 0.0) -> np.ndarray:
-    """(K, 4, 2) spray patches in base_link, stretched forward by ``max(v, 0) * (valve_delay_s + pose_age_s)``.
-
-    ``pose_age_s``: how old the pose that places the boom is (the vehicle has moved on since).
-    """
+def nozzle_footprints(p: BoomParams, speed_mps: float = 0.0, pose_age_s: float = 0.0,
+                      yaw_rate_rps: float = 0.0) -> np.ndarray:
+    """(K, 4, 2) spray patches in base_link, stretched by the motion until the next command lands."""
     y = nozzle_offsets(p)
-    lead = max(0.0, float(speed_mps)) * (p.valve_delay_s + max(0.0, float(pose_age_s)))
+    T = p.valve_delay_s + max(0.0, float(pose_age_s)) + 1.0 / p.rate_hz
+    v = float(speed_mps)
+    turn = abs(float(yaw_rate_rps)) * np.abs(y) * T
     half = p.footprint_length_m / 2.0
-    return rectangles(p.x_m - half, p.x_m + half + lead, y - p.nozzle_spacing_m / 2.0, y + p.nozzle_spacing_m / 2.0)
+    return rectangles(p.x_m - half - max(-v, 0.0) * T - turn, p.x_m + half + max(v, 0.0) * T + turn,
+                      y - p.nozzle_spacing_m / 2.0, y + p.nozzle_spacing_m / 2.0)

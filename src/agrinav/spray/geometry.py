@@ -60,6 +60,25 @@ def contains(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     return inside & finite
 
 
+def grow(q: np.ndarray, margin: float) -> np.ndarray:
+    """(N, 4, 2) convex quadrilaterals with every edge moved outwards by ``margin`` (exact offset).
+
+    Vertex i moves by ``margin (n_a + n_b) / (1 + n_a . n_b)`` with n_a, n_b the outward unit normals
+    of its two edges, which puts both edges exactly ``margin`` further out. Either winding works.
+    """
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4, 2)
+    if margin == 0 or len(q) == 0:
+        return q.copy()
+    e = np.roll(q, -1, axis=1) - q  # edge i: vertex i -> i + 1
+    area2 = np.sum(q[..., 0] * np.roll(q[..., 1], -1, axis=1) - np.roll(q[..., 0], -1, axis=1) * q[..., 1], axis=1)
+    sign = np.where(area2 >= 0, 1.0, -1.0)[:, None, None]  # counter-clockwise: outward normal = (e_y, -e_x)
+    n = sign * np.stack([e[..., 1], -e[..., 0]], axis=-1)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    n_prev = np.roll(n, 1, axis=1)  # edge i - 1 ends at vertex i
+    denom = 1.0 + np.sum(n * n_prev, axis=-1, keepdims=True)
+    return q + margin * (n + n_prev) / np.maximum(denom, 1e-6)
+
+
 def transform(q: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
     """Points or quadrilaterals (..., 2) in a frame at pose (x, y, yaw) -> the parent frame."""
     c, s = np.cos(yaw), np.sin(yaw)
