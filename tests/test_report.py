@@ -76,6 +76,16 @@ def fake_series(duration: float = 60.0, seed: int = 0) -> dict[str, np.ndarray]:
     wy = rng.uniform(-2.3, 2.3, 60)
     s.update({"field.x": np.r_[px, wx], "field.y": np.r_[py, wy], "field.kind": np.r_[kind, np.ones(60)],
               "field.height": np.r_[rng.uniform(0.3, 0.6, px.size), rng.uniform(0.1, 0.4, 60)]})
+    # the spraying path: plant footprints (map) and valve states (10 nozzles at 20 Hz)
+    from agrinav.spray.geometry import rectangles
+
+    cx, cy = np.r_[px[:40], wx[:8]], np.r_[py[:40], wy[:8]]
+    s["plant.quad"] = rectangles(cx - 0.08, cx + 0.08, cy - 0.08, cy + 0.08)
+    s["plant.label"] = np.r_[np.ones(40), np.full(8, 2.0)]
+    s["plant.id"] = np.arange(48, dtype=float)
+    st = np.arange(0.0, duration, 0.05)
+    s["spray.t"] = st
+    s["spray.open"] = (rng.random((st.size, 10)) < 0.02).astype(float)
     return s
 
 
@@ -130,7 +140,7 @@ def test_missing_keys_skip_that_figure_only(tmp_path: Path, caplog: pytest.LogCa
     s["field.x"] = np.array([])  # empty counts as missing
     with caplog.at_level(logging.WARNING, logger="agrinav.report.figures"):
         figs = make_figures(s, SCENARIO, tmp_path, strict=True)
-    assert set(figs) == {"position", "gnss_status", "centerline"}
+    assert set(figs) == {"position", "gnss_status", "centerline", "spray_map"}
     assert not (tmp_path / "controller.png").exists()
     msgs = " ".join(r.getMessage() for r in caplog.records)
     for name in ("controller", "crop_rows", "field_map"):
@@ -144,7 +154,7 @@ def test_optional_series_and_no_scenario(tmp_path: Path) -> None:
         del s[k]
     s["cl.valid"] = s["cl.valid"][:-3]  # wrong length: ignored, not fatal
     figs = make_figures(s, None, tmp_path, strict=True)
-    assert set(figs) == set(FIGURE_NAMES)
+    assert set(figs) == set(FIGURE_NAMES) - {"spray_map"}  # the spray map is scored with the true pose
 
 
 def test_empty_series_never_crashes(tmp_path: Path) -> None:

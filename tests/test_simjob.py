@@ -82,7 +82,7 @@ def test_deterministic_for_a_seed():
     b = run_scenario(load_scenario("spec", ["duration_s=6", "gnss.outages=[]", "seed=4"]), None, report=False).metrics
     for g in ("localization", "rows", "control", "spray"):
         for k, v in a[g].items():
-            if isinstance(v, float) and math.isfinite(v) and not k.startswith("detector_ms"):  # wall-clock times
+            if isinstance(v, float) and math.isfinite(v) and not k.endswith(("_ms_median", "_ms_p95")):  # wall clock
                 assert b[g][k] == v, (g, k)
 
 
