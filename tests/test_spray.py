@@ -156,7 +156,11 @@ def test_no_open_nozzle_ever_comes_near_rice_random_scenes():
         h = rng.uniform(0.01, 0.08, size=(n, 2))
         fp = R(c[:, 0] - h[:, 0], c[:, 0] + h[:, 0], c[:, 1] - h[:, 1], c[:, 1] + h[:, 1]) if n else np.zeros((0, 4, 2))
         det = GroundDetections(fp, rng.integers(1, 3, size=n), rng.uniform(0, 1, size=n))
-        opened, reasons = spray_command(nozzles, R(-1, 1, -1, 1), det, params)
+        # the code sees the scene under a random rigid motion; distances are checked in the original frame
+        pose = (rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-np.pi, np.pi))
+        moved = GroundDetections(geometry.transform(fp, *pose), det.labels, det.scores)
+        opened, reasons = spray_command(geometry.transform(nozzles, *pose), geometry.transform(R(-1, 1, -1, 1), *pose),
+                                        moved, params)
         opened_any += int(opened.sum())
         for k in np.flatnonzero(opened):
             assert reasons[k] == SPRAY

@@ -166,7 +166,8 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
         try:
             from agrinav.perception.models import latency_table
 
-            res["latency_table"] = latency_table(sizes=(512,), n=3, threads=threads)
+            res["latency_table"] = (latency_table(sizes=(512,), n=3, threads=threads)
+                                    + latency_table(sizes=(512,), n=3, threads=threads, channels_last=True))
         except Exception as e:  # optional: the models helper's table
             res["latency_table"] = {"not_measured": f"{type(e).__name__}: {e}"}
     res["machine"]["load_avg_1min_end"] = _load()

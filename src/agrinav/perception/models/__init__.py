@@ -137,10 +137,10 @@ def parameter_table(models=MODEL_NAMES) -> list[dict]:
 
 
 def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_ds", "retinanet"), n=10,
-                  threads: int = 2) -> list[dict]:
+                  threads: int = 2, channels_last: bool = False) -> list[dict]:
     """CPU latency per model and input size (see :mod:`.benchmark`)."""
     from .benchmark import latency_table as _lt
-    return _lt(sizes, models, n, threads)
+    return _lt(sizes, models, n, threads, channels_last=channels_last)
 
 
 __all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "ModelError", "build_model", "save_model", "load_model",

@@ -137,10 +137,11 @@ def coverage_table(dataset: str = "synthetic:0:200", sizes: Sequence[int] = (192
 
 def latency_table(sizes: Sequence[int] = (512,),
                   models: Iterable = ("weeddet", "lightweight", "lightweight_ds", "retinanet"),
-                  n: int = 10, threads: int = 2, warmup: int = 2) -> list[dict]:
-    """CPU forward latency, one image: [{"model", "size", "params", "threads", "n", "median_ms", "mean_ms",
-    "min_ms", "postprocess_ms"}]. Eval mode, ``torch.no_grad``, ``torch.set_num_threads(threads)``
-    (restored afterwards). Post-processing time is measured on the same untrained outputs."""
+                  n: int = 10, threads: int = 2, warmup: int = 2, channels_last: bool = False) -> list[dict]:
+    """CPU forward latency, one image: [{"model", "size", "params", "threads", "memory", "n", "median_ms",
+    "mean_ms", "min_ms", "postprocess_ms"}]. Eval mode, ``torch.no_grad``, ``torch.set_num_threads(threads)``
+    (restored afterwards); ``channels_last``: weights and input in NHWC order ("memory" = nhwc, else nchw).
+    Post-processing time is measured on the same untrained outputs."""
     from . import build_model
 
     old = torch.get_num_threads()
@@ -150,8 +151,10 @@ def latency_table(sizes: Sequence[int] = (512,),
         for label, name, kw in _model_specs(models):
             torch.manual_seed(0)
             m = build_model(name, **kw).eval()
+            fmt = torch.channels_last if channels_last else torch.contiguous_format
+            m = m.to(memory_format=fmt)
             for size in sizes:
-                x = torch.randn(1, 3, size, size)
+                x = torch.randn(1, 3, size, size).contiguous(memory_format=fmt)
                 with torch.no_grad():
                     for _ in range(warmup):
                         out = m(x)
@@ -165,7 +168,7 @@ def latency_table(sizes: Sequence[int] = (512,),
                         times.append((t1 - t0) * 1e3)
                         post.append((t2 - t1) * 1e3)
                 rows.append({"model": label, "size": int(size), "params": count_parameters(m), "threads": threads,
-                             "n": n, "median_ms": statistics.median(times), "mean_ms": statistics.fmean(times),
+                             "memory": "nhwc" if channels_last else "nchw", "n": n, "median_ms": statistics.median(times), "mean_ms": statistics.fmean(times),
                              "min_ms": min(times), "postprocess_ms": statistics.median(post)})
                 log.info("latency %s @%d: %.1f ms", label, size, rows[-1]["median_ms"])
     finally:
