@@ -493,3 +493,19 @@ def test_local_odometry_is_continuous_while_gnss_corrects_the_map_pose():
     assert steps_map.max() > 0.05  # the fixes 0.4 m ahead pull the map pose forward in jumps ...
     assert steps_local.max() < 2 * v * 0.02 and steps_local.min() > -1e-9  # ... the odom pose only moves at v
     assert lx[-1] == pytest.approx(v * 0.02 * 999, rel=0.05)
+
+
+def test_spray_bench_structure_and_oracle_safety(tmp_path):
+    from agrinav.bench import spray as bspray
+
+    r = bspray.bench_spray(dataset="synthetic:5:3", progress=False)
+    assert r["frames"] == 3 and len(r["rows"]) == len(bspray.RICE_THRESHOLDS) * len(bspray.WEED_GATES) * len(
+        bspray.MARGINS)
+    for o in r["oracle"]:
+        assert o["rice_plants_sprayed"] == 0  # true boxes: the veto never lets rice be sprayed
+    strict = [row for row in r["rows"] if row["rice_threshold"] == 0.05 and row["rice_margin_m"] == 0.05]
+    loose = [row for row in r["rows"] if row["rice_threshold"] == 0.25 and row["rice_margin_m"] == 0.0]
+    for a, b in zip(strict, loose):  # same weed gate: a stricter veto never sprays more
+        assert a["weed_gate"] == b["weed_gate"] and a["sprayed_fraction"] <= b["sprayed_fraction"] + 1e-12
+    bspray.write(r, tmp_path)
+    assert "rice plants sprayed" in (tmp_path / "BENCH_SPRAY.md").read_text()

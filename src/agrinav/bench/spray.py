@@ -104,7 +104,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         frames += 1
         gt_fp = cam.box_footprints(np.asarray(s.boxes, np.float64))
         gt_labels = np.asarray(s.labels, np.int64)
-        pred = det.predict(img, score_threshold=0.01, max_detections=300)
+        pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)}, max_detections=1000)
         p_fp = cam.box_footprints(pred["boxes"])
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
