@@ -26,21 +26,33 @@ def _normals(q: np.ndarray) -> np.ndarray:
 
 
 def overlaps(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(N, 4, 2) x (M, 4, 2) -> (N, M) bool: True where a_i and b_j come closer than ``margin`` (or touch)."""
+    """(N, 4, 2) x (M, 4, 2) -> (N, M) bool: True where a_i and b_j come closer than ``margin`` (or touch).
+
+    Pairs whose axis-aligned bounding boxes are more than ``margin`` apart are apart (the x and y axes
+    would separate them); the separating-axis test runs only on the remaining pairs.
+    """
     a = np.asarray(a, dtype=np.float64).reshape(-1, 4, 2)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 4, 2)
+    out = np.zeros((len(a), len(b)), dtype=bool)
     if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)), dtype=bool)
-    axes_a = _normals(a)  # (N, 4, 2)
-    axes_b = _normals(b)  # (M, 4, 2)
-    axes = np.concatenate([np.broadcast_to(axes_a[:, None], (len(a), len(b), 4, 2)),
-                           np.broadcast_to(axes_b[None, :], (len(a), len(b), 4, 2))], axis=2)  # (N, M, 8, 2)
-    pa = np.einsum("nkd,nmad->nmak", a, axes)  # (N, M, 8, 4): corners of a on each axis
-    pb = np.einsum("mkd,nmad->nmak", b, axes)
-    gap = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1))  # (N, M, 8)
-    apart = np.any(gap > margin, axis=-1)
-    bad = ~np.isfinite(a).all(axis=(1, 2))[:, None] | ~np.isfinite(b).all(axis=(1, 2))[None, :]
-    return ~apart | bad
+        return out
+    bad_a = ~np.isfinite(a).all(axis=(1, 2))
+    bad_b = ~np.isfinite(b).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        amin, amax, bmin, bmax = a.min(axis=1), a.max(axis=1), b.min(axis=1), b.max(axis=1)
+        gap = np.maximum(bmin[None, :, :] - amax[:, None, :], amin[:, None, :] - bmax[None, :, :])  # (N, M, 2)
+        near = (gap <= margin).all(axis=-1)
+    near &= ~bad_a[:, None] & ~bad_b[None, :]
+    ii, jj = np.nonzero(near)
+    if len(ii):
+        pa_q, pb_q = a[ii], b[jj]  # (P, 4, 2)
+        axes = np.concatenate([_normals(pa_q), _normals(pb_q)], axis=1)  # (P, 8, 2)
+        pa = np.einsum("pkd,pad->pak", pa_q, axes)  # (P, 8, 4): corners of a on each axis
+        pb = np.einsum("pkd,pad->pak", pb_q, axes)
+        gap_ax = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1))  # (P, 8)
+        out[ii, jj] = ~np.any(gap_ax > margin, axis=-1)
+    out |= bad_a[:, None] | bad_b[None, :]
+    return out
 
 
 def contains(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
