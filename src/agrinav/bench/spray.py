@@ -91,6 +91,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     accs = {c: {} for c in configs}
     oracle = {m: {} for m in MARGINS}
     frames = 0
+    twins = {"weed_detections_above_0.5": 0, "with_rice_box_iou_0.5": 0}  # class confusion on the same plant
     for i in tqdm(range(len(ds.samples)), desc="spray bench", disable=not progress, leave=False):
         s = ds.samples[i]
         img = ds.load_image(i)
@@ -106,6 +107,14 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         gt_labels = np.asarray(s.labels, np.int64)
         pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)}, max_detections=1000)
         p_fp = cam.box_footprints(pred["boxes"])
+        wsel = (pred["labels"] == 2) & (pred["scores"] > 0.5)
+        rsel = pred["labels"] == 1
+        if wsel.any():
+            from agrinav.perception.evaluate import box_iou
+
+            iou = box_iou(pred["boxes"][wsel], pred["boxes"][rsel])
+            twins["weed_detections_above_0.5"] += int(wsel.sum())
+            twins["with_rice_box_iou_0.5"] += int((iou >= 0.5).any(axis=1).sum()) if iou.size else 0
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
                                       DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
@@ -118,7 +127,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     rows = [{"rice_threshold": r, "weed_gate": g, "rice_margin_m": m, **_rates(accs[(r, g, m)], frames)}
             for r, g, m in configs]
     return {"machine": machine_description(), "model": model, "dataset": dataset, "cell_m": cell_m,
-            "max_range_m": max_range_m, "frames": frames, "rows": rows,
+            "max_range_m": max_range_m, "frames": frames, "rows": rows, "rice_twins": twins,
             "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS]}
 
 
@@ -138,6 +147,11 @@ def spray_markdown(r: dict) -> str:
                      f"{row['rice_plants_sprayed']} / {row['rice_plants']} ({pct(row['rice_sprayed_rate'])}) | "
                      f"{row['weeds_hit']} / {row['weeds']} ({pct(row['weed_hit_rate'])}) | "
                      f"{pct(row['sprayed_fraction'])} | {row['frames_with_rice_sprayed']} / {row['frames']} |")
+    tw = r.get("rice_twins")
+    if tw:
+        lines += ["", f"Weed detections above 0.5 that also have a rice box (score >= {min(RICE_THRESHOLDS)}) with IoU >= "
+                      f"0.5 on them: {tw['with_rice_box_iou_0.5']} of {tw['weed_detections_above_0.5']} - the rice-first "
+                      "reading vetoes those."]
     lines += ["", "Oracle (ground-truth boxes as detections, gate 0.5):", "",
               "| veto margin m | rice plants sprayed | weeds hit | area sprayed |", "|---|---|---|---|"]
     for row in r["oracle"]:
