@@ -34,8 +34,9 @@ def _add_sim(sub) -> None:
         "sim", help="run a closed-loop scenario and write metrics, figures and report.html",
         description="Run a scenario closed loop in simulated time: simulated field, LiDAR, IMU, wheel "
         "odometry and GNSS -> row detection, row EKF, CVTR EKF + GNSS outage bridge, pure pursuit -> "
-        "/cmd_vel -> vehicle. Writes metrics.json, series.npz, scenario.yaml, PNG figures and "
-        "report.html under --out.",
+        "/cmd_vel -> vehicle; simulated camera -> rice/weed detector (bundled model) -> spray boom with the "
+        "rice veto last (--set detection.enabled=false: navigation only; detection.model=oracle: true boxes). "
+        "Writes metrics.json, series.npz, scenario.yaml, PNG figures and report.html under --out.",
         epilog="Examples:\n  agrinav sim\n  agrinav sim --scenario curved --out out/curved\n"
         "  agrinav sim --set seed=3 --set 'gnss.outages=[[10, 40]]' --set vehicle.wheel_slip=0.2",
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -73,6 +74,11 @@ def cmd_sim(args) -> int:
     print(f"  control: cross-track RMS {100 * C['cross_track_rms_m']:.2f} cm, max {100 * C['cross_track_max_m']:.2f} cm,"
           f" mean speed {C['speed_mean_mps']:.3f} m/s")
     print(f"  gnss: outage detected at {G['outage_detected_s']:.2f} s, re-acquired at {G['reacquired_s']:.2f} s")
+    sp = m.get("spray", {})
+    if sp.get("enabled"):
+        print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
+              f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
+              f"{100 * sp['sprayed_fraction']:.1f} % of the swath; detector {sp['detector_ms_median']:.0f} ms/frame")
     if m["safety"]["stop_reasons"]:
         print(f"  stops: {m['safety']['stop_reasons']}")
     print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html")
