@@ -3,8 +3,9 @@
 # then copy runs/bundled/model.pt to src/agrinav/weights/bundled.pt (docs/MODEL_CARD.md).
 # Data: synthetic paddy images (seed 0) + the CWFID train split ($AGRINAV_DATA_DIR/cwfid, image 28 kept
 # in test only); 10 % of each held out for validation (best epoch by val AP50).
-# Model: a slim lightweight_ds (dense 3x3 backbone, one conv per stage, 64-channel FPN, 2 separable
+# Model: a slim lightweight_ds (dense 3x3 backbone, 1/2/2/2/1 convs per stage, 64-channel FPN, 2 separable
 # conv head with BatchNorm) at 512 x 512, so that onnxruntime runs it at >= 30 FPS on this CPU.
+# 28 epochs took 114 min on the 2-core dev machine (two threads, NHWC convolutions).
 recipe: bundled
 model:
   name: lightweight_ds
