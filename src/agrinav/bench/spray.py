@@ -81,6 +81,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     from tqdm import tqdm
 
     from agrinav.perception.detect import load_detector
+    from agrinav.perception.evaluate import box_iou
     from agrinav.perception.train import open_checked
     from agrinav.simjob import machine_description
     from agrinav.spray.discrimination import DiscriminationParams, GroundDetections, spray_command
@@ -90,6 +91,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     configs = list(itertools.product(RICE_THRESHOLDS, WEED_GATES, MARGINS))
     accs = {c: {} for c in configs}
     oracle = {m: {} for m in MARGINS}
+    resolved = {}  # analysis only: rice boxes beaten by a weed box on the same plant ignored (not in the node)
     frames = 0
     twins = {"weed_detections_above_0.5": 0, "with_rice_box_iou_0.5": 0}  # class confusion on the same plant
     for i in tqdm(range(len(ds.samples)), desc="spray bench", disable=not progress, leave=False):
@@ -110,8 +112,6 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         wsel = (pred["labels"] == 2) & (pred["scores"] > 0.5)
         rsel = pred["labels"] == 1
         if wsel.any():
-            from agrinav.perception.evaluate import box_iou
-
             iou = box_iou(pred["boxes"][wsel], pred["boxes"][rsel])
             twins["weed_detections_above_0.5"] += int(wsel.sum())
             twins["with_rice_box_iou_0.5"] += int((iou >= 0.5).any(axis=1).sum()) if iou.size else 0
@@ -119,6 +119,19 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
                                       DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
             _add(oracle[m], _score(cells, opened, gt_fp, gt_labels))
+        # analysis: what per-plant resolution (a rice box with IoU >= 0.5 to a higher-scoring weed box is that
+        # plant's losing hypothesis) would do to the default setting; the node does NOT do this
+        rmask = (pred["labels"] == 1) & (pred["scores"] >= min(RICE_THRESHOLDS))
+        wmask = pred["labels"] == 2
+        keep_r = rmask.copy()
+        if rmask.any() and wmask.any():
+            iou = box_iou(pred["boxes"][rmask], pred["boxes"][wmask])
+            beaten = ((iou >= 0.5) & (pred["scores"][wmask][None, :] > pred["scores"][rmask][:, None])).any(axis=1)
+            keep_r[np.flatnonzero(rmask)[beaten]] = False
+        keep = keep_r | wmask
+        g = GroundDetections(p_fp[keep], pred["labels"][keep], pred["scores"][keep])
+        opened, _ = spray_command(cells, view[None], g, DiscriminationParams(weed_gate=0.5, rice_margin_m=0.05))
+        _add(resolved, _score(cells, opened, gt_fp, gt_labels))
         for rice_thr, gate, m in configs:
             keep = ((pred["labels"] == 1) & (pred["scores"] >= rice_thr)) | (pred["labels"] == 2)
             g = GroundDetections(p_fp[keep], pred["labels"][keep], pred["scores"][keep])
@@ -128,6 +141,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
             for r, g, m in configs]
     return {"machine": machine_description(), "model": model, "dataset": dataset, "cell_m": cell_m,
             "max_range_m": max_range_m, "frames": frames, "rows": rows, "rice_twins": twins,
+            "per_plant_resolution": _rates(resolved, frames) if resolved else None,
             "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS]}
 
 
@@ -152,6 +166,12 @@ def spray_markdown(r: dict) -> str:
         lines += ["", f"Weed detections above 0.5 that also have a rice box (score >= {min(RICE_THRESHOLDS)}) with IoU >= "
                       f"0.5 on them: {tw['with_rice_box_iou_0.5']} of {tw['weed_detections_above_0.5']} - the rice-first "
                       "reading vetoes those."]
+    pr = r.get("per_plant_resolution")
+    if pr:
+        lines += ["", "Analysis, not what the boom does: if a rice box with IoU >= 0.5 to a higher-scoring weed box were "
+                      f"ignored (per-plant argmax; rice >= {min(RICE_THRESHOLDS)}, gate 0.5, margin 0.05 m): rice plants sprayed "
+                      f"{pr['rice_plants_sprayed']} / {pr['rice_plants']} in {pr['frames_with_rice_sprayed']} frames, weeds hit "
+                      f"{pr['weeds_hit']} / {pr['weeds']} ({pct(pr['weed_hit_rate'])}), area sprayed {pct(pr['sprayed_fraction'])}."]
     lines += ["", "Oracle (ground-truth boxes as detections, gate 0.5):", "",
               "| veto margin m | rice plants sprayed | weeds hit | area sprayed |", "|---|---|---|---|"]
     for row in r["oracle"]:
