@@ -7,11 +7,11 @@ import dataclasses
 import json
 import logging
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import real_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -430,13 +430,7 @@ def test_replay_cli_arguments():
 
 
 def _test1_bag() -> Path:
-    root = os.environ.get("AGRINAV_DATA_DIR")
-    if not root:
-        pytest.skip("AGRINAV_DATA_DIR is not set: the real-data replay needs robot_localization_bags/test1.bag")
-    path = Path(root) / "robot_localization_bags" / "test1.bag"
-    if not path.is_file():
-        pytest.skip(f"{path} not found (AGRINAV_DATA_DIR={root})")
-    return path
+    return real_data("robot_localization_bags/test1.bag", "the real-data replay")
 
 
 def test_replay_test1_bag_with_a_60s_gnss_outage(tmp_path):

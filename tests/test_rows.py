@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import real_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -416,12 +415,7 @@ def test_arbitrary_ranges_never_raise(r):
 
 
 def test_terrasentia_real_frames():
-    root = os.environ.get("AGRINAV_DATA_DIR")
-    if not root:
-        pytest.skip("AGRINAV_DATA_DIR is not set (real TerraSentia frames not available)")
-    path = Path(root) / "terrasentia_rows" / "field1.jsonl"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
+    path = real_data("terrasentia_rows/field1.jsonl", "the real TerraSentia frames test")
     from agrinav.bench.rows import eval_terrasentia
 
     res = eval_terrasentia(path)

@@ -109,25 +109,21 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         gt_labels = np.asarray(s.labels, np.int64)
         pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)}, max_detections=1000)
         p_fp = cam.box_footprints(pred["boxes"])
-        wsel = (pred["labels"] == 2) & (pred["scores"] > 0.5)
-        rsel = pred["labels"] == 1
-        if wsel.any():
-            iou = box_iou(pred["boxes"][wsel], pred["boxes"][rsel])
-            twins["weed_detections_above_0.5"] += int(wsel.sum())
-            twins["with_rice_box_iou_0.5"] += int((iou >= 0.5).any(axis=1).sum()) if iou.size else 0
+        rmask = pred["labels"] == 1  # every rice box the veto sees (>= the lowest rice threshold)
+        wmask = pred["labels"] == 2
+        iou = box_iou(pred["boxes"][rmask], pred["boxes"][wmask]) >= 0.5  # (rice, weed): the same plant
+        confident = pred["scores"][wmask] > 0.5
+        twins["weed_detections_above_0.5"] += int(confident.sum())
+        twins["with_rice_box_iou_0.5"] += int((iou.any(axis=0) & confident).sum())
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
                                       DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
             _add(oracle[m], _score(cells, opened, gt_fp, gt_labels))
         # analysis: what per-plant resolution (a rice box with IoU >= 0.5 to a higher-scoring weed box is that
         # plant's losing hypothesis) would do to the default setting; the node does NOT do this
-        rmask = (pred["labels"] == 1) & (pred["scores"] >= min(RICE_THRESHOLDS))
-        wmask = pred["labels"] == 2
         keep_r = rmask.copy()
-        if rmask.any() and wmask.any():
-            iou = box_iou(pred["boxes"][rmask], pred["boxes"][wmask])
-            beaten = ((iou >= 0.5) & (pred["scores"][wmask][None, :] > pred["scores"][rmask][:, None])).any(axis=1)
-            keep_r[np.flatnonzero(rmask)[beaten]] = False
+        beaten = (iou & (pred["scores"][wmask][None, :] > pred["scores"][rmask][:, None])).any(axis=1)
+        keep_r[np.flatnonzero(rmask)[beaten]] = False
         keep = keep_r | wmask
         g = GroundDetections(p_fp[keep], pred["labels"][keep], pred["scores"][keep])
         opened, _ = spray_command(cells, view[None], g, DiscriminationParams(weed_gate=0.5, rice_margin_m=0.05))

@@ -92,13 +92,14 @@ class LocalizationNode(Node):
             self.logger.info("fix at t=%.3f not fused: %s", t, res.reason)
 
     # -- outputs
-    def _publish_local(self, t: float, yaw: float) -> None:
+    def _publish_local(self, t: float, x) -> None:
         """Integrate the ground twist into the odom-frame pose and publish it.
 
         Heading too is integrated (from psi_dot, starting at the EKF's first heading), so no yaw or
         position correction of the EKF ever makes this pose jump; positions use the midpoint heading.
         """
-        x, k = self.ekf.state, self.ekf.odom_scale  # ground twist = (k v_x, k v_y, psi_dot)
+        k = self.ekf.odom_scale  # ``x``: the EKF state; ground twist = (k v_x, k v_y, psi_dot)
+        yaw = float(x[2])
         tw = (k * float(x[3]), k * float(x[4]), float(x[5]))
         if not (math.isfinite(yaw) and all(math.isfinite(float(v)) for v in tw)):
             return  # a broken state publishes nothing: consumers go stale and stop
@@ -129,7 +130,7 @@ class LocalizationNode(Node):
         p.orientation = quaternion_from_yaw(float(x[2]))
         msg.pose.covariance = ekf.pose_covariance_ros()
         self.pub_pose.publish(msg)
-        self._publish_local(ekf.t, float(x[2]))
+        self._publish_local(ekf.t, x)
         status = self.bridge.status
         if t - self._last_status_t >= self._status_period - 1e-9 or status != self._last_status:
             self._last_status_t = t

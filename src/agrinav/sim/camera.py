@@ -105,18 +105,9 @@ class SimCameraNode(Node):
         self.render_ms: list[float] = []  # wall time of each frame's rendering
 
     def attach(self, transport) -> None:
-        import inspect
+        from agrinav.sim.node import attach_phased
 
-        self.transport = transport
-        try:
-            phased = "start_s" in inspect.signature(transport.add_timer).parameters
-        except (TypeError, ValueError):
-            phased = False
-        for period, cb in self.timers:
-            if phased:
-                transport.add_timer(period, cb, start_s=transport.now() + self.sensor.params.phase_s)
-            else:
-                transport.add_timer(period, cb)
+        attach_phased(self, transport, [self.sensor.params.phase_s])
 
     def last_truth_detections(self) -> dict:
         """The last frame's true boxes as detector output (score 1): the "oracle" detector."""

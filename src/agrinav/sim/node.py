@@ -20,6 +20,24 @@ from agrinav.runtime.node import Node
 from agrinav.sim.world import World
 
 
+def attach_phased(node: Node, transport, phases) -> None:
+    """Bind ``node`` to ``transport``; timer k first fires at now + phases[k] where ``add_timer`` takes
+    ``start_s`` (the in-process Executor), else after one period (the Node API default)."""
+    node.transport = transport
+    for topic, _tp, cb in node.subscriptions:
+        transport.subscribe(topic, cb)
+    try:
+        phased = "start_s" in inspect.signature(transport.add_timer).parameters
+    except (TypeError, ValueError):
+        phased = False
+    t0 = transport.now()
+    for (period, cb), phase in zip(node.timers, phases):
+        if phased:
+            transport.add_timer(period, cb, start_s=t0 + phase)
+        else:
+            transport.add_timer(period, cb)
+
+
 class SimulatorNode(Node):
     def __init__(self, world: World, name: str = "simulator"):
         super().__init__(name)
@@ -45,19 +63,7 @@ class SimulatorNode(Node):
 
     def attach(self, transport) -> None:
         """Bind to a transport, starting each timer at its sensor's phase where the transport allows."""
-        self.transport = transport
-        for topic, _tp, cb in self.subscriptions:
-            transport.subscribe(topic, cb)
-        try:
-            phased = "start_s" in inspect.signature(transport.add_timer).parameters
-        except (TypeError, ValueError):
-            phased = False
-        t0 = transport.now()
-        for (period, cb), phase in zip(self.timers, self._phases):
-            if phased:
-                transport.add_timer(period, cb, start_s=t0 + phase)
-            else:
-                transport.add_timer(period, cb)
+        attach_phased(self, transport, self._phases)
 
     # -- callbacks
     def _on_cmd_vel(self, msg: Twist) -> None:
