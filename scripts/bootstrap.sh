@@ -18,7 +18,7 @@ rm -rf .venv
 # torch/torchvision first, pinned (taken from the local package mirror where one is configured)
 .venv/bin/python -m pip install -q "torch==2.14.1" "torchvision==0.29.1" 2>&1 | grep -v "is ignored" >&2 || true
 .venv/bin/python -m pip install -q -e ".[test]" 2>&1 | grep -v "is ignored" >&2 || true
-.venv/bin/python -c "import agrinav, torch, torchvision, numpy, scipy, matplotlib, yaml, pycocotools, rosbags" \
+.venv/bin/python -c "import agrinav, torch, torchvision, numpy, scipy, matplotlib, yaml, pycocotools, rosbags, cyclonedds" \
   || { echo "[bootstrap] dependency installation failed" >&2; exit 1; }
 echo "$stamp_want" > "$stamp_file"
 echo "[bootstrap] .venv ready" >&2

@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     from agrinav import replay
 
     replay.register(sub)
+    from agrinav import ddsjob
+
+    ddsjob.register(sub)
     try:
         from agrinav.perception import cli as perception_cli
     except ImportError as e:  # perception extras missing: the navigation commands still work

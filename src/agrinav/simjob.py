@@ -18,15 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from agrinav import __version__, config
-from agrinav.geo import LocalFrame
 from agrinav.msgs import topics, yaw_from_quaternion
-from agrinav.nodes.centerline import CenterlineNode
 from agrinav.nodes.localization import LocalizationNode
-from agrinav.nodes.row_detection import RowDetectionNode
 from agrinav.report import metrics as M
 from agrinav.runtime.executor import Executor
 from agrinav.scenario import Scenario
-from agrinav.sim.node import SimulatorNode
 from agrinav.sim.world import World
 
 log = logging.getLogger("agrinav.sim")
@@ -159,30 +155,18 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
 
     ``record_bag``: also write every topic of the run as a ROS 2 bag (MCAP) to ``out_dir/bag``.
     """
-    world = World(sc.world_params(), seed=sc.seed)
-    frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
-    ex = Executor()
-    sim = SimulatorNode(world)
-    rows = RowDetectionNode(sc.rows, sc.row_tracker)
-    loc = LocalizationNode(sc.localization, sc.gnss_monitor, frame)
-    ctl = CenterlineNode(sc.control)
-    rec = Recorder(ex, world)
-    for n in (sim, rows, loc, ctl):
-        ex.add_node(n)
-    cam_node = det_node = spray_node = None
-    if sc.detection.enabled:  # the spraying path: simulated camera -> detector -> boom (rice veto last)
-        from agrinav.nodes.spray import SprayNode
-        from agrinav.nodes.weed_detection import WeedDetectionNode
-        from agrinav.sim.camera import CameraSensor, SimCameraNode
+    from agrinav.stack import build_nodes
 
-        cam_node = SimCameraNode(world, CameraSensor(world.field, sc.camera, sc.camera_sim, seed=sc.seed))
-        if sc.detection.model == "oracle":  # the camera's true boxes, score 1: isolates geometry from detection
-            det_node = WeedDetectionNode(lambda image: cam_node.last_truth_detections())
-        else:
-            det_node = WeedDetectionNode.from_params(sc.detection)
-        spray_node = SprayNode(sc.spray, sc.camera)
-        for n in (cam_node, det_node, spray_node):
-            ex.add_node(n)
+    world = World(sc.world_params(), seed=sc.seed)
+    ex = Executor()
+    # the spraying path (simulated camera -> detector -> boom, rice veto last) when detection.enabled
+    nodes = build_nodes(sc, ["sim", "stack"], world=world)
+    rec = Recorder(ex, world)
+    for n in nodes.values():
+        ex.add_node(n)
+    loc, rows = nodes["localization"], nodes["row_detection"]
+    cam_node, det_node, spray_node = (nodes.get(k) for k in ("camera", "weed_detection", "spray"))
+    if spray_node is not None:
         rec.tap_spray()
     recorder = None
     if record_bag:
@@ -236,7 +220,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
             "row_detect_ms_p95": float(np.percentile(rows.detect_ms, 95)) if rows.detect_ms else math.nan,
             "machine": machine_description(),
         },
-        "safety": {"stop_reasons": dict(ctl.stop_reasons)},
+        "safety": {"stop_reasons": dict(nodes["centerline"].stop_reasons)},
         "spray": _spray_metrics(sc, series, cam_node, det_node, spray_node),
         "messages": dict(ex.message_counts),
         "agrinav_version": __version__,

@@ -1,0 +1,315 @@
+"""``agrinav dds run``: run part of the node graph on a live DDS domain (ROS 2 naming).
+
+A process runs the nodes it is given (:mod:`agrinav.stack`), bound to a
+:class:`~agrinav.runtime.dds.DdsTransport`; the rest of the graph is other processes, or ROS 2 nodes.
+Typical split (docs/DDS.md)::
+
+    agrinav dds run sim   --duration 60     # simulator (+ camera): owns /clock, paced at real time
+    agrinav dds run stack --use-sim-time    # row detection, EKF, pure pursuit, detector, boom
+
+On a tractor the simulator is replaced by the sensor drivers, and ``stack`` runs on the wall clock.
+
+The simulator process also scores the run against its world's truth (:func:`truth_summary`): cross-track
+error of the vehicle (sampled at 10 Hz of simulated time, after the metrics' warm-up), distance, speed,
+and the wall-clock delay from a LiDAR scan (as this process's own reader sees it) to the arrival of the
+``/crop_row_state`` computed from it (DDS both ways plus row detection).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("agrinav.dds")
+
+
+class TruthProbe:
+    """Samples the simulated world's truth and the graph's replies in the simulator's process."""
+
+    def __init__(self, transport, world, rate_hz: float = 10.0):
+        from agrinav.msgs import topics
+
+        self.world = world
+        self.tr = transport
+        self.t, self.x, self.y, self.xte, self.v = [], [], [], [], []
+        self.rows_delay = []
+        self.cmd_count = 0
+        self._scan_wall: dict[float, float] = {}  # scan stamp -> wall time this process saw the scan
+        transport.add_timer(1.0 / rate_hz, self._sample)
+        transport.tap(topics.SCAN, self._on_scan)
+        transport.tap(topics.CROP_ROW_STATE, self._on_rows)
+        transport.tap(topics.CMD_VEL, self._on_cmd)
+
+    def _sample(self) -> None:
+        t = self.tr.now()
+        self.world.vehicle.advance(t)
+        off, _ = self.world.corridor_error(t)
+        self.t.append(t)
+        self.x.append(self.world.vehicle.x)
+        self.y.append(self.world.vehicle.y)
+        self.xte.append(off)
+        self.v.append(self.world.vehicle.ground_speed)
+
+    def _on_scan(self, msg) -> None:
+        self._scan_wall[round(msg.header.stamp, 6)] = time.perf_counter()
+        if len(self._scan_wall) > 200:
+            self._scan_wall.pop(next(iter(self._scan_wall)))
+
+    def _on_rows(self, msg) -> None:
+        t_scan = self._scan_wall.pop(round(msg.header.stamp, 6), None)
+        if t_scan is not None:  # wall time from the scan to the row state computed from it
+            self.rows_delay.append(time.perf_counter() - t_scan)
+
+    def _on_cmd(self, msg) -> None:
+        self.cmd_count += 1
+
+    def summary(self, warmup_s: float) -> dict:
+        t, xte, v = (np.asarray(a, float) for a in (self.t, self.xte, self.v))
+        m = t >= warmup_s
+        d = np.asarray(self.rows_delay, float)
+        return {
+            "cross_track_rms_m": float(np.sqrt(np.mean(xte[m] ** 2))) if m.any() else math.nan,
+            "cross_track_max_m": float(np.max(np.abs(xte[m]))) if m.any() else math.nan,
+            "speed_mean_mps": float(np.mean(v[m])) if m.any() else math.nan,
+            "stopped_fraction": float(np.mean(np.abs(v[m]) < 1e-6)) if m.any() else math.nan,
+            "distance_travelled_m": float(np.sum(np.hypot(np.diff(self.x), np.diff(self.y)))) if len(t) > 1 else 0.0,
+            "cmd_vel_received": int(self.cmd_count),
+            "rows_messages_received": int(len(d)),
+            "scan_to_rows_delay_ms_median": float(np.median(d) * 1e3) if len(d) else math.nan,
+            "scan_to_rows_delay_ms_p95": float(np.percentile(d, 95) * 1e3) if len(d) else math.nan,
+        }
+
+
+def _advertise(transport, nodes) -> None:
+    """Create every node's writers now, so that peers can match before the first message."""
+    for n in nodes:
+        for pub in n.publishers:
+            transport.advertise(pub.topic, pub.msg_type)
+
+
+def wait_for_peers(transport, topics: list[str], timeout_s: float) -> list[str]:
+    """Wait (wall time) until every topic has a matched peer; -> the topics still unmatched."""
+    end = time.monotonic() + timeout_s
+    missing = list(topics)
+    while missing and time.monotonic() < end:
+        missing = [t for t in topics if transport.matched(t) == 0]
+        if missing:
+            time.sleep(0.05)
+    return missing
+
+
+def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: float = 1.0,
+              duration_s: float | None = None, wall_timeout_s: float | None = None,
+              remap: dict | None = None, wait_for: list[str] | None = None, wait_timeout_s: float = 30.0,
+              out: str | Path | None = None, config: str | None = None) -> dict:
+    """Run nodes ``names`` of scenario ``sc`` on DDS domain ``domain_id`` -> a summary dict.
+
+    ``clock``: "sim" when the simulator runs here (default then), "ros" (``--use-sim-time``) or "wall"
+    (default otherwise). ``wait_for``: topics that must have a matched peer before the clock starts
+    (the simulator waits for its consumers so that a run does not begin before the stack listens).
+    ``out``: write the summary as JSON there.
+    """
+    from agrinav.runtime.dds import DdsTransport
+    from agrinav.stack import build_nodes
+
+    nodes = build_nodes(sc, names)
+    has_sim = "simulator" in nodes
+    clock = clock or ("sim" if has_sim else "wall")
+    tr = DdsTransport(domain_id=domain_id, clock=clock, rate=rate, remap=remap, config=config)
+    summary: dict = {"nodes": list(nodes), "domain_id": domain_id, "clock": clock, "rate": rate,
+                     "network": tr.config_source}
+    try:
+        _advertise(tr, nodes.values())
+        for n in nodes.values():
+            n.attach(tr)
+        probe = TruthProbe(tr, nodes["simulator"].world) if has_sim else None
+        missing = []
+        if wait_for:
+            log.info("waiting up to %.0f s for peers on %s", wait_timeout_s, ", ".join(wait_for))
+            missing = wait_for_peers(tr, wait_for, wait_timeout_s)
+            if missing:
+                log.warning("no peer on %s after %.0f s: starting anyway", ", ".join(missing), wait_timeout_s)
+        summary["unmatched_at_start"] = missing
+        tr.reset_clock()  # simulated time starts now, not when the process started
+        wall0 = time.perf_counter()
+        try:
+            tr.spin(duration_s=duration_s, wall_timeout_s=wall_timeout_s)
+        except KeyboardInterrupt:
+            log.info("interrupted")
+        wall = time.perf_counter() - wall0
+        summary["wall_s"] = wall
+        summary["messages_published"] = dict(tr.message_counts)
+        summary["stats"] = dict(tr.stats)
+        if probe is not None:
+            from agrinav.report.metrics import WARMUP_S
+
+            summary["sim_time_s"] = tr.now() - tr.t0
+            summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else math.nan
+            summary["truth"] = probe.summary(WARMUP_S)
+        if "centerline" in nodes:
+            summary["stop_reasons"] = dict(nodes["centerline"].stop_reasons)
+        if "spray" in nodes:
+            summary["spray_commands"] = tr.message_counts.get("/spray/command", 0)
+    finally:
+        tr.close()
+    if out is not None:
+        p = Path(out)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(summary, indent=2, sort_keys=True, default=float) + "\n")
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def _remaps(items: list[str]) -> dict[str, str]:
+    from agrinav.config import ConfigError
+
+    out = {}
+    for it in items:
+        ours, sep, theirs = it.partition(":=")
+        if not sep or not ours.startswith("/") or not theirs.startswith("/"):
+            raise ConfigError("--remap", f"{it!r} must look like /ours:=/theirs (e.g. /scan:=/lidar/scan)")
+        out[ours] = theirs
+    return out
+
+
+def echo(topic: str, domain_id: int = 0, count: int = 0, timeout_s: float | None = None, msg_type=None,
+         printer=print, config: str | None = None) -> int:
+    """Print messages of ``topic`` (one line each) -> how many were printed."""
+    from agrinav.runtime.dds import DdsTransport
+
+    seen = [0]
+
+    def show(msg) -> None:
+        seen[0] += 1
+        printer(_one_line(topic, msg))
+
+    with DdsTransport(domain_id=domain_id, config=config) as tr:
+        tr.subscribe(topic, show, msg_type)
+        tr.spin(until=(lambda: count > 0 and seen[0] >= count), wall_timeout_s=timeout_s)
+    return seen[0]
+
+
+def _one_line(topic: str, msg) -> str:
+    import dataclasses
+
+    def short(v, depth=0):
+        if dataclasses.is_dataclass(v):
+            if depth >= 2:
+                return type(v).__name__
+            return "{" + ", ".join(f"{f.name}: {short(getattr(v, f.name), depth + 1)}" for f in dataclasses.fields(v)) + "}"
+        if isinstance(v, np.ndarray):
+            return f"array{list(v.shape)}"
+        if isinstance(v, (list, tuple)):
+            return f"[{len(v)} items]"
+        if isinstance(v, float):
+            return f"{v:.6g}"
+        return repr(v)
+
+    return f"{topic} {type(msg).__name__} {short(msg)}"
+
+
+def _default_domain() -> int:
+    import os
+
+    v = os.environ.get("ROS_DOMAIN_ID", "").strip()
+    return int(v) if v.isdigit() else 0
+
+
+def register(sub) -> None:
+    import argparse
+
+    p = sub.add_parser("dds", help="run nodes on a live DDS domain (ROS 2 naming) or watch a topic",
+                       description="Live Cyclone DDS transport with ROS 2 naming (rt/<topic>, "
+                       "pkg::msg::dds_::Type_, CDR): AgriNav nodes join a ROS 2 graph (rmw_cyclonedds_cpp). "
+                       "Loopback only unless CYCLONEDDS_URI configures a network (docs/DDS.md).")
+    dsub = p.add_subparsers(dest="dds_command", metavar="SUBCOMMAND")
+    r = dsub.add_parser("run", help="run nodes of the graph in this process",
+                        description="Run nodes (or groups) of the AgriNav graph on DDS, parameters from a "
+                        "scenario. Nodes: simulator, camera, row_detection, localization, centerline, "
+                        "weed_detection, spray. Groups: sim, navigation, spraying, stack. A process that runs "
+                        "the simulator owns simulated time (/clock); run the others with --use-sim-time.",
+                        epilog="Examples (two terminals):\n  agrinav dds run sim --duration 60 --out out/dds/sim.json\n"
+                        "  agrinav dds run stack --use-sim-time --duration 60\n"
+                        "On the tractor (ROS 2 drivers publish /scan /imu /odom /fix):\n"
+                        "  CYCLONEDDS_URI=file://$PWD/cyclonedds.xml agrinav dds run navigation "
+                        "--remap /scan:=/lidar/scan",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("nodes", nargs="+", help="node or group names")
+    r.add_argument("--scenario", default="spec", help="scenario giving every node's parameters (default: spec)")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key (repeatable), e.g. detection.enabled=false")
+    r.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+                   "$ROS_DOMAIN_ID, else 0)")
+    r.add_argument("--use-sim-time", action="store_true", help="take time from /clock (as ROS 2 use_sim_time)")
+    r.add_argument("--rate", type=float, default=1.0, help="simulator only: simulated seconds per wall second "
+                   "(default 1.0; 0 = as fast as possible, only sensible with everything in one process)")
+    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds of the node "
+                   "clock (default: the scenario's duration_s when the simulator runs here, else until Ctrl-C)")
+    r.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
+    r.add_argument("--remap", action="append", default=[], metavar="/OURS:=/THEIRS",
+                   help="use another graph topic for one of ours (repeatable)")
+    r.add_argument("--wait-for", default=None, metavar="TOPIC,...",
+                   help="topics that need a matched peer before the clock starts (default with the simulator: "
+                   "/scan,/cmd_vel; none otherwise)")
+    r.add_argument("--wait-timeout", type=float, default=30.0, help="seconds to wait for those peers (default 30)")
+    r.add_argument("--out", default=None, help="write the run summary (JSON) here")
+    r.set_defaults(func=cmd_run)
+    e = dsub.add_parser("echo", help="print the messages of one topic",
+                        description="Print each message of TOPIC on one line (AgriNav topics: see "
+                        "agrinav/msgs/topics.py).")
+    e.add_argument("topic")
+    e.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+                   "$ROS_DOMAIN_ID, else 0)")
+    e.add_argument("--count", type=int, default=0, help="stop after this many messages (default: never)")
+    e.add_argument("--timeout", type=float, default=None, help="stop after this many wall seconds")
+    e.set_defaults(func=cmd_echo)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def cmd_run(args) -> int:
+    from agrinav.scenario import load_scenario
+
+    sc = load_scenario(args.scenario, args.overrides)
+    from agrinav.stack import expand
+
+    names = expand(args.nodes, sc.detection.enabled)
+    has_sim = "simulator" in names
+    if has_sim and args.use_sim_time:
+        from agrinav.config import ConfigError
+
+        raise ConfigError("--use-sim-time", "the simulator process owns /clock; run the other nodes with it")
+    clock = "sim" if has_sim else ("ros" if args.use_sim_time else "wall")
+    duration = args.duration if args.duration is not None else (sc.duration_s if has_sim else None)
+    wait_for = ([t for t in args.wait_for.split(",") if t] if args.wait_for is not None
+                else (["/scan", "/cmd_vel"] if has_sim else []))
+    summary = run_nodes(sc, names, domain_id=args.domain_id, clock=clock, rate=args.rate, duration_s=duration,
+                        wall_timeout_s=args.wall_timeout, remap=_remaps(args.remap), wait_for=wait_for,
+                        wait_timeout_s=args.wait_timeout, out=args.out)
+    print(f"dds: ran {', '.join(summary['nodes'])} on domain {summary['domain_id']} ({summary['clock']} clock, "
+          f"network: {summary['network']}) for {summary['wall_s']:.1f} s wall; published "
+          f"{sum(summary['messages_published'].values())} messages, received {summary['stats']['received']}"
+          f" ({summary['stats']['bad']} malformed)")
+    if "truth" in summary:
+        tr = summary["truth"]
+        print(f"  truth: cross-track RMS {tr['cross_track_rms_m'] * 100:.2f} cm (max "
+              f"{tr['cross_track_max_m'] * 100:.2f} cm), {tr['distance_travelled_m']:.1f} m travelled, "
+              f"{tr['cmd_vel_received']} /cmd_vel received, scan -> rows delay "
+              f"{tr['scan_to_rows_delay_ms_median']:.1f} ms median; real-time factor "
+              f"{summary['real_time_factor']:.2f}")
+    if summary.get("stop_reasons"):
+        print(f"  stops: {summary['stop_reasons']}")
+    if args.out:
+        print(f"  summary: {args.out}")
+    return 0
+
+
+def cmd_echo(args) -> int:
+    n = echo(args.topic, domain_id=args.domain_id, count=args.count, timeout_s=args.timeout)
+    return 0 if n or not args.timeout else 1

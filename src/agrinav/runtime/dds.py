@@ -1,0 +1,540 @@
+"""Live transport: Cyclone DDS with ROS 2 naming, so AgriNav nodes join a ROS 2 graph.
+
+The same nodes that run in the in-process :class:`~agrinav.runtime.executor.Executor` and under bag
+replay run here on a live DDS domain, in as many processes as you like, next to ROS 2 nodes that use
+``rmw_cyclonedds_cpp``. The wire conventions are those of ROS 2 (``rmw_cyclonedds_cpp``):
+
+* DDS topic name = ``"rt" + ROS topic`` (``/scan`` -> ``rt/scan``; :func:`dds_topic_name`);
+* DDS type name = ``pkg::msg::dds_::Type_`` (``sensor_msgs/msg/LaserScan`` ->
+  ``sensor_msgs::msg::dds_::LaserScan_``; :func:`dds_type_name`), with the members, their order and types
+  of the ROS 2 Jazzy message definitions (the ``rosbags`` type store, our ``agrinav_msgs`` included);
+* payload = XCDR1 little-endian CDR, exactly the bytes ``rosbags`` writes into a ROS 2 bag (the tests check
+  the bytes against Cyclone's own serializer of the same IDL type, for every topic of
+  :data:`~agrinav.msgs.topics.TOPICS`);
+* QoS: writers reliable, keep-last 10, volatile (rclpy's default); readers best effort, keep-last 10
+  (they match reliable and best-effort writers alike, as ``SensorDataQoS`` subscribers do).
+
+Conversion reuses the bag converters (:func:`agrinav.runtime.bag.to_ros` / ``from_ros``): one place
+knows how a ROS message maps onto our dataclasses.
+
+**Network.** Every participant this module creates defaults to the loopback interface only: interface
+``lo``, multicast off, unicast discovery to peer ``127.0.0.1`` (:func:`loopback_config`). Nothing leaves
+the machine unless you configure a network explicitly: set ``CYCLONEDDS_URI`` (Cyclone's own variable,
+then used as it is) or pass ``config=`` (an XML string or ``file://`` URI). On a tractor, where the
+nodes must reach other computers, that is the documented switch (docs/DDS.md).
+
+**Clocks** (``clock=``):
+
+* ``"wall"``: ``now()`` is the system clock (a live robot);
+* ``"ros"``: ``now()`` is the latest ``/clock`` (``rosgraph_msgs/Clock``) received, as ROS 2's
+  ``use_sim_time``; timers run on that time and wait while no clock has arrived;
+* ``"sim"``: this transport owns simulated time: it starts at ``t0``, advances ``rate`` x as fast as the
+  wall clock and is published on ``/clock`` at ``clock_hz`` (the simulator process of a multi-process
+  run; ``rate=0`` steps as fast as callbacks allow, for tests and batch runs).
+
+Callbacks run in the thread that calls :meth:`DdsTransport.spin` (single-threaded, like rclpy's
+default executor). Samples that arrive together are delivered in source-timestamp order. A message
+published in this process reaches this process's own subscribers at once, inside ``publish`` (depth
+first, like the in-process executor and ROS 2 intra-process communication), and other participants
+through DDS; readers ignore their own participant's writers, so nothing arrives twice. A sample that
+cannot be decoded or converted is counted in ``stats["bad"]`` and logged, never delivered.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+log = logging.getLogger("agrinav.runtime.dds")
+
+CLOCK_TOPIC = "/clock"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+CLOCKS = ("wall", "ros", "sim")
+
+# Cyclone DDS configuration used unless the user configures a network: loopback only.
+_LOOPBACK_XML = (
+    '<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any">'
+    '<General><Interfaces><NetworkInterface name="lo"/></Interfaces>'
+    '<AllowMulticast>false</AllowMulticast></General>'
+    '<Discovery><ParticipantIndex>auto</ParticipantIndex>'
+    '<MaxAutoParticipantIndex>{max_participants}</MaxAutoParticipantIndex>'
+    '<Peers><Peer address="127.0.0.1"/></Peers></Discovery>'
+    '{tracing}</Domain></CycloneDDS>'
+)
+
+
+class DdsError(RuntimeError):
+    """A DDS setup problem (unknown topic type, bad configuration); the message names the culprit."""
+
+
+def loopback_config(max_participants: int = 32, trace_file: str | None = None) -> str:
+    """Cyclone DDS XML: interface ``lo``, no multicast, unicast discovery to 127.0.0.1.
+
+    ``max_participants``: how many participants (processes x transports) one host may run on a
+    domain; unicast discovery probes this many port pairs. ``trace_file``: write Cyclone's config and
+    discovery trace there (the tests read it to check the selected interface).
+    """
+    tracing = ""
+    if trace_file:
+        tracing = f"<Tracing><Category>config,discovery</Category><OutputFile>{trace_file}</OutputFile></Tracing>"
+    return _LOOPBACK_XML.format(max_participants=int(max_participants), tracing=tracing)
+
+
+def effective_config(config: str | None = None) -> tuple[str | None, str]:
+    """(configuration to pass to Cyclone or None to let it read ``CYCLONEDDS_URI``, where it came from)."""
+    if config:
+        return config, "config argument"
+    if os.environ.get("CYCLONEDDS_URI"):
+        return None, "CYCLONEDDS_URI"
+    return loopback_config(), "loopback default"
+
+
+def dds_topic_name(topic: str) -> str:
+    """ROS 2 topic -> DDS topic (``rmw_cyclonedds_cpp``): ``/scan`` -> ``rt/scan``."""
+    if not isinstance(topic, str) or not topic.startswith("/") or topic.endswith("/") or "//" in topic:
+        raise DdsError(f"topic {topic!r} must be an absolute ROS 2 name such as /scan")
+    return "rt" + topic
+
+
+def dds_type_name(msgtype: str) -> str:
+    """ROS 2 type -> DDS type: ``sensor_msgs/msg/LaserScan`` -> ``sensor_msgs::msg::dds_::LaserScan_``."""
+    parts = msgtype.split("/")
+    if len(parts) != 3 or parts[1] != "msg":
+        raise DdsError(f"message type {msgtype!r} must look like pkg/msg/Type")
+    return f"{parts[0]}::msg::dds_::{parts[2]}_"
+
+
+# ------------------------------------------------------------------------------------------------ types
+
+
+@functools.lru_cache(maxsize=None)
+def idl_type(msgtype: str):
+    """The Cyclone IDL struct of ROS 2 type ``msgtype`` (built from the rosbags type store, cached).
+
+    It carries the type name and members ROS 2 uses, so discovery (type matching) sees the ROS type.
+    Use :func:`wire_type` to write and read: it moves our CDR bytes without per-field Python objects.
+    """
+    from cyclonedds.idl import make_idl_struct
+    from rosbags.typesys.store import Nodetype
+
+    from agrinav.runtime.bag import typestore
+
+    from cyclonedds.idl import types as it
+
+    base = {"bool": bool, "byte": it.byte, "octet": it.byte, "char": it.char, "int8": it.int8, "uint8": it.uint8,
+            "int16": it.int16, "uint16": it.uint16, "int32": it.int32, "uint32": it.uint32, "int64": it.int64,
+            "uint64": it.uint64, "float32": it.float32, "float64": it.float64, "string": str}
+
+    def member(node, arg):
+        if node == Nodetype.BASE:
+            name, bound = arg
+            if name == "string" and bound:
+                return it.bounded_str[bound]
+            if name not in base:
+                raise DdsError(f"{msgtype}: unsupported base type {name!r}")
+            return base[name]
+        if node == Nodetype.NAME:
+            return idl_type(arg)
+        if node == Nodetype.ARRAY:
+            (sub_node, sub_arg), n = arg
+            return it.array[member(sub_node, sub_arg), n]
+        if node == Nodetype.SEQUENCE:
+            (sub_node, sub_arg), bound = arg
+            inner = member(sub_node, sub_arg)
+            return it.sequence[inner, bound] if bound else it.sequence[inner]
+        raise DdsError(f"{msgtype}: unsupported field kind {node!r}")
+
+    ts = typestore()
+    if msgtype not in ts.fielddefs:
+        raise DdsError(f"message type {msgtype!r} is not in the ROS 2 type store")
+    _consts, fields = ts.fielddefs[msgtype]
+    members = {name: member(node, arg) for name, (node, arg) in fields}
+    if not members:  # ROS IDL gives empty messages one placeholder member
+        members = {"structure_needs_at_least_one_member": it.uint8}
+    return make_idl_struct(msgtype.split("/")[-1] + "_", dds_type_name(msgtype), members)
+
+
+@functools.lru_cache(maxsize=None)
+def wire_type(msgtype: str):
+    """A copy of :func:`idl_type` whose samples hold ready CDR bytes (``sample.cdr``).
+
+    ``serialize`` returns the bytes and ``deserialize`` keeps them, so Cyclone sees the ROS type while
+    the (de)serialization is the rosbags one (one C-speed pass instead of one Python object per byte of
+    an image).
+    """
+    from cyclonedds.idl import make_idl_struct
+
+    src = idl_type(msgtype)
+    cls = make_idl_struct(src.__name__, dds_type_name(msgtype), dict(src.__annotations__))
+
+    def serialize(self, buffer=None, endianness=None, use_version_2=None) -> bytes:
+        return self.cdr
+
+    def deserialize(klass, data: bytes, has_header: bool = True, use_version_2=None):
+        obj = object.__new__(klass)
+        obj.cdr = bytes(data)
+        return obj
+
+    cls.serialize = serialize
+    cls.deserialize = classmethod(deserialize)
+    cls.from_cdr = classmethod(deserialize)
+    return cls
+
+
+def encode(msg: Any) -> tuple[bytes, str]:
+    """Our dataclass -> (ROS 2 CDR bytes, ROS type name)."""
+    from agrinav.runtime.bag import to_ros, typestore
+
+    ros, msgtype = to_ros(msg)
+    return bytes(typestore().serialize_cdr(ros, msgtype)), msgtype
+
+
+def decode(cdr: bytes, msgtype: str) -> Any:
+    """ROS 2 CDR bytes of ``msgtype`` -> our dataclass (``rosgraph_msgs/Clock`` -> float seconds)."""
+    from agrinav.runtime.bag import from_ros, stamp_to_s, typestore
+
+    ros = typestore().deserialize_cdr(cdr, msgtype)
+    if msgtype == CLOCK_TYPE:
+        return stamp_to_s(ros.clock)
+    return from_ros(ros, msgtype)
+
+
+def msgtype_of(cls: type) -> str:
+    """ROS type name of one of our message dataclasses."""
+    from agrinav.runtime.bag import to_ros
+
+    try:
+        return to_ros(cls())[1]
+    except Exception as e:  # noqa: BLE001 - any failure means: not convertible
+        raise DdsError(f"{cls.__name__} has no ROS 2 conversion ({e})") from None
+
+
+# ------------------------------------------------------------------------------------------- transport
+
+_DOMAINS: dict[int, tuple[Any, str | None]] = {}  # Cyclone creates a domain once per process
+_DOMAINS_LOCK = threading.Lock()
+
+
+def _domain(Domain, domain_id: int, cfg: str | None):
+    """This process's Cyclone domain ``domain_id`` with configuration ``cfg`` (created on first use)."""
+    with _DOMAINS_LOCK:
+        have = _DOMAINS.get(domain_id)
+        if have is not None:
+            if have[1] != cfg:
+                raise DdsError(f"DDS domain {domain_id} already runs in this process with another configuration")
+            return have[0]
+        dom = Domain(domain_id, cfg) if cfg is not None else None
+        _DOMAINS[domain_id] = (dom, cfg)
+        return dom
+
+
+
+@dataclass
+class _Timer:
+    period: float
+    callback: Callable[[], None]
+    next_t: float
+
+
+class DdsTransport:
+    """The :class:`~agrinav.runtime.node.Transport` protocol on a Cyclone DDS domain (see the module doc).
+
+    ``remap``: our topic -> the graph's topic (``{"/scan": "/lidar/scan"}``), as ROS 2 remapping.
+    ``topic_types``: types of topics not in :data:`~agrinav.msgs.topics.TOPICS` that nodes subscribe to.
+    """
+
+    def __init__(self, domain_id: int = 0, clock: str = "wall", config: str | None = None, rate: float = 1.0,
+                 t0: float = 0.0, clock_hz: float = 100.0, remap: dict[str, str] | None = None,
+                 topic_types: dict[str, type] | None = None, depth: int = 10):
+        if clock not in CLOCKS:
+            raise DdsError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
+        if not 0 <= int(domain_id) <= 232:
+            raise DdsError(f"domain_id {domain_id} must be in 0..232")
+        if rate < 0 or clock_hz <= 0:
+            raise DdsError(f"rate must be >= 0 and clock_hz > 0 (got rate={rate}, clock_hz={clock_hz})")
+        from cyclonedds.core import GuardCondition, WaitSet
+        from cyclonedds.domain import Domain, DomainParticipant
+        from cyclonedds.qos import Policy, Qos
+        from cyclonedds.util import duration
+
+        from agrinav.msgs.topics import TOPICS
+
+        self.domain_id = int(domain_id)
+        self.clock = clock
+        self.rate = float(rate)
+        self.remap = dict(remap or {})
+        self.topic_types = {**TOPICS, **(topic_types or {})}
+        cfg, self.config_source = effective_config(config)
+        self._domain = _domain(Domain, self.domain_id, cfg)
+        self.participant = DomainParticipant(self.domain_id)
+        rep = Policy.DataRepresentation(use_cdrv0_representation=True)
+        self._wqos = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(depth),
+                         Policy.Durability.Volatile, rep)
+        # readers ignore this participant's own writers: those messages go straight to the local callbacks
+        self._rqos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(depth), Policy.Durability.Volatile,
+                         Policy.IgnoreLocal.Participant, rep)
+        self._topics: dict[str, Any] = {}
+        self._writers: dict[str, tuple[Any, Any, str]] = {}
+        self._readers: list[tuple[str, str, Any, Any]] = []  # (our topic, msgtype, reader, condition)
+        self._subs: dict[str, list[Callable[[Any], None]]] = {}
+        self._timers: list[_Timer] = []
+        self._waitset = WaitSet(self.participant)
+        self._guard = GuardCondition(self.participant)
+        self._waitset.attach(self._guard)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.stats = {"published": 0, "received": 0, "bad": 0, "timer_calls": 0}
+        self.message_counts: dict[str, int] = {}
+        self._ros_t: float | None = None
+        self._wall0 = time.monotonic()
+        self._t0 = float(t0)
+        self._sim_t = float(t0)
+        self._clock_period = 1.0 / clock_hz
+        self._next_clock = float(t0)
+        if clock == "ros":
+            self._add_reader(CLOCK_TOPIC, CLOCK_TYPE)
+            self._subs[CLOCK_TOPIC] = [self._on_clock]
+        log.info("DDS transport on domain %d (clock %s, network: %s)", self.domain_id, clock, self.config_source)
+
+    # -- Transport protocol
+    def now(self) -> float:
+        if self.clock == "wall":
+            return time.time()
+        if self.clock == "ros":
+            return self._ros_t if self._ros_t is not None else 0.0
+        return self._sim_t
+
+    def publish(self, topic: str, msg: Any) -> None:
+        cdr, msgtype = encode(msg)
+        writer = self._writer(topic, msgtype)
+        sample = wire_type(msgtype).from_cdr(cdr)
+        writer.write(sample)
+        self.stats["published"] += 1
+        self.message_counts[topic] = self.message_counts.get(topic, 0) + 1
+        for cb in self._subs.get(topic, ()):  # intra-process: at once, depth first, as the Executor does
+            cb(msg)
+
+    def subscribe(self, topic: str, callback: Callable[[Any], None], msg_type: type | None = None) -> None:
+        tp = msg_type or self.topic_types.get(topic)
+        if tp is None:
+            raise DdsError(f"no message type known for topic {topic!r}: add it to topic_types "
+                           f"(known: {', '.join(sorted(self.topic_types))})")
+        if topic not in self._subs:
+            self._add_reader(topic, msgtype_of(tp))
+        self._subs.setdefault(topic, []).append(callback)
+
+    def add_timer(self, period_s: float, callback: Callable[[], None], start_s: float | None = None) -> None:
+        """Call ``callback`` every ``period_s`` of this transport's clock, first at ``start_s`` (default
+        now + period; on the ROS clock before the first ``/clock``: one period after it)."""
+        if period_s <= 0:
+            raise DdsError(f"timer period must be positive, got {period_s}")
+        first = (self.now() + period_s) if start_s is None else float(start_s)
+        if self.clock == "ros" and self._ros_t is None and start_s is None:
+            first = float("nan")  # armed by the first /clock
+        self._timers.append(_Timer(float(period_s), callback, first))
+
+    def advertise(self, topic: str, msg_type: type) -> None:
+        """Create the writer of ``topic`` now (peers can match it before the first message)."""
+        self._writer(topic, msgtype_of(msg_type))
+
+    @property
+    def t0(self) -> float:
+        """Start of this transport's simulated time (``clock="sim"``)."""
+        return self._t0
+
+    def reset_clock(self) -> None:
+        """``clock="sim"``: pace simulated time from now on (time spent before, e.g. waiting for peers,
+        does not count)."""
+        self._wall0 = time.monotonic() - (self._sim_t - self._t0) / self.rate if self.rate > 0 else time.monotonic()
+
+    def tap(self, topic: str, callback: Callable[[Any], None], msg_type: type | None = None) -> None:
+        """Listen to a topic without being a node (recorders, ``agrinav dds echo``)."""
+        self.subscribe(topic, callback, msg_type)
+
+    def add_node(self, node):
+        node.attach(self)
+        return node
+
+    # -- entities
+    def _dds_topic(self, topic: str, msgtype: str):
+        from cyclonedds.topic import Topic
+
+        name = dds_topic_name(self.remap.get(topic, topic))
+        if name in self._topics:
+            tp, mt = self._topics[name]
+            if mt != msgtype:
+                raise DdsError(f"topic {topic!r} is already used with type {mt}, not {msgtype}")
+            return tp
+        tp = Topic(self.participant, name, wire_type(msgtype))
+        self._topics[name] = (tp, msgtype)
+        return tp
+
+    def _writer(self, topic: str, msgtype: str):
+        w = self._writers.get(topic)
+        if w is None or w[2] != msgtype:
+            if w is not None:
+                raise DdsError(f"topic {topic!r} is published with type {w[2]}, not {msgtype}")
+            from cyclonedds.pub import DataWriter
+
+            w = (DataWriter(self.participant, self._dds_topic(topic, msgtype), qos=self._wqos), None, msgtype)
+            self._writers[topic] = w
+        return w[0]
+
+    def _add_reader(self, topic: str, msgtype: str) -> None:
+        from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
+        from cyclonedds.sub import DataReader
+
+        reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=self._rqos)
+        cond = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any)
+        self._waitset.attach(cond)
+        self._readers.append((topic, msgtype, reader, cond))
+
+    # -- clocks
+    def _on_clock(self, t: float) -> None:
+        if self._ros_t is None:
+            for tm in self._timers:
+                if tm.next_t != tm.next_t:  # NaN: armed now
+                    tm.next_t = t + tm.period
+        self._ros_t = t if self._ros_t is None else max(self._ros_t, t)
+
+    def _advance_sim(self) -> None:
+        """``clock="sim"``: move simulated time to the wall-paced target (or to the next event at rate 0)."""
+        if self.rate > 0:
+            self._sim_t = max(self._sim_t, self._t0 + (time.monotonic() - self._wall0) * self.rate)
+        else:
+            nxt = min([tm.next_t for tm in self._timers] + [self._next_clock])
+            self._sim_t = max(self._sim_t, nxt)
+
+    def _publish_clock(self) -> None:
+        from agrinav.runtime.bag import s_to_stamp, typestore
+
+        ts = typestore()
+        Clock = ts.types[CLOCK_TYPE]
+        Time = ts.types["builtin_interfaces/msg/Time"]
+        sec, nsec = s_to_stamp(self._sim_t)
+        cdr = bytes(ts.serialize_cdr(Clock(clock=Time(sec=sec, nanosec=nsec)), CLOCK_TYPE))
+        self._writer(CLOCK_TOPIC, CLOCK_TYPE).write(wire_type(CLOCK_TYPE).from_cdr(cdr))
+
+    def _timeout(self) -> float:
+        """Seconds of wall time until the next timer (capped at 0.1 s so that stop requests are seen)."""
+        if self.clock == "sim" and self.rate == 0:
+            return 0.0
+        pending = [tm.next_t for tm in self._timers if tm.next_t == tm.next_t]
+        if self.clock == "sim":
+            pending.append(self._next_clock)
+        if not pending or self.clock == "ros":
+            return 0.1
+        dt = (min(pending) - self.now()) / (self.rate if self.clock == "sim" else 1.0)
+        return min(max(dt, 0.0), 0.1)
+
+    # -- spinning
+    def spin_once(self, timeout_s: float | None = None) -> int:
+        """Wait up to ``timeout_s`` (default: until the next timer) for samples; deliver them and run due
+        timers. Returns how many callbacks ran."""
+        from cyclonedds.util import duration
+
+        wait = self._timeout() if timeout_s is None else timeout_s
+        if wait > 0:
+            self._waitset.wait(duration(seconds=wait))
+        ran = self._deliver()
+        if self.clock == "sim":
+            self._advance_sim()
+            if self._sim_t >= self._next_clock - 1e-12:
+                self._publish_clock()
+                self._next_clock = self._sim_t + self._clock_period
+        ran += self._run_timers()
+        return ran
+
+    def _deliver(self) -> int:
+        batch = []
+        for k, (topic, msgtype, reader, _cond) in enumerate(self._readers):
+            for s in reader.take(N=256):
+                info = getattr(s, "sample_info", None)
+                if info is None or not info.valid_data or not hasattr(s, "cdr"):
+                    continue
+                batch.append((info.source_timestamp, k, len(batch), topic, msgtype, s.cdr))
+        batch.sort()
+        ran = 0
+        for _ts, _k, _i, topic, msgtype, cdr in batch:
+            try:
+                msg = decode(cdr, msgtype)
+            except Exception as e:  # noqa: BLE001 - a malformed sample must not stop the node
+                self.stats["bad"] += 1
+                log.warning("dropped a malformed %s sample on %s: %s", msgtype, topic, e)
+                continue
+            self.stats["received"] += 1
+            for cb in self._subs.get(topic, ()):
+                cb(msg)
+                ran += 1
+        return ran
+
+    def _run_timers(self) -> int:
+        ran = 0
+        now = self.now()
+        for tm in sorted(self._timers, key=lambda x: x.next_t if x.next_t == x.next_t else float("inf")):
+            if tm.next_t == tm.next_t and tm.next_t <= now + 1e-9:
+                tm.callback()
+                ran += 1
+                self.stats["timer_calls"] += 1
+                tm.next_t += tm.period
+                if tm.next_t <= now - 10 * tm.period:  # fell far behind (a stall): skip, do not burst
+                    tm.next_t = now + tm.period
+        return ran
+
+    def spin(self, duration_s: float | None = None, until: Callable[[], bool] | None = None,
+             wall_timeout_s: float | None = None) -> None:
+        """Run callbacks until :meth:`stop`, ``until()`` is true, ``duration_s`` of this transport's clock
+        passed (on the ROS clock: counted from the first ``/clock``), or ``wall_timeout_s`` of wall time."""
+        self._stop.clear()
+        self._guard.set(False)
+        start = None if self.clock == "ros" else self.now()
+        wall_end = None if wall_timeout_s is None else time.monotonic() + float(wall_timeout_s)
+        while not self._stop.is_set():
+            self.spin_once()
+            if until is not None and until():
+                break
+            if duration_s is not None:
+                if start is None and self._ros_t is not None:
+                    start = self._ros_t
+                if start is not None and self.now() - start >= duration_s - 1e-9:
+                    break
+            if wall_end is not None and time.monotonic() >= wall_end:
+                break
+
+    def stop(self) -> None:
+        """Ask :meth:`spin` (in any thread) to return."""
+        self._stop.set()
+        self._guard.set(True)
+
+    def matched(self, topic: str) -> int:
+        """Readers matched by this transport's writer of ``topic``, or writers matched by its reader."""
+        w = self._writers.get(topic)
+        n = len(w[0].get_matched_subscriptions()) if w else 0
+        for t, _mt, reader, _c in self._readers:
+            if t == topic:
+                n += len(reader.get_matched_publications())
+        return n
+
+    def close(self) -> None:
+        """Delete the participant and with it every reader, writer and condition (idempotent)."""
+        if self.participant is None:
+            return
+        self._stop.set()
+        self._readers.clear()
+        self._writers.clear()
+        self._topics.clear()
+        self._waitset.__del__()
+        self.participant.__del__()  # deletes the DDS entity tree now, not at garbage collection
+        self.participant = None
+
+    def __enter__(self) -> "DdsTransport":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

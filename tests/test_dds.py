@@ -1,0 +1,308 @@
+"""Live DDS transport: ROS 2 naming and wire format, loopback-only network, clocks, nodes over DDS."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+from messages import assert_same, sample_messages
+
+from agrinav import stack
+from agrinav.config import ConfigError
+from agrinav.msgs import topics
+from agrinav.msgs import types as T
+from agrinav.runtime import dds as D
+
+pytest.importorskip("cyclonedds")
+
+# Each xdist worker takes its own block of domain ids: tests in parallel processes never share a domain.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "gw-1")
+_BASE = 20 + 40 * (int(_WORKER[2:]) + 1 if _WORKER[2:].lstrip("-").isdigit() else 0) % 200
+_IDS = itertools.count()
+
+
+@pytest.fixture
+def domain(monkeypatch) -> int:
+    monkeypatch.delenv("CYCLONEDDS_URI", raising=False)  # the loopback default, whatever the machine says
+    return _BASE + next(_IDS) % 40
+
+
+def wait_until(cond, timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def connected(pub: D.DdsTransport, topic: str, msg_type: type) -> None:
+    pub.advertise(topic, msg_type)
+    assert wait_until(lambda: pub.matched(topic) > 0), f"no reader matched {topic}"
+
+
+# ------------------------------------------------------------------------------------ naming, wire format
+
+
+def test_ros2_names():
+    assert D.dds_topic_name("/scan") == "rt/scan"
+    assert D.dds_topic_name("/camera/image") == "rt/camera/image"
+    assert D.dds_type_name("sensor_msgs/msg/LaserScan") == "sensor_msgs::msg::dds_::LaserScan_"
+    assert D.dds_type_name("agrinav_msgs/msg/CropRowState") == "agrinav_msgs::msg::dds_::CropRowState_"
+    for bad in ("scan", "/scan/", "//scan", ""):
+        with pytest.raises(D.DdsError, match="absolute ROS 2 name"):
+            D.dds_topic_name(bad)
+    with pytest.raises(D.DdsError, match="pkg/msg/Type"):
+        D.dds_type_name("sensor_msgs/LaserScan")
+
+
+def test_idl_type_carries_the_ros_layout():
+    scan = D.idl_type("sensor_msgs/msg/LaserScan")
+    assert scan.__idl_typename__ == "sensor_msgs::msg::dds_::LaserScan_"
+    assert list(scan.__annotations__) == ["header", "angle_min", "angle_max", "angle_increment", "time_increment",
+                                          "scan_time", "range_min", "range_max", "ranges", "intensities"]
+    assert D.idl_type("std_msgs/msg/Header").__idl_typename__ == "std_msgs::msg::dds_::Header_"
+    with pytest.raises(D.DdsError, match="not in the ROS 2 type store"):
+        D.idl_type("nope_msgs/msg/Nothing")
+
+
+@pytest.mark.parametrize("topic", sorted(sample_messages(0.0, np.random.default_rng(0))))
+def test_payload_is_the_cdr_cyclone_writes_for_the_ros_type(topic):
+    """Our bytes (rosbags CDR) == Cyclone's own serialization of the ROS IDL type with the same content,
+    and decode(encode(m)) == m: a ROS 2 node with rmw_cyclonedds reads what we write and vice versa."""
+    msg = sample_messages(12.25, np.random.default_rng(1))[topic]
+    cdr, msgtype = D.encode(msg)
+    assert msgtype == D.msgtype_of(topics.TOPICS[topic])
+    assert cdr[:4] == b"\x00\x01\x00\x00"  # XCDR1, little endian: what rmw_cyclonedds_cpp writes
+    native = D.idl_type(msgtype).deserialize(cdr)
+    assert native.serialize() == cdr
+    assert_same(msg, D.decode(cdr, msgtype))
+
+
+def test_every_topic_type_has_a_wire_type():
+    for topic, tp in topics.TOPICS.items():
+        mt = D.msgtype_of(tp)
+        assert D.wire_type(mt).__idl_typename__ == D.dds_type_name(mt), topic
+    assert D.wire_type(D.CLOCK_TYPE).__idl_typename__ == "rosgraph_msgs::msg::dds_::Clock_"
+
+
+# ---------------------------------------------------------------------------------------- network
+
+
+def test_default_configuration_is_loopback_only(monkeypatch):
+    monkeypatch.delenv("CYCLONEDDS_URI", raising=False)
+    cfg, source = D.effective_config()
+    assert source == "loopback default"
+    assert '<NetworkInterface name="lo"/>' in cfg and "<AllowMulticast>false</AllowMulticast>" in cfg
+    assert '<Peer address="127.0.0.1"/>' in cfg
+    monkeypatch.setenv("CYCLONEDDS_URI", "file:///etc/tractor/cyclonedds.xml")
+    assert D.effective_config() == (None, "CYCLONEDDS_URI")  # the user's network, used as it is
+    assert D.effective_config("<CycloneDDS/>") == ("<CycloneDDS/>", "config argument")
+
+
+def test_participant_selects_only_the_loopback_interface(tmp_path, monkeypatch):
+    monkeypatch.delenv("CYCLONEDDS_URI", raising=False)
+    trace = tmp_path / "cdds.log"
+    with D.DdsTransport(domain_id=231 - (_BASE % 7), config=D.loopback_config(trace_file=str(trace))) as tr:
+        tr.advertise("/scan", T.LaserScan)
+        time.sleep(0.2)
+    log = trace.read_text()
+    selected = [ln for ln in log.splitlines() if "selected interfaces:" in ln]
+    assert selected and all("lo (" in ln for ln in selected), selected
+    assert not any("eth" in ln or "wlan" in ln for ln in selected)
+    assert "AllowMulticast/#text: false" in log
+
+
+# ------------------------------------------------------------------------------------ pub / sub
+
+
+def test_messages_of_every_type_cross_between_participants(domain):
+    msgs = sample_messages(3.5, np.random.default_rng(2))
+    got: dict[str, list] = {}
+    with D.DdsTransport(domain) as pub, D.DdsTransport(domain) as sub:
+        for tp in msgs:
+            sub.subscribe(tp, lambda m, tp=tp: got.setdefault(tp, []).append(m))
+        for tp, m in msgs.items():
+            connected(pub, tp, type(m))
+        for tp, m in msgs.items():
+            pub.publish(tp, m)
+        sub.spin(until=lambda: len(got) == len(msgs), wall_timeout_s=10)
+        assert sub.stats["bad"] == 0
+    assert sorted(got) == sorted(msgs)
+    for tp, m in msgs.items():
+        assert len(got[tp]) == 1, tp
+        assert_same(m, got[tp][0], tp)
+
+
+def test_remap_moves_a_topic_to_the_graph_name(domain):
+    got = []
+    with D.DdsTransport(domain, remap={"/scan": "/lidar/scan"}) as ours, D.DdsTransport(domain) as theirs:
+        ours.subscribe("/scan", got.append)
+        theirs.subscribe("/lidar/scan", lambda m: None, T.LaserScan)
+        connected(theirs, "/lidar/scan", T.LaserScan)
+        theirs.publish("/lidar/scan", T.LaserScan(T.Header(7.0, "laser"), ranges=np.ones(5)))
+        ours.spin(until=lambda: bool(got), wall_timeout_s=10)
+    assert got and got[0].header.stamp == 7.0
+
+
+def test_undecodable_sample_is_counted_not_delivered(domain, caplog):
+    """Cyclone refuses bytes that are not CDR of the type (at the writer and at the reader); a sample
+    that is valid CDR but not a usable message (an image shorter than its size) is dropped and counted."""
+    from agrinav.runtime.bag import typestore
+
+    ts = typestore()
+    Image = ts.types["sensor_msgs/msg/Image"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    short = Image(header=Header(stamp=Time(sec=1, nanosec=0), frame_id="camera"), height=4, width=5,
+                  encoding="rgb8", is_bigendian=0, step=15, data=np.zeros(7, np.uint8))
+    cdr = bytes(ts.serialize_cdr(short, "sensor_msgs/msg/Image"))
+    got = []
+    with D.DdsTransport(domain) as pub, D.DdsTransport(domain) as sub:
+        sub.subscribe("/camera/image", got.append)
+        connected(pub, "/camera/image", T.Image)
+        writer = pub._writer("/camera/image", "sensor_msgs/msg/Image")
+        wire = D.wire_type("sensor_msgs/msg/Image")
+        with pytest.raises(Exception, match="BAD_PARAMETER"):
+            writer.write(wire.from_cdr(b"\x00\x01\x00\x00\xff\xff\xff\x7f"))  # not CDR of an Image
+        writer.write(wire.from_cdr(cdr))
+        pub.publish("/camera/image", T.Image(T.Header(2.0, "camera"), 4, 5, "rgb8", np.zeros((4, 5, 3), np.uint8)))
+        sub.spin(until=lambda: bool(got), wall_timeout_s=10)
+        sub.spin(wall_timeout_s=0.2)
+        assert sub.stats["bad"] == 1 and sub.stats["received"] == 1
+    assert [m.header.stamp for m in got] == [2.0]
+    assert "malformed sensor_msgs/msg/Image sample on /camera/image" in caplog.text
+
+
+def test_subscribing_to_an_unknown_topic_names_it(domain):
+    with D.DdsTransport(domain) as tr:
+        with pytest.raises(D.DdsError, match="'/my/topic'"):
+            tr.subscribe("/my/topic", print)
+        tr.subscribe("/my/topic", print, T.Twist)  # with its type it is fine
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(D.DdsError, match="clock"):
+        D.DdsTransport(0, clock="gps")
+    with pytest.raises(D.DdsError, match="domain_id"):
+        D.DdsTransport(300)
+
+
+# ------------------------------------------------------------------------------------------ clocks
+
+
+def test_sim_clock_drives_timers_and_publishes_clock(domain):
+    fired: list[float] = []
+    seen: list[float] = []
+    with D.DdsTransport(domain, clock="sim", rate=0.0, clock_hz=10.0) as sim, \
+            D.DdsTransport(domain, clock="ros") as follower:
+        follower.add_timer(0.5, lambda: seen.append(follower.now()))
+        assert follower.now() == 0.0  # no /clock yet
+        sim.add_timer(0.25, lambda: fired.append(sim.now()))
+        sim.spin(duration_s=2.0)  # rate 0: simulated time jumps from event to event
+        assert fired == pytest.approx([0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0])
+        assert sim.now() == pytest.approx(2.0)
+        # the follower takes its time from /clock and runs its timers on it
+        assert wait_until(lambda: sim.matched(D.CLOCK_TOPIC) > 0)
+        for _ in range(3):
+            sim.spin(duration_s=1.0)
+            follower.spin(wall_timeout_s=0.3)
+        assert follower.now() > 2.0
+        assert seen and all(t >= 2.0 for t in seen)
+
+
+def test_ros_clock_timers_wait_for_the_first_clock(domain):
+    with D.DdsTransport(domain, clock="ros") as tr:
+        calls = []
+        tr.add_timer(0.1, lambda: calls.append(tr.now()))
+        tr.spin(wall_timeout_s=0.3)
+        assert calls == []  # no /clock: no time, no timer
+        tr._on_clock(100.0)
+        tr._on_clock(100.35)
+        tr.spin_once(timeout_s=0.0)
+        assert calls == [pytest.approx(100.35)]
+        tr._on_clock(99.0)  # a clock going backwards does not move time back
+        assert tr.now() == pytest.approx(100.35)
+
+
+# ------------------------------------------------------------------------------------------ graph
+
+
+def test_expand_groups_and_errors():
+    assert stack.expand(["stack"], True) == ["row_detection", "localization", "centerline", "weed_detection", "spray"]
+    assert stack.expand(["stack"], False) == ["row_detection", "localization", "centerline"]
+    assert stack.expand(["centerline", "sim"], True) == ["simulator", "camera", "centerline"]
+    with pytest.raises(ConfigError, match="unknown node or group 'planner'"):
+        stack.expand(["planner"])
+    with pytest.raises(ConfigError, match="detection.enabled"):
+        stack.expand(["spray"], False)
+
+
+def test_oracle_detector_needs_the_camera_in_its_process():
+    from agrinav.scenario import load_scenario
+
+    sc = load_scenario("spec", ["detection.model=oracle"])
+    with pytest.raises(ConfigError, match="same process as camera"):
+        stack.build_nodes(sc, ["weed_detection"])
+
+
+def test_closed_loop_across_two_transports(domain, tmp_path):
+    """Simulator on one participant (owning /clock), the navigation stack on another (use_sim_time):
+    the tractor drives down the row through DDS."""
+    from agrinav.ddsjob import run_nodes
+    from agrinav.scenario import load_scenario
+
+    sc = load_scenario("spec", ["detection.enabled=false", "duration_s=14", "gnss.outages=[]"])
+    result: dict = {}
+
+    def stack_process():
+        result["stack"] = run_nodes(sc, ["navigation"], domain_id=domain, clock="ros", duration_s=13.0,
+                                    wall_timeout_s=60)
+
+    th = threading.Thread(target=stack_process, daemon=True)
+    th.start()
+    sim = run_nodes(sc, ["sim"], domain_id=domain, rate=2.0, duration_s=14.0, wall_timeout_s=60,
+                    wait_for=["/scan", "/cmd_vel"], wait_timeout_s=20, out=tmp_path / "sim.json")
+    th.join(30)
+    assert not th.is_alive()
+    assert sim["unmatched_at_start"] == []
+    truth = sim["truth"]
+    assert truth["cmd_vel_received"] > 50  # 10 Hz control over ~12 s of driving
+    assert truth["distance_travelled_m"] > 1.5  # 0.3 m/s once rows and localization are up
+    assert truth["cross_track_max_m"] < 0.05
+    assert truth["rows_messages_received"] > 50
+    assert json.loads((tmp_path / "sim.json").read_text())["truth"]["cmd_vel_received"] == truth["cmd_vel_received"]
+    st = result["stack"]
+    assert st["messages_published"]["/cmd_vel"] >= truth["cmd_vel_received"]
+    assert st["stats"]["bad"] == 0
+
+
+def test_cli_run_refuses_sim_time_for_the_simulator(capsys):
+    from agrinav.cli import main
+
+    assert main(["dds", "run", "sim", "--use-sim-time"]) == 2
+    assert "--use-sim-time" in capsys.readouterr().err
+    assert main(["dds", "run", "navigation", "--remap", "/scan=/lidar"]) == 2
+    assert "/ours:=/theirs" in capsys.readouterr().err
+    assert main(["dds", "run", "planner"]) == 2
+    assert "unknown node or group 'planner'" in capsys.readouterr().err
+
+
+def test_own_messages_reach_local_subscribers_at_once_and_once(domain):
+    """Inside one process a message is delivered during publish (as the in-process executor does), and
+    the DDS copy of it is not delivered a second time; other participants still receive it."""
+    local, remote = [], []
+    with D.DdsTransport(domain) as a, D.DdsTransport(domain) as b:
+        a.subscribe("/cmd_vel", local.append)
+        b.subscribe("/cmd_vel", remote.append)
+        connected(a, "/cmd_vel", T.Twist)
+        a.publish("/cmd_vel", T.Twist(T.Vector3(0.3, 0, 0)))
+        assert len(local) == 1  # before any spin
+        b.spin(until=lambda: bool(remote), wall_timeout_s=10)
+        a.spin(wall_timeout_s=0.3)
+    assert len(local) == 1 and len(remote) == 1
