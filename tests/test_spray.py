@@ -509,3 +509,31 @@ def test_spray_bench_structure_and_oracle_safety(tmp_path):
         assert a["weed_gate"] == b["weed_gate"] and a["sprayed_fraction"] <= b["sprayed_fraction"] + 1e-12
     bspray.write(r, tmp_path)
     assert "rice plants sprayed" in (tmp_path / "BENCH_SPRAY.md").read_text()
+
+
+def test_spray_node_holds_a_frame_until_its_pose_arrives():
+    """Over DDS the image and the local pose come from different processes: a frame newer than the
+    pose history waits (max_pose_wait_s) for its pose, is placed then, and is dropped if none comes."""
+    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
+    node, rec = _node(params)
+    for t in (0.0, 0.02, 0.04):
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    rec.t = 0.2
+    rec.feed(topics.DETECTIONS, _dets(0.12, [((1.0, 0.0), 2, 0.9)]))  # newer than the last pose (0.04)
+    assert node.frames_used == 0 and len(node.pending) == 1 and not node.frames_dropped
+    node.on_timer()
+    assert rec.last(topics.SPRAY_COMMAND).reasons[0] != "spray: weed"  # its ground is still unobserved
+    rec.feed(topics.LOCAL_ODOM, _pose(0.14, 0.07))  # the pose past the frame's stamp arrives
+    assert node.frames_used == 1 and not node.pending
+    # placed at the pose interpolated at its own stamp (x = 0.06 m), not at the newest pose
+    np.testing.assert_allclose(node.map.frames[0], node.view + np.array([0.06, 0.0]), atol=1e-9)
+    assert node.map.frame_t[0] == pytest.approx(0.12)
+    # a frame whose pose never comes is dropped once it waited max_pose_wait_s
+    rec.t = 0.3
+    rec.feed(topics.DETECTIONS, _dets(0.25, [((1.0, 0.0), 2, 0.9)]))
+    assert len(node.pending) == 1
+    rec.t = 0.46
+    node.on_timer()
+    assert not node.pending and node.frames_dropped == {"no pose at the image stamp": 1}
+    assert node.frames_used == 1

@@ -124,7 +124,7 @@ def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="run benchmarks and write their results into docs/",
                        description="Benchmarks (speed and accuracy targets). Results go to --out "
                        "(default docs/) as JSON and Markdown, with the machine noted.")
-    p.add_argument("what", choices=["nav", "rows", "ekf", "lidar", "detection", "spray", "all"], help="which benchmark")
+    p.add_argument("what", choices=["nav", "rows", "ekf", "lidar", "detection", "spray", "dds", "all"], help="which benchmark")
     p.add_argument("--out", default="docs", help="directory for the results (default: docs)")
     p.add_argument("--seeds", type=int, default=20, help="seeds per navigation scenario (default 20)")
     p.add_argument("--nees-seeds", type=int, default=50, help="seeds for the NEES consistency run (default 50)")

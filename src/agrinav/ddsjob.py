@@ -29,31 +29,38 @@ log = logging.getLogger("agrinav.dds")
 
 
 class TruthProbe:
-    """Samples the simulated world's truth and the graph's replies in the simulator's process."""
+    """Samples the simulated world's truth and the graph's replies in the simulator's process.
 
-    def __init__(self, transport, world, rate_hz: float = 10.0):
+    Works on any transport with ``now``, ``add_timer`` and ``tap`` (the in-process executor too, so a
+    DDS run and an in-process run are scored by the same code). ``camera``: the simulated camera node,
+    to score the boom's commands against the plants it saw (:func:`agrinav.report.spray.spray_metrics`).
+    """
+
+    def __init__(self, transport, world, rate_hz: float = 20.0, camera=None):
         from agrinav.msgs import topics
 
         self.world = world
         self.tr = transport
-        self.t, self.x, self.y, self.xte, self.v = [], [], [], [], []
-        self.rows_delay = []
+        self.camera = camera
+        self.s: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "xte", "v", "spray.t", "spray.open")}
+        self.rows_delay: list[float] = []
         self.cmd_count = 0
+        self.rows_count = 0
         self._scan_wall: dict[float, float] = {}  # scan stamp -> wall time this process saw the scan
         transport.add_timer(1.0 / rate_hz, self._sample)
         transport.tap(topics.SCAN, self._on_scan)
         transport.tap(topics.CROP_ROW_STATE, self._on_rows)
         transport.tap(topics.CMD_VEL, self._on_cmd)
+        if camera is not None:
+            transport.tap(topics.SPRAY_COMMAND, self._on_spray)
 
     def _sample(self) -> None:
         t = self.tr.now()
-        self.world.vehicle.advance(t)
+        veh = self.world.vehicle
+        veh.advance(t)
         off, _ = self.world.corridor_error(t)
-        self.t.append(t)
-        self.x.append(self.world.vehicle.x)
-        self.y.append(self.world.vehicle.y)
-        self.xte.append(off)
-        self.v.append(self.world.vehicle.ground_speed)
+        for k, v in (("t", t), ("x", veh.x), ("y", veh.y), ("yaw", veh.yaw), ("xte", off), ("v", veh.ground_speed)):
+            self.s[k].append(v)
 
     def _on_scan(self, msg) -> None:
         self._scan_wall[round(msg.header.stamp, 6)] = time.perf_counter()
@@ -61,6 +68,7 @@ class TruthProbe:
             self._scan_wall.pop(next(iter(self._scan_wall)))
 
     def _on_rows(self, msg) -> None:
+        self.rows_count += 1
         t_scan = self._scan_wall.pop(round(msg.header.stamp, 6), None)
         if t_scan is not None:  # wall time from the scan to the row state computed from it
             self.rows_delay.append(time.perf_counter() - t_scan)
@@ -68,21 +76,42 @@ class TruthProbe:
     def _on_cmd(self, msg) -> None:
         self.cmd_count += 1
 
-    def summary(self, warmup_s: float) -> dict:
-        t, xte, v = (np.asarray(a, float) for a in (self.t, self.xte, self.v))
+    def _on_spray(self, msg) -> None:
+        self.s["spray.t"].append(msg.header.stamp)
+        self.s["spray.open"].append([float(o) for o in msg.nozzle_open])
+
+    def summary(self, warmup_s: float, sc=None) -> dict:
+        t, x, y, xte, v = (np.asarray(self.s[k], float) for k in ("t", "x", "y", "xte", "v"))
         m = t >= warmup_s
         d = np.asarray(self.rows_delay, float)
-        return {
+        out = {
             "cross_track_rms_m": float(np.sqrt(np.mean(xte[m] ** 2))) if m.any() else math.nan,
             "cross_track_max_m": float(np.max(np.abs(xte[m]))) if m.any() else math.nan,
             "speed_mean_mps": float(np.mean(v[m])) if m.any() else math.nan,
             "stopped_fraction": float(np.mean(np.abs(v[m]) < 1e-6)) if m.any() else math.nan,
-            "distance_travelled_m": float(np.sum(np.hypot(np.diff(self.x), np.diff(self.y)))) if len(t) > 1 else 0.0,
+            "distance_travelled_m": float(np.sum(np.hypot(np.diff(x), np.diff(y)))) if len(t) > 1 else 0.0,
             "cmd_vel_received": int(self.cmd_count),
-            "rows_messages_received": int(len(d)),
+            "rows_messages_received": int(self.rows_count),
             "scan_to_rows_delay_ms_median": float(np.median(d) * 1e3) if len(d) else math.nan,
             "scan_to_rows_delay_ms_p95": float(np.percentile(d, 95) * 1e3) if len(d) else math.nan,
         }
+        if self.camera is not None and sc is not None and len(t) > 1:
+            out["spray"] = self.spray_summary(sc)
+        return out
+
+    def spray_summary(self, sc) -> dict:
+        """Rice plants sprayed, weeds hit: the boom's commands against the truth the camera saw."""
+        from agrinav.report.spray import plant_footprints, spray_metrics
+
+        t, x, y = (np.asarray(self.s[k], float) for k in ("t", "x", "y"))
+        yaw = np.angle(np.exp(1j * np.asarray(self.s["yaw"], float)))
+        fps = plant_footprints(self.camera.truth, sc.camera, t, x, y, yaw)
+        series = {"pose.t": t, "truth.x": x, "truth.y": y, "truth.yaw": yaw,
+                  "spray.t": np.asarray(self.s["spray.t"], float),
+                  "spray.open": np.asarray(self.s["spray.open"], float).reshape(len(self.s["spray.t"]), -1)}
+        m = spray_metrics(series, fps, sc.spray.boom)
+        m["frames"] = int(self.camera.frame)
+        return m
 
 
 def _advertise(transport, nodes) -> None:
@@ -127,7 +156,7 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
         _advertise(tr, nodes.values())
         for n in nodes.values():
             n.attach(tr)
-        probe = TruthProbe(tr, nodes["simulator"].world) if has_sim else None
+        probe = TruthProbe(tr, nodes["simulator"].world, camera=nodes.get("camera")) if has_sim else None
         missing = []
         if wait_for:
             log.info("waiting up to %.0f s for peers on %s", wait_timeout_s, ", ".join(wait_for))
@@ -150,7 +179,7 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
 
             summary["sim_time_s"] = tr.now() - tr.t0
             summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else math.nan
-            summary["truth"] = probe.summary(WARMUP_S)
+            summary["truth"] = probe.summary(WARMUP_S, sc)
         if "centerline" in nodes:
             summary["stop_reasons"] = dict(nodes["centerline"].stop_reasons)
         if "spray" in nodes:
@@ -303,6 +332,11 @@ def cmd_run(args) -> int:
               f"{tr['cmd_vel_received']} /cmd_vel received, scan -> rows delay "
               f"{tr['scan_to_rows_delay_ms_median']:.1f} ms median; real-time factor "
               f"{summary['real_time_factor']:.2f}")
+        if "spray" in tr:
+            sp = tr["spray"]
+            print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
+                  f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
+                  f"{sp['commands']} boom commands")
     if summary.get("stop_reasons"):
         print(f"  stops: {summary['stop_reasons']}")
     if args.out:

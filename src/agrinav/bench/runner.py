@@ -10,6 +10,8 @@
 - ``detection``: the bundled detector (see agrinav.perception.bench).
 - ``spray``: detector + discrimination + rice veto on synthetic frames: rice plants sprayed, weeds hit
   (see agrinav.bench.spray).
+- ``dds``: the closed loop split over three processes on live DDS against the in-process loop
+  (see agrinav.bench.dds).
 """
 
 from __future__ import annotations
@@ -244,5 +246,11 @@ def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50,
         r = bspray.bench_spray(dataset="synthetic:999:20" if quick else "synthetic:999:200")
         bspray.write(r, out)
         print(bspray.spray_markdown(r))
+    if what in ("dds", "all"):
+        from agrinav.bench import dds as bdds
+
+        r = bdds.bench_dds(quick=quick)
+        bdds.write(r, out)
+        print(bdds.markdown(r))
     print(f"results written to {out}/")
     return 0

@@ -7,7 +7,9 @@ correction never moves a target seen seconds ago); publishes ``/spray/command`` 
 
 Per detection message: the pose at the image's stamp (interpolated in the pose history, extrapolated
 at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
-in the odom frame. Boxes are read rice-first (:func:`~agrinav.spray.discrimination.sort_boxes`): any
+in the odom frame. A frame newer than the pose history waits up to ``max_pose_wait_s`` for the pose at
+its stamp (as ROS 2's ``tf2_ros::MessageFilter`` waits for a transform: over DDS the image and the
+pose come from different processes, in either order); meanwhile its ground counts as unobserved. Boxes are read rice-first (:func:`~agrinav.spray.discrimination.sort_boxes`): any
 rice hypothesis makes a box rice. A malformed frame adds its placeable rice as vetoes and nothing
 else: its ground stays unobserved. A frame without a pose is dropped.
 
@@ -52,6 +54,7 @@ class SprayNodeParams:
     ground_map: GroundMapParams = field(default_factory=GroundMapParams)
     max_pose_age_s: float = 0.2  # s; an older local pose closes every nozzle (and a longer gap clears the map)
     max_extrapolation_s: float = 0.05  # s; a frame stamped this far outside the pose history is still placed
+    max_pose_wait_s: float = 0.3  # s; a frame newer than the pose history waits this long for its pose
     max_frame_age_s: float = 1.0  # s; no detection message for this long closes every nozzle
     max_pose_jump_m: float = 0.05  # m; a position step this much beyond the twist's motion clears the map
     max_yaw_jump_rad: float = 0.01  # rad; a heading step this much beyond the yaw rate's clears the map
@@ -64,6 +67,8 @@ class SprayNodeParams:
         check(0 <= self.max_extrapolation_s <= self.max_pose_age_s, "max_extrapolation_s",
               "must be in [0, max_pose_age_s]")
         check(self.max_frame_age_s > 0, "max_frame_age_s", "must be > 0 s")
+        check(0 <= self.max_pose_wait_s < self.max_frame_age_s, "max_pose_wait_s",
+              "must be in [0, max_frame_age_s)")
         check(self.max_pose_jump_m > 0, "max_pose_jump_m", "must be > 0 m")
         check(self.max_yaw_jump_rad > 0, "max_yaw_jump_rad", "must be > 0 rad")
         check(self.reverse_speed_mps <= 0, "reverse_speed_mps", "must be <= 0 m/s")
@@ -93,6 +98,7 @@ class SprayNode(Node):
         self._check_boom_fits()
         self.map = GroundMap(self.params.ground_map)
         self.poses: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=400)  # t x y yaw v w
+        self.pending: deque[Detection2DArray] = deque(maxlen=8)  # frames waiting for the pose at their stamp
         self.pose_valid = False
         self.last_frame_t = -math.inf
         self.last_now = -math.inf
@@ -129,6 +135,7 @@ class SprayNode(Node):
         if now < self.last_now - EPS_S:
             self._clear(f"time went backwards ({self.last_now:.3f} -> {now:.3f})", now)
             self.poses.clear()
+            self.pending.clear()
             self.pose_valid = False
             self.last_frame_t = -math.inf
         self.last_now = now
@@ -173,6 +180,7 @@ class SprayNode(Node):
                 self.poses.clear()
         self.poses.append((t, p.x, p.y, yaw, v, w))
         self.pose_valid = True
+        self._place_pending(now)
 
     def pose_at(self, t: float) -> tuple[float, float, float] | None:
         """Pose (x, y, yaw) at stamp ``t``: interpolated, or extrapolated with the end's twist up to
@@ -205,6 +213,29 @@ class SprayNode(Node):
             return self._drop("non-finite stamp", t)
         if t > now + EPS_S:
             return self._drop("stamp after now", t)
+        if self.poses and t > self.poses[-1][0] + self.params.max_extrapolation_s \
+                and now - t <= self.params.max_pose_wait_s:
+            if len(self.pending) == self.pending.maxlen:
+                self._drop("no pose at the image stamp", self.pending[0].header.stamp)
+            self.pending.append(msg)  # its pose has not arrived yet
+            return
+        self._place(msg)
+
+    def _place_pending(self, now: float) -> None:
+        """Place the waiting frames whose pose is now known; drop those that waited too long."""
+        while self.pending:
+            t = self.pending[0].header.stamp
+            if t <= self.poses[-1][0] + self.params.max_extrapolation_s:
+                self._place(self.pending.popleft())
+            elif now - t > self.params.max_pose_wait_s:
+                self.pending.popleft()
+                self._drop("no pose at the image stamp", t)
+            else:
+                break
+
+    def _place(self, msg: Detection2DArray) -> None:
+        """Put a frame's observed ground, rice and weeds on the ground map at the pose of its stamp."""
+        t = msg.header.stamp
         if not self.pose_valid:
             return self._drop("localization invalid", t)
         pose = self.pose_at(t)
@@ -227,6 +258,8 @@ class SprayNode(Node):
     def on_timer(self) -> None:
         now = self._now()
         k = self.params.boom.nozzle_count
+        if self.pending and self.poses:
+            self._place_pending(now)
         self.map.prune(now)
         last = self.poses[-1] if self.poses else None
         age = now - last[0] if last is not None else math.inf

@@ -29,8 +29,9 @@ nodes must reach other computers, that is the documented switch (docs/DDS.md).
 * ``"ros"``: ``now()`` is the latest ``/clock`` (``rosgraph_msgs/Clock``) received, as ROS 2's
   ``use_sim_time``; timers run on that time and wait while no clock has arrived;
 * ``"sim"``: this transport owns simulated time: it starts at ``t0``, advances ``rate`` x as fast as the
-  wall clock and is published on ``/clock`` at ``clock_hz`` (the simulator process of a multi-process
-  run; ``rate=0`` steps as fast as callbacks allow, for tests and batch runs).
+  wall clock and is published on ``/clock`` at least at ``clock_hz`` and before every timer event, so
+  that no follower receives a message stamped after its clock (the simulator process of a
+  multi-process run; ``rate=0`` steps as fast as callbacks allow, for tests and batch runs).
 
 Callbacks run in the thread that calls :meth:`DdsTransport.spin` (single-threaded, like rclpy's
 default executor). Samples that arrive together are delivered in source-timestamp order. A message
@@ -445,7 +446,10 @@ class DdsTransport:
         ran = self._deliver()
         if self.clock == "sim":
             self._advance_sim()
-            if self._sim_t >= self._next_clock - 1e-12:
+            due = any(tm.next_t <= self._sim_t + 1e-9 for tm in self._timers)
+            if due or self._sim_t >= self._next_clock - 1e-12:
+                # time t is announced before anything stamped t is published: a follower never receives
+                # a message from its future
                 self._publish_clock()
                 self._next_clock = self._sim_t + self._clock_period
         ran += self._run_timers()
@@ -460,6 +464,13 @@ class DdsTransport:
                     continue
                 batch.append((info.source_timestamp, k, len(batch), topic, msgtype, s.cdr))
         batch.sort()
+        if self.clock == "ros":
+            # the newest /clock first: everything in this batch was stamped at or before it (the clock owner
+            # announces a time before publishing at it), so none of it is taken for a message from the future
+            clocks = [b for b in batch if b[3] == CLOCK_TOPIC]
+            if clocks:
+                batch = [b for b in batch if b[3] != CLOCK_TOPIC] + [clocks[-1]]
+                batch.insert(0, batch.pop())
         ran = 0
         for _ts, _k, _i, topic, msgtype, cdr in batch:
             try:
