@@ -163,7 +163,7 @@ def test_undecodable_sample_is_counted_not_delivered(domain, caplog):
                   encoding="rgb8", is_bigendian=0, step=15, data=np.zeros(7, np.uint8))
     cdr = bytes(ts.serialize_cdr(short, "sensor_msgs/msg/Image"))
     got = []
-    with D.DdsTransport(domain) as pub, D.DdsTransport(domain) as sub:
+    with D.DdsTransport(domain) as pub, D.DdsTransport(domain, reader_depths={}) as sub:  # keep both images
         sub.subscribe("/camera/image", got.append)
         connected(pub, "/camera/image", T.Image)
         writer = pub._writer("/camera/image", "sensor_msgs/msg/Image")
@@ -214,6 +214,24 @@ def test_sim_clock_drives_timers_and_publishes_clock(domain):
             follower.spin(wall_timeout_s=0.3)
         assert follower.now() > 2.0
         assert seen and all(t >= 2.0 for t in seen)
+
+
+def test_sim_clock_catches_up_after_a_stall_event_by_event(domain):
+    """A stalled simulator process (a slow callback) catches up with every event at its own time: no two
+    samples share a stamp, none is skipped (a live process skips missed periods instead)."""
+    fired: list[float] = []
+
+    def cb():
+        fired.append(sim.now())
+        if len(fired) == 3:
+            time.sleep(0.15)  # 15 periods of wall time
+
+    with D.DdsTransport(domain, clock="sim", rate=1.0) as sim:
+        sim.add_timer(0.01, cb)
+        sim.reset_clock()
+        sim.spin(duration_s=0.4)
+    assert fired == pytest.approx([0.01 * (k + 1) for k in range(len(fired))])
+    assert len(fired) >= 39
 
 
 def test_ros_clock_timers_wait_for_the_first_clock(domain):
@@ -293,6 +311,19 @@ def test_cli_run_refuses_sim_time_for_the_simulator(capsys):
     assert "unknown node or group 'planner'" in capsys.readouterr().err
 
 
+def test_image_reader_keeps_only_the_newest_frame(domain):
+    """A detector busy with one frame takes the newest image next, not a backlog of old ones."""
+    got = []
+    with D.DdsTransport(domain) as pub, D.DdsTransport(domain) as sub:
+        sub.subscribe("/camera/image", got.append)
+        connected(pub, "/camera/image", T.Image)
+        for k in range(5):
+            pub.publish("/camera/image", T.Image(T.Header(float(k), "camera"), 2, 2, "rgb8", np.zeros((2, 2, 3), np.uint8)))
+        time.sleep(0.3)
+        sub.spin_once(timeout_s=0.0)
+    assert [m.header.stamp for m in got] == [4.0]
+
+
 def test_own_messages_reach_local_subscribers_at_once_and_once(domain):
     """Inside one process a message is delivered during publish (as the in-process executor does), and
     the DDS copy of it is not delivered a second time; other participants still receive it."""
@@ -306,3 +337,35 @@ def test_own_messages_reach_local_subscribers_at_once_and_once(domain):
         b.spin(until=lambda: bool(remote), wall_timeout_s=10)
         a.spin(wall_timeout_s=0.3)
     assert len(local) == 1 and len(remote) == 1
+
+
+def test_cli_run_and_echo(domain, tmp_path, capsys):
+    """`agrinav dds run` runs a group on the wall clock and writes its summary; `agrinav dds echo` prints
+    a topic's messages one per line."""
+    from agrinav.cli import main
+    from agrinav.ddsjob import echo
+
+    out = tmp_path / "nav.json"
+    assert main(["dds", "run", "navigation", "--domain-id", str(domain), "--wall-timeout", "0.5",
+                 "--out", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["nodes"] == ["row_detection", "localization", "centerline"]
+    assert summary["clock"] == "wall" and summary["network"] == "loopback default"
+    assert summary["messages_published"].get("/cmd_vel", 0) > 0  # the watchdog's stop commands
+    assert "ran row_detection, localization, centerline" in capsys.readouterr().out
+
+    lines: list[str] = []
+    with D.DdsTransport(domain) as pub:
+        pub.advertise("/row_centerline", T.RowCenterline)
+
+        def feed():
+            wait_until(lambda: pub.matched("/row_centerline") > 0)
+            for k in range(3):
+                pub.publish("/row_centerline", T.RowCenterline(T.Header(float(k), "base_link"), 0.01 * k))
+
+        th = threading.Thread(target=feed, daemon=True)
+        th.start()
+        n = echo("/row_centerline", domain_id=domain, count=3, timeout_s=10, printer=lines.append)
+        th.join(5)
+    assert n == 3 and len(lines) == 3
+    assert lines[0].startswith("/row_centerline RowCenterline {header: {stamp: 0")

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import os
 import threading
 import time
@@ -57,6 +58,7 @@ log = logging.getLogger("agrinav.runtime.dds")
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 CLOCKS = ("wall", "ros", "sim")
+READER_DEPTHS = {"/camera/image": 1, CLOCK_TOPIC: 1}  # readers for which only the newest sample matters
 
 # Cyclone DDS configuration used unless the user configures a network: loopback only.
 _LOOPBACK_XML = (
@@ -240,7 +242,12 @@ def _domain(Domain, domain_id: int, cfg: str | None):
 class _Timer:
     period: float
     callback: Callable[[], None]
-    next_t: float
+    first: float  # NaN: armed by the first /clock
+    k: int = 0  # calls so far: the next one is due at first + k * period (no accumulated rounding)
+
+    @property
+    def next_t(self) -> float:
+        return self.first + self.k * self.period
 
 
 class DdsTransport:
@@ -248,11 +255,14 @@ class DdsTransport:
 
     ``remap``: our topic -> the graph's topic (``{"/scan": "/lidar/scan"}``), as ROS 2 remapping.
     ``topic_types``: types of topics not in :data:`~agrinav.msgs.topics.TOPICS` that nodes subscribe to.
+    ``depth``: keep-last depth of writers and readers; ``reader_depths``: per-topic reader depths
+    (default :data:`READER_DEPTHS`: a detector that cannot keep up takes the newest image, not a backlog).
     """
 
     def __init__(self, domain_id: int = 0, clock: str = "wall", config: str | None = None, rate: float = 1.0,
                  t0: float = 0.0, clock_hz: float = 100.0, remap: dict[str, str] | None = None,
-                 topic_types: dict[str, type] | None = None, depth: int = 10):
+                 topic_types: dict[str, type] | None = None, depth: int = 10,
+                 reader_depths: dict[str, int] | None = None):
         if clock not in CLOCKS:
             raise DdsError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
         if not 0 <= int(domain_id) <= 232:
@@ -278,8 +288,12 @@ class DdsTransport:
         self._wqos = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(depth),
                          Policy.Durability.Volatile, rep)
         # readers ignore this participant's own writers: those messages go straight to the local callbacks
-        self._rqos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(depth), Policy.Durability.Volatile,
-                         Policy.IgnoreLocal.Participant, rep)
+        self._rqos = {}
+        for d in {depth, *(reader_depths or READER_DEPTHS).values()}:
+            self._rqos[d] = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(d), Policy.Durability.Volatile,
+                                Policy.IgnoreLocal.Participant, rep)
+        self._depth = depth
+        self._reader_depths = dict(READER_DEPTHS if reader_depths is None else reader_depths)
         self._topics: dict[str, Any] = {}
         self._writers: dict[str, tuple[Any, Any, str]] = {}
         self._readers: list[tuple[str, str, Any, Any]] = []  # (our topic, msgtype, reader, condition)
@@ -391,7 +405,8 @@ class DdsTransport:
         from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
         from cyclonedds.sub import DataReader
 
-        reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=self._rqos)
+        qos = self._rqos[self._reader_depths.get(topic, self._depth)]
+        reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=qos)
         cond = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any)
         self._waitset.attach(cond)
         self._readers.append((topic, msgtype, reader, cond))
@@ -400,17 +415,18 @@ class DdsTransport:
     def _on_clock(self, t: float) -> None:
         if self._ros_t is None:
             for tm in self._timers:
-                if tm.next_t != tm.next_t:  # NaN: armed now
-                    tm.next_t = t + tm.period
+                if tm.first != tm.first:  # NaN: armed now
+                    tm.first = t + tm.period
         self._ros_t = t if self._ros_t is None else max(self._ros_t, t)
 
     def _advance_sim(self) -> None:
-        """``clock="sim"``: move simulated time to the wall-paced target (or to the next event at rate 0)."""
+        """``clock="sim"``: move simulated time to the next event (timer or /clock tick), but not past the
+        wall-paced target (``rate`` > 0). Events run at their own times, as in the in-process executor:
+        after a stall the simulation catches up event by event, never with two samples at one stamp."""
+        nxt = min([tm.next_t for tm in self._timers if tm.next_t == tm.next_t] + [self._next_clock])
         if self.rate > 0:
-            self._sim_t = max(self._sim_t, self._t0 + (time.monotonic() - self._wall0) * self.rate)
-        else:
-            nxt = min([tm.next_t for tm in self._timers] + [self._next_clock])
-            self._sim_t = max(self._sim_t, nxt)
+            nxt = min(nxt, self._t0 + (time.monotonic() - self._wall0) * self.rate)
+        self._sim_t = max(self._sim_t, nxt)
 
     def _publish_clock(self) -> None:
         from agrinav.runtime.bag import s_to_stamp, typestore
@@ -493,9 +509,10 @@ class DdsTransport:
                 tm.callback()
                 ran += 1
                 self.stats["timer_calls"] += 1
-                tm.next_t += tm.period
-                if tm.next_t <= now - 10 * tm.period:  # fell far behind (a stall): skip, do not burst
-                    tm.next_t = now + tm.period
+                tm.k += 1
+                if self.clock != "sim" and tm.next_t <= now - 10 * tm.period:
+                    # a live process fell far behind (a stall): skip the missed periods, do not burst
+                    tm.k = math.ceil((now - tm.first) / tm.period)
         return ran
 
     def spin(self, duration_s: float | None = None, until: Callable[[], bool] | None = None,
