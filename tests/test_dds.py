@@ -20,16 +20,17 @@ from agrinav.runtime import dds as D
 
 pytest.importorskip("cyclonedds")
 
-# Each xdist worker takes its own block of domain ids: tests in parallel processes never share a domain.
-_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "gw-1")
-_BASE = 20 + 40 * (int(_WORKER[2:]) + 1 if _WORKER[2:].lstrip("-").isdigit() else 0) % 200
+# Each xdist worker takes its own block of 10 domain ids (up to 20 workers): tests in parallel
+# processes never share a domain; within a worker they run one after another.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+_BASE = 20 + 10 * ((int(_WORKER[2:]) + 1) % 20 if _WORKER[2:].isdigit() else 0)
 _IDS = itertools.count()
 
 
 @pytest.fixture
 def domain(monkeypatch) -> int:
     monkeypatch.delenv("CYCLONEDDS_URI", raising=False)  # the loopback default, whatever the machine says
-    return _BASE + next(_IDS) % 40
+    return _BASE + next(_IDS) % 10
 
 
 def wait_until(cond, timeout_s: float = 10.0) -> bool:
@@ -84,11 +85,39 @@ def test_payload_is_the_cdr_cyclone_writes_for_the_ros_type(topic):
     assert_same(msg, D.decode(cdr, msgtype))
 
 
-def test_every_topic_type_has_a_wire_type():
+def test_every_topic_has_its_ros2_dds_type():
+    want = {"/scan": "sensor_msgs::msg::dds_::LaserScan_", "/imu": "sensor_msgs::msg::dds_::Imu_",
+            "/odom": "nav_msgs::msg::dds_::Odometry_", "/odom/lidar": "nav_msgs::msg::dds_::Odometry_",
+            "/fix": "sensor_msgs::msg::dds_::NavSatFix_", "/camera/image": "sensor_msgs::msg::dds_::Image_",
+            "/camera/camera_info": "sensor_msgs::msg::dds_::CameraInfo_",
+            "/crop_row_state": "agrinav_msgs::msg::dds_::CropRowState_",
+            "/row_centerline": "agrinav_msgs::msg::dds_::RowCenterline_",
+            "/localization/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_",
+            "/odometry/local": "nav_msgs::msg::dds_::Odometry_", "/gnss/status": "agrinav_msgs::msg::dds_::GnssStatus_",
+            "/cmd_vel": "geometry_msgs::msg::dds_::Twist_", "/weeddet/detections": "vision_msgs::msg::dds_::Detection2DArray_",
+            "/spray/command": "agrinav_msgs::msg::dds_::SprayCommand_",
+            "/ground_truth/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"}
+    assert set(want) == set(topics.TOPICS)
     for topic, tp in topics.TOPICS.items():
-        mt = D.msgtype_of(tp)
-        assert D.wire_type(mt).__idl_typename__ == D.dds_type_name(mt), topic
+        assert D.wire_type(D.msgtype_of(tp)).__idl_typename__ == want[topic], topic
     assert D.wire_type(D.CLOCK_TYPE).__idl_typename__ == "rosgraph_msgs::msg::dds_::Clock_"
+
+
+def test_payload_bytes_match_hand_built_cdr():
+    """Independent of rosbags and Cyclone: the CDR of two messages written out by hand from the ROS 2
+    definitions (member order, types, alignment, string length with its NUL)."""
+    import struct
+
+    cdr, _ = D.encode(T.Twist(T.Vector3(0.3, -0.1, 0.0), T.Vector3(0.0, 0.0, 0.25)))
+    assert cdr == b"\x00\x01\x00\x00" + struct.pack("<6d", 0.3, -0.1, 0.0, 0.0, 0.0, 0.25)
+    # agrinav_msgs/RowCenterline: Header (Time: int32 sec, uint32 nanosec; string frame_id), then
+    # float64 lateral_offset, heading_error, row_width, confidence, bool valid
+    cl = T.RowCenterline(T.Header(12.5, "base_link"), -0.03, 0.01, 0.3, 0.93, True)
+    frame = b"base_link\x00"  # 10 bytes: the string ends at offset 4 + 8 + 4 + 10 = 26 -> pad to 32
+    body = struct.pack("<iI", 12, 500_000_000) + struct.pack("<I", len(frame)) + frame + b"\x00" * 2
+    body += struct.pack("<4d", -0.03, 0.01, 0.3, 0.93) + b"\x01"
+    got, _ = D.encode(cl)
+    assert got == b"\x00\x01\x00\x00" + body
 
 
 # ---------------------------------------------------------------------------------------- network
@@ -244,8 +273,76 @@ def test_ros_clock_timers_wait_for_the_first_clock(domain):
         tr._on_clock(100.35)
         tr.spin_once(timeout_s=0.0)
         assert calls == [pytest.approx(100.35)]
-        tr._on_clock(99.0)  # a clock going backwards does not move time back
-        assert tr.now() == pytest.approx(100.35)
+        tr._on_clock(99.0)  # a restarted simulator or looping bag: follow it, restart the timers
+        assert tr.now() == pytest.approx(99.0) and tr.stats["clock_jumps_back"] == 1
+        tr.spin_once(timeout_s=0.0)
+        assert len(calls) == 1  # not due again before 99.1
+        tr._on_clock(99.1)
+        tr.spin_once(timeout_s=0.0)
+        assert calls[-1] == pytest.approx(99.1)
+
+
+def test_ros_clock_slower_than_a_timer_still_gives_every_period(domain):
+    """A 20 Hz timer on a 10 Hz /clock (``ros2 bag play --clock 10``) fires twice per clock step."""
+    with D.DdsTransport(domain, clock="ros") as tr:
+        calls = []
+        tr.add_timer(0.05, lambda: calls.append(tr.now()))
+        for k in range(11):
+            tr._on_clock(k * 0.1)
+            for _ in range(5):  # spin() does this: no wait while a timer is overdue
+                if tr._timeout() > 0.0:
+                    break
+                tr.spin_once(timeout_s=0.0)
+        assert len(calls) == 20
+
+
+def test_wall_clock_step_back_does_not_stop_timers(domain, monkeypatch):
+    """Timers on the wall clock run on the monotonic clock: an NTP/GNSS step of the system clock keeps
+    the spray boom's and the watchdog's timers going."""
+    with D.DdsTransport(domain) as tr:
+        calls = []
+        tr.add_timer(0.02, lambda: calls.append(tr.now()))
+        real = time.time
+        monkeypatch.setattr(D.time, "time", lambda: real() - 30.0)
+        tr.spin(wall_timeout_s=0.3)
+    assert len(calls) >= 8
+
+
+def test_a_raising_callback_does_not_stop_the_others(domain, caplog):
+    got = []
+
+    def bad(_msg):
+        raise RuntimeError("node bug")
+
+    with D.DdsTransport(domain) as pub, D.DdsTransport(domain) as sub:
+        sub.subscribe("/cmd_vel", bad)
+        sub.subscribe("/cmd_vel", got.append)
+        connected(pub, "/cmd_vel", T.Twist)
+        pub.publish("/cmd_vel", T.Twist())
+        pub.publish("/cmd_vel", T.Twist())
+        sub.spin(until=lambda: len(got) == 2, wall_timeout_s=10)
+        assert sub.stats["callback_errors"] == 2
+    assert len(got) == 2 and "node bug" in caplog.text
+
+
+def test_stop_before_spin_and_bad_numbers(domain):
+    with D.DdsTransport(domain) as tr:
+        tr.stop()
+        t0 = time.monotonic()
+        tr.spin(wall_timeout_s=5)
+        assert time.monotonic() - t0 < 1.0  # the earlier stop() ended it at once
+        for bad in (float("nan"), float("inf"), 0.0, -1.0):
+            with pytest.raises(D.DdsError, match="timer period"):
+                tr.add_timer(bad, print)
+    with pytest.raises(D.DdsError, match="rate"):
+        D.DdsTransport(domain, clock="sim", rate=float("nan"))
+
+
+def test_remapping_two_topics_onto_one_is_refused(domain):
+    with D.DdsTransport(domain, remap={"/odom": "/wheel/odom", "/odometry/local": "/wheel/odom"}) as tr:
+        tr.subscribe("/odom", print)
+        with pytest.raises(D.DdsError, match="both map to 'rt/wheel/odom'"):
+            tr.subscribe("/odometry/local", print)
 
 
 # ------------------------------------------------------------------------------------------ graph

@@ -519,16 +519,16 @@ def test_spray_node_holds_a_frame_until_its_pose_arrives():
     for t in (0.0, 0.02, 0.04):
         rec.t = t
         rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    rec.feed(topics.DETECTIONS, _dets(0.02, []))  # an earlier frame: perception is fresh
     rec.t = 0.2
     rec.feed(topics.DETECTIONS, _dets(0.12, [((1.0, 0.0), 2, 0.9)]))  # newer than the last pose (0.04)
-    assert node.frames_used == 0 and len(node.pending) == 1 and not node.frames_dropped
-    node.on_timer()
-    assert rec.last(topics.SPRAY_COMMAND).reasons[0] != "spray: weed"  # its ground is still unobserved
+    assert node.frames_used == 1 and len(node.pending) == 1 and not node.frames_dropped
+    assert len(node.map.frames) == 1 and (node.map.det.labels == 2).sum() == 0  # nothing of it on the map yet
     rec.feed(topics.LOCAL_ODOM, _pose(0.14, 0.07))  # the pose past the frame's stamp arrives
-    assert node.frames_used == 1 and not node.pending
+    assert node.frames_used == 2 and not node.pending and (node.map.det.labels == 2).sum() == 1
     # placed at the pose interpolated at its own stamp (x = 0.06 m), not at the newest pose
-    np.testing.assert_allclose(node.map.frames[0], node.view + np.array([0.06, 0.0]), atol=1e-9)
-    assert node.map.frame_t[0] == pytest.approx(0.12)
+    np.testing.assert_allclose(node.map.frames[1], node.view + np.array([0.06, 0.0]), atol=1e-9)
+    assert node.map.frame_t[1] == pytest.approx(0.12)
     # a frame whose pose never comes is dropped once it waited max_pose_wait_s
     rec.t = 0.3
     rec.feed(topics.DETECTIONS, _dets(0.25, [((1.0, 0.0), 2, 0.9)]))
@@ -536,4 +536,39 @@ def test_spray_node_holds_a_frame_until_its_pose_arrives():
     rec.t = 0.46
     node.on_timer()
     assert not node.pending and node.frames_dropped == {"no pose at the image stamp": 1}
+    assert node.frames_used == 2
+
+
+def test_spray_node_never_places_a_frame_across_a_refused_pose():
+    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
+    node, rec = _node(params)
+    for t in (0.0, 0.02, 0.04):
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    rec.t = 0.1
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))  # waits for its pose
+    assert len(node.pending) == 1
+    rec.feed(topics.LOCAL_ODOM, _pose(0.06, float("nan")))  # refused: the waiting frame goes with it
+    assert not node.pending and node.frames_dropped == {"localization invalid": 1}
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))  # while refused: dropped, not queued
+    assert not node.pending and node.frames_dropped == {"localization invalid": 2}
+    rec.t = 0.12
+    rec.feed(topics.LOCAL_ODOM, _pose(0.08, 0.04))  # valid again
+    rec.feed(topics.DETECTIONS, _dets(0.05, [((1.0, 0.0), 2, 0.9)]))  # between 0.04 and 0.08: across the refusal
+    assert node.frames_used == 0 and node.frames_dropped == {"localization invalid": 3}
+    rec.feed(topics.DETECTIONS, _dets(0.09, [((1.0, 0.0), 2, 0.9)]))  # after the refusal: placed
     assert node.frames_used == 1
+
+
+def test_spray_node_pending_frames_and_time_going_back_or_overflow():
+    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.25)
+    node, rec = _node(params)
+    rec.t = 0.0
+    rec.feed(topics.LOCAL_ODOM, _pose(0.0, 0.0))
+    for k in range(10):  # ten frames waiting: the queue keeps 8, the two oldest are dropped and counted
+        rec.t = 0.1 + 0.01 * k
+        rec.feed(topics.DETECTIONS, _dets(0.1 + 0.01 * k, [((1.0, 0.0), 2, 0.9)]))
+    assert len(node.pending) == 8 and node.frames_dropped == {"no pose at the image stamp": 2}
+    rec.t = 0.05  # time goes backwards: everything held is forgotten
+    node.on_timer()
+    assert not node.pending and not node.poses and node.frames_used == 0

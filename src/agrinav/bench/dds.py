@@ -46,14 +46,16 @@ def reference_run(sc) -> dict:
             "stop_reasons": dict(nodes["centerline"].stop_reasons), "messages_published": dict(ex.message_counts)}
 
 
-def _node_process(group: str, scenario: str, overrides: list[str], duration_s: float, out: Path) -> subprocess.Popen:
+def _node_process(group: str, scenario: str, overrides: list[str], duration_s: float, out: Path,
+                  log_path: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "agrinav.cli", "dds", "run", group, "--use-sim-time", "--scenario", scenario,
            "--domain-id", str(DOMAIN_ID), "--duration", f"{duration_s:.3f}",
            "--wall-timeout", f"{3 * duration_s + 120:.0f}", "--out", str(out)]
     for o in overrides:
         cmd += ["--set", o]
     log.info("starting %s", " ".join(cmd))
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with open(log_path, "w") as f:  # a file, not a pipe: a chatty child must never block on a full pipe
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, text=True)
 
 
 def dds_run(sc, scenario: str, overrides: list[str], workdir: Path) -> dict:
@@ -63,23 +65,24 @@ def dds_run(sc, scenario: str, overrides: list[str], workdir: Path) -> dict:
     groups = ["navigation"] + (["spraying"] if sc.detection.enabled else [])
     # the node processes stop one control period before the simulator, so that they never wait for a
     # /clock that will not come
-    procs = {g: _node_process(g, scenario, overrides, sc.duration_s - 0.1, workdir / f"{g}.json") for g in groups}
+    procs = {g: _node_process(g, scenario, overrides, sc.duration_s - 0.1, workdir / f"{g}.json",
+                              workdir / f"{g}.log") for g in groups}
     wait_for = ["/scan", "/cmd_vel"] + (["/camera/image", "/spray/command"] if sc.detection.enabled else [])
     try:
         sim = run_nodes(sc, ["sim"], domain_id=DOMAIN_ID, duration_s=sc.duration_s, wait_for=wait_for,
                         wait_timeout_s=120.0, wall_timeout_s=3 * sc.duration_s + 120)
-        logs = {}
-        for g, p in procs.items():
+        for p in procs.values():
             try:
-                logs[g] = p.communicate(timeout=60)[0]
+                p.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 p.kill()
-                logs[g] = p.communicate()[0]
+                p.wait()
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
     out = {"sim": sim, "processes": {}}
+    logs = {g: (workdir / f"{g}.log").read_text(errors="replace") for g in procs}
     for g, p in procs.items():
         path = workdir / f"{g}.json"
         out["processes"][g] = json.loads(path.read_text()) if path.is_file() else {"failed": True,

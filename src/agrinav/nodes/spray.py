@@ -99,6 +99,7 @@ class SprayNode(Node):
         self.map = GroundMap(self.params.ground_map)
         self.poses: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=400)  # t x y yaw v w
         self.pending: deque[Detection2DArray] = deque(maxlen=8)  # frames waiting for the pose at their stamp
+        self.refusals: deque[float] = deque(maxlen=64)  # stamps of refused local poses
         self.pose_valid = False
         self.last_frame_t = -math.inf
         self.last_now = -math.inf
@@ -136,6 +137,7 @@ class SprayNode(Node):
             self._clear(f"time went backwards ({self.last_now:.3f} -> {now:.3f})", now)
             self.poses.clear()
             self.pending.clear()
+            self.refusals.clear()
             self.pose_valid = False
             self.last_frame_t = -math.inf
         self.last_now = now
@@ -145,6 +147,11 @@ class SprayNode(Node):
     def _invalid_pose(self, why: str, t) -> None:
         self.logger.warning("local pose at t=%r refused (%s): nozzles closed", t, why)
         self.pose_valid = False
+        # no frame is placed across a refused pose: waiting frames go, and the refusal is remembered
+        now = self.last_now
+        self.refusals.append(t if isinstance(t, (int, float)) and math.isfinite(t) and t <= now else now)
+        while self.pending:
+            self._drop("localization invalid", self.pending.popleft().header.stamp)
 
     def on_pose(self, msg: Odometry) -> None:
         now = self._now()
@@ -202,6 +209,18 @@ class SprayNode(Node):
         dh = math.atan2(math.sin(hb - ha), math.cos(hb - ha))
         return xa + a * (xb - xa), ya + a * (yb - ya), ha + a * dh
 
+    def _refused_near(self, t: float) -> bool:
+        """Whether a refused pose lies between the poses that place stamp ``t`` (or between the newest
+        pose and ``t`` when extrapolating)."""
+        if not self.refusals:
+            return False
+        ts = [q[0] for q in self.poses]
+        i = int(np.searchsorted(ts, t))
+        lo = ts[i - 1] if i > 0 else t
+        hi = ts[i] if i < len(ts) else t
+        lo, hi = min(lo, t), max(hi, t)
+        return any(lo <= r <= hi for r in self.refusals)
+
     def _drop(self, why: str, t) -> None:
         self.frames_dropped[why] = self.frames_dropped.get(why, 0) + 1
         self.logger.warning("detections at t=%r dropped (ground stays unobserved): %s", t, why)
@@ -213,6 +232,8 @@ class SprayNode(Node):
             return self._drop("non-finite stamp", t)
         if t > now + EPS_S:
             return self._drop("stamp after now", t)
+        if not self.pose_valid:
+            return self._drop("localization invalid", t)
         if self.poses and t > self.poses[-1][0] + self.params.max_extrapolation_s \
                 and now - t <= self.params.max_pose_wait_s:
             if len(self.pending) == self.pending.maxlen:
@@ -241,6 +262,8 @@ class SprayNode(Node):
         pose = self.pose_at(t)
         if pose is None:
             return self._drop("no pose at the image stamp", t)
+        if self._refused_near(t):
+            return self._drop("localization invalid", t)
         boxes, hyps = detection_hypotheses(msg)
         cam = self.camera.params
         fb = sort_boxes(boxes, hyps, cam.width, cam.height)

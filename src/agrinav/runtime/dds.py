@@ -11,15 +11,19 @@ replay run here on a live DDS domain, in as many processes as you like, next to 
 * payload = XCDR1 little-endian CDR, exactly the bytes ``rosbags`` writes into a ROS 2 bag (the tests check
   the bytes against Cyclone's own serializer of the same IDL type, for every topic of
   :data:`~agrinav.msgs.topics.TOPICS`);
-* QoS: writers reliable, keep-last 10, volatile (rclpy's default); readers best effort, keep-last 10
-  (they match reliable and best-effort writers alike, as ``SensorDataQoS`` subscribers do).
+* QoS: writers reliable, keep-last 10, volatile (rclpy's default). Readers of sensor topics best
+  effort (they match reliable and best-effort drivers alike, as ``SensorDataQoS`` subscribers do;
+  ``/camera/image`` and ``/clock`` keep only the newest sample); readers of state and command topics
+  (:data:`RELIABLE_READERS`) reliable, so no command or row state is lost.
 
 Conversion reuses the bag converters (:func:`agrinav.runtime.bag.to_ros` / ``from_ros``): one place
 knows how a ROS message maps onto our dataclasses.
 
 **Network.** Every participant this module creates defaults to the loopback interface only: interface
-``lo``, multicast off, unicast discovery to peer ``127.0.0.1`` (:func:`loopback_config`). Nothing leaves
-the machine unless you configure a network explicitly: set ``CYCLONEDDS_URI`` (Cyclone's own variable,
+``lo``, multicast off, ``DontRoute``, unicast discovery to peer ``127.0.0.1`` (:func:`loopback_config`).
+Nothing is sent off the machine unless you configure a network explicitly. (Cyclone still binds its
+receive sockets to all addresses: on a shared network, drop UDP 7400-65535 arriving on other interfaces;
+docs/DDS.md.) To use a network: set ``CYCLONEDDS_URI`` (Cyclone's own variable,
 then used as it is) or pass ``config=`` (an XML string or ``file://`` URI). On a tractor, where the
 nodes must reach other computers, that is the documented switch (docs/DDS.md).
 
@@ -59,12 +63,16 @@ CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 CLOCKS = ("wall", "ros", "sim")
 READER_DEPTHS = {"/camera/image": 1, CLOCK_TOPIC: 1}  # readers for which only the newest sample matters
+# state and command topics (produced by nodes, at low rates): reliable readers, no sample lost; sensor
+# topics keep best-effort readers, which also match drivers that publish with SensorDataQoS
+RELIABLE_READERS = frozenset({"/crop_row_state", "/row_centerline", "/localization/pose", "/odometry/local",
+                              "/odom/lidar", "/gnss/status", "/cmd_vel", "/weeddet/detections", "/spray/command"})
 
 # Cyclone DDS configuration used unless the user configures a network: loopback only.
 _LOOPBACK_XML = (
     '<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any">'
     '<General><Interfaces><NetworkInterface name="lo"/></Interfaces>'
-    '<AllowMulticast>false</AllowMulticast></General>'
+    '<AllowMulticast>false</AllowMulticast><DontRoute>true</DontRoute></General>'
     '<Discovery><ParticipantIndex>auto</ParticipantIndex>'
     '<MaxAutoParticipantIndex>{max_participants}</MaxAutoParticipantIndex>'
     '<Peers><Peer address="127.0.0.1"/></Peers></Discovery>'
@@ -257,17 +265,19 @@ class DdsTransport:
     ``topic_types``: types of topics not in :data:`~agrinav.msgs.topics.TOPICS` that nodes subscribe to.
     ``depth``: keep-last depth of writers and readers; ``reader_depths``: per-topic reader depths
     (default :data:`READER_DEPTHS`: a detector that cannot keep up takes the newest image, not a backlog).
+    ``reliable_topics``: topics read with reliable readers (default :data:`RELIABLE_READERS`); the others
+    are read best effort.
     """
 
     def __init__(self, domain_id: int = 0, clock: str = "wall", config: str | None = None, rate: float = 1.0,
                  t0: float = 0.0, clock_hz: float = 100.0, remap: dict[str, str] | None = None,
                  topic_types: dict[str, type] | None = None, depth: int = 10,
-                 reader_depths: dict[str, int] | None = None):
+                 reader_depths: dict[str, int] | None = None, reliable_topics=None):
         if clock not in CLOCKS:
             raise DdsError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
         if not 0 <= int(domain_id) <= 232:
             raise DdsError(f"domain_id {domain_id} must be in 0..232")
-        if rate < 0 or clock_hz <= 0:
+        if not (math.isfinite(rate) and rate >= 0 and math.isfinite(clock_hz) and clock_hz > 0):
             raise DdsError(f"rate must be >= 0 and clock_hz > 0 (got rate={rate}, clock_hz={clock_hz})")
         from cyclonedds.core import GuardCondition, WaitSet
         from cyclonedds.domain import Domain, DomainParticipant
@@ -290,11 +300,15 @@ class DdsTransport:
         # readers ignore this participant's own writers: those messages go straight to the local callbacks
         self._rqos = {}
         for d in {depth, *(reader_depths or READER_DEPTHS).values()}:
-            self._rqos[d] = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(d), Policy.Durability.Volatile,
-                                Policy.IgnoreLocal.Participant, rep)
+            for reliable in (False, True):
+                rel = Policy.Reliability.Reliable(duration(milliseconds=100)) if reliable else Policy.Reliability.BestEffort
+                self._rqos[d, reliable] = Qos(rel, Policy.History.KeepLast(d), Policy.Durability.Volatile,
+                                              Policy.IgnoreLocal.Participant, rep)
+        self.reliable_topics = frozenset(RELIABLE_READERS if reliable_topics is None else reliable_topics)
         self._depth = depth
         self._reader_depths = dict(READER_DEPTHS if reader_depths is None else reader_depths)
         self._topics: dict[str, Any] = {}
+        self._names: dict[str, str] = {}  # DDS topic -> our topic (remapping must stay one to one)
         self._writers: dict[str, tuple[Any, Any, str]] = {}
         self._readers: list[tuple[str, str, Any, Any]] = []  # (our topic, msgtype, reader, condition)
         self._subs: dict[str, list[Callable[[Any], None]]] = {}
@@ -333,7 +347,7 @@ class DdsTransport:
         self.stats["published"] += 1
         self.message_counts[topic] = self.message_counts.get(topic, 0) + 1
         for cb in self._subs.get(topic, ()):  # intra-process: at once, depth first, as the Executor does
-            cb(msg)
+            self._call(cb, topic, msg)
 
     def subscribe(self, topic: str, callback: Callable[[Any], None], msg_type: type | None = None) -> None:
         tp = msg_type or self.topic_types.get(topic)
@@ -346,13 +360,23 @@ class DdsTransport:
 
     def add_timer(self, period_s: float, callback: Callable[[], None], start_s: float | None = None) -> None:
         """Call ``callback`` every ``period_s`` of this transport's clock, first at ``start_s`` (default
-        now + period; on the ROS clock before the first ``/clock``: one period after it)."""
-        if period_s <= 0:
-            raise DdsError(f"timer period must be positive, got {period_s}")
-        first = (self.now() + period_s) if start_s is None else float(start_s)
+        now + period; on the ROS clock before the first ``/clock``: one period after it).
+
+        On the wall clock timers run on the monotonic clock, so a step of the system clock (NTP, GNSS
+        time) neither stops them nor makes them burst; ``now()`` and the stamps stay system time."""
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise DdsError(f"timer period must be a positive number of seconds, got {period_s}")
+        if start_s is not None and not math.isfinite(start_s):
+            raise DdsError(f"timer start must be finite, got {start_s}")
+        offset = self._timer_now() - self.now()
+        first = (self._timer_now() + period_s) if start_s is None else float(start_s) + offset
         if self.clock == "ros" and self._ros_t is None and start_s is None:
             first = float("nan")  # armed by the first /clock
         self._timers.append(_Timer(float(period_s), callback, first))
+
+    def _timer_now(self) -> float:
+        """The clock timers run on: monotonic for the wall clock, else this transport's time."""
+        return time.monotonic() if self.clock == "wall" else self.now()
 
     def advertise(self, topic: str, msg_type: type) -> None:
         """Create the writer of ``topic`` now (peers can match it before the first message)."""
@@ -381,6 +405,9 @@ class DdsTransport:
         from cyclonedds.topic import Topic
 
         name = dds_topic_name(self.remap.get(topic, topic))
+        other = self._names.setdefault(name, topic)
+        if other != topic:
+            raise DdsError(f"topics {other!r} and {topic!r} both map to {name!r}: remap one elsewhere")
         if name in self._topics:
             tp, mt = self._topics[name]
             if mt != msgtype:
@@ -405,7 +432,7 @@ class DdsTransport:
         from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
         from cyclonedds.sub import DataReader
 
-        qos = self._rqos[self._reader_depths.get(topic, self._depth)]
+        qos = self._rqos[self._reader_depths.get(topic, self._depth), topic in self.reliable_topics]
         reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=qos)
         cond = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any)
         self._waitset.attach(cond)
@@ -413,11 +440,22 @@ class DdsTransport:
 
     # -- clocks
     def _on_clock(self, t: float) -> None:
+        if not math.isfinite(t):
+            self.stats["bad"] += 1
+            log.warning("dropped a non-finite /clock (%r)", t)
+            return
         if self._ros_t is None:
             for tm in self._timers:
                 if tm.first != tm.first:  # NaN: armed now
                     tm.first = t + tm.period
-        self._ros_t = t if self._ros_t is None else max(self._ros_t, t)
+        elif t < self._ros_t - 1e-9:
+            # a restarted simulator or a looping bag: follow it (as rclpy does) and restart every timer
+            # from the new time; the nodes' own checks see time going backwards and clear what they hold
+            log.warning("/clock went backwards (%.3f -> %.3f): timers restarted", self._ros_t, t)
+            self.stats["clock_jumps_back"] = self.stats.get("clock_jumps_back", 0) + 1
+            for tm in self._timers:
+                tm.first, tm.k = t + tm.period, 0
+        self._ros_t = t
 
     def _advance_sim(self) -> None:
         """``clock="sim"``: move simulated time to the next event (timer or /clock tick), but not past the
@@ -445,10 +483,12 @@ class DdsTransport:
         pending = [tm.next_t for tm in self._timers if tm.next_t == tm.next_t]
         if self.clock == "sim":
             pending.append(self._next_clock)
-        if not pending or self.clock == "ros":
+        if not pending:
             return 0.1
-        dt = (min(pending) - self.now()) / (self.rate if self.clock == "sim" else 1.0)
-        return min(max(dt, 0.0), 0.1)
+        dt = min(pending) - self._timer_now()
+        if self.clock == "ros":  # the ROS clock moves only when /clock arrives: wait for it, unless overdue
+            return 0.0 if dt <= 0 else 0.1
+        return min(max(dt / (self.rate if self.clock == "sim" else 1.0), 0.0), 0.1)
 
     # -- spinning
     def spin_once(self, timeout_s: float | None = None) -> int:
@@ -497,16 +537,24 @@ class DdsTransport:
                 continue
             self.stats["received"] += 1
             for cb in self._subs.get(topic, ()):
-                cb(msg)
+                self._call(cb, topic, msg)
                 ran += 1
         return ran
 
+    def _call(self, cb, what: str, *args) -> None:
+        """Run one callback; an exception is logged and counted, and the other nodes go on."""
+        try:
+            cb(*args)
+        except Exception:  # noqa: BLE001 - one node's bug must not silence the others in this process
+            self.stats["callback_errors"] = self.stats.get("callback_errors", 0) + 1
+            log.exception("callback on %s raised; the process goes on", what)
+
     def _run_timers(self) -> int:
         ran = 0
-        now = self.now()
+        now = self._timer_now()
         for tm in sorted(self._timers, key=lambda x: x.next_t if x.next_t == x.next_t else float("inf")):
             if tm.next_t == tm.next_t and tm.next_t <= now + 1e-9:
-                tm.callback()
+                self._call(tm.callback, "timer")
                 ran += 1
                 self.stats["timer_calls"] += 1
                 tm.k += 1
@@ -519,8 +567,6 @@ class DdsTransport:
              wall_timeout_s: float | None = None) -> None:
         """Run callbacks until :meth:`stop`, ``until()`` is true, ``duration_s`` of this transport's clock
         passed (on the ROS clock: counted from the first ``/clock``), or ``wall_timeout_s`` of wall time."""
-        self._stop.clear()
-        self._guard.set(False)
         start = None if self.clock == "ros" else self.now()
         wall_end = None if wall_timeout_s is None else time.monotonic() + float(wall_timeout_s)
         while not self._stop.is_set():
@@ -534,6 +580,8 @@ class DdsTransport:
                     break
             if wall_end is not None and time.monotonic() >= wall_end:
                 break
+        self._stop.clear()  # a stop() requested before this spin ends it at once; the next spin starts anew
+        self._guard.set(False)
 
     def stop(self) -> None:
         """Ask :meth:`spin` (in any thread) to return."""
