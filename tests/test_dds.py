@@ -466,3 +466,18 @@ def test_cli_run_and_echo(domain, tmp_path, capsys):
         th.join(5)
     assert n == 3 and len(lines) == 3
     assert lines[0].startswith("/row_centerline RowCenterline {header: {stamp: 0")
+
+
+def test_ros2_message_package_declares_every_agrinav_message():
+    """ros2/agrinav_msgs builds our own types for ROS 2 from the one copy of the .msg files."""
+    import re
+    import xml.etree.ElementTree as ET
+    from pathlib import Path
+
+    from agrinav.runtime.bag import AGRINAV_MSGS, MSG_DIR
+
+    pkg = Path(__file__).resolve().parent.parent / "ros2" / "agrinav_msgs"
+    assert (pkg / "msg").resolve() == MSG_DIR.resolve()
+    assert ET.parse(pkg / "package.xml").getroot().findtext("name") == "agrinav_msgs"
+    listed = re.findall(r'"msg/(\w+)\.msg"', (pkg / "CMakeLists.txt").read_text())
+    assert sorted(listed) == sorted(AGRINAV_MSGS) == sorted(p.stem for p in MSG_DIR.glob("*.msg"))
