@@ -99,7 +99,11 @@ def test_every_topic_has_its_ros2_dds_type():
             "/ground_truth/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"}
     assert set(want) == set(topics.TOPICS)
     for topic, tp in topics.TOPICS.items():
-        assert D.wire_type(D.msgtype_of(tp)).__idl_typename__ == want[topic], topic
+        wt = D.wire_type(D.msgtype_of(tp))
+        assert wt.__idl_typename__ == want[topic], topic
+        wt.__idl__.populate()
+        # final and keyless, as ROS 2 types are (appendable would force XCDR2, which ROS 2 rejects)
+        assert wt.__idl__.default_version == 1 and wt.__idl__.keyless, topic
     assert D.wire_type(D.CLOCK_TYPE).__idl_typename__ == "rosgraph_msgs::msg::dds_::Clock_"
 
 
@@ -481,3 +485,37 @@ def test_ros2_message_package_declares_every_agrinav_message():
     assert ET.parse(pkg / "package.xml").getroot().findtext("name") == "agrinav_msgs"
     listed = re.findall(r'"msg/(\w+)\.msg"', (pkg / "CMakeLists.txt").read_text())
     assert sorted(listed) == sorted(AGRINAV_MSGS) == sorted(p.stem for p in MSG_DIR.glob("*.msg"))
+
+
+def test_record_a_live_topic_into_a_bag_and_read_it_back(domain, tmp_path):
+    from agrinav.ddsjob import record
+    from agrinav.runtime.bag import BagPlayer
+    from agrinav.runtime.executor import Executor
+
+    msgs = sample_messages(5.0, np.random.default_rng(3))
+    out = tmp_path / "bag"
+    with D.DdsTransport(domain) as pub:
+        def feed():
+            wait_until(lambda: pub.matched("/scan") > 0 and pub.matched("/gnss/status") > 0)
+            for k in range(4):
+                pub.publish("/scan", msgs["/scan"])
+                pub.publish("/gnss/status", msgs["/gnss/status"])
+                time.sleep(0.02)
+
+        pub.advertise("/scan", T.LaserScan)
+        pub.advertise("/gnss/status", T.GnssStatus)
+        th = threading.Thread(target=feed, daemon=True)
+        th.start()
+        counts = record(["/scan", "/gnss/status"], out, domain_id=domain, wall_timeout_s=2.0)
+        th.join(5)
+    assert counts == {"/scan": 4, "/gnss/status": 4}
+    got = []
+    ex = Executor()
+    ex.tap("/scan", got.append)
+    BagPlayer(out, t0=0.0).run(ex)
+    assert len(got) == 4
+    assert_same(msgs["/scan"], got[0])
+    with pytest.raises(ConfigError, match="already exists"):
+        record(["/scan"], out, domain_id=domain, wall_timeout_s=0.1)
+    with pytest.raises(ConfigError, match="unknown topic '/nope'"):
+        record(["/nope"], tmp_path / "b2", domain_id=domain, wall_timeout_s=0.1)

@@ -225,6 +225,35 @@ def echo(topic: str, domain_id: int = 0, count: int = 0, timeout_s: float | None
     return seen[0]
 
 
+def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: float | None = None,
+           wall_timeout_s: float | None = None, use_sim_time: bool = False, storage: str = "mcap",
+           config: str | None = None) -> dict:
+    """Record ``topics_`` from a live DDS domain into a ROS 2 bag at ``out`` -> message counts per topic.
+
+    Receive times are this process's clock (``use_sim_time``: the graph's ``/clock``); header stamps are
+    kept as sent. Replay the bag with ``agrinav replay`` or ``ros2 bag play``.
+    """
+    from agrinav.config import ConfigError
+    from agrinav.msgs.topics import TOPICS
+    from agrinav.runtime.bag import BagRecorder
+    from agrinav.runtime.dds import DdsTransport
+
+    unknown = [t for t in topics_ if t not in TOPICS]
+    if unknown:
+        raise ConfigError("topics", f"unknown topic {unknown[0]!r} (known: {', '.join(sorted(TOPICS))})")
+    if Path(out).exists():
+        raise ConfigError("--out", f"{out} already exists: the bag directory must be new")
+    with DdsTransport(domain_id=domain_id, clock="ros" if use_sim_time else "wall", config=config) as tr:
+        rec = BagRecorder(tr, out, topics_, storage=storage)
+        try:
+            tr.spin(duration_s=duration_s, wall_timeout_s=wall_timeout_s)
+        except KeyboardInterrupt:
+            log.info("interrupted")
+        finally:
+            rec.close()
+    return dict(rec.counts)
+
+
 def _one_line(topic: str, msg) -> str:
     import dataclasses
 
@@ -299,6 +328,21 @@ def register(sub) -> None:
     e.add_argument("--count", type=int, default=0, help="stop after this many messages (default: never)")
     e.add_argument("--timeout", type=float, default=None, help="stop after this many wall seconds")
     e.set_defaults(func=cmd_echo)
+    b = dsub.add_parser("record", help="record topics of a live graph into a ROS 2 bag (MCAP)",
+                        description="Record AgriNav topics from the DDS domain into a ROS 2 bag; replay it "
+                        "with `agrinav replay` or `ros2 bag play`.",
+                        epilog="Example: agrinav dds record /scan /imu /odom /fix /cmd_vel --out runs/field1 "
+                        "--duration 120", formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("topics", nargs="+", help="topics to record (see agrinav/msgs/topics.py)")
+    b.add_argument("--out", required=True, help="bag directory to create (must not exist)")
+    b.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+                   "$ROS_DOMAIN_ID, else 0)")
+    b.add_argument("--use-sim-time", action="store_true", help="receive times from /clock")
+    b.add_argument("--duration", type=float, default=None, help="seconds of the clock to record (default: until "
+                   "Ctrl-C)")
+    b.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
+    b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    b.set_defaults(func=cmd_record)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -341,6 +385,15 @@ def cmd_run(args) -> int:
         print(f"  stops: {summary['stop_reasons']}")
     if args.out:
         print(f"  summary: {args.out}")
+    return 0
+
+
+def cmd_record(args) -> int:
+    counts = record(args.topics, args.out, domain_id=args.domain_id, duration_s=args.duration,
+                    wall_timeout_s=args.wall_timeout, use_sim_time=args.use_sim_time, storage=args.storage)
+    total = sum(counts.values())
+    print(f"dds: recorded {total} messages into {args.out}: " + (", ".join(f"{t} {n}" for t, n in sorted(counts.items()))
+                                                               or "nothing arrived"))
     return 0
 
 
