@@ -3,6 +3,8 @@
 import json
 import math
 
+import numpy as np
+
 import pytest
 
 from agrinav.scenario import load_scenario
@@ -58,14 +60,35 @@ def test_spraying_path_runs_in_the_main_job(short_run):
     assert sp["rice_plants_sprayed"] == 0  # the veto, with the real detector on rendered frames
 
 
-def test_oracle_detector_sprays_weeds_and_never_rice():
+def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
     # true boxes as detections: every weed clear of rice is sprayable, rice never is
     sc = load_scenario("spec", ["duration_s=30", "gnss.outages=[]", "seed=2", "detection.model=oracle",
                                 "field.weed_density_per_m2=4"])
-    sp = run_scenario(sc, None, report=False).metrics["spray"]
+    res = run_scenario(sc, tmp_path, report=False)
+    sp = res.metrics["spray"]
     assert sp["rice_plants_sprayed"] == 0
     assert sp["weeds_under_boom"] >= 6 and sp["weeds_sprayed"] >= 3
     assert 0.0 < sp["sprayed_fraction"] < 0.2  # spot spraying, not broadcast
+    # the GPS-logged spray map: one WGS84 polygon per open nozzle-command, placed with the fused pose
+    import json
+
+    from agrinav.geo import LocalFrame
+    from agrinav.report.spray import sprayed_patches
+
+    log = json.loads((tmp_path / "spray_log.geojson").read_text())
+    feats = log["features"]
+    assert len(feats) == int(np.asarray(res.series["spray.open"]).sum()) > 0
+    frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
+    est = sprayed_patches(res.series, sc.spray.boom, pose="pose")
+    truth = sprayed_patches(res.series, sc.spray.boom)
+    for f, q_est, q_true in zip(feats, est, truth):
+        ring = f["geometry"]["coordinates"][0]
+        assert len(ring) == 5 and ring[0] == ring[-1]
+        enu = np.array([frame.to_enu(lat, lon)[:2] for lon, lat in ring[:4]])
+        np.testing.assert_allclose(enu, q_est, atol=2e-3)  # lon/lat round trip within 2 mm
+        # where the tractor believes it sprayed vs where the liquid landed: the map-frame localization error
+        assert np.abs(q_est - q_true).max() < 0.3
+        assert 0 <= f["properties"]["nozzle"] < sc.spray.boom.nozzle_count
 
 
 def test_blind_spraying_path_sprays_nothing():

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from agrinav import __version__, config
+from agrinav.geo import LocalFrame
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.nodes.localization import LocalizationNode
 from agrinav.report import metrics as M
@@ -300,6 +301,11 @@ def write_outputs(result: RunResult, sc: Scenario, report: bool = True, command:
 
     (out / "scenario.yaml").write_text(yaml.safe_dump(scd, sort_keys=False))
     np.savez_compressed(out / "series.npz", **result.series)
+    if result.metrics.get("spray", {}).get("enabled"):  # the GPS-logged spray map, as a tractor logs it
+        from agrinav.report.spray import spray_log_geojson
+
+        frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
+        (out / "spray_log.geojson").write_text(json.dumps(spray_log_geojson(result.series, sc.spray.boom, frame)) + "\n")
     if report:
         from agrinav.report.figures import make_figures
         from agrinav.report.html import write_report

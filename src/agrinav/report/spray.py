@@ -16,7 +16,10 @@ touches such a patch.
   length of the nozzle line, laterally inside the swath, at some command),
   ``weeds_sprayed`` and ``weed_hit_rate`` = sprayed / under boom,
 - ``sprayed_fraction``: open nozzle-commands / all nozzle-commands of the run (herbicide relative to
-  spraying the whole swath all the time), ``commands``.
+  spraying the whole swath all the time), ``commands``,
+- ``log_offset_m_median`` / ``_max``: distance between each patch of the logged spray map
+  (``spray_log.geojson``, placed with the fused map pose, as a tractor logs it) and where the liquid
+  landed (true pose): the logged map is as good as the map-frame localization.
 """
 
 from __future__ import annotations
@@ -50,8 +53,13 @@ def plant_footprints(frames, camera, truth_t, truth_x, truth_y, truth_yaw):
     return {pid: (lab, quad) for pid, (_, lab, quad) in best.items()}
 
 
-def sprayed_patches(series: dict, boom) -> np.ndarray:
-    """(M, 4, 2) ground patches (map frame) the open nozzles covered, placed with the TRUE pose (see above)."""
+def sprayed_patches(series: dict, boom, pose: str = "truth", with_index: bool = False):
+    """(M, 4, 2) ground patches (map frame) the open nozzles covered.
+
+    ``pose="truth"``: placed with the TRUE pose (the metrics, see above); ``pose="pose"``: with the
+    fused estimate (``/localization/pose``), what a tractor itself knows and logs. ``with_index``: also
+    return (landing times (M,), nozzle indices (M,)).
+    """
     from agrinav.spray.boom import nozzle_offsets
     from agrinav.spray.geometry import rectangles, transform
 
@@ -59,18 +67,42 @@ def sprayed_patches(series: dict, boom) -> np.ndarray:
     opened = np.asarray(series.get("spray.open", np.zeros((0, boom.nozzle_count))), bool).reshape(len(t), -1)
     ti, ki = np.nonzero(opened)
     if len(ti) == 0:
-        return np.zeros((0, 4, 2))
+        empty = np.zeros((0, 4, 2))
+        return (empty, np.zeros(0), np.zeros(0, np.int64)) if with_index else empty
     pt = series["pose.t"]
-    yaw_u = np.unwrap(series["truth.yaw"])
+    px, py, pyaw = series[f"{pose}.x"], series[f"{pose}.y"], np.unwrap(series[f"{pose}.yaw"])
     tl = t[ti] + boom.valve_delay_s  # when the liquid lands
-    tx, ty, tyaw = (np.interp(tl, pt, v) for v in (series["truth.x"], series["truth.y"], yaw_u))
-    tx1, ty1 = (np.interp(tl + 1.0 / boom.rate_hz, pt, v) for v in (series["truth.x"], series["truth.y"]))
+    tx, ty, tyaw = (np.interp(tl, pt, v) for v in (px, py, pyaw))
+    tx1, ty1 = (np.interp(tl + 1.0 / boom.rate_hz, pt, v) for v in (px, py))
     period_m = np.hypot(tx1 - tx, ty1 - ty)  # driven while one command holds the valve
     y = nozzle_offsets(boom)
     half = boom.footprint_length_m / 2.0
     local = rectangles(boom.x_m - half, boom.x_m + half + period_m, y[ki] - boom.nozzle_spacing_m / 2,
                        y[ki] + boom.nozzle_spacing_m / 2)
-    return transform(local, tx[:, None], ty[:, None], tyaw[:, None])
+    patches = transform(local, tx[:, None], ty[:, None], tyaw[:, None])
+    return (patches, tl, ki.astype(np.int64)) if with_index else patches
+
+
+def spray_log_geojson(series: dict, boom, frame, pose: str = "pose") -> dict:
+    """The spray map a tractor logs: one GeoJSON polygon (WGS84 lon/lat) per open nozzle-command.
+
+    Each patch is where the liquid of one command landed, placed with the fused pose estimate
+    (``pose="pose"``, as on a real tractor; ``"truth"`` in simulation for comparison) and converted
+    from the map frame (ENU about ``frame``'s datum, :class:`agrinav.geo.LocalFrame`) to latitude and
+    longitude. Properties: ``t_s`` (landing time), ``nozzle`` (0 = leftmost), ``pose`` (which pose).
+    """
+    patches, tl, ki = sprayed_patches(series, boom, pose=pose, with_index=True)
+    feats = []
+    for quad, t, k in zip(patches, tl, ki):
+        ring = []
+        for e, n in list(quad) + [quad[0]]:
+            lat, lon, _alt = frame.to_geodetic(float(e), float(n), 0.0)
+            ring.append([round(lon, 9), round(lat, 9)])
+        feats.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]},
+                      "properties": {"t_s": round(float(t), 4), "nozzle": int(k), "pose": pose}})
+    return {"type": "FeatureCollection", "features": feats,
+            "properties": {"datum_lat_deg": frame.lat0_deg, "datum_lon_deg": frame.lon0_deg, "nozzles": boom.nozzle_count,
+                           "nozzle_spacing_m": boom.nozzle_spacing_m}}
 
 
 def spray_metrics(series: dict, footprints: dict, boom) -> dict:
@@ -112,4 +144,9 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
         "weed_hit_rate": float((hit & weeds & under).sum() / max(1, (under & weeds).sum())),
         "sprayed_fraction": float(opened.mean()),
     })
+    if len(patches) and "pose.x" in series:  # the logged spray map (fused pose) against where it landed
+        est = sprayed_patches(series, boom, pose="pose")
+        off = np.hypot(*(est.mean(axis=1) - patches.mean(axis=1)).T)
+        out["log_offset_m_median"] = float(np.median(off))
+        out["log_offset_m_max"] = float(off.max())
     return out
