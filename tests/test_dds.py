@@ -96,6 +96,7 @@ def test_every_topic_has_its_ros2_dds_type():
             "/odometry/local": "nav_msgs::msg::dds_::Odometry_", "/gnss/status": "agrinav_msgs::msg::dds_::GnssStatus_",
             "/cmd_vel": "geometry_msgs::msg::dds_::Twist_", "/weeddet/detections": "vision_msgs::msg::dds_::Detection2DArray_",
             "/spray/command": "agrinav_msgs::msg::dds_::SprayCommand_",
+            "/weeddet/label_info": "vision_msgs::msg::dds_::LabelInfo_",
             "/ground_truth/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"}
     assert set(want) == set(topics.TOPICS)
     for topic, tp in topics.TOPICS.items():
@@ -423,6 +424,20 @@ def test_image_reader_keeps_only_the_newest_frame(domain):
         time.sleep(0.3)
         sub.spin_once(timeout_s=0.0)
     assert [m.header.stamp for m in got] == [4.0]
+
+
+def test_label_info_reaches_a_late_joiner(domain):
+    """vision_msgs convention: the class names are published once and kept (transient local), so a
+    viewer that starts later still gets them."""
+    info = T.LabelInfo(T.Header(1.0, "camera"), [T.VisionClass(1, "rice"), T.VisionClass(2, "weed")], 0.05)
+    with D.DdsTransport(domain) as pub:
+        pub.publish("/weeddet/label_info", info)
+        time.sleep(0.2)
+        got = []
+        with D.DdsTransport(domain) as late:
+            late.subscribe("/weeddet/label_info", got.append)
+            late.spin(until=lambda: bool(got), wall_timeout_s=10)
+    assert len(got) == 1 and [c.class_name for c in got[0].class_map] == ["rice", "weed"]
 
 
 def test_own_messages_reach_local_subscribers_at_once_and_once(domain):

@@ -441,6 +441,9 @@ def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
         rec.feed(topics.CAMERA_IMAGE, bad)
     assert len(rec.published[topics.DETECTIONS]) == 1 and len(calls) == 1
     assert sum(node.rejected.values()) == 3
+    # the class names, once, with the first image's header (vision_msgs LabelInfo)
+    (info,) = rec.published[topics.LABEL_INFO]
+    assert info.header.stamp == 3.25 and [(c.class_id, c.class_name) for c in info.class_map] == [(1, "rice"), (2, "weed")]
 
 
 @pytest.mark.parametrize("out", [

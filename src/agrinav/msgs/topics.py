@@ -17,6 +17,7 @@ TOPICS: dict[str, type] = {
     "/gnss/status": t.GnssStatus,
     "/cmd_vel": t.Twist,
     "/weeddet/detections": t.Detection2DArray,
+    "/weeddet/label_info": t.LabelInfo,
     "/spray/command": t.SprayCommand,
     "/ground_truth/pose": t.PoseWithCovarianceStamped,
 }
@@ -35,5 +36,6 @@ CMD_VEL = "/cmd_vel"
 CAMERA_IMAGE = "/camera/image"
 CAMERA_INFO = "/camera/camera_info"
 DETECTIONS = "/weeddet/detections"
+LABEL_INFO = "/weeddet/label_info"  # class id -> name, once (vision_msgs convention; DDS: transient local)
 SPRAY_COMMAND = "/spray/command"
 GROUND_TRUTH = "/ground_truth/pose"

@@ -222,6 +222,23 @@ class Detection2DArray:
     detections: list[Detection2D] = field(default_factory=list)
 
 
+@dataclass(slots=True)
+class VisionClass:
+    """vision_msgs/VisionClass: one class id and its name."""
+
+    class_id: int = 0
+    class_name: str = ""
+
+
+@dataclass(slots=True)
+class LabelInfo:
+    """vision_msgs/LabelInfo: the detector's class names (published once, transient local)."""
+
+    header: Header = field(default_factory=Header)
+    class_map: list[VisionClass] = field(default_factory=list)
+    threshold: float = 0.0  # the lowest score the detector publishes
+
+
 # ---------------------------------------------------------------- agrinav_msgs
 
 

@@ -17,7 +17,8 @@ from typing import Callable
 import numpy as np
 
 from agrinav.config import check
-from agrinav.msgs import BoundingBox2D, Detection2D, Detection2DArray, Image, ObjectHypothesisWithPose, topics
+from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Image, LabelInfo, ObjectHypothesisWithPose,
+                          VisionClass, topics)
 from agrinav.runtime.node import Node
 
 Predict = Callable[[np.ndarray], dict]
@@ -62,12 +63,20 @@ def to_detection_array(header, det: dict) -> Detection2DArray:
     return out
 
 
+CLASS_NAMES = {1: "rice", 2: "weed"}  # the spec's label encoding
+
+
 class WeedDetectionNode(Node):
-    def __init__(self, predict: Predict, max_detections: int | None = None):
+    """``threshold``: the lowest score the detector publishes (announced in ``/weeddet/label_info``)."""
+
+    def __init__(self, predict: Predict, max_detections: int | None = None, threshold: float = 0.0):
         super().__init__("weed_detection")
         self.predict = predict
         self.max_detections = max_detections  # the detector's cap; an output that reaches it is not published
+        self.threshold = float(threshold)
+        self.label_info_sent = False
         self.pub = self.create_publisher(Detection2DArray, topics.DETECTIONS)
+        self.pub_labels = self.create_publisher(LabelInfo, topics.LABEL_INFO)
         self.create_subscription(Image, topics.CAMERA_IMAGE, self.on_image)
         self.latency_ms: list[float] = []
         self.rejected: dict[str, int] = {}
@@ -82,13 +91,17 @@ class WeedDetectionNode(Node):
         det = load_detector(p.model)
         thr = {1: p.rice_threshold, 2: p.weed_threshold}
         return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections),
-                   max_detections=p.max_detections)
+                   max_detections=p.max_detections, threshold=min(thr.values()))
 
     def _reject(self, why: str, t) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
         self.logger.warning("image at t=%r not processed: %s", t, why)
 
     def on_image(self, msg: Image) -> None:
+        if not self.label_info_sent:  # once, before the first detections (vision_msgs convention)
+            self.label_info_sent = True
+            self.pub_labels.publish(LabelInfo(msg.header, [VisionClass(k, v) for k, v in CLASS_NAMES.items()],
+                                              self.threshold))
         why = image_problem(msg)
         if why is not None:
             return self._reject(why, msg.header.stamp)

@@ -69,6 +69,8 @@ VISION_MSGS: tuple[tuple[str, str], ...] = (
      "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
      "vision_msgs/BoundingBox2D bbox\nstring id\n"),
     ("vision_msgs/msg/Detection2DArray", "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n"),
+    ("vision_msgs/msg/VisionClass", "uint16 class_id\nstring class_name\n"),
+    ("vision_msgs/msg/LabelInfo", "std_msgs/Header header\nvision_msgs/VisionClass[] class_map\nfloat32 threshold\n"),
 )
 
 # Our message class -> ROS 2 type name (what BagRecorder writes)
@@ -82,6 +84,7 @@ ROS_TYPE: dict[type, str] = {
     T.Twist: "geometry_msgs/msg/Twist",
     T.PoseWithCovarianceStamped: "geometry_msgs/msg/PoseWithCovarianceStamped",
     T.Detection2DArray: "vision_msgs/msg/Detection2DArray",
+    T.LabelInfo: "vision_msgs/msg/LabelInfo",
     T.CropRowState: "agrinav_msgs/msg/CropRowState",
     T.RowCenterline: "agrinav_msgs/msg/RowCenterline",
     T.GnssStatus: "agrinav_msgs/msg/GnssStatus",
@@ -276,6 +279,8 @@ FROM_ROS: dict[str, Callable[[Any], Any]] = {
     "geometry_msgs/msg/TwistStamped": lambda m: _twist(m.twist),  # the stamp schedules it, then is dropped
     "geometry_msgs/msg/PoseWithCovarianceStamped": _pose_cov_from,
     "vision_msgs/msg/Detection2DArray": _det_array_from,
+    "vision_msgs/msg/LabelInfo": lambda m: T.LabelInfo(_header(m.header), [T.VisionClass(int(c.class_id), str(c.class_name))
+                                                                          for c in m.class_map], float(m.threshold)),
     "agrinav_msgs/msg/CropRowState": _rows_from,
     "agrinav_msgs/msg/RowCenterline": _centerline_from,
     "agrinav_msgs/msg/GnssStatus": _gnss_status_from,
@@ -409,6 +414,13 @@ class _Builder:
             dets.append(c["vision_msgs/msg/Detection2D"](header=self.header(d.header), results=results, bbox=bbox,
                                                          id=str(d.id)))
         return c["vision_msgs/msg/Detection2DArray"](header=self.header(m.header), detections=dets)
+
+    def LabelInfo(self, m: T.LabelInfo):
+        c = self.c
+        return c["vision_msgs/msg/LabelInfo"](
+            header=self.header(m.header), threshold=float(m.threshold),
+            class_map=[c["vision_msgs/msg/VisionClass"](class_id=int(v.class_id), class_name=str(v.class_name))
+                       for v in m.class_map])
 
     def _rowline(self, r: T.RowLine):
         return self.c["agrinav_msgs/msg/RowLine"](

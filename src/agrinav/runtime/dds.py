@@ -63,6 +63,8 @@ CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 CLOCKS = ("wall", "ros", "sim")
 READER_DEPTHS = {"/camera/image": 1, CLOCK_TOPIC: 1}  # readers for which only the newest sample matters
+# published once and kept for late joiners (vision_msgs LabelInfo): transient local, reliable, depth 1
+LATCHED_TOPICS = frozenset({"/weeddet/label_info"})
 # state and command topics (produced by nodes, at low rates): reliable readers, no sample lost; sensor
 # topics keep best-effort readers, which also match drivers that publish with SensorDataQoS
 RELIABLE_READERS = frozenset({"/crop_row_state", "/row_centerline", "/localization/pose", "/odometry/local",
@@ -297,6 +299,10 @@ class DdsTransport:
         rep = Policy.DataRepresentation(use_cdrv0_representation=True)
         self._wqos = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(depth),
                          Policy.Durability.Volatile, rep)
+        self._latched = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(1),
+                            Policy.Durability.TransientLocal, rep)
+        self._latched_r = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(1),
+                              Policy.Durability.TransientLocal, Policy.IgnoreLocal.Participant, rep)
         # readers ignore this participant's own writers: those messages go straight to the local callbacks
         self._rqos = {}
         for d in {depth, *(reader_depths or READER_DEPTHS).values()}:
@@ -424,7 +430,8 @@ class DdsTransport:
                 raise DdsError(f"topic {topic!r} is published with type {w[2]}, not {msgtype}")
             from cyclonedds.pub import DataWriter
 
-            w = (DataWriter(self.participant, self._dds_topic(topic, msgtype), qos=self._wqos), None, msgtype)
+            qos = self._latched if topic in LATCHED_TOPICS else self._wqos
+            w = (DataWriter(self.participant, self._dds_topic(topic, msgtype), qos=qos), None, msgtype)
             self._writers[topic] = w
         return w[0]
 
@@ -432,7 +439,8 @@ class DdsTransport:
         from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
         from cyclonedds.sub import DataReader
 
-        qos = self._rqos[self._reader_depths.get(topic, self._depth), topic in self.reliable_topics]
+        qos = (self._latched_r if topic in LATCHED_TOPICS
+               else self._rqos[self._reader_depths.get(topic, self._depth), topic in self.reliable_topics])
         reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=qos)
         cond = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any)
         self._waitset.attach(cond)
