@@ -201,3 +201,20 @@ def test_bundled_model_loads_and_detects():
     assert sum(p.numel() for p in det.model.parameters()) < 2_000_000
     d = det.predict(np.full((300, 400, 3), 90, np.uint8))
     assert d["boxes"].shape[1] == 4 and set(d["labels"].tolist()) <= {1, 2}
+
+
+def test_errors_by_form_counts_right_class_other_class_and_misses():
+    from types import SimpleNamespace
+
+    from agrinav.perception.bench import errors_by_form
+
+    s = SimpleNamespace(boxes=np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [60, 60, 70, 70]], float),
+                        labels=np.array([1, 2, 2, 2]), meta={"box_kinds": ["rice", "grass", "grass", "sedge"]})
+    pred = {"boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [60, 60, 70, 70]], float),
+            "scores": np.array([0.9, 0.8, 0.2, 0.9]), "labels": np.array([1, 1, 2, 2])}
+    r = errors_by_form(SimpleNamespace(samples=[s]), [pred], min_score=0.3)
+    assert r["rice"]["right_class"] == 1.0
+    # grass: one called rice (other class only), one found only below the score floor (missed)
+    assert r["grass"]["boxes"] == 2 and r["grass"]["right_class"] == 0.0
+    assert r["grass"]["other_class_only"] == 0.5 and r["grass"]["missed"] == 0.5
+    assert r["sedge"] == {"boxes": 1, "right_class": 1.0, "other_class_only": 0.0, "missed": 0.0, "min_score": 0.3}

@@ -49,6 +49,32 @@ def _summary(m: dict) -> dict:
             "relaxed": m["relaxed"]}
 
 
+def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
+    """Per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass, broadleaf, sedge): how many
+    ground-truth boxes a detection at ``min_score`` or above finds with the right class (IoU >= ``iou``),
+    finds with the other class only, or misses (no detection of either class at IoU >= 0.25)."""
+    import torch
+    from torchvision.ops import box_iou
+
+    rows: dict[str, list[int]] = {}
+    for s, p in zip(ds.samples, preds):
+        keep = np.asarray(p["scores"]) >= min_score
+        pb = torch.as_tensor(np.asarray(p["boxes"], np.float64)[keep]).reshape(-1, 4)
+        pl = np.asarray(p["labels"])[keep]
+        gb = torch.as_tensor(np.asarray(s.boxes, np.float64)).reshape(-1, 4)
+        m = box_iou(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), 0))
+        for i, (lab, kind) in enumerate(zip(np.asarray(s.labels), s.meta.get("box_kinds", []))):
+            r = rows.setdefault(str(kind), [0, 0, 0, 0])
+            same, other = m[i][pl == lab], m[i][pl != lab]
+            hit = bool(same.size and same.max() >= iou)
+            r[0] += 1
+            r[1] += int(hit)
+            r[2] += int(not hit and other.size > 0 and other.max() >= iou)
+            r[3] += int(m.shape[1] == 0 or m[i].max() < 0.25)
+    return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "missed": c / n, "min_score": min_score}
+            for k, (n, a, b, c) in sorted(rows.items())}
+
+
 def _load() -> float | None:
     try:
         return round(os.getloadavg()[0], 2)
@@ -105,6 +131,7 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     t = time.time()
     m, preds = evaluate_model(det.model, [ds], size=size, predictor=det.batch_predictor(0.01, 100))
     res["synthetic"] = {"dataset": synthetic, **_summary(m), "eval_s": round(time.time() - t, 1)}
+    res["synthetic"]["by_form"] = errors_by_form(ds, preds)
     log.info("synthetic %s: AP50 %.4f", synthetic, m["AP50"] or 0.0)
 
     # CWFID test split
@@ -230,6 +257,13 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {r['num_images']} | {_f(r['AP'])} | {_f(r['AP50'])} | {_f(r['AP75'])} | "
                      f"{_f(r['AP25'])} | {_f(r['rice_AP50'])} | {_f(r['weed_AP50'])} | {_f(r['mAP50_voc'])} | "
                      f"{_f(r['relaxed']['fraction_pred_iou25'])} |")
+    if s.get("by_form"):
+        lines += ["", f"Where the synthetic errors are (`{s['dataset']}`, detections with score >= "
+                      f"{next(iter(s['by_form'].values()))['min_score']}; IoU >= 0.5 with the right class, else only "
+                      "with the other class, else nothing at IoU >= 0.25):", "",
+                  "| plant form | boxes | found, right class | found as the other class only | missed |", "|---|---|---|---|---|"]
+        for k, r in s["by_form"].items():
+            lines.append(f"| {k} | {r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | {_f(r['missed'])} |")
     lines += [
         "",
         "\"preds at IoU>=0.25\": share of detections at the deployment thresholds (rice 0.25, weed 0.15) whose best "
