@@ -534,3 +534,31 @@ def test_record_a_live_topic_into_a_bag_and_read_it_back(domain, tmp_path):
         record(["/scan"], out, domain_id=domain, wall_timeout_s=0.1)
     with pytest.raises(ConfigError, match="unknown topic '/nope'"):
         record(["/nope"], tmp_path / "b2", domain_id=domain, wall_timeout_s=0.1)
+
+
+def test_play_a_bag_onto_the_graph_in_recorded_time(domain, tmp_path):
+    """`agrinav dds play`: a bag's messages on DDS with their recorded stamps, /clock following them."""
+    from agrinav.ddsjob import play
+    from agrinav.runtime.bag import BagRecorder
+    from agrinav.runtime.executor import Executor
+
+    ex = Executor(t0=1000.0)
+    bag = tmp_path / "bag"
+    rec = BagRecorder(ex, bag, ["/scan", "/cmd_vel"])
+    for k in range(5):
+        t = 1000.0 + 0.1 * k
+        ex.schedule(t, lambda t=t: (ex.publish("/scan", T.LaserScan(T.Header(t, "laser"), ranges=np.ones(3))),
+                                    ex.publish("/cmd_vel", T.Twist(T.Vector3(0.1 * k)))))
+    ex.run_until(1001.0)
+    rec.close()
+
+    scans = []
+    with D.DdsTransport(domain, clock="ros") as sub:
+        sub.subscribe("/scan", scans.append)
+        th = threading.Thread(target=lambda: sub.spin(until=lambda: len(scans) == 5, wall_timeout_s=20), daemon=True)
+        th.start()
+        st = play(bag, {"/scan": "/scan"}, domain_id=domain, rate=2.0, wait_for=["/scan"], wait_timeout_s=10)
+        th.join(20)
+        assert st["delivered"] == 5 and st["published"]["/scan"] == 5
+        assert [m.header.stamp for m in scans] == pytest.approx([1000.0 + 0.1 * k for k in range(5)])
+        assert sub.now() == pytest.approx(1000.4, abs=1e-6)  # /clock: the bag's own time

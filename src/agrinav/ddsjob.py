@@ -196,15 +196,17 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-def _remaps(items: list[str]) -> dict[str, str]:
+def _remaps(items: list[str], option: str = "--remap") -> dict[str, str]:
     from agrinav.config import ConfigError
 
     out = {}
     for it in items:
-        ours, sep, theirs = it.partition(":=")
-        if not sep or not ours.startswith("/") or not theirs.startswith("/"):
-            raise ConfigError("--remap", f"{it!r} must look like /ours:=/theirs (e.g. /scan:=/lidar/scan)")
-        out[ours] = theirs
+        a, sep, b = it.partition(":=")
+        if not sep or not a.startswith("/") or not b.startswith("/"):
+            example = "/scan:=/lidar/scan" if option == "--remap" else "/imu/data:=/imu"
+            form = "/ours:=/theirs" if option == "--remap" else "/bag:=/ours"
+            raise ConfigError(option, f"{it!r} must look like {form} (e.g. {example})")
+        out[a] = b
     return out
 
 
@@ -252,6 +254,45 @@ def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: 
         finally:
             rec.close()
     return dict(rec.counts)
+
+
+def play(bag, topic_map: dict[str, str] | None = None, domain_id: int = 0, rate: float = 1.0,
+         start_s: float | None = None, end_s: float | None = None, wait_for: list[str] | None = None,
+         wait_timeout_s: float = 30.0, config: str | None = None) -> dict:
+    """Play a ROS 1 / ROS 2 bag onto a live DDS domain in recorded time, with ``/clock`` (as
+    ``ros2 bag play --clock``): the bag's own times are kept, ``rate`` x real time.
+
+    ``topic_map``: bag topic -> our topic (default: every topic of a known type under its own name);
+    messages go through the same converters as ``agrinav replay``. ``wait_for``: our topics that need
+    a matched reader before playing starts. -> the player's ``stats`` plus ``wall_s``.
+    """
+    from rosbags.highlevel import AnyReader
+
+    from agrinav.msgs.topics import TOPICS
+    from agrinav.runtime.bag import BagPlayer, _as_paths
+    from agrinav.runtime.dds import DdsTransport
+
+    with AnyReader(_as_paths(bag)) as r:  # the bag's start: simulated time begins there
+        t0 = r.start_time * 1e-9 + (start_s or 0.0)
+    player = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s, t0=t0)  # offset 0: stamps kept
+    with DdsTransport(domain_id=domain_id, clock="sim", rate=rate, t0=t0, config=config) as tr:
+        for t in set((topic_map or {}).values()) | set(wait_for or []):
+            if t in TOPICS:
+                tr.advertise(t, TOPICS[t])
+        if wait_for:
+            missing = wait_for_peers(tr, list(wait_for), wait_timeout_s)
+            if missing:
+                log.warning("no reader on %s after %.0f s: playing anyway", ", ".join(missing), wait_timeout_s)
+        tr.reset_clock()
+        player.play(tr)
+        wall0 = time.perf_counter()
+        try:
+            tr.spin(until=lambda: player.done)
+        except KeyboardInterrupt:
+            log.info("interrupted")
+        finally:
+            player.close()
+        return {**player.stats, "wall_s": time.perf_counter() - wall0, "published": dict(tr.message_counts)}
 
 
 def _one_line(topic: str, msg) -> str:
@@ -343,6 +384,26 @@ def register(sub) -> None:
     b.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
     b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     b.set_defaults(func=cmd_record)
+    pl = dsub.add_parser("play", help="play a ROS 1 / ROS 2 bag onto the graph, with /clock",
+                         description="Play a bag onto the DDS domain in recorded time with /clock (like "
+                         "`ros2 bag play --clock`), through AgriNav's message converters; run the nodes with "
+                         "--use-sim-time.",
+                         epilog="Example (the Husky bag of robot_localization):\n"
+                         "  agrinav dds run localization --use-sim-time &\n"
+                         "  agrinav dds play $AGRINAV_DATA_DIR/robot_localization_bags/test1.bag "
+                         "--map /imu/data:=/imu --map /husky_velocity_controller/odom:=/odom --map /fix:=/fix",
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    pl.add_argument("bag", nargs="+", help="a ROS 2 bag directory, or ROS 1 .bag file(s)")
+    pl.add_argument("--map", action="append", default=[], metavar="/BAG:=/OURS",
+                    help="play a bag topic as one of ours (repeatable; default: every known topic as it is)")
+    pl.add_argument("--rate", type=float, default=1.0, help="playback speed (default 1.0 = recorded time)")
+    pl.add_argument("--start", type=float, default=None, help="skip this many seconds of the bag")
+    pl.add_argument("--end", type=float, default=None, help="stop this many seconds after the bag's start")
+    pl.add_argument("--wait-for", default=None, metavar="TOPIC,...", help="our topics that need a reader first")
+    pl.add_argument("--wait-timeout", type=float, default=30.0)
+    pl.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+                    "$ROS_DOMAIN_ID, else 0)")
+    pl.set_defaults(func=cmd_play)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -394,6 +455,20 @@ def cmd_record(args) -> int:
     total = sum(counts.values())
     print(f"dds: recorded {total} messages into {args.out}: " + (", ".join(f"{t} {n}" for t, n in sorted(counts.items()))
                                                                or "nothing arrived"))
+    return 0
+
+
+def cmd_play(args) -> int:
+    from agrinav.config import ConfigError
+
+    if not (args.rate > 0 and math.isfinite(args.rate)):
+        raise ConfigError("--rate", f"must be > 0, got {args.rate}")
+    topic_map = _remaps(args.map, "--map") if args.map else None
+    wait_for = [t for t in (args.wait_for or "").split(",") if t]
+    st = play(args.bag if len(args.bag) > 1 else args.bag[0], topic_map, domain_id=args.domain_id, rate=args.rate,
+              start_s=args.start, end_s=args.end, wait_for=wait_for, wait_timeout_s=args.wait_timeout)
+    print(f"dds: played {st['delivered']} messages in {st['wall_s']:.1f} s: "
+          + ", ".join(f"{t} {n}" for t, n in sorted(st["published"].items())))
     return 0
 
 

@@ -254,6 +254,7 @@ class _Timer:
     callback: Callable[[], None]
     first: float  # NaN: armed by the first /clock
     k: int = 0  # calls so far: the next one is due at first + k * period (no accumulated rounding)
+    once: bool = False  # a one-shot callback (:meth:`DdsTransport.schedule`)
 
     @property
     def next_t(self) -> float:
@@ -380,6 +381,15 @@ class DdsTransport:
             first = float("nan")  # armed by the first /clock
         self._timers.append(_Timer(float(period_s), callback, first))
 
+    def schedule(self, t: float, callback: Callable[[], None]) -> None:
+        """Call ``callback`` once at time ``t`` of this transport's clock (what a bag player needs:
+        :class:`~agrinav.runtime.bag.BagPlayer` plays into a transport with ``now``, ``schedule`` and
+        ``publish``). On the ROS clock before the first ``/clock`` it waits for one."""
+        if not math.isfinite(t):
+            raise DdsError(f"schedule time must be finite, got {t}")
+        first = float(t) + (self._timer_now() - self.now())
+        self._timers.append(_Timer(1.0, callback, first, once=True))
+
     def _timer_now(self) -> float:
         """The clock timers run on: monotonic for the wall clock, else this transport's time."""
         return time.monotonic() if self.clock == "wall" else self.now()
@@ -462,7 +472,8 @@ class DdsTransport:
             log.warning("/clock went backwards (%.3f -> %.3f): timers restarted", self._ros_t, t)
             self.stats["clock_jumps_back"] = self.stats.get("clock_jumps_back", 0) + 1
             for tm in self._timers:
-                tm.first, tm.k = t + tm.period, 0
+                if not tm.once:
+                    tm.first, tm.k = t + tm.period, 0
         self._ros_t = t
 
     def _advance_sim(self) -> None:
@@ -562,6 +573,8 @@ class DdsTransport:
         now = self._timer_now()
         for tm in sorted(self._timers, key=lambda x: x.next_t if x.next_t == x.next_t else float("inf")):
             if tm.next_t == tm.next_t and tm.next_t <= now + 1e-9:
+                if tm.once:
+                    self._timers.remove(tm)
                 self._call(tm.callback, "timer")
                 ran += 1
                 self.stats["timer_calls"] += 1
