@@ -388,10 +388,11 @@ def register(sub) -> None:
                          description="Play a bag onto the DDS domain in recorded time with /clock (like "
                          "`ros2 bag play --clock`), through AgriNav's message converters; run the nodes with "
                          "--use-sim-time.",
-                         epilog="Example (the Husky bag of robot_localization):\n"
-                         "  agrinav dds run localization --use-sim-time &\n"
-                         "  agrinav dds play $AGRINAV_DATA_DIR/robot_localization_bags/test1.bag "
-                         "--map /imu/data:=/imu --map /husky_velocity_controller/odom:=/odom --map /fix:=/fix",
+                         epilog="Example (a simulator recording, open loop into the navigation stack):\n"
+                         "  agrinav sim --record --set detection.enabled=false --out out/rec\n"
+                         "  agrinav dds run navigation --use-sim-time --set detection.enabled=false &\n"
+                         "  agrinav dds play out/rec/bag --wait-for /scan,/imu,/odom,/fix\n"
+                         "A robot's own bag (IMU mounting, AHRS yaw): prefer `agrinav replay`.",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     pl.add_argument("bag", nargs="+", help="a ROS 2 bag directory, or ROS 1 .bag file(s)")
     pl.add_argument("--map", action="append", default=[], metavar="/BAG:=/OURS",
