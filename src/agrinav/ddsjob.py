@@ -391,7 +391,9 @@ def register(sub) -> None:
                          epilog="Example (a simulator recording, open loop into the navigation stack):\n"
                          "  agrinav sim --record --set detection.enabled=false --out out/rec\n"
                          "  agrinav dds run navigation --use-sim-time --set detection.enabled=false &\n"
-                         "  agrinav dds play out/rec/bag --wait-for /scan,/imu,/odom,/fix\n"
+                         "  agrinav dds play out/rec/bag --map /scan:=/scan --map /imu:=/imu --map /odom:=/odom "
+                         "--map /fix:=/fix --wait-for /scan,/imu,/odom,/fix\n"
+                         "(the recording holds the stack's outputs too: map only the sensor topics)\n"
                          "A robot's own bag (IMU mounting, AHRS yaw): prefer `agrinav replay`.",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     pl.add_argument("bag", nargs="+", help="a ROS 2 bag directory, or ROS 1 .bag file(s)")
