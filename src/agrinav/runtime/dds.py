@@ -324,7 +324,6 @@ class DdsTransport:
         self._guard = GuardCondition(self.participant)
         self._waitset.attach(self._guard)
         self._stop = threading.Event()
-        self._lock = threading.Lock()
         self.stats = {"published": 0, "received": 0, "bad": 0, "timer_calls": 0}
         self.message_counts: dict[str, int] = {}
         self._ros_t: float | None = None
