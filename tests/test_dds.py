@@ -562,3 +562,20 @@ def test_play_a_bag_onto_the_graph_in_recorded_time(domain, tmp_path):
         assert st["delivered"] == 5 and st["published"]["/scan"] == 5
         assert [m.header.stamp for m in scans] == pytest.approx([1000.0 + 0.1 * k for k in range(5)])
         assert sub.now() == pytest.approx(1000.4, abs=1e-6)  # /clock: the bag's own time
+    assert 0.15 <= st["wall_s"] <= 1.5  # 0.4 s of bag at rate 2: paced, not a burst
+    # a bag topic mapped onto one of ours of another type stops the playback with a clear error
+    with pytest.raises(ConfigError, match="could not be published"):
+        play(bag, {"/scan": "/cmd_vel"}, domain_id=domain, rate=10.0)
+
+
+def test_schedule_runs_one_shots_in_time_order(domain):
+    with D.DdsTransport(domain, clock="sim", rate=0.0) as tr:
+        order = []
+        tr.schedule(0.3, lambda: order.append(("b", tr.now())))
+        tr.schedule(0.1, lambda: order.append(("a", tr.now())))
+        tr.add_timer(0.2, lambda: order.append(("tick", tr.now())))
+        tr.spin(duration_s=0.45)
+    assert order == [("a", pytest.approx(0.1)), ("tick", pytest.approx(0.2)), ("b", pytest.approx(0.3)),
+                     ("tick", pytest.approx(0.4))]
+    with pytest.raises(D.DdsError, match="finite"):
+        tr.schedule(float("nan"), print)

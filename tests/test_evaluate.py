@@ -210,11 +210,20 @@ def test_errors_by_form_counts_right_class_other_class_and_misses():
 
     s = SimpleNamespace(boxes=np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [60, 60, 70, 70]], float),
                         labels=np.array([1, 2, 2, 2]), meta={"box_kinds": ["rice", "grass", "grass", "sedge"]})
-    pred = {"boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [60, 60, 70, 70]], float),
-            "scores": np.array([0.9, 0.8, 0.2, 0.9]), "labels": np.array([1, 1, 2, 2])}
+    pred = {"boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [60, 60, 70, 70],
+                               [0, 0, 10, 16]], float),  # the last: a loose rice box (IoU 0.63 -> no effect)
+            "scores": np.array([0.9, 0.8, 0.2, 0.9, 0.5]), "labels": np.array([1, 1, 2, 2, 1])}
     r = errors_by_form(SimpleNamespace(samples=[s]), [pred], min_score=0.3)
     assert r["rice"]["right_class"] == 1.0
     # grass: one called rice (other class only), one found only below the score floor (missed)
     assert r["grass"]["boxes"] == 2 and r["grass"]["right_class"] == 0.0
     assert r["grass"]["other_class_only"] == 0.5 and r["grass"]["missed"] == 0.5
-    assert r["sedge"] == {"boxes": 1, "right_class": 1.0, "other_class_only": 0.0, "missed": 0.0, "min_score": 0.3}
+    assert r["sedge"] == {"boxes": 1, "right_class": 1.0, "other_class_only": 0.0, "loose_only": 0.0, "missed": 0.0,
+                          "min_score": 0.3}
+    for v in r.values():
+        assert v["right_class"] + v["other_class_only"] + v["loose_only"] + v["missed"] == pytest.approx(1.0)
+    # a weed found only by a box at IoU 0.4 counts as loose, not as found or missed
+    s2 = SimpleNamespace(boxes=np.array([[0, 0, 10, 10]], float), labels=np.array([2]), meta={"box_kinds": ["grass"]})
+    p2 = {"boxes": np.array([[0, 0, 10, 25]], float), "scores": np.array([0.9]), "labels": np.array([2])}
+    r2 = errors_by_form(SimpleNamespace(samples=[s2]), [p2], min_score=0.3)
+    assert r2["grass"]["loose_only"] == 1.0 and r2["grass"]["missed"] == 0.0

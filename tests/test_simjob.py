@@ -89,6 +89,7 @@ def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
         # where the tractor believes it sprayed vs where the liquid landed: the map-frame localization error
         assert np.abs(q_est - q_true).max() < 0.3
         assert 0 <= f["properties"]["nozzle"] < sc.spray.boom.nozzle_count
+    assert 0.0 <= sp["log_offset_m_median"] <= sp["log_offset_m_max"] < 0.3
 
 
 def test_blind_spraying_path_sprays_nothing():

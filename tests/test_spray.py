@@ -575,3 +575,53 @@ def test_spray_node_pending_frames_and_time_going_back_or_overflow():
     rec.t = 0.05  # time goes backwards: everything held is forgotten
     node.on_timer()
     assert not node.pending and not node.poses and node.frames_used == 0
+
+
+def test_spray_node_refusal_with_an_unusable_stamp_blocks_its_whole_interval():
+    """Poses arrive 0.03 s late; one with a NaN stamp is refused at 0.075: a frame stamped between the
+    last good pose and the next one must not be placed across it (its stamp says nothing)."""
+    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
+    node, rec = _node(params)
+    for t in (0.0, 0.02, 0.04):
+        rec.t = t + 0.03
+        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    rec.t = 0.075
+    rec.feed(topics.LOCAL_ODOM, _pose(float("nan"), 0.03))
+    rec.t = 0.09
+    rec.feed(topics.LOCAL_ODOM, _pose(0.06, 0.03))
+    rec.feed(topics.DETECTIONS, _dets(0.05, [((1.0, 0.0), 2, 0.9)]))
+    assert node.frames_used == 0 and node.frames_dropped == {"localization invalid": 1}
+
+
+def test_spray_node_never_extrapolates_a_frame_back_across_a_history_break():
+    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
+    node, rec = _node(params)
+    for t in (0.0, 0.02, 0.04):
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    rec.t = 0.1
+    rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))  # waits for the pose after 0.1
+    assert len(node.pending) == 1
+    rec.t = 0.12
+    rec.feed(topics.LOCAL_ODOM, _pose(0.12, 1.06))  # a 1 m jump: the history restarts at 0.12
+    assert node.map_clears == 1 and node.frames_used == 0
+    assert node.frames_dropped == {"localization invalid": 1}  # not placed 1 m off by extrapolating back
+    rec.feed(topics.DETECTIONS, _dets(0.12, [((1.0, 0.0), 2, 0.9)]))  # at the new pose itself: fine
+    assert node.frames_used == 1
+
+
+def test_spray_node_closes_every_nozzle_when_deciding_fails(monkeypatch):
+    import agrinav.nodes.spray as S
+
+    node, rec = _node()
+    rec.t = 0.0
+    rec.feed(topics.LOCAL_ODOM, _pose(0.0, 0.0))
+    rec.feed(topics.DETECTIONS, _dets(0.0, []))
+
+    def broken(*a, **k):
+        raise RuntimeError("bug in the decision")
+
+    monkeypatch.setattr(S, "spray_command", broken)
+    node.on_timer()
+    cmd = rec.last(topics.SPRAY_COMMAND)
+    assert not any(cmd.nozzle_open) and set(cmd.reasons) == {S.NODE_ERROR}

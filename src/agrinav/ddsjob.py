@@ -259,39 +259,51 @@ def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: 
 def play(bag, topic_map: dict[str, str] | None = None, domain_id: int = 0, rate: float = 1.0,
          start_s: float | None = None, end_s: float | None = None, wait_for: list[str] | None = None,
          wait_timeout_s: float = 30.0, config: str | None = None) -> dict:
-    """Play a ROS 1 / ROS 2 bag onto a live DDS domain in recorded time, with ``/clock`` (as
-    ``ros2 bag play --clock``): the bag's own times are kept, ``rate`` x real time.
+    """Play a ROS 1 / ROS 2 bag onto a live DDS domain in recorded time, with ``/clock``.
+
+    Like ``agrinav replay`` (and unlike ``ros2 bag play``, which paces by receive time), messages are
+    delivered at their header stamps, which are kept; ``/clock`` follows them at ``rate`` x real time.
+    ``start_s`` / ``end_s`` select by receive time after the bag's first message.
 
     ``topic_map``: bag topic -> our topic (default: every topic of a known type under its own name);
     messages go through the same converters as ``agrinav replay``. ``wait_for``: our topics that need
     a matched reader before playing starts. -> the player's ``stats`` plus ``wall_s``.
     """
-    from rosbags.highlevel import AnyReader
-
     from agrinav.msgs.topics import TOPICS
-    from agrinav.runtime.bag import BagPlayer, _as_paths
+    from agrinav.runtime.bag import BagPlayer
     from agrinav.runtime.dds import DdsTransport
+    from agrinav.runtime.executor import Executor
 
-    with AnyReader(_as_paths(bag)) as r:  # the bag's start: simulated time begins there
-        t0 = r.start_time * 1e-9 + (start_s or 0.0)
-    player = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s, t0=t0)  # offset 0: stamps kept
+    # time base: the player's own (its first delivery time, from header stamps as in `agrinav replay`);
+    # a dry start on a throwaway executor finds it, so the live player runs with offset 0 (stamps kept)
+    probe = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s)
+    probe.play(Executor())
+    t0 = probe.t0 if probe.t0 is not None else 0.0
+    probe.close()
+    player = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s, t0=t0)
     with DdsTransport(domain_id=domain_id, clock="sim", rate=rate, t0=t0, config=config) as tr:
-        for t in set((topic_map or {}).values()) | set(wait_for or []):
-            if t in TOPICS:
-                tr.advertise(t, TOPICS[t])
+        mapped = set(topic_map.values()) if topic_map else set(player.topics())
+        for t in (mapped | set(wait_for or [])) & set(TOPICS):  # writers first, so readers match before data
+            tr.advertise(t, TOPICS[t])
         if wait_for:
             missing = wait_for_peers(tr, list(wait_for), wait_timeout_s)
             if missing:
                 log.warning("no reader on %s after %.0f s: playing anyway", ", ".join(missing), wait_timeout_s)
-        tr.reset_clock()
         player.play(tr)
+        tr.reset_clock()  # after opening the bag: that time is not played off as a burst
         wall0 = time.perf_counter()
         try:
-            tr.spin(until=lambda: player.done)
+            tr.spin(until=lambda: player.done or tr.stats.get("callback_errors", 0) > 0)
         except KeyboardInterrupt:
             log.info("interrupted")
         finally:
             player.close()
+        errors = tr.stats.get("callback_errors", 0)
+        if errors:
+            from agrinav.config import ConfigError
+
+            raise ConfigError("--map", "playback stopped: a message could not be published (see the log "
+                                       "above, e.g. a bag topic mapped onto a topic of another type)")
         return {**player.stats, "wall_s": time.perf_counter() - wall0, "published": dict(tr.message_counts)}
 
 

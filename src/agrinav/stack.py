@@ -16,7 +16,8 @@ name                      node (topics in -> out)                            sce
                           /odometry/local, /gnss/status                      gnss_monitor, gnss datum
 ``centerline``            /crop_row_state /gnss/status -> /row_centerline,   control
                           /cmd_vel
-``weed_detection``        /camera/image -> /weeddet/detections               detection
+``weed_detection``        /camera/image -> /weeddet/detections (and          detection
+                          /weeddet/label_info once)
 ``spray``                 /weeddet/detections /odometry/local ->             spray, camera
                           /spray/command (rice veto last)
 ========================  =================================================  ========================

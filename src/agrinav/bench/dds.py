@@ -93,13 +93,14 @@ def dds_run(sc, scenario: str, overrides: list[str], workdir: Path) -> dict:
 
 
 def warning_kinds(log_text: str) -> dict[str, int]:
-    """Count a process's WARNING lines by message with the numbers blanked ("stale by # s" -> count)."""
+    """Count a process's WARNING / ERROR lines by message with the numbers blanked ("stale by # s")."""
     import re
 
     kinds: dict[str, int] = {}
     for ln in log_text.splitlines():
-        if " WARNING " in ln:
-            msg = ln.split(" WARNING ", 1)[1]
+        level = next((lv for lv in (" WARNING ", " ERROR ", " CRITICAL ") if lv in ln), None)
+        if level is not None:
+            msg = level.strip() + " " + ln.split(level, 1)[1]
             key = re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", msg)[:160]
             kinds[key] = kinds.get(key, 0) + 1
     return dict(sorted(kinds.items(), key=lambda kv: -kv[1]))
@@ -169,8 +170,8 @@ def markdown(r: dict) -> str:
             continue
         pub = sum(p.get("messages_published", {}).values())
         lines.append(f"- `{g}`: exit {p['returncode']}, published {pub} messages, received "
-                     f"{p['stats']['received']} ({p['stats']['bad']} malformed); stops: {p.get('stop_reasons', {})}; "
-                     f"{sum(p['warnings'].values())} warnings logged")
+                     f"{p['stats']['received']} ({p['stats']['bad']} malformed, {p['stats'].get('callback_errors', 0)} callback "
+                     f"errors); stops: {p.get('stop_reasons', {})}; {sum(p['warnings'].values())} warnings or errors logged")
         for msg, n in list(p["warnings"].items())[:5]:
             lines.append(f"  - {n} x `{msg}`")
     sim = r["dds"]["sim"]

@@ -42,6 +42,7 @@ from agrinav.spray.ground_map import GroundMap, GroundMapParams
 LOCALIZATION_INVALID = "closed: localization invalid"
 PERCEPTION_STALE = "closed: perception stale"
 REVERSING = "closed: reversing"
+NODE_ERROR = "closed: node error"
 EPS_S = 1e-6  # s; stamps later than now by more than this are "from the future"
 
 
@@ -99,7 +100,9 @@ class SprayNode(Node):
         self.map = GroundMap(self.params.ground_map)
         self.poses: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=400)  # t x y yaw v w
         self.pending: deque[Detection2DArray] = deque(maxlen=8)  # frames waiting for the pose at their stamp
-        self.refusals: deque[float] = deque(maxlen=64)  # stamps of refused local poses
+        # (lo, hi) stamp intervals no frame may be placed across: refused local poses (a pose with an
+        # unusable stamp covers everything since the newest accepted pose) and breaks of the history
+        self.refusals: deque[tuple[float, float]] = deque(maxlen=64)
         self.pose_valid = False
         self.last_frame_t = -math.inf
         self.last_now = -math.inf
@@ -149,7 +152,10 @@ class SprayNode(Node):
         self.pose_valid = False
         # no frame is placed across a refused pose: waiting frames go, and the refusal is remembered
         now = self.last_now
-        self.refusals.append(t if isinstance(t, (int, float)) and math.isfinite(t) and t <= now else now)
+        if isinstance(t, (int, float)) and math.isfinite(t) and t <= now:
+            self.refusals.append((t, t))
+        else:  # its stamp says nothing: it came after the newest accepted pose, by now at the latest
+            self.refusals.append((self.poses[-1][0] if self.poses else -math.inf, now))
         while self.pending:
             self._drop("localization invalid", self.pending.popleft().header.stamp)
 
@@ -176,15 +182,18 @@ class SprayNode(Node):
             dt = t - t0
             step = math.hypot(p.x - x0, p.y - y0)
             dyaw = math.atan2(math.sin(yaw - yaw0), math.cos(yaw - yaw0))
+            why = None
             if dt > self.params.max_pose_age_s:
-                self._clear(f"local pose gap of {dt:.2f} s", t)
-                self.poses.clear()
+                why = f"local pose gap of {dt:.2f} s"
             elif step > max(abs(v), abs(v0)) * dt + self.params.max_pose_jump_m:
-                self._clear(f"local pose jumped {step:.3f} m", t)
-                self.poses.clear()
+                why = f"local pose jumped {step:.3f} m"
             elif abs(dyaw - 0.5 * (w + w0) * dt) > self.params.max_yaw_jump_rad:
-                self._clear(f"local heading jumped {math.degrees(dyaw):.2f} deg", t)
+                why = f"local heading jumped {math.degrees(dyaw):.2f} deg"
+            if why is not None:
+                self._clear(why, t)
                 self.poses.clear()
+                # a barrier: no frame stamped before the break is placed by extrapolating the new history
+                self.refusals.append((t0, math.nextafter(t, -math.inf)))
         self.poses.append((t, p.x, p.y, yaw, v, w))
         self.pose_valid = True
         self._place_pending(now)
@@ -219,7 +228,7 @@ class SprayNode(Node):
         lo = ts[i - 1] if i > 0 else t
         hi = ts[i] if i < len(ts) else t
         lo, hi = min(lo, t), max(hi, t)
-        return any(lo <= r <= hi for r in self.refusals)
+        return any(a <= hi and lo <= b for a, b in self.refusals)
 
     def _drop(self, why: str, t) -> None:
         self.frames_dropped[why] = self.frames_dropped.get(why, 0) + 1
@@ -279,6 +288,17 @@ class SprayNode(Node):
 
     # -- output
     def on_timer(self) -> None:
+        """Publish one command; if deciding it fails, publish every nozzle closed (never hold the last)."""
+        try:
+            self._command()
+        except Exception:  # noqa: BLE001 - whatever went wrong, the valves close
+            self.logger.exception("spray command failed: all nozzles closed")
+            k = self.params.boom.nozzle_count
+            self.reason_counts[NODE_ERROR] = self.reason_counts.get(NODE_ERROR, 0) + k
+            self.pub.publish(SprayCommand(header=Header(self.now(), "base_link"), nozzle_open=[False] * k,
+                                          reasons=[NODE_ERROR] * k))
+
+    def _command(self) -> None:
         now = self._now()
         k = self.params.boom.nozzle_count
         if self.pending and self.poses:

@@ -99,9 +99,9 @@ class WeedDetectionNode(Node):
 
     def on_image(self, msg: Image) -> None:
         if not self.label_info_sent:  # once, before the first detections (vision_msgs convention)
-            self.label_info_sent = True
             self.pub_labels.publish(LabelInfo(msg.header, [VisionClass(k, v) for k, v in CLASS_NAMES.items()],
                                               self.threshold))
+            self.label_info_sent = True
         why = image_problem(msg)
         if why is not None:
             return self._reject(why, msg.header.stamp)

@@ -50,9 +50,10 @@ def _summary(m: dict) -> dict:
 
 
 def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
-    """Per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass, broadleaf, sedge): how many
-    ground-truth boxes a detection at ``min_score`` or above finds with the right class (IoU >= ``iou``),
-    finds with the other class only, or misses (no detection of either class at IoU >= 0.25)."""
+    """Per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass, broadleaf, sedge): the share
+    of ground-truth boxes that detections at ``min_score`` or above find with the right class (IoU >=
+    ``iou``), find with the other class only (IoU >= ``iou``), only find loosely (best IoU in [0.25,
+    ``iou``)), or miss (no detection at IoU >= 0.25). The four shares add up to 1."""
     import torch
     from torchvision.ops import box_iou
 
@@ -64,15 +65,18 @@ def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
         gb = torch.as_tensor(np.asarray(s.boxes, np.float64)).reshape(-1, 4)
         m = box_iou(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), 0))
         for i, (lab, kind) in enumerate(zip(np.asarray(s.labels), s.meta.get("box_kinds", []))):
-            r = rows.setdefault(str(kind), [0, 0, 0, 0])
+            r = rows.setdefault(str(kind), [0, 0, 0, 0, 0])
             same, other = m[i][pl == lab], m[i][pl != lab]
             hit = bool(same.size and same.max() >= iou)
+            wrong = not hit and bool(other.size and other.max() >= iou)
+            missed = m.shape[1] == 0 or m[i].max() < 0.25
             r[0] += 1
             r[1] += int(hit)
-            r[2] += int(not hit and other.size > 0 and other.max() >= iou)
-            r[3] += int(m.shape[1] == 0 or m[i].max() < 0.25)
-    return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "missed": c / n, "min_score": min_score}
-            for k, (n, a, b, c) in sorted(rows.items())}
+            r[2] += int(wrong)
+            r[3] += int(not hit and not wrong and not missed)
+            r[4] += int(missed)
+    return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "loose_only": c / n, "missed": d / n,
+                "min_score": min_score} for k, (n, a, b, c, d) in sorted(rows.items())}
 
 
 def _load() -> float | None:
@@ -259,11 +263,14 @@ def markdown(res: dict) -> str:
                      f"{_f(r['relaxed']['fraction_pred_iou25'])} |")
     if s.get("by_form"):
         lines += ["", f"Where the synthetic errors are (`{s['dataset']}`, detections with score >= "
-                      f"{next(iter(s['by_form'].values()))['min_score']}; IoU >= 0.5 with the right class, else only "
-                      "with the other class, else nothing at IoU >= 0.25):", "",
-                  "| plant form | boxes | found, right class | found as the other class only | missed |", "|---|---|---|---|---|"]
+                      f"{next(iter(s['by_form'].values()))['min_score']}; IoU >= 0.5 with the right class, else IoU >= 0.5 "
+                      "with the other class only, else only a looser box (IoU 0.25-0.5), else nothing at IoU >= 0.25; "
+                      "each row adds up to 1):", "",
+                  "| plant form | boxes | found, right class | found as the other class only | loose box only | missed |",
+                  "|---|---|---|---|---|---|"]
         for k, r in s["by_form"].items():
-            lines.append(f"| {k} | {r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | {_f(r['missed'])} |")
+            lines.append(f"| {k} | {r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | "
+                         f"{_f(r.get('loose_only'))} | {_f(r['missed'])} |")
     lines += [
         "",
         "\"preds at IoU>=0.25\": share of detections at the deployment thresholds (rice 0.25, weed 0.15) whose best "

@@ -745,11 +745,13 @@ class BagPlayer:
     def _step(self) -> None:
         d, _, topic, msg = heapq.heappop(self._heap)
         self._fill(d + self.offset_s + self.lookahead_s)
-        msg = self._keep(topic, msg, d - (self.t0 - self.offset_s))
-        if msg is not None:
-            self.stats["delivered"] += 1
-            self._ex.publish(topic, msg)
-        self._schedule_next()
+        try:
+            msg = self._keep(topic, msg, d - (self.t0 - self.offset_s))
+            if msg is not None:
+                self._ex.publish(topic, msg)
+                self.stats["delivered"] += 1
+        finally:  # a failing delivery must not stop the playback (a transport may log and go on)
+            self._schedule_next()
 
     def _keep(self, topic: str, msg: Any, t_rel: float) -> Any:
         """The message to deliver after masks, transforms and filters, or None."""

@@ -248,7 +248,7 @@ def _domain(Domain, domain_id: int, cfg: str | None):
 
 
 
-@dataclass
+@dataclass(eq=False)  # identity, not value: one-shots are removed by identity
 class _Timer:
     period: float
     callback: Callable[[], None]
@@ -381,9 +381,11 @@ class DdsTransport:
         self._timers.append(_Timer(float(period_s), callback, first))
 
     def schedule(self, t: float, callback: Callable[[], None]) -> None:
-        """Call ``callback`` once at time ``t`` of this transport's clock (what a bag player needs:
-        :class:`~agrinav.runtime.bag.BagPlayer` plays into a transport with ``now``, ``schedule`` and
-        ``publish``). On the ROS clock before the first ``/clock`` it waits for one."""
+        """Call ``callback`` once, as soon as this transport's clock reaches ``t`` (what a bag player
+        needs: :class:`~agrinav.runtime.bag.BagPlayer` plays into a transport with ``now``, ``schedule``
+        and ``publish``). Meant for the simulated clock. On the wall clock ``t`` is converted to the
+        monotonic clock when scheduled (a later system-clock step does not move it); one-shots are not
+        re-armed when ``/clock`` goes backwards."""
         if not math.isfinite(t):
             raise DdsError(f"schedule time must be finite, got {t}")
         first = float(t) + (self._timer_now() - self.now())
