@@ -579,3 +579,30 @@ def test_schedule_runs_one_shots_in_time_order(domain):
                      ("tick", pytest.approx(0.4))]
     with pytest.raises(D.DdsError, match="finite"):
         tr.schedule(float("nan"), print)
+
+
+def test_bench_dds_counts_log_kinds_and_writes_its_table(tmp_path):
+    from agrinav.bench import dds as B
+
+    log = ("2026-12-13 10:00:00,1 WARNING agrinav.spray_boom: local pose at t=1.25 refused (stamp 1.3 is after now 1.2)\n"
+           "2026-12-13 10:00:01,2 WARNING agrinav.spray_boom: local pose at t=2.5 refused (stamp 2.6 is after now 2.4)\n"
+           "2026-12-13 10:00:02,3 ERROR agrinav.runtime.dds: callback on /scan raised; the process goes on\n"
+           "2026-12-13 10:00:03,4 INFO agrinav.dds: interrupted\n")
+    kinds = B.warning_kinds(log)
+    assert kinds == {"WARNING agrinav.spray_boom: local pose at t=# refused (stamp # is after now #)": 2,
+                     "ERROR agrinav.runtime.dds: callback on /scan raised; the process goes on": 1}
+    truth = {"cross_track_rms_m": 0.0024, "cross_track_max_m": 0.0048, "distance_travelled_m": 18.0,
+             "stopped_fraction": 0.0, "cmd_vel_received": 600, "rows_messages_received": 600,
+             "scan_to_rows_delay_ms_median": float("nan"), "scan_to_rows_delay_ms_p95": float("nan")}
+    proc = {"returncode": 0, "messages_published": {"/cmd_vel": 600}, "stats": {"received": 10, "bad": 0},
+            "warnings": kinds}
+    r = {"machine": "test", "scenario": "spec", "overrides": [], "duration_s": 60.0, "domain_id": 201,
+         "bench_s": 1.0, "in_process": {"truth": truth, "wall_s": 10.0},
+         "dds": {"sim": {"truth": {**truth, "scan_to_rows_delay_ms_median": 1.6}, "wall_s": 60.0,
+                         "messages_published": {"/scan": 600}, "stats": {"received": 5}, "unmatched_at_start": []},
+                 "processes": {"navigation": proc, "spraying": {"failed": True, "returncode": 1, "log_tail": "boom"}}}}
+    B.write(r, tmp_path)
+    md = (tmp_path / "BENCH_DDS.md").read_text()
+    assert "| cross-track RMS (cm) | 0.24 | 0.24 |" in md and "| /cmd_vel received | 600 | 600 |" in md
+    assert "`spraying`: FAILED (exit 1)" in md and "2 x `WARNING agrinav.spray_boom" in md
+    assert json.loads((tmp_path / "bench_dds.json").read_text())["domain_id"] == 201
