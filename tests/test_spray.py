@@ -514,14 +514,19 @@ def test_spray_bench_structure_and_oracle_safety(tmp_path):
     assert "rice plants sprayed" in (tmp_path / "BENCH_SPRAY.md").read_text()
 
 
+def _node_with_poses(stamps=(0.0, 0.02, 0.04), max_pose_wait_s=0.2):
+    """A boom node that has received local poses at ``stamps`` (driving at 0.5 m/s), each on time."""
+    node, rec = _node(SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=max_pose_wait_s))
+    for t in stamps:
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    return node, rec
+
+
 def test_spray_node_holds_a_frame_until_its_pose_arrives():
     """Over DDS the image and the local pose come from different processes: a frame newer than the
     pose history waits (max_pose_wait_s) for its pose, is placed then, and is dropped if none comes."""
-    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
-    node, rec = _node(params)
-    for t in (0.0, 0.02, 0.04):
-        rec.t = t
-        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    node, rec = _node_with_poses()
     rec.feed(topics.DETECTIONS, _dets(0.02, []))  # an earlier frame: perception is fresh
     rec.t = 0.2
     rec.feed(topics.DETECTIONS, _dets(0.12, [((1.0, 0.0), 2, 0.9)]))  # newer than the last pose (0.04)
@@ -543,11 +548,7 @@ def test_spray_node_holds_a_frame_until_its_pose_arrives():
 
 
 def test_spray_node_never_places_a_frame_across_a_refused_pose():
-    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
-    node, rec = _node(params)
-    for t in (0.0, 0.02, 0.04):
-        rec.t = t
-        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    node, rec = _node_with_poses()
     rec.t = 0.1
     rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))  # waits for its pose
     assert len(node.pending) == 1
@@ -594,11 +595,7 @@ def test_spray_node_refusal_with_an_unusable_stamp_blocks_its_whole_interval():
 
 
 def test_spray_node_never_extrapolates_a_frame_back_across_a_history_break():
-    params = SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_pose_wait_s=0.2)
-    node, rec = _node(params)
-    for t in (0.0, 0.02, 0.04):
-        rec.t = t
-        rec.feed(topics.LOCAL_ODOM, _pose(t, 0.5 * t))
+    node, rec = _node_with_poses()
     rec.t = 0.1
     rec.feed(topics.DETECTIONS, _dets(0.1, [((1.0, 0.0), 2, 0.9)]))  # waits for the pose after 0.1
     assert len(node.pending) == 1
