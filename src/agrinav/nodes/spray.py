@@ -9,8 +9,9 @@ Per detection message: the pose at the image's stamp (interpolated in the pose h
 at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
 in the odom frame. A frame newer than the pose history waits up to ``max_pose_wait_s`` for the pose at
 its stamp (as ROS 2's ``tf2_ros::MessageFilter`` waits for a transform: over DDS the image and the
-pose come from different processes, in either order); meanwhile its ground counts as unobserved. Boxes are read rice-first (:func:`~agrinav.spray.discrimination.sort_boxes`): any
-rice hypothesis makes a box rice. A malformed frame adds its placeable rice as vetoes and nothing
+pose come from different processes, in either order); meanwhile its ground counts as unobserved. No
+frame is placed across a refused pose or a break of the pose history. Boxes are read rice-first
+(:func:`~agrinav.spray.discrimination.sort_boxes`): any rice hypothesis makes a box rice. A malformed frame adds its placeable rice as vetoes and nothing
 else: its ground stays unobserved. A frame without a pose is dropped.
 
 Per command: every nozzle is closed when the local pose is missing, stale, from the future or
