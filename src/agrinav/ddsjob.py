@@ -336,7 +336,7 @@ def _default_domain() -> int:
 def register(sub) -> None:
     import argparse
 
-    p = sub.add_parser("dds", help="run nodes on a live DDS domain (ROS 2 naming) or watch a topic",
+    p = sub.add_parser("dds", help="live DDS with ROS 2 naming: run nodes, echo, record or play a bag",
                        description="Live Cyclone DDS transport with ROS 2 naming (rt/<topic>, "
                        "pkg::msg::dds_::Type_, CDR): AgriNav nodes join a ROS 2 graph (rmw_cyclonedds_cpp). "
                        "Loopback only unless CYCLONEDDS_URI configures a network (docs/DDS.md).")
