@@ -219,18 +219,23 @@ def test_near_plant_occludes_far_plant():
 
 
 def _brute_force(cx, cy, cr, yaw, amin, inc, n, rmax):
-    """Per beam, per circle: solve |t u - c| = r for the smallest t > 0."""
+    """Per beam, per circle: solve |t u - c| = r for the smallest t > 0.
+
+    Returns (ranges, tangent): ``tangent`` marks beams that graze a circle (discriminant within 1e-9
+    of 0), where hit or miss is decided by rounding; they are not compared."""
     out = np.full(n, np.inf)
+    tangent = np.zeros(n, bool)
     for i in range(n):
         a = yaw + amin + i * inc
         ux, uy = math.cos(a), math.sin(a)
         for x, y, r in zip(cx, cy, cr):
             b = x * ux + y * uy
             disc = b * b - (x * x + y * y - r * r)
+            tangent[i] |= abs(disc) < 1e-9 and b > 0
             if disc >= 0 and b > 0:
                 out[i] = min(out[i], b - math.sqrt(disc))
     out[out > rmax] = np.inf
-    return out
+    return out, tangent
 
 
 @settings(max_examples=25, deadline=None)
@@ -247,8 +252,8 @@ def test_ray_cast_matches_brute_force(pts, yaw, fov):
     lp = LidarParams(beams=181, fov_deg=fov)
     got = cast_rays(cx, cy, cr, 0.0, 0.0, yaw, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
     got[got > 8.0] = np.inf
-    want = _brute_force(cx, cy, cr, yaw, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
-    np.testing.assert_allclose(got, want, atol=1e-9)
+    want, tangent = _brute_force(cx, cy, cr, yaw, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
+    np.testing.assert_allclose(got[~tangent], want[~tangent], atol=1e-9)
 
 
 def test_lidar_noise_and_dropout_statistics():
@@ -466,3 +471,16 @@ def test_params_roundtrip_through_config_loader():
     w = World(wp, seed=0)
     assert w.scan(0.0).ranges.size == 720
     assert dataclasses.asdict(wp)["field"]["row_curvature_radius_m"] == 25.0
+
+
+def test_ray_cast_grazing_beam_example():
+    """The case hypothesis found: a beam exactly tangent to a plant (30 deg to a 0.25 m circle 0.5 m
+    away) may hit or miss by rounding; every other beam must agree with the brute force."""
+    lp = LidarParams(beams=181, fov_deg=90.0)
+    cx, cy, cr = np.array([0.5]), np.array([0.0]), np.array([0.25])
+    got = cast_rays(cx, cy, cr, 0.0, 0.0, 0.0, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
+    got[got > 8.0] = np.inf
+    want, tangent = _brute_force(cx, cy, cr, 0.0, lp.angle_min, lp.angle_increment, lp.beams, 8.0)
+    assert tangent.sum() == 2  # +-30 deg
+    np.testing.assert_allclose(got[~tangent], want[~tangent], atol=1e-9)
+    assert np.isfinite(want[~tangent]).sum() > 100
