@@ -622,3 +622,85 @@ def test_spray_node_closes_every_nozzle_when_deciding_fails(monkeypatch):
     node.on_timer()
     cmd = rec.last(topics.SPRAY_COMMAND)
     assert not any(cmd.nozzle_open) and set(cmd.reasons) == {S.NODE_ERROR}
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+def _late_and_out_of_order_run(rice, weed_offset, pose_latency, frame_latency, refuse_every, seed,
+                               node_margin=0.05, t_end=4.0):
+    """Drive past a rice plant with a weed next to it and one clear of it, poses and frames arriving late
+    and out of order, every ``refuse_every``-th pose refused. -> (open nozzle-commands, the smallest
+    distance of an open nozzle's landing patch to the rice plant's true footprint)."""
+    rng = np.random.default_rng(seed)
+    params = SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=node_margin, weed_gate=0.3),
+                             max_frame_age_s=0.5)
+    node, rec = _node(params)
+    v = 0.5
+    cam = GroundCamera(CAM)
+    rice_w = np.array(rice)
+    weeds_w = [rice_w + np.array(weed_offset), rice_w + np.array([0.0, 0.3])]  # one next to it, one clear
+    events = []  # (arrival time, order, kind, payload)
+    n_pose = int(t_end * 100)
+    for i in range(n_pose + 1):  # poses at 100 Hz, each late by pose_latency (+ jitter)
+        t = i / 100.0
+        msg = _pose(float("nan") if refuse_every and i % refuse_every == 0 else t, v * t)
+        events.append((t + pose_latency + rng.uniform(0, 0.005), len(events), "pose", msg))
+    for i in range(int(t_end * 10) + 1):  # frames at 10 Hz: boxes of what is in view, true base_link positions
+        t = i / 10.0
+        items = []
+        for (x, y), label, score in [(rice_w, 1, 0.3)] + [(w, 2, 0.9) for w in weeds_w]:
+            u, vv = cam.ground_to_pixel(np.array([[x - v * t, y]]))[0]
+            if 4 <= u <= CAM.width - 4 and 4 <= vv <= CAM.height - 4:
+                items.append(((x - v * t, y), label, score))
+        events.append((t + frame_latency + rng.uniform(0, 0.02), len(events), "frame", _dets(t, items)))
+    for i in range(int(t_end * 20) + 1):  # boom commands at 20 Hz
+        events.append((i / 20.0 + 1e-4, len(events), "cmd", None))
+    events.sort(key=lambda e: (e[0], e[1]))
+    px = cam.ground_to_pixel(np.array([[1.0, 0.0]]))[0]  # the 6 px box of _dets, on the ground
+    half = np.abs(cam.pixel_to_ground(np.array([px + 3.0])) - np.array([1.0, 0.0]))[0]
+    rice_fp = R(rice_w[0] - half[0], rice_w[0] + half[0], rice_w[1] - half[1], rice_w[1] + half[1])[0]
+    opened, closest = 0, math.inf
+    for t_arr, _, kind, msg in events:
+        rec.t = t_arr
+        if kind == "pose":
+            rec.feed(topics.LOCAL_ODOM, msg)
+        elif kind == "frame":
+            rec.feed(topics.DETECTIONS, msg)
+        else:
+            node.on_timer()
+            cmd = rec.last(topics.SPRAY_COMMAND)
+            if not any(cmd.nozzle_open):
+                continue
+            # where the open nozzles' liquid lands, in the true frame: the node's stretched patch at the
+            # pose it used (exact here: constant speed, interpolated poses)
+            last = node.poses[-1]
+            local = nozzle_footprints(BOOM, v, t_arr - last[0], 0.0) + np.array([v * last[0], 0.0])
+            for k in np.flatnonzero(cmd.nozzle_open):
+                opened += 1
+                closest = min(closest, _rect_distance(local[k], rice_fp))
+    return opened, closest
+
+
+def test_boom_sprays_the_clear_weed_and_keeps_off_the_rice_with_late_messages():
+    opened, closest = _late_and_out_of_order_run((1.2, 0.0), (0.06, 0.0), 0.03, 0.15, 0, seed=1)
+    assert opened > 0 and closest > 0.05  # the clear weed is sprayed, nothing within the margin of the rice
+    # the same run with no margin in the node sprays next to the rice: the check above can fail
+    opened0, closest0 = _late_and_out_of_order_run((1.2, 0.0), (0.06, 0.0), 0.03, 0.15, 0, seed=1, node_margin=0.0)
+    assert closest0 < 0.05
+
+
+@settings(max_examples=30, deadline=None)
+@given(rice=st.tuples(st.floats(0.9, 1.4), st.floats(-0.25, 0.25)),
+       weed_offset=st.tuples(st.floats(-0.12, 0.12), st.floats(-0.12, 0.12)),
+       pose_latency=st.sampled_from([0.0, 0.01, 0.03, 0.08]),
+       frame_latency=st.floats(0.0, 0.25),
+       refuse_every=st.sampled_from([0, 0, 23, 57]),
+       seed=st.integers(0, 2**16))
+def test_boom_never_opens_near_rice_whatever_the_delivery_order(rice, weed_offset, pose_latency, frame_latency,
+                                                                refuse_every, seed):
+    """The node as a whole, with poses and frames arriving late and out of order (as over DDS), some
+    poses refused: no open nozzle ever comes within the rice margin of the rice plant's true footprint."""
+    _, closest = _late_and_out_of_order_run(rice, weed_offset, pose_latency, frame_latency, refuse_every, seed)
+    assert closest > 0.05 - 1e-6
