@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agrinav.fusion.camera import CameraParams, GroundCamera
 from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Header, Image, ObjectHypothesisWithPose,
@@ -622,10 +624,6 @@ def test_spray_node_closes_every_nozzle_when_deciding_fails(monkeypatch):
     node.on_timer()
     cmd = rec.last(topics.SPRAY_COMMAND)
     assert not any(cmd.nozzle_open) and set(cmd.reasons) == {S.NODE_ERROR}
-
-
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
 
 
 def _late_and_out_of_order_run(rice, weed_offset, pose_latency, frame_latency, refuse_every, seed,
