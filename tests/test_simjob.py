@@ -70,15 +70,12 @@ def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
     assert sp["weeds_under_boom"] >= 6 and sp["weeds_sprayed"] >= 3
     assert 0.0 < sp["sprayed_fraction"] < 0.2  # spot spraying, not broadcast
     # the GPS-logged spray map: one WGS84 polygon per open nozzle-command, placed with the fused pose
-    import json
-
-    from agrinav.geo import LocalFrame
     from agrinav.report.spray import sprayed_patches
 
     log = json.loads((tmp_path / "spray_log.geojson").read_text())
     feats = log["features"]
     assert len(feats) == int(np.asarray(res.series["spray.open"]).sum()) > 0
-    frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
+    frame = sc.gnss.local_frame()
     est = sprayed_patches(res.series, sc.spray.boom, pose="pose")
     truth = sprayed_patches(res.series, sc.spray.boom)
     for f, q_est, q_true in zip(feats, est, truth):

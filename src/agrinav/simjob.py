@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from agrinav import __version__, config
-from agrinav.geo import LocalFrame
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.nodes.localization import LocalizationNode
 from agrinav.report import metrics as M
@@ -304,8 +303,8 @@ def write_outputs(result: RunResult, sc: Scenario, report: bool = True, command:
     if result.metrics.get("spray", {}).get("enabled"):  # the GPS-logged spray map, as a tractor logs it
         from agrinav.report.spray import spray_log_geojson
 
-        frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
-        (out / "spray_log.geojson").write_text(json.dumps(spray_log_geojson(result.series, sc.spray.boom, frame)) + "\n")
+        log_map = spray_log_geojson(result.series, sc.spray.boom, sc.gnss.local_frame())
+        (out / "spray_log.geojson").write_text(json.dumps(log_map) + "\n")
     if report:
         from agrinav.report.figures import make_figures
         from agrinav.report.html import write_report

@@ -70,8 +70,6 @@ def build_nodes(sc, names, world=None) -> dict:
     needed and not given). ``detection.model: oracle`` needs ``camera`` in the same process (it reads the
     camera's true boxes).
     """
-    from agrinav.geo import LocalFrame
-
     order = expand(names, sc.detection.enabled)
     if "weed_detection" in order and sc.detection.model == "oracle" and "camera" not in order:
         raise ConfigError("detection.model", "the oracle detector reads the simulated camera's true boxes: "
@@ -97,8 +95,7 @@ def build_nodes(sc, names, world=None) -> dict:
         elif name == "localization":
             from agrinav.nodes.localization import LocalizationNode
 
-            frame = LocalFrame(sc.gnss.datum_lat_deg, sc.gnss.datum_lon_deg, sc.gnss.datum_alt_m)
-            out[name] = LocalizationNode(sc.localization, sc.gnss_monitor, frame)
+            out[name] = LocalizationNode(sc.localization, sc.gnss_monitor, sc.gnss.local_frame())
         elif name == "centerline":
             from agrinav.nodes.centerline import CenterlineNode
 

@@ -199,12 +199,16 @@ class SprayNode(Node):
         self.pose_valid = True
         self._place_pending(now)
 
+    def _stamps(self) -> np.ndarray:
+        """Stamps of the pose history (s, increasing)."""
+        return np.fromiter((q[0] for q in self.poses), float, len(self.poses))
+
     def pose_at(self, t: float) -> tuple[float, float, float] | None:
         """Pose (x, y, yaw) at stamp ``t``: interpolated, or extrapolated with the end's twist up to
         ``max_extrapolation_s`` outside the history; None beyond."""
         if not self.poses:
             return None
-        ts = np.fromiter((q[0] for q in self.poses), float, len(self.poses))
+        ts = self._stamps()
         tol = self.params.max_extrapolation_s
         if t < ts[0] - tol or t > ts[-1] + tol:
             return None
@@ -224,7 +228,7 @@ class SprayNode(Node):
         pose and ``t`` when extrapolating)."""
         if not self.refusals:
             return False
-        ts = [q[0] for q in self.poses]
+        ts = self._stamps()
         i = int(np.searchsorted(ts, t))
         lo = ts[i - 1] if i > 0 else t
         hi = ts[i] if i < len(ts) else t

@@ -284,9 +284,6 @@ class DdsTransport:
             raise DdsError(f"rate must be >= 0 and clock_hz > 0 (got rate={rate}, clock_hz={clock_hz})")
         from cyclonedds.core import GuardCondition, WaitSet
         from cyclonedds.domain import Domain, DomainParticipant
-        from cyclonedds.qos import Policy, Qos
-        from cyclonedds.util import duration
-
         from agrinav.msgs.topics import TOPICS
 
         self.domain_id = int(domain_id)
@@ -297,26 +294,12 @@ class DdsTransport:
         cfg, self.config_source = effective_config(config)
         self._domain = _domain(Domain, self.domain_id, cfg)
         self.participant = DomainParticipant(self.domain_id)
-        rep = Policy.DataRepresentation(use_cdrv0_representation=True)
-        self._wqos = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(depth),
-                         Policy.Durability.Volatile, rep)
-        self._latched = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(1),
-                            Policy.Durability.TransientLocal, rep)
-        self._latched_r = Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(1),
-                              Policy.Durability.TransientLocal, Policy.IgnoreLocal.Participant, rep)
-        # readers ignore this participant's own writers: those messages go straight to the local callbacks
-        self._rqos = {}
-        for d in {depth, *(reader_depths or READER_DEPTHS).values()}:
-            for reliable in (False, True):
-                rel = Policy.Reliability.Reliable(duration(milliseconds=100)) if reliable else Policy.Reliability.BestEffort
-                self._rqos[d, reliable] = Qos(rel, Policy.History.KeepLast(d), Policy.Durability.Volatile,
-                                              Policy.IgnoreLocal.Participant, rep)
         self.reliable_topics = frozenset(RELIABLE_READERS if reliable_topics is None else reliable_topics)
         self._depth = depth
         self._reader_depths = dict(READER_DEPTHS if reader_depths is None else reader_depths)
         self._topics: dict[str, Any] = {}
         self._names: dict[str, str] = {}  # DDS topic -> our topic (remapping must stay one to one)
-        self._writers: dict[str, tuple[Any, Any, str]] = {}
+        self._writers: dict[str, tuple[Any, str]] = {}  # our topic -> (writer, msgtype)
         self._readers: list[tuple[str, str, Any, Any]] = []  # (our topic, msgtype, reader, condition)
         self._subs: dict[str, list[Callable[[Any], None]]] = {}
         self._timers: list[_Timer] = []
@@ -418,6 +401,22 @@ class DdsTransport:
         return node
 
     # -- entities
+    def _qos(self, topic: str, reader: bool):
+        """QoS of this transport's writer or reader of ``topic`` (see the module doc), XCDR1 always."""
+        from cyclonedds.qos import Policy, Qos
+        from cyclonedds.util import duration
+
+        latched = topic in LATCHED_TOPICS
+        reliable = not reader or latched or topic in self.reliable_topics
+        depth = 1 if latched else (self._reader_depths.get(topic, self._depth) if reader else self._depth)
+        policies = [Policy.Reliability.Reliable(duration(milliseconds=100)) if reliable else Policy.Reliability.BestEffort,
+                    Policy.History.KeepLast(depth),
+                    Policy.Durability.TransientLocal if latched else Policy.Durability.Volatile,
+                    Policy.DataRepresentation(use_cdrv0_representation=True)]
+        if reader:  # this participant's own messages go straight to the local callbacks, not through DDS
+            policies.append(Policy.IgnoreLocal.Participant)
+        return Qos(*policies)
+
     def _dds_topic(self, topic: str, msgtype: str):
         from cyclonedds.topic import Topic
 
@@ -436,23 +435,20 @@ class DdsTransport:
 
     def _writer(self, topic: str, msgtype: str):
         w = self._writers.get(topic)
-        if w is None or w[2] != msgtype:
-            if w is not None:
-                raise DdsError(f"topic {topic!r} is published with type {w[2]}, not {msgtype}")
+        if w is None:
             from cyclonedds.pub import DataWriter
 
-            qos = self._latched if topic in LATCHED_TOPICS else self._wqos
-            w = (DataWriter(self.participant, self._dds_topic(topic, msgtype), qos=qos), None, msgtype)
-            self._writers[topic] = w
+            w = self._writers[topic] = (DataWriter(self.participant, self._dds_topic(topic, msgtype),
+                                                   qos=self._qos(topic, reader=False)), msgtype)
+        elif w[1] != msgtype:
+            raise DdsError(f"topic {topic!r} is published with type {w[1]}, not {msgtype}")
         return w[0]
 
     def _add_reader(self, topic: str, msgtype: str) -> None:
         from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
         from cyclonedds.sub import DataReader
 
-        qos = (self._latched_r if topic in LATCHED_TOPICS
-               else self._rqos[self._reader_depths.get(topic, self._depth), topic in self.reliable_topics])
-        reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=qos)
+        reader = DataReader(self.participant, self._dds_topic(topic, msgtype), qos=self._qos(topic, reader=True))
         cond = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any)
         self._waitset.attach(cond)
         self._readers.append((topic, msgtype, reader, cond))
@@ -545,8 +541,7 @@ class DdsTransport:
             # announces a time before publishing at it), so none of it is taken for a message from the future
             clocks = [b for b in batch if b[3] == CLOCK_TOPIC]
             if clocks:
-                batch = [b for b in batch if b[3] != CLOCK_TOPIC] + [clocks[-1]]
-                batch.insert(0, batch.pop())
+                batch = clocks[-1:] + [b for b in batch if b[3] != CLOCK_TOPIC]
         ran = 0
         for _ts, _k, _i, topic, msgtype, cdr in batch:
             try:

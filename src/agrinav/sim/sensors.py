@@ -408,6 +408,10 @@ class GnssParams:
     multipath_duration_s: float = 0.5  # a jump lasts this long from t_s, and always hits the first fix at/after t_s
     frame_id: str = "gnss_link"  # coincides with base_link
 
+    def local_frame(self) -> LocalFrame:
+        """The map frame (ENU tangent plane) about this receiver's datum."""
+        return LocalFrame(self.datum_lat_deg, self.datum_lon_deg, self.datum_alt_m)
+
     def validate(self) -> None:
         _check_rate(self)
         check(self.cep_m > 0, "cep_m", "must be > 0")
@@ -451,7 +455,7 @@ class GnssSensor:
     def __init__(self, params: GnssParams):
         params.validate()
         self.params = p = params
-        self.frame = LocalFrame(p.datum_lat_deg, p.datum_lon_deg, p.datum_alt_m)
+        self.frame = p.local_frame()
         self._u = None
         self._last_t: float | None = None
         self._jump_used = [False] * len(p.multipath_jumps)
