@@ -161,3 +161,19 @@ def test_oversample_sampler_weights_weed_images_five_times():
     assert list(iter(oversample_sampler(ds, seed=3))) == list(iter(oversample_sampler(ds, seed=3)))
     with pytest.raises(ValueError):
         oversample_sampler(ds, weed_factor=0)
+
+
+def test_sanitize_keeps_difficult_flags_with_their_boxes():
+    """When a shift pushes a box out, its label and its difficult flag go with it."""
+    img = _img()
+    target = {"boxes": _boxes([[2, 2, 20, 20], [60, 60, 90, 90], [70, 10, 95, 30]]),
+              "labels": torch.tensor([1, 2, 1]), "difficult": torch.tensor([False, True, False])}
+    t = v2.Compose([Shift(-50, 0), v2.SanitizeBoundingBoxes(labels_getter=build_transforms(100, train=True)
+                                                             .transforms[-1].labels_getter)])
+    _, out = t(img, target)
+    assert out["labels"].tolist() == [2, 1] and out["difficult"].tolist() == [True, False]
+    ds = DetectionDataset([Sample("a", None, np.zeros((100, 100, 3), np.uint8), 100, 100,
+                                  np.array([[2, 2, 20, 20], [60, 60, 90, 90]], np.float32), np.array([1, 2]),
+                                  difficult=np.array([False, True]))])
+    _, tg = TorchDetectionDataset(ds, size=50, train=True, augment=False)[0]
+    assert tg["difficult"].tolist() == [False, True] and tg["labels"].tolist() == [1, 2]

@@ -7,8 +7,8 @@ from agrinav.config import ConfigError
 from agrinav.perception.data import read_voc, write_voc
 from agrinav.perception.data.exgr import (ExGRBaselineParams, coco_evaluate, colour_separability, detect_image, exg,
                                           exgr, exgr_baseline, vegetation_mask)
-from agrinav.perception.data.synthetic import (PinholeCamera, SyntheticPaddyParams, _render, generate, render_image,
-                                               save_mosaic, tight_box)
+from agrinav.perception.data.synthetic import (PinholeCamera, SyntheticPaddyParams, _render, difficult_boxes, generate,
+                                               render_image, save_mosaic, tight_box)
 
 
 @pytest.fixture(scope="module")
@@ -174,3 +174,38 @@ def test_coco_evaluate(mixed):
     assert coco_evaluate(sub, big, scale=[(2.0, 2.0)] * len(sub))["AP50"]["rice"] == pytest.approx(1.0)
     with pytest.raises(ValueError):
         coco_evaluate(sub, perfect[:3])
+
+
+def test_difficult_rule_on_handmade_meta():
+    meta = {"box_base_px": [[10.0, 10.0], [-3.0, 50.0], [50.0, 64.0], [30.0, 30.0], [30.0, 30.0]],
+            "box_occlusion": [0.0, 0.0, 0.1, 0.75, 0.5]}
+    assert difficult_boxes(meta, 64, 64).tolist() == [False, True, True, True, False]
+    keep_edge = SyntheticPaddyParams(difficult_base_outside=False, difficult_occlusion=0.5)
+    assert difficult_boxes(meta, 64, 64, keep_edge).tolist() == [False, False, False, True, True]
+    with pytest.raises(ConfigError):
+        SyntheticPaddyParams(difficult_occlusion=0.0).validate()
+
+
+def test_truncation_occlusion_and_difficult_flags_of_generated_boxes(mixed):
+    n_hard = 0
+    for s in mixed:
+        k = len(s.labels)
+        for key in ("box_truncation", "box_occlusion", "box_base_px"):
+            assert len(s.meta[key]) == k, key
+        tr, oc = np.asarray(s.meta["box_truncation"]), np.asarray(s.meta["box_occlusion"])
+        assert np.all((tr >= 0) & (tr <= 1)) and np.all((oc >= 0) & (oc <= 1))
+        assert np.array_equal(s.difficult, difficult_boxes(s.meta, s.width, s.height))
+        base = np.asarray(s.meta["box_base_px"]).reshape(-1, 2)
+        outside = (base[:, 0] < 0) | (base[:, 0] >= s.width) | (base[:, 1] < 0) | (base[:, 1] >= s.height)
+        assert np.all(tr[outside] > 0)  # a plant whose base is out of view is cut by the border
+        n_hard += int(s.difficult.sum())
+    total = sum(len(s.labels) for s in mixed)
+    assert 0 < n_hard < 0.3 * total
+
+
+def test_dense_hills_hide_each_other_more():
+    def mean_occlusion(spacing):
+        p = SyntheticPaddyParams(hill_spacing_m=(spacing, spacing), row_spacing_m=(spacing, spacing), weed_free_p=1.0)
+        ds = generate(9, 6, size=96, view="top", params=p)
+        return float(np.mean(np.concatenate([s.meta["box_occlusion"] for s in ds])))
+    assert mean_occlusion(0.06) > mean_occlusion(0.3) + 0.1

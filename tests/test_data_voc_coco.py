@@ -334,3 +334,43 @@ def test_command_line(tmp_path, capsys):
     assert "| Split | Images | Rice boxes | Weed boxes | Ratio W:R |" in out and "**Total**" in out
     assert json.loads((tmp_path / "st" / "stats.json").read_text())
     assert main(["frobnicate"]) == 2
+
+
+def _with_difficult(ds):
+    for s in ds.samples:
+        s.difficult = np.arange(len(s.labels)) % 2 == 1  # the second box of each image
+    return ds
+
+
+def test_difficult_flags_round_trip_voc_and_coco(tmp_path):
+    ds = _with_difficult(_small_dataset())
+    assert sum(int(s.difficult.sum()) for s in ds) == 2
+    back = read_voc(write_voc(ds, tmp_path / "voc"))
+    xml = (tmp_path / "voc" / "annotations" / "s1.xml").read_text()
+    assert "<difficult>1</difficult>" in xml and "<difficult>0</difficult>" in xml
+    for a, b in zip(ds, back):
+        assert np.array_equal(a.difficult, b.difficult)
+    path = write_coco(ds, tmp_path / "coco" / "annotations.json")
+    assert [a["iscrowd"] for a in json.loads(path.read_text())["annotations"]][:3] == [0, 0, 1]
+    cback = read_coco(path)
+    for a, b in zip(ds, cback):
+        assert np.array_equal(a.difficult, b.difficult) and np.array_equal(a.labels, b.labels)
+    assert cback.report.counts["crowd_difficult"] == 2
+
+
+def test_difficult_flag_parsing_and_bad_value(tmp_path):
+    root = tmp_path / "v"
+    _make_voc(root, {"a": [("rice", (10, 10, 30, 30)), ("weed", (40, 10, 60, 30))]})
+    xml = root / "annotations" / "a.xml"
+    text = xml.read_text()
+    assert not read_voc(root).samples[0].difficult.any()  # no <difficult>: not difficult
+    xml.write_text(text.replace("</name>", "</name><difficult>1</difficult>", 1))
+    assert read_voc(root).samples[0].difficult.tolist() == [True, False]
+    xml.write_text(text.replace("</name>", "</name><difficult>maybe</difficult>", 1))
+    with pytest.raises(DatasetError, match=r"a\.xml.*<difficult> is 'maybe'"):
+        read_voc(root)
+
+
+def test_sample_rejects_wrong_number_of_difficult_flags():
+    with pytest.raises(DatasetError, match="2 boxes but 1 difficult flags"):
+        Sample("x", None, None, 10, 10, np.zeros((2, 4)), np.array([1, 2]), difficult=np.array([True]))

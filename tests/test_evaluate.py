@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -227,3 +226,29 @@ def test_errors_by_form_counts_right_class_other_class_and_misses():
     p2 = {"boxes": np.array([[0, 0, 10, 25]], float), "scores": np.array([0.9]), "labels": np.array([2])}
     r2 = errors_by_form(SimpleNamespace(samples=[s2]), [p2], min_score=0.3)
     assert r2["grass"]["loose_only"] == 1.0 and r2["grass"]["missed"] == 0.0
+    # difficult boxes get a row of their own, whatever their form
+    s.difficult = np.array([False, False, True, False])
+    r3 = errors_by_form(SimpleNamespace(samples=[s]), [pred], min_score=0.3)
+    assert r3["grass"]["boxes"] == 1 and r3["grass"]["other_class_only"] == 1.0
+    assert r3["difficult (any form)"]["boxes"] == 1 and r3["difficult (any form)"]["missed"] == 1.0
+
+
+def test_difficult_boxes_are_neither_missed_nor_matched():
+    """VOC / COCO protocol: a difficult box nobody finds costs nothing, a detection on one is no false
+    positive; the same boxes not marked difficult cost recall and precision."""
+    gts = gt_case()
+    gts[1]["difficult"] = np.array([False, True, False])  # image b's second rice box
+    preds = as_predictions(gts)
+    missed = [{k: (v[[0, 2]] if k in ("boxes", "scores", "labels") and p["image_id"] == "b" else v)
+               for k, v in p.items()} for p in preds]  # the difficult box not found
+    for p in (preds, missed):
+        m = compute_metrics(gts, p)
+        assert m["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
+        assert m["per_class"]["rice"]["AP50_voc"] == pytest.approx(1.0)
+        assert m["per_class"]["rice"]["num_gt"] == 2 and m["per_class"]["rice"]["num_difficult"] == 1
+    # a high-scoring detection on the difficult box is ignored, not a false positive
+    top = [dict(p) for p in preds]
+    top[1]["scores"] = np.array([0.5, 0.99, 0.5])
+    assert compute_metrics(gts, top)["per_class"]["rice"]["AP50_voc"] == pytest.approx(1.0)
+    plain = [{k: v for k, v in g.items() if k != "difficult"} for g in gts]
+    assert compute_metrics(plain, missed)["per_class"]["rice"]["AP50_voc"] == pytest.approx(2 / 3)

@@ -124,3 +124,37 @@ def test_dense_loss_rejects_bad_labels():
     with pytest.raises(ValueError, match="labels"):
         dense_detection_loss(outputs, [{"boxes": torch.tensor([[0.0, 0, 10, 10]]), "labels": torch.tensor([0])}],
                              BoxCoder(), Matcher(), DenseLossParams())
+
+
+def test_difficult_box_gets_no_positive_and_its_anchors_are_ignored():
+    """A difficult box: the anchor that would be its positive (IoU 0.64) and the one between the thresholds
+    get no gradient; the far anchor stays background; no box, no regression loss."""
+    gt = torch.tensor([[0.0, 0.0, 10.0, 10.0]])
+    anchors = torch.tensor([[0.0, 0.0, 8.0, 8.0], [0.0, 0.0, 10.0, 4.5], [50.0, 50.0, 60.0, 60.0]])
+    outputs = {"cls_logits": torch.zeros(1, 3, 2, requires_grad=True),
+               "bbox_regression": torch.zeros(1, 3, 4, requires_grad=True), "anchors": anchors}
+    targets = [{"boxes": gt, "labels": torch.tensor([2]), "difficult": torch.tensor([True])}]
+    losses = dense_detection_loss(outputs, targets, BoxCoder(), Matcher(), DenseLossParams(cls_loss="bce"))
+    assert float(losses["num_pos"]) == 0.0 and float(losses["smooth_l1"]) == 0.0
+    losses["loss"].backward()
+    g = outputs["cls_logits"].grad[0]
+    assert torch.all(g[0] == 0) and torch.all(g[1] == 0) and torch.all(g[2] > 0)
+    # the same box, not difficult: anchor 0 is a positive again
+    targets[0]["difficult"] = torch.tensor([False])
+    again = dense_detection_loss(outputs, targets, BoxCoder(), Matcher(), DenseLossParams(cls_loss="bce"))
+    assert float(again["num_pos"]) == 1.0
+
+
+def test_difficult_box_does_not_take_another_boxes_positive():
+    """Next to a difficult box, an ordinary box keeps its own positive anchor and label."""
+    boxes = torch.tensor([[0.0, 0.0, 10.0, 10.0], [40.0, 40.0, 60.0, 60.0]])
+    anchors = torch.tensor([[0.0, 0.0, 10.0, 10.0], [40.0, 40.0, 60.0, 60.0], [100.0, 100.0, 110.0, 110.0]])
+    outputs = {"cls_logits": torch.zeros(1, 3, 2, requires_grad=True),
+               "bbox_regression": torch.zeros(1, 3, 4, requires_grad=True), "anchors": anchors}
+    targets = [{"boxes": boxes, "labels": torch.tensor([1, 2]), "difficult": torch.tensor([True, False])}]
+    losses = dense_detection_loss(outputs, targets, BoxCoder(), Matcher(), DenseLossParams(cls_loss="bce"))
+    assert float(losses["num_pos"]) == 1.0
+    losses["loss"].backward()
+    g = outputs["cls_logits"].grad[0]
+    assert torch.all(g[0] == 0)  # ignored (difficult rice)
+    assert g[1, 1] < 0 and g[1, 0] > 0  # positive weed: push weed up, rice down

@@ -46,11 +46,13 @@ def _summary(m: dict) -> dict:
             "rice_AP50": pc["rice"]["AP50"], "weed_AP50": pc["weed"]["AP50"],
             "rice_AP50_voc": pc["rice"]["AP50_voc"], "weed_AP50_voc": pc["weed"]["AP50_voc"],
             "num_images": m["num_images"], "num_gt": {k: v["num_gt"] for k, v in pc.items()},
+            "num_difficult": {k: v.get("num_difficult", 0) for k, v in pc.items()},
             "relaxed": m["relaxed"]}
 
 
 def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
-    """Per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass, broadleaf, sedge): the share
+    """Per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass, broadleaf, sedge; difficult
+    boxes, ``Sample.difficult``, in a row of their own whatever their form): the share
     of ground-truth boxes that detections at ``min_score`` or above find with the right class (IoU >=
     ``iou``), find with the other class only (IoU >= ``iou``), only find loosely (best IoU in [0.25,
     ``iou``)), or miss (no detection at IoU >= 0.25). The four shares add up to 1."""
@@ -64,8 +66,10 @@ def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
         pl = np.asarray(p["labels"])[keep]
         gb = torch.as_tensor(np.asarray(s.boxes, np.float64)).reshape(-1, 4)
         m = box_iou(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), 0))
+        hard = getattr(s, "difficult", None)
         for i, (lab, kind) in enumerate(zip(np.asarray(s.labels), s.meta.get("box_kinds", []))):
-            r = rows.setdefault(str(kind), [0, 0, 0, 0, 0])
+            r = rows.setdefault("difficult (any form)" if hard is not None and hard[i] else str(kind),
+                                [0, 0, 0, 0, 0])
             same, other = m[i][pl == lab], m[i][pl != lab]
             hit = bool(same.size and same.max() >= iou)
             wrong = not hit and bool(other.size and other.max() >= iou)
@@ -134,9 +138,16 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     ds = dl.open_dataset(synthetic)
     t = time.time()
     m, preds = evaluate_model(det.model, [ds], size=size, predictor=det.batch_predictor(0.01, 100))
-    res["synthetic"] = {"dataset": synthetic, **_summary(m), "eval_s": round(time.time() - t, 1)}
+    eval_s = round(time.time() - t, 1)
+    # every box counts (the target's protocol) ...
+    gts = [{**g, "difficult": np.zeros(len(g["labels"]), bool)} for g in ground_truth([ds])]
+    m_voc, m = m, compute_metrics(gts, preds)
+    res["synthetic"] = {"dataset": synthetic, "protocol": "every box counts", **_summary(m), "eval_s": eval_s}
     res["synthetic"]["by_form"] = errors_by_form(ds, preds)
-    log.info("synthetic %s: AP50 %.4f", synthetic, m["AP50"] or 0.0)
+    # ... and the VOC / COCO protocol with the generator's difficult boxes ignored
+    res["synthetic_difficult_ignored"] = {"dataset": synthetic, "protocol": "difficult boxes ignored",
+                                          **_summary(m_voc)}
+    log.info("synthetic %s: AP50 %.4f (difficult ignored: %.4f)", synthetic, m["AP50"] or 0.0, m_voc["AP50"] or 0.0)
 
     # CWFID test split
     data_dir = os.environ.get("AGRINAV_DATA_DIR")
@@ -152,7 +163,6 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     # ExGR baseline on the same synthetic images
     from agrinav.perception.data.exgr import exgr_baseline
 
-    gts = ground_truth([ds])
     res["exgr_vs_cnn"] = {"dataset": synthetic, "cnn": {"AP50": m["AP50"], "rice_AP50": m["per_class"]["rice"]["AP50"],
                                                          "weed_AP50": m["per_class"]["weed"]["AP50"]}}
     for mode in ("all_weed", "row"):
@@ -254,7 +264,13 @@ def markdown(res: dict) -> str:
         "| test set | images | AP@[.5:.95] | AP50 | AP75 | AP25 | rice AP50 | weed AP50 | VOC mAP50 | preds at IoU>=0.25 |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, r in ((f"`{s['dataset']}`", s), ("CWFID test (`cwfid:$AGRINAV_DATA_DIR/cwfid:test`)", c)):
+    sv = res.get("synthetic_difficult_ignored")
+    sets = [(f"`{s['dataset']}`, every box", s)]
+    if sv:
+        sets.append((f"`{s['dataset']}`, difficult boxes ignored ({sv['num_difficult']['rice']} rice, "
+                     f"{sv['num_difficult']['weed']} weed)", sv))
+    sets.append(("CWFID test (`cwfid:$AGRINAV_DATA_DIR/cwfid:test`)", c))
+    for name, r in sets:
         if "not_measured" in r:
             lines.append(f"| {name} | not measured: {r['not_measured']} | | | | | | | | |")
             continue
@@ -271,6 +287,11 @@ def markdown(res: dict) -> str:
         for k, r in s["by_form"].items():
             lines.append(f"| {k} | {r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | "
                          f"{_f(r.get('loose_only'))} | {_f(r['missed'])} |")
+    if sv:
+        lines += ["", "Difficult boxes (Pascal VOC's flag, COCO's crowd regions: not counted, detections on them "
+                      "neither right nor wrong): the generator marks a plant whose base is outside the image or "
+                      "that is at least 75 % hidden by plants in front (DATASETS.md). The target is judged on "
+                      "every box."]
     lines += [
         "",
         "\"preds at IoU>=0.25\": share of detections at the deployment thresholds (rice 0.25, weed 0.15) whose best "

@@ -11,7 +11,6 @@ the file / key and the problem; 1 an export whose check failed or another runtim
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path

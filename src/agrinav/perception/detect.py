@@ -155,7 +155,6 @@ def _load_checkpoint(path: Path, device):
     """A training checkpoint (last.pt) -> (model, meta)."""
     import torch
 
-    from agrinav.perception import models
     from agrinav.perception.train import TrainConfig, build_from_config, weights_meta
     from agrinav import config as cfglib
 

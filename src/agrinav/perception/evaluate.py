@@ -2,8 +2,15 @@
 
 Everything is computed from two lists with one entry per image::
 
-    ground truth   {"image_id", "width", "height", "boxes" (K,4) xyxy px, "labels" (K,) in {1, 2}}
+    ground truth   {"image_id", "width", "height", "boxes" (K,4) xyxy px, "labels" (K,) in {1, 2},
+                    optionally "difficult" (K,) bool}
     predictions    {"image_id", "boxes" (D,4) xyxy px, "scores" (D,), "labels" (D,)}
+
+Difficult boxes (Pascal VOC's flag; COCO's ``iscrowd``) follow both protocols: they are not counted as
+ground truth and a detection on one is neither a true nor a false positive (given to COCOeval as crowd
+regions: a detection is ignored when its intersection with one covers >= the IoU threshold of its own
+area; in the VOC AP when its IoU with one is >= 0.5). ``per_class.<name>.num_difficult`` counts them.
+The relaxed figures count them as ordinary ground truth.
 
 Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
 
@@ -64,21 +71,34 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
-def _greedy_match(gt_boxes, pred_boxes, pred_scores, iou_thr: float) -> tuple[np.ndarray, int]:
-    """True-positive flags of predictions (in descending score order) and the GT count, for one image+class."""
+def _greedy_match(gt_boxes, pred_boxes, pred_scores, iou_thr: float,
+                  gt_difficult=None) -> tuple[np.ndarray, int] | tuple[np.ndarray, np.ndarray, int]:
+    """True-positive flags of predictions (in descending score order) and the GT count, for one image+class.
+
+    Each prediction, best score first, takes the not yet taken ground-truth box it overlaps most if that
+    IoU is >= ``iou_thr`` (a true positive), else it is a false positive. With ``gt_difficult`` (Pascal
+    VOC's flag) only the other boxes can be taken and are counted; a prediction that takes none but
+    overlaps a difficult box at >= ``iou_thr`` is ignored (neither true nor false positive), and the
+    return value is (tp, ignored, count of non-difficult boxes).
+    """
     order = np.argsort(-np.asarray(pred_scores), kind="stable")
     tp = np.zeros(len(order), dtype=bool)
-    if len(gt_boxes) == 0 or len(order) == 0:
-        return tp, len(gt_boxes)
-    iou = box_iou(np.asarray(pred_boxes)[order], gt_boxes)
-    taken = np.zeros(len(gt_boxes), dtype=bool)
-    for i in range(len(order)):
-        cand = np.where(~taken, iou[i], -1.0)
-        j = int(np.argmax(cand))
-        if cand[j] >= iou_thr:
-            taken[j] = True
-            tp[i] = True
-    return tp, len(gt_boxes)
+    gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
+    hard = np.zeros(len(gt_boxes), bool) if gt_difficult is None else np.asarray(gt_difficult, bool).reshape(-1)
+    ignored = np.zeros(len(order), dtype=bool)
+    n_gt = int((~hard).sum())
+    if len(gt_boxes) and len(order):
+        iou = box_iou(np.asarray(pred_boxes)[order], gt_boxes)
+        taken = hard.copy()
+        for i in range(len(order)):
+            cand = np.where(~taken, iou[i], -1.0)
+            j = int(np.argmax(cand))
+            if cand[j] >= iou_thr:
+                taken[j] = True
+                tp[i] = True
+            elif hard.any() and iou[i][hard].max() >= iou_thr:
+                ignored[i] = True
+    return (tp, n_gt) if gt_difficult is None else (tp, ignored, n_gt)
 
 
 def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
@@ -92,12 +112,16 @@ def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
 
 
 def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: float = 0.5):
-    """(recall, precision, scores, n_gt) of class ``label`` over the dataset, VOC matching."""
+    """(recall, precision, scores, n_gt) of class ``label`` over the dataset, VOC matching.
+
+    Ground-truth entries may carry ``"difficult"`` flags: those boxes are not counted, and detections on
+    them are ignored (the VOC devkit's rule)."""
     pmap = {p["image_id"]: p for p in preds}
     flags, scores, n_gt = [], [], 0
     for g in gts:
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)[gl == label]
+        gd = np.asarray(g.get("difficult", np.zeros(len(gl), bool)), bool).reshape(-1)[gl == label]
         p = pmap.get(g["image_id"])
         if p is not None and len(p["labels"]):
             pl = np.asarray(p["labels"]).reshape(-1)
@@ -105,10 +129,10 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
             ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)[pl == label]
         else:
             pb, ps = np.zeros((0, 4)), np.zeros(0)
-        tp, ng = _greedy_match(gb, pb, ps, iou_thr)
+        tp, ign, ng = _greedy_match(gb, pb, ps, iou_thr, gt_difficult=gd)
         n_gt += ng
-        flags.append(tp)
-        scores.append(np.sort(ps)[::-1])
+        flags.append(tp[~ign])
+        scores.append(np.sort(ps)[::-1][~ign])
     flags = np.concatenate(flags) if flags else np.zeros(0, bool)
     scores = np.concatenate(scores) if scores else np.zeros(0)
     order = np.argsort(-scores, kind="stable")
@@ -132,10 +156,13 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
         id_of[g["image_id"]] = i + 1
         images.append({"id": i + 1, "width": int(g["width"]), "height": int(g["height"]),
                        "file_name": str(g["image_id"])})
-        for b, lab in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), np.asarray(g["labels"]).reshape(-1)):
+        labels = np.asarray(g["labels"]).reshape(-1)
+        hard = np.asarray(g.get("difficult", np.zeros(len(labels), bool)), bool).reshape(-1)
+        for b, lab, d in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), labels, hard):
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
+            # a difficult box is a COCO crowd region: not counted, detections on it ignored
             anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": int(lab),
-                         "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h, "iscrowd": 0})
+                         "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h, "iscrowd": int(d)})
     dets = []
     for p in preds:
         iid = id_of.get(p["image_id"])
@@ -234,6 +261,9 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
             "AP25": _ap(prec[t25, :, k]) if n_gt else None,
             "AP50_voc": voc_ap(rec, pr) if n_gt else None,
             "num_gt": int(n_gt),
+            "num_difficult": int(sum(int((np.asarray(g["labels"]).reshape(-1) == c)[
+                np.asarray(g.get("difficult", np.zeros(len(g["labels"]), bool)), bool).reshape(-1)].sum())
+                for g in gts)),
             "num_pred": int(n_pred),
         }
     out = {
@@ -260,7 +290,8 @@ def ground_truth(datasets: Sequence) -> list[dict]:
         for s in ds.samples:
             out.append({"image_id": f"{k}:{s.image_id}", "width": int(s.width), "height": int(s.height),
                         "boxes": np.asarray(s.boxes, dtype=np.float64).reshape(-1, 4),
-                        "labels": np.asarray(s.labels, dtype=np.int64).reshape(-1)})
+                        "labels": np.asarray(s.labels, dtype=np.int64).reshape(-1),
+                        "difficult": np.asarray(s.difficult, bool).reshape(-1)})
     return out
 
 

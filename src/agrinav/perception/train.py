@@ -372,7 +372,7 @@ def cache_images(ds, max_side: int):
         sx, sy = nw / w, nh / h
         boxes = np.asarray(s.boxes, np.float32).reshape(-1, 4) * np.array([sx, sy, sx, sy], np.float32)
         out.append(dl.Sample(image_id=s.image_id, path=s.path, image=np.ascontiguousarray(img), width=nw, height=nh,
-                             boxes=boxes, labels=np.asarray(s.labels).copy(),
+                             boxes=boxes, labels=np.asarray(s.labels).copy(), difficult=s.difficult.copy(),
                              meta={**dict(s.meta or {}), "cache_scale": [sx, sy]}))
     return dl.DetectionDataset(out, name=ds.name, class_names=getattr(ds, "class_names", None),
                                skipped=getattr(ds, "skipped", None))

@@ -174,8 +174,15 @@ def build_transforms(size, train: bool, augment: bool | None = None,
             CLAHE(p.clahe_clip_limit, p.clahe_tiles, p=p.clahe_p),
         ]
     steps += [v2.ToDtype(torch.float32, scale=True), v2.Normalize(list(IMAGENET_MEAN), list(IMAGENET_STD))]
-    steps += [v2.SanitizeBoundingBoxes(min_size=p.min_box_size_px)] if train else [v2.ClampBoundingBoxes()]
+    steps += ([v2.SanitizeBoundingBoxes(min_size=p.min_box_size_px, labels_getter=_per_box_tensors)] if train
+              else [v2.ClampBoundingBoxes()])
     return v2.Compose(steps)
+
+
+def _per_box_tensors(inputs) -> tuple:
+    """The target's per-box tensors that SanitizeBoundingBoxes must filter with the boxes."""
+    target = inputs[1] if isinstance(inputs, tuple) and len(inputs) > 1 else inputs[0]
+    return tuple(target[k] for k in ("labels", "difficult") if k in target)
 
 
 def denormalise(image: torch.Tensor) -> np.ndarray:

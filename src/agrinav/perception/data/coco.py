@@ -79,7 +79,7 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
     Box rules as for VOC (:func:`agrinav.perception.data.sample.clean_boxes`); images with no valid
     box are excluded unless ``params.keep_empty``; category names map by the default class mapping
     or ``class_map`` (an unknown name used by an annotation is bad input); crowd annotations are
-    dropped (``ignored_crowd``). Bad input raises DatasetError naming the json/image file, or with
+    read as difficult boxes (``crowd_difficult``: ignored in evaluation and training). Bad input raises DatasetError naming the json/image file, or with
     ``skip_bad=True`` skips that image (listed in ``dataset.skipped``).
     """
     params = params or ReadParams()
@@ -142,7 +142,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         elif (iw, ih) != (int(width), int(height)) and (ih, iw) != (int(width), int(height)):
             raise DatasetError(img_path, f"image is {iw}x{ih} px but {jpath.name} says {width}x{height}")
     width, height = int(width), int(height)
-    boxes, labels = [], []
+    boxes, labels, crowd = [], [], []
     for a in anns:
         cid = a.get("category_id")
         if cid not in cat_label:
@@ -156,9 +156,6 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
             continue
         if lab not in CLASS_NAMES:
             raise DatasetError(jpath, f"class {cname!r} maps to label {lab}, not one of {sorted(CLASS_NAMES)}")
-        if a.get("iscrowd", 0):
-            report.add(img_path, "ignored_crowd", f"annotation {a.get('id')}")
-            continue
         bb = a.get("bbox")
         if not isinstance(bb, (list, tuple)) or len(bb) != 4:
             raise DatasetError(jpath, f"annotation {a.get('id')} of {fname} has no valid bbox: {bb!r}")
@@ -168,9 +165,13 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
             raise DatasetError(jpath, f"annotation {a.get('id')} of {fname}: bbox not numeric {bb!r}") from None
         boxes.append([x, y, x + w, y + h])
         labels.append(lab)
-    boxes_a, labels_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
-                                              np.asarray(labels, np.int64), width, height, img_path,
-                                              report, params.min_box_size_px)
+        crowd.append(bool(a.get("iscrowd", 0)))
+        if crowd[-1]:
+            report.add(img_path, "crowd_difficult", f"annotation {a.get('id')}")
+    boxes_a, labels_a, difficult_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
+                                                           np.asarray(labels, np.int64), width, height, img_path,
+                                                           report, params.min_box_size_px,
+                                                           difficult=np.asarray(crowd, bool))
     if problems:
         raise DatasetError(img_path, "; ".join(problems))
     if len(boxes_a) == 0 and not params.keep_empty:
@@ -184,7 +185,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         meta.update(im["agrinav_meta"])
     image_id = im.get("agrinav_image_id") or (Path(fname).stem if unique_stems else str(im["id"]))
     return Sample(image_id=str(image_id), path=img_path, image=None, width=width, height=height,
-                  boxes=boxes_a, labels=labels_a, meta=meta)
+                  boxes=boxes_a, labels=labels_a, meta=meta, difficult=difficult_a)
 
 
 def _agcontext_of(meta: dict) -> dict:
@@ -237,11 +238,11 @@ def write_coco(dataset: DetectionDataset, path: str | Path, copy_images: bool = 
         images.append({"id": i, "file_name": fname, "width": int(s.width), "height": int(s.height),
                        "agcontext_id": contexts[key], "agrinav_image_id": s.image_id,
                        "agrinav_meta": to_jsonable({k: v for k, v in s.meta.items() if k != "agcontext"})})
-        for b, lab in zip(s.boxes.astype(float), s.labels):
+        for b, lab, hard in zip(s.boxes.astype(float), s.labels, s.difficult):
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
             annotations.append({"id": ann_id, "image_id": i, "category_id": int(lab),
                                 "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h,
-                                "iscrowd": 0, "segmentation": []})
+                                "iscrowd": int(bool(hard)), "segmentation": []})
             ann_id += 1
     out = {"info": {"description": f"AgriNav export of {dataset.name}", "version": "1.0"},
            "licenses": [], "categories": CATEGORIES, "agcontexts": agcontexts,

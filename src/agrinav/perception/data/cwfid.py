@@ -108,8 +108,8 @@ def _cwfid_sample(root: Path, n: int, params: ReadParams, report: DropReport) ->
         y1, y2 = np.clip([ys.min(), ys.max()], 0, h - 1)
         boxes.append([x1, y1, x2, y2])
         labels.append(CWFID_LABELS[kind])
-    b, lab, problems = clean_boxes(np.asarray(boxes).reshape(-1, 4), np.asarray(labels), w, h, ann, report,
-                                   params.min_box_size_px)
+    b, lab, _, problems = clean_boxes(np.asarray(boxes).reshape(-1, 4), np.asarray(labels), w, h, ann, report,
+                                      params.min_box_size_px)
     if problems:
         raise DatasetError(ann, "; ".join(problems))
     if len(b) == 0 and not params.keep_empty:

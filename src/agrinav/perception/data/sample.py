@@ -138,7 +138,8 @@ class DropReport:
       ``unmatched_image``    an image with no annotation file (not a sample)
       ``unmatched_annotation`` an annotation with no image (not a sample)
       ``duplicate_basename`` a second file with a basename already seen (first kept)
-      ``ignored_crowd``      COCO iscrowd annotation (not a plant box)
+      ``crowd_difficult``    COCO iscrowd annotation, read as a difficult box (ignored in evaluation and
+                             training, as COCO's protocol ignores crowd regions)
       ``skipped_bad``        a bad file skipped because skip_bad=True (see DetectionDataset.skipped)
     """
 
@@ -180,6 +181,10 @@ class Sample:
     boxes: np.ndarray  # (K, 4) float32 [x1, y1, x2, y2] pixels
     labels: np.ndarray  # (K,) int64 in {1, 2}
     meta: dict = dataclasses.field(default_factory=dict)
+    #: (K,) bool: Pascal VOC's ``difficult`` flag (COCO: ``iscrowd``). A difficult box is neither a miss
+    #: nor a match in evaluation (detections on it are ignored, as the VOC and COCO protocols do) and its
+    #: anchors are ignored in training. None = no box is difficult.
+    difficult: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.boxes = np.asarray(self.boxes, dtype=np.float32).reshape(-1, 4)
@@ -187,6 +192,10 @@ class Sample:
         if len(self.boxes) != len(self.labels):
             raise DatasetError(self.path or self.image_id,
                                f"{len(self.boxes)} boxes but {len(self.labels)} labels")
+        d = np.zeros(len(self.labels), bool) if self.difficult is None else np.asarray(self.difficult, bool).reshape(-1)
+        if len(d) != len(self.labels):
+            raise DatasetError(self.path or self.image_id, f"{len(self.labels)} boxes but {len(d)} difficult flags")
+        self.difficult = d
 
     @property
     def has_weed(self) -> bool:
@@ -332,8 +341,9 @@ def merge(datasets: Sequence[DetectionDataset], name: str | None = None) -> Dete
 
 
 def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, file: str | Path,
-                report: DropReport, min_box_size_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Apply the box rules to one image's boxes; returns (boxes, labels, problems).
+                report: DropReport, min_box_size_px: float = 1.0, difficult: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Apply the box rules to one image's boxes; returns (boxes, labels, difficult, problems).
 
     Rules (in order):
       1. a non-finite coordinate -> problem (bad input);
@@ -345,6 +355,7 @@ def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, 
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+    difficult = np.zeros(len(labels), bool) if difficult is None else np.asarray(difficult, bool).reshape(-1)
     keep = []
     problems: list[str] = []
     out = boxes.copy()
@@ -370,7 +381,7 @@ def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, 
             continue
         out[k] = c
         keep.append(k)
-    return out[keep].astype(np.float32), labels[keep], problems
+    return out[keep].astype(np.float32), labels[keep], difficult[keep], problems
 
 
 def to_jsonable(obj: Any) -> Any:

@@ -102,6 +102,10 @@ class SyntheticPaddyParams:
     jpeg_p: float = 0.5  # probability of JPEG re-compression
     jpeg_quality: tuple[int, int] = (45, 92)  # JPEG quality range
     min_box_px: float = 4.0  # px; plants whose visible box side is smaller are not drawn
+    # difficult boxes (Pascal VOC's flag: not counted in evaluation, ignored in training); every box is
+    # still labelled, and meta["box_truncation"] / ["box_occlusion"] / ["box_base_px"] describe each one
+    difficult_base_outside: bool = True  # a plant whose base (where it enters the soil) is out of view
+    difficult_occlusion: float = 0.75  # share of the plant's pixels hidden by plants in front, at or above
 
     def validate(self) -> None:
         for k in ("oblique_fraction", "flooded_p", "seedling_p", "missing_hill_p", "weed_free_p",
@@ -127,6 +131,7 @@ class SyntheticPaddyParams:
         check(len(self.lighting_p) == 5 and sum(self.lighting_p) > 0, "lighting_p", "five weights, sum > 0")
         check(self.hill_jitter_m >= 0, "hill_jitter_m", "must be >= 0")
         check(self.min_box_px >= 1.0, "min_box_px", "must be >= 1 px")
+        check(0.0 < self.difficult_occlusion <= 1.0, "difficult_occlusion", "must be in (0, 1]")
 
 
 # --------------------------------------------------------------------------------------------
@@ -770,7 +775,23 @@ def render_image(seed: int, index: int, size: int = 256, view: str = "mixed",
     }
     return Sample(image_id=f"synth_{seed}_{index:05d}", path=None, image=out, width=size, height=size,
                   boxes=np.asarray(boxes, np.float32).reshape(-1, 4), labels=np.asarray(labels, np.int64),
-                  meta=meta)
+                  meta=meta, difficult=difficult_boxes(meta, size, size, p))
+
+
+def difficult_boxes(meta: dict, width: int, height: int, params: SyntheticPaddyParams | None = None) -> np.ndarray:
+    """Difficult flags of a synthetic image's boxes from its meta (``box_base_px``, ``box_occlusion``).
+
+    A box is difficult when the plant's base lies outside the image (``difficult_base_outside``: only
+    leaves reach into view; the plant cannot be targeted from this frame and is seen whole in another)
+    or when at least ``difficult_occlusion`` of its pixels are hidden by plants in front of it.
+    """
+    p = params or SyntheticPaddyParams()
+    base = np.asarray(meta.get("box_base_px", []), np.float64).reshape(-1, 2)
+    occ = np.asarray(meta.get("box_occlusion", []), np.float64).reshape(-1)
+    out = occ >= p.difficult_occlusion
+    if p.difficult_base_outside:
+        out |= ~((base[:, 0] >= 0) & (base[:, 0] < width) & (base[:, 1] >= 0) & (base[:, 1] < height))
+    return out
 
 
 def render_scene(rng, cam: PinholeCamera, gr: "_Ground", plants: list, view: str, flooded: bool, stage: str,
@@ -795,6 +816,8 @@ def render_scene(rng, cam: PinholeCamera, gr: "_Ground", plants: list, view: str
         buv, bz = np.zeros((0, 2)), np.zeros(0)
     order = np.argsort(-bz, kind="stable") if v == "oblique" else rng.permutation(len(plants))
     boxes, labels, kinds, drawn = [], [], [], []
+    owner = np.full((H, W), -1, np.int32)  # which labelled plant each pixel shows (for the occlusion)
+    own_px, truncation, base_px = [], [], []
     for idx in order:
         kind, base = plants[int(idx)]
         if bz[idx] < 0.1:
@@ -829,6 +852,11 @@ def render_scene(rng, cam: PinholeCamera, gr: "_Ground", plants: list, view: str
             dy = int(round(math.sin(sun_az) * sun_len * plant_px * (1.0 if v == "top" else 0.5)))
             _darken(img, x0 + dx, y0 + dy, cv2.blur(alpha, (5, 5)), rng.uniform(0.25, 0.5))
         _composite(img, x0, y0, col, alpha)
+        mine = alpha > 64  # the tight-box threshold
+        owner[y0:y0 + alpha.shape[0], x0:x0 + alpha.shape[1]][mine] = len(boxes)
+        own_px.append(int(mine.sum()))
+        truncation.append(_truncation(polys, W, H))
+        base_px.append([round(float(buv[idx, 0]), 1), round(float(buv[idx, 1]), 1)])
         boxes.append([bx1, by1, bx2, by2])
         labels.append(RICE if kind == "rice" else WEED)
         kinds.append(kind)
@@ -837,7 +865,21 @@ def render_scene(rng, cam: PinholeCamera, gr: "_Ground", plants: list, view: str
         _boom_shadow(rng, img, rng.uniform(0.3, 0.55))
     img = _lighting(rng, img, mode, p)
     out = _finish(rng, img, mode, p)
-    return out, boxes, labels, kinds, bg_info, clutter, drawn
+    visible = np.bincount(owner[owner >= 0].ravel(), minlength=len(boxes))[:len(boxes)]
+    occlusion = [1.0 - float(v) / max(n, 1) for v, n in zip(visible, own_px)]
+    quality = {"box_truncation": [round(t, 3) for t in truncation], "box_occlusion": [round(o, 3) for o in occlusion],
+               "box_base_px": base_px}
+    return out, boxes, labels, kinds, bg_info, {**clutter, **quality}, drawn
+
+
+def _truncation(polys: list, W: int, H: int) -> float:
+    """Share of a plant's full projected box (all its polygons) that lies outside the W x H image."""
+    allp = np.concatenate([q for q, _ in polys], axis=0)
+    x1, y1 = allp.min(axis=0)
+    x2, y2 = allp.max(axis=0)
+    area = max((x2 - x1) * (y2 - y1), 1e-9)
+    inside = max(min(x2, W) - max(x1, 0), 0.0) * max(min(y2, H) - max(y1, 0), 0.0)
+    return float(min(max(1.0 - inside / area, 0.0), 1.0))
 
 
 def _render_one(args) -> Sample:
@@ -897,7 +939,7 @@ def save_mosaic(dataset: DetectionDataset, path: str | Path, n: int = 12, cols: 
         im = dataset.load_image(i)
         if with_boxes:
             im = draw_boxes(im, s.boxes, s.labels)
-        sx, sy = tile / im.shape[1], tile / im.shape[0]
+        sx = tile / im.shape[1]
         im = cv2.resize(im, (tile, tile), interpolation=cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR)
         r, c = divmod(i, cols)
         canvas[4 + r * (tile + 4):4 + r * (tile + 4) + tile, 4 + c * (tile + 4):4 + c * (tile + 4) + tile] = im

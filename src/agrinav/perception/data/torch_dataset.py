@@ -1,8 +1,8 @@
 """Stage 3 of the spec's pipeline: paired (image, boxes) tensors, resized, augmented, normalised.
 
 ``TorchDetectionDataset(dataset, size, train)[i]`` -> (image FloatTensor [3, H, W] ImageNet-normalised,
-target {"boxes": FloatTensor [K, 4] xyxy in resized pixels, "labels": LongTensor [K], "image_id": str,
-"orig_size": (h, w)}). Boxes scale with the image: x' = x * W_out / W_in, y' = y * H_out / H_in.
+target {"boxes": FloatTensor [K, 4] xyxy in resized pixels, "labels": LongTensor [K], "difficult":
+BoolTensor [K], "image_id": str, "orig_size": (h, w)}). Boxes scale with the image: x' = x * W_out / W_in, y' = y * H_out / H_in.
 """
 
 from __future__ import annotations
@@ -45,11 +45,13 @@ class TorchDetectionDataset(Dataset):
         target = {
             "boxes": tv_tensors.BoundingBoxes(torch.from_numpy(s.boxes.copy()), format="XYXY", canvas_size=(h, w)),
             "labels": torch.from_numpy(s.labels.copy()),
+            "difficult": torch.from_numpy(s.difficult.copy()),
         }
         img, target = self.transforms(img, target)
         return img.as_subclass(torch.Tensor), {
             "boxes": target["boxes"].as_subclass(torch.Tensor).to(torch.float32).reshape(-1, 4),
             "labels": target["labels"].to(torch.int64).reshape(-1),
+            "difficult": target["difficult"].to(torch.bool).reshape(-1),
             "image_id": s.image_id,
             "orig_size": (int(h), int(w)),
         }

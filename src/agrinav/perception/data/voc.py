@@ -214,6 +214,7 @@ class VocRecord:
     names: list[str]
     boxes: np.ndarray  # (K, 4) float64 as written
     meta: dict
+    difficult: np.ndarray | None = None  # (K,) bool, <difficult>1</difficult>; None = none difficult
 
 
 def parse_voc_xml(xml_path: str | Path) -> VocRecord:
@@ -240,7 +241,7 @@ def parse_voc_xml(xml_path: str | Path) -> VocRecord:
             raise DatasetError(p, f"<size> is not numeric: width={w!r} height={h!r}") from None
         if not width or not height:
             width = height = None
-    names, boxes = [], []
+    names, boxes, difficult = [], [], []
     for k, obj in enumerate(root.findall("object")):
         name = _text(obj, "name", p)
         bb = obj.find("bndbox")
@@ -248,6 +249,7 @@ def parse_voc_xml(xml_path: str | Path) -> VocRecord:
             raise DatasetError(p, f"object {k} ({name!r}) has no <bndbox>")
         boxes.append([_number(bb, t, p) for t in ("xmin", "ymin", "xmax", "ymax")])
         names.append(name)
+        difficult.append(_flag(obj, "difficult", k, p))
     meta: dict = {}
     m = root.find("agrinav_meta")
     if m is not None and m.text:
@@ -255,7 +257,19 @@ def parse_voc_xml(xml_path: str | Path) -> VocRecord:
             meta = json.loads(m.text)
         except json.JSONDecodeError:
             log.warning("%s: <agrinav_meta> is not JSON; ignored", p)
-    return VocRecord(filename, width, height, names, np.asarray(boxes, dtype=np.float64).reshape(-1, 4), meta)
+    return VocRecord(filename, width, height, names, np.asarray(boxes, dtype=np.float64).reshape(-1, 4), meta,
+                     np.asarray(difficult, bool))
+
+
+def _flag(obj, tag: str, k: int, p: Path) -> bool:
+    """A VOC 0/1 object flag (``difficult``); absent or empty = 0; anything else is bad input."""
+    e = obj.find(tag)
+    t = (e.text or "").strip() if e is not None else ""
+    if t in ("", "0", "false", "False"):
+        return False
+    if t in ("1", "true", "True"):
+        return True
+    raise DatasetError(p, f"object {k}: <{tag}> is {t!r}, expected 0 or 1")
 
 
 def _find_pairs(root: Path) -> tuple[dict[str, tuple[Path, Path]], list[Path], list[Path]]:
@@ -345,7 +359,7 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
         elif (iw, ih) != (width, height) and (ih, iw) != (width, height):
             raise DatasetError(img_path, f"image is {iw}x{ih} px but {xml_path.name} says {width}x{height}")
     labels = []
-    keep = []
+    keep: list[int] = []
     for k, n in enumerate(rec.names):
         known, lab = map_class(n, class_map)
         if not known:
@@ -358,8 +372,9 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
             raise DatasetError(xml_path, f"class {n!r} maps to label {lab}, not one of {sorted(CLASS_NAMES)}")
         labels.append(lab)
         keep.append(k)
-    boxes, labels, problems = clean_boxes(rec.boxes[keep], np.asarray(labels, np.int64), width, height,
-                                          xml_path, report, params.min_box_size_px)
+    boxes, labels, difficult, problems = clean_boxes(rec.boxes[keep], np.asarray(labels, np.int64), width, height,
+                                                     xml_path, report, params.min_box_size_px,
+                                                     difficult=rec.difficult[keep])
     if problems:
         raise DatasetError(xml_path, "; ".join(problems))
     if len(boxes) == 0 and not params.keep_empty:
@@ -367,7 +382,7 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
         return None
     meta = {"source": "voc", "annotation": str(xml_path), **rec.meta}
     return Sample(image_id=stem, path=img_path, image=None, width=int(width), height=int(height),
-                  boxes=boxes, labels=labels, meta=meta)
+                  boxes=boxes, labels=labels, meta=meta, difficult=difficult)
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,12 +422,14 @@ def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str 
         ET.SubElement(size, "height").text = str(s.height)
         ET.SubElement(size, "depth").text = "3"
         ET.SubElement(root, "segmented").text = "0"
-        for b, lab in zip(s.boxes, s.labels):
+        trunc = s.meta.get("box_truncation")
+        for k, (b, lab, hard) in enumerate(zip(s.boxes, s.labels, s.difficult)):
             o = ET.SubElement(root, "object")
             ET.SubElement(o, "name").text = names.get(int(lab), str(int(lab)))
             ET.SubElement(o, "pose").text = "Unspecified"
-            ET.SubElement(o, "truncated").text = "0"
-            ET.SubElement(o, "difficult").text = "0"
+            truncated = trunc is not None and k < len(trunc) and float(trunc[k]) > 0.0
+            ET.SubElement(o, "truncated").text = "1" if truncated else "0"
+            ET.SubElement(o, "difficult").text = "1" if hard else "0"
             bb = ET.SubElement(o, "bndbox")
             for tag, v in zip(("xmin", "ymin", "xmax", "ymax"), b):
                 ET.SubElement(bb, tag).text = _fmt(v)

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torchvision.ops import generalized_box_iou_loss, sigmoid_focal_loss
+from torchvision.ops import box_iou, generalized_box_iou_loss, sigmoid_focal_loss
 
 from agrinav.config import check
 
@@ -153,7 +153,9 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
     """Total loss of a dense detector's raw outputs against ground truth.
 
     ``outputs``: "cls_logits" [B, N, C], "bbox_regression" [B, N, 4], "anchors" [N, 4] (input px).
-    ``targets``: per image {"boxes": [G, 4] xyxy input px, "labels": [G] in 1..C}.
+    ``targets``: per image {"boxes": [G, 4] xyxy input px, "labels": [G] in 1..C, optionally "difficult": [G]
+    bool}. A difficult box gets no positive anchor, and the anchors that overlap it at IoU >= the matcher's
+    low threshold are ignored instead of background (mmdetection's ``gt_bboxes_ignore``).
     Returns {"loss", "cls", "smooth_l1", "giou", "num_pos"} (num_pos detached, for logging).
 
     .. math:: L = (w_{cls} L_{cls} + w_{l1} L_{SmoothL1} + w_{giou} L_{GIoU}) / \\max(1, N_{pos})
@@ -171,7 +173,16 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
         labels = torch.as_tensor(tgt["labels"], dtype=torch.int64, device=reg.device).reshape(-1)
         if labels.numel() and (labels.min() < 1 or labels.max() > num_classes):
             raise ValueError(f"labels must be in 1..{num_classes}, got {labels.unique().tolist()}")
-        matches = match_anchors(boxes, anchors, matcher)
+        hard = tgt.get("difficult")
+        hard = (torch.zeros_like(labels, dtype=torch.bool) if hard is None
+                else torch.as_tensor(hard, dtype=torch.bool, device=reg.device).reshape(-1))
+        if hard.any():  # difficult boxes: their anchors are ignored, neither positive nor background
+            matches = match_anchors(boxes[~hard], anchors, matcher)
+            near = box_iou(boxes[hard], anchors).max(dim=0).values >= matcher.params.low_threshold
+            matches[near & (matches < 0)] = BETWEEN_THRESHOLDS
+            boxes, labels = boxes[~hard], labels[~hard]
+        else:
+            matches = match_anchors(boxes, anchors, matcher)
         pos = torch.nonzero(matches >= 0, as_tuple=False).squeeze(1)
         valid = matches != BETWEEN_THRESHOLDS
         num_pos += int(pos.numel())

@@ -63,11 +63,19 @@ class RetinaNetBaseline(Detector):
                 "image_size": size}
 
     def loss(self, outputs: dict, targets: list[dict]) -> dict[str, Tensor]:
-        """torchvision's RetinaNet loss: {"loss", "cls" (focal), "l1" (box L1)}."""
+        """torchvision's RetinaNet loss: {"loss", "cls" (focal), "l1" (box L1)}.
+
+        torchvision's loss has no ignore regions: difficult boxes (``target["difficult"]``) are left out,
+        so their anchors count as background."""
         device = outputs["cls_logits"].device
-        tv_targets = [{"boxes": torch.as_tensor(t["boxes"], dtype=torch.float32, device=device).reshape(-1, 4),
-                       "labels": torch.as_tensor(t["labels"], dtype=torch.int64, device=device).reshape(-1) - 1}
-                      for t in targets]
+        tv_targets = []
+        for t in targets:
+            boxes = torch.as_tensor(t["boxes"], dtype=torch.float32, device=device).reshape(-1, 4)
+            labels = torch.as_tensor(t["labels"], dtype=torch.int64, device=device).reshape(-1) - 1
+            if t.get("difficult") is not None:
+                keep = ~torch.as_tensor(t["difficult"], dtype=torch.bool, device=device).reshape(-1)
+                boxes, labels = boxes[keep], labels[keep]
+            tv_targets.append({"boxes": boxes, "labels": labels})
         n = self.params.num_classes
         for t in tv_targets:
             if t["labels"].numel() and (t["labels"].min() < 0 or t["labels"].max() >= n):
