@@ -374,3 +374,20 @@ def test_difficult_flag_parsing_and_bad_value(tmp_path):
 def test_sample_rejects_wrong_number_of_difficult_flags():
     with pytest.raises(DatasetError, match="2 boxes but 1 difficult flags"):
         Sample("x", None, None, 10, 10, np.zeros((2, 4)), np.array([1, 2]), difficult=np.array([True]))
+
+
+def test_crowd_regions_carry_an_rle_mask_and_per_box_meta_is_dropped_with_boxes(tmp_path):
+    from pycocotools.coco import COCO
+
+    ds = _with_difficult(_small_dataset())
+    for s in ds.samples:
+        s.meta["box_kinds"] = ["rice", "grass"][:len(s.labels)]
+    path = write_coco(ds, tmp_path / "c.json")
+    coco = COCO(str(path))
+    crowd = [a for a in coco.dataset["annotations"] if a["iscrowd"]]
+    m = coco.annToMask(crowd[0])  # a valid RLE of the box [50, 5, 89, 59.5]
+    assert m.shape == (60, 90) and m[30, 70] == 1 and m[2, 70] == 0 and m[30, 40] == 0
+    # dropping the weed class drops boxes: the per-box meta lists can no longer be matched, so they go
+    back = read_coco(path, class_map={"weed": None})
+    assert all("box_kinds" not in s.meta for s in back if len(s.labels) == 1 and s.image_id in ("s1", "s3"))
+    assert read_coco(path).samples[1].meta["box_kinds"] == ["rice", "grass"]  # nothing dropped: kept

@@ -139,6 +139,17 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert (out / "pr_curves.png").stat().st_size > 1000
     assert len(json.loads((out / "predictions.json").read_text())) == 3
     assert "AP50" in capsys.readouterr().out
+    n_hard = m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"]
+    assert n_hard > 0 and m["protocol"] == "difficult boxes ignored"
+    # --every-box: the difficult boxes become ordinary ground truth
+    rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
+                   "--every-box"])
+    assert rc == 0
+    e = json.loads((out / "metrics.json").read_text())
+    assert e["protocol"] == "every box counts"
+    assert e["per_class"]["rice"]["num_difficult"] == 0 and e["per_class"]["weed"]["num_difficult"] == 0
+    assert (e["per_class"]["rice"]["num_gt"] + e["per_class"]["weed"]["num_gt"]
+            == m["per_class"]["rice"]["num_gt"] + m["per_class"]["weed"]["num_gt"] + n_hard)
 
 
 def test_eval_bad_model_and_dataset_are_one_line_errors(tiny_model, tmp_path, capsys):

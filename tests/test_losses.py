@@ -158,3 +158,23 @@ def test_difficult_box_does_not_take_another_boxes_positive():
     g = outputs["cls_logits"].grad[0]
     assert torch.all(g[0] == 0)  # ignored (difficult rice)
     assert g[1, 1] < 0 and g[1, 0] > 0  # positive weed: push weed up, rice down
+
+
+def test_small_difficult_box_best_anchor_is_ignored_not_background():
+    """A sliver that no anchor covers at IoU 0.4: as an ordinary box its best anchor is a (low-quality)
+    positive; as a difficult box that anchor must be ignored, not taught as background."""
+    sliver = torch.tensor([[0.0, 0.0, 6.0, 30.0]])
+    anchors = torch.tensor([[0.0, 0.0, 24.0, 24.0], [30.0, 0.0, 54.0, 24.0], [100.0, 100.0, 124.0, 124.0]])
+    assert float(box_iou(sliver, anchors).max()) < 0.4
+    outputs = {"cls_logits": torch.zeros(1, 3, 2, requires_grad=True),
+               "bbox_regression": torch.zeros(1, 3, 4, requires_grad=True), "anchors": anchors}
+    plain = dense_detection_loss(outputs, [{"boxes": sliver, "labels": torch.tensor([1])}], BoxCoder(), Matcher(),
+                                 DenseLossParams(cls_loss="bce"))
+    assert float(plain["num_pos"]) == 1.0
+    hard = dense_detection_loss(outputs, [{"boxes": sliver, "labels": torch.tensor([1]),
+                                           "difficult": torch.tensor([True])}], BoxCoder(), Matcher(),
+                                DenseLossParams(cls_loss="bce"))
+    hard["loss"].backward()
+    g = outputs["cls_logits"].grad[0]
+    assert torch.all(g[0] == 0)  # the sliver's best anchor: ignored
+    assert torch.all(g[2] > 0)  # a far anchor: background

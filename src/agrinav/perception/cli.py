@@ -97,7 +97,7 @@ def cmd_eval(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
-                 max_detections=args.max_detections, progress=not args.quiet)
+                 max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -105,7 +105,8 @@ def cmd_eval(args) -> int:
     pc = m["per_class"]
     print(f"AP {f(m['AP'])}  AP50 {f(m['AP50'])}  AP75 {f(m['AP75'])}  AP25 {f(m['AP25'])}  "
           f"rice AP50 {f(pc['rice']['AP50'])}  weed AP50 {f(pc['weed']['AP50'])}  "
-          f"(VOC mAP50 {f(m['mAP50_voc'])}; {m['num_images']} images) -> {Path(args.out) / 'metrics.json'}"
+          f"(VOC mAP50 {f(m['mAP50_voc'])}; {m['num_images']} images; {m['protocol']}) -> "
+          f"{Path(args.out) / 'metrics.json'}"
           + (f"; skipped {len(m['skipped'])} bad samples" if m.get("skipped") else ""))
     return 0
 
@@ -180,7 +181,10 @@ def register(subparsers) -> None:
                     "class), VOC all-point AP50 per class and the relaxed IoU 0.25 figures (AP25 and the share "
                     "of predictions overlapping a ground-truth box at IoU >= 0.25).",
         epilog="Writes metrics.json (keys AP, AP50, AP75, AP25, mAP50_voc, per_class.<name>.{AP,AP50,AP75,AP25,"
-               "AP50_voc}, relaxed.*), pr_curves.png and predictions.json under --out.\n"
+               "AP50_voc,num_gt,num_difficult,num_pred}, relaxed.*, protocol), pr_curves.png and predictions.json "
+               "under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
+               "with their base out of view or 75 % hidden) are ignored, as in the VOC and COCO protocols, "
+               "unless --every-box.\n"
                "Example: agrinav eval --model bundled --dataset synthetic:999:200 --out runs/eval")
     p.add_argument("--model", required=True, help=MODEL_HELP)
     p.add_argument("--dataset", required=True, help=DATASET_HELP)
@@ -192,6 +196,8 @@ def register(subparsers) -> None:
                    help="lowest score kept for the PR curve (default 0.01; deployment uses rice 0.25 / weed 0.15)")
     p.add_argument("--max-detections", type=int, default=100, help="detections per image (COCO maxDets)")
     p.add_argument("--skip-bad", action="store_true", help="skip bad samples (counted, listed in metrics.json)")
+    p.add_argument("--every-box", action="store_true",
+                   help="count difficult boxes as ordinary ground truth (default: ignore them, VOC / COCO protocol)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("eval", cmd_eval, a))

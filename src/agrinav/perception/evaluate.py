@@ -9,7 +9,7 @@ Everything is computed from two lists with one entry per image::
 Difficult boxes (Pascal VOC's flag; COCO's ``iscrowd``) follow both protocols: they are not counted as
 ground truth and a detection on one is neither a true nor a false positive (given to COCOeval as crowd
 regions: a detection is ignored when its intersection with one covers >= the IoU threshold of its own
-area; in the VOC AP when its IoU with one is >= 0.5). ``per_class.<name>.num_difficult`` counts them.
+area; in the VOC AP when it matches no ordinary box and its IoU with a difficult one is >= 0.5). ``per_class.<name>.num_difficult`` counts them.
 The relaxed figures count them as ordinary ground truth.
 
 Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
@@ -114,8 +114,10 @@ def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
 def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: float = 0.5):
     """(recall, precision, scores, n_gt) of class ``label`` over the dataset, VOC matching.
 
-    Ground-truth entries may carry ``"difficult"`` flags: those boxes are not counted, and detections on
-    them are ignored (the VOC devkit's rule)."""
+    Ground-truth entries may carry ``"difficult"`` flags: those boxes are not counted, and a detection
+    that matches no ordinary box but overlaps a difficult one at >= ``iou_thr`` is ignored. (The VOC
+    devkit looks only at each detection's single best box; like pycocotools, this prefers a free
+    ordinary box.)"""
     pmap = {p["image_id"]: p for p in preds}
     flags, scores, n_gt = [], [], 0
     for g in gts:
@@ -132,7 +134,7 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
         tp, ign, ng = _greedy_match(gb, pb, ps, iou_thr, gt_difficult=gd)
         n_gt += ng
         flags.append(tp[~ign])
-        scores.append(np.sort(ps)[::-1][~ign])
+        scores.append(ps[np.argsort(-ps, kind="stable")][~ign])  # _greedy_match's order
     flags = np.concatenate(flags) if flags else np.zeros(0, bool)
     scores = np.concatenate(scores) if scores else np.zeros(0)
     order = np.argsort(-scores, kind="stable")
@@ -433,13 +435,18 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
 
 def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
-             max_detections: int = 100, progress: bool = True) -> dict:
-    """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs."""
+             max_detections: int = 100, progress: bool = True, every_box: bool = False) -> dict:
+    """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
+
+    ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``)."""
     from agrinav.perception.detect import load_detector
     from agrinav.perception.train import open_checked, resolve_device
 
     dev = resolve_device(device)
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval")
+    if every_box:
+        for s in ds.samples:
+            s.difficult = np.zeros(len(s.labels), bool)
     det = load_detector(model_spec, device=dev)
     size = size or det.input_size
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
@@ -447,6 +454,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                                     progress=progress, predictor=det.batch_predictor(score_threshold, max_detections))
     gts = ground_truth([ds])
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
-             "score_threshold": score_threshold, "skipped": skipped}
+             "score_threshold": score_threshold, "skipped": skipped,
+             "protocol": "every box counts" if every_box else "difficult boxes ignored"}
     write_outputs(out_dir, metrics, gts, preds, extra)
     return {**metrics, **extra}

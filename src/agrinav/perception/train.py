@@ -348,6 +348,14 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
     return ds, skipped
 
 
+def _scaled_meta(meta: dict | None, sx: float, sy: float) -> dict:
+    """A sample's meta after resizing its image by (sx, sy): per-box pixel points scaled too."""
+    out = {**dict(meta or {}), "cache_scale": [sx, sy]}
+    if isinstance(out.get("box_base_px"), list):
+        out["box_base_px"] = [[float(u) * sx, float(v) * sy] for u, v in out["box_base_px"]]
+    return out
+
+
 def cache_images(ds, max_side: int):
     """In-memory copy of ``ds`` with file images decoded once and downscaled (INTER_AREA) to at most
     ``max_side`` px on the longer side; boxes scale with them (x' = x * w'/w, y' = y * h'/h).
@@ -373,7 +381,7 @@ def cache_images(ds, max_side: int):
         boxes = np.asarray(s.boxes, np.float32).reshape(-1, 4) * np.array([sx, sy, sx, sy], np.float32)
         out.append(dl.Sample(image_id=s.image_id, path=s.path, image=np.ascontiguousarray(img), width=nw, height=nh,
                              boxes=boxes, labels=np.asarray(s.labels).copy(), difficult=s.difficult.copy(),
-                             meta={**dict(s.meta or {}), "cache_scale": [sx, sy]}))
+                             meta=_scaled_meta(s.meta, sx, sy)))
     return dl.DetectionDataset(out, name=ds.name, class_names=getattr(ds, "class_names", None),
                                skipped=getattr(ds, "skipped", None))
 

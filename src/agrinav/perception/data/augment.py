@@ -181,7 +181,10 @@ def build_transforms(size, train: bool, augment: bool | None = None,
 
 def _per_box_tensors(inputs) -> tuple:
     """The target's per-box tensors that SanitizeBoundingBoxes must filter with the boxes."""
-    target = inputs[1] if isinstance(inputs, tuple) and len(inputs) > 1 else inputs[0]
+    if isinstance(inputs, dict):
+        target = inputs
+    else:
+        target = inputs[1] if isinstance(inputs, tuple) and len(inputs) > 1 else inputs[0]
     return tuple(target[k] for k in ("labels", "difficult") if k in target)
 
 

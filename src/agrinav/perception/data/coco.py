@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .sample import (CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
-                     image_size, map_class, to_jsonable)
+                     image_size, map_class, per_box_meta, to_jsonable)
 from .voc import ReadParams
 
 log = logging.getLogger("agrinav.perception.data.coco")
@@ -166,14 +166,14 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         boxes.append([x, y, x + w, y + h])
         labels.append(lab)
         crowd.append(bool(a.get("iscrowd", 0)))
-        if crowd[-1]:
-            report.add(img_path, "crowd_difficult", f"annotation {a.get('id')}")
     boxes_a, labels_a, difficult_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
                                                            np.asarray(labels, np.int64), width, height, img_path,
                                                            report, params.min_box_size_px,
                                                            difficult=np.asarray(crowd, bool))
     if problems:
         raise DatasetError(img_path, "; ".join(problems))
+    for _ in range(int(difficult_a.sum())):
+        report.add(img_path, "crowd_difficult", "iscrowd annotation kept as a difficult box")
     if len(boxes_a) == 0 and not params.keep_empty:
         report.add(img_path, "no_valid_box", "image excluded")
         return None
@@ -183,6 +183,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         meta.update(_agcontext_meta(ag))
     if isinstance(im.get("agrinav_meta"), dict):
         meta.update(im["agrinav_meta"])
+    meta = per_box_meta(meta, len(anns), len(boxes_a))
     image_id = im.get("agrinav_image_id") or (Path(fname).stem if unique_stems else str(im["id"]))
     return Sample(image_id=str(image_id), path=img_path, image=None, width=width, height=height,
                   boxes=boxes_a, labels=labels_a, meta=meta, difficult=difficult_a)
@@ -242,10 +243,21 @@ def write_coco(dataset: DetectionDataset, path: str | Path, copy_images: bool = 
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
             annotations.append({"id": ann_id, "image_id": i, "category_id": int(lab),
                                 "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h,
-                                "iscrowd": int(bool(hard)), "segmentation": []})
+                                "iscrowd": int(bool(hard)),
+                                # COCO gives a crowd region an RLE mask: here the box's
+                                "segmentation": _box_rle(b, s.width, s.height) if hard else []})
             ann_id += 1
     out = {"info": {"description": f"AgriNav export of {dataset.name}", "version": "1.0"},
            "licenses": [], "categories": CATEGORIES, "agcontexts": agcontexts,
            "images": images, "annotations": annotations}
     jpath.write_text(json.dumps(out))
     return jpath
+
+
+def _box_rle(box, width: int, height: int) -> dict:
+    """COCO's compressed RLE mask of an xyxy box (what a crowd annotation's ``segmentation`` holds)."""
+    from pycocotools import mask as mask_utils
+
+    x1, y1, x2, y2 = (float(v) for v in box)
+    rle = mask_utils.frPyObjects(np.array([[x1, y1, x2 - x1, y2 - y1]], np.float64), int(height), int(width))[0]
+    return {"size": [int(height), int(width)], "counts": rle["counts"].decode("ascii")}

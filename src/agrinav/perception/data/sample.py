@@ -340,6 +340,14 @@ def merge(datasets: Sequence[DetectionDataset], name: str | None = None) -> Dete
                             skipped=skipped, report=report)
 
 
+def per_box_meta(meta: dict, n_before: int, n_after: int) -> dict:
+    """``meta`` without its per-box lists (keys ``box_*``, e.g. the synthetic generator's ``box_kinds``,
+    ``box_truncation``) when a reader dropped boxes: they could no longer be matched to the boxes."""
+    if n_before == n_after:
+        return meta
+    return {k: v for k, v in meta.items() if not (k.startswith("box_") and isinstance(v, list))}
+
+
 def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, file: str | Path,
                 report: DropReport, min_box_size_px: float = 1.0, difficult: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:

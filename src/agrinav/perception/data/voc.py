@@ -40,7 +40,7 @@ import numpy as np
 from agrinav.config import check
 
 from .sample import (IMAGE_EXTENSIONS, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
-                     image_size, map_class, to_jsonable, CLASS_NAMES)
+                     image_size, map_class, per_box_meta, to_jsonable, CLASS_NAMES)
 
 log = logging.getLogger("agrinav.perception.data.voc")
 
@@ -380,7 +380,7 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
     if len(boxes) == 0 and not params.keep_empty:
         report.add(xml_path, "no_valid_box", "image excluded")
         return None
-    meta = {"source": "voc", "annotation": str(xml_path), **rec.meta}
+    meta = per_box_meta({"source": "voc", "annotation": str(xml_path), **rec.meta}, len(rec.names), len(boxes))
     return Sample(image_id=stem, path=img_path, image=None, width=int(width), height=int(height),
                   boxes=boxes, labels=labels, meta=meta, difficult=difficult)
 
@@ -423,11 +423,13 @@ def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str 
         ET.SubElement(size, "depth").text = "3"
         ET.SubElement(root, "segmented").text = "0"
         trunc = s.meta.get("box_truncation")
+        if trunc is not None and len(trunc) != len(s.boxes):
+            trunc = None  # not this sample's boxes any more
         for k, (b, lab, hard) in enumerate(zip(s.boxes, s.labels, s.difficult)):
             o = ET.SubElement(root, "object")
             ET.SubElement(o, "name").text = names.get(int(lab), str(int(lab)))
             ET.SubElement(o, "pose").text = "Unspecified"
-            truncated = trunc is not None and k < len(trunc) and float(trunc[k]) > 0.0
+            truncated = trunc is not None and float(trunc[k]) > 0.0
             ET.SubElement(o, "truncated").text = "1" if truncated else "0"
             ET.SubElement(o, "difficult").text = "1" if hard else "0"
             bb = ET.SubElement(o, "bndbox")

@@ -154,8 +154,9 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
 
     ``outputs``: "cls_logits" [B, N, C], "bbox_regression" [B, N, 4], "anchors" [N, 4] (input px).
     ``targets``: per image {"boxes": [G, 4] xyxy input px, "labels": [G] in 1..C, optionally "difficult": [G]
-    bool}. A difficult box gets no positive anchor, and the anchors that overlap it at IoU >= the matcher's
-    low threshold are ignored instead of background (mmdetection's ``gt_bboxes_ignore``).
+    bool}. A difficult box gets no positive anchor; the anchors that overlap it at IoU >= the matcher's
+    low threshold, and its best-overlapping anchor(s) (the positive the low-quality rule would give it),
+    are ignored instead of background, unless another box makes them positive.
     Returns {"loss", "cls", "smooth_l1", "giou", "num_pos"} (num_pos detached, for logging).
 
     .. math:: L = (w_{cls} L_{cls} + w_{l1} L_{SmoothL1} + w_{giou} L_{GIoU}) / \\max(1, N_{pos})
@@ -178,7 +179,11 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
                 else torch.as_tensor(hard, dtype=torch.bool, device=reg.device).reshape(-1))
         if hard.any():  # difficult boxes: their anchors are ignored, neither positive nor background
             matches = match_anchors(boxes[~hard], anchors, matcher)
-            near = box_iou(boxes[hard], anchors).max(dim=0).values >= matcher.params.low_threshold
+            iou_hard = box_iou(boxes[hard], anchors)  # [D, N]
+            near = iou_hard.max(dim=0).values >= matcher.params.low_threshold
+            # and each one's best anchor(s), the positive the low-quality rule would have given it
+            best = iou_hard.max(dim=1, keepdim=True).values
+            near |= ((iou_hard == best) & (best > 0)).any(dim=0)
             matches[near & (matches < 0)] = BETWEEN_THRESHOLDS
             boxes, labels = boxes[~hard], labels[~hard]
         else:
