@@ -248,6 +248,7 @@ def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -
     m.update({"enabled": True, "model": sc.detection.model, "frames": cam_node.frame,
               "frames_used": spray_node.frames_used, "frames_dropped": dict(spray_node.frames_dropped),
               "images_rejected": dict(det_node.rejected), "map_clears": spray_node.map_clears,
+              "lidar_evidence": dict(spray_node.evidence_counts),
               "reasons": {k: v / total for k, v in sorted(spray_node.reason_counts.items())},
               "detector_ms_median": float(np.median(lat)) if lat else math.nan,
               "detector_ms_p95": float(np.percentile(lat, 95)) if lat else math.nan,

@@ -111,5 +111,5 @@ def build_nodes(sc, names, world=None) -> dict:
         elif name == "spray":
             from agrinav.nodes.spray import SprayNode
 
-            out[name] = SprayNode(sc.spray, sc.camera)
+            out[name] = SprayNode(sc.spray, sc.camera, lidar_x_m=sc.lidar.mount_x_m)
     return out

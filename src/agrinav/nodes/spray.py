@@ -3,7 +3,11 @@
 Subscribes ``/weeddet/detections`` (Detection2DArray, header = the image's header) and
 ``/odometry/local`` (Odometry in ``odom``: the localization's continuous pose, so that a GNSS
 correction never moves a target seen seconds ago); publishes ``/spray/command`` (SprayCommand, one
-``nozzle_open`` and one reason per nozzle) at ``boom.rate_hz``.
+``nozzle_open`` and one reason per nozzle) at ``boom.rate_hz``. With the LiDAR term of the weed gate
+on (``lidar_evidence.boost`` or ``.penalty`` > 0, :mod:`agrinav.fusion.lidar_evidence`) it also
+subscribes ``/scan`` and ``/crop_row_state``: each scan, placed at the pose of its stamp, gives evidence
+for or against the weed boxes of the frames within ``lidar_evidence.window_s`` of it. Rice boxes never
+take part.
 
 Per detection message: the pose at the image's stamp (interpolated in the pose history, extrapolated
 at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
@@ -31,7 +35,9 @@ import numpy as np
 
 from agrinav.config import ConfigError, check
 from agrinav.fusion.camera import CameraParams, GroundCamera
-from agrinav.msgs import Detection2DArray, Header, Odometry, SprayCommand
+from agrinav.fusion.lidar_evidence import (CONTRADICTED, SUPPORTED, LidarEvidenceParams, ScanEvidence,
+                                           fuse_weed_scores, scan_evidence, weed_evidence)
+from agrinav.msgs import CropRowState, Detection2DArray, Header, LaserScan, Odometry, SprayCommand
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.runtime.node import Node
 from agrinav.spray import geometry
@@ -54,6 +60,7 @@ class SprayNodeParams:
     boom: BoomParams = field(default_factory=BoomParams)
     discrimination: DiscriminationParams = field(default_factory=DiscriminationParams)
     ground_map: GroundMapParams = field(default_factory=GroundMapParams)
+    lidar_evidence: LidarEvidenceParams = field(default_factory=LidarEvidenceParams)
     max_pose_age_s: float = 0.2  # s; an older local pose closes every nozzle (and a longer gap clears the map)
     max_extrapolation_s: float = 0.05  # s; a frame stamped this far outside the pose history is still placed
     max_pose_wait_s: float = 0.3  # s; a frame newer than the pose history waits this long for its pose
@@ -63,7 +70,7 @@ class SprayNodeParams:
     reverse_speed_mps: float = -0.01  # m/s; below this forward speed every nozzle is closed
 
     def validate(self) -> None:
-        for k in ("boom", "discrimination", "ground_map"):
+        for k in ("boom", "discrimination", "ground_map", "lidar_evidence"):
             getattr(self, k).validate()
         check(self.max_pose_age_s > 0, "max_pose_age_s", "must be > 0 s")
         check(0 <= self.max_extrapolation_s <= self.max_pose_age_s, "max_extrapolation_s",
@@ -86,9 +93,11 @@ def detection_hypotheses(msg: Detection2DArray) -> tuple[np.ndarray, list[list[t
 
 
 class SprayNode(Node):
-    """``camera``: the calibration of the camera whose detections arrive (intrinsics + mounting)."""
+    """``camera``: the calibration of the camera whose detections arrive (intrinsics + mounting);
+    ``lidar_x_m``: how far ahead of base_link the LiDAR's scan origin is (the ``laser`` frame)."""
 
-    def __init__(self, params: SprayNodeParams | None = None, camera: CameraParams | None = None):
+    def __init__(self, params: SprayNodeParams | None = None, camera: CameraParams | None = None,
+                 lidar_x_m: float = 0.0):
         super().__init__("spray_boom")
         self.params = params or SprayNodeParams()
         self.params.validate()
@@ -111,6 +120,13 @@ class SprayNode(Node):
         self.create_subscription(Detection2DArray, topics.DETECTIONS, self.on_detections)
         self.create_subscription(Odometry, topics.LOCAL_ODOM, self.on_pose)
         self.create_timer(1.0 / self.params.boom.rate_hz, self.on_timer)
+        self.lidar_x_m = float(lidar_x_m)
+        self.scans: deque[ScanEvidence] = deque(maxlen=64)
+        self.rows: CropRowState | None = None
+        self.evidence_counts = {"supported": 0, "contradicted": 0, "neutral": 0}
+        if self.params.lidar_evidence.enabled:
+            self.create_subscription(LaserScan, topics.SCAN, self.on_scan)
+            self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
         self.frames_used = 0
         self.frames_dropped: dict[str, int] = {}
         self.reason_counts: dict[str, int] = {}
@@ -144,6 +160,8 @@ class SprayNode(Node):
             self.refusals.clear()
             self.pose_valid = False
             self.last_frame_t = -math.inf
+            self.scans.clear()
+            self.rows = None
         self.last_now = now
         return now
 
@@ -195,6 +213,7 @@ class SprayNode(Node):
                 self.poses.clear()
                 # a barrier: no frame stamped before the break is placed by extrapolating the new history
                 self.refusals.append((t0, math.nextafter(t, -math.inf)))
+                self.scans.clear()
         self.poses.append((t, p.x, p.y, yaw, v, w))
         self.pose_valid = True
         self._place_pending(now)
@@ -234,6 +253,39 @@ class SprayNode(Node):
         hi = ts[i] if i < len(ts) else t
         lo, hi = min(lo, t), max(hi, t)
         return any(a <= hi and lo <= b for a, b in self.refusals)
+
+    def on_rows(self, msg: CropRowState) -> None:
+        self.rows = msg
+
+    def on_scan(self, msg: LaserScan) -> None:
+        """Keep the scan as LiDAR evidence if the corridor it was taken in and its pose are known."""
+        now = self._now()
+        t, rows, ev = msg.header.stamp, self.rows, self.params.lidar_evidence
+        if not (math.isfinite(t) and t <= now + EPS_S) or rows is None or rows.lost:
+            return
+        if not (rows.left.tracked and rows.right.tracked) or abs(rows.header.stamp - t) > ev.window_s:
+            return
+        pose = self.pose_at(t) if self.pose_valid else None
+        if pose is None or self._refused_near(t):
+            return
+        self.scans.append(scan_evidence(t, msg.ranges, msg.angle_min, msg.angle_increment, pose, self.lidar_x_m,
+                                        (rows.left.distance, rows.left.angle),
+                                        (rows.right.distance, rows.right.angle), ev))
+
+    def _lidar_term(self, t: float, pose, footprints: np.ndarray, scores: np.ndarray,
+                    weed: np.ndarray) -> np.ndarray:
+        """Weed scores after the LiDAR term of the gate (unchanged when it is off)."""
+        ev = self.params.lidar_evidence
+        if not ev.enabled or not weed.any():
+            return scores
+        near = [sc for sc in self.scans if abs(sc.stamp - t) <= ev.window_s]
+        e = weed_evidence(geometry.transform(footprints[weed], *pose), near, ev)
+        self.evidence_counts["supported"] += int((e == SUPPORTED).sum())
+        self.evidence_counts["contradicted"] += int((e == CONTRADICTED).sum())
+        self.evidence_counts["neutral"] += int(((e != SUPPORTED) & (e != CONTRADICTED)).sum())
+        out = scores.copy()
+        out[weed] = fuse_weed_scores(scores[weed], e, ev)
+        return out
 
     def _drop(self, why: str, t) -> None:
         self.frames_dropped[why] = self.frames_dropped.get(why, 0) + 1
@@ -287,6 +339,7 @@ class SprayNode(Node):
             return self._drop(fb.problem, t)
         labels = np.where(fb.rice, RICE, WEED)
         scores = np.where(fb.rice, 1.0, fb.weed_score)
+        scores = self._lidar_term(t, pose, footprints, scores, ~fb.rice)
         self.map.add_frame(t, pose, self.view, GroundDetections(footprints, labels, scores))
         self.last_frame_t = max(self.last_frame_t, t)
         self.frames_used += 1

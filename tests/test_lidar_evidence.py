@@ -1,0 +1,154 @@
+"""The LiDAR term of the weed gate (agrinav.fusion.lidar_evidence) and its use in the spray node."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agrinav.config import ConfigError
+from agrinav.fusion.camera import CameraParams, GroundCamera
+from agrinav.fusion.lidar_evidence import (CONTRADICTED, NEUTRAL, SUPPORTED, LidarEvidenceParams, fuse_weed_scores,
+                                           in_corridor, scan_evidence, weed_evidence)
+from agrinav.msgs import (BoundingBox2D, CropRowState, Detection2D, Detection2DArray, Header, LaserScan,
+                          ObjectHypothesisWithPose, Odometry, RowLine, quaternion_from_yaw, topics)
+from agrinav.nodes.spray import SprayNode, SprayNodeParams
+from agrinav.runtime.node import Recorder
+from agrinav.sim.sensors import LidarParams, LidarSensor
+from agrinav.spray import geometry
+from agrinav.spray.boom import BoomParams
+from agrinav.spray.discrimination import DiscriminationParams
+
+ROW_Y = 0.38  # rows at y = +-0.38 m (a 0.76 m corridor)
+WEED = (1.2, 0.05)  # a tall weed in the corridor, odom = base_link at the start
+ON = LidarEvidenceParams(boost=0.2, penalty=0.3)
+
+
+def _field(weed_height=0.3):
+    """Two rows of rice hills (0.45 m tall) and one weed; the LiDAR sees plants taller than 0.2 m."""
+    xs = np.arange(-2.0, 6.0, 0.17)
+    px = np.concatenate([xs, xs, [WEED[0]]])
+    py = np.concatenate([np.full_like(xs, ROW_Y), np.full_like(xs, -ROW_Y), [WEED[1]]])
+    radius = np.concatenate([np.full(2 * len(xs), 0.04), [0.025]])
+    height = np.concatenate([np.full(2 * len(xs), 0.45), [weed_height]])
+    return LidarSensor(LidarParams(range_noise_m=0.0, dropout_prob=0.0), px, py, radius, height)
+
+
+def _scan(sensor, t, x):
+    p = sensor.params
+    return LaserScan(header=Header(t, "laser"), angle_min=p.angle_min, angle_increment=p.angle_increment,
+                     range_max=p.range_max, ranges=sensor.true_ranges(x, 0.0, 0.0))
+
+
+def _square(cx, cy, h=0.03):
+    return geometry.rectangles(cx - h, cx + h, cy - h, cy + h)
+
+
+def test_corridor_and_candidates_of_a_scan():
+    left, right = (np.array([0.0, 1.0]), ROW_Y), (np.array([0.0, 1.0]), -ROW_Y)
+    pts = np.array([[1.0, 0.0], [1.0, 0.33], [1.0, 0.29], [1.0, -0.5]])
+    assert in_corridor(pts, left, right, 0.08).tolist() == [True, False, True, False]
+    ev = scan_evidence(0.0, _scan(_field(), 0.0, 0.0).ranges, LidarParams().angle_min, LidarParams().angle_increment,
+                       (0.0, 0.0, 0.0), 0.0, (ROW_Y, 0.0), (-ROW_Y, 0.0), ON)
+    # the rows' returns are not candidates; the weed's are, on its near side
+    assert len(ev.candidates) >= 1
+    assert np.all(np.hypot(ev.candidates[:, 0] - WEED[0], ev.candidates[:, 1] - WEED[1]) < 0.03)
+
+
+def test_weed_evidence_supported_contradicted_neutral():
+    ev = scan_evidence(0.0, _scan(_field(), 0.0, 0.0).ranges, LidarParams().angle_min, LidarParams().angle_increment,
+                       (0.0, 0.0, 0.0), 0.0, (ROW_Y, 0.0), (-ROW_Y, 0.0), ON)
+    fps = np.concatenate([_square(*WEED), _square(1.2, -0.2), _square(1.2, 0.6), _square(4.0, 0.05),
+                          np.full((1, 4, 2), np.nan)])
+    # on the weed | free corridor ground | beyond the left row | beyond max_range_m | unplaceable
+    assert weed_evidence(fps, [ev], ON).tolist() == [SUPPORTED, CONTRADICTED, NEUTRAL, NEUTRAL, NEUTRAL]
+    assert weed_evidence(fps, [], ON).tolist() == [NEUTRAL] * 5
+    # a weed shorter than the scan plane is invisible: "contradicted" - the penalty's price
+    low = scan_evidence(0.0, _scan(_field(weed_height=0.1), 0.0, 0.0).ranges, LidarParams().angle_min,
+                        LidarParams().angle_increment, (0.0, 0.0, 0.0), 0.0, (ROW_Y, 0.0), (-ROW_Y, 0.0), ON)
+    assert weed_evidence(_square(*WEED), [low], ON).tolist() == [CONTRADICTED]
+
+
+def test_fused_scores_stay_in_range_and_params_are_checked():
+    s = fuse_weed_scores(np.array([0.9, 0.2, 0.5]), np.array([SUPPORTED, CONTRADICTED, NEUTRAL]), ON)
+    assert s.tolist() == pytest.approx([1.0, 0.0, 0.5])
+    assert not LidarEvidenceParams().enabled and ON.enabled
+    with pytest.raises(ConfigError, match="penalty"):
+        LidarEvidenceParams(penalty=1.5).validate()
+
+
+# ------------------------------------------------------------------------------------------ the node
+
+CAM = CameraParams()
+BOOM = BoomParams(nozzle_count=8, nozzle_spacing_m=0.1)
+
+
+def _pose(t, x, v=0.5):
+    msg = Odometry(header=Header(t, "odom"))
+    msg.pose.pose.position.x = x
+    msg.pose.pose.orientation = quaternion_from_yaw(0.0)
+    msg.twist.twist.linear.x = v
+    return msg
+
+
+def _rows(t):
+    return CropRowState(header=Header(t, "base_link"), left=RowLine(distance=ROW_Y, tracked=True, detected=True),
+                        right=RowLine(distance=-ROW_Y, tracked=True, detected=True), row_width=2 * ROW_Y,
+                        confidence=1.0, lost=False)
+
+
+def _frame(t, x, items):
+    """items: ((x, y) in odom, label, score); the vehicle at (x, 0) looking +x."""
+    cam = GroundCamera(CAM)
+    out = Detection2DArray(header=Header(t, "camera"))
+    for (gx, gy), label, score in items:
+        u, v = cam.ground_to_pixel(np.array([[gx - x, gy]]))[0]
+        out.detections.append(Detection2D(bbox=BoundingBox2D.from_xyxy(u - 3, v - 3, u + 3, v + 3),
+                                          results=[ObjectHypothesisWithPose(str(label), score)]))
+    return out
+
+
+def _drive(evidence: LidarEvidenceParams, items, weed_height=0.3, t_end=3.0, speed=0.5):
+    params = SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=0.03),
+                             lidar_evidence=evidence)
+    node = SprayNode(params, CAM)
+    rec = Recorder()
+    node.attach(rec)
+    sensor = _field(weed_height)
+    opened = []
+    for i in range(int(t_end * 100) + 1):
+        t = i / 100.0
+        x = speed * t
+        rec.t = t
+        rec.feed(topics.LOCAL_ODOM, _pose(t, x, speed))
+        if i % 10 == 0:
+            rec.feed(topics.CROP_ROW_STATE, _rows(t))
+            rec.feed(topics.SCAN, _scan(sensor, t, x))
+            seen = [it for it in items if 0.58 < it[0][0] - x < 1.7]
+            rec.feed(topics.DETECTIONS, _frame(t, x, seen))
+        if i % 5 == 0:
+            node.on_timer()
+            opened.append(np.array(rec.last(topics.SPRAY_COMMAND).nozzle_open))
+    return node, any(o.any() for o in opened)
+
+
+def test_off_by_default_and_no_scan_subscription():
+    node, sprayed = _drive(LidarEvidenceParams(), [(WEED, 2, 0.45)])
+    assert not sprayed and node.evidence_counts == {"supported": 0, "contradicted": 0, "neutral": 0}
+    assert topics.SCAN not in {s[0] for s in node.subscriptions}
+
+
+def test_supported_weed_below_the_gate_is_boosted_over_it():
+    node, sprayed = _drive(LidarEvidenceParams(boost=0.2), [(WEED, 2, 0.45)])
+    assert sprayed and node.evidence_counts["supported"] > 0
+
+
+def test_contradicted_weed_is_downweighted_below_the_gate():
+    assert _drive(LidarEvidenceParams(), [(WEED, 2, 0.7)], weed_height=0.1)[1]  # sprayed without the term
+    node, sprayed = _drive(LidarEvidenceParams(penalty=0.3), [(WEED, 2, 0.7)], weed_height=0.1)
+    assert not sprayed and node.evidence_counts["contradicted"] > 0
+
+
+def test_lidar_support_never_lifts_the_rice_veto():
+    # rice right next to a weed that the LiDAR supports: the veto still closes the nozzle
+    node, sprayed = _drive(ON, [(WEED, 2, 0.45), ((WEED[0], WEED[1] + 0.04), 1, 0.06)])
+    assert not sprayed and node.evidence_counts["supported"] > 0
