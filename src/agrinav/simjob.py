@@ -249,6 +249,7 @@ def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -
               "frames_used": spray_node.frames_used, "frames_dropped": dict(spray_node.frames_dropped),
               "images_rejected": dict(det_node.rejected), "map_clears": spray_node.map_clears,
               "lidar_evidence": dict(spray_node.evidence_counts),
+              "lidar_scans_dropped": dict(spray_node.scans_dropped),
               "reasons": {k: v / total for k, v in sorted(spray_node.reason_counts.items())},
               "detector_ms_median": float(np.median(lat)) if lat else math.nan,
               "detector_ms_p95": float(np.percentile(lat, 95)) if lat else math.nan,

@@ -19,7 +19,8 @@ candidate weed. With the row lines ``n_k . p = d_k`` in base_link (``n = (-sin a
 **Fusion (mechanism 4)**, for a weed detection with score s and ground footprint F in the corridor,
 against the scans of the last ``window_s`` (all in the odom frame):
 
-* *supported*: a candidate return lies in F grown by ``tolerance_m``: :math:`s' = \\min(1, s + b)`;
+* *supported*: a candidate return lies in F grown by ``tolerance_m`` (returns within the rice margin of a
+  remembered rice box do not count: they may be its leaves): :math:`s' = \\min(1, s + b)`;
 * *contradicted*: no candidate in F, and a beam passed over F's centre c unobstructed - its range
   exceeds :math:`|c - o| + ` ``tolerance_m`` (o: the LiDAR) - while c was in that scan's corridor:
   :math:`s' = \\max(0, s - p)`;
@@ -57,14 +58,16 @@ class LidarEvidenceParams:
     tolerance_m: float = 0.03  # m; footprints grow by this when looking for returns; beams must clear centres by it
     max_range_m: float = 3.0  # m; evidence only from returns and beams within this range of the LiDAR
     window_s: float = 0.5  # s; scans within this time of a frame's stamp give it evidence
+    row_max_age_s: float = 0.15  # s; a row state this much older or newer than a scan does not place it
 
     def validate(self) -> None:
-        check(0.0 <= self.boost <= 1.0, "boost", "must be in [0, 1]")
+        check(0.0 <= self.boost <= 0.5, "boost", "must be in [0, 0.5]: more would lift any weed box over the gate")
         check(0.0 <= self.penalty <= 1.0, "penalty", "must be in [0, 1]")
         check(self.row_clearance_m >= 0, "row_clearance_m", "must be >= 0 m")
         check(self.tolerance_m >= 0, "tolerance_m", "must be >= 0 m")
         check(self.max_range_m > 0, "max_range_m", "must be > 0 m")
         check(self.window_s > 0, "window_s", "must be > 0 s")
+        check(self.row_max_age_s > 0, "row_max_age_s", "must be > 0 s")
 
     @property
     def enabled(self) -> bool:
@@ -105,28 +108,51 @@ def in_corridor(points: np.ndarray, left: tuple[np.ndarray, float], right: tuple
     return (p @ nl <= dl - clearance) & (p @ nr >= dr + clearance)
 
 
-def scan_evidence(stamp: float, ranges, angle_min: float, angle_increment: float, pose: tuple[float, float, float],
-                  lidar_x_m: float, left: tuple[float, float], right: tuple[float, float],
+def row_lines_odom(left: tuple[float, float], right: tuple[float, float],
+                   pose: tuple[float, float, float]) -> tuple[tuple[np.ndarray, float], tuple[np.ndarray, float]]:
+    """The corridor's row lines, (distance, angle) in base_link at ``pose`` (odom), as odom lines (n, d)."""
+    x, y, yaw = pose
+    return _to_odom(_line(*left), x, y, yaw), _to_odom(_line(*right), x, y, yaw)
+
+
+def scan_problem(n_beams: int, angle_min: float, angle_increment: float, range_min: float,
+                 range_max: float) -> str | None:
+    """Why a LaserScan cannot give evidence (None: it can)."""
+    if n_beams < 2:
+        return "fewer than 2 beams"
+    if not (math.isfinite(angle_min) and math.isfinite(angle_increment) and angle_increment > 0):
+        return "angle_min / angle_increment not finite, or angle_increment <= 0"
+    if angle_increment * (n_beams - 1) > 2 * math.pi + 1e-9:
+        return "beams span more than a full turn"
+    if not (math.isfinite(range_min) and range_min >= 0 and range_max > range_min):
+        return "range_min / range_max invalid"
+    return None
+
+
+def scan_evidence(stamp: float, ranges, angle_min: float, angle_increment: float, range_min: float,
+                  range_max: float, pose: tuple[float, float, float], lidar_x_m: float,
+                  left: tuple[np.ndarray, float], right: tuple[np.ndarray, float],
                   params: LidarEvidenceParams) -> ScanEvidence:
     """A LaserScan (ranges in the laser frame = base_link shifted ``lidar_x_m`` ahead) taken at ``pose``
-    (odom), with the corridor's row lines ``left`` / ``right`` as (distance, angle) in base_link.
+    (odom), with the corridor's row lines ``left`` / ``right`` in odom (:func:`row_lines_odom`). Check
+    the scan with :func:`scan_problem` first.
 
-    Free range of a beam: its return, or ``max_range_m`` for a beam without one (+inf: nothing within the
-    scanner's range, or a dropped beam - a dropout reads as free space); NaN and -inf (too close) free
-    nothing."""
+    A return is a range in [``range_min``, ``range_max``] (ROS's rule); a beam's free range is its
+    return, or ``min(range_max, max_range_m)`` for +inf (nothing within the scanner's range - or a
+    dropped beam: a dropout reads as free space); anything else (NaN, -inf, out of limits) frees nothing."""
     x, y, yaw = pose
     r = np.asarray(ranges, np.float64).reshape(-1)
     beam = angle_min + angle_increment * np.arange(len(r))
-    hit = np.isfinite(r)
-    free = np.where(np.isposinf(r), params.max_range_m, np.where(hit, r, 0.0))
-    free = np.minimum(free, params.max_range_m)
+    with np.errstate(invalid="ignore"):
+        hit = np.isfinite(r) & (r >= range_min) & (r <= range_max) & (r > 0)
+    far = min(float(range_max), params.max_range_m)
+    free = np.where(np.isposinf(r), far, np.where(hit, np.minimum(np.where(hit, r, 0.0), params.max_range_m), 0.0))
     ox, oy = x + lidar_x_m * math.cos(yaw), y + lidar_x_m * math.sin(yaw)
     headings = yaw + beam
-    lo, ro = _to_odom(_line(*left), x, y, yaw), _to_odom(_line(*right), x, y, yaw)
-    near = hit & (r <= params.max_range_m)
+    near = hit & (np.where(hit, r, np.inf) <= params.max_range_m)
     pts = np.stack([ox + r[near] * np.cos(headings[near]), oy + r[near] * np.sin(headings[near])], axis=1)
-    cand = pts[in_corridor(pts, lo, ro, params.row_clearance_m)]
-    return ScanEvidence(stamp, np.array([ox, oy]), headings, free, lo, ro, cand)
+    cand = pts[in_corridor(pts, left, right, params.row_clearance_m)]
+    return ScanEvidence(stamp, np.array([ox, oy]), headings, free, left, right, cand)
 
 
 def _points_in(quads: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -136,28 +162,43 @@ def _points_in(quads: np.ndarray, points: np.ndarray) -> np.ndarray:
     return geometry.contains(quads, np.repeat(points[:, None, :], 4, axis=1))
 
 
-def weed_evidence(footprints: np.ndarray, scans: list[ScanEvidence], params: LidarEvidenceParams) -> np.ndarray:
-    """(N, 4, 2) weed footprints (odom) -> (N,) SUPPORTED / CONTRADICTED / NEUTRAL (module docstring)."""
+def weed_evidence(footprints: np.ndarray, scans: list[ScanEvidence], params: LidarEvidenceParams,
+                  rice: np.ndarray | None = None, rice_margin_m: float = 0.0) -> np.ndarray:
+    """(N, 4, 2) weed footprints (odom) -> (N,) SUPPORTED / CONTRADICTED / NEUTRAL (module docstring).
+
+    ``rice``: rice footprints (odom); a candidate return within ``rice_margin_m`` of one may be that rice
+    plant's leaves and supports nothing."""
     fp = np.asarray(footprints, np.float64).reshape(-1, 4, 2)
     out = np.full(len(fp), NEUTRAL, np.int64)
     if not len(fp) or not scans:
         return out
+    rice_zone = None
+    if rice is not None and len(rice):
+        r = np.asarray(rice, np.float64).reshape(-1, 4, 2)
+        r = r[np.isfinite(r).all(axis=(1, 2))]
+        rice_zone = geometry.grow(r, max(0.0, rice_margin_m)) if len(r) else None
     finite = np.isfinite(fp).all(axis=(1, 2))
     grown = geometry.grow(np.where(finite[:, None, None], fp, 0.0), params.tolerance_m)
     centre = fp.mean(axis=1)
     supported = np.zeros(len(fp), bool)
     swept = np.zeros(len(fp), bool)
     for sc in scans:
-        supported |= _points_in(grown, sc.candidates).any(axis=1)
+        cand = sc.candidates
+        if rice_zone is not None and len(cand):
+            cand = cand[~_points_in(rice_zone, cand).any(axis=0)]
+        supported |= _points_in(grown, cand).any(axis=1)
         d = centre - sc.origin
         dist = np.hypot(d[:, 0], d[:, 1])
         bearing = np.arctan2(d[:, 1], d[:, 0])
-        # the beam nearest in heading to each centre (headings increase by one increment per beam)
-        inc = (sc.headings[-1] - sc.headings[0]) / max(len(sc.headings) - 1, 1)
-        rel = np.mod(bearing - sc.headings[0], 2 * math.pi)
+        # the beam nearest in heading to each centre (headings increase by one increment per beam, > 0)
+        n = len(sc.headings)
+        inc = (sc.headings[-1] - sc.headings[0]) / (n - 1)
+        rel = np.mod(bearing - sc.headings[0] + 0.5 * inc, 2 * math.pi) - 0.5 * inc
         rel = np.where(np.isfinite(rel), rel, -1.0)  # an unplaceable footprint: no beam
-        k = np.rint(rel / inc).astype(np.int64) if inc != 0 else np.zeros(len(fp), np.int64)
-        ok = (k >= 0) & (k < len(sc.headings)) & (dist <= params.max_range_m)
+        k = np.rint(rel / inc).astype(np.int64)
+        if inc * n >= 2 * math.pi - 1e-9:  # a full turn: the last beam's neighbour is the first
+            k = np.mod(k, n)
+        ok = (k >= 0) & (k < n) & (dist <= params.max_range_m)
         clear = np.zeros(len(fp), bool)
         clear[ok] = sc.free[k[ok]] > dist[ok] + params.tolerance_m
         swept |= clear & in_corridor(centre, sc.left, sc.right, params.row_clearance_m)

@@ -5,9 +5,10 @@ Subscribes ``/weeddet/detections`` (Detection2DArray, header = the image's heade
 correction never moves a target seen seconds ago); publishes ``/spray/command`` (SprayCommand, one
 ``nozzle_open`` and one reason per nozzle) at ``boom.rate_hz``. With the LiDAR term of the weed gate
 on (``lidar_evidence.boost`` or ``.penalty`` > 0, :mod:`agrinav.fusion.lidar_evidence`) it also
-subscribes ``/scan`` and ``/crop_row_state``: each scan, placed at the pose of its stamp, gives evidence
-for or against the weed boxes of the frames within ``lidar_evidence.window_s`` of it. Rice boxes never
-take part.
+subscribes ``/scan`` and ``/crop_row_state``: each usable scan, placed at the pose of its stamp with
+the row lines placed at the pose of theirs, gives evidence for or against the weed boxes of the frames
+placed later within ``lidar_evidence.window_s`` of it (returns near remembered rice support nothing).
+Rice boxes never take part; if the evidence fails, the weed scores stay as they are.
 
 Per detection message: the pose at the image's stamp (interpolated in the pose history, extrapolated
 at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
@@ -36,7 +37,8 @@ import numpy as np
 from agrinav.config import ConfigError, check
 from agrinav.fusion.camera import CameraParams, GroundCamera
 from agrinav.fusion.lidar_evidence import (CONTRADICTED, SUPPORTED, LidarEvidenceParams, ScanEvidence,
-                                           fuse_weed_scores, scan_evidence, weed_evidence)
+                                           fuse_weed_scores, row_lines_odom, scan_evidence, scan_problem,
+                                           weed_evidence)
 from agrinav.msgs import CropRowState, Detection2DArray, Header, LaserScan, Odometry, SprayCommand
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.runtime.node import Node
@@ -124,6 +126,7 @@ class SprayNode(Node):
         self.scans: deque[ScanEvidence] = deque(maxlen=64)
         self.rows: CropRowState | None = None
         self.evidence_counts = {"supported": 0, "contradicted": 0, "neutral": 0}
+        self.scans_dropped: dict[str, int] = {}
         if self.params.lidar_evidence.enabled:
             self.create_subscription(LaserScan, topics.SCAN, self.on_scan)
             self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
@@ -257,29 +260,60 @@ class SprayNode(Node):
     def on_rows(self, msg: CropRowState) -> None:
         self.rows = msg
 
+    def _scan_dropped(self, why: str) -> None:
+        self.scans_dropped[why] = self.scans_dropped.get(why, 0) + 1
+
+    def _rows_problem(self, rows: CropRowState | None, t: float) -> str | None:
+        """Why the latest row state cannot place the corridor of a scan at stamp ``t`` (None: it can)."""
+        if rows is None or rows.lost or not (rows.left.tracked and rows.right.tracked):
+            return "no tracked row corridor"
+        if rows.header.frame_id not in ("base_link", ""):
+            return f"row state in frame {rows.header.frame_id!r}, need 'base_link'"
+        ts = rows.header.stamp
+        if not (math.isfinite(ts) and abs(ts - t) <= self.params.lidar_evidence.row_max_age_s):
+            return "row state too old or too new for the scan"
+        vals = (rows.left.distance, rows.left.angle, rows.right.distance, rows.right.angle)
+        if not all(math.isfinite(v) for v in vals) or max(abs(rows.left.angle), abs(rows.right.angle)) >= math.pi / 2:
+            return "row lines not finite or across the heading"
+        if rows.left.distance <= rows.right.distance:
+            return "left row not left of the right row"
+        return None
+
     def on_scan(self, msg: LaserScan) -> None:
-        """Keep the scan as LiDAR evidence if the corridor it was taken in and its pose are known."""
+        """Keep the scan as LiDAR evidence if it is usable and its corridor and pose are known."""
         now = self._now()
-        t, rows, ev = msg.header.stamp, self.rows, self.params.lidar_evidence
-        if not (math.isfinite(t) and t <= now + EPS_S) or rows is None or rows.lost:
-            return
-        if not (rows.left.tracked and rows.right.tracked) or abs(rows.header.stamp - t) > ev.window_s:
-            return
+        t = msg.header.stamp
+        ranges = np.asarray(msg.ranges, np.float64).reshape(-1)
+        why = scan_problem(len(ranges), msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max)
+        if why is None and not (math.isfinite(t) and t <= now + EPS_S):
+            why = "stamp not finite or after now"
+        why = why or self._rows_problem(self.rows, t)
+        if why is not None:
+            return self._scan_dropped(why)
+        rows = self.rows
         pose = self.pose_at(t) if self.pose_valid else None
-        if pose is None or self._refused_near(t):
-            return
-        self.scans.append(scan_evidence(t, msg.ranges, msg.angle_min, msg.angle_increment, pose, self.lidar_x_m,
-                                        (rows.left.distance, rows.left.angle),
-                                        (rows.right.distance, rows.right.angle), ev))
+        row_pose = self.pose_at(rows.header.stamp) if self.pose_valid else None
+        if pose is None or row_pose is None or self._refused_near(t) or self._refused_near(rows.header.stamp):
+            return self._scan_dropped("no pose at the scan or row-state stamp")
+        left, right = row_lines_odom((rows.left.distance, rows.left.angle), (rows.right.distance, rows.right.angle),
+                                     row_pose)
+        self.scans.append(scan_evidence(t, ranges, msg.angle_min, msg.angle_increment, msg.range_min,
+                                        msg.range_max, pose, self.lidar_x_m, left, right, self.params.lidar_evidence))
 
     def _lidar_term(self, t: float, pose, footprints: np.ndarray, scores: np.ndarray,
                     weed: np.ndarray) -> np.ndarray:
-        """Weed scores after the LiDAR term of the gate (unchanged when it is off)."""
+        """Weed scores after the LiDAR term of the gate (unchanged when it is off, or if it fails)."""
         ev = self.params.lidar_evidence
         if not ev.enabled or not weed.any():
             return scores
-        near = [sc for sc in self.scans if abs(sc.stamp - t) <= ev.window_s]
-        e = weed_evidence(geometry.transform(footprints[weed], *pose), near, ev)
+        try:
+            near = [sc for sc in self.scans if abs(sc.stamp - t) <= ev.window_s]
+            e = weed_evidence(geometry.transform(footprints[weed], *pose), near, ev, rice=self.map.det.rice(),
+                              rice_margin_m=self.params.discrimination.rice_margin_m)
+        except Exception:  # noqa: BLE001 - evidence is optional; the frame and its rice must still count
+            self.logger.exception("LiDAR evidence failed at t=%.3f: weed scores left unchanged", t)
+            self.evidence_counts["failed"] = self.evidence_counts.get("failed", 0) + 1
+            return scores
         self.evidence_counts["supported"] += int((e == SUPPORTED).sum())
         self.evidence_counts["contradicted"] += int((e == CONTRADICTED).sum())
         self.evidence_counts["neutral"] += int(((e != SUPPORTED) & (e != CONTRADICTED)).sum())
