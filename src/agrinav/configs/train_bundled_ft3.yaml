@@ -3,14 +3,14 @@
 # images (seed 2 instead of seed 0, which the first two stages saw 38 epochs), lr 3e-4, with the
 # generator's difficult boxes ignored in the loss, run as
 #   agrinav train --config src/agrinav/configs/train_bundled_ft3.yaml --out runs/bundled_ft3
-# 9 epochs, 80 min on the 2-core dev machine (74 min of epochs). On synthetic:999:200 its AP50 was lower than stage 2's
+# 9 epochs, about 77 min on the 2-core dev machine (74 min of epochs). On synthetic:999:200 its AP50 was lower than stage 2's
 # (0.717 against 0.726 counting every box; 0.762 against 0.769 with difficult boxes ignored) although
 # AP@[.5:.95] rose (0.413 against 0.404), so the bundled weights stay stage 2's.
 recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: runs/bundled_ft/model.pt   # the stage-2 output (the bundled weights of commit f20c8df)
+  init: bundled   # the stage-2 output: the bundled weights
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

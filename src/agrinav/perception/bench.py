@@ -316,7 +316,7 @@ def markdown(res: dict) -> str:
     lines += ["", f"ONNX vs PyTorch max abs difference: {o['max_abs_diff_vs_torch']:.2e}."]
     if "int8_accuracy" in o:
         a = o["int8_accuracy"]
-        lines += ["", f"INT8 accuracy ({a['dataset']}): AP50 {_f(a['fp32_AP50'])} (fp32) -> {_f(a['int8_AP50'])} "
+        lines += ["", f"INT8 accuracy ({a['dataset']}, difficult boxes ignored): AP50 {_f(a['fp32_AP50'])} (fp32) -> {_f(a['int8_AP50'])} "
                       f"(int8), loss {_f(a['AP50_loss'])}; weed AP50 {_f(a['fp32_weed_AP50'])} -> {_f(a['int8_weed_AP50'])}."]
     e = res["exgr_vs_cnn"]
     lines += ["", f"## ExGR colour baseline vs CNN (`{e['dataset']}`, COCO AP50)", "",
