@@ -91,7 +91,7 @@ def build_nodes(sc, names, world=None) -> dict:
         elif name == "row_detection":
             from agrinav.nodes.row_detection import RowDetectionNode
 
-            out[name] = RowDetectionNode(sc.rows, sc.row_tracker)
+            out[name] = RowDetectionNode(sc.rows, sc.row_tracker, lidar_x_m=sc.lidar.mount_x_m)
         elif name == "localization":
             from agrinav.nodes.localization import LocalizationNode
 

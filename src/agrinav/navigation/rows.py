@@ -836,15 +836,20 @@ def detect_rows(
     range_min: float = 0.0,
     range_max: float = math.inf,
     prior: RowPrior | RowDetection | None = None,
+    origin_x_m: float = 0.0,
 ) -> RowDetection:
-    """Detect the crop rows in one LaserScan's ranges (scan frame taken as base_link).
+    """Detect the crop rows in one LaserScan's ranges; points, window and lines in base_link.
 
-    Beam i points at ``angle_min + i * angle_increment``; beams that are NaN, inf, <= 0 or outside
-    [range_min, range_max] are dropped and counted in ``n_invalid_beams``. See the module
+    Beam i points at ``angle_min + i * angle_increment`` from the scan's origin, which lies
+    ``origin_x_m`` ahead of base_link (a LiDAR mounted there, the ``laser`` frame; no lateral offset, no
+    rotation): a point is ``(origin_x_m + r cos a_i, r sin a_i)``. Beams that are NaN, inf, <= 0 or
+    outside [range_min, range_max] are dropped and counted in ``n_invalid_beams``. See the module
     docstring for the pipeline and :func:`detect_rows_from_points` for ``prior``.
     """
     params = params or RowDetectorParams()
     xy, n_bad = scan_to_points(ranges, angle_min, angle_increment, range_min, range_max)
+    if origin_x_m:
+        xy[:, 0] += float(origin_x_m)
     if xy.shape[0] == 0:
         return _empty(n_bad, reason="no valid beams in scan")
     det = _detect_core(xy[_window(xy, params)], params, prior, n_bad)  # xy is finite by construction
@@ -853,7 +858,8 @@ def detect_rows(
 
 
 def detect_rows_from_scan(
-    scan, params: RowDetectorParams | None = None, prior: RowPrior | RowDetection | None = None
+    scan, params: RowDetectorParams | None = None, prior: RowPrior | RowDetection | None = None,
+    origin_x_m: float = 0.0,
 ) -> RowDetection:
     """:func:`detect_rows` on an :class:`agrinav.msgs.LaserScan` (uses its range_min/range_max).
 
@@ -875,4 +881,4 @@ def detect_rows_from_scan(
         )
     if not rmax > 0:
         rmax = math.inf
-    return detect_rows(ranges, amin, inc, params, rmin, rmax, prior)
+    return detect_rows(ranges, amin, inc, params, rmin, rmax, prior, origin_x_m)

@@ -51,9 +51,15 @@ class OdometryIncrement:
 
 
 class RowDetectionNode(Node):
+    """``lidar_x_m``: how far ahead of base_link the LiDAR's scan origin is (the ``laser`` frame); the
+    scan's points are moved into base_link before the rows are fitted, so the published rows are
+    base_link's."""
+
     def __init__(self, detector: RowDetectorParams | None = None, tracker: RowTrackerParams | None = None,
-                 lidar_odometry: LidarOdometryParams | None = None, publish_ground_speed: bool = True):
+                 lidar_odometry: LidarOdometryParams | None = None, publish_ground_speed: bool = True,
+                 lidar_x_m: float = 0.0):
         super().__init__("lidar_row_detection")
+        self.lidar_x_m = float(lidar_x_m)
         self.detector_params = detector or RowDetectorParams()
         self.tracker = RowTracker(tracker or RowTrackerParams(), self.detector_params)
         self.odometry = LidarOdometry(lidar_odometry) if publish_ground_speed else None
@@ -90,7 +96,7 @@ class RowDetectionNode(Node):
             inc.integrate(t, *self._twist)
         self.tracker.predict(inc.dx, inc.dy, inc.dpsi)
         t0 = time.perf_counter()
-        det = detect_rows_from_scan(scan, self.detector_params, prior=self.tracker.prior())
+        det = detect_rows_from_scan(scan, self.detector_params, prior=self.tracker.prior(), origin_x_m=self.lidar_x_m)
         self.detect_ms.append((time.perf_counter() - t0) * 1e3)
         self.last_detection = det
         self.tracker.update(det, t)
