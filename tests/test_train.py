@@ -284,3 +284,18 @@ def test_unset_environment_variable_in_a_spec_is_named(tmp_path, capsys, monkeyp
     rc = cli.main(["train", "--config", str(cfg), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "data.train[0]" in err and "AGRINAV_NO_SUCH_DIR" in err
+
+
+def test_difficult_boxes_are_trained_unless_asked_and_always_ignored_in_validation():
+    from agrinav.perception.train import prepare_data
+
+    def flags(cfg):
+        p = prepare_data(cfg)
+        return (sum(int(s.difficult.sum()) for d in p.train_sets for s in d.samples),
+                sum(int(s.difficult.sum()) for d in p.val_sets for s in d.samples))
+
+    data = {"train": ["synthetic:0:8:96"], "val": ["synthetic:1:8:96"], "augment_params": {"hue": 0.0}}
+    trained, val = flags(tiny_cfg(data=data))
+    assert trained == 0 and val > 0  # default: learned as ordinary boxes; validation keeps the protocol
+    ignored, val2 = flags(tiny_cfg(data={**data, "ignore_difficult": True}))
+    assert ignored > 0 and val2 == val

@@ -28,6 +28,7 @@ data:
   val_fraction: 0.1
   weed_oversample: 5.0
   augment_params: {hue: 0.0}
+  ignore_difficult: true   # what this run did (not the default)
 optim:
   name: adam
   lr: 0.0003

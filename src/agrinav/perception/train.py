@@ -115,6 +115,10 @@ class DataParams:
     num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
     preflight: bool = True  # decode every image and check every box before the first epoch
     cache_max_side: int = 0  # keep file images decoded in memory, downscaled to this longest side, px (0 = off)
+    # difficult boxes (VOC <difficult>, COCO iscrowd, the synthetic generator's edge / hidden plants) in the
+    # loss: false (default) trains them as ordinary boxes - the rice veto must see a rice plant that only
+    # reaches into the frame too; true ignores their anchors (the VOC habit). Validation ignores them either way.
+    ignore_difficult: bool = False
 
     def validate(self) -> None:
         check(len(self.train) > 0, "train", "give at least one training dataset spec")
@@ -423,6 +427,10 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
         if cfg.data.cache_max_side:
             ds = cache_images(ds, cfg.data.cache_max_side)
         val_sets.append(ds)
+    if not cfg.data.ignore_difficult:  # train difficult boxes as ordinary ones (train and val share no sample)
+        for ds in train_sets:
+            for s in ds.samples:
+                s.difficult = np.zeros(len(s.labels), bool)
     return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights))
 
 
