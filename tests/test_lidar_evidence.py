@@ -224,6 +224,9 @@ def test_bad_scans_are_counted_and_change_nothing():
     node, sprayed = _drive(LidarEvidenceParams(boost=0.2), [(WEED, 2, 0.45)], bad_scans=True)
     assert sprayed  # the good scans still count
     assert node.scans_dropped.get("fewer than 2 beams", 0) > 0
+    # a scan whose ranges are not numbers at all: dropped and counted, the node goes on
+    node.on_scan(LaserScan(header=Header(3.0, "laser"), angle_increment=0.01, range_max=8.0, ranges=["x", "y"]))
+    assert node.scans_dropped.get("malformed scan", 0) == 1
 
 
 def test_failing_evidence_leaves_scores_and_rice_in_place(monkeypatch):

@@ -281,6 +281,13 @@ class SprayNode(Node):
 
     def on_scan(self, msg: LaserScan) -> None:
         """Keep the scan as LiDAR evidence if it is usable and its corridor and pose are known."""
+        try:
+            self._keep_scan(msg)
+        except Exception:  # noqa: BLE001 - evidence is optional: a scan it cannot read is dropped, nothing else
+            self.logger.exception("scan at t=%r not usable as LiDAR evidence", getattr(msg.header, "stamp", None))
+            self._scan_dropped("malformed scan")
+
+    def _keep_scan(self, msg: LaserScan) -> None:
         now = self._now()
         t = msg.header.stamp
         ranges = np.asarray(msg.ranges, np.float64).reshape(-1)
