@@ -239,3 +239,21 @@ def test_failing_evidence_leaves_scores_and_rice_in_place(monkeypatch):
     node, sprayed = _drive(LidarEvidenceParams(boost=0.2), [(WEED, 2, 0.7), ((1.0, -0.2), 1, 0.3)], t_end=1.0)
     assert node.evidence_counts.get("failed", 0) > 0 and node.frames_used > 0
     assert len(node.map.det.rice()) > 0  # the frames' rice still reached the map
+
+
+def test_verdicts_are_matched_to_the_plant_they_were_on():
+    from types import SimpleNamespace
+
+    from agrinav.simjob import _evidence_by_truth
+
+    field = SimpleNamespace(plants_x=np.array([1.0, 2.0, 3.0]), plants_y=np.zeros(3), kind=np.array([1, 1, 0]),
+                            height=np.array([0.3, 0.1, 0.45]))
+    # the vehicle at x = 0.5 t, heading 0: a box centre at base_link (1.0 - 0.5 t, 0) is on plant 0, ...
+    series = {"pose.t": np.array([0.0, 10.0]), "truth.x": np.array([0.0, 5.0]), "truth.y": np.zeros(2),
+              "truth.yaw": np.zeros(2)}
+    log = [(0.0, 1.0, 0.0, SUPPORTED), (2.0, 1.0, 0.02, CONTRADICTED), (2.0, 2.0, 0.0, NEUTRAL),
+           (0.0, 5.0, 1.0, CONTRADICTED)]
+    out = _evidence_by_truth(log, field, series, 0.2)
+    assert out == {"supported": {"weed above the scan plane": 1}, "contradicted": {"weed below the scan plane": 1,
+                                                                                     "no plant": 1},
+                   "neutral": {"rice": 1}}

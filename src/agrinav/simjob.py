@@ -231,6 +231,38 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
     return result
 
 
+def _evidence_by_truth(log, field, series: dict, scan_height_m: float, radius_m: float = 0.08) -> dict:
+    """The LiDAR term's verdicts against the truth: {verdict: {what the box was on: count}}.
+
+    Each judged weed box's footprint centre (base_link at its frame's stamp) is placed with the TRUE pose
+    and matched to the nearest plant base within ``radius_m``: a weed taller or shorter than the scan
+    plane, a rice hill, or nothing (a false box)."""
+    from agrinav.fusion.lidar_evidence import CONTRADICTED, SUPPORTED
+    from agrinav.sim.field import KIND_CROP
+
+    out: dict[str, dict[str, int]] = {}
+    if not log:
+        return out
+    t, cx, cy, ev = (np.asarray(v, float) for v in zip(*log))
+    yaw = np.interp(t, series["pose.t"], np.unwrap(series["truth.yaw"]))
+    x = np.interp(t, series["pose.t"], series["truth.x"]) + cx * np.cos(yaw) - cy * np.sin(yaw)
+    y = np.interp(t, series["pose.t"], series["truth.y"]) + cx * np.sin(yaw) + cy * np.cos(yaw)
+    px, py = np.asarray(field.plants_x), np.asarray(field.plants_y)
+    for xi, yi, vi in zip(x, y, ev):
+        d = np.hypot(px - xi, py - yi)
+        k = int(np.argmin(d)) if d.size else -1
+        if k < 0 or d[k] > radius_m:
+            what = "no plant"
+        elif field.kind[k] == KIND_CROP:
+            what = "rice"
+        else:
+            what = "weed above the scan plane" if field.height[k] > scan_height_m else "weed below the scan plane"
+        verdict = "supported" if vi == SUPPORTED else ("contradicted" if vi == CONTRADICTED else "neutral")
+        out.setdefault(verdict, {}).setdefault(what, 0)
+        out[verdict][what] += 1
+    return out
+
+
 def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -> dict:
     """The spraying path's metrics (report.spray), or {"enabled": False} when it did not run."""
     if cam_node is None:
@@ -250,6 +282,8 @@ def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -
               "images_rejected": dict(det_node.rejected), "map_clears": spray_node.map_clears,
               "lidar_evidence": dict(spray_node.evidence_counts),
               "lidar_scans_dropped": dict(spray_node.scans_dropped),
+              "lidar_evidence_by_truth": _evidence_by_truth(spray_node.evidence_log, cam_node.sensor.field, series,
+                                                            sc.lidar.mount_height_m),
               "reasons": {k: v / total for k, v in sorted(spray_node.reason_counts.items())},
               "detector_ms_median": float(np.median(lat)) if lat else math.nan,
               "detector_ms_p95": float(np.percentile(lat, 95)) if lat else math.nan,

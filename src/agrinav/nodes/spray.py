@@ -127,6 +127,8 @@ class SprayNode(Node):
         self.rows: CropRowState | None = None
         self.evidence_counts = {"supported": 0, "contradicted": 0, "neutral": 0}
         self.scans_dropped: dict[str, int] = {}
+        # (frame stamp, footprint centre x, y in base_link, evidence) per weed box judged (for analysis)
+        self.evidence_log: deque[tuple[float, float, float, int]] = deque(maxlen=100_000)
         if self.params.lidar_evidence.enabled:
             self.create_subscription(LaserScan, topics.SCAN, self.on_scan)
             self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
@@ -324,6 +326,8 @@ class SprayNode(Node):
         self.evidence_counts["supported"] += int((e == SUPPORTED).sum())
         self.evidence_counts["contradicted"] += int((e == CONTRADICTED).sum())
         self.evidence_counts["neutral"] += int(((e != SUPPORTED) & (e != CONTRADICTED)).sum())
+        centres = footprints[weed].mean(axis=1)
+        self.evidence_log.extend((t, float(c[0]), float(c[1]), int(v)) for c, v in zip(centres, e))
         out = scores.copy()
         out[weed] = fuse_weed_scores(scores[weed], e, ev)
         return out
