@@ -52,3 +52,41 @@ def test_ignoring_the_mount_moves_the_rows_by_its_lever_arm():
     # the same scans read as if the LiDAR sat at base_link: off by mount_x * sin(heading) = 0.6 * 0.12
     right, wrong = _state(0.6, 0.6), _state(0.6, 0.0)
     assert right.left.distance - wrong.left.distance == pytest.approx(0.6 * np.sin(0.12), abs=0.006)
+
+
+@pytest.mark.parametrize("mount_x", [0.0, 0.6])
+def test_lidar_ground_speed_with_a_lidar_ahead(mount_x):
+    """/odom/lidar from a moving vehicle with 20 % wheel slip: published on (nearly) every scan and
+    accurate whatever the mount (its bearings are taken from the LiDAR, its points are base_link's)."""
+    import math
+
+    from agrinav.sim.world import World, WorldParams
+
+    wp = WorldParams()
+    wp.lidar.mount_x_m = mount_x
+    wp.vehicle.wheel_slip = 0.2
+    world = World(wp, 0)
+    node = RowDetectionNode(lidar_x_m=mount_x)
+    rec = Recorder()
+    node.attach(rec)
+    lp, op, dur = wp.lidar, wp.odom, 6.0
+    events = sorted([(op.phase_s + k / op.rate_hz, 0) for k in range(int(dur * op.rate_hz))]
+                    + [(lp.phase_s + k / lp.rate_hz, 1) for k in range(int(dur * lp.rate_hz))])
+    where, n_scans = {}, 0
+    for t, kind in events:
+        rec.t = t
+        if kind == 0:
+            rec.feed(topics.ODOM, world.odom(t))
+        else:
+            rec.feed(topics.SCAN, world.scan(t))
+            where[round(t, 6)] = (world.vehicle.x, world.vehicle.y)
+            n_scans += 1
+    stamps = sorted(where)
+    errors = []
+    for msg in rec.published[topics.LIDAR_ODOM]:
+        i = stamps.index(round(msg.header.stamp, 6))
+        if i:
+            (x0, y0), (x1, y1) = where[stamps[i - 1]], where[stamps[i]]
+            errors.append(msg.twist.twist.linear.x - math.hypot(x1 - x0, y1 - y0) / (stamps[i] - stamps[i - 1]))
+    assert len(errors) >= 0.9 * n_scans - 2
+    assert np.std(errors) < 0.01 and abs(np.mean(errors)) < 0.005

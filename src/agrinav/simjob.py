@@ -251,7 +251,7 @@ def _evidence_by_truth(log, field, series: dict, scan_height_m: float, radius_m:
     for xi, yi, vi in zip(x, y, ev):
         d = np.hypot(px - xi, py - yi)
         k = int(np.argmin(d)) if d.size else -1
-        if k < 0 or d[k] > radius_m:
+        if k < 0 or not d[k] <= radius_m:  # (a non-finite centre matches nothing)
             what = "no plant"
         elif field.kind[k] == KIND_CROP:
             what = "rice"

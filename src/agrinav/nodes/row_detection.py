@@ -13,9 +13,11 @@ axes are marked unused with variance 1e6). Wheel slip does not affect it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
+from agrinav.config import check
 from agrinav.msgs import CropRowState, LaserScan, Odometry
 from agrinav.msgs import topics
 from agrinav.msgs import Header
@@ -53,16 +55,19 @@ class OdometryIncrement:
 class RowDetectionNode(Node):
     """``lidar_x_m``: how far ahead of base_link the LiDAR's scan origin is (the ``laser`` frame); the
     scan's points are moved into base_link before the rows are fitted, so the published rows are
-    base_link's."""
+    base_link's, and the LiDAR odometry takes its bearings from the LiDAR (its ``lidar_x_m`` is this one)."""
 
     def __init__(self, detector: RowDetectorParams | None = None, tracker: RowTrackerParams | None = None,
                  lidar_odometry: LidarOdometryParams | None = None, publish_ground_speed: bool = True,
                  lidar_x_m: float = 0.0):
         super().__init__("lidar_row_detection")
+        check(math.isfinite(float(lidar_x_m)), "lidar.mount_x_m", "must be finite")
         self.lidar_x_m = float(lidar_x_m)
         self.detector_params = detector or RowDetectorParams()
         self.tracker = RowTracker(tracker or RowTrackerParams(), self.detector_params)
-        self.odometry = LidarOdometry(lidar_odometry) if publish_ground_speed else None
+        # one LiDAR mount: the odometry's bearings are taken from where the scan's points came from
+        lo = dataclasses.replace(lidar_odometry or LidarOdometryParams(), lidar_x_m=self.lidar_x_m)
+        self.odometry = LidarOdometry(lo) if publish_ground_speed else None
         self.pub = self.create_publisher(CropRowState, topics.CROP_ROW_STATE)
         self.pub_speed = self.create_publisher(Odometry, topics.LIDAR_ODOM)
         self.create_subscription(LaserScan, topics.SCAN, self.on_scan)

@@ -286,7 +286,8 @@ class SprayNode(Node):
         try:
             self._keep_scan(msg)
         except Exception:  # noqa: BLE001 - evidence is optional: a scan it cannot read is dropped, nothing else
-            self.logger.exception("scan at t=%r not usable as LiDAR evidence", getattr(msg.header, "stamp", None))
+            self.logger.exception("scan at t=%r not usable as LiDAR evidence",
+                                  getattr(getattr(msg, "header", None), "stamp", None))
             self._scan_dropped("malformed scan")
 
     def _keep_scan(self, msg: LaserScan) -> None:
