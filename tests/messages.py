@@ -75,3 +75,29 @@ def assert_same(a, b, path: str = "msg") -> None:
             assert_same(x, y, f"{path}[{i}]")
     else:
         assert a == b, f"{path}: {a!r} != {b!r}"
+
+
+def local_pose(t: float, x: float, y: float = 0.0, yaw: float = 0.0, v: float = 0.5, w: float = 0.0,
+               frame: str = "odom") -> T.Odometry:
+    """An /odometry/local message: pose (x, y, yaw) and forward speed / yaw rate (v, w)."""
+    msg = T.Odometry(header=T.Header(t, frame))
+    msg.pose.pose.position.x = x
+    msg.pose.pose.position.y = y
+    msg.pose.pose.orientation = T.quaternion_from_yaw(yaw)
+    msg.twist.twist.linear.x = v
+    msg.twist.twist.angular.z = w
+    return msg
+
+
+def ground_detections(t: float, camera, items) -> T.Detection2DArray:
+    """items: ((x, y) ground point in base_link at time t, label, score) -> a 6 px box around its pixel in
+    ``camera`` (CameraParams)."""
+    from agrinav.fusion.camera import GroundCamera
+
+    cam = GroundCamera(camera)
+    out = T.Detection2DArray(header=T.Header(t, "camera"))
+    for (x, y), label, score in items:
+        u, v = cam.ground_to_pixel(np.array([[x, y]]))[0]
+        out.detections.append(T.Detection2D(bbox=T.BoundingBox2D.from_xyxy(u - 3, v - 3, u + 3, v + 3),
+                                            results=[T.ObjectHypothesisWithPose(str(label), score)]))
+    return out

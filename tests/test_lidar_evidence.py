@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 
 from agrinav.config import ConfigError
-from agrinav.fusion.camera import CameraParams, GroundCamera
+from agrinav.fusion.camera import CameraParams
 from agrinav.fusion.lidar_evidence import (CONTRADICTED, NEUTRAL, SUPPORTED, LidarEvidenceParams, fuse_weed_scores,
                                            in_corridor, row_lines_odom, scan_evidence, scan_problem, weed_evidence)
-from agrinav.msgs import (BoundingBox2D, CropRowState, Detection2D, Detection2DArray, Header, LaserScan,
-                          ObjectHypothesisWithPose, Odometry, RowLine, quaternion_from_yaw, topics)
+from agrinav.msgs import CropRowState, Header, LaserScan, RowLine, topics
 from agrinav.nodes.spray import SprayNode, SprayNodeParams
 from agrinav.runtime.node import Recorder
 from agrinav.sim.sensors import LidarParams, LidarSensor
 from agrinav.spray import geometry
 from agrinav.spray.boom import BoomParams
 from agrinav.spray.discrimination import DiscriminationParams
+from messages import ground_detections, local_pose
 
 ROW_Y = 0.38  # rows at y = +-0.38 m (a 0.76 m corridor)
 WEED = (1.2, 0.05)  # a tall weed in the corridor, odom = base_link at the start
@@ -132,14 +132,6 @@ CAM = CameraParams()
 BOOM = BoomParams(nozzle_count=8, nozzle_spacing_m=0.1)
 
 
-def _pose(t, x, v=0.5):
-    msg = Odometry(header=Header(t, "odom"))
-    msg.pose.pose.position.x = x
-    msg.pose.pose.orientation = quaternion_from_yaw(0.0)
-    msg.twist.twist.linear.x = v
-    return msg
-
-
 def _rows(t):
     return CropRowState(header=Header(t, "base_link"), left=RowLine(distance=ROW_Y, tracked=True, detected=True),
                         right=RowLine(distance=-ROW_Y, tracked=True, detected=True), row_width=2 * ROW_Y,
@@ -148,13 +140,7 @@ def _rows(t):
 
 def _frame(t, x, items):
     """items: ((x, y) in odom, label, score); the vehicle at (x, 0) looking +x."""
-    cam = GroundCamera(CAM)
-    out = Detection2DArray(header=Header(t, "camera"))
-    for (gx, gy), label, score in items:
-        u, v = cam.ground_to_pixel(np.array([[gx - x, gy]]))[0]
-        out.detections.append(Detection2D(bbox=BoundingBox2D.from_xyxy(u - 3, v - 3, u + 3, v + 3),
-                                          results=[ObjectHypothesisWithPose(str(label), score)]))
-    return out
+    return ground_detections(t, CAM, [((gx - x, gy), label, score) for (gx, gy), label, score in items])
 
 
 def _drive(evidence: LidarEvidenceParams, items, weed_height=0.3, t_end=3.0, speed=0.5, row_lag=0.0,
@@ -170,7 +156,7 @@ def _drive(evidence: LidarEvidenceParams, items, weed_height=0.3, t_end=3.0, spe
         t = i / 100.0
         x = speed * t
         rec.t = t
-        rec.feed(topics.LOCAL_ODOM, _pose(t, x, speed))
+        rec.feed(topics.LOCAL_ODOM, local_pose(t, x, v=speed))
         if i % 10 == 0:
             rec.feed(topics.CROP_ROW_STATE, _rows(t - row_lag))
             if bad_scans:

@@ -10,8 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agrinav.fusion.camera import CameraParams, GroundCamera
-from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Header, Image, ObjectHypothesisWithPose,
-                          Odometry, quaternion_from_yaw, topics)
+from agrinav.msgs import Header, Image, Odometry, quaternion_from_yaw, topics
 from agrinav.config import ConfigError
 from agrinav.nodes.spray import LOCALIZATION_INVALID, PERCEPTION_STALE, REVERSING, SprayNode, SprayNodeParams
 from agrinav.nodes.weed_detection import WeedDetectionNode
@@ -21,6 +20,7 @@ from agrinav.spray.boom import BoomParams, nozzle_footprints, nozzle_offsets
 from agrinav.spray.discrimination import (NO_WEED, SPRAY, UNOBSERVED, VETO, DiscriminationParams, GroundDetections,
                                           rice_veto, sort_boxes, spray_command)
 from agrinav.spray.ground_map import GroundMap, GroundMapParams
+from messages import ground_detections, local_pose
 
 R = geometry.rectangles
 
@@ -225,25 +225,12 @@ BOOM = BoomParams(nozzle_count=8, nozzle_spacing_m=0.1, x_m=0.0, footprint_lengt
                   rate_hz=20)
 
 
-def _pose(t, x, y=0.0, yaw=0.0, v=0.5, w=0.0, frame="odom"):
-    msg = Odometry(header=Header(t, frame))
-    msg.pose.pose.position.x = x
-    msg.pose.pose.position.y = y
-    msg.pose.pose.orientation = quaternion_from_yaw(yaw)
-    msg.twist.twist.linear.x = v
-    msg.twist.twist.angular.z = w
-    return msg
+_pose = local_pose
 
 
 def _dets(t, items):
     """items: (x, y) ground point in base_link at time t -> a 6 px box around its pixel, label, score."""
-    cam = GroundCamera(CAM)
-    out = Detection2DArray(header=Header(t, "camera"))
-    for (x, y), label, score in items:
-        u, v = cam.ground_to_pixel(np.array([[x, y]]))[0]
-        out.detections.append(Detection2D(bbox=BoundingBox2D.from_xyxy(u - 3, v - 3, u + 3, v + 3),
-                                          results=[ObjectHypothesisWithPose(str(label), score)]))
-    return out
+    return ground_detections(t, CAM, items)
 
 
 def _drive(node_params, frames, t_end=2.0, speed=0.5, pose_ok=lambda t: True):

@@ -76,12 +76,14 @@ class LidarEvidenceParams:
 
 @dataclass
 class ScanEvidence:
-    """One scan in the odom frame: LiDAR origin (2,), beam headings (B,) and free ranges (B,), the corridor's
-    row lines as (normal (2,), distance) pairs, and the candidate returns (M, 2)."""
+    """One scan in the odom frame: LiDAR origin (2,), the first beam's heading and the increment (beam i
+    points at ``heading0 + i * increment``), free ranges (B,), the corridor's row lines as (normal (2,),
+    distance) pairs, and the candidate returns (M, 2)."""
 
     stamp: float
     origin: np.ndarray
-    headings: np.ndarray
+    heading0: float
+    increment: float
     free: np.ndarray
     left: tuple[np.ndarray, float]
     right: tuple[np.ndarray, float]
@@ -152,7 +154,7 @@ def scan_evidence(stamp: float, ranges, angle_min: float, angle_increment: float
     near = hit & (np.where(hit, r, np.inf) <= params.max_range_m)
     pts = np.stack([ox + r[near] * np.cos(headings[near]), oy + r[near] * np.sin(headings[near])], axis=1)
     cand = pts[in_corridor(pts, left, right, params.row_clearance_m)]
-    return ScanEvidence(stamp, np.array([ox, oy]), headings, free, left, right, cand)
+    return ScanEvidence(stamp, np.array([ox, oy]), yaw + angle_min, angle_increment, free, left, right, cand)
 
 
 def _points_in(quads: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -190,10 +192,9 @@ def weed_evidence(footprints: np.ndarray, scans: list[ScanEvidence], params: Lid
         d = centre - sc.origin
         dist = np.hypot(d[:, 0], d[:, 1])
         bearing = np.arctan2(d[:, 1], d[:, 0])
-        # the beam nearest in heading to each centre (headings increase by one increment per beam, > 0)
-        n = len(sc.headings)
-        inc = (sc.headings[-1] - sc.headings[0]) / (n - 1)
-        rel = np.mod(bearing - sc.headings[0] + 0.5 * inc, 2 * math.pi) - 0.5 * inc
+        # the beam nearest in heading to each centre (increment > 0: scan_problem)
+        n, inc = len(sc.free), sc.increment
+        rel = np.mod(bearing - sc.heading0 + 0.5 * inc, 2 * math.pi) - 0.5 * inc
         rel = np.where(np.isfinite(rel), rel, -1.0)  # an unplaceable footprint: no beam
         k = np.rint(rel / inc).astype(np.int64)
         if inc * n >= 2 * math.pi - 1e-9:  # a full turn: the last beam's neighbour is the first

@@ -71,15 +71,21 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
+def _difficult(g: dict) -> np.ndarray:
+    """A ground-truth entry's difficult flags (all False when it has none)."""
+    n = len(np.asarray(g["labels"]).reshape(-1))
+    return np.asarray(g.get("difficult", np.zeros(n, bool)), bool).reshape(-1)
+
+
 def _greedy_match(gt_boxes, pred_boxes, pred_scores, iou_thr: float,
-                  gt_difficult=None) -> tuple[np.ndarray, int] | tuple[np.ndarray, np.ndarray, int]:
-    """True-positive flags of predictions (in descending score order) and the GT count, for one image+class.
+                  gt_difficult=None) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """(tp, ignored, n_gt, order) of one image+class: ``order`` sorts the predictions by descending score,
+    ``tp`` / ``ignored`` flag them in that order, ``n_gt`` counts the ground truth that is not difficult.
 
     Each prediction, best score first, takes the not yet taken ground-truth box it overlaps most if that
     IoU is >= ``iou_thr`` (a true positive), else it is a false positive. With ``gt_difficult`` (Pascal
     VOC's flag) only the other boxes can be taken and are counted; a prediction that takes none but
-    overlaps a difficult box at >= ``iou_thr`` is ignored (neither true nor false positive), and the
-    return value is (tp, ignored, count of non-difficult boxes).
+    overlaps a difficult box at >= ``iou_thr`` is ignored (neither true nor false positive).
     """
     order = np.argsort(-np.asarray(pred_scores), kind="stable")
     tp = np.zeros(len(order), dtype=bool)
@@ -98,7 +104,7 @@ def _greedy_match(gt_boxes, pred_boxes, pred_scores, iou_thr: float,
                 tp[i] = True
             elif hard.any() and iou[i][hard].max() >= iou_thr:
                 ignored[i] = True
-    return (tp, n_gt) if gt_difficult is None else (tp, ignored, n_gt)
+    return tp, ignored, n_gt, order
 
 
 def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
@@ -123,7 +129,7 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
     for g in gts:
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)[gl == label]
-        gd = np.asarray(g.get("difficult", np.zeros(len(gl), bool)), bool).reshape(-1)[gl == label]
+        gd = _difficult(g)[gl == label]
         p = pmap.get(g["image_id"])
         if p is not None and len(p["labels"]):
             pl = np.asarray(p["labels"]).reshape(-1)
@@ -131,10 +137,10 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
             ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)[pl == label]
         else:
             pb, ps = np.zeros((0, 4)), np.zeros(0)
-        tp, ign, ng = _greedy_match(gb, pb, ps, iou_thr, gt_difficult=gd)
+        tp, ign, ng, order = _greedy_match(gb, pb, ps, iou_thr, gt_difficult=gd)
         n_gt += ng
         flags.append(tp[~ign])
-        scores.append(ps[np.argsort(-ps, kind="stable")][~ign])  # _greedy_match's order
+        scores.append(ps[order][~ign])
     flags = np.concatenate(flags) if flags else np.zeros(0, bool)
     scores = np.concatenate(scores) if scores else np.zeros(0)
     order = np.argsort(-scores, kind="stable")
@@ -159,8 +165,7 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
         images.append({"id": i + 1, "width": int(g["width"]), "height": int(g["height"]),
                        "file_name": str(g["image_id"])})
         labels = np.asarray(g["labels"]).reshape(-1)
-        hard = np.asarray(g.get("difficult", np.zeros(len(labels), bool)), bool).reshape(-1)
-        for b, lab, d in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), labels, hard):
+        for b, lab, d in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), labels, _difficult(g)):
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
             # a difficult box is a COCO crowd region: not counted, detections on it ignored
             anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": int(lab),
@@ -232,7 +237,7 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THR
         hit_any += int((iou.max(axis=1) >= 0.25).sum())
         hit_same += int((np.where(same, iou, 0.0).max(axis=1) >= 0.25).sum())
         for lab in np.unique(pl):
-            tp, _ = _greedy_match(gb[gl == lab], pb[pl == lab], ps[pl == lab], 0.5)
+            tp = _greedy_match(gb[gl == lab], pb[pl == lab], ps[pl == lab], 0.5)[0]
             tp50 += int(tp.sum())
     return {"num_pred": n, "fraction_pred_iou25": hit_same / n if n else None,
             "fraction_pred_iou25_any_class": hit_any / n if n else None,
@@ -263,9 +268,7 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
             "AP25": _ap(prec[t25, :, k]) if n_gt else None,
             "AP50_voc": voc_ap(rec, pr) if n_gt else None,
             "num_gt": int(n_gt),
-            "num_difficult": int(sum(int((np.asarray(g["labels"]).reshape(-1) == c)[
-                np.asarray(g.get("difficult", np.zeros(len(g["labels"]), bool)), bool).reshape(-1)].sum())
-                for g in gts)),
+            "num_difficult": sum(int((np.asarray(g["labels"]).reshape(-1)[_difficult(g)] == c).sum()) for g in gts),
             "num_pred": int(n_pred),
         }
     out = {
