@@ -155,6 +155,22 @@ def test_postprocess_per_class_thresholds_and_nms():
     assert d["scores"].tolist() == pytest.approx([0.95, 0.9])
 
 
+def test_postprocess_keeps_the_low_score_tail_of_a_crowded_image():
+    # 2,500 separate weak candidates (a dense frame at an evaluation threshold): the default pre-NMS
+    # budget keeps them all, as torchvision's 1,000 per level over three levels would
+    n = 2500
+    x = torch.arange(n, dtype=torch.float32)[:, None] * 30.0
+    anchors = torch.cat([x, torch.zeros(n, 1), x + 20, torch.full((n, 1), 20.0)], dim=1)
+    logits = torch.full((1, n, 2), -20.0)
+    logits[0, :, 0] = torch.logit(torch.linspace(0.9, 0.02, n))
+    d = postprocess_detections(logits, torch.zeros(1, n, 4), anchors, (32, 30 * n), BoxCoder(),
+                               score_thresholds=0.01, max_detections=n)[0]
+    assert len(d["scores"]) == n
+    d = postprocess_detections(logits, torch.zeros(1, n, 4), anchors, (32, 30 * n), BoxCoder(),
+                               score_thresholds=0.01, max_detections=n, pre_nms_top_k=1000)[0]
+    assert len(d["scores"]) == 1000 and float(d["scores"].min()) > 0.5
+
+
 def test_overfit_one_image_lightweight_ds():
     torch.manual_seed(0)
     m = build_model("lightweight_ds", input_size=128)

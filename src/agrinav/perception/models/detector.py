@@ -26,7 +26,7 @@ from .anchors import OCTAVE_SCALES, AnchorGenerator, params_from_kwargs
 from .box_coder import BoxCoder, BoxCoderParams
 from .losses import DenseLossParams, dense_detection_loss
 from .matcher import Matcher, MatcherParams
-from .postprocess import postprocess_detections
+from .postprocess import DEFAULT_PRE_NMS_TOP_K, postprocess_detections
 
 
 @dataclass
@@ -120,10 +120,10 @@ class Detector(nn.Module):
         self.config: dict = {}
 
     def postprocess(self, outputs: dict, score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
-                    max_detections: int = 100, pre_nms_top_k: int = 1000) -> list[dict]:
-        """Per-image detections {"boxes", "scores", "labels"} (see :mod:`.postprocess`)."""
-        if score_thresholds is None:
-            score_thresholds = {1: 0.25, 2: 0.15}
+                    max_detections: int = 100,
+                    pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K) -> list[dict]:
+        """Per-image detections {"boxes", "scores", "labels"} (see :mod:`.postprocess`); ``score_thresholds``
+        None means the deployment thresholds (rice 0.25, weed 0.15)."""
         return postprocess_detections(outputs["cls_logits"], outputs["bbox_regression"], outputs["anchors"],
                                       outputs["image_size"], self.box_coder, score_thresholds, nms_iou,
                                       max_detections, pre_nms_top_k)

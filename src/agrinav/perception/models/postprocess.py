@@ -5,7 +5,10 @@ Per image, with class-column logits :math:`x` [N, C] and deltas [N, 4]:
 1. :math:`s_{nc} = \\sigma(x_{nc})` (scores in [0, 1]); column c is label c + 1 (1 = rice, 2 = weed).
 2. keep (anchor, class) pairs with :math:`s_{nc} > \\tau_{c+1}` (:math:`\\tau_{rice} = 0.25`,
    :math:`\\tau_{weed} = 0.15`); an anchor may survive for both classes.
-3. keep the ``pre_nms_top_k`` highest-scoring pairs (bounds the cost of an untrained model),
+3. keep the ``pre_nms_top_k`` (3,000) highest-scoring pairs: this bounds the cost of an untrained
+   model. torchvision's RetinaNet keeps 1,000 per FPN level, and our models have three levels. A
+   cap of 1,000 over all levels cut the low-score tail of dense rice rows: AP50 on
+   ``synthetic:999:200`` was 0.726 with 1,000 and 0.743 with 2,000, 4,000 or no cap (docs/MODELS.md).
 4. decode their boxes (:class:`BoxCoder`), clip to the image (``torchvision.ops.clip_boxes_to_image``)
    and drop boxes narrower or shorter than ``min_box_size`` px,
 5. class-wise NMS at IoU 0.45 (``torchvision.ops.batched_nms``), then the ``max_detections`` best.
@@ -29,6 +32,7 @@ from .box_coder import BoxCoder
 log = logging.getLogger("agrinav.perception.models.postprocess")
 
 DEFAULT_SCORE_THRESHOLDS = {1: 0.25, 2: 0.15}
+DEFAULT_PRE_NMS_TOP_K = 3000
 
 
 @dataclass
@@ -38,7 +42,7 @@ class PostprocessParams:
     score_thresholds: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_SCORE_THRESHOLDS))  # 1; per label
     nms_iou: float = 0.45  # IoU; class-wise NMS overlap threshold
     max_detections: int = 100  # count; detections kept per image after NMS
-    pre_nms_top_k: int = 1000  # count; best (anchor, class) pairs kept before NMS
+    pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K  # count; best (anchor, class) pairs kept before NMS
     min_box_size: float = 1e-2  # px; decoded boxes thinner than this are dropped
 
     def validate(self) -> None:
@@ -70,7 +74,7 @@ def _thresholds(score_thresholds: dict | float | None, num_classes: int, device)
 def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors: Tensor,
                            image_size: tuple[int, int], box_coder: BoxCoder,
                            score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
-                           max_detections: int = 100, pre_nms_top_k: int = 1000,
+                           max_detections: int = 100, pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K,
                            min_box_size: float = 1e-2) -> list[dict]:
     """Detections per image from raw head outputs ``cls_logits`` [B, N, C], ``bbox_regression`` [B, N, 4].
 
