@@ -449,6 +449,40 @@ def test_weed_detection_node_publishes_nothing_for_suspect_output(out):
     assert topics.DETECTIONS not in rec.published and sum(node.rejected.values()) == 1
 
 
+def test_weed_detection_node_runs_every_candidate_through_nms():
+    # frame 4 of synthetic:999 has about 4,800 (anchor, class) pairs above the node's thresholds, more than
+    # the detector's default pre-NMS budget (3,000): a capped run would drop low-score rice unseen
+    import torch
+
+    from agrinav.nodes.weed_detection import WeedDetectionParams
+    from agrinav.perception.data import open_dataset
+    from agrinav.perception.detect import load_detector, preprocess
+    from agrinav.perception.models import BUNDLED_PATH
+    from agrinav.perception.models.postprocess import DEFAULT_PRE_NMS_TOP_K
+
+    if not BUNDLED_PATH.is_file():
+        pytest.skip(f"no bundled weights at {BUNDLED_PATH}")
+    img = open_dataset("synthetic:999:5").load_image(4)
+    params = WeedDetectionParams()
+    node = WeedDetectionNode.from_params(params)
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.CAMERA_IMAGE, Image(header=Header(1.0, "camera"), height=img.shape[0], width=img.shape[1],
+                                        data=img))
+    (pub,) = rec.published[topics.DETECTIONS]
+    det = load_detector("bundled")
+    x = torch.from_numpy(preprocess(img, det.input_size))[None]
+    outs = det.raw_outputs(x)
+    thr = {1: params.rice_threshold, 2: params.weed_threshold}
+    pairs = int((torch.sigmoid(outs["cls_logits"][0]) > torch.tensor([thr[1], thr[2]])).sum())
+    capped = det.model.postprocess(outs, score_thresholds=thr, max_detections=params.max_detections)[0]
+    every = det.model.postprocess(outs, score_thresholds=thr, max_detections=params.max_detections,
+                                  pre_nms_top_k=None)[0]
+    assert pairs > DEFAULT_PRE_NMS_TOP_K  # the frame is denser than the default budget
+    assert len(pub.detections) == len(every["scores"]) > len(capped["scores"])
+    assert sum(d.results[0].class_id == "1" for d in pub.detections) == int((every["labels"] == 1).sum())
+
+
 def test_local_odometry_is_continuous_while_gnss_corrects_the_map_pose():
     from agrinav.geo import LocalFrame
     from agrinav.msgs import Imu, NavSatFix

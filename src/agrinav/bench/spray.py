@@ -80,6 +80,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
                 max_range_m: float = 3.0, progress: bool = True) -> dict:
     from tqdm import tqdm
 
+    from agrinav.nodes.weed_detection import WeedDetectionParams
     from agrinav.perception.detect import load_detector
     from agrinav.perception.evaluate import box_iou
     from agrinav.perception.train import open_checked
@@ -88,6 +89,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
 
     ds, _ = open_checked(dataset, False, preflight=False, role="eval")
     det = load_detector(model)
+    cap = WeedDetectionParams().max_detections
     configs = list(itertools.product(RICE_THRESHOLDS, WEED_GATES, MARGINS))
     accs = {c: {} for c in configs}
     oracle = {m: {} for m in MARGINS}
@@ -107,7 +109,12 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         frames += 1
         gt_fp = cam.box_footprints(np.asarray(s.boxes, np.float64))
         gt_labels = np.asarray(s.labels, np.int64)
-        pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)}, max_detections=1000)
+        # as the weed_detection node runs it: every candidate through NMS, and no output at its cap
+        pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)},
+                           max_detections=cap, all_candidates=True)
+        if len(pred["scores"]) >= cap:
+            raise RuntimeError(f"frame {i}: {len(pred['scores'])} detections reach the node's cap {cap}; "
+                               "the node would refuse it, raise detection.max_detections")
         p_fp = cam.box_footprints(pred["boxes"])
         rmask = pred["labels"] == 1  # every rice box the veto sees (>= the lowest rice threshold)
         wmask = pred["labels"] == 2

@@ -10,7 +10,7 @@ recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: bundled   # the stage-2 output: the bundled weights
+  init: runs/bundled_ft/model.pt   # the stage-2 output (train_bundled_ft.yaml)
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

@@ -1,14 +1,17 @@
-# A fourth stage for the bundled detector: a warm restart of the second stage (the bundled weights) on
-# 12,000 synthetic images no earlier stage saw (seeds 3-6), every box learnt as in stage 2
-# (difficult boxes not ignored), lr 4e-4 as in stage 2, run as
+# Fourth and last stage of the bundled detector (src/agrinav/weights/bundled.pt; docs/MODEL_CARD.md): a
+# warm restart of the second stage (train_bundled_ft.yaml -> runs/bundled_ft) on 12,000 synthetic images
+# no earlier stage saw (seeds 3-6), every box learnt as in stage 2 (difficult boxes not ignored),
+# lr 4e-4 as in stage 2, run as
 #   agrinav train --config src/agrinav/configs/train_bundled_ft4.yaml --out runs/bundled_ft4
-# Why: stage 2's gain came with fresh images; stage 3 changed two things at once (fresh images and
-# ignored difficult boxes) and lost. This run keeps stage 2's loss and only brings new images.
+# then copy runs/bundled_ft4/model.pt to src/agrinav/weights/bundled.pt.
+# Why: stage 2's gain came with fresh images; stage 3 (train_bundled_ft3.yaml) changed two things at
+# once (fresh images and ignored difficult boxes) and lost. This run keeps stage 2's loss and only
+# brings new images. 5 epochs, about 95 min on the 2-core dev machine.
 recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: bundled   # the stage-2 output: the bundled weights
+  init: runs/bundled_ft/model.pt   # the stage-2 output (the bundled weights before this stage)
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

@@ -32,7 +32,7 @@ class WeedDetectionParams:
     model: str = "bundled"  # "bundled", a .pt weights / checkpoint path, an .onnx file; "oracle" (simulation: true boxes)
     rice_threshold: float = 0.05  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
     weed_threshold: float = 0.15  # weed boxes at or above this are published (spec tau_weed 0.15)
-    max_detections: int = 300  # per image, after NMS
+    max_detections: int = 1000  # per image, after NMS; an output that reaches it is refused (no spray)
 
     def validate(self) -> None:
         check(0.0 <= self.rice_threshold <= 0.25, "rice_threshold",
@@ -90,7 +90,10 @@ class WeedDetectionNode(Node):
         p.validate()
         det = load_detector(p.model)
         thr = {1: p.rice_threshold, 2: p.weed_threshold}
-        return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections),
+        # every candidate above its threshold goes through NMS (no pre-NMS cap that would drop low-score
+        # rice unseen); the node refuses an output that reaches its own cap, max_detections, after NMS
+        return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections,
+                                             all_candidates=True),
                    max_detections=p.max_detections, threshold=min(thr.values()))
 
     def _reject(self, why: str, t) -> None:

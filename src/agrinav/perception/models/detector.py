@@ -121,7 +121,7 @@ class Detector(nn.Module):
 
     def postprocess(self, outputs: dict, score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
                     max_detections: int = 100,
-                    pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K) -> list[dict]:
+                    pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K) -> list[dict]:
         """Per-image detections {"boxes", "scores", "labels"} (see :mod:`.postprocess`); ``score_thresholds``
         None means the deployment thresholds (rice 0.25, weed 0.15)."""
         return postprocess_detections(outputs["cls_logits"], outputs["bbox_regression"], outputs["anchors"],

@@ -74,11 +74,12 @@ def _thresholds(score_thresholds: dict | float | None, num_classes: int, device)
 def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors: Tensor,
                            image_size: tuple[int, int], box_coder: BoxCoder,
                            score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
-                           max_detections: int = 100, pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K,
+                           max_detections: int = 100, pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K,
                            min_box_size: float = 1e-2) -> list[dict]:
     """Detections per image from raw head outputs ``cls_logits`` [B, N, C], ``bbox_regression`` [B, N, 4].
 
-    ``anchors`` [N, 4] in input pixels, ``image_size`` (H, W) of the network input.
+    ``anchors`` [N, 4] in input pixels, ``image_size`` (H, W) of the network input; ``pre_nms_top_k``
+    None keeps every pair above its threshold (what the spraying path's rice veto needs).
     """
     B, N, C = cls_logits.shape
     taus = _thresholds(score_thresholds, C, cls_logits.device)
@@ -88,7 +89,7 @@ def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors:
         keep = scores > taus[None, :]
         idx = torch.nonzero(keep, as_tuple=False)  # [M, 2] (anchor, column)
         s = scores[idx[:, 0], idx[:, 1]]
-        if s.numel() > pre_nms_top_k:
+        if pre_nms_top_k is not None and s.numel() > pre_nms_top_k:
             s, order = s.topk(pre_nms_top_k)
             idx = idx[order]
         a_idx, cols = idx[:, 0], idx[:, 1]
