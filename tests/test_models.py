@@ -166,9 +166,20 @@ def test_postprocess_keeps_the_low_score_tail_of_a_crowded_image():
     d = postprocess_detections(logits, torch.zeros(1, n, 4), anchors, (32, 30 * n), BoxCoder(),
                                score_thresholds=0.01, max_detections=n)[0]
     assert len(d["scores"]) == n
+    assert d["num_candidates"] == n
     d = postprocess_detections(logits, torch.zeros(1, n, 4), anchors, (32, 30 * n), BoxCoder(),
                                score_thresholds=0.01, max_detections=n, pre_nms_top_k=1000)[0]
     assert len(d["scores"]) == 1000 and float(d["scores"].min()) > 0.5
+    assert d["num_candidates"] == n  # the caller can see that 1,500 were dropped
+    # None: no cap at all, beyond the default budget too
+    m = 4000
+    xm = torch.arange(m, dtype=torch.float32)[:, None] * 30.0
+    am = torch.cat([xm, torch.zeros(m, 1), xm + 20, torch.full((m, 1), 20.0)], dim=1)
+    lm = torch.full((1, m, 2), -20.0)
+    lm[0, :, 1] = torch.logit(torch.linspace(0.9, 0.02, m))
+    d = postprocess_detections(lm, torch.zeros(1, m, 4), am, (32, 30 * m), BoxCoder(), score_thresholds=0.01,
+                               max_detections=m, pre_nms_top_k=None)[0]
+    assert len(d["scores"]) == m and d["labels"].unique().tolist() == [2]
 
 
 def test_overfit_one_image_lightweight_ds():

@@ -439,9 +439,11 @@ def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
     {"boxes": np.zeros((2, 4)), "scores": np.array([0.5]), "labels": np.array([1, 2])},  # lengths differ
     {"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([np.nan])},
     {"boxes": np.zeros((3, 4)), "scores": np.full(3, 0.1), "labels": np.ones(3)},  # reached the cap of 3
+    # more candidates before NMS than the limit of 50: some were dropped unseen
+    {"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([1]), "num_candidates": 51},
 ])
 def test_weed_detection_node_publishes_nothing_for_suspect_output(out):
-    node = WeedDetectionNode(lambda img: out, max_detections=3)
+    node = WeedDetectionNode(lambda img: out, max_detections=3, max_candidates=50)
     rec = Recorder()
     node.attach(rec)
     rec.feed(topics.CAMERA_IMAGE, Image(header=Header(1.0, "camera"), height=16, width=16,
@@ -451,7 +453,8 @@ def test_weed_detection_node_publishes_nothing_for_suspect_output(out):
 
 def test_weed_detection_node_runs_every_candidate_through_nms():
     # frame 4 of synthetic:999 has about 4,800 (anchor, class) pairs above the node's thresholds, more than
-    # the detector's default pre-NMS budget (3,000): a capped run would drop low-score rice unseen
+    # the detector's default pre-NMS budget (3,000), fewer than the node's limit: a capped run would drop
+    # low-score rice unseen
     import torch
 
     from agrinav.nodes.weed_detection import WeedDetectionParams
@@ -478,9 +481,17 @@ def test_weed_detection_node_runs_every_candidate_through_nms():
     capped = det.model.postprocess(outs, score_thresholds=thr, max_detections=params.max_detections)[0]
     every = det.model.postprocess(outs, score_thresholds=thr, max_detections=params.max_detections,
                                   pre_nms_top_k=None)[0]
-    assert pairs > DEFAULT_PRE_NMS_TOP_K  # the frame is denser than the default budget
+    assert every["num_candidates"] == capped["num_candidates"] == pairs
+    assert DEFAULT_PRE_NMS_TOP_K < pairs <= params.max_candidates, "frame 4 no longer denser than the default budget"
     assert len(pub.detections) == len(every["scores"]) > len(capped["scores"])
     assert sum(d.results[0].class_id == "1" for d in pub.detections) == int((every["labels"] == 1).sum())
+    # the same frame with a limit below its candidate count is refused, not published capped
+    small = WeedDetectionNode.from_params(WeedDetectionParams(max_candidates=pairs - 1))
+    rec2 = Recorder()
+    small.attach(rec2)
+    rec2.feed(topics.CAMERA_IMAGE, Image(header=Header(1.0, "camera"), height=img.shape[0], width=img.shape[1],
+                                         data=img))
+    assert topics.DETECTIONS not in rec2.published and small.rejected == {"candidate limit reached": 1}
 
 
 def test_local_odometry_is_continuous_while_gnss_corrects_the_map_pose():

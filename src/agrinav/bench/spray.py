@@ -89,7 +89,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
 
     ds, _ = open_checked(dataset, False, preflight=False, role="eval")
     det = load_detector(model)
-    cap = WeedDetectionParams().max_detections
+    node = WeedDetectionParams()
     configs = list(itertools.product(RICE_THRESHOLDS, WEED_GATES, MARGINS))
     accs = {c: {} for c in configs}
     oracle = {m: {} for m in MARGINS}
@@ -109,12 +109,12 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         frames += 1
         gt_fp = cam.box_footprints(np.asarray(s.boxes, np.float64))
         gt_labels = np.asarray(s.labels, np.int64)
-        # as the weed_detection node runs it: every candidate through NMS, and no output at its cap
+        # as the weed_detection node runs it: up to its candidate limit through NMS, and no frame past its limits
         pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)},
-                           max_detections=cap, all_candidates=True)
-        if len(pred["scores"]) >= cap:
-            raise RuntimeError(f"frame {i}: {len(pred['scores'])} detections reach the node's cap {cap}; "
-                               "the node would refuse it, raise detection.max_detections")
+                           max_detections=node.max_detections, candidate_limit=node.max_candidates)
+        if len(pred["scores"]) >= node.max_detections or pred["num_candidates"] > node.max_candidates:
+            raise RuntimeError(f"frame {i}: {len(pred['scores'])} detections from {pred['num_candidates']} "
+                               "candidates reach the weed_detection node's limits, which would refuse it")
         p_fp = cam.box_footprints(pred["boxes"])
         rmask = pred["labels"] == 1  # every rice box the veto sees (>= the lowest rice threshold)
         wmask = pred["labels"] == 2

@@ -33,12 +33,14 @@ class WeedDetectionParams:
     rice_threshold: float = 0.05  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
     weed_threshold: float = 0.15  # weed boxes at or above this are published (spec tau_weed 0.15)
     max_detections: int = 1000  # per image, after NMS; an output that reaches it is refused (no spray)
+    max_candidates: int = 20000  # (anchor, class) pairs above the thresholds before NMS; more: refused (no spray)
 
     def validate(self) -> None:
         check(0.0 <= self.rice_threshold <= 0.25, "rice_threshold",
               "must be in [0, 0.25]: the rice veto may see more rice than the spec's tau_rice, never less")
         check(0.0 <= self.weed_threshold <= 1.0, "weed_threshold", "must be in [0, 1]")
         check(self.max_detections >= 1, "max_detections", "must be >= 1")
+        check(self.max_candidates >= 1, "max_candidates", "must be >= 1")
 
 
 def image_problem(msg: Image) -> str | None:
@@ -69,10 +71,12 @@ CLASS_NAMES = {1: "rice", 2: "weed"}  # the spec's label encoding
 class WeedDetectionNode(Node):
     """``threshold``: the lowest score the detector publishes (announced in ``/weeddet/label_info``)."""
 
-    def __init__(self, predict: Predict, max_detections: int | None = None, threshold: float = 0.0):
+    def __init__(self, predict: Predict, max_detections: int | None = None, threshold: float = 0.0,
+                 max_candidates: int | None = None):
         super().__init__("weed_detection")
         self.predict = predict
         self.max_detections = max_detections  # the detector's cap; an output that reaches it is not published
+        self.max_candidates = max_candidates  # the pre-NMS limit; an output with more candidates is not published
         self.threshold = float(threshold)
         self.label_info_sent = False
         self.pub = self.create_publisher(Detection2DArray, topics.DETECTIONS)
@@ -90,11 +94,11 @@ class WeedDetectionNode(Node):
         p.validate()
         det = load_detector(p.model)
         thr = {1: p.rice_threshold, 2: p.weed_threshold}
-        # every candidate above its threshold goes through NMS (no pre-NMS cap that would drop low-score
-        # rice unseen); the node refuses an output that reaches its own cap, max_detections, after NMS
+        # up to max_candidates pairs go through NMS, and a frame with more is refused (a capped frame would
+        # drop low-score rice unseen); so is one that reaches max_detections after NMS
         return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections,
-                                             all_candidates=True),
-                   max_detections=p.max_detections, threshold=min(thr.values()))
+                                             candidate_limit=p.max_candidates),
+                   max_detections=p.max_detections, threshold=min(thr.values()), max_candidates=p.max_candidates)
 
     def _reject(self, why: str, t) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
@@ -118,6 +122,8 @@ class WeedDetectionNode(Node):
             return self._reject("detector output arrays differ in length", msg.header.stamp)
         if not (np.isfinite(boxes).all() and np.isfinite(scores).all() and np.isfinite(labels).all()):
             return self._reject("non-finite detector output", msg.header.stamp)
+        if self.max_candidates is not None and int(det.get("num_candidates", 0)) > self.max_candidates:
+            return self._reject("candidate limit reached", msg.header.stamp)
         if self.max_detections is not None and len(scores) >= self.max_detections:
             # the cap drops the lowest scores first - low-score rice the veto must see: no output, no spray
             return self._reject("detection cap reached", msg.header.stamp)

@@ -93,11 +93,12 @@ class LoadedDetector:
         return {k: torch.from_numpy(np.asarray(v)) for k, v in zip(self.output_names, res)}
 
     def batch_predictor(self, score_threshold: float | dict | None = None, max_detections: int = 100,
-                        nms_iou: float = 0.45, all_candidates: bool = False):
+                        nms_iou: float = 0.45, candidate_limit: int | None = None):
         """Callable images -> postprocessed detections (input pixels); ``score_threshold``: one value for
         both classes, a {label: threshold} dict, or None for the deployment thresholds (rice 0.25, weed 0.15);
-        ``all_candidates``: no cap on the candidates before NMS (the model's ``pre_nms_top_k``), so that no
-        box above its threshold is dropped unseen (the spraying path's rice veto)."""
+        ``candidate_limit``: keep up to this many candidates before NMS instead of the model's default
+        ``pre_nms_top_k``. Each result's ``num_candidates`` says how many there were: above the limit, some
+        were dropped unseen, and the spraying path refuses the frame (its rice veto must see every box)."""
         if isinstance(score_threshold, dict):
             thr = {int(k): float(v) for k, v in score_threshold.items()}
         elif score_threshold is not None:
@@ -113,7 +114,7 @@ class LoadedDetector:
                 if self.session is not None:
                     for k, v in self._static_outputs(images).items():
                         outs.setdefault(k, v)
-                cap = {"pre_nms_top_k": None} if all_candidates else {}
+                cap = {} if candidate_limit is None else {"pre_nms_top_k": int(candidate_limit)}
                 return self.model.postprocess(outs, score_thresholds=thr, nms_iou=nms_iou,
                                               max_detections=max_detections, **cap)
 
@@ -132,20 +133,21 @@ class LoadedDetector:
         return cache[key]
 
     def predict(self, image: np.ndarray, score_threshold: float | dict | None = None,
-                max_detections: int = 100, all_candidates: bool = False) -> dict:
-        """Detections of one HxWx3 uint8 RGB image in its own pixels (numpy arrays); ``all_candidates`` as
-        in :meth:`batch_predictor`."""
+                max_detections: int = 100, candidate_limit: int | None = None) -> dict:
+        """Detections of one HxWx3 uint8 RGB image in its own pixels (numpy arrays, plus the int
+        ``num_candidates``); ``candidate_limit`` as in :meth:`batch_predictor`."""
         import torch
 
         h, w = image.shape[:2]
         x = torch.from_numpy(preprocess(image, self.input_size))[None]
-        d = self.batch_predictor(score_threshold, max_detections, all_candidates=all_candidates)(x)[0]
+        d = self.batch_predictor(score_threshold, max_detections, candidate_limit=candidate_limit)(x)[0]
         sh, sw = x.shape[-2:]
         b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([w / sw, h / sh, w / sw, h / sh])
         b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
         b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
         return {"boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
-                "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)}
+                "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1),
+                "num_candidates": int(d["num_candidates"])}
 
 
 def _size(v):

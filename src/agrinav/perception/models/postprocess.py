@@ -5,15 +5,18 @@ Per image, with class-column logits :math:`x` [N, C] and deltas [N, 4]:
 1. :math:`s_{nc} = \\sigma(x_{nc})` (scores in [0, 1]); column c is label c + 1 (1 = rice, 2 = weed).
 2. keep (anchor, class) pairs with :math:`s_{nc} > \\tau_{c+1}` (:math:`\\tau_{rice} = 0.25`,
    :math:`\\tau_{weed} = 0.15`); an anchor may survive for both classes.
-3. keep the ``pre_nms_top_k`` (3,000) highest-scoring pairs: this bounds the cost of an untrained
-   model. torchvision's RetinaNet keeps 1,000 per FPN level, and our models have three levels. A
-   cap of 1,000 over all levels cut the low-score tail of dense rice rows: AP50 on
-   ``synthetic:999:200`` was 0.726 with 1,000 and 0.743 with 2,000, 4,000 or no cap (docs/MODELS.md).
+3. keep the ``pre_nms_top_k`` (3,000; None: all) highest-scoring pairs: this bounds the cost of
+   NMS, e.g. for an untrained model. torchvision's RetinaNet keeps 1,000 per FPN level, and our models
+   have three levels. A cap of 1,000 over all levels cut the low-score tail of dense rice rows: AP50
+   of the stage-2 model on ``synthetic:999:200`` was 0.726 with 1,000 and 0.743 with 2,000, 4,000 or
+   no cap (docs/MODELS.md).
 4. decode their boxes (:class:`BoxCoder`), clip to the image (``torchvision.ops.clip_boxes_to_image``)
    and drop boxes narrower or shorter than ``min_box_size`` px,
 5. class-wise NMS at IoU 0.45 (``torchvision.ops.batched_nms``), then the ``max_detections`` best.
 
-Returns {"boxes": [D, 4] xyxy input px, "scores": [D], "labels": [D] int64} per image, sorted by score.
+Returns {"boxes": [D, 4] xyxy input px, "scores": [D], "labels": [D] int64, "num_candidates": int}
+per image, sorted by score; ``num_candidates`` counts the pairs of step 2, before the cap of step 3, so
+a caller can tell whether the cap dropped any.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ class PostprocessParams:
     score_thresholds: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_SCORE_THRESHOLDS))  # 1; per label
     nms_iou: float = 0.45  # IoU; class-wise NMS overlap threshold
     max_detections: int = 100  # count; detections kept per image after NMS
-    pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K  # count; best (anchor, class) pairs kept before NMS
+    pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K  # count; best (anchor, class) pairs kept before NMS (None: all)
     min_box_size: float = 1e-2  # px; decoded boxes thinner than this are dropped
 
     def validate(self) -> None:
@@ -50,7 +53,7 @@ class PostprocessParams:
               "thresholds must be in [0, 1]")
         check(0.0 < self.nms_iou <= 1.0, "nms_iou", "must be in (0, 1]")
         check(self.max_detections > 0, "max_detections", "must be > 0")
-        check(self.pre_nms_top_k > 0, "pre_nms_top_k", "must be > 0")
+        check(self.pre_nms_top_k is None or self.pre_nms_top_k > 0, "pre_nms_top_k", "must be > 0 or None")
         check(self.min_box_size >= 0, "min_box_size", "must be >= 0")
 
 
@@ -89,6 +92,7 @@ def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors:
         keep = scores > taus[None, :]
         idx = torch.nonzero(keep, as_tuple=False)  # [M, 2] (anchor, column)
         s = scores[idx[:, 0], idx[:, 1]]
+        num_candidates = int(s.numel())
         if pre_nms_top_k is not None and s.numel() > pre_nms_top_k:
             s, order = s.topk(pre_nms_top_k)
             idx = idx[order]
@@ -99,5 +103,6 @@ def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors:
             ok = remove_small_boxes(boxes, min_box_size)
             boxes, s, cols = boxes[ok], s[ok], cols[ok]
         kept = batched_nms(boxes, s, cols, nms_iou)[:max_detections]
-        results.append({"boxes": boxes[kept], "scores": s[kept], "labels": (cols[kept] + 1).to(torch.int64)})
+        results.append({"boxes": boxes[kept], "scores": s[kept], "labels": (cols[kept] + 1).to(torch.int64),
+                        "num_candidates": num_candidates})
     return results
