@@ -435,20 +435,25 @@ def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
     assert info.header.stamp == 3.25 and [(c.class_id, c.class_name) for c in info.class_map] == [(1, "rice"), (2, "weed")]
 
 
-@pytest.mark.parametrize("out", [
-    {"boxes": np.zeros((2, 4)), "scores": np.array([0.5]), "labels": np.array([1, 2])},  # lengths differ
-    {"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([np.nan])},
-    {"boxes": np.zeros((3, 4)), "scores": np.full(3, 0.1), "labels": np.ones(3)},  # reached the cap of 3
+@pytest.mark.parametrize("out, why", [
+    ({"boxes": np.zeros((2, 4)), "scores": np.array([0.5]), "labels": np.array([1, 2])},
+     "detector output arrays differ in length"),
+    ({"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([np.nan])}, "non-finite detector output"),
+    ({"boxes": np.zeros((3, 4)), "scores": np.full(3, 0.1), "labels": np.ones(3), "num_candidates": 3},
+     "detection cap reached"),  # reached the cap of 3
     # more candidates before NMS than the limit of 50: some were dropped unseen
-    {"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([1]), "num_candidates": 51},
+    ({"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([1]), "num_candidates": 51},
+     "candidate limit reached"),
+    ({"boxes": np.zeros((1, 4)), "scores": np.array([0.5]), "labels": np.array([1])},
+     "detector output without its candidate count"),
 ])
-def test_weed_detection_node_publishes_nothing_for_suspect_output(out):
+def test_weed_detection_node_publishes_nothing_for_suspect_output(out, why):
     node = WeedDetectionNode(lambda img: out, max_detections=3, max_candidates=50)
     rec = Recorder()
     node.attach(rec)
     rec.feed(topics.CAMERA_IMAGE, Image(header=Header(1.0, "camera"), height=16, width=16,
                                         data=np.zeros((16, 16, 3), np.uint8)))
-    assert topics.DETECTIONS not in rec.published and sum(node.rejected.values()) == 1
+    assert topics.DETECTIONS not in rec.published and node.rejected == {why: 1}
 
 
 def test_weed_detection_node_runs_every_candidate_through_nms():

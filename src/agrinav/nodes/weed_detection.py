@@ -122,8 +122,12 @@ class WeedDetectionNode(Node):
             return self._reject("detector output arrays differ in length", msg.header.stamp)
         if not (np.isfinite(boxes).all() and np.isfinite(scores).all() and np.isfinite(labels).all()):
             return self._reject("non-finite detector output", msg.header.stamp)
-        if self.max_candidates is not None and int(det.get("num_candidates", 0)) > self.max_candidates:
-            return self._reject("candidate limit reached", msg.header.stamp)
+        if self.max_candidates is not None:
+            n = det.get("num_candidates")
+            if n is None:  # cannot tell whether the detector's cap dropped rice
+                return self._reject("detector output without its candidate count", msg.header.stamp)
+            if int(n) > self.max_candidates:
+                return self._reject("candidate limit reached", msg.header.stamp)
         if self.max_detections is not None and len(scores) >= self.max_detections:
             # the cap drops the lowest scores first - low-score rice the veto must see: no output, no spray
             return self._reject("detection cap reached", msg.header.stamp)
