@@ -80,7 +80,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
                 max_range_m: float = 3.0, progress: bool = True) -> dict:
     from tqdm import tqdm
 
-    from agrinav.nodes.weed_detection import WeedDetectionParams
+    from agrinav.nodes.weed_detection import WeedDetectionParams, detection_problem
     from agrinav.perception.detect import load_detector
     from agrinav.perception.evaluate import box_iou
     from agrinav.perception.train import open_checked
@@ -112,9 +112,9 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         # as the weed_detection node runs it: up to its candidate limit through NMS, and no frame past its limits
         pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)},
                            max_detections=node.max_detections, candidate_limit=node.max_candidates)
-        if len(pred["scores"]) >= node.max_detections or pred["num_candidates"] > node.max_candidates:
-            raise RuntimeError(f"frame {i}: {len(pred['scores'])} detections from {pred['num_candidates']} "
-                               "candidates reach the weed_detection node's limits, which would refuse it")
+        why = detection_problem(pred, node.max_detections, node.max_candidates)
+        if why is not None:
+            raise RuntimeError(f"frame {i}: {why}; the weed_detection node would refuse it")
         p_fp = cam.box_footprints(pred["boxes"])
         rmask = pred["labels"] == 1  # every rice box the veto sees (>= the lowest rice threshold)
         wmask = pred["labels"] == 2

@@ -147,11 +147,12 @@ def scan_evidence(stamp: float, ranges, angle_min: float, angle_increment: float
     beam = angle_min + angle_increment * np.arange(len(r))
     with np.errstate(invalid="ignore"):
         hit = np.isfinite(r) & (r >= range_min) & (r <= range_max) & (r > 0)
-    far = min(float(range_max), params.max_range_m)
-    free = np.where(np.isposinf(r), far, np.where(hit, np.minimum(np.where(hit, r, 0.0), params.max_range_m), 0.0))
+        near = hit & (r <= params.max_range_m)
+    free = np.zeros(len(r))
+    free[hit] = np.minimum(r[hit], params.max_range_m)
+    free[np.isposinf(r)] = min(float(range_max), params.max_range_m)
     ox, oy = x + lidar_x_m * math.cos(yaw), y + lidar_x_m * math.sin(yaw)
     headings = yaw + beam
-    near = hit & (np.where(hit, r, np.inf) <= params.max_range_m)
     pts = np.stack([ox + r[near] * np.cos(headings[near]), oy + r[near] * np.sin(headings[near])], axis=1)
     cand = pts[in_corridor(pts, left, right, params.row_clearance_m)]
     return ScanEvidence(stamp, np.array([ox, oy]), yaw + angle_min, angle_increment, free, left, right, cand)

@@ -55,6 +55,29 @@ def image_problem(msg: Image) -> str | None:
     return None
 
 
+def detection_problem(det: dict, max_detections: int | None = None, max_candidates: int | None = None) -> str | None:
+    """Why a detector output must not reach the rice veto, or None. ``max_detections``: the detector's cap
+    after NMS (an output that reaches it may have lost low-score rice); ``max_candidates``: its limit
+    before NMS (an output from more candidates, or one that does not report their count, may have too)."""
+    boxes = np.asarray(det["boxes"], dtype=np.float64).reshape(-1, 4)
+    scores = np.asarray(det["scores"], dtype=np.float64).reshape(-1)
+    labels = np.asarray(det["labels"], dtype=np.float64).reshape(-1)
+    if not (len(boxes) == len(scores) == len(labels)):
+        return "detector output arrays differ in length"
+    if not (np.isfinite(boxes).all() and np.isfinite(scores).all() and np.isfinite(labels).all()):
+        return "non-finite detector output"
+    if max_candidates is not None:
+        n = det.get("num_candidates")
+        if n is None:  # cannot tell whether the detector's cap dropped rice
+            return "detector output without its candidate count"
+        if int(n) > max_candidates:
+            return "candidate limit reached"
+    if max_detections is not None and len(scores) >= max_detections:
+        # the cap drops the lowest scores first - low-score rice the veto must see: no output, no spray
+        return "detection cap reached"
+    return None
+
+
 def to_detection_array(header, det: dict) -> Detection2DArray:
     """Detector output -> Detection2DArray (class ids "1" rice / "2" weed; header = the image's)."""
     out = Detection2DArray(header=header)
@@ -115,20 +138,7 @@ class WeedDetectionNode(Node):
         t0 = time.perf_counter()
         det = self.predict(msg.data)
         self.latency_ms.append((time.perf_counter() - t0) * 1e3)
-        boxes = np.asarray(det["boxes"], dtype=np.float64).reshape(-1, 4)
-        scores = np.asarray(det["scores"], dtype=np.float64).reshape(-1)
-        labels = np.asarray(det["labels"], dtype=np.float64).reshape(-1)
-        if not (len(boxes) == len(scores) == len(labels)):
-            return self._reject("detector output arrays differ in length", msg.header.stamp)
-        if not (np.isfinite(boxes).all() and np.isfinite(scores).all() and np.isfinite(labels).all()):
-            return self._reject("non-finite detector output", msg.header.stamp)
-        if self.max_candidates is not None:
-            n = det.get("num_candidates")
-            if n is None:  # cannot tell whether the detector's cap dropped rice
-                return self._reject("detector output without its candidate count", msg.header.stamp)
-            if int(n) > self.max_candidates:
-                return self._reject("candidate limit reached", msg.header.stamp)
-        if self.max_detections is not None and len(scores) >= self.max_detections:
-            # the cap drops the lowest scores first - low-score rice the veto must see: no output, no spray
-            return self._reject("detection cap reached", msg.header.stamp)
+        why = detection_problem(det, self.max_detections, self.max_candidates)
+        if why is not None:
+            return self._reject(why, msg.header.stamp)
         self.pub.publish(to_detection_array(msg.header, det))
