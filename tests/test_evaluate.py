@@ -152,6 +152,18 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
             == m["per_class"]["rice"]["num_gt"] + m["per_class"]["weed"]["num_gt"] + n_hard)
 
 
+def test_eval_pre_nms_top_k_cuts_candidates(tiny_model, tmp_path):
+    out = tmp_path / "eval"
+    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:2:96", "--out", str(out), "-q",
+                     "--pre-nms-top-k", "5"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["pre_nms_top_k"] == 5
+    assert all(len(p["scores"]) <= 5 for p in json.loads((out / "predictions.json").read_text()))
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:2:96", "--out", str(out),
+                  "--pre-nms-top-k", "0"])
+
+
 def test_eval_bad_model_and_dataset_are_one_line_errors(tiny_model, tmp_path, capsys):
     rc = cli.main(["eval", "--model", str(tmp_path / "nope.pt"), "--dataset", "synthetic:5:2:96",
                    "--out", str(tmp_path / "o")])

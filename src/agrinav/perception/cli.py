@@ -58,6 +58,13 @@ def _guard(cmd: str, fn, args) -> int:
         raise
 
 
+def _positive_int(v: str) -> int:
+    n = int(v)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
 def _setup_logging(verbose: bool = False) -> None:
     """Show the detection commands' INFO lines (epoch summaries, skips): through the root handlers the
     top-level ``agrinav`` CLI installed, or through our own stderr handler when run standalone."""
@@ -97,7 +104,8 @@ def cmd_eval(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
-                 max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box)
+                 max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
+                 pre_nms_top_k=args.pre_nms_top_k)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -195,6 +203,8 @@ def register(subparsers) -> None:
     p.add_argument("--score-threshold", type=float, default=0.01,
                    help="lowest score kept for the PR curve (default 0.01; deployment uses rice 0.25 / weed 0.15)")
     p.add_argument("--max-detections", type=int, default=100, help="detections per image (COCO maxDets)")
+    p.add_argument("--pre-nms-top-k", type=_positive_int, default=None, metavar="N",
+                   help="candidates kept per image before NMS (default: the model's, 3000)")
     p.add_argument("--skip-bad", action="store_true", help="skip bad samples (counted, listed in metrics.json)")
     p.add_argument("--every-box", action="store_true",
                    help="count difficult boxes as ordinary ground truth (default: ignore them, VOC / COCO protocol)")

@@ -438,10 +438,12 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
 
 def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
-             max_detections: int = 100, progress: bool = True, every_box: bool = False) -> dict:
+             max_detections: int = 100, progress: bool = True, every_box: bool = False,
+             pre_nms_top_k: int | None = None) -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
-    ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``)."""
+    ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
+    candidates kept before NMS per image (None: the model's default)."""
     from agrinav.perception.detect import load_detector
     from agrinav.perception.train import open_checked, resolve_device
 
@@ -454,10 +456,11 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     size = size or det.input_size
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
                                     score_threshold=score_threshold, max_detections=max_detections,
-                                    progress=progress, predictor=det.batch_predictor(score_threshold, max_detections))
+                                    progress=progress, predictor=det.batch_predictor(score_threshold, max_detections,
+                                                                   candidate_limit=pre_nms_top_k))
     gts = ground_truth([ds])
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
-             "score_threshold": score_threshold, "skipped": skipped,
+             "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k, "skipped": skipped,
              "protocol": "every box counts" if every_box else "difficult boxes ignored"}
     write_outputs(out_dir, metrics, gts, preds, extra)
     return {**metrics, **extra}
