@@ -49,6 +49,44 @@ def test_nan_quadrilateral_overlaps_everything_and_contains_nothing():
     assert not geometry.contains(nan, far).any() and not geometry.contains(far, nan).any()
 
 
+
+def _sat_pair(p: np.ndarray, q: np.ndarray, margin: float) -> bool:
+    """Reference: one pair of convex quadrilaterals, separating-axis test written out axis by axis."""
+    if not (np.isfinite(p).all() and np.isfinite(q).all()):
+        return True
+    axes = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
+    for poly in (p, q):
+        for k in range(4):
+            e = poly[(k + 1) % 4] - poly[k]
+            n = np.array([-e[1], e[0]])
+            if np.hypot(*n) > 0:
+                axes.append(n / np.hypot(*n))
+    for n in axes:
+        sp, sq = p @ n, q @ n
+        if max(sq.min() - sp.max(), sp.min() - sq.max()) > margin:
+            return False
+    return True
+
+
+def test_overlaps_matches_the_pairwise_separating_axis_test():
+    rng = np.random.default_rng(7)
+    centres = rng.uniform(-1.5, 1.5, (90, 2))
+    half = rng.uniform(0.02, 0.4, (90, 2))
+    quads = R(centres[:, 0] - half[:, 0], centres[:, 0] + half[:, 0],
+              centres[:, 1] - half[:, 1], centres[:, 1] + half[:, 1])
+    quads = np.stack([geometry.transform(q - c, c[0], c[1], yaw) for q, c, yaw in
+                      zip(quads, centres, rng.uniform(-np.pi, np.pi, 90))])
+    quads[:60] += rng.normal(0.0, 0.03, (60, 4, 2))  # general convex-ish quadrilaterals, not only rectangles
+    quads[5, 2] = np.nan
+    quads[11, 0, 1] = np.inf
+    a, b = quads[:30], quads[30:]
+    for margin in (0.0, 0.05, 0.3):
+        got = geometry.overlaps(a, b, margin)
+        want = np.array([[_sat_pair(p, q, margin) for q in b] for p in a])
+        assert got.shape == (30, 60)
+        assert (got == want).all(), f"margin {margin}: {np.argwhere(got != want)[:5].tolist()}"
+        assert 0 < want.sum() < want.size  # both outcomes occur
+
 def test_contains_either_orientation():
     outer = R(0, 2, 0, 2)
     inner = R([0.5, 1.5], [1.0, 2.5], [0.5, 0.5], [1.0, 1.0])

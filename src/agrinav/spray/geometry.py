@@ -21,8 +21,26 @@ def _normals(q: np.ndarray) -> np.ndarray:
     """(N, 4, 2) polygons -> (N, 4, 2) unit edge normals."""
     e = np.roll(q, -1, axis=1) - q
     n = np.stack([-e[..., 1], e[..., 0]], axis=-1)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    norm = np.hypot(e[..., 0], e[..., 1])[..., None]
     return n / np.where(norm > 0, norm, 1.0)
+
+
+# Reductions over an axis of length 4 are slow in numpy (about 5x slower than the elementwise pairs below
+# for the spray node's 10 nozzles x 5,000 rice footprints), so corners are combined pairwise.
+
+def _bounds(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 2) polygons -> their axis-aligned bounds: min (N, 2), max (N, 2). NaN corners give NaN."""
+    lo = np.minimum(np.minimum(q[:, 0], q[:, 1]), np.minimum(q[:, 2], q[:, 3]))
+    hi = np.maximum(np.maximum(q[:, 0], q[:, 1]), np.maximum(q[:, 2], q[:, 3]))
+    return lo, hi
+
+
+def _extent(q: np.ndarray, axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 4, 2) polygons on (P, K, 2) axes -> min and max of their corners' projections, each (P, K)."""
+    ux, uy = axes[..., 0], axes[..., 1]
+    p = [q[:, k, 0:1] * ux + q[:, k, 1:2] * uy for k in range(4)]
+    return (np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3])),
+            np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3])))
 
 
 def overlaps(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
@@ -36,21 +54,23 @@ def overlaps(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
     out = np.zeros((len(a), len(b)), dtype=bool)
     if len(a) == 0 or len(b) == 0:
         return out
-    bad_a = ~np.isfinite(a).all(axis=(1, 2))
-    bad_b = ~np.isfinite(b).all(axis=(1, 2))
+    amin, amax = _bounds(a)
+    bmin, bmax = _bounds(b)
     with np.errstate(invalid="ignore"):
-        amin, amax, bmin, bmax = a.min(axis=1), a.max(axis=1), b.min(axis=1), b.max(axis=1)
-        gap = np.maximum(bmin[None, :, :] - amax[:, None, :], amin[:, None, :] - bmax[None, :, :])  # (N, M, 2)
-        near = (gap <= margin).all(axis=-1)
+        # a non-finite corner makes its polygon's bounds non-finite (NaN propagates through min / max)
+        bad_a = ~np.isfinite(amin[:, 0] + amin[:, 1] + amax[:, 0] + amax[:, 1])
+        bad_b = ~np.isfinite(bmin[:, 0] + bmin[:, 1] + bmax[:, 0] + bmax[:, 1])
+        near = (((bmin[None, :, 0] - amax[:, None, 0]) <= margin) & ((amin[:, None, 0] - bmax[None, :, 0]) <= margin)
+                & ((bmin[None, :, 1] - amax[:, None, 1]) <= margin) & ((amin[:, None, 1] - bmax[None, :, 1]) <= margin))
     near &= ~bad_a[:, None] & ~bad_b[None, :]
     ii, jj = np.nonzero(near)
     if len(ii):
         pa_q, pb_q = a[ii], b[jj]  # (P, 4, 2)
         axes = np.concatenate([_normals(pa_q), _normals(pb_q)], axis=1)  # (P, 8, 2)
-        pa = np.einsum("pkd,pad->pak", pa_q, axes)  # (P, 8, 4): corners of a on each axis
-        pb = np.einsum("pkd,pad->pak", pb_q, axes)
-        gap_ax = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1))  # (P, 8)
-        out[ii, jj] = ~np.any(gap_ax > margin, axis=-1)
+        alo, ahi = _extent(pa_q, axes)  # (P, 8): a's shadow on each axis
+        blo, bhi = _extent(pb_q, axes)
+        gap_ax = np.maximum(blo - ahi, alo - bhi)
+        out[ii, jj] = ~(gap_ax > margin).any(axis=-1)
     out |= bad_a[:, None] | bad_b[None, :]
     return out
 
