@@ -200,7 +200,7 @@ def test_scans_need_a_fresh_row_state_and_must_be_near_the_frame():
     # rows 0.3 s older than the scans: no scan is kept, nothing is boosted
     node, sprayed = _drive(LidarEvidenceParams(boost=0.2), [(WEED, 2, 0.45)], row_lag=0.3)
     assert not sprayed and node.evidence_counts["supported"] == 0
-    assert node.scans_dropped.get("row state too old or too new for the scan", 0) > 0
+    assert node.scans_dropped.get("row state too old or too new", 0) > 0
     # scans 0.7 s older than the frames (window 0.5 s) give no evidence either
     node, sprayed = _drive(LidarEvidenceParams(boost=0.2), [(WEED, 2, 0.45)], scan_lag=0.7)
     assert not sprayed and node.evidence_counts["supported"] == 0

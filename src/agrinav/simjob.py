@@ -282,6 +282,7 @@ def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -
               "images_rejected": dict(det_node.rejected), "map_clears": spray_node.map_clears,
               "lidar_evidence": dict(spray_node.evidence_counts),
               "lidar_scans_dropped": dict(spray_node.scans_dropped),
+              "roi": {"enabled": sc.spray.roi.enabled, **spray_node.roi_counts},
               "lidar_evidence_by_truth": _evidence_by_truth(spray_node.evidence_log, cam_node.sensor.field, series,
                                                             sc.lidar.mount_height_m),
               "reasons": {k: v / total for k, v in sorted(spray_node.reason_counts.items())},

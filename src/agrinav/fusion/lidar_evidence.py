@@ -90,18 +90,6 @@ class ScanEvidence:
     candidates: np.ndarray
 
 
-def _line(distance: float, angle: float) -> tuple[np.ndarray, float]:
-    return np.array([-math.sin(angle), math.cos(angle)]), float(distance)
-
-
-def _to_odom(line: tuple[np.ndarray, float], x: float, y: float, yaw: float) -> tuple[np.ndarray, float]:
-    """A line n . p = d in base_link at pose (x, y, yaw) -> the same line in odom."""
-    n, d = line
-    c, s = math.cos(yaw), math.sin(yaw)
-    no = np.array([c * n[0] - s * n[1], s * n[0] + c * n[1]])
-    return no, d + float(no @ np.array([x, y]))
-
-
 def in_corridor(points: np.ndarray, left: tuple[np.ndarray, float], right: tuple[np.ndarray, float],
                 clearance: float) -> np.ndarray:
     """(M, 2) points -> (M,) bool: between the row lines, at least ``clearance`` from each."""
@@ -114,7 +102,8 @@ def row_lines_odom(left: tuple[float, float], right: tuple[float, float],
                    pose: tuple[float, float, float]) -> tuple[tuple[np.ndarray, float], tuple[np.ndarray, float]]:
     """The corridor's row lines, (distance, angle) in base_link at ``pose`` (odom), as odom lines (n, d)."""
     x, y, yaw = pose
-    return _to_odom(_line(*left), x, y, yaw), _to_odom(_line(*right), x, y, yaw)
+    return (geometry.line_to_parent(geometry.row_line(*left), x, y, yaw),
+            geometry.line_to_parent(geometry.row_line(*right), x, y, yaw))
 
 
 def scan_problem(n_beams: int, angle_min: float, angle_increment: float, range_min: float,

@@ -8,7 +8,10 @@ on (``lidar_evidence.boost`` or ``.penalty`` > 0, :mod:`agrinav.fusion.lidar_evi
 subscribes ``/scan`` and ``/crop_row_state``: each usable scan, placed at the pose of its stamp with
 the row lines placed at the pose of theirs, gives evidence for or against the weed boxes of the frames
 placed later within ``lidar_evidence.window_s`` of it (returns near remembered rice support nothing).
-Rice boxes never take part; if the evidence fails, the weed scores stay as they are.
+Rice boxes never take part; if the evidence fails, the weed scores stay as they are. With the ROI on
+(``roi.enabled``, :mod:`agrinav.fusion.roi`) it subscribes ``/crop_row_state`` too, and a frame's weed
+boxes count only where their footprint reaches into the row corridor of the row state nearest its
+stamp (within ``roi.row_max_age_s``): without one, none of them does. Rice boxes always count.
 
 Per detection message: the pose at the image's stamp (interpolated in the pose history, extrapolated
 at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
@@ -36,6 +39,7 @@ import numpy as np
 
 from agrinav.config import ConfigError, check
 from agrinav.fusion.camera import CameraParams, GroundCamera
+from agrinav.fusion import roi
 from agrinav.fusion.lidar_evidence import (CONTRADICTED, SUPPORTED, LidarEvidenceParams, ScanEvidence,
                                            fuse_weed_scores, row_lines_odom, scan_evidence, scan_problem,
                                            weed_evidence)
@@ -63,6 +67,7 @@ class SprayNodeParams:
     discrimination: DiscriminationParams = field(default_factory=DiscriminationParams)
     ground_map: GroundMapParams = field(default_factory=GroundMapParams)
     lidar_evidence: LidarEvidenceParams = field(default_factory=LidarEvidenceParams)
+    roi: roi.RoiParams = field(default_factory=roi.RoiParams)
     max_pose_age_s: float = 0.2  # s; an older local pose closes every nozzle (and a longer gap clears the map)
     max_extrapolation_s: float = 0.05  # s; a frame stamped this far outside the pose history is still placed
     max_pose_wait_s: float = 0.3  # s; a frame newer than the pose history waits this long for its pose
@@ -72,7 +77,7 @@ class SprayNodeParams:
     reverse_speed_mps: float = -0.01  # m/s; below this forward speed every nozzle is closed
 
     def validate(self) -> None:
-        for k in ("boom", "discrimination", "ground_map", "lidar_evidence"):
+        for k in ("boom", "discrimination", "ground_map", "lidar_evidence", "roi"):
             getattr(self, k).validate()
         check(self.max_pose_age_s > 0, "max_pose_age_s", "must be > 0 s")
         check(0 <= self.max_extrapolation_s <= self.max_pose_age_s, "max_extrapolation_s",
@@ -131,7 +136,10 @@ class SprayNode(Node):
         self.evidence_log: deque[tuple[float, float, float, int]] = deque(maxlen=100_000)
         if self.params.lidar_evidence.enabled:
             self.create_subscription(LaserScan, topics.SCAN, self.on_scan)
+        if self.params.lidar_evidence.enabled or self.params.roi.enabled:
             self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
+        # weed boxes kept / dropped by the ROI, and frames whose weeds all went for want of a corridor
+        self.roi_counts = {"weeds_kept": 0, "weeds_outside": 0, "frames_without_corridor": 0}
         self.frames_used = 0
         self.frames_dropped: dict[str, int] = {}
         self.reason_counts: dict[str, int] = {}
@@ -265,15 +273,15 @@ class SprayNode(Node):
     def _scan_dropped(self, why: str) -> None:
         self.scans_dropped[why] = self.scans_dropped.get(why, 0) + 1
 
-    def _rows_problem(self, rows: CropRowState | None, t: float) -> str | None:
-        """Why the latest row state cannot place the corridor of a scan at stamp ``t`` (None: it can)."""
+    def _rows_problem(self, rows: CropRowState | None, t: float, max_age_s: float) -> str | None:
+        """Why the latest row state cannot place the corridor at stamp ``t`` (None: it can)."""
         if rows is None or rows.lost or not (rows.left.tracked and rows.right.tracked):
             return "no tracked row corridor"
         if rows.header.frame_id not in ("base_link", ""):
             return f"row state in frame {rows.header.frame_id!r}, need 'base_link'"
         ts = rows.header.stamp
-        if not (math.isfinite(ts) and abs(ts - t) <= self.params.lidar_evidence.row_max_age_s):
-            return "row state too old or too new for the scan"
+        if not (math.isfinite(ts) and abs(ts - t) <= max_age_s):
+            return "row state too old or too new"
         vals = (rows.left.distance, rows.left.angle, rows.right.distance, rows.right.angle)
         if not all(math.isfinite(v) for v in vals) or max(abs(rows.left.angle), abs(rows.right.angle)) >= math.pi / 2:
             return "row lines not finite or across the heading"
@@ -297,7 +305,7 @@ class SprayNode(Node):
         why = scan_problem(len(ranges), msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max)
         if why is None and not (math.isfinite(t) and t <= now + EPS_S):
             why = "stamp not finite or after now"
-        why = why or self._rows_problem(self.rows, t)
+        why = why or self._rows_problem(self.rows, t, self.params.lidar_evidence.row_max_age_s)
         if why is not None:
             return self._scan_dropped(why)
         rows = self.rows
@@ -332,6 +340,31 @@ class SprayNode(Node):
         out = scores.copy()
         out[weed] = fuse_weed_scores(scores[weed], e, ev)
         return out
+
+    def _roi_keep(self, t: float, pose, footprints: np.ndarray, rice: np.ndarray) -> np.ndarray:
+        """Which boxes of a frame count: every rice box, and the weed boxes that reach into the corridor."""
+        keep = rice.copy()
+        weed = ~rice
+        if not weed.any():
+            return keep
+        rows, region = self.rows, None
+        why = self._rows_problem(rows, t, self.params.roi.row_max_age_s)
+        row_pose = self.pose_at(rows.header.stamp) if why is None else None
+        if row_pose is not None and not self._refused_near(rows.header.stamp):
+            # the row lines, given in base_link at their stamp, in base_link at the image stamp
+            lines = [geometry.line_to_child(geometry.line_to_parent(geometry.row_line(r.distance, r.angle), *row_pose),
+                                            *pose) for r in (rows.left, rows.right)]
+            region = roi.corridor_quad(lines[0], lines[1], float(self.view[:, 0].min()), float(self.view[:, 0].max()),
+                                       self.params.roi.margin_m)
+        if region is None:
+            self.roi_counts["frames_without_corridor"] += 1
+            self.roi_counts["weeds_outside"] += int(weed.sum())
+            return keep
+        inside = roi.in_roi(footprints[weed], region)
+        keep[np.flatnonzero(weed)[inside]] = True
+        self.roi_counts["weeds_kept"] += int(inside.sum())
+        self.roi_counts["weeds_outside"] += int((~inside).sum())
+        return keep
 
     def _drop(self, why: str, t) -> None:
         self.frames_dropped[why] = self.frames_dropped.get(why, 0) + 1
@@ -383,6 +416,10 @@ class SprayNode(Node):
         if fb.problem is not None:
             self.map.add_vetoes(t, pose, footprints[fb.rice])
             return self._drop(fb.problem, t)
+        if self.params.roi.enabled:
+            keep = self._roi_keep(t, pose, footprints, fb.rice)
+            fb = type(fb)(fb.boxes[keep], fb.rice[keep], fb.weed_score[keep], fb.problem)
+            footprints = footprints[keep]
         labels = np.where(fb.rice, RICE, WEED)
         scores = np.where(fb.rice, 1.0, fb.weed_score)
         scores = self._lidar_term(t, pose, footprints, scores, ~fb.rice)

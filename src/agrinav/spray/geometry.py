@@ -1,4 +1,4 @@
-"""Convex quadrilaterals on the ground: overlap within a margin, containment, rigid transforms.
+"""Convex quadrilaterals and lines on the ground: overlap within a margin, containment, rigid transforms.
 
 Every footprint here (a nozzle's spray patch, a plant's projected box, the camera's view) is a convex
 quadrilateral given as its 4 corners in order, shape (..., 4, 2), metres.
@@ -124,3 +124,27 @@ def rectangles(x_min, x_max, y_min, y_max) -> np.ndarray:
     x0, x1, y0, y1 = np.broadcast_arrays(x0, x1, y0, y1)
     return np.stack([np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1),
                      np.stack([x0, y1], -1)], axis=1)
+
+
+# Lines n . p = d (n a unit normal), as (n, d): the row lines of /crop_row_state. A RowLine's
+# (distance, angle) in base_link is the line with n = (-sin angle, cos angle), d = distance.
+
+def row_line(distance: float, angle: float) -> tuple[np.ndarray, float]:
+    """A row line (distance, angle) in base_link -> (n, d)."""
+    return np.array([-np.sin(angle), np.cos(angle)]), float(distance)
+
+
+def line_to_parent(line: tuple[np.ndarray, float], x: float, y: float, yaw: float) -> tuple[np.ndarray, float]:
+    """A line in a frame at pose (x, y, yaw) -> the same line in the parent frame (e.g. base_link -> odom)."""
+    n, d = line
+    c, s = np.cos(yaw), np.sin(yaw)
+    no = np.array([c * n[0] - s * n[1], s * n[0] + c * n[1]])
+    return no, d + float(no @ np.array([x, y]))
+
+
+def line_to_child(line: tuple[np.ndarray, float], x: float, y: float, yaw: float) -> tuple[np.ndarray, float]:
+    """A line in the parent frame -> the same line in the frame at pose (x, y, yaw) (inverse of line_to_parent)."""
+    n, d = line
+    c, s = np.cos(yaw), np.sin(yaw)
+    nb = np.array([c * n[0] + s * n[1], -s * n[0] + c * n[1]])
+    return nb, d - float(n @ np.array([x, y]))
