@@ -303,3 +303,26 @@ def test_flatten_and_format() -> None:
     assert format_value(np.array([1.5, 2.0])) == "[1.5, 2.0]"
     assert format_value(np.bool_(False)) == "false"
     assert format_value(float("inf")) == "inf"
+
+
+def test_stop_episodes_count_stops_after_the_start_only():
+    from agrinav.report.metrics import stop_episodes
+
+    assert stop_episodes(np.array([0.0, 0.0, 0.5, 0.5, 0.0, 0.0, 0.5, 0.0, 0.5])) == 2  # the start-up wait is not one
+    assert stop_episodes(np.array([0.0, 0.0, 0.0])) == 0
+    assert stop_episodes(np.array([0.5, 0.4, 0.3])) == 0
+    assert stop_episodes(np.array([0.5, -0.2, 0.0])) == 1  # reversing is moving
+    assert stop_episodes(np.zeros(0)) == 0
+
+
+def test_bench_nav_markdown_reports_distance_between_stops():
+    from agrinav.bench.runner import nav_markdown
+
+    stats = {"control.stop_episodes": {"median": 0.0, "worst": 1.0, "values": [0.0, 1.0]}}
+    base = {"seeds": 2, "machine": "m", "wall_s": 1.0}
+    two = {**base, "scenarios": {"gap": {"stats": stats, "targets": [],
+                                         "stops": {"seeds": 2, "stop_episodes": 2, "distance_m": 36.0}}}}
+    assert "2 in 36 m driven over 2 seeds (18 m between stops)" in nav_markdown(two)
+    none = {**base, "scenarios": {"spec": {"stats": stats, "targets": [],
+                                           "stops": {"seeds": 2, "stop_episodes": 0, "distance_m": 36.0}}}}
+    assert "0 in 36 m driven over 2 seeds (no stop)" in nav_markdown(none)

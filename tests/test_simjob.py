@@ -115,6 +115,7 @@ def test_lost_rows_stop_the_tractor():
     s = res.series
     assert "stop: rows lost" in res.metrics["safety"]["stop_reasons"]
     assert abs(s["cmd.v"][-1]) < 1e-9
+    assert res.metrics["control"]["stop_episodes"] == 1  # one stop at the rows' end, the start-up wait not counted
     # it stopped near the end of the rows, not far beyond
     assert s["truth.x"][-1] < 8.0
 

@@ -54,7 +54,10 @@ NAV_TARGETS: dict[str, list[tuple[str, str, float, str]]] = {
 NAV_COLUMNS = ["localization.drift_at_outage_end_m", "localization.rmse_m", "localization.max_error_m",
                "localization.nees_mean", "rows.confidence_min", "rows.detection_rate",
                "control.cross_track_rms_m", "control.cross_track_max_m", "gnss.outage_detected_s",
-               "gnss.reacquired_s", "timing.real_time_factor", "timing.row_detect_ms_median"]
+               "gnss.reacquired_s", "timing.real_time_factor", "timing.row_detect_ms_median",
+               "control.stop_episodes", "control.distance_travelled_m"]
+HIGHER_IS_BETTER = ("rows.confidence_min", "rows.detection_rate", "timing.real_time_factor",
+                    "control.distance_travelled_m")
 
 
 def _get(m: dict, key: str) -> float:
@@ -110,7 +113,7 @@ def bench_nav(out_dir: Path, seeds: int = 20, nees_seeds: int = 50, quick: bool 
         stats = {}
         for k in NAV_COLUMNS:
             v = np.array([r[k] for r in runs[:seeds]], float)
-            lower_is_better = not (k.startswith("rows.") or k == "timing.real_time_factor")
+            lower_is_better = k not in HIGHER_IS_BETTER
             finite = v[np.isfinite(v)]
             stats[k] = {"median": float(np.median(finite)) if len(finite) else math.nan,
                         "worst": float((np.max if lower_is_better else np.min)(finite)) if len(finite) else math.nan,
@@ -121,7 +124,10 @@ def bench_nav(out_dir: Path, seeds: int = 20, nees_seeds: int = 50, quick: bool 
             ok = (val <= bound) if op == "<=" else (val >= bound)
             checks.append({"metric": key, "statistic": stat, "target": f"{op} {bound:g}", "value": val,
                            "pass": bool(ok) if math.isfinite(bound) else None})
-        entry = {"stats": stats, "targets": checks}
+        entry = {"stats": stats, "targets": checks,
+                 # the field's figure: distance between interventions, over all seeds of the scenario
+                 "stops": {"seeds": seeds, "stop_episodes": int(np.nansum(stats["control.stop_episodes"]["values"])),
+                           "distance_m": float(np.nansum(stats["control.distance_travelled_m"]["values"]))}}
         if name == "spec":
             # EKF consistency: mean NEES over runs and time vs the 95 % band of the average of
             # N independent chi-square(2) variables (the time average is reported beside it).
@@ -179,6 +185,12 @@ def nav_markdown(r: dict) -> str:
         lines += ["", "| metric | median | worst |", "|---|---|---|"]
         for k, s in e["stats"].items():
             lines.append(f"| {k} | {_f(s['median'])} | {_f(s['worst'])} |")
+        if "stops" in e:
+            st = e["stops"]
+            between = (f"{st['distance_m'] / st['stop_episodes']:.0f} m between stops" if st["stop_episodes"]
+                       else "no stop")
+            lines += ["", f"Stops after the start (each one a person would look at): {st['stop_episodes']} in "
+                      f"{st['distance_m']:.0f} m driven over {st['seeds']} seeds ({between})."]
         if "nees" in e:
             n = e["nees"]
             lines += ["", f"EKF consistency over {n['runs']} seeds: mean position NEES {n['mean']:.3f} "

@@ -100,7 +100,21 @@ def control_metrics(series: dict, warmup_s: float = WARMUP_S) -> dict:
         "speed_mean_mps": float(np.mean(v[mv])) if mv.any() else math.nan,
         "stopped_fraction": float(np.mean(np.abs(v[mv]) < 1e-6)) if mv.any() else math.nan,
         "distance_travelled_m": float(series.get("truth.distance", np.array([math.nan]))[-1]),
+        "stop_episodes": stop_episodes(v),
     }
+
+
+def stop_episodes(cmd_v: np.ndarray) -> int:
+    """Times the commanded speed went from moving to zero after the tractor first moved.
+
+    Every such stop (rows lost, localization invalid, ...) is one a person would have to look at in the
+    field: the users' "distance between interventions" is distance travelled / stop episodes. Waiting
+    at the start for rows and a pose is not counted."""
+    moving = np.abs(np.asarray(cmd_v, float)) > 1e-6
+    if not moving.any():
+        return 0
+    m = moving[int(np.argmax(moving)):]
+    return int(np.sum(m[:-1] & ~m[1:]))
 
 
 def gnss_metrics(series: dict, scenario: dict) -> dict:
