@@ -606,3 +606,71 @@ def test_bench_dds_counts_log_kinds_and_writes_its_table(tmp_path):
     assert "| cross-track RMS (cm) | 0.24 | 0.24 |" in md and "| /cmd_vel received | 600 | 600 |" in md
     assert "`spraying`: FAILED (exit 1)" in md and "2 x `WARNING agrinav.spray_boom" in md
     assert json.loads((tmp_path / "bench_dds.json").read_text())["domain_id"] == 201
+
+
+# ------------------------------------------------------------------------------------ the ROS 2 node graph
+
+
+def _graph_probe(name="probe_node"):
+    """A node with one publisher and two subscriptions of one topic (so one reader)."""
+    from agrinav.runtime.node import Node
+
+    n = Node(name)
+    n.create_publisher(T.Twist, "/cmd_vel")
+    n.create_subscription(T.LaserScan, "/scan", lambda m: None)
+    n.create_subscription(T.LaserScan, "/scan", lambda m: None)
+    return n
+
+
+def test_discovery_info_bytes_match_hand_built_cdr(domain):
+    """rmw_dds_common/ParticipantEntitiesInfo (Jazzy: 16-byte GIDs) written out by hand: the participant's
+    GID, then per node its namespace, name, reader GIDs and writer GIDs; a GID is the entity's DDS GUID."""
+    import struct
+
+    from agrinav.runtime.bag import typestore
+
+    with D.DdsTransport(domain) as tr:
+        tr.add_node(_graph_probe())
+        cdr = bytes(typestore().serialize_cdr(tr.graph_info(), D.DISCOVERY_TYPE))
+        part = tr.participant.guid.bytes
+        (reader,) = [r for t, _mt, r, _c in tr._readers if t == "/scan"]
+        writer = tr._writers["/cmd_vel"][0]
+        ns, name = b"/\x00", b"probe_node\x00"  # 2 bytes: ends at 26 -> pad to 28; name 11 bytes: 32 + 11 = 43 -> 44
+        body = part + struct.pack("<I", 1) + struct.pack("<I", len(ns)) + ns + b"\x00" * 2
+        body += struct.pack("<I", len(name)) + name + b"\x00"
+        body += struct.pack("<I", 1) + reader.guid.bytes + struct.pack("<I", 1) + writer.guid.bytes
+        assert cdr == b"\x00\x01\x00\x00" + body
+        assert len(part) == 16 and part != reader.guid.bytes != writer.guid.bytes
+
+
+def test_ros_discovery_info_names_our_nodes_to_a_late_joiner(domain):
+    """What `ros2 node list` reads: our participant's sample on ros_discovery_info (no rt/ prefix, reliable,
+    transient local), with every node added and the GUIDs of its readers and writers."""
+    from cyclonedds.qos import Policy, Qos
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    from agrinav.runtime.bag import typestore
+
+    with D.DdsTransport(domain, node_namespace="/tractor") as tr:
+        tr.add_node(_graph_probe("row_probe"))
+        tr.add_node(_graph_probe("spray_probe"))
+        time.sleep(0.2)
+        with D.DdsTransport(domain, ros_graph=False) as late:
+            assert late._graph_writer is None  # ros_graph=False announces nothing
+            qos = Qos(Policy.Reliability.Reliable(0), Policy.History.KeepLast(1), Policy.Durability.TransientLocal)
+            reader = DataReader(late.participant, Topic(late.participant, D.DISCOVERY_TOPIC,
+                                                        D.wire_type(D.DISCOVERY_TYPE)), qos=qos)
+            got = []
+            assert wait_until(lambda: got.extend(s for s in reader.take(N=10) if hasattr(s, "cdr")) or bool(got))
+            info = typestore().deserialize_cdr(got[-1].cdr, D.DISCOVERY_TYPE)
+            assert bytes(info.gid.data) == tr.participant.guid.bytes
+            nodes = {n.node_name: n for n in info.node_entities_info_seq}
+            assert set(nodes) == {"row_probe", "spray_probe"}
+            assert {n.node_namespace for n in nodes.values()} == {"/tractor"}
+            (scan_reader,) = [r for t, _mt, r, _c in tr._readers if t == "/scan"]
+            for n in nodes.values():
+                assert [bytes(g.data) for g in n.reader_gid_seq] == [scan_reader.guid.bytes]
+                assert [bytes(g.data) for g in n.writer_gid_seq] == [tr._writers["/cmd_vel"][0].guid.bytes]
+    with pytest.raises(D.DdsError, match="node_namespace"):
+        D.DdsTransport(domain, node_namespace="tractor/")

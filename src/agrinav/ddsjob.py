@@ -114,13 +114,6 @@ class TruthProbe:
         return m
 
 
-def _advertise(transport, nodes) -> None:
-    """Create every node's writers now, so that peers can match before the first message."""
-    for n in nodes:
-        for pub in n.publishers:
-            transport.advertise(pub.topic, pub.msg_type)
-
-
 def wait_for_peers(transport, topics: list[str], timeout_s: float) -> list[str]:
     """Wait (wall time) until every topic has a matched peer; -> the topics still unmatched."""
     end = time.monotonic() + timeout_s
@@ -153,9 +146,8 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
     summary: dict = {"nodes": list(nodes), "domain_id": domain_id, "clock": clock, "rate": rate,
                      "network": tr.config_source}
     try:
-        _advertise(tr, nodes.values())
         for n in nodes.values():
-            n.attach(tr)
+            tr.add_node(n)  # attach, create its writers now (peers match before the first message), announce it
         probe = TruthProbe(tr, nodes["simulator"].world, camera=nodes.get("camera")) if has_sim else None
         missing = []
         if wait_for:

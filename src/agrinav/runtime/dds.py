@@ -57,10 +57,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 log = logging.getLogger("agrinav.runtime.dds")
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+# ROS 2's graph of nodes (what `ros2 node list` reads): one sample per participant, kept for late joiners
+DISCOVERY_TOPIC = "ros_discovery_info"  # a DDS topic name: no rt/ prefix
+DISCOVERY_TYPE = "rmw_dds_common/msg/ParticipantEntitiesInfo"
 CLOCKS = ("wall", "ros", "sim")
 READER_DEPTHS = {"/camera/image": 1, CLOCK_TOPIC: 1}  # readers for which only the newest sample matters
 # published once and kept for late joiners (vision_msgs LabelInfo): transient local, reliable, depth 1
@@ -140,7 +145,8 @@ def idl_type(msgtype: str):
 
     from cyclonedds.idl import types as it
 
-    base = {"bool": bool, "byte": it.byte, "octet": it.byte, "char": it.char, "int8": it.int8, "uint8": it.uint8,
+    # a .msg "char" is an IDL uint8 (rosidl_adapter's mapping), e.g. rmw_dds_common/Gid's bytes
+    base = {"bool": bool, "byte": it.byte, "octet": it.byte, "char": it.uint8, "int8": it.int8, "uint8": it.uint8,
             "int16": it.int16, "uint16": it.uint16, "int32": it.int32, "uint32": it.uint32, "int64": it.int64,
             "uint64": it.uint64, "float32": it.float32, "float64": it.float64, "string": str}
 
@@ -269,19 +275,25 @@ class DdsTransport:
     ``depth``: keep-last depth of writers and readers; ``reader_depths``: per-topic reader depths
     (default :data:`READER_DEPTHS`: a detector that cannot keep up takes the newest image, not a backlog).
     ``reliable_topics``: topics read with reliable readers (default :data:`RELIABLE_READERS`); the others
-    are read best effort.
+    are read best effort. ``ros_graph``: publish ``ros_discovery_info`` (``rmw_dds_common``, Jazzy
+    layout) naming the nodes added with :meth:`add_node` and their readers and writers, as
+    ``rmw_cyclonedds_cpp`` does, so that ``ros2 node list`` shows them in ``node_namespace``.
     """
 
     def __init__(self, domain_id: int = 0, clock: str = "wall", config: str | None = None, rate: float = 1.0,
                  t0: float = 0.0, clock_hz: float = 100.0, remap: dict[str, str] | None = None,
                  topic_types: dict[str, type] | None = None, depth: int = 10,
-                 reader_depths: dict[str, int] | None = None, reliable_topics=None):
+                 reader_depths: dict[str, int] | None = None, reliable_topics=None, ros_graph: bool = True,
+                 node_namespace: str = "/"):
         if clock not in CLOCKS:
             raise DdsError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
         if not 0 <= int(domain_id) <= 232:
             raise DdsError(f"domain_id {domain_id} must be in 0..232")
         if not (math.isfinite(rate) and rate >= 0 and math.isfinite(clock_hz) and clock_hz > 0):
             raise DdsError(f"rate must be >= 0 and clock_hz > 0 (got rate={rate}, clock_hz={clock_hz})")
+        if not (isinstance(node_namespace, str) and node_namespace.startswith("/")
+                and (node_namespace == "/" or not node_namespace.endswith("/"))):
+            raise DdsError(f"node_namespace {node_namespace!r} must be absolute, e.g. / or /tractor")
         from cyclonedds.core import GuardCondition, WaitSet
         from cyclonedds.domain import Domain, DomainParticipant
         from agrinav.msgs.topics import TOPICS
@@ -293,7 +305,14 @@ class DdsTransport:
         self.topic_types = {**TOPICS, **(topic_types or {})}
         cfg, self.config_source = effective_config(config)
         self._domain = _domain(Domain, self.domain_id, cfg)
-        self.participant = DomainParticipant(self.domain_id)
+        from cyclonedds.qos import Policy, Qos
+
+        # the user data rmw_cyclonedds_cpp gives its participants (the ROS 2 security enclave)
+        self.participant = DomainParticipant(self.domain_id, qos=Qos(Policy.Userdata(b"enclave=/;")))
+        self.ros_graph = bool(ros_graph)
+        self.node_namespace = node_namespace
+        self._graph_nodes: dict[str, Any] = {}
+        self._graph_writer = None
         self.reliable_topics = frozenset(RELIABLE_READERS if reliable_topics is None else reliable_topics)
         self._depth = depth
         self._reader_depths = dict(READER_DEPTHS if reader_depths is None else reader_depths)
@@ -397,8 +416,50 @@ class DdsTransport:
         self.subscribe(topic, callback, msg_type)
 
     def add_node(self, node):
+        """Attach ``node``, create its writers now, and announce it in the ROS 2 graph (``ros_graph``)."""
         node.attach(self)
+        for pub in node.publishers:
+            self.advertise(pub.topic, pub.msg_type)
+        self._graph_nodes[node.name] = node
+        self._publish_graph()
         return node
+
+    def graph_info(self):
+        """This participant's ``rmw_dds_common/ParticipantEntitiesInfo`` (a rosbags message): its GID and,
+        per node, the GIDs of the readers and writers of the node's topics (a GID is the entity's DDS GUID)."""
+        from agrinav.runtime.bag import typestore
+
+        c = typestore().types
+
+        def gid(entity):
+            return c["rmw_dds_common/msg/Gid"](data=np.frombuffer(entity.guid.bytes, np.uint8).copy())
+
+        nodes = []
+        for name, node in self._graph_nodes.items():
+            subs = {t for t, _tp, _cb in node.subscriptions}
+            readers = [gid(r) for t, _mt, r, _c in self._readers if t in subs]
+            writers = [gid(self._writers[t][0]) for t in dict.fromkeys(p.topic for p in node.publishers)
+                       if t in self._writers]
+            nodes.append(c["rmw_dds_common/msg/NodeEntitiesInfo"](node_namespace=self.node_namespace, node_name=name,
+                                                                 reader_gid_seq=readers, writer_gid_seq=writers))
+        return c[DISCOVERY_TYPE](gid=gid(self.participant), node_entities_info_seq=nodes)
+
+    def _publish_graph(self) -> None:
+        if not self.ros_graph or self.participant is None:
+            return
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.qos import Policy, Qos
+        from cyclonedds.topic import Topic
+
+        from agrinav.runtime.bag import typestore
+
+        if self._graph_writer is None:  # rmw's QoS for it: reliable, transient local, keep last 1
+            topic = Topic(self.participant, DISCOVERY_TOPIC, wire_type(DISCOVERY_TYPE))
+            self._graph_writer = DataWriter(self.participant, topic, qos=Qos(
+                Policy.Reliability.Reliable(0), Policy.History.KeepLast(1), Policy.Durability.TransientLocal,
+                Policy.DataRepresentation(use_cdrv0_representation=True)))
+        cdr = bytes(typestore().serialize_cdr(self.graph_info(), DISCOVERY_TYPE))
+        self._graph_writer.write(wire_type(DISCOVERY_TYPE).from_cdr(cdr))
 
     # -- entities
     def _qos(self, topic: str, reader: bool):
@@ -622,6 +683,7 @@ class DdsTransport:
         self._readers.clear()
         self._writers.clear()
         self._topics.clear()
+        self._graph_writer = None
         self._waitset.__del__()
         self.participant.__del__()  # deletes the DDS entity tree now, not at garbage collection
         self.participant = None
