@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agrinav.config import ConfigError
-from agrinav.fusion.camera import CameraParams
+from agrinav.fusion.camera import CameraParams, GroundCamera
 from agrinav.fusion.lidar_evidence import (CONTRADICTED, NEUTRAL, SUPPORTED, LidarEvidenceParams, fuse_weed_scores,
                                            in_corridor, row_lines_odom, scan_evidence, scan_problem, weed_evidence)
 from agrinav.msgs import CropRowState, Header, LaserScan, RowLine, topics
@@ -130,6 +130,8 @@ def test_fused_scores_stay_in_range_and_params_are_checked():
 
 CAM = CameraParams()
 BOOM = BoomParams(nozzle_count=8, nozzle_spacing_m=0.1)
+_VIEW = GroundCamera(CAM).image_footprint()
+NEAR, FAR = _VIEW[:, 0].min() + 0.02, _VIEW[:, 0].max() - 0.02  # items this far inside the view: whole boxes
 
 
 def _rows(t):
@@ -165,11 +167,12 @@ def _drive(evidence: LidarEvidenceParams, items, weed_height=0.3, t_end=3.0, spe
             ts = t - scan_lag
             if ts >= 0:
                 rec.feed(topics.SCAN, _scan(sensor, ts, speed * ts))
-            seen = [it for it in items if 0.58 < it[0][0] - x < 1.7]
+            seen = [it for it in items if NEAR < it[0][0] - x < FAR]
             rec.feed(topics.DETECTIONS, _frame(t, x, seen))
         if i % 5 == 0:
             node.on_timer()
             opened.append(np.array(rec.last(topics.SPRAY_COMMAND).nozzle_open))
+    assert not node.frames_dropped, node.frames_dropped  # every frame well-formed: no veto from elsewhere
     return node, any(o.any() for o in opened)
 
 

@@ -106,6 +106,8 @@ def test_params_are_checked():
 
 CAM = CameraParams()
 BOOM = BoomParams(nozzle_count=10, nozzle_spacing_m=0.1)  # 1.0 m: wider than the 0.76 m corridor
+_VIEW = GroundCamera(CAM).image_footprint()
+NEAR, FAR = _VIEW[:, 0].min() + 0.02, _VIEW[:, 0].max() - 0.02  # items this far inside the view: whole boxes
 IN_ROW = (1.2, 0.05)
 BEYOND_LEFT = (1.2, 0.45)
 
@@ -131,11 +133,12 @@ def _drive(params: roi.RoiParams, items, rows=True, row_lag=0.0, t_end=3.0, spee
         if i % 10 == 0:
             if rows and t - row_lag >= 0:
                 rec.feed(topics.CROP_ROW_STATE, _rows(t - row_lag))
-            seen = [((gx - x, gy), label, score) for (gx, gy), label, score in items if 0.58 < gx - x < 1.7]
+            seen = [((gx - x, gy), label, score) for (gx, gy), label, score in items if NEAR < gx - x < FAR]
             rec.feed(topics.DETECTIONS, ground_detections(t, CAM, seen))
         if i % 5 == 0:
             node.on_timer()
             opened |= np.array(rec.last(topics.SPRAY_COMMAND).nozzle_open)
+    assert not node.frames_dropped, node.frames_dropped  # every frame well-formed: no veto from elsewhere
     return node, opened
 
 
@@ -169,3 +172,58 @@ def test_the_roi_never_lifts_the_rice_veto():
     _, opened_alone = _drive(roi.RoiParams(enabled=True), [(IN_ROW, 2, 0.7)])
     _, opened = _drive(roi.RoiParams(enabled=True), [(IN_ROW, 2, 0.7), ((IN_ROW[0], IN_ROW[1] + 0.04), 1, 0.06)])
     assert opened_alone.any() and not opened.any()
+
+
+def test_rice_beyond_the_rows_still_vetoes_a_weed_the_roi_keeps():
+    # a weed straddling the left row line (kept) and rice just beyond the row (outside the corridor)
+    _, alone = _drive(roi.RoiParams(enabled=True), [((1.2, 0.39), 2, 0.7)])
+    node, opened = _drive(roi.RoiParams(enabled=True), [((1.2, 0.39), 2, 0.7), ((1.2, 0.42), 1, 0.3)])
+    assert alone.any() and not opened.any()
+    assert node.roi_counts["weeds_kept"] > 0
+
+
+def test_the_roi_keeps_every_rice_box():
+    items = [(IN_ROW, 2, 0.7), ((1.2, 0.42), 1, 0.3), ((1.2, -0.25), 1, 0.3), ((1.4, -0.5), 1, 0.3)]
+    off, _ = _drive(roi.RoiParams(), items)
+    for kwargs in ({}, {"rows": False}):
+        on, _ = _drive(roi.RoiParams(enabled=True), items, **kwargs)
+        assert len(on.map.det.rice()) == len(off.map.det.rice()) > 0, kwargs
+
+
+def _still_node(poses, rows_t=0.0):
+    node = SprayNode(SprayNodeParams(boom=BOOM, roi=roi.RoiParams(enabled=True)), CAM)
+    node.poses.extend(poses)
+    node.pose_valid = True
+    node.rows = _rows(rows_t)
+    return node
+
+
+def test_row_lines_are_moved_from_their_stamp_to_the_frames():
+    # drifting left at 0.1 m/s: at t = 0.4 the vehicle is 0.04 m left of where the rows were measured,
+    # so in its base_link the left row is at 0.34 m and the right one at -0.42 m
+    node = _still_node([(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.1, 0.0, 0.0, 0.0)])
+    pose = node.pose_at(0.4)
+    fps = np.concatenate([_square(1.2, 0.36, 0.01), _square(1.2, -0.40, 0.01)])
+    assert node._roi_keep(0.4, pose, fps, np.array([False, False])).tolist() == [False, True]
+    # turned by 0.1 rad left since the rows were measured: the rows now run at -0.1 rad in base_link,
+    # so 1.2 m ahead they are 0.12 m further right
+    node = _still_node([(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.2, 0.0, 0.2)])
+    pose = node.pose_at(0.5)
+    off = 1.2 * math.tan(0.1)
+    fps = np.concatenate([_square(1.2, ROW_Y - off + 0.02, 0.01), _square(1.2, -ROW_Y - off + 0.02, 0.01)])
+    assert node._roi_keep(0.5, pose, fps, np.array([False, False])).tolist() == [False, True]
+    # a refused pose between the rows' stamp and the frame's: no corridor, no weed
+    node = _still_node([(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0, 0.0, 0.0)])
+    node.refusals.append((0.0, 0.0))
+    keep = node._roi_keep(0.5, node.pose_at(0.5), _square(1.2, 0.0, 0.01), np.array([False]))
+    assert keep.tolist() == [False] and node.roi_counts["frames_without_corridor"] == 1
+
+
+def test_a_failing_roi_keeps_the_frames_rice_and_drops_its_weeds(monkeypatch):
+    def broken(*a, **k):
+        raise RuntimeError("broken")
+
+    monkeypatch.setattr(roi, "corridor_quad", broken)
+    node, opened = _drive(roi.RoiParams(enabled=True), [(IN_ROW, 2, 0.7), ((1.2, -0.25), 1, 0.3)])
+    assert not opened.any() and node.roi_counts.get("failed", 0) > 0
+    assert len(node.map.det.rice()) > 0 and node.frames_used > 0

@@ -79,6 +79,9 @@ def test_overlaps_matches_the_pairwise_separating_axis_test():
     quads[:60] += rng.normal(0.0, 0.03, (60, 4, 2))  # general convex-ish quadrilaterals, not only rectangles
     quads[5, 2] = np.nan
     quads[11, 0, 1] = np.inf
+    quads[40, 3, 0] = -np.inf  # non-finite quadrilaterals on both sides
+    quads[50] = quads[50, :1]  # degenerate: all four corners on one point
+    quads[55, 2:] = quads[55, 1]  # degenerate: a segment
     a, b = quads[:30], quads[30:]
     for margin in (0.0, 0.05, 0.3):
         got = geometry.overlaps(a, b, margin)

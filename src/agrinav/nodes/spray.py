@@ -10,8 +10,9 @@ the row lines placed at the pose of theirs, gives evidence for or against the we
 placed later within ``lidar_evidence.window_s`` of it (returns near remembered rice support nothing).
 Rice boxes never take part; if the evidence fails, the weed scores stay as they are. With the ROI on
 (``roi.enabled``, :mod:`agrinav.fusion.roi`) it subscribes ``/crop_row_state`` too, and a frame's weed
-boxes count only where their footprint reaches into the row corridor of the row state nearest its
-stamp (within ``roi.row_max_age_s``): without one, none of them does. Rice boxes always count.
+boxes count only where their footprint reaches into the row corridor of the latest row state, if
+that is stamped within ``roi.row_max_age_s`` of the frame: without one, none of them does. Rice boxes
+always count.
 
 Per detection message: the pose at the image's stamp (interpolated in the pose history, extrapolated
 at most ``max_extrapolation_s``) places the frame's ground footprint and its boxes (``GroundCamera``)
@@ -417,7 +418,12 @@ class SprayNode(Node):
             self.map.add_vetoes(t, pose, footprints[fb.rice])
             return self._drop(fb.problem, t)
         if self.params.roi.enabled:
-            keep = self._roi_keep(t, pose, footprints, fb.rice)
+            try:
+                keep = self._roi_keep(t, pose, footprints, fb.rice)
+            except Exception:  # noqa: BLE001 - the ROI only filters weeds: if it fails, the frame keeps its rice
+                self.logger.exception("ROI failed at t=%.3f: the frame's weed boxes dropped, its rice kept", t)
+                self.roi_counts["failed"] = self.roi_counts.get("failed", 0) + 1
+                keep = fb.rice.copy()
             fb = type(fb)(fb.boxes[keep], fb.rice[keep], fb.weed_score[keep], fb.problem)
             footprints = footprints[keep]
         labels = np.where(fb.rice, RICE, WEED)

@@ -56,8 +56,9 @@ def overlaps(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
         return out
     amin, amax = _bounds(a)
     bmin, bmax = _bounds(b)
-    with np.errstate(invalid="ignore"):
-        # a non-finite corner makes its polygon's bounds non-finite (NaN propagates through min / max)
+    with np.errstate(invalid="ignore", over="ignore"):
+        # a non-finite corner makes its polygon's bounds non-finite (NaN propagates through min / max);
+        # so do corners beyond ~1e307, whose sum overflows: they overlap everything, the safe side
         bad_a = ~np.isfinite(amin[:, 0] + amin[:, 1] + amax[:, 0] + amax[:, 1])
         bad_b = ~np.isfinite(bmin[:, 0] + bmin[:, 1] + bmax[:, 0] + bmax[:, 1])
         near = (((bmin[None, :, 0] - amax[:, None, 0]) <= margin) & ((amin[:, None, 0] - bmax[None, :, 0]) <= margin)
