@@ -47,6 +47,24 @@ def test_predictions_equal_to_ground_truth_score_one():
     assert m["relaxed"]["fraction_pred_iou25"] == 1.0 and m["relaxed"]["precision50"] == 1.0
 
 
+def test_ap_by_object_size_uses_cocos_area_ranges():
+    gts = gt_case()  # every box 32^2..96^2 px (medium) except the 20 x 20 weed in image b (small)
+    preds = as_predictions(gts)
+    for p in preds:  # drop the prediction of the small weed
+        keep = (p["boxes"][:, 2] - p["boxes"][:, 0]) > 20
+        p["boxes"], p["scores"], p["labels"] = p["boxes"][keep], p["scores"][keep], p["labels"][keep]
+    m = compute_metrics(gts, preds)
+    assert m["by_size"]["small"] == {"AP": pytest.approx(0.0), "AP50": pytest.approx(0.0), "num_gt": 1}
+    assert m["by_size"]["medium"]["AP50"] == pytest.approx(1.0) and m["by_size"]["medium"]["num_gt"] == 4
+    assert m["by_size"]["large"] == {"AP": None, "AP50": None, "num_gt": 0}
+    weed, rice = m["per_class"]["weed"]["by_size"], m["per_class"]["rice"]["by_size"]
+    assert weed["small"] == {"AP50": pytest.approx(0.0), "num_gt": 1} and weed["medium"]["AP50"] == pytest.approx(1.0)
+    assert rice["small"] == {"AP50": None, "num_gt": 0} and rice["medium"]["num_gt"] == 3
+    assert m["per_class"]["weed"]["AP50"] == pytest.approx(0.5, abs=0.02)  # area "all": one of two weeds found
+    empty = compute_metrics(gts, [])  # no detections at all: zeros where a size has ground truth
+    assert empty["by_size"]["small"]["AP50"] == 0.0 and empty["by_size"]["large"]["AP50"] is None
+
+
 def test_shifted_boxes_score_lower_and_relaxed_iou_sees_them():
     gts = gt_case()
     # a shift by 0.4 box widths: IoU = 0.6 / 1.4 = 0.43 -> misses at 0.5, hits at 0.25

@@ -22,6 +22,10 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   detections greedily matched by descending score to the unmatched GT of the same class with the highest
   IoU >= 0.5.
 - ``mAP50_voc``: mean of the per-class ``AP50_voc``.
+- ``by_size.<small|medium|large>.{AP, AP50, num_gt}`` and ``per_class.<name>.by_size.<size>.{AP50,
+  num_gt}``: COCOeval's area ranges (ground-truth box area in original image pixels: small < 32^2,
+  medium 32^2 to 96^2, large > 96^2; a detection outside the range that matches nothing is ignored,
+  as in COCO); ``num_gt`` counts the ordinary (not difficult) boxes in the range.
 - ``relaxed``: the spec's cross-dataset diagnosis ("at a relaxed IoU threshold of 0.25, 5.6 percent of
   predictions overlap with ground-truth boxes"; "precision at IoU 0.5 was 0.4 percent"), over predictions
   at or above the deployment thresholds (rice 0.25, weed 0.15):
@@ -48,6 +52,8 @@ import numpy as np
 log = logging.getLogger("agrinav.perception.evaluate")
 
 CLASS_NAMES = {1: "rice", 2: "weed"}
+SIZES = ("small", "medium", "large")  # COCOeval's area ranges 1-3 (0 is "all")
+SIZE_AREAS = {"small": (0.0, 32.0 ** 2), "medium": (32.0 ** 2, 96.0 ** 2), "large": (96.0 ** 2, 1e10)}
 DEPLOY_THRESHOLDS = {1: 0.25, 2: 0.15}
 IOU_THRESHOLDS = np.round(np.concatenate([[0.25], np.linspace(0.5, 0.95, 10)]), 2)
 
@@ -153,7 +159,8 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
 
 
 def _coco_eval(gts, preds, class_names, max_detections: int):
-    """Run COCOeval at IoU {0.25, 0.50, ..., 0.95}; returns the precision array [T,R,K] (area all, maxDets last)."""
+    """Run COCOeval at IoU {0.25, 0.50, ..., 0.95}; returns the precision array [T, R, K, A] (A: the area
+    ranges all, small, medium, large; maxDets last)."""
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 
@@ -186,7 +193,9 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
         coco.createIndex()
         if not dets:  # nothing detected: precision 0 where a class has GT, -1 (undefined) where it has none
             has_gt = np.array([any(a["category_id"] == c for a in anns) for c in cat_ids])
-            out = np.full((len(IOU_THRESHOLDS), 101, len(cat_ids)), -1.0)
+            has_gt = np.array([[any(a["category_id"] == c and not a["iscrowd"] and _in_range(a["area"], r)
+                                    for a in anns) for r in ("all",) + SIZES] for c in cat_ids])  # [K, A]
+            out = np.full((len(IOU_THRESHOLDS), 101, len(cat_ids), 1 + len(SIZES)), -1.0)
             out[:, :, has_gt] = 0.0
             return out
         dt = coco.loadRes(dets)
@@ -196,8 +205,15 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
         ev.params.catIds = cat_ids
         ev.evaluate()
         ev.accumulate()
-    # precision: [T, R, K, A, M]; area index 0 = all, maxDets index -1
-    return ev.eval["precision"][:, :, :, 0, -1]
+    # precision: [T, R, K, A, M]; areas all / small / medium / large (COCOeval's defaults), maxDets last
+    assert ev.params.areaRngLbl == ["all", *SIZES]
+    return ev.eval["precision"][:, :, :, :, -1]
+
+
+def _in_range(area: float, size: str) -> bool:
+    """COCOeval's test of an area against a range (both ends inclusive)."""
+    lo, hi = (0.0, 1e10) if size == "all" else SIZE_AREAS[size]
+    return lo <= area <= hi
 
 
 def _ap(prec_tr: np.ndarray) -> float | None:
@@ -245,12 +261,23 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THR
             "thresholds": {str(k): v for k, v in (thresholds or {}).items()}}
 
 
+def _count_size(gts: Sequence[dict], label: int, size: str) -> int:
+    """Ordinary (not difficult) ground-truth boxes of ``label`` whose area is in COCO's range ``size``."""
+    n = 0
+    for g in gts:
+        b = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+        keep = (np.asarray(g["labels"]).reshape(-1) == label) & ~_difficult(g)
+        n += sum(_in_range(float(a), size) for a in ((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]))[keep])
+    return int(n)
+
+
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
                     max_detections: int = 100) -> dict:
     """All metrics of the module docstring for one dataset (pure; no files)."""
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
-    prec = _coco_eval(gts, preds, class_names, max_detections)  # [T, R, K]
+    prec_a = _coco_eval(gts, preds, class_names, max_detections)  # [T, R, K, A]
+    prec = prec_a[..., 0]  # area "all"
     t25 = 0
     t50 = int(np.where(np.isclose(IOU_THRESHOLDS, 0.5))[0][0])
     t75 = int(np.where(np.isclose(IOU_THRESHOLDS, 0.75))[0][0])
@@ -270,6 +297,8 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
             "num_gt": int(n_gt),
             "num_difficult": sum(int((np.asarray(g["labels"]).reshape(-1)[_difficult(g)] == c).sum()) for g in gts),
             "num_pred": int(n_pred),
+            "by_size": {z: {"AP50": _ap(prec_a[t50, :, k, 1 + j]), "num_gt": _count_size(gts, c, z)}
+                        for j, z in enumerate(SIZES)},
         }
     out = {
         "AP": _mean(v["AP"] for v in per_class.values()),
@@ -277,6 +306,10 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
         "AP75": _mean(v["AP75"] for v in per_class.values()),
         "AP25": _mean(v["AP25"] for v in per_class.values()),
         "mAP50_voc": _mean(v["AP50_voc"] for v in per_class.values()),
+        "by_size": {z: {"AP": _mean(_mean(_ap(prec_a[t, :, k, 1 + j]) for t in range(coco_t.start, coco_t.stop))
+                                    for k in range(len(cats))),
+                        "AP50": _mean(_ap(prec_a[t50, :, k, 1 + j]) for k in range(len(cats))),
+                        "num_gt": sum(_count_size(gts, c, z) for c in cats)} for j, z in enumerate(SIZES)},
         "per_class": per_class,
         "relaxed": relaxed_overlap(gts, preds),
         "num_images": len(gts),
