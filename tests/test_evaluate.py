@@ -107,6 +107,19 @@ def test_relaxed_overlap_counts_predictions_above_deploy_thresholds():
     assert r["num_pred"] == 2 and r["fraction_pred_iou25"] == 0.5 and r["precision50"] == 0.0
 
 
+def test_confidence_spread_of_found_plants():
+    gts = gt_case()
+    preds = as_predictions(gts)
+    preds[0]["scores"] = np.array([0.3, 0.9])  # image a: rice 0.3, weed 0.9
+    preds[1]["scores"] = np.array([0.5, 0.7, 0.2])  # image b: rice 0.5 and 0.7, weed 0.2
+    preds[1]["boxes"][1] += 60.0  # the 0.7 rice box now misses every plant: not a found plant
+    conf = relaxed_overlap(gts, preds)["tp_confidence"]
+    assert conf["1"]["num"] == 2 and conf["1"]["min"] == pytest.approx(0.3) and conf["1"]["max"] == pytest.approx(0.5)
+    assert conf["1"]["median"] == pytest.approx(0.4)
+    assert conf["2"] == {"num": 2, "min": pytest.approx(0.2), "p05": pytest.approx(0.235), "median": pytest.approx(0.55),
+                         "p95": pytest.approx(0.865), "max": pytest.approx(0.9)}
+
+
 def test_voc_ap_of_a_known_curve():
     # 2 GT; detections TP, FP, TP -> precision 1, 0.5, 0.667 at recall 0.5, 0.5, 1 -> AP = 0.5*1 + 0.5*0.667
     rec = np.array([0.5, 0.5, 1.0])

@@ -31,7 +31,9 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   at or above the deployment thresholds (rice 0.25, weed 0.15):
   ``fraction_pred_iou25`` = share whose best IoU with a same-class GT is >= 0.25,
   ``fraction_pred_iou25_any_class`` = the same with GT of any class, ``precision50`` = share matched
-  one-to-one at IoU 0.5 (greedy, by score), ``recall50`` = share of GT so matched, ``num_pred``.
+  one-to-one at IoU 0.5 (greedy, by score), ``recall50`` = share of GT so matched, ``num_pred``;
+  ``tp_confidence.<label>.{num, min, p05, median, p95, max}``: the scores of those matched detections
+  (the spread of confidence on plants actually found: the spec quotes a rice range of 0.32 to 0.95).
 
 ``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
 spec's number. They answer different questions: the first penalises duplicates and misses, the second
@@ -232,6 +234,7 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THR
     gmap = {g["image_id"]: g for g in gts}
     n = hit_same = hit_any = 0
     tp50 = 0
+    tp_scores: dict[int, list[float]] = {}
     n_gt = sum(len(np.asarray(g["labels"]).reshape(-1)) for g in gts)
     for p in preds:
         g = gmap.get(p["image_id"])
@@ -253,12 +256,24 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THR
         hit_any += int((iou.max(axis=1) >= 0.25).sum())
         hit_same += int((np.where(same, iou, 0.0).max(axis=1) >= 0.25).sum())
         for lab in np.unique(pl):
-            tp = _greedy_match(gb[gl == lab], pb[pl == lab], ps[pl == lab], 0.5)[0]
+            tp, _ign, _n, order = _greedy_match(gb[gl == lab], pb[pl == lab], ps[pl == lab], 0.5)
             tp50 += int(tp.sum())
+            tp_scores.setdefault(int(lab), []).extend(ps[pl == lab][order][tp].tolist())
     return {"num_pred": n, "fraction_pred_iou25": hit_same / n if n else None,
             "fraction_pred_iou25_any_class": hit_any / n if n else None,
             "precision50": tp50 / n if n else None, "recall50": tp50 / n_gt if n_gt else None,
-            "thresholds": {str(k): v for k, v in (thresholds or {}).items()}}
+            "thresholds": {str(k): v for k, v in (thresholds or {}).items()},
+            "tp_confidence": {str(k): _spread(v) for k, v in sorted(tp_scores.items())}}
+
+
+def _spread(scores: list[float]) -> dict:
+    """Count, min, 5th percentile, median, 95th percentile and max of a list of scores."""
+    v = np.asarray(scores, np.float64)
+    if not v.size:
+        return {"num": 0}
+    q = np.percentile(v, [5, 50, 95])
+    return {"num": int(v.size), "min": float(v.min()), "p05": float(q[0]), "median": float(q[1]),
+            "p95": float(q[2]), "max": float(v.max())}
 
 
 def _count_size(gts: Sequence[dict], label: int, size: str) -> int:
