@@ -245,11 +245,61 @@ def test_read_weedcoco_context_and_categories(tmp_path):
         read_coco(tmp_path / "weedcoco.json")
 
 
+def _coco_file(tmp_path, **changes):
+    Image.fromarray(np.zeros((50, 80, 3), np.uint8)).save(tmp_path / "im1.jpg")
+    data = {"images": [{"id": 7, "file_name": "im1.jpg", "width": 80, "height": 50}],
+            "annotations": [{"id": 1, "image_id": 7, "category_id": 0, "bbox": [10, 10, 20, 5]}],
+            "categories": [{"id": 0, "name": "rice"}, {"id": 1, "name": "weed"}]}
+    data.update(changes)
+    (tmp_path / "c.json").write_text(json.dumps(data))
+    return tmp_path / "c.json", data
+
+
+@pytest.mark.parametrize("skip_bad", [False, True])
+def test_malformed_coco_names_the_file_and_the_problem(tmp_path, skip_bad):
+    path, data = _coco_file(tmp_path)
+    data["images"].append({"id": 8, "file_name": "im1.jpg", "width": "abc", "height": 50})
+    path.write_text(json.dumps(data))
+    if skip_bad:  # the bad image entry is skipped and listed with its problem
+        ds = read_coco(path, skip_bad=True)
+        assert len(ds) == 1 and len(ds.skipped) == 1
+        assert ds.skipped[0][0] == str(path) and "width" in ds.skipped[0][1] and "'abc'" in ds.skipped[0][1]
+    else:
+        with pytest.raises(DatasetError, match="width is not a non-negative whole number: 'abc'") as e:
+            read_coco(path)
+        assert e.value.file == str(path)
+    path.write_text(json.dumps([data]))  # a list at the top level
+    with pytest.raises(DatasetError, match="top level is a list") as e:
+        read_coco(path, skip_bad=skip_bad)
+    assert e.value.file == str(path)
+
+
+def test_coco_annotation_of_an_unlisted_image_is_counted_not_silent(tmp_path):
+    path, _ = _coco_file(tmp_path, annotations=[
+        {"id": 1, "image_id": 7, "category_id": 0, "bbox": [10, 10, 20, 5]},
+        {"id": 2, "image_id": 99, "category_id": 1, "bbox": [40, 5, 30, 40]}])
+    ds = read_coco(path)
+    assert len(ds) == 1 and ds[0].labels.tolist() == [1]
+    assert ds.report.counts["unmatched_annotation"] == 1
+    (f, reason, detail), = [e for e in ds.report.entries if e[1] == "unmatched_annotation"]
+    assert f == str(path) and "99" in detail and "2" in detail
+
+
+def test_duplicate_basenames_in_a_folder_are_reported(tmp_path):
+    _make_voc(tmp_path / "train", {"a": [("rice", (1, 1, 20, 20))]}, layout="flat")
+    _make_voc(tmp_path / "valid", {"a": [("weed", (1, 1, 20, 20))]}, layout="flat")
+    ds = read_voc(tmp_path)
+    assert len(ds) == 1
+    dups = [f for f, r, _ in ds.report.entries if r == "duplicate_basename"]
+    assert sorted(Path(f).name for f in dups) == ["a.png", "a.xml"]
+    assert all("valid" in f for f in dups)  # the first one seen (train/) is kept
+
+
 def test_open_dataset_specs(tmp_path):
     ds = open_dataset("synthetic:3:4:64")
     assert len(ds) == 4 and ds[0].image.shape == (64, 64, 3) and ds.name == "synthetic:3:4:64"
     assert all(s.meta["view"] == "top" for s in open_dataset("synthetic:3:2:64:top"))
-    for bad in ("nonsense", "foo:bar", "synthetic:x:1", "synthetic:1:2:64:sideways"):
+    for bad in ("nonsense", "foo:bar", "synthetic:x:1", "synthetic:1:2:64:sideways", "synthetic:-1:2"):
         with pytest.raises(DatasetError):
             open_dataset(bad)
     with pytest.raises(DatasetError, match="no such"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -232,6 +233,72 @@ def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, c
     assert all(0 <= v <= 96 for b in doc["xyxy"] for v in b)
     assert Image.open(out / "img1_det.png").size == (96, 96)
     assert len(json.loads((out / "detections.json").read_text())) == 2
+
+
+def _voc_with_an_empty_image(root):
+    from PIL import Image
+
+    (root / "images").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    rng = np.random.default_rng(0)
+    objs = {"plants": "<object><name>rice</name><bndbox><xmin>5</xmin><ymin>5</ymin><xmax>40</xmax>"
+                      "<ymax>40</ymax></bndbox></object>",
+            "bare": "",  # a frame without a plant: what a detector finds there is a false positive
+            "tiny": "<object><name>weed</name><bndbox><xmin>5</xmin><ymin>5</ymin><xmax>5.5</xmax>"
+                    "<ymax>30</ymax></bndbox></object>"}  # only a degenerate box: dropped, image kept empty
+    for stem, obj in objs.items():
+        Image.fromarray(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8)).save(root / "images" / f"{stem}.png")
+        (root / "annotations" / f"{stem}.xml").write_text(
+            f"<annotation><filename>{stem}.png</filename><size><width>96</width><height>96</height>"
+            f"<depth>3</depth></size>{obj}</annotation>")
+    return root
+
+
+def test_eval_keeps_images_without_a_box_and_reports_what_was_dropped(tiny_model, tmp_path, capsys):
+    data = _voc_with_an_empty_image(tmp_path / "voc")
+    out = tmp_path / "eval"
+    rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", f"voc:{data}", "--out", str(out), "-q",
+                   "--score-threshold", "0.0"])
+    assert rc == 0, capsys.readouterr().err
+    m = json.loads((out / "metrics.json").read_text())
+    preds = {p["image_id"].split(":", 1)[1]: p for p in json.loads((out / "predictions.json").read_text())}
+    assert set(preds) == {"plants", "bare", "tiny"}  # training would drop the last two; evaluation must not
+    assert m["num_images_without_box"] == 2
+    assert m["dropped"] == {"degenerate_box": 1}
+    rep = json.loads((out / "data_report.json").read_text())
+    assert [(Path(e["file"]).name, e["reason"]) for e in rep["entries"]] == [("tiny.xml", "degenerate_box")]
+    # the boxes found on the empty frames count against precision
+    n_fp_frames = sum(len(preds[k]["scores"]) for k in ("bare", "tiny"))
+    assert n_fp_frames > 0 and m["per_class"]["rice"]["num_pred"] + m["per_class"]["weed"]["num_pred"] == sum(
+        len(p["scores"]) for p in preds.values())
+
+
+def test_detect_keeps_outputs_of_images_with_the_same_name_apart(tiny_model, tmp_path, capsys):
+    from PIL import Image
+
+    paths = []
+    for folder, size in (("a", 64), ("b", 80)):
+        (tmp_path / folder).mkdir()
+        p = tmp_path / folder / "x.png"
+        Image.fromarray(np.full((size, size, 3), 90, np.uint8)).save(p)
+        paths.append(str(p))
+    out = tmp_path / "det"
+    assert cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out)]) == 0, capsys.readouterr().err
+    docs = json.loads((out / "detections.json").read_text())
+    assert [d["outputs"] for d in docs] == [["x.json", "x_det.png"], ["x_2.json", "x_2_det.png"]]
+    assert json.loads((out / "x.json").read_text())["image"] == paths[0]
+    assert json.loads((out / "x_2.json").read_text())["image"] == paths[1]
+    assert Image.open(out / "x_det.png").size == (64, 64) and Image.open(out / "x_2_det.png").size == (80, 80)
+
+
+def test_eval_names_a_truncated_image_once_with_the_dataset(tiny_model, tmp_path, capsys):
+    data = _voc_with_an_empty_image(tmp_path / "voc")
+    png = data / "images" / "plants.png"
+    png.write_bytes(png.read_bytes()[:200])  # the header survives, the pixels do not
+    rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", f"voc:{data}", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0].count("plants.png") == 1 and f"eval dataset 'voc:{data}'" in err[0]
 
 
 def test_detect_corrupt_image_is_a_one_line_error(tiny_model, tmp_path, capsys):

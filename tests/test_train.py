@@ -269,6 +269,32 @@ def test_skip_bad_counts_and_lists_the_skips(tmp_path, capsys, bad):
     assert "skipped 1 bad samples" in capsys.readouterr().out
 
 
+def test_training_writes_what_the_reader_dropped(tmp_path):
+    root = voc_set(tmp_path / "voc", None)
+    _png(root / "images" / "thin.png")
+    _xml(root / "annotations" / "thin.xml", "thin.png", [("weed", (5, 5, 5.5, 30))])  # degenerate: image excluded
+    out = tmp_path / "o"
+    spec = f"voc:{root}"
+    summary = train(tiny_cfg(epochs=1, data={"train": [spec], "val_fraction": 0.0}), out)
+    assert summary["train_images"] == 3
+    assert summary["dropped"] == {spec: {"degenerate_box": 1, "no_valid_box": 1}}
+    rep = json.loads((out / "data_report.json").read_text())
+    assert sorted((Path(e["file"]).name, e["reason"]) for e in rep[spec]["entries"]) == [
+        ("thin.xml", "degenerate_box"), ("thin.xml", "no_valid_box")]
+
+
+def test_early_stop_ends_the_run_when_val_loss_stops_improving(tmp_path):
+    # min_delta larger than any loss: the second epoch cannot count as an improvement, so patience 1
+    # stops the run after it, whatever the losses are
+    out = tmp_path / "o"
+    s = train(tiny_cfg(epochs=5, early_stop={"patience": 1, "min_delta": 1e9}), out)
+    assert s["epochs_done"] == 2 and s["finished"] and s["stop_reason"].startswith("early stop: val loss")
+    assert len(s["history"]) == 2 and (out / "model.pt").is_file()
+    # patience 0 never stops early
+    s = train(tiny_cfg(epochs=3, early_stop={"patience": 0, "min_delta": 1e9}), tmp_path / "o2")
+    assert s["epochs_done"] == 3 and s["stop_reason"] is None
+
+
 def test_empty_dataset_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "voc" / "images").mkdir(parents=True)
     (tmp_path / "voc" / "annotations").mkdir()

@@ -34,7 +34,7 @@ log = logging.getLogger("agrinav.perception.bench")
 SPEC_NUMBERS = {
     "lightweight_192_cpu": {"mAP50": 0.124, "rice_AP50": 0.247, "weed_AP50": 0.0,
                             "source": "spec Table 'Lightweight Model Detection Results' (VOC mAP@0.5, own test split)"},
-    "weeddet_authors_public": {"AP50": 0.104, "source": "AgriNav authors' public WeedDet validation AP50 (ANCHORS.md)"},
+    "weeddet_authors_public": {"AP50": 0.104, "source": "AgriNav authors' public WeedDet validation AP50 (their published detection code, as reported in the project's research notes)"},
     "weeddet_cross_dataset": {"mAP50": "< 0.01", "precision50": 0.004, "fraction_pred_iou25": 0.056,
                               "source": "spec 'Issues with mAP validation' (1,347 images, other annotation style)"},
 }

@@ -162,7 +162,7 @@ def register(subparsers) -> None:
         "train", help="train a rice/weed detector from a recipe config", formatter_class=fmt,
         description="Train a rice/weed detector. Recipes ship in agrinav/configs/: train_weeddet.yaml (WeedDet, "
                     "SGD 0.01, cosine warm restarts, 600x1000), train_baseline.yaml (torchvision RetinaNet, "
-                    "SGD 0.001, StepLR), train_lightweight.yaml (1.68M CNN-FPN, Adam 5e-4, cosine), "
+                    "SGD 0.001, StepLR), train_lightweight.yaml (the spec's 5-stage CNN-FPN as its layer table gives it: 10.4M parameters, not the 1.68M it claims; Adam 5e-4, cosine), "
                     "train_bundled.yaml (the bundled model).",
         epilog="Writes config.yaml, last.pt (resumable checkpoint), best.pt, model.pt, train_log.csv, "
                "train_curves.png, summary.json under --out.\n"

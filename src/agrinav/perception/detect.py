@@ -20,6 +20,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
+
 log = logging.getLogger("agrinav.perception.detect")
 
 CLASS_NAMES = {1: "rice", 2: "weed"}
@@ -93,7 +95,7 @@ class LoadedDetector:
         return {k: torch.from_numpy(np.asarray(v)) for k, v in zip(self.output_names, res)}
 
     def batch_predictor(self, score_threshold: float | dict | None = None, max_detections: int = 100,
-                        nms_iou: float = 0.45, candidate_limit: int | None = None):
+                        nms_iou: float = NMS_IOU, candidate_limit: int | None = None):
         """Callable images -> postprocessed detections (input pixels); ``score_threshold``: one value for
         both classes, a {label: threshold} dict, or None for the deployment thresholds (rice 0.25, weed 0.15);
         ``candidate_limit``: keep up to this many candidates before NMS instead of the model's default
@@ -104,7 +106,7 @@ class LoadedDetector:
         elif score_threshold is not None:
             thr = {1: score_threshold, 2: score_threshold}
         else:
-            thr = {int(k): float(v) for k, v in self.meta.get("score_thresholds", {"1": 0.25, "2": 0.15}).items()}
+            thr = {int(k): float(v) for k, v in self.meta.get("score_thresholds", SCORE_THRESHOLDS).items()}
 
         def run(images):
             import torch
@@ -256,7 +258,9 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
-    ``detections.json`` with all of them. Uses the deployment thresholds unless ``score_threshold``."""
+    ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
+    the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... so that none overwrites another.
+    Uses the deployment thresholds unless ``score_threshold``."""
     from PIL import Image
 
     det = load_detector(model_spec, device=device)
@@ -265,11 +269,18 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     arrays = [(p, read_image(p)) for p in images]  # fail before writing anything
     results = []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
+    taken: set[str] = set()
     for p, img in arrays:
         d = det.predict(img, score_threshold=score_threshold)
         doc = detections_json(str(p), d, names)
         doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
-        stem = Path(p).stem
+        stem = base = Path(p).stem
+        k = 1
+        while stem in taken:
+            k += 1
+            stem = f"{base}_{k}"
+        taken.add(stem)
+        doc["outputs"] = [f"{stem}.json", f"{stem}_det.png"]
         (out / f"{stem}.json").write_text(json.dumps(doc, indent=2))
         Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png")
         results.append(doc)

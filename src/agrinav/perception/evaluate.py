@@ -51,12 +51,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
+
 log = logging.getLogger("agrinav.perception.evaluate")
 
 CLASS_NAMES = {1: "rice", 2: "weed"}
 SIZES = ("small", "medium", "large")  # COCOeval's area ranges 1-3 (0 is "all")
 SIZE_AREAS = {"small": (0.0, 32.0 ** 2), "medium": (32.0 ** 2, 96.0 ** 2), "large": (96.0 ** 2, 1e10)}
-DEPLOY_THRESHOLDS = {1: 0.25, 2: 0.15}
+DEPLOY_THRESHOLDS = SCORE_THRESHOLDS
 IOU_THRESHOLDS = np.round(np.concatenate([[0.25], np.linspace(0.5, 0.95, 10)]), 2)
 
 
@@ -386,7 +388,7 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
 
 
 def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detections: int = 100,
-                    nms_iou: float = 0.45):
+                    nms_iou: float = NMS_IOU):
     """Callable running ``model`` then its ``postprocess`` with one low threshold for both classes."""
     import torch
 
@@ -496,7 +498,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.train import open_checked, resolve_device
 
     dev = resolve_device(device)
-    ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval")
+    ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True)
     if every_box:
         for s in ds.samples:
             s.difficult = np.zeros(len(s.labels), bool)
@@ -509,6 +511,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     gts = ground_truth([ds])
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
              "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k, "skipped": skipped,
+             "num_images_without_box": sum(1 for s in ds.samples if len(s.labels) == 0),
+             "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored"}
     write_outputs(out_dir, metrics, gts, preds, extra)
+    (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     return {**metrics, **extra}

@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
+
 log = logging.getLogger("agrinav.perception.export")
 
 OPSET = 17
@@ -88,8 +90,8 @@ def onnx_meta(model, meta: dict, size: int, keys: list[str]) -> dict:
             "input_size": _plain(size), "input": "images", "outputs": keys,
             "class_names": {str(k): v for k, v in (meta.get("class_names") or {1: "rice", 2: "weed"}).items()},
             "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD]},
-            "score_thresholds": meta.get("score_thresholds", {"1": 0.25, "2": 0.15}),
-            "nms_iou": meta.get("nms_iou", 0.45), "postprocess": "outside the graph (model.postprocess)"}
+            "score_thresholds": meta.get("score_thresholds", {str(k): v for k, v in SCORE_THRESHOLDS.items()}),
+            "nms_iou": meta.get("nms_iou", NMS_IOU), "postprocess": "outside the graph (model.postprocess)"}
 
 
 def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, opset: int = OPSET) -> dict:

@@ -10,6 +10,8 @@ One run lives in one ``out`` directory::
       train_log.csv      one row per epoch: lr, train loss (+ components), val loss, val AP50 / AP, time
       train_curves.png   train / val loss and val mAP per epoch
       skipped.json       samples skipped with --skip-bad (file and reason)
+      data_report.json   per dataset spec, what the readers dropped, clipped or excluded, and why
+                         (DropReport: degenerate boxes, images without a valid box, unmatched files, ...)
       summary.json       what the run did (epochs, best epoch, stop reason, final metrics)
 
 Resume exactness. Every epoch starts by re-seeding Python's, NumPy's and torch's global generators
@@ -53,6 +55,7 @@ import numpy as np
 
 from agrinav import config as cfglib
 from agrinav.config import ConfigError, check
+from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.train")
 
@@ -257,6 +260,7 @@ class PreparedData:
     val_sets: list  # list[DetectionDataset]
     skipped: list[dict]  # {"file": ..., "reason": ...}
     train_weights: list[float] = field(default_factory=list)  # sampling weight per train set
+    reports: dict[str, dict] = field(default_factory=dict)  # dataset spec -> DropReport.to_dict()
 
 
 def _dataset_error_types() -> tuple:
@@ -282,7 +286,8 @@ def check_sample(ds, i: int, decode: bool = True) -> str | None:
             if (int(s.width), int(s.height)) != (w, h):
                 return f"annotation says {s.width}x{s.height} px but the image is {w}x{h} px"
     except _dataset_error_types() as e:
-        return str(e)
+        # the caller names the sample's file: do not say it twice
+        return e.problem if getattr(e, "file", None) == _sample_file(ds, i) else str(e)
     except Exception as e:  # a decoder failure the data layer did not wrap
         return f"cannot read image: {type(e).__name__}: {e}"
     boxes = np.asarray(s.boxes, dtype=np.float64).reshape(-1, 4) if len(s.boxes) else np.zeros((0, 4))
@@ -317,16 +322,19 @@ def _skip_entry(x) -> dict:
     return {"file": str(x), "reason": "skipped by the data layer"}
 
 
-def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = "train") -> tuple[Any, list[dict]]:
+def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = "train",
+                 keep_empty: bool = False) -> tuple[Any, list[dict]]:
     """``open_dataset(spec)`` plus a preflight check of every sample.
 
     Without ``skip_bad`` the first problem raises :class:`TrainInputError` naming the file; with it bad
     samples are dropped and returned as ``[{"file", "reason"}]``. An empty result is always an error.
+    ``keep_empty`` keeps images without a valid box (evaluation: their detections are false positives);
+    training excludes them, as the spec does. What the reader dropped and why is ``ds.report``.
     """
     from agrinav.perception import data as dl
 
     try:
-        ds = dl.open_dataset(spec, skip_bad=skip_bad)
+        ds = dl.open_dataset(spec, skip_bad=skip_bad, params=dl.ReadParams(keep_empty=True) if keep_empty else None)
     except _dataset_error_types() as e:
         raise TrainInputError(f"{role} dataset {spec!r}: {e}") from None
     skipped = [_skip_entry(x) for x in (getattr(ds, "skipped", None) or [])]
@@ -342,7 +350,7 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
                 continue
             f = _sample_file(ds, i)
             if not skip_bad:
-                raise TrainInputError(f"{f}: {problem}")
+                raise TrainInputError(f"{role} dataset {spec!r}: {f}: {problem}")
             log.warning("skipping %s: %s", f, problem)
             skipped.append({"file": f, "reason": problem})
         if len(keep) < len(ds):
@@ -404,10 +412,11 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     """Open the train / val datasets of ``cfg`` (splitting val off train when no val spec is given)."""
     from agrinav.perception import data as dl
 
-    train_sets, val_sets, skipped = [], [], []
+    train_sets, val_sets, skipped, reports = [], [], [], {}
     for k, spec in enumerate(cfg.data.train):
         ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train")
         skipped += sk
+        reports[spec] = ds.report.to_dict()
         if cfg.data.cache_max_side:
             ds = cache_images(ds, cfg.data.cache_max_side)
         if not cfg.data.val and cfg.data.val_fraction > 0 and len(ds) >= 2:
@@ -424,6 +433,7 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     for k, spec in enumerate(cfg.data.val):
         ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val")
         skipped += sk
+        reports[spec] = ds.report.to_dict()
         if cfg.data.cache_max_side:
             ds = cache_images(ds, cfg.data.cache_max_side)
         val_sets.append(ds)
@@ -431,7 +441,7 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
         for ds in train_sets:
             for s in ds.samples:
                 s.difficult = np.zeros(len(s.labels), bool)
-    return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights))
+    return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights), reports)
 
 
 def sampling_weights(datasets: Sequence, weed_factor: float, seed: int,
@@ -652,8 +662,8 @@ def weights_meta(cfg: TrainConfig, input_size: int, extra: dict | None = None) -
         "class_names": dict(CLASS_NAMES),
         "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD],
                           "scale": "RGB uint8 / 255, then (x - mean) / std"},
-        "score_thresholds": {"1": 0.25, "2": 0.15},
-        "nms_iou": 0.45,
+        "score_thresholds": {str(k): v for k, v in SCORE_THRESHOLDS.items()},
+        "nms_iou": NMS_IOU,
         "recipe": cfg.recipe,
         "training": cfglib.to_dict(cfg),
     }
@@ -790,6 +800,12 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     if prepared.skipped:
         atomic_write_text(out / "skipped.json", json.dumps(prepared.skipped, indent=2))
         log.warning("skipped %d bad samples (listed in %s)", len(prepared.skipped), out / "skipped.json")
+    if any(r["counts"] for r in prepared.reports.values()):
+        atomic_write_text(out / "data_report.json", json.dumps(prepared.reports, indent=2))
+        for spec, r in prepared.reports.items():
+            if r["counts"]:
+                log.info("%s: %s (listed in %s)", spec, ", ".join(f"{k}={v}" for k, v in sorted(r["counts"].items())),
+                         out / "data_report.json")
     train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, tsize, True, cfg.data.augment,
                                                              cfg.data.augment_params))
     val_view = _TorchView(prepared.val_sets, _torch_sets(prepared.val_sets, tsize, False, False)) if prepared.val_sets else None
@@ -950,6 +966,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     summary = {"out": str(out), "recipe": cfg.recipe, "model": cfg.model.name, "device": str(dev), "input_size": size,
                "epochs_done": epoch, "finished": finished, "stop_reason": stop_reason, "best": best,
                "skipped": len(prepared.skipped), "train_images": n_train,
+               "dropped": {spec: r["counts"] for spec, r in prepared.reports.items()},
                "val_images": len(val_view) if val_view else 0, "history": history}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_json_default))
     return summary

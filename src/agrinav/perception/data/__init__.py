@@ -65,6 +65,8 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
         view = parts[3] if len(parts) > 3 else "mixed"
         if view not in ("top", "oblique", "mixed"):
             raise DatasetError(None, f"synthetic view {view!r} must be top, oblique or mixed")
+        if seed < 0:
+            raise DatasetError(None, f"{spec}: SEED must be a non-negative integer")
         if count < 1 or size < 32:
             raise DatasetError(None, f"{spec}: empty dataset (COUNT must be >= 1 and SIZE >= 32)")
         ds = generate(seed, count, size=size, view=view)

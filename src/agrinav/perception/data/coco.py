@@ -90,6 +90,9 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         data = json.loads(jpath.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(jpath, f"not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise DatasetError(jpath, f"top level is a {type(data).__name__}, not a COCO object with "
+                                  f"'images', 'annotations' and 'categories'")
     for key in ("images", "annotations", "categories"):
         if not isinstance(data.get(key), list):
             raise DatasetError(jpath, f"missing or non-list top-level field {key!r}")
@@ -106,9 +109,16 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
 
     by_image: dict = {}
     for k, a in enumerate(data["annotations"]):
-        if "image_id" not in a:
+        if not isinstance(a, dict) or "image_id" not in a:
             raise DatasetError(jpath, f"annotation {k} has no image_id")
         by_image.setdefault(a["image_id"], []).append(a)
+    image_ids = {im.get("id") for im in data["images"] if isinstance(im, dict)}
+    for iid in sorted((set(by_image) - image_ids), key=str):
+        # an annotation of an image the file does not list cannot be used: counted and listed, never silent
+        for a in by_image[iid]:
+            report.add(jpath, "unmatched_annotation", f"annotation {a.get('id')!r}: image_id {iid!r} is not in 'images'")
+        log.warning("%s: %d annotation(s) name image_id %r, which 'images' does not list: dropped",
+                    jpath, len(by_image[iid]), iid)
 
     stems = [Path(str(im.get("file_name", ""))).stem for im in data["images"]]
     unique_stems = len(set(stems)) == len(stems)
@@ -126,6 +136,8 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
 
 def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcontexts, class_map,
                  params: ReadParams, report: DropReport, unique_stems: bool) -> Sample | None:
+    if not isinstance(im, dict):
+        raise DatasetError(jpath, f"image entry is not an object: {im!r}"[:300])
     for key in ("id", "file_name"):
         if key not in im:
             raise DatasetError(jpath, f"image entry without {key!r}: {im!r}"[:300])
@@ -134,6 +146,10 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
     if img_path is None:
         raise DatasetError(base / fname, "image file not found")
     width, height = im.get("width"), im.get("height")
+    for key, v in (("width", width), ("height", height)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0
+                              or v != int(v)):
+            raise DatasetError(jpath, f"image {fname}: {key} is not a non-negative whole number: {v!r}")
     if params.check_images or not width or not height:
         iw, ih = image_size(img_path)
         if not width or not height:

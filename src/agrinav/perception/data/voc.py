@@ -113,8 +113,9 @@ def _walk_files(root: Path) -> list[Path]:
     return out
 
 
-def _index_pairs(files: Iterable[Path], report: ConsolidateReport | None = None):
-    """Group files by basename: returns (pairs {stem: (image, xml)}, lone images, lone xmls)."""
+def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
+    """Group files by basename: returns (pairs {stem: (image, xml)}, lone images, lone xmls); a second
+    file with a basename already seen is left out and appended to ``duplicates``."""
     images: dict[str, Path] = {}
     xmls: dict[str, Path] = {}
     for f in files:
@@ -123,8 +124,8 @@ def _index_pairs(files: Iterable[Path], report: ConsolidateReport | None = None)
         if table is None:
             continue
         if f.stem in table:
-            if report is not None:
-                report.duplicates.append(str(f))
+            if duplicates is not None:
+                duplicates.append(str(f))
             log.warning("duplicate basename %s (keeping %s)", f, table[f.stem])
             continue
         table[f.stem] = f
@@ -160,7 +161,7 @@ def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Pat
                 files += _walk_files(src)
             else:
                 raise DatasetError(src, "not a folder or a zip/tar archive")
-        pairs, lone_img, lone_xml = _index_pairs(files, report)
+        pairs, lone_img, lone_xml = _index_pairs(files, report.duplicates)
         (dst / "images").mkdir(parents=True, exist_ok=True)
         (dst / "annotations").mkdir(parents=True, exist_ok=True)
         for stem, (img, xml) in pairs.items():
@@ -272,14 +273,14 @@ def _flag(obj, tag: str, k: int, p: Path) -> bool:
     raise DatasetError(p, f"object {k}: <{tag}> is {t!r}, expected 0 or 1")
 
 
-def _find_pairs(root: Path) -> tuple[dict[str, tuple[Path, Path]], list[Path], list[Path]]:
+def _find_pairs(root: Path, duplicates: list[str]) -> tuple[dict[str, tuple[Path, Path]], list[Path], list[Path]]:
     if (root / "annotations").is_dir() and (root / "images").is_dir():
         files = _walk_files(root / "images") + _walk_files(root / "annotations")
     elif (root / "Annotations").is_dir() and (root / "JPEGImages").is_dir():  # VOC devkit layout
         files = _walk_files(root / "JPEGImages") + _walk_files(root / "Annotations")
     else:
         files = _walk_files(root)
-    return _index_pairs(files)
+    return _index_pairs(files, duplicates)
 
 
 def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, skip_bad: bool = False,
@@ -308,8 +309,11 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
         crep = None
     else:
         raise DatasetError(root, "no such VOC folder or archive")
-    pairs, lone_img, lone_xml = _find_pairs(root)
+    duplicates: list[str] = []
+    pairs, lone_img, lone_xml = _find_pairs(root, duplicates)
     report = DropReport()
+    for f in duplicates:
+        report.add(f, "duplicate_basename", "same basename seen before in the folder; first kept")
     if crep is not None:  # what consolidating the archive left out
         for f in crep.unmatched_images:
             report.add(f, "unmatched_image", "no XML with the same basename (in the archive)")

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from agrinav.config import check
+from agrinav.perception.thresholds import NMS_IOU
 
 from .anchors import OCTAVE_SCALES, AnchorGenerator, params_from_kwargs
 from .box_coder import BoxCoder, BoxCoderParams
@@ -119,7 +120,7 @@ class Detector(nn.Module):
         super().__init__()
         self.config: dict = {}
 
-    def postprocess(self, outputs: dict, score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
+    def postprocess(self, outputs: dict, score_thresholds: dict | float | None = None, nms_iou: float = NMS_IOU,
                     max_detections: int = 100,
                     pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K) -> list[dict]:
         """Per-image detections {"boxes", "scores", "labels"} (see :mod:`.postprocess`); ``score_thresholds``

@@ -29,12 +29,13 @@ from torch import Tensor
 from torchvision.ops import batched_nms, clip_boxes_to_image, remove_small_boxes
 
 from agrinav.config import check
+from agrinav.perception.thresholds import NMS_IOU as DEFAULT_NMS_IOU  # the spec's 0.45
+from agrinav.perception.thresholds import SCORE_THRESHOLDS as DEFAULT_SCORE_THRESHOLDS  # rice 0.25, weed 0.15
 
 from .box_coder import BoxCoder
 
 log = logging.getLogger("agrinav.perception.models.postprocess")
 
-DEFAULT_SCORE_THRESHOLDS = {1: 0.25, 2: 0.15}
 DEFAULT_PRE_NMS_TOP_K = 3000
 
 
@@ -43,7 +44,7 @@ class PostprocessParams:
     """Detection post-processing."""
 
     score_thresholds: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_SCORE_THRESHOLDS))  # 1; per label
-    nms_iou: float = 0.45  # IoU; class-wise NMS overlap threshold
+    nms_iou: float = DEFAULT_NMS_IOU  # IoU; class-wise NMS overlap threshold (spec 0.45)
     max_detections: int = 100  # count; detections kept per image after NMS
     pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K  # count; best (anchor, class) pairs kept before NMS (None: all)
     min_box_size: float = 1e-2  # px; decoded boxes thinner than this are dropped
@@ -76,7 +77,7 @@ def _thresholds(score_thresholds: dict | float | None, num_classes: int, device)
 
 def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors: Tensor,
                            image_size: tuple[int, int], box_coder: BoxCoder,
-                           score_thresholds: dict | float | None = None, nms_iou: float = 0.45,
+                           score_thresholds: dict | float | None = None, nms_iou: float = DEFAULT_NMS_IOU,
                            max_detections: int = 100, pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K,
                            min_box_size: float = 1e-2) -> list[dict]:
     """Detections per image from raw head outputs ``cls_logits`` [B, N, C], ``bbox_regression`` [B, N, 4].
