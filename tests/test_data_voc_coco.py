@@ -272,6 +272,23 @@ def test_malformed_coco_names_the_file_and_the_problem(tmp_path, skip_bad):
     with pytest.raises(DatasetError, match="top level is a list") as e:
         read_coco(path, skip_bad=skip_bad)
     assert e.value.file == str(path)
+    # a broken structure is the file's problem, with or without skip_bad
+    _, good = _coco_file(tmp_path)
+    for change, problem in ((lambda d: d["images"].append("notadict"), r"images\[1\] is not an object"),
+                            (lambda d: d["images"][0].update(id=[7]), r"images\[0\] has no integer or string id"),
+                            (lambda d: d["annotations"][0].update(image_id=[7]), "image_id is not an integer")):
+        d = json.loads(json.dumps(good))
+        change(d)
+        path.write_text(json.dumps(d))
+        with pytest.raises(DatasetError, match=problem) as e:
+            read_coco(path, skip_bad=skip_bad)
+        assert e.value.file == str(path)
+    good["images"][0]["width"] = 10 ** 400  # valid JSON, no pixel count
+    path.write_text(json.dumps(good))
+    with pytest.raises(DatasetError, match="width is not a non-negative whole number" if not skip_bad
+                       else "no usable samples") as e:
+        read_coco(path, skip_bad=skip_bad)
+    assert e.value.file == str(path)
 
 
 def test_coco_annotation_of_an_unlisted_image_is_counted_not_silent(tmp_path):
@@ -293,6 +310,32 @@ def test_duplicate_basenames_in_a_folder_are_reported(tmp_path):
     dups = [f for f, r, _ in ds.report.entries if r == "duplicate_basename"]
     assert sorted(Path(f).name for f in dups) == ["a.png", "a.xml"]
     assert all("valid" in f for f in dups)  # the first one seen (train/) is kept
+
+
+def test_a_duplicate_basename_never_pairs_across_folders(tmp_path):
+    # a_train/a.png has no XML; b_valid holds a.png and a.xml: b_valid's box belongs on b_valid's image
+    _make_voc(tmp_path / "b_valid", {"a": [("weed", (1, 1, 20, 20))]}, layout="flat")
+    (tmp_path / "a_train").mkdir()
+    Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(tmp_path / "a_train" / "a.png")
+    ds = read_voc(tmp_path)
+    assert len(ds) == 1 and ds[0].path.parent.name == "b_valid"
+    assert [(Path(f).parent.name, r) for f, r, _ in ds.report.entries] == [("a_train", "duplicate_basename")]
+    # consolidated layout with sub-folders: images/train/x.png goes with annotations/train/x.xml
+    root = tmp_path / "sets"
+    for split, name in (("train", "rice"), ("valid", "weed")):
+        (root / "images" / split).mkdir(parents=True)
+        (root / "annotations" / split).mkdir(parents=True)
+        Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(root / "images" / split / "x.png")
+        (root / "annotations" / split / "x.xml").write_text(_xml("x.png", 100, 80, [(name, (1, 1, 20, 20))]))
+    ds = read_voc(root)
+    assert len(ds) == 1 and ds[0].path.parent.name == "train" and ds[0].labels.tolist() == [1]
+    # two images of one basename beside one XML: the XML's <filename> decides, not the basename
+    flat = tmp_path / "flat"
+    _make_voc(flat, {"p": [("rice", (1, 1, 20, 20))]}, layout="flat")
+    Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(flat / "p.jpg")
+    ds = read_voc(flat)
+    assert len(ds) == 1 and ds[0].path.name == "p.png"
+    assert [Path(f).name for f, r, _ in ds.report.entries if r == "unmatched_image"] == ["p.jpg"]
 
 
 def test_open_dataset_specs(tmp_path):

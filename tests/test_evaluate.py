@@ -267,28 +267,47 @@ def test_eval_keeps_images_without_a_box_and_reports_what_was_dropped(tiny_model
     assert m["dropped"] == {"degenerate_box": 1}
     rep = json.loads((out / "data_report.json").read_text())
     assert [(Path(e["file"]).name, e["reason"]) for e in rep["entries"]] == [("tiny.xml", "degenerate_box")]
-    # the boxes found on the empty frames count against precision
-    n_fp_frames = sum(len(preds[k]["scores"]) for k in ("bare", "tiny"))
-    assert n_fp_frames > 0 and m["per_class"]["rice"]["num_pred"] + m["per_class"]["weed"]["num_pred"] == sum(
-        len(p["scores"]) for p in preds.values())
+    assert m["num_images"] == 3  # the empty frames reach the metrics too (how they count: the test below)
+
+
+def test_a_detection_on_a_frame_without_plants_is_a_false_positive():
+    gts = [{"image_id": "plant", "width": 100, "height": 100, "boxes": np.array([[10.0, 10, 60, 60]]),
+            "labels": np.array([1])},
+           {"image_id": "mud", "width": 100, "height": 100, "boxes": np.zeros((0, 4)), "labels": np.zeros(0, int)}]
+    found = {"image_id": "plant", "boxes": np.array([[10.0, 10, 60, 60]]), "scores": np.array([0.5]),
+             "labels": np.array([1])}
+    ghost = {"image_id": "mud", "boxes": np.array([[20.0, 20, 70, 70]]), "scores": np.array([0.9]),
+             "labels": np.array([1])}
+    alone = compute_metrics(gts, [found])
+    both = compute_metrics(gts, [found, ghost])
+    assert alone["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
+    # the ghost outranks the real plant: precision 0.5 at full recall
+    assert both["per_class"]["rice"]["AP50"] == pytest.approx(0.5, abs=0.01)
+    assert both["per_class"]["rice"]["AP50_voc"] == pytest.approx(0.5)
+    assert both["relaxed"]["num_pred"] == 2 and both["relaxed"]["precision50"] == pytest.approx(0.5)
+    assert both["relaxed"]["recall50"] == pytest.approx(1.0)
 
 
 def test_detect_keeps_outputs_of_images_with_the_same_name_apart(tiny_model, tmp_path, capsys):
     from PIL import Image
 
     paths = []
-    for folder, size in (("a", 64), ("b", 80)):
+    # x.png twice, a real x_2.png, and an image called like the combined file
+    for folder, name, size in (("a", "x", 64), ("b", "x", 80), ("c", "x_2", 72), ("d", "detections", 56)):
         (tmp_path / folder).mkdir()
-        p = tmp_path / folder / "x.png"
+        p = tmp_path / folder / f"{name}.png"
         Image.fromarray(np.full((size, size, 3), 90, np.uint8)).save(p)
         paths.append(str(p))
     out = tmp_path / "det"
     assert cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out)]) == 0, capsys.readouterr().err
     docs = json.loads((out / "detections.json").read_text())
-    assert [d["outputs"] for d in docs] == [["x.json", "x_det.png"], ["x_2.json", "x_2_det.png"]]
-    assert json.loads((out / "x.json").read_text())["image"] == paths[0]
-    assert json.loads((out / "x_2.json").read_text())["image"] == paths[1]
-    assert Image.open(out / "x_det.png").size == (64, 64) and Image.open(out / "x_2_det.png").size == (80, 80)
+    stems = [d["outputs"][0][:-len(".json")] for d in docs]
+    assert stems == ["x", "x_2", "x_2_2", "detections_2"]
+    assert all(d["outputs"] == [f"{s}.json", f"{s}_det.png"] for d, s in zip(docs, stems))
+    for path, stem, size in zip(paths, stems, (64, 80, 72, 56)):  # each image's files are its own
+        assert json.loads((out / f"{stem}.json").read_text())["image"] == path
+        assert Image.open(out / f"{stem}_det.png").size == (size, size)
+    assert len(docs) == 4
 
 
 def test_eval_names_a_truncated_image_once_with_the_dataset(tiny_model, tmp_path, capsys):

@@ -49,8 +49,20 @@ def test_lightweight_anchors_and_class_weights_are_the_spec():
     assert lp.smooth_l1_weight > 0 and lp.giou_weight == 0.0
 
 
-def test_deployment_thresholds_are_the_spec():
+@pytest.mark.parametrize("name", ["weeddet", "lightweight"])
+def test_deployment_thresholds_are_the_spec(name):
+    # four separate candidates: rice just under / over tau_rice 0.25, weed just under / over tau_weed 0.15;
+    # a model's own postprocess with no thresholds given keeps the two above
     assert DEFAULT_SCORE_THRESHOLDS == {1: 0.25, 2: 0.15}
+    anchors = torch.tensor([[0.0, 0, 10, 10], [20.0, 0, 30, 10], [40.0, 0, 50, 10], [60.0, 0, 70, 10]])
+    logits = torch.full((1, 4, 2), -20.0)
+    logits[0, 0, 0], logits[0, 1, 0] = _logit(0.24), _logit(0.26)
+    logits[0, 2, 1], logits[0, 3, 1] = _logit(0.14), _logit(0.16)
+    outputs = {"cls_logits": logits, "bbox_regression": torch.zeros(1, 4, 4), "anchors": anchors,
+               "image_size": (16, 80)}
+    d = build_model(name).postprocess(outputs)[0]
+    assert sorted(zip(d["labels"].tolist(), d["scores"].tolist())) == [(1, pytest.approx(0.26)),
+                                                                      (2, pytest.approx(0.16))]
 
 
 def _logit(p: float) -> float:

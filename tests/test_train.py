@@ -277,9 +277,10 @@ def test_training_writes_what_the_reader_dropped(tmp_path):
     spec = f"voc:{root}"
     summary = train(tiny_cfg(epochs=1, data={"train": [spec], "val_fraction": 0.0}), out)
     assert summary["train_images"] == 3
-    assert summary["dropped"] == {spec: {"degenerate_box": 1, "no_valid_box": 1}}
-    rep = json.loads((out / "data_report.json").read_text())
-    assert sorted((Path(e["file"]).name, e["reason"]) for e in rep[spec]["entries"]) == [
+    assert summary["dropped"] == {"data.train[0]": {"degenerate_box": 1, "no_valid_box": 1}}
+    rep = json.loads((out / "data_report.json").read_text())["data.train[0]"]
+    assert rep["spec"] == spec
+    assert sorted((Path(e["file"]).name, e["reason"]) for e in rep["entries"]) == [
         ("thin.xml", "degenerate_box"), ("thin.xml", "no_valid_box")]
 
 

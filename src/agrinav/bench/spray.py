@@ -87,7 +87,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     from agrinav.simjob import machine_description
     from agrinav.spray.discrimination import DiscriminationParams, GroundDetections, spray_command
 
-    ds, _ = open_checked(dataset, False, preflight=False, role="eval")
+    ds, _ = open_checked(dataset, False, preflight=False, role="eval", keep_empty=True)  # bare frames too
     det = load_detector(model)
     node = WeedDetectionParams()
     configs = list(itertools.product(RICE_THRESHOLDS, WEED_GATES, MARGINS))

@@ -153,7 +153,7 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     data_dir = os.environ.get("AGRINAV_DATA_DIR")
     if cwfid and data_dir and (Path(data_dir) / "cwfid").is_dir():
         spec = f"cwfid:{Path(data_dir) / 'cwfid'}:test"
-        cds = dl.open_dataset(spec)
+        cds = dl.open_dataset(spec, params=dl.ReadParams(keep_empty=True))  # as agrinav eval reads it
         mc, _ = evaluate_model(det.model, [cds], size=size, predictor=det.batch_predictor(0.01, 100))
         res["cwfid_test"] = {"dataset": "cwfid:$AGRINAV_DATA_DIR/cwfid:test", **_summary(mc)}
         log.info("CWFID test: weed AP50 %.4f", mc["per_class"]["weed"]["AP50"] or 0.0)

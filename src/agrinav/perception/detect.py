@@ -95,9 +95,10 @@ class LoadedDetector:
         return {k: torch.from_numpy(np.asarray(v)) for k, v in zip(self.output_names, res)}
 
     def batch_predictor(self, score_threshold: float | dict | None = None, max_detections: int = 100,
-                        nms_iou: float = NMS_IOU, candidate_limit: int | None = None):
+                        nms_iou: float | None = None, candidate_limit: int | None = None):
         """Callable images -> postprocessed detections (input pixels); ``score_threshold``: one value for
-        both classes, a {label: threshold} dict, or None for the deployment thresholds (rice 0.25, weed 0.15);
+        both classes, a {label: threshold} dict, or None for the weights' saved deployment thresholds
+        (default rice 0.25, weed 0.15); ``nms_iou`` None: the weights' saved NMS overlap (default 0.45);
         ``candidate_limit``: keep up to this many candidates before NMS instead of the model's default
         ``pre_nms_top_k``. Each result's ``num_candidates`` says how many there were: above the limit, some
         were dropped unseen, and the spraying path refuses the frame (its rice veto must see every box)."""
@@ -107,6 +108,8 @@ class LoadedDetector:
             thr = {1: score_threshold, 2: score_threshold}
         else:
             thr = {int(k): float(v) for k, v in self.meta.get("score_thresholds", SCORE_THRESHOLDS).items()}
+        if nms_iou is None:
+            nms_iou = float(self.meta.get("nms_iou", NMS_IOU))
 
         def run(images):
             import torch
@@ -259,7 +262,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
                score_threshold: float | None = None, device=None) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
-    the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... so that none overwrites another.
+    the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
+    name already used, ``detections`` included) so that none overwrites another.
     Uses the deployment thresholds unless ``score_threshold``."""
     from PIL import Image
 
@@ -269,7 +273,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     arrays = [(p, read_image(p)) for p in images]  # fail before writing anything
     results = []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
-    taken: set[str] = set()
+    taken: set[str] = {"detections"}  # the combined file's name: an image called detections.* becomes detections_2
     for p, img in arrays:
         d = det.predict(img, score_threshold=score_threshold)
         doc = detections_json(str(p), d, names)

@@ -236,7 +236,7 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THR
     gmap = {g["image_id"]: g for g in gts}
     n = hit_same = hit_any = 0
     tp50 = 0
-    tp_scores: dict[int, list[float]] = {}
+    tp_scores: dict[int, list[float]] = {int(k): [] for k in (thresholds or {})}  # every label, found or not
     n_gt = sum(len(np.asarray(g["labels"]).reshape(-1)) for g in gts)
     for p in preds:
         g = gmap.get(p["image_id"])
@@ -451,7 +451,8 @@ def plot_pr_curves(gts, preds, path: Path, class_names: dict[int, str] | None = 
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
+    if ax.get_legend_handles_labels()[0]:  # a set without any box draws no curve
+        ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

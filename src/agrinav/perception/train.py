@@ -10,7 +10,7 @@ One run lives in one ``out`` directory::
       train_log.csv      one row per epoch: lr, train loss (+ components), val loss, val AP50 / AP, time
       train_curves.png   train / val loss and val mAP per epoch
       skipped.json       samples skipped with --skip-bad (file and reason)
-      data_report.json   per dataset spec, what the readers dropped, clipped or excluded, and why
+      data_report.json   per dataset (data.train[k], data.val[k]: its spec), what the reader dropped, clipped or excluded, and why
                          (DropReport: degenerate boxes, images without a valid box, unmatched files, ...)
       summary.json       what the run did (epochs, best epoch, stop reason, final metrics)
 
@@ -260,7 +260,7 @@ class PreparedData:
     val_sets: list  # list[DetectionDataset]
     skipped: list[dict]  # {"file": ..., "reason": ...}
     train_weights: list[float] = field(default_factory=list)  # sampling weight per train set
-    reports: dict[str, dict] = field(default_factory=dict)  # dataset spec -> DropReport.to_dict()
+    reports: dict[str, dict] = field(default_factory=dict)  # "data.train[k]" -> {"spec", "counts", "entries"}
 
 
 def _dataset_error_types() -> tuple:
@@ -416,7 +416,7 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     for k, spec in enumerate(cfg.data.train):
         ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train")
         skipped += sk
-        reports[spec] = ds.report.to_dict()
+        reports[f"data.train[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:
             ds = cache_images(ds, cfg.data.cache_max_side)
         if not cfg.data.val and cfg.data.val_fraction > 0 and len(ds) >= 2:
@@ -433,7 +433,7 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     for k, spec in enumerate(cfg.data.val):
         ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val")
         skipped += sk
-        reports[spec] = ds.report.to_dict()
+        reports[f"data.val[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:
             ds = cache_images(ds, cfg.data.cache_max_side)
         val_sets.append(ds)
@@ -802,10 +802,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         log.warning("skipped %d bad samples (listed in %s)", len(prepared.skipped), out / "skipped.json")
     if any(r["counts"] for r in prepared.reports.values()):
         atomic_write_text(out / "data_report.json", json.dumps(prepared.reports, indent=2))
-        for spec, r in prepared.reports.items():
+        for key, r in prepared.reports.items():
             if r["counts"]:
-                log.info("%s: %s (listed in %s)", spec, ", ".join(f"{k}={v}" for k, v in sorted(r["counts"].items())),
-                         out / "data_report.json")
+                log.info("%s %s: %s (listed in %s)", key, r["spec"],
+                         ", ".join(f"{k}={v}" for k, v in sorted(r["counts"].items())), out / "data_report.json")
     train_view = _TorchView(prepared.train_sets, _torch_sets(prepared.train_sets, tsize, True, cfg.data.augment,
                                                              cfg.data.augment_params))
     val_view = _TorchView(prepared.val_sets, _torch_sets(prepared.val_sets, tsize, False, False)) if prepared.val_sets else None
@@ -966,7 +966,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     summary = {"out": str(out), "recipe": cfg.recipe, "model": cfg.model.name, "device": str(dev), "input_size": size,
                "epochs_done": epoch, "finished": finished, "stop_reason": stop_reason, "best": best,
                "skipped": len(prepared.skipped), "train_images": n_train,
-               "dropped": {spec: r["counts"] for spec, r in prepared.reports.items()},
+               "dropped": {key: r["counts"] for key, r in prepared.reports.items()},
                "val_images": len(val_view) if val_view else 0, "history": history}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_json_default))
     return summary

@@ -64,6 +64,13 @@ def _agcontext_meta(ag: dict) -> dict:
     return meta
 
 
+def _whole_pixels(v) -> bool:
+    """A COCO width / height: a whole, non-negative number of pixels (1e5 at most), not a bool or string."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    return 0 <= v <= 100_000 and float(v).is_integer()
+
+
 def _resolve_image(base: Path, file_name: str) -> Path | None:
     for c in (base / file_name, base / "images" / file_name, base / "images" / Path(file_name).name,
               base / Path(file_name).name):
@@ -107,12 +114,19 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         cat_label[int(c["id"])] = (known, lab, str(c["name"]))
     agcontexts = {a.get("id"): a for a in data.get("agcontexts", []) if isinstance(a, dict)}
 
+    for k, im in enumerate(data["images"]):
+        if not isinstance(im, dict):
+            raise DatasetError(jpath, f"images[{k}] is not an object: {im!r}"[:300])
+        if not isinstance(im.get("id"), (int, str)) or isinstance(im.get("id"), bool):
+            raise DatasetError(jpath, f"images[{k}] has no integer or string id: {im.get('id')!r}"[:300])
     by_image: dict = {}
     for k, a in enumerate(data["annotations"]):
         if not isinstance(a, dict) or "image_id" not in a:
             raise DatasetError(jpath, f"annotation {k} has no image_id")
+        if not isinstance(a["image_id"], (int, str)) or isinstance(a["image_id"], bool):
+            raise DatasetError(jpath, f"annotation {k}: image_id is not an integer or string: {a['image_id']!r}"[:300])
         by_image.setdefault(a["image_id"], []).append(a)
-    image_ids = {im.get("id") for im in data["images"] if isinstance(im, dict)}
+    image_ids = {im["id"] for im in data["images"]}
     for iid in sorted((set(by_image) - image_ids), key=str):
         # an annotation of an image the file does not list cannot be used: counted and listed, never silent
         for a in by_image[iid]:
@@ -136,8 +150,6 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
 
 def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcontexts, class_map,
                  params: ReadParams, report: DropReport, unique_stems: bool) -> Sample | None:
-    if not isinstance(im, dict):
-        raise DatasetError(jpath, f"image entry is not an object: {im!r}"[:300])
     for key in ("id", "file_name"):
         if key not in im:
             raise DatasetError(jpath, f"image entry without {key!r}: {im!r}"[:300])
@@ -147,9 +159,8 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         raise DatasetError(base / fname, "image file not found")
     width, height = im.get("width"), im.get("height")
     for key, v in (("width", width), ("height", height)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0
-                              or v != int(v)):
-            raise DatasetError(jpath, f"image {fname}: {key} is not a non-negative whole number: {v!r}")
+        if v is not None and not _whole_pixels(v):
+            raise DatasetError(jpath, f"image {fname}: {key} is not a non-negative whole number: {v!r}"[:300])
     if params.check_images or not width or not height:
         iw, ih = image_size(img_path)
         if not width or not height:

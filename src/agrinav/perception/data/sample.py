@@ -137,7 +137,7 @@ class DropReport:
       ``size_from_image``    XML had no/zero <size>; the image header's size was used
       ``unmatched_image``    an image with no annotation file (not a sample)
       ``unmatched_annotation`` an annotation with no image (not a sample)
-      ``duplicate_basename`` a second file with a basename already seen (first kept)
+      ``duplicate_basename`` a file whose basename another pair in its folder (or archive) already uses: left out
       ``crowd_difficult``    COCO iscrowd annotation, read as a difficult box (ignored in evaluation and
                              training, as COCO's protocol ignores crowd regions)
       ``skipped_bad``        a bad file skipped because skip_bad=True (see DetectionDataset.skipped)

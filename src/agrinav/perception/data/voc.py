@@ -113,25 +113,59 @@ def _walk_files(root: Path) -> list[Path]:
     return out
 
 
+def _closeness(image: Path, xml: Path) -> tuple[int, bool]:
+    """How surely an image and an XML of one basename belong together: the depth of the folder they
+    share (same folder deepest; ``set/images`` with ``set/annotations`` next), then whether their own
+    folders have one name (``images/train`` with ``annotations/train``)."""
+    a, b = image.parent.parts, xml.parent.parts
+    n = 0
+    while n < min(len(a), len(b)) and a[n] == b[n]:
+        n += 1
+    return n + (n == len(a) == len(b)), image.parent.name == xml.parent.name
+
+
 def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
-    """Group files by basename: returns (pairs {stem: (image, xml)}, lone images, lone xmls); a second
-    file with a basename already seen is left out and appended to ``duplicates``."""
-    images: dict[str, Path] = {}
-    xmls: dict[str, Path] = {}
+    """Group files by basename: returns (pairs {stem: (image, xml)}, lone images, lone xmls).
+
+    A basename that several images or several XMLs share (``train/a.png`` and ``valid/a.png``) is
+    paired by folder: the image and XML that sit closest (:func:`_closeness`: one folder, then one
+    dataset root, then folders of one name; of equally close pairs in different folders, the first).
+    That pair is kept and every other file of the basename is left out and appended to ``duplicates``.
+    Where two equally close pairs would share an image or an XML, the files stay unpaired
+    (lone): an XML is never put on another folder's image by its basename alone (``read_voc`` still
+    pairs a lone XML through its ``<filename>``)."""
+    images: dict[str, list[Path]] = {}
+    xmls: dict[str, list[Path]] = {}
     for f in files:
         suf = f.suffix.lower()
         table = images if suf in IMAGE_EXTENSIONS else xmls if suf == ".xml" else None
-        if table is None:
+        if table is not None:
+            table.setdefault(f.stem, []).append(f)
+    pairs: dict[str, tuple[Path, Path]] = {}
+    lone_images, lone_xmls, left_out = [], [], []
+    for k in sorted(set(images) | set(xmls)):
+        ims, xs = images.get(k, []), xmls.get(k, [])
+        if len(ims) <= 1 and len(xs) <= 1:
+            if ims and xs:
+                pairs[k] = (ims[0], xs[0])
+            else:
+                lone_images += ims
+                lone_xmls += xs
             continue
-        if f.stem in table:
-            if duplicates is not None:
-                duplicates.append(str(f))
-            log.warning("duplicate basename %s (keeping %s)", f, table[f.stem])
-            continue
-        table[f.stem] = f
-    pairs = {k: (images[k], xmls[k]) for k in sorted(set(images) & set(xmls))}
-    lone_images = [images[k] for k in sorted(set(images) - set(xmls))]
-    lone_xmls = [xmls[k] for k in sorted(set(xmls) - set(images))]
+        cands = [(i, x) for i in ims for x in xs]
+        score = [_closeness(i, x) for i, x in cands]
+        top = [c for c, sc in zip(cands, score) if sc == max(score)] if cands else []
+        # the closest pair, unless an equally close one claims its image or its XML instead
+        if top and not any(c[0] == top[0][0] or c[1] == top[0][1] for c in top[1:]):
+            pairs[k] = top[0]
+            left_out += [f for f in ims + xs if f not in top[0]]
+        else:  # no folder settles it: unpaired here (read_voc still pairs an XML by its <filename>)
+            lone_images += ims
+            lone_xmls += xs
+    for f in left_out:
+        log.warning("basename %s is shared by several files: %s left out", f.stem, f)
+        if duplicates is not None:
+            duplicates.append(str(f))
     return pairs, lone_images, lone_xmls
 
 
@@ -313,7 +347,7 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
     pairs, lone_img, lone_xml = _find_pairs(root, duplicates)
     report = DropReport()
     for f in duplicates:
-        report.add(f, "duplicate_basename", "same basename seen before in the folder; first kept")
+        report.add(f, "duplicate_basename", "basename shared by several files; not paired with another folder's file")
     if crep is not None:  # what consolidating the archive left out
         for f in crep.unmatched_images:
             report.add(f, "unmatched_image", "no XML with the same basename (in the archive)")

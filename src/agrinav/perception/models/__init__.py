@@ -28,7 +28,7 @@ from .detector import DenseDetector, DenseDetectorParams, Detector
 from .lightweight import LightweightParams
 from .losses import DenseLossParams, varifocal_loss
 from .matcher import Matcher, MatcherParams
-from .postprocess import PostprocessParams, postprocess_detections
+from .postprocess import postprocess_detections
 from .retinanet import RetinaNetParams
 from .weeddet import WeedDetParams
 
@@ -146,5 +146,5 @@ def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_d
 __all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "ModelError", "build_model", "save_model", "load_model",
            "parameter_table", "latency_table", "Detector", "DenseDetector", "DenseDetectorParams", "WeedDetParams",
            "LightweightParams", "RetinaNetParams", "AnchorGenerator", "AnchorParams", "anchor_coverage", "BoxCoder",
-           "BoxCoderParams", "Matcher", "MatcherParams", "DenseLossParams", "varifocal_loss", "PostprocessParams",
+           "BoxCoderParams", "Matcher", "MatcherParams", "DenseLossParams", "varifocal_loss",
            "postprocess_detections"]

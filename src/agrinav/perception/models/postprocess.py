@@ -39,25 +39,6 @@ log = logging.getLogger("agrinav.perception.models.postprocess")
 DEFAULT_PRE_NMS_TOP_K = 3000
 
 
-@dataclass
-class PostprocessParams:
-    """Detection post-processing."""
-
-    score_thresholds: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_SCORE_THRESHOLDS))  # 1; per label
-    nms_iou: float = DEFAULT_NMS_IOU  # IoU; class-wise NMS overlap threshold (spec 0.45)
-    max_detections: int = 100  # count; detections kept per image after NMS
-    pre_nms_top_k: int | None = DEFAULT_PRE_NMS_TOP_K  # count; best (anchor, class) pairs kept before NMS (None: all)
-    min_box_size: float = 1e-2  # px; decoded boxes thinner than this are dropped
-
-    def validate(self) -> None:
-        check(all(0.0 <= v <= 1.0 for v in self.score_thresholds.values()), "score_thresholds",
-              "thresholds must be in [0, 1]")
-        check(0.0 < self.nms_iou <= 1.0, "nms_iou", "must be in (0, 1]")
-        check(self.max_detections > 0, "max_detections", "must be > 0")
-        check(self.pre_nms_top_k is None or self.pre_nms_top_k > 0, "pre_nms_top_k", "must be > 0 or None")
-        check(self.min_box_size >= 0, "min_box_size", "must be >= 0")
-
-
 def _thresholds(score_thresholds: dict | float | None, num_classes: int, device) -> Tensor:
     if score_thresholds is None:
         score_thresholds = DEFAULT_SCORE_THRESHOLDS
