@@ -22,13 +22,11 @@ a caller can tell whether the cap dropped any.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 from torchvision.ops import batched_nms, clip_boxes_to_image, remove_small_boxes
 
-from agrinav.config import check
 from agrinav.perception.thresholds import NMS_IOU as DEFAULT_NMS_IOU  # the spec's 0.45
 from agrinav.perception.thresholds import SCORE_THRESHOLDS as DEFAULT_SCORE_THRESHOLDS  # rice 0.25, weed 0.15
 
