@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from agrinav.config import check
+from agrinav.labels import CLASS_NAMES, RICE, WEED
 from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Image, LabelInfo, ObjectHypothesisWithPose,
                           VisionClass, topics)
 from agrinav.perception.thresholds import SCORE_THRESHOLDS
@@ -32,13 +33,13 @@ class WeedDetectionParams:
     enabled: bool = True  # run the camera -> detector -> spray boom path in the simulation
     model: str = "bundled"  # "bundled", a .pt weights / checkpoint path, an .onnx file; "oracle" (simulation: true boxes)
     rice_threshold: float = 0.05  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
-    weed_threshold: float = SCORE_THRESHOLDS[2]  # weed boxes (label 2) at or above this are published (spec tau_weed 0.15)
+    weed_threshold: float = SCORE_THRESHOLDS[WEED]  # weed boxes at or above this are published (spec tau_weed 0.15)
     max_detections: int = 1000  # per image, after NMS; an output that reaches it is refused (no spray)
     max_candidates: int = 20000  # (anchor, class) pairs above the thresholds before NMS; more: refused (no spray)
 
     def validate(self) -> None:
-        check(0.0 <= self.rice_threshold <= SCORE_THRESHOLDS[1], "rice_threshold",
-              f"must be in [0, {SCORE_THRESHOLDS[1]}]: the rice veto may see more rice than the spec's tau_rice, "
+        check(0.0 <= self.rice_threshold <= SCORE_THRESHOLDS[RICE], "rice_threshold",
+              f"must be in [0, {SCORE_THRESHOLDS[RICE]}]: the rice veto may see more rice than the spec's tau_rice, "
               f"never less")
         check(0.0 <= self.weed_threshold <= 1.0, "weed_threshold", "must be in [0, 1]")
         check(self.max_detections >= 1, "max_detections", "must be >= 1")
@@ -89,8 +90,6 @@ def to_detection_array(header, det: dict) -> Detection2DArray:
                                           results=[ObjectHypothesisWithPose(str(int(label)), float(score))]))
     return out
 
-
-CLASS_NAMES = {1: "rice", 2: "weed"}  # the spec's label encoding
 
 
 class WeedDetectionNode(Node):

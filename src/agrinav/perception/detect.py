@@ -20,11 +20,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from agrinav.labels import CLASS_NAMES
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.detect")
 
-CLASS_NAMES = {1: "rice", 2: "weed"}
 COLORS_RGB = {1: (40, 200, 40), 2: (230, 40, 40)}
 
 

@@ -51,11 +51,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from agrinav.labels import CLASS_NAMES
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.evaluate")
 
-CLASS_NAMES = {1: "rice", 2: "weed"}
 SIZES = ("small", "medium", "large")  # COCOeval's area ranges 1-3 (0 is "all")
 SIZE_AREAS = {"small": (0.0, 32.0 ** 2), "medium": (32.0 ** 2, 96.0 ** 2), "large": (96.0 ** 2, 1e10)}
 DEPLOY_THRESHOLDS = SCORE_THRESHOLDS

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from agrinav.labels import CLASS_NAMES
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.export")
@@ -88,7 +89,7 @@ def onnx_meta(model, meta: dict, size: int, keys: list[str]) -> dict:
     cfg["input_size"] = _plain(size)
     return {"model_name": getattr(model, "name", meta.get("model_name")), "model_config": cfg,
             "input_size": _plain(size), "input": "images", "outputs": keys,
-            "class_names": {str(k): v for k, v in (meta.get("class_names") or {1: "rice", 2: "weed"}).items()},
+            "class_names": {str(k): v for k, v in (meta.get("class_names") or CLASS_NAMES).items()},
             "normalisation": {"mean": [float(v) for v in dl.IMAGENET_MEAN], "std": [float(v) for v in dl.IMAGENET_STD]},
             "score_thresholds": meta.get("score_thresholds", {str(k): v for k, v in SCORE_THRESHOLDS.items()}),
             "nms_iou": meta.get("nms_iou", NMS_IOU), "postprocess": "outside the graph (model.postprocess)"}

@@ -8,5 +8,7 @@ module imports nothing heavy, so that torch-free code can use it too.
 
 from __future__ import annotations
 
-SCORE_THRESHOLDS: dict[int, float] = {1: 0.25, 2: 0.15}  # label -> minimum score (rice, weed)
+from agrinav.labels import RICE, WEED
+
+SCORE_THRESHOLDS: dict[int, float] = {RICE: 0.25, WEED: 0.15}  # label -> minimum score (tau_rice, tau_weed)
 NMS_IOU: float = 0.45  # IoU; class-wise NMS overlap above which the lower-scoring box is suppressed

@@ -55,11 +55,11 @@ import numpy as np
 
 from agrinav import config as cfglib
 from agrinav.config import ConfigError, check
+from agrinav.labels import CLASS_NAMES
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.train")
 
-CLASS_NAMES = {1: "rice", 2: "weed"}
 MODEL_NAMES = ("weeddet", "lightweight", "lightweight_ds", "retinanet")
 
 

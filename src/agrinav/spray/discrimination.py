@@ -23,11 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from agrinav.config import check
+from agrinav.labels import RICE, WEED
 
 from . import geometry
-
-RICE = 1
-WEED = 2
 
 SPRAY = "spray: weed"
 NO_WEED = "closed: no weed"

@@ -21,10 +21,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-log = logging.getLogger("agrinav.perception.data")
+from agrinav.labels import CLASS_NAMES, RICE, WEED  # noqa: F401  (re-exported: the data layer's contract)
 
-CLASS_NAMES: dict[int, str] = {1: "rice", 2: "weed"}
-RICE, WEED = 1, 2
+log = logging.getLogger("agrinav.perception.data")
 
 #: ImageNet normalisation (torchvision's values), applied after scaling pixels to [0, 1].
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)

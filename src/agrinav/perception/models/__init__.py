@@ -22,6 +22,8 @@ from typing import Any
 
 import torch
 
+from agrinav.labels import CLASS_NAMES
+
 from .anchors import AnchorGenerator, AnchorParams, anchor_coverage
 from .box_coder import BoxCoder, BoxCoderParams
 from .detector import DenseDetector, DenseDetectorParams, Detector
@@ -35,7 +37,6 @@ from .weeddet import WeedDetParams
 log = logging.getLogger("agrinav.perception.models")
 
 MODEL_NAMES = ("weeddet", "lightweight", "lightweight_ds", "retinanet")
-CLASS_NAMES = {1: "rice", 2: "weed"}
 CHECKPOINT_FORMAT = "agrinav.detector/1"
 BUNDLED_PATH = Path(__file__).resolve().parents[2] / "weights" / "bundled.pt"
 
