@@ -37,8 +37,6 @@ import hashlib
 import json
 import logging
 import math
-import os
-import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +46,7 @@ import numpy as np
 
 from agrinav import config
 from agrinav.geo import LocalFrame
+from agrinav.machine import machine_description
 from agrinav.msgs import Imu, Quaternion, topics, yaw_from_quaternion
 from agrinav.navigation.gnss import GnssMonitorParams
 from agrinav.navigation.localization import LocalizationParams
@@ -150,11 +149,6 @@ def rotate_yaw(q: Quaternion, dpsi: float) -> Quaternion:
     """q rotated by dpsi about the world z axis: Rz(dpsi) * q."""
     r = quat_multiply((0.0, 0.0, math.sin(dpsi / 2), math.cos(dpsi / 2)), (q.x, q.y, q.z, q.w))
     return Quaternion(*r)
-
-
-def machine_description() -> str:
-    return (f"{platform.machine()} {os.cpu_count()} CPUs, {platform.system()}, "
-            f"Python {platform.python_version()}")
 
 
 def _sha256(path: Path) -> str | None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from agrinav import __version__, config
+from agrinav.machine import machine_description
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.nodes.localization import LocalizationNode
 from agrinav.report import metrics as M
@@ -40,22 +40,6 @@ SPEC_TABLE = [
     ("spray.rice_plants_sprayed", "not measured (hardcoded rice veto)", "0", 0.0),
     ("spray.weed_hit_rate", "not measured", "", None),
 ]
-
-
-def machine_description() -> str:
-    """CPU model, core count, OS and Python version (for benchmark provenance)."""
-    import os
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} CPUs, {platform.system()}, Python {platform.python_version()}"
 
 
 class Recorder:

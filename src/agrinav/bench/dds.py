@@ -108,7 +108,7 @@ def warning_kinds(log_text: str) -> dict[str, int]:
 
 def bench_dds(scenario: str = "spec", overrides: list[str] | None = None, quick: bool = False) -> dict:
     from agrinav.scenario import load_scenario
-    from agrinav.simjob import machine_description
+    from agrinav.machine import machine_description
 
     overrides = list(overrides or [])
     if quick:

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agrinav.simjob import _json_safe, machine_description
+from agrinav.machine import machine_description
+from agrinav.simjob import _json_safe
 
 # scenario -> list of (metric key, "max"/"min", bound, statistic the target applies to)
 NAV_TARGETS: dict[str, list[tuple[str, str, float, str]]] = {

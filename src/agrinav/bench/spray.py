@@ -84,7 +84,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     from agrinav.perception.detect import load_detector
     from agrinav.perception.evaluate import box_iou
     from agrinav.perception.train import open_checked
-    from agrinav.simjob import machine_description
+    from agrinav.machine import machine_description
     from agrinav.spray.discrimination import DiscriminationParams, GroundDetections, spray_command
 
     ds, _ = open_checked(dataset, False, preflight=False, role="eval", keep_empty=True)  # bare frames too

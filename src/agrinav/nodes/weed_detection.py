@@ -91,7 +91,6 @@ def to_detection_array(header, det: dict) -> Detection2DArray:
     return out
 
 
-
 class WeedDetectionNode(Node):
     """``threshold``: the lowest score the detector publishes (announced in ``/weeddet/label_info``)."""
 
@@ -117,7 +116,7 @@ class WeedDetectionNode(Node):
         p = params or WeedDetectionParams()
         p.validate()
         det = load_detector(p.model)
-        thr = {1: p.rice_threshold, 2: p.weed_threshold}
+        thr = {RICE: p.rice_threshold, WEED: p.weed_threshold}
         # up to max_candidates pairs go through NMS, and a frame with more is refused (a capped frame would
         # drop low-score rice unseen); so is one that reaches max_detections after NMS
         return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections,

@@ -20,12 +20,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from agrinav.labels import CLASS_NAMES
+from agrinav.labels import CLASS_NAMES, RICE, WEED
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.detect")
 
-COLORS_RGB = {1: (40, 200, 40), 2: (230, 40, 40)}
+COLORS_RGB = {RICE: (40, 200, 40), WEED: (230, 40, 40)}
 
 
 class DetectError(ValueError):
@@ -105,7 +105,7 @@ class LoadedDetector:
         if isinstance(score_threshold, dict):
             thr = {int(k): float(v) for k, v in score_threshold.items()}
         elif score_threshold is not None:
-            thr = {1: score_threshold, 2: score_threshold}
+            thr = {label: score_threshold for label in CLASS_NAMES}
         else:
             thr = {int(k): float(v) for k, v in self.meta.get("score_thresholds", SCORE_THRESHOLDS).items()}
         if nms_iou is None:

@@ -51,7 +51,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from agrinav.labels import CLASS_NAMES
+from agrinav.labels import CLASS_NAMES, RICE, WEED
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.evaluate")
@@ -398,7 +398,7 @@ def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detec
         model.eval()
         with torch.no_grad():
             outs = model(images.to(dev))
-            return model.postprocess(outs, score_thresholds={1: score_threshold, 2: score_threshold},
+            return model.postprocess(outs, score_thresholds={label: score_threshold for label in CLASS_NAMES},
                                      nms_iou=nms_iou, max_detections=max_detections)
 
     return run
@@ -437,7 +437,7 @@ def plot_pr_curves(gts, preds, path: Path, class_names: dict[int, str] | None = 
 
     class_names = dict(class_names or CLASS_NAMES)
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    colors = {1: "tab:green", 2: "tab:red"}
+    colors = {RICE: "tab:green", WEED: "tab:red"}
     for c, name in sorted(class_names.items()):
         for thr, style in ((0.5, "-"), (0.25, "--")):
             rec, pr, _, n_gt = voc_pr(gts, preds, c, thr)

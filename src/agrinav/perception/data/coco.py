@@ -26,8 +26,7 @@ from .voc import ReadParams
 
 log = logging.getLogger("agrinav.perception.data.coco")
 
-CATEGORIES = [{"id": 1, "name": "rice", "supercategory": "plant"},
-              {"id": 2, "name": "weed", "supercategory": "plant"}]
+CATEGORIES = [{"id": label, "name": name, "supercategory": "plant"} for label, name in sorted(CLASS_NAMES.items())]
 _JSON_NAMES = ("annotations.json", "_annotations.coco.json", "instances.json", "coco.json")
 
 
