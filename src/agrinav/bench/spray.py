@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agrinav.labels import RICE, WEED
+
 RICE_THRESHOLDS = (0.25, 0.1, 0.05)
 WEED_GATES = (0.15, 0.3, 0.5)
 MARGINS = (0.0, 0.05)
@@ -57,10 +59,10 @@ def _score(cells, opened, gt_fp, gt_labels) -> dict:
 
     hit = geometry.overlaps(gt_fp, cells[opened]).any(axis=1) if opened.any() and len(gt_fp) else \
         np.zeros(len(gt_fp), bool)
-    return {"rice": int((gt_labels == 1).sum()), "rice_sprayed": int((hit & (gt_labels == 1)).sum()),
-            "weeds": int((gt_labels == 2).sum()), "weeds_hit": int((hit & (gt_labels == 2)).sum()),
+    return {"rice": int((gt_labels == RICE).sum()), "rice_sprayed": int((hit & (gt_labels == RICE)).sum()),
+            "weeds": int((gt_labels == WEED).sum()), "weeds_hit": int((hit & (gt_labels == WEED)).sum()),
             "cells": int(len(cells)), "cells_sprayed": int(opened.sum()),
-            "frames_rice_sprayed": int((hit & (gt_labels == 1)).any())}
+            "frames_rice_sprayed": int((hit & (gt_labels == RICE)).any())}
 
 
 def _add(acc: dict, d: dict) -> None:
@@ -110,14 +112,14 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         gt_fp = cam.box_footprints(np.asarray(s.boxes, np.float64))
         gt_labels = np.asarray(s.labels, np.int64)
         # as the weed_detection node runs it: up to its candidate limit through NMS, and no frame past its limits
-        pred = det.predict(img, score_threshold={1: min(RICE_THRESHOLDS), 2: min(WEED_GATES)},
+        pred = det.predict(img, score_threshold={RICE: min(RICE_THRESHOLDS), WEED: min(WEED_GATES)},
                            max_detections=node.max_detections, candidate_limit=node.max_candidates)
         why = detection_problem(pred, node.max_detections, node.max_candidates)
         if why is not None:
             raise RuntimeError(f"frame {i}: {why}; the weed_detection node would refuse it")
         p_fp = cam.box_footprints(pred["boxes"])
-        rmask = pred["labels"] == 1  # every rice box the veto sees (>= the lowest rice threshold)
-        wmask = pred["labels"] == 2
+        rmask = pred["labels"] == RICE  # every rice box the veto sees (>= the lowest rice threshold)
+        wmask = pred["labels"] == WEED
         iou = box_iou(pred["boxes"][rmask], pred["boxes"][wmask]) >= 0.5  # (rice, weed): the same plant
         confident = pred["scores"][wmask] > 0.5
         twins["weed_detections_above_0.5"] += int(confident.sum())
@@ -136,7 +138,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         opened, _ = spray_command(cells, view[None], g, DiscriminationParams(weed_gate=0.5, rice_margin_m=0.05))
         _add(resolved, _score(cells, opened, gt_fp, gt_labels))
         for rice_thr, gate, m in configs:
-            keep = ((pred["labels"] == 1) & (pred["scores"] >= rice_thr)) | (pred["labels"] == 2)
+            keep = ((pred["labels"] == RICE) & (pred["scores"] >= rice_thr)) | (pred["labels"] == WEED)
             g = GroundDetections(p_fp[keep], pred["labels"][keep], pred["scores"][keep])
             opened, _ = spray_command(cells, view[None], g, DiscriminationParams(weed_gate=gate, rice_margin_m=m))
             _add(accs[(rice_thr, gate, m)], _score(cells, opened, gt_fp, gt_labels))

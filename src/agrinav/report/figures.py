@@ -38,6 +38,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from PIL import Image
 
+from agrinav.labels import RICE, WEED
+
 logger = logging.getLogger("agrinav.report.figures")
 
 #: Figure names in report order.
@@ -596,7 +598,7 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     boom = BoomParams(**{k: v for k, v in bp.items() if k in BoomParams.__dataclass_fields__})
     patches = sprayed_patches(series, boom)
     hit = overlaps(quads, patches).any(axis=1) if len(patches) else np.zeros(len(quads), bool)
-    rice, weed = labels == 1, labels == 2
+    rice, weed = labels == RICE, labels == WEED
     fig = Figure(figsize=(11.0, 4.8), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots()

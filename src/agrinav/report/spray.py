@@ -28,6 +28,8 @@ import math
 
 import numpy as np
 
+from agrinav.labels import RICE, WEED
+
 
 def plant_footprints(frames, camera, truth_t, truth_x, truth_y, truth_yaw):
     """{plant id: (label, (4, 2) footprint in map)} from the simulated camera's per-frame truth.
@@ -115,8 +117,8 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     ids = np.array(sorted(footprints), np.int64)
     labels = np.array([footprints[i][0] for i in ids], np.int64)
     quads = np.array([footprints[i][1] for i in ids], np.float64).reshape(-1, 4, 2)
-    out = {"commands": int(len(t)), "rice_plants_seen": int((labels == 1).sum()),
-           "weeds_seen": int((labels == 2).sum())}
+    out = {"commands": int(len(t)), "rice_plants_seen": int((labels == RICE).sum()),
+           "weeds_seen": int((labels == WEED).sum())}
     if len(t) == 0:
         return {**out, "rice_plants_sprayed": 0, "weeds_under_boom": 0, "weeds_sprayed": 0,
                 "weed_hit_rate": math.nan, "sprayed_fraction": math.nan}
@@ -135,10 +137,10 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
         c, s = math.cos(tyaw[k]), math.sin(tyaw[k])
         xb, yb = c * dx + s * dy, -s * dx + c * dy
         under |= (np.abs(xb - boom.x_m) <= boom.footprint_length_m) & (np.abs(yb) <= half_swath)
-    weeds = labels == 2
+    weeds = labels == WEED
     out.update({
-        "rice_plants_sprayed": int((hit & (labels == 1)).sum()),
-        "rice_plant_ids_sprayed": [int(i) for i in ids[hit & (labels == 1)]],
+        "rice_plants_sprayed": int((hit & (labels == RICE)).sum()),
+        "rice_plant_ids_sprayed": [int(i) for i in ids[hit & (labels == RICE)]],
         "weeds_under_boom": int((under & weeds).sum()),
         "weeds_sprayed": int((hit & weeds).sum()),
         "weed_hit_rate": float((hit & weeds & under).sum() / max(1, (under & weeds).sum())),
