@@ -58,7 +58,6 @@ log = logging.getLogger("agrinav.perception.evaluate")
 
 SIZES = ("small", "medium", "large")  # COCOeval's area ranges 1-3 (0 is "all")
 SIZE_AREAS = {"small": (0.0, 32.0 ** 2), "medium": (32.0 ** 2, 96.0 ** 2), "large": (96.0 ** 2, 1e10)}
-DEPLOY_THRESHOLDS = SCORE_THRESHOLDS
 IOU_THRESHOLDS = np.round(np.concatenate([[0.25], np.linspace(0.5, 0.95, 10)]), 2)
 
 
@@ -231,7 +230,7 @@ def _mean(vals) -> float | None:
     return float(np.mean(v)) if v else None
 
 
-def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = DEPLOY_THRESHOLDS) -> dict:
+def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = SCORE_THRESHOLDS) -> dict:
     """The spec's relaxed-IoU diagnosis over predictions at or above the deployment thresholds."""
     gmap = {g["image_id"]: g for g in gts}
     n = hit_same = hit_any = 0

@@ -149,9 +149,8 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
 
 def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcontexts, class_map,
                  params: ReadParams, report: DropReport, unique_stems: bool) -> Sample | None:
-    for key in ("id", "file_name"):
-        if key not in im:
-            raise DatasetError(jpath, f"image entry without {key!r}: {im!r}"[:300])
+    if "file_name" not in im:  # the entry is an object with an id (read_coco checked)
+        raise DatasetError(jpath, f"image entry without 'file_name': {im!r}"[:300])
     fname = str(im["file_name"])
     img_path = _resolve_image(base, fname)
     if img_path is None:

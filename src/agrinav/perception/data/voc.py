@@ -154,7 +154,8 @@ def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
             continue
         cands = [(i, x) for i in ims for x in xs]
         score = [_closeness(i, x) for i, x in cands]
-        top = [c for c, sc in zip(cands, score) if sc == max(score)] if cands else []
+        best = max(score, default=None)
+        top = [c for c, sc in zip(cands, score) if sc == best]
         # the closest pair, unless an equally close one claims its image or its XML instead
         if top and not any(c[0] == top[0][0] or c[1] == top[0][1] for c in top[1:]):
             pairs[k] = top[0]
