@@ -358,6 +358,39 @@ def test_replay_cli_arguments():
     assert replay.load_params({"localization.gnss_std_m": 0.8})[0].localization.gnss_std_m == 0.8
 
 
+def test_replay_topic_map_parsing_defaults_and_missing_topics():
+    from agrinav import replay
+    from agrinav.config import ConfigError
+
+    assert replay._parse_mapping("/gps/fix:=/fix") == ("/gps/fix", "/fix")  # ROS's remap syntax too
+    assert replay._parse_mapping("/gps/fix=/fix") == ("/gps/fix", "/fix")
+    with pytest.raises(argparse.ArgumentTypeError):
+        replay._parse_mapping("/gps/fix:=")
+    assert replay.default_topic_map(["/imu", "/odom", "/fix", "/scan"]) == (replay.OWN_TOPIC_MAP, "own")
+    assert replay.default_topic_map(["/imu/data", "/husky_velocity_controller/odom", "/fix"]) == (
+        replay.HUSKY_TOPIC_MAP, "husky")
+    assert replay.default_topic_map(["/gps/fix"])[1] == "husky"
+    assert replay.check_topic_map({"/imu/data": "/imu", "/fix": "/fix"}, ["/fix"]) == ["/imu/data"]
+    with pytest.raises(ConfigError) as e:
+        replay.check_topic_map({"/gps/fix": "/fix"}, ["/navsat", "/imu"])
+    assert "/gps/fix" in str(e.value) and "/navsat" in str(e.value)
+
+
+def test_a_recorded_sim_run_replays_without_flags(tmp_path):
+    from agrinav.replay import IDENTITY_MOUNT, OWN_TOPIC_MAP, replay_localization
+    from agrinav.scenario import load_scenario
+    from agrinav.simjob import run_scenario
+
+    sc = load_scenario("spec", ["duration_s=12", "gnss.outages=[]", "detection.enabled=false"])
+    run_scenario(sc, tmp_path / "sim", report=False, record_bag=True)
+    m = replay_localization(tmp_path / "sim" / "bag", None, plot=False)
+    assert m["bag"]["topic_map"] == OWN_TOPIC_MAP
+    assert tuple(m["params"]["imu_mount"]) == IDENTITY_MOUNT
+    assert m["bag"]["delivered"]["/imu"] > 100 and m["bag"]["delivered"]["/odom"] > 40
+    assert m["reference"]["accepted"] >= 8  # 1 Hz fixes over 12 s
+    assert m["reference"]["fix_residual"]["rms_m"] < 2.0
+
+
 # ---------------------------------------------------------------- real data
 
 

@@ -58,6 +58,32 @@ log = logging.getLogger("agrinav.replay")
 
 # robot_localization's test1.bag (Clearpath Husky) -> our topics
 HUSKY_TOPIC_MAP = {"/imu/data": topics.IMU, "/husky_velocity_controller/odom": topics.ODOM, "/fix": topics.FIX}
+#: the topics the localization node reads, under our own names (a bag of ``agrinav sim --record``)
+OWN_TOPIC_MAP = {topics.IMU: topics.IMU, topics.ODOM: topics.ODOM, topics.FIX: topics.FIX}
+IDENTITY_MOUNT = (0.0, 0.0, 0.0, 1.0)
+
+
+def default_topic_map(bag_topics) -> tuple[dict[str, str], str]:
+    """The topic map to use when none is given, from the bag's topic names: ``(map, kind)``.
+
+    A bag with our own ``/imu`` or ``/odom`` (``agrinav sim --record``, or a graph already remapped to
+    our names) plays under its own names (kind ``"own"``); otherwise the robot_localization Husky map
+    (kind ``"husky"``)."""
+    names = set(bag_topics)
+    if names & {topics.IMU, topics.ODOM} and not names & (set(HUSKY_TOPIC_MAP) - {topics.FIX}):
+        return dict(OWN_TOPIC_MAP), "own"
+    return dict(HUSKY_TOPIC_MAP), "husky"
+
+
+def check_topic_map(topic_map: dict[str, str], bag_topics) -> list[str]:
+    """Mapped bag topics that the bag does not hold; ConfigError if it holds none of them."""
+    names = sorted(bag_topics)
+    missing = [src for src in topic_map if src not in bag_topics]
+    if len(missing) == len(topic_map):
+        raise config.ConfigError("topic_map", f"none of the mapped topics ({', '.join(topic_map)}) is in the bag; "
+                                              f"its topics: {', '.join(names) or 'none'}. Map them with "
+                                              f"--topic-map BAG_TOPIC=OUR_TOPIC (our topics: /imu, /odom, /fix)")
+    return missing
 YAW_MODES = ("absolute", "offset", "rate")
 
 
@@ -359,7 +385,9 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
         out_dir: where ``metrics.json`` and ``tracks.png`` go (None: nothing written).
         outage: (start_s, end_s) seconds after the first message's stamp during which /fix is dropped.
         imu_to_base: base_link -> IMU frame rotation (x, y, z, w); default ``params.imu_mount`` (the Husky's).
-        topic_map: bag topic -> our topic (default :data:`HUSKY_TOPIC_MAP`).
+        topic_map: bag topic -> our topic (default :func:`default_topic_map`: our own names if the bag
+            has them, with an identity IMU mount unless ``imu_to_base`` / ``imu_mount`` is given;
+            otherwise :data:`HUSKY_TOPIC_MAP`).
         params: :class:`ReplayParams`, or overrides ("localization.gnss_std_m=0.8", ...) as a list of
             ``key=value`` strings or a {dotted key: value} dict.
     Returns the metrics dict (also written to ``out_dir/metrics.json``).
@@ -374,7 +402,19 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
     if imu_to_base is not None:
         p.imu_mount = tuple(float(v) for v in imu_to_base)  # type: ignore[assignment]
         config.validate(p)
-    tm = dict(topic_map or HUSKY_TOPIC_MAP)
+    bag_topics = BagPlayer(bag_path).topics()
+    if topic_map:
+        tm = dict(topic_map)
+    else:
+        tm, kind = default_topic_map(bag_topics)
+        if kind == "own" and imu_to_base is None and "imu_mount" not in given:
+            p.imu_mount = IDENTITY_MOUNT  # type: ignore[assignment]  # our IMU frame coincides with base_link
+        log.info("no --topic-map: the bag has %s topics, playing %s%s", "our own" if kind == "own" else "no own",
+                 ", ".join(f"{k}={v}" for k, v in tm.items()),
+                 " with an identity IMU mount" if p.imu_mount == IDENTITY_MOUNT else "")
+    missing = check_topic_map(tm, bag_topics)
+    if missing:
+        log.warning("mapped topic(s) %s not in the bag (its topics: %s)", ", ".join(missing), ", ".join(sorted(bag_topics)))
     if outage is not None:
         a, b = float(outage[0]), float(outage[1])
         config.check(math.isfinite(a) and math.isfinite(b) and b > a >= 0, "outage", "need 0 <= start < end (s)")
@@ -513,11 +553,13 @@ def _parse_interval(s: str) -> tuple[float, float]:
 
 
 def _parse_mapping(s: str) -> tuple[str, str]:
-    if "=" not in s:
-        raise argparse.ArgumentTypeError(f"expected SRC=DST, got {s!r}")
-    a, b = s.split("=", 1)
+    """``SRC=DST`` or ROS's ``SRC:=DST`` (bag topic -> our topic)."""
+    sep = ":=" if ":=" in s else "="
+    if sep not in s:
+        raise argparse.ArgumentTypeError(f"expected SRC=DST (or SRC:=DST), got {s!r}")
+    a, b = (v.strip() for v in s.split(sep, 1))
     if not a or not b:
-        raise argparse.ArgumentTypeError(f"expected SRC=DST, got {s!r}")
+        raise argparse.ArgumentTypeError(f"expected SRC=DST (or SRC:=DST), got {s!r}")
     return a, b
 
 
@@ -554,10 +596,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="drop /fix from START to END seconds after the first message (a programmed GNSS outage)")
     p.add_argument("--out", default=None, help="output directory (default: out/replay_<bag name>)")
     p.add_argument("--topic-map", type=_parse_mapping, action="append", default=None, metavar="SRC=DST",
-                   help="bag topic -> our topic (repeatable; replaces the default map "
-                   + ", ".join(f"{k}={v}" for k, v in HUSKY_TOPIC_MAP.items()) + ")")
+                   help="bag topic -> our topic, SRC=DST or SRC:=DST (repeatable). Without it: a bag holding our "
+                   "own /imu or /odom (agrinav sim --record) plays under its own names with an identity IMU "
+                   "mount; any other bag gets robot_localization's Husky map "
+                   + ", ".join(f"{k}={v}" for k, v in HUSKY_TOPIC_MAP.items()))
     p.add_argument("--imu-to-base", type=_parse_quat, default=None, metavar="X,Y,Z,W",
-                   help="rotation of the IMU frame in base_link (default: the Husky's 0.5,-0.5,-0.5,0.5; "
+                   help="rotation of the IMU frame in base_link (default: identity for a bag with our own topics, else the Husky's 0.5,-0.5,-0.5,0.5; "
                    "'identity' if the IMU is already in base_link)")
     p.add_argument("--yaw-mode", choices=YAW_MODES, default=None,
                    help="how the IMU yaw is used: absolute (as is), offset (corrected by the constant offset to the "

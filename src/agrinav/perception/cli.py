@@ -19,6 +19,8 @@ log = logging.getLogger("agrinav.perception.cli")
 
 DATASET_HELP = ("dataset spec: voc:PATH, coco:PATH (annotations json or folder), cwfid:PATH[:train|test], "
                 "synthetic:SEED:COUNT[:SIZE]")
+CLASS_MAP_HELP = ("map a class name of the dataset's files that the defaults do not know to rice, weed or ignore "
+                  "(its boxes dropped and counted), e.g. --class-map 'plant_A=rice' --class-map stone=ignore (repeatable)")
 MODEL_HELP = "weights file (best.pt / model.pt / last.pt), an exported .onnx, or 'bundled'"
 
 
@@ -105,7 +107,7 @@ def cmd_eval(args) -> int:
     m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
-                 pre_nms_top_k=args.pre_nms_top_k)
+                 pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -138,7 +140,7 @@ def cmd_export(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     rep = run_export(args.model, args.out, args.format, int8=args.int8, int8_mode=args.int8_mode, size=args.size,
                      tolerance=args.tolerance, opset=args.opset, calib=args.calib, eval_set=args.eval_set,
-                     threads=args.threads)
+                     threads=args.threads, class_map=args.class_map)
     print(f"{rep['onnx']}: opset {rep['opset']}, input {rep['input_size']}, "
           f"max |onnxruntime - torch| = {rep['check']['max_abs_diff']:.2e} (tolerance {rep['check']['tolerance']:g}), "
           f"{rep['fps_fp32']['fps']:.1f} FPS")
@@ -198,6 +200,8 @@ def register(subparsers) -> None:
     p.add_argument("--dataset", required=True, help=DATASET_HELP)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--size", type=int, default=None, help="network input size, px (default: the model's)")
+    p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                   help=CLASS_MAP_HELP)
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where to run")
     p.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
     p.add_argument("--score-threshold", type=float, default=0.01,
@@ -241,8 +245,13 @@ def register(subparsers) -> None:
     p.add_argument("--int8", action="store_true", help="also write <out>_int8.onnx (onnxruntime quantisation)")
     p.add_argument("--int8-mode", choices=["static", "dynamic"], default="static",
                    help="static QDQ with calibration (default) or dynamic")
-    p.add_argument("--calib", default="synthetic:777:32", help="calibration dataset spec for static INT8")
-    p.add_argument("--eval-set", default="synthetic:4242:40", help="dataset for the fp32-vs-int8 AP50 check ('' = skip)")
+    p.add_argument("--calib", default="synthetic:777:32",
+                   help="dataset spec whose images calibrate static INT8 (default: 32 synthetic images; give "
+                        "images of your own field, e.g. voc:/data/rice_split/train)")
+    p.add_argument("--eval-set", default="synthetic:4242:40",
+                   help="dataset spec of the fp32-vs-int8 AP50 check (default: 40 synthetic images; '' = skip; "
+                        "give your own, e.g. voc:/data/rice_split/val)")
+    p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[], help=CLASS_MAP_HELP)
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads for the speed measurement")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("export", cmd_export, a))

@@ -489,16 +489,20 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
 def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
-             pre_nms_top_k: int | None = None) -> dict:
+             pre_nms_top_k: int | None = None, class_map=None) -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
-    candidates kept before NMS per image (None: the model's default)."""
+    candidates kept before NMS per image (None: the model's default); ``class_map``: ``{name: value}`` or
+    ``["NAME=rice|weed|ignore", ...]`` for the dataset's unknown class names."""
     from agrinav.perception.detect import load_detector
     from agrinav.perception.train import open_checked, resolve_device
 
     dev = resolve_device(device)
-    ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True)
+    from agrinav.perception.data import parse_class_map
+
+    ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
+                               class_map=parse_class_map(class_map, "--class-map"))
     if every_box:
         for s in ds.samples:
             s.difficult = np.zeros(len(s.labels), bool)

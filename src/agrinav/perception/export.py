@@ -201,16 +201,16 @@ class _CalibReader:
         self.i = 0
 
 
-def calibration_arrays(spec: str, size: int) -> list[np.ndarray]:
+def calibration_arrays(spec: str, size: int, class_map: dict | None = None) -> list[np.ndarray]:
     from agrinav.perception import data as dl
     from agrinav.perception.detect import preprocess
 
-    ds = dl.open_dataset(spec)
+    ds = dl.open_dataset(spec, class_map=class_map or None)
     return [preprocess(ds.load_image(i), size)[None].astype(np.float32) for i in range(len(ds))]
 
 
 def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "static",
-                  calib: str = "synthetic:777:32") -> dict:
+                  calib: str = "synthetic:777:32", class_map: dict | None = None) -> dict:
     """INT8 copy of an exported model (``static`` QDQ with calibration on ``calib``, or ``dynamic``)."""
     import onnx
     from onnxruntime import quantization as q
@@ -226,7 +226,7 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
     ops = ["Conv", "MatMul", "Gemm"]
     try:
         if mode == "static":
-            reader = _CalibReader(calibration_arrays(calib, size))
+            reader = _CalibReader(calibration_arrays(calib, size, class_map))
             q.quantize_static(str(base), str(dst), reader, quant_format=q.QuantFormat.QDQ, per_channel=True,
                               activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8,
                               op_types_to_quantize=ops, calibrate_method=q.CalibrationMethod.MinMax)
@@ -273,14 +273,14 @@ def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50
             "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, *_hw(size)]}
 
 
-def ap50_of(model_spec: str, dataset_spec: str, size: int | None = None) -> dict:
+def ap50_of(model_spec: str, dataset_spec: str, size: int | None = None, class_map: dict | None = None) -> dict:
     """COCO AP / AP50 of a model spec (.pt, bundled or .onnx) on a dataset spec (score threshold 0.01)."""
     from agrinav.perception import data as dl
     from agrinav.perception.detect import load_detector
     from agrinav.perception.evaluate import evaluate_model
 
     det = load_detector(model_spec)
-    ds = dl.open_dataset(dataset_spec)
+    ds = dl.open_dataset(dataset_spec, class_map=class_map or None)
     m, _ = evaluate_model(det.model, [ds], size=size or det.input_size, predictor=det.batch_predictor(0.01, 100))
     return {"AP": m["AP"], "AP50": m["AP50"], "rice_AP50": m["per_class"]["rice"]["AP50"],
             "weed_AP50": m["per_class"]["weed"]["AP50"]}
@@ -289,9 +289,14 @@ def ap50_of(model_spec: str, dataset_spec: str, size: int | None = None) -> dict
 def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx", int8: bool = False,
                int8_mode: str = "static", size: int | None = None, tolerance: float = 1e-3, opset: int = OPSET,
                calib: str = "synthetic:777:32", eval_set: str = "synthetic:4242:40", fps_runs: int = 30,
-               threads: int = 2) -> dict:
-    """The ``export`` command: ONNX file + check (+ INT8 copy with its accuracy loss); report in ``<out>.json``."""
+               threads: int = 2, class_map=None) -> dict:
+    """The ``export`` command: ONNX file + check (+ INT8 copy with its accuracy loss); report in ``<out>.json``.
+
+    ``class_map`` (``{name: value}`` or ``["NAME=rice|weed|ignore"]``) applies to ``calib`` and ``eval_set``."""
+    from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import load_detector
+
+    class_map = parse_class_map(class_map, "--class-map")
 
     if fmt != "onnx":
         raise ExportError(f"unknown export format {fmt!r} (only onnx)")
@@ -309,11 +314,11 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
              rep["check"]["max_abs_diff"], rep["fps_fp32"]["fps"])
     if int8:
         q_path = out.with_name(out.stem + "_int8.onnx")
-        rep["int8"] = quantize_int8(out, q_path, size, int8_mode, calib)
+        rep["int8"] = quantize_int8(out, q_path, size, int8_mode, calib, class_map)
         rep["int8"]["fps"] = onnx_fps(q_path, size, threads=threads, runs=fps_runs)
         if eval_set:
-            before = ap50_of(str(out), eval_set, size)
-            after = ap50_of(str(q_path), eval_set, size)
+            before = ap50_of(str(out), eval_set, size, class_map)
+            after = ap50_of(str(q_path), eval_set, size, class_map)
             rep["int8"]["accuracy"] = {"eval_set": eval_set, "fp32": before, "int8": after,
                                        "AP50_loss": (before["AP50"] or 0.0) - (after["AP50"] or 0.0)}
     Path(str(out) + ".json").write_text(json.dumps(rep, indent=2))

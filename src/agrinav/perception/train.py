@@ -122,9 +122,18 @@ class DataParams:
     # loss: false (default) trains them as ordinary boxes - the rice veto must see a rice plant that only
     # reaches into the frame too; true ignores their anchors (the VOC habit). Validation ignores them either way.
     ignore_difficult: bool = False
+    # class names of VOC / COCO files -> rice | weed | ignore, for names the defaults do not know (DATASETS.md,
+    # "Class names"), e.g. {Oryza sativa: rice, Echinochloa crus-galli: weed, stone: ignore}; every data.* set
+    class_map: dict = field(default_factory=dict)
 
     def validate(self) -> None:
         check(len(self.train) > 0, "train", "give at least one training dataset spec")
+        from agrinav.perception.data.sample import DatasetError, parse_class_map
+
+        try:
+            parse_class_map(self.class_map, source="")
+        except DatasetError as e:
+            raise ConfigError("class_map", e.problem) from None
         check(not self.train_weights or len(self.train_weights) == len(self.train), "train_weights",
               "give one weight per train spec (or none)")
         check(all(w > 0 for w in self.train_weights), "train_weights", "weights must be > 0")
@@ -237,9 +246,31 @@ class TrainConfig:
         check(self.max_iters_per_epoch >= 0, "max_iters_per_epoch", "must be >= 0")
 
 
+# Keys of a recipe that describe its own training data: when an override replaces ``data.train``, the
+# recipe's values of these no longer fit it and are dropped unless the overrides set them too.
+_TIED_TO_TRAIN = ("val", "train_weights")
+
+
 def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Load a :class:`TrainConfig` from YAML plus ``key=value`` overrides (ConfigError names the key)."""
-    return cfglib.load(TrainConfig, path, list(overrides))
+    """Load a :class:`TrainConfig` from YAML plus ``key=value`` overrides (ConfigError names the key).
+
+    A recipe's ``data.val`` and ``data.train_weights`` belong to its ``data.train``. When an override
+    sets ``data.train`` (your own dataset) and not them, they are dropped: validation then holds out
+    ``data.val_fraction`` of your training data, and every training set is drawn with weight 1, instead of
+    choosing the best epoch on the recipe's synthetic images.
+    """
+    overrides = list(overrides)
+    data = cfglib.load_yaml(path) if path else {}
+    keys = {o.split("=", 1)[0].strip() for o in overrides}
+    recipe_data = data.get("data") if isinstance(data, dict) else None
+    if "data.train" in keys and isinstance(recipe_data, dict):
+        for k in _TIED_TO_TRAIN:
+            if f"data.{k}" not in keys and recipe_data.get(k):
+                log.info("data.train is overridden: dropping the recipe's data.%s (%s); set data.%s too to keep one",
+                         k, recipe_data[k], k)
+                del recipe_data[k]
+    cfglib.apply_overrides(data, overrides)
+    return cfglib.from_dict(TrainConfig, data)
 
 
 def shipped_config(name: str) -> Path:
@@ -323,18 +354,20 @@ def _skip_entry(x) -> dict:
 
 
 def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = "train",
-                 keep_empty: bool = False) -> tuple[Any, list[dict]]:
+                 keep_empty: bool = False, class_map: dict | None = None) -> tuple[Any, list[dict]]:
     """``open_dataset(spec)`` plus a preflight check of every sample.
 
     Without ``skip_bad`` the first problem raises :class:`TrainInputError` naming the file; with it bad
     samples are dropped and returned as ``[{"file", "reason"}]``. An empty result is always an error.
     ``keep_empty`` keeps images without a valid box (evaluation: their detections are false positives);
     training excludes them, as the spec does. What the reader dropped and why is ``ds.report``.
+    ``class_map``: ``{name: rice|weed|ignore}`` for class names the defaults do not know.
     """
     from agrinav.perception import data as dl
 
     try:
-        ds = dl.open_dataset(spec, skip_bad=skip_bad, params=dl.ReadParams(keep_empty=True) if keep_empty else None)
+        ds = dl.open_dataset(spec, skip_bad=skip_bad, class_map=dl.parse_class_map(class_map) or None,
+                             params=dl.ReadParams(keep_empty=True) if keep_empty else None)
     except _dataset_error_types() as e:
         raise TrainInputError(f"{role} dataset {spec!r}: {e}") from None
     skipped = [_skip_entry(x) for x in (getattr(ds, "skipped", None) or [])]
@@ -414,7 +447,8 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
 
     train_sets, val_sets, skipped, reports = [], [], [], {}
     for k, spec in enumerate(cfg.data.train):
-        ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train")
+        ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train",
+                              class_map=cfg.data.class_map)
         skipped += sk
         reports[f"data.train[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:
@@ -431,7 +465,8 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
         else:
             train_sets.append(ds)
     for k, spec in enumerate(cfg.data.val):
-        ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val")
+        ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val",
+                              class_map=cfg.data.class_map)
         skipped += sk
         reports[f"data.val[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from .sample import (CLASS_NAMES, IMAGENET_MEAN, IMAGENET_STD, LIGHTWEIGHT_CPU_SIZE, LIGHTWEIGHT_GPU_SIZE, RICE,
                      WEED, WEEDDET_SIZE, DatasetError, DetectionDataset, DropReport, Sample, default_label,
-                     map_class, merge)
+                     map_class, merge, parse_class_map)
 from .voc import ConsolidateReport, ReadParams, consolidate, parse_voc_xml, read_voc, write_voc
 from .coco import read_coco, write_coco
 from .cwfid import CWFID_CITATION, cwfid_split, read_cwfid
@@ -24,7 +24,7 @@ from .stats import dataset_stats, save_stats, stats_table
 
 __all__ = [
     "CLASS_NAMES", "IMAGENET_MEAN", "IMAGENET_STD", "WEEDDET_SIZE", "LIGHTWEIGHT_CPU_SIZE", "LIGHTWEIGHT_GPU_SIZE",
-    "RICE", "WEED", "DatasetError", "DetectionDataset", "DropReport", "Sample", "default_label", "map_class",
+    "RICE", "WEED", "DatasetError", "DetectionDataset", "DropReport", "Sample", "default_label", "map_class", "parse_class_map",
     "merge", "ConsolidateReport", "ReadParams", "consolidate", "parse_voc_xml", "read_voc", "write_voc",
     "read_coco", "write_coco", "CWFID_CITATION", "cwfid_split", "read_cwfid", "split_dataset", "split_indices",
     "dataset_stats", "save_stats", "stats_table", "open_dataset", "TorchDetectionDataset", "collate",

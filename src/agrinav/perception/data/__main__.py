@@ -2,6 +2,7 @@
 
   consolidate SRC [SRC ...] --out DST [--skip-bad]   VOC Stage 1 (+ a Stage-2 check), reports written to DST
   stats SPEC [SPEC ...] [--split 0.8,0.1,0.1] [--out DIR]   the spec's statistics table (text, JSON, Markdown)
+  split SPEC --out DST [--fractions 0.8,0.1,0.1] [--seed 0] [--format voc|coco]   write train/ val/ test/ folders
   synth SEED COUNT --out DST [--size 256] [--view mixed] [--format voc|coco] [--mosaic PNG]   export synthetic images
   measure --out OUT [--count 1000] [--mosaic PNG]    reproduce the numbers in docs/DATASETS.md
 """
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         from .voc import main as run
     elif cmd == "stats":
         from .stats import main as run
+    elif cmd == "split":
+        from .splits import main as run
     elif cmd == "measure":
         from .measure import main as run
     elif cmd == "synth":
@@ -55,7 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"unknown command {cmd!r}\n{__doc__}", file=sys.stderr)
         return 2
-    return run(rest)
+    from .sample import DatasetError
+
+    try:
+        return run(rest)
+    except DatasetError as e:
+        print(f"python -m agrinav.perception.data {cmd}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -175,7 +175,8 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         known, lab, cname = cat_label[cid]
         if not known:
             raise DatasetError(jpath, f"unknown class name {cname!r} (category {cid}) used by {fname}; "
-                                      f"map it with class_map or use skip_bad")
+                                      f"map it (--class-map {cname}=rice|weed|ignore, or data.class_map "
+                                      f"in a train config) or skip such images with --skip-bad")
         if lab is None:
             report.add(img_path, "ignored_class", cname)
             continue

@@ -98,6 +98,44 @@ def default_label(name: str) -> int | None:
     return None
 
 
+#: the words a class map's value may use (``parse_class_map``); numbers 1 / 2 / 0 work too
+CLASS_MAP_VALUES: dict[str, int | None] = {"rice": RICE, "crop": RICE, "weed": WEED, "ignore": None, "none": None}
+
+
+def parse_class_map(entries, source: str = "class_map") -> dict[str, int | None]:
+    """A class map from a dict ``{name: value}`` or a list of ``"NAME=VALUE"`` strings.
+
+    VALUE is ``rice`` (or ``crop``, ``1``), ``weed`` (``2``) or ``ignore`` (``none``, ``0``, null: boxes
+    of that class are dropped on purpose and counted). A bad entry raises :class:`DatasetError` naming
+    ``source`` (if given) and the entry.
+    """
+    if entries is None:
+        return {}
+    pre = f"{source}: " if source else ""
+    if isinstance(entries, dict):
+        items = list(entries.items())
+    else:
+        items = []
+        for e in entries:
+            name, sep, value = str(e).rpartition("=")
+            if not sep or not name.strip():
+                raise DatasetError(None, f"{pre}{e!r} must look like NAME=rice|weed|ignore")
+            items.append((name.strip(), value.strip()))
+    out: dict[str, int | None] = {}
+    for name, value in items:
+        v = value.strip().lower() if isinstance(value, str) else value
+        if v is None:
+            out[str(name)] = None
+        elif isinstance(v, str) and v in CLASS_MAP_VALUES:
+            out[str(name)] = CLASS_MAP_VALUES[v]
+        elif str(v) in ("0", "1", "2"):
+            out[str(name)] = int(v) or None
+        else:
+            raise DatasetError(None, f"{pre}class {name!r} -> {value!r}: the value must be rice, weed or "
+                                     f"ignore (or 1, 2, 0)")
+    return out
+
+
 def map_class(name: str, class_map: dict[str, int | None] | None = None) -> tuple[bool, int | None]:
     """Resolve a class name. Returns (known, label); label None with known=True means "ignore".
 

@@ -56,3 +56,76 @@ def split_dataset(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
     parts = split_indices(dataset, fractions, seed)
     labels = list(names) + [f"part{k}" for k in range(len(names), len(parts))]
     return tuple(dataset.subset(p, name=f"{dataset.name}:{labels[k]}") for k, p in enumerate(parts))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agrinav.perception.data split SPEC --out DST``: write the seeded stratified split to disk.
+
+    DST gets one folder per split (``train/``, ``val/``, ``test/``; each a consolidated VOC folder, or
+    ``annotations.json`` + images with ``--format coco``), ``split.json`` (which image went where, the
+    fractions, the seed and the source spec) and the spec's statistics table (``stats.md``, ``stats.json``).
+    Train with ``data.train=["voc:DST/train"]``, ``data.val=["voc:DST/val"]``; evaluate on ``voc:DST/test``.
+    """
+    import argparse
+    import json
+    from pathlib import Path
+
+    from . import open_dataset, parse_class_map
+    from .coco import write_coco
+    from .stats import save_stats
+    from .voc import ReadParams, write_voc
+
+    ap = argparse.ArgumentParser(
+        prog="python -m agrinav.perception.data split",
+        description="Split a dataset into train / val / test, seeded and stratified by class presence (rice "
+                    "only, weed only, both, neither), and write each part to its own folder.",
+        epilog="Example: python -m agrinav.perception.data split voc:/data/rice --out /data/rice_split; then "
+               "agrinav train ... --set 'data.train=[\"voc:/data/rice_split/train\"]' "
+               "--set 'data.val=[\"voc:/data/rice_split/val\"]'")
+    ap.add_argument("spec", help="dataset spec: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT")
+    ap.add_argument("--out", required=True, help="destination folder (its train/ val/ test/ must not exist yet)")
+    ap.add_argument("--fractions", default="0.8,0.1,0.1", help="train,val,test fractions, summing to 1 "
+                                                               "(default 0.8,0.1,0.1)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the shuffle within each stratum (default 0)")
+    ap.add_argument("--format", choices=("voc", "coco"), default="voc", help="layout of each part (default voc)")
+    ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                    help="map an unknown class name to rice, weed or ignore (repeatable)")
+    ap.add_argument("--keep-empty", action="store_true",
+                    help="keep images without a valid box (by default they are excluded, as the spec's stage 2 "
+                         "does for training)")
+    ap.add_argument("--skip-bad", action="store_true", help="skip bad files (counted and listed) instead of stopping")
+    a = ap.parse_args(argv)
+    try:
+        fractions = tuple(float(v) for v in a.fractions.split(","))
+    except ValueError:
+        ap.error(f"--fractions {a.fractions!r}: give comma-separated numbers, e.g. 0.8,0.1,0.1")
+    names = ("train", "val", "test")[:len(fractions)] if len(fractions) <= 3 else None
+    if names is None or len(fractions) < 2:
+        ap.error(f"--fractions {a.fractions!r}: give 2 (train,val) or 3 (train,val,test) fractions")
+    if min(fractions) < 0 or abs(sum(fractions) - 1.0) > 1e-6:
+        ap.error(f"--fractions {a.fractions!r}: the fractions must be >= 0 and sum to 1")
+    dst = Path(a.out)
+    taken = [str(dst / n) for n in names if (dst / n).exists()]
+    if taken:
+        ap.error(f"{taken[0]} already exists: choose another --out or remove it")
+    ds = open_dataset(a.spec, skip_bad=a.skip_bad, class_map=parse_class_map(a.class_map, "--class-map") or None,
+                      params=ReadParams(keep_empty=True) if a.keep_empty else None)
+    if len(ds) == 0:
+        raise DatasetError(a.spec, "holds no usable image")
+    parts = split_dataset(ds, fractions, seed=a.seed, names=names)
+    assignment: dict[str, str] = {}
+    for name, part in zip(names, parts):
+        if a.format == "voc":
+            write_voc(part, dst / name)
+        else:
+            write_coco(part, dst / name / "annotations.json")
+        for s in part.samples:
+            assignment[str(s.image_id)] = name
+    (dst / "split.json").write_text(json.dumps({
+        "source": a.spec, "fractions": dict(zip(names, fractions)), "seed": a.seed, "format": a.format,
+        "counts": {n: len(p) for n, p in zip(names, parts)}, "dropped": ds.report.to_dict() if ds.report else {},
+        "images": assignment}, indent=1))
+    table = save_stats({f"{a.spec}:{n}": p for n, p in zip(names, parts)}, dst)
+    print(table)
+    print(f"wrote {', '.join(f'{n}/ ({len(p)} images)' for n, p in zip(names, parts))} and split.json to {dst}")
+    return 0

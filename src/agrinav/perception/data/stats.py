@@ -83,11 +83,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", default=None, help="fractions, e.g. 0.8,0.1,0.1 (split each spec)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-bad", action="store_true")
+    ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                    help="map an unknown class name to rice, weed or ignore (repeatable)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    from .sample import parse_class_map
+
+    class_map = parse_class_map(a.class_map, "--class-map") or None
     datasets: dict[str, DetectionDataset] = {}
     for spec in a.specs:
-        d = open_dataset(spec, skip_bad=a.skip_bad)
+        d = open_dataset(spec, skip_bad=a.skip_bad, class_map=class_map)
         if a.split:
             fr = tuple(float(v) for v in a.split.split(","))
             for part in split_dataset(d, fr, seed=a.seed):

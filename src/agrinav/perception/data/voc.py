@@ -402,8 +402,9 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
     for k, n in enumerate(rec.names):
         known, lab = map_class(n, class_map)
         if not known:
-            raise DatasetError(xml_path, f"unknown class name {n!r} (object {k}); map it with class_map "
-                                         f"or use skip_bad")
+            raise DatasetError(xml_path, f"unknown class name {n!r} (object {k}); map it (--class-map "
+                                         f"{n}=rice|weed|ignore, or data.class_map in a train config) or "
+                                         f"skip such images with --skip-bad")
         if lab is None:
             report.add(xml_path, "ignored_class", n)
             continue
