@@ -357,6 +357,8 @@ def test_expand_groups_and_errors():
     assert stack.expand(["stack"], True) == ["row_detection", "localization", "centerline", "weed_detection", "spray"]
     assert stack.expand(["stack"], False) == ["row_detection", "localization", "centerline"]
     assert stack.expand(["centerline", "sim"], True) == ["simulator", "camera", "centerline"]
+    assert stack.expand(["ekf_localization", "spray_boom", "lidar_row_detection", "row_centerline"], True) == [
+        "row_detection", "localization", "centerline", "spray"]  # the ROS node names work too
     with pytest.raises(ConfigError, match="unknown node or group 'planner'"):
         stack.expand(["planner"])
     with pytest.raises(ConfigError, match="detection.enabled"):

@@ -89,9 +89,19 @@ def cmd_sim(args) -> int:
 def _add_scenarios(sub) -> None:
     p = sub.add_parser("scenarios", help="list the shipped scenarios")
     p.set_defaults(func=cmd_scenarios)
-    p = sub.add_parser("config", help="print a scenario with every default resolved (YAML)")
-    p.add_argument("--scenario", default="spec")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p = sub.add_parser(
+        "config", help="print a scenario with every default resolved (YAML)",
+        description="Print a scenario as `agrinav sim` would run it: every parameter, with the scenario's values "
+                    "and --set overrides applied and every other key at its default (YAML). Save it, edit it and "
+                    "pass it back with `agrinav sim --scenario FILE`. Bad keys or values are refused naming the "
+                    "key, as `sim` would.",
+        epilog="Examples:\n  agrinav config > my_field.yaml\n  agrinav config --scenario curved --set seed=3\n"
+               "  agrinav config --doc > docs/CONFIG.md",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="spec", help="shipped scenario name or a YAML file (default: spec; "
+                                                      "see `agrinav scenarios`)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. field.row_spacing_m=0.3 (repeatable; values are YAML)")
     p.add_argument("--doc", action="store_true", help="print the Markdown reference of every parameter "
                    "(docs/CONFIG.md) instead")
     p.set_defaults(func=cmd_config)

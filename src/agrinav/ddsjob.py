@@ -336,7 +336,8 @@ def register(sub) -> None:
     r = dsub.add_parser("run", help="run nodes of the graph in this process",
                         description="Run nodes (or groups) of the AgriNav graph on DDS, parameters from a "
                         "scenario. Nodes: simulator, camera, row_detection, localization, centerline, "
-                        "weed_detection, spray. Groups: sim, navigation, spraying, stack. A process that runs "
+                        "weed_detection, spray (or the ROS node names they announce: lidar_row_detection, "
+                        "ekf_localization, row_centerline, spray_boom). Groups: sim, navigation, spraying, stack. A process that runs "
                         "the simulator owns simulated time (/clock); run the others with --use-sim-time.",
                         epilog="Examples (two terminals):\n  agrinav dds run sim --duration 60 --out out/dds/sim.json\n"
                         "  agrinav dds run stack --use-sim-time --duration 60\n"

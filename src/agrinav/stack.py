@@ -39,15 +39,20 @@ GROUPS = {
     "stack": ("row_detection", "localization", "centerline", "weed_detection", "spray"),
 }
 _NEEDS_DETECTION = ("camera", "weed_detection", "spray")
+#: the ROS node names the nodes announce (``ros2 node list``) -> the names ``expand`` takes
+ROS_NODE_NAMES = {"lidar_row_detection": "row_detection", "ekf_localization": "localization",
+                  "row_centerline": "centerline", "spray_boom": "spray"}
 
 
 def expand(names, detection_enabled: bool = True) -> list[str]:
     """Node and group names -> node names in graph order (groups drop the spraying path when disabled).
 
+    A node may also be named by the ROS node name it announces (``lidar_row_detection``, ...).
     Naming a spraying node on its own while ``detection.enabled`` is false is a :class:`ConfigError`.
     """
     want: set[str] = set()
     for n in names:
+        n = ROS_NODE_NAMES.get(n, n)
         if n in GROUPS:
             want.update(m for m in GROUPS[n] if detection_enabled or m not in _NEEDS_DETECTION)
         elif n in NODE_NAMES:

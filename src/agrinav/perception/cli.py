@@ -218,7 +218,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser(
         "detect", help="detect rice and weeds in image files", formatter_class=fmt,
-        description="Run a detector on images with the deployment thresholds (rice 0.25, weed 0.15, NMS 0.45).",
+        description="Run a detector on images with the spec's deployment thresholds (rice 0.25, weed 0.15, NMS "
+                    "0.45). The spray node's rice veto uses a lower rice threshold (detection.rice_threshold, "
+                    "0.05): it sees more rice than these boxes show.",
         epilog="Writes <image>.json ({labels, names, scores, xyxy} in image pixels), <image>_det.png and "
                "detections.json under --out.\nExample: agrinav detect field.jpg --model bundled --out runs/detect")
     p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
