@@ -389,6 +389,13 @@ def test_a_recorded_sim_run_replays_without_flags(tmp_path):
     assert m["bag"]["delivered"]["/imu"] > 100 and m["bag"]["delivered"]["/odom"] > 40
     assert m["reference"]["accepted"] >= 8  # 1 Hz fixes over 12 s
     assert m["reference"]["fix_residual"]["rms_m"] < 2.0
+    # a mount the caller chose is kept, and the caller's params object is not changed
+    from agrinav.replay import ReplayParams
+
+    p = ReplayParams(imu_mount=(0.0, 0.0, 0.7071068, 0.7071068))
+    m = replay_localization(tmp_path / "sim" / "bag", None, params=p, plot=False)
+    assert tuple(m["params"]["imu_mount"]) == (0.0, 0.0, 0.7071068, 0.7071068)
+    assert p.imu_mount == (0.0, 0.0, 0.7071068, 0.7071068)
 
 
 # ---------------------------------------------------------------- real data

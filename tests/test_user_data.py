@@ -55,20 +55,29 @@ def test_unknown_class_error_says_how_to_map_it(tmp_path):
 
 
 def test_train_config_class_map_reaches_the_reader(tmp_path):
-    _voc(tmp_path / "d", {"a": [("my crop", (1, 1, 30, 30)), ("stone", (40, 40, 70, 70)), ("my weed", (5, 50, 30, 90))]})
-    cfg = load_config(None, [f"data.train=[voc:{tmp_path / 'd'}]",
+    from agrinav.perception.train import prepare_data
+
+    for k in range(2):
+        _voc(tmp_path / f"d{k}", {"a": [("my crop", (1, 1, 30, 30)), ("stone", (40, 40, 70, 70)),
+                                        ("my weed", (5, 50, 30, 90))]})
+    sets = f"[voc:{tmp_path / 'd0'}]"
+    cfg = load_config(None, [f"data.train={sets}", f"data.val=[voc:{tmp_path / 'd1'}]",
                              "data.class_map={my crop: rice, my weed: weed, stone: ignore}"])
-    ds, _ = open_checked(f"voc:{tmp_path / 'd'}", False, class_map=cfg.data.class_map)
-    assert sorted(ds[0].labels.tolist()) == [1, 2]
-    assert ds.report.counts["ignored_class"] == 1
+    prepared = prepare_data(cfg)
+    for ds in (prepared.train_sets[0], prepared.val_sets[0]):  # train and val sets both read through the map
+        assert sorted(ds[0].labels.tolist()) == [1, 2]
+        assert ds.report.counts["ignored_class"] == 1
     with pytest.raises(TrainInputError):  # without the map the unknown names are bad input
-        open_checked(f"voc:{tmp_path / 'd'}", False)
+        prepare_data(load_config(None, [f"data.train={sets}"]))
+    with pytest.raises(TrainInputError):
+        open_checked(f"voc:{tmp_path / 'd0'}", False)
 
 
-def test_train_config_refuses_a_bad_class_map_naming_the_key():
+@pytest.mark.parametrize("value, word", [("{x: tree}", "'x'"), ("5", "mapping"), ("stone=ignore", "mapping")])
+def test_train_config_refuses_a_bad_class_map_naming_the_key(value, word):
     with pytest.raises(ConfigError) as e:
-        load_config(None, ["data.class_map={x: tree}"])
-    assert e.value.key == "data.class_map" and "'x'" in str(e.value)
+        load_config(None, [f"data.class_map={value}"])
+    assert e.value.key == "data.class_map" and word in str(e.value)
 
 
 def test_eval_command_takes_class_map(tmp_path, capsys):
@@ -126,6 +135,38 @@ def test_split_command_class_map_two_parts_and_bad_input(tmp_path, capsys):
             data_main(["split", f"voc:{tmp_path / 'src'}", "--out", str(tmp_path / "z"), "--fractions", bad,
                        "--class-map", "my crop=rice"])
         assert "--fractions" in capsys.readouterr().err
+
+
+def test_split_refuses_empty_parts_bad_destinations_and_shared_ids(tmp_path, capsys):
+    items = {f"r{i}": [("rice", (1, 1, 30, 30))] for i in range(5)}
+    items.update({f"w{i}": [("weed", (1, 1, 30, 30))] for i in range(5)})
+    _voc(tmp_path / "src", items)
+    # 5 + 5 images: 10 % of each class-presence group rounds to nothing for test
+    assert data_main(["split", f"voc:{tmp_path / 'src'}", "--out", str(tmp_path / "o")]) == 2
+    assert "test part would be empty" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "train").exists()  # nothing half-written blocks a rerun
+    assert data_main(["split", f"voc:{tmp_path / 'src'}", "--out", str(tmp_path / "o"),
+                      "--fractions", "0.6,0.2,0.2"]) == 0
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["split.json", "stats.json", "stats.md", "test",
+                                                                   "train", "val"]
+    (tmp_path / "file").write_text("x")
+    for argv in (["--fractions", "nan,0.5,0.5"], ["--out", str(tmp_path / "file")]):
+        with pytest.raises(SystemExit):
+            data_main(["split", f"voc:{tmp_path / 'src'}", "--out", str(tmp_path / "p"), *argv])
+    # COCO image ids are unique: a repeated one would merge two images' boxes
+    coco = tmp_path / "coco"
+    (coco / "a").mkdir(parents=True)
+    (coco / "b").mkdir()
+    for d in ("a", "b"):
+        Image.fromarray(np.zeros((40, 40, 3), np.uint8)).save(coco / d / "img0.png")
+    (coco / "annotations.json").write_text(json.dumps({
+        "images": [{"id": 1, "file_name": "a/img0.png", "width": 40, "height": 40},
+                   {"id": 1, "file_name": "b/img0.png", "width": 40, "height": 40}],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [1, 1, 20, 20]}],
+        "categories": [{"id": 1, "name": "rice"}]}))
+    with pytest.raises(DatasetError) as e:
+        open_dataset(f"coco:{coco}")
+    assert "annotations.json" in str(e.value) and "image id 1" in str(e.value)
 
 
 # ------------------------------------------------------------------------------------------ recipes

@@ -33,6 +33,7 @@ Everything measured is in ``metrics.json``; ``tracks.png`` shows both tracks wit
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import logging
@@ -395,7 +396,7 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
     bag_path = Path(bag_path)
     given: set[str] = set()
     if isinstance(params, ReplayParams):
-        p = params
+        p = copy.deepcopy(params)  # the caller's object stays as it was
         config.validate(p)
     else:
         p, given = load_params(params)
@@ -407,7 +408,8 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
         tm = dict(topic_map)
     else:
         tm, kind = default_topic_map(bag_topics)
-        if kind == "own" and imu_to_base is None and "imu_mount" not in given:
+        if (kind == "own" and imu_to_base is None and "imu_mount" not in given
+                and tuple(p.imu_mount) == tuple(ReplayParams().imu_mount)):
             p.imu_mount = IDENTITY_MOUNT  # type: ignore[assignment]  # our IMU frame coincides with base_link
         log.info("no --topic-map: the bag has %s topics, playing %s%s", "our own" if kind == "own" else "no own",
                  ", ".join(f"{k}={v}" for k, v in tm.items()),
@@ -601,7 +603,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    "mount; any other bag gets robot_localization's Husky map "
                    + ", ".join(f"{k}={v}" for k, v in HUSKY_TOPIC_MAP.items()))
     p.add_argument("--imu-to-base", type=_parse_quat, default=None, metavar="X,Y,Z,W",
-                   help="rotation of the IMU frame in base_link (default: identity for a bag with our own topics, else the Husky's 0.5,-0.5,-0.5,0.5; "
+                   help="rotation of the IMU frame in base_link (default: identity for a bag with our own topics played "
+                   "without --topic-map, else the Husky's 0.5,-0.5,-0.5,0.5; "
                    "'identity' if the IMU is already in base_link)")
     p.add_argument("--yaw-mode", choices=YAW_MODES, default=None,
                    help="how the IMU yaw is used: absolute (as is), offset (corrected by the constant offset to the "

@@ -130,6 +130,8 @@ class DataParams:
         check(len(self.train) > 0, "train", "give at least one training dataset spec")
         from agrinav.perception.data.sample import DatasetError, parse_class_map
 
+        check(isinstance(self.class_map, dict), "class_map",
+              f"must be a mapping {{NAME: rice|weed|ignore}}, got {self.class_map!r}"[:200])
         try:
             parse_class_map(self.class_map, source="")
         except DatasetError as e:

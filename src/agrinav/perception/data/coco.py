@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
 import shutil
 from pathlib import Path
 
@@ -125,7 +126,11 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         if not isinstance(a["image_id"], (int, str)) or isinstance(a["image_id"], bool):
             raise DatasetError(jpath, f"annotation {k}: image_id is not an integer or string: {a['image_id']!r}"[:300])
         by_image.setdefault(a["image_id"], []).append(a)
-    image_ids = {im["id"] for im in data["images"]}
+    image_ids: set = set()
+    for k, im in enumerate(data["images"]):
+        if im["id"] in image_ids:  # COCO ids are unique: a repeat would merge two images' boxes
+            raise DatasetError(jpath, f"images[{k}]: image id {im['id']!r} is used by an earlier image too")
+        image_ids.add(im["id"])
     for iid in sorted((set(by_image) - image_ids), key=str):
         # an annotation of an image the file does not list cannot be used: counted and listed, never silent
         for a in by_image[iid]:
@@ -175,7 +180,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         known, lab, cname = cat_label[cid]
         if not known:
             raise DatasetError(jpath, f"unknown class name {cname!r} (category {cid}) used by {fname}; "
-                                      f"map it (--class-map {cname}=rice|weed|ignore, or data.class_map "
+                                      f"map it (--class-map {shlex.quote(cname + '=rice')} or =weed / =ignore, or data.class_map "
                                       f"in a train config) or skip such images with --skip-bad")
         if lab is None:
             report.add(img_path, "ignored_class", cname)

@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     import argparse
     import json
+    import re
+    import shutil
     from pathlib import Path
 
     from . import open_dataset, parse_class_map
@@ -99,12 +101,16 @@ def main(argv: list[str] | None = None) -> int:
         fractions = tuple(float(v) for v in a.fractions.split(","))
     except ValueError:
         ap.error(f"--fractions {a.fractions!r}: give comma-separated numbers, e.g. 0.8,0.1,0.1")
+    if not all(math.isfinite(f) for f in fractions):
+        ap.error(f"--fractions {a.fractions!r}: give finite numbers")
     names = ("train", "val", "test")[:len(fractions)] if len(fractions) <= 3 else None
     if names is None or len(fractions) < 2:
         ap.error(f"--fractions {a.fractions!r}: give 2 (train,val) or 3 (train,val,test) fractions")
     if min(fractions) < 0 or abs(sum(fractions) - 1.0) > 1e-6:
         ap.error(f"--fractions {a.fractions!r}: the fractions must be >= 0 and sum to 1")
     dst = Path(a.out)
+    if dst.exists() and not dst.is_dir():
+        ap.error(f"--out {dst}: exists and is not a folder")
     taken = [str(dst / n) for n in names if (dst / n).exists()]
     if taken:
         ap.error(f"{taken[0]} already exists: choose another --out or remove it")
@@ -112,15 +118,34 @@ def main(argv: list[str] | None = None) -> int:
                       params=ReadParams(keep_empty=True) if a.keep_empty else None)
     if len(ds) == 0:
         raise DatasetError(a.spec, "holds no usable image")
+    # every image is written under its id: ids must be unique and usable as file names
+    seen: dict[str, object] = {}
+    for s in ds.samples:
+        safe = re.sub(r"[/\\:]", "_", str(s.image_id))
+        if safe in seen:
+            raise DatasetError(a.spec, f"two images share the id {safe!r} ({getattr(seen[safe], 'path', None) or '?'} "
+                                       f"and {getattr(s, 'path', None) or '?'}): rename one")
+        seen[safe] = s
+        s.image_id = safe
     parts = split_dataset(ds, fractions, seed=a.seed, names=names)
+    empty = [n for n, p in zip(names, parts) if len(p) == 0]
+    if empty:
+        raise DatasetError(a.spec, f"the {empty[0]} part would be empty ({len(ds)} images, split per class-presence "
+                                   f"group by --fractions {a.fractions}): use larger fractions for it")
+    tmp = dst / ".split_partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
     assignment: dict[str, str] = {}
     for name, part in zip(names, parts):
         if a.format == "voc":
-            write_voc(part, dst / name)
+            write_voc(part, tmp / name)
         else:
-            write_coco(part, dst / name / "annotations.json")
+            write_coco(part, tmp / name / "annotations.json")
         for s in part.samples:
             assignment[str(s.image_id)] = name
+    for name in names:  # only complete parts appear under DST
+        (tmp / name).rename(dst / name)
+    tmp.rmdir()
     (dst / "split.json").write_text(json.dumps({
         "source": a.spec, "fractions": dict(zip(names, fractions)), "seed": a.seed, "format": a.format,
         "counts": {n: len(p) for n, p in zip(names, parts)}, "dropped": ds.report.to_dict() if ds.report else {},

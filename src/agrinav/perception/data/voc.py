@@ -27,6 +27,7 @@ import dataclasses
 import json
 import logging
 import os
+import shlex
 import shutil
 import tarfile
 import tempfile
@@ -403,7 +404,8 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
         known, lab = map_class(n, class_map)
         if not known:
             raise DatasetError(xml_path, f"unknown class name {n!r} (object {k}); map it (--class-map "
-                                         f"{n}=rice|weed|ignore, or data.class_map in a train config) or "
+                                         f"{shlex.quote(n + '=rice')} or =weed / =ignore, or data.class_map in a "
+                                         f"train config) or "
                                          f"skip such images with --skip-bad")
         if lab is None:
             report.add(xml_path, "ignored_class", n)
