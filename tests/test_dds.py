@@ -489,6 +489,64 @@ def test_cli_run_and_echo(domain, tmp_path, capsys):
     assert lines[0].startswith("/row_centerline RowCenterline {header: {stamp: 0")
 
 
+
+def test_cli_refuses_a_remap_of_a_topic_the_nodes_do_not_use(domain, capsys):
+    """A typo on the left of --remap would silently leave the real topic unmapped: it is refused."""
+    from agrinav.cli import main
+
+    assert main(["dds", "run", "navigation", "--domain-id", str(domain), "--wall-timeout", "0.2",
+                 "--remap", "/imu/data:=/imu"]) == 2
+    err = capsys.readouterr().err
+    assert "'/imu/data' is not a topic of row_detection, localization, centerline" in err
+    assert "/scan" in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_echo_of_a_driver_topic(domain, capsys):
+    """A driver's topic (not ours) needs --type; an unknown type or a DDS setup error is one line."""
+    from agrinav.cli import main
+    from agrinav.ddsjob import message_class
+
+    assert main(["dds", "echo", "/imu/data", "--domain-id", str(domain), "--timeout", "0.1"]) == 2
+    assert "--type" in capsys.readouterr().err
+    assert main(["dds", "echo", "/imu/data", "--type", "sensor_msgs/msg/Foo", "--timeout", "0.1"]) == 2
+    assert "sensor_msgs/msg/Imu" in capsys.readouterr().err  # the known types are listed
+    assert main(["dds", "echo", "/scan", "--domain-id", "300", "--timeout", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("agrinav: error: domain_id 300") and "Traceback" not in err
+    assert message_class("sensor_msgs/msg/Imu") is T.Imu
+
+    lines: list[str] = []
+    from agrinav.ddsjob import echo
+
+    with D.DdsTransport(domain, topic_types={"/imu/data": T.Imu}) as pub:
+        pub.advertise("/imu/data", T.Imu)
+
+        def feed():
+            wait_until(lambda: pub.matched("/imu/data") > 0)
+            pub.publish("/imu/data", T.Imu(T.Header(1.0, "imu_link")))
+
+        th = threading.Thread(target=feed, daemon=True)
+        th.start()
+        n = echo("/imu/data", domain_id=domain, count=1, timeout_s=10, msg_type=T.Imu, printer=lines.append)
+        th.join(5)
+    assert n == 1 and lines[0].startswith("/imu/data Imu")
+
+
+def test_a_network_configuration_cyclone_refuses_is_one_error_line(tmp_path, monkeypatch, capsys):
+    """CYCLONEDDS_URI naming an interface the machine lacks: DdsError naming the source, no traceback.
+    (Domain 231 is outside the test blocks: the refused configuration stays cached for that id.)"""
+    from agrinav.cli import main
+
+    xml = tmp_path / "bad.xml"
+    xml.write_text('<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any"><General><Interfaces>'
+                   '<NetworkInterface name="nosuchif0"/></Interfaces></General></Domain></CycloneDDS>')
+    monkeypatch.setenv("CYCLONEDDS_URI", f"file://{xml}")
+    with pytest.raises(D.DdsError, match="refused the network configuration .CYCLONEDDS_URI."):
+        D.DdsTransport(231)
+    assert main(["dds", "echo", "/scan", "--domain-id", "231", "--timeout", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "agrinav: error: " in err and "Traceback" not in err
+
 def test_ros2_message_package_declares_every_agrinav_message():
     """ros2/agrinav_msgs builds our own types for ROS 2 from the one copy of the .msg files."""
     import re

@@ -407,6 +407,20 @@ def test_spray_node_refuses_bad_local_poses():
     assert rec.last(topics.SPRAY_COMMAND).reasons == [LOCALIZATION_INVALID] * BOOM.nozzle_count
 
 
+
+def test_spray_node_clock_skew_tolerance():
+    """A pose stamped 5 ms ahead of the node's clock (sensor stamps from another computer) is refused by
+    default and accepted with spray.max_clock_skew_s = 0.01; 20 ms ahead is refused by both."""
+    for skew, ok_5ms in ((1e-6, False), (0.01, True)):
+        node, rec = _node(SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_clock_skew_s=skew))
+        rec.t = 0.5
+        rec.feed(topics.LOCAL_ODOM, _pose(0.4, 0.0))
+        rec.feed(topics.LOCAL_ODOM, _pose(0.505, 0.05))
+        assert node.pose_valid is ok_5ms
+        rec.feed(topics.LOCAL_ODOM, _pose(0.41, 0.005))
+        rec.feed(topics.LOCAL_ODOM, _pose(0.52, 0.06))
+        assert not node.pose_valid
+
 def test_spray_node_closes_while_reversing():
     weed = (0.2, 0.05)
     node, rec = _node(SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=0.0)))

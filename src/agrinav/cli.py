@@ -17,6 +17,7 @@ import sys
 
 from agrinav import __version__
 from agrinav.config import ConfigError
+from agrinav.runtime.dds import DdsError
 
 EPILOG = "Docs: README.md and docs/ in the repository. Every run writes its outputs under --out."
 
@@ -185,6 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:
+        print(f"agrinav: error: {e}", file=sys.stderr)
+        return 2
+    except DdsError as e:  # a DDS setup problem (bad network configuration, unknown type): one line
         print(f"agrinav: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -68,9 +68,10 @@ def config_markdown() -> str:
             "comment on each field); do not edit by hand. A scenario YAML sets any of these keys; "
             "`--set key=value` overrides one on the command line. Unknown keys, wrong types and "
             "out-of-range values are refused with one line naming the key.", "",
-            "Derived values: the controller's cruise speed `control.speed_mps` is set to "
-            "`vehicle.speed_mps`; `rows.expected_row_spacing_m` and `row_tracker.default_row_width_m` "
-            "follow `field.row_spacing_m` unless given explicitly.", "",
+            "Derived values: the controller's cruise speed `control.speed_mps` follows "
+            "`vehicle.speed_mps` (so the effective default is 0.3 m/s, not the dataclass's 0.33), and "
+            "`rows.expected_row_spacing_m` and `row_tracker.default_row_width_m` follow "
+            "`field.row_spacing_m`, each unless given explicitly.", "",
             f"Shipped scenarios: {', '.join('`' + n + '`' for n in available_scenarios())} "
             "(`src/agrinav/configs/scenarios/`).", "",
             "## Top level", "", "| key | default | meaning |", "|---|---|---|"]

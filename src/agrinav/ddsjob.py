@@ -149,6 +149,12 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
         for n in nodes.values():
             tr.add_node(n)  # attach, create its writers now (peers match before the first message), announce it
         probe = TruthProbe(tr, nodes["simulator"].world, camera=nodes.get("camera")) if has_sim else None
+        unused = tr.unused_remaps()
+        if unused:
+            from agrinav.config import ConfigError
+
+            raise ConfigError("--remap", f"{unused[0]!r} is not a topic of {', '.join(nodes)} (they use: "
+                                         f"{', '.join(tr.used_topics())}); the left side is our topic name")
         missing = []
         if wait_for:
             log.info("waiting up to %.0f s for peers on %s", wait_timeout_s, ", ".join(wait_for))
@@ -341,9 +347,10 @@ def register(sub) -> None:
                         "the simulator owns simulated time (/clock); run the others with --use-sim-time.",
                         epilog="Examples (two terminals):\n  agrinav dds run sim --duration 60 --out out/dds/sim.json\n"
                         "  agrinav dds run stack --use-sim-time --duration 60\n"
-                        "On the tractor (ROS 2 drivers publish /scan /imu /odom /fix):\n"
-                        "  CYCLONEDDS_URI=file://$PWD/cyclonedds.xml agrinav dds run navigation "
-                        "--remap /scan:=/lidar/scan",
+                        "On the tractor (ROS 2 drivers; your network in a Cyclone XML file, docs/DDS.md):\n"
+                        "  CYCLONEDDS_URI=file://$PWD/tractor_dds.xml agrinav dds run navigation \\\n"
+                        "      --remap /imu:=/imu/data --remap /odom:=/diff_drive_controller/odom\n"
+                        "(--remap /OURS:=/THEIRS; the tractor's parameters: docs/DDS.md, 'On the tractor')",
                         formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("nodes", nargs="+", help="node or group names")
     r.add_argument("--scenario", default="spec", help="scenario giving every node's parameters (default: spec)")
@@ -373,10 +380,14 @@ def register(sub) -> None:
                    "$ROS_DOMAIN_ID, else 0)")
     e.add_argument("--count", type=int, default=0, help="stop after this many messages (default: never)")
     e.add_argument("--timeout", type=float, default=None, help="stop after this many wall seconds")
+    e.add_argument("--type", default=None, metavar="ROS_TYPE",
+                   help="the message type of a topic that is not ours, e.g. sensor_msgs/msg/Imu for a "
+                        "driver's /imu/data (default: the type of our topic TOPIC)")
     e.set_defaults(func=cmd_echo)
     b = dsub.add_parser("record", help="record topics of a live graph into a ROS 2 bag (MCAP)",
-                        description="Record AgriNav topics from the DDS domain into a ROS 2 bag; replay it "
-                        "with `agrinav replay` or `ros2 bag play`.",
+                        description="Record AgriNav topics from the DDS domain into a ROS 2 bag (MCAP, written "
+                        "with rosbags); replay it with `agrinav replay` (`ros2 bag play` of these bags: not "
+                        "tried, no ROS 2 here). A driver's own topics: record them with `ros2 bag record`.",
                         epilog="Example: agrinav dds record /scan /imu /odom /fix /cmd_vel --out runs/field1 "
                         "--duration 120", formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("topics", nargs="+", help="topics to record (see agrinav/msgs/topics.py)")
@@ -390,9 +401,9 @@ def register(sub) -> None:
     b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     b.set_defaults(func=cmd_record)
     pl = dsub.add_parser("play", help="play a ROS 1 / ROS 2 bag onto the graph, with /clock",
-                         description="Play a bag onto the DDS domain in recorded time with /clock (like "
-                         "`ros2 bag play --clock`), through AgriNav's message converters; run the nodes with "
-                         "--use-sim-time.",
+                         description="Play a bag onto the DDS domain in recorded time with /clock, through "
+                         "AgriNav's message converters; run the nodes with --use-sim-time. Unlike `ros2 bag play "
+                         "--clock` (paced by receive time), messages go out at their header stamps.",
                          epilog="Example (a simulator recording, open loop into the navigation stack):\n"
                          "  agrinav sim --record --set detection.enabled=false --out out/rec\n"
                          "  agrinav dds run navigation --use-sim-time --set detection.enabled=false &\n"
@@ -480,6 +491,26 @@ def cmd_play(args) -> int:
     return 0
 
 
+def message_class(ros_type: str) -> type:
+    """Our message dataclass for a ROS type name (one of the types our topics carry)."""
+    from agrinav.config import ConfigError
+    from agrinav.msgs.topics import TOPICS
+    from agrinav.runtime.dds import msgtype_of
+
+    known = {msgtype_of(c): c for c in set(TOPICS.values())}
+    if ros_type not in known:
+        raise ConfigError("--type", f"{ros_type!r} is not a type AgriNav converts (known: "
+                                    f"{', '.join(sorted(known))})")
+    return known[ros_type]
+
+
 def cmd_echo(args) -> int:
-    n = echo(args.topic, domain_id=args.domain_id, count=args.count, timeout_s=args.timeout)
+    from agrinav.config import ConfigError
+    from agrinav.msgs.topics import TOPICS
+
+    if args.type is None and args.topic not in TOPICS:
+        raise ConfigError("topic", f"{args.topic!r} is not one of our topics: give its type with --type "
+                                   f"(e.g. --type sensor_msgs/msg/Imu), or echo one of {', '.join(sorted(TOPICS))}")
+    msg_type = message_class(args.type) if args.type else None
+    n = echo(args.topic, domain_id=args.domain_id, count=args.count, timeout_s=args.timeout, msg_type=msg_type)
     return 0 if n or not args.timeout else 1

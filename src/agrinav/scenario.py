@@ -18,6 +18,7 @@ from pathlib import Path
 from agrinav import config
 from agrinav.config import ConfigError, check
 from agrinav.fusion.camera import CameraParams
+from agrinav.geo import LocalFrame
 from agrinav.navigation.control import ControllerParams
 from agrinav.navigation.gnss import GnssMonitorParams
 from agrinav.navigation.localization import LocalizationParams
@@ -38,6 +39,9 @@ class Scenario:
     description: str = ""
     duration_s: float = 60.0  # simulated time (s)
     seed: int = 0  # seeds the field and every sensor's noise
+    map_datum: str = "auto"  # the localization node's map origin: auto = the simulated receiver's gnss.datum_*
+    #   when the simulator runs in the same process, else the first valid fix (as robot_localization's
+    #   navsat_transform); first_fix; gnss = gnss.datum_* always; or a fixed "LAT,LON[,ALT]" (deg, deg, m)
     field: FieldParams = _field(default_factory=FieldParams)
     vehicle: VehicleParams = _field(default_factory=VehicleParams)
     lidar: LidarParams = _field(default_factory=LidarParams)
@@ -72,10 +76,38 @@ class Scenario:
             check(len(jump) == 3, key, f"expected [t_s, dx_m, dy_m], got {list(jump)!r}")
             check(0.0 <= jump[0] <= self.duration_s, key,
                   f"jump time {jump[0]} is outside the run [0, {self.duration_s}]")
+        if self.map_datum.strip() not in ("auto", "first_fix", "gnss"):
+            _parse_datum(self.map_datum)
+
+    def map_frame(self, simulator_in_process: bool):
+        """The localization node's map frame (:class:`agrinav.geo.LocalFrame`), or None for the first fix.
+
+        ``simulator_in_process``: the simulator runs next to the localization node (``auto`` then uses
+        its receiver's datum, so that the map frame is the simulation's; anywhere else the first fix).
+        """
+        d = self.map_datum.strip()
+        if d == "gnss" or (d == "auto" and simulator_in_process):
+            return self.gnss.local_frame()
+        if d in ("auto", "first_fix"):
+            return None
+        return LocalFrame(*_parse_datum(d))
 
     def world_params(self) -> WorldParams:
         return WorldParams(field=self.field, vehicle=self.vehicle, lidar=self.lidar, imu=self.imu,
                            odom=self.odom, gnss=self.gnss)
+
+
+def _parse_datum(text: str) -> tuple[float, ...]:
+    """``"LAT,LON[,ALT]"`` -> (lat_deg, lon_deg[, alt_m]); a ConfigError on ``map_datum`` otherwise."""
+    usage = f"expected auto, first_fix, gnss or \"LAT,LON[,ALT]\" (deg, deg, m), got {text!r}"
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError("map_datum", usage) from None
+    check(len(vals) in (2, 3) and all(math.isfinite(v) for v in vals), "map_datum", usage)
+    check(-90.0 <= vals[0] <= 90.0, "map_datum", f"latitude {vals[0]} is outside [-90, 90]")
+    check(-180.0 <= vals[1] <= 180.0, "map_datum", f"longitude {vals[1]} is outside [-180, 180]")
+    return vals
 
 
 def scenario_dir() -> Path:
@@ -104,8 +136,11 @@ def load_scenario(name_or_path: str = "spec", overrides: list[str] | None = None
     config.apply_overrides(data, overrides or [])
     sc = config.from_dict(Scenario, data, "")
     # Derived settings (documented in docs/CONFIG.md):
-    # - the run's cruise speed is vehicle.speed_mps; the controller follows it
-    sc.control.speed_mps = sc.vehicle.speed_mps
+    # - the run's cruise speed is vehicle.speed_mps; the controller follows it unless
+    #   control.speed_mps is given
+    control = data.get("control")
+    if not (isinstance(control, dict) and "speed_mps" in control):
+        sc.control.speed_mps = sc.vehicle.speed_mps
     # - the row detector expects the field's row spacing unless rows.expected_row_spacing_m is given
     rows = data.get("rows")
     if not (isinstance(rows, dict) and "expected_row_spacing_m" in rows):

@@ -13,7 +13,7 @@ name                      node (topics in -> out)                            sce
 ``camera``                simulated camera (-> /camera/image, camera_info)   camera, camera_sim
 ``row_detection``         /scan -> /crop_row_state, /odom/lidar              rows, row_tracker
 ``localization``          /imu /odom /odom/lidar /fix -> /localization/pose, localization,
-                          /odometry/local, /gnss/status                      gnss_monitor, gnss datum
+                          /odometry/local, /gnss/status                      gnss_monitor, map_datum
 ``centerline``            /crop_row_state /gnss/status -> /row_centerline,   control
                           /cmd_vel
 ``weed_detection``        /camera/image -> /weeddet/detections (and          detection
@@ -100,7 +100,7 @@ def build_nodes(sc, names, world=None) -> dict:
         elif name == "localization":
             from agrinav.nodes.localization import LocalizationNode
 
-            out[name] = LocalizationNode(sc.localization, sc.gnss_monitor, sc.gnss.local_frame())
+            out[name] = LocalizationNode(sc.localization, sc.gnss_monitor, sc.map_frame("simulator" in order))
         elif name == "centerline":
             from agrinav.nodes.centerline import CenterlineNode
 

@@ -140,8 +140,11 @@ class LocalizationParams:
     health_odom_timeout_s: float = 0.5  # "no odometry for N s" (s)
     health_max_position_std_m: float = 1.0  # "covariance too large" above this position std (m)
     health_max_rejected_fixes: int = 3  # "GNSS fixes rejected" after this many rejections in a row
+    imu_yaw_mode: str = "absolute"  # the node's use of /imu orientation: absolute = fuse its yaw (an AHRS
+    #   with true heading); rate = the first yaw initialises the heading, then only the gyro yaw rate (a magnetic or drifting AHRS)
 
     def validate(self) -> None:
+        check(self.imu_yaw_mode in ("absolute", "rate"), "imu_yaw_mode", "must be absolute or rate")
         check(self.ground_speed_std_mps > 0, "ground_speed_std_mps", "must be > 0")
         check(0.0 <= self.ground_speed_gate_probability < 1.0, "ground_speed_gate_probability", "must be in [0, 1)")
         for k in ("q_position", "q_heading", "q_velocity_x", "q_velocity_y", "q_yaw_rate", "q_odom_scale"):

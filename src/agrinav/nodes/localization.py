@@ -31,6 +31,10 @@ class LocalizationNode(Node):
         self.params = params or LocalizationParams()
         self.bridge = GnssOutageBridge(CvtrEkf(self.params), monitor)
         self.frame = frame  # None: the datum is the first valid fix
+        if frame is not None:
+            self.logger.info("map datum: %.7f, %.7f, %.2f m (configured)", frame.lat0_deg, frame.lon0_deg,
+                             frame.alt0_m)
+        self._heading_initialised = False  # imu_yaw_mode "rate": set by the first IMU yaw
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE)
         self.pub_status = self.create_publisher(GnssStatus, topics.GNSS_STATUS)
         self.pub_local = self.create_publisher(Odometry, topics.LOCAL_ODOM)
@@ -53,6 +57,12 @@ class LocalizationNode(Node):
         t = msg.header.stamp
         q = msg.orientation
         yaw = yaw_from_quaternion(q) if msg.orientation_covariance[0] != -1.0 else None
+        if yaw is not None and self.params.imu_yaw_mode == "rate":
+            if self._heading_initialised:
+                yaw = None  # only the gyro yaw rate from here on
+            else:
+                self._heading_initialised = True
+                self.logger.info("heading initialised from the first IMU yaw (imu_yaw_mode=rate)")
         R = imu_noise(self.params, msg.orientation_covariance, msg.angular_velocity_covariance)
         self.bridge.imu(t, yaw, msg.angular_velocity.z, R)
         self._publish(t)

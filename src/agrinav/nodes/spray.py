@@ -57,7 +57,7 @@ LOCALIZATION_INVALID = "closed: localization invalid"
 PERCEPTION_STALE = "closed: perception stale"
 REVERSING = "closed: reversing"
 NODE_ERROR = "closed: node error"
-EPS_S = 1e-6  # s; stamps later than now by more than this are "from the future"
+EPS_S = 1e-6  # s; the node's own clock going back by more than this clears its memory
 
 
 @dataclass
@@ -76,6 +76,8 @@ class SprayNodeParams:
     max_pose_jump_m: float = 0.05  # m; a position step this much beyond the twist's motion clears the map
     max_yaw_jump_rad: float = 0.01  # rad; a heading step this much beyond the yaw rate's clears the map
     reverse_speed_mps: float = -0.01  # m/s; below this forward speed every nozzle is closed
+    max_clock_skew_s: float = 1e-6  # s; a pose, scan or detection stamped later than now by more is "from the
+    #   future" and refused; on a tractor whose sensor stamps come from another computer: its clock skew
 
     def validate(self) -> None:
         for k in ("boom", "discrimination", "ground_map", "lidar_evidence", "roi"):
@@ -89,6 +91,7 @@ class SprayNodeParams:
         check(self.max_pose_jump_m > 0, "max_pose_jump_m", "must be > 0 m")
         check(self.max_yaw_jump_rad > 0, "max_yaw_jump_rad", "must be > 0 rad")
         check(self.reverse_speed_mps <= 0, "reverse_speed_mps", "must be <= 0 m/s")
+        check(0 < self.max_clock_skew_s <= self.max_pose_age_s, "max_clock_skew_s", "must be in (0, max_pose_age_s]")
 
 
 def detection_hypotheses(msg: Detection2DArray) -> tuple[np.ndarray, list[list[tuple[str, float]]]]:
@@ -205,7 +208,7 @@ class SprayNode(Node):
             return self._invalid_pose(f"quaternion norm {qn:.4f}", t)
         if msg.header.frame_id != "odom":
             return self._invalid_pose(f"frame {msg.header.frame_id!r}, need 'odom'", t)
-        if t > now + EPS_S:
+        if t > now + self.params.max_clock_skew_s:
             return self._invalid_pose(f"stamp {t:.3f} is after now {now:.3f}", t)
         if self.poses and t <= self.poses[-1][0]:
             return
@@ -304,7 +307,7 @@ class SprayNode(Node):
         t = msg.header.stamp
         ranges = np.asarray(msg.ranges, np.float64).reshape(-1)
         why = scan_problem(len(ranges), msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max)
-        if why is None and not (math.isfinite(t) and t <= now + EPS_S):
+        if why is None and not (math.isfinite(t) and t <= now + self.params.max_clock_skew_s):
             why = "stamp not finite or after now"
         why = why or self._rows_problem(self.rows, t, self.params.lidar_evidence.row_max_age_s)
         if why is not None:
@@ -376,7 +379,7 @@ class SprayNode(Node):
         t = msg.header.stamp
         if not math.isfinite(t):
             return self._drop("non-finite stamp", t)
-        if t > now + EPS_S:
+        if t > now + self.params.max_clock_skew_s:
             return self._drop("stamp after now", t)
         if not self.pose_valid:
             return self._drop("localization invalid", t)
@@ -453,7 +456,8 @@ class SprayNode(Node):
         self.map.prune(now)
         last = self.poses[-1] if self.poses else None
         age = now - last[0] if last is not None else math.inf
-        if not self.pose_valid or last is None or not (-EPS_S <= age <= self.params.max_pose_age_s):
+        skew = self.params.max_clock_skew_s
+        if not self.pose_valid or last is None or not (-skew <= age <= self.params.max_pose_age_s):
             opened, reasons = np.zeros(k, bool), [LOCALIZATION_INVALID] * k
         elif now - self.last_frame_t > self.params.max_frame_age_s:
             opened, reasons = np.zeros(k, bool), [PERCEPTION_STALE] * k

@@ -304,11 +304,16 @@ class DdsTransport:
         self.remap = dict(remap or {})
         self.topic_types = {**TOPICS, **(topic_types or {})}
         cfg, self.config_source = effective_config(config)
-        self._domain = _domain(Domain, self.domain_id, cfg)
+        from cyclonedds.core import DDSException
         from cyclonedds.qos import Policy, Qos
 
-        # the user data rmw_cyclonedds_cpp gives its participants (the ROS 2 security enclave)
-        self.participant = DomainParticipant(self.domain_id, qos=Qos(Policy.Userdata(b"enclave=/;")))
+        try:
+            self._domain = _domain(Domain, self.domain_id, cfg)
+            # the user data rmw_cyclonedds_cpp gives its participants (the ROS 2 security enclave)
+            self.participant = DomainParticipant(self.domain_id, qos=Qos(Policy.Userdata(b"enclave=/;")))
+        except DDSException as e:
+            raise DdsError(f"Cyclone DDS refused the network configuration ({self.config_source}) on domain "
+                           f"{self.domain_id}: {e}; Cyclone's own message above names the element") from None
         self.ros_graph = bool(ros_graph)
         self.node_namespace = node_namespace
         self._graph_nodes: dict[str, Any] = {}
@@ -477,6 +482,15 @@ class DdsTransport:
         if reader:  # this participant's own messages go straight to the local callbacks, not through DDS
             policies.append(Policy.IgnoreLocal.Participant)
         return Qos(*policies)
+
+    def used_topics(self) -> list[str]:
+        """Our names of the topics this participant reads or writes so far."""
+        return sorted(set(self._names.values()))
+
+    def unused_remaps(self) -> list[str]:
+        """The remapped topics (left sides of ``remap``) that nothing on this participant uses so far."""
+        used = set(self.used_topics())
+        return sorted(k for k in self.remap if k not in used)
 
     def _dds_topic(self, topic: str, msgtype: str):
         from cyclonedds.topic import Topic

@@ -1,0 +1,100 @@
+"""Parameters a tractor deployment sets: the map datum, the IMU yaw mode and the cruise speed."""
+
+import math
+
+import numpy as np
+import pytest
+
+from agrinav import stack
+from agrinav.config import ConfigError
+from agrinav.geo import LocalFrame
+from agrinav.msgs import Header, Imu, NavSatFix, quaternion_from_yaw, topics
+from agrinav.navigation.localization import LocalizationParams
+from agrinav.nodes.localization import LocalizationNode
+from agrinav.runtime.node import Recorder
+from agrinav.scenario import load_scenario
+
+SIM_DATUM = (10.0, 105.7)  # GnssParams' default datum
+
+
+def _localization(sc, names):
+    return stack.build_nodes(sc, names)["localization"]
+
+
+def test_live_graph_takes_its_datum_from_the_first_fix():
+    """Without the simulator in the process (a tractor's drivers), the map origin is the first fix,
+    not the simulated receiver's Mekong-delta datum."""
+    sc = load_scenario("spec", ["detection.enabled=false"])
+    assert _localization(sc, ["navigation"]).frame is None
+    assert _localization(sc, ["sim", "navigation"]).frame == sc.gnss.local_frame()
+
+
+@pytest.mark.parametrize("value,expect", [
+    ("first_fix", None),
+    ("gnss", LocalFrame(*SIM_DATUM, 2.0)),
+    ("35.5,139.25", LocalFrame(35.5, 139.25)),
+    (" 35.5, 139.25, 40 ", LocalFrame(35.5, 139.25, 40.0)),
+])
+def test_map_datum_values(value, expect):
+    sc = load_scenario("spec", ["detection.enabled=false", f"map_datum={value}"])
+    for names in (["navigation"], ["sim", "navigation"]):
+        assert _localization(sc, names).frame == expect
+
+
+@pytest.mark.parametrize("value", ["tokyo", "35.5", "95,10", "10,190", "nan,1", "1,2,3,4"])
+def test_bad_map_datum_names_the_key(value):
+    with pytest.raises(ConfigError) as e:
+        load_scenario("spec", [f"map_datum={value}"])
+    assert e.value.key == "map_datum"
+
+
+def test_configured_datum_is_used_for_the_first_fix():
+    frame = LocalFrame(35.5, 139.25)
+    node = LocalizationNode(frame=frame)
+    rec = Recorder()
+    node.attach(rec)
+    lat, lon, alt = frame.to_geodetic(12.0, -3.0, 0.0)
+    f = NavSatFix(header=Header(0.1, "gnss_link"), latitude=lat, longitude=lon, altitude=alt)
+    f.position_covariance[:] = np.diag([0.18, 0.18, 0.72]).ravel()
+    rec.feed(topics.FIX, f)
+    assert node.frame == frame
+    _t, e, n, _accepted = node.fix_log[-1]
+    assert math.isclose(e, 12.0, abs_tol=1e-6) and math.isclose(n, -3.0, abs_tol=1e-6)
+
+
+def _imu(t, yaw):
+    m = Imu(header=Header(t, "imu_link"), orientation=quaternion_from_yaw(yaw))
+    m.orientation_covariance[:] = np.diag([1e-4] * 3).ravel()
+    m.angular_velocity_covariance[:] = np.diag([2.5e-5] * 3).ravel()
+    return m
+
+
+@pytest.mark.parametrize("mode", ["absolute", "rate"])
+def test_imu_yaw_mode(mode):
+    """absolute: every AHRS yaw is fused, so a yaw that jumps to 1 rad pulls the heading there;
+    rate: the first yaw initialises the heading and later yaws are ignored (the gyro says 0 rad/s)."""
+    node = LocalizationNode(LocalizationParams(imu_yaw_mode=mode))
+    rec = Recorder()
+    node.attach(rec)
+    t = 0.0
+    for k in range(100):
+        t = 0.02 * k
+        rec.t = t
+        rec.feed(topics.IMU, _imu(t, 0.3 if k < 10 else 1.0))
+    heading = node.ekf.state[2]
+    if mode == "absolute":
+        assert heading > 0.8
+    else:
+        assert abs(heading - 0.3) < 0.02
+
+
+def test_imu_yaw_mode_is_checked():
+    with pytest.raises(ConfigError) as e:
+        load_scenario("spec", ["localization.imu_yaw_mode=magnetic"])
+    assert e.value.key == "localization.imu_yaw_mode"
+
+
+def test_cruise_speed_follows_the_vehicle_unless_given():
+    assert load_scenario("spec", ["vehicle.speed_mps=0.5"]).control.speed_mps == 0.5
+    sc = load_scenario("spec", ["vehicle.speed_mps=0.5", "control.speed_mps=0.33"])
+    assert sc.control.speed_mps == 0.33 and sc.vehicle.speed_mps == 0.5
