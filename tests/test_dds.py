@@ -413,6 +413,8 @@ def test_cli_run_refuses_sim_time_for_the_simulator(capsys):
     assert "/ours:=/theirs" in capsys.readouterr().err
     assert main(["dds", "run", "planner"]) == 2
     assert "unknown node or group 'planner'" in capsys.readouterr().err
+    assert main(["dds", "run", "navigation", "--rate", "4"]) == 2
+    assert "--rate" in capsys.readouterr().err
 
 
 def test_image_reader_keeps_only_the_newest_frame(domain):

@@ -438,6 +438,11 @@ def cmd_run(args) -> int:
         from agrinav.config import ConfigError
 
         raise ConfigError("--use-sim-time", "the simulator process owns /clock; run the other nodes with it")
+    if not has_sim and args.rate != 1.0:
+        from agrinav.config import ConfigError
+
+        raise ConfigError("--rate", "sets the simulator's pace; without the simulator the nodes follow the wall "
+                                    "clock or /clock (--use-sim-time)")
     clock = "sim" if has_sim else ("ros" if args.use_sim_time else "wall")
     duration = args.duration if args.duration is not None else (sc.duration_s if has_sim else None)
     wait_for = ([t for t in args.wait_for.split(",") if t] if args.wait_for is not None
