@@ -490,6 +490,32 @@ def test_weed_detection_node_keeps_the_image_header_and_rejects_bad_images():
     assert info.header.stamp == 3.25 and [(c.class_id, c.class_name) for c in info.class_map] == [(1, "rice"), (2, "weed")]
 
 
+
+def test_weed_detection_node_refuses_an_image_of_another_size_than_the_calibration():
+    """The boom projects boxes with camera.width x height's intrinsics: a camera driver sending another
+    size would place every box wrong, so such a frame gives no detections (no spray), with a reason."""
+    calls = []
+    node = WeedDetectionNode(lambda img: calls.append(img) or {"boxes": np.zeros((0, 4)), "scores": np.zeros(0),
+                                                               "labels": np.zeros(0), "num_candidates": 0},
+                             image_size=(48, 32))
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.CAMERA_IMAGE, Image(header=Header(1.0, "camera"), height=32, width=48,
+                                        data=np.zeros((32, 48, 3), np.uint8)))
+    rec.feed(topics.CAMERA_IMAGE, Image(header=Header(2.0, "camera"), height=48, width=64,
+                                        data=np.zeros((48, 64, 3), np.uint8)))
+    assert len(calls) == 1 and len(rec.published[topics.DETECTIONS]) == 1
+    (why,) = node.rejected
+    assert "image 64 x 48 px" in why and "48 x 32 px" in why
+
+
+def test_the_stack_gives_the_detector_the_camera_calibration_size():
+    from agrinav import stack
+    from agrinav.scenario import load_scenario
+
+    sc = load_scenario("spec", ["camera.width=320", "camera.height=320", "detection.model=oracle"])
+    assert stack.build_nodes(sc, ["camera", "weed_detection"])["weed_detection"].image_size == (320, 320)
+
 @pytest.mark.parametrize("out, why", [
     ({"boxes": np.zeros((2, 4)), "scores": np.array([0.5]), "labels": np.array([1, 2])},
      "detector output arrays differ in length"),

@@ -108,11 +108,12 @@ def build_nodes(sc, names, world=None) -> dict:
         elif name == "weed_detection":
             from agrinav.nodes.weed_detection import WeedDetectionNode
 
+            size = (sc.camera.width, sc.camera.height)  # the calibration the boom projects boxes with
             if sc.detection.model == "oracle":  # the camera's true boxes, score 1: isolates geometry
                 cam = out["camera"]
-                out[name] = WeedDetectionNode(lambda image: cam.last_truth_detections())
+                out[name] = WeedDetectionNode(lambda image: cam.last_truth_detections(), image_size=size)
             else:
-                out[name] = WeedDetectionNode.from_params(sc.detection)
+                out[name] = WeedDetectionNode.from_params(sc.detection, image_size=size)
         elif name == "spray":
             from agrinav.nodes.spray import SprayNode
 

@@ -3,7 +3,9 @@
 The detector is injected as ``predict(image HxWx3 uint8 RGB) -> {"boxes" (N, 4) xyxy px, "scores",
 "labels"}`` in the image's own pixels (``LoadedDetector.predict`` with its deployment thresholds, rice
 0.25 / weed 0.15), so the node needs no deep-learning import itself. The output's header is the
-image's header (stamp = time of exposure). A malformed image (wrong encoding, shape or size, a
+image's header (stamp = time of exposure). A malformed image (wrong encoding, shape or size, a size
+other than the calibrated camera's ``image_size`` - the boom would place its boxes with the wrong
+intrinsics -, a
 non-finite value or mismatched lengths in the output, an output that reached the detection cap and
 so may have lost low-score rice) produces no message at all: downstream, no message means no spray.
 """
@@ -46,8 +48,9 @@ class WeedDetectionParams:
         check(self.max_candidates >= 1, "max_candidates", "must be >= 1")
 
 
-def image_problem(msg: Image) -> str | None:
-    """Why an Image message cannot be run through the detector, or None."""
+def image_problem(msg: Image, image_size: tuple[int, int] | None = None) -> str | None:
+    """Why an Image message cannot be run through the detector, or None. ``image_size``: (width, height)
+    of the calibrated camera (``camera.width``, ``camera.height``); None: any size."""
     if msg.encoding != "rgb8":
         return f"encoding {msg.encoding!r} (need rgb8)"
     a = msg.data
@@ -55,6 +58,9 @@ def image_problem(msg: Image) -> str | None:
         return "data is not an HxWx3 uint8 array"
     if a.shape[0] != msg.height or a.shape[1] != msg.width or a.shape[0] < 8 or a.shape[1] < 8:
         return f"data shape {a.shape[:2]} does not match height x width {msg.height} x {msg.width} (or < 8 px)"
+    if image_size is not None and (msg.width, msg.height) != tuple(image_size):
+        return (f"image {msg.width} x {msg.height} px, but the camera calibration (camera.width, camera.height) "
+                f"is {image_size[0]} x {image_size[1]} px")
     return None
 
 
@@ -92,15 +98,17 @@ def to_detection_array(header, det: dict) -> Detection2DArray:
 
 
 class WeedDetectionNode(Node):
-    """``threshold``: the lowest score the detector publishes (announced in ``/weeddet/label_info``)."""
+    """``threshold``: the lowest score the detector publishes (announced in ``/weeddet/label_info``);
+    ``image_size``: (width, height) of the calibrated camera, any other size is refused (None: any)."""
 
     def __init__(self, predict: Predict, max_detections: int | None = None, threshold: float = 0.0,
-                 max_candidates: int | None = None):
+                 max_candidates: int | None = None, image_size: tuple[int, int] | None = None):
         super().__init__("weed_detection")
         self.predict = predict
         self.max_detections = max_detections  # the detector's cap; an output that reaches it is not published
         self.max_candidates = max_candidates  # the pre-NMS limit; an output with more candidates is not published
         self.threshold = float(threshold)
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.label_info_sent = False
         self.pub = self.create_publisher(Detection2DArray, topics.DETECTIONS)
         self.pub_labels = self.create_publisher(LabelInfo, topics.LABEL_INFO)
@@ -109,8 +117,10 @@ class WeedDetectionNode(Node):
         self.rejected: dict[str, int] = {}
 
     @classmethod
-    def from_params(cls, params: WeedDetectionParams | None = None) -> "WeedDetectionNode":
-        """A node running the saved detector ``params.model`` at ``params``' thresholds."""
+    def from_params(cls, params: WeedDetectionParams | None = None,
+                    image_size: tuple[int, int] | None = None) -> "WeedDetectionNode":
+        """A node running the saved detector ``params.model`` at ``params``' thresholds (``image_size``: the
+        calibrated camera's (width, height), other images are refused)."""
         from agrinav.perception.detect import load_detector
 
         p = params or WeedDetectionParams()
@@ -121,7 +131,8 @@ class WeedDetectionNode(Node):
         # drop low-score rice unseen); so is one that reaches max_detections after NMS
         return cls(lambda image: det.predict(image, score_threshold=thr, max_detections=p.max_detections,
                                              candidate_limit=p.max_candidates),
-                   max_detections=p.max_detections, threshold=min(thr.values()), max_candidates=p.max_candidates)
+                   max_detections=p.max_detections, threshold=min(thr.values()), max_candidates=p.max_candidates,
+                   image_size=image_size)
 
     def _reject(self, why: str, t) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
@@ -132,7 +143,7 @@ class WeedDetectionNode(Node):
             self.pub_labels.publish(LabelInfo(msg.header, [VisionClass(k, v) for k, v in CLASS_NAMES.items()],
                                               self.threshold))
             self.label_info_sent = True
-        why = image_problem(msg)
+        why = image_problem(msg, self.image_size)
         if why is not None:
             return self._reject(why, msg.header.stamp)
         t0 = time.perf_counter()
