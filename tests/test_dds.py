@@ -415,6 +415,8 @@ def test_cli_run_refuses_sim_time_for_the_simulator(capsys):
     assert "unknown node or group 'planner'" in capsys.readouterr().err
     assert main(["dds", "run", "navigation", "--rate", "4"]) == 2
     assert "--rate" in capsys.readouterr().err
+    assert main(["dds", "run", "navigation", "--namespace", "tractor/", "--wall-timeout", "0.1"]) == 2
+    assert "node_namespace 'tractor/' must be absolute" in capsys.readouterr().err  # passed on, refused
 
 
 def test_image_reader_keeps_only_the_newest_frame(domain):

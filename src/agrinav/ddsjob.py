@@ -128,13 +128,14 @@ def wait_for_peers(transport, topics: list[str], timeout_s: float) -> list[str]:
 def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: float = 1.0,
               duration_s: float | None = None, wall_timeout_s: float | None = None,
               remap: dict | None = None, wait_for: list[str] | None = None, wait_timeout_s: float = 30.0,
-              out: str | Path | None = None, config: str | None = None) -> dict:
+              out: str | Path | None = None, config: str | None = None, node_namespace: str = "/") -> dict:
     """Run nodes ``names`` of scenario ``sc`` on DDS domain ``domain_id`` -> a summary dict.
 
     ``clock``: "sim" when the simulator runs here (default then), "ros" (``--use-sim-time``) or "wall"
     (default otherwise). ``wait_for``: topics that must have a matched peer before the clock starts
     (the simulator waits for its consumers so that a run does not begin before the stack listens).
-    ``out``: write the summary as JSON there.
+    ``out``: write the summary as JSON there. ``node_namespace``: the ROS namespace the nodes announce
+    (``ros2 node list``); our topic names are absolute, so it does not change them (remap those).
     """
     from agrinav.runtime.dds import DdsTransport
     from agrinav.stack import build_nodes
@@ -142,7 +143,8 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
     nodes = build_nodes(sc, names)
     has_sim = "simulator" in nodes
     clock = clock or ("sim" if has_sim else "wall")
-    tr = DdsTransport(domain_id=domain_id, clock=clock, rate=rate, remap=remap, config=config)
+    tr = DdsTransport(domain_id=domain_id, clock=clock, rate=rate, remap=remap, config=config,
+                      node_namespace=node_namespace)
     summary: dict = {"nodes": list(nodes), "domain_id": domain_id, "clock": clock, "rate": rate,
                      "network": tr.config_source}
     try:
@@ -359,6 +361,8 @@ def register(sub) -> None:
     r.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     r.add_argument("--use-sim-time", action="store_true", help="take time from /clock (as ROS 2 use_sim_time)")
+    r.add_argument("--namespace", default="/", metavar="/NS", help="ROS namespace of the nodes in `ros2 node list` "
+                   "(default /); topic names are absolute and stay as they are (use --remap)")
     r.add_argument("--rate", type=float, default=1.0, help="simulator only: simulated seconds per wall second "
                    "(default 1.0; 0 = as fast as possible, only sensible with everything in one process)")
     r.add_argument("--duration", type=float, default=None, help="stop after this many seconds of the node "
@@ -449,7 +453,7 @@ def cmd_run(args) -> int:
                 else (["/scan", "/cmd_vel"] if has_sim else []))
     summary = run_nodes(sc, names, domain_id=args.domain_id, clock=clock, rate=args.rate, duration_s=duration,
                         wall_timeout_s=args.wall_timeout, remap=_remaps(args.remap), wait_for=wait_for,
-                        wait_timeout_s=args.wait_timeout, out=args.out)
+                        wait_timeout_s=args.wait_timeout, out=args.out, node_namespace=args.namespace)
     print(f"dds: ran {', '.join(summary['nodes'])} on domain {summary['domain_id']} ({summary['clock']} clock, "
           f"network: {summary['network']}) for {summary['wall_s']:.1f} s wall; published "
           f"{sum(summary['messages_published'].values())} messages, received {summary['stats']['received']}"
