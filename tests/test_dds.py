@@ -505,6 +505,13 @@ def test_cli_refuses_a_remap_of_a_topic_the_nodes_do_not_use(domain, capsys):
     assert "/scan" in err and len(err.strip().splitlines()) == 1
 
 
+def test_a_clock_remap_counts_as_used_on_a_sim_or_ros_clock(domain):
+    """The simulator's /clock writer appears with its first tick, after the remap check."""
+    for clock, unused in (("sim", []), ("ros", []), ("wall", ["/clock"])):
+        with D.DdsTransport(domain, clock=clock, remap={"/clock": "/sim/clock"}) as tr:
+            assert tr.unused_remaps() == unused
+
+
 def test_cli_echo_of_a_driver_topic(domain, capsys):
     """A driver's topic (not ours) needs --type; an unknown type or a DDS setup error is one line."""
     from agrinav.cli import main

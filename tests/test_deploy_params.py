@@ -37,20 +37,36 @@ def test_live_graph_takes_its_datum_from_the_first_fix():
 ])
 def test_map_datum_values(value, expect):
     sc = load_scenario("spec", ["detection.enabled=false", f"map_datum={value}"])
-    for names in (["navigation"], ["sim", "navigation"]):
-        assert _localization(sc, names).frame == expect
+    assert _localization(sc, ["navigation"]).frame == expect
+    if value == "gnss":
+        assert _localization(sc, ["sim", "navigation"]).frame == expect
 
 
-@pytest.mark.parametrize("value", ["tokyo", "35.5", "95,10", "10,190", "nan,1", "1,2,3,4"])
-def test_bad_map_datum_names_the_key(value):
+@pytest.mark.parametrize("value,why", [
+    ("tokyo", "expected auto, first_fix, gnss"), ("35.5 139.25", "expected auto"), ("95,10", "latitude 95.0"),
+    ("10,190", "longitude 190.0"), ("nan,1", "expected auto"), ("1,2,3,4", "expected auto"),
+])
+def test_bad_map_datum_names_the_key(value, why):
     with pytest.raises(ConfigError) as e:
         load_scenario("spec", [f"map_datum={value}"])
+    assert e.value.key == "map_datum" and why in str(e.value)
+
+
+@pytest.mark.parametrize("value", ["first_fix", "35.5,139.25"])
+def test_a_datum_other_than_the_simulators_is_refused_next_to_the_simulator(value):
+    """The simulator's truth, the metrics and the spray log are in its own map frame."""
+    sc = load_scenario("spec", ["detection.enabled=false", f"map_datum={value}"])
+    with pytest.raises(ConfigError) as e:
+        stack.build_nodes(sc, ["sim", "navigation"])
     assert e.value.key == "map_datum"
+    assert stack.build_nodes(sc, ["simulator"])  # no localization here: nothing to disagree with
 
 
 def test_configured_datum_is_used_for_the_first_fix():
+    """map_datum=LAT,LON: a live graph's fixes are placed about that datum, not about the first fix."""
     frame = LocalFrame(35.5, 139.25)
-    node = LocalizationNode(frame=frame)
+    node = _localization(load_scenario("spec", ["detection.enabled=false", "map_datum=35.5,139.25"]),
+                         ["navigation"])
     rec = Recorder()
     node.attach(rec)
     lat, lon, alt = frame.to_geodetic(12.0, -3.0, 0.0)
@@ -88,10 +104,36 @@ def test_imu_yaw_mode(mode):
         assert abs(heading - 0.3) < 0.02
 
 
+def test_rate_mode_waits_for_a_yaw_the_filter_accepts():
+    """A refused first yaw (a non-finite orientation) does not count as the initial heading."""
+    node = LocalizationNode(LocalizationParams(imu_yaw_mode="rate"))
+    rec = Recorder()
+    node.attach(rec)
+    rec.t = 0.02
+    nan = _imu(0.02, 0.3)
+    nan.orientation.z = math.nan
+    rec.feed(topics.IMU, nan)
+    for k in range(2, 60):
+        rec.t = 0.02 * k
+        rec.feed(topics.IMU, _imu(rec.t, 1.0 if k < 10 else 0.2))
+    assert abs(node.ekf.state[2] - 1.0) < 0.02  # set by the first accepted yaw (1.0), later yaws ignored
+
+
 def test_imu_yaw_mode_is_checked():
     with pytest.raises(ConfigError) as e:
         load_scenario("spec", ["localization.imu_yaw_mode=magnetic"])
-    assert e.value.key == "localization.imu_yaw_mode"
+    assert e.value.key == "localization.imu_yaw_mode" and "must be absolute or rate" in str(e.value)
+
+
+def test_replay_refuses_the_live_yaw_mode():
+    """Replay has its own yaw_mode (with the GNSS-track offset); the node's would silently override it."""
+    from agrinav import config
+    from agrinav.replay import ReplayParams
+
+    p = ReplayParams()
+    p.localization.imu_yaw_mode = "rate"
+    with pytest.raises(ConfigError, match="yaw_mode"):
+        config.validate(p)
 
 
 def test_cruise_speed_follows_the_vehicle_unless_given():

@@ -274,8 +274,9 @@ def _dets(t, items):
     return ground_detections(t, CAM, items)
 
 
-def _drive(node_params, frames, t_end=2.0, speed=0.5, pose_ok=lambda t: True):
-    """Drive forward at ``speed`` along +x; frames: {t: items}; returns (times, open arrays, reasons)."""
+def _drive(node_params, frames, t_end=2.0, speed=0.5, pose_ok=lambda t: True, ahead_s=0.0):
+    """Drive forward at ``speed`` along +x; frames: {t: items}; returns (times, open arrays, reasons).
+    ``ahead_s``: poses and frames are stamped this much after the node's clock (a sensor clock ahead)."""
     node = SprayNode(node_params, CAM)
     rec = Recorder()
     node.attach(rec)
@@ -284,9 +285,9 @@ def _drive(node_params, frames, t_end=2.0, speed=0.5, pose_ok=lambda t: True):
         t = i / 100.0
         rec.t = t
         if pose_ok(t):
-            rec.feed(topics.LOCAL_ODOM, _pose(t, speed * t))
+            rec.feed(topics.LOCAL_ODOM, _pose(t + ahead_s, speed * (t + ahead_s)))
         if round(t * 100) in frames:
-            rec.feed(topics.DETECTIONS, _dets(t, frames[round(t * 100)]))
+            rec.feed(topics.DETECTIONS, _dets(t + ahead_s, frames[round(t * 100)]))
         if i % 5 == 0:
             node.on_timer()
             cmd = rec.last(topics.SPRAY_COMMAND)
@@ -406,6 +407,43 @@ def test_spray_node_refuses_bad_local_poses():
     node.on_timer()
     assert rec.last(topics.SPRAY_COMMAND).reasons == [LOCALIZATION_INVALID] * BOOM.nozzle_count
 
+
+
+@pytest.mark.parametrize("skew", [1e-6, 0.05])
+def test_spray_node_with_sensor_stamps_ahead_of_its_clock(skew):
+    """Poses and frames stamped 20 ms after the node's clock: refused by default (every nozzle closed,
+    localization invalid); with spray.max_clock_skew_s = 0.05 the weed is sprayed and the weed next to
+    rice is still vetoed (the ground map keeps frames stamped within the tolerance)."""
+    weed, rice = (0.9, 0.05), (0.9, 0.09)
+    seen = lambda t: abs(weed[0] - 0.5 * t - 1.0) < 0.55  # noqa: E731
+    params = SprayNodeParams(boom=BOOM, discrimination=DiscriminationParams(rice_margin_m=0.03), max_clock_skew_s=skew)
+    alone = _frames_every(0.1, lambda t: [((weed[0] - 0.5 * t, weed[1]), 2, 0.9)] if seen(t) else [])
+    node, out = _drive(params, alone, t_end=2.4, ahead_s=0.02)
+    opened = {int(k) for _, o, _ in out for k in np.flatnonzero(o)}
+    if skew < 0.02:
+        assert not opened and all(r[0] == LOCALIZATION_INVALID for _, _, r in out)
+        return
+    assert opened == {3} and node.frames_used > 5
+    pair = _frames_every(0.1, lambda t: [((weed[0] - 0.5 * t, weed[1]), 2, 0.95),
+                                         ((rice[0] - 0.5 * t, rice[1]), 1, 0.26)] if seen(t) else [])
+    _, out = _drive(params, pair, t_end=2.4, ahead_s=0.02)
+    assert not any(o.any() for _, o, _ in out) and any(VETO in r for _, _, r in out)
+
+
+def test_a_pose_refused_ahead_of_the_clock_still_blocks_frames_across_it():
+    """With stamps ahead of the node's clock (tolerated skew), a refused pose's stamp is still a gap: a
+    frame stamped at it is not placed across it."""
+    node, rec = _node(SprayNodeParams(boom=BOOM, max_frame_age_s=0.5, max_clock_skew_s=0.05))
+    for k in range(6):  # poses 30 ms ahead of the clock
+        rec.t = 0.1 + 0.02 * k
+        rec.feed(topics.LOCAL_ODOM, _pose(rec.t + 0.03, 0.5 * (rec.t + 0.03)))
+    rec.t = 0.22
+    bad = _pose(0.25, float("nan"))  # refused (non-finite), stamped ahead of the clock
+    rec.feed(topics.LOCAL_ODOM, bad)
+    rec.feed(topics.LOCAL_ODOM, _pose(0.27, 0.5 * 0.27))
+    assert node.pose_valid
+    rec.feed(topics.DETECTIONS, _dets(0.25, [((1.0, 0.0), 2, 0.9)]))
+    assert node.frames_used == 0 and node.frames_dropped.get("localization invalid", 0) == 1
 
 
 def test_spray_node_clock_skew_tolerance():

@@ -17,7 +17,6 @@ import sys
 
 from agrinav import __version__
 from agrinav.config import ConfigError
-from agrinav.runtime.dds import DdsError
 
 EPILOG = "Docs: README.md and docs/ in the repository. Every run writes its outputs under --out."
 
@@ -188,8 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"agrinav: error: {e}", file=sys.stderr)
         return 2
-    except DdsError as e:  # a DDS setup problem (bad network configuration, unknown type): one line
-        print(f"agrinav: error: {e}", file=sys.stderr)
+    except RuntimeError as e:
+        from agrinav.runtime.dds import DdsError
+
+        if not isinstance(e, DdsError):
+            raise
+        print(f"agrinav: error: {e}", file=sys.stderr)  # a DDS setup problem (a refused network configuration)
         return 2
     except KeyboardInterrupt:
         print("agrinav: interrupted", file=sys.stderr)

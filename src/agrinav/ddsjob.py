@@ -233,7 +233,7 @@ def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: 
     """Record ``topics_`` from a live DDS domain into a ROS 2 bag at ``out`` -> message counts per topic.
 
     Receive times are this process's clock (``use_sim_time``: the graph's ``/clock``); header stamps are
-    kept as sent. Replay the bag with ``agrinav replay`` or ``ros2 bag play``.
+    kept as sent. Replay the bag with ``agrinav replay`` (``ros2 bag play``: not tried).
     """
     from agrinav.config import ConfigError
     from agrinav.msgs.topics import TOPICS

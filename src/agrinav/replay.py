@@ -104,6 +104,8 @@ class ReplayParams:
 
     def validate(self) -> None:
         config.check(self.yaw_mode in YAW_MODES, "yaw_mode", f"must be one of {', '.join(YAW_MODES)}")
+        config.check(self.localization.imu_yaw_mode == "absolute", "localization.imu_yaw_mode",
+                     "replay sets the IMU yaw's use with yaw_mode (rate, offset or absolute)")
         config.check(self.yaw_calibration_m > 0, "yaw_calibration_m", "must be > 0")
         config.check(self.heading_pair_fixes >= 1, "heading_pair_fixes", "must be >= 1")
         config.check(self.heading_min_baseline_m > 0, "heading_min_baseline_m", "must be > 0")

@@ -79,6 +79,9 @@ def build_nodes(sc, names, world=None) -> dict:
     if "weed_detection" in order and sc.detection.model == "oracle" and "camera" not in order:
         raise ConfigError("detection.model", "the oracle detector reads the simulated camera's true boxes: "
                                              "run weed_detection in the same process as camera")
+    if "simulator" in order and "localization" in order and sc.map_datum.strip() not in ("auto", "gnss"):
+        raise ConfigError("map_datum", f"{sc.map_datum!r} with the simulator in the same process: its truth, "
+                                       f"metrics and spray log are in the simulator's map frame (auto or gnss)")
     if world is None and ("simulator" in order or "camera" in order):
         from agrinav.sim.world import World
 

@@ -141,8 +141,8 @@ class LocalizationParams:
     health_max_position_std_m: float = 1.0  # "covariance too large" above this position std (m)
     health_max_rejected_fixes: int = 3  # "GNSS fixes rejected" after this many rejections in a row
     imu_yaw_mode: str = "absolute"  # the node's use of /imu orientation: absolute = fuse its yaw (an AHRS
-    #   with true heading); rate = the first yaw initialises the heading, then only the gyro yaw rate
-    #   (a magnetic or drifting AHRS)
+    #   with true heading); rate = the first accepted yaw initialises the heading, then only the gyro
+    #   yaw rate (an AHRS whose yaw drifts; its first yaw must be true heading)
 
     def validate(self) -> None:
         check(self.imu_yaw_mode in ("absolute", "rate"), "imu_yaw_mode", "must be absolute or rate")

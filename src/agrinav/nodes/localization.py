@@ -57,14 +57,17 @@ class LocalizationNode(Node):
         t = msg.header.stamp
         q = msg.orientation
         yaw = yaw_from_quaternion(q) if msg.orientation_covariance[0] != -1.0 else None
+        initialising = False
         if yaw is not None and self.params.imu_yaw_mode == "rate":
             if self._heading_initialised:
                 yaw = None  # only the gyro yaw rate from here on
             else:
-                self._heading_initialised = True
-                self.logger.info("heading initialised from the first IMU yaw (imu_yaw_mode=rate)")
+                initialising = True
         R = imu_noise(self.params, msg.orientation_covariance, msg.angular_velocity_covariance)
-        self.bridge.imu(t, yaw, msg.angular_velocity.z, R)
+        res = self.bridge.imu(t, yaw, msg.angular_velocity.z, R)
+        if initialising and res.accepted:  # a refused first yaw leaves the next one to initialise
+            self._heading_initialised = True
+            self.logger.info("heading initialised from the IMU yaw at t=%.3f (imu_yaw_mode=rate)", t)
         self._publish(t)
 
     def on_odom(self, msg: Odometry) -> None:

@@ -187,11 +187,12 @@ class SprayNode(Node):
         self.logger.warning("local pose at t=%r refused (%s): nozzles closed", t, why)
         self.pose_valid = False
         # no frame is placed across a refused pose: waiting frames go, and the refusal is remembered
-        now = self.last_now
-        if isinstance(t, (int, float)) and math.isfinite(t) and t <= now:
+        latest = self.last_now + self.params.max_clock_skew_s  # the latest stamp a pose may carry
+        if isinstance(t, (int, float)) and math.isfinite(t) and t <= latest:
             self.refusals.append((t, t))
-        else:  # its stamp says nothing: it came after the newest accepted pose, by now at the latest
-            self.refusals.append((self.poses[-1][0] if self.poses else -math.inf, now))
+        else:  # its stamp says nothing: it came after the newest accepted pose, by now (+ skew) at the latest
+            last = self.poses[-1][0] if self.poses else -math.inf
+            self.refusals.append((last, max(latest, last)))
         while self.pending:
             self._drop("localization invalid", self.pending.popleft().header.stamp)
 
@@ -453,7 +454,7 @@ class SprayNode(Node):
         k = self.params.boom.nozzle_count
         if self.pending and self.poses:
             self._place_pending(now)
-        self.map.prune(now)
+        self.map.prune(now, future_s=self.params.max_clock_skew_s)
         last = self.poses[-1] if self.poses else None
         age = now - last[0] if last is not None else math.inf
         skew = self.params.max_clock_skew_s

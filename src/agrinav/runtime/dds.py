@@ -490,6 +490,8 @@ class DdsTransport:
     def unused_remaps(self) -> list[str]:
         """The remapped topics (left sides of ``remap``) that nothing on this participant uses so far."""
         used = set(self.used_topics())
+        if self.clock in ("sim", "ros"):
+            used.add(CLOCK_TOPIC)  # the simulator's /clock writer is created with its first tick
         return sorted(k for k in self.remap if k not in used)
 
     def _dds_topic(self, topic: str, msgtype: str):

@@ -68,9 +68,10 @@ class GroundMap:
         fp = fp[np.isfinite(fp).all(axis=(1, 2))]
         self._add_detections(stamp, pose, GroundDetections(fp, np.full(len(fp), RICE, np.int64), np.ones(len(fp))))
 
-    def prune(self, now: float) -> None:
-        """Forget old frames and weeds; keep rice while young or covered by a kept frame; drop the future."""
-        eps = 1e-9
+    def prune(self, now: float, future_s: float = 1e-9) -> None:
+        """Forget old frames and weeds; keep rice while young or covered by a kept frame; drop what is
+        stamped more than ``future_s`` after ``now`` (the boom's clock-skew tolerance)."""
+        eps = future_s
         keep_f = (self.frame_t >= now - self.params.memory_s) & (self.frame_t <= now + eps)
         self.frames, self.frame_t = self.frames[keep_f], self.frame_t[keep_f]
         young = (self.det_t >= now - self.params.memory_s) & (self.det_t <= now + eps)
