@@ -140,3 +140,18 @@ def test_cruise_speed_follows_the_vehicle_unless_given():
     assert load_scenario("spec", ["vehicle.speed_mps=0.5"]).control.speed_mps == 0.5
     sc = load_scenario("spec", ["vehicle.speed_mps=0.5", "control.speed_mps=0.33"])
     assert sc.control.speed_mps == 0.33 and sc.vehicle.speed_mps == 0.5
+
+
+def test_the_tractor_example_builds_the_live_stack():
+    """ros2/tractor_example.yaml (DDS.md's checklist as a file) loads and builds the graph without the
+    simulator: first-fix datum, the camera size given to the detector, the keys it sets applied."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "ros2" / "tractor_example.yaml"
+    sc = load_scenario(str(path), ["camera.width=320", "camera.height=240"])
+    assert sc.rows.expected_row_spacing_m == 0.76 and sc.row_tracker.default_row_width_m == 0.76
+    nodes = stack.build_nodes(sc, ["stack"])
+    assert set(nodes) == {"row_detection", "localization", "centerline", "weed_detection", "spray"}
+    assert nodes["localization"].frame is None
+    assert nodes["weed_detection"].image_size == (320, 240)
+    assert nodes["centerline"].params.speed_mps == 0.3
