@@ -34,7 +34,7 @@ class LocalizationNode(Node):
         if frame is not None:
             self.logger.info("map datum: %.7f, %.7f, %.2f m (configured)", frame.lat0_deg, frame.lon0_deg,
                              frame.alt0_m)
-        self._heading_initialised = False  # imu_yaw_mode "rate": set by the first IMU yaw
+        self._heading_initialised = False  # imu_yaw_mode "rate": set by the first IMU yaw the EKF accepts
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE)
         self.pub_status = self.create_publisher(GnssStatus, topics.GNSS_STATUS)
         self.pub_local = self.create_publisher(Odometry, topics.LOCAL_ODOM)
