@@ -97,6 +97,54 @@ def test_options_override_and_validate():
         build_model("yolo")
 
 
+def test_inverted_residual_starts_as_identity_and_then_learns():
+    from agrinav.perception.models.layers import InvertedResidual
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, 6, 6)
+    for norm in ("bn", "gn", "none"):
+        block = InvertedResidual(8, expansion=3, norm=norm).train()
+        assert torch.equal(block(x), x), norm
+        assert block.expand[0].out_channels == 24 and block.depthwise[0].groups == 24
+        (block(x) - 1.0).pow(2).mean().backward()  # the zeroed last scale still gets a gradient
+        last = block.project[-1] if norm != "none" else block.project[0]
+        assert last.weight.grad.abs().sum() > 0, norm
+
+
+@pytest.mark.parametrize("head_norm", ["bn", "none"])
+def test_head_residual_blocks_grow_a_trained_model_without_changing_it(head_norm):
+    torch.manual_seed(0)
+    small = build_model("lightweight_ds", channels=(8, 8, 16, 16, 32), fpn_channels=16, head_channels=16,
+                        head_convs=2, head_norm=head_norm)
+    with torch.no_grad():  # give the BatchNorms non-trivial statistics, as a trained model has
+        for m in small.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    small.eval()
+    grown = build_model("lightweight_ds", **dict(small.config, head_residual_blocks=2, head_residual_expansion=2))
+    missing, unexpected = grown.load_state_dict(small.state_dict(), strict=False)
+    assert not unexpected and missing and all(".2." in k or ".3." in k for k in missing)
+    assert len(grown.head.cls_tower) == 4 and len(grown.head.reg_tower) == 4
+    grown.eval()
+    x = torch.randn(1, 3, 64, 64)
+    with torch.no_grad():
+        a, b = small(x), grown(x)
+    assert torch.equal(a["cls_logits"], b["cls_logits"]) and torch.equal(a["bbox_regression"], b["bbox_regression"])
+    extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in small.parameters())
+    if head_norm == "bn":  # expand, depthwise, project + BN affine
+        per_block = 16 * 32 + 2 * 32 + 32 * 9 + 2 * 32 + 32 * 16 + 2 * 16
+    else:  # the same convs with biases
+        per_block = 16 * 32 + 32 + 32 * 9 + 32 + 32 * 16 + 16
+    assert extra == 2 * 2 * per_block  # two blocks in each of the two branches
+    with pytest.raises(ConfigError) as e:
+        build_model("lightweight_ds", head_residual_blocks=-1)
+    assert e.value.key == "head_residual_blocks"
+    with pytest.raises(ConfigError) as e:
+        build_model("lightweight_ds", head_residual_expansion=0)
+    assert e.value.key == "head_residual_expansion"
+
+
 def test_save_load_round_trip(built, tmp_path):
     m = built["lightweight_ds"]
     path = save_model(m, tmp_path / "m.pt", {"epochs": 3, "recipe": {"lr": 5e-4}, "path": tmp_path})

@@ -9,7 +9,8 @@ generator's order). The classification bias starts at :math:`-\\log((1-\\pi)/\\p
 Towers:
 
 * :func:`retina_tower` - ``n_convs`` 3x3 convs at ``channels`` (+norm, ReLU); dense or
-  depthwise-separable (the lightweight heads).
+  depthwise-separable (the lightweight heads); optionally followed by ``residual_blocks``
+  inverted-residual blocks that start as identities (:class:`~.layers.InvertedResidual`).
 * :func:`eretina_tower` - WeedDet's ERetinaHead branch: 1x1 conv 256->64, then a Large Separable
   Convolution, a (k x 1) conv 64->64 then a (1 x k) conv 64->64 (k = 7), each + norm + ReLU.
 """
@@ -21,16 +22,18 @@ import math
 import torch
 from torch import Tensor, nn
 
-from .layers import ConvNormAct, SeparableConv
+from .layers import ConvNormAct, InvertedResidual, SeparableConv
 
 
-def retina_tower(in_channels: int, channels: int, n_convs: int, norm: str = "gn", separable: bool = False) -> nn.Sequential:
+def retina_tower(in_channels: int, channels: int, n_convs: int, norm: str = "gn", separable: bool = False,
+                 residual_blocks: int = 0, expansion: int = 4) -> nn.Sequential:
     layers = []
     c = in_channels
     for _ in range(n_convs):
         layers.append(SeparableConv(c, channels, 3, 1, norm=norm) if separable else
                       ConvNormAct(c, channels, 3, 1, norm=norm))
         c = channels
+    layers.extend(InvertedResidual(c, expansion, norm) for _ in range(residual_blocks))
     return nn.Sequential(*layers)
 
 
@@ -66,6 +69,9 @@ class DenseHead(nn.Module):
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         nn.init.constant_(self.cls_out.bias, -math.log((1 - prior) / prior))
+        for m in self.modules():  # the loop above redrew their last convs: start them as identities again
+            if isinstance(m, InvertedResidual):
+                m.zero_last()
 
     def forward(self, feats: list[Tensor]) -> tuple[Tensor, Tensor]:
         cls, reg = [], []

@@ -1,4 +1,4 @@
-"""Small building blocks: conv + norm + activation, depthwise-separable conv, norm factory."""
+"""Small building blocks: conv + norm + activation, depthwise-separable conv, inverted residual, norm factory."""
 
 from __future__ import annotations
 
@@ -47,6 +47,34 @@ class SeparableConv(nn.Sequential):
             ConvNormAct(cin, cin, kernel_size, stride, norm=norm, act=True, groups=cin),
             ConvNormAct(cin, cout, 1, 1, norm=norm, act=act),
         )
+
+
+class InvertedResidual(nn.Module):
+    """MobileNetV2 block with a skip: :math:`y = x + N(W_p * \\mathrm{ReLU}(N(W_d * \\mathrm{ReLU}(N(W_e * x)))))`.
+
+    :math:`W_e` a 1 x 1 conv ``channels -> expansion * channels``, :math:`W_d` a 3 x 3 depthwise conv,
+    :math:`W_p` a 1 x 1 conv back to ``channels`` (linear: no ReLU after it or after the sum; Sandler et
+    al. 2018). :meth:`zero_last` zeroes the last norm's scale (or, without a norm, the last conv), so that
+    the block starts as the identity: appended to a trained network, it leaves its outputs unchanged
+    until training moves it (the "zero-init residual" of Goyal et al. 2017).
+    """
+
+    def __init__(self, channels: int, expansion: int = 4, norm: str = "bn"):
+        super().__init__()
+        mid = channels * expansion
+        self.expand = ConvNormAct(channels, mid, 1, norm=norm)
+        self.depthwise = ConvNormAct(mid, mid, 3, norm=norm, groups=mid)
+        self.project = ConvNormAct(mid, channels, 1, norm=norm, act=False)
+        self.zero_last()
+
+    def zero_last(self) -> None:
+        last = self.project[-1] if len(self.project) > 1 else self.project[0]
+        nn.init.zeros_(last.weight)
+        if getattr(last, "bias", None) is not None:
+            nn.init.zeros_(last.bias)
+
+    def forward(self, x):
+        return x + self.project(self.depthwise(self.expand(x)))
 
 
 def conv_block(cin: int, cout: int, stride: int = 1, norm: str = "bn", separable: bool = False,

@@ -49,6 +49,8 @@ class LightweightParams(DenseDetectorParams):
     head_convs: int = 3  # count; 3x3 convs per head branch
     head_norm: str = "gn"  # bn | gn | none; normalisation in the shared head
     head_separable: bool = False  # depthwise-separable head convs
+    head_residual_blocks: int = 0  # count; inverted-residual blocks after each branch's convs (start as identities)
+    head_residual_expansion: int = 4  # 1; their inner width, in multiples of the branch's channels
 
     def validate(self) -> None:
         super().validate()
@@ -61,6 +63,8 @@ class LightweightParams(DenseDetectorParams):
         check(self.head_channels > 0, "head_channels", "must be > 0")
         check(self.head_convs >= 0, "head_convs", "must be >= 0")
         check(self.head_norm in NORMS, "head_norm", f"must be one of {NORMS}")
+        check(self.head_residual_blocks >= 0, "head_residual_blocks", "must be >= 0")
+        check(self.head_residual_expansion >= 1, "head_residual_expansion", "must be >= 1")
 
 
 LIGHTWEIGHT_DEFAULTS: dict = {}
@@ -84,7 +88,9 @@ def build_lightweight(name: str = "lightweight", **kwargs) -> DenseDetector:
     fpn = FPN(list(backbone.out_channels), p.fpn_channels, output_convs=p.fpn_output_convs, separable=p.separable)
     A = p.anchor_params().num_anchors_per_location
     c = p.head_channels if p.head_convs > 0 else p.fpn_channels
-    head = DenseHead(retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable),
-                     retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable),
-                     c, A, p.num_classes)
+    def tower():
+        return retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable,
+                            p.head_residual_blocks, p.head_residual_expansion)
+
+    head = DenseHead(tower(), tower(), c, A, p.num_classes)
     return DenseDetector(name, p, backbone, fpn, head, backbone.strides)
