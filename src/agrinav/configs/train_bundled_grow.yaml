@@ -2,9 +2,11 @@
 # capacity? The bundled weights grown by one inverted-residual block per head branch (1x1 64->256,
 # 3x3 depthwise, 1x1 256->64, skip; +72,448 parameters), each block starting as the identity, so the
 # grown model begins with exactly the bundled model's outputs; then a warm restart on 12,000 synthetic
-# images no earlier stage saw (seeds 11-14), otherwise stage 4's recipe. Run as
+# images the bundled weights never saw (seeds 11-14; stage 6, not adopted, used 11-12), otherwise
+# stage 4's recipe. Run as
 #   agrinav train --config src/agrinav/configs/train_bundled_grow.yaml --out runs/bundled_grow
-# 3 epochs on the 2-core AMD EPYC dev machine.
+# 3 epochs, 110 min on the 2-core AMD EPYC dev machine. Tried and not adopted (docs/MODEL_CARD.md: test
+# AP50 0.761 -> 0.760 every box); kept so that the result can be reproduced.
 recipe: bundled
 model:
   name: lightweight_ds
