@@ -76,7 +76,7 @@ class Scenario:
             check(len(jump) == 3, key, f"expected [t_s, dx_m, dy_m], got {list(jump)!r}")
             check(0.0 <= jump[0] <= self.duration_s, key,
                   f"jump time {jump[0]} is outside the run [0, {self.duration_s}]")
-        if self.map_datum.strip() not in ("auto", "first_fix", "gnss"):
+        if self.map_datum.strip() not in DATUM_MODES:
             _parse_datum(self.map_datum)
 
     def map_frame(self, simulator_in_process: bool):
@@ -84,8 +84,14 @@ class Scenario:
 
         ``simulator_in_process``: the simulator runs next to the localization node (``auto`` then uses
         its receiver's datum, so that the map frame is the simulation's; anywhere else the first fix).
+        Next to the simulator only ``auto`` and ``gnss`` are accepted: its truth, metrics and spray log
+        are in its own map frame.
         """
         d = self.map_datum.strip()
+        if simulator_in_process and d not in ("auto", "gnss"):
+            raise ConfigError("map_datum", f"{self.map_datum!r} with the simulator in the same process: its "
+                                           f"truth, metrics and spray log are in the simulator's map frame "
+                                           f"(auto or gnss)")
         if d == "gnss" or (d == "auto" and simulator_in_process):
             return self.gnss.local_frame()
         if d in ("auto", "first_fix"):
@@ -95,6 +101,9 @@ class Scenario:
     def world_params(self) -> WorldParams:
         return WorldParams(field=self.field, vehicle=self.vehicle, lidar=self.lidar, imu=self.imu,
                            odom=self.odom, gnss=self.gnss)
+
+
+DATUM_MODES = ("auto", "first_fix", "gnss")  # map_datum's keywords; anything else is "LAT,LON[,ALT]"
 
 
 def _parse_datum(text: str) -> tuple[float, ...]:
@@ -130,23 +139,25 @@ def resolve_scenario_path(name_or_path: str) -> Path:
     return cand
 
 
+def _given(data: dict, section: str, key: str) -> bool:
+    """Whether the scenario's raw mapping sets ``section.key`` itself."""
+    sub = data.get(section)
+    return isinstance(sub, dict) and key in sub
+
+
 def load_scenario(name_or_path: str = "spec", overrides: list[str] | None = None) -> Scenario:
     """Load a shipped scenario by name, or a YAML file, then apply ``key=value`` overrides."""
     data = config.load_yaml(resolve_scenario_path(name_or_path))
     config.apply_overrides(data, overrides or [])
     sc = config.from_dict(Scenario, data, "")
-    # Derived settings (documented in docs/CONFIG.md):
-    # - the run's cruise speed is vehicle.speed_mps; the controller follows it unless
-    #   control.speed_mps is given
-    control = data.get("control")
-    if not (isinstance(control, dict) and "speed_mps" in control):
+    # Derived settings (documented in docs/CONFIG.md), each unless the scenario gives it:
+    # - the run's cruise speed is vehicle.speed_mps; the controller follows it
+    if not _given(data, "control", "speed_mps"):
         sc.control.speed_mps = sc.vehicle.speed_mps
-    # - the row detector expects the field's row spacing unless rows.expected_row_spacing_m is given
-    rows = data.get("rows")
-    if not (isinstance(rows, dict) and "expected_row_spacing_m" in rows):
+    # - the row detector expects the field's row spacing, and the row tracker starts from it
+    if not _given(data, "rows", "expected_row_spacing_m"):
         sc.rows.expected_row_spacing_m = sc.field.row_spacing_m
-    tracker = data.get("row_tracker")
-    if not (isinstance(tracker, dict) and "default_row_width_m" in tracker):
+    if not _given(data, "row_tracker", "default_row_width_m"):
         sc.row_tracker.default_row_width_m = sc.rows.expected_row_spacing_m
     config.validate(sc)
     return sc

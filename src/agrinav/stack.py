@@ -79,9 +79,8 @@ def build_nodes(sc, names, world=None) -> dict:
     if "weed_detection" in order and sc.detection.model == "oracle" and "camera" not in order:
         raise ConfigError("detection.model", "the oracle detector reads the simulated camera's true boxes: "
                                              "run weed_detection in the same process as camera")
-    if "simulator" in order and "localization" in order and sc.map_datum.strip() not in ("auto", "gnss"):
-        raise ConfigError("map_datum", f"{sc.map_datum!r} with the simulator in the same process: its truth, "
-                                       f"metrics and spray log are in the simulator's map frame (auto or gnss)")
+    if "localization" in order:
+        map_frame = sc.map_frame("simulator" in order)  # refuses a datum the simulator does not share
     if world is None and ("simulator" in order or "camera" in order):
         from agrinav.sim.world import World
 
@@ -103,7 +102,7 @@ def build_nodes(sc, names, world=None) -> dict:
         elif name == "localization":
             from agrinav.nodes.localization import LocalizationNode
 
-            out[name] = LocalizationNode(sc.localization, sc.gnss_monitor, sc.map_frame("simulator" in order))
+            out[name] = LocalizationNode(sc.localization, sc.gnss_monitor, map_frame)
         elif name == "centerline":
             from agrinav.nodes.centerline import CenterlineNode
 

@@ -71,11 +71,10 @@ class GroundMap:
     def prune(self, now: float, future_s: float = 1e-9) -> None:
         """Forget old frames and weeds; keep rice while young or covered by a kept frame; drop what is
         stamped more than ``future_s`` after ``now`` (the boom's clock-skew tolerance)."""
-        eps = future_s
-        keep_f = (self.frame_t >= now - self.params.memory_s) & (self.frame_t <= now + eps)
+        keep_f = (self.frame_t >= now - self.params.memory_s) & (self.frame_t <= now + future_s)
         self.frames, self.frame_t = self.frames[keep_f], self.frame_t[keep_f]
-        young = (self.det_t >= now - self.params.memory_s) & (self.det_t <= now + eps)
-        old_rice = ~young & (self.det.labels == RICE) & (self.det_t <= now + eps)
+        young = (self.det_t >= now - self.params.memory_s) & (self.det_t <= now + future_s)
+        old_rice = ~young & (self.det.labels == RICE) & (self.det_t <= now + future_s)
         if old_rice.any() and len(self.frames):
             covered = geometry.overlaps(self.det.footprints[old_rice], self.frames).any(axis=1)
             keep_old = np.zeros(len(self.det_t), bool)
