@@ -745,3 +745,34 @@ def test_ros_discovery_info_names_our_nodes_to_a_late_joiner(domain):
                 assert [bytes(g.data) for g in n.writer_gid_seq] == [tr._writers["/cmd_vel"][0].guid.bytes]
     with pytest.raises(D.DdsError, match="node_namespace"):
         D.DdsTransport(domain, node_namespace="tractor/")
+
+
+
+def test_transports_in_threads_create_the_same_topics_at_once(domain):
+    """Two transports of one process creating the same topics at the same moment (as the DDS tests
+    and the in-process bench do) both get them: Cyclone refused one now and then when each thread
+    built its own copy of a type."""
+    D.idl_type.cache_clear()  # the first use of a type in a process is where they raced
+    D.wire_type.cache_clear()
+    trs = [D.DdsTransport(domain_id=domain, clock="wall") for _ in range(2)]
+    barrier, errors = threading.Barrier(2), []
+
+    def create(tr):
+        barrier.wait()
+        try:
+            for topic, cls in topics.TOPICS.items():
+                tr._dds_topic(topic, D.msgtype_of(cls))
+        except Exception as e:  # noqa: BLE001 - the test reports whatever Cyclone raised
+            errors.append(repr(e))
+
+    try:
+        threads = [threading.Thread(target=create, args=(tr,)) for tr in trs]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors
+        assert trs[0].used_topics() == trs[1].used_topics() == sorted(topics.TOPICS)
+    finally:
+        for tr in trs:
+            tr.close()

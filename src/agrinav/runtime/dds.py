@@ -238,6 +238,18 @@ def msgtype_of(cls: type) -> str:
 
 _DOMAINS: dict[int, tuple[Any, str | None]] = {}  # Cyclone creates a domain once per process
 _DOMAINS_LOCK = threading.Lock()
+# Transports in threads of one process (tests, in-process benches) share its Cyclone domain: two that
+# create the same topic at once can build two copies of its type (lru_cache is not atomic) and Cyclone
+# then refuses the second Topic ("Non specific error"). Topics are created under this lock.
+_TOPIC_LOCK = threading.Lock()
+
+
+def _new_topic(participant, name: str, msgtype: str):
+    """A Cyclone Topic ``name`` of our wire type for ``msgtype`` (type build and creation serialised)."""
+    from cyclonedds.topic import Topic
+
+    with _TOPIC_LOCK:
+        return Topic(participant, name, wire_type(msgtype))
 
 
 def _domain(Domain, domain_id: int, cfg: str | None):
@@ -454,12 +466,11 @@ class DdsTransport:
             return
         from cyclonedds.pub import DataWriter
         from cyclonedds.qos import Policy, Qos
-        from cyclonedds.topic import Topic
 
         from agrinav.runtime.bag import typestore
 
         if self._graph_writer is None:  # rmw's QoS for it: reliable, transient local, keep last 1
-            topic = Topic(self.participant, DISCOVERY_TOPIC, wire_type(DISCOVERY_TYPE))
+            topic = _new_topic(self.participant, DISCOVERY_TOPIC, DISCOVERY_TYPE)
             self._graph_writer = DataWriter(self.participant, topic, qos=Qos(
                 Policy.Reliability.Reliable(0), Policy.History.KeepLast(1), Policy.Durability.TransientLocal,
                 Policy.DataRepresentation(use_cdrv0_representation=True)))
@@ -495,8 +506,6 @@ class DdsTransport:
         return sorted(k for k in self.remap if k not in used)
 
     def _dds_topic(self, topic: str, msgtype: str):
-        from cyclonedds.topic import Topic
-
         name = dds_topic_name(self.remap.get(topic, topic))
         other = self._names.setdefault(name, topic)
         if other != topic:
@@ -506,7 +515,7 @@ class DdsTransport:
             if mt != msgtype:
                 raise DdsError(f"topic {topic!r} is already used with type {mt}, not {msgtype}")
             return tp
-        tp = Topic(self.participant, name, wire_type(msgtype))
+        tp = _new_topic(self.participant, name, msgtype)
         self._topics[name] = (tp, msgtype)
         return tp
 
