@@ -358,7 +358,7 @@ def test_errors_by_form_counts_right_class_other_class_and_misses():
     assert r["grass"]["boxes"] == 2 and r["grass"]["right_class"] == 0.0
     assert r["grass"]["other_class_only"] == 0.5 and r["grass"]["missed"] == 0.5
     assert r["sedge"] == {"boxes": 1, "right_class": 1.0, "other_class_only": 0.0, "loose_only": 0.0, "missed": 0.0,
-                          "min_score": 0.3}
+                          "difficult": 0.0, "min_score": 0.3}
     for v in r.values():
         assert v["right_class"] + v["other_class_only"] + v["loose_only"] + v["missed"] == pytest.approx(1.0)
     # a weed found only by a box at IoU 0.4 counts as loose, not as found or missed
@@ -371,6 +371,27 @@ def test_errors_by_form_counts_right_class_other_class_and_misses():
     r3 = errors_by_form(SimpleNamespace(samples=[s]), [pred], min_score=0.3)
     assert r3["grass"]["boxes"] == 1 and r3["grass"]["other_class_only"] == 1.0
     assert r3["difficult (any form)"]["boxes"] == 1 and r3["difficult (any form)"]["missed"] == 1.0
+
+
+def test_errors_by_side_bins_boxes_by_the_root_of_their_area():
+    from types import SimpleNamespace
+
+    from agrinav.perception.bench import errors_by_side
+
+    # sides: 6 (6x6), 10 (5x20: root of area 100), 30 and 30 px; edges 8 and 16 -> bins [0, 8), [8, 16), >= 16
+    s = SimpleNamespace(boxes=np.array([[0, 0, 6, 6], [20, 0, 25, 20], [40, 40, 70, 70], [100, 100, 130, 130]], float),
+                        labels=np.array([2, 1, 1, 2]), difficult=np.array([True, False, False, False]), meta={})
+    pred = {"boxes": np.array([[20, 0, 25, 20], [40, 40, 70, 70], [100, 100, 130, 130]], float),
+            "scores": np.array([0.9, 0.9, 0.1]), "labels": np.array([2, 1, 2])}  # the 10 px rice called weed
+    r = errors_by_side(SimpleNamespace(samples=[s]), [pred], min_score=0.3, edges=(8, 16))
+    assert [b["side_px"] for b in r] == [[0.0, 8.0], [8.0, 16.0], [16.0, None]]
+    assert [b["boxes"] for b in r] == [1, 1, 2]
+    assert r[0]["missed"] == 1.0 and r[0]["difficult"] == 1.0
+    assert r[1]["other_class_only"] == 1.0 and r[1]["difficult"] == 0.0
+    assert r[2]["right_class"] == 0.5 and r[2]["missed"] == 0.5  # the second weed only below the score floor
+    # a bin with no box is left out, not reported as an empty row
+    r2 = errors_by_side(SimpleNamespace(samples=[s]), [pred], min_score=0.3, edges=(8, 9, 16))
+    assert [b["side_px"] for b in r2] == [[0.0, 8.0], [9.0, 16.0], [16.0, None]]
 
 
 def test_difficult_boxes_are_neither_missed_nor_matched():
@@ -392,3 +413,18 @@ def test_difficult_boxes_are_neither_missed_nor_matched():
     assert compute_metrics(gts, top)["per_class"]["rice"]["AP50_voc"] == pytest.approx(1.0)
     plain = [{k: v for k, v in g.items() if k != "difficult"} for g in gts]
     assert compute_metrics(plain, missed)["per_class"]["rice"]["AP50_voc"] == pytest.approx(2 / 3)
+
+
+def test_ap50_by_block_scores_each_block_of_images_alone():
+    from agrinav.perception.bench import ap50_by_block
+
+    gts = gt_case() + [dict(g, image_id=g["image_id"] + "2") for g in gt_case()]
+    preds = as_predictions(gts)
+    preds[2] = dict(preds[2], boxes=preds[2]["boxes"] + 100.0)  # the second block: image a2's boxes all wrong
+    r = ap50_by_block(gts, preds, block=2)
+    assert [b["images"] for b in r] == [[0, 2], [2, 4]]
+    assert r[0]["AP50"] == pytest.approx(1.0) and r[0]["weed_AP50"] == pytest.approx(1.0)
+    assert r[1]["AP50"] < 0.9 and r[1]["rice_AP50"] < 1.0
+    whole = compute_metrics(gts, preds)["AP50"]
+    assert r[1]["AP50"] < whole < r[0]["AP50"]  # the whole set lies between its blocks here
+    assert [b["images"] for b in ap50_by_block(gts, preds, block=3)] == [[0, 3], [3, 4]]

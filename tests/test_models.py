@@ -111,6 +111,42 @@ def test_inverted_residual_starts_as_identity_and_then_learns():
         assert last.weight.grad.abs().sum() > 0, norm
 
 
+def test_backbone_residual_blocks_grow_a_trained_model_without_changing_it():
+    """Basic blocks appended to stages start as the identity (in training mode too, where BatchNorm uses
+    the batch's statistics), then learn; their count per stage is validated."""
+    torch.manual_seed(0)
+    small = build_model("lightweight_ds", channels=(8, 8, 16, 16, 32), convs_per_stage=(1, 2, 2, 2, 1),
+                        separable=False, fpn_channels=16, head_channels=16, head_convs=2, head_norm="bn")
+    with torch.no_grad():
+        for m in small.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    grown = build_model("lightweight_ds", **dict(small.config, backbone_residual_blocks=[0, 0, 1, 2, 0]))
+    missing, unexpected = grown.load_state_dict(small.state_dict(), strict=False)
+    assert not unexpected
+    assert {k.split(".")[2] + "." + k.split(".")[3] for k in missing} == {"2.2", "3.2", "3.3"}  # stage.index
+    assert all(k.startswith("backbone.stages.") for k in missing)
+    x = torch.randn(2, 3, 64, 64)
+    for mode in ("eval", "train"):
+        getattr(small, mode)(), getattr(grown, mode)()
+        with torch.no_grad():
+            a, b = small(x), grown(x)
+        assert torch.equal(a["cls_logits"], b["cls_logits"]), mode
+        assert torch.equal(a["bbox_regression"], b["bbox_regression"]), mode
+    # two 3x3 convs (no bias) + two BatchNorms per block: 16 channels twice in stage 3, once in stage 4
+    per_block = lambda c: 2 * (c * c * 9 + 2 * c)  # noqa: E731
+    extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in small.parameters())
+    assert extra == per_block(16) + 2 * per_block(16)
+    grown.train()
+    grown(x)["cls_logits"].sum().backward()  # the zeroed last BN scale gets a gradient: the block can learn
+    assert grown.backbone.stages[2][2].bn2.weight.grad.abs().sum() > 0
+    for bad in (-1, [1, 1, 1], [0, 0, -1, 0, 0]):
+        with pytest.raises(ConfigError) as e:
+            build_model("lightweight_ds", backbone_residual_blocks=bad)
+        assert e.value.key == "backbone_residual_blocks"
+
+
 @pytest.mark.parametrize("head_norm", ["bn", "none"])
 def test_head_residual_blocks_grow_a_trained_model_without_changing_it(head_norm):
     torch.manual_seed(0)

@@ -3,7 +3,8 @@
 ``bench_detection(out_dir="docs")`` measures, on the machine it runs on:
 
 - accuracy of the model (default ``"bundled"``) on a synthetic test set from a seed no training run
-  uses (``synthetic:999:200``) and, when ``$AGRINAV_DATA_DIR`` is set, on the CWFID test split
+  uses (``synthetic:999:1000``; the spread of AP50 over its five blocks of 200 images says how much
+  a 200-image test set's figure moves by chance) and, when ``$AGRINAV_DATA_DIR`` is set, on the CWFID test split
   (21 images, image 28 in test only): COCO AP / AP50 / AP75 / AP25 per class, VOC AP50, the relaxed
   IoU 0.25 share (:mod:`agrinav.perception.evaluate`), detections at score >= 0.01;
 - onnxruntime frames per second at 512 x 512 input (raw head outputs; ``threads`` intra-op threads,
@@ -50,16 +51,18 @@ def _summary(m: dict) -> dict:
             "relaxed": m["relaxed"]}
 
 
-def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
-    """Per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass, broadleaf, sedge; difficult
-    boxes, ``Sample.difficult``, in a row of their own whatever their form): the share
-    of ground-truth boxes that detections at ``min_score`` or above find with the right class (IoU >=
-    ``iou``), find with the other class only (IoU >= ``iou``), only find loosely (best IoU in [0.25,
-    ``iou``)), or miss (no detection at IoU >= 0.25). The four shares add up to 1."""
+SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)  # px; edges of the box-side bins of errors_by_side
+
+
+def _error_shares(ds, preds, group, min_score: float, iou: float) -> dict:
+    """Share of ground-truth boxes per group (``group(sample, i)`` names box i's group) that detections
+    at ``min_score`` or above find with the right class (IoU >= ``iou``), find with the other class
+    only, only find loosely (best IoU in [0.25, ``iou``)), or miss (no detection at IoU >= 0.25); and
+    the share of the group's boxes that are difficult (``Sample.difficult``)."""
     import torch
     from torchvision.ops import box_iou
 
-    rows: dict[str, list[int]] = {}
+    rows: dict = {}
     for s, p in zip(ds.samples, preds):
         keep = np.asarray(p["scores"]) >= min_score
         pb = torch.as_tensor(np.asarray(p["boxes"], np.float64)[keep]).reshape(-1, 4)
@@ -67,9 +70,8 @@ def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
         gb = torch.as_tensor(np.asarray(s.boxes, np.float64)).reshape(-1, 4)
         m = box_iou(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), 0))
         hard = getattr(s, "difficult", None)
-        for i, (lab, kind) in enumerate(zip(np.asarray(s.labels), s.meta.get("box_kinds", []))):
-            r = rows.setdefault("difficult (any form)" if hard is not None and hard[i] else str(kind),
-                                [0, 0, 0, 0, 0])
+        for i, lab in enumerate(np.asarray(s.labels)):
+            r = rows.setdefault(group(s, i), [0, 0, 0, 0, 0, 0])
             same, other = m[i][pl == lab], m[i][pl != lab]
             hit = bool(same.size and same.max() >= iou)
             wrong = not hit and bool(other.size and other.max() >= iou)
@@ -79,8 +81,36 @@ def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
             r[2] += int(wrong)
             r[3] += int(not hit and not wrong and not missed)
             r[4] += int(missed)
+            r[5] += int(hard is not None and bool(hard[i]))
     return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "loose_only": c / n, "missed": d / n,
-                "min_score": min_score} for k, (n, a, b, c, d) in sorted(rows.items())}
+                "difficult": e / n, "min_score": min_score} for k, (n, a, b, c, d, e) in sorted(rows.items())}
+
+
+def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
+    """:func:`_error_shares` per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass,
+    broadleaf, sedge), difficult boxes in a row of their own whatever their form. The four shares
+    right_class, other_class_only, loose_only and missed add up to 1."""
+    def form(s, i):
+        hard = getattr(s, "difficult", None)
+        return "difficult (any form)" if hard is not None and hard[i] else str(s.meta.get("box_kinds", [])[i])
+    return _error_shares(ds, preds, form, min_score, iou)
+
+
+def errors_by_side(ds, preds, min_score: float = 0.3, iou: float = 0.5, edges=SIDE_BINS_PX) -> list[dict]:
+    """:func:`_error_shares` per bin of box side, the square root of the box's area in the image's
+    pixels (bins between ``edges``; difficult boxes counted in their bin, their share given), finest
+    first: where small plants stop being found."""
+    edges = tuple(float(e) for e in edges)
+
+    def side_bin(s, i):
+        x1, y1, x2, y2 = np.asarray(s.boxes, np.float64)[i]
+        return int(np.searchsorted(edges, np.sqrt(max(x2 - x1, 0.0) * max(y2 - y1, 0.0)), side="right"))
+
+    out = []
+    for k, r in sorted(_error_shares(ds, preds, side_bin, min_score, iou).items()):
+        lo, hi = ([0.0] + list(edges))[k], (list(edges) + [None])[k]
+        out.append({"side_px": [lo, hi], **r})
+    return out
 
 
 def _load() -> float | None:
@@ -110,7 +140,20 @@ def e2e_fps(det, size: int = 512, runs: int = 30, warmup: int = 3, image_hw=(512
             "frame": list(image_hw), "input": size}
 
 
-def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthetic: str = "synthetic:999:200",
+def ap50_by_block(gts: list, preds: list, block: int = 200) -> list[dict]:
+    """COCO AP50 (mean and per class) of consecutive blocks of ``block`` images (the last block may be
+    shorter): the spread says how much the same measurement on a smaller test set moves by chance."""
+    from agrinav.perception.evaluate import compute_metrics
+
+    out = []
+    for i in range(0, len(gts), block):
+        m = compute_metrics(gts[i:i + block], preds[i:i + block])
+        out.append({"images": [i, min(i + block, len(gts))], "AP50": m["AP50"],
+                    "rice_AP50": m["per_class"]["rice"]["AP50"], "weed_AP50": m["per_class"]["weed"]["AP50"]})
+    return out
+
+
+def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthetic: str = "synthetic:999:1000",
                     fps_size: int = 512, threads: int = 2, fps_runs: int = 50, int8: bool = True,
                     latency: bool = True, cwfid: bool = True) -> dict:
     """Run the benchmark (module docstring); returns the results dict (also written as JSON + Markdown)."""
@@ -146,6 +189,9 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     m_voc, m = m, compute_metrics(gts, preds)
     res["synthetic"] = {"dataset": synthetic, "protocol": "every box counts", **_summary(m), "eval_s": eval_s}
     res["synthetic"]["by_form"] = errors_by_form(ds, preds)
+    res["synthetic"]["by_side"] = errors_by_side(ds, preds)
+    if len(gts) > 200:
+        res["synthetic"]["blocks_of_200"] = ap50_by_block(gts, preds, 200)
     # ... and the VOC / COCO protocol with the generator's difficult boxes ignored
     res["synthetic_difficult_ignored"] = {"dataset": synthetic, "protocol": "difficult boxes ignored",
                                           **_summary(m_voc)}
@@ -280,6 +326,14 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {r['num_images']} | {_f(r['AP'])} | {_f(r['AP50'])} | {_f(r['AP75'])} | "
                      f"{_f(r['AP25'])} | {_f(r['rice_AP50'])} | {_f(r['weed_AP50'])} | {_f(r['mAP50_voc'])} | "
                      f"{_f(r['relaxed']['fraction_pred_iou25'])} |")
+    if s.get("blocks_of_200"):
+        bl = s["blocks_of_200"]
+        v = [b["AP50"] for b in bl]
+        lines += ["", f"The same `{s['dataset']}` (every box) in consecutive blocks of 200 images, each scored "
+                      f"alone: AP50 {', '.join(_f(x) for x in v)} (from {_f(min(v))} to {_f(max(v))}; weed "
+                      f"{_f(min(b['weed_AP50'] for b in bl))} to {_f(max(b['weed_AP50'] for b in bl))}). A 200-image "
+                      "test set's figure moves by that much by chance, so differences between models smaller than "
+                      "that need the whole set."]
     if s.get("by_form"):
         lines += ["", f"Where the synthetic errors are (`{s['dataset']}`, detections with score >= "
                       f"{next(iter(s['by_form'].values()))['min_score']}; IoU >= 0.5 with the right class, else IoU >= 0.5 "
@@ -290,6 +344,16 @@ def markdown(res: dict) -> str:
         for k, r in s["by_form"].items():
             lines.append(f"| {k} | {r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | "
                          f"{_f(r.get('loose_only'))} | {_f(r['missed'])} |")
+    if s.get("by_side"):
+        lines += ["", f"The same by box side (the square root of the box's area, in the {s['dataset']} images' "
+                      "pixels; difficult boxes counted in their bin, their share in the last column):", "",
+                  "| box side, px | boxes | found, right class | found as the other class only | loose box only | "
+                  "missed | difficult |", "|---|---|---|---|---|---|---|"]
+        for r in s["by_side"]:
+            lo, hi = r["side_px"]
+            lines.append(f"| {lo:g}-{hi:g} | " if hi is not None else f"| >= {lo:g} | ")
+            lines[-1] += (f"{r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | "
+                          f"{_f(r['loose_only'])} | {_f(r['missed'])} | {_f(r['difficult'])} |")
     if sv:
         lines += ["", "Difficult boxes (Pascal VOC's flag, COCO's crowd regions: not counted, detections on them "
                       "neither right nor wrong): the generator marks a plant whose base is outside the image or "
@@ -358,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agrinav.perception.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs", help="where bench_detection.json and BENCH_DETECTION.md go")
     ap.add_argument("--model", default="bundled", help="weights path, .onnx or 'bundled'")
-    ap.add_argument("--synthetic", default="synthetic:999:200", help="synthetic test set spec")
+    ap.add_argument("--synthetic", default="synthetic:999:1000", help="synthetic test set spec")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     ap.add_argument("--no-latency", action="store_true", help="skip the per-architecture PyTorch latency table")
     a = ap.parse_args(argv)

@@ -13,7 +13,12 @@ pooling), which is the point of the change.
 ``convs_per_stage - 1`` 3x3 stride-1 conv + BN + ReLU (an int, or one count per stage; default 2
 per stage for ``lightweight``, (2, 2, 3, 4, 2) for ``lightweight_ds``); stages 3-5 feed
 the FPN. ``separable=True`` makes every conv but the first (3->32, which stays dense, as in
-MobileNet) a depthwise 3x3 + pointwise 1x1 pair.
+MobileNet) a depthwise 3x3 + pointwise 1x1 pair. ``residual_blocks`` (an int, or one count per
+stage; default 0) appends that many torchvision ``BasicBlock`` s (two dense 3x3 convs + BN and a
+skip, :math:`y = \\mathrm{ReLU}(x + N_2(W_2 * \\mathrm{ReLU}(N_1(W_1 * x))))`) to a stage, each with
+its last BN's scale zeroed (torchvision's ``zero_init_residual``): since a stage's output is already
+non-negative, the block starts as the identity, and grown onto a trained backbone it leaves the
+network's outputs unchanged until training moves it (docs/MODELS.md, "Growing a trained model").
 """
 
 from __future__ import annotations
@@ -74,15 +79,27 @@ class DetResNet50(nn.Module):
         return [c3, c4, c5]
 
 
-def stage_conv_counts(convs_per_stage) -> tuple[int, ...]:
-    """An int (same for all 5 stages) or 5 ints -> 5 ints, each >= 1."""
+def stage_conv_counts(convs_per_stage, name: str = "convs_per_stage", minimum: int = 1) -> tuple[int, ...]:
+    """An int (same for all 5 stages) or 5 ints -> 5 ints, each >= ``minimum``."""
     if isinstance(convs_per_stage, int):
         counts = (convs_per_stage,) * 5
     else:
         counts = tuple(int(n) for n in convs_per_stage)
-    if len(counts) != 5 or min(counts) < 1:
-        raise ValueError(f"convs_per_stage must be an int >= 1 or 5 such ints, got {convs_per_stage!r}")
+    if len(counts) != 5 or min(counts) < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum} or 5 such ints, got {convs_per_stage!r}")
     return counts
+
+
+def identity_basic_block(channels: int) -> BasicBlock:
+    """A torchvision ``BasicBlock`` (``channels`` -> ``channels``, stride 1) whose last BN scale and
+    shift are zero, so that on non-negative inputs it is the identity in training and eval mode."""
+    block = BasicBlock(channels, channels)
+    for m in block.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+    nn.init.zeros_(block.bn2.weight)
+    nn.init.zeros_(block.bn2.bias)
+    return block
 
 
 class LightweightBackbone(nn.Module):
@@ -91,12 +108,15 @@ class LightweightBackbone(nn.Module):
     strides = (8, 16, 32)
 
     def __init__(self, channels=(32, 64, 128, 256, 512), convs_per_stage: int = 2, separable: bool = False,
-                 norm: str = "bn"):
+                 norm: str = "bn", residual_blocks=0):
         super().__init__()
         if len(channels) != 5:
             raise ValueError("the lightweight backbone has exactly 5 stages")
         self.out_channels = tuple(channels[2:])
         per_stage = stage_conv_counts(convs_per_stage)
+        blocks_per_stage = stage_conv_counts(residual_blocks, "residual_blocks", minimum=0)
+        if any(blocks_per_stage) and norm != "bn":
+            raise ValueError("residual_blocks are torchvision BasicBlocks with BatchNorm: they need norm 'bn'")
         stages = []
         cin = 3
         for i, (c, n) in enumerate(zip(channels, per_stage)):
@@ -104,10 +124,14 @@ class LightweightBackbone(nn.Module):
             blocks += [conv_block(c, c, stride=1, norm=norm, separable=separable) for _ in range(n - 1)]
             stages.append(nn.Sequential(*blocks))
             cin = c
-        self.stages = nn.ModuleList(stages)
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        # appended after the init loop: their zeroed last BN makes each start as the identity
+        for stage, c, k in zip(stages, channels, blocks_per_stage):
+            for _ in range(k):
+                stage.append(identity_basic_block(c))
+        self.stages = nn.ModuleList(stages)
 
     def forward(self, x: Tensor) -> list[Tensor]:
         outs = []

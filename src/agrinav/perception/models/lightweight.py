@@ -49,6 +49,7 @@ class LightweightParams(DenseDetectorParams):
     head_convs: int = 3  # count; 3x3 convs per head branch
     head_norm: str = "gn"  # bn | gn | none; normalisation in the shared head
     head_separable: bool = False  # depthwise-separable head convs
+    backbone_residual_blocks: object = 0  # count; BasicBlocks appended to each stage (an int or 5 ints; start as identities)
     head_residual_blocks: int = 0  # count; inverted-residual blocks after each branch's convs (start as identities)
     head_residual_expansion: int = 4  # 1; their inner width, in multiples of the branch's channels
 
@@ -59,6 +60,10 @@ class LightweightParams(DenseDetectorParams):
             stage_conv_counts(self.convs_per_stage)
         except ValueError as e:
             check(False, "convs_per_stage", str(e))
+        try:
+            stage_conv_counts(self.backbone_residual_blocks, "backbone_residual_blocks", minimum=0)
+        except ValueError as e:
+            check(False, "backbone_residual_blocks", str(e))
         check(self.fpn_channels > 0, "fpn_channels", "must be > 0")
         check(self.head_channels > 0, "head_channels", "must be > 0")
         check(self.head_convs >= 0, "head_convs", "must be >= 0")
@@ -84,7 +89,8 @@ LIGHTWEIGHT_DS_DEFAULTS: dict = {
 def build_lightweight(name: str = "lightweight", **kwargs) -> DenseDetector:
     defaults = LIGHTWEIGHT_DS_DEFAULTS if name == "lightweight_ds" else LIGHTWEIGHT_DEFAULTS
     p = make_params(LightweightParams, defaults, kwargs)
-    backbone = LightweightBackbone(p.channels, p.convs_per_stage, p.separable)
+    backbone = LightweightBackbone(p.channels, p.convs_per_stage, p.separable,
+                                   residual_blocks=p.backbone_residual_blocks)
     fpn = FPN(list(backbone.out_channels), p.fpn_channels, output_convs=p.fpn_output_convs, separable=p.separable)
     A = p.anchor_params().num_anchors_per_location
     c = p.head_channels if p.head_convs > 0 else p.fpn_channels
