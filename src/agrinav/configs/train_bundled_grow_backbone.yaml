@@ -1,11 +1,14 @@
 # Eighth stage of the bundled detector (docs/MODEL_CARD.md, "Stage 8"): does the small model lack
-# capacity where its features are made? Stage 7 grew the head and found no more plants. Here the
+# capacity where its features are made? Stage 7 grew the head (+0.6 points on 1,000 test images). Here the
 # bundled weights are grown by one ResNet basic block (two 3x3 convs + BN, a skip) at the end of
 # backbone stages 3 and 4 (64 and 128 channels: the features behind P3 and P4, where the small and
 # medium plants are found), each starting as the identity, so the grown model begins with exactly the
 # bundled model's outputs; then stage 7's recipe and images (seeds 11-14, which the bundled weights
 # never saw), so that only the place of the added capacity differs. Run as
 #   agrinav train --config src/agrinav/configs/train_bundled_grow_backbone.yaml --out runs/bundled_grow_backbone
+# 3 epochs, 116 min on the 2-core AMD EPYC dev machine. Tried and not adopted (docs/MODEL_CARD.md: test
+# AP50 0.776 -> 0.785 every box on synthetic:999:1000, at 30.6 instead of 43.0 onnxruntime FPS); kept so
+# that the result can be reproduced.
 recipe: bundled
 model:
   name: lightweight_ds
