@@ -323,3 +323,17 @@ def test_onnx_export_matches_pytorch(built, tmp_path):
         ref = flat(x)
     for g, r in zip(got, ref):
         np.testing.assert_allclose(g, r.numpy(), atol=1e-4)
+
+
+def test_lightweight_backbone_convs_start_with_he_fan_out_init():
+    """Every conv of a freshly built backbone, appended basic blocks included, is drawn from
+    N(0, 2 / fan_out) (torch's default would give std 1 / sqrt(3 fan_in), far smaller here)."""
+    from agrinav.perception.models.backbones import LightweightBackbone
+
+    torch.manual_seed(0)
+    bb = LightweightBackbone((16, 32, 64, 128, 256), (1, 2, 2, 2, 1), residual_blocks=[0, 0, 1, 0, 0])
+    convs = [m for m in bb.modules() if isinstance(m, torch.nn.Conv2d) and m.weight.numel() > 10_000]
+    assert len(convs) >= 5
+    for c in convs:
+        fan_out = c.out_channels * c.kernel_size[0] * c.kernel_size[1] // c.groups
+        assert float(c.weight.detach().std()) == pytest.approx((2.0 / fan_out) ** 0.5, rel=0.1)

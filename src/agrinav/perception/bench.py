@@ -54,8 +54,9 @@ def _summary(m: dict) -> dict:
 SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)  # px; edges of the box-side bins of errors_by_side
 
 
-def _error_shares(ds, preds, group, min_score: float, iou: float) -> dict:
-    """Share of ground-truth boxes per group (``group(sample, i)`` names box i's group) that detections
+def _error_shares(ds, preds, groups, min_score: float, iou: float) -> dict:
+    """Share of ground-truth boxes per group (``groups(sample)`` names the group of each of the sample's
+    boxes; boxes past the end of that list are not counted) that detections
     at ``min_score`` or above find with the right class (IoU >= ``iou``), find with the other class
     only, only find loosely (best IoU in [0.25, ``iou``)), or miss (no detection at IoU >= 0.25); and
     the share of the group's boxes that are difficult (``Sample.difficult``)."""
@@ -70,8 +71,8 @@ def _error_shares(ds, preds, group, min_score: float, iou: float) -> dict:
         gb = torch.as_tensor(np.asarray(s.boxes, np.float64)).reshape(-1, 4)
         m = box_iou(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), 0))
         hard = getattr(s, "difficult", None)
-        for i, lab in enumerate(np.asarray(s.labels)):
-            r = rows.setdefault(group(s, i), [0, 0, 0, 0, 0, 0])
+        for i, (lab, g) in enumerate(zip(np.asarray(s.labels), groups(s))):
+            r = rows.setdefault(g, [0, 0, 0, 0, 0, 0])
             same, other = m[i][pl == lab], m[i][pl != lab]
             hit = bool(same.size and same.max() >= iou)
             wrong = not hit and bool(other.size and other.max() >= iou)
@@ -90,10 +91,11 @@ def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
     """:func:`_error_shares` per plant form of a synthetic set (``meta["box_kinds"]``: rice, grass,
     broadleaf, sedge), difficult boxes in a row of their own whatever their form. The four shares
     right_class, other_class_only, loose_only and missed add up to 1."""
-    def form(s, i):
+    def forms(s):
         hard = getattr(s, "difficult", None)
-        return "difficult (any form)" if hard is not None and hard[i] else str(s.meta.get("box_kinds", [])[i])
-    return _error_shares(ds, preds, form, min_score, iou)
+        return ["difficult (any form)" if hard is not None and hard[i] else str(kind)
+                for i, kind in enumerate(s.meta.get("box_kinds", []))]
+    return _error_shares(ds, preds, forms, min_score, iou)
 
 
 def errors_by_side(ds, preds, min_score: float = 0.3, iou: float = 0.5, edges=SIDE_BINS_PX) -> list[dict]:
@@ -102,12 +104,13 @@ def errors_by_side(ds, preds, min_score: float = 0.3, iou: float = 0.5, edges=SI
     first: where small plants stop being found."""
     edges = tuple(float(e) for e in edges)
 
-    def side_bin(s, i):
-        x1, y1, x2, y2 = np.asarray(s.boxes, np.float64)[i]
-        return int(np.searchsorted(edges, np.sqrt(max(x2 - x1, 0.0) * max(y2 - y1, 0.0)), side="right"))
+    def side_bins(s):
+        b = np.asarray(s.boxes, np.float64).reshape(-1, 4)
+        side = np.sqrt(np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None))
+        return np.searchsorted(edges, side, side="right").tolist()
 
     out = []
-    for k, r in sorted(_error_shares(ds, preds, side_bin, min_score, iou).items()):
+    for k, r in sorted(_error_shares(ds, preds, side_bins, min_score, iou).items()):
         lo, hi = ([0.0] + list(edges))[k], (list(edges) + [None])[k]
         out.append({"side_px": [lo, hi], **r})
     return out
@@ -351,9 +354,9 @@ def markdown(res: dict) -> str:
                   "missed | difficult |", "|---|---|---|---|---|---|---|"]
         for r in s["by_side"]:
             lo, hi = r["side_px"]
-            lines.append(f"| {lo:g}-{hi:g} | " if hi is not None else f"| >= {lo:g} | ")
-            lines[-1] += (f"{r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | "
-                          f"{_f(r['loose_only'])} | {_f(r['missed'])} | {_f(r['difficult'])} |")
+            side = f"{lo:g}-{hi:g}" if hi is not None else f">= {lo:g}"
+            lines.append(f"| {side} | {r['boxes']} | {_f(r['right_class'])} | {_f(r['other_class_only'])} | "
+                         f"{_f(r['loose_only'])} | {_f(r['missed'])} | {_f(r['difficult'])} |")
     if sv:
         lines += ["", "Difficult boxes (Pascal VOC's flag, COCO's crowd regions: not counted, detections on them "
                       "neither right nor wrong): the generator marks a plant whose base is outside the image or "

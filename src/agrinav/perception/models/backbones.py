@@ -90,13 +90,18 @@ def stage_conv_counts(convs_per_stage, name: str = "convs_per_stage", minimum: i
     return counts
 
 
+def _init_convs(module: nn.Module) -> None:
+    """He (fan-out) initialisation of every conv in ``module``, the lightweight backbone's rule."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+
 def identity_basic_block(channels: int) -> BasicBlock:
     """A torchvision ``BasicBlock`` (``channels`` -> ``channels``, stride 1) whose last BN scale and
     shift are zero, so that on non-negative inputs it is the identity in training and eval mode."""
     block = BasicBlock(channels, channels)
-    for m in block.modules():
-        if isinstance(m, nn.Conv2d):
-            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+    _init_convs(block)
     nn.init.zeros_(block.bn2.weight)
     nn.init.zeros_(block.bn2.bias)
     return block
@@ -124,9 +129,8 @@ class LightweightBackbone(nn.Module):
             blocks += [conv_block(c, c, stride=1, norm=norm, separable=separable) for _ in range(n - 1)]
             stages.append(nn.Sequential(*blocks))
             cin = c
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        for stage in stages:
+            _init_convs(stage)
         # appended after the init loop: their zeroed last BN makes each start as the identity
         for stage, c, k in zip(stages, channels, blocks_per_stage):
             for _ in range(k):
