@@ -9,7 +9,7 @@ model:
 data:
   train: ["synthetic:0:800"]
   val: ["synthetic:1:100"]
-  weed_oversample: 1.0
+  weed_oversample: 1.0   # off: the spec oversamples weed images 5x for the lightweight model only, not for the baseline
 optim:
   name: sgd
   lr: 0.001

@@ -12,7 +12,7 @@ model:
 data:
   train: ["synthetic:0:800"]
   val: ["synthetic:1:100"]
-  weed_oversample: 1.0
+  weed_oversample: 1.0   # off: the spec oversamples weed images 5x for the lightweight model only, not for WeedDet
   augment: true
 optim:
   name: sgd

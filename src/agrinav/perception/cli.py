@@ -67,6 +67,47 @@ def _positive_int(v: str) -> int:
     return n
 
 
+MIN_INPUT_SIZE = 32  # px; the coarsest feature stride: a smaller input has no P5 cell
+
+
+def _input_size(v: str) -> int:
+    n = int(v)
+    if n < MIN_INPUT_SIZE:
+        raise argparse.ArgumentTypeError(f"must be >= {MIN_INPUT_SIZE} px, got {n}")
+    return n
+
+
+def _unit_float(v: str) -> float:
+    x = float(v)
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
+    return x
+
+
+def _config_path(arg: str) -> str:
+    """``--config`` as given when it is a file or a path; else a shipped recipe's name (``train_weeddet``,
+    ``train_lightweight.yaml``) resolved to its file; else ConfigError listing the shipped recipes."""
+    from agrinav.config import ConfigError
+    from agrinav.perception.train import shipped_config
+
+    p = Path(arg)
+    if p.is_file() or len(p.parts) > 1:
+        return arg
+    try:
+        return str(shipped_config(arg))
+    except ConfigError:
+        names = sorted(f.stem for f in shipped_config("train_lightweight").parent.glob("train_*.yaml"))
+        raise ConfigError("", f"{arg}: no such file, nor a shipped recipe ({', '.join(names)})") from None
+
+
+def _class_map_override(entries: list[str]) -> dict:
+    """``--class-map NAME=LABEL`` entries -> {NAME: LABEL} (checked; the recipe's data.class_map is kept)."""
+    from agrinav.perception.data.sample import parse_class_map
+
+    parse_class_map(entries, "--class-map")
+    return {str(e).rpartition("=")[0].strip(): str(e).rpartition("=")[2].strip() for e in entries}
+
+
 def _setup_logging(verbose: bool = False) -> None:
     """Show the detection commands' INFO lines (epoch summaries, skips): through the root handlers the
     top-level ``agrinav`` CLI installed, or through our own stderr handler when run standalone."""
@@ -88,8 +129,12 @@ def cmd_train(args) -> int:
     from agrinav.perception.train import load_config, train
 
     _setup_logging(getattr(args, "verbose", False))
-    cfg = load_config(args.config, args.set or [])
-    out = args.out or str(Path("runs") / "train" / Path(args.config).stem)
+    path = _config_path(args.config)
+    cfg = load_config(path, args.set or [])
+    if args.class_map:
+        cfg.data.class_map = {**cfg.data.class_map, **_class_map_override(args.class_map)}
+        cfg.data.validate()
+    out = args.out or str(Path("runs") / "train" / Path(path).stem)
     summary = train(cfg, out, resume=args.resume, device=args.device, skip_bad=args.skip_bad,
                     stop_after_epoch=getattr(args, "stop_after_epoch", None))
     best = summary.get("best", {})
@@ -125,12 +170,15 @@ def cmd_detect(args) -> int:
     from agrinav.perception.detect import run_detect
 
     _setup_logging(getattr(args, "verbose", False))
-    res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold)
+    skipped: list = []
+    res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
+                     skip_bad=args.skip_bad, skipped=skipped)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
         print(f"{r['image']}: {n_r} rice, {n_w} weed")
-    print(f"-> {args.out}")
+    print(f"-> {args.out}" + (f"; skipped {len(skipped)} unreadable images (see {Path(args.out) / 'skipped.json'})"
+                              if skipped else ""))
     return 0
 
 
@@ -168,14 +216,18 @@ def register(subparsers) -> None:
                     "train_bundled.yaml (the bundled model).",
         epilog="Writes config.yaml, last.pt (resumable checkpoint), best.pt, model.pt, train_log.csv, "
                "train_curves.png, summary.json under --out.\n"
-               "Example: agrinav train --config src/agrinav/configs/train_lightweight.yaml --set epochs=2 "
+               "Example: agrinav train --config train_lightweight --set epochs=2 "
                "--set data.train=[synthetic:0:64]")
-    p.add_argument("--config", required=True, help="recipe YAML (TrainConfig); unknown keys are refused")
+    p.add_argument("--config", required=True,
+                   help="recipe YAML (TrainConfig; unknown keys are refused), or a shipped recipe's name "
+                        "(train_weeddet, train_baseline, train_lightweight, train_bundled, ...)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                    help="override a config value, e.g. --set optim.lr=0.001 --set data.train=[voc:/data/rice] "
                         "(repeatable)")
     p.add_argument("--out", help="run directory (default runs/train/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                   help=CLASS_MAP_HELP + "; added to the recipe's data.class_map")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                    help="where to train (default: the config's device, normally auto = CUDA if available)")
     p.add_argument("--skip-bad", action="store_true",
@@ -199,14 +251,16 @@ def register(subparsers) -> None:
     p.add_argument("--model", required=True, help=MODEL_HELP)
     p.add_argument("--dataset", required=True, help=DATASET_HELP)
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--size", type=int, default=None, help="network input size, px (default: the model's)")
+    p.add_argument("--size", type=_input_size, default=None,
+                   help=f"network input size, px, >= {MIN_INPUT_SIZE} (default: the model's)")
     p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
                    help=CLASS_MAP_HELP)
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where to run")
-    p.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
-    p.add_argument("--score-threshold", type=float, default=0.01,
-                   help="lowest score kept for the PR curve (default 0.01; deployment uses rice 0.25 / weed 0.15)")
-    p.add_argument("--max-detections", type=int, default=100, help="detections per image (COCO maxDets)")
+    p.add_argument("--batch-size", type=_positive_int, default=4, help="images per forward pass")
+    p.add_argument("--score-threshold", type=_unit_float, default=0.01,
+                   help="lowest score kept for the PR curve, in [0, 1] (default 0.01; deployment uses rice 0.25 / "
+                        "weed 0.15)")
+    p.add_argument("--max-detections", type=_positive_int, default=100, help="detections per image (COCO maxDets)")
     p.add_argument("--pre-nms-top-k", type=_positive_int, default=None, metavar="N",
                    help="candidates kept per image before NMS (default: the model's, 3000)")
     p.add_argument("--skip-bad", action="store_true", help="skip bad samples (counted, listed in metrics.json)")
@@ -226,8 +280,11 @@ def register(subparsers) -> None:
     p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
     p.add_argument("--model", default="bundled", help=MODEL_HELP + " (default bundled)")
     p.add_argument("--out", default="runs/detect", help="output directory (default runs/detect)")
-    p.add_argument("--score-threshold", type=float, default=None,
-                   help="one threshold for both classes instead of rice 0.25 / weed 0.15")
+    p.add_argument("--score-threshold", type=_unit_float, default=None,
+                   help="one threshold in [0, 1] for both classes instead of rice 0.25 / weed 0.15")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip unreadable images (counted, listed in detections.json) instead of stopping at the "
+                        "first")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))
 
@@ -241,7 +298,8 @@ def register(subparsers) -> None:
     p.add_argument("--model", required=True, help=MODEL_HELP)
     p.add_argument("--format", default="onnx", choices=["onnx"], help="export format (onnx)")
     p.add_argument("--out", default=None, help="output .onnx file (default runs/export/<model>_<size>.onnx)")
-    p.add_argument("--size", type=int, default=None, help="input size, px (default: the model's)")
+    p.add_argument("--size", type=_input_size, default=None,
+                   help=f"input size, px, >= {MIN_INPUT_SIZE} (default: the model's)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--tolerance", type=float, default=1e-3, help="max |onnxruntime - torch| allowed (default 1e-3)")
     p.add_argument("--int8", action="store_true", help="also write <out>_int8.onnx (onnxruntime quantisation)")
@@ -254,7 +312,7 @@ def register(subparsers) -> None:
                    help="dataset spec of the fp32-vs-int8 AP50 check (default: 40 synthetic images; '' = skip; "
                         "give your own, e.g. voc:/data/rice_split/val)")
     p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[], help=CLASS_MAP_HELP)
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads for the speed measurement")
+    p.add_argument("--threads", type=_positive_int, default=2, help="onnxruntime threads for the speed measurement")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("export", cmd_export, a))
 

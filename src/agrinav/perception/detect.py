@@ -60,13 +60,15 @@ def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as HxWx3 uint8 RGB; DetectError naming the file if it cannot be decoded."""
     from PIL import Image, UnidentifiedImageError
 
+    from agrinav.perception.data.sample import pil_to_rgb8
+
     p = Path(path)
     if not p.is_file():
         raise DetectError(f"{p}: no such image file")
     try:
         with Image.open(p) as im:
             im.load()
-            return np.asarray(im.convert("RGB"))
+            return pil_to_rgb8(im)
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
         raise DetectError(f"{p}: cannot decode image ({e})") from None
 
@@ -259,18 +261,35 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 
 
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
-               score_threshold: float | None = None, device=None) -> list[dict]:
+               score_threshold: float | None = None, device=None, skip_bad: bool = False,
+               skipped: list | None = None) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
     name already used, ``detections`` included) so that none overwrites another.
-    Uses the deployment thresholds unless ``score_threshold``."""
+    Uses the deployment thresholds unless ``score_threshold``. An unreadable image stops the command
+    before anything is written, unless ``skip_bad``: then it is left out, logged, appended to
+    ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left."""
     from PIL import Image
 
     det = load_detector(model_spec, device=device)
+    arrays, bad = [], []
+    for p in images:  # read all first: fail before writing anything
+        try:
+            arrays.append((p, read_image(p)))
+        except DetectError as e:
+            if not skip_bad:
+                raise
+            bad.append({"image": str(p), "problem": str(e)})
+            log.warning("skipped %s", e)
+    if skipped is not None:
+        skipped.extend(bad)
+    if not arrays:
+        raise DetectError(f"none of the {len(bad)} images could be read (first: {bad[0]['problem']})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    arrays = [(p, read_image(p)) for p in images]  # fail before writing anything
+    if bad:
+        (out / "skipped.json").write_text(json.dumps(bad, indent=2))
     results = []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
     taken: set[str] = {"detections"}  # the combined file's name: an image called detections.* becomes detections_2

@@ -6,12 +6,17 @@ Contract (see also docs/DATASETS.md): labels 1 = rice (protected crop), 2 = weed
 ``open_dataset(spec)`` spec strings:
   ``voc:PATH``                      consolidated images/ + annotations/, a mixed folder, or a zip/tar
   ``coco:PATH``                     a COCO json, or a folder with annotations.json + images
-  ``cwfid:PATH[:train|test]``       CWFID (image 28 in test only: 39 train / 21 test)
+  ``cwfid:PATH[:train|test]``       CWFID (image 28 in test only: 39 train / 21 test); ``cwfid:`` or
+                                    ``cwfid::test``: the copy in ``$AGRINAV_DATA_DIR/cwfid``
   ``synthetic:SEED:COUNT[:SIZE[:VIEW]]``  synthetic paddy images (VIEW top|oblique|mixed)
+
+Environment variables in PATH (``$AGRINAV_DATA_DIR/...``, quoted so the shell leaves it) are expanded.
 """
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 
 from .sample import (CLASS_NAMES, IMAGENET_MEAN, IMAGENET_STD, LIGHTWEIGHT_CPU_SIZE, LIGHTWEIGHT_GPU_SIZE, RICE,
                      WEED, WEEDDET_SIZE, DatasetError, DetectionDataset, DropReport, Sample, default_label,
@@ -40,6 +45,8 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
                                  f"cwfid:PATH[:train|test] or synthetic:SEED:COUNT[:SIZE]")
     kind, rest = spec.split(":", 1)
     kind = kind.strip().lower()
+    if kind in ("voc", "coco"):
+        rest = os.path.expandvars(rest)  # a quoted '$AGRINAV_DATA_DIR/...' works as in train configs
     if kind == "voc":
         return read_voc(rest, class_map=class_map, skip_bad=skip_bad, params=params, name=spec)
     if kind == "coco":
@@ -47,10 +54,17 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
     if kind == "cwfid":
         split = None
         path = rest
-        head, _, tail = rest.rpartition(":")
-        if head and tail in ("train", "test", "all"):
+        head, sep, tail = rest.rpartition(":")
+        if sep and tail in ("train", "test", "all"):
             path, split = head, (None if tail == "all" else tail)
-        ds = read_cwfid(path, split=split, skip_bad=skip_bad, params=params)
+        elif sep and tail and "/" not in tail and "\\" not in tail and Path(os.path.expandvars(head)).is_dir():
+            raise DatasetError(None, f"{spec}: unknown CWFID split {tail!r} (train, test or all)")
+        if not path.strip():  # cwfid: / cwfid::test -> the copy under $AGRINAV_DATA_DIR
+            if not os.environ.get("AGRINAV_DATA_DIR"):
+                raise DatasetError(None, f"{spec}: no CWFID path given and AGRINAV_DATA_DIR is not set "
+                                         f"(give cwfid:PATH[:train|test])")
+            path = str(Path(os.environ["AGRINAV_DATA_DIR"]) / "cwfid")
+        ds = read_cwfid(os.path.expandvars(path), split=split, skip_bad=skip_bad, params=params)
         ds.name = spec
         return ds
     if kind == "synthetic":

@@ -243,6 +243,22 @@ class Sample:
         return bool(np.any(self.labels == RICE))
 
 
+def pil_to_rgb8(im) -> np.ndarray:
+    """A PIL image as H x W x 3 uint8 RGB. 16-bit and 32-bit grey (PIL modes ``I;16*``, ``I``) are
+    scaled from 0-65535 to 0-255, float grey (``F``) from 0-1 when its values lie there (else clipped
+    to 0-255); every other mode goes through PIL's ``convert("RGB")``. (PIL's own conversion of a
+    16-bit image clips every value above 255, so such a frame would read as white.)"""
+    if im.mode.startswith("I;16") or im.mode == "I":
+        g = np.asarray(im).astype(np.float64) / 257.0
+    elif im.mode == "F":
+        g = np.asarray(im, dtype=np.float64)
+        g = g * 255.0 if np.nanmax(g, initial=0.0) <= 1.0 else g
+    else:
+        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    g = np.clip(np.nan_to_num(g), 0.0, 255.0).round().astype(np.uint8)
+    return np.ascontiguousarray(np.repeat(g[..., None], 3, axis=2))
+
+
 def read_image_rgb(path: str | Path, expect_size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an image file as H x W x 3 uint8 RGB; DatasetError naming the file if unreadable.
 
@@ -262,7 +278,7 @@ def read_image_rgb(path: str | Path, expect_size: tuple[int, int] | None = None)
                 else:
                     raise DatasetError(p, f"image is {im.size[0]}x{im.size[1]} px but the annotation "
                                           f"says {expect_size[0]}x{expect_size[1]}")
-            arr = np.asarray(im.convert("RGB"), dtype=np.uint8)
+            arr = pil_to_rgb8(im)
     except DatasetError:
         raise
     except FileNotFoundError:

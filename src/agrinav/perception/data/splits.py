@@ -50,6 +50,22 @@ def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
     return [sorted(o) for o in out]
 
 
+def parse_fractions(text: str) -> tuple[float, ...]:
+    """``"0.8,0.1,0.1"`` -> (0.8, 0.1, 0.1): 2 (train, val) or 3 (train, val, test) finite fractions
+    >= 0 that sum to 1; ValueError saying what is wrong otherwise."""
+    try:
+        fractions = tuple(float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ValueError("give comma-separated numbers, e.g. 0.8,0.1,0.1") from None
+    if not all(math.isfinite(f) for f in fractions):
+        raise ValueError("give finite numbers")
+    if not 2 <= len(fractions) <= 3:
+        raise ValueError("give 2 (train,val) or 3 (train,val,test) fractions")
+    if min(fractions) < 0 or abs(sum(fractions) - 1.0) > 1e-6:
+        raise ValueError("the fractions must be >= 0 and sum to 1")
+    return fractions
+
+
 def split_dataset(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: int = 0,
                   names=("train", "val", "test")) -> tuple[DetectionDataset, ...]:
     """Seeded stratified split -> one :class:`DetectionDataset` per fraction (default train/val/test)."""
@@ -98,16 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-bad", action="store_true", help="skip bad files (counted and listed) instead of stopping")
     a = ap.parse_args(argv)
     try:
-        fractions = tuple(float(v) for v in a.fractions.split(","))
-    except ValueError:
-        ap.error(f"--fractions {a.fractions!r}: give comma-separated numbers, e.g. 0.8,0.1,0.1")
-    if not all(math.isfinite(f) for f in fractions):
-        ap.error(f"--fractions {a.fractions!r}: give finite numbers")
-    names = ("train", "val", "test")[:len(fractions)] if len(fractions) <= 3 else None
-    if names is None or len(fractions) < 2:
-        ap.error(f"--fractions {a.fractions!r}: give 2 (train,val) or 3 (train,val,test) fractions")
-    if min(fractions) < 0 or abs(sum(fractions) - 1.0) > 1e-6:
-        ap.error(f"--fractions {a.fractions!r}: the fractions must be >= 0 and sum to 1")
+        fractions = parse_fractions(a.fractions)
+    except ValueError as e:
+        ap.error(f"--fractions {a.fractions!r}: {e}")
+    names = ("train", "val", "test")[:len(fractions)]
     dst = Path(a.out)
     if dst.exists() and not dst.is_dir():
         ap.error(f"--out {dst}: exists and is not a folder")

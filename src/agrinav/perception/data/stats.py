@@ -88,17 +88,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     from .sample import parse_class_map
+    from .splits import parse_fractions
+
+    fractions = None
+    if a.split:
+        try:
+            fractions = parse_fractions(a.split)
+        except ValueError as e:
+            ap.error(f"--split {a.split!r}: {e}")
 
     class_map = parse_class_map(a.class_map, "--class-map") or None
     datasets: dict[str, DetectionDataset] = {}
+    opened: dict[str, DetectionDataset] = {}
     for spec in a.specs:
-        d = open_dataset(spec, skip_bad=a.skip_bad, class_map=class_map)
-        if a.split:
-            fr = tuple(float(v) for v in a.split.split(","))
-            for part in split_dataset(d, fr, seed=a.seed):
+        d = opened[spec] = open_dataset(spec, skip_bad=a.skip_bad, class_map=class_map)
+        if fractions:
+            for part in split_dataset(d, fractions, seed=a.seed):
                 datasets[part.name] = part
         else:
             datasets[d.name] = d
     table = save_stats(datasets, a.out) if a.out else stats_table(datasets)
     print(table)
+    for spec, d in opened.items():  # what the readers dropped, and why (the first few files of each reason)
+        rep = d.report
+        if not rep.counts:
+            continue
+        print(f"{spec}: dropped {rep.summary()}")
+        shown: dict = {}
+        for f, reason, detail in rep.entries:
+            if shown.get(reason, 0) < 3:
+                shown[reason] = shown.get(reason, 0) + 1
+                print(f"  {reason}: {f}" + (f" ({detail})" if detail else ""))
     return 0
