@@ -51,7 +51,7 @@ def _summary(m: dict) -> dict:
             "relaxed": m["relaxed"]}
 
 
-SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)  # px; edges of the box-side bins of errors_by_side
+from agrinav.perception.models.benchmark import SIDE_BINS_PX  # noqa: E402  (edges of errors_by_side's bins)
 
 
 def _error_shares(ds, preds, groups, min_score: float, iou: float) -> dict:

@@ -29,7 +29,7 @@ from .box_coder import BoxCoder, BoxCoderParams
 from .detector import DenseDetector, DenseDetectorParams, Detector
 from .lightweight import LightweightParams
 from .losses import DenseLossParams, varifocal_loss
-from .matcher import Matcher, MatcherParams
+from .matcher import AtssMatcher, Matcher, MatcherParams, make_matcher
 from .postprocess import postprocess_detections
 from .retinanet import RetinaNetParams
 from .weeddet import WeedDetParams
@@ -147,5 +147,5 @@ def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_d
 __all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "ModelError", "build_model", "save_model", "load_model",
            "parameter_table", "latency_table", "Detector", "DenseDetector", "DenseDetectorParams", "WeedDetParams",
            "LightweightParams", "RetinaNetParams", "AnchorGenerator", "AnchorParams", "anchor_coverage", "BoxCoder",
-           "BoxCoderParams", "Matcher", "MatcherParams", "DenseLossParams", "varifocal_loss",
+           "BoxCoderParams", "Matcher", "AtssMatcher", "MatcherParams", "make_matcher", "DenseLossParams", "varifocal_loss",
            "postprocess_detections"]

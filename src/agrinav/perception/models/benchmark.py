@@ -7,6 +7,8 @@ Every number in the doc comes from one of these functions:
 * :func:`coverage_table` - fraction of ground-truth boxes whose best anchor IoU >= 0.5, per anchor
   layout and input size, on a dataset spec such as ``"synthetic:0:200"`` (boxes scaled as the data
   layer's resize does: x * S / W, y * S / H);
+* :func:`assignment_table` - what each anchor assigner (IoU thresholds, ATSS) gives the boxes of a
+  dataset, by box side: positives per box, boxes left without one, the IoU of the positives;
 * :func:`latency_table` - CPU forward latency (eval, ``no_grad``, ``torch.set_num_threads(threads)``).
 """
 
@@ -24,6 +26,8 @@ from .anchors import AnchorGenerator, AnchorParams, anchor_coverage
 from .layers import count_parameters
 
 log = logging.getLogger("agrinav.perception.models.benchmark")
+
+SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)  # px; edges of the box-side bins (side = sqrt(area))
 
 # anchor layouts compared in docs/MODELS.md (name -> AnchorParams kwargs); strides 8/16/32
 ANCHOR_LAYOUTS: dict[str, dict] = {
@@ -132,6 +136,59 @@ def coverage_table(dataset: str = "synthetic:0:200", sizes: Sequence[int] = (192
                          "rice": cov["by_label"].get(1, float("nan")), "weed": cov["by_label"].get(2, float("nan")),
                          "median_best_iou": cov["median_best_iou"],
                          "uncovered_outside_1to2": cov["uncovered_outside_1to2"], "outside_1to2": cov["outside_1to2"]})
+    return rows
+
+
+def assignment_table(dataset: str = "synthetic:7:100", size: int = 512, assigners: Sequence[str] = ("iou", "atss"),
+                     base_scale: float = 3.0, edges: Sequence[float] = SIDE_BINS_PX) -> list[dict]:
+    """Anchor assignment per assigner and bin of box side (the square root of the box's area in the
+    dataset image's pixels): [{"assigner", "side_px", "boxes", "positives_per_box", "without_positive",
+    "median_positive_iou"}], boxes scaled to a square ``size`` input as the data layer does, octave
+    anchors of ``base_scale`` at strides 8/16/32 (the bundled layout), every box ordinary (none
+    difficult). ``side_px`` [lo, hi] (hi None for the last bin)."""
+    import numpy as np
+    from torchvision.ops import box_iou
+
+    from agrinav.perception.data import open_dataset
+
+    from .matcher import MatcherParams, make_matcher, match_anchors
+
+    ds = open_dataset(dataset)
+    gen = AnchorGenerator(AnchorParams(base_scale=base_scale))
+    feats = [(-(-size // s), -(-size // s)) for s in gen.params.strides]
+    anchors = gen(feats)
+    per_level = [h * w * gen.num_anchors_per_location for h, w in feats]
+    edges = tuple(float(e) for e in edges)
+    rows = []
+    for name in assigners:
+        matcher = make_matcher(MatcherParams(assigner=name), gen.num_anchors_per_location)
+        n_pos, side, pos_iou, pos_bin = [], [], [], []
+        for s in ds.samples:
+            b = torch.as_tensor(s.boxes, dtype=torch.float32).reshape(-1, 4)
+            if not len(b):
+                continue
+            bs = b.clone()
+            bs[:, 0::2] *= size / float(s.width)
+            bs[:, 1::2] *= size / float(s.height)
+            m = match_anchors(bs, anchors, matcher, per_level)
+            counts = torch.bincount(m[m >= 0], minlength=len(b))
+            n_pos.append(counts.numpy())
+            side.append(torch.sqrt((b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)).numpy())
+            idx = torch.nonzero(m >= 0).squeeze(1)
+            pos_iou.append(box_iou(bs, anchors[idx])[m[idx], torch.arange(len(idx))].numpy())
+            pos_bin.append(np.searchsorted(edges, side[-1][m[idx].numpy()], side="right"))
+        n_pos, side = np.concatenate(n_pos), np.concatenate(side)
+        pos_iou, pos_bin = np.concatenate(pos_iou), np.concatenate(pos_bin)
+        bins = np.searchsorted(edges, side, side="right")
+        for k in range(len(edges) + 1):
+            sel = bins == k
+            if not sel.any():
+                continue
+            ious = pos_iou[pos_bin == k]
+            rows.append({"assigner": name, "side_px": [([0.0] + list(edges))[k], (list(edges) + [None])[k]],
+                         "boxes": int(sel.sum()), "positives_per_box": float(n_pos[sel].mean()),
+                         "without_positive": int((n_pos[sel] == 0).sum()),
+                         "median_positive_iou": float(np.median(ious)) if len(ious) else float("nan")})
     return rows
 
 

@@ -1,11 +1,11 @@
 """The detector interface (docs/MODELS.md, DETECTION contract) and the dense anchor-based detector.
 
 ``DenseDetector`` = backbone -> FPN -> shared head, plus an :class:`AnchorGenerator`, a
-:class:`BoxCoder`, a :class:`Matcher` and :class:`DenseLossParams`; WeedDet and the lightweight
-models are instances of it. ``forward`` returns raw outputs::
+:class:`BoxCoder`, a matcher (IoU thresholds or ATSS, ``assigner``) and :class:`DenseLossParams`;
+WeedDet and the lightweight models are instances of it. ``forward`` returns raw outputs::
 
     {"cls_logits": [B, N, C], "bbox_regression": [B, N, 4], "anchors": [N, 4] (input px),
-     "image_size": (H, W)}
+     "anchors_per_level": [N_P3, N_P4, N_P5] (counts), "image_size": (H, W)}
 
 column c of ``cls_logits`` is label c + 1 (0 = rice, 1 = weed). Images are expected
 ImageNet-normalised, [B, 3, H, W] (any H, W; anchors follow the feature-map sizes).
@@ -26,7 +26,7 @@ from agrinav.perception.thresholds import NMS_IOU
 from .anchors import OCTAVE_SCALES, AnchorGenerator, params_from_kwargs
 from .box_coder import BoxCoder, BoxCoderParams
 from .losses import DenseLossParams, dense_detection_loss
-from .matcher import Matcher, MatcherParams
+from .matcher import MatcherParams, make_matcher
 from .postprocess import DEFAULT_PRE_NMS_TOP_K, postprocess_detections
 
 
@@ -44,6 +44,8 @@ class DenseDetectorParams:
     fg_iou_threshold: float = 0.5  # IoU; positive at >= this
     bg_iou_threshold: float = 0.4  # IoU; negative below this, ignored between
     allow_low_quality_matches: bool = True  # each box keeps its best anchor(s) as positive
+    assigner: str = "iou"  # iou (the thresholds above, the spec's) | atss (adaptive per box; docs/MODELS.md)
+    atss_topk: int = 9  # anchor positions per level that ATSS takes as each box's candidates
     cls_loss: str = "vfl"  # vfl | focal | bce
     class_weights: tuple[float, ...] = (1.0, 1.0)  # 1; classification weight per column (rice, weed)
     vfl_alpha: float = 0.75  # 1; VariFocal alpha
@@ -76,7 +78,8 @@ class DenseDetectorParams:
 
     def matcher_params(self) -> MatcherParams:
         return MatcherParams(high_threshold=self.fg_iou_threshold, low_threshold=self.bg_iou_threshold,
-                             allow_low_quality_matches=self.allow_low_quality_matches)
+                             allow_low_quality_matches=self.allow_low_quality_matches, assigner=self.assigner,
+                             atss_topk=self.atss_topk)
 
     def anchor_params(self, strides=(8, 16, 32)):
         return params_from_kwargs(strides, self.anchor_sizes, self.anchor_base_scale, self.anchor_octave_scales,
@@ -154,14 +157,17 @@ class DenseDetector(Detector):
         self.head = head
         self.anchor_generator = AnchorGenerator(params.anchor_params(strides))
         self.box_coder = BoxCoder(BoxCoderParams(tuple(params.box_coder_weights)))
-        self.matcher = Matcher(params.matcher_params())
+        self.matcher = make_matcher(params.matcher_params(), self.anchor_generator.num_anchors_per_location)
         self.loss_params = params.loss_params()
 
     def forward(self, images: Tensor) -> dict:
         feats = self.fpn(self.backbone(images))
         cls_logits, bbox_regression = self.head(feats)
-        anchors = self.anchor_generator([f.shape[-2:] for f in feats], device=images.device, dtype=images.dtype)
+        sizes = [f.shape[-2:] for f in feats]
+        anchors = self.anchor_generator(sizes, device=images.device, dtype=images.dtype)
+        a = self.anchor_generator.num_anchors_per_location
         return {"cls_logits": cls_logits, "bbox_regression": bbox_regression, "anchors": anchors,
+                "anchors_per_level": [int(h) * int(w) * a for h, w in sizes],
                 "image_size": (int(images.shape[-2]), int(images.shape[-1]))}
 
     def loss(self, outputs: dict, targets: list[dict]) -> dict[str, Tensor]:

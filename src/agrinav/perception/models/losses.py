@@ -40,12 +40,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torchvision.ops import box_iou, generalized_box_iou_loss, sigmoid_focal_loss
+from torchvision.ops import generalized_box_iou_loss, sigmoid_focal_loss
 
 from agrinav.config import check
 
 from .box_coder import BoxCoder
-from .matcher import BETWEEN_THRESHOLDS, Matcher, match_anchors
+from .matcher import BELOW_LOW_THRESHOLD, BETWEEN_THRESHOLDS, Matcher, match_anchors
 
 CLS_LOSSES = ("vfl", "focal", "bce")
 
@@ -152,11 +152,13 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
                          params: DenseLossParams) -> dict[str, Tensor]:
     """Total loss of a dense detector's raw outputs against ground truth.
 
-    ``outputs``: "cls_logits" [B, N, C], "bbox_regression" [B, N, 4], "anchors" [N, 4] (input px).
+    ``outputs``: "cls_logits" [B, N, C], "bbox_regression" [B, N, 4], "anchors" [N, 4] (input px),
+    optionally "anchors_per_level" (counts, for an ATSS matcher).
     ``targets``: per image {"boxes": [G, 4] xyxy input px, "labels": [G] in 1..C, optionally "difficult": [G]
-    bool}. A difficult box gets no positive anchor; the anchors that overlap it at IoU >= the matcher's
-    low threshold, and its best-overlapping anchor(s) (the positive the low-quality rule would give it),
-    are ignored instead of background, unless another box makes them positive.
+    bool}. A difficult box gets no positive anchor; the anchors the matcher would not make background
+    for it (with the IoU matcher: IoU >= its low threshold, and its best-overlapping anchor(s), the
+    positive the low-quality rule would give it; with ATSS: its positives) are ignored instead of
+    background, unless another box makes them positive.
     Returns {"loss", "cls", "smooth_l1", "giou", "num_pos"} (num_pos detached, for logging).
 
     .. math:: L = (w_{cls} L_{cls} + w_{l1} L_{SmoothL1} + w_{giou} L_{GIoU}) / \\max(1, N_{pos})
@@ -164,6 +166,7 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
     cls_logits = outputs["cls_logits"]
     reg = outputs["bbox_regression"]
     anchors = outputs["anchors"].to(reg)
+    per_level = outputs.get("anchors_per_level")
     num_classes = cls_logits.shape[-1]
     cls_total = cls_logits.new_zeros(())
     l1_total = reg.new_zeros(())
@@ -178,16 +181,12 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
         hard = (torch.zeros_like(labels, dtype=torch.bool) if hard is None
                 else torch.as_tensor(hard, dtype=torch.bool, device=reg.device).reshape(-1))
         if hard.any():  # difficult boxes: their anchors are ignored, neither positive nor background
-            matches = match_anchors(boxes[~hard], anchors, matcher)
-            iou_hard = box_iou(boxes[hard], anchors)  # [D, N]
-            near = iou_hard.max(dim=0).values >= matcher.params.low_threshold
-            # and each one's best anchor(s), the positive the low-quality rule would have given it
-            best = iou_hard.max(dim=1, keepdim=True).values
-            near |= ((iou_hard == best) & (best > 0)).any(dim=0)
+            matches = match_anchors(boxes[~hard], anchors, matcher, per_level)
+            near = match_anchors(boxes[hard], anchors, matcher, per_level) != BELOW_LOW_THRESHOLD
             matches[near & (matches < 0)] = BETWEEN_THRESHOLDS
             boxes, labels = boxes[~hard], labels[~hard]
         else:
-            matches = match_anchors(boxes, anchors, matcher)
+            matches = match_anchors(boxes, anchors, matcher, per_level)
         pos = torch.nonzero(matches >= 0, as_tuple=False).squeeze(1)
         valid = matches != BETWEEN_THRESHOLDS
         num_pos += int(pos.numel())
