@@ -284,12 +284,14 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
             log.warning("skipped %s", e)
     if skipped is not None:
         skipped.extend(bad)
-    if not arrays:
+    if bad and not arrays:
         raise DetectError(f"none of the {len(bad)} images could be read (first: {bad[0]['problem']})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if bad:
         (out / "skipped.json").write_text(json.dumps(bad, indent=2))
+    elif (out / "skipped.json").is_file():  # an earlier run's list would describe this one wrongly
+        (out / "skipped.json").unlink()
     results = []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
     taken: set[str] = {"detections"}  # the combined file's name: an image called detections.* becomes detections_2
