@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agrinav.perception.data.stats import SIDE_BINS_PX
+
 log = logging.getLogger("agrinav.perception.bench")
 
 SPEC_NUMBERS = {
@@ -49,9 +51,6 @@ def _summary(m: dict) -> dict:
             "num_images": m["num_images"], "num_gt": {k: v["num_gt"] for k, v in pc.items()},
             "num_difficult": {k: v.get("num_difficult", 0) for k, v in pc.items()},
             "relaxed": m["relaxed"]}
-
-
-from agrinav.perception.models.benchmark import SIDE_BINS_PX  # noqa: E402  (edges of errors_by_side's bins)
 
 
 def _error_shares(ds, preds, groups, min_score: float, iou: float) -> dict:

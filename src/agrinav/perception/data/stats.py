@@ -14,6 +14,10 @@ import numpy as np
 
 from .sample import CLASS_NAMES, RICE, WEED, DetectionDataset
 
+#: px; edges of the box-side bins (side = sqrt(box area) in the image's pixels) that the detection
+#: benchmark's errors by side and the anchor-assignment table use
+SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)
+
 
 def ratio_text(weed: int, rice: int) -> str:
     """The spec's "Ratio W:R" column: ``1:6.7`` = 6.7 rice boxes per weed box."""

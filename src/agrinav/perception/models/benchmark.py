@@ -22,12 +22,12 @@ from typing import Iterable, Sequence
 import torch
 from torch import nn
 
+from agrinav.perception.data.stats import SIDE_BINS_PX
+
 from .anchors import AnchorGenerator, AnchorParams, anchor_coverage
 from .layers import count_parameters
 
 log = logging.getLogger("agrinav.perception.models.benchmark")
-
-SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)  # px; edges of the box-side bins (side = sqrt(area))
 
 # anchor layouts compared in docs/MODELS.md (name -> AnchorParams kwargs); strides 8/16/32
 ANCHOR_LAYOUTS: dict[str, dict] = {
