@@ -19,6 +19,21 @@ def real_data(relative: str, what: str) -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """A small untrained ``lightweight_ds`` detector saved as a weights file (96-px input): what the
+    detection commands load, in a second."""
+    torch = pytest.importorskip("torch")
+    from agrinav.perception.models import build_model, save_model
+
+    torch.manual_seed(0)
+    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
+                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
+    p = tmp_path_factory.mktemp("m") / "tiny.pt"
+    save_model(m, p, {"input_size": 96, "recipe": "test"})
+    return p
+
+
 @pytest.fixture(autouse=True)
 def _restore_logging():
     """Undo what a CLI call did to logging: ``agrinav`` installs a root handler on the ``sys.stderr`` of

@@ -15,19 +15,6 @@ from agrinav.perception.data.__main__ import main as data_main
 from agrinav.perception.data.sample import read_image_rgb
 
 
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from agrinav.perception.models import build_model, save_model
-
-    torch.manual_seed(0)
-    m = build_model("lightweight_ds", input_size=64, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
-                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
-    p = tmp_path_factory.mktemp("m") / "tiny.pt"
-    save_model(m, p, {"input_size": 64, "recipe": "test"})
-    return p
-
-
 @pytest.mark.parametrize("argv, needle", [
     (["eval", "--model", "bundled", "--dataset", "synthetic:1:1", "--out", "o", "--size", "0"], "--size: must be >= 32"),
     (["eval", "--model", "bundled", "--dataset", "synthetic:1:1", "--out", "o", "--size", "7"], "--size: must be >= 32"),

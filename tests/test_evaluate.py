@@ -146,19 +146,6 @@ def test_box_iou_properties(a, b):
 # ------------------------------------------------------------------------------------------ commands
 
 
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from agrinav.perception.models import build_model, save_model
-
-    torch.manual_seed(0)
-    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
-                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
-    p = tmp_path_factory.mktemp("m") / "tiny.pt"
-    save_model(m, p, {"input_size": 96, "recipe": "test"})
-    return p
-
-
 def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, capsys):
     out = tmp_path / "eval"
     rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q"])

@@ -35,6 +35,22 @@ def check(condition: bool, key: str, message: str) -> None:
         raise ConfigError(key, message)
 
 
+def int_at_least(lo: int, what: str = "", unit: str = ""):
+    """An ``argparse`` type: an int >= ``lo``, else ``ArgumentTypeError`` saying so (``what`` names the
+    value inside the message, for positional arguments; ``unit`` follows the bound)."""
+    import argparse
+
+    def parse(v: str) -> int:
+        n = int(v)
+        if n < lo:
+            raise argparse.ArgumentTypeError(f"{what + ' ' if what else ''}must be >= {lo}"
+                                             f"{' ' + unit if unit else ''}, got {n}")
+        return n
+
+    parse.__name__ = "int"  # argparse's "invalid int value: 'x'" for a non-number
+    return parse
+
+
 def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agrinav.perception.data.stats import SIDE_BINS_PX
+from agrinav.perception.data.stats import SIDE_BINS_PX, side_bin_range, side_bins
 
 log = logging.getLogger("agrinav.perception.bench")
 
@@ -101,18 +101,8 @@ def errors_by_side(ds, preds, min_score: float = 0.3, iou: float = 0.5, edges=SI
     """:func:`_error_shares` per bin of box side, the square root of the box's area in the image's
     pixels (bins between ``edges``; difficult boxes counted in their bin, their share given), finest
     first: where small plants stop being found."""
-    edges = tuple(float(e) for e in edges)
-
-    def side_bins(s):
-        b = np.asarray(s.boxes, np.float64).reshape(-1, 4)
-        side = np.sqrt(np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None))
-        return np.searchsorted(edges, side, side="right").tolist()
-
-    out = []
-    for k, r in sorted(_error_shares(ds, preds, side_bins, min_score, iou).items()):
-        lo, hi = ([0.0] + list(edges))[k], (list(edges) + [None])[k]
-        out.append({"side_px": [lo, hi], **r})
-    return out
+    rows = _error_shares(ds, preds, lambda s: side_bins(s.boxes, edges).tolist(), min_score, iou)
+    return [{"side_px": side_bin_range(k, edges), **r} for k, r in sorted(rows.items())]
 
 
 def _load() -> float | None:

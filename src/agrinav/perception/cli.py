@@ -15,6 +15,8 @@ import logging
 import sys
 from pathlib import Path
 
+from agrinav.config import int_at_least
+
 log = logging.getLogger("agrinav.perception.cli")
 
 DATASET_HELP = ("dataset spec: voc:PATH, coco:PATH (annotations json or folder), cwfid:PATH[:train|test], "
@@ -60,21 +62,9 @@ def _guard(cmd: str, fn, args) -> int:
         raise
 
 
-def _positive_int(v: str) -> int:
-    n = int(v)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
 MIN_INPUT_SIZE = 32  # px; the coarsest feature stride: a smaller input has no P5 cell
-
-
-def _input_size(v: str) -> int:
-    n = int(v)
-    if n < MIN_INPUT_SIZE:
-        raise argparse.ArgumentTypeError(f"must be >= {MIN_INPUT_SIZE} px, got {n}")
-    return n
+_positive_int = int_at_least(1)
+_input_size = int_at_least(MIN_INPUT_SIZE, unit="px")
 
 
 def _unit_float(v: str) -> float:
@@ -88,7 +78,7 @@ def _config_path(arg: str) -> str:
     """``--config`` as given when it is a file or a path; else a shipped recipe's name (``train_weeddet``,
     ``train_lightweight.yaml``) resolved to its file; else ConfigError listing the shipped recipes."""
     from agrinav.config import ConfigError
-    from agrinav.perception.train import shipped_config
+    from agrinav.perception.train import shipped_config, shipped_configs
 
     p = Path(arg)
     if p.is_file() or len(p.parts) > 1:
@@ -96,16 +86,15 @@ def _config_path(arg: str) -> str:
     try:
         return str(shipped_config(arg))
     except ConfigError:
-        names = sorted(f.stem for f in shipped_config("train_lightweight").parent.glob("train_*.yaml"))
-        raise ConfigError("", f"{arg}: no such file, nor a shipped recipe ({', '.join(names)})") from None
+        raise ConfigError("", f"{arg}: no such file, nor a shipped recipe ({', '.join(shipped_configs())})") from None
 
 
 def _class_map_override(entries: list[str]) -> dict:
     """``--class-map NAME=LABEL`` entries -> {NAME: LABEL} (checked; the recipe's data.class_map is kept)."""
     from agrinav.perception.data.sample import parse_class_map
 
-    parse_class_map(entries, "--class-map")
-    return {str(e).rpartition("=")[0].strip(): str(e).rpartition("=")[2].strip() for e in entries}
+    parse_class_map(entries, "--class-map")  # refuses a bad entry, naming the option
+    return {name.strip(): value.strip() for name, _, value in (str(e).rpartition("=") for e in entries)}
 
 
 def _setup_logging(verbose: bool = False) -> None:

@@ -507,9 +507,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
         for s in ds.samples:
             s.difficult = np.zeros(len(s.labels), bool)
     if not any(len(s.labels) for s in ds.samples):
-        dropped = ", ".join(f"{k}={v}" for k, v in sorted(ds.report.counts.items())) or "none"
         log.warning("%s: no ground-truth box is left to evaluate against (dropped: %s): every AP will be "
-                    "n/a", dataset_spec, dropped)
+                    "n/a", dataset_spec, ds.report.summary())
     det = load_detector(model_spec, device=dev)
     size = size or det.input_size
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,

@@ -275,10 +275,17 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Train
     return cfglib.from_dict(TrainConfig, data)
 
 
+SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def shipped_configs() -> list[str]:
+    """Names of the shipped training recipes (``train_*.yaml`` in ``agrinav/configs``)."""
+    return sorted(f.stem for f in SHIPPED_CONFIG_DIR.glob("train_*.yaml"))
+
+
 def shipped_config(name: str) -> Path:
     """Path of a shipped recipe (``train_weeddet``, ``train_baseline``, ``train_lightweight``, ``train_bundled``)."""
-    here = Path(__file__).resolve().parent.parent / "configs"
-    p = here / (name if name.endswith(".yaml") else f"{name}.yaml")
+    p = SHIPPED_CONFIG_DIR / (name if name.endswith(".yaml") else f"{name}.yaml")
     if not p.is_file():
         raise ConfigError("", f"{p}: no such shipped config")
     return p

@@ -14,28 +14,22 @@ import sys
 
 
 def _synth(argv: list[str]) -> int:
+    from agrinav.config import int_at_least
+
     from .coco import write_coco
     from .synthetic import generate, save_mosaic
     from .voc import write_voc
-
-    def at_least(lo: int, what: str):
-        def parse(v: str) -> int:
-            n = int(v)
-            if n < lo:
-                raise argparse.ArgumentTypeError(f"{what} must be >= {lo}, got {n}")
-            return n
-        return parse
 
     ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data synth",
                                  description="Render COUNT synthetic paddy images of SEED (deterministic) and "
                                              "write them as a VOC folder or COCO JSON.")
     ap.add_argument("seed", type=int, help="generator seed (image i of seed s is always the same)")
-    ap.add_argument("count", type=at_least(1, "COUNT"), help="number of images, >= 1")
+    ap.add_argument("count", type=int_at_least(1, "COUNT"), help="number of images, >= 1")
     ap.add_argument("--out", required=True, help="destination folder")
-    ap.add_argument("--size", type=at_least(32, "--size"), default=256, help="image side, px, >= 32 (default 256)")
+    ap.add_argument("--size", type=int_at_least(32, "--size"), default=256, help="image side, px, >= 32 (default 256)")
     ap.add_argument("--view", default="mixed", choices=("top", "oblique", "mixed"), help="camera view (default mixed)")
     ap.add_argument("--format", default="voc", choices=("voc", "coco"), help="output layout (default voc)")
-    ap.add_argument("--workers", type=at_least(1, "--workers"), default=1, help="rendering processes (default 1)")
+    ap.add_argument("--workers", type=int_at_least(1, "--workers"), default=1, help="rendering processes (default 1)")
     ap.add_argument("--mosaic", default=None, help="also write a mosaic PNG of the first images here")
     a = ap.parse_args(argv)
     ds = generate(a.seed, a.count, a.size, view=a.view, workers=a.workers)

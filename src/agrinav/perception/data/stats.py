@@ -19,6 +19,19 @@ from .sample import CLASS_NAMES, RICE, WEED, DetectionDataset
 SIDE_BINS_PX = (8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0)
 
 
+def side_bins(boxes, edges=SIDE_BINS_PX) -> np.ndarray:
+    """Bin index of each xyxy box by its side, sqrt(width * height) (0 below ``edges[0]``, len(edges)
+    from the last edge up)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    side = np.sqrt(np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None))
+    return np.searchsorted(np.asarray(edges, np.float64), side, side="right")
+
+
+def side_bin_range(k: int, edges=SIDE_BINS_PX) -> list:
+    """[lo, hi] px of bin ``k`` of :func:`side_bins` (hi None for the last, open bin)."""
+    return [([0.0] + [float(e) for e in edges])[k], ([float(e) for e in edges] + [None])[k]]
+
+
 def ratio_text(weed: int, rice: int) -> str:
     """The spec's "Ratio W:R" column: ``1:6.7`` = 6.7 rice boxes per weed box."""
     if weed == 0:

@@ -22,7 +22,7 @@ from typing import Iterable, Sequence
 import torch
 from torch import nn
 
-from agrinav.perception.data.stats import SIDE_BINS_PX
+from agrinav.perception.data.stats import SIDE_BINS_PX, side_bin_range, side_bins
 
 from .anchors import AnchorGenerator, AnchorParams, anchor_coverage
 from .layers import count_parameters
@@ -158,11 +158,10 @@ def assignment_table(dataset: str = "synthetic:7:100", size: int = 512, assigner
     feats = [(-(-size // s), -(-size // s)) for s in gen.params.strides]
     anchors = gen(feats)
     per_level = [h * w * gen.num_anchors_per_location for h, w in feats]
-    edges = tuple(float(e) for e in edges)
     rows = []
     for name in assigners:
         matcher = make_matcher(MatcherParams(assigner=name), gen.num_anchors_per_location)
-        n_pos, side, pos_iou, pos_bin = [], [], [], []
+        n_pos, bins, pos_iou, pos_bin = [], [], [], []
         for s in ds.samples:
             b = torch.as_tensor(s.boxes, dtype=torch.float32).reshape(-1, 4)
             if not len(b):
@@ -173,19 +172,18 @@ def assignment_table(dataset: str = "synthetic:7:100", size: int = 512, assigner
             m = match_anchors(bs, anchors, matcher, per_level)
             counts = torch.bincount(m[m >= 0], minlength=len(b))
             n_pos.append(counts.numpy())
-            side.append(torch.sqrt((b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)).numpy())
+            bins.append(side_bins(b.numpy(), edges))
             idx = torch.nonzero(m >= 0).squeeze(1)
             pos_iou.append(box_iou(bs, anchors[idx])[m[idx], torch.arange(len(idx))].numpy())
-            pos_bin.append(np.searchsorted(edges, side[-1][m[idx].numpy()], side="right"))
-        n_pos, side = np.concatenate(n_pos), np.concatenate(side)
+            pos_bin.append(bins[-1][m[idx].numpy()])
+        n_pos, bins = np.concatenate(n_pos), np.concatenate(bins)
         pos_iou, pos_bin = np.concatenate(pos_iou), np.concatenate(pos_bin)
-        bins = np.searchsorted(edges, side, side="right")
         for k in range(len(edges) + 1):
             sel = bins == k
             if not sel.any():
                 continue
             ious = pos_iou[pos_bin == k]
-            rows.append({"assigner": name, "side_px": [([0.0] + list(edges))[k], (list(edges) + [None])[k]],
+            rows.append({"assigner": name, "side_px": side_bin_range(k, edges),
                          "boxes": int(sel.sum()), "positives_per_box": float(n_pos[sel].mean()),
                          "without_positive": int((n_pos[sel] == 0).sum()),
                          "median_positive_iou": float(np.median(ious)) if len(ious) else float("nan")})
