@@ -272,7 +272,7 @@ def register(subparsers) -> None:
     p.add_argument("--score-threshold", type=_unit_float, default=None,
                    help="one threshold in [0, 1] for both classes instead of rice 0.25 / weed 0.15")
     p.add_argument("--skip-bad", action="store_true",
-                   help="skip unreadable images (counted, listed in detections.json) instead of stopping at the "
+                   help="skip unreadable images (counted, listed in skipped.json) instead of stopping at the "
                         "first")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))
