@@ -108,16 +108,19 @@ def identity_basic_block(channels: int) -> BasicBlock:
 
 
 class LightweightBackbone(nn.Module):
-    """Five stride-2 stages; returns the outputs of stages 3, 4 and 5 (strides 8/16/32)."""
-
-    strides = (8, 16, 32)
+    """Five stride-2 stages; returns the outputs of stages 3, 4 and 5 (strides 8/16/32), or of
+    stages 2-5 (strides 4/8/16/32) with ``from_stage=2`` (a P2 pyramid level)."""
 
     def __init__(self, channels=(32, 64, 128, 256, 512), convs_per_stage: int = 2, separable: bool = False,
-                 norm: str = "bn", residual_blocks=0):
+                 norm: str = "bn", residual_blocks=0, from_stage: int = 3):
         super().__init__()
         if len(channels) != 5:
             raise ValueError("the lightweight backbone has exactly 5 stages")
-        self.out_channels = tuple(channels[2:])
+        if from_stage not in (2, 3):
+            raise ValueError(f"from_stage must be 2 or 3, got {from_stage!r}")
+        self._first = from_stage - 1
+        self.out_channels = tuple(channels[self._first:])
+        self.strides = tuple(2 ** (i + 1) for i in range(self._first, 5))
         per_stage = stage_conv_counts(convs_per_stage)
         blocks_per_stage = stage_conv_counts(residual_blocks, "residual_blocks", minimum=0)
         if any(blocks_per_stage) and norm != "bn":
@@ -142,4 +145,4 @@ class LightweightBackbone(nn.Module):
         for s in self.stages:
             x = s(x)
             outs.append(x)
-        return outs[2:]
+        return outs[self._first:]

@@ -140,12 +140,13 @@ def coverage_table(dataset: str = "synthetic:0:200", sizes: Sequence[int] = (192
 
 
 def assignment_table(dataset: str = "synthetic:7:100", size: int = 512, assigners: Sequence[str] = ("iou", "atss"),
-                     base_scale: float = 3.0, edges: Sequence[float] = SIDE_BINS_PX) -> list[dict]:
+                     base_scale: float = 3.0, edges: Sequence[float] = SIDE_BINS_PX,
+                     strides: Sequence[int] = (8, 16, 32)) -> list[dict]:
     """Anchor assignment per assigner and bin of box side (the square root of the box's area in the
     dataset image's pixels): [{"assigner", "side_px", "boxes", "positives_per_box", "without_positive",
     "median_positive_iou"}], boxes scaled to a square ``size`` input as the data layer does, octave
-    anchors of ``base_scale`` at strides 8/16/32 (the bundled layout), every box ordinary (none
-    difficult). ``side_px`` [lo, hi] (hi None for the last bin)."""
+    anchors of ``base_scale`` at ``strides`` (8/16/32: the bundled layout; 4/8/16/32 with a P2 level),
+    every box ordinary (none difficult). ``side_px`` [lo, hi] (hi None for the last bin)."""
     import numpy as np
     from torchvision.ops import box_iou
 
@@ -154,7 +155,7 @@ def assignment_table(dataset: str = "synthetic:7:100", size: int = 512, assigner
     from .matcher import MatcherParams, make_matcher, match_anchors
 
     ds = open_dataset(dataset)
-    gen = AnchorGenerator(AnchorParams(base_scale=base_scale))
+    gen = AnchorGenerator(AnchorParams(strides=tuple(int(v) for v in strides), base_scale=base_scale))
     feats = [(-(-size // s), -(-size // s)) for s in gen.params.strides]
     anchors = gen(feats)
     per_level = [h * w * gen.num_anchors_per_location for h, w in feats]

@@ -14,6 +14,12 @@ anchors-per-cell and head depth, with every 3x3 conv but the first made depthwis
 Defaults to focal classification loss (weights rice 1, weed 3) + SmoothL1 + GIoU and to per-level
 octave anchors, base_scale 3 (24/30/38 px at P3, 48/60/76 at P4, 96/121/152 at P5): of the layouts
 measured, the one whose anchor coverage stays high across 192-512 px inputs (docs/MODELS.md).
+
+``p2_level: true`` (either layout; default off) adds a pyramid level at stride 4 from backbone stage 2,
+below P3-P5, read by the same shared head (anchors base_scale x 4 px: 12/15/19 px at base_scale 3),
+for plants smaller than P3's anchors. It costs about 2x the inference time of the bundled layout
+(the head runs on 4x P3's cells); its FPN keys leave the others in place, so a trained model grows
+into it with ``model.init`` (docs/MODELS.md, "A finer pyramid level").
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ class LightweightParams(DenseDetectorParams):
     backbone_residual_blocks: object = 0  # count; BasicBlocks appended to each stage (an int or 5 ints; start as identities)
     head_residual_blocks: int = 0  # count; inverted-residual blocks after each branch's convs (start as identities)
     head_residual_expansion: int = 4  # 1; their inner width, in multiples of the branch's channels
+    p2_level: bool = False  # add a P2 level (stride 4, from stage 2) below P3-P5, for plants under ~16 px
 
     def validate(self) -> None:
         super().validate()
@@ -70,6 +77,12 @@ class LightweightParams(DenseDetectorParams):
         check(self.head_norm in NORMS, "head_norm", f"must be one of {NORMS}")
         check(self.head_residual_blocks >= 0, "head_residual_blocks", "must be >= 0")
         check(self.head_residual_expansion >= 1, "head_residual_expansion", "must be >= 1")
+        levels = 4 if self.p2_level else 3
+        sizes = self.anchor_sizes
+        per_level = isinstance(sizes, (list, tuple)) and len(sizes) > 0 and isinstance(sizes[0], (list, tuple))
+        check(not per_level or len(sizes) == levels, "anchor_sizes",
+              f"need one list of sizes per pyramid level: {levels} with p2_level {self.p2_level}, got "
+              f"{len(sizes) if per_level else 0}")
 
 
 LIGHTWEIGHT_DEFAULTS: dict = {}
@@ -90,9 +103,11 @@ def build_lightweight(name: str = "lightweight", **kwargs) -> DenseDetector:
     defaults = LIGHTWEIGHT_DS_DEFAULTS if name == "lightweight_ds" else LIGHTWEIGHT_DEFAULTS
     p = make_params(LightweightParams, defaults, kwargs)
     backbone = LightweightBackbone(p.channels, p.convs_per_stage, p.separable,
-                                   residual_blocks=p.backbone_residual_blocks)
-    fpn = FPN(list(backbone.out_channels), p.fpn_channels, output_convs=p.fpn_output_convs, separable=p.separable)
-    A = p.anchor_params().num_anchors_per_location
+                                   residual_blocks=p.backbone_residual_blocks, from_stage=2 if p.p2_level else 3)
+    fine = 1 if p.p2_level else 0
+    fpn = FPN(list(backbone.out_channels[fine:]), p.fpn_channels, output_convs=p.fpn_output_convs,
+              separable=p.separable, fine_in_channels=tuple(backbone.out_channels[:fine]))
+    A = p.anchor_params(backbone.strides).num_anchors_per_location
     c = p.head_channels if p.head_convs > 0 else p.fpn_channels
     def tower():
         return retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable,
