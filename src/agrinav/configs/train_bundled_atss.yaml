@@ -10,7 +10,7 @@ recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: bundled   # src/agrinav/weights/bundled.pt: stage 4, which is also stage 5's init
+  init: bundled   # src/agrinav/weights/bundled.pt: stage 4 (stage 5's init too; its stage-11 per-level head norms load averaged into shared ones)
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

@@ -690,8 +690,10 @@ def build_from_config(cfg: TrainConfig, input_size: int):
     kwargs["input_size"] = plain_size(input_size)
     model = models.build_model(cfg.model.name, **kwargs)
     if cfg.model.init:
+        from agrinav.perception.models.layers import shared_norm_state
+
         src, _ = models.load_model(cfg.model.init)
-        missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
+        missing, unexpected = model.load_state_dict(shared_norm_state(src.state_dict(), model), strict=False)
         log.info("initialised from %s (%d missing, %d unexpected keys)", cfg.model.init, len(missing), len(unexpected))
         del src
     torch.manual_seed(cfg.seed)

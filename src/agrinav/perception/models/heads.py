@@ -13,6 +13,9 @@ Towers:
   inverted-residual blocks that start as identities (:class:`~.layers.InvertedResidual`).
 * :func:`eretina_tower` - WeedDet's ERetinaHead branch: 1x1 conv 256->64, then a Large Separable
   Convolution, a (k x 1) conv 64->64 then a (1 x k) conv 64->64 (k = 7), each + norm + ReLU.
+
+With ``level_norms`` = the number of pyramid levels, every BatchNorm of the towers keeps one copy per
+level (:class:`~.layers.LevelBatchNorm`): the convs stay shared, the statistics do not.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from .layers import ConvNormAct, InvertedResidual, SeparableConv
+from .layers import ConvNormAct, InvertedResidual, SeparableConv, split_batch_norms
 
 
 def retina_tower(in_channels: int, channels: int, n_convs: int, norm: str = "gn", separable: bool = False,
@@ -54,7 +57,7 @@ class DenseHead(nn.Module):
     """Classification + regression towers and output convs, applied to every pyramid level."""
 
     def __init__(self, cls_tower: nn.Module, reg_tower: nn.Module, tower_channels: int, num_anchors: int,
-                 num_classes: int, prior: float = 0.01, out_kernel: int = 3):
+                 num_classes: int, prior: float = 0.01, out_kernel: int = 3, level_norms: int = 0):
         super().__init__()
         self.num_anchors = num_anchors
         self.num_classes = num_classes
@@ -72,10 +75,18 @@ class DenseHead(nn.Module):
         for m in self.modules():  # the loop above redrew their last convs: start them as identities again
             if isinstance(m, InvertedResidual):
                 m.zero_last()
+        # level_norms > 0: the towers' BatchNorms get one copy per pyramid level (convs stay shared)
+        self.level_norms = level_norms
+        self._level_bns = (split_batch_norms(self.cls_tower, level_norms) +
+                           split_batch_norms(self.reg_tower, level_norms)) if level_norms else []
 
     def forward(self, feats: list[Tensor]) -> tuple[Tensor, Tensor]:
+        if self.level_norms and len(feats) != self.level_norms:
+            raise ValueError(f"the head has norms for {self.level_norms} pyramid levels, got {len(feats)}")
         cls, reg = [], []
-        for f in feats:
+        for i, f in enumerate(feats):
+            for bn in self._level_bns:
+                bn.level = i
             cls.append(_flatten(self.cls_out(self.cls_tower(f)), self.num_classes))
             reg.append(_flatten(self.reg_out(self.reg_tower(f)), 4))
         return torch.cat(cls, dim=1), torch.cat(reg, dim=1)

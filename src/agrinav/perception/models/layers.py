@@ -1,6 +1,9 @@
-"""Small building blocks: conv + norm + activation, depthwise-separable conv, inverted residual, norm factory."""
+"""Small building blocks: conv + norm + activation, depthwise-separable conv, inverted residual, norm
+factory, per-level BatchNorm."""
 
 from __future__ import annotations
+
+import copy
 
 from torch import nn
 
@@ -19,6 +22,77 @@ def make_norm(kind: str, channels: int) -> nn.Module:
     if kind == "none":
         return nn.Identity()
     raise ValueError(f"unknown norm {kind!r} (one of {NORMS})")
+
+
+class LevelBatchNorm(nn.Module):
+    """BatchNorm with its own statistics and affine parameters for each pyramid level, for a head whose
+    convs are shared across levels (as EfficientDet's heads). One shared BatchNorm sees every level in
+    training, normalises each level's batch by that level's own statistics, but keeps one running
+    mean / variance, a blend of all levels, for evaluation: where the levels' features differ, the model
+    evaluates on other statistics than it trained on (docs/MODELS.md, "Per-level BatchNorm in the head").
+
+    ``level`` selects the copy that ``forward`` uses; :class:`~.heads.DenseHead` sets it before each
+    level. A shared ``nn.BatchNorm2d``'s state dict (``weight``, ``bias``, ``running_mean``, ...) loads
+    into every level's copy, so a model trained with a shared norm converts on loading."""
+
+    def __init__(self, bn: nn.BatchNorm2d, levels: int):
+        super().__init__()
+        if levels < 1:
+            raise ValueError(f"levels must be >= 1, got {levels}")
+        self.level = 0
+        self.norms = nn.ModuleList(copy.deepcopy(bn) for _ in range(levels))
+
+    def forward(self, x):
+        return self.norms[self.level](x)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        shared = [k for k in list(state_dict) if k.startswith(prefix) and "." not in k[len(prefix):]]
+        for k in shared:  # a shared BatchNorm's tensors: one copy per level
+            v = state_dict.pop(k)
+            for i in range(len(self.norms)):
+                state_dict.setdefault(f"{prefix}norms.{i}.{k[len(prefix):]}", v.clone())
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+
+
+def split_batch_norms(module: nn.Module, levels: int) -> list[LevelBatchNorm]:
+    """Replace every ``nn.BatchNorm2d`` inside ``module`` by a :class:`LevelBatchNorm` of ``levels``
+    copies (in place); returns the new modules."""
+    out = []
+    for parent in list(module.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.BatchNorm2d):
+                ln = LevelBatchNorm(child, levels)
+                setattr(parent, name, ln)
+                out.append(ln)
+    return out
+
+
+def shared_norm_state(state_dict: dict, model: nn.Module) -> dict:
+    """``state_dict`` with the per-level copies of a :class:`LevelBatchNorm` (``<name>.norms.<i>.<key>``)
+    averaged into the one shared norm (``<name>.<key>``) wherever ``model`` has a plain BatchNorm
+    there: how a model with per-level head norms warm-starts one without them. Calibration leaves the
+    copies' scale and shift equal, so these are exact; the running statistics become the levels'
+    mean (training replaces them within its first steps)."""
+    import re
+
+    import torch
+
+    own = model.state_dict()
+    pattern = re.compile(r"^(.*)\.norms\.(\d+)\.([a-z_]+)$")
+    groups: dict[str, list] = {}
+    out = {}
+    for k, v in state_dict.items():
+        m = pattern.match(k)
+        shared = f"{m.group(1)}.{m.group(3)}" if m else None
+        if m and shared in own and k not in own:
+            groups.setdefault(shared, []).append(v)
+        else:
+            out[k] = v
+    for k, vs in groups.items():
+        out[k] = vs[0].clone() if not vs[0].is_floating_point() else torch.stack(vs).mean(0)
+    return out
 
 
 class ConvNormAct(nn.Sequential):

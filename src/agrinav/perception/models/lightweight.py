@@ -58,6 +58,7 @@ class LightweightParams(DenseDetectorParams):
     backbone_residual_blocks: object = 0  # count; BasicBlocks appended to each stage (an int or 5 ints; start as identities)
     head_residual_blocks: int = 0  # count; inverted-residual blocks after each branch's convs (start as identities)
     head_residual_expansion: int = 4  # 1; their inner width, in multiples of the branch's channels
+    head_level_norms: bool = False  # one BatchNorm per pyramid level in the shared head (head_norm bn)
     p2_level: bool = False  # add a P2 level (stride 4, from stage 2) below P3-P5, for plants under ~16 px
 
     def validate(self) -> None:
@@ -77,6 +78,7 @@ class LightweightParams(DenseDetectorParams):
         check(self.head_norm in NORMS, "head_norm", f"must be one of {NORMS}")
         check(self.head_residual_blocks >= 0, "head_residual_blocks", "must be >= 0")
         check(self.head_residual_expansion >= 1, "head_residual_expansion", "must be >= 1")
+        check(not self.head_level_norms or self.head_norm == "bn", "head_level_norms", "needs head_norm: bn")
         levels = 4 if self.p2_level else 3
         sizes = self.anchor_sizes
         per_level = isinstance(sizes, (list, tuple)) and len(sizes) > 0 and isinstance(sizes[0], (list, tuple))
@@ -113,5 +115,6 @@ def build_lightweight(name: str = "lightweight", **kwargs) -> DenseDetector:
         return retina_tower(p.fpn_channels, p.head_channels, p.head_convs, p.head_norm, p.head_separable,
                             p.head_residual_blocks, p.head_residual_expansion)
 
-    head = DenseHead(tower(), tower(), c, A, p.num_classes)
+    head = DenseHead(tower(), tower(), c, A, p.num_classes,
+                     level_norms=len(backbone.strides) if p.head_level_norms else 0)
     return DenseDetector(name, p, backbone, fpn, head, backbone.strides)

@@ -1,0 +1,176 @@
+"""Re-estimate the BatchNorm statistics of a trained detector's head, optionally one set per pyramid level.
+
+A BatchNorm normalises a training batch by the batch's own mean and variance and keeps an exponential
+moving average of them for evaluation. In a head shared across pyramid levels each level is its own
+batch, so training normalises each level by its own statistics while the moving average blends
+all levels: evaluation then normalises every level by the blend. :func:`calibrate_head_norms`
+recomputes the statistics as a plain average over ``batches`` ("precise BN", Wu & Johnson 2021),
+with :class:`~.layers.LevelBatchNorm` one per level, which is what the model was trained to see:
+
+.. math::
+    \\mu_l = \\frac{1}{K} \\sum_k \\bar{x}_{l,k}, \\qquad \\sigma^2_l = \\frac{1}{K} \\sum_k s^2_{l,k}
+
+over the K batches, for level l (PyTorch's cumulative average with ``momentum=None``; :math:`s^2` is
+the unbiased batch variance). Only the head's norms change; convs, backbone and FPN keep their weights.
+
+Command (docs/MODELS.md, "Per-level BatchNorm in the head")::
+
+    python -m agrinav.perception.models.calibrate --model bundled --data synthetic:3:256 \\
+        --level-norms --out runs/bundled_levelbn.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Iterable
+
+import torch
+from torch import nn
+
+from .layers import LevelBatchNorm
+
+log = logging.getLogger("agrinav.perception.models.calibrate")
+
+
+def head_batch_norms(model: nn.Module) -> list[nn.BatchNorm2d]:
+    """Every ``nn.BatchNorm2d`` of ``model.head`` (per-level copies included)."""
+    return [m for m in model.head.modules() if isinstance(m, nn.BatchNorm2d)]
+
+
+def with_level_norms(model: nn.Module) -> nn.Module:
+    """The same detector rebuilt with ``head_level_norms`` (every level's norm starting as the shared
+    one's copy); ``model`` itself if it already has them."""
+    from . import build_model
+
+    if any(isinstance(m, LevelBatchNorm) for m in model.head.modules()):
+        return model
+    cfg = dict(model.config)
+    cfg["head_level_norms"] = True
+    new = build_model(model.name, **cfg)
+    new.load_state_dict(model.state_dict())  # strict: each shared norm loads into every level's copy
+    return new.eval()
+
+
+@torch.no_grad()
+def calibrate_head_norms(model: nn.Module, batches: Iterable[torch.Tensor]) -> int:
+    """Recompute the running mean / variance of the head's BatchNorms as the average over ``batches``
+    (normalised network inputs [B, 3, H, W]); everything else runs in eval mode and is unchanged.
+    Returns the number of images seen; the model is left in eval mode."""
+    norms = head_batch_norms(model)
+    if not norms:
+        raise ValueError(f"{model.name}: its head has no BatchNorm to calibrate")
+    saved = [bn.momentum for bn in norms]
+    model.eval()
+    for bn in norms:
+        bn.reset_running_stats()
+        bn.momentum = None  # cumulative average
+        bn.train()
+    n = 0
+    try:
+        for x in batches:
+            model(x)
+            n += int(x.shape[0])
+    finally:
+        for bn, m in zip(norms, saved):
+            bn.momentum = m
+        model.eval()
+    if n == 0:
+        raise ValueError("no calibration images")
+    return n
+
+
+@torch.no_grad()
+def level_statistics(model: nn.Module, batches: Iterable[torch.Tensor]) -> list[dict]:
+    """How far each pyramid level's input to the head's first BatchNorm is from the statistics that
+    normalise it in evaluation: [{"level", "variance_ratio", "mean_offset"}], where ``variance_ratio``
+    is the channel mean of (the level's variance over ``batches``) / (the running variance used for that
+    level) - 1.0 where they agree - and ``mean_offset`` the channel mean of |level mean - running mean|
+    in units of the running standard deviation."""
+    first = next(m for m in model.head.cls_tower.modules() if isinstance(m, (LevelBatchNorm, nn.BatchNorm2d)))
+    seen: dict[int, list] = {}
+    level = {"i": 0}
+
+    def hook(mod, inp, out):
+        x = inp[0]
+        seen.setdefault(level["i"], []).append((x.mean((0, 2, 3)), x.var((0, 2, 3))))
+        level["i"] += 1
+
+    h = first.register_forward_hook(hook)
+    model.eval()
+    try:
+        for x in batches:
+            level["i"] = 0
+            model(x)
+    finally:
+        h.remove()
+    rows = []
+    for i, stats in sorted(seen.items()):
+        mean = torch.stack([m for m, _ in stats]).mean(0)
+        var = torch.stack([v for _, v in stats]).mean(0)
+        bn = first.norms[i] if isinstance(first, LevelBatchNorm) else first
+        sd = bn.running_var.sqrt()
+        rows.append({"level": i, "variance_ratio": float((var / bn.running_var).mean()),
+                     "mean_offset": float(((mean - bn.running_mean).abs() / sd).mean())})
+    return rows
+
+
+def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | None = None):
+    """Normalised input batches of the images of ``specs`` (dataset specs), resized to ``size`` as in
+    evaluation; at most ``limit`` images in all."""
+    import numpy as np
+
+    from agrinav.perception.data import open_dataset
+    from agrinav.perception.detect import preprocess, read_image
+
+    buf, seen = [], 0
+    for spec in specs:
+        for s in open_dataset(spec).samples:
+            if limit is not None and seen >= limit:
+                break
+            img = s.image if s.image is not None else read_image(s.path)
+            buf.append(preprocess(np.asarray(img), size))
+            seen += 1
+            if len(buf) == batch_size:
+                yield torch.from_numpy(np.stack(buf))
+                buf = []
+    if buf:
+        yield torch.from_numpy(np.stack(buf))
+
+
+def main(argv=None) -> int:
+    from agrinav.config import int_at_least
+
+    from . import load_model, save_model
+
+    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.models.calibrate", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="weights file or 'bundled'")
+    ap.add_argument("--data", action="append", required=True,
+                    help="dataset spec of calibration images, e.g. synthetic:3:256 (repeatable; images of the "
+                         "kind the model trained on)")
+    ap.add_argument("--images", type=int_at_least(1), default=None, help="at most this many images in all")
+    ap.add_argument("--batch-size", type=int_at_least(1), default=8, help="images per calibration batch")
+    ap.add_argument("--level-norms", action="store_true",
+                    help="give the head one BatchNorm per pyramid level before calibrating")
+    ap.add_argument("--out", required=True, help="where the calibrated weights file goes")
+    ap.add_argument("--threads", type=int_at_least(1), default=2, help="torch CPU threads")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(args.threads)
+    model, meta = load_model(args.model)
+    if args.level_norms:
+        model = with_level_norms(model)
+    size = meta.get("input_size") or model.config.get("input_size")
+    n = calibrate_head_norms(model, dataset_batches(args.data, size, args.batch_size, args.images))
+    meta = dict(meta)
+    meta["head_norm_calibration"] = {"from": str(args.model), "data": list(args.data), "images": n,
+                                     "level_norms": bool(args.level_norms)}
+    save_model(model, args.out, meta)
+    print(f"{args.out}: head BatchNorms of {args.model} re-estimated on {n} images"
+          f"{' (one per pyramid level)' if args.level_norms else ''}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
