@@ -4,7 +4,9 @@ factory, per-level BatchNorm."""
 from __future__ import annotations
 
 import copy
+import re
 
+import torch
 from torch import nn
 
 NORMS = ("bn", "gn", "none")
@@ -75,10 +77,6 @@ def shared_norm_state(state_dict: dict, model: nn.Module) -> dict:
     there: how a model with per-level head norms warm-starts one without them. Calibration leaves the
     copies' scale and shift equal, so these are exact; the running statistics become the levels'
     mean (training replaces them within its first steps)."""
-    import re
-
-    import torch
-
     own = model.state_dict()
     pattern = re.compile(r"^(.*)\.norms\.(\d+)\.([a-z_]+)$")
     groups: dict[str, list] = {}

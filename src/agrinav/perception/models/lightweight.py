@@ -20,6 +20,10 @@ below P3-P5, read by the same shared head (anchors base_scale x 4 px: 12/15/19 p
 for plants smaller than P3's anchors. It costs about 2x the inference time of the bundled layout
 (the head runs on 4x P3's cells); its FPN keys leave the others in place, so a trained model grows
 into it with ``model.init`` (docs/MODELS.md, "A finer pyramid level").
+
+``head_level_norms: true`` (needs ``head_norm: bn``) gives every BatchNorm of the shared head one copy
+per pyramid level, so that each level is evaluated with its own statistics, as it is trained; the
+bundled model has it (docs/MODELS.md, "Per-level BatchNorm in the head").
 """
 
 from __future__ import annotations
