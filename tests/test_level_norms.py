@@ -8,8 +8,7 @@ torch = pytest.importorskip("torch")
 
 from agrinav.config import ConfigError  # noqa: E402
 from agrinav.perception.models import build_model, load_model, save_model  # noqa: E402
-from agrinav.perception.models.calibrate import (calibrate_head_norms, head_batch_norms, main,  # noqa: E402
-                                                 with_level_norms)
+from agrinav.perception.models.calibrate import calibrate_head_norms, head_batch_norms, with_level_norms  # noqa: E402
 from agrinav.perception.models.layers import LevelBatchNorm  # noqa: E402
 
 SMALL = dict(input_size=64, channels=[8, 8, 16, 16, 32], convs_per_stage=1, separable=False, fpn_channels=16,
@@ -104,15 +103,20 @@ def test_level_norm_model_trains_saves_and_loads(tmp_path):
 
 
 def test_calibrate_command_writes_a_loadable_model(tmp_path, capsys):
+    from agrinav.perception.cli import main
+
     p = save_model(_trained_like(), tmp_path / "m.pt", {"input_size": 64})
     out = tmp_path / "cal.pt"
-    assert main(["--model", str(p), "--data", "synthetic:5:6:64", "--level-norms", "--batch-size", "4",
+    assert main(["calibrate", "--model", str(p), "--data", "synthetic:5:6:64", "--level-norms", "--batch-size", "4",
                  "--out", str(out)]) == 0
     assert "re-estimated on 6 images (one per pyramid level)" in capsys.readouterr().out
     m, meta = load_model(out)
     assert meta["head_norm_calibration"] == {"from": str(p), "data": ["synthetic:5:6:64"], "images": 6,
                                              "level_norms": True}
     assert any(isinstance(x, LevelBatchNorm) for x in m.head.modules())
+    assert main(["calibrate", "--model", str(tmp_path / "missing.pt"), "--data", "synthetic:5:2:64",
+                 "--out", str(out)]) != 0
+    assert "missing.pt" in capsys.readouterr().err
 
 
 def test_level_statistics_show_the_shared_norm_mismatch_and_its_repair():

@@ -1,4 +1,4 @@
-"""Detection subcommands: ``train``, ``eval``, ``detect``, ``export``.
+"""Detection subcommands: ``train``, ``eval``, ``detect``, ``export``, ``calibrate``.
 
 The top-level ``agrinav`` CLI calls :func:`register` with its ``add_subparsers()`` object; each
 subcommand stores its handler as ``args.func`` (``handler(args) -> int`` exit code). Standalone:
@@ -31,7 +31,9 @@ def _input_errors() -> tuple:
     from agrinav.perception.detect import DetectError
     from agrinav.perception.train import TrainInputError
 
-    errs = [ConfigError, TrainInputError, DetectError]
+    from agrinav.perception.models import ModelError
+
+    errs = [ConfigError, TrainInputError, DetectError, ModelError]
     try:
         from agrinav.perception.data import DatasetError
 
@@ -190,11 +192,25 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    import torch
+
+    from agrinav.perception.models.calibrate import calibrate_file
+
+    _setup_logging(getattr(args, "verbose", False))
+    torch.set_num_threads(args.threads)
+    out, n = calibrate_file(args.model, args.data, args.out, images=args.images, batch_size=args.batch_size,
+                            level_norms=args.level_norms)
+    print(f"{out}: head BatchNorms of {args.model} re-estimated on {n} images"
+          f"{' (one per pyramid level)' if args.level_norms else ''}")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------ parsers
 
 
 def register(subparsers) -> None:
-    """Add ``train``, ``eval``, ``detect`` and ``export`` to an argparse subparsers object."""
+    """Add ``train``, ``eval``, ``detect``, ``export`` and ``calibrate`` to an argparse subparsers object."""
     fmt = argparse.RawDescriptionHelpFormatter
 
     p = subparsers.add_parser(
@@ -304,6 +320,29 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=_positive_int, default=2, help="onnxruntime threads for the speed measurement")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("export", cmd_export, a))
+
+    p = subparsers.add_parser(
+        "calibrate", help="re-estimate a detector's head BatchNorm statistics (one set per pyramid level)",
+        formatter_class=fmt,
+        description="Re-estimate the running mean and variance of the head's BatchNorms as a plain average over "
+                    "calibration images, every other layer unchanged (no training). With --level-norms the "
+                    "shared head first gets one BatchNorm per pyramid level, so that each level is evaluated "
+                    "with its own statistics, as it was trained (docs/MODELS.md, 'Per-level BatchNorm in the "
+                    "head': it took the bundled model from AP50 0.776 to 0.827).",
+        epilog="Writes the calibrated weights file; its meta records the calibration.\n"
+               "Example: agrinav calibrate --model runs/my_run/model.pt --level-norms --data voc:/data/field/train "
+               "--images 300 --out runs/my_run/model_levelbn.pt")
+    p.add_argument("--model", required=True, help="weights file (model.pt / best.pt) or 'bundled'")
+    p.add_argument("--data", action="append", required=True, metavar="DATASET",
+                   help=DATASET_HELP + "; images of the kind the model trained on (repeatable)")
+    p.add_argument("--images", type=_positive_int, default=None, help="at most this many images in all")
+    p.add_argument("--batch-size", type=_positive_int, default=8, help="images per calibration batch")
+    p.add_argument("--level-norms", action="store_true",
+                   help="give the head one BatchNorm per pyramid level before calibrating")
+    p.add_argument("--out", required=True, help="where the calibrated weights file goes")
+    p.add_argument("--threads", type=_positive_int, default=2, help="torch CPU threads")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=lambda a: _guard("calibrate", cmd_calibrate, a))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -15,15 +15,12 @@ the unbiased batch variance). Only the head's norms change; convs, backbone and 
 
 Command (docs/MODELS.md, "Per-level BatchNorm in the head")::
 
-    python -m agrinav.perception.models.calibrate --model bundled --data synthetic:3:256 \\
-        --level-norms --out runs/bundled_levelbn.pt
+    agrinav calibrate --model bundled --data synthetic:3:256 --level-norms --out runs/bundled_levelbn.pt
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 from collections.abc import Iterable
 
 import torch
@@ -139,38 +136,20 @@ def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | No
         yield torch.from_numpy(np.stack(buf))
 
 
-def main(argv=None) -> int:
-    from agrinav.config import int_at_least
-
+def calibrate_file(model: str, data: list[str], out: str, images: int | None = None, batch_size: int = 8,
+                   level_norms: bool = False) -> tuple[str, int]:
+    """Load ``model`` (a weights file or "bundled"), optionally give it per-level head norms,
+    re-estimate the head's statistics on the images of ``data`` (dataset specs, at most ``images``)
+    and save it to ``out`` with the calibration recorded in its meta. Returns (out, images seen)."""
     from . import load_model, save_model
 
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.models.calibrate", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", required=True, help="weights file or 'bundled'")
-    ap.add_argument("--data", action="append", required=True,
-                    help="dataset spec of calibration images, e.g. synthetic:3:256 (repeatable; images of the "
-                         "kind the model trained on)")
-    ap.add_argument("--images", type=int_at_least(1), default=None, help="at most this many images in all")
-    ap.add_argument("--batch-size", type=int_at_least(1), default=8, help="images per calibration batch")
-    ap.add_argument("--level-norms", action="store_true",
-                    help="give the head one BatchNorm per pyramid level before calibrating")
-    ap.add_argument("--out", required=True, help="where the calibrated weights file goes")
-    ap.add_argument("--threads", type=int_at_least(1), default=2, help="torch CPU threads")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    torch.set_num_threads(args.threads)
-    model, meta = load_model(args.model)
-    if args.level_norms:
-        model = with_level_norms(model)
-    size = meta.get("input_size") or model.config.get("input_size")
-    n = calibrate_head_norms(model, dataset_batches(args.data, size, args.batch_size, args.images))
+    m, meta = load_model(model)
+    if level_norms:
+        m = with_level_norms(m)
+    size = meta.get("input_size") or m.config.get("input_size")
+    n = calibrate_head_norms(m, dataset_batches(list(data), size, batch_size, images))
     meta = dict(meta)
-    meta["head_norm_calibration"] = {"from": str(args.model), "data": list(args.data), "images": n,
-                                     "level_norms": bool(args.level_norms)}
-    save_model(model, args.out, meta)
-    print(f"{args.out}: head BatchNorms of {args.model} re-estimated on {n} images"
-          f"{' (one per pyramid level)' if args.level_norms else ''}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    meta["head_norm_calibration"] = {"from": str(model), "data": list(data), "images": n,
+                                     "level_norms": bool(level_norms)}
+    save_model(m, out, meta)
+    return str(out), n
