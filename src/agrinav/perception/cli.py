@@ -29,9 +29,8 @@ MODEL_HELP = "weights file (best.pt / model.pt / last.pt), an exported .onnx, or
 def _input_errors() -> tuple:
     from agrinav.config import ConfigError
     from agrinav.perception.detect import DetectError
-    from agrinav.perception.train import TrainInputError
-
     from agrinav.perception.models import ModelError
+    from agrinav.perception.train import TrainInputError
 
     errs = [ConfigError, TrainInputError, DetectError, ModelError]
     try:

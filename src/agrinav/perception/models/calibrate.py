@@ -20,16 +20,12 @@ Command (docs/MODELS.md, "Per-level BatchNorm in the head")::
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterable
 
 import torch
 from torch import nn
 
 from .layers import LevelBatchNorm
-
-log = logging.getLogger("agrinav.perception.models.calibrate")
-
 
 def head_batch_norms(model: nn.Module) -> list[nn.BatchNorm2d]:
     """Every ``nn.BatchNorm2d`` of ``model.head`` (per-level copies included)."""

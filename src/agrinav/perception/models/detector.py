@@ -82,8 +82,17 @@ class DenseDetectorParams:
                              atss_topk=self.atss_topk)
 
     def anchor_params(self, strides=(8, 16, 32)):
-        return params_from_kwargs(strides, self.anchor_sizes, self.anchor_base_scale, self.anchor_octave_scales,
-                                  self.anchor_ratios, self.anchor_center_offset)
+        """The anchor layout at the backbone's ``strides``; a bad value is refused naming its model option
+        (``anchor_sizes``, not AnchorParams' ``sizes``), e.g. per-level sizes for another number of levels."""
+        from agrinav.config import ConfigError
+
+        try:
+            return params_from_kwargs(strides, self.anchor_sizes, self.anchor_base_scale, self.anchor_octave_scales,
+                                      self.anchor_ratios, self.anchor_center_offset)
+        except ConfigError as e:
+            if e.key in ("sizes", "base_scale", "octave_scales", "ratios", "center_offset"):
+                raise ConfigError(f"anchor_{e.key}", e.message) from None
+            raise
 
 
 def params_to_config(params) -> dict:

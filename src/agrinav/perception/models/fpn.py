@@ -37,14 +37,15 @@ class FPN(nn.Module):
         self.lateral = nn.ModuleList(lateral(c) for c in in_channels)
         self.fine_lateral = nn.ModuleList(lateral(c) for c in fine_in_channels) if fine_in_channels else None
         if output_convs:
-            make = (lambda: SeparableConv(out_channels, out_channels, 3, norm="bn" if norm == "none" else norm,
-                                          act=False)) if separable else \
-                   (lambda: ConvNormAct(out_channels, out_channels, 3, norm=norm, act=False))
+            def separable_conv():
+                return SeparableConv(out_channels, out_channels, 3, norm="bn" if norm == "none" else norm, act=False)
+
+            def make():
+                return separable_conv() if separable else ConvNormAct(out_channels, out_channels, 3, norm=norm,
+                                                                      act=False)
             self.output = nn.ModuleList(make() for _ in in_channels)
             # a finer level has 4x the cells of the next: its output conv is always depthwise-separable
-            self.fine_output = nn.ModuleList(
-                SeparableConv(out_channels, out_channels, 3, norm="bn" if norm == "none" else norm, act=False)
-                for _ in fine_in_channels) if fine_in_channels else None
+            self.fine_output = nn.ModuleList(separable_conv() for _ in fine_in_channels) if fine_in_channels else None
         else:
             self.output = self.fine_output = None
         for m in self.modules():

@@ -83,12 +83,6 @@ class LightweightParams(DenseDetectorParams):
         check(self.head_residual_blocks >= 0, "head_residual_blocks", "must be >= 0")
         check(self.head_residual_expansion >= 1, "head_residual_expansion", "must be >= 1")
         check(not self.head_level_norms or self.head_norm == "bn", "head_level_norms", "needs head_norm: bn")
-        levels = 4 if self.p2_level else 3
-        sizes = self.anchor_sizes
-        per_level = isinstance(sizes, (list, tuple)) and len(sizes) > 0 and isinstance(sizes[0], (list, tuple))
-        check(not per_level or len(sizes) == levels, "anchor_sizes",
-              f"need one list of sizes per pyramid level: {levels} with p2_level {self.p2_level}, got "
-              f"{len(sizes) if per_level else 0}")
 
 
 LIGHTWEIGHT_DEFAULTS: dict = {}
