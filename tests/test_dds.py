@@ -776,3 +776,52 @@ def test_transports_in_threads_create_the_same_topics_at_once(domain):
     finally:
         for tr in trs:
             tr.close()
+
+
+class _FakeReader:
+    """Stands in for a Cyclone reader: ``take`` hands over what has 'arrived' and runs ``on_take`` first."""
+
+    def __init__(self, on_take=None):
+        self.pending, self.on_take = [], on_take
+
+    def arrive(self, cdr: bytes, stamp_ns: int) -> None:
+        info = type("Info", (), {"valid_data": True, "source_timestamp": stamp_ns})()
+        self.pending.append(type("Sample", (), {"sample_info": info, "cdr": cdr})())
+
+    def take(self, N: int):
+        if self.on_take:
+            self.on_take()
+        got, self.pending = self.pending[:N], self.pending[N:]
+        return got
+
+
+def test_a_clock_arriving_during_a_delivery_is_delivered_before_what_came_with_it(domain):
+    """A ``ros``-clock follower reads /clock after its other readers. A clock and a message stamped at it
+    that arrive while the readers are being read are then both in the batch, the clock first; read in the
+    other order, the message reached its node while the node's clock was still at the old time."""
+    from agrinav.runtime.bag import s_to_stamp, typestore
+
+    ts = typestore()
+    Clock, Time = ts.types[D.CLOCK_TYPE], ts.types["builtin_interfaces/msg/Time"]
+
+    def clock_cdr(t):
+        sec, nsec = s_to_stamp(t)
+        return bytes(ts.serialize_cdr(Clock(clock=Time(sec=sec, nanosec=nsec)), D.CLOCK_TYPE))
+
+    with D.DdsTransport(domain, clock="ros") as tr:
+        seen = []
+        tr.subscribe(topics.LOCAL_ODOM, lambda m: seen.append((m.header.stamp, tr.now())))
+        clock = _FakeReader()
+        clock.arrive(clock_cdr(1.0), 1_000)
+
+        def a_new_clock_and_a_pose_stamped_at_it_arrive():
+            if not seen and not pose.pending:
+                clock.arrive(clock_cdr(2.0), 2_000)
+                odom = sample_messages(2.0, np.random.default_rng(0))["/odom"]  # the local pose: an Odometry
+                pose.arrive(D.encode(odom)[0], 2_001)
+
+        pose = _FakeReader(on_take=a_new_clock_and_a_pose_stamped_at_it_arrive)
+        tr._readers = [(t, mt, clock if t == D.CLOCK_TOPIC else pose, c) for t, mt, _r, c in tr._readers]
+        assert [t for t, *_ in tr._readers] == [D.CLOCK_TOPIC, topics.LOCAL_ODOM]  # the clock's reader is made first
+        tr._deliver()
+        assert seen == [(pytest.approx(2.0), pytest.approx(2.0))]

@@ -615,7 +615,11 @@ class DdsTransport:
 
     def _deliver(self) -> int:
         batch = []
-        for k, (topic, msgtype, reader, _cond) in enumerate(self._readers):
+        # /clock is read last: a sample that arrives while the other readers are read comes with (and
+        # after) its clock, which is then in this batch too; read first, a pose published at a new time
+        # could be handed to a node still at the old one (refused as "stamped after now")
+        readers = sorted(enumerate(self._readers), key=lambda kr: kr[1][0] == CLOCK_TOPIC)
+        for k, (topic, msgtype, reader, _cond) in readers:
             for s in reader.take(N=256):
                 info = getattr(s, "sample_info", None)
                 if info is None or not info.valid_data or not hasattr(s, "cdr"):
