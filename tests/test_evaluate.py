@@ -329,6 +329,25 @@ def test_bundled_model_loads_and_detects():
     assert d["boxes"].shape[1] == 4 and set(d["labels"].tolist()) <= {1, 2}
 
 
+def test_the_accurate_bundled_model_is_the_grown_head_with_per_level_norms():
+    from agrinav.perception.detect import DetectError, load_detector
+    from agrinav.perception.models import BUNDLED_MODELS, bundled_file
+
+    path = bundled_file("bundled-accurate")
+    if not path.is_file():
+        pytest.skip(f"no bundled weights at {path}")
+    det = load_detector("bundled-accurate")
+    fast = load_detector("bundled")
+    cfg = det.model.config
+    assert cfg["head_residual_blocks"] == 1 and cfg["head_level_norms"] and det.input_size == fast.input_size
+    n, n_fast = (sum(p.numel() for p in d.model.parameters()) for d in (det, fast))
+    assert n_fast < n < 1_000_000
+    d = det.predict(np.full((300, 400, 3), 90, np.uint8))
+    assert d["boxes"].shape[1] == 4 and set(d["labels"].tolist()) <= {1, 2}
+    with pytest.raises(DetectError, match="bundled-accurat: no such model file .*" + ", ".join(BUNDLED_MODELS)):
+        load_detector("bundled-accurat")
+
+
 def test_errors_by_form_counts_right_class_other_class_and_misses():
     from types import SimpleNamespace
 

@@ -199,6 +199,9 @@ def test_load_errors(tmp_path, monkeypatch):
     monkeypatch.setattr(models, "BUNDLED_PATH", tmp_path / "weights" / "bundled.pt")
     with pytest.raises(models.ModelError, match="bundled detector weights not found at .*bundled.pt"):
         load_model("bundled")
+    with pytest.raises(models.ModelError, match=f"not found at {tmp_path / 'weights' / 'bundled_accurate.pt'}.*"
+                                                "instead of 'bundled-accurate'"):
+        load_model("bundled-accurate")  # every bundled name resolves beside bundled.pt
     with pytest.raises(models.ModelError, match="no such checkpoint"):
         load_model(tmp_path / "missing.pt")
     bad = tmp_path / "bad.pt"

@@ -95,6 +95,25 @@ def test_shipped_recipes_load_and_match_the_spec():
     assert load_config(shipped_config("train_bundled")).model.input_size == 512
 
 
+def test_every_shipped_recipe_loads_and_builds_its_model(monkeypatch):
+    """Each ``train_*.yaml`` parses, and its model options build the model it names; the bundled stages
+    that warm-start name their init by run path (none by "bundled", whose file changes between stages)."""
+    from agrinav.perception.models import build_model
+    from agrinav.perception.train import shipped_configs
+
+    monkeypatch.setenv("AGRINAV_DATA_DIR", "/data")
+    names = shipped_configs()
+    assert {"train_bundled", "train_bundled_grow", "train_bundled_levelbn"} <= set(names)
+    for name in names:
+        cfg = load_config(shipped_config(name))
+        if name.startswith("train_bundled") and cfg.model.init is not None:
+            assert cfg.model.init.startswith("runs/"), (name, cfg.model.init)
+        if cfg.model.name.startswith("lightweight"):
+            build_model(cfg.model.name, input_size=cfg.model.input_size, **cfg.model.options)
+    acc = load_config(shipped_config("train_bundled_levelbn")).model
+    assert acc.options["head_level_norms"] and acc.options["head_residual_blocks"] == 1
+
+
 def test_unknown_key_is_refused_naming_it(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config(write_tiny(tmp_path / "c.yaml"), ["optim.lrr=0.1"])

@@ -10,7 +10,7 @@ recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: bundled   # src/agrinav/weights/bundled.pt: stage 4 (stage 5's init too; its stage-11 per-level head norms load averaged into shared ones)
+  init: runs/bundled_ft4/model.pt   # the stage-4 output (the bundled weights when this stage ran: `git show 1af5fc0:src/agrinav/weights/bundled.pt`)
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

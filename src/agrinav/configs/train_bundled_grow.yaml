@@ -5,13 +5,14 @@
 # images the bundled weights never saw (seeds 11-14; stage 6, not adopted, used 11-12), otherwise
 # stage 4's recipe. Run as
 #   agrinav train --config src/agrinav/configs/train_bundled_grow.yaml --out runs/bundled_grow
-# 3 epochs, 110 min on the 2-core AMD EPYC dev machine. Tried and not adopted (docs/MODEL_CARD.md: test
-# AP50 0.761 -> 0.760 every box); kept so that the result can be reproduced.
+# 3 epochs, 110 min on the 2-core AMD EPYC dev machine. Not adopted when it ran (docs/MODEL_CARD.md: test
+# AP50 0.761 -> 0.760 every box, under the head's blended BatchNorm statistics); with per-level head
+# norms calibrated (`agrinav calibrate --level-norms`) it scores 0.841: stage 12.
 recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: bundled   # src/agrinav/weights/bundled.pt: stage 4 (stage 11's per-level head norms load averaged); the new blocks' keys are missing
+  init: runs/bundled_ft4/model.pt   # the stage-4 output (the bundled weights when this stage ran: `git show 1af5fc0:src/agrinav/weights/bundled.pt`)
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

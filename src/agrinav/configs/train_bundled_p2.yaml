@@ -11,7 +11,7 @@ recipe: bundled
 model:
   name: lightweight_ds
   input_size: 512
-  init: bundled   # src/agrinav/weights/bundled.pt: stage 4 (stage 11's per-level head norms load averaged); the P2 level's keys are missing
+  init: runs/bundled_ft4/model.pt   # the stage-4 output (the bundled weights when this stage ran: `git show 1af5fc0:src/agrinav/weights/bundled.pt`)
   options:
     channels: [16, 32, 64, 128, 256]
     convs_per_stage: [1, 2, 2, 2, 1]

@@ -33,7 +33,8 @@ class WeedDetectionParams:
     """The detector the node runs and the scores it publishes at."""
 
     enabled: bool = True  # run the camera -> detector -> spray boom path in the simulation
-    model: str = "bundled"  # "bundled", a .pt weights / checkpoint path, an .onnx file; "oracle" (simulation: true boxes)
+    model: str = "bundled"  # "bundled" or "bundled-accurate" (docs/MODEL_CARD.md), a .pt weights / checkpoint
+    # path, an .onnx file; "oracle" (simulation: true boxes)
     rice_threshold: float = 0.05  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
     weed_threshold: float = SCORE_THRESHOLDS[WEED]  # weed boxes at or above this are published (spec tau_weed 0.15)
     max_detections: int = 1000  # per image, after NMS; an output that reaches it is refused (no spray)

@@ -413,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m agrinav.perception.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs", help="where bench_detection.json and BENCH_DETECTION.md go")
-    ap.add_argument("--model", default="bundled", help="weights path, .onnx or 'bundled'")
+    ap.add_argument("--model", default="bundled", help="weights path, .onnx, 'bundled' or 'bundled-accurate'")
     ap.add_argument("--synthetic", default="synthetic:999:1000", help="synthetic test set spec")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     ap.add_argument("--no-latency", action="store_true", help="skip the per-architecture PyTorch latency table")

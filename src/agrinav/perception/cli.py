@@ -23,7 +23,8 @@ DATASET_HELP = ("dataset spec: voc:PATH, coco:PATH (annotations json or folder),
                 "synthetic:SEED:COUNT[:SIZE]")
 CLASS_MAP_HELP = ("map a class name of the dataset's files that the defaults do not know to rice, weed or ignore "
                   "(its boxes dropped and counted), e.g. --class-map 'plant_A=rice' --class-map stone=ignore (repeatable)")
-MODEL_HELP = "weights file (best.pt / model.pt / last.pt), an exported .onnx, or 'bundled'"
+MODEL_HELP = ("weights file (best.pt / model.pt / last.pt), an exported .onnx, or a bundled model: 'bundled' "
+              "(fast) or 'bundled-accurate' (docs/MODEL_CARD.md)")
 
 
 def _input_errors() -> tuple:
@@ -331,7 +332,7 @@ def register(subparsers) -> None:
         epilog="Writes the calibrated weights file; its meta records the calibration.\n"
                "Example: agrinav calibrate --model runs/my_run/model.pt --level-norms --data voc:/data/field/train "
                "--images 300 --out runs/my_run/model_levelbn.pt")
-    p.add_argument("--model", required=True, help="weights file (model.pt / best.pt) or 'bundled'")
+    p.add_argument("--model", required=True, help="weights file (model.pt / best.pt), 'bundled' or 'bundled-accurate'")
     p.add_argument("--data", action="append", required=True, metavar="DATASET",
                    help=DATASET_HELP + "; images of the kind the model trained on (repeatable)")
     p.add_argument("--images", type=_positive_int, default=None, help="at most this many images in all")

@@ -180,7 +180,7 @@ def _load_checkpoint(path: Path, device):
 
 
 def load_detector(spec: str | Path, device=None) -> LoadedDetector:
-    """Load ``spec`` (weights path, checkpoint, "bundled" or .onnx) as a :class:`LoadedDetector`."""
+    """Load ``spec`` (weights path, checkpoint, a bundled model's name or .onnx) as a :class:`LoadedDetector`."""
     import torch
 
     from agrinav.perception import models
@@ -189,13 +189,15 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
     spec_s = str(spec)
     if spec_s.endswith(".onnx"):
         return load_onnx_detector(spec_s)
-    if spec_s != "bundled" and not Path(spec_s).is_file():
-        raise DetectError(f"{spec_s}: no such model file (give a .pt / .onnx path or 'bundled')")
+    bundled = spec_s in models.BUNDLED_MODELS
+    if not bundled and not Path(spec_s).is_file():
+        raise DetectError(f"{spec_s}: no such model file (give a .pt / .onnx path or a bundled model: "
+                          f"{', '.join(models.BUNDLED_MODELS)})")
     try:
         model, meta = models.load_model(spec_s)
     except Exception as first:
-        if spec_s == "bundled":
-            raise DetectError(f"bundled model: cannot load ({first})") from None
+        if bundled:
+            raise DetectError(f"{spec_s} model: cannot load ({first})") from None
         try:
             model, meta = _load_checkpoint(Path(spec_s), dev)
         except Exception:

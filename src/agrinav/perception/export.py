@@ -295,6 +295,7 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     ``class_map`` (``{name: value}`` or ``["NAME=rice|weed|ignore"]``) applies to ``calib`` and ``eval_set``."""
     from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import load_detector
+    from agrinav.perception.models import BUNDLED_MODELS
 
     class_map = parse_class_map(class_map, "--class-map")
 
@@ -303,7 +304,7 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     det = load_detector(model_spec)
     size = size or det.input_size
     out = Path(out) if out else Path("runs/export") / (
-        ("bundled" if model_spec == "bundled" else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size)))
+        (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size)))
     t = time.time()
     m = export_onnx(det.model, out, size, det.meta, opset)
     rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": _plain(size),

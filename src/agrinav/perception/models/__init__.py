@@ -39,6 +39,16 @@ log = logging.getLogger("agrinav.perception.models")
 MODEL_NAMES = ("weeddet", "lightweight", "lightweight_ds", "retinanet")
 CHECKPOINT_FORMAT = "agrinav.detector/1"
 BUNDLED_PATH = Path(__file__).resolve().parents[2] / "weights" / "bundled.pt"
+# the weights shipped in the package, by the name a model argument takes (docs/MODEL_CARD.md):
+# "bundled", the default: the fast one; "bundled-accurate": 1.8 points more AP50 at 0.55-0.95x its speed
+BUNDLED_MODELS = {"bundled": "bundled.pt", "bundled-accurate": "bundled_accurate.pt"}
+
+
+def bundled_file(name: str) -> Path:
+    """The weights file of a bundled model name (:data:`BUNDLED_MODELS`)."""
+    if name == "bundled":
+        return BUNDLED_PATH
+    return BUNDLED_PATH.parent / BUNDLED_MODELS[name]
 
 
 class ModelError(RuntimeError):
@@ -103,12 +113,13 @@ def save_model(model: Detector, path: str | Path, meta: dict | None = None) -> P
 
 
 def load_model(path: str | Path = "bundled", map_location: str | torch.device = "cpu") -> tuple[Detector, dict]:
-    """(model in eval mode, meta) from a checkpoint path or ``"bundled"`` (src/agrinav/weights/bundled.pt)."""
-    if str(path) == "bundled":
-        p = BUNDLED_PATH
+    """(model in eval mode, meta) from a checkpoint path or a bundled model's name (:data:`BUNDLED_MODELS`:
+    ``"bundled"`` is src/agrinav/weights/bundled.pt)."""
+    if str(path) in BUNDLED_MODELS:
+        p = bundled_file(str(path))
         if not p.is_file():
             raise ModelError(f"bundled detector weights not found at {p}: train a model and save it there "
-                             "(the training command writes it), or pass a checkpoint path instead of 'bundled'")
+                             f"(the training command writes it), or pass a checkpoint path instead of {str(path)!r}")
     else:
         p = Path(path)
         if not p.is_file():
@@ -144,7 +155,7 @@ def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_d
     return _lt(sizes, models, n, threads, channels_last=channels_last)
 
 
-__all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "ModelError", "build_model", "save_model", "load_model",
+__all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "BUNDLED_MODELS", "bundled_file", "ModelError", "build_model", "save_model", "load_model",
            "parameter_table", "latency_table", "Detector", "DenseDetector", "DenseDetectorParams", "WeedDetParams",
            "LightweightParams", "RetinaNetParams", "AnchorGenerator", "AnchorParams", "anchor_coverage", "BoxCoder",
            "BoxCoderParams", "Matcher", "AtssMatcher", "MatcherParams", "make_matcher", "DenseLossParams", "varifocal_loss",
