@@ -103,14 +103,14 @@ def test_every_shipped_recipe_loads_and_builds_its_model(monkeypatch):
 
     monkeypatch.setenv("AGRINAV_DATA_DIR", "/data")
     names = shipped_configs()
-    assert {"train_bundled", "train_bundled_grow", "train_bundled_levelbn"} <= set(names)
+    assert {"train_bundled", "train_bundled_grow", "train_bundled_accurate"} <= set(names)
     for name in names:
         cfg = load_config(shipped_config(name))
         if name.startswith("train_bundled") and cfg.model.init is not None:
             assert cfg.model.init.startswith("runs/"), (name, cfg.model.init)
         if cfg.model.name.startswith("lightweight"):
             build_model(cfg.model.name, input_size=cfg.model.input_size, **cfg.model.options)
-    acc = load_config(shipped_config("train_bundled_levelbn")).model
+    acc = load_config(shipped_config("train_bundled_accurate")).model
     assert acc.options["head_level_norms"] and acc.options["head_residual_blocks"] == 1
 
 

@@ -9,7 +9,7 @@
 #       --data cwfid::train --images 300 --out runs/recal_grow.pt
 # ), then trains on 8,000 synthetic images no earlier stage saw (seeds 15-18) with stage 7's recipe at
 # half its learning rate, for two epochs. Run as
-#   agrinav train --config src/agrinav/configs/train_bundled_levelbn.yaml --out runs/bundled_levelbn
+#   agrinav train --config src/agrinav/configs/train_bundled_accurate.yaml --out runs/bundled_accurate
 recipe: bundled
 model:
   name: lightweight_ds
