@@ -97,7 +97,7 @@ class ModelParams:
     input_size: int | list[int] = 192  # px, network input on CPU: S (square) or [h, w]; images are resized to it
     input_size_gpu: int | list[int] | None = None  # px, network input when training on CUDA (None = input_size)
     options: dict = field(default_factory=dict)  # extra build_model keyword arguments (architecture knobs)
-    init: str | None = None  # path or "bundled": start from these weights (fine-tuning); None = random init
+    init: str | None = None  # path or "bundled" / "bundled-accurate": start from these weights; None = random
 
     def validate(self) -> None:
         check(self.name in MODEL_NAMES, "name", f"unknown model {self.name!r} (known: {', '.join(MODEL_NAMES)})")

@@ -155,7 +155,8 @@ def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_d
     return _lt(sizes, models, n, threads, channels_last=channels_last)
 
 
-__all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "BUNDLED_MODELS", "bundled_file", "ModelError", "build_model", "save_model", "load_model",
+__all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "BUNDLED_MODELS", "bundled_file", "ModelError", "build_model",
+           "save_model", "load_model",
            "parameter_table", "latency_table", "Detector", "DenseDetector", "DenseDetectorParams", "WeedDetParams",
            "LightweightParams", "RetinaNetParams", "AnchorGenerator", "AnchorParams", "anchor_coverage", "BoxCoder",
            "BoxCoderParams", "Matcher", "AtssMatcher", "MatcherParams", "make_matcher", "DenseLossParams", "varifocal_loss",
