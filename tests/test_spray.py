@@ -858,3 +858,21 @@ def test_boom_never_opens_near_rice_whatever_the_delivery_order(rice, weed_offse
     poses refused: no open nozzle ever comes within the rice margin of the rice plant's true footprint."""
     _, closest = _late_and_out_of_order_run(rice, weed_offset, pose_latency, frame_latency, refuse_every, seed)
     assert closest > 0.05 - 1e-6
+
+
+def test_agrinav_bench_passes_its_model_to_the_detection_and_spray_benchmarks(tmp_path, monkeypatch, capsys):
+    """``agrinav bench detection|spray --model M`` benchmarks M (default: the bundled model)."""
+    from agrinav import cli
+    from agrinav.bench import spray as bspray
+    from agrinav.perception import bench as pbench
+
+    seen = []
+    monkeypatch.setattr(pbench, "bench_detection", lambda out_dir, model: seen.append(("detection", model, out_dir)))
+    monkeypatch.setattr(bspray, "bench_spray", lambda model, dataset: seen.append(("spray", model, dataset)) or {})
+    monkeypatch.setattr(bspray, "write", lambda r, out: None)
+    monkeypatch.setattr(bspray, "spray_markdown", lambda r: "")
+    assert cli.main(["bench", "detection", "--model", "bundled-accurate", "--out", str(tmp_path)]) == 0
+    assert cli.main(["bench", "spray", "--quick", "--model", "my.onnx", "--out", str(tmp_path)]) == 0
+    assert cli.main(["bench", "spray", "--out", str(tmp_path)]) == 0
+    assert seen == [("detection", "bundled-accurate", tmp_path), ("spray", "my.onnx", "synthetic:999:20"),
+                    ("spray", "bundled", "synthetic:999:200")]

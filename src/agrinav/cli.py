@@ -139,13 +139,17 @@ def _add_bench(sub) -> None:
     p.add_argument("--seeds", type=int, default=20, help="seeds per navigation scenario (default 20)")
     p.add_argument("--nees-seeds", type=int, default=50, help="seeds for the NEES consistency run (default 50)")
     p.add_argument("--quick", action="store_true", help="a small, fast version (for smoke tests)")
+    p.add_argument("--model", default="bundled",
+                   help="detector of the detection and spray benchmarks: 'bundled' (default), 'bundled-accurate', "
+                        "a weights file or an .onnx; write a model other than the default to its own --out")
     p.set_defaults(func=cmd_bench)
 
 
 def cmd_bench(args) -> int:
     from agrinav.bench import runner
 
-    return runner.run(args.what, out_dir=args.out, seeds=args.seeds, nees_seeds=args.nees_seeds, quick=args.quick)
+    return runner.run(args.what, out_dir=args.out, seeds=args.seeds, nees_seeds=args.nees_seeds, quick=args.quick,
+                      model=args.model)
 
 
 def build_parser() -> argparse.ArgumentParser:

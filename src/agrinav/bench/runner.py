@@ -236,7 +236,10 @@ def bench_lidar(out_dir: Path, quick: bool = False) -> dict:
     return res
 
 
-def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50, quick: bool = False) -> int:
+def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50, quick: bool = False,
+        model: str = "bundled") -> int:
+    """Run the benchmark ``what`` (or ``"all"``) and write its results into ``out_dir``; ``model`` is the
+    detector of the detection and spray benchmarks (a weights file, an .onnx, or a bundled model's name)."""
     out = Path(out_dir)
     if what in ("lidar", "all"):
         bench_lidar(out, quick)
@@ -252,11 +255,11 @@ def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50,
     if what in ("detection", "all"):
         from agrinav.perception import bench as pbench
 
-        pbench.bench_detection(out_dir=out)
+        pbench.bench_detection(out_dir=out, model=model)
     if what in ("spray", "all"):
         from agrinav.bench import spray as bspray
 
-        r = bspray.bench_spray(dataset="synthetic:999:20" if quick else "synthetic:999:200")
+        r = bspray.bench_spray(model=model, dataset="synthetic:999:20" if quick else "synthetic:999:200")
         bspray.write(r, out)
         print(bspray.spray_markdown(r))
     if what in ("dds", "all"):
