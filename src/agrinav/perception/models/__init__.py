@@ -40,14 +40,12 @@ MODEL_NAMES = ("weeddet", "lightweight", "lightweight_ds", "retinanet")
 CHECKPOINT_FORMAT = "agrinav.detector/1"
 BUNDLED_PATH = Path(__file__).resolve().parents[2] / "weights" / "bundled.pt"
 # the weights shipped in the package, by the name a model argument takes (docs/MODEL_CARD.md):
-# "bundled", the default: the fast one; "bundled-accurate": 1.8 points more AP50 at 0.55-0.95x its speed
+# "bundled", the default: the fast one; "bundled-accurate": 1.2 points more AP50 at 0.55-0.95x its speed
 BUNDLED_MODELS = {"bundled": "bundled.pt", "bundled-accurate": "bundled_accurate.pt"}
 
 
 def bundled_file(name: str) -> Path:
-    """The weights file of a bundled model name (:data:`BUNDLED_MODELS`)."""
-    if name == "bundled":
-        return BUNDLED_PATH
+    """The weights file of a bundled model name (:data:`BUNDLED_MODELS`), beside :data:`BUNDLED_PATH`."""
     return BUNDLED_PATH.parent / BUNDLED_MODELS[name]
 
 
