@@ -183,6 +183,8 @@ def test_resume_in_process_equals_uninterrupted(full_run, tmp_path):
     done = train(tiny_cfg(), tmp_path, resume=True)
     assert done["epochs_done"] == 3 and [h["epoch"] for h in done["history"]] == [1, 2, 3]
     assert_same_weights(state(out / "last.pt"), state(tmp_path / "last.pt"))
+    # no val mAP here: the final model is the last epoch's, not the interrupted run's first
+    assert_same_weights(state(out / "model.pt"), state(tmp_path / "model.pt"))
     ref = [h["train_loss"] for h in json.loads((out / "summary.json").read_text())["history"]]
     assert [h["train_loss"] for h in done["history"]] == ref
 
@@ -345,3 +347,59 @@ def test_difficult_boxes_are_trained_unless_asked_and_always_ignored_in_validati
     assert trained == 0 and val > 0  # default: learned as ordinary boxes; validation keeps the protocol
     ignored, val2 = flags(tiny_cfg(data={**data, "ignore_difficult": True}))
     assert ignored > 0 and val2 == val
+
+
+# ------------------------------------------------------------------------------------- weight average
+
+
+def test_ema_follows_its_formula_for_parameters_and_buffers():
+    from agrinav.perception.train import make_ema
+
+    assert make_ema(torch.nn.Linear(2, 1), 0.0) is None
+    net = torch.nn.Sequential(torch.nn.Linear(2, 1), torch.nn.BatchNorm1d(1))
+    ema = make_ema(net, 0.9)
+    w = []
+    for k in range(3):
+        with torch.no_grad():
+            net[0].weight.fill_(float(k + 1))
+            net[1].running_mean.fill_(10.0 * (k + 1))
+        ema.update_parameters(net)
+        w.append(float(k + 1))
+    # first update copies, then theta_avg <- 0.9 theta_avg + 0.1 theta
+    want = 1.0
+    for x in w[1:]:
+        want = 0.9 * want + 0.1 * x
+    assert torch.allclose(ema.module[0].weight, torch.full((1, 2), want))
+    assert torch.allclose(ema.module[1].running_mean, torch.full((1,), 10.0 * want))
+    assert not torch.allclose(ema.module[0].weight, net[0].weight)
+
+
+def test_ema_run_saves_the_average_and_resumes_exactly(tmp_path):
+    cfg = tiny_cfg(ema={"decay": 0.9})
+    ref = train(cfg, tmp_path / "ref")
+    ck = torch.load(tmp_path / "ref" / "last.pt", map_location="cpu", weights_only=False)
+    avg = {k[len("module."):]: v for k, v in ck["ema"].items() if k.startswith("module.")}
+    saved = state(tmp_path / "ref" / "model.pt")
+    assert_same_weights(saved, avg)  # model.pt is the average ...
+    floats = [k for k, v in avg.items() if v.is_floating_point()]
+    assert any(not torch.equal(avg[k], ck["model"][k]) for k in floats)  # ... not the trained weights
+    assert_same_weights(state(tmp_path / "ref" / "model_trained.pt"), ck["model"])  # which are kept beside it
+    assert ref["history"][-1]["val_loss"] is not None
+
+    part = train(cfg, tmp_path / "part", stop_after_epoch=1)
+    assert part["interrupted"]
+    train(cfg, tmp_path / "part", resume=True)
+    assert_same_weights(state(tmp_path / "part" / "model.pt"), saved)  # the average resumed exactly
+
+
+def test_resuming_a_plain_run_with_ema_is_refused(tmp_path):
+    from agrinav.perception.train import TrainInputError
+
+    train(tiny_cfg(), tmp_path, stop_after_epoch=1)
+    with pytest.raises(TrainInputError, match="without ema"):
+        train(tiny_cfg(ema={"decay": 0.9}), tmp_path, resume=True)
+
+
+def test_ema_decay_out_of_range_is_refused_naming_the_key():
+    with pytest.raises(ConfigError, match="ema.decay"):
+        tiny_cfg(ema={"decay": 1.0})

@@ -7,6 +7,7 @@ One run lives in one ``out`` directory::
       last.pt            atomic checkpoint: model + optimizer + scheduler + epoch + RNG states + history
       best.pt            best model so far (``agrinav.perception.models.save_model`` format, loadable by eval/export)
       model.pt           final model (same format; = best.pt when ``select`` picks the best epoch)
+      model_trained.pt   with ema.decay > 0: the last epoch's trained weights without the average
       train_log.csv      one row per epoch: lr, train loss (+ components), val loss, val AP50 / AP, time
       train_curves.png   train / val loss and val mAP per epoch
       skipped.json       samples skipped with --skip-bad (file and reason)
@@ -29,6 +30,13 @@ Learning-rate schedules are stepped once per iteration (so cosine schedules are 
 - ``step``:             lr = lr0 x gamma^(number of ``step_epochs`` milestones passed)
 - ``constant``:         lr = lr0
 optionally preceded by ``warmup_iters`` of linear warm-up from ``warmup_factor x lr0``.
+
+Weight averaging (``ema.decay = d > 0``, as torchvision's reference ``--model-ema``): after every optimizer
+step the average is updated, theta_avg <- d theta_avg + (1 - d) theta, for the buffers (BatchNorm
+statistics) as well as the parameters (``torch.optim.swa_utils.AveragedModel`` with
+``get_ema_multi_avg_fn``). Its first update copies the model; what that copy held fades by d^t (0.998^2000 =
+1.8 %). Validation, ``best.pt`` and ``model.pt`` use the average; ``last.pt`` holds the trained weights
+and the average, so a resumed run continues both.
 
 Early stopping ("stop when validation loss diverges from training loss"): after every epoch the
 validation loss is compared with its best so far; when it has not improved by ``min_delta`` for
@@ -196,6 +204,14 @@ class ScheduleParams:
 
 
 @dataclass
+class EmaParams:
+    decay: float = 0.0  # per-step decay of an exponential moving average of the weights (0 = off; e.g. 0.998)
+
+    def validate(self) -> None:
+        check(self.decay == 0.0 or 0.0 < self.decay < 1.0, "decay", "must be 0 (off) or in (0, 1)")
+
+
+@dataclass
 class EarlyStopParams:
     patience: int = 3  # epochs without a val-loss improvement before stopping (0 = never stop early)
     min_delta: float = 0.0  # improvement smaller than this does not count (loss units)
@@ -227,6 +243,7 @@ class TrainConfig:
     data: DataParams = field(default_factory=DataParams)
     optim: OptimParams = field(default_factory=OptimParams)
     schedule: ScheduleParams = field(default_factory=ScheduleParams)
+    ema: EmaParams = field(default_factory=EmaParams)
     early_stop: EarlyStopParams = field(default_factory=EarlyStopParams)
     eval: EvalParams = field(default_factory=EvalParams)
     epochs: int = 12  # training epochs (one epoch = len(train set) oversampled draws)
@@ -616,6 +633,19 @@ def make_scheduler(opt, p: ScheduleParams, epochs: int, iters_per_epoch: int):
     return main
 
 
+def make_ema(model, decay: float):
+    """An exponential moving average of ``model``'s parameters and buffers (None when ``decay`` is 0).
+
+    theta_avg <- decay x theta_avg + (1 - decay) x theta after each ``update_parameters(model)``;
+    ``.module`` is the averaged model (same class, so it saves, validates and exports like ``model``).
+    """
+    if not decay:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
 class _TorchView:
     """Index a list of TorchDetectionDataset as one dataset; errors name the file (TrainInputError)."""
 
@@ -867,6 +897,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         model = model.to(memory_format=torch.channels_last)
     opt = make_optimizer(model.parameters(), cfg.optim)
     sched = make_scheduler(opt, cfg.schedule, cfg.epochs, iters)
+    ema = make_ema(model, cfg.ema.decay)
+    evaluated = ema.module if ema is not None else model  # what validation sees and what is saved
     history: list[dict] = []
     start_epoch = 0
     best = {"epoch": None, "value": None, "metric": cfg.eval.select}
@@ -883,6 +915,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
+        if ema is not None:
+            if ck.get("ema") is None:
+                raise TrainInputError(f"{ckpt_path}: the run was trained without ema; resume it with ema.decay=0")
+            ema.load_state_dict(ck["ema"])
         start_epoch = int(ck["epoch"])
         history = list(ck.get("history", []))
         best = dict(ck.get("best", best))
@@ -933,6 +969,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_norm)
             opt.step()
             sched.step()
+            if ema is not None:
+                ema.update_parameters(model)
             b = images.shape[0]
             seen += b
             for k, v in losses.items():
@@ -949,11 +987,11 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         last = epoch + 1 == cfg.epochs or (stop_after_epoch is not None and epoch + 1 >= stop_after_epoch)
         row["val_loss"] = row["val_ap50"] = row["val_ap"] = None
         if val_view is not None and ((epoch + 1) % cfg.eval.every == 0 or last):
-            vl = _epoch_loss(model, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers,
+            vl = _epoch_loss(evaluated, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers,
                              cfg.channels_last)
             row["val_loss"] = vl.get("loss")
             if cfg.eval.map:
-                m, _ = evaluate_model(model, prepared.val_sets, size=tsize, device=dev, batch_size=batch,
+                m, _ = evaluate_model(evaluated, prepared.val_sets, size=tsize, device=dev, batch_size=batch,
                                       score_threshold=cfg.eval.score_threshold,
                                       max_detections=cfg.eval.max_detections, progress=False)
                 row["val_ap50"] = m["AP50"]
@@ -971,9 +1009,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             metric = None
         better = metric is not None and (best["value"] is None or (
             metric < best["value"] if cfg.eval.select == "val_loss" else metric >= best["value"]))
-        if better or (best["epoch"] is None and last):
+        # no metric yet (eval.map off, or no val epoch): the last epoch so far stands in, also after a resume
+        if better or (best["value"] is None and last):
             best = {"epoch": epoch + 1, "value": metric, "metric": cfg.eval.select}
-            models.save_model(model, out / "best.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch + 1,
+            models.save_model(evaluated, out / "best.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch + 1,
                                                                               "val": _val_summary(row)}))
         # early stop on diverging validation loss
         if cfg.early_stop.patience and row["val_loss"] is not None:
@@ -988,7 +1027,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
                     log.info(stop_reason)
         epoch += 1
         atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                           "epoch": epoch, "history": history, "best": best, "early_stop": es,
+                           "ema": ema.state_dict() if ema is not None else None, "epoch": epoch,
+                           "history": history, "best": best, "early_stop": es,
                            "stop_reason": stop_reason, "rng": rng_states(), "config": cfg_dict,
                            "model_name": cfg.model.name, "input_size": size}, ckpt_path)
         _write_csv(history, out / "train_log.csv")
@@ -1003,12 +1043,15 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     # final model
     finished = epoch >= cfg.epochs or stop_reason is not None
     if cfg.eval.select == "last" or best["epoch"] is None:
-        models.save_model(model, out / "model.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch,
+        models.save_model(evaluated, out / "model.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch,
                                                                            "val": _val_summary(history[-1] if history else {})}))
     else:
         import shutil
 
         shutil.copyfile(out / "best.pt", out / "model.pt")
+    if ema is not None:  # the optimizer's own weights, to compare with the average (agrinav eval)
+        models.save_model(model, out / "model_trained.pt", weights_meta(cfg, size, {**meta_base, "epoch": epoch,
+                                                                                   "ema": "without"}))
     summary = {"out": str(out), "recipe": cfg.recipe, "model": cfg.model.name, "device": str(dev), "input_size": size,
                "epochs_done": epoch, "finished": finished, "stop_reason": stop_reason, "best": best,
                "skipped": len(prepared.skipped), "train_images": n_train,
