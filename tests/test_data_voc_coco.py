@@ -484,3 +484,43 @@ def test_crowd_regions_carry_an_rle_mask_and_per_box_meta_is_dropped_with_boxes(
     back = read_coco(path, class_map={"weed": None})
     assert all("box_kinds" not in s.meta for s in back if len(s.labels) == 1 and s.image_id in ("s1", "s3"))
     assert read_coco(path).samples[1].meta["box_kinds"] == ["rice", "grass"]  # nothing dropped: kept
+
+
+def test_xmls_of_one_basename_naming_their_own_images_are_both_read(tmp_path):
+    # cam1/0001.xml names cam1_0001.png, cam2/0001.xml names cam2_0001.png: no image is called 0001,
+    # so each XML pairs through its <filename>; neither may overwrite the other
+    for cam, name in (("cam1", "rice"), ("cam2", "weed")):
+        (tmp_path / cam).mkdir()
+        Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(tmp_path / cam / f"{cam}_0001.png")
+        (tmp_path / cam / "0001.xml").write_text(_xml(f"{cam}_0001.png", 100, 80, [(name, (1, 1, 20, 20))]))
+    ds = read_voc(tmp_path)
+    assert sorted(s.path.name for s in ds.samples) == ["cam1_0001.png", "cam2_0001.png"]
+    assert sorted(int(s.labels[0]) for s in ds.samples) == [1, 2]
+    assert not [e for e in ds.report.entries if e[1] in ("unmatched_image", "unmatched_annotation")]
+
+
+def test_coco_iscrowd_must_be_0_or_1_and_category_ids_integers(tmp_path):
+    ann = {"id": 1, "image_id": 7, "category_id": 0, "bbox": [10, 10, 20, 5]}
+    for flag, crowd in ((0, False), (1, True), (False, False), (None, False)):
+        path, _ = _coco_file(tmp_path, annotations=[{**ann, "iscrowd": flag}])
+        assert read_coco(path)[0].difficult.tolist() == [crowd]
+    path, _ = _coco_file(tmp_path, annotations=[{**ann, "iscrowd": "0"}])  # not a crowd by truthiness
+    with pytest.raises(DatasetError, match="iscrowd must be 0 or 1, got '0'") as e:
+        read_coco(path)
+    assert e.value.file == str(path)
+    path, _ = _coco_file(tmp_path, categories=[{"id": "rice", "name": "rice"}])
+    with pytest.raises(DatasetError, match="category 'rice' has a non-integer id 'rice'"):
+        read_coco(path)
+
+
+def test_cwfid_ignores_stray_files_beside_its_annotations(tmp_path):
+    root = tmp_path / "cwfid"
+    (root / "images").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    Image.fromarray(np.full((40, 60, 3), 90, np.uint8)).save(root / "images" / "001_image.png")
+    (root / "annotations" / "001_annotation.yaml").write_text(
+        "annotation:\n- type: weed\n  points:\n    x: [5, 30, 30]\n    y: [5, 5, 20]\nfilename: 001_image.png\n")
+    (root / "annotations" / "backup_annotation.yaml").write_text("junk")
+    (root / "annotations" / "._001_annotation.yaml").write_text("junk")
+    ds = read_cwfid(root)
+    assert len(ds) == 1 and ds[0].labels.tolist() == [2]

@@ -112,3 +112,19 @@ def test_export_bad_model_is_a_one_line_error(tmp_path, capsys):
     rc = cli.main(["export", "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "x.onnx")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "none.pt" in err[0]
+
+
+def test_exporting_an_onnx_file_is_refused_and_leaves_it_untouched(tiny, tmp_path, capsys):
+    """An .onnx holds no PyTorch weights: exporting its decode-only twin would write an untrained model
+    that passes its own check. The command refuses, naming the file, and does not overwrite it."""
+    from agrinav.perception import bench
+    from agrinav.perception.detect import DetectError
+
+    _, _, path, _ = tiny
+    before = path.read_bytes()
+    rc = cli.main(["export", "--model", str(path), "--out", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and str(path) in err[0] and "PyTorch weights" in err[0]
+    assert path.read_bytes() == before
+    with pytest.raises(DetectError, match="the benchmark"):
+        bench.bench_detection(str(tmp_path / "b"), str(path), "synthetic:0:2:96", latency=False)

@@ -141,7 +141,8 @@ def _add_bench(sub) -> None:
     p.add_argument("--quick", action="store_true", help="a small, fast version (for smoke tests)")
     p.add_argument("--model", default="bundled",
                    help="detector of the detection and spray benchmarks: 'bundled' (default), 'bundled-accurate', "
-                        "a weights file or an .onnx; write a model other than the default to its own --out")
+                        "a weights file (an .onnx only for the spray benchmark: the detection benchmark exports the weights "
+                        "itself); write a model other than the default to its own --out")
     p.set_defaults(func=cmd_bench)
 
 

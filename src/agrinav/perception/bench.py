@@ -165,6 +165,7 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
                              "load_avg_1min_start": _load()},
                  "model": model, "spec": SPEC_NUMBERS}
     det = load_detector(model)
+    det.torch_model("the benchmark (it exports the model at its own sizes)")
     size = det.input_size
     res["model_meta"] = {k: det.meta.get(k) for k in ("recipe", "input_size", "epoch", "val", "train_sets")}
     res["model_meta"]["name"] = det.model.name
@@ -413,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m agrinav.perception.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs", help="where bench_detection.json and BENCH_DETECTION.md go")
-    ap.add_argument("--model", default="bundled", help="weights path, .onnx, 'bundled' or 'bundled-accurate'")
+    ap.add_argument("--model", default="bundled", help="weights path (.pt), 'bundled' or 'bundled-accurate'")
     ap.add_argument("--synthetic", default="synthetic:999:1000", help="synthetic test set spec")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     ap.add_argument("--no-latency", action="store_true", help="skip the per-architecture PyTorch latency table")

@@ -25,6 +25,8 @@ CLASS_MAP_HELP = ("map a class name of the dataset's files that the defaults do 
                   "(its boxes dropped and counted), e.g. --class-map 'plant_A=rice' --class-map stone=ignore (repeatable)")
 MODEL_HELP = ("weights file (best.pt / model.pt / last.pt), an exported .onnx, or a bundled model: 'bundled' "
               "(fast) or 'bundled-accurate' (docs/MODEL_CARD.md)")
+WEIGHTS_HELP = ("weights file (best.pt / model.pt / last.pt) or a bundled model: 'bundled' (fast) or "
+                "'bundled-accurate' (docs/MODEL_CARD.md); not an .onnx (its weights are what is exported)")
 
 
 def _input_errors() -> tuple:
@@ -300,7 +302,7 @@ def register(subparsers) -> None:
                     "the graph. The file is checked against PyTorch (max abs diff; fails above --tolerance). "
                     "--int8 adds an onnxruntime-quantised copy and measures its AP50 loss and speed.",
         epilog="Example: agrinav export --model bundled --format onnx --int8 --out runs/export/bundled.onnx")
-    p.add_argument("--model", required=True, help=MODEL_HELP)
+    p.add_argument("--model", required=True, help=WEIGHTS_HELP)
     p.add_argument("--format", default="onnx", choices=["onnx"], help="export format (onnx)")
     p.add_argument("--out", default=None, help="output .onnx file (default runs/export/<model>_<size>.onnx)")
     p.add_argument("--size", type=_input_size, default=None,

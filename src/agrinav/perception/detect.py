@@ -85,6 +85,14 @@ class LoadedDetector:
     output_names: list[str] = field(default_factory=list)
     device: Any = None
 
+    def torch_model(self, purpose: str):
+        """The PyTorch model with its trained weights; for an ONNX file (whose twin only decodes, its weights
+        untrained) a DetectError naming the file and ``purpose``."""
+        if self.session is not None:
+            raise DetectError(f"{self.source}: an ONNX file; {purpose} needs the PyTorch weights it was exported "
+                              f"from (a .pt file or a bundled model's name)")
+        return self.model
+
     def raw_outputs(self, images):
         """Raw head outputs dict for a [B,3,S,S] float tensor (PyTorch or onnxruntime)."""
         import torch

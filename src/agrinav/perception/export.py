@@ -302,14 +302,15 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     if fmt != "onnx":
         raise ExportError(f"unknown export format {fmt!r} (only onnx)")
     det = load_detector(model_spec)
+    model = det.torch_model("export")
     size = size or det.input_size
     out = Path(out) if out else Path("runs/export") / (
         (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size)))
     t = time.time()
-    m = export_onnx(det.model, out, size, det.meta, opset)
+    m = export_onnx(model, out, size, det.meta, opset)
     rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": _plain(size),
                            "export_s": round(time.time() - t, 2), "outputs": m["outputs"]}
-    rep["check"] = check_onnx(det.model, out, size, tolerance)
+    rep["check"] = check_onnx(model, out, size, tolerance)
     rep["fps_fp32"] = onnx_fps(out, size, threads=threads, runs=fps_runs)
     log.info("exported %s -> %s (max |ort - torch| = %.2e, %.1f FPS)", model_spec, out,
              rep["check"]["max_abs_diff"], rep["fps_fp32"]["fps"])

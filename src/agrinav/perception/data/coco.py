@@ -111,7 +111,11 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         if "id" not in c or "name" not in c:
             raise DatasetError(jpath, f"category without id/name: {c!r}")
         known, lab = map_class(str(c["name"]), class_map)
-        cat_label[int(c["id"])] = (known, lab, str(c["name"]))
+        try:
+            cid = int(c["id"])
+        except (TypeError, ValueError):
+            raise DatasetError(jpath, f"category {c['name']!r} has a non-integer id {c['id']!r}") from None
+        cat_label[cid] = (known, lab, str(c["name"]))
     agcontexts = {a.get("id"): a for a in data.get("agcontexts", []) if isinstance(a, dict)}
 
     for k, im in enumerate(data["images"]):
@@ -196,7 +200,10 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
             raise DatasetError(jpath, f"annotation {a.get('id')} of {fname}: bbox not numeric {bb!r}") from None
         boxes.append([x, y, x + w, y + h])
         labels.append(lab)
-        crowd.append(bool(a.get("iscrowd", 0)))
+        flag = a.get("iscrowd", 0)
+        if flag not in (0, 1, None):  # the string "0" would otherwise read as a crowd
+            raise DatasetError(jpath, f"annotation {a.get('id')} of {fname}: iscrowd must be 0 or 1, got {flag!r}")
+        crowd.append(flag == 1)
     boxes_a, labels_a, difficult_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
                                                            np.asarray(labels, np.int64), width, height, img_path,
                                                            report, params.min_box_size_px,

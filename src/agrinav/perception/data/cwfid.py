@@ -67,7 +67,7 @@ def read_cwfid(root: str | Path, split: str | None = None, skip_bad: bool = Fals
     if not (root / "annotations").is_dir() or not (root / "images").is_dir():
         raise DatasetError(root, "not a CWFID folder (needs images/ and annotations/)")
     if split is None:
-        numbers = sorted(int(p.name[:3]) for p in (root / "annotations").glob("*_annotation.yaml"))
+        numbers = sorted(int(p.name[:3]) for p in (root / "annotations").glob("[0-9][0-9][0-9]_annotation.yaml"))
     elif split in ("train", "test"):
         numbers = cwfid_split(root)[split]
     else:

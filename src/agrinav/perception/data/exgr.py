@@ -162,7 +162,9 @@ def coco_evaluate(dataset: DetectionDataset, detections: list[dict], max_dets: i
     ``detections[i]`` belongs to ``dataset[i]``: {"boxes" (D, 4) xyxy, "scores" (D,), "labels" (D,)}
     as numpy arrays or tensors, in the sample's pixel coordinates; ``scale[i] = (sx, sy)`` divides
     boxes predicted on a resized input back to original pixels (x / sx, y / sy). A class without
-    ground truth gets None. Boxes use COCO's [x, y, w, h] with w = x2 - x1 (no +1).
+    ground truth gets None. Boxes use COCO's [x, y, w, h] with w = x2 - x1 (no +1). Every ground-truth
+    box counts, the difficult ones too (the detection target's protocol; ``agrinav eval`` without
+    ``--every-box`` ignores them).
     """
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
