@@ -128,3 +128,28 @@ def test_exporting_an_onnx_file_is_refused_and_leaves_it_untouched(tiny, tmp_pat
     assert path.read_bytes() == before
     with pytest.raises(DetectError, match="the benchmark"):
         bench.bench_detection(str(tmp_path / "b"), str(path), "synthetic:0:2:96", latency=False)
+
+
+def test_end_to_end_speed_is_timed_at_the_spraying_paths_settings():
+    """The benchmark's end-to-end FPS calls the detector as the detection node does (its rice and weed
+    thresholds, candidate and detection limits), on the frame it is given."""
+    from agrinav.nodes.weed_detection import WeedDetectionParams
+    from agrinav.perception.bench import e2e_fps
+
+    calls, shapes = [], []
+
+    class Fake:
+        def batch_predictor(self, thr, max_detections, candidate_limit=None):
+            calls.append((thr, max_detections, candidate_limit))
+
+            def run(images):
+                shapes.append(tuple(images.shape))
+                return [{"labels": np.array([1, 2, 2])}]
+            return run
+
+    frame = np.full((300, 400, 3), 120, np.uint8)
+    r = e2e_fps(Fake(), size=64, runs=2, warmup=1, image_hw=(128, 128), frame=frame)
+    p = WeedDetectionParams()
+    assert calls == [({1: p.rice_threshold, 2: p.weed_threshold}, p.max_detections, p.max_candidates)]
+    assert shapes == [(1, 3, 64, 64)] * 3 and r["boxes_out"] == 3 and r["fps"] > 0
+    assert r["thresholds"] == {"rice": p.rice_threshold, "weed": p.weed_threshold}

@@ -403,3 +403,50 @@ def test_resuming_a_plain_run_with_ema_is_refused(tmp_path):
 def test_ema_decay_out_of_range_is_refused_naming_the_key():
     with pytest.raises(ConfigError, match="ema.decay"):
         tiny_cfg(ema={"decay": 1.0})
+
+
+def test_validation_keeps_images_without_a_box_and_training_drops_them(tmp_path):
+    """Background-only frames count in validation (detections there are false positives, as in agrinav
+    eval), split off or given as data.val; training excludes them, as the spec does, and reports them."""
+    from agrinav.perception.train import prepare_data
+
+    root = voc_set(tmp_path / "voc", None)
+    for i in range(12):
+        _png(root / "images" / f"bare{i}.png")
+        _xml(root / "annotations" / f"bare{i}.xml", f"bare{i}.png", [])
+    data = {"train": [f"voc:{root}"], "val_fraction": 0.5, "augment_params": {"hue": 0.0}}
+    p = prepare_data(tiny_cfg(data=data))
+    train_n = [len(s.labels) for d in p.train_sets for s in d.samples]
+    val_n = [len(s.labels) for d in p.val_sets for s in d.samples]
+    assert train_n and all(train_n) and 0 in val_n  # the bare frames went to validation only
+    assert len(train_n) + len(val_n) - val_n.count(0) == 3  # and every annotated one to one side
+    dropped = [f for f, r, d in p.train_sets[0].report.entries if r == "no_valid_box"]
+    assert len(dropped) == 12 - val_n.count(0) and all("bare" in f for f in dropped)
+    # a data.val folder keeps them too
+    p = prepare_data(tiny_cfg(data={"train": ["synthetic:0:4:96"], "val": [f"voc:{root}"],
+                                    "augment_params": {"hue": 0.0}}))
+    assert sum(len(d) for d in p.val_sets) == 15
+    # all of a training set without a box: named
+    bare = tmp_path / "bare"
+    (bare / "images").mkdir(parents=True)
+    (bare / "annotations").mkdir()
+    for i in range(3):
+        _png(bare / "images" / f"b{i}.png")
+        _xml(bare / "annotations" / f"b{i}.xml", f"b{i}.png", [])
+    from agrinav.perception.train import TrainInputError
+
+    with pytest.raises(TrainInputError, match="no image with a valid box"):
+        prepare_data(tiny_cfg(data={"train": [f"voc:{bare}"], "val_fraction": 0.5}))
+
+
+def test_an_interrupted_run_validates_and_selects_as_an_uninterrupted_one(tmp_path):
+    """eval.every 2 over 3 epochs with val mAP: stopping after epoch 1 must not add a validation there,
+    nor make epoch 1 the best model, so the resumed run ends with the uninterrupted run's model.pt."""
+    cfg = tiny_cfg(eval={"map": True, "every": 2})
+    ref = train(cfg, tmp_path / "ref")
+    train(cfg, tmp_path / "part", stop_after_epoch=1)
+    done = train(cfg, tmp_path / "part", resume=True)
+    assert [h["val_loss"] is None for h in ref["history"]] == [True, False, False]
+    assert [h["val_loss"] is None for h in done["history"]] == [True, False, False]
+    assert done["best"] == ref["best"]
+    assert_same_weights(state(tmp_path / "part" / "model.pt"), state(tmp_path / "ref" / "model.pt"))

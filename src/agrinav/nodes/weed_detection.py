@@ -22,7 +22,8 @@ from agrinav.config import check
 from agrinav.labels import CLASS_NAMES, RICE, WEED
 from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Image, LabelInfo, ObjectHypothesisWithPose,
                           VisionClass, topics)
-from agrinav.perception.thresholds import SCORE_THRESHOLDS
+from agrinav.perception.thresholds import (SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
+                                           SPRAY_RICE_THRESHOLD)
 from agrinav.runtime.node import Node
 
 Predict = Callable[[np.ndarray], dict]
@@ -35,10 +36,10 @@ class WeedDetectionParams:
     enabled: bool = True  # run the camera -> detector -> spray boom path in the simulation
     model: str = "bundled"  # "bundled" or "bundled-accurate" (docs/MODEL_CARD.md), a .pt weights / checkpoint
     # path, an .onnx file; "oracle" (simulation: true boxes)
-    rice_threshold: float = 0.05  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
+    rice_threshold: float = SPRAY_RICE_THRESHOLD  # every rice box at or above this is published, and vetoes (spec tau_rice 0.25)
     weed_threshold: float = SCORE_THRESHOLDS[WEED]  # weed boxes at or above this are published (spec tau_weed 0.15)
-    max_detections: int = 1000  # per image, after NMS; an output that reaches it is refused (no spray)
-    max_candidates: int = 20000  # (anchor, class) pairs above the thresholds before NMS; more: refused (no spray)
+    max_detections: int = SPRAY_MAX_DETECTIONS  # per image, after NMS; an output that reaches it is refused (no spray)
+    max_candidates: int = SPRAY_MAX_CANDIDATES  # (anchor, class) pairs above the thresholds before NMS; more: refused (no spray)
 
     def validate(self) -> None:
         check(0.0 <= self.rice_threshold <= SCORE_THRESHOLDS[RICE], "rice_threshold",

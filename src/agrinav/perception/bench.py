@@ -112,24 +112,35 @@ def _load() -> float | None:
         return None
 
 
-def e2e_fps(det, size: int = 512, runs: int = 30, warmup: int = 3, image_hw=(512, 512)) -> dict:
-    """Frames/s of preprocess (from an HxWx3 uint8 frame) + inference + postprocess (deployment thresholds)."""
+def e2e_fps(det, size: int = 512, runs: int = 30, warmup: int = 3, image_hw=(512, 512), frame=None) -> dict:
+    """Frames/s of the spraying path's detector call on one HxWx3 uint8 ``frame`` (resized to
+    ``image_hw``; default random pixels): preprocess, inference, decoding and NMS at the detection node's
+    settings (rice >= SPRAY_RICE_THRESHOLD, weed >= tau_weed, up to SPRAY_MAX_CANDIDATES candidates and
+    SPRAY_MAX_DETECTIONS boxes). A frame with plants in it is the honest one: NMS has work to do."""
+    import cv2
     import torch
 
+    from agrinav.labels import RICE, WEED
     from agrinav.perception.detect import preprocess
+    from agrinav.perception.thresholds import (SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
+                                               SPRAY_RICE_THRESHOLD)
 
-    frame = np.random.default_rng(0).integers(0, 255, (*image_hw, 3), dtype=np.uint8)
-    run = det.batch_predictor(None, 100)
+    if frame is None:
+        frame = np.random.default_rng(0).integers(0, 255, (*image_hw, 3), dtype=np.uint8)
+    frame = cv2.resize(np.ascontiguousarray(frame), (image_hw[1], image_hw[0]), interpolation=cv2.INTER_LINEAR)
+    thr = {RICE: SPRAY_RICE_THRESHOLD, WEED: SCORE_THRESHOLDS[WEED]}
+    run = det.batch_predictor(thr, SPRAY_MAX_DETECTIONS, candidate_limit=SPRAY_MAX_CANDIDATES)
     for _ in range(warmup):
-        run(torch.from_numpy(preprocess(frame, size))[None])
+        out = run(torch.from_numpy(preprocess(frame, size))[None])
     ts = []
     for _ in range(runs):
         t = time.perf_counter()
-        run(torch.from_numpy(preprocess(frame, size))[None])
+        out = run(torch.from_numpy(preprocess(frame, size))[None])
         ts.append(time.perf_counter() - t)
     ts = np.asarray(ts)
     return {"fps": float(1.0 / ts.mean()), "ms_mean": float(ts.mean() * 1e3), "ms_p50": float(np.median(ts) * 1e3),
-            "frame": list(image_hw), "input": size}
+            "frame": list(image_hw), "input": size, "thresholds": {"rice": thr[RICE], "weed": thr[WEED]},
+            "boxes_out": int(len(out[0]["labels"]))}
 
 
 def ap50_by_block(gts: list, preds: list, block: int = 200) -> list[dict]:
@@ -224,7 +235,9 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
                     "fp32": onnx_fps(f32, fps_size, threads=threads, runs=fps_runs),
                     "fp32_1thread": onnx_fps(f32, fps_size, threads=1, runs=max(10, fps_runs // 2))}
         od = load_onnx_detector(f32, threads=threads)
-        onnx_res["fp32_end_to_end"] = e2e_fps(od, fps_size, runs=max(10, fps_runs // 2))
+        onnx_res["fp32_end_to_end"] = e2e_fps(od, fps_size, runs=max(10, fps_runs // 2),
+                                              frame=ds.load_image(0))
+        onnx_res["fp32_end_to_end"]["frame_source"] = f"{synthetic}, image 0, resized"
         if int8:
             q = Path(tmp) / f"model_{fps_size}_int8.onnx"
             quantize_int8(f32, q, fps_size, mode="static", calib="synthetic:777:32")
@@ -365,7 +378,10 @@ def markdown(res: dict) -> str:
         f"{_f(o['fp32']['ms_mean'], 1)} | {_f(o['fp32']['ms_p90'], 1)} |",
         f"| fp32 raw outputs | {o['input'][2]}x{o['input'][3]} | 1 | {_f(o['fp32_1thread']['fps'], 1)} | "
         f"{_f(o['fp32_1thread']['ms_mean'], 1)} | {_f(o['fp32_1thread']['ms_p90'], 1)} |",
-        f"| fp32 end to end (512x512 frame: resize + normalise + onnxruntime + decode + NMS) | "
+        f"| fp32 end to end, the spraying path's call (a synthetic frame at 512x512: resize + normalise + "
+        f"onnxruntime + decode + NMS at rice >= {o['fp32_end_to_end'].get('thresholds', {}).get('rice', '?')}, "
+        f"weed >= {o['fp32_end_to_end'].get('thresholds', {}).get('weed', '?')}; "
+        f"{o['fp32_end_to_end'].get('boxes_out', '?')} boxes out) | "
         f"{o['fp32_end_to_end']['input']} | {o['threads']} | {_f(o['fp32_end_to_end']['fps'], 1)} | "
         f"{_f(o['fp32_end_to_end']['ms_mean'], 1)} | |",
     ]

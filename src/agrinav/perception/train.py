@@ -472,27 +472,30 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     from agrinav.perception import data as dl
 
     train_sets, val_sets, skipped, reports = [], [], [], {}
+    split_off = not cfg.data.val and cfg.data.val_fraction > 0
     for k, spec in enumerate(cfg.data.train):
+        # images without a box are read too when validation is split off: validation keeps them (its
+        # detections there are false positives, as in agrinav eval); training drops them below
         ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train",
-                              class_map=cfg.data.class_map)
+                              class_map=cfg.data.class_map, keep_empty=split_off)
         skipped += sk
-        reports[f"data.train[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:
             ds = cache_images(ds, cfg.data.cache_max_side)
-        if not cfg.data.val and cfg.data.val_fraction > 0 and len(ds) >= 2:
+        tr, va = ds, None
+        if split_off and len(ds) >= 2:
             vf = cfg.data.val_fraction
             parts = dl.split_dataset(ds, fractions=(1.0 - vf, vf, 0.0), seed=cfg.seed)
-            tr, va = parts[0], parts[1]
-            if len(va) == 0 or len(tr) == 0:
-                tr, va = ds, None
-            train_sets.append(tr)
-            if va is not None:
-                val_sets.append(va)
-        else:
-            train_sets.append(ds)
+            if len(parts[0]) and len(parts[1]):
+                tr, va = parts[0], parts[1]
+        if split_off:
+            tr = _without_empty_images(tr, spec, "train")
+        train_sets.append(tr)
+        if va is not None:
+            val_sets.append(va)
+        reports[f"data.train[{k}]"] = {"spec": spec, **ds.report.to_dict()}
     for k, spec in enumerate(cfg.data.val):
         ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val",
-                              class_map=cfg.data.class_map)
+                              class_map=cfg.data.class_map, keep_empty=True)
         skipped += sk
         reports[f"data.val[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:
@@ -503,6 +506,20 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
             for s in ds.samples:
                 s.difficult = np.zeros(len(s.labels), bool)
     return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights), reports)
+
+
+def _without_empty_images(ds, spec: str, role: str):
+    """``ds`` less its images without a box (the spec excludes them from training), each one reported as
+    ``no_valid_box`` in ``ds.report``; an error naming ``spec`` when none is left."""
+    keep = [i for i, s in enumerate(ds.samples) if len(s.labels)]
+    if len(keep) == len(ds):
+        return ds
+    for s in ds.samples:
+        if not len(s.labels):
+            ds.report.add(str(s.path or s.image_id), "no_valid_box", "image excluded from training")
+    if not keep:
+        raise TrainInputError(f"{role} dataset {spec!r}: no image with a valid box to train on")
+    return ds.subset(keep, name=ds.name)
 
 
 def sampling_weights(datasets: Sequence, weed_factor: float, seed: int,
@@ -984,7 +1001,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         for k, v in sums.items():
             if k != "loss":
                 row[f"train_{k}"] = v / max(1, seen)
-        last = epoch + 1 == cfg.epochs or (stop_after_epoch is not None and epoch + 1 >= stop_after_epoch)
+        last = epoch + 1 == cfg.epochs  # not at stop_after_epoch: an interrupted run validates and selects as
+        # an uninterrupted one does, so that resuming it gives the same best.pt / model.pt
         row["val_loss"] = row["val_ap50"] = row["val_ap"] = None
         if val_view is not None and ((epoch + 1) % cfg.eval.every == 0 or last):
             vl = _epoch_loss(evaluated, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers,
