@@ -160,3 +160,21 @@ def test_localization_node_publishes_pose_and_status():
         rec.t = t
         rec.feed(topics.IMU, _imu(t))
     assert rec.last(topics.GNSS_STATUS).status == 2
+
+
+def test_a_rotated_box_from_another_publisher_is_read_as_the_box_around_it():
+    """vision_msgs boxes carry a rotation; ours is always 0. The spray node reads any box through
+    ``xyxy``: a rotated rice box must veto all the ground it covers, and a broken rotation makes the
+    box non-finite (the frame is then malformed: no spray from it)."""
+    from agrinav.msgs import BoundingBox2D, Detection2D, Detection2DArray, ObjectHypothesisWithPose
+    from agrinav.nodes.spray import detection_hypotheses
+
+    assert BoundingBox2D(100, 50, 0.0, 40, 4).xyxy() == (80, 48, 120, 52)
+    assert np.allclose(BoundingBox2D(100, 50, math.pi / 2, 40, 4).xyxy(), (98, 30, 102, 70))
+    d = (20 + 2) * math.sqrt(2) / 2  # half-extent of a 40 x 4 box turned 45 degrees
+    assert np.allclose(BoundingBox2D(100, 50, math.pi / 4, 40, 4).xyxy(), (100 - d, 50 - d, 100 + d, 50 + d))
+    assert not np.isfinite(BoundingBox2D(100, 50, math.nan, 40, 4).xyxy()).all()
+    msg = Detection2DArray(detections=[Detection2D(results=[ObjectHypothesisWithPose("1", 0.9)],
+                                                   bbox=BoundingBox2D(100, 50, math.pi / 2, 40, 4))])
+    boxes, hyps = detection_hypotheses(msg)
+    assert np.allclose(boxes, [[98, 30, 102, 70]]) and hyps == [[("1", 0.9)]]

@@ -198,7 +198,12 @@ class BoundingBox2D:
     size_y: float = 0.0
 
     def xyxy(self) -> tuple[float, float, float, float]:
+        """(x1, y1, x2, y2): the box, or for a rotated one (``theta`` rad, another publisher's) the axis-aligned
+        box around it, so that nothing it covers is left out; a non-finite theta gives a non-finite box."""
         hx, hy = self.size_x / 2.0, self.size_y / 2.0
+        if self.theta != 0.0:
+            c, s = abs(math.cos(self.theta)), abs(math.sin(self.theta))
+            hx, hy = hx * c + hy * s, hx * s + hy * c
         return (self.center_x - hx, self.center_y - hy, self.center_x + hx, self.center_y + hy)
 
     @classmethod
