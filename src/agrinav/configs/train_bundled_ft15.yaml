@@ -1,8 +1,8 @@
 # Fifteenth stage of the bundled detector (docs/MODEL_CARD.md, "Stage 15"): stage 14 (the shipped
-# `bundled` of the fourteenth session, run path runs/bundled_ft14/model.pt; in git:
+# `bundled` of the thirteenth session, run path runs/bundled_ft14/model.pt; in git:
 # `git show 0e2b23c:src/agrinav/weights/bundled.pt`) trained 2 more epochs on 8,000 images no stage saw
 # (seeds 19-22) with stage 14's recipe plus an exponential moving average of the weights (ema.decay
-# 0.998, a horizon of about 500 of the run's 2,000 steps). model.pt is the average, model_trained.pt
+# 0.998: it averages over about 500 of the run's 1,810 steps). model.pt is the average, model_trained.pt
 # the same run without it. Run as
 #   agrinav train --config src/agrinav/configs/train_bundled_ft15.yaml --out runs/bundled_ft15
 recipe: bundled
