@@ -508,9 +508,10 @@ def test_coco_iscrowd_must_be_0_or_1_and_category_ids_integers(tmp_path):
     with pytest.raises(DatasetError, match="iscrowd must be 0 or 1, got '0'") as e:
         read_coco(path)
     assert e.value.file == str(path)
-    path, _ = _coco_file(tmp_path, categories=[{"id": "rice", "name": "rice"}])
-    with pytest.raises(DatasetError, match="category 'rice' has a non-integer id 'rice'"):
-        read_coco(path)
+    for bad in ("rice", 0.5, True):
+        path, _ = _coco_file(tmp_path, categories=[{"id": bad, "name": "rice"}])
+        with pytest.raises(DatasetError, match=f"category 'rice' has a non-integer id {bad!r}"):
+            read_coco(path)
 
 
 def test_cwfid_ignores_stray_files_beside_its_annotations(tmp_path):

@@ -173,7 +173,8 @@ def test_a_rotated_box_from_another_publisher_is_read_as_the_box_around_it():
     assert np.allclose(BoundingBox2D(100, 50, math.pi / 2, 40, 4).xyxy(), (98, 30, 102, 70))
     d = (20 + 2) * math.sqrt(2) / 2  # half-extent of a 40 x 4 box turned 45 degrees
     assert np.allclose(BoundingBox2D(100, 50, math.pi / 4, 40, 4).xyxy(), (100 - d, 50 - d, 100 + d, 50 + d))
-    assert not np.isfinite(BoundingBox2D(100, 50, math.nan, 40, 4).xyxy()).all()
+    for bad in (math.nan, math.inf, -math.inf):
+        assert not np.isfinite(BoundingBox2D(100, 50, bad, 40, 4).xyxy()).any()
     msg = Detection2DArray(detections=[Detection2D(results=[ObjectHypothesisWithPose("1", 0.9)],
                                                    bbox=BoundingBox2D(100, 50, math.pi / 2, 40, 4))])
     boxes, hyps = detection_hypotheses(msg)

@@ -876,3 +876,9 @@ def test_agrinav_bench_passes_its_model_to_the_detection_and_spray_benchmarks(tm
     assert cli.main(["bench", "spray", "--out", str(tmp_path)]) == 0
     assert seen == [("detection", "bundled-accurate", tmp_path), ("spray", "my.onnx", "synthetic:999:20"),
                     ("spray", "bundled", "synthetic:999:200")]
+    # the detection benchmark exports the weights itself: an .onnx is refused before any benchmark runs
+    capsys.readouterr()
+    for what in ("detection", "all"):
+        assert cli.main(["bench", what, "--model", "my.onnx", "--out", str(tmp_path)]) == 2
+        assert "my.onnx is an ONNX file" in capsys.readouterr().err
+    assert len(seen) == 3

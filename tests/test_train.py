@@ -290,13 +290,15 @@ def test_skip_bad_counts_and_lists_the_skips(tmp_path, capsys, bad):
     assert "skipped 1 bad samples" in capsys.readouterr().out
 
 
-def test_training_writes_what_the_reader_dropped(tmp_path):
+@pytest.mark.parametrize("cache", [0, 768])
+def test_training_writes_what_the_reader_dropped(tmp_path, cache):
     root = voc_set(tmp_path / "voc", None)
     _png(root / "images" / "thin.png")
     _xml(root / "annotations" / "thin.xml", "thin.png", [("weed", (5, 5, 5.5, 30))])  # degenerate: image excluded
     out = tmp_path / "o"
     spec = f"voc:{root}"
-    summary = train(tiny_cfg(epochs=1, data={"train": [spec], "val_fraction": 0.0}), out)
+    # with cache_max_side the images are decoded into a new dataset, which must keep the reader's report
+    summary = train(tiny_cfg(epochs=1, data={"train": [spec], "val_fraction": 0.0, "cache_max_side": cache}), out)
     assert summary["train_images"] == 3
     assert summary["dropped"] == {"data.train[0]": {"degenerate_box": 1, "no_valid_box": 1}}
     rep = json.loads((out / "data_report.json").read_text())["data.train[0]"]
@@ -384,7 +386,16 @@ def test_ema_run_saves_the_average_and_resumes_exactly(tmp_path):
     floats = [k for k, v in avg.items() if v.is_floating_point()]
     assert any(not torch.equal(avg[k], ck["model"][k]) for k in floats)  # ... not the trained weights
     assert_same_weights(state(tmp_path / "ref" / "model_trained.pt"), ck["model"])  # which are kept beside it
-    assert ref["history"][-1]["val_loss"] is not None
+    # validation scored the average, not the trained weights
+    from agrinav.perception.detect import load_detector
+    from agrinav.perception.train import _epoch_loss, _torch_sets, _TorchView, prepare_data
+
+    val = prepare_data(cfg).val_sets
+    view = _TorchView(val, _torch_sets(val, 96, False, False))
+    loss = {k: _epoch_loss(load_detector(tmp_path / "ref" / k).model, view, range(len(view)), 4, torch.device("cpu"),
+                           0, True)["loss"] for k in ("model.pt", "model_trained.pt")}
+    assert ref["history"][-1]["val_loss"] == pytest.approx(loss["model.pt"], rel=1e-5)
+    assert loss["model_trained.pt"] != pytest.approx(loss["model.pt"], rel=1e-5)
 
     part = train(cfg, tmp_path / "part", stop_after_epoch=1)
     assert part["interrupted"]

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agrinav.config import ConfigError
 from agrinav.machine import machine_description
 from agrinav.simjob import _json_safe
 
@@ -239,7 +240,11 @@ def bench_lidar(out_dir: Path, quick: bool = False) -> dict:
 def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50, quick: bool = False,
         model: str = "bundled") -> int:
     """Run the benchmark ``what`` (or ``"all"``) and write its results into ``out_dir``; ``model`` is the
-    detector of the detection and spray benchmarks (a weights file, an .onnx, or a bundled model's name)."""
+    detector of the detection and spray benchmarks (a weights file or a bundled model's name; an .onnx
+    only for the spray benchmark: the detection benchmark exports the weights itself)."""
+    if what in ("detection", "all") and str(model).endswith(".onnx"):  # before hours of other benchmarks
+        raise ConfigError("--model", f"{model} is an ONNX file; the detection benchmark needs the PyTorch weights "
+                                     f"it was exported from (a .pt file or a bundled model's name)")
     out = Path(out_dir)
     if what in ("lidar", "all"):
         bench_lidar(out, quick)

@@ -201,6 +201,8 @@ class BoundingBox2D:
         """(x1, y1, x2, y2): the box, or for a rotated one (``theta`` rad, another publisher's) the axis-aligned
         box around it, so that nothing it covers is left out; a non-finite theta gives a non-finite box."""
         hx, hy = self.size_x / 2.0, self.size_y / 2.0
+        if not math.isfinite(self.theta):
+            return (math.nan,) * 4
         if self.theta != 0.0:
             c, s = abs(math.cos(self.theta)), abs(math.sin(self.theta))
             hx, hy = hx * c + hy * s, hx * s + hy * c

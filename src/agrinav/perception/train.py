@@ -454,7 +454,7 @@ def cache_images(ds, max_side: int):
                              boxes=boxes, labels=np.asarray(s.labels).copy(), difficult=s.difficult.copy(),
                              meta=_scaled_meta(s.meta, sx, sy)))
     return dl.DetectionDataset(out, name=ds.name, class_names=getattr(ds, "class_names", None),
-                               skipped=getattr(ds, "skipped", None))
+                               skipped=getattr(ds, "skipped", None), report=getattr(ds, "report", None))
 
 
 def expand_spec(spec: str, key: str = "data") -> str:

@@ -113,7 +113,9 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         known, lab = map_class(str(c["name"]), class_map)
         try:
             cid = int(c["id"])
-        except (TypeError, ValueError):
+            if isinstance(c["id"], bool) or float(c["id"]) != cid:  # 1.5 would otherwise read as category 1
+                raise ValueError
+        except (TypeError, ValueError, OverflowError):
             raise DatasetError(jpath, f"category {c['name']!r} has a non-integer id {c['id']!r}") from None
         cat_label[cid] = (known, lab, str(c["name"]))
     agcontexts = {a.get("id"): a for a in data.get("agcontexts", []) if isinstance(a, dict)}
