@@ -240,6 +240,11 @@ def test_postprocess_per_class_thresholds_and_nms():
     d = postprocess_detections(logits, torch.zeros(1, 6, 4), anchors, (64, 128), BoxCoder(),
                                score_thresholds=0.5, max_detections=2)[0]
     assert d["scores"].tolist() == pytest.approx([0.95, 0.9])
+    # a score exactly at its class threshold is kept ("at or above", as the spraying path's rice needs)
+    exact = float(torch.sigmoid(logits[0, 4, 0]))  # rice 0.7 in float32
+    d = postprocess_detections(logits, torch.zeros(1, 6, 4), anchors, (64, 128), BoxCoder(),
+                               score_thresholds={1: exact, 2: 0.99})[0]
+    assert d["labels"].tolist() == [1, 1] and float(d["scores"][1]) == exact
 
 
 def test_postprocess_keeps_the_low_score_tail_of_a_crowded_image():

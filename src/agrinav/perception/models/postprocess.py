@@ -62,14 +62,14 @@ def postprocess_detections(cls_logits: Tensor, bbox_regression: Tensor, anchors:
     """Detections per image from raw head outputs ``cls_logits`` [B, N, C], ``bbox_regression`` [B, N, 4].
 
     ``anchors`` [N, 4] in input pixels, ``image_size`` (H, W) of the network input; ``pre_nms_top_k``
-    None keeps every pair above its threshold (what the spraying path's rice veto needs).
+    None keeps every pair at or above its threshold (what the spraying path's rice veto needs).
     """
     B, N, C = cls_logits.shape
     taus = _thresholds(score_thresholds, C, cls_logits.device)
     results = []
     for b in range(B):
         scores = torch.sigmoid(cls_logits[b].detach())
-        keep = scores > taus[None, :]
+        keep = scores >= taus[None, :]  # at or above: a rice box exactly at its threshold still vetoes
         idx = torch.nonzero(keep, as_tuple=False)  # [M, 2] (anchor, column)
         s = scores[idx[:, 0], idx[:, 1]]
         num_candidates = int(s.numel())
