@@ -243,8 +243,9 @@ def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50,
     detector of the detection and spray benchmarks (a weights file or a bundled model's name; an .onnx
     only for the spray benchmark: the detection benchmark exports the weights itself)."""
     if what in ("detection", "all") and str(model).endswith(".onnx"):  # before hours of other benchmarks
-        raise ConfigError("--model", f"{model} is an ONNX file; the detection benchmark needs the PyTorch weights "
-                                     f"it was exported from (a .pt file or a bundled model's name)")
+        from agrinav.perception.detect import onnx_refused
+
+        raise ConfigError("--model", str(onnx_refused(model, "the detection benchmark")))
     out = Path(out_dir)
     if what in ("lidar", "all"):
         bench_lidar(out, quick)

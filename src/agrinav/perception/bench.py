@@ -115,20 +115,19 @@ def _load() -> float | None:
 def e2e_fps(det, size: int = 512, runs: int = 30, warmup: int = 3, image_hw=(512, 512), frame=None) -> dict:
     """Frames/s of the spraying path's detector call on one HxWx3 uint8 ``frame`` (resized to
     ``image_hw``; default random pixels): preprocess, inference, decoding and NMS at the detection node's
-    settings (rice >= SPRAY_RICE_THRESHOLD, weed >= tau_weed, up to SPRAY_MAX_CANDIDATES candidates and
+    settings (SPRAY_SCORE_THRESHOLDS: rice >= 0.05, weed >= tau_weed; up to SPRAY_MAX_CANDIDATES candidates and
     SPRAY_MAX_DETECTIONS boxes). A frame with plants in it is the honest one: NMS has work to do."""
     import cv2
     import torch
 
     from agrinav.labels import RICE, WEED
     from agrinav.perception.detect import preprocess
-    from agrinav.perception.thresholds import (SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
-                                               SPRAY_RICE_THRESHOLD)
+    from agrinav.perception.thresholds import SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS, SPRAY_SCORE_THRESHOLDS
 
     if frame is None:
         frame = np.random.default_rng(0).integers(0, 255, (*image_hw, 3), dtype=np.uint8)
     frame = cv2.resize(np.ascontiguousarray(frame), (image_hw[1], image_hw[0]), interpolation=cv2.INTER_LINEAR)
-    thr = {RICE: SPRAY_RICE_THRESHOLD, WEED: SCORE_THRESHOLDS[WEED]}
+    thr = dict(SPRAY_SCORE_THRESHOLDS)
     run = det.batch_predictor(thr, SPRAY_MAX_DETECTIONS, candidate_limit=SPRAY_MAX_CANDIDATES)
     for _ in range(warmup):
         out = run(torch.from_numpy(preprocess(frame, size))[None])
@@ -379,9 +378,8 @@ def markdown(res: dict) -> str:
         f"| fp32 raw outputs | {o['input'][2]}x{o['input'][3]} | 1 | {_f(o['fp32_1thread']['fps'], 1)} | "
         f"{_f(o['fp32_1thread']['ms_mean'], 1)} | {_f(o['fp32_1thread']['ms_p90'], 1)} |",
         f"| fp32 end to end, the spraying path's call (a synthetic frame at 512x512: resize + normalise + "
-        f"onnxruntime + decode + NMS at rice >= {o['fp32_end_to_end'].get('thresholds', {}).get('rice', '?')}, "
-        f"weed >= {o['fp32_end_to_end'].get('thresholds', {}).get('weed', '?')}; "
-        f"{o['fp32_end_to_end'].get('boxes_out', '?')} boxes out) | "
+        f"onnxruntime + decode + NMS at rice >= {o['fp32_end_to_end']['thresholds']['rice']}, "
+        f"weed >= {o['fp32_end_to_end']['thresholds']['weed']}; {o['fp32_end_to_end']['boxes_out']} boxes out) | "
         f"{o['fp32_end_to_end']['input']} | {o['threads']} | {_f(o['fp32_end_to_end']['fps'], 1)} | "
         f"{_f(o['fp32_end_to_end']['ms_mean'], 1)} | |",
     ]

@@ -89,8 +89,7 @@ class LoadedDetector:
         """The PyTorch model with its trained weights; for an ONNX file (whose twin only decodes, its weights
         untrained) a DetectError naming the file and ``purpose``."""
         if self.session is not None:
-            raise DetectError(f"{self.source}: an ONNX file; {purpose} needs the PyTorch weights it was exported "
-                              f"from (a .pt file or a bundled model's name)")
+            raise onnx_refused(self.source, purpose)
         return self.model
 
     def raw_outputs(self, images):
@@ -185,6 +184,13 @@ def _load_checkpoint(path: Path, device):
     model = build_from_config(cfg, ck["input_size"])
     model.load_state_dict(ck["model"])
     return model, weights_meta(cfg, ck["input_size"], {"epoch": ck.get("epoch")})
+
+
+def onnx_refused(spec: str | Path, purpose: str) -> DetectError:
+    """The error for an ONNX file given where ``purpose`` needs the PyTorch weights (export, the
+    detection benchmark): the file holds no weights to export from."""
+    return DetectError(f"{spec} is an ONNX file; {purpose} needs the PyTorch weights it was exported from "
+                       f"(a .pt file or a bundled model's name)")
 
 
 def load_detector(spec: str | Path, device=None) -> LoadedDetector:

@@ -18,5 +18,6 @@ NMS_IOU: float = 0.45  # IoU; class-wise NMS overlap above which the lower-scori
 # The spraying path (nodes.weed_detection): rice is published from a lower score than tau_rice, so that
 # the veto sees more rice than the spec would; and a frame is refused, not truncated, above these counts.
 SPRAY_RICE_THRESHOLD: float = 0.05  # rice boxes at or above this veto (<= tau_rice)
+SPRAY_SCORE_THRESHOLDS: dict[int, float] = {RICE: SPRAY_RICE_THRESHOLD, WEED: SCORE_THRESHOLDS[WEED]}  # label -> score
 SPRAY_MAX_DETECTIONS: int = 1000  # per image after NMS; an output that reaches it is refused (no spray)
 SPRAY_MAX_CANDIDATES: int = 20000  # (anchor, class) pairs above the thresholds before NMS; more: refused

@@ -488,7 +488,7 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
             if len(parts[0]) and len(parts[1]):
                 tr, va = parts[0], parts[1]
         if split_off:
-            tr = _without_empty_images(tr, spec, "train")
+            tr = _without_empty_images(tr, spec)
         train_sets.append(tr)
         if va is not None:
             val_sets.append(va)
@@ -508,7 +508,7 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
     return PreparedData(train_sets, val_sets, skipped, list(cfg.data.train_weights), reports)
 
 
-def _without_empty_images(ds, spec: str, role: str):
+def _without_empty_images(ds, spec: str):
     """``ds`` less its images without a box (the spec excludes them from training), each one reported as
     ``no_valid_box`` in ``ds.report``; an error naming ``spec`` when none is left."""
     keep = [i for i, s in enumerate(ds.samples) if len(s.labels)]
@@ -518,7 +518,7 @@ def _without_empty_images(ds, spec: str, role: str):
         if not len(s.labels):
             ds.report.add(str(s.path or s.image_id), "no_valid_box", "image excluded from training")
     if not keep:
-        raise TrainInputError(f"{role} dataset {spec!r}: no image with a valid box to train on")
+        raise TrainInputError(f"train dataset {spec!r}: no image with a valid box to train on")
     return ds.subset(keep, name=ds.name)
 
 

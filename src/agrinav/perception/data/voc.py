@@ -370,11 +370,12 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
         found = next((c for c in cands if c.is_file()), None)
         # two folders' XMLs of one basename, each naming its own image, are two samples: the second is
         # keyed by its image's basename instead of overwriting the first
-        key = next((k for k in (f.stem, found.stem) if k not in pairs), None) if found is not None else None
-        if found is not None and found not in {p[0] for p in pairs.values()} and key is not None:
+        paired = found is not None and found not in {p[0] for p in pairs.values()}
+        key = next((k for k in (f.stem, found.stem) if k not in pairs), None) if paired else None
+        if key is not None:
             pairs[key] = (found, f)
             claimed.add(found)
-        elif found is not None and key is None:
+        elif paired:
             report.add(f, "duplicate_basename", f"its image {found.name}'s basename is another sample's")
         else:
             report.add(f, "unmatched_annotation", "no image with the same basename")
