@@ -461,3 +461,23 @@ def test_an_interrupted_run_validates_and_selects_as_an_uninterrupted_one(tmp_pa
     assert [h["val_loss"] is None for h in done["history"]] == [True, False, False]
     assert done["best"] == ref["best"]
     assert_same_weights(state(tmp_path / "part" / "model.pt"), state(tmp_path / "ref" / "model.pt"))
+
+
+def test_data_preparation_shows_progress_unless_off(capfd, tmp_path):
+    """Rendering a synthetic training set takes minutes silently at the start of a run: with progress on
+    (the default) it shows a bar naming the set, and the preflight, caching and validation do too; with
+    ``progress: false`` nothing is written to stderr."""
+    from agrinav.perception.train import prepare_data
+
+    data = {"train": ["synthetic:0:6:96"], "val": ["synthetic:1:2:96"], "cache_max_side": 64,
+            "augment_params": {"hue": 0.0}}
+    prepare_data(tiny_cfg(data=data, progress=True))
+    err = capfd.readouterr().err
+    assert "rendering synthetic:0:6" in err and "rendering synthetic:1:2" in err
+    assert "checking synthetic:0:6:96" in err and "caching data.train[0]" in err and "caching data.val[0]" in err
+    prepare_data(tiny_cfg(data=data, progress=False))
+    assert capfd.readouterr().err == ""
+    train(tiny_cfg(data=data, progress=True, epochs=1, max_iters_per_epoch=1, eval={"map": True}),
+          tmp_path / "run")
+    err = capfd.readouterr().err
+    assert "val loss" in err and "eval synthetic:1:2:96" in err

@@ -502,7 +502,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.data import parse_class_map
 
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
-                               class_map=parse_class_map(class_map, "--class-map"))
+                               class_map=parse_class_map(class_map, "--class-map"), progress=progress)
     if every_box:
         for s in ds.samples:
             s.difficult = np.zeros(len(s.labels), bool)

@@ -380,20 +380,24 @@ def _skip_entry(x) -> dict:
 
 
 def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = "train",
-                 keep_empty: bool = False, class_map: dict | None = None) -> tuple[Any, list[dict]]:
+                 keep_empty: bool = False, class_map: dict | None = None,
+                 progress: bool = False) -> tuple[Any, list[dict]]:
     """``open_dataset(spec)`` plus a preflight check of every sample.
 
     Without ``skip_bad`` the first problem raises :class:`TrainInputError` naming the file; with it bad
     samples are dropped and returned as ``[{"file", "reason"}]``. An empty result is always an error.
     ``keep_empty`` keeps images without a valid box (evaluation: their detections are false positives);
     training excludes them, as the spec does. What the reader dropped and why is ``ds.report``.
-    ``class_map``: ``{name: rice|weed|ignore}`` for class names the defaults do not know.
+    ``class_map``: ``{name: rice|weed|ignore}`` for class names the defaults do not know. ``progress``:
+    bars on stderr while a synthetic set renders and while the preflight decodes every image.
     """
+    from tqdm import tqdm
+
     from agrinav.perception import data as dl
 
     try:
         ds = dl.open_dataset(spec, skip_bad=skip_bad, class_map=dl.parse_class_map(class_map) or None,
-                             params=dl.ReadParams(keep_empty=True) if keep_empty else None)
+                             params=dl.ReadParams(keep_empty=True) if keep_empty else None, progress=progress)
     except _dataset_error_types() as e:
         raise TrainInputError(f"{role} dataset {spec!r}: {e}") from None
     skipped = [_skip_entry(x) for x in (getattr(ds, "skipped", None) or [])]
@@ -402,7 +406,7 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
             f" ({len(skipped)} skipped as bad)" if skipped else ""))
     if preflight:
         keep = []
-        for i in range(len(ds)):
+        for i in tqdm(range(len(ds)), desc=f"checking {spec}", disable=not progress, leave=False, mininterval=5.0):
             problem = check_sample(ds, i, decode=True)
             if problem is None:
                 keep.append(i)
@@ -427,19 +431,22 @@ def _scaled_meta(meta: dict | None, sx: float, sy: float) -> dict:
     return out
 
 
-def cache_images(ds, max_side: int):
+def cache_images(ds, max_side: int, progress: bool = False, desc: str | None = None):
     """In-memory copy of ``ds`` with file images decoded once and downscaled (INTER_AREA) to at most
     ``max_side`` px on the longer side; boxes scale with them (x' = x * w'/w, y' = y * h'/h).
 
     Decoding a 1296 x 966 PNG on every draw costs more than a training step of a small model on this
-    CPU; the augmentation / resize of the data layer then runs on the cached copy.
+    CPU; the augmentation / resize of the data layer then runs on the cached copy. Synthetic sets are
+    rendered here (minutes for thousands of images): ``progress`` shows a bar named ``desc`` on stderr.
     """
     import cv2
+    from tqdm import tqdm
 
     from agrinav.perception import data as dl
 
     out = []
-    for i, s in enumerate(ds.samples):
+    for i, s in enumerate(tqdm(ds.samples, desc=desc or f"caching {getattr(ds, 'name', 'images')}",
+                               disable=not progress, leave=False, mininterval=5.0)):
         img = ds.load_image(i)
         h, w = img.shape[:2]
         f = min(1.0, float(max_side) / max(h, w))
@@ -477,10 +484,10 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
         # images without a box are read too when validation is split off: validation keeps them (its
         # detections there are false positives, as in agrinav eval); training drops them below
         ds, sk = open_checked(expand_spec(spec, f"data.train[{k}]"), skip_bad, cfg.data.preflight, "train",
-                              class_map=cfg.data.class_map, keep_empty=split_off)
+                              class_map=cfg.data.class_map, keep_empty=split_off, progress=cfg.progress)
         skipped += sk
         if cfg.data.cache_max_side:
-            ds = cache_images(ds, cfg.data.cache_max_side)
+            ds = cache_images(ds, cfg.data.cache_max_side, cfg.progress, f"caching data.train[{k}]")
         tr, va = ds, None
         if split_off and len(ds) >= 2:
             vf = cfg.data.val_fraction
@@ -495,11 +502,11 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
         reports[f"data.train[{k}]"] = {"spec": spec, **ds.report.to_dict()}
     for k, spec in enumerate(cfg.data.val):
         ds, sk = open_checked(expand_spec(spec, f"data.val[{k}]"), skip_bad, cfg.data.preflight, "val",
-                              class_map=cfg.data.class_map, keep_empty=True)
+                              class_map=cfg.data.class_map, keep_empty=True, progress=cfg.progress)
         skipped += sk
         reports[f"data.val[{k}]"] = {"spec": spec, **ds.report.to_dict()}
         if cfg.data.cache_max_side:
-            ds = cache_images(ds, cfg.data.cache_max_side)
+            ds = cache_images(ds, cfg.data.cache_max_side, cfg.progress, f"caching data.val[{k}]")
         val_sets.append(ds)
     if not cfg.data.ignore_difficult:  # train difficult boxes as ordinary ones (train and val share no sample)
         for ds in train_sets:
@@ -775,15 +782,18 @@ def _to_device(images, device, channels_last: bool):
     return images.to(device, memory_format=torch.channels_last if channels_last else torch.contiguous_format)
 
 
-def _epoch_loss(model, view, indices, batch_size, device, num_workers, channels_last: bool = False) -> dict[str, float]:
+def _epoch_loss(model, view, indices, batch_size, device, num_workers, channels_last: bool = False,
+                progress: bool = False) -> dict[str, float]:
     """Mean loss components over ``indices`` with the model in eval mode (no gradient)."""
     import torch
+    from tqdm import tqdm
 
     model.eval()
     sums: dict[str, float] = {}
     n = 0
+    batches = _loader(view, indices, batch_size, num_workers)
     with torch.no_grad():
-        for images, targets in _loader(view, indices, batch_size, num_workers):
+        for images, targets in tqdm(batches, desc="val loss", disable=not progress, leave=False, mininterval=5.0):
             out = model(_to_device(images, device, channels_last))
             losses = model.loss(out, _targets_to(targets, device))
             b = images.shape[0]
@@ -1006,12 +1016,12 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         row["val_loss"] = row["val_ap50"] = row["val_ap"] = None
         if val_view is not None and ((epoch + 1) % cfg.eval.every == 0 or last):
             vl = _epoch_loss(evaluated, val_view, range(len(val_view)), batch, dev, cfg.data.num_workers,
-                             cfg.channels_last)
+                             cfg.channels_last, cfg.progress)
             row["val_loss"] = vl.get("loss")
             if cfg.eval.map:
                 m, _ = evaluate_model(evaluated, prepared.val_sets, size=tsize, device=dev, batch_size=batch,
                                       score_threshold=cfg.eval.score_threshold,
-                                      max_detections=cfg.eval.max_detections, progress=False)
+                                      max_detections=cfg.eval.max_detections, progress=cfg.progress)
                 row["val_ap50"] = m["AP50"]
                 row["val_ap"] = m["AP"]
                 row["val_weed_ap50"] = m["per_class"]["weed"]["AP50"]

@@ -38,8 +38,9 @@ __all__ = [
 
 
 def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = None,
-                 params: ReadParams | None = None) -> DetectionDataset:
-    """Open a dataset from a spec string (see the module docstring). Errors are DatasetError."""
+                 params: ReadParams | None = None, progress: bool = False) -> DetectionDataset:
+    """Open a dataset from a spec string (see the module docstring). Errors are DatasetError.
+    ``progress``: a bar on stderr while a synthetic set renders."""
     if not isinstance(spec, str) or ":" not in spec:
         raise DatasetError(None, f"dataset spec {spec!r} must look like voc:PATH, coco:PATH, "
                                  f"cwfid:PATH[:train|test] or synthetic:SEED:COUNT[:SIZE]")
@@ -83,7 +84,7 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
             raise DatasetError(None, f"{spec}: SEED must be a non-negative integer")
         if count < 1 or size < 32:
             raise DatasetError(None, f"{spec}: empty dataset (COUNT must be >= 1 and SIZE >= 32)")
-        ds = generate(seed, count, size=size, view=view)
+        ds = generate(seed, count, size=size, view=view, progress=progress)
         ds.name = spec
         return ds
     raise DatasetError(None, f"unknown dataset kind {kind!r} in {spec!r} (voc, coco, cwfid, synthetic)")

@@ -887,24 +887,30 @@ def _render_one(args) -> Sample:
 
 
 def generate(seed: int, count: int, size: int = 256, view: str = "mixed",
-             params: SyntheticPaddyParams | None = None, start: int = 0, workers: int = 1) -> DetectionDataset:
+             params: SyntheticPaddyParams | None = None, start: int = 0, workers: int = 1,
+             progress: bool = False) -> DetectionDataset:
     """``count`` synthetic paddy images (indices start .. start+count-1) as an in-memory dataset.
 
     ``workers`` > 1 draws in that many processes (same images: each depends only on (seed, index)).
-    Memory: size * size * 3 bytes per image (1000 images at 256 px: ~197 MB).
+    Memory: size * size * 3 bytes per image (1000 images at 256 px: ~197 MB). ``progress``: a bar on
+    stderr (a training set of thousands of images takes minutes to render).
     """
+    from tqdm import tqdm
+
     p = params or SyntheticPaddyParams()
     p.validate()
     if count < 0 or size < 32:
         raise ValueError("count must be >= 0 and size >= 32")
     idx = list(range(start, start + count))
+    bar = dict(total=count, desc=f"rendering synthetic:{seed}:{count}", disable=not progress, leave=False,
+               mininterval=5.0)
     if workers and workers > 1 and count >= 2 * workers:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=workers) as ex:
-            samples = list(ex.map(_render_one, [(seed, i, size, view, p) for i in idx], chunksize=16))
+            samples = list(tqdm(ex.map(_render_one, [(seed, i, size, view, p) for i in idx], chunksize=16), **bar))
     else:
-        samples = [render_image(seed, i, size, view, p) for i in idx]
+        samples = [render_image(seed, i, size, view, p) for i in tqdm(idx, **bar)]
     return DetectionDataset(samples, name=f"synthetic:{seed}:{count}:{size}" + ("" if view == "mixed" else f":{view}"),
                             class_names=CLASS_NAMES)
 
