@@ -71,6 +71,15 @@ _positive_int = int_at_least(1)
 _input_size = int_at_least(MIN_INPUT_SIZE, unit="px")
 
 
+def _tolerance(v: str) -> float:
+    import math
+
+    x = float(v)
+    if not (math.isfinite(x) and x >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {v}")
+    return x
+
+
 def _unit_float(v: str) -> float:
     x = float(v)
     if not 0.0 <= x <= 1.0:
@@ -308,16 +317,18 @@ def register(subparsers) -> None:
     p.add_argument("--size", type=_input_size, default=None,
                    help=f"input size, px, >= {MIN_INPUT_SIZE} (default: the model's)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
-    p.add_argument("--tolerance", type=float, default=1e-3, help="max |onnxruntime - torch| allowed (default 1e-3)")
+    p.add_argument("--tolerance", type=_tolerance, default=1e-3,
+                   help="max |onnxruntime - torch| allowed, finite and >= 0 (default 1e-3)")
     p.add_argument("--int8", action="store_true", help="also write <out>_int8.onnx (onnxruntime quantisation)")
     p.add_argument("--int8-mode", choices=["static", "dynamic"], default="static",
                    help="static QDQ with calibration (default) or dynamic")
-    p.add_argument("--calib", default="synthetic:777:32",
-                   help="dataset spec whose images calibrate static INT8 (default: 32 synthetic images; give "
-                        "images of your own field, e.g. voc:/data/rice_split/train)")
-    p.add_argument("--eval-set", default="synthetic:4242:40",
-                   help="dataset spec of the fp32-vs-int8 AP50 check (default: 40 synthetic images; '' = skip; "
-                        "give your own, e.g. voc:/data/rice_split/val)")
+    p.add_argument("--calib", default=None,
+                   help="static --int8 only: dataset spec whose images calibrate it (default synthetic:777:32, 32 "
+                        "synthetic images; give images of your own field, e.g. voc:/data/rice_split/train: any "
+                        "spec the readers take, so a VOC folder needs its XML too, though the boxes go unused)")
+    p.add_argument("--eval-set", default=None,
+                   help="--int8 only: dataset spec of the fp32-vs-int8 AP50 check (default synthetic:4242:40, 40 "
+                        "synthetic images; '' = skip; give your own, e.g. voc:/data/rice_split/val)")
     p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[], help=CLASS_MAP_HELP)
     p.add_argument("--threads", type=_positive_int, default=2, help="onnxruntime threads for the speed measurement")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")

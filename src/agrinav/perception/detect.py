@@ -63,13 +63,16 @@ def read_image(path: str | Path) -> np.ndarray:
     from agrinav.perception.data.sample import pil_to_rgb8
 
     p = Path(path)
+    if p.is_dir():
+        raise DetectError(f"{p}: is a directory, not an image file")
     if not p.is_file():
         raise DetectError(f"{p}: no such image file")
     try:
         with Image.open(p) as im:
             im.load()
             return pil_to_rgb8(im)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError, SyntaxError) as e:
+        # DecompressionBombError: over PIL's pixel limit (about 179 MP), e.g. a forged header
         raise DetectError(f"{p}: cannot decode image ({e})") from None
 
 
@@ -100,7 +103,11 @@ class LoadedDetector:
             self.model.eval()
             with torch.no_grad():
                 return self.model(images.to(self.device or "cpu", memory_format=torch.channels_last))
-        res = self.session.run(None, {self.session.get_inputs()[0].name: images.cpu().numpy().astype(np.float32)})
+        try:
+            res = self.session.run(None, {self.session.get_inputs()[0].name: images.cpu().numpy().astype(np.float32)})
+        except Exception as e:  # e.g. a graph whose input size is not the one its metadata names
+            raise DetectError(f"{self.source}: onnxruntime failed on a {list(images.shape)} input "
+                              f"({type(e).__name__}: {e})") from None
         return {k: torch.from_numpy(np.asarray(v)) for k, v in zip(self.output_names, res)}
 
     def batch_predictor(self, score_threshold: float | dict | None = None, max_detections: int = 100,
@@ -172,13 +179,11 @@ def _size(v):
 
 
 def _load_checkpoint(path: Path, device):
-    """A training checkpoint (last.pt) -> (model, meta)."""
-    import torch
-
-    from agrinav.perception.train import TrainConfig, build_from_config, weights_meta
+    """A training checkpoint (last.pt) -> (model, meta); read without running any code in the file."""
+    from agrinav.perception.train import TrainConfig, build_from_config, load_checkpoint, weights_meta
     from agrinav import config as cfglib
 
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = load_checkpoint(path, map_location="cpu")
     cfg = cfglib.from_dict(TrainConfig, ck["config"])
     cfg.model.init = None
     model = build_from_config(cfg, ck["input_size"])
@@ -201,11 +206,13 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
 
     dev = torch.device(device) if device is not None else torch.device("cpu")
     spec_s = str(spec)
-    if spec_s.endswith(".onnx"):
+    if spec_s.lower().endswith(".onnx"):
         return load_onnx_detector(spec_s)
     bundled = spec_s in models.BUNDLED_MODELS
+    if not bundled and Path(spec_s).is_dir():
+        raise DetectError(f"{spec_s}: is a directory, not a model file")
     if not bundled and not Path(spec_s).is_file():
-        raise DetectError(f"{spec_s}: no such model file (give a .pt / .onnx path or a bundled model: "
+        raise DetectError(f"{spec_s}: no such model file (give a weights path or a bundled model: "
                           f"{', '.join(models.BUNDLED_MODELS)})")
     try:
         model, meta = models.load_model(spec_s)
@@ -232,8 +239,12 @@ def load_onnx_detector(path: str | Path, threads: int = 0) -> LoadedDetector:
     from agrinav.perception import models
 
     p = Path(path)
+    if p.is_dir():
+        raise DetectError(f"{p}: is a directory, not an ONNX file")
     if not p.is_file():
         raise DetectError(f"{p}: no such ONNX file")
+    if p.stat().st_size == 0:
+        raise DetectError(f"{p}: empty file, not an ONNX model")
     try:
         proto = onnx.load(str(p), load_external_data=False)
     except Exception as e:
@@ -241,13 +252,21 @@ def load_onnx_detector(path: str | Path, threads: int = 0) -> LoadedDetector:
     props = {x.key: x.value for x in proto.metadata_props}
     if "agrinav" not in props:
         raise DetectError(f"{p}: ONNX file has no agrinav metadata (export it with `agrinav export`)")
-    meta = json.loads(props["agrinav"])
-    twin = models.build_model(meta["model_name"], **meta["model_config"]).eval()
+    try:
+        meta = json.loads(props["agrinav"])
+        twin = models.build_model(meta["model_name"], **meta["model_config"]).eval()
+        size = _size(meta["input_size"])
+    except Exception as e:
+        raise DetectError(f"{p}: bad agrinav metadata ({type(e).__name__}: {e}); export the model again with "
+                          f"`agrinav export`") from None
     so = ort.SessionOptions()
     if threads:
         so.intra_op_num_threads = threads
-    sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
-    return LoadedDetector(model=twin, meta=meta, input_size=_size(meta["input_size"]), source=str(p), session=sess,
+    try:
+        sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
+    except Exception as e:
+        raise DetectError(f"{p}: onnxruntime cannot load it ({type(e).__name__}: {e})") from None
+    return LoadedDetector(model=twin, meta=meta, input_size=size, source=str(p), session=sess,
                           output_names=[o.name for o in sess.get_outputs()])
 
 
@@ -282,12 +301,18 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
-    name already used, ``detections`` included) so that none overwrites another.
+    name already used, ``detections`` and ``skipped`` included, and one whose output would overwrite an
+    input image) so that none overwrites another. An ``out_dir`` that cannot be a folder is refused
+    before the model loads.
     Uses the deployment thresholds unless ``score_threshold``. An unreadable image stops the command
     before anything is written, unless ``skip_bad``: then it is left out, logged, appended to
     ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left."""
     from PIL import Image
 
+    out = Path(out_dir)
+    blocker = next((a for a in (out, *out.parents) if a.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise DetectError(f"--out {out}: {blocker} exists and is not a directory")
     det = load_detector(model_spec, device=device)
     arrays, bad = [], []
     for p in images:  # read all first: fail before writing anything
@@ -302,28 +327,32 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         skipped.extend(bad)
     if bad and not arrays:
         raise DetectError(f"none of the {len(bad)} images could be read (first: {bad[0]['problem']})")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if bad:
-        (out / "skipped.json").write_text(json.dumps(bad, indent=2))
-    elif (out / "skipped.json").is_file():  # an earlier run's list would describe this one wrongly
-        (out / "skipped.json").unlink()
-    results = []
-    names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
-    taken: set[str] = {"detections"}  # the combined file's name: an image called detections.* becomes detections_2
-    for p, img in arrays:
-        d = det.predict(img, score_threshold=score_threshold)
-        doc = detections_json(str(p), d, names)
-        doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
-        stem = base = Path(p).stem
-        k = 1
-        while stem in taken:
-            k += 1
-            stem = f"{base}_{k}"
-        taken.add(stem)
-        doc["outputs"] = [f"{stem}.json", f"{stem}_det.png"]
-        (out / f"{stem}.json").write_text(json.dumps(doc, indent=2))
-        Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png")
-        results.append(doc)
-    (out / "detections.json").write_text(json.dumps(results, indent=2))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if bad:
+            (out / "skipped.json").write_text(json.dumps(bad, indent=2))
+        elif (out / "skipped.json").is_file():  # an earlier run's list would describe this one wrongly
+            (out / "skipped.json").unlink()
+        results = []
+        names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
+        # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
+        taken: set[str] = {"detections", "skipped"}
+        inputs = {Path(p).resolve() for p, _ in arrays}  # with --out the input folder, no input is overwritten
+        for p, img in arrays:
+            d = det.predict(img, score_threshold=score_threshold)
+            doc = detections_json(str(p), d, names)
+            doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
+            stem = base = Path(p).stem
+            k = 1
+            while stem in taken or {(out / f"{stem}.json").resolve(), (out / f"{stem}_det.png").resolve()} & inputs:
+                k += 1
+                stem = f"{base}_{k}"
+            taken.add(stem)
+            doc["outputs"] = [f"{stem}.json", f"{stem}_det.png"]
+            (out / f"{stem}.json").write_text(json.dumps(doc, indent=2))
+            Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png")
+            results.append(doc)
+        (out / "detections.json").write_text(json.dumps(results, indent=2))
+    except OSError as e:  # read-only folder, a directory where a file goes, a full disk
+        raise DetectError(f"--out {out}: cannot write ({e})") from None
     return results

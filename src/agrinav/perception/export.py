@@ -101,7 +101,10 @@ def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, op
     import torch
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ExportError(f"{path}: cannot create its folder ({e})") from None
     model = model.cpu().eval()
     keys = tensor_output_keys(model, size)
     x = torch.zeros(1, 3, *_hw(size))
@@ -175,6 +178,10 @@ def check_onnx(model, path: str | Path, size: int, tolerance: float = 1e-3, thre
             r = ref[k].detach().cpu().numpy()
             if r.shape != np.asarray(g).shape:
                 raise ExportError(f"{path}: output {k} has shape {np.asarray(g).shape}, PyTorch gives {r.shape}")
+            for who, v in (("PyTorch", r), ("onnxruntime", g)):
+                if not np.isfinite(v).all():  # max() would skip a NaN difference and pass a broken model
+                    raise ExportError(f"{path}: output {k} of {who} holds NaN or Inf values: the weights or the "
+                                      f"graph are broken")
             diffs[k] = max(diffs[k], float(np.max(np.abs(r - g))) if r.size else 0.0)
             scale[k] = max(scale[k], float(np.max(np.abs(r))) if r.size else 0.0)
     worst = max(diffs.values()) if diffs else 0.0
@@ -201,17 +208,27 @@ class _CalibReader:
         self.i = 0
 
 
-def calibration_arrays(spec: str, size: int, class_map: dict | None = None) -> list[np.ndarray]:
+def _dataset(spec_or_ds, class_map: dict | None = None):
+    """A dataset spec opened, or an already opened DetectionDataset as it is."""
     from agrinav.perception import data as dl
+
+    if isinstance(spec_or_ds, str):
+        return dl.open_dataset(spec_or_ds, class_map=class_map or None)
+    return spec_or_ds
+
+
+def calibration_arrays(spec, size: int, class_map: dict | None = None) -> list[np.ndarray]:
+    """Network inputs of every image of ``spec`` (a dataset spec or an opened dataset)."""
     from agrinav.perception.detect import preprocess
 
-    ds = dl.open_dataset(spec, class_map=class_map or None)
+    ds = _dataset(spec, class_map)
     return [preprocess(ds.load_image(i), size)[None].astype(np.float32) for i in range(len(ds))]
 
 
 def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "static",
-                  calib: str = "synthetic:777:32", class_map: dict | None = None) -> dict:
-    """INT8 copy of an exported model (``static`` QDQ with calibration on ``calib``, or ``dynamic``)."""
+                  calib="synthetic:777:32", class_map: dict | None = None) -> dict:
+    """INT8 copy of an exported model (``static`` QDQ with calibration on ``calib``, a dataset spec or an
+    opened dataset, or ``dynamic``)."""
     import onnx
     from onnxruntime import quantization as q
 
@@ -245,7 +262,8 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
         e = proto.metadata_props.add()
         e.key, e.value = k, v
     onnx.save(proto, str(dst))
-    return {"mode": mode, "calibration": calib if mode == "static" else None, "file": str(dst),
+    return {"mode": mode, "calibration": (calib if isinstance(calib, str) else getattr(calib, "name", None))
+            if mode == "static" else None, "file": str(dst),
             "size_bytes": dst.stat().st_size}
 
 
@@ -273,26 +291,66 @@ def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50
             "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, *_hw(size)]}
 
 
-def ap50_of(model_spec: str, dataset_spec: str, size: int | None = None, class_map: dict | None = None) -> dict:
-    """COCO AP / AP50 of a model spec (.pt, bundled or .onnx) on a dataset spec (score threshold 0.01)."""
-    from agrinav.perception import data as dl
+def ap50_of(model_spec: str, dataset_spec, size: int | None = None, class_map: dict | None = None) -> dict:
+    """COCO AP / AP50 of a model spec (.pt, bundled or .onnx) on a dataset spec or an opened dataset (score
+    threshold 0.01)."""
     from agrinav.perception.detect import load_detector
     from agrinav.perception.evaluate import evaluate_model
 
     det = load_detector(model_spec)
-    ds = dl.open_dataset(dataset_spec, class_map=class_map or None)
+    ds = _dataset(dataset_spec, class_map)
     m, _ = evaluate_model(det.model, [ds], size=size or det.input_size, predictor=det.batch_predictor(0.01, 100))
     return {"AP": m["AP"], "AP50": m["AP50"], "rice_AP50": m["per_class"]["rice"]["AP50"],
             "weed_AP50": m["per_class"]["weed"]["AP50"]}
 
 
+DEFAULT_CALIB = "synthetic:777:32"  # static INT8 calibration images
+DEFAULT_EVAL_SET = "synthetic:4242:40"  # the fp32-vs-int8 AP50 check
+
+
+def _checked_out(out: Path) -> Path:
+    """``--out`` refused up front unless it can be written as an .onnx file."""
+    from agrinav.config import ConfigError
+
+    if out.suffix.lower() != ".onnx":
+        raise ConfigError("--out", f"{out}: must end in .onnx (the INT8 copy, the anchors and the report are "
+                                   f"named after it)")
+    if out.is_dir():
+        raise ConfigError("--out", f"{out}: is a directory; give the .onnx file's path")
+    blocker = next((a for a in out.parents if a.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise ConfigError("--out", f"{out}: {blocker} exists and is not a directory")
+    return out
+
+
+def _open_option(option: str, spec: str, class_map: dict | None):
+    """The dataset of a ``--calib`` / ``--eval-set`` value, opened before anything is exported; an error
+    naming the option."""
+    from agrinav.config import ConfigError
+    from agrinav.perception.data import DatasetError
+
+    try:
+        ds = _dataset(spec, class_map)
+    except DatasetError as e:
+        raise ConfigError(option, str(e)) from None
+    if not len(ds):
+        raise ConfigError(option, f"{spec}: holds no images")
+    return ds
+
+
 def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx", int8: bool = False,
                int8_mode: str = "static", size: int | None = None, tolerance: float = 1e-3, opset: int = OPSET,
-               calib: str = "synthetic:777:32", eval_set: str = "synthetic:4242:40", fps_runs: int = 30,
+               calib: str | None = None, eval_set: str | None = None, fps_runs: int = 30,
                threads: int = 2, class_map=None) -> dict:
     """The ``export`` command: ONNX file + check (+ INT8 copy with its accuracy loss); report in ``<out>.json``.
 
-    ``class_map`` (``{name: value}`` or ``["NAME=rice|weed|ignore"]``) applies to ``calib`` and ``eval_set``."""
+    ``calib`` (static INT8 only; None: ``DEFAULT_CALIB``) and ``eval_set`` (INT8 only; None:
+    ``DEFAULT_EVAL_SET``, "" skips the check) are opened before the export, and refused where they would
+    have no effect. ``class_map`` (``{name: value}`` or ``["NAME=rice|weed|ignore"]``) applies to both.
+    A previous report beside ``out`` is removed first, so that a failed check leaves no passing report."""
+    import math
+
+    from agrinav.config import ConfigError
     from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import load_detector
     from agrinav.perception.models import BUNDLED_MODELS
@@ -301,27 +359,46 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
 
     if fmt != "onnx":
         raise ExportError(f"unknown export format {fmt!r} (only onnx)")
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise ConfigError("--tolerance", f"must be a finite number >= 0, got {tolerance}")
+    if calib is not None and not (int8 and int8_mode == "static"):
+        raise ConfigError("--calib", "applies only to --int8 with --int8-mode static")
+    if eval_set is not None and not int8:
+        raise ConfigError("--eval-set", "applies only to --int8")
+    calib_ds = _open_option("--calib", calib or DEFAULT_CALIB, class_map) if int8 and int8_mode == "static" else None
+    eval_set = DEFAULT_EVAL_SET if eval_set is None else eval_set
+    eval_ds = _open_option("--eval-set", eval_set, class_map) if int8 and eval_set else None
+    if out:
+        _checked_out(Path(out))
     det = load_detector(model_spec)
     model = det.torch_model("export")
     size = size or det.input_size
     out = Path(out) if out else Path("runs/export") / (
         (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size)))
+    report = Path(str(out) + ".json")
+    if report.is_file():
+        report.unlink()
     t = time.time()
     m = export_onnx(model, out, size, det.meta, opset)
     rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": _plain(size),
                            "export_s": round(time.time() - t, 2), "outputs": m["outputs"]}
-    rep["check"] = check_onnx(model, out, size, tolerance)
+    try:
+        rep["check"] = check_onnx(model, out, size, tolerance)
+    except ExportError as e:
+        raise ExportError(f"{e} (the file is kept for inspection, without a report)") from None
     rep["fps_fp32"] = onnx_fps(out, size, threads=threads, runs=fps_runs)
     log.info("exported %s -> %s (max |ort - torch| = %.2e, %.1f FPS)", model_spec, out,
              rep["check"]["max_abs_diff"], rep["fps_fp32"]["fps"])
     if int8:
         q_path = out.with_name(out.stem + "_int8.onnx")
-        rep["int8"] = quantize_int8(out, q_path, size, int8_mode, calib, class_map)
+        rep["int8"] = quantize_int8(out, q_path, size, int8_mode, calib_ds, class_map)
+        if calib_ds is not None:
+            rep["int8"]["calibration"] = calib or DEFAULT_CALIB
         rep["int8"]["fps"] = onnx_fps(q_path, size, threads=threads, runs=fps_runs)
-        if eval_set:
-            before = ap50_of(str(out), eval_set, size, class_map)
-            after = ap50_of(str(q_path), eval_set, size, class_map)
+        if eval_ds is not None:
+            before = ap50_of(str(out), eval_ds, size)
+            after = ap50_of(str(q_path), eval_ds, size)
             rep["int8"]["accuracy"] = {"eval_set": eval_set, "fp32": before, "int8": after,
                                        "AP50_loss": (before["AP50"] or 0.0) - (after["AP50"] or 0.0)}
-    Path(str(out) + ".json").write_text(json.dumps(rep, indent=2))
+    report.write_text(json.dumps(rep, indent=2))
     return rep

@@ -595,6 +595,18 @@ def rng_states() -> dict:
     return st
 
 
+def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    """A training checkpoint (``last.pt``) as :func:`train` writes it, read with ``weights_only=True``: no
+    code in the file can run. Beyond torch's own safe types, only the numpy array and dtype types of the
+    saved numpy RNG state are allowed."""
+    import torch
+
+    core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1
+    allowed = [core.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+    with torch.serialization.safe_globals(allowed):
+        return torch.load(path, map_location=map_location, weights_only=True)
+
+
 def set_rng_states(st: dict) -> None:
     import torch
 
@@ -933,7 +945,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     stop_reason = None
     cfg_dict = cfglib.to_dict(cfg)
     if resume:
-        ck = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        ck = load_checkpoint(ckpt_path, map_location=dev)
         if ck.get("config") != cfg_dict:
             diff = [k for k in set(ck.get("config", {})) | set(cfg_dict)
                     if ck.get("config", {}).get(k) != cfg_dict.get(k)]

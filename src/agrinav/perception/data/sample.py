@@ -283,7 +283,7 @@ def read_image_rgb(path: str | Path, expect_size: tuple[int, int] | None = None)
         raise
     except FileNotFoundError:
         raise DatasetError(p, "image file not found") from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError, ValueError) as e:
         raise DatasetError(p, f"corrupt or unreadable image ({type(e).__name__}: {e})") from None
     return arr
 
@@ -298,7 +298,7 @@ def image_size(path: str | Path) -> tuple[int, int]:
             return int(im.size[0]), int(im.size[1])
     except FileNotFoundError:
         raise DatasetError(p, "image file not found") from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError, ValueError) as e:
         raise DatasetError(p, f"corrupt or unreadable image ({type(e).__name__}: {e})") from None
 
 
