@@ -209,12 +209,30 @@ def test_export_refuses_bad_options_before_exporting(tiny_model, tmp_path, capsy
     assert not list(tmp_path.glob("**/*.onnx.json")) and not (tmp_path / "runs").exists()
 
 
-def test_export_check_fails_a_model_with_nan_outputs_and_leaves_no_passing_report(tiny_model, tmp_path, capsys):
+def test_weights_with_nan_are_refused_at_load_naming_the_tensor(tiny_model, tmp_path, capsys):
+    """NaN scores pass no threshold: a damaged model would report 'no rice, no weed' instead of failing."""
     from agrinav.perception.models import load_model, save_model
 
     model, meta = load_model(tiny_model)
+    name, param = list(model.named_parameters())[-1]
     with torch.no_grad():
-        list(model.parameters())[-1].fill_(float("nan"))
+        param.fill_(float("nan"))
+    bad = tmp_path / "nan.pt"
+    save_model(model, bad, meta)
+    img = _png(tmp_path / "a.png")
+    assert cli.main(["detect", str(img), "--model", str(bad), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert f"nan.pt: weights '{name}' hold NaN or Inf values" in err and "not a model file" not in err
+
+
+def test_export_check_fails_a_model_with_nan_outputs_and_leaves_no_passing_report(tiny_model, tmp_path, capsys):
+    """Finite weights can still give NaN outputs (here a negative BatchNorm variance): the check, whose
+    max() used to skip a NaN difference, fails them."""
+    from agrinav.perception.models import load_model, save_model
+
+    model, meta = load_model(tiny_model)
+    bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    bn.running_var.fill_(-1.0)
     bad = tmp_path / "nan.pt"
     save_model(model, bad, meta)
     out = tmp_path / "o.onnx"

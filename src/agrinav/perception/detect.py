@@ -183,7 +183,10 @@ def _load_checkpoint(path: Path, device):
     from agrinav.perception.train import TrainConfig, build_from_config, load_checkpoint, weights_meta
     from agrinav import config as cfglib
 
+    from agrinav.perception.models import check_finite
+
     ck = load_checkpoint(path, map_location="cpu")
+    check_finite(ck["model"], path)
     cfg = cfglib.from_dict(TrainConfig, ck["config"])
     cfg.model.init = None
     model = build_from_config(cfg, ck["input_size"])
@@ -216,11 +219,15 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
                           f"{', '.join(models.BUNDLED_MODELS)})")
     try:
         model, meta = models.load_model(spec_s)
+    except models.BrokenWeightsError as e:  # a weights file, damaged: no checkpoint to fall back to
+        raise DetectError(str(e)) from None
     except Exception as first:
         if bundled:
             raise DetectError(f"{spec_s} model: cannot load ({first})") from None
         try:
             model, meta = _load_checkpoint(Path(spec_s), dev)
+        except models.BrokenWeightsError as e:
+            raise DetectError(str(e)) from None
         except Exception:
             raise DetectError(f"{spec_s}: not a model file saved by agrinav ({type(first).__name__}: {first})") from None
     meta = dict(meta or {})

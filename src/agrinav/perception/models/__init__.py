@@ -53,6 +53,10 @@ class ModelError(RuntimeError):
     """A checkpoint that cannot be loaded (missing, corrupt, wrong format)."""
 
 
+class BrokenWeightsError(ModelError):
+    """A well-formed checkpoint whose weights hold NaN or Inf values."""
+
+
 def build_model(name: str, **kwargs) -> Detector:
     """A fresh (randomly initialised) detector; kwargs override the preset's defaults (see the *Params)."""
     if name == "weeddet":
@@ -110,6 +114,14 @@ def save_model(model: Detector, path: str | Path, meta: dict | None = None) -> P
     return path
 
 
+def check_finite(state_dict: dict, source) -> None:
+    """ModelError naming ``source`` and the first tensor holding NaN or Inf: such weights give NaN scores,
+    which every threshold drops, so a broken model would report "no rice, no weed" instead of failing."""
+    for k, v in state_dict.items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise BrokenWeightsError(f"{source}: weights {k!r} hold NaN or Inf values (a diverged or damaged run)")
+
+
 def load_model(path: str | Path = "bundled", map_location: str | torch.device = "cpu") -> tuple[Detector, dict]:
     """(model in eval mode, meta) from a checkpoint path or a bundled model's name (:data:`BUNDLED_MODELS`:
     ``"bundled"`` is src/agrinav/weights/bundled.pt)."""
@@ -131,6 +143,7 @@ def load_model(path: str | Path = "bundled", map_location: str | torch.device = 
                          "state_dict, meta)")
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         log.warning("%s: checkpoint format %r, expected %r", p, ckpt.get("format"), CHECKPOINT_FORMAT)
+    check_finite(ckpt["state_dict"], p)
     model = build_model(ckpt["name"], **(ckpt.get("config") or {}))
     missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
     if missing or unexpected:
@@ -154,7 +167,7 @@ def latency_table(sizes=(512,), models=("weeddet", "lightweight", "lightweight_d
 
 
 __all__ = ["MODEL_NAMES", "CLASS_NAMES", "BUNDLED_PATH", "BUNDLED_MODELS", "bundled_file", "ModelError", "build_model",
-           "save_model", "load_model",
+           "save_model", "load_model", "check_finite", "BrokenWeightsError",
            "parameter_table", "latency_table", "Detector", "DenseDetector", "DenseDetectorParams", "WeedDetParams",
            "LightweightParams", "RetinaNetParams", "AnchorGenerator", "AnchorParams", "anchor_coverage", "BoxCoder",
            "BoxCoderParams", "Matcher", "AtssMatcher", "MatcherParams", "make_matcher", "DenseLossParams", "varifocal_loss",
