@@ -42,7 +42,18 @@ def test_a_pickled_payload_given_as_model_is_refused_without_running(tmp_path, c
     from agrinav.perception.train import load_checkpoint
 
     with pytest.raises(Exception):
-        load_checkpoint(evil)  # resume uses the same loader
+        load_checkpoint(evil)
+    assert not marker.exists()
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"model": _Payload(marker)}, run / "last.pt")
+    cfg = tmp_path / "c.yaml"
+    from test_train import write_tiny
+
+    write_tiny(cfg)
+    assert cli.main(["train", "--config", str(cfg), "--out", str(run), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"--resume: {run / 'last.pt'}: cannot read the checkpoint" in err and "Traceback" not in err
     assert not marker.exists()
 
 
@@ -122,9 +133,14 @@ def test_outputs_never_overwrite_the_skip_list_or_an_input(tiny_model, tmp_path,
     before = a_det.read_bytes()
     zero = src / "zero.png"
     zero.write_bytes(b"")
-    assert cli.main(["detect", str(named_skipped), str(zero), str(a), str(a_det), "--model", str(tiny_model),
-                     "--out", str(src), "--skip-bad"]) == 0
-    assert [s["image"] for s in json.loads((src / "skipped.json").read_text())] == [str(zero)]
+    z = src / "z.png"
+    _png(z)
+    z_det = src / "z_det.png"  # unreadable, so skipped: still an input that z's picture must not replace
+    z_det.write_bytes(b"not a png")
+    assert cli.main(["detect", str(named_skipped), str(zero), str(a), str(a_det), str(z), str(z_det),
+                     "--model", str(tiny_model), "--out", str(src), "--skip-bad"]) == 0
+    assert z_det.read_bytes() == b"not a png"
+    assert [s["image"] for s in json.loads((src / "skipped.json").read_text())] == [str(zero), str(z_det)]
     docs = {d["image"]: d["outputs"] for d in json.loads((src / "detections.json").read_text())}
     assert docs[str(named_skipped)] == ["skipped_2.json", "skipped_2_det.png"]
     assert docs[str(a)] == ["a_2.json", "a_2_det.png"]  # a_det.png is an input: a's picture goes elsewhere
@@ -166,14 +182,15 @@ def test_an_onnx_graph_that_does_not_match_its_metadata_is_named(tiny_model, tmp
         m["input_size"] = m["model_config"]["input_size"] = 96
         return json.dumps(m)
 
+    import onnxruntime as ort
+
     p = _onnx_with_meta(tmp_path, tiny_model, "w.onnx", to96)
+    if ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).get_inputs()[0].shape[-1] != 64:
+        pytest.skip("this exporter wrote a size-free graph: no mismatch to find")
     from agrinav.perception.detect import DetectError, load_detector
 
-    det = load_detector(p)
-    if det.session.get_inputs()[0].shape[-1] != 64:
-        pytest.skip("this exporter wrote a size-free graph: no mismatch to find")
-    with pytest.raises(DetectError, match="w.onnx: onnxruntime failed on a"):
-        det.predict(np.zeros((40, 40, 3), np.uint8))
+    with pytest.raises(DetectError, match="w.onnx: the graph takes 64x64 px inputs but its metadata says 96x96"):
+        load_detector(p)  # at load, so that the spraying node does not start and then drop every frame
 
 
 def test_an_upper_case_onnx_suffix_is_read_as_onnx(tiny_model, tmp_path):
@@ -194,9 +211,14 @@ def test_an_upper_case_onnx_suffix_is_read_as_onnx(tiny_model, tmp_path):
     (["--int8", "--eval-set", "foo"], "--eval-set: dataset spec 'foo' must look like"),
     (["--tolerance", "nan"], "--tolerance: must be a finite number >= 0"),
     (["--tolerance", "-1"], "--tolerance: must be a finite number >= 0"),
+    (["--tolerance", "abc"], "--tolerance: must be a number, got 'abc'"),
+    (["--int8", "--calib", ""], "--calib: empty dataset spec"),
+    (["--out", "{tmp}/r.onnx"], "--out: {tmp}/r.onnx: its report {tmp}/r.onnx.json is a directory"),
 ])
-def test_export_refuses_bad_options_before_exporting(tiny_model, tmp_path, capsys, extra, needle):
+def test_export_refuses_bad_options_before_exporting(tiny_model, tmp_path, capsys, monkeypatch, extra, needle):
+    monkeypatch.chdir(tmp_path)  # the default --out is under runs/export of the working directory
     (tmp_path / "f").write_text("x")
+    (tmp_path / "r.onnx.json").mkdir()
     (tmp_path / "d.onnx").mkdir()
     argv = ["export", "--model", str(tiny_model), "--size", "64"] + [a.format(tmp=tmp_path) for a in extra]
     try:
@@ -206,7 +228,14 @@ def test_export_refuses_bad_options_before_exporting(tiny_model, tmp_path, capsy
     assert rc == 2
     err = capsys.readouterr().err
     assert needle.format(tmp=tmp_path) in err and "Traceback" not in err
-    assert not list(tmp_path.glob("**/*.onnx.json")) and not (tmp_path / "runs").exists()
+    assert not [f for f in tmp_path.glob("**/*.onnx") if f.is_file()] and not (tmp_path / "runs").exists()
+
+
+def test_export_checks_its_default_out_too(tiny_model, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").write_text("a file where the default folder goes")
+    assert cli.main(["export", "--model", str(tiny_model), "--size", "64"]) == 2
+    assert "runs exists and is not a directory" in capsys.readouterr().err
 
 
 def test_weights_with_nan_are_refused_at_load_naming_the_tensor(tiny_model, tmp_path, capsys):

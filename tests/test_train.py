@@ -480,4 +480,4 @@ def test_data_preparation_shows_progress_unless_off(capfd, tmp_path):
     train(tiny_cfg(data=data, progress=True, epochs=1, max_iters_per_epoch=1, eval={"map": True}),
           tmp_path / "run")
     err = capfd.readouterr().err
-    assert "val loss" in err and "eval synthetic:1:2:96" in err
+    assert "val loss:" in err and "eval synthetic:1:2:96" in err  # the bars' names, not the log line

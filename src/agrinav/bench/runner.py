@@ -242,7 +242,7 @@ def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50,
     """Run the benchmark ``what`` (or ``"all"``) and write its results into ``out_dir``; ``model`` is the
     detector of the detection and spray benchmarks (a weights file or a bundled model's name; an .onnx
     only for the spray benchmark: the detection benchmark exports the weights itself)."""
-    if what in ("detection", "all") and str(model).endswith(".onnx"):  # before hours of other benchmarks
+    if what in ("detection", "all") and str(model).lower().endswith(".onnx"):  # before hours of other benchmarks
         from agrinav.perception.detect import onnx_refused
 
         raise ConfigError("--model", str(onnx_refused(model, "the detection benchmark")))

@@ -71,17 +71,24 @@ _positive_int = int_at_least(1)
 _input_size = int_at_least(MIN_INPUT_SIZE, unit="px")
 
 
+def _number(v: str) -> float:
+    try:
+        return float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {v!r}") from None
+
+
 def _tolerance(v: str) -> float:
     import math
 
-    x = float(v)
+    x = _number(v)
     if not (math.isfinite(x) and x >= 0):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {v}")
     return x
 
 
 def _unit_float(v: str) -> float:
-    x = float(v)
+    x = _number(v)
     if not 0.0 <= x <= 1.0:
         raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
     return x

@@ -273,6 +273,11 @@ def load_onnx_detector(path: str | Path, threads: int = 0) -> LoadedDetector:
         sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
     except Exception as e:
         raise DetectError(f"{p}: onnxruntime cannot load it ({type(e).__name__}: {e})") from None
+    graph_hw = list(sess.get_inputs()[0].shape)[-2:]
+    want_hw = list(size) if isinstance(size, tuple) else [size, size]
+    if all(isinstance(v, int) for v in graph_hw) and graph_hw != want_hw:
+        raise DetectError(f"{p}: the graph takes {graph_hw[0]}x{graph_hw[1]} px inputs but its metadata says "
+                          f"{want_hw[0]}x{want_hw[1]}; export the model again with `agrinav export`")
     return LoadedDetector(model=twin, meta=meta, input_size=size, source=str(p), session=sess,
                           output_names=[o.name for o in sess.get_outputs()])
 
@@ -302,6 +307,16 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
             "xyxy": [[round(float(c), 2) for c in b] for b in det["boxes"]]}
 
 
+def check_out_folder(out: Path, option: str = "--out") -> None:
+    """DetectError naming ``option`` unless ``out`` can be (or is) a folder: no file at it or above it."""
+    try:
+        blocker = next((a for a in (out, *out.parents) if a.exists()), None)
+        if blocker is not None and not blocker.is_dir():
+            raise DetectError(f"{option} {out}: {blocker} exists and is not a directory")
+    except OSError as e:  # a folder above it that cannot be searched
+        raise DetectError(f"{option} {out}: cannot be checked ({e})") from None
+
+
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
                skipped: list | None = None) -> list[dict]:
@@ -317,9 +332,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     from PIL import Image
 
     out = Path(out_dir)
-    blocker = next((a for a in (out, *out.parents) if a.exists()), None)
-    if blocker is not None and not blocker.is_dir():
-        raise DetectError(f"--out {out}: {blocker} exists and is not a directory")
+    check_out_folder(out)
     det = load_detector(model_spec, device=device)
     arrays, bad = [], []
     for p in images:  # read all first: fail before writing anything
@@ -334,32 +347,36 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         skipped.extend(bad)
     if bad and not arrays:
         raise DetectError(f"none of the {len(bad)} images could be read (first: {bad[0]['problem']})")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        if bad:
-            (out / "skipped.json").write_text(json.dumps(bad, indent=2))
-        elif (out / "skipped.json").is_file():  # an earlier run's list would describe this one wrongly
-            (out / "skipped.json").unlink()
-        results = []
-        names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
-        # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
-        taken: set[str] = {"detections", "skipped"}
-        inputs = {Path(p).resolve() for p, _ in arrays}  # with --out the input folder, no input is overwritten
-        for p, img in arrays:
-            d = det.predict(img, score_threshold=score_threshold)
-            doc = detections_json(str(p), d, names)
-            doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
-            stem = base = Path(p).stem
-            k = 1
-            while stem in taken or {(out / f"{stem}.json").resolve(), (out / f"{stem}_det.png").resolve()} & inputs:
-                k += 1
-                stem = f"{base}_{k}"
-            taken.add(stem)
-            doc["outputs"] = [f"{stem}.json", f"{stem}_det.png"]
-            (out / f"{stem}.json").write_text(json.dumps(doc, indent=2))
-            Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png")
-            results.append(doc)
-        (out / "detections.json").write_text(json.dumps(results, indent=2))
-    except OSError as e:  # read-only folder, a directory where a file goes, a full disk
-        raise DetectError(f"--out {out}: cannot write ({e})") from None
+    def write(what):  # read-only folder, a directory where a file goes, a full disk: one line
+        try:
+            what()
+        except OSError as e:
+            raise DetectError(f"--out {out}: cannot write ({e})") from None
+
+    write(lambda: out.mkdir(parents=True, exist_ok=True))
+    if bad:
+        write(lambda: (out / "skipped.json").write_text(json.dumps(bad, indent=2)))
+    elif (out / "skipped.json").is_file():  # an earlier run's list would describe this one wrongly
+        write((out / "skipped.json").unlink)
+    results = []
+    names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
+    # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
+    taken: set[str] = {"detections", "skipped"}
+    # with --out the input folder, no input is overwritten (an unreadable one skipped either)
+    inputs = {Path(p).resolve() for p, _ in arrays} | {Path(b["image"]).resolve() for b in bad}
+    for p, img in arrays:
+        d = det.predict(img, score_threshold=score_threshold)
+        doc = detections_json(str(p), d, names)
+        doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
+        stem = base = Path(p).stem
+        k = 1
+        while stem in taken or {(out / f"{stem}.json").resolve(), (out / f"{stem}_det.png").resolve()} & inputs:
+            k += 1
+            stem = f"{base}_{k}"
+        taken.add(stem)
+        doc["outputs"] = [f"{stem}.json", f"{stem}_det.png"]
+        write(lambda: (out / f"{stem}.json").write_text(json.dumps(doc, indent=2)))
+        write(lambda: Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png"))
+        results.append(doc)
+    write(lambda: (out / "detections.json").write_text(json.dumps(results, indent=2)))
     return results

@@ -315,9 +315,15 @@ def _checked_out(out: Path) -> Path:
     if out.suffix.lower() != ".onnx":
         raise ConfigError("--out", f"{out}: must end in .onnx (the INT8 copy, the anchors and the report are "
                                    f"named after it)")
-    if out.is_dir():
-        raise ConfigError("--out", f"{out}: is a directory; give the .onnx file's path")
-    blocker = next((a for a in out.parents if a.exists()), None)
+    report = Path(str(out) + ".json")
+    try:
+        if out.is_dir():
+            raise ConfigError("--out", f"{out}: is a directory; give the .onnx file's path")
+        if report.is_dir():
+            raise ConfigError("--out", f"{out}: its report {report} is a directory")
+        blocker = next((a for a in out.parents if a.exists()), None)
+    except OSError as e:  # a folder above it that cannot be searched
+        raise ConfigError("--out", f"{out}: cannot be checked ({e})") from None
     if blocker is not None and not blocker.is_dir():
         raise ConfigError("--out", f"{out}: {blocker} exists and is not a directory")
     return out
@@ -363,6 +369,8 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
         raise ConfigError("--tolerance", f"must be a finite number >= 0, got {tolerance}")
     if calib is not None and not (int8 and int8_mode == "static"):
         raise ConfigError("--calib", "applies only to --int8 with --int8-mode static")
+    if calib == "":
+        raise ConfigError("--calib", "empty dataset spec (static INT8 needs calibration images)")
     if eval_set is not None and not int8:
         raise ConfigError("--eval-set", "applies only to --int8")
     calib_ds = _open_option("--calib", calib or DEFAULT_CALIB, class_map) if int8 and int8_mode == "static" else None
@@ -373,11 +381,14 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     det = load_detector(model_spec)
     model = det.torch_model("export")
     size = size or det.input_size
-    out = Path(out) if out else Path("runs/export") / (
-        (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size)))
+    out = _checked_out(Path(out) if out else Path("runs/export") / (
+        (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size))))
     report = Path(str(out) + ".json")
     if report.is_file():
-        report.unlink()
+        try:
+            report.unlink()
+        except OSError as e:
+            raise ConfigError("--out", f"{out}: cannot remove the previous report {report} ({e})") from None
     t = time.time()
     m = export_onnx(model, out, size, det.meta, opset)
     rep: dict[str, Any] = {"model": model_spec, "onnx": str(out), "opset": opset, "input_size": _plain(size),

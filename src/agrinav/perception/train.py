@@ -436,8 +436,9 @@ def cache_images(ds, max_side: int, progress: bool = False, desc: str | None = N
     ``max_side`` px on the longer side; boxes scale with them (x' = x * w'/w, y' = y * h'/h).
 
     Decoding a 1296 x 966 PNG on every draw costs more than a training step of a small model on this
-    CPU; the augmentation / resize of the data layer then runs on the cached copy. Synthetic sets are
-    rendered here (minutes for thousands of images): ``progress`` shows a bar named ``desc`` on stderr.
+    CPU; the augmentation / resize of the data layer then runs on the cached copy. ``progress`` shows a
+    bar named ``desc`` on stderr (long for thousands of large files; synthetic sets, rendered when opened,
+    are only copied here).
     """
     import cv2
     from tqdm import tqdm
@@ -602,7 +603,10 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     import torch
 
     core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1
-    allowed = [core.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+    rebuild = core.multiarray._reconstruct
+    # a file saved under the other numpy major version names the function by that version's module
+    allowed = [rebuild, (rebuild, "numpy.core.multiarray._reconstruct"),
+               (rebuild, "numpy._core.multiarray._reconstruct"), np.ndarray, np.dtype, type(np.dtype(np.uint32))]
     with torch.serialization.safe_globals(allowed):
         return torch.load(path, map_location=map_location, weights_only=True)
 
@@ -945,7 +949,11 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     stop_reason = None
     cfg_dict = cfglib.to_dict(cfg)
     if resume:
-        ck = load_checkpoint(ckpt_path, map_location=dev)
+        try:
+            ck = load_checkpoint(ckpt_path, map_location=dev)
+        except Exception as e:  # truncated, foreign, or a pickle that would run code
+            raise TrainInputError(f"--resume: {ckpt_path}: cannot read the checkpoint "
+                                  f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
         if ck.get("config") != cfg_dict:
             diff = [k for k in set(ck.get("config", {})) | set(cfg_dict)
                     if ck.get("config", {}).get(k) != cfg_dict.get(k)]
