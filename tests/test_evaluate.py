@@ -171,6 +171,24 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
             == m["per_class"]["rice"]["num_gt"] + m["per_class"]["weed"]["num_gt"] + n_hard)
 
 
+def test_eval_nms_iou_changes_what_nms_keeps(tmp_path):
+    """--nms-iou reaches NMS: a looser overlap keeps more of the overlapping boxes, and metrics.json
+    records the value used (the model's 0.45 without the option)."""
+    counts = {}
+    for iou in (None, "0.2", "0.9"):
+        out = tmp_path / f"e{iou}"
+        argv = ["eval", "--model", "bundled", "--dataset", "synthetic:5:2", "--out", str(out), "-q",
+                "--max-detections", "2000"]  # not capped at 100 per image
+        assert cli.main(argv + ([] if iou is None else ["--nms-iou", iou])) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["nms_iou"] == (0.45 if iou is None else float(iou))
+        counts[iou] = sum(len(p["scores"]) for p in json.loads((out / "predictions.json").read_text()))
+    assert counts["0.2"] < counts[None] < counts["0.9"]
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--model", "bundled", "--dataset", "synthetic:5:2", "--out", str(tmp_path / "x"),
+                  "--nms-iou", "0"])
+
+
 def test_eval_pre_nms_top_k_cuts_candidates(tiny_model, tmp_path):
     out = tmp_path / "eval"
     assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:2:96", "--out", str(out), "-q",

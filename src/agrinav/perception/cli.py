@@ -87,6 +87,13 @@ def _tolerance(v: str) -> float:
     return x
 
 
+def _nms_iou(v: str) -> float:
+    x = _number(v)
+    if not 0.0 < x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {v}")
+    return x
+
+
 def _unit_float(v: str) -> float:
     x = _number(v)
     if not 0.0 <= x <= 1.0:
@@ -161,7 +168,7 @@ def cmd_eval(args) -> int:
     m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
-                 pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map)
+                 pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -286,6 +293,9 @@ def register(subparsers) -> None:
     p.add_argument("--max-detections", type=_positive_int, default=100, help="detections per image (COCO maxDets)")
     p.add_argument("--pre-nms-top-k", type=_positive_int, default=None, metavar="N",
                    help="candidates kept per image before NMS (default: the model's, 3000)")
+    p.add_argument("--nms-iou", type=_nms_iou, default=None, metavar="IOU",
+                   help="NMS overlap in (0, 1] (default: the model's, the spec's 0.45); the spraying path keeps "
+                        "the model's")
     p.add_argument("--skip-bad", action="store_true", help="skip bad samples (counted, listed in metrics.json)")
     p.add_argument("--every-box", action="store_true",
                    help="count difficult boxes as ordinary ground truth (default: ignore them, VOC / COCO protocol)")

@@ -489,11 +489,12 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
 def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
-             pre_nms_top_k: int | None = None, class_map=None) -> dict:
+             pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None) -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
-    candidates kept before NMS per image (None: the model's default); ``class_map``: ``{name: value}`` or
+    candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
+    weights' saved value, the spec's 0.45); ``class_map``: ``{name: value}`` or
     ``["NAME=rice|weed|ignore", ...]`` for the dataset's unknown class names."""
     from agrinav.perception.detect import load_detector
     from agrinav.perception.train import open_checked, resolve_device
@@ -514,10 +515,11 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
                                     score_threshold=score_threshold, max_detections=max_detections,
                                     progress=progress, predictor=det.batch_predictor(score_threshold, max_detections,
-                                                                   candidate_limit=pre_nms_top_k))
+                                                                   nms_iou=nms_iou, candidate_limit=pre_nms_top_k))
     gts = ground_truth([ds])
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
-             "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k, "skipped": skipped,
+             "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k,
+             "nms_iou": float(det.meta.get("nms_iou", NMS_IOU)) if nms_iou is None else nms_iou, "skipped": skipped,
              "num_images_without_box": sum(1 for s in ds.samples if len(s.labels) == 0),
              "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored"}
