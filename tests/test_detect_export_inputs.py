@@ -101,7 +101,7 @@ def test_detect_out_that_cannot_be_a_folder_is_refused_before_loading(tiny_model
     for out in (blocker, blocker / "sub"):
         assert cli.main(["detect", str(img), "--model", str(tiny_model), "--out", str(out)]) == 2
         err = capsys.readouterr().err
-        assert f"--out {out}: {blocker} exists and is not a directory" in err and "Traceback" not in err
+        assert f"--out: {out}: {blocker} exists and is not a directory" in err and "Traceback" not in err
     os.chmod(tmp_path, 0o555)
     try:
         if os.access(tmp_path, os.W_OK):  # root ignores the mode: nothing to check

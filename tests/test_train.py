@@ -463,12 +463,14 @@ def test_an_interrupted_run_validates_and_selects_as_an_uninterrupted_one(tmp_pa
     assert_same_weights(state(tmp_path / "part" / "model.pt"), state(tmp_path / "ref" / "model.pt"))
 
 
-def test_data_preparation_shows_progress_unless_off(capfd, tmp_path):
+def test_data_preparation_shows_progress_unless_off(capfd, tmp_path, monkeypatch):
     """Rendering a synthetic training set takes minutes silently at the start of a run: with progress on
     (the default) it shows a bar naming the set, and the preflight, caching and validation do too; with
     ``progress: false`` nothing is written to stderr."""
+    import agrinav.progress
     from agrinav.perception.train import prepare_data
 
+    monkeypatch.setattr(agrinav.progress, "BAR_DELAY_S", 0.0)  # these tiny steps take less than the delay
     data = {"train": ["synthetic:0:6:96"], "val": ["synthetic:1:2:96"], "cache_max_side": 64,
             "augment_params": {"hue": 0.0}}
     prepare_data(tiny_cfg(data=data, progress=True))

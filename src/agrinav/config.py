@@ -126,7 +126,7 @@ def from_dict(cls: type, data: dict, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from a mapping; unknown keys and bad types raise ConfigError."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)
     if unknown:
         raise ConfigError(
             _join(prefix, str(unknown[0])),
@@ -196,13 +196,48 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return data
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a key given twice in one mapping (PyYAML keeps the last one silently)."""
+
+
+def _unique_mapping(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
+                                                    key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def check_out_folder(path: str | Path, option: str = "--out") -> Path:
+    """``path`` as an output folder that exists or can be made; ConfigError naming ``option`` when a file
+    stands at it or above it, or a folder above it cannot be searched."""
+    out = Path(path)
+    try:
+        blocker = next((a for a in (out, *out.parents) if a.exists()), None)
+    except OSError as e:
+        raise ConfigError(option, f"{out}: cannot be checked ({e})") from None
+    if blocker is not None and not blocker.is_dir():
+        raise ConfigError(option, f"{out}: {blocker} exists and is not a directory")
+    return out
+
+
 def load_yaml(path: str | Path) -> dict:
     """Read a YAML mapping; errors name the file."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError("", f"{p}: is a directory, not a YAML file")
     if not p.is_file():
         raise ConfigError("", f"{p}: no such file")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = yaml.load(p.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader) or {}
+    except UnicodeDecodeError as e:
+        raise ConfigError("", f"{p}: not a text (UTF-8) file ({e})") from None
     except yaml.YAMLError as e:
         raise ConfigError("", f"{p}: not valid YAML: {e}") from None
     if not isinstance(data, dict):

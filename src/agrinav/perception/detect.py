@@ -307,16 +307,6 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
             "xyxy": [[round(float(c), 2) for c in b] for b in det["boxes"]]}
 
 
-def check_out_folder(out: Path, option: str = "--out") -> None:
-    """DetectError naming ``option`` unless ``out`` can be (or is) a folder: no file at it or above it."""
-    try:
-        blocker = next((a for a in (out, *out.parents) if a.exists()), None)
-        if blocker is not None and not blocker.is_dir():
-            raise DetectError(f"{option} {out}: {blocker} exists and is not a directory")
-    except OSError as e:  # a folder above it that cannot be searched
-        raise DetectError(f"{option} {out}: cannot be checked ({e})") from None
-
-
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
                skipped: list | None = None) -> list[dict]:
@@ -331,8 +321,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left."""
     from PIL import Image
 
-    out = Path(out_dir)
-    check_out_folder(out)
+    from agrinav.config import check_out_folder
+
+    out = check_out_folder(out_dir)
     det = load_detector(model_spec, device=device)
     arrays, bad = [], []
     for p in images:  # read all first: fail before writing anything

@@ -496,12 +496,14 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
     weights' saved value, the spec's 0.45); ``class_map``: ``{name: value}`` or
     ``["NAME=rice|weed|ignore", ...]`` for the dataset's unknown class names."""
+    from agrinav.config import check_out_folder
+    from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import load_detector
     from agrinav.perception.train import open_checked, resolve_device
 
+    check_out_folder(out_dir)  # before the work, not after it
     dev = resolve_device(device)
-    from agrinav.perception.data import parse_class_map
-
+    det = load_detector(model_spec, device=dev)  # a bad model file is named before the data is read
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
                                class_map=parse_class_map(class_map, "--class-map"), progress=progress)
     if every_box:
@@ -510,7 +512,6 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     if not any(len(s.labels) for s in ds.samples):
         log.warning("%s: no ground-truth box is left to evaluate against (dropped: %s): every AP will be "
                     "n/a", dataset_spec, ds.report.summary())
-    det = load_detector(model_spec, device=dev)
     size = size or det.input_size
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
                                     score_threshold=score_threshold, max_detections=max_detections,

@@ -64,6 +64,7 @@ import numpy as np
 from agrinav import config as cfglib
 from agrinav.config import ConfigError, check
 from agrinav.labels import CLASS_NAMES
+from agrinav.progress import bar
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.train")
@@ -112,6 +113,8 @@ class ModelParams:
         check(_size_ok(self.input_size), "input_size", "must be S or [h, w] with sides in 32..4096 px")
         check(self.input_size_gpu is None or _size_ok(self.input_size_gpu), "input_size_gpu",
               "must be S or [h, w] with sides in 32..4096 px")
+        check(isinstance(self.options, dict) and all(isinstance(k, str) for k in self.options), "options",
+              f"expected a mapping of build_model options, got {self.options!r}"[:200])
 
 
 @dataclass
@@ -146,20 +149,22 @@ class DataParams:
             raise ConfigError("class_map", e.problem) from None
         check(not self.train_weights or len(self.train_weights) == len(self.train), "train_weights",
               "give one weight per train spec (or none)")
-        check(all(w > 0 for w in self.train_weights), "train_weights", "weights must be > 0")
+        check(all(0 < w < math.inf for w in self.train_weights), "train_weights", "weights must be finite and > 0")
         if self.augment_params:
             from agrinav.perception.data.augment import AugmentParams
 
             known = {f.name for f in dataclasses.fields(AugmentParams)}
-            bad = sorted(set(self.augment_params) - known)
+            check(isinstance(self.augment_params, dict), "augment_params",
+                  f"expected a mapping of AugmentParams fields, got {self.augment_params!r}"[:200])
+            bad = sorted(set(self.augment_params) - known, key=str)
             check(not bad, f"augment_params.{bad[0]}" if bad else "augment_params",
                   f"unknown augmentation parameter (known: {', '.join(sorted(known))})")
             try:
-                AugmentParams(**self.augment_params).validate()
+                cfglib.from_dict(AugmentParams, self.augment_params)  # types as well as ranges
             except ConfigError as e:
                 raise ConfigError(f"augment_params.{e.key}", e.message) from None
         check(0.0 <= self.val_fraction < 1.0, "val_fraction", "must be in [0, 1)")
-        check(self.weed_oversample >= 1.0, "weed_oversample", "must be >= 1 (1 = off)")
+        check(1.0 <= self.weed_oversample < math.inf, "weed_oversample", "must be finite and >= 1 (1 = off)")
         check(self.num_workers >= 0, "num_workers", "must be >= 0")
         check(self.cache_max_side == 0 or self.cache_max_side >= 32, "cache_max_side", "must be 0 (off) or >= 32 px")
 
@@ -174,10 +179,10 @@ class OptimParams:
 
     def validate(self) -> None:
         check(self.name in ("sgd", "adam", "adamw"), "name", "must be sgd, adam or adamw")
-        check(self.lr > 0, "lr", "must be > 0")
+        check(0 < self.lr < math.inf, "lr", "must be finite and > 0")
         check(0.0 <= self.momentum < 1.0, "momentum", "must be in [0, 1)")
-        check(self.weight_decay >= 0, "weight_decay", "must be >= 0")
-        check(self.clip_norm >= 0, "clip_norm", "must be >= 0 (0 = off)")
+        check(0 <= self.weight_decay < math.inf, "weight_decay", "must be finite and >= 0")
+        check(0 <= self.clip_norm < math.inf, "clip_norm", "must be finite and >= 0 (0 = off)")
 
 
 @dataclass
@@ -198,7 +203,7 @@ class ScheduleParams:
         check(0 < self.gamma <= 1, "gamma", "must be in (0, 1]")
         check(self.restart_epochs >= 1, "restart_epochs", "must be >= 1")
         check(self.restart_mult >= 1, "restart_mult", "must be >= 1")
-        check(self.min_lr >= 0, "min_lr", "must be >= 0")
+        check(0 <= self.min_lr < math.inf, "min_lr", "must be finite and >= 0")
         check(self.warmup_iters >= 0, "warmup_iters", "must be >= 0")
         check(0 < self.warmup_factor <= 1, "warmup_factor", "must be in (0, 1]")
 
@@ -263,6 +268,9 @@ class TrainConfig:
         check(self.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda")
         check(self.threads >= 0, "threads", "must be >= 0")
         check(self.max_iters_per_epoch >= 0, "max_iters_per_epoch", "must be >= 0")
+        check(self.schedule.name not in ("cosine", "cosine_restarts") or self.schedule.min_lr <= self.optim.lr,
+              "schedule.min_lr", f"{self.schedule.min_lr:g} is above optim.lr {self.optim.lr:g}: the learning rate "
+                                 f"would rise during the run")
 
 
 # Keys of a recipe that describe its own training data: when an override replaces ``data.train``, the
@@ -391,8 +399,6 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
     ``class_map``: ``{name: rice|weed|ignore}`` for class names the defaults do not know. ``progress``:
     bars on stderr while a synthetic set renders and while the preflight decodes every image.
     """
-    from tqdm import tqdm
-
     from agrinav.perception import data as dl
 
     try:
@@ -406,7 +412,7 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
             f" ({len(skipped)} skipped as bad)" if skipped else ""))
     if preflight:
         keep = []
-        for i in tqdm(range(len(ds)), desc=f"checking {spec}", disable=not progress, leave=False, mininterval=5.0):
+        for i in bar(range(len(ds)), f"checking {spec}", progress):
             problem = check_sample(ds, i, decode=True)
             if problem is None:
                 keep.append(i)
@@ -441,13 +447,11 @@ def cache_images(ds, max_side: int, progress: bool = False, desc: str | None = N
     are only copied here).
     """
     import cv2
-    from tqdm import tqdm
 
     from agrinav.perception import data as dl
 
     out = []
-    for i, s in enumerate(tqdm(ds.samples, desc=desc or f"caching {getattr(ds, 'name', 'images')}",
-                               disable=not progress, leave=False, mininterval=5.0)):
+    for i, s in enumerate(bar(ds.samples, desc or f"caching {getattr(ds, 'name', 'images')}", progress)):
         img = ds.load_image(i)
         h, w = img.shape[:2]
         f = min(1.0, float(max_side) / max(h, w))
@@ -758,12 +762,30 @@ def build_from_config(cfg: TrainConfig, input_size: int):
     kwargs = dict(cfg.model.options)
     kwargs.setdefault("num_classes", 2)
     kwargs["input_size"] = plain_size(input_size)
-    model = models.build_model(cfg.model.name, **kwargs)
+    try:
+        model = models.build_model(cfg.model.name, **kwargs)
+    except ConfigError as e:  # a model option's own check: name it by its place in the config
+        key = e.key if e.key.startswith("model.") else f"model.options.{e.key}"
+        raise ConfigError(key, e.message) from None
+    except (TypeError, ValueError) as e:  # a value of the wrong kind deep in the layers
+        raise ConfigError("model.options", f"cannot build {cfg.model.name} from {cfg.model.options!r}"[:300]
+                          + f" ({type(e).__name__}: {e})") from None
     if cfg.model.init:
         from agrinav.perception.models.layers import shared_norm_state
 
-        src, _ = models.load_model(cfg.model.init)
-        missing, unexpected = model.load_state_dict(shared_norm_state(src.state_dict(), model), strict=False)
+        try:
+            src, _ = models.load_model(cfg.model.init)
+        except models.ModelError as e:
+            raise ConfigError("model.init", str(e)) from None
+        state = shared_norm_state(src.state_dict(), model)
+        try:
+            missing, unexpected = model.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # same names, other shapes: another width or layout
+            raise ConfigError("model.init", f"{cfg.model.init}: its weights do not fit {cfg.model.name} with these "
+                                            f"options ({str(e).splitlines()[-1].strip()[:300]})") from None
+        if 2 * len(unexpected) > len(state):  # a grown model loads all of its source; this is another one
+            raise ConfigError("model.init", f"{cfg.model.init}: {len(unexpected)} of its {len(state)} weights have no "
+                                            f"place in {cfg.model.name} (another architecture)")
         log.info("initialised from %s (%d missing, %d unexpected keys)", cfg.model.init, len(missing), len(unexpected))
         del src
     torch.manual_seed(cfg.seed)
@@ -802,14 +824,13 @@ def _epoch_loss(model, view, indices, batch_size, device, num_workers, channels_
                 progress: bool = False) -> dict[str, float]:
     """Mean loss components over ``indices`` with the model in eval mode (no gradient)."""
     import torch
-    from tqdm import tqdm
 
     model.eval()
     sums: dict[str, float] = {}
     n = 0
     batches = _loader(view, indices, batch_size, num_workers)
     with torch.no_grad():
-        for images, targets in tqdm(batches, desc="val loss", disable=not progress, leave=False, mininterval=5.0):
+        for images, targets in bar(batches, "val loss", progress):
             out = model(_to_device(images, device, channels_last))
             losses = model.loss(out, _targets_to(targets, device))
             b = images.shape[0]
@@ -878,7 +899,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
     """
     import torch
 
-    out = Path(out_dir)
+    out = cfglib.check_out_folder(out_dir)
     ckpt_path = out / "last.pt"
     if resume and not ckpt_path.is_file():
         raise TrainInputError(f"{ckpt_path}: nothing to resume (no checkpoint in {out})")
@@ -915,7 +936,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     tsize = size if isinstance(size, int) else tuple(size)
     batch = (cfg.batch_size_gpu or cfg.batch_size) if on_gpu else cfg.batch_size
 
+    # the model first: a bad model option or init is named before minutes of reading data
+    model = build_from_config(cfg, size)
     prepared = prepare_data(cfg, skip_bad=skip_bad or False)
+    seed_everything(cfg.seed)  # the random state the model left, whatever reading the data drew
     if prepared.skipped:
         atomic_write_text(out / "skipped.json", json.dumps(prepared.skipped, indent=2))
         log.warning("skipped %d bad samples (listed in %s)", len(prepared.skipped), out / "skipped.json")
@@ -935,7 +959,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         iters = min(iters, cfg.max_iters_per_epoch)
     draws = min(n_train, iters * batch)
 
-    model = build_from_config(cfg, size).to(dev)
+    model = model.to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
     opt = make_optimizer(model.parameters(), cfg.optim)
@@ -954,14 +978,27 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         except Exception as e:  # truncated, foreign, or a pickle that would run code
             raise TrainInputError(f"--resume: {ckpt_path}: cannot read the checkpoint "
                                   f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-        if ck.get("config") != cfg_dict:
-            diff = [k for k in set(ck.get("config", {})) | set(cfg_dict)
-                    if ck.get("config", {}).get(k) != cfg_dict.get(k)]
+        need = ("model", "optimizer", "scheduler", "epoch", "rng", "config")
+        if not isinstance(ck, dict) or any(k not in ck for k in need):
+            raise TrainInputError(f"--resume: {ckpt_path}: not a training checkpoint (it lacks "
+                                  f"{', '.join(k for k in need if not isinstance(ck, dict) or k not in ck)}; "
+                                  f"a weights file such as model.pt cannot be resumed)")
+        diff = sorted(k for k in set(ck["config"]) | set(cfg_dict) if ck["config"].get(k) != cfg_dict.get(k))
+        if diff:
             log.warning("resuming with a config that differs from the checkpoint's in %s; the result will not "
-                        "equal an uninterrupted run", ", ".join(sorted(diff)))
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
+                        "equal an uninterrupted run", ", ".join(diff))
+        was = (ck["config"].get("optim") or {}).get("name")
+        if was != cfg.optim.name:
+            raise TrainInputError(f"--resume: {ckpt_path} was trained with optim.name={was}; resume it with that "
+                                  f"optimizer, not {cfg.optim.name}")
+        try:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            sched.load_state_dict(ck["scheduler"])
+        except (RuntimeError, KeyError, ValueError) as e:  # another model layout or schedule
+            raise TrainInputError(f"--resume: {ckpt_path} does not fit this config (it differs in "
+                                  f"{', '.join(diff) or 'nothing'}): {type(e).__name__}: "
+                                  f"{str(e).splitlines()[-1].strip()[:300]}") from None
         if ema is not None:
             if ck.get("ema") is None:
                 raise TrainInputError(f"{ckpt_path}: the run was trained without ema; resume it with ema.decay=0")
@@ -993,10 +1030,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         sums: dict[str, float] = {}
         seen = 0
         nonfinite = 0
-        bar = tqdm(_loader(train_view, idx.tolist(), batch, cfg.data.num_workers, es_seed), total=iters,
+        epoch_bar = tqdm(_loader(train_view, idx.tolist(), batch, cfg.data.num_workers, es_seed), total=iters,
                    desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not cfg.progress, leave=False, file=sys.stderr,
                    mininterval=0.5 if interactive else 30.0, dynamic_ncols=True)
-        for it, (images, targets) in enumerate(bar):
+        for it, (images, targets) in enumerate(epoch_bar):
             if it >= iters:
                 break
             outputs = model(_to_device(images, dev, cfg.channels_last))
@@ -1023,9 +1060,9 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) * b
             if cfg.progress:
-                bar.set_postfix(loss=f"{sums['loss'] / max(1, seen):.4f}", lr=f"{opt.param_groups[0]['lr']:.2e}",
+                epoch_bar.set_postfix(loss=f"{sums['loss'] / max(1, seen):.4f}", lr=f"{opt.param_groups[0]['lr']:.2e}",
                                 refresh=False)
-        bar.close()
+        epoch_bar.close()
         row: dict[str, Any] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"],
                                "train_loss": sums.get("loss", float("nan")) / max(1, seen)}
         for k, v in sums.items():

@@ -108,8 +108,8 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
 
     cat_label: dict[int, tuple[bool, int | None, str]] = {}
     for c in data["categories"]:
-        if "id" not in c or "name" not in c:
-            raise DatasetError(jpath, f"category without id/name: {c!r}")
+        if not isinstance(c, dict) or "id" not in c or "name" not in c:
+            raise DatasetError(jpath, f"category without id/name: {c!r}"[:300])
         known, lab = map_class(str(c["name"]), class_map)
         try:
             cid = int(c["id"])
@@ -117,7 +117,12 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
                 raise ValueError
         except (TypeError, ValueError, OverflowError):
             raise DatasetError(jpath, f"category {c['name']!r} has a non-integer id {c['id']!r}") from None
+        if cid in cat_label and cat_label[cid][2] != str(c["name"]):  # the later one would relabel every box
+            raise DatasetError(jpath, f"category id {cid} is given twice, as {cat_label[cid][2]!r} and "
+                                      f"{str(c['name'])!r}")
         cat_label[cid] = (known, lab, str(c["name"]))
+    if not isinstance(data.get("agcontexts", []), list):
+        raise DatasetError(jpath, f"'agcontexts' must be a list, got {type(data['agcontexts']).__name__}")
     agcontexts = {a.get("id"): a for a in data.get("agcontexts", []) if isinstance(a, dict)}
 
     for k, im in enumerate(data["images"]):
@@ -126,9 +131,15 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         if not isinstance(im.get("id"), (int, str)) or isinstance(im.get("id"), bool):
             raise DatasetError(jpath, f"images[{k}] has no integer or string id: {im.get('id')!r}"[:300])
     by_image: dict = {}
+    ann_ids: set = set()
     for k, a in enumerate(data["annotations"]):
         if not isinstance(a, dict) or "image_id" not in a:
             raise DatasetError(jpath, f"annotation {k} has no image_id")
+        aid = a.get("id")
+        if isinstance(aid, (int, str)) and not isinstance(aid, bool):
+            if aid in ann_ids:  # COCO ids are unique: a repeat would count one plant twice
+                raise DatasetError(jpath, f"annotation id {aid!r} is given twice (annotation {k})")
+            ann_ids.add(aid)
         if not isinstance(a["image_id"], (int, str)) or isinstance(a["image_id"], bool):
             raise DatasetError(jpath, f"annotation {k}: image_id is not an integer or string: {a['image_id']!r}"[:300])
         by_image.setdefault(a["image_id"], []).append(a)

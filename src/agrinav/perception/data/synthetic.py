@@ -895,22 +895,22 @@ def generate(seed: int, count: int, size: int = 256, view: str = "mixed",
     Memory: size * size * 3 bytes per image (1000 images at 256 px: ~197 MB). ``progress``: a bar on
     stderr (a training set of thousands of images takes minutes to render).
     """
-    from tqdm import tqdm
+    from agrinav.progress import bar
 
     p = params or SyntheticPaddyParams()
     p.validate()
     if count < 0 or size < 32:
         raise ValueError("count must be >= 0 and size >= 32")
     idx = list(range(start, start + count))
-    bar = dict(total=count, desc=f"rendering synthetic:{seed}:{count}", disable=not progress, leave=False,
-               mininterval=5.0)
+    desc = f"rendering synthetic:{seed}:{count}"
     if workers and workers > 1 and count >= 2 * workers:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=workers) as ex:
-            samples = list(tqdm(ex.map(_render_one, [(seed, i, size, view, p) for i in idx], chunksize=16), **bar))
+            samples = list(bar(ex.map(_render_one, [(seed, i, size, view, p) for i in idx], chunksize=16), desc,
+                               progress, total=count))
     else:
-        samples = [render_image(seed, i, size, view, p) for i in tqdm(idx, **bar)]
+        samples = [render_image(seed, i, size, view, p) for i in bar(idx, desc, progress)]
     return DetectionDataset(samples, name=f"synthetic:{seed}:{count}:{size}" + ("" if view == "mixed" else f":{view}"),
                             class_names=CLASS_NAMES)
 

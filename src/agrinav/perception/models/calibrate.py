@@ -22,6 +22,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+from pathlib import Path
+
 import torch
 from torch import nn
 
@@ -137,9 +139,15 @@ def calibrate_file(model: str, data: list[str], out: str, images: int | None = N
     """Load ``model`` (a weights file or "bundled"), optionally give it per-level head norms,
     re-estimate the head's statistics on the images of ``data`` (dataset specs, at most ``images``)
     and save it to ``out`` with the calibration recorded in its meta. Returns (out, images seen)."""
-    from . import load_model, save_model
+    from agrinav.config import ConfigError
 
+    from . import ModelError, load_model, save_model
+
+    if Path(out).is_dir():
+        raise ConfigError("--out", f"{out}: is a directory; give the weights file to write")
     m, meta = load_model(model)
+    if not head_batch_norms(m):  # before reading any image
+        raise ModelError(f"{model}: its head has no BatchNorm to calibrate (head_norm {m.config.get('head_norm')!r})")
     if level_norms:
         m = with_level_norms(m)
     size = meta.get("input_size") or m.config.get("input_size")

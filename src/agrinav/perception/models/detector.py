@@ -110,7 +110,7 @@ def make_params(cls, defaults: dict, kwargs: dict):
     """Build a params dataclass from preset defaults overridden by build kwargs (unknown keys raise)."""
     from agrinav.config import ConfigError
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(kwargs) - names)
+    unknown = sorted(set(kwargs) - names, key=str)
     if unknown:
         raise ConfigError(unknown[0], f"unknown model option (known: {', '.join(sorted(names))})")
     merged = {**defaults, **kwargs}

@@ -1,0 +1,166 @@
+"""Bad input to ``agrinav train`` / ``eval`` / ``calibrate`` and the config and COCO readers behind them:
+one line naming the key, file or option (exit 2), before the work; never a silent no-op or a model of
+NaNs trained "successfully"."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+
+from agrinav.config import ConfigError, load_yaml
+from agrinav.perception import cli
+
+torch = pytest.importorskip("torch")
+
+from test_train import TINY, write_tiny  # noqa: E402
+
+
+def _train(tmp_path, *sets, out="o", resume=False):
+    cfg = write_tiny(tmp_path / "c.yaml", epochs=1, max_iters_per_epoch=1)
+    argv = ["train", "--config", str(cfg), "--out", str(tmp_path / out)]
+    for s in sets:
+        argv += ["--set", s]
+    return cli.main(argv + (["--resume"] if resume else []))
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("optim.lr=.inf", "optim.lr: must be finite and > 0"),
+    ("optim.weight_decay=.inf", "optim.weight_decay: must be finite"),
+    ("schedule.min_lr=.inf", "schedule.min_lr: must be finite"),
+    ("schedule.min_lr=0.1", "schedule.min_lr: 0.1 is above optim.lr 0.002: the learning rate would rise"),
+    ("data.weed_oversample=.inf", "data.weed_oversample: must be finite and >= 1"),
+    ("data.train_weights=[.inf]", "data.train_weights: weights must be finite and > 0"),
+    ("model.options=[1]", "model.options: expected a mapping"),
+    ("data.augment_params=[1]", "data.augment_params: expected a mapping"),
+    ("data.augment_params={hue: null}", "data.augment_params.hue: expected a number"),
+    ("model.options={channels: 5}", "model.options: cannot build lightweight_ds"),
+    ("model.options={head_norm: xx}", "model.options.head_norm:"),
+    ("model.init=bundled", "model.init: bundled: its weights do not fit lightweight_ds"),
+])
+def test_bad_training_values_are_refused_naming_the_key(tmp_path, capsys, override, needle):
+    assert _train(tmp_path, override) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert not (tmp_path / "o" / "model.pt").exists()
+
+
+def test_model_options_are_checked_before_the_data_is_read(tmp_path, capsys, monkeypatch):
+    import agrinav.perception.train as tr
+
+    def no_data(*a, **k):
+        raise AssertionError("the data was read before the model option was checked")
+
+    monkeypatch.setattr(tr, "prepare_data", no_data)
+    assert _train(tmp_path, "model.options={head_norm: xx}") == 2
+    assert "model.options.head_norm" in capsys.readouterr().err
+
+
+def test_an_init_of_another_architecture_is_refused_not_silently_skipped(tmp_path, capsys, tiny_model):
+    assert _train(tmp_path, "model.name=retinanet", "model.options={}", f"model.init={tiny_model}",
+                  "model.input_size=64") == 2
+    assert "weights have no place in retinanet (another architecture)" in capsys.readouterr().err
+
+
+def test_config_files_are_read_strictly(tmp_path):
+    bad = tmp_path / "bin.yaml"
+    bad.write_bytes(b"\xff\xfe\x00bad")
+    with pytest.raises(ConfigError, match="not a text \\(UTF-8\\) file"):
+        load_yaml(bad)
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("epochs: 1\nbatch_size: 2\nepochs: 2\n")
+    with pytest.raises(ConfigError, match="key 'epochs' is given twice"):
+        load_yaml(twice)
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_yaml(tmp_path)
+    from agrinav import config as cfglib
+    from agrinav.perception.train import TrainConfig
+
+    mixed = {**json.loads(json.dumps(TINY)), 1: "a", "foo": "b"}
+    with pytest.raises(ConfigError, match="unknown key"):  # was a TypeError from sorting 1 with 'foo'
+        cfglib.from_dict(TrainConfig, mixed)
+
+
+def test_resume_refuses_a_checkpoint_that_does_not_fit(tmp_path, capsys, tiny_model):
+    assert _train(tmp_path) == 0
+    run = tmp_path / "o"
+    for sets, needle in ((["epochs=2", "optim.name=sgd"], "was trained with optim.name=adam"),
+                         (["epochs=2", "model.options.head_channels=8"], "does not fit this config")):
+        assert _train(tmp_path, *sets, resume=True) == 2, sets
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err
+    foreign = tmp_path / "f"
+    foreign.mkdir()
+    (foreign / "last.pt").write_bytes(tiny_model.read_bytes())  # a weights file, not a checkpoint
+    assert _train(tmp_path, out="f", resume=True) == 2
+    assert "not a training checkpoint" in capsys.readouterr().err
+    assert run.joinpath("last.pt").is_file()
+
+
+def test_outputs_that_cannot_be_written_are_refused_first(tmp_path, capsys, tiny_model):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert _train(tmp_path, out="afile") == 2
+    assert "exists and is not a directory" in capsys.readouterr().err
+    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:0:2:96", "--out", str(afile),
+                     "-q"]) == 2
+    assert f"--out: {afile}: {afile} exists and is not a directory" in capsys.readouterr().err
+    assert cli.main(["calibrate", "--model", str(tiny_model), "--data", "synthetic:0:2:96", "--out",
+                     str(tmp_path)]) == 2
+    assert "is a directory; give the weights file" in capsys.readouterr().err
+
+
+def test_calibrate_names_a_head_without_batchnorm(tmp_path, capsys):
+    from agrinav.perception.models import build_model, save_model
+
+    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
+                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="gn")
+    p = tmp_path / "gn.pt"
+    save_model(m, p, {"input_size": 96})
+    assert cli.main(["calibrate", "--model", str(p), "--data", "synthetic:0:2:96", "--out",
+                     str(tmp_path / "c.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "gn.pt: its head has no BatchNorm to calibrate" in err and "Traceback" not in err
+
+
+def _coco(tmp_path, **edit):
+    (tmp_path / "a.png").parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.zeros((40, 40, 3), np.uint8)).save(tmp_path / "a.png")
+    doc = {"images": [{"id": 1, "file_name": "a.png", "width": 40, "height": 40}],
+           "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]},
+                           {"id": 2, "image_id": 1, "category_id": 2, "bbox": [20, 20, 10, 10]}],
+           "categories": [{"id": 1, "name": "rice"}, {"id": 2, "name": "weed"}]}
+    doc.update(edit)
+    p = tmp_path / "annotations.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+@pytest.mark.parametrize("edit, needle", [
+    ({"categories": [{"id": 1, "name": "rice"}, {"id": 1, "name": "weed"}]}, "category id 1 is given twice"),
+    ({"categories": [5]}, "category without id/name: 5"),
+    ({"agcontexts": 5}, "'agcontexts' must be a list"),
+    ({"annotations": [{"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]},
+                      {"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]}]},
+     "annotation id 7 is given twice"),
+])
+def test_coco_files_that_would_mislabel_or_double_count_are_refused(tmp_path, edit, needle):
+    from agrinav.perception.data import DatasetError, open_dataset
+
+    p = _coco(tmp_path, **edit)
+    with pytest.raises(DatasetError, match=needle):
+        open_dataset(f"coco:{p}")
+    ok = open_dataset(f"coco:{_coco(tmp_path / 'ok')}")  # the same file without the fault reads
+    assert sorted(ok.samples[0].labels.tolist()) == [1, 2]
+
+
+def test_written_coco_reads_back(tmp_path):
+    """write_coco's own ids are unique, so its files pass the new checks."""
+    from agrinav.perception.data import open_dataset, write_coco
+
+    ds = open_dataset("synthetic:0:3:64")
+    write_coco(ds, tmp_path / "c")
+    back = open_dataset(f"coco:{tmp_path / 'c'}")
+    assert sum(len(s.labels) for s in back.samples) == sum(len(s.labels) for s in ds.samples)
+    assert yaml is not None
