@@ -164,3 +164,27 @@ def test_written_coco_reads_back(tmp_path):
     back = open_dataset(f"coco:{tmp_path / 'c'}")
     assert sum(len(s.labels) for s in back.samples) == sum(len(s.labels) for s in ds.samples)
     assert yaml is not None
+
+
+def test_calibrate_takes_a_class_map_for_its_data(tmp_path, capsys, tiny_model):
+    """calibrate read --data with no way to place a class name the readers do not know."""
+    from test_train import _png, _xml
+
+    root = tmp_path / "voc"
+    (root / "images").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    for i in range(2):
+        _png(root / "images" / f"p{i}.png")
+        _xml(root / "annotations" / f"p{i}.xml", f"p{i}.png", [("plant_A", (5, 5, 30, 30))])
+    argv = ["calibrate", "--model", str(tiny_model), "--data", f"voc:{root}", "--out", str(tmp_path / "c.pt")]
+    assert cli.main(argv) == 2
+    assert "plant_A" in capsys.readouterr().err
+    assert cli.main(argv + ["--class-map", "plant_A=rice"]) == 0
+    assert "re-estimated on 2 images" in capsys.readouterr().out
+
+
+def test_a_synthetic_spec_with_extra_fields_is_refused():
+    from agrinav.perception.data import DatasetError, open_dataset
+
+    with pytest.raises(DatasetError, match="1 field\\(s\\) too many"):
+        open_dataset("synthetic:0:2:96:top:junk")

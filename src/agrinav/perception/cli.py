@@ -225,7 +225,7 @@ def cmd_calibrate(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     torch.set_num_threads(args.threads)
     out, n = calibrate_file(args.model, args.data, args.out, images=args.images, batch_size=args.batch_size,
-                            level_norms=args.level_norms)
+                            level_norms=args.level_norms, class_map=args.class_map)
     print(f"{out}: head BatchNorms of {args.model} re-estimated on {n} images"
           f"{' (one per pyramid level)' if args.level_norms else ''}")
     return 0
@@ -365,6 +365,7 @@ def register(subparsers) -> None:
     p.add_argument("--model", required=True, help="weights file (model.pt / best.pt), 'bundled' or 'bundled-accurate'")
     p.add_argument("--data", action="append", required=True, metavar="DATASET",
                    help=DATASET_HELP + "; images of the kind the model trained on (repeatable)")
+    p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[], help=CLASS_MAP_HELP)
     p.add_argument("--images", type=_positive_int, default=None, help="at most this many images in all")
     p.add_argument("--batch-size", type=_positive_int, default=8, help="images per calibration batch")
     p.add_argument("--level-norms", action="store_true",

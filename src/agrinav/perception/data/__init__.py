@@ -77,6 +77,9 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
             size = int(parts[2]) if len(parts) > 2 and parts[2] else 256
         except (ValueError, IndexError):
             raise DatasetError(None, f"synthetic spec {spec!r} must be synthetic:SEED:COUNT[:SIZE[:VIEW]]") from None
+        if len(parts) > 4:
+            raise DatasetError(None, f"synthetic spec {spec!r} has {len(parts) - 4} field(s) too many "
+                                     f"(synthetic:SEED:COUNT[:SIZE[:VIEW]])")
         view = parts[3] if len(parts) > 3 else "mixed"
         if view not in ("top", "oblique", "mixed"):
             raise DatasetError(None, f"synthetic view {view!r} must be top, oblique or mixed")

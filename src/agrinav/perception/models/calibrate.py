@@ -111,9 +111,11 @@ def level_statistics(model: nn.Module, batches: Iterable[torch.Tensor]) -> list[
     return rows
 
 
-def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | None = None):
+def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | None = None,
+                    class_map: dict | None = None):
     """Normalised input batches of the images of ``specs`` (dataset specs), resized to ``size`` as in
-    evaluation; at most ``limit`` images in all."""
+    evaluation; at most ``limit`` images in all. ``class_map`` maps class names the readers do not know
+    (the boxes go unused, but the readers refuse a name they cannot place)."""
     import numpy as np
 
     from agrinav.perception.data import open_dataset
@@ -121,7 +123,7 @@ def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | No
 
     buf, seen = [], 0
     for spec in specs:
-        for s in open_dataset(spec).samples:
+        for s in open_dataset(spec, class_map=class_map or None).samples:
             if limit is not None and seen >= limit:
                 break
             img = s.image if s.image is not None else read_image(s.path)
@@ -135,14 +137,16 @@ def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | No
 
 
 def calibrate_file(model: str, data: list[str], out: str, images: int | None = None, batch_size: int = 8,
-                   level_norms: bool = False) -> tuple[str, int]:
+                   level_norms: bool = False, class_map=None) -> tuple[str, int]:
     """Load ``model`` (a weights file or "bundled"), optionally give it per-level head norms,
     re-estimate the head's statistics on the images of ``data`` (dataset specs, at most ``images``)
     and save it to ``out`` with the calibration recorded in its meta. Returns (out, images seen)."""
     from agrinav.config import ConfigError
+    from agrinav.perception.data import parse_class_map
 
     from . import ModelError, load_model, save_model
 
+    class_map = parse_class_map(class_map, "--class-map")
     if Path(out).is_dir():
         raise ConfigError("--out", f"{out}: is a directory; give the weights file to write")
     m, meta = load_model(model)
@@ -151,7 +155,7 @@ def calibrate_file(model: str, data: list[str], out: str, images: int | None = N
     if level_norms:
         m = with_level_norms(m)
     size = meta.get("input_size") or m.config.get("input_size")
-    n = calibrate_head_norms(m, dataset_batches(list(data), size, batch_size, images))
+    n = calibrate_head_norms(m, dataset_batches(list(data), size, batch_size, images, class_map))
     meta = dict(meta)
     meta["head_norm_calibration"] = {"from": str(model), "data": list(data), "images": n,
                                      "level_norms": bool(level_norms)}
