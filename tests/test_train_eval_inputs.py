@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import yaml
 from PIL import Image
 
 from agrinav.config import ConfigError, load_yaml
@@ -143,7 +142,7 @@ def _coco(tmp_path, **edit):
     ({"agcontexts": 5}, "'agcontexts' must be a list"),
     ({"annotations": [{"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]},
                       {"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]}]},
-     "annotation id 7 is given twice"),
+     "annotation id 7 is given twice with the same box"),
 ])
 def test_coco_files_that_would_mislabel_or_double_count_are_refused(tmp_path, edit, needle):
     from agrinav.perception.data import DatasetError, open_dataset
@@ -163,7 +162,6 @@ def test_written_coco_reads_back(tmp_path):
     write_coco(ds, tmp_path / "c")
     back = open_dataset(f"coco:{tmp_path / 'c'}")
     assert sum(len(s.labels) for s in back.samples) == sum(len(s.labels) for s in ds.samples)
-    assert yaml is not None
 
 
 def test_calibrate_takes_a_class_map_for_its_data(tmp_path, capsys, tiny_model):
@@ -188,3 +186,54 @@ def test_a_synthetic_spec_with_extra_fields_is_refused():
 
     with pytest.raises(DatasetError, match="1 field\\(s\\) too many"):
         open_dataset("synthetic:0:2:96:top:junk")
+
+
+def test_yaml_merge_keys_and_string_numbers_still_work(tmp_path):
+    """The duplicate-key check leaves YAML merge keys alone (a key given by ``<<`` may be set again), and
+    an augmentation value YAML 1.1 reads as a string ("1e-2") is used converted, not as the string."""
+    from agrinav.perception.train import load_config
+
+    d = json.loads(json.dumps(TINY))
+    rest = "\n".join(f"{k}: {json.dumps(v)}" for k, v in d.items() if k not in ("optim", "schedule"))
+    p = tmp_path / "m.yaml"
+    p.write_text(rest + "\noptim: &o {name: adam, lr: 0.002}\nschedule:\n  <<: {name: cosine, warmup_iters: 9}\n"
+                 "  warmup_iters: 3\n")
+    cfg = load_config(p)
+    assert cfg.schedule.name == "cosine" and cfg.schedule.warmup_iters == 3 and cfg.optim.lr == 0.002
+    q = tmp_path / "s.yaml"
+    d["data"]["augment_params"] = {"hue": "1e-2"}
+    q.write_text(json.dumps(d))
+    assert load_config(q).data.augment_params == {"hue": 0.01}
+
+
+def test_resume_with_more_epochs_still_works_and_ignores_a_moved_init(tmp_path, tiny_model):
+    """Legitimate resumes are not refused: more epochs (a warning), and a model.init file that has moved
+    since (the checkpoint holds the weights)."""
+    import shutil
+
+    init = tmp_path / "init.pt"
+    shutil.copy(tiny_model, init)
+    assert _train(tmp_path, f"model.init={init}", "model.input_size=96") == 0
+    init.unlink()
+    assert _train(tmp_path, f"model.init={init}", "model.input_size=96", "epochs=2", resume=True) == 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["epochs_done"] == 2
+
+
+def test_outputs_behind_a_dangling_link_or_a_file_are_refused(tmp_path, capsys, tiny_model):
+    link = tmp_path / "gone"
+    link.symlink_to(tmp_path / "nowhere")
+    assert _train(tmp_path, out="gone") == 2
+    assert "is a link to nothing" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    assert cli.main(["calibrate", "--model", str(tiny_model), "--data", "synthetic:0:2:96", "--out",
+                     str(tmp_path / "afile" / "c.pt")]) == 2
+    assert "afile exists and is not a directory" in capsys.readouterr().err
+
+
+def test_a_reused_annotation_id_with_another_box_is_read(tmp_path):
+    """Ids are not used by the reader: two different boxes sharing one (merged exports) both count."""
+    from agrinav.perception.data import open_dataset
+
+    p = _coco(tmp_path, annotations=[{"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]},
+                                     {"id": 7, "image_id": 1, "category_id": 2, "bbox": [20, 20, 10, 10]}])
+    assert sorted(open_dataset(f"coco:{p}").samples[0].labels.tolist()) == [1, 2]

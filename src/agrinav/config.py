@@ -203,7 +203,13 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 def _unique_mapping(loader, node, deep=False):
     seen = set()
     for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *base`: its keys may be overridden here
+            continue
         key = loader.construct_object(key_node, deep=deep)
+        try:
+            hash(key)
+        except TypeError:  # construct_mapping names an unhashable key itself
+            continue
         if key in seen:
             raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
                                                     key_node.start_mark)
@@ -219,9 +225,11 @@ def check_out_folder(path: str | Path, option: str = "--out") -> Path:
     stands at it or above it, or a folder above it cannot be searched."""
     out = Path(path)
     try:
-        blocker = next((a for a in (out, *out.parents) if a.exists()), None)
+        blocker = next((a for a in (out, *out.parents) if a.exists() or a.is_symlink()), None)
     except OSError as e:
         raise ConfigError(option, f"{out}: cannot be checked ({e})") from None
+    if blocker is not None and blocker.is_symlink() and not blocker.exists():
+        raise ConfigError(option, f"{out}: {blocker} is a link to nothing")
     if blocker is not None and not blocker.is_dir():
         raise ConfigError(option, f"{out}: {blocker} exists and is not a directory")
     return out

@@ -165,7 +165,7 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     from agrinav.perception import data as dl
     from agrinav.perception.detect import load_detector, load_onnx_detector
     from agrinav.perception.evaluate import compute_metrics, evaluate_model, ground_truth
-    from agrinav.perception.export import check_onnx, export_onnx, onnx_fps, quantize_int8
+    from agrinav.perception.export import DEFAULT_CALIB, check_onnx, export_onnx, onnx_fps, quantize_int8
     from agrinav.machine import machine_description
 
     t_start = time.time()
@@ -239,13 +239,13 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
         onnx_res["fp32_end_to_end"]["frame_source"] = f"{synthetic}, image 0, resized"
         if int8:
             q = Path(tmp) / f"model_{fps_size}_int8.onnx"
-            quantize_int8(f32, q, fps_size, mode="static", calib="synthetic:777:32")
+            quantize_int8(f32, q, fps_size, mode="static", calib=DEFAULT_CALIB)
             onnx_res["int8_static"] = onnx_fps(q, fps_size, threads=threads, runs=fps_runs)
             # accuracy loss at the model's own input size
             f32s = Path(tmp) / "model_native.onnx"
             qs = Path(tmp) / "model_native_int8.onnx"
             export_onnx(det.model, f32s, size, det.meta)
-            quantize_int8(f32s, qs, size, mode="static", calib="synthetic:777:32")
+            quantize_int8(f32s, qs, size, mode="static", calib=DEFAULT_CALIB)
             sub = ds.subset(range(min(50, len(ds))))
             a, _ = evaluate_model(None, [sub], size=size, predictor=load_onnx_detector(f32s).batch_predictor(0.01, 100))
             b, _ = evaluate_model(None, [sub], size=size, predictor=load_onnx_detector(qs).batch_predictor(0.01, 100))

@@ -357,9 +357,9 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
     """
     import torch
     from torch.utils.data import DataLoader
-    from tqdm import tqdm
 
     from agrinav.perception import data as dl
+    from agrinav.progress import bar
 
     collate = getattr(dl, "collate", None) or getattr(dl.TorchDetectionDataset, "collate")
     out = []
@@ -367,8 +367,7 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
         tds = dl.TorchDetectionDataset(ds, size=size, train=False, augment=False)
         loader = DataLoader(tds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=0)
         n = 0
-        for images, targets in tqdm(loader, desc=f"eval {getattr(ds, 'name', k)}", disable=not progress,
-                                    leave=False):
+        for images, targets in bar(loader, f"eval {getattr(ds, 'name', k)}", progress):
             with torch.no_grad():
                 dets = predictor(images)
             H, W = images.shape[-2:]

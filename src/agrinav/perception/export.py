@@ -40,6 +40,8 @@ from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 log = logging.getLogger("agrinav.perception.export")
 
 OPSET = 17
+DEFAULT_CALIB = "synthetic:777:32"  # static INT8 calibration images
+DEFAULT_EVAL_SET = "synthetic:4242:40"  # the fp32-vs-int8 AP50 check
 
 
 class ExportError(RuntimeError):
@@ -226,7 +228,7 @@ def calibration_arrays(spec, size: int, class_map: dict | None = None) -> list[n
 
 
 def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "static",
-                  calib="synthetic:777:32", class_map: dict | None = None) -> dict:
+                  calib=None, class_map: dict | None = None) -> dict:
     """INT8 copy of an exported model (``static`` QDQ with calibration on ``calib``, a dataset spec or an
     opened dataset, or ``dynamic``)."""
     import onnx
@@ -243,7 +245,7 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
     ops = ["Conv", "MatMul", "Gemm"]
     try:
         if mode == "static":
-            reader = _CalibReader(calibration_arrays(calib, size, class_map))
+            reader = _CalibReader(calibration_arrays(calib or DEFAULT_CALIB, size, class_map))
             q.quantize_static(str(base), str(dst), reader, quant_format=q.QuantFormat.QDQ, per_channel=True,
                               activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8,
                               op_types_to_quantize=ops, calibrate_method=q.CalibrationMethod.MinMax)
@@ -262,6 +264,7 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
         e = proto.metadata_props.add()
         e.key, e.value = k, v
     onnx.save(proto, str(dst))
+    calib = calib or DEFAULT_CALIB
     return {"mode": mode, "calibration": (calib if isinstance(calib, str) else getattr(calib, "name", None))
             if mode == "static" else None, "file": str(dst),
             "size_bytes": dst.stat().st_size}
@@ -302,10 +305,6 @@ def ap50_of(model_spec: str, dataset_spec, size: int | None = None, class_map: d
     m, _ = evaluate_model(det.model, [ds], size=size or det.input_size, predictor=det.batch_predictor(0.01, 100))
     return {"AP": m["AP"], "AP50": m["AP50"], "rice_AP50": m["per_class"]["rice"]["AP50"],
             "weed_AP50": m["per_class"]["weed"]["AP50"]}
-
-
-DEFAULT_CALIB = "synthetic:777:32"  # static INT8 calibration images
-DEFAULT_EVAL_SET = "synthetic:4242:40"  # the fp32-vs-int8 AP50 check
 
 
 def _checked_out(out: Path) -> Path:

@@ -160,9 +160,11 @@ class DataParams:
             check(not bad, f"augment_params.{bad[0]}" if bad else "augment_params",
                   f"unknown augmentation parameter (known: {', '.join(sorted(known))})")
             try:
-                cfglib.from_dict(AugmentParams, self.augment_params)  # types as well as ranges
+                ap = cfglib.from_dict(AugmentParams, self.augment_params)  # types as well as ranges
             except ConfigError as e:
                 raise ConfigError(f"augment_params.{e.key}", e.message) from None
+            # the converted values ("1e-2", which YAML 1.1 reads as a string, becomes 0.01)
+            self.augment_params = {k: getattr(ap, k) for k in self.augment_params}
         check(0.0 <= self.val_fraction < 1.0, "val_fraction", "must be in [0, 1)")
         check(1.0 <= self.weed_oversample < math.inf, "weed_oversample", "must be finite and >= 1 (1 = off)")
         check(self.num_workers >= 0, "num_workers", "must be >= 0")
@@ -223,7 +225,7 @@ class EarlyStopParams:
 
     def validate(self) -> None:
         check(self.patience >= 0, "patience", "must be >= 0")
-        check(self.min_delta >= 0, "min_delta", "must be >= 0")
+        check(0 <= self.min_delta < math.inf, "min_delta", "must be finite and >= 0")
 
 
 @dataclass
@@ -752,8 +754,9 @@ def _loader(view, indices, batch_size, num_workers, shuffle_seed: int | None = N
                       worker_init_fn=(lambda wid: seed_everything((shuffle_seed or 0) + 1 + wid)) if num_workers else None)
 
 
-def build_from_config(cfg: TrainConfig, input_size: int):
-    """Build the model of ``cfg`` (seeded), optionally initialised from ``cfg.model.init``."""
+def build_from_config(cfg: TrainConfig, input_size: int, init: bool = True):
+    """Build the model of ``cfg`` (seeded), initialised from ``cfg.model.init`` if given and ``init`` (a
+    resumed run takes its weights from the checkpoint instead)."""
     import torch
 
     from agrinav.perception import models
@@ -770,7 +773,7 @@ def build_from_config(cfg: TrainConfig, input_size: int):
     except (TypeError, ValueError) as e:  # a value of the wrong kind deep in the layers
         raise ConfigError("model.options", f"cannot build {cfg.model.name} from {cfg.model.options!r}"[:300]
                           + f" ({type(e).__name__}: {e})") from None
-    if cfg.model.init:
+    if cfg.model.init and init:
         from agrinav.perception.models.layers import shared_norm_state
 
         try:
@@ -937,7 +940,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     batch = (cfg.batch_size_gpu or cfg.batch_size) if on_gpu else cfg.batch_size
 
     # the model first: a bad model option or init is named before minutes of reading data
-    model = build_from_config(cfg, size)
+    model = build_from_config(cfg, size, init=not resume)
     prepared = prepare_data(cfg, skip_bad=skip_bad or False)
     seed_everything(cfg.seed)  # the random state the model left, whatever reading the data drew
     if prepared.skipped:
@@ -979,9 +982,9 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             raise TrainInputError(f"--resume: {ckpt_path}: cannot read the checkpoint "
                                   f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
         need = ("model", "optimizer", "scheduler", "epoch", "rng", "config")
-        if not isinstance(ck, dict) or any(k not in ck for k in need):
+        if not isinstance(ck, dict) or any(k not in ck for k in need) or not isinstance(ck["config"], dict):
             raise TrainInputError(f"--resume: {ckpt_path}: not a training checkpoint (it lacks "
-                                  f"{', '.join(k for k in need if not isinstance(ck, dict) or k not in ck)}; "
+                                  f"{', '.join(k for k in need if not isinstance(ck, dict) or k not in ck) or 'a config'}; "
                                   f"a weights file such as model.pt cannot be resumed)")
         diff = sorted(k for k in set(ck["config"]) | set(cfg_dict) if ck["config"].get(k) != cfg_dict.get(k))
         if diff:

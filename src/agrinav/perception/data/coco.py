@@ -131,15 +131,15 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
         if not isinstance(im.get("id"), (int, str)) or isinstance(im.get("id"), bool):
             raise DatasetError(jpath, f"images[{k}] has no integer or string id: {im.get('id')!r}"[:300])
     by_image: dict = {}
-    ann_ids: set = set()
+    ann_ids: dict = {}
     for k, a in enumerate(data["annotations"]):
         if not isinstance(a, dict) or "image_id" not in a:
             raise DatasetError(jpath, f"annotation {k} has no image_id")
         aid = a.get("id")
         if isinstance(aid, (int, str)) and not isinstance(aid, bool):
-            if aid in ann_ids:  # COCO ids are unique: a repeat would count one plant twice
-                raise DatasetError(jpath, f"annotation id {aid!r} is given twice (annotation {k})")
-            ann_ids.add(aid)
+            if ann_ids.get(aid) == a:  # the same annotation twice: one plant would count as two
+                raise DatasetError(jpath, f"annotation id {aid!r} is given twice with the same box (annotation {k})")
+            ann_ids[aid] = a  # a reused id with another box: the reader does not use ids
         if not isinstance(a["image_id"], (int, str)) or isinstance(a["image_id"], bool):
             raise DatasetError(jpath, f"annotation {k}: image_id is not an integer or string: {a['image_id']!r}"[:300])
         by_image.setdefault(a["image_id"], []).append(a)

@@ -147,8 +147,11 @@ def calibrate_file(model: str, data: list[str], out: str, images: int | None = N
     from . import ModelError, load_model, save_model
 
     class_map = parse_class_map(class_map, "--class-map")
+    from agrinav.config import check_out_folder
+
     if Path(out).is_dir():
         raise ConfigError("--out", f"{out}: is a directory; give the weights file to write")
+    check_out_folder(Path(out).parent)
     m, meta = load_model(model)
     if not head_batch_norms(m):  # before reading any image
         raise ModelError(f"{model}: its head has no BatchNorm to calibrate (head_norm {m.config.get('head_norm')!r})")
