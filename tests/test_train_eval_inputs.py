@@ -37,6 +37,7 @@ def _train(tmp_path, *sets, out="o", resume=False):
     ("model.options={channels: 5}", "model.options: cannot build lightweight_ds"),
     ("model.options={head_norm: xx}", "model.options.head_norm:"),
     ("model.init=bundled", "model.init: bundled: its weights do not fit lightweight_ds"),
+    ("model.input_size=32", "model.input_size: must be S or [h, w] with sides in 64..4096 px"),
 ])
 def test_bad_training_values_are_refused_naming_the_key(tmp_path, capsys, override, needle):
     assert _train(tmp_path, override) == 2

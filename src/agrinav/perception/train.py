@@ -79,10 +79,14 @@ class TrainInputError(ValueError):
 # --------------------------------------------------------------------------------------------- config
 
 
+MIN_TRAIN_SIZE = 64  # px; at 32 the coarsest level is 1 x 1, where BatchNorm cannot train on a batch of one
+
+
 def _size_ok(size) -> bool:
+    lo, hi = MIN_TRAIN_SIZE, 4096
     if isinstance(size, int):
-        return 32 <= size <= 4096
-    return isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(v, int) and 32 <= v <= 4096 for v in size)
+        return lo <= size <= hi
+    return isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(v, int) and lo <= v <= hi for v in size)
 
 
 def plain_size(size):
@@ -110,9 +114,10 @@ class ModelParams:
 
     def validate(self) -> None:
         check(self.name in MODEL_NAMES, "name", f"unknown model {self.name!r} (known: {', '.join(MODEL_NAMES)})")
-        check(_size_ok(self.input_size), "input_size", "must be S or [h, w] with sides in 32..4096 px")
+        check(_size_ok(self.input_size), "input_size",
+              f"must be S or [h, w] with sides in {MIN_TRAIN_SIZE}..4096 px (smaller: a 1 x 1 coarsest level)")
         check(self.input_size_gpu is None or _size_ok(self.input_size_gpu), "input_size_gpu",
-              "must be S or [h, w] with sides in 32..4096 px")
+              f"must be S or [h, w] with sides in {MIN_TRAIN_SIZE}..4096 px (smaller: a 1 x 1 coarsest level)")
         check(isinstance(self.options, dict) and all(isinstance(k, str) for k in self.options), "options",
               f"expected a mapping of build_model options, got {self.options!r}"[:200])
 
