@@ -238,3 +238,11 @@ def test_a_reused_annotation_id_with_another_box_is_read(tmp_path):
     p = _coco(tmp_path, annotations=[{"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]},
                                      {"id": 7, "image_id": 1, "category_id": 2, "bbox": [20, 20, 10, 10]}])
     assert sorted(open_dataset(f"coco:{p}").samples[0].labels.tolist()) == [1, 2]
+
+
+def test_a_training_checkpoint_where_weights_are_needed_says_which_file_to_give(tmp_path, capsys):
+    assert _train(tmp_path) == 0
+    assert cli.main(["calibrate", "--model", str(tmp_path / "o" / "last.pt"), "--data", "synthetic:0:2:96",
+                     "--out", str(tmp_path / "c.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "a training checkpoint (last.pt)? give its run's model.pt" in err and "\x1b[" not in err

@@ -137,7 +137,12 @@ def load_model(path: str | Path = "bundled", map_location: str | torch.device = 
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # corrupt, truncated, or not made by save_model
-        raise ModelError(f"{p}: cannot read checkpoint ({type(e).__name__}: {e})") from e
+        import re
+
+        first = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip().splitlines()[0] if str(e).strip() else ""
+        hint = ("; a training checkpoint (last.pt)? give its run's model.pt"
+                if "weights only load failed" in first.lower() else "")
+        raise ModelError(f"{p}: cannot read checkpoint ({type(e).__name__}: {first[:200]}){hint}") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "name" not in ckpt:
         raise ModelError(f"{p}: not an AgriNav detector checkpoint (expected keys format, name, config, "
                          "state_dict, meta)")
