@@ -86,7 +86,10 @@ def test_resume_refuses_a_checkpoint_that_does_not_fit(tmp_path, capsys, tiny_mo
     assert _train(tmp_path) == 0
     run = tmp_path / "o"
     for sets, needle in ((["epochs=2", "optim.name=sgd"], "was trained with optim.name=adam"),
-                         (["epochs=2", "model.options.head_channels=8"], "does not fit this config")):
+                         (["epochs=2", "model.options.head_channels=8"], "does not fit this config"),
+                         # a scheduler state of another shape loaded without an error, and set a wrong rate
+                         (["epochs=2", "schedule.warmup_iters=0"], "schedule.name=cosine with warm-up"),
+                         (["epochs=2", "schedule.name=constant"], "schedule.name=cosine with warm-up")):
         assert _train(tmp_path, *sets, resume=True) == 2, sets
         err = capsys.readouterr().err
         assert needle in err and "Traceback" not in err

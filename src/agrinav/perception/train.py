@@ -999,6 +999,11 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         if was != cfg.optim.name:
             raise TrainInputError(f"--resume: {ckpt_path} was trained with optim.name={was}; resume it with that "
                                   f"optimizer, not {cfg.optim.name}")
+        sch = ck["config"].get("schedule") or {}
+        shape = (sch.get("name"), (sch.get("warmup_iters") or 0) > 0)
+        if shape != (cfg.schedule.name, cfg.schedule.warmup_iters > 0):  # the saved state would load, wrongly
+            raise TrainInputError(f"--resume: {ckpt_path} was trained with schedule.name={shape[0]} "
+                                  f"{'with' if shape[1] else 'without'} warm-up; resume it with that schedule")
         try:
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
