@@ -220,12 +220,14 @@ def _unique_mapping(loader, node, deep=False):
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
 
-def check_out_folder(path: str | Path, option: str = "--out") -> Path:
-    """``path`` as an output folder that exists or can be made; ConfigError naming ``option`` when a file
-    stands at it or above it, or a folder above it cannot be searched."""
+def check_out_folder(path: str | Path, option: str = "--out", file: bool = False) -> Path:
+    """``path`` as an output folder that exists or can be made (``file``: as an output file, whose folders
+    can); ConfigError naming ``option`` when a file or a dangling link stands at it or above it, or a folder
+    above it cannot be searched."""
     out = Path(path)
     try:
-        blocker = next((a for a in (out, *out.parents) if a.exists() or a.is_symlink()), None)
+        blocker = next((a for a in (out.parents if file else (out, *out.parents)) if a.exists() or a.is_symlink()),
+                       None)
     except OSError as e:
         raise ConfigError(option, f"{out}: cannot be checked ({e})") from None
     if blocker is not None and blocker.is_symlink() and not blocker.exists():

@@ -180,16 +180,14 @@ def _size(v):
 
 def _load_checkpoint(path: Path, device):
     """A training checkpoint (last.pt) -> (model, meta); read without running any code in the file."""
-    from agrinav.perception.train import TrainConfig, build_from_config, load_checkpoint, weights_meta
     from agrinav import config as cfglib
-
     from agrinav.perception.models import check_finite
+    from agrinav.perception.train import TrainConfig, build_from_config, load_checkpoint, weights_meta
 
     ck = load_checkpoint(path, map_location="cpu")
     check_finite(ck["model"], path)
     cfg = cfglib.from_dict(TrainConfig, ck["config"])
-    cfg.model.init = None
-    model = build_from_config(cfg, ck["input_size"])
+    model = build_from_config(cfg, ck["input_size"], init=False)
     model.load_state_dict(ck["model"])
     return model, weights_meta(cfg, ck["input_size"], {"epoch": ck.get("epoch")})
 

@@ -235,6 +235,7 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
     from onnxruntime import quantization as q
 
     src, dst = Path(src), Path(dst)
+    calib = calib or DEFAULT_CALIB
     tmp = dst.with_name(dst.stem + ".prep.onnx")
     try:
         q.shape_inference.quant_pre_process(str(src), str(tmp), skip_symbolic_shape=True)
@@ -245,7 +246,7 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
     ops = ["Conv", "MatMul", "Gemm"]
     try:
         if mode == "static":
-            reader = _CalibReader(calibration_arrays(calib or DEFAULT_CALIB, size, class_map))
+            reader = _CalibReader(calibration_arrays(calib, size, class_map))
             q.quantize_static(str(base), str(dst), reader, quant_format=q.QuantFormat.QDQ, per_channel=True,
                               activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8,
                               op_types_to_quantize=ops, calibrate_method=q.CalibrationMethod.MinMax)
@@ -264,7 +265,6 @@ def quantize_int8(src: str | Path, dst: str | Path, size: int, mode: str = "stat
         e = proto.metadata_props.add()
         e.key, e.value = k, v
     onnx.save(proto, str(dst))
-    calib = calib or DEFAULT_CALIB
     return {"mode": mode, "calibration": (calib if isinstance(calib, str) else getattr(calib, "name", None))
             if mode == "static" else None, "file": str(dst),
             "size_bytes": dst.stat().st_size}
@@ -309,22 +309,17 @@ def ap50_of(model_spec: str, dataset_spec, size: int | None = None, class_map: d
 
 def _checked_out(out: Path) -> Path:
     """``--out`` refused up front unless it can be written as an .onnx file."""
-    from agrinav.config import ConfigError
+    from agrinav.config import ConfigError, check_out_folder
 
     if out.suffix.lower() != ".onnx":
         raise ConfigError("--out", f"{out}: must end in .onnx (the INT8 copy, the anchors and the report are "
                                    f"named after it)")
+    check_out_folder(out, "--out", file=True)
     report = Path(str(out) + ".json")
-    try:
-        if out.is_dir():
-            raise ConfigError("--out", f"{out}: is a directory; give the .onnx file's path")
-        if report.is_dir():
-            raise ConfigError("--out", f"{out}: its report {report} is a directory")
-        blocker = next((a for a in out.parents if a.exists()), None)
-    except OSError as e:  # a folder above it that cannot be searched
-        raise ConfigError("--out", f"{out}: cannot be checked ({e})") from None
-    if blocker is not None and not blocker.is_dir():
-        raise ConfigError("--out", f"{out}: {blocker} exists and is not a directory")
+    if out.is_dir():
+        raise ConfigError("--out", f"{out}: is a directory; give the .onnx file's path")
+    if report.is_dir():
+        raise ConfigError("--out", f"{out}: its report {report} is a directory")
     return out
 
 
@@ -375,12 +370,11 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     calib_ds = _open_option("--calib", calib or DEFAULT_CALIB, class_map) if int8 and int8_mode == "static" else None
     eval_set = DEFAULT_EVAL_SET if eval_set is None else eval_set
     eval_ds = _open_option("--eval-set", eval_set, class_map) if int8 and eval_set else None
-    if out:
-        _checked_out(Path(out))
+    out = _checked_out(Path(out)) if out else None  # before the model loads; the default path needs its size
     det = load_detector(model_spec)
     model = det.torch_model("export")
     size = size or det.input_size
-    out = _checked_out(Path(out) if out else Path("runs/export") / (
+    out = out or _checked_out(Path("runs/export") / (
         (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size))))
     report = Path(str(out) + ".json")
     if report.is_file():
@@ -402,8 +396,6 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     if int8:
         q_path = out.with_name(out.stem + "_int8.onnx")
         rep["int8"] = quantize_int8(out, q_path, size, int8_mode, calib_ds, class_map)
-        if calib_ds is not None:
-            rep["int8"]["calibration"] = calib or DEFAULT_CALIB
         rep["int8"]["fps"] = onnx_fps(q_path, size, threads=threads, runs=fps_runs)
         if eval_ds is not None:
             before = ap50_of(str(out), eval_ds, size)

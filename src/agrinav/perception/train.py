@@ -987,10 +987,11 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             raise TrainInputError(f"--resume: {ckpt_path}: cannot read the checkpoint "
                                   f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
         need = ("model", "optimizer", "scheduler", "epoch", "rng", "config")
-        if not isinstance(ck, dict) or any(k not in ck for k in need) or not isinstance(ck["config"], dict):
+        lacking = [k for k in need if not isinstance(ck, dict) or k not in ck]
+        if lacking or not isinstance(ck["config"], dict):
             raise TrainInputError(f"--resume: {ckpt_path}: not a training checkpoint (it lacks "
-                                  f"{', '.join(k for k in need if not isinstance(ck, dict) or k not in ck) or 'a config'}; "
-                                  f"a weights file such as model.pt cannot be resumed)")
+                                  f"{', '.join(lacking) or 'a config'}; a weights file such as model.pt cannot be "
+                                  f"resumed)")
         diff = sorted(k for k in set(ck["config"]) | set(cfg_dict) if ck["config"].get(k) != cfg_dict.get(k))
         if diff:
             log.warning("resuming with a config that differs from the checkpoint's in %s; the result will not "
@@ -1044,8 +1045,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         seen = 0
         nonfinite = 0
         epoch_bar = tqdm(_loader(train_view, idx.tolist(), batch, cfg.data.num_workers, es_seed), total=iters,
-                   desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not cfg.progress, leave=False, file=sys.stderr,
-                   mininterval=0.5 if interactive else 30.0, dynamic_ncols=True)
+                         desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not cfg.progress, leave=False,
+                         file=sys.stderr, mininterval=0.5 if interactive else 30.0, dynamic_ncols=True)
         for it, (images, targets) in enumerate(epoch_bar):
             if it >= iters:
                 break

@@ -148,7 +148,7 @@ def calibrate_file(model: str, data: list[str], out: str, images: int | None = N
     class_map = parse_class_map(class_map, "--class-map")
     if Path(out).is_dir():
         raise ConfigError("--out", f"{out}: is a directory; give the weights file to write")
-    check_out_folder(Path(out).parent)
+    check_out_folder(out, "--out", file=True)
     m, meta = load_model(model)
     if not head_batch_norms(m):  # before reading any image
         raise ModelError(f"{model}: its head has no BatchNorm to calibrate (head_norm {m.config.get('head_norm')!r})")
