@@ -668,8 +668,25 @@ def test_spray_bench_structure_and_oracle_safety(tmp_path):
     loose = [row for row in r["rows"] if row["rice_threshold"] == 0.25 and row["rice_margin_m"] == 0.0]
     for a, b in zip(strict, loose):  # same weed gate: a stricter veto never sprays more
         assert a["weed_gate"] == b["weed_gate"] and a["sprayed_fraction"] <= b["sprayed_fraction"] + 1e-12
+    tw = r["rice_twins"]  # every rice box the detector returns scores >= the lowest rice threshold
+    assert tw[f"twin_rice_score_at_least_{min(bspray.RICE_THRESHOLDS)}"] == tw["with_rice_box_iou_0.5"]
     bspray.write(r, tmp_path)
     assert "rice plants sprayed" in (tmp_path / "BENCH_SPRAY.md").read_text()
+
+
+def test_spray_bench_twin_score_summary():
+    from agrinav.bench import spray as bspray
+
+    s = bspray._twin_score_summary([0.06, 0.3, 0.12])
+    assert s["twin_rice_score_median"] == pytest.approx(0.12)
+    assert (s["twin_rice_score_at_least_0.05"], s["twin_rice_score_at_least_0.1"],
+            s["twin_rice_score_at_least_0.25"]) == (3, 2, 1)
+    empty = bspray._twin_score_summary([])
+    assert empty["twin_rice_score_median"] is None and empty["twin_rice_score_at_least_0.05"] == 0
+    md = bspray.spray_markdown({"machine": "m", "model": "x", "dataset": "d", "frames": 0, "cell_m": 0.1,
+                                "max_range_m": 3.0, "rows": [], "oracle": [],
+                                "rice_twins": {"weed_detections_above_0.5": 3, "with_rice_box_iou_0.5": 3, **s}})
+    assert "median 0.120; 3 at >= 0.05, 2 at >= 0.1, 1 at >= 0.25." in md
 
 
 def _node_with_poses(stamps=(0.0, 0.02, 0.04), max_pose_wait_s=0.2):

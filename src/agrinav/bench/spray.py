@@ -98,6 +98,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     resolved = {}  # analysis only: rice boxes beaten by a weed box on the same plant ignored (not in the node)
     frames = 0
     twins = {"weed_detections_above_0.5": 0, "with_rice_box_iou_0.5": 0}  # class confusion on the same plant
+    twin_scores = []  # the best twin rice score of each such weed detection
     for i in tqdm(range(len(ds.samples)), desc="spray bench", disable=not progress, leave=False):
         s = ds.samples[i]
         img = ds.load_image(i)
@@ -124,6 +125,8 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         confident = pred["scores"][wmask] > 0.5
         twins["weed_detections_above_0.5"] += int(confident.sum())
         twins["with_rice_box_iou_0.5"] += int((iou.any(axis=0) & confident).sum())
+        twin_best = np.where(iou, pred["scores"][rmask][:, None], 0.0).max(axis=0, initial=0.0)  # per weed box
+        twin_scores.extend(twin_best[confident & iou.any(axis=0)].tolist())
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
                                       DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
@@ -142,12 +145,22 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
             g = GroundDetections(p_fp[keep], pred["labels"][keep], pred["scores"][keep])
             opened, _ = spray_command(cells, view[None], g, DiscriminationParams(weed_gate=gate, rice_margin_m=m))
             _add(accs[(rice_thr, gate, m)], _score(cells, opened, gt_fp, gt_labels))
+    twins.update(_twin_score_summary(twin_scores))
     rows = [{"rice_threshold": r, "weed_gate": g, "rice_margin_m": m, **_rates(accs[(r, g, m)], frames)}
             for r, g, m in configs]
     return {"machine": machine_description(), "model": model, "dataset": dataset, "cell_m": cell_m,
             "max_range_m": max_range_m, "frames": frames, "rows": rows, "rice_twins": twins,
             "per_plant_resolution": _rates(resolved, frames) if resolved else None,
             "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS]}
+
+
+def _twin_score_summary(scores: list) -> dict:
+    """Median of the twins' rice scores and how many reach the detector's rice thresholds."""
+    a = np.asarray(scores, np.float64)
+    out = {"twin_rice_score_median": float(np.median(a)) if a.size else None}
+    for t in sorted(RICE_THRESHOLDS):
+        out[f"twin_rice_score_at_least_{t}"] = int((a >= t).sum())
+    return out
 
 
 def spray_markdown(r: dict) -> str:
@@ -171,6 +184,9 @@ def spray_markdown(r: dict) -> str:
         lines += ["", f"Weed detections above 0.5 that also have a rice box (score >= {min(RICE_THRESHOLDS)}) with IoU >= "
                       f"0.5 on them: {tw['with_rice_box_iou_0.5']} of {tw['weed_detections_above_0.5']} - the rice-first "
                       "reading vetoes those."]
+        if tw.get("twin_rice_score_median") is not None:
+            at = ", ".join(f"{tw[f'twin_rice_score_at_least_{t}']} at >= {t}" for t in sorted(RICE_THRESHOLDS))
+            lines[-1] += (f" Their best twin's rice score: median {tw['twin_rice_score_median']:.3f}; {at}.")
     pr = r.get("per_plant_resolution")
     if pr:
         lines += ["", "Analysis, not what the boom does: if a rice box with IoU >= 0.5 to a higher-scoring weed box were "

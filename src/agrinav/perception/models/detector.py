@@ -56,6 +56,7 @@ class DenseDetectorParams:
     cls_weight: float = 1.0  # 1; classification term weight
     smooth_l1_weight: float = 1.0  # 1; SmoothL1 term weight (lambda)
     giou_weight: float = 1.0  # 1; GIoU term weight
+    cross_class_weight: float = 0.0  # 1; cross-class term weight: other classes' scores near a box pushed to 0 (0 off; docs/MODELS.md)
     box_coder_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)  # 1; delta weights
 
     def validate(self) -> None:
@@ -74,7 +75,7 @@ class DenseDetectorParams:
                                vfl_alpha=self.vfl_alpha, vfl_gamma=self.vfl_gamma, focal_alpha=self.focal_alpha,
                                focal_gamma=self.focal_gamma, smooth_l1_beta=self.smooth_l1_beta,
                                cls_weight=self.cls_weight, smooth_l1_weight=self.smooth_l1_weight,
-                               giou_weight=self.giou_weight)
+                               giou_weight=self.giou_weight, cross_class_weight=self.cross_class_weight)
 
     def matcher_params(self) -> MatcherParams:
         return MatcherParams(high_threshold=self.fg_iou_threshold, low_threshold=self.bg_iou_threshold,
@@ -180,7 +181,7 @@ class DenseDetector(Detector):
                 "image_size": (int(images.shape[-2]), int(images.shape[-1]))}
 
     def loss(self, outputs: dict, targets: list[dict]) -> dict[str, Tensor]:
-        """{"loss": total, "cls", "smooth_l1", "giou", "num_pos"} (see :func:`.losses.dense_detection_loss`)."""
+        """{"loss": total, "cls", "smooth_l1", "giou", "cross_class", "num_pos"} (see :func:`.losses.dense_detection_loss`)."""
         return dense_detection_loss(outputs, targets, self.box_coder, self.matcher, self.loss_params)
 
     def component_parameters(self) -> dict[str, int]:

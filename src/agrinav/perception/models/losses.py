@@ -29,6 +29,17 @@ left out. Positives are weighted by :math:`q` itself and are *not* down-weighted
 :math:`\\mathrm{GIoU} = \\mathrm{IoU} - |u \\setminus (\\tilde x \\cup x)| / |u|`
 (``torchvision.ops.generalized_box_iou_loss``).
 
+**Cross-class term** (``cross_class_weight`` > 0; ours, off by default): on every anchor near a box
+of one class (IoU >= the matcher's low threshold with it, or positive for it) and near no box of
+class c, the score of class c is pushed to 0 by plain BCE, without a focal factor:
+
+.. math:: L_{cross} = \\sum_{(a, c) \\in X} -\\log(1 - p_{a,c}) = \\sum_{(a, c) \\in X} \\mathrm{softplus}(x_{a,c})
+
+Focal loss spends almost nothing on a negative scoring 0.05-0.3 (its factor :math:`p^\\gamma` is
+0.0025-0.09), so a weed plant keeps a low rice score beside its weed score, a "rice twin", which the
+sprayer's rice veto (docs/SPRAYING.md) must read as rice. All boxes count for "near", difficult ones
+too (a hidden weed is still no rice plant).
+
 Every term is summed over elements and divided by the number of positive anchors in the batch
 (at least 1), the RetinaNet / VFNet normalisation.
 """
@@ -40,7 +51,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torchvision.ops import generalized_box_iou_loss, sigmoid_focal_loss
+from torchvision.ops import box_iou, generalized_box_iou_loss, sigmoid_focal_loss
 
 from agrinav.config import check
 
@@ -64,6 +75,7 @@ class DenseLossParams:
     cls_weight: float = 1.0  # 1; weight of the classification term
     smooth_l1_weight: float = 1.0  # 1; weight of the SmoothL1 term (the spec's lambda)
     giou_weight: float = 1.0  # 1; weight of the GIoU term (0 disables it)
+    cross_class_weight: float = 0.0  # 1; weight of the cross-class term (other classes' scores near a box; 0 off)
 
     def validate(self) -> None:
         check(self.cls_loss in CLS_LOSSES, "cls_loss", f"must be one of {', '.join(CLS_LOSSES)}")
@@ -74,7 +86,7 @@ class DenseLossParams:
         check(0.0 <= self.focal_alpha <= 1.0 or self.focal_alpha < 0, "focal_alpha", "must be in [0, 1] (or < 0 off)")
         check(self.focal_gamma >= 0, "focal_gamma", "must be >= 0")
         check(self.smooth_l1_beta > 0, "smooth_l1_beta", "must be > 0")
-        for k in ("cls_weight", "smooth_l1_weight", "giou_weight"):
+        for k in ("cls_weight", "smooth_l1_weight", "giou_weight", "cross_class_weight"):
             check(getattr(self, k) >= 0, k, "must be >= 0")
 
 
@@ -148,6 +160,38 @@ def classification_loss(logits: Tensor, targets: Tensor, params: DenseLossParams
     return (loss * w).sum()
 
 
+def cross_class_mask(boxes: Tensor, labels: Tensor, anchors: Tensor, num_classes: int, near_iou: float,
+                     pos: Tensor | None = None, pos_cols: Tensor | None = None) -> Tensor:
+    """[N, C] bool: the (anchor, class column) pairs of the cross-class term.
+
+    Anchor a is *near* a box when their IoU is >= ``near_iou`` or a is a positive assigned to it (``pos``,
+    with the assigned boxes' columns ``pos_cols``; the low-quality rule may make a positive below
+    ``near_iou``). Pair (a, c) is in the mask when a is near a box of another class and near no box of
+    class c: a rice column beside a rice plant is left to the classification loss.
+    """
+    n = anchors.shape[0]
+    near = torch.zeros((n, num_classes), dtype=torch.bool, device=anchors.device)
+    if labels.numel():
+        close = box_iou(boxes, anchors) >= near_iou  # [G, N]
+        for c in range(num_classes):
+            of_c = labels == c + 1
+            if of_c.any():
+                near[:, c] = close[of_c].any(0)
+    if pos is not None and pos.numel():
+        near[pos, pos_cols] = True
+    near_other = torch.zeros_like(near)  # [a, c]: near a box of a class other than c
+    for c in range(num_classes):
+        near_other[:, c] = torch.cat([near[:, :c], near[:, c + 1:]], 1).any(1)
+    return near_other & ~near
+
+
+def cross_class_loss(logits: Tensor, boxes: Tensor, labels: Tensor, anchors: Tensor, near_iou: float,
+                     pos: Tensor | None = None, pos_cols: Tensor | None = None) -> Tensor:
+    """Summed :math:`\\mathrm{softplus}(x_{a,c})` (BCE towards 0) over :func:`cross_class_mask`'s pairs."""
+    mask = cross_class_mask(boxes, labels, anchors, logits.shape[-1], near_iou, pos, pos_cols)
+    return F.softplus(logits[mask]).sum()
+
+
 def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder, matcher: Matcher,
                          params: DenseLossParams) -> dict[str, Tensor]:
     """Total loss of a dense detector's raw outputs against ground truth.
@@ -159,9 +203,10 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
     for it (with the IoU matcher: IoU >= its low threshold, and its best-overlapping anchor(s), the
     positive the low-quality rule would give it; with ATSS: its positives) are ignored instead of
     background, unless another box makes them positive.
-    Returns {"loss", "cls", "smooth_l1", "giou", "num_pos"} (num_pos detached, for logging).
+    Returns {"loss", "cls", "smooth_l1", "giou", "cross_class", "num_pos"} (all but "loss" detached, for
+    logging).
 
-    .. math:: L = (w_{cls} L_{cls} + w_{l1} L_{SmoothL1} + w_{giou} L_{GIoU}) / \\max(1, N_{pos})
+    .. math:: L = (w_{cls} L_{cls} + w_{l1} L_{SmoothL1} + w_{giou} L_{GIoU} + w_{x} L_{cross}) / \\max(1, N_{pos})
     """
     cls_logits = outputs["cls_logits"]
     reg = outputs["bbox_regression"]
@@ -171,12 +216,14 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
     cls_total = cls_logits.new_zeros(())
     l1_total = reg.new_zeros(())
     giou_total = reg.new_zeros(())
+    cross_total = cls_logits.new_zeros(())
     num_pos = 0
     for b, tgt in enumerate(targets):
         boxes = torch.as_tensor(tgt["boxes"], dtype=reg.dtype, device=reg.device).reshape(-1, 4)
         labels = torch.as_tensor(tgt["labels"], dtype=torch.int64, device=reg.device).reshape(-1)
         if labels.numel() and (labels.min() < 1 or labels.max() > num_classes):
             raise ValueError(f"labels must be in 1..{num_classes}, got {labels.unique().tolist()}")
+        all_boxes, all_labels = boxes, labels
         hard = tgt.get("difficult")
         hard = (torch.zeros_like(labels, dtype=torch.bool) if hard is None
                 else torch.as_tensor(hard, dtype=torch.bool, device=reg.device).reshape(-1))
@@ -208,12 +255,19 @@ def dense_detection_loss(outputs: dict, targets: list[dict], box_coder: BoxCoder
             else:
                 cls_target[pos, cols] = 1.0
         cls_total = cls_total + classification_loss(cls_logits[b][valid], cls_target[valid], params)
+        if params.cross_class_weight > 0 and all_labels.numel():
+            pos_cols = labels[matches[pos]] - 1 if pos.numel() else pos
+            cross_total = cross_total + cross_class_loss(cls_logits[b], all_boxes, all_labels, anchors,
+                                                         matcher.params.low_threshold, pos, pos_cols)
     norm = float(max(1, num_pos))
     cls_term = cls_total / norm
     l1_term = l1_total / norm
     giou_term = giou_total / norm
+    cross_term = cross_total / norm
     total = params.cls_weight * cls_term + params.smooth_l1_weight * l1_term + params.giou_weight * giou_term
+    if params.cross_class_weight > 0:
+        total = total + params.cross_class_weight * cross_term
     # keep the graph connected to the regression output even without positives
     total = total + 0.0 * reg.sum()
     return {"loss": total, "cls": cls_term.detach(), "smooth_l1": l1_term.detach(), "giou": giou_term.detach(),
-            "num_pos": torch.tensor(float(num_pos))}
+            "cross_class": cross_term.detach(), "num_pos": torch.tensor(float(num_pos))}

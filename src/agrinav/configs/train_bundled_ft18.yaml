@@ -1,0 +1,50 @@
+# Eighteenth stage of the bundled detector (docs/MODEL_CARD.md, "Stage 18"): does a cross-class
+# term (model option cross_class_weight, docs/MODELS.md) lower the rice score on weed plants, the
+# "rice twins" that make the sprayer's rice veto close on weeds (docs/SPRAYING.md)? Stage 15's run
+# (stage 14 + 2 epochs on seeds 19-22, the same recipe, seed and images, focal loss) with the
+# cross-class term at weight 1 and without the moving average, so that it compares with stage 15's
+# trained weights (runs/bundled_ft15/model_trained.pt) with only that term added. Run as
+#   agrinav train --config src/agrinav/configs/train_bundled_ft18.yaml --out runs/bundled_ft18
+recipe: bundled
+model:
+  name: lightweight_ds
+  input_size: 512
+  init: runs/bundled_ft14/model.pt   # stage 14 (above)
+  options:
+    channels: [16, 32, 64, 128, 256]
+    convs_per_stage: [1, 2, 2, 2, 1]
+    separable: false
+    fpn_channels: 64
+    head_channels: 64
+    head_convs: 2
+    head_norm: bn
+    head_level_norms: true
+    head_separable: true
+    anchor_base_scale: 3.0
+    cross_class_weight: 1.0   # off (0) in stages 1-17
+data:
+  train: ["synthetic:19:2000", "synthetic:20:2000", "synthetic:21:2000", "synthetic:22:2000",
+          "cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
+  train_weights: [1.0, 1.0, 1.0, 1.0, 32.0]   # CWFID keeps about a fifth of the draws, as in stage 2
+  cache_max_side: 768
+  val_fraction: 0.1
+  weed_oversample: 5.0
+  augment_params: {hue: 0.0}
+optim:
+  name: adam
+  lr: 0.0002
+  weight_decay: 0.0001
+  clip_norm: 1.0
+schedule:
+  name: cosine
+  min_lr: 0.00001
+  warmup_iters: 100
+early_stop:
+  patience: 0
+eval:
+  every: 1
+  select: val_map50
+epochs: 2
+batch_size: 8
+seed: 0
+threads: 2
