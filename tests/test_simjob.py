@@ -58,6 +58,8 @@ def test_spraying_path_runs_in_the_main_job(short_run):
     assert sp["commands"] == 500 and sum(sp["reasons"].values()) == pytest.approx(1.0)
     assert sp["rice_plants_seen"] > 50 and sp["weeds_seen"] > 3
     assert sp["rice_plants_sprayed"] == 0  # the veto, with the real detector on rendered frames
+    assert sum(sp["weed_outcomes"].values()) == sp["weeds_under_boom"]  # one outcome per weed under the boom
+    assert sp["weed_outcomes"].get("sprayed", 0) <= sp["weeds_sprayed"]
 
 
 def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
@@ -69,6 +71,9 @@ def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
     assert sp["rice_plants_sprayed"] == 0
     assert sp["weeds_under_boom"] >= 6 and sp["weeds_sprayed"] >= 3
     assert 0.0 < sp["sprayed_fraction"] < 0.2  # spot spraying, not broadcast
+    oc = sp["weed_outcomes"]
+    assert sum(oc.values()) == sp["weeds_under_boom"]
+    assert oc["sprayed"] == round(sp["weed_hit_rate"] * sp["weeds_under_boom"])  # sprayed and under the boom
     # the GPS-logged spray map: one WGS84 polygon per open nozzle-command, placed with the fused pose
     from agrinav.report.spray import sprayed_patches
 

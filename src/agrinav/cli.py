@@ -75,10 +75,14 @@ def cmd_sim(args) -> int:
           f" mean speed {C['speed_mean_mps']:.3f} m/s")
     print(f"  gnss: outage detected at {G['outage_detected_s']:.2f} s, re-acquired at {G['reacquired_s']:.2f} s")
     sp = m.get("spray", {})
+    from agrinav.report.spray import outcome_text
+
     if sp.get("enabled"):
         print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
               f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
               f"{100 * sp['sprayed_fraction']:.1f} % of the swath; detector {sp['detector_ms_median']:.0f} ms/frame")
+        if outcome_text(sp):
+            print(f"  spray: {outcome_text(sp)}")
     if m["safety"]["stop_reasons"]:
         print(f"  stops: {m['safety']['stop_reasons']}")
     print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html")

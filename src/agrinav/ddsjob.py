@@ -42,7 +42,8 @@ class TruthProbe:
         self.world = world
         self.tr = transport
         self.camera = camera
-        self.s: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "xte", "v", "spray.t", "spray.open")}
+        self.s: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "xte", "v", "spray.t", "spray.open",
+                                                      "spray.reason")}
         self.rows_delay: list[float] = []
         self.cmd_count = 0
         self.rows_count = 0
@@ -77,8 +78,11 @@ class TruthProbe:
         self.cmd_count += 1
 
     def _on_spray(self, msg) -> None:
+        from agrinav.nodes.spray import reason_codes
+
         self.s["spray.t"].append(msg.header.stamp)
         self.s["spray.open"].append([float(o) for o in msg.nozzle_open])
+        self.s["spray.reason"].append(reason_codes(msg))
 
     def summary(self, warmup_s: float, sc=None) -> dict:
         t, x, y, xte, v = (np.asarray(self.s[k], float) for k in ("t", "x", "y", "xte", "v"))
@@ -108,7 +112,8 @@ class TruthProbe:
         fps = plant_footprints(self.camera.truth, sc.camera, t, x, y, yaw)
         series = {"pose.t": t, "truth.x": x, "truth.y": y, "truth.yaw": yaw,
                   "spray.t": np.asarray(self.s["spray.t"], float),
-                  "spray.open": np.asarray(self.s["spray.open"], float).reshape(len(self.s["spray.t"]), -1)}
+                  "spray.open": np.asarray(self.s["spray.open"], float).reshape(len(self.s["spray.t"]), -1),
+                  "spray.reason": np.asarray(self.s["spray.reason"], float).reshape(len(self.s["spray.t"]), -1)}
         m = spray_metrics(series, fps, sc.spray.boom)
         m["frames"] = int(self.camera.frame)
         return m
@@ -466,10 +471,14 @@ def cmd_run(args) -> int:
               f"{tr['scan_to_rows_delay_ms_median']:.1f} ms median; real-time factor "
               f"{summary['real_time_factor']:.2f}")
         if "spray" in tr:
+            from agrinav.report.spray import outcome_text
+
             sp = tr["spray"]
             print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
                   f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
                   f"{sp['commands']} boom commands")
+            if outcome_text(sp):
+                print(f"  spray: {outcome_text(sp)}")
     if summary.get("stop_reasons"):
         print(f"  stops: {summary['stop_reasons']}")
     if args.out:

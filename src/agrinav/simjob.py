@@ -20,6 +20,7 @@ from agrinav import __version__, config
 from agrinav.machine import machine_description
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.nodes.localization import LocalizationNode
+from agrinav.nodes.spray import reason_codes
 from agrinav.report import metrics as M
 from agrinav.runtime.executor import Executor
 from agrinav.scenario import Scenario
@@ -91,7 +92,8 @@ class Recorder:
         self.ex.tap(topics.SPRAY_COMMAND, self.on_spray)
 
     def on_spray(self, msg) -> None:
-        self._add(**{"spray.t": msg.header.stamp, "spray.open": [float(o) for o in msg.nozzle_open]})
+        self._add(**{"spray.t": msg.header.stamp, "spray.open": [float(o) for o in msg.nozzle_open],
+                     "spray.reason": reason_codes(msg)})
 
     def on_cmd(self, msg) -> None:
         self._add(**{"cmd.t": self.ex.now(), "cmd.v": msg.linear.x, "cmd.w": msg.angular.z})

@@ -49,15 +49,33 @@ from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.runtime.node import Node
 from agrinav.spray import geometry
 from agrinav.spray.boom import BoomParams, nozzle_footprints
-from agrinav.spray.discrimination import (RICE, WEED, DiscriminationParams, GroundDetections, sort_boxes,
-                                          spray_command)
+from agrinav.spray.discrimination import (NO_WEED, RICE, SPRAY, UNOBSERVED, VETO, WEED, DiscriminationParams,
+                                          GroundDetections, sort_boxes, spray_command)
 from agrinav.spray.ground_map import GroundMap, GroundMapParams
 
 LOCALIZATION_INVALID = "closed: localization invalid"
 PERCEPTION_STALE = "closed: perception stale"
 REVERSING = "closed: reversing"
 NODE_ERROR = "closed: node error"
+# every reason a nozzle-command can carry; a recorder stores its index (``reason_code``)
+COMMAND_REASONS = (SPRAY, VETO, NO_WEED, UNOBSERVED, LOCALIZATION_INVALID, PERCEPTION_STALE, REVERSING, NODE_ERROR)
 EPS_S = 1e-6  # s; the node's own clock going back by more than this clears its memory
+
+
+def reason_code(reason: str) -> int:
+    """Index of ``reason`` in :data:`COMMAND_REASONS`, -1 for one from another publisher."""
+    try:
+        return COMMAND_REASONS.index(reason)
+    except ValueError:
+        return -1
+
+
+def reason_codes(msg: SprayCommand) -> list[float]:
+    """One :func:`reason_code` per nozzle of a command, as floats for a recorder's series; all -1 when
+    the message does not carry one reason per nozzle (another publisher)."""
+    if len(msg.reasons) != len(msg.nozzle_open):
+        return [-1.0] * len(msg.nozzle_open)
+    return [float(reason_code(r)) for r in msg.reasons]
 
 
 @dataclass

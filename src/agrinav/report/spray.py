@@ -17,6 +17,14 @@ touches such a patch.
   ``weeds_sprayed`` and ``weed_hit_rate`` = sprayed / under boom,
 - ``sprayed_fraction``: open nozzle-commands / all nozzle-commands of the run (herbicide relative to
   spraying the whole swath all the time), ``commands``,
+- ``weed_outcomes`` (where the series holds the commands' reasons, ``spray.reason``): why each weed
+  under the boom was or was not sprayed, counted per outcome. A weed's outcome is ``sprayed`` when it
+  was hit; otherwise the furthest step of the boom's decision it reached at the nozzle laterally
+  nearest to it, over the commands while its footprint centre was under the boom (the ``under`` test
+  above): ``opened, missed`` (its nozzle opened but the liquid missed it) before ``closed: rice veto``
+  (a weed detection passed the gate and rice vetoed it) before ``closed: no weed`` (its ground was
+  observed with no weed detection at the gate) before ``closed: unobserved``; failing all four, the
+  node-level reason it met most often (localization invalid, perception stale, ...).
 - ``log_offset_m_median`` / ``_max``: distance between each patch of the logged spray map
   (``spray_log.geojson``, placed with the fused map pose, as a tractor logs it) and where the liquid
   landed (true pose): the logged map is as good as the map-frame localization.
@@ -29,6 +37,8 @@ import math
 import numpy as np
 
 from agrinav.labels import RICE, WEED
+from agrinav.nodes.spray import COMMAND_REASONS
+from agrinav.spray.discrimination import NO_WEED, SPRAY, UNOBSERVED, VETO
 
 
 def plant_footprints(frames, camera, truth_t, truth_x, truth_y, truth_yaw):
@@ -107,6 +117,32 @@ def spray_log_geojson(series: dict, boom, frame, pose: str = "pose") -> dict:
                            "nozzle_spacing_m": boom.nozzle_spacing_m}}
 
 
+def weed_outcomes(met: np.ndarray, hit: np.ndarray) -> dict[str, int]:
+    """{outcome: weeds} from ``met`` (weeds x :data:`COMMAND_REASONS`: the commands each weed met at its
+    nozzle) and ``hit`` (weeds,); the rules are the module docstring's."""
+    order = [(SPRAY, "opened, missed"), (VETO, VETO), (NO_WEED, NO_WEED), (UNOBSERVED, UNOBSERVED)]
+    col = {r: i for i, r in enumerate(COMMAND_REASONS)}
+    out: dict[str, int] = {}
+    for row, h in zip(met, hit):
+        if h:
+            name = "sprayed"
+        else:
+            name = next((label for r, label in order if row[col[r]] > 0), None)
+            if name is None:
+                name = COMMAND_REASONS[int(row.argmax())] if row.any() else "no command"
+        out[name] = out.get(name, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def outcome_text(spray: dict) -> str:
+    """``weed_outcomes`` as one line for a run's summary ("" without them), e.g.
+    "weeds under the boom: 2 sprayed, 9 closed: rice veto, 6 closed: no weed"."""
+    oc = spray.get("weed_outcomes")
+    if not oc:
+        return ""
+    return "weeds under the boom: " + ", ".join(f"{n} {k}" for k, n in sorted(oc.items(), key=lambda kv: -kv[1]))
+
+
 def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     """Truth-scored spraying metrics (see the module docstring); ``boom``: BoomParams."""
     from agrinav.spray.boom import nozzle_offsets
@@ -131,13 +167,24 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     # one patch length and |y| within the swath
     centres = quads.mean(axis=1)
     under = np.zeros(len(quads), bool)
-    half_swath = nozzle_offsets(boom).max() + boom.nozzle_spacing_m / 2
+    offsets = nozzle_offsets(boom)
+    half_swath = offsets.max() + boom.nozzle_spacing_m / 2
+    reason = series.get("spray.reason")
+    met = np.zeros((len(quads), len(COMMAND_REASONS)), np.int64)  # commands per (plant, reason) at its nozzle
     for k in range(0, len(t), 2):
         dx, dy = centres[:, 0] - tx[k], centres[:, 1] - ty[k]
         c, s = math.cos(tyaw[k]), math.sin(tyaw[k])
         xb, yb = c * dx + s * dy, -s * dx + c * dy
-        under |= (np.abs(xb - boom.x_m) <= boom.footprint_length_m) & (np.abs(yb) <= half_swath)
+        now = (np.abs(xb - boom.x_m) <= boom.footprint_length_m) & (np.abs(yb) <= half_swath)
+        under |= now
+        if reason is not None and now.any():
+            nozzle = np.abs(yb[now, None] - offsets[None, :]).argmin(axis=1)
+            code = np.asarray(reason[k], np.int64)[nozzle]
+            known = code >= 0
+            np.add.at(met, (np.flatnonzero(now)[known], code[known]), 1)
     weeds = labels == WEED
+    if reason is not None:
+        out["weed_outcomes"] = weed_outcomes(met[under & weeds], hit[under & weeds])
     out.update({
         "rice_plants_sprayed": int((hit & (labels == RICE)).sum()),
         "rice_plant_ids_sprayed": [int(i) for i in ids[hit & (labels == RICE)]],
