@@ -326,3 +326,40 @@ def test_bench_nav_markdown_reports_distance_between_stops():
     none = {**base, "scenarios": {"spec": {"stats": stats, "targets": [],
                                            "stops": {"seeds": 2, "stop_episodes": 0, "distance_m": 36.0}}}}
     assert "0 in 36 m driven over 2 seeds (no stop)" in nav_markdown(none)
+
+
+def test_spray_map_marks_why_weeds_under_the_boom_were_not_sprayed() -> None:
+    """With the commands' reasons recorded, the unsprayed weeds under the boom get a marker per outcome,
+    counted as spray.weed_outcomes counts them; without them, no marker."""
+    from agrinav.nodes.spray import COMMAND_REASONS
+    from agrinav.report.spray import boom_passes, weed_outcomes
+    from agrinav.spray.boom import BoomParams
+    from agrinav.spray.discrimination import VETO
+    from agrinav.report.spray import sprayed_patches
+
+    from agrinav.spray.geometry import rectangles
+
+    s = fake_series(duration=20.0)
+    s["spray.open"][:] = 0.0  # nothing sprayed: every weed under the boom was closed by the veto
+    boom = BoomParams()
+    k = len(s["pose.t"]) // 2  # two weeds on the true path, where the boom's nozzle line passes mid-run
+    x, y, yaw = s["truth.x"][k], s["truth.y"][k], s["truth.yaw"][k]
+    wx = x + boom.x_m * np.cos(yaw) + np.array([0.0, 0.3]) * np.cos(yaw)
+    wy = y + boom.x_m * np.sin(yaw) + np.array([0.0, 0.3]) * np.sin(yaw)
+    weeds = np.flatnonzero(s["plant.label"] == 2)[:2]
+    s["plant.quad"][weeds] = rectangles(wx - 0.03, wx + 0.03, wy - 0.03, wy + 0.03)
+    s["spray.reason"] = np.full(s["spray.open"].shape, float(COMMAND_REASONS.index(VETO)))
+
+    def labels(series):
+        fig = FIGURES["spray_map"](series, SCENARIO)
+        return [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+
+    quads, weed = s["plant.quad"], s["plant.label"] == 2
+    under, met = boom_passes(s, quads, boom)
+    assert len(sprayed_patches(s, boom)) == 0
+    hit = np.zeros(len(quads), bool)
+    n = weed_outcomes(met[under & weed], hit[under & weed]).get(VETO, 0)
+    assert n >= 2  # at least the two on the path
+    assert f"weed detected, closed by the rice veto ({n})" in labels(s)
+    del s["spray.reason"]
+    assert not any("rice veto" in t for t in labels(s))

@@ -579,8 +579,9 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     """Top-down spray map: plant footprints (rice / weeds, sprayed ones filled) and the opened patches."""
     from matplotlib.collections import PolyCollection
 
-    from agrinav.report.spray import sprayed_patches
+    from agrinav.report.spray import boom_passes, plant_outcome, sprayed_patches
     from agrinav.spray.boom import BoomParams
+    from agrinav.spray.discrimination import NO_WEED, VETO
     from agrinav.spray.geometry import overlaps
 
     quads = np.asarray(series.get("plant.quad", np.zeros((0, 4, 2))), float).reshape(-1, 4, 2)
@@ -611,6 +612,17 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     if len(patches):
         ax.add_collection(PolyCollection(patches, closed=True, facecolors="#1f77b4", edgecolors="none", alpha=0.25,
                                          label="sprayed ground"))
+    under, met = boom_passes(series, quads, boom)
+    if met is not None:  # why the weeds under the boom were not sprayed (spray.weed_outcomes)
+        outcome = np.array([plant_outcome(row, bool(h)) for row, h in zip(met, hit)])
+        centres = quads.mean(axis=1)
+        for name, marker, colour, label in ((VETO, "x", "#d62728", "weed detected, closed by the rice veto"),
+                                            (NO_WEED, "o", "#555555", "weed not detected at the gate")):
+            m = weed & under & (outcome == name)
+            if m.any():
+                style = {"facecolors": "none", "edgecolors": colour} if marker == "o" else {"c": colour}
+                ax.scatter(centres[m, 0], centres[m, 1], marker=marker, s=40, lw=1.2, zorder=5, **style,
+                           label=f"{label} ({int(m.sum())})")
     ax.plot(tx, ty, color=TRUTH_COLOUR, lw=1.0, label="true path (base_link)")
     ax.set_xlim(float(np.min(quads[..., 0])) - 0.3, float(np.max(quads[..., 0])) + 0.3)
     ax.set_ylim(float(np.min(quads[..., 1])) - 0.3, float(np.max(quads[..., 1])) + 0.3)

@@ -117,21 +117,64 @@ def spray_log_geojson(series: dict, boom, frame, pose: str = "pose") -> dict:
                            "nozzle_spacing_m": boom.nozzle_spacing_m}}
 
 
+def plant_outcome(met_row: np.ndarray, hit: bool) -> str:
+    """One plant's outcome from the commands it met at its nozzle (a row of :func:`boom_passes`' ``met``)
+    and whether it was hit; the rules are the module docstring's (``weed_outcomes``)."""
+    if hit:
+        return "sprayed"
+    col = {r: i for i, r in enumerate(COMMAND_REASONS)}
+    for r, label in ((SPRAY, "opened, missed"), (VETO, VETO), (NO_WEED, NO_WEED), (UNOBSERVED, UNOBSERVED)):
+        if met_row[col[r]] > 0:
+            return label
+    return COMMAND_REASONS[int(met_row.argmax())] if met_row.any() else "no command"
+
+
 def weed_outcomes(met: np.ndarray, hit: np.ndarray) -> dict[str, int]:
     """{outcome: weeds} from ``met`` (weeds x :data:`COMMAND_REASONS`: the commands each weed met at its
-    nozzle) and ``hit`` (weeds,); the rules are the module docstring's."""
-    order = [(SPRAY, "opened, missed"), (VETO, VETO), (NO_WEED, NO_WEED), (UNOBSERVED, UNOBSERVED)]
-    col = {r: i for i, r in enumerate(COMMAND_REASONS)}
+    nozzle) and ``hit`` (weeds,), one :func:`plant_outcome` each."""
     out: dict[str, int] = {}
     for row, h in zip(met, hit):
-        if h:
-            name = "sprayed"
-        else:
-            name = next((label for r, label in order if row[col[r]] > 0), None)
-            if name is None:
-                name = COMMAND_REASONS[int(row.argmax())] if row.any() else "no command"
+        name = plant_outcome(row, bool(h))
         out[name] = out.get(name, 0) + 1
     return dict(sorted(out.items()))
+
+
+def boom_passes(series: dict, quads: np.ndarray, boom) -> tuple[np.ndarray, np.ndarray | None]:
+    """(under (P,), met (P, len(COMMAND_REASONS)) or None) for plant footprints ``quads`` (P, 4, 2).
+
+    ``under``: the footprint centre passed under the boom - in base_link (TRUE pose) at some command,
+    within one patch length of the nozzle line and laterally inside the swath (every second command is
+    tested, as the metric always has). ``met``: at every command while it was there, the reason of its
+    nozzle (the one laterally nearest to it), counted per reason; None without ``spray.reason``.
+    """
+    from agrinav.spray.boom import nozzle_offsets
+
+    t = series.get("spray.t", np.zeros(0))
+    under = np.zeros(len(quads), bool)
+    reason = series.get("spray.reason")
+    met = None if reason is None else np.zeros((len(quads), len(COMMAND_REASONS)), np.int64)
+    if len(t) == 0 or len(quads) == 0:
+        return under, met
+    yaw_u = np.unwrap(series["truth.yaw"])
+    tx, ty, tyaw = (np.interp(t, series["pose.t"], v) for v in (series["truth.x"], series["truth.y"], yaw_u))
+    centres = quads.mean(axis=1)
+    offsets = nozzle_offsets(boom)
+    half_swath = offsets.max() + boom.nozzle_spacing_m / 2
+    for k in range(len(t)):
+        if met is None and k % 2:
+            continue
+        dx, dy = centres[:, 0] - tx[k], centres[:, 1] - ty[k]
+        c, s = math.cos(tyaw[k]), math.sin(tyaw[k])
+        xb, yb = c * dx + s * dy, -s * dx + c * dy
+        now = (np.abs(xb - boom.x_m) <= boom.footprint_length_m) & (np.abs(yb) <= half_swath)
+        if k % 2 == 0:
+            under |= now
+        if met is not None and now.any():
+            nozzle = np.abs(yb[now, None] - offsets[None, :]).argmin(axis=1)
+            code = np.asarray(reason[k], np.int64)[nozzle]
+            known = code >= 0
+            np.add.at(met, (np.flatnonzero(now)[known], code[known]), 1)
+    return under, met
 
 
 def outcome_text(spray: dict) -> str:
@@ -145,7 +188,6 @@ def outcome_text(spray: dict) -> str:
 
 def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     """Truth-scored spraying metrics (see the module docstring); ``boom``: BoomParams."""
-    from agrinav.spray.boom import nozzle_offsets
     from agrinav.spray.geometry import overlaps
 
     t = series.get("spray.t", np.zeros(0))
@@ -159,31 +201,10 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
         return {**out, "rice_plants_sprayed": 0, "weeds_under_boom": 0, "weeds_sprayed": 0,
                 "weed_hit_rate": math.nan, "sprayed_fraction": math.nan}
     patches = sprayed_patches(series, boom)
-    pt = series["pose.t"]
-    yaw_u = np.unwrap(series["truth.yaw"])
-    tx, ty, tyaw = (np.interp(t, pt, v) for v in (series["truth.x"], series["truth.y"], yaw_u))
     hit = overlaps(quads, patches).any(axis=1) if len(patches) and len(quads) else np.zeros(len(quads), bool)
-    # weeds whose footprint centre passed under the boom: in base_link at some command, |x - x_boom| within
-    # one patch length and |y| within the swath
-    centres = quads.mean(axis=1)
-    under = np.zeros(len(quads), bool)
-    offsets = nozzle_offsets(boom)
-    half_swath = offsets.max() + boom.nozzle_spacing_m / 2
-    reason = series.get("spray.reason")
-    met = np.zeros((len(quads), len(COMMAND_REASONS)), np.int64)  # commands per (plant, reason) at its nozzle
-    for k in range(0, len(t), 2):
-        dx, dy = centres[:, 0] - tx[k], centres[:, 1] - ty[k]
-        c, s = math.cos(tyaw[k]), math.sin(tyaw[k])
-        xb, yb = c * dx + s * dy, -s * dx + c * dy
-        now = (np.abs(xb - boom.x_m) <= boom.footprint_length_m) & (np.abs(yb) <= half_swath)
-        under |= now
-        if reason is not None and now.any():
-            nozzle = np.abs(yb[now, None] - offsets[None, :]).argmin(axis=1)
-            code = np.asarray(reason[k], np.int64)[nozzle]
-            known = code >= 0
-            np.add.at(met, (np.flatnonzero(now)[known], code[known]), 1)
+    under, met = boom_passes(series, quads, boom)
     weeds = labels == WEED
-    if reason is not None:
+    if met is not None:
         out["weed_outcomes"] = weed_outcomes(met[under & weeds], hit[under & weeds])
     out.update({
         "rice_plants_sprayed": int((hit & (labels == RICE)).sum()),
