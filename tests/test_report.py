@@ -360,6 +360,6 @@ def test_spray_map_marks_why_weeds_under_the_boom_were_not_sprayed() -> None:
     hit = np.zeros(len(quads), bool)
     n = weed_outcomes(met[under & weed], hit[under & weed]).get(VETO, 0)
     assert n >= 2  # at least the two on the path
-    assert f"weed detected, closed by the rice veto ({n})" in labels(s)
+    assert f"weed closed by the rice veto ({n})" in labels(s)
     del s["spray.reason"]
     assert not any("rice veto" in t for t in labels(s))

@@ -29,10 +29,10 @@ def test_the_furthest_step_of_the_decision_wins():
                {SPRAY: 1, VETO: 4},                    # its nozzle opened, but the liquid missed it
                {VETO: 2},                              # hit: the truth says sprayed, whatever the reasons
                {PERCEPTION_STALE: 3, NODE_ERROR: 1},   # only node-level reasons: the most frequent
-               {})                                     # no command reached it
+               {})                                     # no reason we know reached it
     hit = np.array([False, False, False, False, True, False, False])
     assert weed_outcomes(met, hit) == {VETO: 1, NO_WEED: 1, UNOBSERVED: 1, "opened, missed": 1, "sprayed": 1,
-                                       PERCEPTION_STALE: 1, "no command": 1}
+                                       PERCEPTION_STALE: 1, "reason unknown": 1}
 
 
 def test_outcome_text_orders_by_count():
@@ -48,3 +48,53 @@ def test_reason_codes_of_a_command():
     assert reason_codes(ours) == [0.0, 1.0]
     other = SprayCommand(header=Header(0.0, "base_link"), nozzle_open=[True, False], reasons=[])
     assert reason_codes(other) == [-1.0, -1.0]  # a publisher without reasons: unknown, same shape
+
+
+def _straight_run(reason_of_nozzle, n_cmd: int = 200, speed: float = 0.3, rate: float = 10.0):
+    """A tractor driving east along y = 0 at ``speed``; every command carries ``reason_of_nozzle``."""
+    t = np.arange(n_cmd) / rate
+    pose_t = np.arange(0.0, n_cmd / rate + 1.0, 0.02)
+    codes = np.tile([float(reason_code(r)) for r in reason_of_nozzle], (n_cmd, 1))
+    return {"spray.t": t, "spray.open": np.zeros_like(codes), "spray.reason": codes, "pose.t": pose_t,
+            "truth.x": speed * pose_t, "truth.y": np.zeros_like(pose_t), "truth.yaw": np.zeros_like(pose_t),
+            "pose.x": speed * pose_t, "pose.y": np.zeros_like(pose_t), "pose.yaw": np.zeros_like(pose_t)}
+
+
+def test_each_weed_gets_the_reason_of_the_nozzle_it_passes_under():
+    """Nozzle 0 is the leftmost (base_link y > 0): a weed left of the path meets nozzle 0's reason,
+    one right of it the rightmost nozzle's; one beside the boom is not under it."""
+    from agrinav.labels import WEED
+    from agrinav.report.spray import spray_metrics
+    from agrinav.spray.boom import BoomParams, nozzle_offsets
+    from agrinav.spray.geometry import rectangles
+
+    boom = BoomParams()
+    y = nozzle_offsets(boom)
+    assert y[0] > 0 > y[-1]
+    reasons = [NO_WEED] * boom.nozzle_count
+    reasons[0], reasons[-1] = VETO, UNOBSERVED
+    series = _straight_run(reasons)
+    quad = lambda cx, cy: rectangles(cx - 0.02, cx + 0.02, cy - 0.02, cy + 0.02)[0]
+    fps = {1: (WEED, quad(3.0, y[0])), 2: (WEED, quad(3.0, y[-1])), 3: (WEED, quad(3.0, y[4])),
+           4: (WEED, quad(3.0, 2.0))}  # left, right, middle, beside the swath
+    m = spray_metrics(series, fps, boom)
+    assert m["weeds_under_boom"] == 3
+    assert m["weed_outcomes"] == {VETO: 1, UNOBSERVED: 1, NO_WEED: 1}
+    # a publisher without reasons: one unknown outcome per weed under the boom
+    series["spray.reason"][:] = -1.0
+    assert spray_metrics(series, fps, boom)["weed_outcomes"] == {"reason unknown": 3}
+    # reasons for another number of nozzles than the boom's: no outcomes rather than a wrong mapping
+    series["spray.reason"] = series["spray.reason"][:, :4]
+    assert "weed_outcomes" not in spray_metrics(series, fps, boom)
+
+
+def test_a_run_without_commands_scores_nothing():
+    from agrinav.labels import RICE
+    from agrinav.report.spray import spray_metrics
+    from agrinav.spray.boom import BoomParams
+    from agrinav.spray.geometry import rectangles
+
+    series = {"spray.t": np.zeros(0), "pose.t": np.zeros(0)}  # the boom never published
+    fps = {1: (RICE, rectangles(0.0, 0.1, 0.0, 0.1)[0])}
+    m = spray_metrics(series, fps, BoomParams())
+    assert m["commands"] == 0 and m["rice_plants_sprayed"] == 0 and m["weeds_under_boom"] == 0

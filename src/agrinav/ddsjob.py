@@ -112,8 +112,8 @@ class TruthProbe:
         fps = plant_footprints(self.camera.truth, sc.camera, t, x, y, yaw)
         series = {"pose.t": t, "truth.x": x, "truth.y": y, "truth.yaw": yaw,
                   "spray.t": np.asarray(self.s["spray.t"], float),
-                  "spray.open": np.asarray(self.s["spray.open"], float).reshape(len(self.s["spray.t"]), -1),
-                  "spray.reason": np.asarray(self.s["spray.reason"], float).reshape(len(self.s["spray.t"]), -1)}
+                  "spray.open": np.asarray(self.s["spray.open"], float),
+                  "spray.reason": np.asarray(self.s["spray.reason"], float)}
         m = spray_metrics(series, fps, sc.spray.boom)
         m["frames"] = int(self.camera.frame)
         return m

@@ -616,8 +616,8 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     if met is not None:  # why the weeds under the boom were not sprayed (spray.weed_outcomes)
         outcome = np.array([plant_outcome(row, bool(h)) for row, h in zip(met, hit)])
         centres = quads.mean(axis=1)
-        for name, marker, colour, label in ((VETO, "x", "#d62728", "weed detected, closed by the rice veto"),
-                                            (NO_WEED, "o", "#555555", "weed not detected at the gate")):
+        for name, marker, colour, label in ((VETO, "x", "#d62728", "weed closed by the rice veto"),
+                                            (NO_WEED, "o", "#555555", "no weed detected over it")):
             m = weed & under & (outcome == name)
             if m.any():
                 style = {"facecolors": "none", "edgecolors": colour} if marker == "o" else {"c": colour}

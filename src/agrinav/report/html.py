@@ -67,8 +67,8 @@ FIGURE_CAPTIONS: dict[str, str] = {
         "The spraying path against ground truth: every plant the camera saw, as its true box projected onto the "
         "ground (rice green, weeds brown; filled = touched by spray; magenta = rice sprayed, which must never "
         "happen), and the ground the open nozzles covered (blue), placed with the true pose. Weeds that passed under "
-        "the boom unsprayed are marked by why (spray.weed_outcomes): red x = detected as a weed over its nozzle and "
-        "closed by the rice veto, grey circle = never detected at the weed gate."
+        "the boom unsprayed are marked by why (spray.weed_outcomes): red x = a weed detection over its nozzle passed the "
+        "gate and the rice veto closed it, grey circle = no weed detected over it."
     ),
 }
 

@@ -21,10 +21,13 @@ touches such a patch.
   under the boom was or was not sprayed, counted per outcome. A weed's outcome is ``sprayed`` when it
   was hit; otherwise the furthest step of the boom's decision it reached at the nozzle laterally
   nearest to it, over the commands while its footprint centre was under the boom (the ``under`` test
-  above): ``opened, missed`` (its nozzle opened but the liquid missed it) before ``closed: rice veto``
-  (a weed detection passed the gate and rice vetoed it) before ``closed: no weed`` (its ground was
-  observed with no weed detection at the gate) before ``closed: unobserved``; failing all four, the
-  node-level reason it met most often (localization invalid, perception stale, ...).
+  above, tested at every command): ``opened, missed`` (its nozzle opened but the liquid missed it)
+  before ``closed: rice veto`` (a weed detection over that nozzle's patch passed the gate and rice
+  vetoed it; the detection may be a false one beside the weed: the reason belongs to the nozzle, not
+  to the plant) before ``closed: no weed`` (its ground was observed with no weed detection at the
+  gate) before ``closed: unobserved``; failing all four, the
+  node-level reason it met most often (localization invalid, perception stale, ...), or ``reason
+  unknown`` when its commands carried none we know (another publisher's).
 - ``log_offset_m_median`` / ``_max``: distance between each patch of the logged spray map
   (``spray_log.geojson``, placed with the fused map pose, as a tractor logs it) and where the liquid
   landed (true pose): the logged map is as good as the map-frame localization.
@@ -39,6 +42,8 @@ import numpy as np
 from agrinav.labels import RICE, WEED
 from agrinav.nodes.spray import COMMAND_REASONS
 from agrinav.spray.discrimination import NO_WEED, SPRAY, UNOBSERVED, VETO
+
+REASON_UNKNOWN = "reason unknown"  # a weed under the boom whose commands carried no reason we know
 
 
 def plant_footprints(frames, camera, truth_t, truth_x, truth_y, truth_yaw):
@@ -76,7 +81,7 @@ def sprayed_patches(series: dict, boom, pose: str = "truth", with_index: bool = 
     from agrinav.spray.geometry import rectangles, transform
 
     t = series.get("spray.t", np.zeros(0))
-    opened = np.asarray(series.get("spray.open", np.zeros((0, boom.nozzle_count))), bool).reshape(len(t), -1)
+    opened = command_array(series, "spray.open", boom).astype(bool)
     ti, ki = np.nonzero(opened)
     if len(ti) == 0:
         empty = np.zeros((0, 4, 2))
@@ -117,6 +122,24 @@ def spray_log_geojson(series: dict, boom, frame, pose: str = "pose") -> dict:
                            "nozzle_spacing_m": boom.nozzle_spacing_m}}
 
 
+def command_array(series: dict, key: str, boom) -> np.ndarray:
+    """(commands, nozzles) array of a per-nozzle command series (``spray.open``, ``spray.reason``), or None
+    for a ``spray.reason`` that is absent or not one value per nozzle (another publisher's commands);
+    a run without commands gives a (0, nozzles) array."""
+    n = len(series.get("spray.t", ()))
+    v = series.get(key)
+    if v is None and key == "spray.reason":
+        return None
+    if n == 0:
+        return np.zeros((0, boom.nozzle_count))
+    if v is None:
+        raise KeyError(f"series has {n} spray commands (spray.t) but no {key}")
+    a = np.asarray(v, float).reshape(n, -1)
+    if key == "spray.reason" and a.shape[1] != boom.nozzle_count:
+        return None
+    return a
+
+
 def plant_outcome(met_row: np.ndarray, hit: bool) -> str:
     """One plant's outcome from the commands it met at its nozzle (a row of :func:`boom_passes`' ``met``)
     and whether it was hit; the rules are the module docstring's (``weed_outcomes``)."""
@@ -126,7 +149,7 @@ def plant_outcome(met_row: np.ndarray, hit: bool) -> str:
     for r, label in ((SPRAY, "opened, missed"), (VETO, VETO), (NO_WEED, NO_WEED), (UNOBSERVED, UNOBSERVED)):
         if met_row[col[r]] > 0:
             return label
-    return COMMAND_REASONS[int(met_row.argmax())] if met_row.any() else "no command"
+    return COMMAND_REASONS[int(met_row.argmax())] if met_row.any() else REASON_UNKNOWN
 
 
 def weed_outcomes(met: np.ndarray, hit: np.ndarray) -> dict[str, int]:
@@ -151,7 +174,7 @@ def boom_passes(series: dict, quads: np.ndarray, boom) -> tuple[np.ndarray, np.n
 
     t = series.get("spray.t", np.zeros(0))
     under = np.zeros(len(quads), bool)
-    reason = series.get("spray.reason")
+    reason = command_array(series, "spray.reason", boom)
     met = None if reason is None else np.zeros((len(quads), len(COMMAND_REASONS)), np.int64)
     if len(t) == 0 or len(quads) == 0:
         return under, met
@@ -171,8 +194,8 @@ def boom_passes(series: dict, quads: np.ndarray, boom) -> tuple[np.ndarray, np.n
             under |= now
         if met is not None and now.any():
             nozzle = np.abs(yb[now, None] - offsets[None, :]).argmin(axis=1)
-            code = np.asarray(reason[k], np.int64)[nozzle]
-            known = code >= 0
+            code = np.nan_to_num(reason[k], nan=-1.0).astype(np.int64)[nozzle]
+            known = (code >= 0) & (code < len(COMMAND_REASONS))
             np.add.at(met, (np.flatnonzero(now)[known], code[known]), 1)
     return under, met
 
@@ -191,7 +214,7 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
     from agrinav.spray.geometry import overlaps
 
     t = series.get("spray.t", np.zeros(0))
-    opened = np.asarray(series.get("spray.open", np.zeros((0, boom.nozzle_count))), bool).reshape(len(t), -1)
+    opened = command_array(series, "spray.open", boom).astype(bool)
     ids = np.array(sorted(footprints), np.int64)
     labels = np.array([footprints[i][0] for i in ids], np.int64)
     quads = np.array([footprints[i][1] for i in ids], np.float64).reshape(-1, 4, 2)
