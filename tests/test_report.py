@@ -329,26 +329,32 @@ def test_bench_nav_markdown_reports_distance_between_stops():
 
 
 def test_spray_map_marks_why_weeds_under_the_boom_were_not_sprayed() -> None:
-    """With the commands' reasons recorded, the unsprayed weeds under the boom get a marker per outcome,
-    counted as spray.weed_outcomes counts them; without them, no marker."""
+    """With the commands' reasons recorded, each unsprayed weed under the boom gets its outcome's marker
+    (as spray.weed_outcomes counts it); a sprayed weed and one beside the swath get none; without the
+    reasons, no marker."""
     from agrinav.nodes.spray import COMMAND_REASONS
-    from agrinav.report.spray import boom_passes, weed_outcomes
-    from agrinav.spray.boom import BoomParams
-    from agrinav.spray.discrimination import VETO
-    from agrinav.report.spray import sprayed_patches
-
-    from agrinav.spray.geometry import rectangles
+    from agrinav.report.spray import boom_passes, sprayed_patches, weed_outcomes
+    from agrinav.spray.boom import BoomParams, nozzle_offsets
+    from agrinav.spray.discrimination import NO_WEED, UNOBSERVED, VETO
+    from agrinav.spray.geometry import overlaps, rectangles
 
     s = fake_series(duration=20.0)
-    s["spray.open"][:] = 0.0  # nothing sprayed: every weed under the boom was closed by the veto
     boom = BoomParams()
-    k = len(s["pose.t"]) // 2  # two weeds on the true path, where the boom's nozzle line passes mid-run
-    x, y, yaw = s["truth.x"][k], s["truth.y"][k], s["truth.yaw"][k]
-    wx = x + boom.x_m * np.cos(yaw) + np.array([0.0, 0.3]) * np.cos(yaw)
-    wy = y + boom.x_m * np.sin(yaw) + np.array([0.0, 0.3]) * np.sin(yaw)
-    weeds = np.flatnonzero(s["plant.label"] == 2)[:2]
+    y = nozzle_offsets(boom)
+    s["spray.open"][:] = 0.0
+    codes = np.full(boom.nozzle_count, float(COMMAND_REASONS.index(VETO)))
+    codes[-1] = COMMAND_REASONS.index(NO_WEED)  # the rightmost nozzle saw no weed
+    codes[-2] = COMMAND_REASONS.index(UNOBSERVED)  # the one beside it was blind
+    s["spray.reason"] = np.tile(codes, (len(s["spray.t"]), 1))
+    k = len(s["pose.t"]) // 2  # weeds on the true path, where the boom's nozzle line passes mid-run
+    x, yy, yaw = s["truth.x"][k], s["truth.y"][k], s["truth.yaw"][k]
+    along, across = np.array([0.0, 0.3, 0.6, 0.9, 0.0]), np.array([y[0], y[0], y[-1], y[-2], 2.0])
+    wx = x + (boom.x_m + along) * np.cos(yaw) - across * np.sin(yaw)
+    wy = yy + (boom.x_m + along) * np.sin(yaw) + across * np.cos(yaw)
+    weeds = np.flatnonzero(s["plant.label"] == 2)[:5]  # 0, 1 vetoed (left), 2 no weed, 3 unobserved, 4 beside
     s["plant.quad"][weeds] = rectangles(wx - 0.03, wx + 0.03, wy - 0.03, wy + 0.03)
-    s["spray.reason"] = np.full(s["spray.open"].shape, float(COMMAND_REASONS.index(VETO)))
+    t1 = s["spray.t"][np.argmin(np.abs(s["spray.t"] - s["pose.t"][k]))]  # spray weed 1: open nozzle 0 there
+    s["spray.open"][np.abs(s["spray.t"] - (t1 + 0.3 / 0.33)) < 0.2, 0] = 1.0
 
     def labels(series):
         fig = FIGURES["spray_map"](series, SCENARIO)
@@ -356,10 +362,14 @@ def test_spray_map_marks_why_weeds_under_the_boom_were_not_sprayed() -> None:
 
     quads, weed = s["plant.quad"], s["plant.label"] == 2
     under, met = boom_passes(s, quads, boom)
-    assert len(sprayed_patches(s, boom)) == 0
-    hit = np.zeros(len(quads), bool)
-    n = weed_outcomes(met[under & weed], hit[under & weed]).get(VETO, 0)
-    assert n >= 2  # at least the two on the path
-    assert f"weed closed by the rice veto ({n})" in labels(s)
+    hit = overlaps(quads, sprayed_patches(s, boom)).any(axis=1)
+    assert under[weeds].tolist() == [True, True, True, True, False] and hit[weeds].tolist()[:2] == [False, True]
+    oc = weed_outcomes(met[under & weed], hit[under & weed])
+    got = labels(s)
+    assert oc.get("sprayed", 0) >= 1 and oc[VETO] >= 1 and oc[NO_WEED] >= 1 and oc[UNOBSERVED] >= 1
+    assert f"weed closed by the rice veto ({oc[VETO]})" in got
+    assert f"no weed detected over it ({oc[NO_WEED]})" in got
+    others = sum(n for name, n in oc.items() if name not in ("sprayed", VETO, NO_WEED))
+    assert f"not sprayed, other reason (weed_outcomes) ({others})" in got
     del s["spray.reason"]
-    assert not any("rice veto" in t for t in labels(s))
+    assert not any("rice veto" in t or "other reason" in t for t in labels(s))

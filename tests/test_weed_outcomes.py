@@ -80,11 +80,24 @@ def test_each_weed_gets_the_reason_of_the_nozzle_it_passes_under():
     m = spray_metrics(series, fps, boom)
     assert m["weeds_under_boom"] == 3
     assert m["weed_outcomes"] == {VETO: 1, UNOBSERVED: 1, NO_WEED: 1}
-    # a publisher without reasons: one unknown outcome per weed under the boom
-    series["spray.reason"][:] = -1.0
-    assert spray_metrics(series, fps, boom)["weed_outcomes"] == {"reason unknown": 3}
+    # per plant, not only the counts: the left weed met nozzle 0's veto, the right one the last nozzle's
+    from agrinav.report.spray import boom_passes
+
+    quads = np.array([fps[i][1] for i in sorted(fps)])
+    under, met = boom_passes(series, quads, boom)
+    assert under.tolist() == [True, True, True, False]
+    col = COMMAND_REASONS.index
+    assert met[0, col(VETO)] > 0 and met[0, col(UNOBSERVED)] == 0 and met[0, col(NO_WEED)] == 0
+    assert met[1, col(UNOBSERVED)] > 0 and met[1, col(VETO)] == 0
+    assert met[2, col(NO_WEED)] > 0 and met[2, col(VETO)] == 0
+    # a publisher without reasons, codes out of range or NaN: one unknown outcome per weed under the boom
+    for bad in (-1.0, float(len(COMMAND_REASONS)), float("nan")):
+        series["spray.reason"][:] = bad
+        assert spray_metrics(series, fps, boom)["weed_outcomes"] == {"reason unknown": 3}, bad
     # reasons for another number of nozzles than the boom's: no outcomes rather than a wrong mapping
     series["spray.reason"] = series["spray.reason"][:, :4]
+    assert "weed_outcomes" not in spray_metrics(series, fps, boom)
+    series["spray.reason"] = series["spray.reason"].ravel()[:-1]  # not a whole number per command
     assert "weed_outcomes" not in spray_metrics(series, fps, boom)
 
 

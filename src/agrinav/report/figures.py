@@ -616,11 +616,13 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
     if met is not None:  # why the weeds under the boom were not sprayed (spray.weed_outcomes)
         outcome = np.array([plant_outcome(row, bool(h)) for row, h in zip(met, hit)])
         centres = quads.mean(axis=1)
+        other = ~np.isin(outcome, ["sprayed", VETO, NO_WEED])
         for name, marker, colour, label in ((VETO, "x", "#d62728", "weed closed by the rice veto"),
-                                            (NO_WEED, "o", "#555555", "no weed detected over it")):
-            m = weed & under & (outcome == name)
+                                            (NO_WEED, "o", "#555555", "no weed detected over it"),
+                                            (None, "^", "#555555", "not sprayed, other reason (weed_outcomes)")):
+            m = weed & under & (other if name is None else outcome == name)
             if m.any():
-                style = {"facecolors": "none", "edgecolors": colour} if marker == "o" else {"c": colour}
+                style = {"c": colour} if marker == "x" else {"facecolors": "none", "edgecolors": colour}
                 ax.scatter(centres[m, 0], centres[m, 1], marker=marker, s=40, lw=1.2, zorder=5, **style,
                            label=f"{label} ({int(m.sum())})")
     ax.plot(tx, ty, color=TRUTH_COLOUR, lw=1.0, label="true path (base_link)")

@@ -68,7 +68,8 @@ FIGURE_CAPTIONS: dict[str, str] = {
         "ground (rice green, weeds brown; filled = touched by spray; magenta = rice sprayed, which must never "
         "happen), and the ground the open nozzles covered (blue), placed with the true pose. Weeds that passed under "
         "the boom unsprayed are marked by why (spray.weed_outcomes): red x = a weed detection over its nozzle passed the "
-        "gate and the rice veto closed it, grey circle = no weed detected over it."
+        "gate and the rice veto closed it, grey circle = no weed detected over it, grey triangle = another "
+        "reason (opened but missed, unobserved, ...)."
     ),
 }
 

@@ -21,7 +21,8 @@ touches such a patch.
   under the boom was or was not sprayed, counted per outcome. A weed's outcome is ``sprayed`` when it
   was hit; otherwise the furthest step of the boom's decision it reached at the nozzle laterally
   nearest to it, over the commands while its footprint centre was under the boom (the ``under`` test
-  above, tested at every command): ``opened, missed`` (its nozzle opened but the liquid missed it)
+  above, applied at every command to read the reasons; ``weeds_under_boom`` itself keeps testing every
+  second command): ``opened, missed`` (its nozzle opened but the liquid missed it)
   before ``closed: rice veto`` (a weed detection over that nozzle's patch passed the gate and rice
   vetoed it; the detection may be a false one beside the weed: the reason belongs to the nozzle, not
   to the plant) before ``closed: no weed`` (its ground was observed with no weed detection at the
@@ -122,7 +123,7 @@ def spray_log_geojson(series: dict, boom, frame, pose: str = "pose") -> dict:
                            "nozzle_spacing_m": boom.nozzle_spacing_m}}
 
 
-def command_array(series: dict, key: str, boom) -> np.ndarray:
+def command_array(series: dict, key: str, boom) -> np.ndarray | None:
     """(commands, nozzles) array of a per-nozzle command series (``spray.open``, ``spray.reason``), or None
     for a ``spray.reason`` that is absent or not one value per nozzle (another publisher's commands);
     a run without commands gives a (0, nozzles) array."""
@@ -134,10 +135,13 @@ def command_array(series: dict, key: str, boom) -> np.ndarray:
         return np.zeros((0, boom.nozzle_count))
     if v is None:
         raise KeyError(f"series has {n} spray commands (spray.t) but no {key}")
-    a = np.asarray(v, float).reshape(n, -1)
-    if key == "spray.reason" and a.shape[1] != boom.nozzle_count:
-        return None
-    return a
+    if key == "spray.reason":
+        try:
+            a = np.asarray(v, float).reshape(n, -1)
+        except ValueError:  # ragged, or not a whole number of values per command
+            return None
+        return a if a.shape[1] == boom.nozzle_count else None
+    return np.asarray(v, float).reshape(n, -1)
 
 
 def plant_outcome(met_row: np.ndarray, hit: bool) -> str:
