@@ -899,3 +899,31 @@ def test_agrinav_bench_passes_its_model_to_the_detection_and_spray_benchmarks(tm
         assert cli.main(["bench", what, "--model", "my.onnx", "--out", str(tmp_path)]) == 2
         assert "my.onnx is an ONNX file" in capsys.readouterr().err
     assert len(seen) == 3
+
+
+def test_veto_causes_sorts_the_rice_boxes_closing_on_found_weeds():
+    from agrinav.labels import RICE, WEED
+    from agrinav.report.spray import veto_causes
+    from agrinav.spray.geometry import rectangles
+
+    def sq(cx, cy, h=0.05):
+        return rectangles(cx - h, cx + h, cy - h, cy + h)[0]
+
+    # truth: weed 1 at the origin, weed 2 far away, a rice plant 3 cm beside weed 1 (inside the 5 cm margin)
+    gt_boxes = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [20, 0, 30, 10]], float)
+    gt_labels = np.array([WEED, WEED, RICE])
+    gt_fp = np.array([sq(0, 0), sq(5, 0), sq(0.13, 0)])
+    pred_boxes = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [200, 200, 210, 210],  # weeds: 1, 2, one below the gate
+                           [0, 0, 10, 9], [20, 0, 30, 10], [300, 300, 310, 310]], float)  # rice: twin, real, false
+    pred_labels = np.array([WEED, WEED, WEED, RICE, RICE, RICE])
+    pred_scores = np.array([0.9, 0.8, 0.3, 0.1, 0.6, 0.2])
+    pred_fp = np.array([sq(0, 0), sq(5, 0), sq(9, 9), sq(0, 0), sq(0.13, 0), sq(5, 0.12)])
+    c = veto_causes(pred_boxes, pred_labels, pred_scores, pred_fp, gt_boxes, gt_labels, gt_fp)
+    assert c == {"found": 2, "closed": 2, "twin": 1, "real_rice": 1, "other": 1, "other_only": 1,
+                 "true_rice_near": 1}
+    # without the false rice box weed 2 is clear; without any rice box nothing closes
+    keep = np.array([True, True, True, True, True, False])
+    c2 = veto_causes(pred_boxes[keep], pred_labels[keep], pred_scores[keep], pred_fp[keep], gt_boxes, gt_labels, gt_fp)
+    assert c2["closed"] == 1 and c2["other"] == 0
+    c3 = veto_causes(pred_boxes[:3], pred_labels[:3], pred_scores[:3], pred_fp[:3], gt_boxes, gt_labels, gt_fp)
+    assert c3["found"] == 2 and c3["closed"] == 0 and c3["true_rice_near"] == 1

@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from agrinav import __version__, config
+from agrinav.labels import WEED
 from agrinav.machine import machine_description
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.nodes.localization import LocalizationNode
-from agrinav.nodes.spray import reason_codes
+from agrinav.nodes.spray import detection_hypotheses, reason_codes
 from agrinav.report import metrics as M
 from agrinav.runtime.executor import Executor
 from agrinav.scenario import Scenario
@@ -50,6 +51,7 @@ class Recorder:
         self.world = world
         self.ex = ex
         self.s: dict[str, list] = {}
+        self.detections: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []  # (stamp, boxes, labels, weed scores)
         ex.tap(topics.LOCALIZATION_POSE, self.on_pose)
         ex.tap(topics.GNSS_STATUS, self.on_gnss)
         ex.tap(topics.CROP_ROW_STATE, self.on_rows)
@@ -90,6 +92,16 @@ class Recorder:
 
     def tap_spray(self) -> None:
         self.ex.tap(topics.SPRAY_COMMAND, self.on_spray)
+        self.ex.tap(topics.DETECTIONS, self.on_detections)
+
+    def on_detections(self, msg) -> None:
+        """Each frame's boxes as the boom reads them (rice-first), for the veto-cause analysis."""
+        from agrinav.labels import RICE, WEED
+        from agrinav.spray.discrimination import sort_boxes
+
+        boxes, hyps = detection_hypotheses(msg)
+        fb = sort_boxes(boxes, hyps, 1 << 30, 1 << 30)  # the image size only matters for the malformed check
+        self.detections.append((msg.header.stamp, fb.boxes, np.where(fb.rice, RICE, WEED), fb.weed_score))
 
     def on_spray(self, msg) -> None:
         self._add(**{"spray.t": msg.header.stamp, "spray.open": [float(o) for o in msg.nozzle_open],
@@ -207,7 +219,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
             "machine": machine_description(),
         },
         "safety": {"stop_reasons": dict(nodes["centerline"].stop_reasons)},
-        "spray": _spray_metrics(sc, series, cam_node, det_node, spray_node),
+        "spray": _spray_metrics(sc, series, cam_node, det_node, spray_node, rec.detections),
         "messages": dict(ex.message_counts),
         "agrinav_version": __version__,
     }
@@ -249,7 +261,37 @@ def _evidence_by_truth(log, field, series: dict, scan_height_m: float, radius_m:
     return out
 
 
-def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -> dict:
+def _veto_causes_by_weed(sc: Scenario, series: dict, truth: list, detections: list) -> dict:
+    """``report.spray.veto_cause_flags`` per frame, joined per weed over the run: of the weeds under the
+    boom that the detector found in at least one frame, how many met each kind of rice box closing on
+    them in at least one frame (the veto reads every remembered frame)."""
+    from agrinav.fusion.camera import GroundCamera
+    from agrinav.report.spray import VETO_CAUSES, boom_passes, veto_cause_counts, veto_cause_flags
+
+    cam = GroundCamera(sc.camera)
+    by_stamp = {round(float(t), 6): (b, lab, ids) for t, b, lab, ids in truth}
+    keys = (*VETO_CAUSES, "closed", "true_rice_near")
+    seen: dict[int, dict[str, bool]] = {}
+    for t, boxes, labels, weed_score in detections:
+        gt = by_stamp.get(round(float(t), 6))
+        if gt is None or len(gt[2]) == 0:
+            continue
+        gt_boxes, gt_labels, ids = np.asarray(gt[0], float), np.asarray(gt[1]), np.asarray(gt[2])
+        found, flags = veto_cause_flags(boxes, labels, weed_score, cam.box_footprints(boxes), gt_boxes, gt_labels,
+                                        cam.box_footprints(gt_boxes), sc.spray.discrimination.rice_margin_m,
+                                        sc.spray.discrimination.weed_gate)
+        for j, g in enumerate(found):
+            f = seen.setdefault(int(ids[g]), dict.fromkeys(keys, False))
+            for k in keys:
+                f[k] |= bool(flags[k][j])
+    pid = np.asarray(series["plant.id"], np.int64)
+    under, _ = boom_passes(series, series["plant.quad"], sc.spray.boom)
+    under_ids = set(pid[under & (series["plant.label"] == WEED)].tolist())
+    rows = [f for i, f in seen.items() if i in under_ids]
+    return veto_cause_counts({k: np.array([f[k] for f in rows], bool) for k in keys})
+
+
+def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node, detections: list = ()) -> dict:
     """The spraying path's metrics (report.spray), or {"enabled": False} when it did not run."""
     if cam_node is None:
         return {"enabled": False}
@@ -272,6 +314,7 @@ def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node) -
               "lidar_evidence_by_truth": _evidence_by_truth(spray_node.evidence_log, cam_node.sensor.field, series,
                                                             sc.lidar.mount_height_m),
               "reasons": {k: v / total for k, v in sorted(spray_node.reason_counts.items())},
+              "veto_causes": _veto_causes_by_weed(sc, series, cam_node.truth, detections),
               "detector_ms_median": float(np.median(lat)) if lat else math.nan,
               "detector_ms_p95": float(np.percentile(lat, 95)) if lat else math.nan,
               "camera_render_ms_median": float(np.median(cam_node.render_ms)) if cam_node.render_ms else math.nan})

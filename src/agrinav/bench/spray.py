@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from agrinav.labels import RICE, WEED
+from agrinav.report.spray import veto_causes
 
 RICE_THRESHOLDS = (0.25, 0.1, 0.05)
 WEED_GATES = (0.15, 0.3, 0.5)
@@ -99,6 +100,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     frames = 0
     twins = {"weed_detections_above_0.5": 0, "with_rice_box_iou_0.5": 0}  # class confusion on the same plant
     twin_scores = []  # the best twin rice score of each such weed detection
+    causes = {}  # what closes on the weeds the detector found (veto_causes, summed over frames)
     for i in tqdm(range(len(ds.samples)), desc="spray bench", disable=not progress, leave=False):
         s = ds.samples[i]
         img = ds.load_image(i)
@@ -126,6 +128,8 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         twins["weed_detections_above_0.5"] += int(confident.sum())
         twins["with_rice_box_iou_0.5"] += int((iou.any(axis=0) & confident).sum())
         twin_best = np.where(iou, pred["scores"][rmask][:, None], 0.0).max(axis=0, initial=0.0)  # per weed box
+        _add(causes, veto_causes(pred["boxes"], pred["labels"], pred["scores"], p_fp, np.asarray(s.boxes, np.float64),
+                                 gt_labels, gt_fp))
         twin_scores.extend(twin_best[confident & iou.any(axis=0)].tolist())
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
@@ -149,7 +153,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     rows = [{"rice_threshold": r, "weed_gate": g, "rice_margin_m": m, **_rates(accs[(r, g, m)], frames)}
             for r, g, m in configs]
     return {"machine": machine_description(), "model": model, "dataset": dataset, "cell_m": cell_m,
-            "max_range_m": max_range_m, "frames": frames, "rows": rows, "rice_twins": twins,
+            "max_range_m": max_range_m, "frames": frames, "rows": rows, "rice_twins": twins, "veto_causes": causes,
             "per_plant_resolution": _rates(resolved, frames) if resolved else None,
             "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS]}
 
@@ -187,6 +191,14 @@ def spray_markdown(r: dict) -> str:
         if tw.get("twin_rice_score_median") is not None:
             at = ", ".join(f"{tw[f'twin_rice_score_at_least_{t}']} at >= {t}" for t in sorted(RICE_THRESHOLDS))
             lines[-1] += (f" Their best twin's rice score: median {tw['twin_rice_score_median']:.3f}; {at}.")
+    vc = r.get("veto_causes")
+    if vc and vc.get("found"):
+        lines += ["", f"What closes on the weeds the detector found (`veto_causes`; a weed box above 0.5 with IoU >= 0.5 on a "
+                      f"true weed, summed over frames; rice boxes >= {min(RICE_THRESHOLDS)} whose footprint comes within "
+                      f"0.05 m of the weed's): {vc['found']} found, {vc['closed']} with a rice box closing on them - a "
+                      f"twin on the weed itself for {vc['twin']}, a box on a real rice plant for {vc['real_rice']}, another "
+                      f"(false or loose) rice box for {vc['other']} ({vc['other_only']} by those alone). A true rice "
+                      f"footprint lies within the margin of {vc['true_rice_near']}."]
     pr = r.get("per_plant_resolution")
     if pr:
         lines += ["", "Analysis, not what the boom does: if a rice box with IoU >= 0.5 to a higher-scoring weed box were "
