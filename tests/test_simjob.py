@@ -61,9 +61,11 @@ def test_spraying_path_runs_in_the_main_job(short_run):
     assert sum(sp["weed_outcomes"].values()) == sp["weeds_under_boom"]  # one outcome per weed under the boom
     assert sp["weed_outcomes"].get("sprayed", 0) <= sp["weeds_sprayed"]
     vc = sp["veto_causes"]  # per weed under the boom that the CNN found in some frame
-    assert set(vc) == {"found", "closed", "twin", "real_rice", "other", "other_only", "true_rice_near"}
-    assert vc["found"] <= sp["weeds_under_boom"] and vc["closed"] <= vc["found"]
-    assert vc["other_only"] <= vc["other"] <= vc["closed"] and max(vc["twin"], vc["real_rice"]) <= vc["closed"]
+    assert set(vc) == {"found", "near", "twin", "real_rice", "loose_rice", "other", "true_rice_near", "cnn_only",
+                       "frames_unmatched"}
+    assert vc["frames_unmatched"] == 0  # every detection frame joined to its camera frame
+    assert 1 <= vc["found"] <= sp["weeds_under_boom"] and 1 <= vc["near"] <= vc["found"]
+    assert max(vc["twin"], vc["real_rice"], vc["loose_rice"], vc["other"], vc["cnn_only"]) <= vc["near"]
 
 
 def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
@@ -76,8 +78,8 @@ def test_oracle_detector_sprays_weeds_and_never_rice(tmp_path):
     assert sp["weeds_under_boom"] >= 6 and sp["weeds_sprayed"] >= 3
     assert 0.0 < sp["sprayed_fraction"] < 0.2  # spot spraying, not broadcast
     vc = sp["veto_causes"]  # true boxes: every weed is found, and no rice box is a false one
-    assert vc["found"] >= sp["weeds_under_boom"] - 1 and vc["other"] == 0
-    assert vc["real_rice"] <= vc["true_rice_near"]
+    assert vc["found"] >= sp["weeds_under_boom"] - 1 and vc["other"] == vc["loose_rice"] == vc["cnn_only"] == 0
+    assert vc["real_rice"] <= vc["true_rice_near"] and vc["frames_unmatched"] == 0
     oc = sp["weed_outcomes"]
     assert sum(oc.values()) == sp["weeds_under_boom"]
     assert oc["sprayed"] == round(sp["weed_hit_rate"] * sp["weeds_under_boom"])  # sprayed and under the boom

@@ -901,29 +901,48 @@ def test_agrinav_bench_passes_its_model_to_the_detection_and_spray_benchmarks(tm
     assert len(seen) == 3
 
 
-def test_veto_causes_sorts_the_rice_boxes_closing_on_found_weeds():
+def test_veto_causes_sorts_the_rice_boxes_near_found_weeds():
     from agrinav.labels import RICE, WEED
-    from agrinav.report.spray import veto_causes
+    from agrinav.report.spray import veto_cause_flags, veto_causes
     from agrinav.spray.geometry import rectangles
 
     def sq(cx, cy, h=0.05):
         return rectangles(cx - h, cx + h, cy - h, cy + h)[0]
 
-    # truth: weed 1 at the origin, weed 2 far away, a rice plant 3 cm beside weed 1 (inside the 5 cm margin)
-    gt_boxes = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [20, 0, 30, 10]], float)
-    gt_labels = np.array([WEED, WEED, RICE])
-    gt_fp = np.array([sq(0, 0), sq(5, 0), sq(0.13, 0)])
-    pred_boxes = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [200, 200, 210, 210],  # weeds: 1, 2, one below the gate
-                           [0, 0, 10, 9], [20, 0, 30, 10], [300, 300, 310, 310]], float)  # rice: twin, real, false
-    pred_labels = np.array([WEED, WEED, WEED, RICE, RICE, RICE])
-    pred_scores = np.array([0.9, 0.8, 0.3, 0.1, 0.6, 0.2])
-    pred_fp = np.array([sq(0, 0), sq(5, 0), sq(9, 9), sq(0, 0), sq(0.13, 0), sq(5, 0.12)])
+    # truth: weed 0 at the origin; weed 1 far away; weed 2 found only by a box at the gate (0.5: not above);
+    # weed 3 found by a box below the gate; a rice plant 3 cm beside weed 0 (inside the 5 cm margin)
+    gt_boxes = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [70, 70, 80, 80], [90, 90, 100, 100], [20, 0, 30, 10]],
+                        float)
+    gt_labels = np.array([WEED, WEED, WEED, WEED, RICE])
+    gt_fp = np.array([sq(0, 0), sq(5, 0), sq(9, 0), sq(12, 0), sq(0.13, 0)])
+    pred_boxes = np.array([[0, 0, 10, 10], [50, 50, 60, 60], [70, 70, 80, 80], [90, 90, 100, 100],  # weed boxes
+                           [0, 0, 10, 9],          # rice twin on weed 0
+                           [20, 0, 30, 10],        # rice box on the rice plant
+                           [20, 0, 30, 4],         # loose box on the rice plant (IoU 0.4), beside weed 1
+                           [300, 300, 310, 310],   # a false rice box beside weed 1
+                           [400, 400, 410, 410]],  # a false rice box 6 cm from weed 1: outside the margin
+                          float)
+    pred_labels = np.array([WEED, WEED, WEED, WEED, RICE, RICE, RICE, RICE, RICE])
+    pred_scores = np.array([0.9, 0.8, 0.5, 0.3, 0.1, 0.6, 0.07, 0.2, 0.9])
+    pred_fp = np.array([sq(0, 0), sq(5, 0), sq(9, 0), sq(12, 0), sq(0, 0), sq(0.13, 0), sq(5, -0.12), sq(5, 0.12),
+                        sq(5.16, 0)])
+    weeds, f = veto_cause_flags(pred_boxes, pred_labels, pred_scores, pred_fp, gt_boxes, gt_labels, gt_fp)
+    assert weeds.tolist() == [0, 1, 2, 3]
+    assert f["found"].tolist() == [True, True, False, False]  # the boom's gate: above 0.5
+    assert f["twin"].tolist() == [True, False, False, False]
+    assert f["real_rice"].tolist() == [True, False, False, False]
+    assert f["loose_rice"].tolist() == [False, True, False, False]
+    assert f["other"].tolist() == [False, True, False, False]
+    assert f["true_rice_near"].tolist() == [True, False, False, False]
     c = veto_causes(pred_boxes, pred_labels, pred_scores, pred_fp, gt_boxes, gt_labels, gt_fp)
-    assert c == {"found": 2, "closed": 2, "twin": 1, "real_rice": 1, "other": 1, "other_only": 1,
-                 "true_rice_near": 1}
-    # without the false rice box weed 2 is clear; without any rice box nothing closes
-    keep = np.array([True, True, True, True, True, False])
-    c2 = veto_causes(pred_boxes[keep], pred_labels[keep], pred_scores[keep], pred_fp[keep], gt_boxes, gt_labels, gt_fp)
-    assert c2["closed"] == 1 and c2["other"] == 0
-    c3 = veto_causes(pred_boxes[:3], pred_labels[:3], pred_scores[:3], pred_fp[:3], gt_boxes, gt_labels, gt_fp)
-    assert c3["found"] == 2 and c3["closed"] == 0 and c3["true_rice_near"] == 1
+    assert c == {"found": 2, "near": 2, "twin": 1, "real_rice": 1, "loose_rice": 1, "other": 1, "true_rice_near": 1,
+                 "cnn_only": 1}  # weed 1: only the CNN's boxes are near it
+    # a box that is both a twin and on real rice counts as a twin only
+    both = np.array([[0, 0, 10, 10]], float)
+    _, f2 = veto_cause_flags(np.r_[pred_boxes[:1], both], np.array([WEED, RICE]), np.array([0.9, 0.3]),
+                             np.array([sq(0, 0), sq(0, 0)]), np.r_[gt_boxes[:1], both], np.array([WEED, RICE]),
+                             np.array([sq(0, 0), sq(0, 0)]))
+    assert f2["twin"].tolist() == [True] and not f2["real_rice"].any()
+    # without rice boxes nothing is near, and the true rice still is
+    c3 = veto_causes(pred_boxes[:4], pred_labels[:4], pred_scores[:4], pred_fp[:4], gt_boxes, gt_labels, gt_fp)
+    assert c3["found"] == 2 and c3["near"] == 0 and c3["true_rice_near"] == 1 and c3["cnn_only"] == 0

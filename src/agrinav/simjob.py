@@ -100,8 +100,9 @@ class Recorder:
         from agrinav.spray.discrimination import sort_boxes
 
         boxes, hyps = detection_hypotheses(msg)
-        fb = sort_boxes(boxes, hyps, 1 << 30, 1 << 30)  # the image size only matters for the malformed check
-        self.detections.append((msg.header.stamp, fb.boxes, np.where(fb.rice, RICE, WEED), fb.weed_score))
+        fb = sort_boxes(boxes, hyps, 1 << 30, 1 << 30)  # the detector clips to the image; no size check here
+        if fb.problem is None:  # a malformed frame adds no weeds on the boom either
+            self.detections.append((msg.header.stamp, fb.boxes, np.where(fb.rice, RICE, WEED), fb.weed_score))
 
     def on_spray(self, msg) -> None:
         self._add(**{"spray.t": msg.header.stamp, "spray.open": [float(o) for o in msg.nozzle_open],
@@ -262,33 +263,41 @@ def _evidence_by_truth(log, field, series: dict, scan_height_m: float, radius_m:
 
 
 def _veto_causes_by_weed(sc: Scenario, series: dict, truth: list, detections: list) -> dict:
-    """``report.spray.veto_cause_flags`` per frame, joined per weed over the run: of the weeds under the
-    boom that the detector found in at least one frame, how many met each kind of rice box closing on
-    them in at least one frame (the veto reads every remembered frame)."""
+    """``report.spray.veto_cause_flags`` per frame, joined per weed over the run: a flag holds when it held
+    in at least one frame that showed the weed (``found`` in one frame, a twin in another: the veto reads
+    every remembered frame), counted over the weeds under the boom that were found. ``frames_unmatched``:
+    detection frames with no camera frame of the same stamp (left out; 0 when the join is sound)."""
     from agrinav.fusion.camera import GroundCamera
-    from agrinav.report.spray import VETO_CAUSES, boom_passes, veto_cause_counts, veto_cause_flags
+    from agrinav.report.spray import VETO_FLAGS, boom_passes, veto_cause_counts, veto_cause_flags
 
     cam = GroundCamera(sc.camera)
     by_stamp = {round(float(t), 6): (b, lab, ids) for t, b, lab, ids in truth}
-    keys = (*VETO_CAUSES, "closed", "true_rice_near")
     seen: dict[int, dict[str, bool]] = {}
+    unmatched = 0
     for t, boxes, labels, weed_score in detections:
         gt = by_stamp.get(round(float(t), 6))
-        if gt is None or len(gt[2]) == 0:
+        if gt is None:
+            unmatched += 1
+            continue
+        if len(gt[2]) == 0:
             continue
         gt_boxes, gt_labels, ids = np.asarray(gt[0], float), np.asarray(gt[1]), np.asarray(gt[2])
-        found, flags = veto_cause_flags(boxes, labels, weed_score, cam.box_footprints(boxes), gt_boxes, gt_labels,
+        weeds, flags = veto_cause_flags(boxes, labels, weed_score, cam.box_footprints(boxes), gt_boxes, gt_labels,
                                         cam.box_footprints(gt_boxes), sc.spray.discrimination.rice_margin_m,
                                         sc.spray.discrimination.weed_gate)
-        for j, g in enumerate(found):
-            f = seen.setdefault(int(ids[g]), dict.fromkeys(keys, False))
-            for k in keys:
+        for j, g in enumerate(weeds):
+            f = seen.setdefault(int(ids[g]), dict.fromkeys(VETO_FLAGS, False))
+            for k in VETO_FLAGS:
                 f[k] |= bool(flags[k][j])
     pid = np.asarray(series["plant.id"], np.int64)
     under, _ = boom_passes(series, series["plant.quad"], sc.spray.boom)
     under_ids = set(pid[under & (series["plant.label"] == WEED)].tolist())
     rows = [f for i, f in seen.items() if i in under_ids]
-    return veto_cause_counts({k: np.array([f[k] for f in rows], bool) for k in keys})
+    out = veto_cause_counts({k: np.array([f[k] for f in rows], bool) for k in VETO_FLAGS})
+    out["frames_unmatched"] = unmatched
+    if unmatched:
+        log.warning("veto causes: %d detection frames had no camera frame of the same stamp (left out)", unmatched)
+    return out
 
 
 def _spray_metrics(sc: Scenario, series: dict, cam_node, det_node, spray_node, detections: list = ()) -> dict:

@@ -28,6 +28,7 @@ from agrinav.labels import RICE, WEED
 from agrinav.report.spray import veto_causes
 
 RICE_THRESHOLDS = (0.25, 0.1, 0.05)
+VETO_MARGIN_M, VETO_GATE = 0.05, 0.5  # the default boom's margin and weed gate, for the veto-cause analysis
 WEED_GATES = (0.15, 0.3, 0.5)
 MARGINS = (0.0, 0.05)
 
@@ -129,7 +130,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         twins["with_rice_box_iou_0.5"] += int((iou.any(axis=0) & confident).sum())
         twin_best = np.where(iou, pred["scores"][rmask][:, None], 0.0).max(axis=0, initial=0.0)  # per weed box
         _add(causes, veto_causes(pred["boxes"], pred["labels"], pred["scores"], p_fp, np.asarray(s.boxes, np.float64),
-                                 gt_labels, gt_fp))
+                                 gt_labels, gt_fp, margin_m=VETO_MARGIN_M, gate=VETO_GATE))
         twin_scores.extend(twin_best[confident & iou.any(axis=0)].tolist())
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
@@ -193,12 +194,15 @@ def spray_markdown(r: dict) -> str:
             lines[-1] += (f" Their best twin's rice score: median {tw['twin_rice_score_median']:.3f}; {at}.")
     vc = r.get("veto_causes")
     if vc and vc.get("found"):
-        lines += ["", f"What closes on the weeds the detector found (`veto_causes`; a weed box above 0.5 with IoU >= 0.5 on a "
-                      f"true weed, summed over frames; rice boxes >= {min(RICE_THRESHOLDS)} whose footprint comes within "
-                      f"0.05 m of the weed's): {vc['found']} found, {vc['closed']} with a rice box closing on them - a "
-                      f"twin on the weed itself for {vc['twin']}, a box on a real rice plant for {vc['real_rice']}, another "
-                      f"(false or loose) rice box for {vc['other']} ({vc['other_only']} by those alone). A true rice "
-                      f"footprint lies within the margin of {vc['true_rice_near']}."]
+        lines += ["", f"Rice boxes near the weeds the detector found (`veto_causes`, an analysis: per frame, a weed box "
+                      f"above {VETO_GATE} with IoU >= 0.5 on a true weed; every rice box returned (>= {min(RICE_THRESHOLDS)}) "
+                      f"whose footprint comes within {VETO_MARGIN_M} m of the weed's true footprint; an upper bound of what "
+                      f"can veto it, since the boom measures from the nozzle patch): {vc['found']} found, {vc['near']} with "
+                      f"a rice box near - a twin on the weed itself for {vc['twin']}, a box on a real rice plant (IoU >= 0.5) "
+                      f"for {vc['real_rice']}, a loose box on one (IoU 0.1-0.5) for {vc['loose_rice']}, another box for "
+                      f"{vc['other']}. A true rice footprint lies within the margin of {vc['true_rice_near']}; "
+                      f"{vc['cnn_only']} have rice boxes near them but no true rice (what a detector without those boxes "
+                      "could free)."]
     pr = r.get("per_plant_resolution")
     if pr:
         lines += ["", "Analysis, not what the boom does: if a rice box with IoU >= 0.5 to a higher-scoring weed box were "

@@ -204,22 +204,24 @@ def boom_passes(series: dict, quads: np.ndarray, boom) -> tuple[np.ndarray, np.n
     return under, met
 
 
-VETO_CAUSES = ("twin", "real_rice", "other")
+VETO_CAUSES = ("twin", "real_rice", "loose_rice", "other")  # kinds of rice box near a weed
+VETO_FLAGS = ("found", "near", *VETO_CAUSES, "true_rice_near")
 
 
 def veto_cause_flags(pred_boxes: np.ndarray, pred_labels: np.ndarray, pred_scores: np.ndarray, pred_fp: np.ndarray,
                      gt_boxes: np.ndarray, gt_labels: np.ndarray, gt_fp: np.ndarray, margin_m: float = 0.05,
                      gate: float = 0.5) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """What could close the nozzle over each weed the detector found, in one frame (an analysis; the
-    boom does not use it).
+    """Which rice boxes lie near each true weed of one frame (an analysis; the boom does not use it).
 
-    A true weed is *found* when a weed box scoring above ``gate`` (the boom's rule) has IoU >= 0.5 with it. The rice boxes that
-    *close on it* are every rice box given whose ground footprint comes within ``margin_m`` of the weed's
-    true footprint (the veto's margin). Each is a ``twin`` (IoU >= 0.5 with this weed's own box), a
-    ``real_rice`` box (else IoU >= 0.5 with a true rice box) or ``other`` (a false or loose rice box).
-    Footprints may be in any frame, the same for both. Returns (indices of the found weeds in ``gt_*``,
-    {kind: bool per found weed}, plus ``closed`` (any rice box closes on it) and ``true_rice_near`` (a
-    TRUE rice footprint within the margin: what a perfect detector's boxes would close it with)).
+    Returns (indices of the true weeds in ``gt_*``, {flag: bool per weed}) with the flags
+    :data:`VETO_FLAGS`: ``found``, a weed box scoring above ``gate`` (the boom's rule) has IoU >= 0.5
+    with it; ``near``, a rice box given (any score) has a ground footprint within ``margin_m`` (the veto's
+    margin) of the weed's TRUE footprint; and of those rice boxes, at least one is a ``twin`` (IoU >= 0.5
+    with this weed's own box), a ``real_rice`` box (else IoU >= 0.5 with a true rice box), a ``loose_rice``
+    box (else IoU 0.1-0.5 with a true rice box) or ``other`` (the rest: false boxes, partial boxes on
+    weeds); ``true_rice_near``: a TRUE rice footprint lies within the margin (what the true boxes would
+    bring near). Nearness is measured to the weed's footprint, not to the nozzle patch the boom decides
+    on, so ``near`` is an upper bound of what can veto the weed.
     """
     from agrinav.perception.evaluate import box_iou
     from agrinav.spray import geometry
@@ -227,31 +229,34 @@ def veto_cause_flags(pred_boxes: np.ndarray, pred_labels: np.ndarray, pred_score
     gw, gr = np.flatnonzero(gt_labels == WEED), np.flatnonzero(gt_labels == RICE)
     pw = np.flatnonzero((pred_labels == WEED) & (pred_scores > gate))
     pr = np.flatnonzero(pred_labels == RICE)
-    found = gw[(box_iou(gt_boxes[gw], pred_boxes[pw]) >= 0.5).any(axis=1)] if len(gw) and len(pw) else gw[:0]
-    n = len(found)
-    flags = {k: np.zeros(n, bool) for k in (*VETO_CAUSES, "closed", "true_rice_near")}
-    if n == 0:
-        return found, flags
+    flags = {k: np.zeros(len(gw), bool) for k in VETO_FLAGS}
+    if len(gw) == 0:
+        return gw, flags
+    if len(pw):
+        flags["found"] = (box_iou(gt_boxes[gw], pred_boxes[pw]) >= 0.5).any(axis=1)
     if len(gr):
-        flags["true_rice_near"] = geometry.overlaps(gt_fp[found], gt_fp[gr], margin_m).any(axis=1)
+        flags["true_rice_near"] = geometry.overlaps(gt_fp[gw], gt_fp[gr], margin_m).any(axis=1)
     if len(pr) == 0:
-        return found, flags
-    closes = geometry.overlaps(gt_fp[found], pred_fp[pr], margin_m)  # (found weeds, rice boxes)
-    twin = box_iou(gt_boxes[found], pred_boxes[pr]) >= 0.5
-    real = ((box_iou(pred_boxes[pr], gt_boxes[gr]) >= 0.5).any(axis=1) if len(gr) else np.zeros(len(pr), bool))[None, :]
-    flags["twin"] = (closes & twin).any(axis=1)
-    flags["real_rice"] = (closes & ~twin & real).any(axis=1)
-    flags["other"] = (closes & ~twin & ~real).any(axis=1)
-    flags["closed"] = closes.any(axis=1)
-    return found, flags
+        return gw, flags
+    near = geometry.overlaps(gt_fp[gw], pred_fp[pr], margin_m)  # (true weeds, rice boxes)
+    twin = box_iou(gt_boxes[gw], pred_boxes[pr]) >= 0.5
+    on_rice = box_iou(pred_boxes[pr], gt_boxes[gr]).max(axis=1) if len(gr) else np.zeros(len(pr))
+    real, loose = (on_rice >= 0.5)[None, :], ((on_rice >= 0.1) & (on_rice < 0.5))[None, :]
+    flags["near"] = near.any(axis=1)
+    flags["twin"] = (near & twin).any(axis=1)
+    flags["real_rice"] = (near & ~twin & real).any(axis=1)
+    flags["loose_rice"] = (near & ~twin & loose).any(axis=1)
+    flags["other"] = (near & ~twin & ~real & ~loose).any(axis=1)
+    return gw, flags
 
 
 def veto_cause_counts(flags: dict[str, np.ndarray]) -> dict[str, int]:
-    """Counts of :func:`veto_cause_flags`' flags (``found``: how many weeds; a weed can count in several
-    kinds; ``other_only``: closed by other boxes alone)."""
-    n = len(flags["closed"])
-    out = {"found": int(n), **{k: int(np.sum(v)) for k, v in flags.items()}}
-    out["other_only"] = int(np.sum(flags["other"] & ~flags["twin"] & ~flags["real_rice"]))
+    """Counts over the *found* weeds of :func:`veto_cause_flags`' flags (a weed counts in each kind of
+    rice box near it), plus ``cnn_only``: a rice box near it but no true rice footprint - the weeds a
+    detector without those boxes could free."""
+    f = np.asarray(flags["found"], bool)
+    out = {k: int(np.sum(np.asarray(flags[k], bool) & f)) for k in VETO_FLAGS}
+    out["cnn_only"] = int(np.sum(f & flags["near"] & ~flags["true_rice_near"]))
     return out
 
 
