@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from agrinav import __version__, config
-from agrinav.labels import WEED
+from agrinav.labels import RICE, WEED
 from agrinav.machine import machine_description
 from agrinav.msgs import topics, yaw_from_quaternion
 from agrinav.nodes.localization import LocalizationNode
@@ -26,6 +26,7 @@ from agrinav.report import metrics as M
 from agrinav.runtime.executor import Executor
 from agrinav.scenario import Scenario
 from agrinav.sim.world import World
+from agrinav.spray.discrimination import sort_boxes
 
 log = logging.getLogger("agrinav.sim")
 
@@ -96,9 +97,6 @@ class Recorder:
 
     def on_detections(self, msg) -> None:
         """Each frame's boxes as the boom reads them (rice-first), for the veto-cause analysis."""
-        from agrinav.labels import RICE, WEED
-        from agrinav.spray.discrimination import sort_boxes
-
         boxes, hyps = detection_hypotheses(msg)
         fb = sort_boxes(boxes, hyps, 1 << 30, 1 << 30)  # the detector clips to the image; no size check here
         if fb.problem is None:  # a malformed frame adds no weeds on the boom either

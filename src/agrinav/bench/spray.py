@@ -101,7 +101,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     frames = 0
     twins = {"weed_detections_above_0.5": 0, "with_rice_box_iou_0.5": 0}  # class confusion on the same plant
     twin_scores = []  # the best twin rice score of each such weed detection
-    causes = {}  # what closes on the weeds the detector found (veto_causes, summed over frames)
+    causes = {}  # rice boxes near the weeds the detector found (veto_causes, summed over frames)
     for i in tqdm(range(len(ds.samples)), desc="spray bench", disable=not progress, leave=False):
         s = ds.samples[i]
         img = ds.load_image(i)
@@ -129,9 +129,9 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         twins["weed_detections_above_0.5"] += int(confident.sum())
         twins["with_rice_box_iou_0.5"] += int((iou.any(axis=0) & confident).sum())
         twin_best = np.where(iou, pred["scores"][rmask][:, None], 0.0).max(axis=0, initial=0.0)  # per weed box
+        twin_scores.extend(twin_best[confident & iou.any(axis=0)].tolist())
         _add(causes, veto_causes(pred["boxes"], pred["labels"], pred["scores"], p_fp, np.asarray(s.boxes, np.float64),
                                  gt_labels, gt_fp, margin_m=VETO_MARGIN_M, gate=VETO_GATE))
-        twin_scores.extend(twin_best[confident & iou.any(axis=0)].tolist())
         for m in MARGINS:
             opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
                                       DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
