@@ -220,11 +220,13 @@ def _unique_mapping(loader, node, deep=False):
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
 
-def check_out_folder(path: str | Path, option: str = "--out", file: bool = False) -> Path:
-    """``path`` as an output folder that exists or can be made (``file``: as an output file, whose folders
-    can); ConfigError naming ``option`` when a file or a dangling link stands at it or above it, or a folder
-    above it cannot be searched."""
+def check_out_folder(path: str | Path, option: str = "--out", file: bool = False, what: str = "the file") -> Path:
+    """``path`` as an output folder that exists or can be made (``file``: as an output file, ``what``, whose
+    folders can, and which is no directory); ConfigError naming ``option`` when a file or a dangling link
+    stands at it or above it, or a folder above it cannot be searched."""
     out = Path(path)
+    if file and out.is_dir():
+        raise ConfigError(option, f"{out}: is a directory; give {what} to write")
     try:
         blocker = next((a for a in (out.parents if file else (out, *out.parents)) if a.exists() or a.is_symlink()),
                        None)

@@ -314,10 +314,8 @@ def _checked_out(out: Path) -> Path:
     if out.suffix.lower() != ".onnx":
         raise ConfigError("--out", f"{out}: must end in .onnx (the INT8 copy, the anchors and the report are "
                                    f"named after it)")
-    check_out_folder(out, "--out", file=True)
+    check_out_folder(out, "--out", file=True, what="the .onnx file")
     report = Path(str(out) + ".json")
-    if out.is_dir():
-        raise ConfigError("--out", f"{out}: is a directory; give the .onnx file's path")
     if report.is_dir():
         raise ConfigError("--out", f"{out}: its report {report} is a directory")
     return out

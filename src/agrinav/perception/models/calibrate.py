@@ -21,7 +21,6 @@ Command (docs/MODELS.md, "Per-level BatchNorm in the head")::
 from __future__ import annotations
 
 from collections.abc import Iterable
-from pathlib import Path
 
 import torch
 from torch import nn
@@ -140,15 +139,13 @@ def calibrate_file(model: str, data: list[str], out: str, images: int | None = N
     """Load ``model`` (a weights file or "bundled"), optionally give it per-level head norms,
     re-estimate the head's statistics on the images of ``data`` (dataset specs, at most ``images``)
     and save it to ``out`` with the calibration recorded in its meta. Returns (out, images seen)."""
-    from agrinav.config import ConfigError, check_out_folder
+    from agrinav.config import check_out_folder
     from agrinav.perception.data import parse_class_map
 
     from . import ModelError, load_model, save_model
 
     class_map = parse_class_map(class_map, "--class-map")
-    if Path(out).is_dir():
-        raise ConfigError("--out", f"{out}: is a directory; give the weights file to write")
-    check_out_folder(out, "--out", file=True)
+    check_out_folder(out, "--out", file=True, what="the weights file")
     m, meta = load_model(model)
     if not head_batch_norms(m):  # before reading any image
         raise ModelError(f"{model}: its head has no BatchNorm to calibrate (head_norm {m.config.get('head_norm')!r})")
