@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agrinav.perception import cli
-from agrinav.perception.evaluate import box_iou, compute_metrics, relaxed_overlap, voc_ap
+from agrinav.perception.evaluate import box_iou, compute_metrics, ranking_bound, relaxed_overlap, voc_ap
 
 
 def gt_case():
@@ -146,6 +146,34 @@ def test_box_iou_properties(a, b):
 # ------------------------------------------------------------------------------------------ commands
 
 
+def test_ranking_bound_separates_bad_ranking_from_missing_boxes():
+    gts = gt_case()
+    preds = as_predictions(gts, score=0.5)
+    # false boxes ranked above the true ones: AP50 drops, the oracle re-ranking puts them back below
+    for p, (box, lab) in zip(preds, (([170, 80, 199, 99], 2), ([150, 75, 170, 95], 1))):
+        p["boxes"] = np.vstack([p["boxes"], [box]])
+        p["scores"] = np.append(p["scores"], 0.99)
+        p["labels"] = np.append(p["labels"], lab)
+    m = compute_metrics(gts, preds, with_ranking_bound=True)
+    rb = m["ranking_bound"]
+    assert m["AP50"] < 0.9 and rb["AP50"] == pytest.approx(1.0)
+    assert rb["recall_ceiling"] == {"rice": 1.0, "weed": 1.0}
+    assert "ranking_bound" not in compute_metrics(gts, preds)  # only on request
+    # a missing weed box caps the bound at what was drawn; a weed drawn only as rice counts for any class
+    missing = as_predictions(gts)
+    missing[1]["labels"] = np.array([1, 1, 1])  # image b's small weed boxed as rice
+    rb = ranking_bound(gts, missing)
+    assert rb["recall_ceiling"]["weed"] == 0.5 and rb["recall_ceiling_any_class"]["weed"] == 1.0
+    assert rb["per_class"]["weed"]["AP50"] == pytest.approx(0.5, abs=0.02)
+    assert rb["per_class"]["rice"]["AP50"] == pytest.approx(1.0)  # the extra rice box ranks below the true ones
+    # a box on a difficult plant is not a true one: the bound leaves it where it was, unranked up
+    hard = [dict(g, difficult=np.zeros(len(g["labels"]), bool)) for g in gts]
+    hard[0]["difficult"][1] = True  # image a's weed
+    rb = ranking_bound(hard, as_predictions(gts))
+    assert rb["recall_ceiling"]["weed"] == 1.0  # of one ordinary weed, one found
+    assert rb["per_class"]["weed"]["AP50"] == pytest.approx(1.0)  # the detection on the difficult one is ignored
+
+
 def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, capsys):
     out = tmp_path / "eval"
     rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q"])
@@ -155,9 +183,13 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
         assert k in m and (m[k] is None or 0.0 <= m[k] <= 1.0)
     assert set(m["per_class"]) == {"rice", "weed"} and "AP50" in m["per_class"]["weed"]
     assert "fraction_pred_iou25" in m["relaxed"]
+    rb = m["ranking_bound"]
+    assert set(rb["recall_ceiling"]) == {"rice", "weed"}
+    assert rb["AP50"] is None or rb["AP50"] >= m["AP50"] - 1e-9  # re-ranking the same boxes never loses
     assert (out / "pr_curves.png").stat().st_size > 1000
     assert len(json.loads((out / "predictions.json").read_text())) == 3
-    assert "AP50" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "AP50" in printed and "ranking bound" in printed
     n_hard = m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"]
     assert n_hard > 0 and m["protocol"] == "difficult boxes ignored"
     # --every-box: the difficult boxes become ordinary ground truth

@@ -35,6 +35,16 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   ``tp_confidence.<label>.{num, min, p05, median, p95, max}``: the scores of those matched detections
   (the spread of confidence on plants actually found: the spec quotes a rice range of 0.32 to 0.95).
 
+- ``ranking_bound`` (only with ``with_ranking_bound=True``; ``agrinav eval`` computes it): what any re-scoring
+  of these same boxes could reach. ``recall_ceiling.<name>`` = share of a class's ordinary boxes that some
+  detection of that class overlaps at IoU >= 0.5 (``recall_ceiling_any_class.<name>``: a detection of any
+  class); ``AP50`` / ``per_class.<name>.AP50`` = COCO AP50 after an oracle re-ranking that moves every
+  detection whose best IoU with a same-class ordinary box is >= 0.5 above all the others (keeping their
+  order). It separates the boxes a detector never drew from the ones it drew but ranked badly: a
+  second-stage classifier, a recalibration or a better score can close the gap between ``AP50`` and this
+  bound, never more. (Close to, not exactly, the best re-ranking: two such detections on one box still
+  make a duplicate.)
+
 ``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
 spec's number. They answer different questions: the first penalises duplicates and misses, the second
 only asks whether a prediction lands on some plant.
@@ -287,9 +297,55 @@ def _count_size(gts: Sequence[dict], label: int, size: str) -> int:
     return int(n)
 
 
+def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
+                  max_detections: int = 100, iou_thr: float = 0.5) -> dict:
+    """The ``ranking_bound`` metrics of the module docstring: the recall ceiling of these detections per class
+    and the COCO AP50 of their oracle re-ranking (pure; no files)."""
+    class_names = dict(class_names or CLASS_NAMES)
+    cats = sorted(class_names)
+    gmap = {g["image_id"]: g for g in gts}
+    n_gt = {c: 0 for c in cats}
+    found = {c: 0 for c in cats}
+    found_any = {c: 0 for c in cats}
+    for g in gts:
+        gl = np.asarray(g["labels"]).reshape(-1)[~_difficult(g)]
+        for c in cats:
+            n_gt[c] += int((gl == c).sum())
+    reranked = []
+    for p in preds:
+        g = gmap.get(p["image_id"])
+        pl = np.asarray(p["labels"]).reshape(-1)
+        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
+        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
+        good = np.zeros(len(pl), bool)
+        if g is not None and len(pl):
+            keep = ~_difficult(g)
+            gl = np.asarray(g["labels"]).reshape(-1)[keep]
+            gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)[keep]
+            if len(gl):
+                hit = box_iou(pb, gb) >= iou_thr  # [D, K]
+                same = hit & (pl[:, None] == gl[None, :])
+                good = same.any(axis=1)
+                for c in cats:
+                    found[c] += int(same[:, gl == c].any(axis=0).sum())
+                    found_any[c] += int(hit[:, gl == c].any(axis=0).sum())
+        # scores lie in [0, 1]: a good detection's 2 + s ranks above every other and keeps its order
+        reranked.append({**p, "scores": np.where(good, 2.0 + ps, ps)})
+    prec = _coco_eval(gts, reranked, class_names, max_detections)[..., 0]
+    t50 = int(np.where(np.isclose(IOU_THRESHOLDS, iou_thr))[0][0])
+    per_class = {class_names[c]: {"AP50": _ap(prec[t50, :, k]) if n_gt[c] else None}
+                 for k, c in enumerate(cats)}
+    return {"AP50": _mean(v["AP50"] for v in per_class.values()), "per_class": per_class,
+            "recall_ceiling": {class_names[c]: found[c] / n_gt[c] if n_gt[c] else None for c in cats},
+            "recall_ceiling_any_class": {class_names[c]: found_any[c] / n_gt[c] if n_gt[c] else None
+                                         for c in cats},
+            "iou": float(iou_thr)}
+
+
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
-                    max_detections: int = 100) -> dict:
-    """All metrics of the module docstring for one dataset (pure; no files)."""
+                    max_detections: int = 100, with_ranking_bound: bool = False) -> dict:
+    """All metrics of the module docstring for one dataset (pure; no files); ``with_ranking_bound``: add the
+    ``ranking_bound`` entry (a second COCOeval run)."""
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
     prec_a = _coco_eval(gts, preds, class_names, max_detections)  # [T, R, K, A]
@@ -331,6 +387,8 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
         "num_images": len(gts),
         "max_detections": int(max_detections),
     }
+    if with_ranking_bound:
+        out["ranking_bound"] = ranking_bound(gts, preds, class_names, max_detections)
     return out
 
 
@@ -404,8 +462,9 @@ def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detec
 
 def evaluate_model(model, datasets, size: int | None = None, device=None, batch_size: int = 4,
                    score_threshold: float = 0.01, max_detections: int = 100, progress: bool = False,
-                   predictor=None) -> tuple[dict, list[dict]]:
-    """(metrics, predictions) of a Detector (or any ``predictor``) on one or more DetectionDatasets."""
+                   predictor=None, with_ranking_bound: bool = False) -> tuple[dict, list[dict]]:
+    """(metrics, predictions) of a Detector (or any ``predictor``) on one or more DetectionDatasets;
+    ``with_ranking_bound`` as in :func:`compute_metrics`."""
     if not isinstance(datasets, (list, tuple)):
         datasets = [datasets]
     if size is None:
@@ -420,7 +479,7 @@ def evaluate_model(model, datasets, size: int | None = None, device=None, batch_
         if was_training:
             model.train()
     gts = ground_truth(datasets)
-    return compute_metrics(gts, preds, CLASS_NAMES, max_detections), preds
+    return compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound), preds
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -515,7 +574,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
                                     score_threshold=score_threshold, max_detections=max_detections,
                                     progress=progress, predictor=det.batch_predictor(score_threshold, max_detections,
-                                                                   nms_iou=nms_iou, candidate_limit=pre_nms_top_k))
+                                                                   nms_iou=nms_iou, candidate_limit=pre_nms_top_k),
+                                    with_ranking_bound=True)
     gts = ground_truth([ds])
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
              "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k,
