@@ -667,8 +667,10 @@ def test_bench_dds_counts_log_kinds_and_writes_its_table(tmp_path):
              "scan_to_rows_delay_ms_median": float("nan"), "scan_to_rows_delay_ms_p95": float("nan")}
     proc = {"returncode": 0, "messages_published": {"/cmd_vel": 600}, "stats": {"received": 10, "bad": 0},
             "warnings": kinds}
+    spray = {"weeds_under_boom": 3, "weeds_sprayed": 1,
+             "weed_outcomes": {"sprayed": 1, "closed: rice veto": 2}}
     r = {"machine": "test", "scenario": "spec", "overrides": [], "duration_s": 60.0, "domain_id": 201,
-         "bench_s": 1.0, "in_process": {"truth": truth, "wall_s": 10.0},
+         "bench_s": 1.0, "in_process": {"truth": {**truth, "spray": spray}, "wall_s": 10.0},
          "dds": {"sim": {"truth": {**truth, "scan_to_rows_delay_ms_median": 1.6}, "wall_s": 60.0,
                          "messages_published": {"/scan": 600}, "stats": {"received": 5}, "unmatched_at_start": []},
                  "processes": {"navigation": proc, "spraying": {"failed": True, "returncode": 1, "log_tail": "boom"}}}}
@@ -676,6 +678,8 @@ def test_bench_dds_counts_log_kinds_and_writes_its_table(tmp_path):
     md = (tmp_path / "BENCH_DDS.md").read_text()
     assert "| cross-track RMS (cm) | 0.24 | 0.24 |" in md and "| /cmd_vel received | 600 | 600 |" in md
     assert "`spraying`: FAILED (exit 1)" in md and "2 x `WARNING agrinav.spray_boom" in md
+    # the weeds' outcomes, most frequent first; n/a for the run that has none
+    assert "| weed outcomes (`spray.weed_outcomes`) | 2 closed: rice veto, 1 sprayed | n/a |" in md
     assert json.loads((tmp_path / "bench_dds.json").read_text())["domain_id"] == 201
 
 

@@ -133,6 +133,14 @@ _SPRAY = [("rice_plants_seen", "rice plants seen"), ("rice_plants_sprayed", "ric
           ("commands", "boom commands"), ("frames", "camera frames")]
 
 
+def _outcomes(spray: dict) -> str:
+    """A run's ``weed_outcomes`` for one table cell, most frequent first ("n/a" without them)."""
+    from agrinav.report.spray import outcome_counts
+
+    oc = spray.get("weed_outcomes")
+    return outcome_counts(oc) if oc else "n/a"
+
+
 def _fmt(v, scale: float = 1.0) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
@@ -162,6 +170,8 @@ def markdown(r: dict) -> str:
         rs, ls = ref.get("spray", {}), live.get("spray", {})
         for key, label in _SPRAY:
             lines.append(f"| {label} | {_fmt(rs.get(key))} | {_fmt(ls.get(key))} |")
+        if rs.get("weed_outcomes") or ls.get("weed_outcomes"):  # why each unsprayed weed was not (METRICS.md)
+            lines.append(f"| weed outcomes (`spray.weed_outcomes`) | {_outcomes(rs)} | {_outcomes(ls)} |")
     lines.append(f"| wall time (s) | {r['in_process']['wall_s']:.1f} | {r['dds']['sim'].get('wall_s', math.nan):.1f} |")
     lines += ["", "Processes:", ""]
     for g, p in r["dds"]["processes"].items():

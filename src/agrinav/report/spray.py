@@ -265,13 +265,16 @@ def veto_causes(*args, **kwargs) -> dict[str, int]:
     return veto_cause_counts(veto_cause_flags(*args, **kwargs)[1])
 
 
+def outcome_counts(outcomes: dict[str, int]) -> str:
+    """``weed_outcomes`` counts, most frequent first: "9 closed: rice veto, 2 sprayed"."""
+    return ", ".join(f"{n} {k}" for k, n in sorted(outcomes.items(), key=lambda kv: -kv[1]))
+
+
 def outcome_text(spray: dict) -> str:
     """``weed_outcomes`` as one line for a run's summary ("" without them), e.g.
-    "weeds under the boom: 2 sprayed, 9 closed: rice veto, 6 closed: no weed"."""
+    "weeds under the boom: 9 closed: rice veto, 6 closed: no weed, 2 sprayed"."""
     oc = spray.get("weed_outcomes")
-    if not oc:
-        return ""
-    return "weeds under the boom: " + ", ".join(f"{n} {k}" for k, n in sorted(oc.items(), key=lambda kv: -kv[1]))
+    return "weeds under the boom: " + outcome_counts(oc) if oc else ""
 
 
 def spray_metrics(series: dict, footprints: dict, boom) -> dict:
