@@ -146,6 +146,16 @@ def test_box_iou_properties(a, b):
 # ------------------------------------------------------------------------------------------ commands
 
 
+def _one_image(boxes, labels, scores, gt_boxes, gt_labels, difficult=None):
+    gt = {"image_id": "a", "width": 200, "height": 100, "boxes": np.array(gt_boxes, float),
+          "labels": np.array(gt_labels)}
+    if difficult is not None:
+        gt["difficult"] = np.array(difficult, bool)
+    pred = {"image_id": "a", "boxes": np.array(boxes, float).reshape(-1, 4), "labels": np.array(labels),
+            "scores": np.array(scores, float)}
+    return [gt], [pred]
+
+
 def test_ranking_bound_separates_bad_ranking_from_missing_boxes():
     gts = gt_case()
     preds = as_predictions(gts, score=0.5)
@@ -159,19 +169,53 @@ def test_ranking_bound_separates_bad_ranking_from_missing_boxes():
     assert m["AP50"] < 0.9 and rb["AP50"] == pytest.approx(1.0)
     assert rb["recall_ceiling"] == {"rice": 1.0, "weed": 1.0}
     assert "ranking_bound" not in compute_metrics(gts, preds)  # only on request
-    # a missing weed box caps the bound at what was drawn; a weed drawn only as rice counts for any class
+    # a weed drawn only as rice: missing for its class, found for either class; the bound is capped there
     missing = as_predictions(gts)
     missing[1]["labels"] = np.array([1, 1, 1])  # image b's small weed boxed as rice
     rb = ranking_bound(gts, missing)
     assert rb["recall_ceiling"]["weed"] == 0.5 and rb["recall_ceiling_any_class"]["weed"] == 1.0
     assert rb["per_class"]["weed"]["AP50"] == pytest.approx(0.5, abs=0.02)
-    assert rb["per_class"]["rice"]["AP50"] == pytest.approx(1.0)  # the extra rice box ranks below the true ones
-    # a box on a difficult plant is not a true one: the bound leaves it where it was, unranked up
-    hard = [dict(g, difficult=np.zeros(len(g["labels"]), bool)) for g in gts]
-    hard[0]["difficult"][1] = True  # image a's weed
-    rb = ranking_bound(hard, as_predictions(gts))
-    assert rb["recall_ceiling"]["weed"] == 1.0  # of one ordinary weed, one found
-    assert rb["per_class"]["weed"]["AP50"] == pytest.approx(1.0)  # the detection on the difficult one is ignored
+    # scores outside [0, 1] are lifted past too
+    gt, pred = _one_image([[0, 0, 10, 10], [50, 50, 80, 80]], [2, 2], [5.0, 0.3], [[50, 50, 80, 80]], [2])
+    assert compute_metrics(gt, pred)["per_class"]["weed"]["AP50"] < 0.9
+    assert ranking_bound(gt, pred)["per_class"]["weed"]["AP50"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="iou_thr 0.3"):
+        ranking_bound(gt, pred, iou_thr=0.3)
+
+
+def test_ranking_bound_ranks_duplicates_below_and_counts_each_box_once():
+    a, b = [10, 10, 50, 50], [100, 10, 140, 50]
+    # a duplicate on A outranks the hit on B: the oracle drops the duplicate below B's hit
+    gt, pred = _one_image([a, [11, 10, 51, 50], b], [1, 1, 1], [0.9, 0.8, 0.7], [a, b], [1, 1])
+    plain = compute_metrics(gt, pred)["per_class"]["rice"]["AP50"]
+    rb = ranking_bound(gt, pred)
+    assert plain < 0.9 and rb["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
+    # three detections on A and none on B: half the boxes drawn, however many detections
+    gt, pred = _one_image([a, [11, 10, 51, 50], [10, 11, 50, 51]], [1, 1, 1], [0.9, 0.8, 0.7], [a, b], [1, 1])
+    assert ranking_bound(gt, pred)["recall_ceiling"]["rice"] == 0.5
+    # a box of the other class on a weed does not make it drawn for its own class
+    gt, pred = _one_image([a], [1], [0.9], [a], [2])
+    rb = ranking_bound(gt, pred)
+    assert rb["recall_ceiling"]["weed"] == 0.0 and rb["recall_ceiling_any_class"]["weed"] == 1.0
+    assert rb["per_class"]["weed"]["AP50"] == pytest.approx(0.0)
+
+
+def test_ranking_bound_leaves_difficult_boxes_and_the_per_image_cap_as_plain_ap_does():
+    a, b = [10, 10, 50, 50], [100, 10, 140, 50]
+    # a hit on a difficult weed and a missed ordinary one: nothing of the ordinary boxes is drawn
+    gt, pred = _one_image([a], [2], [0.9], [a, b], [2, 2], difficult=[True, False])
+    rb = ranking_bound(gt, pred)
+    assert rb["recall_ceiling"]["weed"] == 0.0 and rb["per_class"]["weed"]["AP50"] == pytest.approx(0.0)
+    # the difficult box is not counted: one ordinary weed, drawn once
+    gt, pred = _one_image([a, b], [2, 2], [0.9, 0.2], [a, b], [2, 2], difficult=[True, False])
+    assert ranking_bound(gt, pred)["recall_ceiling"]["weed"] == 1.0
+    # the per-image cap: detections past the max_detections best are not pulled in by the oracle
+    fps = [[150 + i, 60, 160 + i, 70] for i in range(12)]
+    gt, pred = _one_image(fps + [a, b], [1] * 14, [0.9] * 12 + [0.2, 0.1], [a, b], [1, 1])
+    assert compute_metrics(gt, pred, max_detections=10)["per_class"]["rice"]["AP50"] == pytest.approx(0.0)
+    rb = ranking_bound(gt, pred, max_detections=10)
+    assert rb["recall_ceiling"]["rice"] == 0.0 and rb["per_class"]["rice"]["AP50"] == pytest.approx(0.0)
+    assert ranking_bound(gt, pred, max_detections=20)["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
 
 
 def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, capsys):

@@ -279,9 +279,9 @@ def register(subparsers) -> None:
                     "class), VOC all-point AP50 per class and the relaxed IoU 0.25 figures (AP25 and the share "
                     "of predictions overlapping a ground-truth box at IoU >= 0.25).",
         epilog="Writes metrics.json (keys AP, AP50, AP75, AP25, mAP50_voc, per_class.<name>.{AP,AP50,AP75,AP25,"
-               "AP50_voc,num_gt,num_difficult,num_pred}, relaxed.*, ranking_bound.* (the AP50 an oracle re-ranking "
-               "of the same boxes reaches, and the share of boxes any detection overlaps at IoU 0.5: what no "
-               "re-scoring can exceed), protocol), pr_curves.png and predictions.json "
+               "AP50_voc,num_gt,num_difficult,num_pred}, relaxed.*, ranking_bound.* (the share of each class's boxes "
+               "that a detection of that class overlaps at IoU 0.5, which no re-scoring of them can raise, and "
+               "the AP50 of an oracle re-ranking of the same detections), protocol), pr_curves.png and predictions.json "
                "under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
                "with their base out of view or 75 % hidden) are ignored, as in the VOC and COCO protocols, "
                "unless --every-box.\n"

@@ -35,15 +35,18 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   ``tp_confidence.<label>.{num, min, p05, median, p95, max}``: the scores of those matched detections
   (the spread of confidence on plants actually found: the spec quotes a rice range of 0.32 to 0.95).
 
-- ``ranking_bound`` (only with ``with_ranking_bound=True``; ``agrinav eval`` computes it): what any re-scoring
-  of these same boxes could reach. ``recall_ceiling.<name>`` = share of a class's ordinary boxes that some
-  detection of that class overlaps at IoU >= 0.5 (``recall_ceiling_any_class.<name>``: a detection of any
-  class); ``AP50`` / ``per_class.<name>.AP50`` = COCO AP50 after an oracle re-ranking that moves every
-  detection whose best IoU with a same-class ordinary box is >= 0.5 above all the others (keeping their
-  order). It separates the boxes a detector never drew from the ones it drew but ranked badly: a
-  second-stage classifier, a recalibration or a better score can close the gap between ``AP50`` and this
-  bound, never more. (Close to, not exactly, the best re-ranking: two such detections on one box still
-  make a duplicate.)
+- ``ranking_bound`` (only with ``with_ranking_bound=True``; ``agrinav eval`` computes it): how far
+  re-scoring the same boxes could go. Each image's detections of a class are first cut to their
+  ``max_detections`` best, as COCOeval's plain AP sees them. ``recall_ceiling.<name>`` = share of a class's ordinary boxes that some
+  detection of that class overlaps at IoU >= 0.5 (``recall_ceiling_any_class.<name>``: a detection of
+  either class): no re-scoring of these detections finds more, so it caps their AP50 too.
+  ``AP50`` / ``per_class.<name>.AP50`` = COCO AP50 of one reachable re-ranking, an oracle: the
+  detections that take a box under COCO's matching (by score, each takes the free ordinary same-class
+  box it overlaps most at IoU >= 0.5) move above all others, keeping their order, and the duplicates
+  stay below. It separates the boxes a detector never drew from the ones it drew but ranked badly: a
+  second stage, a recalibration or a better score could reach it. It is close to the best re-ranking,
+  not proven the best. Re-scoring before NMS, or beyond the cut, could keep boxes these detections do not
+  hold.
 
 ``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
 spec's number. They answer different questions: the first penalises duplicates and misses, the second
@@ -300,7 +303,11 @@ def _count_size(gts: Sequence[dict], label: int, size: str) -> int:
 def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
                   max_detections: int = 100, iou_thr: float = 0.5) -> dict:
     """The ``ranking_bound`` metrics of the module docstring: the recall ceiling of these detections per class
-    and the COCO AP50 of their oracle re-ranking (pure; no files)."""
+    and the COCO AP50 of their oracle re-ranking (pure; no files). Each image's detections of each class are
+    first cut to their ``max_detections`` best by their own scores, as COCOeval's plain AP sees them."""
+    if not np.isclose(IOU_THRESHOLDS, iou_thr).any():
+        raise ValueError(f"ranking_bound: iou_thr {iou_thr} is not one of the evaluated IoU thresholds "
+                         f"{IOU_THRESHOLDS.tolist()}")
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
     gmap = {g["image_id"]: g for g in gts}
@@ -311,29 +318,43 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
         gl = np.asarray(g["labels"]).reshape(-1)[~_difficult(g)]
         for c in cats:
             n_gt[c] += int((gl == c).sum())
-    reranked = []
+    cut = []
     for p in preds:
-        g = gmap.get(p["image_id"])
-        pl = np.asarray(p["labels"]).reshape(-1)
         ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
-        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
+        pl = np.asarray(p["labels"]).reshape(-1)
+        top = np.sort(np.concatenate([np.where(pl == c)[0][np.argsort(-ps[pl == c], kind="stable")][:int(max_detections)]
+                                      for c in np.unique(pl)] or [np.zeros(0, np.int64)]))
+        cut.append({**p, "boxes": np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)[top], "scores": ps[top],
+                    "labels": np.asarray(p["labels"]).reshape(-1)[top]})
+    all_scores = np.concatenate([p["scores"] for p in cut]) if cut else np.zeros(0)
+    lift = float(all_scores.max() - all_scores.min() + 1.0) if all_scores.size else 1.0  # above every score
+    reranked = []
+    for p in cut:
+        g = gmap.get(p["image_id"])
+        pl, ps, pb = p["labels"], p["scores"], p["boxes"]
         good = np.zeros(len(pl), bool)
         if g is not None and len(pl):
-            keep = ~_difficult(g)
-            gl = np.asarray(g["labels"]).reshape(-1)[keep]
-            gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)[keep]
-            if len(gl):
-                hit = box_iou(pb, gb) >= iou_thr  # [D, K]
-                same = hit & (pl[:, None] == gl[None, :])
-                good = same.any(axis=1)
+            hard = _difficult(g)
+            gl = np.asarray(g["labels"]).reshape(-1)
+            gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+            for c in cats:
+                mine, theirs = np.where(pl == c)[0], gl == c
+                if not len(mine) or not (theirs & ~hard).any():
+                    continue
+                # COCO's matching: by score, each detection takes the free ordinary box it overlaps most
+                tp, _ign, _n, order = _greedy_match(gb[theirs], pb[mine], ps[mine], iou_thr, hard[theirs])
+                good[mine[order[tp]]] = True
+            ordinary = ~hard
+            if ordinary.any() and len(pl):
+                hit = box_iou(pb, gb[ordinary]) >= iou_thr  # [D, K ordinary]
+                go = gl[ordinary]
                 for c in cats:
-                    found[c] += int(same[:, gl == c].any(axis=0).sum())
-                    found_any[c] += int(hit[:, gl == c].any(axis=0).sum())
-        # scores lie in [0, 1]: a good detection's 2 + s ranks above every other and keeps its order
-        reranked.append({**p, "scores": np.where(good, 2.0 + ps, ps)})
+                    found[c] += int((hit[pl == c][:, go == c]).any(axis=0).sum())
+                    found_any[c] += int(hit[:, go == c].any(axis=0).sum())
+        reranked.append({**p, "scores": np.where(good, ps + lift, ps)})
     prec = _coco_eval(gts, reranked, class_names, max_detections)[..., 0]
-    t50 = int(np.where(np.isclose(IOU_THRESHOLDS, iou_thr))[0][0])
-    per_class = {class_names[c]: {"AP50": _ap(prec[t50, :, k]) if n_gt[c] else None}
+    t = int(np.where(np.isclose(IOU_THRESHOLDS, iou_thr))[0][0])
+    per_class = {class_names[c]: {"AP50": _ap(prec[t, :, k]) if n_gt[c] else None}
                  for k, c in enumerate(cats)}
     return {"AP50": _mean(v["AP50"] for v in per_class.values()), "per_class": per_class,
             "recall_ceiling": {class_names[c]: found[c] / n_gt[c] if n_gt[c] else None for c in cats},
