@@ -218,6 +218,15 @@ def test_ranking_bound_leaves_difficult_boxes_and_the_per_image_cap_as_plain_ap_
     assert ranking_bound(gt, pred, max_detections=20)["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
 
 
+def test_max_detections_below_ten_is_the_cap_coco_uses():
+    boxes = [[10 + 20 * i, 10, 25 + 20 * i, 25] for i in range(8)]
+    gt, pred = _one_image(boxes, [1] * 8, [0.9 - 0.01 * i for i in range(8)], boxes, [1] * 8)
+    assert compute_metrics(gt, pred, max_detections=100)["per_class"]["rice"]["AP50"] == pytest.approx(1.0)
+    # 5 of the 8 plants can be counted: recall stops at 0.625 (COCOeval used to be asked for 10 here)
+    five = compute_metrics(gt, pred, max_detections=5)["per_class"]["rice"]["AP50"]
+    assert five == pytest.approx(63 / 101, abs=1e-6)  # the recall points 0, 0.01, ..., 0.62
+
+
 def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, capsys):
     out = tmp_path / "eval"
     rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q"])

@@ -217,13 +217,13 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
         dt = coco.loadRes(dets)
         ev = COCOeval(coco, dt, "bbox")
         ev.params.iouThrs = IOU_THRESHOLDS.copy()
-        ev.params.maxDets = [1, 10, int(max_detections)]
+        ev.params.maxDets = sorted({1, 10, int(max_detections)})  # COCOeval sorts them itself
         ev.params.catIds = cat_ids
         ev.evaluate()
         ev.accumulate()
-    # precision: [T, R, K, A, M]; areas all / small / medium / large (COCOeval's defaults), maxDets last
+    # precision: [T, R, K, A, M]; areas all / small / medium / large (COCOeval's defaults), M: the maxDets
     assert ev.params.areaRngLbl == ["all", *SIZES]
-    return ev.eval["precision"][:, :, :, :, -1]
+    return ev.eval["precision"][:, :, :, :, list(ev.params.maxDets).index(int(max_detections))]
 
 
 def _in_range(area: float, size: str) -> bool:
