@@ -242,7 +242,7 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert (out / "pr_curves.png").stat().st_size > 1000
     assert len(json.loads((out / "predictions.json").read_text())) == 3
     printed = capsys.readouterr().out
-    assert "AP50" in printed and "ranking bound" in printed
+    assert "AP50" in printed and "ranking_bound: an oracle re-ranking" in printed
     n_hard = m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"]
     assert n_hard > 0 and m["protocol"] == "difficult boxes ignored"
     # --every-box: the difficult boxes become ordinary ground truth

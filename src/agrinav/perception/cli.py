@@ -181,7 +181,7 @@ def cmd_eval(args) -> int:
           + (f"; skipped {len(m['skipped'])} bad samples" if m.get("skipped") else ""))
     rb = m.get("ranking_bound")
     if rb:
-        print(f"ranking bound (these boxes, oracle re-ranking): AP50 {f(rb['AP50'])}  "
+        print(f"ranking_bound: an oracle re-ranking of these detections gives AP50 {f(rb['AP50'])}  "
               f"rice {f(rb['per_class']['rice']['AP50'])}  weed {f(rb['per_class']['weed']['AP50'])}; "
               f"recall ceiling at IoU 0.5 rice {f(rb['recall_ceiling']['rice'])}  "
               f"weed {f(rb['recall_ceiling']['weed'])}")
