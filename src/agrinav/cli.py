@@ -81,8 +81,9 @@ def cmd_sim(args) -> int:
         print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
               f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
               f"{100 * sp['sprayed_fraction']:.1f} % of the swath; detector {sp['detector_ms_median']:.0f} ms/frame")
-        if outcome_text(sp):
-            print(f"  spray: {outcome_text(sp)}")
+        outcomes = outcome_text(sp)
+        if outcomes:
+            print(f"  spray: {outcomes}")
     if m["safety"]["stop_reasons"]:
         print(f"  stops: {m['safety']['stop_reasons']}")
     print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html")

@@ -477,8 +477,9 @@ def cmd_run(args) -> int:
             print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
                   f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
                   f"{sp['commands']} boom commands")
-            if outcome_text(sp):
-                print(f"  spray: {outcome_text(sp)}")
+            outcomes = outcome_text(sp)
+            if outcomes:
+                print(f"  spray: {outcomes}")
     if summary.get("stop_reasons"):
         print(f"  stops: {summary['stop_reasons']}")
     if args.out:

@@ -325,7 +325,7 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
         top = np.sort(np.concatenate([np.where(pl == c)[0][np.argsort(-ps[pl == c], kind="stable")][:int(max_detections)]
                                       for c in np.unique(pl)] or [np.zeros(0, np.int64)]))
         cut.append({**p, "boxes": np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)[top], "scores": ps[top],
-                    "labels": np.asarray(p["labels"]).reshape(-1)[top]})
+                    "labels": pl[top]})
     all_scores = np.concatenate([p["scores"] for p in cut]) if cut else np.zeros(0)
     lift = float(all_scores.max() - all_scores.min() + 1.0) if all_scores.size else 1.0  # above every score
     reranked = []
@@ -345,7 +345,7 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
                 tp, _ign, _n, order = _greedy_match(gb[theirs], pb[mine], ps[mine], iou_thr, hard[theirs])
                 good[mine[order[tp]]] = True
             ordinary = ~hard
-            if ordinary.any() and len(pl):
+            if ordinary.any():
                 hit = box_iou(pb, gb[ordinary]) >= iou_thr  # [D, K ordinary]
                 go = gl[ordinary]
                 for c in cats:

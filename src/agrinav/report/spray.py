@@ -123,25 +123,26 @@ def spray_log_geojson(series: dict, boom, frame, pose: str = "pose") -> dict:
                            "nozzle_spacing_m": boom.nozzle_spacing_m}}
 
 
-def command_array(series: dict, key: str, boom) -> np.ndarray | None:
-    """(commands, nozzles) array of a per-nozzle command series (``spray.open``, ``spray.reason``), or None
-    for a ``spray.reason`` that is absent or not one value per nozzle (another publisher's commands);
-    a run without commands gives a (0, nozzles) array."""
+def command_array(series: dict, key: str, boom, optional: bool = False) -> np.ndarray | None:
+    """(commands, nozzles) array of a per-nozzle command series (``spray.open``, ``spray.reason``); a run
+    without commands gives a (0, nozzles) array. ``optional`` (``spray.reason``, which another publisher's
+    commands may lack): None when the series is absent or not one value per nozzle, where a required one
+    raises."""
     n = len(series.get("spray.t", ()))
     v = series.get(key)
-    if v is None and key == "spray.reason":
+    if v is None and optional:
         return None
     if n == 0:
         return np.zeros((0, boom.nozzle_count))
     if v is None:
         raise KeyError(f"series has {n} spray commands (spray.t) but no {key}")
-    if key == "spray.reason":
-        try:
-            a = np.asarray(v, float).reshape(n, -1)
-        except ValueError:  # ragged, or not a whole number of values per command
-            return None
-        return a if a.shape[1] == boom.nozzle_count else None
-    return np.asarray(v, float).reshape(n, -1)
+    if not optional:
+        return np.asarray(v, float).reshape(n, -1)
+    try:
+        a = np.asarray(v, float).reshape(n, -1)
+    except ValueError:  # ragged, or not a whole number of values per command
+        return None
+    return a if a.shape[1] == boom.nozzle_count else None
 
 
 def plant_outcome(met_row: np.ndarray, hit: bool) -> str:
@@ -178,7 +179,7 @@ def boom_passes(series: dict, quads: np.ndarray, boom) -> tuple[np.ndarray, np.n
 
     t = series.get("spray.t", np.zeros(0))
     under = np.zeros(len(quads), bool)
-    reason = command_array(series, "spray.reason", boom)
+    reason = command_array(series, "spray.reason", boom, optional=True)
     met = None if reason is None else np.zeros((len(quads), len(COMMAND_REASONS)), np.int64)
     if len(t) == 0 or len(quads) == 0:
         return under, met
