@@ -15,6 +15,8 @@ torch = pytest.importorskip("torch")
 
 from test_train import TINY, write_tiny  # noqa: E402
 
+from agrinav.perception.train import load_config, train  # noqa: E402
+
 
 def _train(tmp_path, *sets, out="o", resume=False):
     cfg = write_tiny(tmp_path / "c.yaml", epochs=1, max_iters_per_epoch=1)
@@ -86,7 +88,12 @@ def test_resume_refuses_a_checkpoint_that_does_not_fit(tmp_path, capsys, tiny_mo
     assert _train(tmp_path) == 0
     run = tmp_path / "o"
     for sets, needle in ((["epochs=2", "optim.name=sgd"], "was trained with optim.name=adam"),
-                         (["epochs=2", "model.options.head_channels=8"], "does not fit this config"),
+                         (["model.options.head_channels=8"], "does not fit this config"),
+                         # restored from the checkpoint, so a change would be silently ignored: refused, named
+                         (["epochs=2"], "changes epochs (1 -> 2)"),
+                         (["optim.lr=0.001"], "optim.lr (0.002 -> 0.001)"),
+                         (["schedule.min_lr=0.0001"], "schedule.min_lr (0.0 -> 0.0001)"),
+                         (["max_iters_per_epoch=2"], "steps per epoch (1 -> 2"),
                          # a scheduler state of another shape loaded without an error, and set a wrong rate
                          (["epochs=2", "schedule.warmup_iters=0"], "schedule.name=cosine with warm-up"),
                          (["epochs=2", "schedule.name=constant"], "schedule.name=cosine with warm-up")):
@@ -195,7 +202,6 @@ def test_a_synthetic_spec_with_extra_fields_is_refused():
 def test_yaml_merge_keys_and_string_numbers_still_work(tmp_path):
     """The duplicate-key check leaves YAML merge keys alone (a key given by ``<<`` may be set again), and
     an augmentation value YAML 1.1 reads as a string ("1e-2") is used converted, not as the string."""
-    from agrinav.perception.train import load_config
 
     d = json.loads(json.dumps(TINY))
     rest = "\n".join(f"{k}: {json.dumps(v)}" for k, v in d.items() if k not in ("optim", "schedule"))
@@ -210,17 +216,30 @@ def test_yaml_merge_keys_and_string_numbers_still_work(tmp_path):
     assert load_config(q).data.augment_params == {"hue": 0.01}
 
 
-def test_resume_with_more_epochs_still_works_and_ignores_a_moved_init(tmp_path, tiny_model):
-    """Legitimate resumes are not refused: more epochs (a warning), and a model.init file that has moved
-    since (the checkpoint holds the weights)."""
+def test_resume_ignores_a_moved_init(tmp_path, tiny_model):
+    """A model.init file that has moved since the run started does not refuse a resume (the checkpoint
+    holds the weights)."""
     import shutil
 
     init = tmp_path / "init.pt"
     shutil.copy(tiny_model, init)
-    assert _train(tmp_path, f"model.init={init}", "model.input_size=96") == 0
+    run = tmp_path / "o"
+    cfg = load_config(write_tiny(tmp_path / "c.yaml", epochs=2, max_iters_per_epoch=1),
+                      [f"model.init={init}", "model.input_size=96"])
+    assert train(cfg, run, stop_after_epoch=1)["interrupted"]
     init.unlink()
-    assert _train(tmp_path, f"model.init={init}", "model.input_size=96", "epochs=2", resume=True) == 0
-    assert json.loads((tmp_path / "o" / "summary.json").read_text())["epochs_done"] == 2
+    assert train(cfg, run, resume=True)["epochs_done"] == 2
+    assert json.loads((run / "summary.json").read_text())["epochs_done"] == 2
+
+
+def test_resume_with_more_epochs_is_refused_because_the_schedule_would_restart(tmp_path, capsys):
+    """The checkpoint's cosine schedule was built for its own length: resumed with more epochs it would
+    climb back to the full learning rate after the old end (a warm restart nobody asked for). Refused,
+    with the way to train on named."""
+    assert _train(tmp_path) == 0
+    assert _train(tmp_path, "epochs=2", resume=True) == 2
+    err = capsys.readouterr().err
+    assert "epochs (1 -> 2)" in err and f"model.init={tmp_path / 'o' / 'model.pt'}" in err
 
 
 def test_outputs_behind_a_dangling_link_or_a_file_are_refused(tmp_path, capsys, tiny_model):

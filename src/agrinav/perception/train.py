@@ -930,6 +930,26 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
         torch.set_num_threads(threads_before)
 
 
+# Config keys whose values a resumed run takes from its checkpoint, not from the config: the optimizer's
+# state holds lr, momentum and weight decay, the scheduler's its length, floor, steps and restarts.
+_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay", "schedule")
+
+
+def _restored_diffs(saved: dict, now: dict) -> list[str]:
+    """'key (old -> new)' for each of :data:`_RESTORED_ON_RESUME` (a section: each of its keys) that differs
+    between a checkpoint's config and the config it is resumed with."""
+    out = []
+    for key in _RESTORED_ON_RESUME:
+        head, _, leaf = key.partition(".")
+        a, b = saved.get(head), now.get(head)
+        if leaf:
+            a, b = (a or {}).get(leaf), (b or {}).get(leaf)
+        pairs = ({f"{key}.{k}": ((a or {}).get(k), (b or {}).get(k)) for k in sorted(set(a or {}) | set(b or {}))}
+                 if isinstance(a, dict) or isinstance(b, dict) else {key: (a, b)})
+        out += [f"{k} ({x!r} -> {y!r})" for k, (x, y) in pairs.items() if x != y]
+    return out
+
+
 def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: str | None, skip_bad: bool,
            stop_after_epoch: int | None) -> dict:
     import torch
@@ -1005,6 +1025,15 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         if shape != (cfg.schedule.name, cfg.schedule.warmup_iters > 0):  # the saved state would load, wrongly
             raise TrainInputError(f"--resume: {ckpt_path} was trained with schedule.name={shape[0]} "
                                   f"{'with' if shape[1] else 'without'} warm-up; resume it with that schedule")
+        fixed = _restored_diffs(ck["config"], cfg_dict)
+        saved_iters = ck.get("iters_per_epoch")
+        if saved_iters is not None and saved_iters != iters:
+            fixed.append(f"steps per epoch ({saved_iters} -> {iters}: data, batch_size or max_iters_per_epoch)")
+        if fixed:  # the checkpoint's optimizer and schedule states would silently override these
+            raise TrainInputError(f"--resume: {ckpt_path}: the learning-rate schedule and optimizer settings are "
+                                  f"saved with the run and cannot change on resume, but this config changes "
+                                  f"{'; '.join(fixed)}. Resume with the run's values, or train on from its weights "
+                                  f"in a new run (--set model.init={out / 'model.pt'})")
         try:
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
@@ -1129,7 +1158,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
                            "ema": ema.state_dict() if ema is not None else None, "epoch": epoch,
                            "history": history, "best": best, "early_stop": es,
                            "stop_reason": stop_reason, "rng": rng_states(), "config": cfg_dict,
-                           "model_name": cfg.model.name, "input_size": size}, ckpt_path)
+                           "model_name": cfg.model.name, "input_size": size, "iters_per_epoch": iters}, ckpt_path)
         _write_csv(history, out / "train_log.csv")
         try:
             _plot(history, out / "train_curves.png")
