@@ -227,6 +227,32 @@ def test_max_detections_below_ten_is_the_cap_coco_uses():
     assert five == pytest.approx(63 / 101, abs=1e-6)  # the recall points 0, 0.01, ..., 0.62
 
 
+def test_predictions_of_one_image_in_two_entries_count_as_one_entry():
+    """COCO's results format gives each detection its own entry: entries that share an image_id are one
+    image's detections, in every metric (the VOC AP used to keep only the last entry, the relaxed figures
+    matched each entry on its own, so two halves could both take the same box)."""
+    gts = gt_case()
+    whole = as_predictions(gts, shift_frac=0.05)
+    for p, s in zip(whole, (0.9, 0.7)):
+        p["scores"] = np.linspace(s, s - 0.2, len(p["scores"]))
+    halves = []
+    for p in whole:
+        for part in (slice(0, 1), slice(1, None)):
+            halves.append({"image_id": p["image_id"], "boxes": p["boxes"][part], "scores": p["scores"][part],
+                           "labels": p["labels"][part]})
+    twice = whole + [dict(p) for p in whole]  # every detection given twice: duplicates, not new plants
+    a = compute_metrics(gts, whole, with_ranking_bound=True)
+    b = compute_metrics(gts, halves, with_ranking_bound=True)
+    assert json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+    c = compute_metrics(gts, twice)
+    # the copies are false positives in the VOC AP as in COCO's (the VOC AP used to see one copy only)
+    assert c["per_class"]["rice"]["AP50_voc"] < a["per_class"]["rice"]["AP50_voc"] == pytest.approx(1.0)
+    assert c["per_class"]["rice"]["AP50"] < a["per_class"]["rice"]["AP50"]
+    assert c["relaxed"]["precision50"] == pytest.approx(0.5)  # each box taken once, by one of its two copies
+    with pytest.raises(ValueError, match="image_id 'a' is given twice"):
+        compute_metrics(gts + [gts[0]], whole)
+
+
 def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, capsys):
     out = tmp_path / "eval"
     rc = cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q"])

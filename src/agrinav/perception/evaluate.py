@@ -1,6 +1,7 @@
 """Detection metrics: COCO AP (pycocotools), VOC AP50, and the relaxed IoU 0.25 figures of the spec.
 
-Everything is computed from two lists with one entry per image::
+Everything is computed from two lists with one entry per image (prediction entries that share an
+``image_id`` are joined, :func:`per_image`; ground-truth ones may not)::
 
     ground truth   {"image_id", "width", "height", "boxes" (K,4) xyxy px, "labels" (K,) in {1, 2},
                     optionally "difficult" (K,) bool}
@@ -99,6 +100,31 @@ def _difficult(g: dict) -> np.ndarray:
     return np.asarray(g.get("difficult", np.zeros(n, bool)), bool).reshape(-1)
 
 
+def per_image(gts: Sequence[dict], preds: Sequence[dict]) -> list[dict]:
+    """``preds`` with one entry per image: entries that share an ``image_id`` are joined (their boxes,
+    scores and labels concatenated, in order), as COCO's results format, one detection per entry, treats
+    them. Raises ValueError when two ground-truth entries share an ``image_id`` (the metrics could not
+    tell their images apart). Every metric of this module reads its predictions through it."""
+    seen: set = set()
+    for g in gts:
+        if g["image_id"] in seen:
+            raise ValueError(f"ground truth: image_id {g['image_id']!r} is given twice; each image needs its own id")
+        seen.add(g["image_id"])
+    joined: dict = {}
+    for p in preds:
+        joined.setdefault(p["image_id"], []).append(p)
+    out = []
+    for iid, parts in joined.items():
+        if len(parts) == 1:
+            out.append(parts[0])
+            continue
+        out.append({**parts[0],
+                    "boxes": np.concatenate([np.asarray(q["boxes"], np.float64).reshape(-1, 4) for q in parts]),
+                    "scores": np.concatenate([np.asarray(q["scores"], np.float64).reshape(-1) for q in parts]),
+                    "labels": np.concatenate([np.asarray(q["labels"]).reshape(-1) for q in parts])})
+    return out
+
+
 def _greedy_match(gt_boxes, pred_boxes, pred_scores, iou_thr: float,
                   gt_difficult=None) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """(tp, ignored, n_gt, order) of one image+class: ``order`` sorts the predictions by descending score,
@@ -146,7 +172,7 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
     that matches no ordinary box but overlaps a difficult one at >= ``iou_thr`` is ignored. (The VOC
     devkit looks only at each detection's single best box; like pycocotools, this prefers a free
     ordinary box.)"""
-    pmap = {p["image_id"]: p for p in preds}
+    pmap = {p["image_id"]: p for p in per_image(gts, preds)}
     flags, scores, n_gt = [], [], 0
     for g in gts:
         gl = np.asarray(g["labels"]).reshape(-1)
@@ -245,6 +271,7 @@ def _mean(vals) -> float | None:
 
 def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = SCORE_THRESHOLDS) -> dict:
     """The spec's relaxed-IoU diagnosis over predictions at or above the deployment thresholds."""
+    preds = per_image(gts, preds)
     gmap = {g["image_id"]: g for g in gts}
     n = hit_same = hit_any = 0
     tp50 = 0
@@ -310,6 +337,7 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
                          f"{IOU_THRESHOLDS.tolist()}")
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
+    preds = per_image(gts, preds)
     gmap = {g["image_id"]: g for g in gts}
     n_gt = {c: 0 for c in cats}
     found = {c: 0 for c in cats}
@@ -369,6 +397,7 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
     ``ranking_bound`` entry (a second COCOeval run)."""
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
+    preds = per_image(gts, preds)
     prec_a = _coco_eval(gts, preds, class_names, max_detections)  # [T, R, K, A]
     prec = prec_a[..., 0]  # area "all"
     t25 = 0
