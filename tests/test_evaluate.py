@@ -267,8 +267,12 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert rb["AP50"] is None or rb["AP50"] >= m["AP50"] - 1e-9  # re-ranking the same boxes never loses
     assert (out / "pr_curves.png").stat().st_size > 1000
     assert len(json.loads((out / "predictions.json").read_text())) == 3
+    assert set(m["errors"]) <= {"rice", "weed", "difficult (any class)"}
+    assert (out / "errors.png").stat().st_size > 1000
     printed = capsys.readouterr().out
     assert "AP50" in printed and "ranking_bound: an oracle re-ranking" in printed
+    assert "errors (what became of each box, detections at score >= rice 0.25, weed 0.15, IoU 0.5" in printed
+    assert any(line.startswith("  rice (") and "only as the other class" in line for line in printed.splitlines())
     n_hard = m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"]
     assert n_hard > 0 and m["protocol"] == "difficult boxes ignored"
     # --every-box: the difficult boxes become ordinary ground truth
@@ -280,6 +284,23 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert e["per_class"]["rice"]["num_difficult"] == 0 and e["per_class"]["weed"]["num_difficult"] == 0
     assert (e["per_class"]["rice"]["num_gt"] + e["per_class"]["weed"]["num_gt"]
             == m["per_class"]["rice"]["num_gt"] + m["per_class"]["weed"]["num_gt"] + n_hard)
+
+
+def test_eval_error_thresholds_spray_uses_the_veto_floor_and_counts_capped_images(tiny_model, tmp_path, capsys):
+    out = tmp_path / "e"
+    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
+                     "--error-thresholds", "spray", "--max-detections", "3", "--score-threshold", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["error_thresholds"] == "spray"
+    assert all(v["min_score"] == {"rice": 0.05, "weed": 0.15} for v in m["errors"].values())
+    preds = json.loads((out / "predictions.json").read_text())
+    capped = sum(1 for p in preds if len(p["scores"]) >= 3 and min(p["scores"]) >= 0.05)
+    assert m["errors_capped_images"] == capped
+    assert ("reached --max-detections 3" in capsys.readouterr().err) == (capped > 0)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
+                  "--error-thresholds", "loose"])
+    assert e.value.code == 2 and "invalid choice: 'loose'" in capsys.readouterr().err
 
 
 def test_eval_nms_iou_changes_what_nms_keeps(tmp_path):
@@ -506,6 +527,27 @@ def test_errors_by_form_counts_right_class_other_class_and_misses():
     r3 = errors_by_form(SimpleNamespace(samples=[s]), [pred], min_score=0.3)
     assert r3["grass"]["boxes"] == 1 and r3["grass"]["other_class_only"] == 1.0
     assert r3["difficult (any form)"]["boxes"] == 1 and r3["difficult (any form)"]["missed"] == 1.0
+
+
+def test_error_shares_uses_each_class_threshold_and_groups_difficult_boxes_by_default():
+    """The eval's ``errors``: per class at the deployment thresholds (rice 0.25, weed 0.15). A rice plant
+    seen only as weed is the one a rice veto would miss."""
+    from agrinav.perception.evaluate import DIFFICULT_ROW, error_shares
+
+    gts = [{"image_id": "a", "width": 100, "height": 100,
+            "boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50], [60, 60, 70, 70]], float),
+            "labels": np.array([1, 1, 2, 2]), "difficult": np.array([False, False, False, True])}]
+    preds = [{"image_id": "a", "boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50]], float),
+              "scores": np.array([0.2, 0.9, 0.2]), "labels": np.array([1, 2, 2])}]
+    e = error_shares(gts, preds)
+    # rice 1: its box scores 0.2, under tau_rice 0.25 -> missed; rice 2: only a weed box -> other class only
+    assert e["rice"]["boxes"] == 2 and e["rice"]["missed"] == 0.5 and e["rice"]["other_class_only"] == 0.5
+    assert e["weed"] == {"boxes": 1, "right_class": 1.0, "other_class_only": 0.0, "loose_only": 0.0, "missed": 0.0,
+                         "difficult": 0.0, "min_score": {"rice": 0.25, "weed": 0.15}}  # 0.2 >= tau_weed 0.15
+    assert e[DIFFICULT_ROW]["boxes"] == 1 and e[DIFFICULT_ROW]["difficult"] == 1.0
+    assert compute_metrics(gts, preds)["errors"] == e
+    one = error_shares(gts, preds, min_score=0.1)
+    assert one["rice"]["right_class"] == 0.5 and one["rice"]["min_score"] == 0.1
 
 
 def test_errors_by_side_bins_boxes_by_the_root_of_their_area():

@@ -153,3 +153,22 @@ def test_end_to_end_speed_is_timed_at_the_spraying_paths_settings():
     assert calls == [({1: p.rice_threshold, 2: p.weed_threshold}, p.max_detections, p.max_candidates)]
     assert shapes == [(1, 3, 64, 64)] * 3 and r["boxes_out"] == 3 and r["fps"] > 0
     assert r["thresholds"] == {"rice": p.rice_threshold, "weed": p.weed_threshold}
+
+
+def test_detection_benchmark_writes_its_tables(tiny, tmp_path, monkeypatch):
+    """The detection benchmark end to end on a tiny model and set: the JSON holds the ranking bound and
+    the per-box outcomes of each test set, and the Markdown page draws them."""
+    from agrinav.perception import bench
+
+    monkeypatch.delenv("AGRINAV_DATA_DIR", raising=False)
+    _, path, _, _ = tiny
+    res = bench.bench_detection(str(tmp_path), str(path), "synthetic:0:4:96", fps_size=64, fps_runs=2, int8=False,
+                                latency=False, cwfid=False)
+    for key in ("synthetic", "synthetic_difficult_ignored"):
+        assert set(res[key]["ranking_bound"]["recall_ceiling"]) == {"rice", "weed"}
+        assert {"rice", "weed"} <= set(res[key]["errors"])
+    assert "difficult (any class)" not in res["synthetic"]["errors"]  # every box counts there
+    md = (tmp_path / "BENCH_DETECTION.md").read_text()
+    assert "| oracle re-ranking: AP50 |" in md and "What became of each box at the deployment thresholds" in md
+    assert f"`synthetic:0:4:96`, every box: rice | {res['synthetic']['errors']['rice']['boxes']} |" in md
+    assert json.loads((tmp_path / "bench_detection.json").read_text())["cwfid_test"]["not_measured"]

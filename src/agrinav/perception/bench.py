@@ -50,40 +50,19 @@ def _summary(m: dict) -> dict:
             "rice_AP50_voc": pc["rice"]["AP50_voc"], "weed_AP50_voc": pc["weed"]["AP50_voc"],
             "num_images": m["num_images"], "num_gt": {k: v["num_gt"] for k, v in pc.items()},
             "num_difficult": {k: v.get("num_difficult", 0) for k, v in pc.items()},
-            "relaxed": m["relaxed"]}
+            "relaxed": m["relaxed"], "ranking_bound": m.get("ranking_bound"), "errors": m.get("errors")}
 
 
 def _error_shares(ds, preds, groups, min_score: float, iou: float) -> dict:
-    """Share of ground-truth boxes per group (``groups(sample)`` names the group of each of the sample's
-    boxes; boxes past the end of that list are not counted) that detections
-    at ``min_score`` or above find with the right class (IoU >= ``iou``), find with the other class
-    only, only find loosely (best IoU in [0.25, ``iou``)), or miss (no detection at IoU >= 0.25); and
-    the share of the group's boxes that are difficult (``Sample.difficult``)."""
-    import torch
-    from torchvision.ops import box_iou
+    """:func:`agrinav.perception.evaluate.error_shares` of a dataset's samples and their predictions (in
+    the samples' order), ``groups(sample)`` naming the group of each of a sample's boxes."""
+    from agrinav.perception.evaluate import error_shares
 
-    rows: dict = {}
-    for s, p in zip(ds.samples, preds):
-        keep = np.asarray(p["scores"]) >= min_score
-        pb = torch.as_tensor(np.asarray(p["boxes"], np.float64)[keep]).reshape(-1, 4)
-        pl = np.asarray(p["labels"])[keep]
-        gb = torch.as_tensor(np.asarray(s.boxes, np.float64)).reshape(-1, 4)
-        m = box_iou(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), 0))
-        hard = getattr(s, "difficult", None)
-        for i, (lab, g) in enumerate(zip(np.asarray(s.labels), groups(s))):
-            r = rows.setdefault(g, [0, 0, 0, 0, 0, 0])
-            same, other = m[i][pl == lab], m[i][pl != lab]
-            hit = bool(same.size and same.max() >= iou)
-            wrong = not hit and bool(other.size and other.max() >= iou)
-            missed = m.shape[1] == 0 or m[i].max() < 0.25
-            r[0] += 1
-            r[1] += int(hit)
-            r[2] += int(wrong)
-            r[3] += int(not hit and not wrong and not missed)
-            r[4] += int(missed)
-            r[5] += int(hard is not None and bool(hard[i]))
-    return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "loose_only": c / n, "missed": d / n,
-                "difficult": e / n, "min_score": min_score} for k, (n, a, b, c, d, e) in sorted(rows.items())}
+    gts = [{"image_id": i, "boxes": s.boxes, "labels": s.labels,
+            "difficult": getattr(s, "difficult", None) if getattr(s, "difficult", None) is not None
+            else np.zeros(len(s.labels), bool)} for i, s in enumerate(ds.samples)]
+    return error_shares(gts, [{**p, "image_id": i} for i, p in enumerate(preds)],
+                        [groups(s) for s in ds.samples], min_score, iou)
 
 
 def errors_by_form(ds, preds, min_score: float = 0.3, iou: float = 0.5) -> dict:
@@ -185,11 +164,12 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     # accuracy on synthetic
     ds = dl.open_dataset(synthetic)
     t = time.time()
-    m, preds = evaluate_model(det.model, [ds], size=size, predictor=det.batch_predictor(0.01, 100))
+    m, preds = evaluate_model(det.model, [ds], size=size, predictor=det.batch_predictor(0.01, 100),
+                              with_ranking_bound=True)
     eval_s = round(time.time() - t, 1)
     # every box counts (the target's protocol) ...
     gts = [{**g, "difficult": np.zeros(len(g["labels"]), bool)} for g in ground_truth([ds])]
-    m_voc, m = m, compute_metrics(gts, preds)
+    m_voc, m = m, compute_metrics(gts, preds, with_ranking_bound=True)
     res["synthetic"] = {"dataset": synthetic, "protocol": "every box counts", **_summary(m), "eval_s": eval_s}
     res["synthetic"]["by_form"] = errors_by_form(ds, preds)
     res["synthetic"]["by_side"] = errors_by_side(ds, preds)
@@ -205,7 +185,8 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     if cwfid and data_dir and (Path(data_dir) / "cwfid").is_dir():
         spec = f"cwfid:{Path(data_dir) / 'cwfid'}:test"
         cds = dl.open_dataset(spec, params=dl.ReadParams(keep_empty=True))  # as agrinav eval reads it
-        mc, _ = evaluate_model(det.model, [cds], size=size, predictor=det.batch_predictor(0.01, 100))
+        mc, _ = evaluate_model(det.model, [cds], size=size, predictor=det.batch_predictor(0.01, 100),
+                               with_ranking_bound=True)
         res["cwfid_test"] = {"dataset": "cwfid:$AGRINAV_DATA_DIR/cwfid:test", **_summary(mc)}
         log.info("CWFID test: weed AP50 %.4f", mc["per_class"]["weed"]["AP50"] or 0.0)
     else:
@@ -331,6 +312,32 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {r['num_images']} | {_f(r['AP'])} | {_f(r['AP50'])} | {_f(r['AP75'])} | "
                      f"{_f(r['AP25'])} | {_f(r['rice_AP50'])} | {_f(r['weed_AP50'])} | {_f(r['mAP50_voc'])} | "
                      f"{_f(r['relaxed']['fraction_pred_iou25'])} |")
+    bounded = [(name, r) for name, r in sets if r.get("ranking_bound")]
+    if bounded:
+        lines += ["", "What re-scoring these same detections could reach (`ranking_bound`, DETECTION.md): the AP50 "
+                      "of an oracle re-ranking (the detections that take a box move above all others), and the "
+                      "recall ceiling, the share of a class's boxes that some detection of that class overlaps at "
+                      "IoU >= 0.5, which no re-scoring raises:", "",
+                  "| test set | AP50 | oracle re-ranking: AP50 | rice | weed | recall ceiling: rice | weed |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, r in bounded:
+            rb = r["ranking_bound"]
+            lines.append(f"| {name} | {_f(r['AP50'])} | {_f(rb['AP50'])} | {_f(rb['per_class']['rice']['AP50'])} | "
+                         f"{_f(rb['per_class']['weed']['AP50'])} | {_f(rb['recall_ceiling']['rice'])} | "
+                         f"{_f(rb['recall_ceiling']['weed'])} |")
+    with_errors = [(name, r) for name, r in sets if r.get("errors")]
+    if with_errors:
+        from agrinav.perception.evaluate import floor_text
+
+        lines += ["", f"What became of each box at the deployment thresholds (`errors`, DETECTION.md; detections at "
+                      f"score >= {floor_text(with_errors[0][1]['errors'])}, IoU 0.5; boxes are not matched one to "
+                      "one; each row adds up to 1):", "",
+                  "| test set | boxes | found, right class | found as the other class only | loose box only | missed |",
+                  "|---|---|---|---|---|---|"]
+        for name, r in with_errors:
+            for k, e in r["errors"].items():
+                lines.append(f"| {name}: {k} | {e['boxes']} | {_f(e['right_class'])} | {_f(e['other_class_only'])} | "
+                             f"{_f(e['loose_only'])} | {_f(e['missed'])} |")
     if s.get("blocks_of_200"):
         bl = s["blocks_of_200"]
         v = [b["AP50"] for b in bl]

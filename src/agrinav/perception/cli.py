@@ -168,7 +168,8 @@ def cmd_eval(args) -> int:
     m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
-                 pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou)
+                 pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou,
+                 error_thresholds=args.error_thresholds)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -185,6 +186,17 @@ def cmd_eval(args) -> int:
               f"rice {f(rb['per_class']['rice']['AP50'])}  weed {f(rb['per_class']['weed']['AP50'])}; "
               f"recall ceiling at IoU 0.5 rice {f(rb['recall_ceiling']['rice'])}  "
               f"weed {f(rb['recall_ceiling']['weed'])}")
+    err = m.get("errors")
+    if err:
+        from agrinav.perception.evaluate import floor_text
+
+        def pct(v):
+            return f"{100 * v:.1f} %"
+
+        print(f"errors (what became of each box, detections at score >= {floor_text(err)}, IoU 0.5; errors.png):")
+        for k, v in err.items():
+            print(f"  {k} ({v['boxes']} boxes): found {pct(v['right_class'])}, only as the other class "
+                  f"{pct(v['other_class_only'])}, only loosely {pct(v['loose_only'])}, missed {pct(v['missed'])}")
     return 0
 
 
@@ -281,8 +293,10 @@ def register(subparsers) -> None:
         epilog="Writes metrics.json (keys AP, AP50, AP75, AP25, mAP50_voc, per_class.<name>.{AP,AP50,AP75,AP25,"
                "AP50_voc,num_gt,num_difficult,num_pred}, relaxed.*, ranking_bound.* (the share of each class's boxes "
                "that a detection of that class overlaps at IoU 0.5, which no re-scoring of them can raise, and "
-               "the AP50 of an oracle re-ranking of the same detections), protocol), pr_curves.png and predictions.json "
-               "under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
+               "the AP50 of an oracle re-ranking of the same detections), errors.<name>.* (at the deployment "
+               "thresholds, the share of each class's boxes found with the right class, only as the other class - "
+               "rice only as weed is what a rice veto would miss -, only loosely, or missed), protocol), "
+               "pr_curves.png, errors.png and predictions.json under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
                "with their base out of view or 75 % hidden) are ignored, as in the VOC and COCO protocols, "
                "unless --every-box.\n"
                "Example: agrinav eval --model bundled --dataset synthetic:999:200 --out runs/eval")
@@ -299,6 +313,10 @@ def register(subparsers) -> None:
                    help="lowest score kept for the PR curve, in [0, 1] (default 0.01; deployment uses rice 0.25 / "
                         "weed 0.15)")
     p.add_argument("--max-detections", type=_positive_int, default=100, help="detections per image (COCO maxDets)")
+    p.add_argument("--error-thresholds", choices=("spec", "spray"), default="spec",
+                   help="score floors of the errors.* figures and errors.png: 'spec', the deployment thresholds "
+                        "(rice 0.25, weed 0.15), or 'spray', the spraying path's (rice from 0.05, weed 0.15: the "
+                        "rice its veto sees; give --max-detections 1000 too, as that path keeps up to 1000)")
     p.add_argument("--pre-nms-top-k", type=_positive_int, default=None, metavar="N",
                    help="candidates kept per image before NMS (default: the model's, 3000)")
     p.add_argument("--nms-iou", type=_nms_iou, default=None, metavar="IOU",

@@ -49,6 +49,10 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   not proven the best. Re-scoring before NMS, or beyond the cut, could keep boxes these detections do not
   hold.
 
+- ``errors.<name>`` (and ``errors["difficult (any class)"]``) = :func:`error_shares` at the deployment
+  thresholds and IoU 0.5: the shares of each class's boxes found with the right class, only as the other
+  class (rice only as weed is what a sprayer's rice veto would miss), only loosely, or missed.
+
 ``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
 spec's number. They answer different questions: the first penalises duplicates and misses, the second
 only asks whether a prediction lands on some plant.
@@ -66,12 +70,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from agrinav.labels import CLASS_NAMES, RICE, WEED
-from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
+from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_DETECTIONS, SPRAY_SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.evaluate")
 
 SIZES = ("small", "medium", "large")  # COCOeval's area ranges 1-3 (0 is "all")
 SIZE_AREAS = {"small": (0.0, 32.0 ** 2), "medium": (32.0 ** 2, 96.0 ** 2), "large": (96.0 ** 2, 1e10)}
+# the score floors per label of the ``errors`` metrics, by name (``agrinav eval --error-thresholds``)
+ERROR_THRESHOLDS: dict[str, dict[int, float]] = {"spec": SCORE_THRESHOLDS, "spray": SPRAY_SCORE_THRESHOLDS}
 IOU_THRESHOLDS = np.round(np.concatenate([[0.25], np.linspace(0.5, 0.95, 10)]), 2)
 
 
@@ -391,10 +397,69 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
             "iou": float(iou_thr)}
 
 
+DIFFICULT_ROW = "difficult (any class)"  # error_shares' row of the difficult boxes when grouped by class
+
+
+def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Sequence] | None = None,
+                 min_score: float | dict[int, float] = SCORE_THRESHOLDS, iou: float = 0.5,
+                 class_names: dict[int, str] | None = None) -> dict:
+    """What became of each ground-truth box, as shares of its group's boxes (pure; no files).
+
+    A box is found with the ``right_class`` when a detection of its class at or above ``min_score`` (one
+    score, or one per label: by default the deployment thresholds, rice 0.25 and weed 0.15) overlaps it
+    at IoU >= ``iou``; else found as the ``other_class_only``, when a detection of another class does; else
+    found ``loose_only``, when some detection overlaps it at IoU in [0.25, ``iou``); else ``missed``. The
+    four shares add up to 1. ``difficult`` is the share of the group's boxes that are difficult. Boxes
+    are not matched one to one: this is about each plant, not each detection (precision is in
+    ``relaxed``). For a sprayer, rice ``other_class_only`` is the rice the veto would not see.
+
+    ``groups``: per ground-truth entry, one group name per box (boxes past the end of a list are not
+    counted); default: the class name, difficult boxes in a row of their own (``DIFFICULT_ROW``).
+    Returns ``{group: {boxes, right_class, other_class_only, loose_only, missed, difficult, min_score}}``,
+    groups sorted.
+    """
+    class_names = dict(class_names or CLASS_NAMES)
+    pmap = {p["image_id"]: p for p in per_image(gts, preds)}
+    rows: dict = {}
+    for k, g in enumerate(gts):
+        gl = np.asarray(g["labels"]).reshape(-1)
+        gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+        hard = _difficult(g)
+        names = (groups[k] if groups is not None else
+                 [DIFFICULT_ROW if hard[i] else class_names.get(int(lab), str(lab)) for i, lab in enumerate(gl)])
+        p = pmap.get(g["image_id"])
+        pl = np.asarray(p["labels"]).reshape(-1) if p is not None else np.zeros(0, np.int64)
+        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1) if p is not None else np.zeros(0)
+        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4) if p is not None else np.zeros((0, 4))
+        floor = (np.array([min_score.get(int(lab), 0.0) for lab in pl]) if isinstance(min_score, dict)
+                 else np.full(len(pl), float(min_score)))
+        keep = ps >= floor
+        pl, pb = pl[keep], pb[keep]
+        m = box_iou(gb, pb)  # [K, D]
+        for i, (lab, name) in enumerate(zip(gl, names)):
+            r = rows.setdefault(name, [0, 0, 0, 0, 0, 0])
+            same, other = m[i][pl == lab], m[i][pl != lab]
+            hit = bool(same.size and same.max() >= iou)
+            wrong = not hit and bool(other.size and other.max() >= iou)
+            missed = m.shape[1] == 0 or m[i].max() < 0.25
+            r[0] += 1
+            r[1] += int(hit)
+            r[2] += int(wrong)
+            r[3] += int(not hit and not wrong and not missed)
+            r[4] += int(missed)
+            r[5] += int(hard[i])
+    floor_out = ({class_names.get(int(k), str(k)): float(v) for k, v in min_score.items()}
+                 if isinstance(min_score, dict) else float(min_score))
+    return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "loose_only": c / n, "missed": d / n,
+                "difficult": e / n, "min_score": floor_out} for k, (n, a, b, c, d, e) in sorted(rows.items())}
+
+
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
-                    max_detections: int = 100, with_ranking_bound: bool = False) -> dict:
+                    max_detections: int = 100, with_ranking_bound: bool = False,
+                    error_thresholds: dict[int, float] = SCORE_THRESHOLDS) -> dict:
     """All metrics of the module docstring for one dataset (pure; no files); ``with_ranking_bound``: add the
-    ``ranking_bound`` entry (a second COCOeval run)."""
+    ``ranking_bound`` entry (a second COCOeval run); ``error_thresholds``: the score floor per label of
+    ``errors`` (default: the deployment thresholds)."""
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
     preds = per_image(gts, preds)
@@ -434,6 +499,7 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
                         "num_gt": sum(_count_size(gts, c, z) for c in cats)} for j, z in enumerate(SIZES)},
         "per_class": per_class,
         "relaxed": relaxed_overlap(gts, preds),
+        "errors": error_shares(gts, preds, min_score=error_thresholds, class_names=class_names),
         "num_images": len(gts),
         "max_detections": int(max_detections),
     }
@@ -512,9 +578,10 @@ def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detec
 
 def evaluate_model(model, datasets, size: int | None = None, device=None, batch_size: int = 4,
                    score_threshold: float = 0.01, max_detections: int = 100, progress: bool = False,
-                   predictor=None, with_ranking_bound: bool = False) -> tuple[dict, list[dict]]:
+                   predictor=None, with_ranking_bound: bool = False,
+                   error_thresholds: dict[int, float] = SCORE_THRESHOLDS) -> tuple[dict, list[dict]]:
     """(metrics, predictions) of a Detector (or any ``predictor``) on one or more DetectionDatasets;
-    ``with_ranking_bound`` as in :func:`compute_metrics`."""
+    ``with_ranking_bound`` and ``error_thresholds`` as in :func:`compute_metrics`."""
     if not isinstance(datasets, (list, tuple)):
         datasets = [datasets]
     if size is None:
@@ -529,7 +596,7 @@ def evaluate_model(model, datasets, size: int | None = None, device=None, batch_
         if was_training:
             model.train()
     gts = ground_truth(datasets)
-    return compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound), preds
+    return compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound, error_thresholds), preds
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -565,6 +632,41 @@ def plot_pr_curves(gts, preds, path: Path, class_names: dict[int, str] | None = 
     plt.close(fig)
 
 
+def floor_text(errors: dict) -> str:
+    """The score floor of an :func:`error_shares` result as text: "rice 0.25, weed 0.15" or "0.3"."""
+    floor = next(iter(errors.values()))["min_score"] if errors else None
+    return ", ".join(f"{k} {v:g}" for k, v in floor.items()) if isinstance(floor, dict) else f"{floor:g}"
+
+
+_OUTCOMES = (("right_class", "found, right class", "#2ca02c"), ("other_class_only", "only as the other class", "#d62728"),
+             ("loose_only", "only loosely (IoU 0.25-0.5)", "#ff7f0e"), ("missed", "missed", "#7f7f7f"))
+
+
+def plot_errors(errors: dict, path: Path) -> None:
+    """errors.png: one stacked bar per row of :func:`error_shares` (its four outcomes), boxes counted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [k for k, v in errors.items() if v["boxes"]]
+    fig, ax = plt.subplots(figsize=(7, 0.6 * max(1, len(rows)) + 1.4))
+    left = np.zeros(len(rows))
+    for key, label, colour in _OUTCOMES:
+        share = np.array([errors[r][key] for r in rows])
+        ax.barh(range(len(rows)), share, left=left, color=colour, label=label)
+        left += share
+    ax.set_yticks(range(len(rows)), [f"{r} ({errors[r]['boxes']})" for r in rows])
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("share of the ground-truth boxes")
+    ax.set_title(f"what became of each box (detections at score >= {floor_text(errors)}, IoU 0.5)", fontsize=9)
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.12), ncol=4, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _jsonable(o: Any):
     if isinstance(o, dict):
         return {str(k): _jsonable(v) for k, v in o.items()}
@@ -580,7 +682,8 @@ def _jsonable(o: Any):
 
 
 def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | None = None) -> Path:
-    """metrics.json, pr_curves.png and predictions.json under ``out_dir``; returns the metrics path."""
+    """metrics.json, pr_curves.png, errors.png and predictions.json under ``out_dir``; returns the metrics
+    path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = dict(metrics)
@@ -588,6 +691,8 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
         doc.update(extra)
     (out / "metrics.json").write_text(json.dumps(_jsonable(doc), indent=2))
     plot_pr_curves(gts, preds, out / "pr_curves.png")
+    if metrics.get("errors"):
+        plot_errors(metrics["errors"], out / "errors.png")
     (out / "predictions.json").write_text(json.dumps(_jsonable([
         {"image_id": p["image_id"], "boxes": p["boxes"], "scores": p["scores"], "labels": p["labels"]}
         for p in preds])))
@@ -597,8 +702,13 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
 def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
-             pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None) -> dict:
+             pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None,
+             error_thresholds: str = "spec") -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
+
+    ``error_thresholds``: the score floors of ``errors``, a name of :data:`ERROR_THRESHOLDS` ("spec": the
+    deployment thresholds rice 0.25 / weed 0.15; "spray": the spraying path's, rice from 0.05, which is
+    what its rice veto sees).
 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
@@ -610,6 +720,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.train import open_checked, resolve_device
 
     check_out_folder(out_dir)  # before the work, not after it
+    if error_thresholds not in ERROR_THRESHOLDS:
+        raise ValueError(f"error_thresholds {error_thresholds!r}: must be one of {', '.join(ERROR_THRESHOLDS)}")
+    floors = ERROR_THRESHOLDS[error_thresholds]
     dev = resolve_device(device)
     det = load_detector(model_spec, device=dev)  # a bad model file is named before the data is read
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
@@ -625,14 +738,22 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                                     score_threshold=score_threshold, max_detections=max_detections,
                                     progress=progress, predictor=det.batch_predictor(score_threshold, max_detections,
                                                                    nms_iou=nms_iou, candidate_limit=pre_nms_top_k),
-                                    with_ranking_bound=True)
+                                    with_ranking_bound=True, error_thresholds=floors)
     gts = ground_truth([ds])
+    floor = min(floors.values())
+    capped = sum(1 for p in preds if len(p["scores"]) >= max_detections and min(p["scores"]) >= floor)
+    if capped:
+        log.warning("%d of %d images reached --max-detections %d with every kept detection at or above the "
+                    "'errors' score floor %g: boxes above it may have been cut there (the spraying path keeps up "
+                    "to %d); raise --max-detections to see them all", capped, len(preds), max_detections, floor,
+                    SPRAY_MAX_DETECTIONS)
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
              "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k,
              "nms_iou": float(det.meta.get("nms_iou", NMS_IOU)) if nms_iou is None else nms_iou, "skipped": skipped,
              "num_images_without_box": sum(1 for s in ds.samples if len(s.labels) == 0),
              "dropped": dict(ds.report.counts),
-             "protocol": "every box counts" if every_box else "difficult boxes ignored"}
+             "protocol": "every box counts" if every_box else "difficult boxes ignored",
+             "error_thresholds": error_thresholds, "errors_capped_images": capped}
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     return {**metrics, **extra}
