@@ -303,6 +303,31 @@ def test_eval_error_thresholds_spray_uses_the_veto_floor_and_counts_capped_image
     assert e.value.code == 2 and "invalid choice: 'loose'" in capsys.readouterr().err
 
 
+def test_eval_writes_coco_files_that_pycocotools_scores_as_we_do(tiny_model, tmp_path):
+    """coco/ground_truth.json and coco/detections.json: pycocotools run by hand on them gives the AP and
+    AP50 of metrics.json, difficult boxes as crowd regions included, so anyone can check our figures."""
+    import contextlib
+    import io
+
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    out = tmp_path / "e"
+    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:6:96", "--out", str(out), "-q",
+                     "--score-threshold", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"] > 0
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt = COCO(str(out / "coco" / "ground_truth.json"))
+        ev = COCOeval(gt, gt.loadRes(str(out / "coco" / "detections.json")), "bbox")
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    assert not (out / "coco" / "images").exists()  # annotations only
+    assert ev.stats[0] == pytest.approx(m["AP"], abs=1e-9) and ev.stats[1] == pytest.approx(m["AP50"], abs=1e-9)
+    assert m["AP50"] > 0
+
+
 def test_eval_nms_iou_changes_what_nms_keeps(tmp_path):
     """--nms-iou reaches NMS: a looser overlap keeps more of the overlapping boxes, and metrics.json
     records the value used (the model's 0.45 without the option)."""

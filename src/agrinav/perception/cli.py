@@ -296,7 +296,8 @@ def register(subparsers) -> None:
                "the AP50 of an oracle re-ranking of the same detections), errors.<name>.* (at the deployment "
                "thresholds, the share of each class's boxes found with the right class, only as the other class - "
                "rice only as weed is what a rice veto would miss -, only loosely, or missed), protocol), "
-               "pr_curves.png, errors.png and predictions.json under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
+               "pr_curves.png, errors.png, predictions.json and coco/{ground_truth,detections}.json (the same boxes as "
+               "COCO files: pycocotools gives the same AP) under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
                "with their base out of view or 75 % hidden) are ignored, as in the VOC and COCO protocols, "
                "unless --every-box.\n"
                "Example: agrinav eval --model bundled --dataset synthetic:999:200 --out runs/eval")

@@ -681,6 +681,23 @@ def _jsonable(o: Any):
     return o
 
 
+def coco_detections(gts: Sequence[dict], preds: Sequence[dict]) -> list[dict]:
+    """``preds`` in COCO's results format (``[{"image_id", "category_id", "bbox": [x, y, w, h], "score"}]``),
+    image ids numbered 1, 2, ... in the order of ``gts`` (as :func:`agrinav.perception.data.write_coco`
+    numbers a dataset's images), category ids our labels (1 rice, 2 weed)."""
+    index = {g["image_id"]: i for i, g in enumerate(gts, start=1)}
+    out = []
+    for p in per_image(gts, preds):
+        iid = index.get(p["image_id"])
+        if iid is None:
+            continue
+        for b, sc, lab in zip(np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4),
+                              np.asarray(p["scores"], dtype=np.float64).reshape(-1), np.asarray(p["labels"]).reshape(-1)):
+            out.append({"image_id": iid, "category_id": int(lab), "score": float(sc),
+                        "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])]})
+    return out
+
+
 def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | None = None) -> Path:
     """metrics.json, pr_curves.png, errors.png and predictions.json under ``out_dir``; returns the metrics
     path."""
@@ -756,4 +773,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "error_thresholds": error_thresholds, "errors_capped_images": capped}
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
+    # the same ground truth and detections as COCO files, for pycocotools or any COCO tool (DETECTION.md)
+    from agrinav.perception.data import write_coco
+
+    write_coco(ds, Path(out_dir) / "coco" / "ground_truth.json", write_images=False)
+    (Path(out_dir) / "coco" / "detections.json").write_text(json.dumps(coco_detections(gts, preds)))
     return {**metrics, **extra}
