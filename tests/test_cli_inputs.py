@@ -47,6 +47,26 @@ def test_data_commands_refuse_bad_values_in_one_line(argv, needle, capsys):
     assert needle in err and "Traceback" not in err
 
 
+def test_agrinav_data_runs_the_data_commands_under_its_own_name(tmp_path, capsys):
+    """``agrinav data COMMAND`` is ``python -m agrinav.perception.data COMMAND``, named as such in its
+    help and errors."""
+    from agrinav import cli as main_cli
+
+    assert main_cli.main(["data", "synth", "3", "2", "--out", str(tmp_path / "s"), "--size", "64"]) == 0
+    assert len(open_dataset(f"voc:{tmp_path / 's'}")) == 2
+    assert main_cli.main(["data", "stats", f"voc:{tmp_path / 's'}"]) == 0
+    assert "| Split | Images |" in capsys.readouterr().out
+    assert main_cli.main(["data", "stats", f"voc:{tmp_path / 'none'}"]) == 2
+    assert "agrinav data stats: error:" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main_cli.main(["data", "split", "--help"])
+    assert e.value.code == 0 and "usage: agrinav data split" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main_cli.main(["data", "--help"])
+    out = capsys.readouterr().out
+    assert "agrinav data COMMAND" in out and "consolidate SRC" in out and "python -m" not in out
+
+
 def test_sixteen_bit_images_are_scaled_not_clipped_to_white(tmp_path):
     ramp = (np.arange(64 * 32, dtype=np.uint32).reshape(32, 64) * 32).astype(np.uint16)  # 0 .. 65504
     p = tmp_path / "grey16.png"

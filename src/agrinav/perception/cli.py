@@ -161,6 +161,12 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_data(args) -> int:
+    from agrinav.perception.data.__main__ import main as data_main
+
+    return data_main([args.command, *args.rest], prog="agrinav data")
+
+
 def cmd_eval(args) -> int:
     from agrinav.perception.evaluate import run_eval
 
@@ -253,8 +259,21 @@ def cmd_calibrate(args) -> int:
 
 
 def register(subparsers) -> None:
-    """Add ``train``, ``eval``, ``detect``, ``export`` and ``calibrate`` to an argparse subparsers object."""
+    """Add ``data``, ``train``, ``eval``, ``detect``, ``export`` and ``calibrate`` to an argparse subparsers
+    object."""
     fmt = argparse.RawDescriptionHelpFormatter
+
+    from agrinav.perception.data.__main__ import COMMANDS, PROG, __doc__ as data_usage
+
+    p = subparsers.add_parser(
+        "data", formatter_class=fmt,
+        help="prepare detection data: consolidate VOC archives, the statistics table, seeded splits, synthetic "
+             "images",
+        description="Prepare detection data (docs/DATASETS.md). Each command has its own --help "
+                    "(agrinav data split --help):\n" + data_usage.replace(PROG, "agrinav data").replace("``", ""))
+    p.add_argument("command", choices=COMMANDS, help="the data command")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="its arguments")
+    p.set_defaults(func=cmd_data)
 
     p = subparsers.add_parser(
         "train", help="train a rice/weed detector from a recipe config", formatter_class=fmt,

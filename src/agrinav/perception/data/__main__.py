@@ -13,14 +13,14 @@ import argparse
 import sys
 
 
-def _synth(argv: list[str]) -> int:
+def _synth(argv: list[str], prog: str | None = None) -> int:
     from agrinav.config import int_at_least
 
     from .coco import write_coco
     from .synthetic import generate, save_mosaic
     from .voc import write_voc
 
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data synth",
+    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data synth",
                                  description="Render COUNT synthetic paddy images of SEED (deterministic) and "
                                              "write them as a VOC folder or COCO JSON.")
     ap.add_argument("seed", type=int, help="generator seed (image i of seed s is always the same)")
@@ -43,10 +43,17 @@ def _synth(argv: list[str]) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+PROG = "python -m agrinav.perception.data"
+COMMANDS = ("consolidate", "stats", "split", "synth", "measure")
+
+
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    """Run one data command; ``prog`` names the command line in help and errors (``agrinav data`` when
+    called through the main CLI)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    usage = __doc__.replace(PROG, prog).replace("``", "")
     if not argv or argv[0] in ("-h", "--help"):
-        print(__doc__)
+        print(usage)
         return 0
     cmd, rest = argv[0], argv[1:]
     if cmd == "consolidate":
@@ -60,14 +67,14 @@ def main(argv: list[str] | None = None) -> int:
     elif cmd == "synth":
         run = _synth
     else:
-        print(f"unknown command {cmd!r}\n{__doc__}", file=sys.stderr)
+        print(f"{prog}: unknown command {cmd!r}\n{usage}", file=sys.stderr)
         return 2
     from .sample import DatasetError
 
     try:
-        return run(rest)
+        return run(rest, prog=f"{prog} {cmd}")
     except DatasetError as e:
-        print(f"python -m agrinav.perception.data {cmd}: error: {e}", file=sys.stderr)
+        print(f"{prog} {cmd}: error: {e}", file=sys.stderr)
         return 2
 
 

@@ -43,8 +43,8 @@ def _ap(ds, mode):
             "detections": r["detections"]}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data measure")
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data measure")
     ap.add_argument("--out", required=True)
     ap.add_argument("--count", type=int, default=1000)
     ap.add_argument("--cwfid", default=os.path.join(os.environ.get("AGRINAV_DATA_DIR", ""), "cwfid"))

@@ -74,7 +74,7 @@ def split_dataset(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
     return tuple(dataset.subset(p, name=f"{dataset.name}:{labels[k]}") for k, p in enumerate(parts))
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python -m agrinav.perception.data split SPEC --out DST``: write the seeded stratified split to disk.
 
     DST gets one folder per split (``train/``, ``val/``, ``test/``; each a consolidated VOC folder, or
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     from .voc import ReadParams, write_voc
 
     ap = argparse.ArgumentParser(
-        prog="python -m agrinav.perception.data split",
+        prog=prog or "python -m agrinav.perception.data split",
         description="Split a dataset into train / val / test, seeded and stratified by class presence (rice "
                     "only, weed only, both, neither), and write each part to its own folder.",
         epilog="Example: python -m agrinav.perception.data split voc:/data/rice --out /data/rice_split; then "

@@ -90,11 +90,11 @@ def save_stats(datasets: dict[str, DetectionDataset], out_dir: str | Path, title
     return table
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from . import open_dataset
     from .splits import split_dataset
 
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data stats", description=__doc__)
+    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data stats", description=__doc__)
     ap.add_argument("specs", nargs="+", help="dataset specs (voc:PATH, coco:PATH, cwfid:PATH[:train|test], "
                                              "synthetic:SEED:COUNT[:SIZE])")
     ap.add_argument("--split", default=None, help="fractions, e.g. 0.8,0.1,0.1 (split each spec)")

@@ -492,11 +492,11 @@ def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str 
     return dst
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python -m agrinav.perception.data consolidate SRC [SRC ...] --out DST``: Stage 1, then a Stage-2 check."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m agrinav.perception.data consolidate", description=consolidate.__doc__)
+    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data consolidate", description=consolidate.__doc__)
     ap.add_argument("src", nargs="+", help="folders or zip/tar archives (e.g. Roboflow VOC exports)")
     ap.add_argument("--out", required=True, help="destination folder (gets images/ and annotations/)")
     ap.add_argument("--skip-bad", action="store_true", help="skip bad files (listed) instead of failing")
