@@ -395,6 +395,23 @@ def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, c
     assert all(0 <= v <= 96 for b in doc["xyxy"] for v in b)
     assert Image.open(out / "img1_det.png").size == (96, 96)
     assert len(json.loads((out / "detections.json").read_text())) == 2
+    assert not (out / "voc").exists()
+    # --voc: the same detections as a Pascal VOC folder that the VOC reader reads back
+    rc = cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out), "--score-threshold", "0.0",
+                   "--voc"])
+    assert rc == 0 and "as Pascal VOC" in capsys.readouterr().out
+    from agrinav.perception.data import ReadParams
+
+    back = {s.image_id: s for s in open_dataset(f"voc:{out / 'voc'}", params=ReadParams(keep_empty=True))}
+    for stem in ("img0", "img1"):
+        d = json.loads((out / f"{stem}.json").read_text())
+        b = back[stem]
+        keep = [i for i, x in enumerate(d["xyxy"]) if x[2] - x[0] > 1 and x[3] - x[1] > 1]  # VOC drops <= 1 px
+        assert keep
+        assert b.labels.tolist() == [d["labels"][i] for i in keep]
+        assert np.allclose(b.boxes, [d["xyxy"][i] for i in keep], atol=0.011)
+        assert b.meta["scores"] == [d["scores"][i] for i in keep]
+        assert (out / "voc" / "images" / f"{stem}.png").is_file()
 
 
 def _voc_with_an_empty_image(root):

@@ -212,13 +212,14 @@ def cmd_detect(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
-                     skip_bad=args.skip_bad, skipped=skipped)
+                     skip_bad=args.skip_bad, skipped=skipped, voc=args.voc)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
         print(f"{r['image']}: {n_r} rice, {n_w} weed")
     print(f"-> {args.out}" + (f"; skipped {len(skipped)} unreadable images (see {Path(args.out) / 'skipped.json'})"
-                              if skipped else ""))
+                              if skipped else "")
+          + (f"; as Pascal VOC: {Path(args.out) / 'voc'} (voc:{Path(args.out) / 'voc'})" if args.voc else ""))
     return 0
 
 
@@ -355,7 +356,10 @@ def register(subparsers) -> None:
                     "0.45). The spray node's rice veto uses a lower rice threshold (detection.rice_threshold, "
                     "0.05): it sees more rice than these boxes show.",
         epilog="Writes <image>.json ({labels, names, scores, xyxy} in image pixels), <image>_det.png and "
-               "detections.json under --out.\nExample: agrinav detect field.jpg --model bundled --out runs/detect")
+               "detections.json under --out (with --voc also voc/images and voc/annotations).\n"
+               "Example: agrinav detect field.jpg --model bundled --out runs/detect\n"
+               "Pre-labelling: agrinav detect frames/*.jpg --voc --out runs/prelabel, correct "
+               "runs/prelabel/voc in a VOC labelling tool, then train on voc:runs/prelabel/voc")
     p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
     p.add_argument("--model", default="bundled", help=MODEL_HELP + " (default bundled)")
     p.add_argument("--out", default="runs/detect", help="output directory (default runs/detect)")
@@ -364,6 +368,10 @@ def register(subparsers) -> None:
     p.add_argument("--skip-bad", action="store_true",
                    help="skip unreadable images (counted, listed in skipped.json) instead of stopping at the "
                         "first")
+    p.add_argument("--voc", action="store_true",
+                   help="also write the detections as a Pascal VOC folder under --out/voc (images copied, one "
+                        "XML per image, scores in <agrinav_meta>): pre-labels for a labelling tool, readable as "
+                        "voc:OUT/voc")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))
 

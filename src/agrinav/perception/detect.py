@@ -307,7 +307,7 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
-               skipped: list | None = None) -> list[dict]:
+               skipped: list | None = None, voc: bool = False) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
@@ -316,10 +316,14 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     before the model loads.
     Uses the deployment thresholds unless ``score_threshold``. An unreadable image stops the command
     before anything is written, unless ``skip_bad``: then it is left out, logged, appended to
-    ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left."""
+    ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left.
+    ``voc``: also write the detections as a Pascal VOC folder ``out_dir/voc`` (``images/`` copies,
+    ``annotations/<stem>.xml``, the scores in each file's ``<agrinav_meta>``): pre-labels to correct in
+    a labelling tool, and a dataset ``voc:OUT/voc`` for ``agrinav eval`` or ``train``."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
+    from agrinav.perception.data.sample import Sample
 
     out = check_out_folder(out_dir)
     det = load_detector(model_spec, device=device)
@@ -353,6 +357,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     taken: set[str] = {"detections", "skipped"}
     # with --out the input folder, no input is overwritten (an unreadable one skipped either)
     inputs = {Path(p).resolve() for p, _ in arrays} | {Path(b["image"]).resolve() for b in bad}
+    labelled: list = []
     for p, img in arrays:
         d = det.predict(img, score_threshold=score_threshold)
         doc = detections_json(str(p), d, names)
@@ -367,5 +372,16 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         write(lambda: (out / f"{stem}.json").write_text(json.dumps(doc, indent=2)))
         write(lambda: Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png"))
         results.append(doc)
+        if voc:
+            h, w = img.shape[:2]
+            boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
+            labelled.append(Sample(image_id=stem, path=Path(p), image=None, width=int(w), height=int(h),
+                                   boxes=boxes, labels=np.asarray(d["labels"], np.int64),
+                                   meta={"source": f"agrinav detect --model {model_spec}",
+                                         "scores": [round(float(v), 5) for v in d["scores"]]}))
     write(lambda: (out / "detections.json").write_text(json.dumps(results, indent=2)))
+    if voc:
+        from agrinav.perception.data import DetectionDataset, write_voc
+
+        write(lambda: write_voc(DetectionDataset(labelled, name="agrinav detect", class_names=names), out / "voc"))
     return results
