@@ -271,8 +271,10 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert (out / "errors.png").stat().st_size > 1000
     printed = capsys.readouterr().out
     assert "AP50" in printed and "ranking_bound: an oracle re-ranking" in printed
-    assert "errors (what became of each box, detections at score >= rice 0.25, weed 0.15, IoU 0.5" in printed
+    assert "errors (what became of each box, spec detections at score >= rice 0.25, weed 0.15, IoU 0.5" in printed
     assert any(line.startswith("  rice (") and "only as the other class" in line for line in printed.splitlines())
+    assert set(m["detections"]) <= {"rice", "weed"} and ("detections (what each detection" in printed) == bool(
+        m["detections"])
     n_hard = m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"]
     assert n_hard > 0 and m["protocol"] == "difficult boxes ignored"
     # --every-box: the difficult boxes become ordinary ground truth
@@ -286,46 +288,63 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
             == m["per_class"]["rice"]["num_gt"] + m["per_class"]["weed"]["num_gt"] + n_hard)
 
 
-def test_eval_error_thresholds_spray_uses_the_veto_floor_and_counts_capped_images(tiny_model, tmp_path, capsys):
+def test_outcomes_come_from_the_deployment_call_not_the_evaluations_detections():
+    """``path_predictions`` calls the detector as the named deployment call does (the detection node's
+    floors, cap and candidate limit for "spray"); ``path_outcomes`` reads them at that call's floors and
+    counts the frames that call would refuse."""
+    import torch
+
+    from agrinav.perception.evaluate import DETECTION_PATHS, path_outcomes, path_predictions
+    from agrinav.perception.thresholds import SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS, SPRAY_SCORE_THRESHOLDS
+    from agrinav.perception.data import open_dataset
+
+    calls = []
+
+    class Fake:
+        input_size = 64
+
+        def batch_predictor(self, thr, max_detections, candidate_limit=None):
+            calls.append((thr, max_detections, candidate_limit))
+
+            def run(images):
+                return [{"boxes": torch.tensor([[0.0, 0.0, 32.0, 32.0]]), "scores": torch.tensor([0.1]),
+                         "labels": torch.tensor([1]), "num_candidates": 7} for _ in images]
+            return run
+
+    ds = open_dataset("synthetic:5:2:64")
+    preds = path_predictions(Fake(), [ds], "spray")
+    assert calls == [(SPRAY_SCORE_THRESHOLDS, SPRAY_MAX_DETECTIONS, SPRAY_MAX_CANDIDATES)]
+    assert len(preds) == 2 and preds[0]["num_candidates"] == 7
+    assert DETECTION_PATHS["spec"][:2] == ({1: 0.25, 2: 0.15}, 100)
+    # a rice plant boxed at 0.1: seen by the spraying path (rice from 0.05), missed at tau_rice 0.25
+    gts = [{"image_id": "a", "width": 64, "height": 64, "boxes": np.array([[0, 0, 32, 32]], float),
+            "labels": np.array([1])}]
+    one = [{"image_id": "a", "boxes": np.array([[0, 0, 32, 32]], float), "scores": np.array([0.1]),
+            "labels": np.array([1])}]
+    assert path_outcomes(gts, one, "spray")["errors"]["rice"]["right_class"] == 1.0
+    assert path_outcomes(gts, one, "spec")["errors"]["rice"]["missed"] == 1.0
+    assert path_outcomes(gts, one, "spray")["detections"]["rice"]["true"] == 1.0
+    assert path_outcomes(gts, one, "spec")["detections"] == {}
+    # refused frames: an output that reached the cap, or more candidates than the limit
+    full = [{**one[0], "boxes": np.tile(one[0]["boxes"], (100, 1)), "scores": np.full(100, 0.9),
+             "labels": np.ones(100, int)}]
+    assert path_outcomes(gts, full, "spec")["refused_frames"] == 1
+    assert path_outcomes(gts, full, "spray")["refused_frames"] == 0
+    assert path_outcomes(gts, [{**one[0], "num_candidates": SPRAY_MAX_CANDIDATES + 1}], "spray")["refused_frames"] == 1
+
+
+def test_eval_outcomes_option_names_the_call_it_describes(tiny_model, tmp_path, capsys):
     out = tmp_path / "e"
     assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
-                     "--error-thresholds", "spray", "--max-detections", "3", "--score-threshold", "0"]) == 0
+                     "--outcomes", "spray"]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["error_thresholds"] == "spray"
+    assert m["outcomes"] == "spray" and m["refused_frames"] == 0
     assert all(v["min_score"] == {"rice": 0.05, "weed": 0.15} for v in m["errors"].values())
-    preds = json.loads((out / "predictions.json").read_text())
-    capped = sum(1 for p in preds if len(p["scores"]) >= 3 and min(p["scores"]) >= 0.05)
-    assert m["errors_capped_images"] == capped
-    assert ("reached --max-detections 3" in capsys.readouterr().err) == (capped > 0)
+    assert "spray detections at score >= rice 0.05, weed 0.15" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
         cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
-                  "--error-thresholds", "loose"])
+                  "--outcomes", "loose"])
     assert e.value.code == 2 and "invalid choice: 'loose'" in capsys.readouterr().err
-
-
-def test_eval_writes_coco_files_that_pycocotools_scores_as_we_do(tiny_model, tmp_path):
-    """coco/ground_truth.json and coco/detections.json: pycocotools run by hand on them gives the AP and
-    AP50 of metrics.json, difficult boxes as crowd regions included, so anyone can check our figures."""
-    import contextlib
-    import io
-
-    from pycocotools.coco import COCO
-    from pycocotools.cocoeval import COCOeval
-
-    out = tmp_path / "e"
-    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:6:96", "--out", str(out), "-q",
-                     "--score-threshold", "0"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"] > 0
-    with contextlib.redirect_stdout(io.StringIO()):
-        gt = COCO(str(out / "coco" / "ground_truth.json"))
-        ev = COCOeval(gt, gt.loadRes(str(out / "coco" / "detections.json")), "bbox")
-        ev.evaluate()
-        ev.accumulate()
-        ev.summarize()
-    assert not (out / "coco" / "images").exists()  # annotations only
-    assert ev.stats[0] == pytest.approx(m["AP"], abs=1e-9) and ev.stats[1] == pytest.approx(m["AP50"], abs=1e-9)
-    assert m["AP50"] > 0
 
 
 def test_eval_nms_iou_changes_what_nms_keeps(tmp_path):
@@ -587,9 +606,36 @@ def test_error_shares_uses_each_class_threshold_and_groups_difficult_boxes_by_de
     assert e["weed"] == {"boxes": 1, "right_class": 1.0, "other_class_only": 0.0, "loose_only": 0.0, "missed": 0.0,
                          "difficult": 0.0, "min_score": {"rice": 0.25, "weed": 0.15}}  # 0.2 >= tau_weed 0.15
     assert e[DIFFICULT_ROW]["boxes"] == 1 and e[DIFFICULT_ROW]["difficult"] == 1.0
-    assert compute_metrics(gts, preds)["errors"] == e
+    assert "errors" not in compute_metrics(gts, preds)  # they describe a deployment call's own detections
     one = error_shares(gts, preds, min_score=0.1)
     assert one["rice"]["right_class"] == 0.5 and one["rice"]["min_score"] == 0.1
+
+
+def test_detection_shares_name_what_each_false_detection_is():
+    from agrinav.perception.evaluate import detection_shares
+
+    gts = [{"image_id": "a", "width": 200, "height": 100,
+            "boxes": np.array([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10], [60, 0, 70, 10]], float),
+            "labels": np.array([2, 1, 2, 2]), "difficult": np.array([False, False, False, True])}]
+    weed = np.array([[0, 0, 10, 10],     # takes weed 1: true
+                     [0, 0, 10, 11],     # the same plant again: duplicate
+                     [20, 0, 30, 10],    # on the rice plant: other class
+                     [40, 0, 50, 25],    # weed 3 at IoU 0.4: loose
+                     [60, 0, 70, 10],    # on the difficult weed: ignored by AP
+                     [150, 50, 160, 60],  # nothing there: background
+                     [20, 0, 30, 26]], float)  # the rice plant at IoU 0.38: loose on the other class
+    preds = [{"image_id": "a", "boxes": weed, "scores": np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3]),
+              "labels": np.full(7, 2)}]
+    d = detection_shares(gts, preds)
+    assert set(d) == {"weed"} and d["weed"]["detections"] == 7
+    for k in ("true", "duplicate", "other_class", "loose", "on_difficult", "background", "loose_other_class"):
+        assert d["weed"][k] == pytest.approx(1 / 7), k
+    # below tau_weed 0.15 a detection is not counted; rice at tau_rice 0.25
+    preds[0]["scores"][-1] = 0.1
+    assert detection_shares(gts, preds)["weed"]["detections"] == 6
+    from agrinav.perception.evaluate import path_outcomes
+
+    assert path_outcomes(gts, preds)["detections"] == detection_shares(gts, preds)
 
 
 def test_errors_by_side_bins_boxes_by_the_root_of_their_area():

@@ -170,5 +170,12 @@ def test_detection_benchmark_writes_its_tables(tiny, tmp_path, monkeypatch):
     assert "difficult (any class)" not in res["synthetic"]["errors"]  # every box counts there
     md = (tmp_path / "BENCH_DETECTION.md").read_text()
     assert "| oracle re-ranking: AP50 |" in md and "What became of each box at the deployment thresholds" in md
+    # the untrained model scores under the deployment thresholds: give its table a row to draw
+    from agrinav.perception.evaluate import DETECTION_KINDS
+
+    res["synthetic"]["detections"] = {"weed": {"detections": 7, **{k: 1 / 7 for k in DETECTION_KINDS}}}
+    md = bench.markdown(res)
+    assert "What each detection at those scores is" in md
+    assert "`synthetic:0:4:96`, every box: weed | 7 | " + " | ".join(["0.143"] * 7) + " |" in md
     assert f"`synthetic:0:4:96`, every box: rice | {res['synthetic']['errors']['rice']['boxes']} |" in md
     assert json.loads((tmp_path / "bench_detection.json").read_text())["cwfid_test"]["not_measured"]

@@ -94,12 +94,16 @@ def test_resume_refuses_a_checkpoint_that_does_not_fit(tmp_path, capsys, tiny_mo
                          (["optim.lr=0.001"], "optim.lr (0.002 -> 0.001)"),
                          (["schedule.min_lr=0.0001"], "schedule.min_lr (0.0 -> 0.0001)"),
                          (["max_iters_per_epoch=2"], "steps per epoch (1 -> 2"),
+                         (["model.input_size=64"], "input size (96 -> 64"),
                          # a scheduler state of another shape loaded without an error, and set a wrong rate
                          (["epochs=2", "schedule.warmup_iters=0"], "schedule.name=cosine with warm-up"),
                          (["epochs=2", "schedule.name=constant"], "schedule.name=cosine with warm-up")):
         assert _train(tmp_path, *sets, resume=True) == 2, sets
         err = capsys.readouterr().err
         assert needle in err and "Traceback" not in err
+    # a key the run's schedule (cosine) does not read may change: resumed with a warning
+    assert _train(tmp_path, "schedule.gamma=0.5", resume=True) == 0
+    capsys.readouterr()
     foreign = tmp_path / "f"
     foreign.mkdir()
     (foreign / "last.pt").write_bytes(tiny_model.read_bytes())  # a weights file, not a checkpoint
@@ -154,6 +158,9 @@ def _coco(tmp_path, **edit):
     ({"annotations": [{"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]},
                       {"id": 7, "image_id": 1, "category_id": 1, "bbox": [2, 2, 10, 10]}]},
      "annotation id 7 is given twice with the same box"),
+    ({"images": [{"id": 1, "file_name": "a.png", "width": 40, "height": 40},
+                 {"id": "1", "file_name": "a.png", "width": 40, "height": 40}]},
+     "image id '1' reads as 1 of an earlier image once written as text"),
 ])
 def test_coco_files_that_would_mislabel_or_double_count_are_refused(tmp_path, edit, needle):
     from agrinav.perception.data import DatasetError, open_dataset
@@ -268,3 +275,19 @@ def test_a_training_checkpoint_where_weights_are_needed_says_which_file_to_give(
                      "--out", str(tmp_path / "c.pt")]) == 2
     err = capsys.readouterr().err
     assert "a training checkpoint (last.pt)? give its run's model.pt" in err and "\x1b[" not in err
+
+
+def test_resume_compares_only_the_keys_the_checkpoint_restores():
+    """An older checkpoint's config without a key is not refused over it, nor a key its schedule never
+    reads; a key it restores is named with both values."""
+    from agrinav.perception.train import _restored_diffs
+
+    now = {"epochs": 3, "optim": {"lr": 0.002, "momentum": 0.9, "weight_decay": 1e-4},
+           "schedule": {"name": "cosine", "min_lr": 0.0, "gamma": 0.1, "warmup_iters": 2, "warmup_factor": 0.001}}
+    old = json.loads(json.dumps(now))
+    del old["schedule"]["min_lr"]  # written before the key existed
+    old["schedule"]["gamma"] = 0.5  # cosine never reads it
+    assert _restored_diffs(old, now) == []
+    old["optim"]["lr"] = 0.001
+    old["schedule"]["warmup_iters"] = 5
+    assert _restored_diffs(old, now) == ["optim.lr (0.001 -> 0.002)", "schedule.warmup_iters (5 -> 2)"]

@@ -50,7 +50,7 @@ def _summary(m: dict) -> dict:
             "rice_AP50_voc": pc["rice"]["AP50_voc"], "weed_AP50_voc": pc["weed"]["AP50_voc"],
             "num_images": m["num_images"], "num_gt": {k: v["num_gt"] for k, v in pc.items()},
             "num_difficult": {k: v.get("num_difficult", 0) for k, v in pc.items()},
-            "relaxed": m["relaxed"], "ranking_bound": m.get("ranking_bound"), "errors": m.get("errors")}
+            "relaxed": m["relaxed"], "ranking_bound": m.get("ranking_bound")}
 
 
 def _error_shares(ds, preds, groups, min_score: float, iou: float) -> dict:
@@ -143,7 +143,8 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
 
     from agrinav.perception import data as dl
     from agrinav.perception.detect import load_detector, load_onnx_detector
-    from agrinav.perception.evaluate import compute_metrics, evaluate_model, ground_truth
+    from agrinav.perception.evaluate import (compute_metrics, evaluate_model, ground_truth, path_outcomes,
+                                             path_predictions)
     from agrinav.perception.export import DEFAULT_CALIB, check_onnx, export_onnx, onnx_fps, quantize_int8
     from agrinav.machine import machine_description
 
@@ -171,13 +172,16 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     gts = [{**g, "difficult": np.zeros(len(g["labels"]), bool)} for g in ground_truth([ds])]
     m_voc, m = m, compute_metrics(gts, preds, with_ranking_bound=True)
     res["synthetic"] = {"dataset": synthetic, "protocol": "every box counts", **_summary(m), "eval_s": eval_s}
+    # what the deployment call (spec thresholds, as agrinav detect) returns, box by box and detection by detection
+    spec_preds = path_predictions(det, [ds], "spec", size)
+    res["synthetic"].update(path_outcomes(gts, spec_preds))
     res["synthetic"]["by_form"] = errors_by_form(ds, preds)
     res["synthetic"]["by_side"] = errors_by_side(ds, preds)
     if len(gts) > 200:
         res["synthetic"]["blocks_of_200"] = ap50_by_block(gts, preds, 200)
     # ... and the VOC / COCO protocol with the generator's difficult boxes ignored
     res["synthetic_difficult_ignored"] = {"dataset": synthetic, "protocol": "difficult boxes ignored",
-                                          **_summary(m_voc)}
+                                          **_summary(m_voc), **path_outcomes(ground_truth([ds]), spec_preds)}
     log.info("synthetic %s: AP50 %.4f (difficult ignored: %.4f)", synthetic, m["AP50"] or 0.0, m_voc["AP50"] or 0.0)
 
     # CWFID test split
@@ -187,7 +191,8 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
         cds = dl.open_dataset(spec, params=dl.ReadParams(keep_empty=True))  # as agrinav eval reads it
         mc, _ = evaluate_model(det.model, [cds], size=size, predictor=det.batch_predictor(0.01, 100),
                                with_ranking_bound=True)
-        res["cwfid_test"] = {"dataset": "cwfid:$AGRINAV_DATA_DIR/cwfid:test", **_summary(mc)}
+        res["cwfid_test"] = {"dataset": "cwfid:$AGRINAV_DATA_DIR/cwfid:test", **_summary(mc),
+                             **path_outcomes(ground_truth([cds]), path_predictions(det, [cds], "spec", size))}
         log.info("CWFID test: weed AP50 %.4f", mc["per_class"]["weed"]["AP50"] or 0.0)
     else:
         res["cwfid_test"] = {"not_measured": "AGRINAV_DATA_DIR is not set (or has no cwfid/)"}
@@ -329,8 +334,9 @@ def markdown(res: dict) -> str:
     if with_errors:
         from agrinav.perception.evaluate import floor_text
 
-        lines += ["", f"What became of each box at the deployment thresholds (`errors`, DETECTION.md; detections at "
-                      f"score >= {floor_text(with_errors[0][1]['errors'])}, IoU 0.5; boxes are not matched one to "
+        lines += ["", f"What became of each box at the deployment thresholds (`errors`, DETECTION.md; the model "
+                      f"called as `agrinav detect` calls it, a second pass: score >= "
+                      f"{floor_text(with_errors[0][1]['errors'])}, up to 100 per image; IoU 0.5; boxes are not matched one to "
                       "one; each row adds up to 1):", "",
                   "| test set | boxes | found, right class | found as the other class only | loose box only | missed |",
                   "|---|---|---|---|---|---|"]
@@ -338,6 +344,19 @@ def markdown(res: dict) -> str:
             for k, e in r["errors"].items():
                 lines.append(f"| {name}: {k} | {e['boxes']} | {_f(e['right_class'])} | {_f(e['other_class_only'])} | "
                              f"{_f(e['loose_only'])} | {_f(e['missed'])} |")
+    with_kinds = [(name, r) for name, r in sets if r.get("detections")]
+    if with_kinds:
+        from agrinav.perception.evaluate import DETECTION_KINDS
+
+        lines += ["", "What each detection at those scores is (`detections`, DETECTION.md: true, or the first that "
+                      "applies of a duplicate, on a difficult box, on a plant of the other class at IoU >= 0.5, "
+                      "loose on its class or the other (IoU 0.25-0.5), background):", "",
+                  "| test set | detections | " + " | ".join(k.replace("_", " ") for k in DETECTION_KINDS) + " |",
+                  "|---|---|" + "---|" * len(DETECTION_KINDS)]
+        for name, r in with_kinds:
+            for k, e in r["detections"].items():
+                lines.append(f"| {name}: {k} | {e['detections']} | "
+                             + " | ".join(_f(e[x]) for x in DETECTION_KINDS) + " |")
     if s.get("blocks_of_200"):
         bl = s["blocks_of_200"]
         v = [b["AP50"] for b in bl]

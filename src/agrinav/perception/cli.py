@@ -175,7 +175,7 @@ def cmd_eval(args) -> int:
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
                  pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou,
-                 error_thresholds=args.error_thresholds)
+                 outcomes=args.outcomes)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -199,10 +199,19 @@ def cmd_eval(args) -> int:
         def pct(v):
             return f"{100 * v:.1f} %"
 
-        print(f"errors (what became of each box, detections at score >= {floor_text(err)}, IoU 0.5; errors.png):")
+        print(f"errors (what became of each box, {m['outcomes']} detections at score >= {floor_text(err)}, IoU 0.5; "
+              f"errors.png):")
         for k, v in err.items():
             print(f"  {k} ({v['boxes']} boxes): found {pct(v['right_class'])}, only as the other class "
                   f"{pct(v['other_class_only'])}, only loosely {pct(v['loose_only'])}, missed {pct(v['missed'])}")
+        dets = m.get("detections") or {}
+        if dets:
+            print("detections (what each detection at those scores is):")
+        for k, v in dets.items():
+            print(f"  {k} ({v['detections']} detections): true {pct(v['true'])}, duplicate {pct(v['duplicate'])}, "
+                  f"on the other class {pct(v['other_class'])}, loose {pct(v['loose'])}, loose on the other class "
+                  f"{pct(v['loose_other_class'])}, background {pct(v['background'])}"
+                  + (f", on a difficult box {pct(v['on_difficult'])}" if v["on_difficult"] else ""))
     return 0
 
 
@@ -313,9 +322,11 @@ def register(subparsers) -> None:
         epilog="Writes metrics.json (keys AP, AP50, AP75, AP25, mAP50_voc, per_class.<name>.{AP,AP50,AP75,AP25,"
                "AP50_voc,num_gt,num_difficult,num_pred}, relaxed.*, ranking_bound.* (the share of each class's boxes "
                "that a detection of that class overlaps at IoU 0.5, which no re-scoring of them can raise, and "
-               "the AP50 of an oracle re-ranking of the same detections), errors.<name>.* (at the deployment "
-               "thresholds, the share of each class's boxes found with the right class, only as the other class - "
-               "rice only as weed is what a rice veto would miss -, only loosely, or missed), protocol), "
+               "the AP50 of an oracle re-ranking of the same detections), errors.<name>.* (of the detections of the "
+               "--outcomes call, the share of each class's boxes found with the right class, only as the other "
+               "class - rice only as weed is what a rice veto would miss -, only loosely, or missed), "
+               "detections.<name>.* (what each of those detections is: true, duplicate, on the other class, "
+               "loose, background), protocol), "
                "pr_curves.png, errors.png, predictions.json and coco/{ground_truth,detections}.json (the same boxes as "
                "COCO files: pycocotools gives the same AP) under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
                "with their base out of view or 75 % hidden) are ignored, as in the VOC and COCO protocols, "
@@ -334,10 +345,12 @@ def register(subparsers) -> None:
                    help="lowest score kept for the PR curve, in [0, 1] (default 0.01; deployment uses rice 0.25 / "
                         "weed 0.15)")
     p.add_argument("--max-detections", type=_positive_int, default=100, help="detections per image (COCO maxDets)")
-    p.add_argument("--error-thresholds", choices=("spec", "spray"), default="spec",
-                   help="score floors of the errors.* figures and errors.png: 'spec', the deployment thresholds "
-                        "(rice 0.25, weed 0.15), or 'spray', the spraying path's (rice from 0.05, weed 0.15: the "
-                        "rice its veto sees; give --max-detections 1000 too, as that path keeps up to 1000)")
+    p.add_argument("--outcomes", choices=("spec", "spray"), default="spec",
+                   help="whose detections errors.*, detections.* and errors.png describe (a second pass over "
+                        "the images): 'spec', the model called at the deployment thresholds (rice 0.25, weed "
+                        "0.15, up to 100 per image, as agrinav detect), or 'spray', as the spraying path's "
+                        "detection node calls it (rice from 0.05, weed 0.15, up to 1000: the rice its veto "
+                        "sees)")
     p.add_argument("--pre-nms-top-k", type=_positive_int, default=None, metavar="N",
                    help="candidates kept per image before NMS (default: the model's, 3000)")
     p.add_argument("--nms-iou", type=_nms_iou, default=None, metavar="IOU",

@@ -49,9 +49,13 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   not proven the best. Re-scoring before NMS, or beyond the cut, could keep boxes these detections do not
   hold.
 
-- ``errors.<name>`` (and ``errors["difficult (any class)"]``) = :func:`error_shares` at the deployment
-  thresholds and IoU 0.5: the shares of each class's boxes found with the right class, only as the other
+- ``errors.<name>`` (and ``errors["difficult (any class)"]``) = :func:`error_shares` at IoU 0.5 of the
+  detections a deployment call returns (:func:`path_outcomes`; ``agrinav eval --outcomes spec|spray``), not
+  of the evaluation's: the shares of each class's boxes found with the right class, only as the other
   class (rice only as weed is what a sprayer's rice veto would miss), only loosely, or missed.
+- ``detections.<name>`` = :func:`detection_shares` of the same detections: the shares of each class's
+  detections that are true, duplicates, on a difficult box, on a plant of the other class, loose, loose
+  on the other class, or on background (the precision side of ``errors``).
 
 ``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
 spec's number. They answer different questions: the first penalises duplicates and misses, the second
@@ -70,14 +74,19 @@ from typing import Any, Sequence
 import numpy as np
 
 from agrinav.labels import CLASS_NAMES, RICE, WEED
-from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_DETECTIONS, SPRAY_SCORE_THRESHOLDS
+from agrinav.perception.thresholds import (NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
+                                           SPRAY_SCORE_THRESHOLDS)
 
 log = logging.getLogger("agrinav.perception.evaluate")
 
 SIZES = ("small", "medium", "large")  # COCOeval's area ranges 1-3 (0 is "all")
 SIZE_AREAS = {"small": (0.0, 32.0 ** 2), "medium": (32.0 ** 2, 96.0 ** 2), "large": (96.0 ** 2, 1e10)}
-# the score floors per label of the ``errors`` metrics, by name (``agrinav eval --error-thresholds``)
-ERROR_THRESHOLDS: dict[str, dict[int, float]] = {"spec": SCORE_THRESHOLDS, "spray": SPRAY_SCORE_THRESHOLDS}
+# The deployment calls whose detections ``errors`` / ``detections`` describe (``agrinav eval --outcomes``):
+# score floor per label, cap after NMS, candidate limit before it (None: the model's pre_nms_top_k).
+# "spec": the spec's thresholds, as ``agrinav detect`` calls the model; "spray": the detection node's call.
+DETECTION_PATHS: dict[str, tuple[dict[int, float], int, int | None]] = {
+    "spec": (SCORE_THRESHOLDS, 100, None),
+    "spray": (SPRAY_SCORE_THRESHOLDS, SPRAY_MAX_DETECTIONS, SPRAY_MAX_CANDIDATES)}
 IOU_THRESHOLDS = np.round(np.concatenate([[0.25], np.linspace(0.5, 0.95, 10)]), 2)
 
 
@@ -441,7 +450,7 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
             same, other = m[i][pl == lab], m[i][pl != lab]
             hit = bool(same.size and same.max() >= iou)
             wrong = not hit and bool(other.size and other.max() >= iou)
-            missed = m.shape[1] == 0 or m[i].max() < 0.25
+            missed = not hit and not wrong and (m.shape[1] == 0 or m[i].max() < min(0.25, iou))
             r[0] += 1
             r[1] += int(hit)
             r[2] += int(wrong)
@@ -454,12 +463,73 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
                 "difficult": e / n, "min_score": floor_out} for k, (n, a, b, c, d, e) in sorted(rows.items())}
 
 
+DETECTION_KINDS = ("true", "duplicate", "on_difficult", "other_class", "loose", "loose_other_class", "background")
+
+
+def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
+                     min_score: float | dict[int, float] = SCORE_THRESHOLDS, iou: float = 0.5,
+                     class_names: dict[int, str] | None = None) -> dict:
+    """What each detection at or above ``min_score`` is, as shares of its class's detections (pure): the
+    precision side of :func:`error_shares`, as error-analysis tools such as TIDE split it.
+
+    Per image and class the detections take ground-truth boxes as COCO and VOC match them (by score, the
+    free ordinary box of their class they overlap most at IoU >= ``iou``): those are ``true``. Each other
+    one is, in this order: a ``duplicate`` (IoU >= ``iou`` with an ordinary box of its class that another
+    detection took), ``on_difficult`` (with a difficult box of its class: ignored by AP), ``other_class``
+    (IoU >= ``iou`` with a box of the other class: a rice plant boxed as weed, or the reverse),
+    ``loose`` (a box of its class at IoU 0.25 to ``iou``), ``loose_other_class`` (the same with the other
+    class), or ``background``. The shares add up to 1. For a sprayer, weed ``other_class`` are the weed
+    boxes on rice that the rice veto has to catch.
+
+    Returns ``{class name: {detections, <kind>: share, ..., min_score}}`` for each class with detections.
+    """
+    class_names = dict(class_names or CLASS_NAMES)
+    gmap = {g["image_id"]: g for g in gts}
+    counts: dict = {}
+    for p in per_image(gts, preds):
+        g = gmap.get(p["image_id"])
+        if g is None:
+            continue
+        pl = np.asarray(p["labels"]).reshape(-1)
+        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
+        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
+        floor = (np.array([min_score.get(int(lab), 0.0) for lab in pl]) if isinstance(min_score, dict)
+                 else np.full(len(pl), float(min_score)))
+        keep = ps >= floor
+        pl, ps, pb = pl[keep], ps[keep], pb[keep]
+        gl = np.asarray(g["labels"]).reshape(-1)
+        gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+        hard = _difficult(g)
+        for c in np.unique(pl):
+            mine = pl == c
+            b, sc = pb[mine], ps[mine]
+            same, other = gl == c, gl != c
+            tp, ign, _n, order = _greedy_match(gb[same], b, sc, iou, hard[same])
+            b = b[order]
+            def best(boxes):
+                m = box_iou(b, boxes)
+                return m.max(axis=1) if m.shape[1] else np.zeros(len(b))
+
+            ordinary, any_same, best_other = best(gb[same & ~hard]), best(gb[same]), best(gb[other])
+            kind = np.select([tp, ordinary >= iou, ign, best_other >= iou, any_same >= 0.25, best_other >= 0.25],
+                             list(DETECTION_KINDS[:6]), default="background")
+            row = counts.setdefault(class_names.get(int(c), str(int(c))), dict.fromkeys(DETECTION_KINDS, 0))
+            for k in DETECTION_KINDS:
+                row[k] += int((kind == k).sum())
+    floor_out = ({class_names.get(int(k), str(k)): float(v) for k, v in min_score.items()}
+                 if isinstance(min_score, dict) else float(min_score))
+    out = {}
+    for name, row in sorted(counts.items()):
+        n = sum(row.values())
+        out[name] = {"detections": n, **{k: v / n for k, v in row.items()}, "min_score": floor_out}
+    return out
+
+
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
-                    max_detections: int = 100, with_ranking_bound: bool = False,
-                    error_thresholds: dict[int, float] = SCORE_THRESHOLDS) -> dict:
-    """All metrics of the module docstring for one dataset (pure; no files); ``with_ranking_bound``: add the
-    ``ranking_bound`` entry (a second COCOeval run); ``error_thresholds``: the score floor per label of
-    ``errors`` (default: the deployment thresholds)."""
+                    max_detections: int = 100, with_ranking_bound: bool = False) -> dict:
+    """All metrics of the module docstring for one dataset (pure; no files) except ``errors`` and
+    ``detections`` (:func:`path_outcomes`); ``with_ranking_bound``: add the ``ranking_bound`` entry (a second
+    COCOeval run)."""
     class_names = dict(class_names or CLASS_NAMES)
     cats = sorted(class_names)
     preds = per_image(gts, preds)
@@ -499,7 +569,6 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
                         "num_gt": sum(_count_size(gts, c, z) for c in cats)} for j, z in enumerate(SIZES)},
         "per_class": per_class,
         "relaxed": relaxed_overlap(gts, preds),
-        "errors": error_shares(gts, preds, min_score=error_thresholds, class_names=class_names),
         "num_images": len(gts),
         "max_detections": int(max_detections),
     }
@@ -555,6 +624,8 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
                 out.append({"image_id": f"{k}:{s.image_id}", "boxes": b,
                             "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
                             "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)})
+                if "num_candidates" in d:
+                    out[-1]["num_candidates"] = int(d["num_candidates"])
             n += len(dets)
     return out
 
@@ -578,10 +649,9 @@ def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detec
 
 def evaluate_model(model, datasets, size: int | None = None, device=None, batch_size: int = 4,
                    score_threshold: float = 0.01, max_detections: int = 100, progress: bool = False,
-                   predictor=None, with_ranking_bound: bool = False,
-                   error_thresholds: dict[int, float] = SCORE_THRESHOLDS) -> tuple[dict, list[dict]]:
+                   predictor=None, with_ranking_bound: bool = False) -> tuple[dict, list[dict]]:
     """(metrics, predictions) of a Detector (or any ``predictor``) on one or more DetectionDatasets;
-    ``with_ranking_bound`` and ``error_thresholds`` as in :func:`compute_metrics`."""
+    ``with_ranking_bound`` as in :func:`compute_metrics`."""
     if not isinstance(datasets, (list, tuple)):
         datasets = [datasets]
     if size is None:
@@ -596,7 +666,30 @@ def evaluate_model(model, datasets, size: int | None = None, device=None, batch_
         if was_training:
             model.train()
     gts = ground_truth(datasets)
-    return compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound, error_thresholds), preds
+    return compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound), preds
+
+
+def path_predictions(det, datasets: Sequence, path: str = "spec", size: int | None = None, batch_size: int = 4,
+                     progress: bool = False) -> list[dict]:
+    """The detections of ``det`` (a :class:`~agrinav.perception.detect.Detector`) on ``datasets`` as the
+    deployment call named ``path`` returns them (:data:`DETECTION_PATHS`): its score floors, its cap after
+    NMS, its candidate limit, the model's NMS overlap. Not the evaluation's: AP needs detections down to
+    0.01, capped at 100 per image, which can cut boxes a deployment keeps."""
+    floors, cap, candidates = DETECTION_PATHS[path]
+    return predict_datasets(det.batch_predictor(floors, cap, candidate_limit=candidates), datasets,
+                            size or det.input_size, batch_size, progress)
+
+
+def path_outcomes(gts: Sequence[dict], preds: Sequence[dict], path: str = "spec") -> dict:
+    """``errors`` (:func:`error_shares`), ``detections`` (:func:`detection_shares`) and ``refused_frames``
+    of :func:`path_predictions` at the floors of ``path``. ``refused_frames``: images whose output reached
+    the path's cap or had more candidates than its limit; the spraying path refuses such a frame (no
+    spray), so its figures describe boxes that path would not act on."""
+    floors, cap, candidates = DETECTION_PATHS[path]
+    refused = sum(1 for p in preds if len(p["scores"]) >= cap
+                  or (candidates is not None and p.get("num_candidates", 0) > candidates))
+    return {"errors": error_shares(gts, preds, min_score=floors), "detections": detection_shares(gts, preds, floors),
+            "refused_frames": refused}
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -634,7 +727,9 @@ def plot_pr_curves(gts, preds, path: Path, class_names: dict[int, str] | None = 
 
 def floor_text(errors: dict) -> str:
     """The score floor of an :func:`error_shares` result as text: "rice 0.25, weed 0.15" or "0.3"."""
-    floor = next(iter(errors.values()))["min_score"] if errors else None
+    if not errors:
+        return "n/a"
+    floor = next(iter(errors.values()))["min_score"]
     return ", ".join(f"{k} {v:g}" for k, v in floor.items()) if isinstance(floor, dict) else f"{floor:g}"
 
 
@@ -642,26 +737,48 @@ _OUTCOMES = (("right_class", "found, right class", "#2ca02c"), ("other_class_onl
              ("loose_only", "only loosely (IoU 0.25-0.5)", "#ff7f0e"), ("missed", "missed", "#7f7f7f"))
 
 
-def plot_errors(errors: dict, path: Path) -> None:
-    """errors.png: one stacked bar per row of :func:`error_shares` (its four outcomes), boxes counted."""
+_KIND_COLOURS = {"true": ("true", "#2ca02c"), "duplicate": ("duplicate", "#9467bd"),
+                 "on_difficult": ("on a difficult box", "#c5b0d5"), "other_class": ("on the other class", "#d62728"),
+                 "loose": ("loose", "#ff7f0e"), "loose_other_class": ("loose on the other class", "#ffbb78"),
+                 "background": ("background", "#7f7f7f")}
+
+
+def _stacked(ax, table: dict, count: str, parts) -> None:
+    """One horizontal stacked bar per row of ``table`` (rows with a zero ``count`` left out)."""
+    rows = [k for k, v in table.items() if v[count]]
+    left = np.zeros(len(rows))
+    for key, label, colour in parts:
+        share = np.array([table[r][key] for r in rows])
+        ax.barh(range(len(rows)), share, left=left, color=colour, label=label)
+        left += share
+    ax.set_yticks(range(len(rows)), [f"{r} ({table[r][count]})" for r in rows])
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+
+
+def plot_errors(errors: dict, path: Path, detections: dict | None = None) -> None:
+    """errors.png: a stacked bar per row of :func:`error_shares` (its four outcomes, boxes counted) and,
+    given ``detections``, one per class of :func:`detection_shares` below it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [k for k, v in errors.items() if v["boxes"]]
-    fig, ax = plt.subplots(figsize=(7, 0.6 * max(1, len(rows)) + 1.4))
-    left = np.zeros(len(rows))
-    for key, label, colour in _OUTCOMES:
-        share = np.array([errors[r][key] for r in rows])
-        ax.barh(range(len(rows)), share, left=left, color=colour, label=label)
-        left += share
-    ax.set_yticks(range(len(rows)), [f"{r} ({errors[r]['boxes']})" for r in rows])
-    ax.invert_yaxis()
-    ax.set_xlim(0, 1)
-    ax.set_xlabel("share of the ground-truth boxes")
-    ax.set_title(f"what became of each box (detections at score >= {floor_text(errors)}, IoU 0.5)", fontsize=9)
-    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.12), ncol=4, frameon=False)
+    n_err = max(1, sum(1 for v in errors.values() if v["boxes"]))
+    n_det = sum(1 for v in (detections or {}).values() if v["detections"])
+    heights = [0.6 * n_err + 1.2] + ([0.6 * n_det + 1.2] if n_det else [])
+    fig, axes = plt.subplots(len(heights), 1, figsize=(9.5, sum(heights) + 0.3), squeeze=False,
+                             gridspec_kw={"height_ratios": heights})
+    _stacked(axes[0, 0], errors, "boxes", _OUTCOMES)
+    axes[0, 0].set_xlabel("share of the ground-truth boxes")
+    axes[0, 0].set_title(f"what became of each box (detections at score >= {floor_text(errors)}, IoU 0.5)",
+                         fontsize=9)
+    if n_det:
+        kinds = [(k, *_KIND_COLOURS[k]) for k in DETECTION_KINDS]
+        _stacked(axes[1, 0], detections, "detections", kinds)
+        axes[1, 0].set_xlabel("share of the detections")
+        axes[1, 0].set_title("what each detection is", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -709,7 +826,9 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
     (out / "metrics.json").write_text(json.dumps(_jsonable(doc), indent=2))
     plot_pr_curves(gts, preds, out / "pr_curves.png")
     if metrics.get("errors"):
-        plot_errors(metrics["errors"], out / "errors.png")
+        plot_errors(metrics["errors"], out / "errors.png", metrics.get("detections"))
+    elif (out / "errors.png").is_file():  # an earlier run's figure would describe this one wrongly
+        (out / "errors.png").unlink()
     (out / "predictions.json").write_text(json.dumps(_jsonable([
         {"image_id": p["image_id"], "boxes": p["boxes"], "scores": p["scores"], "labels": p["labels"]}
         for p in preds])))
@@ -720,12 +839,13 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
              pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None,
-             error_thresholds: str = "spec") -> dict:
+             outcomes: str = "spec") -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
-    ``error_thresholds``: the score floors of ``errors``, a name of :data:`ERROR_THRESHOLDS` ("spec": the
-    deployment thresholds rice 0.25 / weed 0.15; "spray": the spraying path's, rice from 0.05, which is
-    what its rice veto sees).
+    ``outcomes``: the deployment call whose detections ``errors`` and ``detections`` describe, a name of
+    :data:`DETECTION_PATHS` ("spec": the deployment thresholds rice 0.25 / weed 0.15, as ``agrinav
+    detect``; "spray": the detection node's call, rice from 0.05, which is what its rice veto sees); a
+    second pass over the images (:func:`path_predictions`).
 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
@@ -737,9 +857,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.train import open_checked, resolve_device
 
     check_out_folder(out_dir)  # before the work, not after it
-    if error_thresholds not in ERROR_THRESHOLDS:
-        raise ValueError(f"error_thresholds {error_thresholds!r}: must be one of {', '.join(ERROR_THRESHOLDS)}")
-    floors = ERROR_THRESHOLDS[error_thresholds]
+    if outcomes not in DETECTION_PATHS:
+        raise ValueError(f"outcomes {outcomes!r}: must be one of {', '.join(DETECTION_PATHS)}")
     dev = resolve_device(device)
     det = load_detector(model_spec, device=dev)  # a bad model file is named before the data is read
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
@@ -755,22 +874,24 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                                     score_threshold=score_threshold, max_detections=max_detections,
                                     progress=progress, predictor=det.batch_predictor(score_threshold, max_detections,
                                                                    nms_iou=nms_iou, candidate_limit=pre_nms_top_k),
-                                    with_ranking_bound=True, error_thresholds=floors)
+                                    with_ranking_bound=True)
     gts = ground_truth([ds])
-    floor = min(floors.values())
-    capped = sum(1 for p in preds if len(p["scores"]) >= max_detections and min(p["scores"]) >= floor)
-    if capped:
-        log.warning("%d of %d images reached --max-detections %d with every kept detection at or above the "
-                    "'errors' score floor %g: boxes above it may have been cut there (the spraying path keeps up "
-                    "to %d); raise --max-detections to see them all", capped, len(preds), max_detections, floor,
-                    SPRAY_MAX_DETECTIONS)
+    # what the deployment call itself returns, for the per-box and per-detection outcomes
+    outs = path_outcomes(gts, path_predictions(det, [ds], outcomes, size, batch_size, progress), outcomes)
+    metrics.update(outs)
+    if outs["refused_frames"]:
+        cap, limit = DETECTION_PATHS[outcomes][1:]
+        log.warning("%d of %d images reached the %s call's cap of %d detections%s: %s", outs["refused_frames"],
+                    len(gts), outcomes, cap, "" if limit is None else f" or its {limit} candidates",
+                    "the spraying path refuses such a frame (no spray)" if outcomes == "spray" else
+                    "boxes beyond it are cut there, as agrinav detect cuts them")
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
              "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k,
              "nms_iou": float(det.meta.get("nms_iou", NMS_IOU)) if nms_iou is None else nms_iou, "skipped": skipped,
              "num_images_without_box": sum(1 for s in ds.samples if len(s.labels) == 0),
              "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
-             "error_thresholds": error_thresholds, "errors_capped_images": capped}
+             "outcomes": outcomes}
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     # the same ground truth and detections as COCO files, for pycocotools or any COCO tool (DETECTION.md)

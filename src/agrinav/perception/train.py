@@ -931,22 +931,29 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
 
 
 # Config keys whose values a resumed run takes from its checkpoint, not from the config: the optimizer's
-# state holds lr, momentum and weight decay, the scheduler's its length, floor, steps and restarts.
-_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay", "schedule")
+# state holds lr, momentum and weight decay, the scheduler's its length and the keys its schedule reads.
+_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay")
+_SCHEDULE_KEYS = {"cosine": ("min_lr",), "cosine_restarts": ("restart_epochs", "restart_mult", "min_lr"),
+                  "step": ("step_epochs", "gamma"), "constant": ()}
+_WARMUP_KEYS = ("warmup_iters", "warmup_factor")
 
 
 def _restored_diffs(saved: dict, now: dict) -> list[str]:
-    """'key (old -> new)' for each of :data:`_RESTORED_ON_RESUME` (a section: each of its keys) that differs
-    between a checkpoint's config and the config it is resumed with."""
+    """'key (old -> new)' for each key the checkpoint restores over the config (:data:`_RESTORED_ON_RESUME`
+    and the keys its schedule reads) that differs between the checkpoint's config and the config it is
+    resumed with. A key the checkpoint's config lacks (an older version's) is not compared."""
+    sched = (saved.get("schedule") or {}).get("name")
+    keys = list(_RESTORED_ON_RESUME) + [f"schedule.{k}" for k in _SCHEDULE_KEYS.get(sched, ()) + _WARMUP_KEYS]
     out = []
-    for key in _RESTORED_ON_RESUME:
+    for key in keys:
         head, _, leaf = key.partition(".")
         a, b = saved.get(head), now.get(head)
         if leaf:
+            if leaf not in (a or {}):
+                continue
             a, b = (a or {}).get(leaf), (b or {}).get(leaf)
-        pairs = ({f"{key}.{k}": ((a or {}).get(k), (b or {}).get(k)) for k in sorted(set(a or {}) | set(b or {}))}
-                 if isinstance(a, dict) or isinstance(b, dict) else {key: (a, b)})
-        out += [f"{k} ({x!r} -> {y!r})" for k, (x, y) in pairs.items() if x != y]
+        if a != b:
+            out.append(f"{key} ({a!r} -> {b!r})")
     return out
 
 
@@ -1028,12 +1035,19 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         fixed = _restored_diffs(ck["config"], cfg_dict)
         saved_iters = ck.get("iters_per_epoch")
         if saved_iters is not None and saved_iters != iters:
-            fixed.append(f"steps per epoch ({saved_iters} -> {iters}: data, batch_size or max_iters_per_epoch)")
+            fixed.append(f"steps per epoch ({saved_iters} -> {iters}: the data, max_iters_per_epoch or the batch, "
+                         f"which is {batch} here on {dev.type} from "
+                         f"{'batch_size_gpu' if on_gpu and cfg.batch_size_gpu else 'batch_size'})")
+        saved_size = ck.get("input_size")
+        if saved_size is not None and plain_size(saved_size) != plain_size(size):
+            fixed.append(f"input size ({saved_size} -> {size}: model.input_size{'_gpu' if on_gpu else ''})")
         if fixed:  # the checkpoint's optimizer and schedule states would silently override these
-            raise TrainInputError(f"--resume: {ckpt_path}: the learning-rate schedule and optimizer settings are "
-                                  f"saved with the run and cannot change on resume, but this config changes "
-                                  f"{'; '.join(fixed)}. Resume with the run's values, or train on from its weights "
-                                  f"in a new run (--set model.init={out / 'model.pt'})")
+            weights = next((f for f in (out / "model.pt", out / "best.pt") if f.is_file()), None)
+            raise TrainInputError(f"--resume: {ckpt_path}: the learning-rate schedule, optimizer settings and "
+                                  f"steps are saved with the run and cannot change on resume, but this config "
+                                  f"changes {'; '.join(fixed)}. Resume with the run's values, or train on from its "
+                                  f"weights in a new run (--set model.init="
+                                  f"{weights if weights else str(out / 'best.pt') + ', once an epoch has ended'})")
         try:
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])

@@ -144,10 +144,15 @@ def read_coco(path: str | Path, class_map: dict[str, int | None] | None = None, 
             raise DatasetError(jpath, f"annotation {k}: image_id is not an integer or string: {a['image_id']!r}"[:300])
         by_image.setdefault(a["image_id"], []).append(a)
     image_ids: set = set()
+    as_text: dict = {}
     for k, im in enumerate(data["images"]):
         if im["id"] in image_ids:  # COCO ids are unique: a repeat would merge two images' boxes
             raise DatasetError(jpath, f"images[{k}]: image id {im['id']!r} is used by an earlier image too")
+        if str(im["id"]) in as_text:  # 1 and "1": two images to COCO, one name to every report and metric here
+            raise DatasetError(jpath, f"images[{k}]: image id {im['id']!r} reads as {as_text[str(im['id'])]!r} of an "
+                                      f"earlier image once written as text; give them ids that differ as text")
         image_ids.add(im["id"])
+        as_text[str(im["id"])] = im["id"]
     for iid in sorted((set(by_image) - image_ids), key=str):
         # an annotation of an image the file does not list cannot be used: counted and listed, never silent
         for a in by_image[iid]:
