@@ -881,7 +881,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     metrics.update(outs)
     if outs["refused_frames"]:
         cap, limit = DETECTION_PATHS[outcomes][1:]
-        log.warning("%d of %d images reached the %s call's cap of %d detections%s: %s", outs["refused_frames"],
+        # for the spraying path a refused frame is a frame without spray: worth a warning; for spec, a note
+        log.log(logging.WARNING if outcomes == "spray" else logging.INFO,
+                "%d of %d images reached the %s call's cap of %d detections%s: %s", outs["refused_frames"],
                     len(gts), outcomes, cap, "" if limit is None else f" or its {limit} candidates",
                     "the spraying path refuses such a frame (no spray)" if outcomes == "spray" else
                     "boxes beyond it are cut there, as agrinav detect cuts them")
