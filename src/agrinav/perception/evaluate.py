@@ -284,6 +284,23 @@ def _mean(vals) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+def _above_floor(labels: np.ndarray, scores: np.ndarray, min_score: float | dict[int, float] | None) -> np.ndarray:
+    """Mask of the detections at or above their floor: one score, one per label (a label it does not name:
+    0), or None (every detection)."""
+    if min_score is None:
+        return np.ones(len(scores), bool)
+    if isinstance(min_score, dict):
+        return scores >= np.array([min_score.get(int(lab), 0.0) for lab in labels], np.float64).reshape(-1)
+    return scores >= float(min_score)
+
+
+def _floor_names(min_score: float | dict[int, float], class_names: dict[int, str]):
+    """A score floor as reported: {class name: score} or the one score."""
+    if isinstance(min_score, dict):
+        return {class_names.get(int(k), str(k)): float(v) for k, v in min_score.items()}
+    return float(min_score)
+
+
 def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = SCORE_THRESHOLDS) -> dict:
     """The spec's relaxed-IoU diagnosis over predictions at or above the deployment thresholds."""
     preds = per_image(gts, preds)
@@ -299,8 +316,7 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = SCORE_THRE
         pl = np.asarray(p["labels"]).reshape(-1)
         ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
         pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
-        keep = np.ones(len(pl), bool) if not thresholds else np.array(
-            [s >= thresholds.get(int(lab), 0.0) for s, lab in zip(ps, pl)], dtype=bool)
+        keep = _above_floor(pl, ps, thresholds or None)
         pl, ps, pb = pl[keep], ps[keep], pb[keep]
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
@@ -440,9 +456,7 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
         pl = np.asarray(p["labels"]).reshape(-1) if p is not None else np.zeros(0, np.int64)
         ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1) if p is not None else np.zeros(0)
         pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4) if p is not None else np.zeros((0, 4))
-        floor = (np.array([min_score.get(int(lab), 0.0) for lab in pl]) if isinstance(min_score, dict)
-                 else np.full(len(pl), float(min_score)))
-        keep = ps >= floor
+        keep = _above_floor(pl, ps, min_score)
         pl, pb = pl[keep], pb[keep]
         m = box_iou(gb, pb)  # [K, D]
         for i, (lab, name) in enumerate(zip(gl, names)):
@@ -457,10 +471,15 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
             r[3] += int(not hit and not wrong and not missed)
             r[4] += int(missed)
             r[5] += int(hard[i])
-    floor_out = ({class_names.get(int(k), str(k)): float(v) for k, v in min_score.items()}
-                 if isinstance(min_score, dict) else float(min_score))
+    floor_out = _floor_names(min_score, class_names)
     return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "loose_only": c / n, "missed": d / n,
                 "difficult": e / n, "min_score": floor_out} for k, (n, a, b, c, d, e) in sorted(rows.items())}
+
+
+def _best_iou(boxes: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Each box's highest IoU with any of ``others`` (0 when there are none)."""
+    m = box_iou(boxes, others)
+    return m.max(axis=1) if m.shape[1] else np.zeros(len(boxes))
 
 
 DETECTION_KINDS = ("true", "duplicate", "on_difficult", "other_class", "loose", "loose_other_class", "background")
@@ -493,9 +512,7 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
         pl = np.asarray(p["labels"]).reshape(-1)
         ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
         pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
-        floor = (np.array([min_score.get(int(lab), 0.0) for lab in pl]) if isinstance(min_score, dict)
-                 else np.full(len(pl), float(min_score)))
-        keep = ps >= floor
+        keep = _above_floor(pl, ps, min_score)
         pl, ps, pb = pl[keep], ps[keep], pb[keep]
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
@@ -506,18 +523,13 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
             same, other = gl == c, gl != c
             tp, ign, _n, order = _greedy_match(gb[same], b, sc, iou, hard[same])
             b = b[order]
-            def best(boxes):
-                m = box_iou(b, boxes)
-                return m.max(axis=1) if m.shape[1] else np.zeros(len(b))
-
-            ordinary, any_same, best_other = best(gb[same & ~hard]), best(gb[same]), best(gb[other])
+            ordinary, any_same, best_other = (_best_iou(b, gb[m]) for m in (same & ~hard, same, other))
             kind = np.select([tp, ordinary >= iou, ign, best_other >= iou, any_same >= 0.25, best_other >= 0.25],
                              list(DETECTION_KINDS[:6]), default="background")
             row = counts.setdefault(class_names.get(int(c), str(int(c))), dict.fromkeys(DETECTION_KINDS, 0))
             for k in DETECTION_KINDS:
                 row[k] += int((kind == k).sum())
-    floor_out = ({class_names.get(int(k), str(k)): float(v) for k, v in min_score.items()}
-                 if isinstance(min_score, dict) else float(min_score))
+    floor_out = _floor_names(min_score, class_names)
     out = {}
     for name, row in sorted(counts.items()):
         n = sum(row.values())
