@@ -121,6 +121,25 @@ def test_confidence_spread_of_found_plants():
                          "p95": pytest.approx(0.865), "max": pytest.approx(0.9)}
 
 
+def test_operating_points_read_thresholds_off_the_pr_curve():
+    from agrinav.perception.evaluate import operating_points
+
+    # 4 plants; detections by score: hit, hit, miss, hit, miss (tied with the one before), hit
+    scores = np.array([0.9, 0.8, 0.6, 0.5, 0.3, 0.3])
+    tp = np.array([1, 1, 0, 1, 0, 1], bool)
+    rec = np.cumsum(tp) / 4
+    prec = np.cumsum(tp) / np.arange(1, 7)
+    o = operating_points(rec, prec, scores, deployed=0.55)
+    assert o["at_deployment"] == {"score": 0.55, "precision": pytest.approx(2 / 3), "recall": 0.5}
+    # F1 at 0.8: 2 * 1 * 0.5 / 1.5 = 0.667; at 0.5: 0.75; at 0.3 (both ties kept): 2 * 4/6 * 1 / (4/6 + 1) = 0.8
+    assert o["best_f1"] == {"score": 0.3, "precision": pytest.approx(4 / 6), "recall": 1.0, "f1": pytest.approx(0.8)}
+    assert o["precision_0.9"] == {"score": 0.8, "recall": 0.5}
+    assert o["recall_0.95"] == {"score": 0.3, "precision": pytest.approx(4 / 6)}
+    none = operating_points(rec, prec, scores, deployed=0.95)
+    assert none["at_deployment"] == {"score": 0.95, "precision": None, "recall": 0.0}
+    assert operating_points(np.zeros(0), np.zeros(0), np.zeros(0), 0.25)["best_f1"] is None
+
+
 def test_voc_ap_of_a_known_curve():
     # 2 GT; detections TP, FP, TP -> precision 1, 0.5, 0.667 at recall 0.5, 0.5, 1 -> AP = 0.5*1 + 0.5*0.667
     rec = np.array([0.5, 0.5, 1.0])
@@ -269,9 +288,15 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert len(json.loads((out / "predictions.json").read_text())) == 3
     assert set(m["errors"]) <= {"rice", "weed", "difficult (any class)"}
     assert (out / "errors.png").stat().st_size > 1000
+    import csv
+
+    rows = list(csv.DictReader((out / "per_image.csv").open()))
+    assert len(rows) == 3 and sum(int(r["boxes"]) for r in rows) == (
+        m["per_class"]["rice"]["num_gt"] + m["per_class"]["weed"]["num_gt"])
     printed = capsys.readouterr().out
     assert "AP50" in printed and "ranking_bound: an oracle re-ranking" in printed
     assert "errors (what became of each box, spec detections at score >= rice 0.25, weed 0.15, IoU 0.5" in printed
+    assert "operating points (IoU 0.5" in printed and "best_f1" in m["per_class"]["rice"]["operating_points"]
     assert any(line.startswith("  rice (") and "only as the other class" in line for line in printed.splitlines())
     assert set(m["detections"]) <= {"rice", "weed"} and ("detections (what each detection" in printed) == bool(
         m["detections"])
@@ -636,6 +661,23 @@ def test_detection_shares_name_what_each_false_detection_is():
     from agrinav.perception.evaluate import path_outcomes
 
     assert path_outcomes(gts, preds)["detections"] == detection_shares(gts, preds)
+
+
+def test_per_image_rows_count_what_became_of_each_frames_plants():
+    from agrinav.perception.evaluate import per_image_rows
+
+    gts = [{"image_id": "a", "width": 100, "height": 100,
+            "boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50]], float),
+            "labels": np.array([1, 1, 2])},
+           {"image_id": "b", "width": 100, "height": 100, "boxes": np.zeros((0, 4)), "labels": np.zeros(0, int)}]
+    preds = [{"image_id": "a", "boxes": np.array([[0, 0, 10, 10], [20, 20, 30, 30], [70, 70, 90, 90]], float),
+              "scores": np.array([0.9, 0.8, 0.7]), "labels": np.array([1, 2, 2])},
+             {"image_id": "b", "boxes": np.array([[5, 5, 9, 9]], float), "scores": np.array([0.6]),
+              "labels": np.array([2])}]
+    a, b = per_image_rows(gts, preds, files=["x/a.png", "x/b.png"])
+    assert a == {"image_id": "a", "file": "x/a.png", "boxes": 3, "found": 1, "other_class_only": 1, "loose_only": 0,
+                 "missed": 1, "rice_only_as_weed": 1, "detections": 3, "false_detections": 2}
+    assert (b["boxes"], b["detections"], b["false_detections"], b["rice_only_as_weed"]) == (0, 1, 1, 0)
 
 
 def test_errors_by_side_bins_boxes_by_the_root_of_their_area():

@@ -192,6 +192,18 @@ def cmd_eval(args) -> int:
               f"rice {f(rb['per_class']['rice']['AP50'])}  weed {f(rb['per_class']['weed']['AP50'])}; "
               f"recall ceiling at IoU 0.5 rice {f(rb['recall_ceiling']['rice'])}  "
               f"weed {f(rb['recall_ceiling']['weed'])}")
+    ops = {k: v.get("operating_points") for k, v in pc.items() if v.get("operating_points")}
+    if ops:
+        def point(o, *keys):
+            return ", ".join(f"{k[0].upper()} {f(o[k])}" for k in keys) if o else "n/a"
+
+        print("operating points (IoU 0.5; per_class.<name>.operating_points):")
+        for k, o in ops.items():
+            d, b = o["at_deployment"], o["best_f1"]
+            p9 = o.get("precision_0.9")
+            print(f"  {k}: at {f(d['score']) if d else 'n/a'} {point(d, 'precision', 'recall')}; best F1 "
+                  f"{f(b['f1']) if b else 'n/a'} at {f(b['score']) if b else 'n/a'} ({point(b, 'precision', 'recall')}); "
+                  f"precision >= 0.9 from {f(p9['score']) + ' (R ' + f(p9['recall']) + ')' if p9 else 'no threshold'}")
     err = m.get("errors")
     if err:
         from agrinav.perception.evaluate import floor_text
@@ -327,8 +339,9 @@ def register(subparsers) -> None:
                "class - rice only as weed is what a rice veto would miss -, only loosely, or missed), "
                "detections.<name>.* (what each of those detections is: true, duplicate, on the other class, "
                "loose, background), protocol), "
-               "pr_curves.png, errors.png, predictions.json and coco/{ground_truth,detections}.json (the same boxes as "
-               "COCO files: pycocotools gives the same AP) under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
+               "pr_curves.png, errors.png, per_image.csv (what became of each image's plants), predictions.json and "
+               "coco/{ground_truth,detections}.json (the same boxes as COCO files: pycocotools gives the same AP) "
+               "under --out. Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants "
                "with their base out of view or 75 % hidden) are ignored, as in the VOC and COCO protocols, "
                "unless --every-box.\n"
                "Example: agrinav eval --model bundled --dataset synthetic:999:200 --out runs/eval")

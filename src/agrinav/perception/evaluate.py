@@ -23,6 +23,9 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
   detections greedily matched by descending score to the unmatched GT of the same class with the highest
   IoU >= 0.5.
 - ``mAP50_voc``: mean of the per-class ``AP50_voc``.
+- ``per_class.<name>.operating_points``: thresholds read off the same VOC PR curve at IoU 0.5
+  (:func:`operating_points`): precision and recall at the deployment threshold, the F1-best threshold,
+  the lowest threshold with precision >= 0.9 and the highest with recall >= 0.95.
 - ``by_size.<small|medium|large>.{AP, AP50, num_gt}`` and ``per_class.<name>.by_size.<size>.{AP50,
   num_gt}``: COCOeval's area ranges (ground-truth box area in original image pixels: small < 32^2,
   medium 32^2 to 96^2, large > 96^2; a detection outside the range that matches nothing is ignored,
@@ -65,6 +68,7 @@ only asks whether a prediction lands on some plant.
 from __future__ import annotations
 
 import contextlib
+import csv
 import io
 import json
 import logging
@@ -338,6 +342,44 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = SCORE_THRE
             "tp_confidence": {str(k): _spread(v) for k, v in sorted(tp_scores.items())}}
 
 
+def operating_points(recall: np.ndarray, precision: np.ndarray, scores: np.ndarray, deployed: float | None,
+                     precision_target: float = 0.9, recall_target: float = 0.95) -> dict:
+    """Score thresholds of one class from its VOC PR curve (:func:`voc_pr`: detections sorted by score,
+    recall and precision after each), the figures a deployment picks a threshold from:
+
+    - ``at_deployment``: precision and recall of the detections at or above ``deployed``;
+    - ``best_f1``: the threshold of the highest F1 = 2PR / (P + R), with its P, R and F1;
+    - ``precision_<target>``: the lowest threshold whose detections reach ``precision_target``, and its
+      recall (None when no threshold does);
+    - ``recall_<target>``: the highest threshold whose detections reach ``recall_target``, and its
+      precision (None when the curve never gets there).
+
+    A threshold here is a detection's score: keeping every detection at or above it gives the point."""
+    out: dict = {"at_deployment": None, "best_f1": None, f"precision_{precision_target:g}": None,
+                 f"recall_{recall_target:g}": None}
+    if not len(scores):
+        return out
+    # the point of a threshold is the last detection with that score (ties come together)
+    last = np.r_[scores[1:] != scores[:-1], True]
+    r, pr, sc = recall[last], precision[last], scores[last]
+    f1 = np.where(r + pr > 0, 2 * pr * r / np.maximum(r + pr, 1e-12), 0.0)
+    i = int(np.argmax(f1))
+    out["best_f1"] = {"score": float(sc[i]), "precision": float(pr[i]), "recall": float(r[i]), "f1": float(f1[i])}
+    if deployed is not None:
+        k = np.where(sc >= deployed)[0]
+        out["at_deployment"] = ({"score": float(deployed), "precision": float(pr[k[-1]]), "recall": float(r[k[-1]])}
+                                if len(k) else {"score": float(deployed), "precision": None, "recall": 0.0})
+    ok = np.where(pr >= precision_target)[0]
+    if len(ok):
+        j = ok[-1]
+        out[f"precision_{precision_target:g}"] = {"score": float(sc[j]), "recall": float(r[j])}
+    ok = np.where(r >= recall_target)[0]
+    if len(ok):
+        j = ok[0]
+        out[f"recall_{recall_target:g}"] = {"score": float(sc[j]), "precision": float(pr[j])}
+    return out
+
+
 def _spread(scores: list[float]) -> dict:
     """Count, min, 5th percentile, median, 95th percentile and max of a list of scores."""
     v = np.asarray(scores, np.float64)
@@ -537,6 +579,37 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
     return out
 
 
+PER_IMAGE_COLUMNS = ("image_id", "file", "boxes", "found", "other_class_only", "loose_only", "missed",
+                     "rice_only_as_weed", "detections", "false_detections")
+
+
+def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float | dict[int, float] = SCORE_THRESHOLDS,
+                   files: Sequence[str] | None = None) -> list[dict]:
+    """One row per ground-truth image (``PER_IMAGE_COLUMNS``): its ordinary boxes and what became of them
+    (:func:`error_shares`, counted), how many of its rice plants carry only a weed box, its detections at
+    ``min_score`` and how many of them are not true (:func:`detection_shares`). For finding the frames a
+    model fails on; ``files``: each image's file, in the order of ``gts``."""
+    pmap = {p["image_id"]: p for p in per_image(gts, preds)}
+    rows = []
+    for k, g in enumerate(gts):
+        p = pmap.get(g["image_id"]) or {"image_id": g["image_id"], "boxes": np.zeros((0, 4)), "scores": np.zeros(0),
+                                        "labels": np.zeros(0, np.int64)}
+        e = {name: v for name, v in error_shares([g], [p], min_score=min_score).items() if name != DIFFICULT_ROW}
+        d = detection_shares([g], [p], min_score=min_score)
+        n = {name: v["boxes"] for name, v in e.items()}
+        count = {key: int(round(sum(v[key] * v["boxes"] for v in e.values())))
+                 for key in ("right_class", "other_class_only", "loose_only", "missed")}
+        rice = e.get(CLASS_NAMES[RICE])
+        dets = sum(v["detections"] for v in d.values())
+        rows.append({"image_id": g["image_id"], "file": files[k] if files else "", "boxes": sum(n.values()),
+                     "found": count["right_class"], "other_class_only": count["other_class_only"],
+                     "loose_only": count["loose_only"], "missed": count["missed"],
+                     "rice_only_as_weed": int(round(rice["other_class_only"] * rice["boxes"])) if rice else 0,
+                     "detections": dets,
+                     "false_detections": dets - int(round(sum(v["true"] * v["detections"] for v in d.values())))})
+    return rows
+
+
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
                     max_detections: int = 100, with_ranking_bound: bool = False) -> dict:
     """All metrics of the module docstring for one dataset (pure; no files) except ``errors`` and
@@ -553,7 +626,7 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
     coco_t = slice(1, len(IOU_THRESHOLDS))  # 0.50:0.95
     per_class = {}
     for k, c in enumerate(cats):
-        rec, pr, _, n_gt = voc_pr(gts, preds, c, 0.5)
+        rec, pr, sc, n_gt = voc_pr(gts, preds, c, 0.5)
         n_pred = sum(int((np.asarray(p["labels"]).reshape(-1) == c).sum()) for p in preds)
         # COCOeval reports -1 for a class without GT; AP over [.5:.95] = mean over thresholds of per-threshold AP
         ap_t = [_ap(prec[t, :, k]) for t in range(coco_t.start, coco_t.stop)]
@@ -568,6 +641,7 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
             "num_pred": int(n_pred),
             "by_size": {z: {"AP50": _ap(prec_a[t50, :, k, 1 + j]), "num_gt": _count_size(gts, c, z)}
                         for j, z in enumerate(SIZES)},
+            "operating_points": operating_points(rec, pr, sc, SCORE_THRESHOLDS.get(c)) if n_gt else None,
         }
     out = {
         "AP": _mean(v["AP"] for v in per_class.values()),
@@ -889,7 +963,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                                     with_ranking_bound=True)
     gts = ground_truth([ds])
     # what the deployment call itself returns, for the per-box and per-detection outcomes
-    outs = path_outcomes(gts, path_predictions(det, [ds], outcomes, size, batch_size, progress), outcomes)
+    path_preds = path_predictions(det, [ds], outcomes, size, batch_size, progress)
+    outs = path_outcomes(gts, path_preds, outcomes)
     metrics.update(outs)
     if outs["refused_frames"]:
         cap, limit = DETECTION_PATHS[outcomes][1:]
@@ -912,5 +987,10 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.data import write_coco
 
     write_coco(ds, Path(out_dir) / "coco" / "ground_truth.json", write_images=False)
+    rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [str(s.path or "") for s in ds.samples])
+    with open(Path(out_dir) / "per_image.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=PER_IMAGE_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
     (Path(out_dir) / "coco" / "detections.json").write_text(json.dumps(coco_detections(gts, preds)))
     return {**metrics, **extra}
