@@ -352,10 +352,12 @@ def test_outcomes_come_from_the_deployment_call_not_the_evaluations_detections()
     assert path_outcomes(gts, one, "spec")["detections"] == {}
     # refused frames: an output that reached the cap, or more candidates than the limit
     full = [{**one[0], "boxes": np.tile(one[0]["boxes"], (100, 1)), "scores": np.full(100, 0.9),
-             "labels": np.ones(100, int)}]
-    assert path_outcomes(gts, full, "spec")["refused_frames"] == 1
-    assert path_outcomes(gts, full, "spray")["refused_frames"] == 0
-    assert path_outcomes(gts, [{**one[0], "num_candidates": SPRAY_MAX_CANDIDATES + 1}], "spray")["refused_frames"] == 1
+             "labels": np.ones(100, int), "num_candidates": 100}]
+    assert path_outcomes(gts, full, "spec")["frames_at_limit"] == 1
+    assert path_outcomes(gts, full, "spray")["frames_at_limit"] == 0
+    for n in (SPRAY_MAX_CANDIDATES + 1, None):  # more candidates than the limit, or no count: the node refuses
+        p = {**one[0], "num_candidates": n} if n else one[0]
+        assert path_outcomes(gts, [p], "spray")["frames_at_limit"] == 1
 
 
 def test_eval_outcomes_option_names_the_call_it_describes(tiny_model, tmp_path, capsys):
@@ -363,13 +365,77 @@ def test_eval_outcomes_option_names_the_call_it_describes(tiny_model, tmp_path, 
     assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
                      "--outcomes", "spray"]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["outcomes"] == "spray" and m["refused_frames"] == 0
+    assert m["outcomes"] == "spray" and m["frames_at_limit"] == 0
     assert all(v["min_score"] == {"rice": 0.05, "weed": 0.15} for v in m["errors"].values())
     assert "spray detections at score >= rice 0.05, weed 0.15" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
         cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
                   "--outcomes", "loose"])
     assert e.value.code == 2 and "invalid choice: 'loose'" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def confident_model(tmp_path_factory):
+    """The tiny untrained detector with its class logits raised so that its boxes pass the deployment
+    thresholds (an untrained model's scores stay near 0.01): what the outcome figures need to see."""
+    import torch
+
+    from agrinav.perception.models import build_model, save_model
+
+    torch.manual_seed(0)
+    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
+                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
+    with torch.no_grad():
+        m.head.cls_out.bias.fill_(0.0)  # sigmoid 0.5 before the features move it
+    p = tmp_path_factory.mktemp("conf") / "confident.pt"
+    save_model(m, p, {"input_size": 96, "recipe": "test"})
+    return p
+
+
+def test_eval_outcomes_with_detections_fill_every_output(confident_model, tmp_path, capsys):
+    """With boxes above the floors: the detections block is printed, errors.png gets its second panel,
+    per_image.csv counts each image's detections, and the per-image totals add up to the figures."""
+    import csv
+
+    from PIL import Image
+
+    out = tmp_path / "e"
+    assert cli.main(["eval", "--model", str(confident_model), "--dataset", "synthetic:5:3:96", "--out", str(out),
+                     "-q", "--outcomes", "spray"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    printed = capsys.readouterr().out
+    assert m["detections"] and "detections (what each detection" in printed
+    rows = list(csv.DictReader((out / "per_image.csv").open()))
+    dets = sum(v["detections"] for v in m["detections"].values())
+    assert sum(int(r["detections"]) for r in rows) == dets > 0
+    assert sum(int(r["found"]) for r in rows) == round(sum(v["right_class"] * v["boxes"] for k, v in m["errors"].items()
+                                                         if k != "difficult (any class)"))
+    assert Image.open(out / "errors.png").size[1] > 400  # two panels
+
+
+def test_eval_writes_coco_files_that_pycocotools_scores_as_we_do(tiny_model, tmp_path):
+    """coco/ground_truth.json and coco/detections.json: pycocotools run by hand on them gives the AP and
+    AP50 of metrics.json, difficult boxes as crowd regions included, so anyone can check our figures."""
+    import contextlib
+    import io
+
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    out = tmp_path / "e"
+    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:6:96", "--out", str(out), "-q",
+                     "--score-threshold", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"] > 0
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt = COCO(str(out / "coco" / "ground_truth.json"))
+        ev = COCOeval(gt, gt.loadRes(str(out / "coco" / "detections.json")), "bbox")
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    assert not (out / "coco" / "images").exists()  # annotations only
+    assert ev.stats[0] == pytest.approx(m["AP"], abs=1e-9) and ev.stats[1] == pytest.approx(m["AP50"], abs=1e-9)
+    assert m["AP50"] > 0
 
 
 def test_eval_nms_iou_changes_what_nms_keeps(tmp_path):
@@ -454,8 +520,31 @@ def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, c
         assert keep
         assert b.labels.tolist() == [d["labels"][i] for i in keep]
         assert np.allclose(b.boxes, [d["xyxy"][i] for i in keep], atol=0.011)
-        assert b.meta["scores"] == [d["scores"][i] for i in keep]
+        assert b.meta["box_scores"] == [d["scores"][i] for i in keep]
         assert (out / "voc" / "images" / f"{stem}.png").is_file()
+    # a second run into the same folder would mix its pre-labels with these: refused
+    assert cli.main(["detect", paths[0], "--model", str(tiny_model), "--out", str(out), "--voc"]) == 2
+    assert "already holds a VOC folder" in capsys.readouterr().err
+
+
+def test_pre_label_scores_stay_with_their_boxes_when_the_voc_reader_drops_one(tmp_path):
+    """``box_scores`` is a per-box list: when the reader drops a box of 1 px or less, it drops the list
+    too (as the generator's box_kinds), so no score lands on another box."""
+    from agrinav.perception.data import DetectionDataset, ReadParams, Sample, open_dataset, write_voc
+
+    img = np.zeros((40, 40, 3), np.uint8)
+    s = Sample(image_id="f", path=None, image=img, width=40, height=40,
+               boxes=np.array([[1, 1, 10, 10], [12, 12, 12.5, 20], [20, 20, 30, 30]], float),
+               labels=np.array([1, 2, 2]), meta={"box_scores": [0.9, 0.8, 0.7]})
+    write_voc(DetectionDataset([s]), tmp_path / "v")
+    back = open_dataset(f"voc:{tmp_path / 'v'}", params=ReadParams(keep_empty=True)).samples[0]
+    assert back.labels.tolist() == [1, 2] and "box_scores" not in back.meta
+    s.boxes = s.boxes[[0, 2]]
+    s.labels = s.labels[[0, 2]]
+    s.difficult = s.difficult[[0, 2]]
+    s.meta = {"box_scores": [0.9, 0.7]}
+    write_voc(DetectionDataset([s]), tmp_path / "w")
+    assert open_dataset(f"voc:{tmp_path / 'w'}").samples[0].meta["box_scores"] == [0.9, 0.7]
 
 
 def _voc_with_an_empty_image(root):

@@ -23,7 +23,7 @@ from agrinav.labels import CLASS_NAMES, RICE, WEED
 from agrinav.msgs import (BoundingBox2D, Detection2D, Detection2DArray, Image, LabelInfo, ObjectHypothesisWithPose,
                           VisionClass, topics)
 from agrinav.perception.thresholds import (SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
-                                           SPRAY_RICE_THRESHOLD)
+                                           SPRAY_RICE_THRESHOLD, detection_problem)
 from agrinav.runtime.node import Node
 
 Predict = Callable[[np.ndarray], dict]
@@ -63,29 +63,6 @@ def image_problem(msg: Image, image_size: tuple[int, int] | None = None) -> str 
     if image_size is not None and (msg.width, msg.height) != tuple(image_size):
         return (f"image {msg.width} x {msg.height} px, but the camera calibration (camera.width, camera.height) "
                 f"is {image_size[0]} x {image_size[1]} px")
-    return None
-
-
-def detection_problem(det: dict, max_detections: int | None = None, max_candidates: int | None = None) -> str | None:
-    """Why a detector output must not reach the rice veto, or None. ``max_detections``: the detector's cap
-    after NMS (an output that reaches it may have lost low-score rice); ``max_candidates``: its limit
-    before NMS (an output from more candidates, or one that does not report their count, may have too)."""
-    boxes = np.asarray(det["boxes"], dtype=np.float64).reshape(-1, 4)
-    scores = np.asarray(det["scores"], dtype=np.float64).reshape(-1)
-    labels = np.asarray(det["labels"], dtype=np.float64).reshape(-1)
-    if not (len(boxes) == len(scores) == len(labels)):
-        return "detector output arrays differ in length"
-    if not (np.isfinite(boxes).all() and np.isfinite(scores).all() and np.isfinite(labels).all()):
-        return "non-finite detector output"
-    if max_candidates is not None:
-        n = det.get("num_candidates")
-        if n is None:  # cannot tell whether the detector's cap dropped rice
-            return "detector output without its candidate count"
-        if int(n) > max_candidates:
-            return "candidate limit reached"
-    if max_detections is not None and len(scores) >= max_detections:
-        # the cap drops the lowest scores first - low-score rice the veto must see: no output, no spray
-        return "detection cap reached"
     return None
 
 

@@ -295,7 +295,7 @@ def register(subparsers) -> None:
                     "(agrinav data split --help):\n" + data_usage.replace(PROG, "agrinav data").replace("``", ""))
     p.add_argument("command", choices=COMMANDS, help="the data command")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="its arguments")
-    p.set_defaults(func=cmd_data)
+    p.set_defaults(func=lambda a: _guard("data", cmd_data, a))
 
     p = subparsers.add_parser(
         "train", help="train a rice/weed detector from a recipe config", formatter_class=fmt,
@@ -358,7 +358,9 @@ def register(subparsers) -> None:
                    help="lowest score kept for the PR curve, in [0, 1] (default 0.01; deployment uses rice 0.25 / "
                         "weed 0.15)")
     p.add_argument("--max-detections", type=_positive_int, default=100, help="detections per image (COCO maxDets)")
-    p.add_argument("--outcomes", choices=("spec", "spray"), default="spec",
+    from agrinav.perception.evaluate import DETECTION_PATHS
+
+    p.add_argument("--outcomes", choices=tuple(DETECTION_PATHS), default="spec",
                    help="whose detections errors.*, detections.* and errors.png describe (a second pass over "
                         "the images): 'spec', the model called at the deployment thresholds (rice 0.25, weed "
                         "0.15, up to 100 per image, as agrinav detect), or 'spray', as the spraying path's "

@@ -317,15 +317,19 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     Uses the deployment thresholds unless ``score_threshold``. An unreadable image stops the command
     before anything is written, unless ``skip_bad``: then it is left out, logged, appended to
     ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left.
-    ``voc``: also write the detections as a Pascal VOC folder ``out_dir/voc`` (``images/`` copies,
-    ``annotations/<stem>.xml``, the scores in each file's ``<agrinav_meta>``): pre-labels to correct in
-    a labelling tool, and a dataset ``voc:OUT/voc`` for ``agrinav eval`` or ``train``."""
+    ``voc``: also write the detections as a Pascal VOC folder ``out_dir/voc`` (``images/<stem>.png`` as
+    decoded, ``annotations/<stem>.xml``, the scores as ``box_scores`` in each file's ``<agrinav_meta>``):
+    pre-labels to correct in a labelling tool, and a dataset ``voc:OUT/voc`` for ``agrinav eval`` or
+    ``train``; refused when ``out_dir/voc`` already holds files."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
     from agrinav.perception.data.sample import Sample
 
     out = check_out_folder(out_dir)
+    if voc and (out / "voc").exists() and any((out / "voc").iterdir()):
+        raise DetectError(f"--voc: {out / 'voc'} already holds a VOC folder (an earlier run's pre-labels would mix "
+                          f"with these); remove it or give another --out")
     det = load_detector(model_spec, device=device)
     arrays, bad = [], []
     for p in images:  # read all first: fail before writing anything
@@ -375,10 +379,12 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         if voc:
             h, w = img.shape[:2]
             boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
-            labelled.append(Sample(image_id=stem, path=Path(p), image=None, width=int(w), height=int(h),
+            # the pixels as decoded (EXIF rotation applied), so that the boxes fit the written image in any tool;
+            # box_scores: a per-box list, which the VOC reader keeps in step with the boxes it keeps
+            labelled.append(Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
                                    boxes=boxes, labels=np.asarray(d["labels"], np.int64),
                                    meta={"source": f"agrinav detect --model {model_spec}",
-                                         "scores": [round(float(v), 5) for v in d["scores"]]}))
+                                         "box_scores": [round(float(v), 5) for v in d["scores"]]}))
     write(lambda: (out / "detections.json").write_text(json.dumps(results, indent=2)))
     if voc:
         from agrinav.perception.data import DetectionDataset, write_voc

@@ -79,7 +79,7 @@ import numpy as np
 
 from agrinav.labels import CLASS_NAMES, RICE, WEED
 from agrinav.perception.thresholds import (NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
-                                           SPRAY_SCORE_THRESHOLDS)
+                                           SPRAY_SCORE_THRESHOLDS, detection_problem)
 
 log = logging.getLogger("agrinav.perception.evaluate")
 
@@ -606,7 +606,8 @@ def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float 
                      "loose_only": count["loose_only"], "missed": count["missed"],
                      "rice_only_as_weed": int(round(rice["other_class_only"] * rice["boxes"])) if rice else 0,
                      "detections": dets,
-                     "false_detections": dets - int(round(sum(v["true"] * v["detections"] for v in d.values())))})
+                     "false_detections": dets - int(round(sum((v["true"] + v["on_difficult"]) * v["detections"]
+                                                              for v in d.values())))})
     return rows
 
 
@@ -679,7 +680,7 @@ def ground_truth(datasets: Sequence) -> list[dict]:
 
 
 def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int = 4,
-                     progress: bool = False) -> list[dict]:
+                     progress: bool = False, desc: str = "eval") -> list[dict]:
     """Run ``predictor(images[B,3,H,W]) -> list[{"boxes","scores","labels"}]`` (input pixels) over datasets.
 
     Boxes are scaled back to each image's original pixels (the data layer resizes without letterboxing).
@@ -696,7 +697,7 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
         tds = dl.TorchDetectionDataset(ds, size=size, train=False, augment=False)
         loader = DataLoader(tds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=0)
         n = 0
-        for images, targets in bar(loader, f"eval {getattr(ds, 'name', k)}", progress):
+        for images, targets in bar(loader, f"{desc} {getattr(ds, 'name', k)}", progress):
             with torch.no_grad():
                 dets = predictor(images)
             H, W = images.shape[-2:]
@@ -763,19 +764,19 @@ def path_predictions(det, datasets: Sequence, path: str = "spec", size: int | No
     0.01, capped at 100 per image, which can cut boxes a deployment keeps."""
     floors, cap, candidates = DETECTION_PATHS[path]
     return predict_datasets(det.batch_predictor(floors, cap, candidate_limit=candidates), datasets,
-                            size or det.input_size, batch_size, progress)
+                            size or det.input_size, batch_size, progress, desc=f"detecting as the {path} call")
 
 
 def path_outcomes(gts: Sequence[dict], preds: Sequence[dict], path: str = "spec") -> dict:
-    """``errors`` (:func:`error_shares`), ``detections`` (:func:`detection_shares`) and ``refused_frames``
-    of :func:`path_predictions` at the floors of ``path``. ``refused_frames``: images whose output reached
-    the path's cap or had more candidates than its limit; the spraying path refuses such a frame (no
-    spray), so its figures describe boxes that path would not act on."""
+    """``errors`` (:func:`error_shares`), ``detections`` (:func:`detection_shares`) and ``frames_at_limit``
+    of :func:`path_predictions` at the floors of ``path``. ``frames_at_limit``: images whose output the
+    call's limits cut or, for "spray", that the detection node's rule
+    (:func:`~agrinav.perception.thresholds.detection_problem`) refuses, so that no nozzle opens in them:
+    their figures describe boxes that path would not act on."""
     floors, cap, candidates = DETECTION_PATHS[path]
-    refused = sum(1 for p in preds if len(p["scores"]) >= cap
-                  or (candidates is not None and p.get("num_candidates", 0) > candidates))
+    at_limit = sum(1 for p in preds if detection_problem(p, cap, candidates) is not None)
     return {"errors": error_shares(gts, preds, min_score=floors), "detections": detection_shares(gts, preds, floors),
-            "refused_frames": refused}
+            "frames_at_limit": at_limit}
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -843,7 +844,7 @@ def _stacked(ax, table: dict, count: str, parts) -> None:
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
 
 
-def plot_errors(errors: dict, path: Path, detections: dict | None = None) -> None:
+def plot_errors(errors: dict, path: Path, detections: dict | None = None, call: str = "") -> None:
     """errors.png: a stacked bar per row of :func:`error_shares` (its four outcomes, boxes counted) and,
     given ``detections``, one per class of :func:`detection_shares` below it."""
     import matplotlib
@@ -858,8 +859,8 @@ def plot_errors(errors: dict, path: Path, detections: dict | None = None) -> Non
                              gridspec_kw={"height_ratios": heights})
     _stacked(axes[0, 0], errors, "boxes", _OUTCOMES)
     axes[0, 0].set_xlabel("share of the ground-truth boxes")
-    axes[0, 0].set_title(f"what became of each box (detections at score >= {floor_text(errors)}, IoU 0.5)",
-                         fontsize=9)
+    axes[0, 0].set_title(f"what became of each box ({call + ' call: ' if call else ''}detections at score >= "
+                         f"{floor_text(errors)}, IoU 0.5)", fontsize=9)
     if n_det:
         kinds = [(k, *_KIND_COLOURS[k]) for k in DETECTION_KINDS]
         _stacked(axes[1, 0], detections, "detections", kinds)
@@ -912,7 +913,7 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
     (out / "metrics.json").write_text(json.dumps(_jsonable(doc), indent=2))
     plot_pr_curves(gts, preds, out / "pr_curves.png")
     if metrics.get("errors"):
-        plot_errors(metrics["errors"], out / "errors.png", metrics.get("detections"))
+        plot_errors(metrics["errors"], out / "errors.png", metrics.get("detections"), (extra or {}).get("outcomes", ""))
     elif (out / "errors.png").is_file():  # an earlier run's figure would describe this one wrongly
         (out / "errors.png").unlink()
     (out / "predictions.json").write_text(json.dumps(_jsonable([
@@ -963,17 +964,20 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                                     with_ranking_bound=True)
     gts = ground_truth([ds])
     # what the deployment call itself returns, for the per-box and per-detection outcomes
-    path_preds = path_predictions(det, [ds], outcomes, size, batch_size, progress)
+    path_preds = path_predictions(det, [ds], outcomes, None, batch_size, progress)  # at the model's own size
     outs = path_outcomes(gts, path_preds, outcomes)
     metrics.update(outs)
-    if outs["refused_frames"]:
+    if outs["frames_at_limit"]:
         cap, limit = DETECTION_PATHS[outcomes][1:]
-        # for the spraying path a refused frame is a frame without spray: worth a warning; for spec, a note
+        # for the spraying path such a frame is a frame without spray: worth a warning; for spec, a note
         log.log(logging.WARNING if outcomes == "spray" else logging.INFO,
-                "%d of %d images reached the %s call's cap of %d detections%s: %s", outs["refused_frames"],
-                    len(gts), outcomes, cap, "" if limit is None else f" or its {limit} candidates",
-                    "the spraying path refuses such a frame (no spray)" if outcomes == "spray" else
-                    "boxes beyond it are cut there, as agrinav detect cuts them")
+                "%d of %d images reached the %s call's cap of %d detections%s: %s", outs["frames_at_limit"],
+                len(gts), outcomes, cap, "" if limit is None else f" or its {limit} candidates",
+                "the spraying path refuses such a frame (no spray)" if outcomes == "spray" else
+                "boxes beyond it are cut there, as agrinav detect cuts them")
+    if score_threshold > min(SCORE_THRESHOLDS.values()):
+        log.warning("--score-threshold %g is above a deployment threshold: the operating points at and below it "
+                    "are not measured (their PR curve starts at %g)", score_threshold, score_threshold)
     extra = {"model": model_spec, "dataset": dataset_spec, "input_size": size,
              "score_threshold": score_threshold, "pre_nms_top_k": pre_nms_top_k,
              "nms_iou": float(det.meta.get("nms_iou", NMS_IOU)) if nms_iou is None else nms_iou, "skipped": skipped,

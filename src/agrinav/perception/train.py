@@ -943,7 +943,8 @@ def _restored_diffs(saved: dict, now: dict) -> list[str]:
     and the keys its schedule reads) that differs between the checkpoint's config and the config it is
     resumed with. A key the checkpoint's config lacks (an older version's) is not compared."""
     sched = (saved.get("schedule") or {}).get("name")
-    keys = list(_RESTORED_ON_RESUME) + [f"schedule.{k}" for k in _SCHEDULE_KEYS.get(sched, ()) + _WARMUP_KEYS]
+    warm = _WARMUP_KEYS if (saved.get("schedule") or {}).get("warmup_iters") else ()  # off: its factor is unused
+    keys = list(_RESTORED_ON_RESUME) + [f"schedule.{k}" for k in _SCHEDULE_KEYS.get(sched, ()) + warm]
     out = []
     for key in keys:
         head, _, leaf = key.partition(".")
