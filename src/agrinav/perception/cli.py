@@ -397,9 +397,9 @@ def register(subparsers) -> None:
                    help="skip unreadable images (counted, listed in skipped.json) instead of stopping at the "
                         "first")
     p.add_argument("--voc", action="store_true",
-                   help="also write the detections as a Pascal VOC folder under --out/voc (images copied, one "
-                        "XML per image, scores in <agrinav_meta>): pre-labels for a labelling tool, readable as "
-                        "voc:OUT/voc")
+                   help="also write the detections as a Pascal VOC folder under --out/voc (each image as "
+                        "decoded, as PNG; one XML per image, scores in <agrinav_meta>): pre-labels for a labelling "
+                        "tool, readable as voc:OUT/voc; refused if --out/voc already holds files")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))
 
