@@ -328,8 +328,8 @@ def test_outcomes_come_from_the_deployment_call_not_the_evaluations_detections()
     class Fake:
         input_size = 64
 
-        def batch_predictor(self, thr, max_detections, candidate_limit=None):
-            calls.append((thr, max_detections, candidate_limit))
+        def batch_predictor(self, score_threshold=None, max_detections=100, candidate_limit=None):
+            calls.append((score_threshold, max_detections, candidate_limit))
 
             def run(images):
                 return [{"boxes": torch.tensor([[0.0, 0.0, 32.0, 32.0]]), "scores": torch.tensor([0.1]),
@@ -390,6 +390,31 @@ def confident_model(tmp_path_factory):
     p = tmp_path_factory.mktemp("conf") / "confident.pt"
     save_model(m, p, {"input_size": 96, "recipe": "test"})
     return p
+
+
+def test_one_forward_pass_gives_each_call_what_its_own_pass_gives(confident_model):
+    """``multi_predictor`` runs the network once and post-processes per call: the evaluation's and the
+    spraying call's detections equal those of two separate passes; ``path_predictions(also=...)`` uses it."""
+    from agrinav.perception.data import open_dataset
+    from agrinav.perception.detect import load_detector
+    from agrinav.perception.evaluate import DETECTION_PATHS, path_predictions, predict_datasets
+
+    det = load_detector(str(confident_model))
+    ds = open_dataset("synthetic:5:3:96")
+    floors, cap, cand = DETECTION_PATHS["spray"]
+    ev = {"score_threshold": 0.01, "max_detections": 100}
+    a, b = path_predictions(det, [ds], "spray", also=ev, also_size=96)
+    sep_a = predict_datasets(det.batch_predictor(**ev), [ds], 96)
+    sep_b = predict_datasets(det.batch_predictor(floors, cap, candidate_limit=cand), [ds], 96)
+    for one, two in ((a, sep_a), (b, sep_b)):
+        assert len(one) == len(two) == 3
+        for x, y in zip(one, two):
+            assert np.array_equal(x["boxes"], y["boxes"]) and np.array_equal(x["scores"], y["scores"])
+            assert np.array_equal(x["labels"], y["labels"])
+    assert sum(len(p["scores"]) for p in b) > 0 and b[0]["num_candidates"] >= len(b[0]["scores"])
+    # at another evaluation size: two passes, the path at the model's own size
+    c, d = path_predictions(det, [ds], "spray", also=ev, also_size=128)
+    assert all(np.array_equal(x["boxes"], y["boxes"]) for x, y in zip(d, sep_b))
 
 
 def test_eval_outcomes_with_detections_fill_every_output(confident_model, tmp_path, capsys):

@@ -165,16 +165,17 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     # accuracy on synthetic
     ds = dl.open_dataset(synthetic)
     t = time.time()
-    m, preds = evaluate_model(det.model, [ds], size=size, predictor=det.batch_predictor(0.01, 100),
-                              with_ranking_bound=True)
+    # the evaluation's detections, and the deployment call's (spec thresholds, as agrinav detect) for the
+    # per-box and per-detection outcomes, from one forward pass
+    preds, spec_preds = path_predictions(det, [ds], "spec", size,
+                                         also={"score_threshold": 0.01, "max_detections": 100}, also_size=size)
+    m = compute_metrics(ground_truth([ds]), preds, with_ranking_bound=True)
     eval_s = round(time.time() - t, 1)
     # every box counts (the target's protocol) ...
     gts = [{**g, "difficult": np.zeros(len(g["labels"]), bool)} for g in ground_truth([ds])]
     m_voc, m = m, compute_metrics(gts, preds, with_ranking_bound=True)
-    res["synthetic"] = {"dataset": synthetic, "protocol": "every box counts", **_summary(m), "eval_s": eval_s}
-    # what the deployment call (spec thresholds, as agrinav detect) returns, box by box and detection by detection
-    spec_preds = path_predictions(det, [ds], "spec", size)
-    res["synthetic"].update(path_outcomes(gts, spec_preds))
+    res["synthetic"] = {"dataset": synthetic, "protocol": "every box counts", **_summary(m), "eval_s": eval_s,
+                        **path_outcomes(gts, spec_preds)}
     res["synthetic"]["by_form"] = errors_by_form(ds, preds)
     res["synthetic"]["by_side"] = errors_by_side(ds, preds)
     if len(gts) > 200:
@@ -189,10 +190,12 @@ def bench_detection(out_dir: str | Path = "docs", model: str = "bundled", synthe
     if cwfid and data_dir and (Path(data_dir) / "cwfid").is_dir():
         spec = f"cwfid:{Path(data_dir) / 'cwfid'}:test"
         cds = dl.open_dataset(spec, params=dl.ReadParams(keep_empty=True))  # as agrinav eval reads it
-        mc, _ = evaluate_model(det.model, [cds], size=size, predictor=det.batch_predictor(0.01, 100),
-                               with_ranking_bound=True)
+        cpreds, cspec = path_predictions(det, [cds], "spec", size,
+                                         also={"score_threshold": 0.01, "max_detections": 100}, also_size=size)
+        cgts = ground_truth([cds])
+        mc = compute_metrics(cgts, cpreds, with_ranking_bound=True)
         res["cwfid_test"] = {"dataset": "cwfid:$AGRINAV_DATA_DIR/cwfid:test", **_summary(mc),
-                             **path_outcomes(ground_truth([cds]), path_predictions(det, [cds], "spec", size))}
+                             **path_outcomes(cgts, cspec)}
         log.info("CWFID test: weed AP50 %.4f", mc["per_class"]["weed"]["AP50"] or 0.0)
     else:
         res["cwfid_test"] = {"not_measured": "AGRINAV_DATA_DIR is not set (or has no cwfid/)"}
@@ -335,7 +338,7 @@ def markdown(res: dict) -> str:
         from agrinav.perception.evaluate import floor_text
 
         lines += ["", f"What became of each box at the deployment thresholds (`errors`, DETECTION.md; the model "
-                      f"called as `agrinav detect` calls it, a second pass: score >= "
+                      f"called as `agrinav detect` calls it, the same forward pass post-processed again: score >= "
                       f"{floor_text(with_errors[0][1]['errors'])}, up to 100 per image; IoU 0.5; boxes are not matched one to "
                       "one; each row adds up to 1):", "",
                   "| test set | boxes | found, right class | found as the other class only | loose box only | missed |",

@@ -118,6 +118,42 @@ class LoadedDetector:
         ``candidate_limit``: keep up to this many candidates before NMS instead of the model's default
         ``pre_nms_top_k``. Each result's ``num_candidates`` says how many there were: above the limit, some
         were dropped unseen, and the spraying path refuses the frame (its rice veto must see every box)."""
+        post = self._postprocessor(score_threshold, max_detections, nms_iou, candidate_limit)
+
+        def run(images):
+            import torch
+
+            with torch.no_grad():
+                return post(self._outputs(images))
+
+        return run
+
+    def multi_predictor(self, *calls: dict):
+        """Callable images -> one list of detections per entry of ``calls`` (each a dict of
+        :meth:`batch_predictor`'s arguments), from one forward pass: the network runs once, each call's
+        post-processing on its outputs."""
+        posts = [self._postprocessor(**c) for c in calls]
+
+        def run(images):
+            import torch
+
+            with torch.no_grad():
+                outs = self._outputs(images)
+                return tuple(post(outs) for post in posts)
+
+        return run
+
+    def _outputs(self, images) -> dict:
+        """The network's raw outputs for a batch (ONNX or PyTorch), with what the ONNX graph lacks."""
+        outs = self.raw_outputs(images)
+        if self.session is not None:
+            for k, v in self._static_outputs(images).items():
+                outs.setdefault(k, v)
+        return outs
+
+    def _postprocessor(self, score_threshold: float | dict | None = None, max_detections: int = 100,
+                       nms_iou: float | None = None, candidate_limit: int | None = None):
+        """outputs -> detections, with :meth:`batch_predictor`'s arguments resolved."""
         if isinstance(score_threshold, dict):
             thr = {int(k): float(v) for k, v in score_threshold.items()}
         elif score_threshold is not None:
@@ -126,20 +162,9 @@ class LoadedDetector:
             thr = {int(k): float(v) for k, v in self.meta.get("score_thresholds", SCORE_THRESHOLDS).items()}
         if nms_iou is None:
             nms_iou = float(self.meta.get("nms_iou", NMS_IOU))
-
-        def run(images):
-            import torch
-
-            with torch.no_grad():
-                outs = self.raw_outputs(images)
-                if self.session is not None:
-                    for k, v in self._static_outputs(images).items():
-                        outs.setdefault(k, v)
-                cap = {} if candidate_limit is None else {"pre_nms_top_k": int(candidate_limit)}
-                return self.model.postprocess(outs, score_thresholds=thr, nms_iou=nms_iou,
-                                              max_detections=max_detections, **cap)
-
-        return run
+        cap = {} if candidate_limit is None else {"pre_nms_top_k": int(candidate_limit)}
+        return lambda outs: self.model.postprocess(outs, score_thresholds=thr, nms_iou=nms_iou,
+                                                   max_detections=max_detections, **cap)
 
     def _static_outputs(self, images) -> dict:
         """Outputs the ONNX graph does not carry (e.g. ``image_size``), from the PyTorch twin at this size."""

@@ -684,6 +684,8 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
     """Run ``predictor(images[B,3,H,W]) -> list[{"boxes","scores","labels"}]`` (input pixels) over datasets.
 
     Boxes are scaled back to each image's original pixels (the data layer resizes without letterboxing).
+    A predictor that returns a tuple of such lists (``Detector.multi_predictor``) gives a tuple of
+    prediction lists, one per call.
     """
     import torch
     from torch.utils.data import DataLoader
@@ -692,28 +694,39 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
     from agrinav.progress import bar
 
     collate = getattr(dl, "collate", None) or getattr(dl.TorchDetectionDataset, "collate")
-    out = []
+    outs: list[list[dict]] | None = None
+    multi = False
     for k, ds in enumerate(datasets):
         tds = dl.TorchDetectionDataset(ds, size=size, train=False, augment=False)
         loader = DataLoader(tds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=0)
         n = 0
         for images, targets in bar(loader, f"{desc} {getattr(ds, 'name', k)}", progress):
             with torch.no_grad():
-                dets = predictor(images)
+                res = predictor(images)
+            multi = isinstance(res, tuple)
+            calls = res if multi else (res,)
+            if outs is None:
+                outs = [[] for _ in calls]
             H, W = images.shape[-2:]
-            for t, d, j in zip(targets, dets, range(n, n + len(dets))):
-                s = ds.samples[j]
-                oh, ow = t.get("orig_size", (s.height, s.width))
-                sx, sy = float(ow) / float(W), float(oh) / float(H)
-                b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([sx, sy, sx, sy])
-                b[:, [0, 2]] = b[:, [0, 2]].clip(0, float(ow))
-                b[:, [1, 3]] = b[:, [1, 3]].clip(0, float(oh))
-                out.append({"image_id": f"{k}:{s.image_id}", "boxes": b,
-                            "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
-                            "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)})
-                if "num_candidates" in d:
-                    out[-1]["num_candidates"] = int(d["num_candidates"])
-            n += len(dets)
+            for out, dets in zip(outs, calls):
+                for t, d, j in zip(targets, dets, range(n, n + len(dets))):
+                    out.append(_in_original_pixels(d, t, ds.samples[j], f"{k}:{ds.samples[j].image_id}", W, H))
+            n += len(calls[0])
+    outs = outs if outs is not None else [[]]
+    return tuple(outs) if multi else outs[0]
+
+
+def _in_original_pixels(d: dict, target: dict, sample, image_id: str, W: int, H: int) -> dict:
+    """One image's detections (input pixels, tensors) as a prediction entry in its original pixels."""
+    oh, ow = target.get("orig_size", (sample.height, sample.width))
+    sx, sy = float(ow) / float(W), float(oh) / float(H)
+    b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([sx, sy, sx, sy])
+    b[:, [0, 2]] = b[:, [0, 2]].clip(0, float(ow))
+    b[:, [1, 3]] = b[:, [1, 3]].clip(0, float(oh))
+    out = {"image_id": image_id, "boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
+           "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)}
+    if "num_candidates" in d:
+        out["num_candidates"] = int(d["num_candidates"])
     return out
 
 
@@ -757,14 +770,26 @@ def evaluate_model(model, datasets, size: int | None = None, device=None, batch_
 
 
 def path_predictions(det, datasets: Sequence, path: str = "spec", size: int | None = None, batch_size: int = 4,
-                     progress: bool = False) -> list[dict]:
+                     progress: bool = False, also: dict | None = None, also_size: int | None = None):
     """The detections of ``det`` (a :class:`~agrinav.perception.detect.Detector`) on ``datasets`` as the
     deployment call named ``path`` returns them (:data:`DETECTION_PATHS`): its score floors, its cap after
     NMS, its candidate limit, the model's NMS overlap. Not the evaluation's: AP needs detections down to
-    0.01, capped at 100 per image, which can cut boxes a deployment keeps."""
+    0.01, capped at 100 per image, which can cut boxes a deployment keeps.
+
+    ``also``: a second call (a dict of ``Detector.batch_predictor``'s arguments, e.g. the evaluation's) at
+    ``also_size``; then returns (its detections, the path's), from one forward pass per batch when both
+    run at the same input size."""
+    size = size or det.input_size
     floors, cap, candidates = DETECTION_PATHS[path]
-    return predict_datasets(det.batch_predictor(floors, cap, candidate_limit=candidates), datasets,
-                            size or det.input_size, batch_size, progress, desc=f"detecting as the {path} call")
+    call = {"score_threshold": floors, "max_detections": cap, "candidate_limit": candidates}
+    if also is None:
+        return predict_datasets(det.batch_predictor(**call), datasets, size, batch_size, progress,
+                                desc=f"detecting as the {path} call")
+    if (also_size or size) == size:
+        return predict_datasets(det.multi_predictor(also, call), datasets, size, batch_size, progress)
+    return (predict_datasets(det.batch_predictor(**also), datasets, also_size, batch_size, progress),
+            predict_datasets(det.batch_predictor(**call), datasets, size, batch_size, progress,
+                             desc=f"detecting as the {path} call"))
 
 
 def path_outcomes(gts: Sequence[dict], preds: Sequence[dict], path: str = "spec") -> dict:
@@ -932,7 +957,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     ``outcomes``: the deployment call whose detections ``errors`` and ``detections`` describe, a name of
     :data:`DETECTION_PATHS` ("spec": the deployment thresholds rice 0.25 / weed 0.15, as ``agrinav
     detect``; "spray": the detection node's call, rice from 0.05, which is what its rice veto sees); a
-    second pass over the images (:func:`path_predictions`).
+    second post-processing of the same forward pass (:func:`path_predictions`).
 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
@@ -957,14 +982,14 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
         log.warning("%s: no ground-truth box is left to evaluate against (dropped: %s): every AP will be "
                     "n/a", dataset_spec, ds.report.summary())
     size = size or det.input_size
-    metrics, preds = evaluate_model(det.model, [ds], size=size, device=dev, batch_size=batch_size,
-                                    score_threshold=score_threshold, max_detections=max_detections,
-                                    progress=progress, predictor=det.batch_predictor(score_threshold, max_detections,
-                                                                   nms_iou=nms_iou, candidate_limit=pre_nms_top_k),
-                                    with_ranking_bound=True)
+    # the evaluation's detections for AP, and what the deployment call itself returns (at the model's own
+    # size) for the per-box and per-detection outcomes: one forward pass for both unless --size differs
+    preds, path_preds = path_predictions(
+        det, [ds], outcomes, None, batch_size, progress, also_size=size,
+        also={"score_threshold": score_threshold, "max_detections": max_detections, "nms_iou": nms_iou,
+              "candidate_limit": pre_nms_top_k})
     gts = ground_truth([ds])
-    # what the deployment call itself returns, for the per-box and per-detection outcomes
-    path_preds = path_predictions(det, [ds], outcomes, None, batch_size, progress)  # at the model's own size
+    metrics = compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound=True)
     outs = path_outcomes(gts, path_preds, outcomes)
     metrics.update(outs)
     if outs["frames_at_limit"]:
