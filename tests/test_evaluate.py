@@ -365,7 +365,7 @@ def test_eval_outcomes_option_names_the_call_it_describes(tiny_model, tmp_path, 
     assert cli.main(["eval", "--model", str(tiny_model), "--dataset", "synthetic:5:3:96", "--out", str(out), "-q",
                      "--outcomes", "spray"]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["outcomes"] == "spray" and m["frames_at_limit"] == 0
+    assert m["outcomes"] == "spray" and m["frames_at_limit"] == 0 and m["outcomes_input_size"] == 96
     assert all(v["min_score"] == {"rice": 0.05, "weed": 0.15} for v in m["errors"].values())
     assert "spray detections at score >= rice 0.05, weed 0.15" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
@@ -415,6 +415,16 @@ def test_one_forward_pass_gives_each_call_what_its_own_pass_gives(confident_mode
     # at another evaluation size: two passes, the path at the model's own size
     c, d = path_predictions(det, [ds], "spray", also=ev, also_size=128)
     assert all(np.array_equal(x["boxes"], y["boxes"]) for x, y in zip(d, sep_b))
+    # the network runs once per batch for both calls
+    runs = []
+    raw = det.raw_outputs
+    det.raw_outputs = lambda images: runs.append(len(images)) or raw(images)
+    path_predictions(det, [ds], "spray", also=ev, also_size=96, batch_size=2)
+    assert runs == [2, 1]
+    # no image at all: two empty lists, not one
+    from agrinav.perception.data import DetectionDataset
+
+    assert path_predictions(det, [DetectionDataset([])], "spray", also=ev, also_size=96) == ([], [])
 
 
 def test_eval_outcomes_with_detections_fill_every_output(confident_model, tmp_path, capsys):
@@ -547,9 +557,14 @@ def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, c
         assert np.allclose(b.boxes, [d["xyxy"][i] for i in keep], atol=0.011)
         assert b.meta["box_scores"] == [d["scores"][i] for i in keep]
         assert (out / "voc" / "images" / f"{stem}.png").is_file()
-    # a second run into the same folder would mix its pre-labels with these: refused
+    # a second run into the same folder would mix its pre-labels with these: refused; so is a file there
     assert cli.main(["detect", paths[0], "--model", str(tiny_model), "--out", str(out), "--voc"]) == 2
     assert "already holds a VOC folder" in capsys.readouterr().err
+    (tmp_path / "f").mkdir()
+    (tmp_path / "f" / "voc").write_text("x")
+    assert cli.main(["detect", paths[0], "--model", str(tiny_model), "--out", str(tmp_path / "f"), "--voc"]) == 2
+    err = capsys.readouterr().err
+    assert "is a file, where the VOC folder goes" in err and "Traceback" not in err
 
 
 def test_pre_label_scores_stay_with_their_boxes_when_the_voc_reader_drops_one(tmp_path):

@@ -84,7 +84,8 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
                 max_range_m: float = 3.0, progress: bool = True) -> dict:
     from tqdm import tqdm
 
-    from agrinav.nodes.weed_detection import WeedDetectionParams, detection_problem
+    from agrinav.nodes.weed_detection import WeedDetectionParams
+    from agrinav.perception.thresholds import detection_problem
     from agrinav.perception.detect import load_detector
     from agrinav.perception.evaluate import box_iou
     from agrinav.perception.train import open_checked

@@ -363,8 +363,9 @@ def register(subparsers) -> None:
     from agrinav.perception.evaluate import DETECTION_PATHS
 
     p.add_argument("--outcomes", choices=tuple(DETECTION_PATHS), default="spec",
-                   help="whose detections errors.*, detections.* and errors.png describe (the same forward "
-                        "pass, post-processed again): 'spec', the model called at the deployment thresholds (rice 0.25, weed "
+                   help="whose detections errors.*, detections.* and errors.png describe (at the model's own "
+                        "input size: the same forward pass post-processed again, a second pass if --size "
+                        "differs): 'spec', the model called at the deployment thresholds (rice 0.25, weed "
                         "0.15, up to 100 per image, as agrinav detect), or 'spray', as the spraying path's "
                         "detection node calls it (rice from 0.05, weed 0.15, up to 1000: the rice its veto "
                         "sees)")

@@ -352,7 +352,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     from agrinav.perception.data.sample import Sample
 
     out = check_out_folder(out_dir)
-    if voc and (out / "voc").exists() and any((out / "voc").iterdir()):
+    if voc and (out / "voc").exists() and not (out / "voc").is_dir():
+        raise DetectError(f"--voc: {out / 'voc'} is a file, where the VOC folder goes; move it or give another --out")
+    if voc and (out / "voc").is_dir() and any((out / "voc").iterdir()):
         raise DetectError(f"--voc: {out / 'voc'} already holds a VOC folder (an earlier run's pre-labels would mix "
                           f"with these); remove it or give another --out")
     det = load_detector(model_spec, device=device)
@@ -404,7 +406,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         if voc:
             h, w = img.shape[:2]
             boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
-            # the pixels as decoded (EXIF rotation applied), so that the boxes fit the written image in any tool;
+            # the pixels the model saw, as decoded (EXIF orientation is not applied, by any reader here), so
+            # that the boxes fit the written image in any tool, which honours no orientation tag on a PNG;
             # box_scores: a per-box list, which the VOC reader drops whole when it drops a box (never shifted)
             labelled.append(Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
                                    boxes=boxes, labels=np.asarray(d["labels"], np.int64),

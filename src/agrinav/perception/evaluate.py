@@ -786,7 +786,8 @@ def path_predictions(det, datasets: Sequence, path: str = "spec", size: int | No
         return predict_datasets(det.batch_predictor(**call), datasets, size, batch_size, progress,
                                 desc=f"detecting as the {path} call")
     if (also_size or size) == size:
-        return predict_datasets(det.multi_predictor(also, call), datasets, size, batch_size, progress)
+        both = predict_datasets(det.multi_predictor(also, call), datasets, size, batch_size, progress)
+        return both if isinstance(both, tuple) else ([], [])  # no image at all: nothing ran
     return (predict_datasets(det.batch_predictor(**also), datasets, also_size, batch_size, progress),
             predict_datasets(det.batch_predictor(**call), datasets, size, batch_size, progress,
                              desc=f"detecting as the {path} call"))
@@ -956,8 +957,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
 
     ``outcomes``: the deployment call whose detections ``errors`` and ``detections`` describe, a name of
     :data:`DETECTION_PATHS` ("spec": the deployment thresholds rice 0.25 / weed 0.15, as ``agrinav
-    detect``; "spray": the detection node's call, rice from 0.05, which is what its rice veto sees); a
-    second post-processing of the same forward pass (:func:`path_predictions`).
+    detect``; "spray": the detection node's call, rice from 0.05, which is what its rice veto sees), at
+    the model's own input size as a deployment runs it: a second post-processing of the same forward
+    pass, or a second pass when ``size`` differs (:func:`path_predictions`).
 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
@@ -995,11 +997,13 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     if outs["frames_at_limit"]:
         cap, limit = DETECTION_PATHS[outcomes][1:]
         # for the spraying path such a frame is a frame without spray: worth a warning; for spec, a note
-        log.log(logging.WARNING if outcomes == "spray" else logging.INFO,
-                "%d of %d images reached the %s call's cap of %d detections%s: %s", outs["frames_at_limit"],
-                len(gts), outcomes, cap, "" if limit is None else f" or its {limit} candidates",
-                "the spraying path refuses such a frame (no spray)" if outcomes == "spray" else
-                "boxes beyond it are cut there, as agrinav detect cuts them")
+        if outcomes == "spray":
+            log.warning("%d of %d images would be refused by the spraying path's detection node (%d detections "
+                        "or more than %d candidates, or a malformed output): no nozzle opens in them",
+                        outs["frames_at_limit"], len(gts), cap, limit)
+        else:
+            log.info("%d of %d images reached the %s call's cap of %d detections: boxes beyond it may be cut "
+                     "there, as agrinav detect cuts them", outs["frames_at_limit"], len(gts), outcomes, cap)
     if score_threshold > min(SCORE_THRESHOLDS.values()):
         log.warning("--score-threshold %g is above a deployment threshold: the operating points at and below it "
                     "are not measured (their PR curve starts at %g)", score_threshold, score_threshold)
@@ -1009,7 +1013,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "num_images_without_box": sum(1 for s in ds.samples if len(s.labels) == 0),
              "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
-             "outcomes": outcomes}
+             "outcomes": outcomes, "outcomes_input_size": det.input_size}
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     # the same ground truth and detections as COCO files, for pycocotools or any COCO tool (DETECTION.md)
