@@ -469,7 +469,7 @@ def test_sample_rejects_wrong_number_of_difficult_flags():
         Sample("x", None, None, 10, 10, np.zeros((2, 4)), np.array([1, 2]), difficult=np.array([True]))
 
 
-def test_crowd_regions_carry_an_rle_mask_and_per_box_meta_is_dropped_with_boxes(tmp_path):
+def test_crowd_regions_carry_an_rle_mask_and_per_box_meta_follows_the_kept_boxes(tmp_path):
     from pycocotools.coco import COCO
 
     ds = _with_difficult(_small_dataset())
@@ -480,10 +480,17 @@ def test_crowd_regions_carry_an_rle_mask_and_per_box_meta_is_dropped_with_boxes(
     crowd = [a for a in coco.dataset["annotations"] if a["iscrowd"]]
     m = coco.annToMask(crowd[0])  # a valid RLE of the box [50, 5, 89, 59.5]
     assert m.shape == (60, 90) and m[30, 70] == 1 and m[2, 70] == 0 and m[30, 40] == 0
-    # dropping the weed class drops boxes: the per-box meta lists can no longer be matched, so they go
+    # dropping the weed class drops boxes: the per-box meta lists keep the entries of the boxes that stay
     back = read_coco(path, class_map={"weed": None})
-    assert all("box_kinds" not in s.meta for s in back if len(s.labels) == 1 and s.image_id in ("s1", "s3"))
+    kept = [s for s in back if len(s.labels) == 1 and s.image_id in ("s1", "s3")]
+    assert kept and all(s.meta["box_kinds"] == ["rice"] for s in kept)
     assert read_coco(path).samples[1].meta["box_kinds"] == ["rice", "grass"]  # nothing dropped: kept
+    # the same through VOC, and a list of another length than the boxes is left out
+    ds.samples[0].meta["box_other"] = [1, 2, 3]
+    write_voc(ds, tmp_path / "v")
+    vback = {s.image_id: s for s in read_voc(tmp_path / "v", class_map={"weed": None})}
+    assert all(v.meta["box_kinds"] == ["rice"] for k, v in vback.items() if k in ("s1", "s3"))
+    assert "box_other" not in vback[ds.samples[0].image_id].meta
 
 
 def test_xmls_of_one_basename_naming_their_own_images_are_both_read(tmp_path):

@@ -568,8 +568,8 @@ def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, c
 
 
 def test_pre_label_scores_stay_with_their_boxes_when_the_voc_reader_drops_one(tmp_path):
-    """``box_scores`` is a per-box list: when the reader drops a box of 1 px or less, it drops the list
-    too (as the generator's box_kinds), so no score lands on another box."""
+    """``box_scores`` is a per-box list: when the reader drops a box of 1 px or less, it drops that box's
+    entry with it, so no score lands on another box."""
     from agrinav.perception.data import DetectionDataset, ReadParams, Sample, open_dataset, write_voc
 
     img = np.zeros((40, 40, 3), np.uint8)
@@ -578,13 +578,7 @@ def test_pre_label_scores_stay_with_their_boxes_when_the_voc_reader_drops_one(tm
                labels=np.array([1, 2, 2]), meta={"box_scores": [0.9, 0.8, 0.7]})
     write_voc(DetectionDataset([s]), tmp_path / "v")
     back = open_dataset(f"voc:{tmp_path / 'v'}", params=ReadParams(keep_empty=True)).samples[0]
-    assert back.labels.tolist() == [1, 2] and "box_scores" not in back.meta
-    s.boxes = s.boxes[[0, 2]]
-    s.labels = s.labels[[0, 2]]
-    s.difficult = s.difficult[[0, 2]]
-    s.meta = {"box_scores": [0.9, 0.7]}
-    write_voc(DetectionDataset([s]), tmp_path / "w")
-    assert open_dataset(f"voc:{tmp_path / 'w'}").samples[0].meta["box_scores"] == [0.9, 0.7]
+    assert back.labels.tolist() == [1, 2] and back.meta["box_scores"] == [0.9, 0.7]
 
 
 def _voc_with_an_empty_image(root):

@@ -408,7 +408,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
             boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
             # the pixels the model saw, as decoded (EXIF orientation is not applied, by any reader here), so
             # that the boxes fit the written image in any tool, which honours no orientation tag on a PNG;
-            # box_scores: a per-box list, which the VOC reader drops whole when it drops a box (never shifted)
+            # box_scores: a per-box list, which the VOC reader keeps in step with the boxes it keeps
             labelled.append(Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
                                    boxes=boxes, labels=np.asarray(d["labels"], np.int64),
                                    meta={"source": f"agrinav detect --model {model_spec}",

@@ -194,8 +194,8 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         elif (iw, ih) != (int(width), int(height)) and (ih, iw) != (int(width), int(height)):
             raise DatasetError(img_path, f"image is {iw}x{ih} px but {jpath.name} says {width}x{height}")
     width, height = int(width), int(height)
-    boxes, labels, crowd = [], [], []
-    for a in anns:
+    boxes, labels, crowd, src = [], [], [], []
+    for k, a in enumerate(anns):
         cid = a.get("category_id")
         if cid not in cat_label:
             raise DatasetError(jpath, f"annotation {a.get('id')} of {fname} has unknown category_id {cid!r}")
@@ -218,6 +218,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
             raise DatasetError(jpath, f"annotation {a.get('id')} of {fname}: bbox not numeric {bb!r}") from None
         boxes.append([x, y, x + w, y + h])
         labels.append(lab)
+        src.append(k)
         flag = a.get("iscrowd", 0)
         if flag not in (0, 1, None):  # the string "0" would otherwise read as a crowd
             raise DatasetError(jpath, f"annotation {a.get('id')} of {fname}: iscrowd must be 0 or 1, got {flag!r}")
@@ -225,7 +226,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
     boxes_a, labels_a, difficult_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
                                                            np.asarray(labels, np.int64), width, height, img_path,
                                                            report, params.min_box_size_px,
-                                                           difficult=np.asarray(crowd, bool))
+                                                           difficult=np.asarray(crowd, bool), kept=(clean := []))
     if problems:
         raise DatasetError(img_path, "; ".join(problems))
     for _ in range(int(difficult_a.sum())):
@@ -239,7 +240,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         meta.update(_agcontext_meta(ag))
     if isinstance(im.get("agrinav_meta"), dict):
         meta.update(im["agrinav_meta"])
-    meta = per_box_meta(meta, len(anns), len(boxes_a))
+    meta = per_box_meta(meta, len(anns), len(boxes_a), kept=[src[i] for i in clean])
     image_id = im.get("agrinav_image_id") or (Path(fname).stem if unique_stems else str(im["id"]))
     return Sample(image_id=str(image_id), path=img_path, image=None, width=width, height=height,
                   boxes=boxes_a, labels=labels_a, meta=meta, difficult=difficult_a)

@@ -393,18 +393,30 @@ def merge(datasets: Sequence[DetectionDataset], name: str | None = None) -> Dete
                             skipped=skipped, report=report)
 
 
-def per_box_meta(meta: dict, n_before: int, n_after: int) -> dict:
-    """``meta`` without its per-box lists (keys ``box_*``, e.g. the synthetic generator's ``box_kinds``,
-    ``box_truncation``) when a reader dropped boxes: they could no longer be matched to the boxes."""
-    if n_before == n_after:
+def per_box_meta(meta: dict, n_before: int, n_after: int, kept: Sequence[int] | None = None) -> dict:
+    """``meta`` with its per-box lists (keys ``box_*``, e.g. the synthetic generator's ``box_kinds``,
+    ``box_truncation``, ``agrinav detect``'s ``box_scores``) kept in step with the boxes a reader kept:
+    ``kept`` lists the original index of each kept box. A list whose length is not ``n_before``, or any
+    per-box list when boxes were dropped and ``kept`` is not given, is left out: it could no longer be
+    matched to the boxes."""
+    if n_before == n_after and kept is None:
         return meta
-    return {k: v for k, v in meta.items() if not (k.startswith("box_") and isinstance(v, list))}
+    out = {}
+    for k, v in meta.items():
+        if not (k.startswith("box_") and isinstance(v, list)):
+            out[k] = v
+        elif kept is not None and len(v) == n_before and len(kept) == n_after:
+            out[k] = [v[i] for i in kept]
+        elif n_before == n_after and len(v) == n_before:
+            out[k] = v
+    return out
 
 
 def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, file: str | Path,
-                report: DropReport, min_box_size_px: float = 1.0, difficult: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
-    """Apply the box rules to one image's boxes; returns (boxes, labels, difficult, problems).
+                report: DropReport, min_box_size_px: float = 1.0, difficult: np.ndarray | None = None,
+                kept: list[int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Apply the box rules to one image's boxes; returns (boxes, labels, difficult, problems). ``kept``:
+    a list to which the index of each box that stays is appended (for :func:`per_box_meta`).
 
     Rules (in order):
       1. a non-finite coordinate -> problem (bad input);
@@ -442,6 +454,8 @@ def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, 
             continue
         out[k] = c
         keep.append(k)
+    if kept is not None:
+        kept.extend(keep)
     return out[keep].astype(np.float32), labels[keep], difficult[keep], problems
 
 

@@ -420,15 +420,17 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
             raise DatasetError(xml_path, f"class {n!r} maps to label {lab}, not one of {sorted(CLASS_NAMES)}")
         labels.append(lab)
         keep.append(k)
+    clean: list[int] = []
     boxes, labels, difficult, problems = clean_boxes(rec.boxes[keep], np.asarray(labels, np.int64), width, height,
                                                      xml_path, report, params.min_box_size_px,
-                                                     difficult=rec.difficult[keep])
+                                                     difficult=rec.difficult[keep], kept=clean)
     if problems:
         raise DatasetError(xml_path, "; ".join(problems))
     if len(boxes) == 0 and not params.keep_empty:
         report.add(xml_path, "no_valid_box", "image excluded")
         return None
-    meta = per_box_meta({"source": "voc", "annotation": str(xml_path), **rec.meta}, len(rec.names), len(boxes))
+    meta = per_box_meta({"source": "voc", "annotation": str(xml_path), **rec.meta}, len(rec.names), len(boxes),
+                        kept=[keep[i] for i in clean])
     return Sample(image_id=stem, path=img_path, image=None, width=int(width), height=int(height),
                   boxes=boxes, labels=labels, meta=meta, difficult=difficult)
 
