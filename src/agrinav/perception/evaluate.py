@@ -288,14 +288,21 @@ def _mean(vals) -> float | None:
     return float(np.mean(v)) if v else None
 
 
-def _above_floor(labels: np.ndarray, scores: np.ndarray, min_score: float | dict[int, float] | None) -> np.ndarray:
-    """Mask of the detections at or above their floor: one score, one per label (a label it does not name:
-    0), or None (every detection)."""
+def _detections_above(p: dict | None, min_score: float | dict[int, float] | None):
+    """(labels, scores, boxes) of a prediction entry (None: no detections), keeping those at or above their
+    floor: one score, one per label (a label it does not name: 0), or None (every detection)."""
+    if p is None:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4))
+    labels = np.asarray(p["labels"]).reshape(-1)
+    scores = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
+    boxes = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
     if min_score is None:
-        return np.ones(len(scores), bool)
+        return labels, scores, boxes
     if isinstance(min_score, dict):
-        return scores >= np.array([min_score.get(int(lab), 0.0) for lab in labels], np.float64).reshape(-1)
-    return scores >= float(min_score)
+        keep = scores >= np.array([min_score.get(int(lab), 0.0) for lab in labels], np.float64).reshape(-1)
+    else:
+        keep = scores >= float(min_score)
+    return labels[keep], scores[keep], boxes[keep]
 
 
 def _floor_names(min_score: float | dict[int, float], class_names: dict[int, str]):
@@ -317,11 +324,7 @@ def relaxed_overlap(gts, preds, thresholds: dict[int, float] | None = SCORE_THRE
         g = gmap.get(p["image_id"])
         if g is None:
             continue
-        pl = np.asarray(p["labels"]).reshape(-1)
-        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
-        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
-        keep = _above_floor(pl, ps, thresholds or None)
-        pl, ps, pb = pl[keep], ps[keep], pb[keep]
+        pl, ps, pb = _detections_above(p, thresholds or None)
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
         n += len(pl)
@@ -494,12 +497,7 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
         hard = _difficult(g)
         names = (groups[k] if groups is not None else
                  [DIFFICULT_ROW if hard[i] else class_names.get(int(lab), str(lab)) for i, lab in enumerate(gl)])
-        p = pmap.get(g["image_id"])
-        pl = np.asarray(p["labels"]).reshape(-1) if p is not None else np.zeros(0, np.int64)
-        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1) if p is not None else np.zeros(0)
-        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4) if p is not None else np.zeros((0, 4))
-        keep = _above_floor(pl, ps, min_score)
-        pl, pb = pl[keep], pb[keep]
+        pl, _, pb = _detections_above(pmap.get(g["image_id"]), min_score)
         m = box_iou(gb, pb)  # [K, D]
         for i, (lab, name) in enumerate(zip(gl, names)):
             r = rows.setdefault(name, [0, 0, 0, 0, 0, 0])
@@ -551,11 +549,7 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
         g = gmap.get(p["image_id"])
         if g is None:
             continue
-        pl = np.asarray(p["labels"]).reshape(-1)
-        ps = np.asarray(p["scores"], dtype=np.float64).reshape(-1)
-        pb = np.asarray(p["boxes"], dtype=np.float64).reshape(-1, 4)
-        keep = _above_floor(pl, ps, min_score)
-        pl, ps, pb = pl[keep], ps[keep], pb[keep]
+        pl, ps, pb = _detections_above(p, min_score)
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
         hard = _difficult(g)
