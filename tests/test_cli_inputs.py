@@ -3,6 +3,7 @@
 
 import json
 import logging
+import re
 
 import numpy as np
 import pytest
@@ -154,3 +155,41 @@ def test_eval_warns_when_no_ground_truth_is_left(tiny_model, tmp_path, caplog):
                          str(tmp_path / "o"), "-q"]) == 0
     assert any("no ground-truth box is left" in r.getMessage() and "degenerate_box=1" in r.getMessage()
                for r in caplog.records)
+
+
+@pytest.mark.parametrize("cmd", ["consolidate", "stats", "split", "synth", "measure"])
+def test_agrinav_data_help_explains_every_option_in_the_commands_words(cmd, capsys):
+    """Each data command's --help says what it does and what each option means, under the name the
+    user typed (no docstring markup, no ``python -m``), and shows an example."""
+    from agrinav import cli as main_cli
+
+    with pytest.raises(SystemExit) as e:
+        main_cli.main(["data", cmd, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert f"usage: agrinav data {cmd}" in out
+    assert "python -m" not in out and "``" not in out
+    lines = out.split("options:", 1)[1].splitlines()
+    flags = [i for i, ln in enumerate(lines) if ln.startswith("  -")]
+    assert flags
+    for i in flags:  # argparse puts an option's help on its line or, indented, on the next one
+        inline = re.search(r"\S {2,}\S", lines[i].strip())
+        below = i + 1 < len(lines) and lines[i + 1].startswith(" " * 8) and not lines[i + 1].strip().startswith("-")
+        assert inline or below, f"{cmd}: no help for {lines[i].strip()}"
+    if cmd != "measure":
+        assert f"Example: agrinav data {cmd}" in out.replace("\n", " ")
+
+
+def test_agrinav_data_consolidate_links_folder_files_with_link(tmp_path):
+    from agrinav import cli as main_cli
+    from agrinav.perception.data import generate, write_voc
+
+    write_voc(generate(4, 2, 64), tmp_path / "src")
+    assert main_cli.main(["data", "consolidate", str(tmp_path / "src"), "--out", str(tmp_path / "linked"),
+                          "--link"]) == 0
+    assert main_cli.main(["data", "consolidate", str(tmp_path / "src"), "--out", str(tmp_path / "copied")]) == 0
+    linked = sorted((tmp_path / "linked" / "images").iterdir())
+    copied = sorted((tmp_path / "copied" / "images").iterdir())
+    assert len(linked) == len(copied) == 2
+    assert all(p.is_symlink() for p in linked) and not any(p.is_symlink() for p in copied)
+    assert len(open_dataset(f"voc:{tmp_path / 'linked'}")) == 2

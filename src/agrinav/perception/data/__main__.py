@@ -20,9 +20,13 @@ def _synth(argv: list[str], prog: str | None = None) -> int:
     from .synthetic import generate, save_mosaic
     from .voc import write_voc
 
-    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data synth",
+    prog = prog or "python -m agrinav.perception.data synth"
+    ap = argparse.ArgumentParser(prog=prog,
                                  description="Render COUNT synthetic paddy images of SEED (deterministic) and "
-                                             "write them as a VOC folder or COCO JSON.")
+                                             "write them as a VOC folder or COCO JSON.",
+                                 epilog=f"Example: {prog} 7 500 --out /data/synth7 --mosaic /data/synth7.png; "
+                                        f"train on it as voc:/data/synth7, or name synthetic:7:500 directly "
+                                        f"(the same images, rendered on the fly)")
     ap.add_argument("seed", type=int, help="generator seed (image i of seed s is always the same)")
     ap.add_argument("count", type=int_at_least(1, "COUNT"), help="number of images, >= 1")
     ap.add_argument("--out", required=True, help="destination folder")

@@ -44,11 +44,23 @@ def _ap(ds, mode):
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data measure")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--count", type=int, default=1000)
-    ap.add_argument("--cwfid", default=os.path.join(os.environ.get("AGRINAV_DATA_DIR", ""), "cwfid"))
-    ap.add_argument("--mosaic", default=None)
+    from agrinav.config import int_at_least
+
+    ap = argparse.ArgumentParser(
+        prog=prog or "python -m agrinav.perception.data measure",
+        description="Reproduce the numbers of docs/DATASETS.md: the synthetic generator's cost, the spec's "
+                    "statistics tables of the synthetic set and of CWFID, the ExGR colour-threshold baseline's "
+                    "AP50 and the colour separability of rice and weed boxes. Writes OUT/datasets.json, "
+                    "OUT/synthetic_stats.md and OUT/cwfid_stats.md, and prints the JSON. About 10 minutes "
+                    "at the default count on a 2-core CPU.")
+    ap.add_argument("--out", required=True, help="destination folder (created; files in it are overwritten)")
+    ap.add_argument("--count", type=int_at_least(10, "--count"), default=1000,
+                    help="synthetic images of seed 0 to render and measure, >= 10 (default 1000)")
+    ap.add_argument("--cwfid", default=os.path.join(os.environ.get("AGRINAV_DATA_DIR", ""), "cwfid"),
+                    help="the CWFID folder (default $AGRINAV_DATA_DIR/cwfid); without it its rows say "
+                         "'not measured'")
+    ap.add_argument("--mosaic", default=None, help="also write a mosaic PNG of the first synthetic images here "
+                                                   "(docs/img/synthetic_mosaic.png in the docs)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -93,11 +93,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from .stats import save_stats
     from .voc import ReadParams, write_voc
 
+    prog = prog or "python -m agrinav.perception.data split"
     ap = argparse.ArgumentParser(
-        prog=prog or "python -m agrinav.perception.data split",
+        prog=prog,
         description="Split a dataset into train / val / test, seeded and stratified by class presence (rice "
                     "only, weed only, both, neither), and write each part to its own folder.",
-        epilog="Example: python -m agrinav.perception.data split voc:/data/rice --out /data/rice_split; then "
+        epilog=f"Example: {prog} voc:/data/rice --out /data/rice_split; then "
                "agrinav train ... --set 'data.train=[\"voc:/data/rice_split/train\"]' "
                "--set 'data.val=[\"voc:/data/rice_split/val\"]'")
     ap.add_argument("spec", help="dataset spec: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT")

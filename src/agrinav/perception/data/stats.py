@@ -94,15 +94,24 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from . import open_dataset
     from .splits import split_dataset
 
-    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data stats", description=__doc__)
+    prog = prog or "python -m agrinav.perception.data stats"
+    ap = argparse.ArgumentParser(
+        prog=prog,
+        description="Print the spec's dataset statistics table (images, rice and weed boxes, weed:rice ratio, "
+                    "per split) of one or more datasets, and what their readers dropped and why.",
+        epilog=f"Example: {prog} voc:/data/rice --split 0.8,0.1,0.1 --out runs/rice_stats")
     ap.add_argument("specs", nargs="+", help="dataset specs (voc:PATH, coco:PATH, cwfid:PATH[:train|test], "
                                              "synthetic:SEED:COUNT[:SIZE])")
-    ap.add_argument("--split", default=None, help="fractions, e.g. 0.8,0.1,0.1 (split each spec)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--skip-bad", action="store_true")
+    ap.add_argument("--split", default=None,
+                    help="also split each dataset by these fractions, e.g. 0.8,0.1,0.1 (stratified by class "
+                         "presence, as the split command does) and give one row per part")
+    ap.add_argument("--seed", type=int, default=0, help="seed of --split (default 0, the split command's)")
+    ap.add_argument("--skip-bad", action="store_true",
+                    help="skip bad files (counted and listed) instead of stopping at the first")
     ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
                     help="map an unknown class name to rice, weed or ignore (repeatable)")
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", default=None, help="also write the table to OUT/stats.md and the figures to "
+                                                "OUT/stats.json")
     a = ap.parse_args(argv)
     from .sample import parse_class_map
     from .splits import parse_fractions

@@ -498,12 +498,27 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python -m agrinav.perception.data consolidate SRC [SRC ...] --out DST``: Stage 1, then a Stage-2 check."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog=prog or "python -m agrinav.perception.data consolidate", description=consolidate.__doc__)
-    ap.add_argument("src", nargs="+", help="folders or zip/tar archives (e.g. Roboflow VOC exports)")
+    prog = prog or "python -m agrinav.perception.data consolidate"
+    ap = argparse.ArgumentParser(
+        prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Stage 1 of the spec's VOC pipeline: gather the images and Pascal VOC XML files of folders\n"
+                    "(searched recursively) and zip/tar archives into OUT/images/ + OUT/annotations/, an image\n"
+                    "and an XML with the same basename forming a pair. Unpaired files and duplicate basenames\n"
+                    "are left out and listed in OUT/consolidate_report.json. Then stage 2 reads the result\n"
+                    "(boxes checked, degenerate ones dropped) and writes what it kept and dropped to\n"
+                    "OUT/read_report.json.",
+        epilog=f"Example: {prog} export1.zip labels_day2/ --out /data/rice; then {prog.rsplit(' ', 1)[0]} "
+               f"split voc:/data/rice --out /data/rice_split")
+    ap.add_argument("src", nargs="+", help="folders or zip/tar archives (e.g. Roboflow or CVAT VOC exports)")
     ap.add_argument("--out", required=True, help="destination folder (gets images/ and annotations/)")
-    ap.add_argument("--skip-bad", action="store_true", help="skip bad files (listed) instead of failing")
+    ap.add_argument("--link", action="store_true",
+                    help="symlink the files of folder sources instead of copying them (archives are always "
+                         "extracted and copied)")
+    ap.add_argument("--skip-bad", action="store_true",
+                    help="in the stage-2 check, skip bad files (counted and listed in read_report.json) instead "
+                         "of stopping at the first")
     a = ap.parse_args(argv)
-    rep = consolidate(a.src, a.out)
+    rep = consolidate(a.src, a.out, link=a.link)
     print(f"stage 1: {rep.matched} pairs; {len(rep.unmatched_images)} images without XML, "
           f"{len(rep.unmatched_annotations)} XML without image, {len(rep.duplicates)} duplicate basenames "
           f"(details: {Path(a.out) / 'consolidate_report.json'})")
