@@ -468,6 +468,7 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
 
 
 DIFFICULT_ROW = "difficult (any class)"  # error_shares' row of the difficult boxes when grouped by class
+ERROR_OUTCOMES = ("right_class", "other_class_only", "loose_only", "missed", "difficult")  # error_shares' shares
 
 
 def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Sequence] | None = None,
@@ -488,6 +489,16 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
     Returns ``{group: {boxes, right_class, other_class_only, loose_only, missed, difficult, min_score}}``,
     groups sorted.
     """
+    counts = _error_counts(gts, preds, groups, min_score, iou, class_names)
+    floor_out = _floor_names(min_score, dict(class_names or CLASS_NAMES))
+    return {k: {"boxes": c["boxes"], **{o: c[o] / c["boxes"] for o in ERROR_OUTCOMES}, "min_score": floor_out}
+            for k, c in counts.items()}
+
+
+def _error_counts(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Sequence] | None,
+                  min_score: float | dict[int, float], iou: float, class_names: dict[int, str] | None) -> dict:
+    """:func:`error_shares` as counts: ``{group: {boxes, right_class, other_class_only, loose_only, missed,
+    difficult}}`` (ints), groups sorted."""
     class_names = dict(class_names or CLASS_NAMES)
     pmap = {p["image_id"]: p for p in per_image(gts, preds)}
     rows: dict = {}
@@ -511,9 +522,7 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
             r[3] += int(not hit and not wrong and not missed)
             r[4] += int(missed)
             r[5] += int(hard[i])
-    floor_out = _floor_names(min_score, class_names)
-    return {k: {"boxes": n, "right_class": a / n, "other_class_only": b / n, "loose_only": c / n, "missed": d / n,
-                "difficult": e / n, "min_score": floor_out} for k, (n, a, b, c, d, e) in sorted(rows.items())}
+    return {k: dict(zip(("boxes",) + ERROR_OUTCOMES, r)) for k, r in sorted(rows.items())}
 
 
 def _best_iou(boxes: np.ndarray, others: np.ndarray) -> np.ndarray:
@@ -542,6 +551,17 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
 
     Returns ``{class name: {detections, <kind>: share, ..., min_score}}`` for each class with detections.
     """
+    floor_out = _floor_names(min_score, dict(class_names or CLASS_NAMES))
+    out = {}
+    for name, row in _detection_counts(gts, preds, min_score, iou, class_names).items():
+        n = sum(row.values())
+        out[name] = {"detections": n, **{k: v / n for k, v in row.items()}, "min_score": floor_out}
+    return out
+
+
+def _detection_counts(gts: Sequence[dict], preds: Sequence[dict], min_score: float | dict[int, float], iou: float,
+                      class_names: dict[int, str] | None) -> dict:
+    """:func:`detection_shares` as counts: ``{class name: {<kind>: count}}``, classes sorted."""
     class_names = dict(class_names or CLASS_NAMES)
     gmap = {g["image_id"]: g for g in gts}
     counts: dict = {}
@@ -565,12 +585,7 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
             row = counts.setdefault(class_names.get(int(c), str(int(c))), dict.fromkeys(DETECTION_KINDS, 0))
             for k in DETECTION_KINDS:
                 row[k] += int((kind == k).sum())
-    floor_out = _floor_names(min_score, class_names)
-    out = {}
-    for name, row in sorted(counts.items()):
-        n = sum(row.values())
-        out[name] = {"detections": n, **{k: v / n for k, v in row.items()}, "min_score": floor_out}
-    return out
+    return dict(sorted(counts.items()))
 
 
 PER_IMAGE_COLUMNS = ("image_id", "file", "boxes", "found", "other_class_only", "loose_only", "missed",
@@ -588,20 +603,18 @@ def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float 
     for k, g in enumerate(gts):
         p = pmap.get(g["image_id"]) or {"image_id": g["image_id"], "boxes": np.zeros((0, 4)), "scores": np.zeros(0),
                                         "labels": np.zeros(0, np.int64)}
-        e = {name: v for name, v in error_shares([g], [p], min_score=min_score).items() if name != DIFFICULT_ROW}
-        d = detection_shares([g], [p], min_score=min_score)
-        n = {name: v["boxes"] for name, v in e.items()}
-        count = {key: int(round(sum(v[key] * v["boxes"] for v in e.values())))
-                 for key in ("right_class", "other_class_only", "loose_only", "missed")}
+        e = _error_counts([g], [p], None, min_score, 0.5, None)
+        d = _detection_counts([g], [p], min_score, 0.5, None)
+        count = {key: sum(v[key] for name, v in e.items() if name != DIFFICULT_ROW)
+                 for key in ("boxes", "right_class", "other_class_only", "loose_only", "missed")}
         rice = e.get(CLASS_NAMES[RICE])
-        dets = sum(v["detections"] for v in d.values())
-        rows.append({"image_id": g["image_id"], "file": files[k] if files else "", "boxes": sum(n.values()),
+        dets = sum(sum(v.values()) for v in d.values())
+        rows.append({"image_id": g["image_id"], "file": files[k] if files else "", "boxes": count["boxes"],
                      "found": count["right_class"], "other_class_only": count["other_class_only"],
                      "loose_only": count["loose_only"], "missed": count["missed"],
-                     "rice_only_as_weed": int(round(rice["other_class_only"] * rice["boxes"])) if rice else 0,
+                     "rice_only_as_weed": rice["other_class_only"] if rice else 0,
                      "detections": dets,
-                     "false_detections": dets - int(round(sum((v["true"] + v["on_difficult"]) * v["detections"]
-                                                              for v in d.values())))})
+                     "false_detections": dets - sum(v["true"] + v["on_difficult"] for v in d.values())})
     return rows
 
 
