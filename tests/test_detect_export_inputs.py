@@ -118,7 +118,7 @@ def test_directories_are_named_as_directories(tiny_model, tmp_path, capsys):
     (tmp_path / "m.onnx").mkdir()
     img = _png(tmp_path / "a.png")
     assert cli.main(["detect", str(tmp_path / "pics"), "--model", str(tiny_model), "--out", str(tmp_path / "d")]) == 2
-    assert "pics: is a directory, not an image file" in capsys.readouterr().err
+    assert "pics: the folder holds no image file" in capsys.readouterr().err
     for m in ("m.pt", "m.onnx"):
         assert cli.main(["detect", str(img), "--model", str(tmp_path / m), "--out", str(tmp_path / "d")]) == 2
         assert f"{m}: is a directory" in capsys.readouterr().err

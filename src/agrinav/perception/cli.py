@@ -233,7 +233,8 @@ def cmd_detect(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
-                     skip_bad=args.skip_bad, skipped=skipped, voc=args.voc)
+                     skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
+                     progress=not args.quiet)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
@@ -382,16 +383,20 @@ def register(subparsers) -> None:
     p.set_defaults(func=lambda a: _guard("eval", cmd_eval, a))
 
     p = subparsers.add_parser(
-        "detect", help="detect rice and weeds in image files", formatter_class=fmt,
+        "detect", help="detect rice and weeds in image files, folders of images or videos", formatter_class=fmt,
         description="Run a detector on images with the spec's deployment thresholds (rice 0.25, weed 0.15, NMS "
                     "0.45). The spray node's rice veto uses a lower rice threshold (detection.rice_threshold, "
                     "0.05): it sees more rice than these boxes show.",
         epilog="Writes <image>.json ({labels, names, scores, xyxy} in image pixels), <image>_det.png and "
                "detections.json under --out (with --voc also voc/images and voc/annotations).\n"
+               "A video's frames are written as <video>_f<frame>.json / _det.png, with frame and time_s.\n"
                "Example: agrinav detect field.jpg --model bundled --out runs/detect\n"
+               "Video: agrinav detect row3.mp4 --every 15 --out runs/row3 (2 frames a second of a 30 fps video)\n"
                "Pre-labelling: agrinav detect frames/*.jpg --voc --out runs/prelabel, correct "
                "runs/prelabel/voc in a VOC labelling tool, then train on voc:runs/prelabel/voc")
-    p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
+    p.add_argument("images", nargs="+",
+                   help="image files (PNG, JPEG, ...), folders (their image files, sorted by name; not subfolders) "
+                        "or videos (.mp4, .mov, .avi, .mkv, .webm, .m4v: see --every)")
     p.add_argument("--model", default="bundled", help=MODEL_HELP + " (default bundled)")
     p.add_argument("--out", default="runs/detect", help="output directory (default runs/detect)")
     p.add_argument("--score-threshold", type=_unit_float, default=None,
@@ -403,6 +408,10 @@ def register(subparsers) -> None:
                    help="also write the detections as a Pascal VOC folder under --out/voc (each image as "
                         "decoded, as PNG; one XML per image, scores in <agrinav_meta>): pre-labels for a labelling "
                         "tool, readable as voc:OUT/voc; refused if --out/voc already holds files")
+    p.add_argument("--every", type=int_at_least(1, "--every"), default=1,
+                   help="of a video, run on frames 0, N, 2N, ... (default 1: every frame); each is written as "
+                        "<video>_f<frame>")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))
 

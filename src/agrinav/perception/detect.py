@@ -76,6 +76,97 @@ def read_image(path: str | Path) -> np.ndarray:
         raise DetectError(f"{p}: cannot decode image ({e})") from None
 
 
+#: file suffixes read as videos (OpenCV's FFmpeg backend): every ``every``-th frame is one detection frame
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
+
+
+def _image_suffixes() -> set[str]:
+    from PIL import Image
+
+    return {k.lower() for k in Image.registered_extensions()}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image to run the detector on: a file, or frame ``index`` (at ``time_s``) of a video."""
+
+    path: Path
+    index: int | None = None  # video frame number (0-based); None: an image file
+    time_s: float | None = None
+
+    @property
+    def name(self) -> str:
+        """What the outputs and logs call it: the file, or ``video.mp4#123``."""
+        return str(self.path) if self.index is None else f"{self.path}#{self.index}"
+
+    @property
+    def stem(self) -> str:
+        return self.path.stem if self.index is None else f"{self.path.stem}_f{self.index:06d}"
+
+
+def expand_inputs(paths: Sequence[str | Path]) -> list[Path]:
+    """The files ``agrinav detect`` reads, in order: each path as given, or for a folder its image files
+    (by suffix, sorted by name; not its subfolders). DetectError for a folder without an image file."""
+    suffixes = _image_suffixes()
+    out: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in suffixes)
+            if not found:
+                raise DetectError(f"{p}: the folder holds no image file (its subfolders are not read; name them too)")
+            log.info("%s: %d image files", p, len(found))
+            out += found
+        else:  # a missing file is named by check_input (and skipped with --skip-bad, as an unreadable one)
+            out.append(p)
+    return out
+
+
+def is_video(path: str | Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_SUFFIXES
+
+
+def video_frames(path: str | Path, every: int = 1):
+    """Yield ``(Frame, HxWx3 uint8 RGB)`` for frames 0, ``every``, 2 * ``every``, ... of a video file
+    (OpenCV). DetectError naming the file when it cannot be opened or holds no frame."""
+    import cv2
+
+    p = Path(path)
+    cap = cv2.VideoCapture(str(p))
+    try:
+        if not cap.isOpened():
+            raise DetectError(f"{p}: cannot open the video (not a video, or a codec OpenCV's FFmpeg lacks)")
+        fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+        k = 0
+        while True:
+            ok = cap.grab()
+            if not ok:
+                break
+            if k % every == 0:
+                ok, bgr = cap.retrieve()
+                if not ok or bgr is None:
+                    raise DetectError(f"{p}: frame {k} cannot be decoded")
+                t = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if fps <= 0 else k / fps
+                yield Frame(p, k, round(float(t), 4)), np.ascontiguousarray(bgr[..., ::-1])
+            k += 1
+        if k == 0:
+            raise DetectError(f"{p}: the video holds no frame that can be decoded")
+    finally:
+        cap.release()
+
+
+def check_input(path: Path) -> None:
+    """Decode ``path`` once (an image; a video's first frame) and forget it: DetectError when it cannot be
+    read, so that a bad file stops ``agrinav detect`` before it writes anything."""
+    if not path.exists():
+        raise DetectError(f"{path}: no such image, video or folder")
+    if is_video(path):
+        for _ in video_frames(path):
+            return
+    else:
+        read_image(path)
+
+
 @dataclass
 class LoadedDetector:
     """A detector ready to run: the PyTorch model (for ``postprocess`` and, without ``session``, inference)."""
@@ -332,16 +423,23 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
-               skipped: list | None = None, voc: bool = False) -> list[dict]:
+               skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
     name already used, ``detections`` and ``skipped`` included, and one whose output would overwrite an
     input image) so that none overwrites another. An ``out_dir`` that cannot be a folder is refused
     before the model loads.
-    Uses the deployment thresholds unless ``score_threshold``. An unreadable image stops the command
-    before anything is written, unless ``skip_bad``: then it is left out, logged, appended to
-    ``skipped`` ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left.
+
+    ``images``: image files, folders (their image files, sorted by name; not subfolders) and video files
+    (``VIDEO_SUFFIXES``; frames 0, ``every``, 2 * ``every``, ... each named ``<stem>_f<frame>``, with
+    ``frame`` and ``time_s`` in its entry). One frame is in memory at a time.
+
+    Uses the deployment thresholds unless ``score_threshold``. Every input is decoded once before the
+    model runs (a video: its first frame), so an unreadable one stops the command before anything is
+    written, unless ``skip_bad``: then it is left out, logged, appended to ``skipped``
+    ({"image", "problem"}) and listed in ``skipped.json``; DetectError if none is left. (A video that
+    breaks off after its first frame ends there, with a warning.)
     ``voc``: also write the detections as a Pascal VOC folder ``out_dir/voc`` (``images/<stem>.png`` as
     decoded, ``annotations/<stem>.xml``, the scores as ``box_scores`` in each file's ``<agrinav_meta>``):
     pre-labels to correct in a labelling tool, and a dataset ``voc:OUT/voc`` for ``agrinav eval`` or
@@ -349,19 +447,25 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     from PIL import Image
 
     from agrinav.config import check_out_folder
+    from agrinav.perception.data import DetectionDataset, write_voc
     from agrinav.perception.data.sample import Sample
+    from agrinav.progress import bar
 
+    if every < 1:
+        raise DetectError(f"--every {every}: must be >= 1")
     out = check_out_folder(out_dir)
     if voc and (out / "voc").exists() and not (out / "voc").is_dir():
         raise DetectError(f"--voc: {out / 'voc'} is a file, where the VOC folder goes; move it or give another --out")
     if voc and (out / "voc").is_dir() and any((out / "voc").iterdir()):
         raise DetectError(f"--voc: {out / 'voc'} already holds a VOC folder (an earlier run's pre-labels would mix "
                           f"with these); remove it or give another --out")
+    files = expand_inputs(images)
     det = load_detector(model_spec, device=device)
-    arrays, bad = [], []
-    for p in images:  # read all first: fail before writing anything
+    good, bad = [], []
+    for p in bar(files, "checking inputs", progress):  # fail before writing anything
         try:
-            arrays.append((p, read_image(p)))
+            check_input(p)
+            good.append(p)
         except DetectError as e:
             if not skip_bad:
                 raise
@@ -369,8 +473,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
             log.warning("skipped %s", e)
     if skipped is not None:
         skipped.extend(bad)
-    if bad and not arrays:
+    if bad and not good:
         raise DetectError(f"none of the {len(bad)} images could be read (first: {bad[0]['problem']})")
+
     def write(what):  # read-only folder, a directory where a file goes, a full disk: one line
         try:
             what()
@@ -387,13 +492,25 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
     taken: set[str] = {"detections", "skipped"}
     # with --out the input folder, no input is overwritten (an unreadable one skipped either)
-    inputs = {Path(p).resolve() for p, _ in arrays} | {Path(b["image"]).resolve() for b in bad}
-    labelled: list = []
-    for p, img in arrays:
+    inputs = {p.resolve() for p in good} | {Path(b["image"]).resolve() for b in bad}
+
+    def frames():
+        for p in good:
+            if not is_video(p):
+                yield Frame(p), read_image(p)
+                continue
+            try:
+                yield from video_frames(p, every)
+            except DetectError as e:  # it decoded in the check: it broke off later
+                log.warning("%s; its frames up to there are kept", e)
+
+    for fr, img in bar(frames(), "detecting", progress, unit="frame"):
         d = det.predict(img, score_threshold=score_threshold)
-        doc = detections_json(str(p), d, names)
+        doc = detections_json(fr.name, d, names)
+        if fr.index is not None:
+            doc["video"], doc["frame"], doc["time_s"] = str(fr.path), fr.index, fr.time_s
         doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
-        stem = base = Path(p).stem
+        stem = base = fr.stem
         k = 1
         while stem in taken or {(out / f"{stem}.json").resolve(), (out / f"{stem}_det.png").resolve()} & inputs:
             k += 1
@@ -408,14 +525,12 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
             boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
             # the pixels the model saw, as decoded (EXIF orientation is not applied, by any reader here), so
             # that the boxes fit the written image in any tool, which honours no orientation tag on a PNG;
-            # box_scores: a per-box list, which the VOC reader keeps in step with the boxes it keeps
-            labelled.append(Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
-                                   boxes=boxes, labels=np.asarray(d["labels"], np.int64),
-                                   meta={"source": f"agrinav detect --model {model_spec}",
-                                         "box_scores": [round(float(v), 5) for v in d["scores"]]}))
+            # box_scores: a per-box list, which the VOC reader keeps in step with the boxes it keeps.
+            # Written frame by frame, so that no more than one image is held.
+            sample = Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
+                            boxes=boxes, labels=np.asarray(d["labels"], np.int64),
+                            meta={"source": f"agrinav detect --model {model_spec}",
+                                  "box_scores": [round(float(v), 5) for v in d["scores"]]})
+            write(lambda: write_voc(DetectionDataset([sample], name="agrinav detect", class_names=names), out / "voc"))
     write(lambda: (out / "detections.json").write_text(json.dumps(results, indent=2)))
-    if voc:
-        from agrinav.perception.data import DetectionDataset, write_voc
-
-        write(lambda: write_voc(DetectionDataset(labelled, name="agrinav detect", class_names=names), out / "voc"))
     return results
