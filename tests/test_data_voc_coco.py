@@ -532,3 +532,39 @@ def test_cwfid_ignores_stray_files_beside_its_annotations(tmp_path):
     (root / "annotations" / "._001_annotation.yaml").write_text("junk")
     ds = read_cwfid(root)
     assert len(ds) == 1 and ds[0].labels.tolist() == [2]
+
+
+def test_two_folders_that_reuse_frame_names_keep_all_their_pairs(tmp_path):
+    """Camera counters repeat across sessions: day1/IMG_0001 and day2/IMG_0001, each beside its own XML,
+    are two samples (the second named by its folder), not one and a dropped duplicate; a byte-for-byte
+    copy of a kept image stays a duplicate; consolidation keeps them apart too."""
+    rng = np.random.default_rng(5)
+    root = tmp_path / "field"
+    for day, name in (("day1", "rice"), ("day2", "weed")):
+        (root / day).mkdir(parents=True)
+        for k in range(2):
+            Image.fromarray(rng.integers(0, 255, (80, 100, 3), dtype=np.uint8)).save(root / day / f"IMG_{k}.png")
+            (root / day / f"IMG_{k}.xml").write_text(_xml(f"IMG_{k}.png", 100, 80, [(name, (1, 1, 20, 20))]))
+    # a devkit-layout third session: its layout folders do not go into the id
+    dev = root / "day3"
+    (dev / "JPEGImages").mkdir(parents=True)
+    (dev / "Annotations").mkdir()
+    Image.fromarray(rng.integers(0, 255, (80, 100, 3), dtype=np.uint8)).save(dev / "JPEGImages" / "IMG_0.png")
+    (dev / "Annotations" / "IMG_0.xml").write_text(_xml("IMG_0.png", 100, 80, [("weed", (2, 2, 30, 30))]))
+    ds = read_voc(root)
+    ids = {s.image_id: (s.path.parent.name, s.labels.tolist()) for s in ds}
+    assert ids == {"IMG_0": ("day1", [1]), "IMG_1": ("day1", [1]), "day2_IMG_0": ("day2", [2]),
+                   "day2_IMG_1": ("day2", [2]), "day3_IMG_0": ("JPEGImages", [2])}
+    assert "duplicate_basename" not in ds.report.counts
+    rep = consolidate([root], tmp_path / "flat")
+    assert rep.matched == 5 and not rep.duplicates
+    flat = read_voc(tmp_path / "flat")
+    assert sorted(s.image_id for s in flat) == sorted(ids)
+    assert {s.image_id: s.labels.tolist() for s in flat} == {k: v[1] for k, v in ids.items()}
+    # the same photo exported into two splits is one sample, whatever its second XML says
+    (root / "day4").mkdir()
+    (root / "day4" / "IMG_1.png").write_bytes((root / "day2" / "IMG_1.png").read_bytes())
+    (root / "day4" / "IMG_1.xml").write_text(_xml("IMG_1.png", 100, 80, [("rice", (1, 1, 20, 20))]))
+    ds = read_voc(root)
+    assert len(ds) == 5
+    assert sorted(Path(f).parent.name for f, r, _ in ds.report.entries if r == "duplicate_basename") == ["day4", "day4"]

@@ -33,7 +33,7 @@ import tarfile
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Sequence
 from xml.etree import ElementTree as ET
 
 import numpy as np
@@ -125,16 +125,39 @@ def _closeness(image: Path, xml: Path) -> tuple[int, bool]:
     return n + (n == len(a) == len(b)), image.parent.name == xml.parent.name
 
 
-def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
-    """Group files by basename: returns (pairs {stem: (image, xml)}, lone images, lone xmls).
+def _same_bytes(a: Path, b: Path) -> bool:
+    """Whether two files hold the same bytes (size first, then a SHA-256 of each)."""
+    import hashlib
 
-    A basename that several images or several XMLs share (``train/a.png`` and ``valid/a.png``) is
-    paired by folder: the image and XML that sit closest (:func:`_closeness`: one folder, then one
-    dataset root, then folders of one name; of equally close pairs in different folders, the first).
-    That pair is kept and every other file of the basename is left out and appended to ``duplicates``.
-    Where two equally close pairs would share an image or an XML, the files stay unpaired
-    (lone): an XML is never put on another folder's image by its basename alone (``read_voc`` still
-    pairs a lone XML through its ``<filename>``)."""
+    if a.stat().st_size != b.stat().st_size:
+        return False
+    return hashlib.sha256(a.read_bytes()).digest() == hashlib.sha256(b.read_bytes()).digest()
+
+
+#: folder names that say what a file is, not which set it belongs to: left out of a sample's folder prefix
+_LAYOUT_FOLDERS = {"images", "jpegimages", "annotations", "img", "imgs", "xml", "labels"}
+
+
+def _folder_key(image: Path, group: Sequence[Path], stem: str) -> str:
+    """A sample id for a pair whose basename another pair shares: the image's folders below the folder
+    all of ``group`` share, without layout names (``day2/IMG_0001.jpg`` -> ``day2_IMG_0001``)."""
+    common = Path(os.path.commonpath([str(f.parent) for f in group]))
+    parts = [d for d in image.parent.relative_to(common).parts if d.lower() not in _LAYOUT_FOLDERS]
+    return "_".join(parts + [stem]) if parts else stem
+
+
+def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
+    """Group files by basename: returns (pairs {sample id: (image, xml)}, lone images, lone xmls).
+
+    A basename that several images or several XMLs share (``day1/IMG_0001.jpg`` and
+    ``day2/IMG_0001.jpg``, each beside its XML) is paired by folder: an image and an XML are a pair when
+    each is the other's one closest file of that basename (:func:`_closeness`: the deepest folder they
+    share, then folders of one name). Every such pair is kept; the first (by path) keeps the basename as
+    its id, the others get their folders as a prefix (``day2_IMG_0001``). An image that is a byte-for-byte copy of a kept pair's image (the same photo in
+    ``train/`` and ``valid/``) is not a new sample: its pair is left out. Every file left out is
+    appended to ``duplicates``. Where no pair is clear (two images equally close to one XML), the files
+    stay unpaired (lone): an XML is never put on another folder's image by its basename alone
+    (``read_voc`` still pairs a lone XML through its ``<filename>``)."""
     images: dict[str, list[Path]] = {}
     xmls: dict[str, list[Path]] = {}
     for f in files:
@@ -144,6 +167,7 @@ def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
             table.setdefault(f.stem, []).append(f)
     pairs: dict[str, tuple[Path, Path]] = {}
     lone_images, lone_xmls, left_out = [], [], []
+    shared: dict[str, tuple[list, list]] = {}
     for k in sorted(set(images) | set(xmls)):
         ims, xs = images.get(k, []), xmls.get(k, [])
         if len(ims) <= 1 and len(xs) <= 1:
@@ -152,18 +176,35 @@ def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
             else:
                 lone_images += ims
                 lone_xmls += xs
-            continue
-        cands = [(i, x) for i in ims for x in xs]
-        score = [_closeness(i, x) for i, x in cands]
-        best = max(score, default=None)
-        top = [c for c, sc in zip(cands, score) if sc == best]
-        # the closest pair, unless an equally close one claims its image or its XML instead
-        if top and not any(c[0] == top[0][0] or c[1] == top[0][1] for c in top[1:]):
-            pairs[k] = top[0]
-            left_out += [f for f in ims + xs if f not in top[0]]
-        else:  # no folder settles it: unpaired here (read_voc still pairs an XML by its <filename>)
+        else:
+            shared[k] = (ims, xs)
+    for k, (ims, xs) in shared.items():  # after the plain pairs, so that a prefixed id never takes a basename
+        score = {(i, x): _closeness(i, x) for i in ims for x in xs}
+
+        def closest(f, others, pair):  # the one file of `others` closest to f, or None when two tie
+            ranked = sorted(((score[pair(f, o)], o) for o in others), key=lambda t: t[0], reverse=True)
+            return ranked[0][1] if ranked and (len(ranked) == 1 or ranked[1][0] < ranked[0][0]) else None
+
+        # an image and an XML that are each other's one closest file of the basename
+        clear = sorted(((i, x) for i in ims if (x := closest(i, xs, lambda a, b: (a, b))) is not None
+                        and closest(x, ims, lambda a, b: (b, a)) == i), key=str)
+        if not clear:  # no folder settles it: unpaired here (read_voc still pairs an XML by its <filename>)
             lone_images += ims
             lone_xmls += xs
+            continue
+        kept: list[tuple[Path, Path]] = []
+        for c in clear:
+            if any(_same_bytes(c[0], o[0]) for o in kept):
+                continue  # a copy of a kept image: the same sample again
+            kept.append(c)
+            key = k if not kept[1:] else _folder_key(c[0], ims + xs, k)
+            n = 1
+            while key in pairs:
+                n += 1
+                key = f"{_folder_key(c[0], ims + xs, k)}_{n}"
+            pairs[key] = c
+        used = {f for c in kept for f in c}
+        left_out += [f for f in ims + xs if f not in used]
     for f in left_out:
         log.warning("basename %s is shared by several files: %s left out", f.stem, f)
         if duplicates is not None:
@@ -200,9 +241,9 @@ def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Pat
         pairs, lone_img, lone_xml = _index_pairs(files, report.duplicates)
         (dst / "images").mkdir(parents=True, exist_ok=True)
         (dst / "annotations").mkdir(parents=True, exist_ok=True)
-        for stem, (img, xml) in pairs.items():
+        for key, (img, xml) in pairs.items():
             for f, sub in ((img, "images"), (xml, "annotations")):
-                target = dst / sub / f.name
+                target = dst / sub / f"{key}{f.suffix}"  # the sample id: two folders' IMG_0001 stay apart
                 if target.exists() or target.is_symlink():
                     target.unlink()
                 if link and not str(f).startswith(tmp):
