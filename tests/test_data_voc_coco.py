@@ -568,3 +568,61 @@ def test_two_folders_that_reuse_frame_names_keep_all_their_pairs(tmp_path):
     ds = read_voc(root)
     assert len(ds) == 5
     assert sorted(Path(f).parent.name for f, r, _ in ds.report.entries if r == "duplicate_basename") == ["day4", "day4"]
+
+
+def test_bad_boxes_are_named_as_their_file_names_them(tmp_path):
+    """A VOC object keeps its place in the XML when an ignored class before it is dropped; a COCO box is
+    named by its annotation id, in the json, for its image."""
+    _make_voc(tmp_path / "v", {"a": [("stone", (1, 1, 9, 9)), ("rice", (1, 1, 20, 20)), ("weed", (700, 20, 760, 90))]})
+    with pytest.raises(DatasetError) as e:
+        read_voc(tmp_path / "v", class_map={"stone": None})
+    assert "object 2 [700.0, 20.0, 760.0, 90.0] lies outside the 100x80 image" in str(e.value)
+    d = tmp_path / "c"
+    d.mkdir()
+    Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(d / "p.png")
+    (d / "annotations.json").write_text(json.dumps({
+        "images": [{"id": 1, "file_name": "p.png", "width": 100, "height": 80}],
+        "categories": [{"id": 1, "name": "rice"}],
+        "annotations": [{"id": 56, "image_id": 1, "category_id": 1, "bbox": [1, 1, 10, 10]},
+                        {"id": 57, "image_id": 1, "category_id": 1, "bbox": [700, 20, 60, 70]}]}))
+    with pytest.raises(DatasetError) as e:
+        read_coco(d)
+    assert Path(e.value.file) == d / "annotations.json"
+    assert "image p.png: annotation 57 (bbox [700, 20, 60, 70], x y w h) lies outside the 100x80 image" in str(e.value)
+
+
+def test_swapped_sides_pass_the_index_only_with_an_exif_turn(tmp_path):
+    """An annotation of 120 x 160 on a 160 x 120 file is a turned photo only if its EXIF says so; without
+    the tag it is a mismatch, named when the folder is read (not hours into training)."""
+    root = tmp_path / "v"
+    (root / "images").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    (root / "annotations" / "a.xml").write_text(_xml("a.jpg", 120, 160, [("rice", (5, 5, 60, 90))]))
+    Image.fromarray(np.zeros((120, 160, 3), np.uint8)).save(root / "images" / "a.jpg")  # 160 wide, no tag
+    with pytest.raises(DatasetError) as e:
+        read_voc(root)
+    assert "image is 160x120 px but a.xml says 120x160" in str(e.value)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # rotate 90 degrees to display
+    Image.fromarray(np.zeros((120, 160, 3), np.uint8)).save(root / "images" / "a.jpg", exif=exif)
+    ds = read_voc(root)
+    assert ds.load_image(0).shape == (160, 120, 3)  # turned as the labeller saw it
+
+
+def test_decoded_names_a_truncated_image_that_the_header_read_let_through(tmp_path, capsys):
+    from agrinav import cli as main_cli
+
+    _make_voc(tmp_path / "v", {"a": [("rice", (1, 1, 20, 20))], "b": [("weed", (1, 1, 20, 20))]})
+    good = tmp_path / "v" / "images" / "b.png"
+    good.write_bytes(good.read_bytes()[:200])  # header intact, pixels cut off
+    ds = read_voc(tmp_path / "v")
+    assert len(ds) == 2  # the header read cannot tell
+    with pytest.raises(DatasetError) as e:
+        ds.decoded()
+    assert "b.png" in str(e.value)
+    kept = read_voc(tmp_path / "v").decoded(skip_bad=True)
+    assert [s.image_id for s in kept] == ["a"] and kept.report.counts["skipped_bad"] == 1
+    assert main_cli.main(["data", "stats", f"voc:{tmp_path / 'v'}", "--decode"]) == 2
+    assert "b.png: corrupt or unreadable image" in capsys.readouterr().err
+    assert main_cli.main(["data", "split", f"voc:{tmp_path / 'v'}", "--out", str(tmp_path / "s")]) == 2
+    assert not (tmp_path / "s" / "train").exists()

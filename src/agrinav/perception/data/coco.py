@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .sample import (CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
-                     image_size, map_class, per_box_meta, to_jsonable)
+                     exif_turned, image_size, map_class, per_box_meta, to_jsonable)
 from .voc import ReadParams
 
 log = logging.getLogger("agrinav.perception.data.coco")
@@ -191,7 +191,8 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
         if not width or not height:
             report.add(img_path, "size_from_image", f"{iw}x{ih}")
             width, height = iw, ih
-        elif (iw, ih) != (int(width), int(height)) and (ih, iw) != (int(width), int(height)):
+        elif (iw, ih) != (int(width), int(height)) and not ((ih, iw) == (int(width), int(height))
+                                                             and exif_turned(img_path)):
             raise DatasetError(img_path, f"image is {iw}x{ih} px but {jpath.name} says {width}x{height}")
     width, height = int(width), int(height)
     boxes, labels, crowd, src = [], [], [], []
@@ -226,9 +227,11 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
     boxes_a, labels_a, difficult_a, problems = clean_boxes(np.asarray(boxes, np.float64).reshape(-1, 4),
                                                            np.asarray(labels, np.int64), width, height, img_path,
                                                            report, params.min_box_size_px,
-                                                           difficult=np.asarray(crowd, bool), kept=(clean := []))
-    if problems:
-        raise DatasetError(img_path, "; ".join(problems))
+                                                           difficult=np.asarray(crowd, bool), kept=(clean := []),
+                                                           box_names=[f"annotation {anns[k].get('id')!r} (bbox "
+                                                                      f"{list(anns[k]['bbox'])}, x y w h)" for k in src])
+    if problems:  # the json holds the bad box: named with the annotation's id, for the image it is on
+        raise DatasetError(jpath, f"image {fname}: " + "; ".join(problems))
     for _ in range(int(difficult_a.sum())):
         report.add(img_path, "crowd_difficult", "iscrowd annotation kept as a difficult box")
     if len(boxes_a) == 0 and not params.keep_empty:

@@ -302,6 +302,18 @@ def image_size(path: str | Path) -> tuple[int, int]:
         raise DatasetError(p, f"corrupt or unreadable image ({type(e).__name__}: {e})") from None
 
 
+def exif_turned(path: str | Path) -> bool:
+    """Whether the image's EXIF orientation turns it by 90 degrees (tags 5-8), so that an annotation of
+    the photo as displayed gives its width and height swapped. False when unreadable or untagged."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(0x0112, 1)) in (5, 6, 7, 8)
+    except (OSError, ValueError, SyntaxError, TypeError):
+        return False
+
+
 class DetectionDataset:
     """A list of :class:`Sample` plus what was skipped/dropped while reading it.
 
@@ -340,6 +352,27 @@ class DetectionDataset:
         if s.path is None:
             raise DatasetError(s.image_id, "sample has neither an in-memory image nor a path")
         return read_image_rgb(s.path, expect_size=(s.width, s.height))
+
+    def decoded(self, skip_bad: bool = False, progress: bool = False) -> "DetectionDataset":
+        """This dataset after decoding every file-backed image once (the indexing read only headers, so a
+        truncated JPEG or an image whose pixels do not match its annotation's size shows only now).
+        A bad image raises :class:`DatasetError` naming it, or with ``skip_bad`` leaves the dataset, listed
+        in ``skipped`` and counted as ``skipped_bad``. Returns ``self`` when nothing was left out."""
+        from agrinav.progress import bar
+
+        keep, log = [], logging.getLogger("agrinav.perception.data")
+        for i in bar(range(len(self.samples)), f"decoding {self.name}", progress):
+            try:
+                if self.samples[i].image is None:
+                    self.load_image(i)
+                keep.append(i)
+            except DatasetError as e:
+                if not skip_bad:
+                    raise
+                self.skipped.append((e.file, e.problem))
+                self.report.add(e.file, "skipped_bad", e.problem)
+                log.warning("skipped %s: %s", e.file, e.problem)
+        return self if len(keep) == len(self.samples) else self.subset(keep, name=self.name)
 
     def subset(self, indices: Sequence[int], name: str | None = None) -> "DetectionDataset":
         """A dataset over ``samples[i] for i in indices`` (samples are shared, not copied)."""
@@ -414,9 +447,12 @@ def per_box_meta(meta: dict, n_before: int, n_after: int, kept: Sequence[int] | 
 
 def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, file: str | Path,
                 report: DropReport, min_box_size_px: float = 1.0, difficult: np.ndarray | None = None,
-                kept: list[int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+                kept: list[int] | None = None,
+                box_names: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """Apply the box rules to one image's boxes; returns (boxes, labels, difficult, problems). ``kept``:
     a list to which the index of each box that stays is appended (for :func:`per_box_meta`).
+    ``box_names``: what the problems call each box, as its file does (``object 3 [...]`` of a VOC XML,
+    ``annotation 57 (bbox [...])`` of a COCO json); default ``box K [x1, y1, x2, y2]``.
 
     Rules (in order):
       1. a non-finite coordinate -> problem (bad input);
@@ -434,14 +470,14 @@ def clean_boxes(boxes: np.ndarray, labels: np.ndarray, width: int, height: int, 
     out = boxes.copy()
     for k, b in enumerate(boxes):
         x1, y1, x2, y2 = b
+        name = box_names[k] if box_names is not None else f"box {k} {[round(float(v), 2) for v in b]}"
         if not np.all(np.isfinite(b)):
-            problems.append(f"box {k} has a non-finite coordinate {b.tolist()}")
+            problems.append(f"{name} has a non-finite coordinate")
             continue
         lo_x, hi_x = min(x1, x2), max(x1, x2)
         lo_y, hi_y = min(y1, y2), max(y1, y2)
         if hi_x <= 0 or hi_y <= 0 or lo_x >= width or lo_y >= height:
-            problems.append(f"box {k} {[round(float(v), 2) for v in b]} lies outside the "
-                            f"{width}x{height} image")
+            problems.append(f"{name} lies outside the {width}x{height} image")
             continue
         c = np.array([np.clip(x1, 0, width), np.clip(y1, 0, height),
                       np.clip(x2, 0, width), np.clip(y2, 0, height)])

@@ -127,6 +127,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         ap.error(f"{taken[0]} already exists: choose another --out or remove it")
     ds = open_dataset(a.spec, skip_bad=a.skip_bad, class_map=parse_class_map(a.class_map, "--class-map") or None,
                       params=ReadParams(keep_empty=True) if a.keep_empty else None)
+    # every image decoded before any is written: a truncated file is named now (or left out with
+    # --skip-bad), not copied into a part to fail in training
+    ds = ds.decoded(skip_bad=a.skip_bad, progress=True)
     if len(ds) == 0:
         raise DatasetError(a.spec, "holds no usable image")
     # every image is written under its id: ids must be unique and usable as file names

@@ -112,6 +112,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="map an unknown class name to rice, weed or ignore (repeatable)")
     ap.add_argument("--out", default=None, help="also write the table to OUT/stats.md and the figures to "
                                                 "OUT/stats.json")
+    ap.add_argument("--decode", action="store_true",
+                    help="decode every image, not only its header, so that a truncated file or one whose pixels "
+                         "do not match its annotation is named now (as training's preflight does; slower)")
     a = ap.parse_args(argv)
     from .sample import parse_class_map
     from .splits import parse_fractions
@@ -127,7 +130,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     datasets: dict[str, DetectionDataset] = {}
     opened: dict[str, DetectionDataset] = {}
     for spec in a.specs:
-        d = opened[spec] = open_dataset(spec, skip_bad=a.skip_bad, class_map=class_map)
+        d = open_dataset(spec, skip_bad=a.skip_bad, class_map=class_map)
+        d = opened[spec] = d.decoded(skip_bad=a.skip_bad, progress=True) if a.decode else d
         if fractions:
             for part in split_dataset(d, fractions, seed=a.seed):
                 datasets[part.name] = part

@@ -41,7 +41,7 @@ import numpy as np
 from agrinav.config import check
 
 from .sample import (IMAGE_EXTENSIONS, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
-                     image_size, map_class, per_box_meta, to_jsonable, CLASS_NAMES)
+                     exif_turned, image_size, map_class, per_box_meta, to_jsonable, CLASS_NAMES)
 
 log = logging.getLogger("agrinav.perception.data.voc")
 
@@ -443,7 +443,8 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
         if width is None:
             report.add(xml_path, "size_from_image", f"{iw}x{ih}")
             width, height = iw, ih
-        elif (iw, ih) != (width, height) and (ih, iw) != (width, height):
+        elif (iw, ih) != (width, height) and not ((ih, iw) == (width, height) and exif_turned(img_path)):
+            # swapped sides pass only where the EXIF orientation turns the photo (the labeller saw it turned)
             raise DatasetError(img_path, f"image is {iw}x{ih} px but {xml_path.name} says {width}x{height}")
     labels = []
     keep: list[int] = []
@@ -464,7 +465,9 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
     clean: list[int] = []
     boxes, labels, difficult, problems = clean_boxes(rec.boxes[keep], np.asarray(labels, np.int64), width, height,
                                                      xml_path, report, params.min_box_size_px,
-                                                     difficult=rec.difficult[keep], kept=clean)
+                                                     difficult=rec.difficult[keep], kept=clean,
+                                                     box_names=[f"object {k} {[round(float(v), 2) for v in rec.boxes[k]]}"
+                                                                for k in keep])
     if problems:
         raise DatasetError(xml_path, "; ".join(problems))
     if len(boxes) == 0 and not params.keep_empty:
