@@ -272,3 +272,21 @@ def test_export_check_fails_a_model_with_nan_outputs_and_leaves_no_passing_repor
     err = capsys.readouterr().err
     assert "holds NaN or Inf values" in err and "without a report" in err
     assert not (tmp_path / "o.onnx.json").exists()  # the good run's report no longer sits beside the bad file
+
+
+def test_export_decodes_its_calibration_images_before_exporting(tiny_model, tmp_path, capsys):
+    """A truncated image in --calib is named before any file is written (it used to stop the INT8 step
+    after the fp32 model was out, with no report); --skip-bad leaves it out."""
+    from agrinav.perception.data import generate, write_voc
+
+    write_voc(generate(2, 3, 64), tmp_path / "cal")
+    cut = sorted((tmp_path / "cal" / "images").iterdir())[0]
+    cut.write_bytes(cut.read_bytes()[:120])
+    argv = ["export", "--model", str(tiny_model), "--size", "64", "--int8", "--calib", f"voc:{tmp_path / 'cal'}",
+            "--eval-set", "", "--out", str(tmp_path / "m.onnx")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"--calib: {cut}: corrupt or unreadable image" in err and "Traceback" not in err
+    assert not list(tmp_path.glob("m*"))
+    assert cli.main(argv + ["--skip-bad"]) == 0
+    assert (tmp_path / "m_int8.onnx").is_file() and (tmp_path / "m.onnx.json").is_file()

@@ -251,7 +251,7 @@ def cmd_export(args) -> int:
     _setup_logging(getattr(args, "verbose", False))
     rep = run_export(args.model, args.out, args.format, int8=args.int8, int8_mode=args.int8_mode, size=args.size,
                      tolerance=args.tolerance, opset=args.opset, calib=args.calib, eval_set=args.eval_set,
-                     threads=args.threads, class_map=args.class_map)
+                     threads=args.threads, class_map=args.class_map, skip_bad=args.skip_bad)
     print(f"{rep['onnx']}: opset {rep['opset']}, input {rep['input_size']}, "
           f"max |onnxruntime - torch| = {rep['check']['max_abs_diff']:.2e} (tolerance {rep['check']['tolerance']:g}), "
           f"{rep['fps_fp32']['fps']:.1f} FPS")
@@ -442,6 +442,9 @@ def register(subparsers) -> None:
                         "synthetic images; '' = skip; give your own, e.g. voc:/data/rice_split/val)")
     p.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[], help=CLASS_MAP_HELP)
     p.add_argument("--threads", type=_positive_int, default=2, help="onnxruntime threads for the speed measurement")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="leave bad files of --calib / --eval-set out (logged) instead of stopping; every image "
+                        "of both is decoded before the export")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("export", cmd_export, a))
 

@@ -321,14 +321,16 @@ def _checked_out(out: Path) -> Path:
     return out
 
 
-def _open_option(option: str, spec: str, class_map: dict | None):
-    """The dataset of a ``--calib`` / ``--eval-set`` value, opened before anything is exported; an error
-    naming the option."""
+def _open_option(option: str, spec: str, class_map: dict | None, skip_bad: bool = False):
+    """The dataset of a ``--calib`` / ``--eval-set`` value, opened and every image decoded before anything
+    is exported (so a truncated file cannot stop the command with the fp32 file half-reported); an error
+    naming the option. ``skip_bad``: bad files are left out and listed in the log instead."""
     from agrinav.config import ConfigError
+    from agrinav.perception import data as dl
     from agrinav.perception.data import DatasetError
 
     try:
-        ds = _dataset(spec, class_map)
+        ds = dl.open_dataset(spec, class_map=class_map or None, skip_bad=skip_bad).decoded(skip_bad=skip_bad)
     except DatasetError as e:
         raise ConfigError(option, str(e)) from None
     if not len(ds):
@@ -339,12 +341,13 @@ def _open_option(option: str, spec: str, class_map: dict | None):
 def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx", int8: bool = False,
                int8_mode: str = "static", size: int | None = None, tolerance: float = 1e-3, opset: int = OPSET,
                calib: str | None = None, eval_set: str | None = None, fps_runs: int = 30,
-               threads: int = 2, class_map=None) -> dict:
+               threads: int = 2, class_map=None, skip_bad: bool = False) -> dict:
     """The ``export`` command: ONNX file + check (+ INT8 copy with its accuracy loss); report in ``<out>.json``.
 
     ``calib`` (static INT8 only; None: ``DEFAULT_CALIB``) and ``eval_set`` (INT8 only; None:
     ``DEFAULT_EVAL_SET``, "" skips the check) are opened before the export, and refused where they would
-    have no effect. ``class_map`` (``{name: value}`` or ``["NAME=rice|weed|ignore"]``) applies to both.
+    have no effect. ``class_map`` (``{name: value}`` or ``["NAME=rice|weed|ignore"]``) and ``skip_bad``
+    (leave bad files of those sets out instead of stopping) apply to both.
     A previous report beside ``out`` is removed first, so that a failed check leaves no passing report."""
     import math
 
@@ -365,9 +368,10 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
         raise ConfigError("--calib", "empty dataset spec (static INT8 needs calibration images)")
     if eval_set is not None and not int8:
         raise ConfigError("--eval-set", "applies only to --int8")
-    calib_ds = _open_option("--calib", calib or DEFAULT_CALIB, class_map) if int8 and int8_mode == "static" else None
+    calib_ds = (_open_option("--calib", calib or DEFAULT_CALIB, class_map, skip_bad)
+                if int8 and int8_mode == "static" else None)
     eval_set = DEFAULT_EVAL_SET if eval_set is None else eval_set
-    eval_ds = _open_option("--eval-set", eval_set, class_map) if int8 and eval_set else None
+    eval_ds = _open_option("--eval-set", eval_set, class_map, skip_bad) if int8 and eval_set else None
     out = _checked_out(Path(out)) if out else None  # before the model loads; the default path needs its size
     det = load_detector(model_spec)
     model = det.torch_model("export")
