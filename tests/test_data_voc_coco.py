@@ -626,3 +626,40 @@ def test_decoded_names_a_truncated_image_that_the_header_read_let_through(tmp_pa
     assert "b.png: corrupt or unreadable image" in capsys.readouterr().err
     assert main_cli.main(["data", "split", f"voc:{tmp_path / 'v'}", "--out", str(tmp_path / "s")]) == 2
     assert not (tmp_path / "s" / "train").exists()
+
+
+def _coco_json(images, anns):
+    return json.dumps({"images": images, "categories": [{"id": 1, "name": "rice"}, {"id": 2, "name": "weed"}],
+                       "annotations": anns})
+
+
+def test_coco_exports_with_the_json_in_an_annotations_folder_are_read_as_exported(tmp_path):
+    """CVAT's COCO 1.0 (annotations/instances_default.json + images/<task>/...) and COCO's own layout
+    (annotations/instances_val2017.json + val2017/...) read from the folder or the json; a zip and a
+    folder of several jsons get a line saying what to do."""
+    cvat = tmp_path / "cvat"
+    (cvat / "annotations").mkdir(parents=True)
+    (cvat / "images" / "cam1").mkdir(parents=True)
+    Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(cvat / "images" / "cam1" / "f0.jpg")
+    (cvat / "annotations" / "instances_default.json").write_text(_coco_json(
+        [{"id": 1, "file_name": "cam1/f0.jpg", "width": 100, "height": 80}],
+        [{"id": 1, "image_id": 1, "category_id": 2, "bbox": [1, 1, 20, 20]}]))
+    for spec in (cvat, cvat / "annotations" / "instances_default.json"):
+        ds = read_coco(spec)
+        assert [s.path for s in ds] == [cvat / "images" / "cam1" / "f0.jpg"] and ds[0].labels.tolist() == [2]
+    coco = tmp_path / "coco"
+    (coco / "annotations").mkdir(parents=True)
+    (coco / "val2017").mkdir()
+    Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(coco / "val2017" / "000001.jpg")
+    (coco / "annotations" / "instances_val2017.json").write_text(_coco_json(
+        [{"id": 7, "file_name": "000001.jpg", "width": 100, "height": 80}],
+        [{"id": 1, "image_id": 7, "category_id": 1, "bbox": [1, 1, 20, 20]}]))
+    assert [s.path for s in read_coco(coco)] == [coco / "val2017" / "000001.jpg"]
+    (coco / "annotations" / "instances_train2017.json").write_text("{}")
+    with pytest.raises(DatasetError, match="several json files .*: name the COCO file"):
+        read_coco(coco)
+    z = tmp_path / "export.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        zf.write(cvat / "annotations" / "instances_default.json", "instances_default.json")
+    with pytest.raises(DatasetError, match="a zip/tar archive: unpack it"):
+        read_coco(z)

@@ -32,9 +32,16 @@ _JSON_NAMES = ("annotations.json", "_annotations.coco.json", "instances.json", "
 
 
 def find_coco_json(path: str | Path) -> Path:
-    """A COCO json file, or a folder holding annotations.json (or Roboflow's _annotations.coco.json)."""
+    """A COCO json file, or a folder holding annotations.json (or Roboflow's _annotations.coco.json, or
+    the only json there), or else the only json of its ``annotations/`` folder (CVAT's
+    ``annotations/instances_default.json``, COCO's own ``annotations/instances_val2017.json``)."""
+    from .voc import is_archive
+
     p = Path(path)
     if p.is_file():
+        if is_archive(p):
+            raise DatasetError(p, "a zip/tar archive: unpack it and name the json or its folder (coco: reads "
+                                  "those; archives are read as voc: only)")
         return p
     if p.is_dir():
         for n in _JSON_NAMES:
@@ -43,7 +50,14 @@ def find_coco_json(path: str | Path) -> Path:
         js = sorted(p.glob("*.json"))
         if len(js) == 1:
             return js[0]
-        raise DatasetError(p, f"no COCO annotation file ({' / '.join(_JSON_NAMES)}) in this folder")
+        inner = sorted((p / "annotations").glob("*.json")) if (p / "annotations").is_dir() and not js else []
+        if len(inner) == 1:
+            return inner[0]
+        if len(js) > 1 or len(inner) > 1:
+            raise DatasetError(p, f"several json files ({', '.join(f.name for f in (js or inner)[:4])}"
+                                  f"{', ...' if len(js or inner) > 4 else ''}): name the COCO file (coco:FILE)")
+        raise DatasetError(p, f"no COCO annotation file ({' / '.join(_JSON_NAMES)}, or one json in it or in its "
+                              f"annotations/) in this folder")
     raise DatasetError(p, "no such COCO file or folder")
 
 
@@ -71,9 +85,19 @@ def _whole_pixels(v) -> bool:
     return 0 <= v <= 100_000 and float(v).is_integer()
 
 
-def _resolve_image(base: Path, file_name: str) -> Path | None:
-    for c in (base / file_name, base / "images" / file_name, base / "images" / Path(file_name).name,
-              base / Path(file_name).name):
+def _resolve_image(base: Path, file_name: str, json_name: str = "") -> Path | None:
+    """The image file of an entry: beside the json or in its images/; for a json inside an
+    ``annotations/`` folder also the layouts around it (CVAT: ``../images/``; COCO's own: ``../val2017/``
+    beside ``annotations/instances_val2017.json``)."""
+    cands = [base / file_name, base / "images" / file_name, base / "images" / Path(file_name).name,
+             base / Path(file_name).name]
+    if base.name.lower() == "annotations":
+        up = base.parent
+        cands += [up / "images" / file_name, up / file_name]
+        stem = Path(json_name).stem
+        if stem.startswith("instances_"):
+            cands.append(up / stem[len("instances_"):] / file_name)
+    for c in cands:
         if c.is_file():
             return c
     return None
@@ -179,7 +203,7 @@ def _coco_sample(im: dict, anns: list, jpath: Path, base: Path, cat_label, agcon
     if "file_name" not in im:  # the entry is an object with an id (read_coco checked)
         raise DatasetError(jpath, f"image entry without 'file_name': {im!r}"[:300])
     fname = str(im["file_name"])
-    img_path = _resolve_image(base, fname)
+    img_path = _resolve_image(base, fname, jpath.name)
     if img_path is None:
         raise DatasetError(base / fname, "image file not found")
     width, height = im.get("width"), im.get("height")
