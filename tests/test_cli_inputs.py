@@ -193,3 +193,21 @@ def test_agrinav_data_consolidate_links_folder_files_with_link(tmp_path):
     assert len(linked) == len(copied) == 2
     assert all(p.is_symlink() for p in linked) and not any(p.is_symlink() for p in copied)
     assert len(open_dataset(f"voc:{tmp_path / 'linked'}")) == 2
+
+
+def test_agrinav_data_consolidate_maps_classes_and_fails_its_check_on_stderr(tmp_path, capsys):
+    from agrinav import cli as main_cli
+
+    src = tmp_path / "src"
+    src.mkdir()
+    Image.fromarray(np.zeros((40, 50, 3), np.uint8)).save(src / "a.png")
+    (src / "a.xml").write_text("<annotation><filename>a.png</filename><size><width>50</width><height>40</height>"
+                               "</size><object><name>stone</name><bndbox><xmin>1</xmin><ymin>1</ymin><xmax>9</xmax>"
+                               "<ymax>9</ymax></bndbox></object><object><name>rice</name><bndbox><xmin>2</xmin>"
+                               "<ymin>2</ymin><xmax>20</xmax><ymax>20</ymax></bndbox></object></annotation>")
+    assert main_cli.main(["data", "consolidate", str(src), "--out", str(tmp_path / "c1")]) == 2
+    err = capsys.readouterr().err
+    assert "agrinav data consolidate: error:" in err and "unknown class name 'stone'" in err
+    assert main_cli.main(["data", "consolidate", str(src), "--out", str(tmp_path / "c2"),
+                          "--class-map", "stone=ignore"]) == 0
+    assert "stage 2: 1 samples; ignored_class=1" in capsys.readouterr().out

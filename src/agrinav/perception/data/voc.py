@@ -561,16 +561,21 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--skip-bad", action="store_true",
                     help="in the stage-2 check, skip bad files (counted and listed in read_report.json) instead "
                          "of stopping at the first")
+    ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                    help="in the stage-2 check, map an unknown class name to rice, weed or ignore (repeatable; "
+                         "the files are copied as they are)")
     a = ap.parse_args(argv)
+    from .sample import parse_class_map
+
+    class_map = parse_class_map(a.class_map, "--class-map") or None
     rep = consolidate(a.src, a.out, link=a.link)
     print(f"stage 1: {rep.matched} pairs; {len(rep.unmatched_images)} images without XML, "
           f"{len(rep.unmatched_annotations)} XML without image, {len(rep.duplicates)} duplicate basenames "
           f"(details: {Path(a.out) / 'consolidate_report.json'})")
     try:
-        ds = read_voc(a.out, skip_bad=a.skip_bad)
-    except DatasetError as e:
-        print(f"stage 2: {e}")
-        return 1
+        ds = read_voc(a.out, skip_bad=a.skip_bad, class_map=class_map)
+    except DatasetError as e:  # stage 1's folder stays; the caller prints the error (exit 2)
+        raise DatasetError(e.file, f"{e.problem} (stage 2 check of {a.out}; stage 1 wrote it)") from None
     (Path(a.out) / "read_report.json").write_text(json.dumps(
         {"samples": len(ds), "skipped": ds.skipped, **ds.report.to_dict()}, indent=1))
     print(f"stage 2: {len(ds)} samples; {ds.report.summary()}; {len(ds.skipped)} bad files skipped "
