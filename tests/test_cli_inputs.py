@@ -211,3 +211,22 @@ def test_agrinav_data_consolidate_maps_classes_and_fails_its_check_on_stderr(tmp
     assert main_cli.main(["data", "consolidate", str(src), "--out", str(tmp_path / "c2"),
                           "--class-map", "stone=ignore"]) == 0
     assert "stage 2: 1 samples; ignored_class=1" in capsys.readouterr().out
+
+
+def test_detection_commands_log_at_info_unless_log_level_says_otherwise(tmp_path, capsys):
+    """``agrinav detect`` shows its INFO lines by default; ``agrinav --log-level warning detect`` does not."""
+    from agrinav import cli as main_cli
+
+    (tmp_path / "imgs").mkdir()
+    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / "imgs" / "a.png")
+    root = logging.getLogger()
+    saved = (root.level, list(root.handlers), logging.getLogger("agrinav.perception").level)
+    try:
+        for argv, shown in ((["detect"], True), (["--log-level", "warning", "detect"], False)):
+            out = tmp_path / f"o{int(shown)}"
+            assert main_cli.main(argv + [str(tmp_path / "imgs"), "--out", str(out), "-q"]) == 0
+            assert ("INFO agrinav.perception.detect" in capsys.readouterr().err) == shown
+    finally:
+        root.setLevel(saved[0])
+        root.handlers[:] = saved[1]
+        logging.getLogger("agrinav.perception").setLevel(saved[2])

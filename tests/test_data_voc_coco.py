@@ -663,3 +663,9 @@ def test_coco_exports_with_the_json_in_an_annotations_folder_are_read_as_exporte
         zf.write(cvat / "annotations" / "instances_default.json", "instances_default.json")
     with pytest.raises(DatasetError, match="a zip/tar archive: unpack it"):
         read_coco(z)
+
+
+def test_split_parts_are_named_so_that_no_part_reads_as_a_dataset_spec():
+    ds = open_dataset("synthetic:3:10:64")
+    assert [p.name for p in split_dataset(ds, (0.6, 0.2, 0.2))] == [
+        "synthetic:3:10:64 [train]", "synthetic:3:10:64 [val]", "synthetic:3:10:64 [test]"]

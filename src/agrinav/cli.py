@@ -47,8 +47,10 @@ def _add_sim(sub) -> None:
     p.add_argument("--out", default=None, help="output directory (default: out/<scenario name>)")
     p.add_argument("--no-report", action="store_true", help="write metrics.json and series only (no figures/HTML)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--record", action="store_true", help="also record every topic as a ROS 2 bag (MCAP) in "
-                   "<out>/bag (about 6 MB per simulated minute); replay it with `agrinav replay`")
+    p.add_argument("--record", action="store_true", help="also record the run as a ROS 2 bag (MCAP) in <out>/bag, "
+                   "replacing one already there: every topic except the camera, detection and spray ones "
+                   "(/camera/*, /weeddet/*, /spray/*), about 9.6 MB per simulated minute; replay it with "
+                   "`agrinav replay`")
     p.set_defaults(func=cmd_sim)
 
 
@@ -163,8 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 "following through GNSS outages, rice-vs-weed detection. Start with `agrinav sim` "
                                 "(the closed-loop simulation and its report).", epilog=EPILOG)
     p.add_argument("--version", action="version", version=f"agrinav {__version__}")
-    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"],
-                   help="log level on stderr (default: warning)")
+    p.add_argument("--log-level", default=None, choices=["debug", "info", "warning", "error"],
+                   help="log level on stderr (default: warning; for train, eval, detect, export and calibrate: "
+                        "info, which shows their epoch summaries, drops and skips)")
     p.add_argument("--log-file", default=None, help="also write the log to this file")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     _add_sim(sub)
@@ -188,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _setup_logging(args.log_level, args.log_file)
+    _setup_logging(args.log_level or "warning", args.log_file)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

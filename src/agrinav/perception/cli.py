@@ -124,12 +124,17 @@ def _class_map_override(entries: list[str]) -> dict:
     return {name.strip(): value.strip() for name, _, value in (str(e).rpartition("=") for e in entries)}
 
 
-def _setup_logging(verbose: bool = False) -> None:
-    """Show the detection commands' INFO lines (epoch summaries, skips): through the root handlers the
-    top-level ``agrinav`` CLI installed, or through our own stderr handler when run standalone."""
+def _setup_logging(args) -> None:
+    """Show the detection commands' INFO lines (epoch summaries, skips) unless ``agrinav --log-level``
+    says otherwise (``-v``: debug): through the root handlers the top-level ``agrinav`` CLI installed, or
+    through our own stderr handler when run standalone."""
     root = logging.getLogger()
     log_ = logging.getLogger("agrinav.perception")
-    level = logging.DEBUG if verbose or (root.handlers and root.level <= logging.DEBUG) else logging.INFO
+    given = getattr(args, "log_level", None)
+    if getattr(args, "verbose", False) or given == "debug":
+        level = logging.DEBUG
+    else:
+        level = getattr(logging, given.upper()) if given else logging.INFO
     if not root.handlers and not logging.getLogger("agrinav").handlers and not log_.handlers:
         h = logging.StreamHandler(sys.stderr)
         h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
@@ -144,7 +149,7 @@ def _setup_logging(verbose: bool = False) -> None:
 def cmd_train(args) -> int:
     from agrinav.perception.train import load_config, train
 
-    _setup_logging(getattr(args, "verbose", False))
+    _setup_logging(args)
     path = _config_path(args.config)
     cfg = load_config(path, args.set or [])
     if args.class_map:
@@ -170,7 +175,7 @@ def cmd_data(args) -> int:
 def cmd_eval(args) -> int:
     from agrinav.perception.evaluate import run_eval
 
-    _setup_logging(getattr(args, "verbose", False))
+    _setup_logging(args)
     m = run_eval(args.model, args.dataset, args.out, size=args.size, device=args.device, skip_bad=args.skip_bad,
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
@@ -230,7 +235,7 @@ def cmd_eval(args) -> int:
 def cmd_detect(args) -> int:
     from agrinav.perception.detect import run_detect
 
-    _setup_logging(getattr(args, "verbose", False))
+    _setup_logging(args)
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
@@ -248,7 +253,7 @@ def cmd_detect(args) -> int:
 def cmd_export(args) -> int:
     from agrinav.perception.export import run_export
 
-    _setup_logging(getattr(args, "verbose", False))
+    _setup_logging(args)
     rep = run_export(args.model, args.out, args.format, int8=args.int8, int8_mode=args.int8_mode, size=args.size,
                      tolerance=args.tolerance, opset=args.opset, calib=args.calib, eval_set=args.eval_set,
                      threads=args.threads, class_map=args.class_map, skip_bad=args.skip_bad)
@@ -269,7 +274,7 @@ def cmd_calibrate(args) -> int:
 
     from agrinav.perception.models.calibrate import calibrate_file
 
-    _setup_logging(getattr(args, "verbose", False))
+    _setup_logging(args)
     torch.set_num_threads(args.threads)
     out, n = calibrate_file(args.model, args.data, args.out, images=args.images, batch_size=args.batch_size,
                             level_norms=args.level_norms, class_map=args.class_map)

@@ -71,7 +71,8 @@ def split_dataset(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
     """Seeded stratified split -> one :class:`DetectionDataset` per fraction (default train/val/test)."""
     parts = split_indices(dataset, fractions, seed)
     labels = list(names) + [f"part{k}" for k in range(len(names), len(parts))]
-    return tuple(dataset.subset(p, name=f"{dataset.name}:{labels[k]}") for k, p in enumerate(parts))
+    # "NAME [train]": not "NAME:train", which for cwfid: reads as the upstream split spec
+    return tuple(dataset.subset(p, name=f"{dataset.name} [{labels[k]}]") for k, p in enumerate(parts))
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "source": a.spec, "fractions": dict(zip(names, fractions)), "seed": a.seed, "format": a.format,
         "counts": {n: len(p) for n, p in zip(names, parts)}, "dropped": ds.report.to_dict() if ds.report else {},
         "images": assignment}, indent=1))
-    table = save_stats({f"{a.spec}:{n}": p for n, p in zip(names, parts)}, dst)
+    table = save_stats({f"{a.spec} [{n}]": p for n, p in zip(names, parts)}, dst)
     print(table)
     print(f"wrote {', '.join(f'{n}/ ({len(p)} images)' for n, p in zip(names, parts))} and split.json to {dst}")
     return 0
