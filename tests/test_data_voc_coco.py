@@ -669,3 +669,29 @@ def test_split_parts_are_named_so_that_no_part_reads_as_a_dataset_spec():
     ds = open_dataset("synthetic:3:10:64")
     assert [p.name for p in split_dataset(ds, (0.6, 0.2, 0.2))] == [
         "synthetic:3:10:64 [train]", "synthetic:3:10:64 [val]", "synthetic:3:10:64 [test]"]
+
+
+def test_problems_in_an_archive_name_its_member_not_a_temporary_copy(tmp_path):
+    src = _make_voc(tmp_path / "src", {"a": [("rice", (1, 1, 20, 20))], "b": [("weed", (700, 20, 760, 90))]},
+                    layout="flat")
+    (src / "lonely.xml").write_text(_xml("nowhere.png", 100, 80, [("rice", (1, 1, 5, 5))]))
+    z = tmp_path / "export.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for f in sorted(src.iterdir()):
+            zf.write(f, f"set1/{f.name}")
+    with pytest.raises(DatasetError) as e:
+        read_voc(z)
+    assert e.value.file == f"{z}:set1/b.xml" and "object 0" in e.value.problem
+    ds = read_voc(z, skip_bad=True)
+    assert ds.skipped == [(f"{z}:set1/b.xml", "object 0 [700.0, 20.0, 760.0, 90.0] lies outside the 100x80 image")]
+    assert (f"{z}:set1/lonely.xml", "unmatched_annotation") in [(f, r) for f, r, _ in ds.report.entries]
+    # a truncated image inside the archive, found when its pixels are decoded
+    a = src / "a.png"
+    a.write_bytes(a.read_bytes()[:120])
+    z2 = tmp_path / "cut.zip"
+    with zipfile.ZipFile(z2, "w") as zf:
+        zf.write(a, "a.png")
+        zf.write(src / "a.xml", "a.xml")
+    with pytest.raises(DatasetError) as e:
+        read_voc(z2).decoded()
+    assert e.value.file == f"{z2}:a.png"

@@ -343,6 +343,8 @@ def _dataset_error_types() -> tuple:
 
 def _sample_file(ds, i: int) -> str:
     s = ds.samples[i]
+    if (getattr(s, "meta", None) or {}).get("archive_member"):  # a file of a zip/tar, as the user knows it
+        return s.meta["archive_member"]
     return str(s.path) if getattr(s, "path", None) is not None else f"{ds.name}#{s.image_id}"
 
 

@@ -351,7 +351,12 @@ class DetectionDataset:
             return s.image
         if s.path is None:
             raise DatasetError(s.image_id, "sample has neither an in-memory image nor a path")
-        return read_image_rgb(s.path, expect_size=(s.width, s.height))
+        try:
+            return read_image_rgb(s.path, expect_size=(s.width, s.height))
+        except DatasetError as e:  # an image read from a zip/tar is named as its member, not its temporary copy
+            if s.meta.get("archive_member"):
+                raise DatasetError(s.meta["archive_member"], e.problem) from None
+            raise
 
     def decoded(self, skip_bad: bool = False, progress: bool = False) -> "DetectionDataset":
         """This dataset after decoding every file-backed image once (the indexing read only headers, so a

@@ -74,6 +74,9 @@ class ConsolidateReport:
     unmatched_images: list[str] = dataclasses.field(default_factory=list)
     unmatched_annotations: list[str] = dataclasses.field(default_factory=list)
     duplicates: list[str] = dataclasses.field(default_factory=list)  # same basename seen twice: first kept
+    #: each written file -> where it came from (``ARCHIVE:member`` for a file of a zip/tar), so that a
+    #: problem found in the written folder can name the file the user has
+    origins: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -226,6 +229,14 @@ def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Pat
     dst = Path(dst_dir)
     report = ConsolidateReport(dst_dir=str(dst))
     files: list[Path] = []
+    archives: list[tuple[Path, Path]] = []  # (extracted into, archive)
+
+    def origin(f: Path) -> str:  # a file as the user knows it: an archive member as ARCHIVE:member
+        for into, arc in archives:
+            if f.is_relative_to(into):
+                return f"{arc}:{f.relative_to(into).as_posix()}"
+        return str(f)
+
     with tempfile.TemporaryDirectory(prefix="agrinav_voc_") as tmp:
         for i, src in enumerate(src_paths):
             src = Path(src)
@@ -233,6 +244,7 @@ def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Pat
                 into = Path(tmp) / f"{i:03d}"
                 into.mkdir()
                 _extract(src, into)
+                archives.append((into, src))
                 files += _walk_files(into)
             elif src.is_dir():
                 files += _walk_files(src)
@@ -250,9 +262,11 @@ def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Pat
                     target.symlink_to(f.resolve())
                 else:
                     shutil.copy2(f, target)
+                report.origins[str(target)] = origin(f)
         report.matched = len(pairs)
-        report.unmatched_images = [str(p) for p in lone_img]
-        report.unmatched_annotations = [str(p) for p in lone_xml]
+        report.unmatched_images = [origin(p) for p in lone_img]
+        report.unmatched_annotations = [origin(p) for p in lone_xml]
+        report.duplicates[:] = [origin(Path(p)) for p in report.duplicates]
     if report.unmatched_images or report.unmatched_annotations:
         log.warning("consolidate: %d pairs, %d images without XML, %d XML without image",
                     report.matched, len(report.unmatched_images), len(report.unmatched_annotations))
@@ -423,8 +437,19 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
     for f in lone_img:
         if f not in claimed:
             report.add(f, "unmatched_image", "no XML with the same basename")
-    samples, skipped_here = collect_samples(
-        sorted(pairs), lambda stem: _voc_sample(stem, *pairs[stem], class_map, params, report), skip_bad, report, log)
+    origins = crep.origins if crep is not None else {}
+    try:
+        samples, skipped_here = collect_samples(
+            sorted(pairs), lambda stem: _voc_sample(stem, *pairs[stem], class_map, params, report), skip_bad, report,
+            log)
+    except DatasetError as e:  # an archive's file is named as the member it is, not its temporary copy
+        raise DatasetError(origins.get(e.file, e.file), e.problem) from None
+    if origins:
+        for smp in samples:  # so that a problem found when the pixels are decoded names the member too
+            if str(smp.path) in origins:
+                smp.meta["archive_member"] = origins[str(smp.path)]
+        skipped_here = [(origins.get(f, f), why) for f, why in skipped_here]
+        report.entries[:] = [(origins.get(f, f), r, d) for f, r, d in report.entries]
     skipped.extend(skipped_here)
     if not samples:
         raise DatasetError(root, f"no usable samples ({len(pairs)} image/XML pairs; {report.summary()})")
