@@ -98,7 +98,7 @@ def test_detect_skip_bad_leaves_out_unreadable_images_and_lists_them(tiny_model,
     printed = capsys.readouterr().out
     assert "skipped 1 unreadable images" in printed
     skipped = json.loads((out / "skipped.json").read_text())
-    assert [s["image"] for s in skipped] == [str(bad)] and "cannot decode" in skipped[0]["problem"]
+    assert [s["image"] for s in skipped] == [str(bad)] and skipped[0]["problem"].startswith("cannot decode")  # the file once, in "image"
     assert [d["image"] for d in json.loads((out / "detections.json").read_text())] == [str(good)]
     assert cli.main(["detect", str(bad), "--model", str(tiny_model), "--out", str(tmp_path / "e"), "--skip-bad"]) == 2
     assert "none of the 1 images could be read" in capsys.readouterr().err

@@ -469,7 +469,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         except DetectError as e:
             if not skip_bad:
                 raise
-            bad.append({"image": str(p), "problem": str(e)})
+            why = str(e)
+            bad.append({"image": str(p), "problem": why[len(f"{p}: "):] if why.startswith(f"{p}: ") else why})
             log.warning("skipped %s", e)
     if skipped is not None:
         skipped.extend(bad)
