@@ -634,8 +634,8 @@ def test_play_a_bag_onto_the_graph_in_recorded_time(domain, tmp_path):
         assert [m.header.stamp for m in scans] == pytest.approx([1000.0 + 0.1 * k for k in range(5)])
         assert sub.now() == pytest.approx(1000.4, abs=1e-6)  # /clock: the bag's own time
     assert 0.15 <= st["wall_s"] <= 1.5  # 0.4 s of bag at rate 2: paced, not a burst
-    # a bag topic mapped onto one of ours of another type stops the playback with a clear error
-    with pytest.raises(ConfigError, match="could not be published"):
+    # a bag topic mapped onto one of ours of another type is refused before it plays, naming both types
+    with pytest.raises(ConfigError, match="/cmd_vel carries geometry_msgs/msg/Twist"):
         play(bag, {"/scan": "/cmd_vel"}, domain_id=domain, rate=10.0)
 
 

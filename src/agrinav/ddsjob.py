@@ -17,6 +17,7 @@ and the wall-clock delay from a LiDAR scan (as this process's own reader sees it
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -119,15 +120,41 @@ class TruthProbe:
         return m
 
 
-def wait_for_peers(transport, topics: list[str], timeout_s: float) -> list[str]:
-    """Wait (wall time) until every topic has a matched peer; -> the topics still unmatched."""
+def wait_for_peers(transport, topics: list[str], timeout_s: float, cancelled=None) -> list[str]:
+    """Wait (wall time) until every topic has a matched peer, or ``cancelled()`` is true (a SIGTERM);
+    -> the topics still unmatched."""
     end = time.monotonic() + timeout_s
     missing = list(topics)
-    while missing and time.monotonic() < end:
+    while missing and time.monotonic() < end and not (cancelled is not None and cancelled()):
         missing = [t for t in topics if transport.matched(t) == 0]
         if missing:
             time.sleep(0.05)
     return missing
+
+
+@contextlib.contextmanager
+def sigterm_stops(transport, what: str):
+    """While inside: SIGTERM (``timeout``, systemd, ``docker stop``) stops ``transport``'s spin as Ctrl-C does,
+    so the run still writes its summary and outputs. Yields a list that holds the signal once one came.
+    Only in the main thread (where Python handles signals); elsewhere nothing is installed."""
+    import signal
+    import threading
+
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+
+    def handler(signum, _frame) -> None:
+        got.append(signum)
+        log.warning("SIGTERM: stopping %s (its summary and outputs are still written)", what)
+        transport.stop()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: float = 1.0,
@@ -152,50 +179,60 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
                       node_namespace=node_namespace)
     summary: dict = {"nodes": list(nodes), "domain_id": domain_id, "clock": clock, "rate": rate,
                      "network": tr.config_source}
-    try:
-        for n in nodes.values():
-            tr.add_node(n)  # attach, create its writers now (peers match before the first message), announce it
-        probe = TruthProbe(tr, nodes["simulator"].world, camera=nodes.get("camera")) if has_sim else None
-        unused = tr.unused_remaps()
-        if unused:
-            from agrinav.config import ConfigError
-
-            raise ConfigError("--remap", f"{unused[0]!r} is not a topic of {', '.join(nodes)} (they use: "
-                                         f"{', '.join(tr.used_topics())}); the left side is our topic name")
-        missing = []
-        if wait_for:
-            log.info("waiting up to %.0f s for peers on %s", wait_timeout_s, ", ".join(wait_for))
-            missing = wait_for_peers(tr, wait_for, wait_timeout_s)
-            if missing:
-                log.warning("no peer on %s after %.0f s: starting anyway", ", ".join(missing), wait_timeout_s)
-        summary["unmatched_at_start"] = missing
-        tr.reset_clock()  # simulated time starts now, not when the process started
-        wall0 = time.perf_counter()
-        try:
-            tr.spin(duration_s=duration_s, wall_timeout_s=wall_timeout_s)
-        except KeyboardInterrupt:
-            log.info("interrupted")
-        wall = time.perf_counter() - wall0
-        summary["wall_s"] = wall
-        summary["messages_published"] = dict(tr.message_counts)
-        summary["stats"] = dict(tr.stats)
-        if probe is not None:
-            from agrinav.report.metrics import WARMUP_S
-
-            summary["sim_time_s"] = tr.now() - tr.t0
-            summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else math.nan
-            summary["truth"] = probe.summary(WARMUP_S, sc)
-        if "centerline" in nodes:
-            summary["stop_reasons"] = dict(nodes["centerline"].stop_reasons)
-        if "spray" in nodes:
-            summary["spray_commands"] = tr.message_counts.get("/spray/command", 0)
-    finally:
-        tr.close()
+    with contextlib.ExitStack() as stack:
+        stack.callback(tr.close)
+        term = stack.enter_context(sigterm_stops(tr, "the run"))
+        _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wait_timeout_s)
     if out is not None:
         p = Path(out)
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(json.dumps(summary, indent=2, sort_keys=True, default=float) + "\n")
     return summary
+
+
+def _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wait_timeout_s) -> None:
+    """run_nodes' body: attach the nodes, wait for peers, spin, and fill ``summary``."""
+    has_sim = "simulator" in nodes
+    for n in nodes.values():
+        tr.add_node(n)  # attach, create its writers now (peers match before the first message), announce it
+    probe = TruthProbe(tr, nodes["simulator"].world, camera=nodes.get("camera")) if has_sim else None
+    unused = tr.unused_remaps()
+    if unused:
+        from agrinav.config import ConfigError
+
+        raise ConfigError("--remap", f"{unused[0]!r} is not a topic of {', '.join(nodes)} (they use: "
+                                     f"{', '.join(tr.used_topics())}); the left side is our topic name")
+    missing = []
+    if wait_for:
+        log.info("waiting up to %.0f s for peers on %s", wait_timeout_s, ", ".join(wait_for))
+        missing = wait_for_peers(tr, wait_for, wait_timeout_s, cancelled=lambda: bool(term))
+        if missing and not term:
+            log.warning("no peer on %s after %.0f s: starting anyway", ", ".join(missing), wait_timeout_s)
+    summary["unmatched_at_start"] = missing
+    tr.reset_clock()  # simulated time starts now, not when the process started
+    wall0 = time.perf_counter()
+    log.info("running %s%s; Ctrl-C or SIGTERM stops it", ", ".join(nodes),
+             f" for {duration_s:g} s of the {tr.clock} clock" if duration_s is not None else "")
+    try:
+        tr.spin(duration_s=duration_s, wall_timeout_s=wall_timeout_s)
+    except KeyboardInterrupt:
+        log.info("interrupted")
+    if term:
+        summary["stopped_by"] = "SIGTERM"
+    wall = time.perf_counter() - wall0
+    summary["wall_s"] = wall
+    summary["messages_published"] = dict(tr.message_counts)
+    summary["stats"] = dict(tr.stats)
+    if probe is not None:
+        from agrinav.report.metrics import WARMUP_S
+
+        summary["sim_time_s"] = tr.now() - tr.t0
+        summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else math.nan
+        summary["truth"] = probe.summary(WARMUP_S, sc)
+    if "centerline" in nodes:
+        summary["stop_reasons"] = dict(nodes["centerline"].stop_reasons)
+    if "spray" in nodes:
+        summary["spray_commands"] = tr.message_counts.get("/spray/command", 0)
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -250,7 +287,8 @@ def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: 
         raise ConfigError("topics", f"unknown topic {unknown[0]!r} (known: {', '.join(sorted(TOPICS))})")
     if Path(out).exists():
         raise ConfigError("--out", f"{out} already exists: the bag directory must be new")
-    with DdsTransport(domain_id=domain_id, clock="ros" if use_sim_time else "wall", config=config) as tr:
+    with DdsTransport(domain_id=domain_id, clock="ros" if use_sim_time else "wall", config=config) as tr, \
+            sigterm_stops(tr, "the recording"):
         rec = BagRecorder(tr, out, topics_, storage=storage)
         try:
             tr.spin(duration_s=duration_s, wall_timeout_s=wall_timeout_s)
@@ -274,11 +312,22 @@ def play(bag, topic_map: dict[str, str] | None = None, domain_id: int = 0, rate:
     messages go through the same converters as ``agrinav replay``. ``wait_for``: our topics that need
     a matched reader before playing starts. -> the player's ``stats`` plus ``wall_s``.
     """
+    from agrinav.config import ConfigError
     from agrinav.msgs.topics import TOPICS
-    from agrinav.runtime.bag import BagPlayer
+    from agrinav.runtime.bag import CONVERTS_TO, BagPlayer, _normalize_type, check_mapping
     from agrinav.runtime.dds import DdsTransport
     from agrinav.runtime.executor import Executor
 
+    bag_topics = BagPlayer(bag).topics()
+    if topic_map:
+        for src in topic_map:
+            if src not in bag_topics:
+                raise ConfigError("--map", f"{src}:={topic_map[src]}: {src} is not in the bag (its topics: "
+                                           f"{', '.join(sorted(bag_topics)) or 'none'}); the left side is the bag's")
+        check_mapping(topic_map, bag_topics, "--map")
+    else:  # every topic of a known type under its own name: one named like ours must carry our type
+        check_mapping({t: t for t, (mt, _n) in bag_topics.items() if t in TOPICS and _normalize_type(mt) in CONVERTS_TO},
+                      bag_topics, "--map")
     # time base: the player's own (its first delivery time, from header stamps as in `agrinav replay`);
     # a dry start on a throwaway executor finds it, so the live player runs with offset 0 (stamps kept)
     probe = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s)
@@ -286,30 +335,56 @@ def play(bag, topic_map: dict[str, str] | None = None, domain_id: int = 0, rate:
     t0 = probe.t0 if probe.t0 is not None else 0.0
     probe.close()
     player = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s, t0=t0)
-    with DdsTransport(domain_id=domain_id, clock="sim", rate=rate, t0=t0, config=config) as tr:
-        mapped = set(topic_map.values()) if topic_map else set(player.topics())
+    with DdsTransport(domain_id=domain_id, clock="sim", rate=rate, t0=t0, config=config) as tr, \
+            sigterm_stops(tr, "the playback") as term:
+        mapped = set(topic_map.values()) if topic_map else set(bag_topics)
         for t in (mapped | set(wait_for or [])) & set(TOPICS):  # writers first, so readers match before data
             tr.advertise(t, TOPICS[t])
         if wait_for:
-            missing = wait_for_peers(tr, list(wait_for), wait_timeout_s)
-            if missing:
+            missing = wait_for_peers(tr, list(wait_for), wait_timeout_s, cancelled=lambda: bool(term))
+            if missing and not term:
                 log.warning("no reader on %s after %.0f s: playing anyway", ", ".join(missing), wait_timeout_s)
-        player.play(tr)
+        out = _GuardedPublisher(tr)
+        player.play(out)
         tr.reset_clock()  # after opening the bag: that time is not played off as a burst
         wall0 = time.perf_counter()
         try:
-            tr.spin(until=lambda: player.done or tr.stats.get("callback_errors", 0) > 0)
+            tr.spin(until=lambda: player.done or out.error is not None or tr.stats.get("callback_errors", 0) > 0)
         except KeyboardInterrupt:
             log.info("interrupted")
         finally:
             player.close()
-        errors = tr.stats.get("callback_errors", 0)
-        if errors:
-            from agrinav.config import ConfigError
-
-            raise ConfigError("--map", "playback stopped: a message could not be published (see the log "
-                                       "above, e.g. a bag topic mapped onto a topic of another type)")
+        if player.error is not None:
+            raise player.error
+        if out.error is not None:
+            raise ConfigError("--map", f"playback stopped: {out.error}")
+        if tr.stats.get("callback_errors", 0):
+            raise ConfigError("--map", "playback stopped: a message could not be published (see the log above)")
         return {**player.stats, "wall_s": time.perf_counter() - wall0, "published": dict(tr.message_counts)}
+
+
+class _GuardedPublisher:
+    """The transport as :func:`play`'s player sees it (``now``, ``schedule``, ``publish``): a message that
+    cannot be published stops the playback, its cause kept in ``error`` for the one-line error."""
+
+    def __init__(self, transport):
+        self.tr = transport
+        self.error: str | None = None
+
+    def now(self) -> float:
+        return self.tr.now()
+
+    def schedule(self, t: float, callback) -> None:
+        self.tr.schedule(t, callback)
+
+    def publish(self, topic: str, msg) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.tr.publish(topic, msg)
+        except Exception as e:  # noqa: BLE001 - reported as one line by play()
+            self.error = f"{type(msg).__name__} onto {topic}: {e}"
+            self.tr.stop()
 
 
 def _one_line(topic: str, msg) -> str:
@@ -377,7 +452,7 @@ def register(sub) -> None:
                    help="use another graph topic for one of ours (repeatable)")
     r.add_argument("--wait-for", default=None, metavar="TOPIC,...",
                    help="topics that need a matched peer before the clock starts (default with the simulator: "
-                   "/scan,/cmd_vel; none otherwise)")
+                   "/scan,/cmd_vel, and /camera/image when the camera runs here; none otherwise)")
     r.add_argument("--wait-timeout", type=float, default=30.0, help="seconds to wait for those peers (default 30)")
     r.add_argument("--out", default=None, help="write the run summary (JSON) here")
     r.set_defaults(func=cmd_run)
@@ -407,7 +482,8 @@ def register(sub) -> None:
     b.add_argument("--duration", type=float, default=None, help="seconds of the clock to record (default: until "
                    "Ctrl-C)")
     b.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
-    b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap",
+                   help="ROS 2 bag storage: mcap (default) or sqlite3 (.db3, rosbag2's older default)")
     b.set_defaults(func=cmd_record)
     pl = dsub.add_parser("play", help="play a ROS 1 / ROS 2 bag onto the graph, with /clock",
                          description="Play a bag onto the DDS domain in recorded time with /clock, through "
@@ -428,11 +504,20 @@ def register(sub) -> None:
     pl.add_argument("--start", type=float, default=None, help="skip this many seconds of the bag")
     pl.add_argument("--end", type=float, default=None, help="stop this many seconds after the bag's start")
     pl.add_argument("--wait-for", default=None, metavar="TOPIC,...", help="our topics that need a reader first")
-    pl.add_argument("--wait-timeout", type=float, default=30.0)
+    pl.add_argument("--wait-timeout", type=float, default=30.0,
+                    help="seconds to wait for the --wait-for readers; then play anyway (default 30)")
     pl.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
                     "$ROS_DOMAIN_ID, else 0)")
     pl.set_defaults(func=cmd_play)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def default_wait_for(names) -> list[str]:
+    """The topics a simulator process waits for a peer on before its clock starts: /scan and /cmd_vel (the
+    navigation process), and /camera/image when its camera runs (the spraying process)."""
+    if "simulator" not in names:
+        return []
+    return ["/scan", "/cmd_vel"] + (["/camera/image"] if "camera" in names else [])
 
 
 def cmd_run(args) -> int:
@@ -455,7 +540,7 @@ def cmd_run(args) -> int:
     clock = "sim" if has_sim else ("ros" if args.use_sim_time else "wall")
     duration = args.duration if args.duration is not None else (sc.duration_s if has_sim else None)
     wait_for = ([t for t in args.wait_for.split(",") if t] if args.wait_for is not None
-                else (["/scan", "/cmd_vel"] if has_sim else []))
+                else default_wait_for(names))
     summary = run_nodes(sc, names, domain_id=args.domain_id, clock=clock, rate=args.rate, duration_s=duration,
                         wall_timeout_s=args.wall_timeout, remap=_remaps(args.remap), wait_for=wait_for,
                         wait_timeout_s=args.wait_timeout, out=args.out, node_namespace=args.namespace)
@@ -465,10 +550,19 @@ def cmd_run(args) -> int:
           f" ({summary['stats']['bad']} malformed)")
     if "truth" in summary:
         tr = summary["truth"]
-        print(f"  truth: cross-track RMS {tr['cross_track_rms_m'] * 100:.2f} cm (max "
-              f"{tr['cross_track_max_m'] * 100:.2f} cm), {tr['distance_travelled_m']:.1f} m travelled, "
+        if math.isfinite(tr["cross_track_rms_m"]):
+            xte = (f"cross-track RMS {tr['cross_track_rms_m'] * 100:.2f} cm (max "
+                   f"{tr['cross_track_max_m'] * 100:.2f} cm)")
+        else:
+            from agrinav.report.metrics import WARMUP_S
+
+            xte = (f"cross-track RMS n/a (the run, {summary['sim_time_s']:.1f} s simulated, is shorter than "
+                   f"the metrics' {WARMUP_S:g} s warm-up)")
+        delay = tr["scan_to_rows_delay_ms_median"]
+        print(f"  truth: {xte}, {tr['distance_travelled_m']:.1f} m travelled, "
               f"{tr['cmd_vel_received']} /cmd_vel received, scan -> rows delay "
-              f"{tr['scan_to_rows_delay_ms_median']:.1f} ms median; real-time factor "
+              + (f"{delay:.1f} ms median" if math.isfinite(delay) else "n/a (no row state received)")
+              + "; real-time factor "
               f"{summary['real_time_factor']:.2f}")
         if "spray" in tr:
             from agrinav.report.spray import outcome_text
@@ -532,4 +626,9 @@ def cmd_echo(args) -> int:
                                    f"(e.g. --type sensor_msgs/msg/Imu), or echo one of {', '.join(sorted(TOPICS))}")
     msg_type = message_class(args.type) if args.type else None
     n = echo(args.topic, domain_id=args.domain_id, count=args.count, timeout_s=args.timeout, msg_type=msg_type)
-    return 0 if n or not args.timeout else 1
+    if not n and args.timeout:
+        import sys
+
+        print(f"dds: nothing arrived on {args.topic} in {args.timeout:g} s (domain {args.domain_id})", file=sys.stderr)
+        return 1
+    return 0

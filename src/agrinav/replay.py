@@ -52,7 +52,8 @@ from agrinav.msgs import Imu, Quaternion, topics, yaw_from_quaternion
 from agrinav.navigation.gnss import GnssMonitorParams
 from agrinav.navigation.localization import LocalizationParams
 from agrinav.nodes.localization import LocalizationNode
-from agrinav.runtime.bag import HUSKY_IMU_MOUNT, BagPlayer, imu_to_base, quat_multiply
+from agrinav.runtime.bag import HUSKY_IMU_MOUNT, BagPlayer, bag_path as _bag_path, check_mapping, imu_to_base, \
+    quat_multiply
 from agrinav.runtime.executor import Executor
 
 log = logging.getLogger("agrinav.replay")
@@ -76,9 +77,18 @@ def default_topic_map(bag_topics) -> tuple[dict[str, str], str]:
     return dict(HUSKY_TOPIC_MAP), "husky"
 
 
+#: the topics LocalizationNode reads: the only destinations a replay's topic map may have
+NODE_TOPICS = (topics.IMU, topics.ODOM, topics.FIX)
+
+
 def check_topic_map(topic_map: dict[str, str], bag_topics) -> list[str]:
-    """Mapped bag topics that the bag does not hold; ConfigError if it holds none of them."""
+    """Mapped bag topics that the bag does not hold; ConfigError if it holds none of them, or if the map
+    cannot play (:func:`agrinav.runtime.bag.check_mapping`: a destination other than /imu, /odom, /fix, two
+    bag topics onto one of ours, a bag topic whose type is not what our topic carries). ``bag_topics``:
+    bag topic names, or :meth:`BagPlayer.topics` (names -> (type, count)) to check the types too."""
     names = sorted(bag_topics)
+    check_mapping(topic_map, bag_topics if isinstance(bag_topics, dict) else {}, "--topic-map",
+                  {t: topics.TOPICS[t] for t in NODE_TOPICS})
     missing = [src for src in topic_map if src not in bag_topics]
     if len(missing) == len(topic_map):
         raise config.ConfigError("topic_map", f"none of the mapped topics ({', '.join(topic_map)}) is in the bag; "
@@ -193,8 +203,13 @@ def _sha256(path: Path) -> str | None:
 # ====================================================================== runs
 
 
-def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams) -> dict:
-    """Pre-pass over /imu and /fix: IMU yaw (in base_link) vs GPS track direction, and the fix interval."""
+def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams,
+                  outage: tuple[float, float] | None = None) -> dict:
+    """Pre-pass over /imu and /fix: IMU yaw (in base_link) vs GPS track direction, and the fix interval.
+
+    Also how many /fix messages there are (``fix_messages``), their time span (``fix_span_s``, seconds
+    after the first message, None without fixes), the played time (``duration_s``) and, with ``outage``,
+    how many of the fixes fall inside it (``fixes_in_outage``: what ``--mask-fix`` would drop)."""
     imu_tf = imu_to_base(p.imu_mount)
     ex = Executor()
     yaws: list[tuple[float, float]] = []
@@ -218,7 +233,11 @@ def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams) -> dict:
     player.transform(topics.IMU, imu_tf)
     player.run(ex)
     fx = np.array([f for f in fixes if f[3] >= 0 and math.isfinite(f[1]) and math.isfinite(f[2])], float)
-    out: dict[str, Any] = {"imu_samples_with_yaw": len(yaws), "fixes": int(len(fx)), "offset_rad": math.nan}
+    out: dict[str, Any] = {"imu_samples_with_yaw": len(yaws), "fixes": int(len(fx)), "offset_rad": math.nan,
+                           "fix_messages": len(fixes), "duration_s": ex.now(),
+                           "fix_span_s": [fixes[0][0], fixes[-1][0]] if fixes else None}
+    if outage is not None:
+        out["fixes_in_outage"] = sum(1 for f in fixes if outage[0] <= f[0] < outage[1])
     # mounting check: in base_link a level vehicle reads gravity on +z and roll, pitch ~ 0
     out["mounting_check"] = {
         "mean_acceleration_base_mps2": np.mean(acc, axis=0).tolist() if acc else None,
@@ -395,7 +414,7 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
             ``key=value`` strings or a {dotted key: value} dict.
     Returns the metrics dict (also written to ``out_dir/metrics.json``).
     """
-    bag_path = Path(bag_path)
+    bag_path = _bag_path(bag_path)
     given: set[str] = set()
     if isinstance(params, ReplayParams):
         p = copy.deepcopy(params)  # the caller's object stays as it was
@@ -419,12 +438,22 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
     missing = check_topic_map(tm, bag_topics)
     if missing:
         log.warning("mapped topic(s) %s not in the bag (its topics: %s)", ", ".join(missing), ", ".join(sorted(bag_topics)))
+    unfed = [t for t in NODE_TOPICS if t not in tm.values()]  # (a mapped topic the bag lacks: warned above)
+    if unfed:
+        log.warning("nothing is mapped onto %s (topic map: %s): the localization node runs without it",
+                    ", ".join(unfed), ", ".join(f"{k}={v}" for k, v in tm.items()))
     if outage is not None:
         a, b = float(outage[0]), float(outage[1])
         config.check(math.isfinite(a) and math.isfinite(b) and b > a >= 0, "outage", "need 0 <= start < end (s)")
         outage = (a, b)
 
-    cal = calibrate_yaw(bag_path, tm, p)
+    cal = calibrate_yaw(bag_path, tm, p, outage)
+    if outage is not None and cal["fixes_in_outage"] == 0:
+        n, span = cal["fix_messages"], cal["fix_span_s"]
+        where = (f"the bag's {n} fixes lie {span[0]:.1f}-{span[1]:.1f} s after its first message, none inside it"
+                 if n else "the bag plays no /fix")
+        raise config.ConfigError("--mask-fix", f"{a:g}:{b:g} removes no fix: {where} (it lasts "
+                                               f"{cal['duration_s']:.1f} s), so no outage would be measured")
     if (p.fix_period_from_bag and "gnss_monitor.nominal_period_s" not in given and math.isfinite(cal["fix_period_s"])
             and cal["fix_period_s"] > 0):
         mp = p.gnss_monitor
@@ -626,7 +655,7 @@ def cmd_replay(args) -> int:
     overrides = list(args.overrides)
     if args.yaw_mode:
         overrides.append(f"yaw_mode={args.yaw_mode}")
-    bag = Path(args.bag)
+    bag = _bag_path(args.bag)
     if not bag.exists():
         print(f"agrinav replay: error: {bag}: no such file or directory", file=sys.stderr)
         return 2
@@ -637,10 +666,16 @@ def cmd_replay(args) -> int:
     ref = m["reference"]
     print(f"replayed {bag.name}: {m['bag']['duration_s']:.1f} s in {ref['wall_s']:.2f} s "
           f"({ref['real_time_factor']:.0f}x real time)")
-    print(f"  yaw mode {m['yaw']['mode']}: IMU yaw offset to the GPS track {m['yaw']['offset_deg']:.1f} deg; "
-          f"fused heading - track median {m['yaw']['fused_heading_vs_track'].get('median_deg', math.nan):.1f} deg")
-    print(f"  reference: {ref['accepted']}/{ref['offered']} fixes fused, fix residual RMS "
-          f"{ref['fix_residual']['rms_m']:.2f} m")
+    if ref["offered"] == 0:
+        print(f"  yaw mode {m['yaw']['mode']}: no /fix played, so no GPS track to compare the IMU yaw with")
+        print("  reference: no /fix played (dead reckoning on IMU + wheel odometry only)")
+    else:
+        med = m["yaw"]["fused_heading_vs_track"].get("median_deg", math.nan)
+        print(f"  yaw mode {m['yaw']['mode']}: IMU yaw offset to the GPS track {m['yaw']['offset_deg']:.1f} deg; "
+              "fused heading - track median " + (f"{med:.1f} deg" if math.isfinite(med) else "n/a (too little track)"))
+        rms = ref["fix_residual"]["rms_m"]
+        print(f"  reference: {ref['accepted']}/{ref['offered']} fixes fused, fix residual RMS "
+              + (f"{rms:.2f} m" if math.isfinite(rms) else "n/a (no fix fused)"))
     if "outage" in m:
         o = m["outage"]
         print(f"  /fix masked {o['start_s']:.0f}-{o['end_s']:.0f} s ({o['distance_m']:.0f} m driven): drift "

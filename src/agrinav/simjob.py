@@ -175,6 +175,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path | None = None, progress: bool
         if bag_path.exists():
             import shutil
 
+            log.warning("--record: replacing the existing bag %s", bag_path)
             shutil.rmtree(bag_path)
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         recorder = BagRecorder(ex, bag_path, [t for t in topics.TOPICS if not t.startswith(("/camera", "/weeddet",

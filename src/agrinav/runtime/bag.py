@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from agrinav.config import ConfigError
 from agrinav.msgs import types as T
 from agrinav.msgs.topics import TOPICS
 from agrinav.runtime.executor import Executor
@@ -98,6 +99,35 @@ HUSKY_IMU_MOUNT = (0.5, -0.5, -0.5, 0.5)
 
 class UnsupportedMessage(ValueError):
     """A message of a known type that cannot be converted (e.g. an image encoding we do not handle)."""
+
+
+class BagError(ConfigError):
+    """A bag that cannot be read (missing, damaged, truncated, not a bag): one line naming the bag and the
+    cause (a :class:`~agrinav.config.ConfigError`, so the CLI reports it without a traceback, exit 2)."""
+
+    def __init__(self, paths, message: str):
+        names = [str(p) for p in _as_paths(paths)]
+        super().__init__(", ".join(names), message)
+
+
+def _cause(e: BaseException, paths=()) -> str:
+    """An exception as one short line: ``Type: message`` (the bag's own folder left out of the message)."""
+    text = " ".join(str(e).split())
+    for p in _as_paths(paths):
+        text = text.replace(f"{p}/", "").replace(str(p), "it")
+    if len(text) > 240:
+        text = text[:237] + "..."
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _unreadable(paths, e: BaseException) -> BagError:
+    """The BagError for a failure of rosbags to open or read ``paths`` (what the reader raised, on one line)."""
+    for p in _as_paths(paths):
+        if not p.exists():
+            return BagError(paths, "no such file or directory")
+        if p.is_dir() and not (p / "metadata.yaml").is_file():
+            return BagError(paths, "a directory without metadata.yaml: not a ROS 2 bag directory")
+    return BagError(paths, f"not a readable bag (damaged, truncated or not a bag): {_cause(e, paths)}")
 
 
 # ====================================================================== type store
@@ -286,6 +316,11 @@ FROM_ROS: dict[str, Callable[[Any], Any]] = {
     "agrinav_msgs/msg/GnssStatus": _gnss_status_from,
     "agrinav_msgs/msg/SprayCommand": _spray_from,
 }
+
+
+#: ROS type -> the class of ours its converter gives (what our topic of that class can carry)
+CONVERTS_TO: dict[str, type] = {**{name: cls for cls, name in ROS_TYPE.items()},
+                                "geometry_msgs/msg/TwistStamped": T.Twist}
 
 
 def _normalize_type(msgtype: str) -> str:
@@ -535,10 +570,51 @@ def _shift_stamps(msg: Any, dt: float) -> None:
 # ====================================================================== player
 
 
+def bag_path(path) -> Path:
+    """``path`` as a bag path: a ROS 2 bag's ``metadata.yaml`` stands for its directory."""
+    p = Path(path)
+    return p.parent if p.name == "metadata.yaml" and p.is_file() else p
+
+
 def _as_paths(paths) -> list[Path]:
     if isinstance(paths, (str, Path)):
-        return [Path(paths)]
-    return [Path(p) for p in paths]
+        return [bag_path(paths)]
+    return [bag_path(p) for p in paths]
+
+
+def check_mapping(topic_map: dict[str, str], bag_topics: dict[str, tuple[str, int]], option: str = "--topic-map",
+                  destinations=None) -> None:
+    """Refuse a bag -> our topic map that cannot play: ConfigError naming ``option`` and the culprit.
+
+    * a destination that is not among ``destinations`` (default: every topic of ours);
+    * two bag topics mapped onto one of ours;
+    * a mapped bag topic whose type we do not convert, or whose converted message is not what our
+      topic carries (e.g. nav_msgs/msg/Odometry onto /fix, a sensor_msgs/msg/NavSatFix topic).
+
+    ``bag_topics``: :meth:`BagPlayer.topics`. Bag topics the bag does not hold are left to the caller.
+    """
+    allowed = TOPICS if destinations is None else destinations
+    for src, dst in topic_map.items():
+        if dst not in allowed:
+            raise ConfigError(option, f"{src}={dst}: {dst} is not one of our topics ({', '.join(sorted(allowed))})")
+    by_dst: dict[str, list[str]] = {}
+    for src, dst in topic_map.items():
+        by_dst.setdefault(dst, []).append(src)
+    for dst, srcs in by_dst.items():
+        if len(srcs) > 1:
+            raise ConfigError(option, f"{' and '.join(srcs)} are both mapped onto {dst}: map one bag topic onto it")
+    for src, dst in topic_map.items():
+        if src not in bag_topics:
+            continue
+        have = _normalize_type(bag_topics[src][0])
+        want = ROS_TYPE.get(TOPICS.get(dst), "?")
+        got = CONVERTS_TO.get(have)
+        if got is None:
+            raise ConfigError(option, f"bag topic {src} is {have}, a type AgriNav does not convert; {dst} "
+                                      f"carries {want}")
+        if got is not TOPICS.get(dst):
+            raise ConfigError(option, f"bag topic {src} is {have}, but {dst} carries {want}: map it onto a "
+                                      f"topic of its type")
 
 
 class BagPlayer:
@@ -587,6 +663,8 @@ class BagPlayer:
         self._last_stamp: dict[str, float] = {}
         self._ex: Executor | None = None
         self.done = False
+        self.error: BagError | None = None  # a read failure that ended the playback (see _advance)
+        self._expected: int | None = None  # messages the bag's index lists for the played connections
         self.stats: dict[str, Any] = {"read": 0, "delivered": 0, "late": 0, "unknown_type": {}, "unmapped": {},
                                       "unsupported": {}, "masked": {}, "dropped": {}, "backwards": {},
                                       "zero_stamp": {}}
@@ -615,8 +693,11 @@ class BagPlayer:
         """Bag topics -> (message type, count), without playing."""
         from rosbags.highlevel import AnyReader
 
-        with AnyReader(self.paths, default_typestore=typestore()) as r:
-            return {name: (info.msgtype, info.msgcount) for name, info in r.topics.items()}
+        try:
+            with AnyReader(self.paths, default_typestore=typestore()) as r:
+                return {name: (info.msgtype, info.msgcount) for name, info in r.topics.items()}
+        except Exception as e:  # noqa: BLE001 - whatever rosbags raises on a damaged file: one line naming it
+            raise _unreadable(self.paths, e) from None
 
     # -- playback
     def play(self, executor: Executor) -> None:
@@ -627,7 +708,11 @@ class BagPlayer:
             raise RuntimeError("a BagPlayer plays once; create a new one to replay")
         self._ex = executor
         r = AnyReader(self.paths, default_typestore=typestore())
-        r.open()
+        try:
+            r.open()
+        except Exception as e:  # noqa: BLE001 - whatever rosbags raises on a damaged file: one line naming it
+            self.done = True
+            raise _unreadable(self.paths, e) from None
         self._reader = r
         self.bag_start_s, self.bag_end_s = r.start_time * 1e-9, r.end_time * 1e-9
         conns = []
@@ -643,9 +728,13 @@ class BagPlayer:
         start_ns = r.start_time + int(round(self.start_s * 1e9)) if self.start_s is not None else None
         stop_ns = r.start_time + int(round(self.end_s * 1e9)) if self.end_s is not None else None
         self._it = r.messages(connections=conns, start=start_ns, stop=stop_ns) if conns else iter(())
+        # what the bag's index lists: a damaged bag can end early without an error from the reader
+        self._expected = sum(c.msgcount for c in conns) if start_ns is None and stop_ns is None else None
         self._advance()
         if self._peek is None:
             self._finish()
+            if self.error is not None:
+                raise self.error
             return
         first_recv = self._peek[1] * 1e-9
         pending = []
@@ -654,6 +743,9 @@ class BagPlayer:
             self._advance()
             if item is not None:
                 pending.append(item)
+        if self.error is not None:
+            self._finish()
+            raise self.error
         t0 = self.t0 if self.t0 is not None else min((p[0] for p in pending), default=first_recv)
         self.t0 = t0
         self.offset_s = t0 - executor.now()
@@ -672,6 +764,8 @@ class BagPlayer:
                 executor.run_until(max(executor.now(), self.bag_end_s - self.offset_s))
             while not self.done:  # stamps after the last receive time
                 executor.run_until(max(self._heap[0][0] if self._heap else executor.now(), executor.now()) + 0.1)
+        if self.error is not None:
+            raise self.error
         return self.stats
 
     def close(self) -> None:
@@ -685,10 +779,23 @@ class BagPlayer:
 
     # -- internals
     def _advance(self) -> None:
+        """The next raw message, or None at the end. A read failure (a damaged or truncated bag) ends the
+        playback there and is kept in ``error`` (raised by :meth:`play` / :meth:`run` once the messages
+        read before it are delivered; a transport's caller checks ``error`` after spinning)."""
         try:
             self._peek = next(self._it)
         except StopIteration:
             self._peek = None
+            if self.error is None and self._expected is not None and self.stats["read"] < self._expected:
+                self.error = BagError(self.paths, f"damaged or truncated: only {self.stats['read']} of the "
+                                                  f"{self._expected} messages its index lists could be read")
+                log.info("%s", self.error)
+            self._expected = None
+        except Exception as e:  # noqa: BLE001 - whatever rosbags raises on a damaged file: one line naming it
+            self._peek = None
+            if self.error is None:
+                self.error = _unreadable(self.paths, e)
+                log.info("%s", self.error)
 
     def _convert(self, raw_item):
         """(connection, recv_ns, raw) -> (delivery bag time, topic, our message) or None."""
@@ -701,6 +808,14 @@ class BagPlayer:
         except UnsupportedMessage as e:
             _inc(self.stats["unsupported"], topic)
             log.warning("%s message not converted: %s", conn.topic, e)
+            return None
+        except Exception as e:  # noqa: BLE001 - bytes that are not a message of the topic's type: a damaged bag
+            if self.error is None:
+                self.error = BagError(self.paths, f"a {conn.msgtype} message on {conn.topic} (receive time "
+                                                  f"{recv_ns * 1e-9:.3f} s) cannot be decoded: {_cause(e)}")
+                log.info("%s", self.error)
+            self._peek = None
+            self._it = iter(())
             return None
         stamp = header_stamp_of(ros)
         if stamp == 0.0:

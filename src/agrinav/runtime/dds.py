@@ -87,6 +87,22 @@ _LOOPBACK_XML = (
 )
 
 
+# a first /clock this close to 0 (s): the follower saw the clock start (a simulator's starts at 0), so a
+# ``spin(duration_s=N)`` on the ROS clock counts from 0 and ends when the clock reads N, with its owner
+CLOCK_ORIGIN_WINDOW_S = 1.0
+# wall seconds without a /clock after which a ``spin(duration_s=...)`` on the ROS clock gives up: the clock's
+# owner has stopped (a simulator run for the same duration never publishes a clock past its end)
+CLOCK_QUIET_S = 3.0
+
+
+def duration_start(first_clock: float) -> float:
+    """Where a duration on the ROS clock is counted from, given the first ``/clock`` received: 0 when that
+    is within :data:`CLOCK_ORIGIN_WINDOW_S` of 0 (a clock that started at 0, as the simulator's does: the
+    follower then ends when the clock reads the duration, as the simulator does), else that first clock
+    (a bag played with ``agrinav dds play``, whose clock starts at the bag's own time)."""
+    return 0.0 if 0.0 <= first_clock <= CLOCK_ORIGIN_WINDOW_S else float(first_clock)
+
+
 class DdsError(RuntimeError):
     """A DDS setup problem (unknown topic type, bad configuration); the message names the culprit."""
 
@@ -346,6 +362,8 @@ class DdsTransport:
         self.stats = {"published": 0, "received": 0, "bad": 0, "timer_calls": 0}
         self.message_counts: dict[str, int] = {}
         self._ros_t: float | None = None
+        self._clock_wall: float | None = None  # monotonic time of the last /clock received
+        self.clock_quiet_s = CLOCK_QUIET_S
         self._wall0 = time.monotonic()
         self._t0 = float(t0)
         self._sim_t = float(t0)
@@ -558,6 +576,7 @@ class DdsTransport:
                 if not tm.once:
                     tm.first, tm.k = t + tm.period, 0
         self._ros_t = t
+        self._clock_wall = time.monotonic()
 
     def _advance_sim(self) -> None:
         """``clock="sim"``: move simulated time to the next event (timer or /clock tick), but not past the
@@ -673,7 +692,12 @@ class DdsTransport:
     def spin(self, duration_s: float | None = None, until: Callable[[], bool] | None = None,
              wall_timeout_s: float | None = None) -> None:
         """Run callbacks until :meth:`stop`, ``until()`` is true, ``duration_s`` of this transport's clock
-        passed (on the ROS clock: counted from the first ``/clock``), or ``wall_timeout_s`` of wall time."""
+        passed, or ``wall_timeout_s`` of wall time.
+
+        On the ROS clock the duration is counted from :func:`duration_start` of the first ``/clock`` (0 for
+        a clock that started at 0: the spin ends when the clock reads ``duration_s``), and the spin also
+        ends, with a log line, when no ``/clock`` has arrived for ``clock_quiet_s`` wall seconds after one
+        did (the clock's owner stopped before the duration was over)."""
         start = None if self.clock == "ros" else self.now()
         wall_end = None if wall_timeout_s is None else time.monotonic() + float(wall_timeout_s)
         while not self._stop.is_set():
@@ -682,8 +706,15 @@ class DdsTransport:
                 break
             if duration_s is not None:
                 if start is None and self._ros_t is not None:
-                    start = self._ros_t
+                    start = duration_start(self._ros_t)
                 if start is not None and self.now() - start >= duration_s - 1e-9:
+                    break
+                if (self.clock == "ros" and self._clock_wall is not None
+                        and time.monotonic() - self._clock_wall >= self.clock_quiet_s):
+                    log.warning("no /clock for %.0f s (last %.3f s, %.3f s short of the duration): its owner has "
+                                "stopped; ending now", self.clock_quiet_s, self.now(),
+                                start + duration_s - self.now())
+                    self.stats["clock_quiet"] = 1
                     break
             if wall_end is not None and time.monotonic() >= wall_end:
                 break
