@@ -55,3 +55,30 @@ def test_bad_ground_speed_rejected(speed, var, caplog):
     assert not r.accepted
     assert np.allclose(ekf.state[3:], x[3:]) and np.all(np.isfinite(ekf.covariance))
     assert caplog.records
+
+
+def test_a_long_stop_does_not_walk_the_slip_scale_to_its_clamp():
+    """Standing still, z = k v_x carries nothing on k: after 20 % slip is learnt, 240 s at rest (wheel and
+    ground speed 0, with their noise) leave k near where it was. Without the minimum-speed rule
+    (odom_scale_min_speed_mps 0) the linearised update walks it off, towards the clamp."""
+    def stop(min_speed):
+        rng = np.random.default_rng(1)
+        ekf = CvtrEkf(LocalizationParams(estimate_odom_scale=True, odom_scale_min_speed_mps=min_speed), t0=0.0,
+                      x0=[0, 0, 0, 0.3, 0, 0, 1.0])
+        t = _drive(ekf, 20.0, 0.3, 0.2, rng)
+        assert ekf.state[ODOM_SCALE] == pytest.approx(0.8, abs=0.02)
+        _drive(ekf, 240.0, 0.0, 0.2, rng, t0=t)
+        return ekf.state[ODOM_SCALE]
+
+    assert stop(LocalizationParams().odom_scale_min_speed_mps) == pytest.approx(0.8, abs=0.02)
+    assert stop(0.0) < 0.77
+
+
+def test_the_clamp_warning_is_logged_once_per_episode(caplog):
+    ekf = CvtrEkf(LocalizationParams(estimate_odom_scale=True), t0=0.0, x0=[0, 0, 0, 0.3, 0, 0, 1.0])
+    with caplog.at_level("WARNING"):
+        for k in range(20):  # the ground says 0.03 m/s under wheels at 0.3: k would go to 0.1, below the bound
+            ekf.update_odom(0.1 * (k + 1), 0.3, 0.0)
+            ekf.update_ground_speed(0.1 * (k + 1) + 0.05, 0.03, 1e-6)
+    assert ekf.clamps >= 2
+    assert sum("clamped" in r.getMessage() for r in caplog.records) == 1

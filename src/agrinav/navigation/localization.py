@@ -51,7 +51,10 @@ an outage it is held (a slow random walk), so dead reckoning keeps using the lea
 bilinear in two uncertain states; in development runs the EKF then biased k by a few per cent
 while both were uncertain. Likewise the odometry yaw rate is fused with k only while
 |psi_dot| >= ``odom_scale_min_yaw_rate_rps``: on a straight drive psi_dot / k against a noisy
-psi_dot estimate biases k upwards, errors in variables.)
+psi_dot estimate biases k upwards, errors in variables. And the ground speed z = k v_x updates k only
+while the wheel speed |v_x| >= ``odom_scale_min_speed_mps``: standing still, dz/dk = v_x is noise,
+and over a long stop the linearised update walked k to its clamp, so that the first metres after it
+were dead-reckoned at a fifth of the true speed.)
 
 Everything here is pure: no ROS, no simulator, no wall clock. Time is the measurement stamp.
 """
@@ -130,6 +133,7 @@ class LocalizationParams:
     odom_scale_min: float = 0.2  # k is clamped to [min, max] (k = 0.2: 80 % slip)
     odom_scale_max: float = 1.5  # (k > 1: the wheels skid, e.g. braking downhill)
     odom_scale_min_yaw_rate_rps: float = 0.02  # with k: odometry yaw rate fused only while |psi_dot| >= this (rad/s)
+    odom_scale_min_speed_mps: float = 0.05  # with k: the ground speed updates k only while the wheel speed |v_x| >= this (m/s)
     # -- timing
     max_predict_step_s: float = 0.1  # a longer prediction is split into equal Euler steps of at most this (s)
     lag_buffer_s: float = 0.0  # measurements up to this much older than the filter time are fused by
@@ -177,6 +181,7 @@ class LocalizationParams:
             "must be within [odom_scale_min, odom_scale_max]",
         )
         check(self.odom_scale_min_yaw_rate_rps >= 0, "odom_scale_min_yaw_rate_rps", "must be >= 0")
+        check(0 <= self.odom_scale_min_speed_mps < math.inf, "odom_scale_min_speed_mps", "must be finite and >= 0")
         check(self.max_predict_step_s > 0, "max_predict_step_s", "must be > 0")
         check(self.lag_buffer_s >= 0, "lag_buffer_s", "must be >= 0 (0 = no lag buffer)")
         for k in (
@@ -499,6 +504,8 @@ class CvtrEkf:
         self.consecutive_rejected_fixes = 0
         self.rejected = {"imu": 0, "odom": 0, "ground_speed": 0, "gnss": 0, "stamp": 0, "input": 0}
         self.accepted = {"imu": 0, "odom": 0, "ground_speed": 0, "gnss": 0}
+        self.clamps = 0  # updates after which k was clamped to [odom_scale_min, odom_scale_max]
+        self._clamped = False  # k sits at a bound now (its warning is logged once per such episode)
         self._history.clear()
 
     @property
@@ -877,8 +884,14 @@ class CvtrEkf:
             k = self._x[ODOM_SCALE]
             lo, hi = self.params.odom_scale_min, self.params.odom_scale_max
             if not lo <= k <= hi:
-                log.warning("odometry scale %.3f clamped to [%g, %g]", k, lo, hi)
+                self.clamps += 1
+                if not self._clamped:  # once per episode at the bound, not once per update
+                    log.warning("odometry scale %.3f clamped to [%g, %g] (logged again once it has left the bound; "
+                                "count in .clamps)", k, lo, hi)
+                self._clamped = True
                 self._x[ODOM_SCALE] = min(max(k, lo), hi)
+            else:
+                self._clamped = False
 
     # ------------------------------------------------------------------ IMU
     def update_imu(self, t: float, yaw: float | None, yaw_rate: float | None, R=None) -> GateResult:
@@ -996,7 +1009,9 @@ class CvtrEkf:
         x = self._x
         if self.n == 7:
             k = x[ODOM_SCALE]
-            H = [[(VX, k), (ODOM_SCALE, x[VX])]]
+            # standing or creeping, z = k v_x says nothing about k (dz/dk = v_x ~ 0), yet the linearised
+            # update keeps pulling k towards z / v_x of a v_x that is noise: then it updates v_x alone
+            H = ([[(VX, k), (ODOM_SCALE, x[VX])]] if abs(x[VX]) >= p.odom_scale_min_speed_mps else [[(VX, k)]])
             nu = [vals[0] - k * x[VX]]
         else:
             H = [[(VX, 1.0)]]
