@@ -82,6 +82,18 @@ def test_scenario_overrides_and_derived_values():
     ("field.no_such_key=1", "field.no_such_key"),
     ("duration_s=-1", "duration_s"),
     ("vehicle.wheel_slip=1.5", "vehicle.wheel_slip"),
+    # found by an audit: each of these crashed deep inside the run or ran silently before
+    ("field.row_length_m=.inf", "field.row_length_m"),  # OverflowError building the field
+    ("field.row_spacing_m=.inf", "field.row_spacing_m"),  # numpy "lam value too large"
+    ("field.weed_density_per_m2=1e9", "field.weed_density_per_m2"),  # asked for 983 GiB
+    ("field.row_length_m=1e6", "field.row_length_m"),  # 4e7 hills
+    ("gnss.cep_m=.inf", "gnss.cep_m"),  # ran silently
+    ("camera.z_m=-.inf", "camera.z_m"),
+    ("duration_s=.inf", "duration_s"),
+    ("gnss.outages=[[15, 60]]", "gnss.outages[0]"),  # ends with the run: its drift was null
+    ("detection.model=no_such_weights.pt", "detection.model"),  # a traceback when the node loaded it
+    ("spray.boom.x_m=2.0", "spray.boom.x_m"),  # ahead of the camera's view: never opened
+    ("spray.boom.nozzle_count=12", "spray.boom.nozzle_count"),  # wider than the view: refused only at start
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as e:
@@ -102,3 +114,16 @@ def test_unknown_scenario_is_refused():
     with pytest.raises(ConfigError) as e:
         load_scenario("nope")
     assert "unknown scenario" in str(e.value)
+
+
+def test_a_boom_ahead_of_the_view_is_fine_without_the_spraying_path():
+    sc = load_scenario("spec", ["spray.boom.x_m=2.0", "detection.enabled=false"])
+    assert sc.spray.boom.x_m == 2.0
+
+
+def test_config_refuses_a_map_datum_the_simulator_refuses(capsys):
+    from agrinav import cli
+
+    assert cli.main(["config", "--set", "map_datum=first_fix"]) == 2
+    assert "map_datum: 'first_fix' with the simulator in the same process" in capsys.readouterr().err
+    assert cli.main(["config", "--set", "map_datum=gnss"]) == 0

@@ -94,7 +94,10 @@ def cmd_sim(args) -> int:
 
 
 def _add_scenarios(sub) -> None:
-    p = sub.add_parser("scenarios", help="list the shipped scenarios")
+    p = sub.add_parser("scenarios", help="list the shipped scenarios",
+                       description="List the scenarios shipped with AgriNav (name and description); run one with "
+                                   "`agrinav sim --scenario NAME`, print it in full with `agrinav config --scenario "
+                                   "NAME`.")
     p.set_defaults(func=cmd_scenarios)
     p = sub.add_parser(
         "config", help="print a scenario with every default resolved (YAML)",
@@ -133,7 +136,9 @@ def cmd_config(args) -> int:
 
         print(config_markdown(), end="")
         return 0
-    print(yaml.safe_dump(config.to_dict(load_scenario(args.scenario, args.overrides)), sort_keys=False), end="")
+    sc = load_scenario(args.scenario, args.overrides)
+    sc.map_frame(simulator_in_process=True)  # what `agrinav sim` refuses beyond the keys' own checks
+    print(yaml.safe_dump(config.to_dict(sc), sort_keys=False), end="")
     return 0
 
 

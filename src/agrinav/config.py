@@ -114,6 +114,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         v = float(value)
         if v != v:
             raise ConfigError(key, "NaN is not allowed")
+        if v in (float("inf"), float("-inf")):  # no parameter here means "off" by infinity; each has a finite range
+            raise ConfigError(key, f"must be a finite number, got {value!r}")
         return v
     if tp is str:
         if not isinstance(value, str):

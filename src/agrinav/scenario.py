@@ -41,7 +41,8 @@ class Scenario:
     seed: int = 0  # seeds the field and every sensor's noise
     map_datum: str = "auto"  # the localization node's map origin: auto = the simulated receiver's gnss.datum_*
     #   when the simulator runs in the same process, else the first valid fix (as robot_localization's
-    #   navsat_transform); first_fix; gnss = gnss.datum_* always; or a fixed "LAT,LON[,ALT]" (deg, deg, m)
+    #   navsat_transform); first_fix; gnss = gnss.datum_* always; or a fixed "LAT,LON[,ALT]" (deg, deg, m);
+    #   next to the simulator (agrinav sim, dds run sim) only auto and gnss
     field: FieldParams = _field(default_factory=FieldParams)
     vehicle: VehicleParams = _field(default_factory=VehicleParams)
     lidar: LidarParams = _field(default_factory=LidarParams)
@@ -62,15 +63,17 @@ class Scenario:
     spray: SprayNodeParams = _field(default_factory=SprayNodeParams)
 
     def validate(self) -> None:
-        check(math.isfinite(self.duration_s) and self.duration_s > 0, "duration_s", "must be > 0")
+        check(math.isfinite(self.duration_s) and self.duration_s > 0, "duration_s", "must be finite and > 0")
         check(self.seed >= 0, "seed", "must be >= 0")
         for i, iv in enumerate(self.gnss.outages):
             key = f"gnss.outages[{i}]"
             check(len(iv) == 2, key, f"expected [start_s, end_s], got {list(iv)!r}")
             start, end = iv
             check(0.0 <= start < end, key, f"expected 0 <= start_s < end_s, got {list(iv)!r}")
-            check(end <= self.duration_s, key,
-                  f"outage [{start}, {end}] ends after the run (duration_s = {self.duration_s})")
+            check(end < self.duration_s, key,
+                  f"outage [{start}, {end}] does not end before the run does (duration_s = {self.duration_s}): "
+                  f"its drift at the outage end could not be measured; end it earlier, lengthen the run, or "
+                  f"clear the outages (--set 'gnss.outages=[]')")
         for i, jump in enumerate(self.gnss.multipath_jumps):
             key = f"gnss.multipath_jumps[{i}]"
             check(len(jump) == 3, key, f"expected [t_s, dx_m, dy_m], got {list(jump)!r}")
@@ -78,6 +81,10 @@ class Scenario:
                   f"jump time {jump[0]} is outside the run [0, {self.duration_s}]")
         if self.map_datum.strip() not in DATUM_MODES:
             _parse_datum(self.map_datum)
+        if self.detection.enabled:  # the boom the spray node would refuse when it starts, refused now
+            from agrinav.nodes.spray import check_boom_in_view
+
+            check_boom_in_view(self.spray, self.camera)
 
     def map_frame(self, simulator_in_process: bool):
         """The localization node's map frame (:class:`agrinav.geo.LocalFrame`), or None for the first fix.
@@ -91,7 +98,8 @@ class Scenario:
         if simulator_in_process and d not in ("auto", "gnss"):
             raise ConfigError("map_datum", f"{self.map_datum!r} with the simulator in the same process: its "
                                            f"truth, metrics and spray log are in the simulator's map frame "
-                                           f"(auto or gnss)")
+                                           f"(auto or gnss; first_fix and LAT,LON are for a localization node "
+                                           f"without the simulator, e.g. `agrinav dds run navigation`)")
         if d == "gnss" or (d == "auto" and simulator_in_process):
             return self.gnss.local_frame()
         if d in ("auto", "first_fix"):

@@ -121,6 +121,35 @@ def detection_hypotheses(msg: Detection2DArray) -> tuple[np.ndarray, list[list[t
     return np.asarray(boxes, np.float64).reshape(-1, 4), hyps
 
 
+def check_boom_in_view(params: SprayNodeParams, camera: CameraParams) -> np.ndarray:
+    """The camera's ground footprint (base_link, m), after refusing a boom the veto could not watch:
+    a camera that sees the horizon (an unbounded footprint: nothing could count as observed), a boom
+    whose swath plus the rice margin on each side is wider than the view (blind at the boom's ends),
+    and a boom not behind the view (ground it sprays was never seen before it got there). ConfigError
+    naming the key; ``agrinav sim`` / ``config`` check it with the scenario, the node when it starts."""
+    view = GroundCamera(camera).image_footprint()
+    if not np.isfinite(view).all():
+        raise ConfigError("camera.pitch_deg", "the horizon is in the camera's view: its ground footprint is "
+                                              "unbounded, so nothing could ever count as observed")
+    boom, margin = params.boom, params.discrimination.rice_margin_m
+    local = geometry.grow(nozzle_footprints(boom), margin)
+    c = view.mean(axis=0)  # slide the boom to the middle of the view: only the lateral fit matters here
+    moved = local + np.array([c[0] - boom.x_m, 0.0])
+    if not geometry.contains(view[None], moved).all():
+        raise ConfigError("spray.boom.nozzle_count",
+                          f"the boom's {boom.swath_m:.2f} m swath plus the {margin:.2f} m rice margin "
+                          f"on each side does not fit in the camera's view of the ground "
+                          f"({np.ptp(view[:, 1]):.2f} m across): the veto would be blind at the boom's ends")
+    near = float(view[:, 0].min())
+    front = float(local[..., 0].max())
+    if front > near:
+        raise ConfigError("spray.boom.x_m",
+                          f"{boom.x_m:g} m: the boom's patches (with the {margin:.2f} m margin) reach {front:.2f} m "
+                          f"ahead of base_link, past the near edge of the camera's view ({near:.2f} m): the boom "
+                          f"must sit behind the view, or it sprays ground nobody saw first (and never opens)")
+    return view
+
+
 class SprayNode(Node):
     """``camera``: the calibration of the camera whose detections arrive (intrinsics + mounting);
     ``lidar_x_m``: how far ahead of base_link the LiDAR's scan origin is (the ``laser`` frame)."""
@@ -131,11 +160,7 @@ class SprayNode(Node):
         self.params = params or SprayNodeParams()
         self.params.validate()
         self.camera = GroundCamera(camera or CameraParams())
-        self.view = self.camera.image_footprint()
-        if not np.isfinite(self.view).all():
-            raise ConfigError("camera.pitch_deg", "the horizon is in the camera's view: its ground footprint is "
-                                                  "unbounded, so nothing could ever count as observed")
-        self._check_boom_fits()
+        self.view = check_boom_in_view(self.params, camera or CameraParams())
         self.map = GroundMap(self.params.ground_map)
         self.poses: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=400)  # t x y yaw v w
         self.pending: deque[Detection2DArray] = deque(maxlen=8)  # frames waiting for the pose at their stamp
@@ -167,18 +192,6 @@ class SprayNode(Node):
         self.reason_counts: dict[str, int] = {}
         self.commands = 0
         self.map_clears = 0
-
-    def _check_boom_fits(self) -> None:
-        """Refuse a boom whose swath plus the veto margin is wider than the camera's view of the ground."""
-        margin = self.params.discrimination.rice_margin_m
-        local = geometry.grow(nozzle_footprints(self.params.boom), margin)
-        c = self.view.mean(axis=0)  # slide the boom to the middle of the view: only the lateral fit matters
-        moved = local + np.array([c[0] - self.params.boom.x_m, 0.0])
-        if not geometry.contains(self.view[None], moved).all():
-            raise ConfigError("spray.boom.nozzle_count",
-                              f"the boom's {self.params.boom.swath_m:.2f} m swath plus the {margin:.2f} m rice margin "
-                              f"on each side does not fit in the camera's view of the ground "
-                              f"({np.ptp(self.view[:, 1]):.2f} m across): the veto would be blind at the boom's ends")
 
     def _clear(self, why: str, t: float) -> None:
         self.logger.info("spray map cleared at t=%.3f: %s", t, why)

@@ -42,6 +42,13 @@ class WeedDetectionParams:
     max_candidates: int = SPRAY_MAX_CANDIDATES  # (anchor, class) pairs above the thresholds before NMS; more: refused (no spray)
 
     def validate(self) -> None:
+        from pathlib import Path
+
+        from agrinav.weights import BUNDLED_MODELS
+
+        check(self.model in BUNDLED_MODELS or self.model == "oracle" or Path(self.model).expanduser().is_file(),
+              "model", f"{self.model!r}: no such model file, and not a model name (give {', '.join(BUNDLED_MODELS)}, "
+                       f"oracle, a .pt weights file or an exported .onnx)")
         check(0.0 <= self.rice_threshold <= SCORE_THRESHOLDS[RICE], "rice_threshold",
               f"must be in [0, {SCORE_THRESHOLDS[RICE]}]: the rice veto may see more rice than the spec's tau_rice, "
               f"never less")

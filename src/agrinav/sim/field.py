@@ -121,6 +121,19 @@ class FieldParams:
             "weed_row_clearance_m",
             "must be >= 0 and < row_spacing_m / 2",
         )
+        # the simulator holds every plant in memory: refuse a field it could not (1e9 weeds / m^2 asked for
+        # 983 GiB before this check)
+        hills = self.row_count * self.row_length_m / self.plant_spacing_m
+        check(hills <= MAX_PLANTS, "row_length_m",
+              f"the field would hold {hills:.3g} rice hills ({self.row_count} rows of {self.row_length_m:g} m, one "
+              f"every {self.plant_spacing_m:g} m); the simulator keeps at most {MAX_PLANTS:,}: shorten the rows")
+        weeds = self.weed_density_per_m2 * self.row_length_m * self.row_spacing_m * (self.row_count - 1)
+        check(weeds <= MAX_PLANTS, "weed_density_per_m2",
+              f"the field would hold {weeds:.3g} weeds; the simulator keeps at most {MAX_PLANTS:,}: lower the "
+              f"density or shorten the rows")
+
+
+MAX_PLANTS = 2_000_000  # hills, and weeds, a simulated field may hold (memory; a 1 km x 12-row field has 80,000)
 
 
 def _as_generator(seed) -> np.random.Generator:

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from agrinav.labels import CLASS_NAMES
+from agrinav.weights import BUNDLED_MODELS
 
 from .anchors import AnchorGenerator, AnchorParams, anchor_coverage
 from .box_coder import BoxCoder, BoxCoderParams
@@ -39,9 +40,6 @@ log = logging.getLogger("agrinav.perception.models")
 MODEL_NAMES = ("weeddet", "lightweight", "lightweight_ds", "retinanet")
 CHECKPOINT_FORMAT = "agrinav.detector/1"
 BUNDLED_PATH = Path(__file__).resolve().parents[2] / "weights" / "bundled.pt"
-# the weights shipped in the package, by the name a model argument takes (docs/MODEL_CARD.md):
-# "bundled", the default: the fast one; "bundled-accurate": 1.2 points more AP50 at 0.55-0.95x its speed
-BUNDLED_MODELS = {"bundled": "bundled.pt", "bundled-accurate": "bundled_accurate.pt"}
 
 
 def bundled_file(name: str) -> Path:
