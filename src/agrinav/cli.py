@@ -16,7 +16,7 @@ import shlex
 import sys
 
 from agrinav import __version__
-from agrinav.config import ConfigError
+from agrinav.config import ConfigError, int_at_least
 
 EPILOG = "Docs: README.md and docs/ in the repository. Every run writes its outputs under --out."
 
@@ -144,12 +144,31 @@ def cmd_config(args) -> int:
 
 def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="run benchmarks and write their results into docs/",
-                       description="Benchmarks (speed and accuracy targets). Results go to --out "
-                       "(default docs/) as JSON and Markdown, with the machine noted.")
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Benchmarks (speed and accuracy targets). Results go to --out (default: docs/ "
+                       "of the current directory) as JSON and Markdown, with the machine noted; every number "
+                       "in the repository's docs/ comes from one of these.",
+                       epilog="What each runs (wall time on the 2-core dev machine, with nothing else running):\n"
+                       "  nav        every scenario x --seeds, and the NEES run (--nees-seeds): BENCH_NAVIGATION.md, "
+                       "about 5 min at the defaults\n"
+                       "  rows       row detection on the real TerraSentia scans ($AGRINAV_DATA_DIR) and "
+                       "simulated ones: bench_rows.json (ROWS.md), ~12 s\n"
+                       "  ekf        the EKF's predict / update cost: bench_ekf.json (LOCALIZATION.md), ~7 s\n"
+                       "  lidar      LiDAR odometry on simulated drives: BENCH_LIDAR_ODOMETRY.md, 12-20 s\n"
+                       "  detection  the bundled detector's accuracy and speed (--model): BENCH_DETECTION.md, "
+                       "~5 min\n"
+                       "  spray      detector + rice veto on 200 synthetic frames (--model): BENCH_SPRAY.md, ~25 s\n"
+                       "  dds        the spec run over live DDS in three processes (loopback): BENCH_DDS.md, "
+                       "~1.5 min\n"
+                       "  all        each of the above\n"
+                       "Run it from the repository root to update its docs/, or give --out.")
     p.add_argument("what", choices=["nav", "rows", "ekf", "lidar", "detection", "spray", "dds", "all"], help="which benchmark")
-    p.add_argument("--out", default="docs", help="directory for the results (default: docs)")
-    p.add_argument("--seeds", type=int, default=20, help="seeds per navigation scenario (default 20)")
-    p.add_argument("--nees-seeds", type=int, default=50, help="seeds for the NEES consistency run (default 50)")
+    p.add_argument("--out", default="docs", help="directory for the results (default: docs, relative to the current "
+                                                 "directory)")
+    p.add_argument("--seeds", type=int_at_least(1, "--seeds"), default=20,
+                   help="nav only: seeds per navigation scenario (default 20)")
+    p.add_argument("--nees-seeds", type=int_at_least(1, "--nees-seeds"), default=50,
+                   help="nav only: seeds for the NEES consistency run (default 50)")
     p.add_argument("--quick", action="store_true", help="a small, fast version (for smoke tests)")
     p.add_argument("--model", default="bundled",
                    help="detector of the detection and spray benchmarks: 'bundled' (default), 'bundled-accurate', "
