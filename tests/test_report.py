@@ -373,3 +373,15 @@ def test_spray_map_marks_why_weeds_under_the_boom_were_not_sprayed() -> None:
     assert f"not sprayed, other reason (weed_outcomes) ({others})" in got
     del s["spray.reason"]
     assert not any("rice veto" in t or "other reason" in t for t in labels(s))
+
+
+def test_a_run_without_the_spraying_path_skips_its_spray_map_without_a_warning(tmp_path: Path,
+                                                                              caplog: pytest.LogCaptureFixture) -> None:
+    s = {k: v for k, v in fake_series(duration=20.0).items() if not k.startswith(("spray.", "plants."))}
+    for enabled, warned in ((False, False), (True, True)):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="agrinav.report.figures"):
+            figs = make_figures(s, {**SCENARIO, "detection": {"enabled": enabled}}, tmp_path, strict=True)
+        assert "spray_map" not in figs
+        rec = [r for r in caplog.records if "figure spray_map skipped" in r.getMessage()]
+        assert len(rec) == 1 and (rec[0].levelno == logging.WARNING) == warned

@@ -668,7 +668,8 @@ def make_figures(series: Mapping[str, Any], scenario: Mapping[str, Any] | None, 
                  *, strict: bool = False) -> dict[str, Path]:
     """Write the run's PNG figures into ``out_dir``; returns ``{name: path}`` of those written.
 
-    A figure whose required series are missing is skipped with a warning. Any other failure while
+    A figure whose required series are missing is skipped with a warning (the spray map of a run
+    with ``detection.enabled: false``: an info line). Any other failure while
     drawing one figure is logged (with traceback) and that figure skipped, unless ``strict`` is True,
     in which case it is raised (tests).
     """
@@ -680,7 +681,9 @@ def make_figures(series: Mapping[str, Any], scenario: Mapping[str, Any] | None, 
         try:
             fig = draw(series, scenario)
         except MissingSeries as e:
-            logger.warning("figure %s skipped: %s", name, e)
+            # the spraying path switched off on purpose (detection.enabled: false) draws no spray map: no news
+            off = name == "spray_map" and (scenario.get("detection") or {}).get("enabled") is False
+            logger.log(logging.INFO if off else logging.WARNING, "figure %s skipped: %s", name, e)
             continue
         except Exception:
             if strict:
