@@ -32,7 +32,9 @@ log = logging.getLogger("agrinav.sim")
 
 # The spec's reported numbers, shown beside ours in the report (metric key, spec text, target).
 SPEC_TABLE = [
-    ("localization.drift_at_outage_end_m", "2.46 m (20 s outage)", "<= 0.20 m (median of 20 seeds)", 0.20),
+    # judged on this one run; the target itself is for the median of 20 seeds (agrinav bench nav)
+    ("localization.drift_at_outage_end_m", "2.46 m (20 s outage)",
+     "<= 0.20 m in this run (the target: the median of 20 seeds, BENCH_NAVIGATION.md)", 0.20),
     ("rows.confidence_min", "> 0.9 throughout", ">= 0.9", 0.9),
     ("control.cross_track_max_m", "within +-0.3 m", "<= 0.3 m", 0.3),
     ("control.cross_track_rms_m", "not reported", "<= 0.025 m", 0.025),
