@@ -111,7 +111,7 @@ def test_train_names_a_shipped_recipe_and_takes_class_maps():
     path = cli._config_path("train_lightweight")
     assert path.endswith("configs/train_lightweight.yaml")
     assert cli._config_path("train_lightweight.yaml") == path
-    with pytest.raises(ConfigError, match="no_such_recipe: no such file, nor a shipped recipe .*train_weeddet"):
+    with pytest.raises(ConfigError, match="no_such_recipe: no such file, nor a shipped recipe.*train_weeddet"):
         cli._config_path("no_such_recipe")
     assert cli._config_path("runs/x/config.yaml") == "runs/x/config.yaml"  # a path: the loader names it
     args = cli.build_parser().parse_args(["train", "--config", "train_lightweight", "--class-map", "stone=ignore",

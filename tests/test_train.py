@@ -407,7 +407,7 @@ def test_resuming_a_plain_run_with_ema_is_refused(tmp_path):
     from agrinav.perception.train import TrainInputError
 
     train(tiny_cfg(), tmp_path, stop_after_epoch=1)
-    with pytest.raises(TrainInputError, match="without ema"):
+    with pytest.raises(TrainInputError, match=r"ema.decay \(0.0 -> 0.9\)"):
         train(tiny_cfg(ema={"decay": 0.9}), tmp_path, resume=True)
 
 
@@ -483,3 +483,34 @@ def test_data_preparation_shows_progress_unless_off(capfd, tmp_path, monkeypatch
           tmp_path / "run")
     err = capfd.readouterr().err
     assert "val loss:" in err and "eval synthetic:1:2:96" in err  # the bars' names, not the log line
+
+
+def test_resume_refusals_found_by_the_audit(tmp_path):
+    """A finished run, a changed epoch selection, and a run folder without its best.pt (only last.pt
+    copied over) are refused at the start, each naming what to do; they used to claim to resume, compare
+    one metric with another, or crash with a traceback after all epochs had run."""
+    import shutil
+
+    from agrinav.perception.train import TrainInputError
+
+    done = tmp_path / "done"
+    train(tiny_cfg(epochs=1), done)
+    with pytest.raises(TrainInputError, match=r"has finished \(all 1 epochs ran.*nothing to resume.*model.init="):
+        train(tiny_cfg(epochs=1), done, resume=True)
+    by_loss = {"map": False, "select": "val_loss"}
+    part = tmp_path / "part"
+    train(tiny_cfg(eval=by_loss), part, stop_after_epoch=1)
+    with pytest.raises(TrainInputError, match=r"eval.select \('val_loss' -> 'last'\)"):
+        train(tiny_cfg(eval={"map": False, "select": "last"}), part, resume=True)
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    shutil.copy(part / "last.pt", moved / "last.pt")
+    with pytest.raises(TrainInputError, match=r"best.pt is missing: the run's best epoch so far \(1\)"):
+        train(tiny_cfg(eval=by_loss), moved, resume=True)
+    shutil.copy(part / "best.pt", moved / "best.pt")
+    assert train(tiny_cfg(eval=by_loss), moved, resume=True)["epochs_done"] == 3 and (moved / "model.pt").is_file()
+
+
+def test_the_early_stop_reason_names_min_delta_when_it_blocked_the_improvement(tmp_path):
+    res = train(tiny_cfg(epochs=4, early_stop={"patience": 1, "min_delta": 100.0}), tmp_path)
+    assert "by min_delta 100 for 1 epochs" in res["stop_reason"]

@@ -27,12 +27,12 @@ def _train(tmp_path, *sets, out="o", resume=False):
 
 
 @pytest.mark.parametrize("override, needle", [
-    ("optim.lr=.inf", "optim.lr: must be finite and > 0"),
-    ("optim.weight_decay=.inf", "optim.weight_decay: must be finite"),
-    ("schedule.min_lr=.inf", "schedule.min_lr: must be finite"),
+    ("optim.lr=.inf", "optim.lr: must be a finite number"),
+    ("optim.weight_decay=.inf", "optim.weight_decay: must be a finite number"),
+    ("schedule.min_lr=.inf", "schedule.min_lr: must be a finite number"),
     ("schedule.min_lr=0.1", "schedule.min_lr: 0.1 is above optim.lr 0.002: the learning rate would rise"),
-    ("data.weed_oversample=.inf", "data.weed_oversample: must be finite and >= 1"),
-    ("data.train_weights=[.inf]", "data.train_weights: weights must be finite and > 0"),
+    ("data.weed_oversample=.inf", "data.weed_oversample: must be a finite number"),
+    ("data.train_weights=[.inf]", "data.train_weights[0]: must be a finite number"),
     ("model.options=[1]", "model.options: expected a mapping"),
     ("data.augment_params=[1]", "data.augment_params: expected a mapping"),
     ("data.augment_params={hue: null}", "data.augment_params.hue: expected a number"),
@@ -101,8 +101,14 @@ def test_resume_refuses_a_checkpoint_that_does_not_fit(tmp_path, capsys, tiny_mo
         assert _train(tmp_path, *sets, resume=True) == 2, sets
         err = capsys.readouterr().err
         assert needle in err and "Traceback" not in err
-    # a key the run's schedule (cosine) does not read may change: resumed with a warning
+    # the run has finished and written its model.pt: nothing to resume
+    assert _train(tmp_path, resume=True) == 2
+    assert "has finished (all 1 epochs ran; its model.pt is written): nothing to resume" in capsys.readouterr().err
+    # killed after its last epoch, before model.pt was written: resumed to write it; and a key the run's
+    # schedule (cosine) does not read may change: resumed with a warning
+    (run / "model.pt").unlink()
     assert _train(tmp_path, "schedule.gamma=0.5", resume=True) == 0
+    assert (run / "model.pt").is_file()
     capsys.readouterr()
     foreign = tmp_path / "f"
     foreign.mkdir()

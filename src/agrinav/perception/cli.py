@@ -113,7 +113,14 @@ def _config_path(arg: str) -> str:
     try:
         return str(shipped_config(arg))
     except ConfigError:
-        raise ConfigError("", f"{arg}: no such file, nor a shipped recipe ({', '.join(shipped_configs())})") from None
+        import difflib
+
+        names = shipped_configs()
+        close = difflib.get_close_matches(arg.removesuffix(".yaml"), names, n=1)
+        hint = f"did you mean {close[0]}? " if close else ""
+        main = [n for n in names if not n.startswith("train_bundled_")]  # the stages of the bundled model aside
+        raise ConfigError("", f"{arg}: no such file, nor a shipped recipe; {hint}the recipes: {', '.join(main)} "
+                              f"(and the bundled model's stages, train_bundled_*)") from None
 
 
 def _class_map_override(entries: list[str]) -> dict:

@@ -932,17 +932,31 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
         torch.set_num_threads(threads_before)
 
 
-# Config keys whose values a resumed run takes from its checkpoint, not from the config: the optimizer's
-# state holds lr, momentum and weight decay, the scheduler's its length and the keys its schedule reads.
-_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay")
+# Config keys that cannot change on resume: the optimizer's state holds lr, momentum and weight decay, the
+# scheduler's its length and the keys its schedule reads (they would be overridden without a word); the
+# epochs before the resume were selected by eval.select and averaged by ema.decay (a change would compare
+# one metric with another, or mix averaged and plain weights).
+_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay", "eval.select", "ema.decay")
 _SCHEDULE_KEYS = {"cosine": ("min_lr",), "cosine_restarts": ("restart_epochs", "restart_mult", "min_lr"),
                   "step": ("step_epochs", "gamma"), "constant": ()}
 _WARMUP_KEYS = ("warmup_iters", "warmup_factor")
 
 
+def _changed_keys(saved: dict, now: dict, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two config dicts (sorted)."""
+    out = []
+    for k in sorted(set(saved) | set(now), key=str):
+        a, b, key = saved.get(k), now.get(k), f"{prefix}{k}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed_keys(a, b, key + ".")
+        elif a != b:
+            out.append(key)
+    return out
+
+
 def _restored_diffs(saved: dict, now: dict) -> list[str]:
-    """'key (old -> new)' for each key the checkpoint restores over the config (:data:`_RESTORED_ON_RESUME`
-    and the keys its schedule reads) that differs between the checkpoint's config and the config it is
+    """'key (old -> new)' for each key that cannot change on resume (:data:`_RESTORED_ON_RESUME` and the
+    keys the run's schedule reads) that differs between the checkpoint's config and the config it is
     resumed with. A key the checkpoint's config lacks (an older version's) is not compared."""
     sched = (saved.get("schedule") or {}).get("name")
     warm = _WARMUP_KEYS if (saved.get("schedule") or {}).get("warmup_iters") else ()  # off: its factor is unused
@@ -963,7 +977,6 @@ def _restored_diffs(saved: dict, now: dict) -> list[str]:
 def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: str | None, skip_bad: bool,
            stop_after_epoch: int | None) -> dict:
     import torch
-    from tqdm import tqdm
 
     from agrinav.perception import models
     from agrinav.perception.evaluate import evaluate_model
@@ -1022,10 +1035,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             raise TrainInputError(f"--resume: {ckpt_path}: not a training checkpoint (it lacks "
                                   f"{', '.join(lacking) or 'a config'}; a weights file such as model.pt cannot be "
                                   f"resumed)")
-        diff = sorted(k for k in set(ck["config"]) | set(cfg_dict) if ck["config"].get(k) != cfg_dict.get(k))
-        if diff:
-            log.warning("resuming with a config that differs from the checkpoint's in %s; the result will not "
-                        "equal an uninterrupted run", ", ".join(diff))
+        diff = _changed_keys(ck["config"], cfg_dict)
         was = (ck["config"].get("optim") or {}).get("name")
         if was != cfg.optim.name:
             raise TrainInputError(f"--resume: {ckpt_path} was trained with optim.name={was}; resume it with that "
@@ -1046,11 +1056,14 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             fixed.append(f"input size ({saved_size} -> {size}: model.input_size{'_gpu' if on_gpu else ''})")
         if fixed:  # the checkpoint's optimizer and schedule states would silently override these
             weights = next((f for f in (out / "model.pt", out / "best.pt") if f.is_file()), None)
-            raise TrainInputError(f"--resume: {ckpt_path}: the learning-rate schedule, optimizer settings and "
-                                  f"steps are saved with the run and cannot change on resume, but this config "
-                                  f"changes {'; '.join(fixed)}. Resume with the run's values, or train on from its "
-                                  f"weights in a new run (--set model.init="
+            raise TrainInputError(f"--resume: {ckpt_path}: the learning-rate schedule, optimizer settings, steps, "
+                                  f"epoch selection and weight average are saved with the run and cannot change "
+                                  f"on resume, but this config changes {'; '.join(fixed)}. Resume with the run's "
+                                  f"values, or train on from its weights in a new run (--set model.init="
                                   f"{weights if weights else str(out / 'best.pt') + ', once an epoch has ended'})")
+        if diff:  # what is left may change (data, augmentation, logging ...), but not without a word
+            log.warning("resuming with a config that differs from the checkpoint's in %s; the result will not "
+                        "equal an uninterrupted run", ", ".join(diff))
         try:
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
@@ -1063,6 +1076,16 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             if ck.get("ema") is None:
                 raise TrainInputError(f"{ckpt_path}: the run was trained without ema; resume it with ema.decay=0")
             ema.load_state_dict(ck["ema"])
+        done = int(ck["epoch"]) >= int(ck["config"].get("epochs", cfg.epochs)) or ck.get("stop_reason")
+        if done and (out / "model.pt").is_file():
+            how = ck.get("stop_reason") or f"all {ck['epoch']} epochs ran"
+            raise TrainInputError(f"--resume: {out} has finished ({how}; its model.pt is written): nothing to "
+                                  f"resume. Train on from it in a new run: --set model.init={out / 'model.pt'}")
+        kept = (ck.get("best") or {}).get("epoch")
+        if kept is not None and cfg.eval.select != "last" and not (out / "best.pt").is_file():
+            raise TrainInputError(f"--resume: {out / 'best.pt'} is missing: the run's best epoch so far ({kept}) "
+                                  f"is kept only there; copy it beside {ckpt_path.name} from the run's folder (it "
+                                  f"would become model.pt if no later epoch beats it)")
         start_epoch = int(ck["epoch"])
         history = list(ck.get("history", []))
         best = dict(ck.get("best", best))
@@ -1076,7 +1099,6 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     log.info("training %s (%s) on %s: %d train images (%d val), %d x %d px, batch %d, %d iters/epoch, %d epochs",
              cfg.recipe, cfg.model.name, dev, n_train, len(val_view) if val_view else 0, *size_hw(size)[::-1], batch,
              iters, cfg.epochs)
-    interactive = sys.stderr.isatty()
 
     epoch = start_epoch
     while epoch < cfg.epochs and stop_reason is None:
@@ -1090,9 +1112,11 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         sums: dict[str, float] = {}
         seen = 0
         nonfinite = 0
-        epoch_bar = tqdm(_loader(train_view, idx.tolist(), batch, cfg.data.num_workers, es_seed), total=iters,
-                         desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not cfg.progress, leave=False,
-                         file=sys.stderr, mininterval=0.5 if interactive else 30.0, dynamic_ncols=True)
+        # the project's bar (agrinav.progress): drawn once the epoch has run for a while, redrawn at most
+        # every few seconds, cleared when done, so a log file gets no empty 0 % bar per epoch
+        epoch_bar = bar(_loader(train_view, idx.tolist(), batch, cfg.data.num_workers, es_seed),
+                        f"epoch {epoch + 1}/{cfg.epochs}", cfg.progress, total=iters, file=sys.stderr,
+                        dynamic_ncols=True)
         for it, (images, targets) in enumerate(epoch_bar):
             if it >= iters:
                 break
@@ -1167,7 +1191,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             else:
                 es["bad_epochs"] += 1
                 if es["bad_epochs"] >= cfg.early_stop.patience:
-                    stop_reason = (f"early stop: val loss {vlv:.4f} has not improved on {es['best_val_loss']:.4f} "
+                    by = f" by min_delta {cfg.early_stop.min_delta:g}" if cfg.early_stop.min_delta else ""
+                    stop_reason = (f"early stop: val loss {vlv:.4f} has not improved on {es['best_val_loss']:.4f}{by} "
                                    f"for {es['bad_epochs']} epochs")
                     log.info(stop_reason)
         epoch += 1
