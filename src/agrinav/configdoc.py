@@ -23,14 +23,31 @@ def field_comments(cls: type) -> dict[str, str]:
     last = None
     for line in lines:
         m = _FIELD_RE.match(line)
-        if m and not line.strip().startswith(("def ", "@", "#")):
+        text = line.strip()
+        if m and not text.startswith(("def ", "@", "#")):
             last = m.group(1)
             out[last] = (m.group(2) or "").strip()
-        elif last and line.strip().startswith("#") and out.get(last):
-            out[last] += " " + line.strip().lstrip("#").strip()
-        elif line.strip().startswith("def "):
+        elif text.startswith("# --"):  # a section heading ("# -- timing"), not the last field's comment
+            last = None
+        elif last and text.startswith("#") and out.get(last):
+            out[last] += " " + text.lstrip("#").strip()
+        elif text.startswith("def "):
             break
     return out
+
+
+def _cell(text: str) -> str:
+    """Text for a Markdown table cell: a ``|`` inside it (``|psi_dot|``, ``a | b``) escaped."""
+    return text.replace("|", "\\|")
+
+
+def class_summary(cls: type) -> str:
+    """The first paragraph of a class's docstring on one line; "" for none (or the signature that
+    ``dataclass`` writes into an undocumented class's ``__doc__``)."""
+    doc = inspect.getdoc(cls) or ""
+    if doc.startswith(cls.__name__ + "("):
+        return ""
+    return " ".join(doc.split("\n\n")[0].split())
 
 
 def _fmt_default(v) -> str:
@@ -50,10 +67,10 @@ def params_table(obj, prefix: str = "") -> list[str]:
         if dataclasses.is_dataclass(v):
             nested.append((key, v))
             continue
-        rows.append(f"| `{key}` | `{_fmt_default(v)}` | {comments.get(f.name, '')} |")
+        rows.append(f"| `{key}` | `{_cell(_fmt_default(v))}` | {_cell(comments.get(f.name, ''))} |")
     for key, v in nested:
-        doc = (inspect.getdoc(type(v)) or "").split("\n")[0]
-        rows += ["", f"### `{key}` ({type(v).__name__}: `{type(v).__module__}`)", "", doc, "",
+        doc = class_summary(type(v))
+        rows += ["", f"### `{key}` ({type(v).__name__}: `{type(v).__module__}`)", ""] + ([doc, ""] if doc else []) + [
                  "| key | default | meaning |", "|---|---|---|"]
         rows += params_table(v, key + ".")
     return rows

@@ -29,7 +29,7 @@ from agrinav.config import ConfigError
 from agrinav.machine import machine_description
 from agrinav.simjob import _json_safe
 
-# scenario -> list of (metric key, "max"/"min", bound, statistic the target applies to)
+# scenario -> list of (metric key, "<="/">=", bound, statistic the target applies to: median, worst, min)
 NAV_TARGETS: dict[str, list[tuple[str, str, float, str]]] = {
     "spec": [("localization.drift_at_outage_end_m", "<=", 0.20, "median"),
              ("control.cross_track_rms_m", "<=", 0.025, "median"),
@@ -51,13 +51,23 @@ NAV_TARGETS: dict[str, list[tuple[str, str, float, str]]] = {
              ("control.cross_track_rms_m", "<=", 0.025, "median")],
     "slip_in_outage": [("localization.drift_at_outage_end_m", "<=", math.inf, "median")],  # reported, bounded in docs
     "gap": [("control.cross_track_rms_m", "<=", 0.025, "median")],
+    # a gap longer than the LiDAR's 4.5 m window: nothing of the corridor is in view for a while, so
+    # the tractor must stop (rows lost) before it drifts towards a row, never cross into the next corridor
+    "gap_5m": [("control.cross_track_max_m", "<=", 0.19, "worst"),
+               ("control.stop_episodes", ">=", 1.0, "min")],
+}
+
+# benchmark cases that are a shipped scenario with overrides: name -> (scenario, overrides)
+NAV_VARIANTS: dict[str, tuple[str, list[str]]] = {
+    "gap_5m": ("gap", ["field.gap_length_m=5.0"]),
 }
 
 NAV_COLUMNS = ["localization.drift_at_outage_end_m", "localization.rmse_m", "localization.max_error_m",
                "localization.nees_mean", "rows.confidence_min", "rows.detection_rate",
                "control.cross_track_rms_m", "control.cross_track_max_m", "gnss.outage_detected_s",
                "gnss.reacquired_s", "timing.real_time_factor", "timing.row_detect_ms_median",
-               "control.stop_episodes", "control.distance_travelled_m"]
+               "control.stop_episodes", "control.distance_travelled_m", "control.stopped_fraction",
+               "rows.lost_fraction"]
 HIGHER_IS_BETTER = ("rows.confidence_min", "rows.detection_rate", "timing.real_time_factor",
                     "control.distance_travelled_m")
 
@@ -76,8 +86,9 @@ def _run_one(args: tuple[str, int]) -> dict:
 
     logging.disable(logging.WARNING)  # hundreds of runs: keep stderr to the progress bar
     name, seed = args
+    scenario, overrides = NAV_VARIANTS.get(name, (name, []))
     # navigation only: the spraying path (camera rendering + CNN) has its own benchmark (bench spray)
-    sc = load_scenario(name, [f"seed={seed}", "detection.enabled=false"])
+    sc = load_scenario(scenario, [*overrides, f"seed={seed}", "detection.enabled=false"])
     res = run_scenario(sc, out_dir=None, report=False)
     out = {k: _get(res.metrics, k) for k in NAV_COLUMNS}
     out["localization.drift_at_each_outage_end_m"] = res.metrics["localization"]["drift_at_each_outage_end_m"]
@@ -119,6 +130,7 @@ def bench_nav(out_dir: Path, seeds: int = 20, nees_seeds: int = 50, quick: bool 
             finite = v[np.isfinite(v)]
             stats[k] = {"median": float(np.median(finite)) if len(finite) else math.nan,
                         "worst": float((np.max if lower_is_better else np.min)(finite)) if len(finite) else math.nan,
+                        "min": float(np.min(finite)) if len(finite) else math.nan,
                         "values": v.tolist()}
         checks = []
         for key, op, bound, stat in NAV_TARGETS.get(name, []):

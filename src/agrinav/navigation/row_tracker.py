@@ -41,6 +41,16 @@ else). A row with no accepted measurement for more than ``max_prediction_s`` (st
 reported lost (``tracked = False``) and the next measurement re-initialises it; in between the
 filter runs prediction-only through occlusions.
 
+**Corridor consistency** (``RowTracker``, before a line reaches its row EKF; docs/ROWS.md "Gaps in
+the rows"): a line is refused - and counts as not detected - when it jumps more than
+``max_offset_jump_frac`` x the row spacing or ``max_angle_jump_rad`` from its predicted row, when it is
+more than ``max_angle_gap_rad`` from parallel to the other row, when it changes the corridor width by
+more than ``max_width_change_frac`` x the spacing, or when it would (re)start a row from less than
+``min_init_extent_m`` of row. So in a gap the rows are predicted, then lost, instead of the EKF
+re-initialising on the neighbouring corridor. The corridor is also reported lost when its confidence
+stays below ``low_confidence`` for ``max_low_confidence_m`` travelled; ``RowTracker.lost_reason`` (and
+one WARNING) says why.
+
 Bad input (non-finite or implausibly large odometry increments, stamps going backwards, NaN lines)
 is rejected with a log line and leaves the state unchanged.
 """
@@ -86,6 +96,14 @@ class RowTrackerParams:
     gate_mahalanobis_sq: float = 13.82  # squared Mahalanobis gate on the innovation (chi2, 2 dof, 99.9 %)
     max_gated_rejections: int = 5  # consecutive gated-out lines after which the row is re-initialised
     max_prediction_s: float = 1.0  # prediction-only limit: no accepted line for longer -> row lost (s)
+    max_prediction_m: float = 1.0  # prediction-only limit in distance travelled since the last accepted line (m)
+    max_offset_jump_frac: float = 0.25  # a line more than this x the row spacing from its predicted row is refused
+    max_angle_jump_rad: float = 0.15  # a line turned more than this from its predicted row is refused (rad)
+    max_width_change_frac: float = 0.20  # a line making the corridor wider/narrower than the tracked width by more than this x the row spacing is refused
+    max_angle_gap_rad: float = 0.10  # a line at more than this angle to the corridor's other row is refused (rows are parallel) (rad)
+    min_init_extent_m: float = 1.0  # a new or lost row is (re)initialised only from a line whose inliers span this much (m)
+    low_confidence: float = 0.45  # corridor confidence below this counts as low ...
+    max_low_confidence_m: float = 1.0  # ... and low for longer than this distance travelled reports the rows lost (m)
     confidence_sigma_m: float = 0.05  # a tracked row loses confidence once its lateral std exceeds this (0 at twice) (m)
     max_step_m: float = 2.0  # odometry increments longer than this are rejected as bad input (m)
     max_step_rad: float = 1.0  # odometry yaw increments larger than this are rejected (rad)
@@ -103,6 +121,15 @@ class RowTrackerParams:
         check(self.gate_mahalanobis_sq > 0, "gate_mahalanobis_sq", "must be > 0")
         check(self.max_gated_rejections >= 1, "max_gated_rejections", "must be >= 1")
         check(self.max_prediction_s > 0, "max_prediction_s", "must be > 0")
+        check(self.max_prediction_m > 0, "max_prediction_m", "must be > 0")
+        check(0 < self.max_offset_jump_frac < 0.5, "max_offset_jump_frac",
+              "must be in (0, 0.5): half a row spacing is the neighbouring corridor's row")
+        check(0 < self.max_angle_jump_rad < math.pi / 2, "max_angle_jump_rad", "must be in (0, pi/2)")
+        check(0 < self.max_width_change_frac < 0.5, "max_width_change_frac", "must be in (0, 0.5)")
+        check(0 < self.max_angle_gap_rad < math.pi / 2, "max_angle_gap_rad", "must be in (0, pi/2)")
+        check(self.min_init_extent_m >= 0, "min_init_extent_m", "must be >= 0")
+        check(0 <= self.low_confidence <= 1, "low_confidence", "must be in [0, 1]")
+        check(self.max_low_confidence_m > 0, "max_low_confidence_m", "must be > 0")
         check(self.confidence_sigma_m > 0, "confidence_sigma_m", "must be > 0")
         check(self.max_step_m > 0, "max_step_m", "must be > 0")
         check(self.max_step_rad > 0, "max_step_rad", "must be > 0")
@@ -130,6 +157,7 @@ class RowEkf:
         self.rejections = 0  # consecutive gated-out measurements
         self.accepted = 0
         self.gated = 0
+        self.dist_since_meas = 0.0  # distance travelled (odometry) since the last accepted measurement (m)
 
     # ------------------------------------------------------------ status
 
@@ -141,7 +169,8 @@ class RowEkf:
 
     @property
     def tracked(self) -> bool:
-        return self.initialized and self.time_since_measurement <= self.params.max_prediction_s
+        return (self.initialized and self.time_since_measurement <= self.params.max_prediction_s
+                and self.dist_since_meas <= self.params.max_prediction_m)
 
     @property
     def lost(self) -> bool:
@@ -201,6 +230,7 @@ class RowEkf:
         self.t_meas = t
         self.t_now = max(self.t_now, t)
         self.rejections = 0
+        self.dist_since_meas = 0.0
 
     def predict(self, dx: float, dy: float, dpsi: float) -> bool:
         """Propagate through one odometry increment. Returns False (state unchanged) on bad input."""
@@ -223,6 +253,7 @@ class RowEkf:
         a = dy * sn + dx * c  # F = [[1, a], [0, 1]] (jacobian())
         (p00, p01), (_p10, p11) = self.P.tolist()
         self.x = np.array([d - dy * c + dx * sn, phi - dpsi])  # motion()
+        self.dist_since_meas += math.hypot(dx, dy)
         q01 = p01 + a * p11  # F P F^T + Q, written out for the 2x2 case
         self.P = np.array([[p00 + 2.0 * a * p01 + a * a * p11 + Q[0, 0], q01], [q01, p11 + Q[1, 1]]])
         return True
@@ -300,6 +331,7 @@ class RowEkf:
         self.P = _symmetrize(IK @ self.P @ IK.T + K @ R @ K.T)
         self.t_meas = t
         self.rejections = 0
+        self.dist_since_meas = 0.0
         self.accepted += 1
         return True
 
@@ -307,7 +339,7 @@ class RowEkf:
         """Whether the row counts as lost at stamp ``t``."""
         if not self.initialized or not math.isfinite(self.t_meas):
             return True
-        return (t - self.t_meas) > self.params.max_prediction_s
+        return (t - self.t_meas) > self.params.max_prediction_s or self.dist_since_meas > self.params.max_prediction_m
 
     def row_line(self, detected: bool = False, inliers: int = 0) -> RowLine:
         """The state as an :class:`agrinav.msgs.RowLine`."""
@@ -335,17 +367,27 @@ class RowTracker:
         self.left = RowEkf(self.params, "left row")
         self.right = RowEkf(self.params, "right row")
         self.last_detection: RowDetection | None = None
-        self.row_width = self.params.default_row_width_m  # last measured width (m)
-        self.t_now = -math.inf
-        self._support = {"left": 0.0, "right": 0.0}  # RANSAC support of each row's last accepted line
+        self.reset()
 
     def reset(self) -> None:
+        """Forget everything (a new row, or an operator's restart after a loss)."""
         self.left.reset()
         self.right.reset()
         self.last_detection = None
-        self.row_width = self.params.default_row_width_m
+        self.row_width = self.params.default_row_width_m  # last measured width (m)
+        self.width_measured = False  # row_width comes from an accepted pair (not the default)
         self.t_now = -math.inf
-        self._support = {"left": 0.0, "right": 0.0}
+        self._support = {"left": 0.0, "right": 0.0}  # RANSAC support of each row's last accepted line
+        self.accepted_now = {"left": False, "right": False}  # line of the last scan accepted by the tracker
+        self.refused = {"left": 0, "right": 0}  # lines refused as inconsistent with the tracked corridor
+        self.refused_since = {"left": "", "right": ""}  # why, for the last refusal since the side's last accepted line
+        self.dist_since_meas = 0.0  # distance travelled since any line was accepted (m)
+        self.t_last_meas = -math.inf  # stamp of the last scan with an accepted line (s)
+        self.lost_reason = ""  # why the corridor is lost; "" while it is not
+        self._was_lost = True
+        self._step_m = 0.0  # distance of the odometry increments since the previous update (m)
+        self.low_confidence_m = 0.0  # distance travelled with the corridor confidence below low_confidence (m)
+        self.low_confidence_lost = False  # latched by max_low_confidence_m, cleared when the confidence recovers
 
     def predict(self, dx: float, dy: float, dpsi: float) -> bool:
         """Propagate both rows through one odometry increment (previous body frame)."""
@@ -359,7 +401,120 @@ class RowTracker:
             return False
         a = self.left.predict(dx, dy, dpsi)
         b = self.right.predict(dx, dy, dpsi)
+        if a and b and (self.left.initialized or self.right.initialized):
+            step = math.hypot(float(dx), float(dy))
+            self.dist_since_meas += step
+            self._step_m += step
         return a and b
+
+    # ------------------------------------------------------------ corridor consistency
+
+    @property
+    def offset_gate_m(self) -> float:
+        """Largest accepted jump of a row line from its predicted row (m)."""
+        return self.params.max_offset_jump_frac * self.detector.expected_row_spacing_m
+
+    @property
+    def width_gate_m(self) -> float:
+        """Largest accepted change of the corridor width against the tracked width (m)."""
+        return self.params.max_width_change_frac * self.detector.expected_row_spacing_m
+
+    def _jump(self, ekf: RowEkf, line: LineFit) -> str:
+        """'' when ``line`` is near its row's prediction, else why not (a jump toward another row)."""
+        try:
+            d, phi = float(line.d), float(line.phi)
+        except (TypeError, ValueError):
+            return ""  # malformed: the row EKF rejects and logs it
+        if not ekf.initialized or not (math.isfinite(d) and math.isfinite(phi)):
+            return ""
+        dd, da = d - float(ekf.x[0]), phi - float(ekf.x[1])
+        if not abs(dd) <= self.offset_gate_m:
+            return f"offset jump {dd:+.2f} m > {self.offset_gate_m:.2f} m"
+        if not abs(da) <= self.params.max_angle_jump_rad:
+            return f"angle jump {da:+.2f} rad > {self.params.max_angle_jump_rad:.2f} rad"
+        return ""
+
+    def _pair_error(self, dl: float, pl: float, dr: float, pr: float) -> tuple[float, str]:
+        """How far a left/right pair is from the tracked corridor, in units of the gates (<= 1: consistent),
+        and why it is not: the rows of a corridor are parallel (``max_angle_gap_rad``) and keep their
+        width (``max_width_change_frac`` x spacing from the tracked width, once a pair was measured)."""
+        dl, pl, dr, pr = float(dl), float(pl), float(dr), float(pr)
+        gap = abs(pl - pr)
+        e_gap = gap / self.params.max_angle_gap_rad
+        e_w = 0.0
+        if self.width_measured:
+            w = centerline_from_lines(dl, pl, dr, pr)[2]
+            e_w = abs(w - self.row_width) / self.width_gate_m if math.isfinite(w) else math.inf
+        if not math.isfinite(e_gap):
+            e_gap = math.inf
+        if e_gap > 1.0:
+            return max(e_gap, e_w), f"rows not parallel: {gap:.2f} rad apart > {self.params.max_angle_gap_rad:.2f} rad"
+        if e_w > 1.0:
+            return e_w, f"corridor width off by {e_w * self.width_gate_m:.2f} m > {self.width_gate_m:.2f} m"
+        return max(e_gap, e_w), ""
+
+    def _short_for_init(self, ekf: RowEkf, line: LineFit, t: float) -> str:
+        """'' unless ``line`` would (re)initialise its row and its inliers span less than min_init_extent_m.
+        A line without an extent (the ``LineFit`` default (0, 0), e.g. built by hand) is not judged."""
+        if ekf.initialized and not ekf.lost_at(t):
+            return ""
+        ext = getattr(line, "extent", None)
+        try:
+            a, b = float(ext[0]), float(ext[1])
+        except (TypeError, ValueError, IndexError):
+            return ""
+        if (a, b) == (0.0, 0.0) or not (math.isfinite(a) and math.isfinite(b)):
+            return ""
+        if b - a < self.params.min_init_extent_m:
+            return f"{b - a:.2f} m of row is too short to (re)start a row (min {self.params.min_init_extent_m:.2f} m)"
+        return ""
+
+    def _consistent_lines(self, lines: dict, t: float) -> dict:
+        """The lines of one scan that agree with the tracked corridor (see :meth:`update`)."""
+        ekfs = {"left": self.left, "right": self.right}
+        cand = {}
+        for side, line in lines.items():
+            if line is None:
+                continue
+            why = self._jump(ekfs[side], line) or self._short_for_init(ekfs[side], line, t)
+            if why:
+                self._refuse(side, why)
+            else:
+                cand[side] = line
+
+        def against_tracked(side: str) -> tuple[float, str]:
+            line, other = cand[side], ekfs["right" if side == "left" else "left"]
+            if not other.tracked:
+                return math.nan, ""  # nothing to compare with
+            if side == "left":
+                return self._pair_error(line.d, line.phi, other.x[0], other.x[1])
+            return self._pair_error(other.x[0], other.x[1], line.d, line.phi)
+
+        if "left" in cand and "right" in cand:
+            l, r = cand["left"], cand["right"]
+            _e, why = self._pair_error(l.d, l.phi, r.d, r.phi)
+            if not why:
+                return cand
+            # the pair disagrees: keep the line that agrees best with the other side's tracked row
+            errs = {side: against_tracked(side) for side in cand}
+            ok = {side: e for side, (e, w) in errs.items() if not w and math.isfinite(e)}
+            keep = min(ok, key=ok.get) if ok else None
+            for side in list(cand):
+                if side != keep:
+                    self._refuse(side, why)
+                    del cand[side]
+            return cand
+        for side in list(cand):
+            _e, why = against_tracked(side)
+            if why:
+                self._refuse(side, why)
+                del cand[side]
+        return cand
+
+    def _refuse(self, side: str, why: str) -> None:
+        self.refused[side] += 1
+        self.refused_since[side] = why
+        logger.info("%s row line refused: %s", side, why)
 
     def update(self, detection: RowDetection | None, t: float) -> tuple[bool, bool]:
         """Fuse one scan's detection at stamp ``t``: (left accepted, right accepted).
@@ -376,9 +531,11 @@ class RowTracker:
             return False, False
         self.t_now = tf
         self.last_detection = detection
+        lines = {side: (getattr(detection, side, None) if detection is not None else None) for side in ("left", "right")}
+        cand = self._consistent_lines(lines, tf)
         out = []
         for ekf, side in ((self.left, "left"), (self.right, "right")):
-            line = getattr(detection, side, None) if detection is not None else None
+            line = cand.get(side)
             if line is None:
                 ekf.advance_time(tf)
                 out.append(False)
@@ -387,28 +544,66 @@ class RowTracker:
                 if not accepted:
                     ekf.advance_time(tf)
                 out.append(accepted)
+        self.accepted_now = {"left": out[0], "right": out[1]}
         if (
-            detection is not None
-            and detection.left is not None
-            and detection.right is not None
-            and out[0]
+            out[0]
             and out[1]
             and math.isfinite(detection.row_width)
             and detection.row_width > 0
         ):
             self.row_width = float(detection.row_width)
+            self.width_measured = True
         if out[0]:
             self._support["left"] = float(detection.support_left)
+            self.refused_since["left"] = ""
         if out[1]:
             self._support["right"] = float(detection.support_right)
+            self.refused_since["right"] = ""
+        if out[0] or out[1]:
+            self.dist_since_meas = 0.0
+            self.t_last_meas = tf
+        conf = self.confidence() if self.centerline() is not None else 0.0
+        if conf < self.params.low_confidence:
+            self.low_confidence_m += self._step_m
+            if self.low_confidence_m > self.params.max_low_confidence_m:
+                self.low_confidence_lost = True
+        else:
+            self.low_confidence_m = 0.0
+            self.low_confidence_lost = False
+        self._step_m = 0.0
+        self._note_loss(tf)
         return out[0], out[1]
+
+    @property
+    def corridor_lost(self) -> bool:
+        """What ``/crop_row_state`` reports as ``lost``: no row tracked, or the confidence low for too far."""
+        return self.lost or self.low_confidence_lost
+
+    def _note_loss(self, t: float) -> None:
+        """Name the reason once when the corridor becomes lost (WARNING); clear it when it is not."""
+        lost = self.corridor_lost
+        if not lost:
+            self.lost_reason = ""
+        elif not self._was_lost and (self.left.initialized or self.right.initialized):
+            if self.lost:
+                why = "; ".join(f"{side}: {r}" for side, r in self.refused_since.items() if r)
+                self.lost_reason = (f"rows lost: no consistent row line for {self.dist_since_meas:.2f} m "
+                                    f"({t - self.t_last_meas:.1f} s)" + (f", last refused {why}" if why else ""))
+            else:
+                self.lost_reason = (f"rows lost: corridor confidence below {self.params.low_confidence:.2f} "
+                                    f"for {self.low_confidence_m:.2f} m")
+            logger.warning("%s", self.lost_reason)
+        self._was_lost = lost
 
     # ------------------------------------------------------------ outputs
 
     def _side_line(self, ekf: RowEkf, side: str) -> RowLine:
+        """``detected`` (and ``inliers``): this scan's line was ACCEPTED by the tracker; a line refused as
+        inconsistent with the tracked corridor, or gated out by the row EKF, counts as not detected."""
         det = self.last_detection
         line = getattr(det, side, None) if det is not None else None
-        return ekf.row_line(detected=line is not None, inliers=line.inliers if line is not None else 0)
+        used = line is not None and self.accepted_now[side]
+        return ekf.row_line(detected=used, inliers=line.inliers if used else 0)
 
     def left_line(self) -> RowLine:
         return self._side_line(self.left, "left")
@@ -485,17 +680,20 @@ class RowTracker:
     def crop_row_state(self, stamp: float | None = None, frame_id: str = "base_link") -> CropRowState:
         """The tracker as an :class:`agrinav.msgs.CropRowState`.
 
-        ``confidence`` is the last detection's (:func:`~agrinav.navigation.rows.row_confidence`),
-        0 when lost; ``lost`` is True when neither row is tracked.
+        ``confidence`` is the tracked corridor's (:meth:`confidence`), 0 when lost; ``lost``
+        (:attr:`corridor_lost`) is True when neither row is tracked or the confidence has stayed below
+        ``low_confidence`` for more than ``max_low_confidence_m``; :attr:`lost_reason` says which.
+        ``left/right.detected``: the row's line of this scan was accepted.
         """
         cl = self.centerline()
-        conf = self.confidence() if cl is not None else 0.0
+        lost = cl is None or self.low_confidence_lost
+        conf = self.confidence() if not lost else 0.0
         st = CropRowState(
             header=Header(stamp=float(self.t_now if stamp is None else stamp), frame_id=frame_id),
             left=self.left_line(),
             right=self.right_line(),
             confidence=conf,
-            lost=cl is None,
+            lost=lost,
         )
         if cl is not None:
             st.centerline_offset, st.centerline_angle, st.row_width = (float(v) for v in cl)
