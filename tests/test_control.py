@@ -134,3 +134,25 @@ def test_centerline_node_stops_on_a_nan_pose():
     rec.feed(topics.CROP_ROW_STATE, _rows(1.05))
     assert rec.last(topics.CMD_VEL).linear.x == 0.0
     assert "localization invalid" in node.last_command.reason
+
+
+def test_a_rows_lost_stop_says_why_and_is_logged_once_per_episode(caplog):
+    p = ControllerParams(speed_mps=0.3)
+    lost = control.follow_row(0.0, 0.0, 0.2, 0.62, True, "ok", p)
+    assert lost.reason == "stop: rows lost (no usable row state for 0.62 s > 0.5 s; confidence 0.20, usable from 0.3)"
+    assert control.follow_row(0.0, 0.0, 1.0, math.inf, True, "ok", p).reason.startswith(
+        "stop: rows lost (no usable row state yet")
+    node = CenterlineNode(p)
+    rec = Recorder()
+    node.attach(rec)
+    rec.t = 1.0
+    rec.feed(topics.LOCALIZATION_POSE, _pose(1.0))
+    rec.feed(topics.CROP_ROW_STATE, _rows(1.0))  # following
+    with caplog.at_level("WARNING"):
+        for k in range(10):  # ten commands of one stop episode, each with another age in its reason
+            rec.t = 1.6 + 0.1 * k
+            rec.feed(topics.LOCALIZATION_POSE, _pose(rec.t))
+            rec.feed(topics.CROP_ROW_STATE, _rows(rec.t, lost=True))
+    assert rec.last(topics.CMD_VEL).linear.x == 0.0
+    assert node.stop_reasons == {"stop: rows lost": 10}
+    assert sum("stop: rows lost" in r.getMessage() for r in caplog.records) == 1

@@ -36,7 +36,7 @@ from agrinav.sim.world import WorldParams
 @dataclass
 class Scenario:
     name: str = "spec"  # shown in the report
-    description: str = ""
+    description: str = ""  # one line on what the scenario is for (shown in the report and `agrinav scenarios`)
     duration_s: float = 60.0  # simulated time (s)
     seed: int = 0  # seeds the field and every sensor's noise
     map_datum: str = "auto"  # the localization node's map origin: auto = the simulated receiver's gnss.datum_*

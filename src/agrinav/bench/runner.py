@@ -118,7 +118,7 @@ def bench_nav(out_dir: Path, seeds: int = 20, nees_seeds: int = 50, quick: bool 
     if quick:
         seeds, nees_seeds, names = 2, 3, ["spec"]
     workers = workers or min(2, os.cpu_count() or 1)
-    result: dict = {"machine": machine_description(), "seeds": seeds, "scenarios": {}}
+    result: dict = {"machine": machine_description(), "seeds": seeds, "nees_seeds": nees_seeds, "scenarios": {}}
     t0 = time.perf_counter()
     for name in tqdm(names, desc="bench nav", unit="scenario"):
         n = max(seeds, nees_seeds) if name == "spec" else seeds
@@ -181,7 +181,8 @@ def _f(v: float, unit: str = "") -> str:
 
 def nav_markdown(r: dict) -> str:
     lines = ["# Navigation benchmark", "",
-             f"Produced by `agrinav bench nav --seeds {r['seeds']}` on: {r['machine']} "
+             f"Produced by `agrinav bench nav --seeds {r['seeds']} --nees-seeds {r.get('nees_seeds', 50)}` on: "
+             f"{r['machine']} "
              f"(total {r['wall_s']:.0f} s). Each scenario runs closed loop over seeds 0..{r['seeds'] - 1}; "
              "the median and the worst seed are shown. Scenario files: `src/agrinav/configs/scenarios/`.", ""]
     if "timing" in r:

@@ -28,10 +28,13 @@ from agrinav.config import check
 
 @dataclass
 class ControllerParams:
+    """Pure pursuit on the row centreline (Nav2 Regulated Pure Pursuit's look-ahead) and the stop rules:
+    zero /cmd_vel while the rows are lost or the localization is invalid."""
+
     speed_mps: float = 0.33  # cruise speed in lane following (the spec's nominal 0.33 m/s)
     lookahead_time_s: float = 3.0  # look-ahead distance = this x speed, clipped below
-    min_lookahead_m: float = 0.6  # Nav2 RPP default look-ahead
-    max_lookahead_m: float = 2.0
+    min_lookahead_m: float = 0.6  # shortest look-ahead distance (m; Nav2 RPP's default look-ahead)
+    max_lookahead_m: float = 2.0  # longest look-ahead distance (m)
     max_yaw_rate_rps: float = 0.4  # |omega| limit
     row_lost_timeout_s: float = 0.5  # stop when rows are lost (or no row state) for longer than this
     min_confidence: float = 0.3  # a row state below this confidence counts as lost
@@ -87,6 +90,16 @@ def localization_valid(pose_age_s: float, position_std_m: float, p: ControllerPa
     return True, "ok"
 
 
+def rows_lost_reason(rows_ok_age_s: float, confidence: float | None, p: ControllerParams) -> str:
+    """``stop: rows lost (...)``: how long no usable row state came, and the last confidence against
+    ``min_confidence`` (the text before " (" is the reason's key in ``safety.stop_reasons``)."""
+    age = (f"no usable row state for {rows_ok_age_s:.2f} s > {p.row_lost_timeout_s:g} s"
+           if math.isfinite(rows_ok_age_s) else "no usable row state yet")
+    conf = (f"; confidence {confidence:.2f}, usable from {p.min_confidence:g}"
+            if confidence is not None and math.isfinite(confidence) else "")
+    return f"stop: rows lost ({age}{conf})"
+
+
 def follow_row(
     centerline_offset: float,
     centerline_angle: float,
@@ -104,7 +117,7 @@ def follow_row(
     if p.require_localization and not localization_ok:
         return Command(0.0, 0.0, f"stop: localization invalid ({localization_reason})")
     if not math.isfinite(rows_ok_age_s) or rows_ok_age_s > p.row_lost_timeout_s:
-        return Command(0.0, 0.0, "stop: rows lost")
+        return Command(0.0, 0.0, rows_lost_reason(rows_ok_age_s, confidence, p))
     if not (math.isfinite(centerline_offset) and math.isfinite(centerline_angle)):
         return Command(0.0, 0.0, "stop: non-finite centerline")
     v = p.speed_mps

@@ -78,7 +78,8 @@ class CenterlineNode(Node):
         loc_ok, loc_reason = self._localization(t)
         rows_age = t - self.last_rows_ok_t
         if (self.params.require_localization and not loc_ok) or rows_age > self.params.row_lost_timeout_s:
-            reason = f"stop: localization invalid ({loc_reason})" if not loc_ok else "stop: rows lost"
+            reason = (f"stop: localization invalid ({loc_reason})" if not loc_ok
+                      else control.rows_lost_reason(rows_age, None, self.params))
             self._send(control.Command(0.0, 0.0, reason))
 
     def _send(self, cmd: control.Command) -> None:
@@ -89,7 +90,8 @@ class CenterlineNode(Node):
                 cmd = control.Command(0.0, 0.0, "stop: waiting for rows and localization")
             key = cmd.reason.split(" (")[0]
             self.stop_reasons[key] = self.stop_reasons.get(key, 0) + 1
-            if self.last_command is None or self.last_command.reason != cmd.reason:
+            # once per stop episode and reason (its details, an age or a std, change with every command)
+            if self.last_command is None or self.last_command.reason.split(" (")[0] != key:
                 (self.logger.warning if self.started else self.logger.info)("%s", cmd.reason)
         self.last_command = cmd
         tw = Twist()
