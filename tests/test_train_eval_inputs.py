@@ -275,12 +275,15 @@ def test_a_reused_annotation_id_with_another_box_is_read(tmp_path):
     assert sorted(open_dataset(f"coco:{p}").samples[0].labels.tolist()) == [1, 2]
 
 
-def test_a_training_checkpoint_where_weights_are_needed_says_which_file_to_give(tmp_path, capsys):
+def test_a_training_checkpoint_where_weights_are_needed_says_which_file_to_give(tmp_path):
+    """The Python API's ``load_model`` reads weights files only; given a checkpoint it says which file to
+    give (the commands read checkpoints too, through ``load_detector``)."""
+    from agrinav.perception.models import ModelError, load_model
+
     assert _train(tmp_path) == 0
-    assert cli.main(["calibrate", "--model", str(tmp_path / "o" / "last.pt"), "--data", "synthetic:0:2:96",
-                     "--out", str(tmp_path / "c.pt")]) == 2
-    err = capsys.readouterr().err
-    assert "a training checkpoint (last.pt)? give its run's model.pt" in err and "\x1b[" not in err
+    with pytest.raises(ModelError) as e:
+        load_model(tmp_path / "o" / "last.pt")
+    assert "a training checkpoint (last.pt)? give its run's model.pt" in str(e.value) and "\x1b[" not in str(e.value)
 
 
 def test_resume_compares_only_the_keys_the_checkpoint_restores():
@@ -297,3 +300,17 @@ def test_resume_compares_only_the_keys_the_checkpoint_restores():
     old["optim"]["lr"] = 0.001
     old["schedule"]["warmup_iters"] = 5
     assert _restored_diffs(old, now) == ["optim.lr (0.001 -> 0.002)", "schedule.warmup_iters (5 -> 2)"]
+
+
+def test_calibrate_reads_a_training_checkpoint_and_refuses_an_onnx_file(tmp_path, capsys):
+    """``last.pt`` is a model argument everywhere (DETECTION.md), calibrate included; an .onnx file holds
+    no weights to calibrate and is named as such (it used to print a pickle error and a last.pt hint)."""
+    assert _train(tmp_path) == 0
+    out = tmp_path / "cal.pt"
+    assert cli.main(["calibrate", "--model", str(tmp_path / "o" / "last.pt"), "--data", "synthetic:0:2:96",
+                     "--level-norms", "--out", str(out)]) == 0
+    assert out.is_file() and "re-estimated on 2 images" in capsys.readouterr().out
+    (tmp_path / "m.onnx").write_bytes(b"not used")
+    assert cli.main(["calibrate", "--model", str(tmp_path / "m.onnx"), "--data", "synthetic:0:2:96",
+                     "--out", str(tmp_path / "c2.pt")]) == 2
+    assert "m.onnx is an ONNX file; calibrate needs the PyTorch weights" in capsys.readouterr().err

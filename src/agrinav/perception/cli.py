@@ -279,12 +279,17 @@ def cmd_export(args) -> int:
 def cmd_calibrate(args) -> int:
     import torch
 
+    from agrinav.perception.detect import load_detector, onnx_refused
     from agrinav.perception.models.calibrate import calibrate_file
 
     _setup_logging(args)
     torch.set_num_threads(args.threads)
+    if str(args.model).lower().endswith(".onnx"):
+        raise onnx_refused(args.model, "calibrate")
+    det = load_detector(args.model)  # weights, a training checkpoint (last.pt) or a bundled model, as detect reads them
     out, n = calibrate_file(args.model, args.data, args.out, images=args.images, batch_size=args.batch_size,
-                            level_norms=args.level_norms, class_map=args.class_map)
+                            level_norms=args.level_norms, class_map=args.class_map,
+                            loaded=(det.model.to(memory_format=torch.contiguous_format), det.meta))
     print(f"{out}: head BatchNorms of {args.model} re-estimated on {n} images"
           f"{' (one per pyramid level)' if args.level_norms else ''}")
     return 0

@@ -135,10 +135,11 @@ def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | No
 
 
 def calibrate_file(model: str, data: list[str], out: str, images: int | None = None, batch_size: int = 8,
-                   level_norms: bool = False, class_map=None) -> tuple[str, int]:
-    """Load ``model`` (a weights file or "bundled"), optionally give it per-level head norms,
-    re-estimate the head's statistics on the images of ``data`` (dataset specs, at most ``images``)
-    and save it to ``out`` with the calibration recorded in its meta. Returns (out, images seen)."""
+                   level_norms: bool = False, class_map=None, loaded=None) -> tuple[str, int]:
+    """Load ``model`` (a weights file or "bundled"; ``loaded``: its (model, meta) already loaded, e.g.
+    from a training checkpoint by the CLI), optionally give it per-level head norms, re-estimate the
+    head's statistics on the images of ``data`` (dataset specs, at most ``images``) and save it to
+    ``out`` with the calibration recorded in its meta. Returns (out, images seen)."""
     from agrinav.config import check_out_folder
     from agrinav.perception.data import parse_class_map
 
@@ -146,7 +147,7 @@ def calibrate_file(model: str, data: list[str], out: str, images: int | None = N
 
     class_map = parse_class_map(class_map, "--class-map")
     check_out_folder(out, "--out", file=True, what="the weights file")
-    m, meta = load_model(model)
+    m, meta = loaded if loaded is not None else load_model(model)
     if not head_batch_norms(m):  # before reading any image
         raise ModelError(f"{model}: its head has no BatchNorm to calibrate (head_norm {m.config.get('head_norm')!r})")
     if level_norms:
