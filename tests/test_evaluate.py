@@ -298,8 +298,8 @@ def test_eval_command_writes_nested_metrics_and_pr_curves(tiny_model, tmp_path, 
     assert "errors (what became of each box, spec detections at score >= rice 0.25, weed 0.15, IoU 0.5" in printed
     assert "operating points (IoU 0.5" in printed and "best_f1" in m["per_class"]["rice"]["operating_points"]
     assert any(line.startswith("  rice (") and "only as the other class" in line for line in printed.splitlines())
-    assert set(m["detections"]) <= {"rice", "weed"} and ("detections (what each detection" in printed) == bool(
-        m["detections"])
+    assert set(m["detections"]) == {"rice", "weed"}  # both classes, detections or not (same keys for any model)
+    assert ("detections (what each detection" in printed) == any(v["detections"] for v in m["detections"].values())
     n_hard = m["per_class"]["rice"]["num_difficult"] + m["per_class"]["weed"]["num_difficult"]
     assert n_hard > 0 and m["protocol"] == "difficult boxes ignored"
     # --every-box: the difficult boxes become ordinary ground truth
@@ -349,7 +349,8 @@ def test_outcomes_come_from_the_deployment_call_not_the_evaluations_detections()
     assert path_outcomes(gts, one, "spray")["errors"]["rice"]["right_class"] == 1.0
     assert path_outcomes(gts, one, "spec")["errors"]["rice"]["missed"] == 1.0
     assert path_outcomes(gts, one, "spray")["detections"]["rice"]["true"] == 1.0
-    assert path_outcomes(gts, one, "spec")["detections"] == {}
+    assert {k: v["detections"] for k, v in path_outcomes(gts, one, "spec")["detections"].items()} == {"rice": 0, "weed": 0}
+    assert path_outcomes(gts, one, "spec")["detections"]["rice"]["true"] is None  # no detection: no share
     # refused frames: an output that reached the cap, or more candidates than the limit
     full = [{**one[0], "boxes": np.tile(one[0]["boxes"], (100, 1)), "scores": np.full(100, 0.9),
              "labels": np.ones(100, int), "num_candidates": 100}]
@@ -775,7 +776,7 @@ def test_detection_shares_name_what_each_false_detection_is():
     preds = [{"image_id": "a", "boxes": weed, "scores": np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3]),
               "labels": np.full(7, 2)}]
     d = detection_shares(gts, preds)
-    assert set(d) == {"weed"} and d["weed"]["detections"] == 7
+    assert set(d) == {"rice", "weed"} and d["rice"]["detections"] == 0 and d["weed"]["detections"] == 7
     for k in ("true", "duplicate", "other_class", "loose", "on_difficult", "background", "loose_other_class"):
         assert d["weed"][k] == pytest.approx(1 / 7), k
     # below tau_weed 0.15 a detection is not counted; rice at tau_rice 0.25

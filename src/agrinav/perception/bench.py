@@ -358,6 +358,8 @@ def markdown(res: dict) -> str:
                   "|---|---|" + "---|" * len(DETECTION_KINDS)]
         for name, r in with_kinds:
             for k, e in r["detections"].items():
+                if not e["detections"]:
+                    continue
                 lines.append(f"| {name}: {k} | {e['detections']} | "
                              + " | ".join(_f(e[x]) for x in DETECTION_KINDS) + " |")
     if s.get("blocks_of_200"):

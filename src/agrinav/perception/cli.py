@@ -221,14 +221,14 @@ def cmd_eval(args) -> int:
         from agrinav.perception.evaluate import floor_text
 
         def pct(v):
-            return f"{100 * v:.1f} %"
+            return "n/a" if v is None else f"{100 * v:.1f} %"
 
         print(f"errors (what became of each box, {m['outcomes']} detections at score >= {floor_text(err)}, IoU 0.5; "
               f"errors.png):")
         for k, v in err.items():
             print(f"  {k} ({v['boxes']} boxes): found {pct(v['right_class'])}, only as the other class "
                   f"{pct(v['other_class_only'])}, only loosely {pct(v['loose_only'])}, missed {pct(v['missed'])}")
-        dets = m.get("detections") or {}
+        dets = {k: v for k, v in (m.get("detections") or {}).items() if v["detections"]}
         if dets:
             print("detections (what each detection at those scores is):")
         for k, v in dets.items():

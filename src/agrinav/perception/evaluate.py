@@ -386,8 +386,8 @@ def operating_points(recall: np.ndarray, precision: np.ndarray, scores: np.ndarr
 def _spread(scores: list[float]) -> dict:
     """Count, min, 5th percentile, median, 95th percentile and max of a list of scores."""
     v = np.asarray(scores, np.float64)
-    if not v.size:
-        return {"num": 0}
+    if not v.size:  # the same keys as for a class with scores, so that a reader never misses one
+        return {"num": 0, "min": None, "p05": None, "median": None, "p95": None, "max": None}
     q = np.percentile(v, [5, 50, 95])
     return {"num": int(v.size), "min": float(v.min()), "p05": float(q[0]), "median": float(q[1]),
             "p95": float(q[2]), "max": float(v.max())}
@@ -549,13 +549,18 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
     class), or ``background``. The shares add up to 1. For a sprayer, weed ``other_class`` are the weed
     boxes on rice that the rice veto has to catch.
 
-    Returns ``{class name: {detections, <kind>: share, ..., min_score}}`` for each class with detections.
+    Returns ``{class name: {detections, <kind>: share, ..., min_score}}`` for every class of
+    ``class_names``; a class without detections has ``detections`` 0 and every share None, so that a
+    reader finds the same keys for any model.
     """
-    floor_out = _floor_names(min_score, dict(class_names or CLASS_NAMES))
+    names = dict(class_names or CLASS_NAMES)
+    floor_out = _floor_names(min_score, names)
+    counts = _detection_counts(gts, preds, min_score, iou, class_names)
     out = {}
-    for name, row in _detection_counts(gts, preds, min_score, iou, class_names).items():
+    for name in sorted(set(names.values()) | set(counts)):
+        row = counts.get(name) or dict.fromkeys(DETECTION_KINDS, 0)
         n = sum(row.values())
-        out[name] = {"detections": n, **{k: v / n for k, v in row.items()}, "min_score": floor_out}
+        out[name] = {"detections": n, **{k: (v / n if n else None) for k, v in row.items()}, "min_score": floor_out}
     return out
 
 
