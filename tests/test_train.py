@@ -514,3 +514,40 @@ def test_resume_refusals_found_by_the_audit(tmp_path):
 def test_the_early_stop_reason_names_min_delta_when_it_blocked_the_improvement(tmp_path):
     res = train(tiny_cfg(epochs=4, early_stop={"patience": 1, "min_delta": 100.0}), tmp_path)
     assert "by min_delta 100 for 1 epochs" in res["stop_reason"]
+
+
+def test_a_second_writer_is_refused_while_a_run_holds_its_folder(tmp_path):
+    """The run folder's lock: while a process trains into it, another train (or --resume) there is
+    refused; a lock left by a process that is gone is taken over; the lock goes when the run ends."""
+    import socket
+    import subprocess
+    import sys
+
+    from agrinav.perception.train import RUN_LOCK, TrainInputError
+
+    out = tmp_path / "run"
+    out.mkdir()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / RUN_LOCK).write_text(f"{sleeper.pid} {socket.gethostname()}\n")
+        with pytest.raises(TrainInputError, match=f"another agrinav train \\(pid {sleeper.pid}"):
+            train(tiny_cfg(epochs=1), out)
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    (out / RUN_LOCK).write_text(f"{sleeper.pid} {socket.gethostname()}\n")  # that process is gone now
+    train(tiny_cfg(epochs=1), out)
+    assert (out / "model.pt").is_file() and not (out / RUN_LOCK).exists()
+
+
+def test_a_run_refused_before_it_wrote_anything_leaves_no_empty_folder(tmp_path):
+    from agrinav.perception.train import TrainInputError
+
+    bad = {"train": ["voc:/no/such/folder"]}
+    with pytest.raises(TrainInputError, match="no such VOC folder"):
+        train(tiny_cfg(epochs=1, data=bad), tmp_path / "new")
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "kept").mkdir()  # a folder the user made stays
+    with pytest.raises(TrainInputError, match="no such VOC folder"):
+        train(tiny_cfg(epochs=1, data=bad), tmp_path / "kept")
+    assert (tmp_path / "kept").is_dir()

@@ -45,6 +45,7 @@ validation loss is compared with its best so far; when it has not improved by ``
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -916,6 +917,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
     if not resume and ckpt_path.is_file():
         raise TrainInputError(f"{out} already holds a run ({ckpt_path}); pass --resume to continue it "
                               f"or choose another --out")
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     threads_before = torch.get_num_threads()
     if cfg.threads:
@@ -927,9 +929,66 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, device: s
         except Exception:  # cv2 is optional here
             pass
     try:
-        return _train(cfg, out, ckpt_path, resume, device, skip_bad, stop_after_epoch)
+        with _run_lock(out):
+            return _train(cfg, out, ckpt_path, resume, device, skip_bad, stop_after_epoch)
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):  # refused before it wrote anything: no empty folder
+            out.rmdir()
+        raise
     finally:
         torch.set_num_threads(threads_before)
+
+
+RUN_LOCK = ".agrinav-train.lock"  # in a run folder while a process trains into it (its pid and host)
+
+
+@contextlib.contextmanager
+def _run_lock(out: Path):
+    """Hold ``out/.agrinav-train.lock`` while training: a second ``agrinav train`` (or ``--resume``) into the
+    same folder is refused while the first runs, instead of both writing last.pt and train_log.csv. A lock
+    whose process is gone (killed) is taken over with a warning."""
+    import socket
+
+    lock = out / RUN_LOCK
+    me = f"{os.getpid()} {socket.gethostname()}"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid_s, _, host = lock.read_text().strip().partition(" ")
+                pid = int(pid_s)
+            except (OSError, ValueError):
+                pid, host = -1, ""
+            alive = host == socket.gethostname() and pid > 0 and _pid_alive(pid)
+            if alive or (host and host != socket.gethostname()):
+                raise TrainInputError(f"{out}: another agrinav train (pid {pid} on {host or 'this machine'}) is "
+                                      f"writing to this folder ({lock}); wait for it to end, or remove the lock "
+                                      f"if that process is gone") from None
+            log.warning("%s: taking over the lock of process %s, which is gone (a killed run)", lock, pid_s or "?")
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me + "\n")
+        break
+    try:
+        yield lock
+    finally:
+        try:
+            if lock.read_text().strip() == me:
+                lock.unlink()
+        except OSError:
+            pass
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
 
 
 # Config keys that cannot change on resume: the optimizer's state holds lr, momentum and weight decay, the
