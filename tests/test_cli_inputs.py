@@ -230,3 +230,13 @@ def test_detection_commands_log_at_info_unless_log_level_says_otherwise(tmp_path
         root.setLevel(saved[0])
         root.handlers[:] = saved[1]
         logging.getLogger("agrinav.perception").setLevel(saved[2])
+
+
+def test_the_train_summary_line_rounds_and_says_how_model_pt_was_chosen(tmp_path, capsys):
+    base = ["train", "--config", "train_lightweight", "--set", "data.train=[synthetic:0:6:64]", "--set",
+            "data.val=[synthetic:1:3:64]", "--set", "model.input_size=64", "--set", "threads=1", "--set",
+            "progress=false", "--set", "epochs=1"]
+    assert cli.main(base + ["--set", "eval.map=false", "--out", str(tmp_path / "a")]) == 0
+    assert "(the last epoch: no val_map50 was measured to choose by)" in capsys.readouterr().out
+    assert cli.main(base + ["--set", "eval.select=val_loss", "--out", str(tmp_path / "b")]) == 0
+    assert re.search(r"\(best epoch 1, val_loss \d+\.\d{4}\)$", capsys.readouterr().out.strip())

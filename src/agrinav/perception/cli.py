@@ -166,8 +166,16 @@ def cmd_train(args) -> int:
     summary = train(cfg, out, resume=args.resume, device=args.device, skip_bad=args.skip_bad,
                     stop_after_epoch=getattr(args, "stop_after_epoch", None))
     best = summary.get("best", {})
-    print(f"trained {summary.get('epochs_done')} epochs -> {out}/model.pt"
-          + (f" (best epoch {best.get('epoch')}, {best.get('metric')} {best.get('value')})" if best else "")
+    value = best.get("value")
+    if not best:
+        chosen = ""
+    elif best.get("metric") == "last":
+        chosen = " (the last epoch, as eval.select: last asks)"
+    elif isinstance(value, (int, float)) and best.get("epoch") is not None:
+        chosen = f" (best epoch {best['epoch']}, {best.get('metric')} {value:.4f})"
+    else:
+        chosen = f" (the last epoch: no {best.get('metric')} was measured to choose by)"
+    print(f"trained {summary.get('epochs_done')} epochs -> {out}/model.pt" + chosen
           + (f"; {summary['stop_reason']}" if summary.get("stop_reason") else "")
           + (f"; skipped {summary['skipped']} bad samples (see {out}/skipped.json)" if summary.get("skipped") else ""))
     return 0
