@@ -92,7 +92,7 @@ def test_scenario_overrides_and_derived_values():
     ("duration_s=.inf", "duration_s"),
     ("gnss.outages=[[15, 60]]", "gnss.outages[0]"),  # ends with the run: its drift was null
     ("detection.model=no_such_weights.pt", "detection.model"),  # a traceback when the node loaded it
-    ("spray.boom.x_m=2.0", "spray.boom.x_m"),  # ahead of the camera's view: never opened
+    ("spray.boom.x_m=2.0", "spray.boom.x_m"),  # past the far edge of the camera's view: never opened
     ("spray.boom.nozzle_count=12", "spray.boom.nozzle_count"),  # wider than the view: refused only at start
 ])
 def test_bad_values_name_the_key(override, key):
@@ -127,3 +127,9 @@ def test_config_refuses_a_map_datum_the_simulator_refuses(capsys):
     assert cli.main(["config", "--set", "map_datum=first_fix"]) == 2
     assert "map_datum: 'first_fix' with the simulator in the same process" in capsys.readouterr().err
     assert cli.main(["config", "--set", "map_datum=gnss"]) == 0
+
+
+def test_a_boom_inside_the_view_is_accepted():
+    """Inside the view the ground under the boom was in a frame before the boom got there (10 of 14
+    weeds sprayed with true boxes at x_m 0.8, 40 s); only a boom past the view's far edge is refused."""
+    assert load_scenario("spec", ["spray.boom.x_m=0.8"]).spray.boom.x_m == 0.8

@@ -48,6 +48,8 @@ def test_a_folder_expands_to_its_image_files_sorted_and_not_its_subfolders(tmp_p
         _png(d / name) if not name.endswith(".jpg") else Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(d / name)
     _png(d / "sub" / "z.png")
     (d / "notes.txt").write_text("not an image")
+    (d / "calib.pdf").write_bytes(b"%PDF-1.4")  # PIL registers .pdf (save only): not a photo to detect on
+    (d / "cal.h5").write_bytes(b"\x89HDF")
     assert [p.name for p in expand_inputs([d])] == ["a.PNG", "b.png", "c.jpg"]
     assert Frame(d / "a.PNG").stem == "a" and Frame(d / "a.PNG").name == str(d / "a.PNG")
 

@@ -121,8 +121,8 @@ def test_confidence_low_over_a_distance_reports_the_rows_lost():
     trk, t = tracking()
     # one row with poor support (12 inliers) while driving 0.1 m per scan: for 1 s (1 m) the other row is
     # predicted and the corridor confidence is sqrt(0.3 * 1) = 0.55; then that row is lost and the
-    # confidence is 0.5 * 0.3 = 0.15 < low_confidence (0.45): lost 1 m (max_low_confidence_m) later,
-    # though the poor row is still tracked
+    # confidence is 0.5 * 0.3 = 0.15 < low_confidence / 2 (0.225, one row): lost 1 m (max_low_confidence_m)
+    # later, though the poor row is still tracked
     lost_at = None
     for k in range(1, 30):
         trk.predict(0.1, 0.0, 0.0)
@@ -130,10 +130,22 @@ def test_confidence_low_over_a_distance_reports_the_rows_lost():
         if trk.crop_row_state().lost and lost_at is None:
             lost_at = k
     assert lost_at is not None and 20 <= lost_at <= 22
-    assert trk.left.tracked and "confidence below 0.45" in trk.lost_reason
+    assert trk.left.tracked and "confidence below 0.225 for" in trk.lost_reason and "one row" in trk.lost_reason
     trk.predict(0.1, 0.0, 0.0)
     trk.update(det(fit(0.36), fit(-0.36)), t + 3.0)
     assert not trk.crop_row_state().lost
+
+
+def test_one_row_of_sparse_plants_is_followed_not_reported_lost():
+    """A field edge or a missing row: one row with 30 inliers (support 0.75) rates the corridor 0.375,
+    above the controller's min_confidence 0.3; it is followed, not latched as lost after 1 m (a review
+    caught the first version doing so, at 5.9 s)."""
+    trk, t = tracking()
+    for k in range(1, 60):
+        trk.predict(0.033, 0.0, 0.0)
+        trk.update(det(fit(0.36, 0.0, 30), None), t + 0.1 * k)
+    assert not trk.crop_row_state().lost and trk.lost_reason == ""
+    assert trk.crop_row_state().confidence == pytest.approx(0.375, abs=0.01)
 
 
 def test_normal_noisy_rows_are_all_accepted():

@@ -388,6 +388,7 @@ class RowTracker:
         self._step_m = 0.0  # distance of the odometry increments since the previous update (m)
         self.low_confidence_m = 0.0  # distance travelled with the corridor confidence below low_confidence (m)
         self.low_confidence_lost = False  # latched by max_low_confidence_m, cleared when the confidence recovers
+        self._low_threshold = self.params.low_confidence  # this scan's: halved with one row tracked
 
     def predict(self, dx: float, dy: float, dpsi: float) -> bool:
         """Propagate both rows through one odometry increment (previous body frame)."""
@@ -420,7 +421,9 @@ class RowTracker:
         return self.params.max_width_change_frac * self.detector.expected_row_spacing_m
 
     def _jump(self, ekf: RowEkf, line: LineFit) -> str:
-        """'' when ``line`` is near its row's prediction, else why not (a jump toward another row)."""
+        """'' when ``line`` is near its row's prediction, else why not (a jump toward another row). A lost
+        row keeps its dead-reckoned prediction: a restart far from it is refused too (tried: a wider gate
+        for lost rows let a 3 m gap's stray pair steer the tractor 17 cm off its line)."""
         try:
             d, phi = float(line.d), float(line.phi)
         except (TypeError, ValueError):
@@ -563,7 +566,11 @@ class RowTracker:
             self.dist_since_meas = 0.0
             self.t_last_meas = tf
         conf = self.confidence() if self.centerline() is not None else 0.0
-        if conf < self.params.low_confidence:
+        # one tracked row is rated at most half a pair (0.5 x its support): judged against half the threshold,
+        # so that following one row of sparse plants (a field edge, a missing row) is not reported lost
+        one_row = self.left.tracked != self.right.tracked
+        self._low_threshold = self.params.low_confidence * (0.5 if one_row else 1.0)
+        if conf < self._low_threshold:
             self.low_confidence_m += self._step_m
             if self.low_confidence_m > self.params.max_low_confidence_m:
                 self.low_confidence_lost = True
@@ -590,8 +597,10 @@ class RowTracker:
                 self.lost_reason = (f"rows lost: no consistent row line for {self.dist_since_meas:.2f} m "
                                     f"({t - self.t_last_meas:.1f} s)" + (f", last refused {why}" if why else ""))
             else:
-                self.lost_reason = (f"rows lost: corridor confidence below {self.params.low_confidence:.2f} "
-                                    f"for {self.low_confidence_m:.2f} m")
+                self.lost_reason = (f"rows lost: corridor confidence below {self._low_threshold:.3g} "
+                                    f"for {self.low_confidence_m:.2f} m"
+                                    + (" (one row tracked: half of low_confidence)"
+                                       if self._low_threshold < self.params.low_confidence else ""))
             logger.warning("%s", self.lost_reason)
         self._was_lost = lost
 

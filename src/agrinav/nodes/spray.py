@@ -125,7 +125,7 @@ def check_boom_in_view(params: SprayNodeParams, camera: CameraParams) -> np.ndar
     """The camera's ground footprint (base_link, m), after refusing a boom the veto could not watch:
     a camera that sees the horizon (an unbounded footprint: nothing could count as observed), a boom
     whose swath plus the rice margin on each side is wider than the view (blind at the boom's ends),
-    and a boom not behind the view (ground it sprays was never seen before it got there). ConfigError
+    and a boom whose patches reach past the view's far edge (no frame holds the ground it sprays). ConfigError
     naming the key; ``agrinav sim`` / ``config`` check it with the scenario, the node when it starts."""
     view = GroundCamera(camera).image_footprint()
     if not np.isfinite(view).all():
@@ -140,13 +140,13 @@ def check_boom_in_view(params: SprayNodeParams, camera: CameraParams) -> np.ndar
                           f"the boom's {boom.swath_m:.2f} m swath plus the {margin:.2f} m rice margin "
                           f"on each side does not fit in the camera's view of the ground "
                           f"({np.ptp(view[:, 1]):.2f} m across): the veto would be blind at the boom's ends")
-    near = float(view[:, 0].min())
+    far = float(view[:, 0].max())
     front = float(local[..., 0].max())
-    if front > near:
+    if front > far:  # behind the view or inside it, the ground under the boom was in some frame first
         raise ConfigError("spray.boom.x_m",
                           f"{boom.x_m:g} m: the boom's patches (with the {margin:.2f} m margin) reach {front:.2f} m "
-                          f"ahead of base_link, past the near edge of the camera's view ({near:.2f} m): the boom "
-                          f"must sit behind the view, or it sprays ground nobody saw first (and never opens)")
+                          f"ahead of base_link, past the far edge of the camera's view ({far:.2f} m): no frame "
+                          f"ever holds the ground it would spray, so it would never open")
     return view
 
 

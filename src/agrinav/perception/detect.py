@@ -80,12 +80,6 @@ def read_image(path: str | Path) -> np.ndarray:
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
 
 
-def _image_suffixes() -> set[str]:
-    from PIL import Image
-
-    return {k.lower() for k in Image.registered_extensions()}
-
-
 @dataclass(frozen=True)
 class Frame:
     """One image to run the detector on: a file, or frame ``index`` (at ``time_s``) of a video."""
@@ -106,8 +100,11 @@ class Frame:
 
 def expand_inputs(paths: Sequence[str | Path]) -> list[Path]:
     """The files ``agrinav detect`` reads, in order: each path as given, or for a folder its image files
-    (by suffix, sorted by name; not its subfolders). DetectError for a folder without an image file."""
-    suffixes = _image_suffixes()
+    (the dataset readers' photo suffixes, ``IMAGE_EXTENSIONS``, sorted by name; not its subfolders, nor
+    other files such as PDFs or notes). DetectError for a folder without an image file."""
+    from agrinav.perception.data.sample import IMAGE_EXTENSIONS
+
+    suffixes = set(IMAGE_EXTENSIONS)
     out: list[Path] = []
     for raw in paths:
         p = Path(raw)

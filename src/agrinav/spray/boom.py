@@ -30,7 +30,7 @@ class BoomParams:
 
     nozzle_count: int = 10  # nozzles along the boom (1.0 m swath: inside the camera's 1.15 m view)
     nozzle_spacing_m: float = 0.10  # m between nozzles = each nozzle's swath width
-    x_m: float = 0.0  # m, nozzle line ahead of base_link (behind the camera's view)
+    x_m: float = 0.0  # m, nozzle line ahead of base_link (behind the camera's view or inside it; refused past its far edge)
     footprint_length_m: float = 0.10  # m, along-track length of one nozzle's spray patch
     valve_delay_s: float = 0.05  # s from command to liquid on the ground
     rate_hz: float = 20.0  # Hz, /spray/command rate
