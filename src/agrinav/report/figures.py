@@ -626,8 +626,12 @@ def fig_spray_map(series: Mapping[str, Any], scenario: Mapping[str, Any]) -> Fig
                 ax.scatter(centres[m, 0], centres[m, 1], marker=marker, s=40, lw=1.2, zorder=5, **style,
                            label=f"{label} ({int(m.sum())})")
     ax.plot(tx, ty, color=TRUTH_COLOUR, lw=1.0, label="true path (base_link)")
-    ax.set_xlim(float(np.min(quads[..., 0])) - 0.3, float(np.max(quads[..., 0])) + 0.3)
-    ax.set_ylim(float(np.min(quads[..., 1])) - 0.3, float(np.max(quads[..., 1])) + 0.3)
+    # the plants seen and 0.3 m of ground around them, at an equal aspect: the data limits are set and the
+    # view autoscaled to them (fixing both limits made matplotlib override them, with a warning every run)
+    ax.update_datalim([(float(np.min(quads[..., 0])) - 0.3, float(np.min(quads[..., 1])) - 0.3),
+                       (float(np.max(quads[..., 0])) + 0.3, float(np.max(quads[..., 1])) + 0.3)])
+    ax.margins(0.0)
+    ax.autoscale_view()
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (east) [m]")
     ax.set_ylabel("y (north) [m]")
