@@ -385,3 +385,13 @@ def test_a_run_without_the_spraying_path_skips_its_spray_map_without_a_warning(t
         assert "spray_map" not in figs
         rec = [r for r in caplog.records if "figure spray_map skipped" in r.getMessage()]
         assert len(rec) == 1 and (rec[0].levelno == logging.WARNING) == warned
+
+
+def test_the_spray_map_draws_without_matplotlib_overriding_its_limits(tmp_path: Path,
+                                                                       caplog: pytest.LogCaptureFixture) -> None:
+    """Both limits fixed at an equal aspect made matplotlib override them, with two warnings in every
+    main-job run; the map now sets data limits and lets the aspect take the view."""
+    with caplog.at_level(logging.WARNING, logger="matplotlib"):
+        figs = make_figures(fake_series(duration=20.0), SCENARIO, tmp_path, strict=True)
+    assert "spray_map" in figs
+    assert not [r for r in caplog.records if "Ignoring fixed" in r.getMessage()]
