@@ -94,6 +94,8 @@ def test_scenario_overrides_and_derived_values():
     ("detection.model=no_such_weights.pt", "detection.model"),  # a traceback when the node loaded it
     ("spray.boom.x_m=2.0", "spray.boom.x_m"),  # past the far edge of the camera's view: never opened
     ("spray.boom.nozzle_count=12", "spray.boom.nozzle_count"),  # wider than the view: refused only at start
+    ("spray.discrimination.rice_margin_m=0", "spray.discrimination.rice_margin_m"),  # sprayed rice with true boxes
+    ("spray.discrimination.rice_margin_m=0.049", "spray.discrimination.rice_margin_m"),
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as e:
@@ -133,3 +135,7 @@ def test_a_boom_inside_the_view_is_accepted():
     """Inside the view the ground under the boom was in a frame before the boom got there (10 of 14
     weeds sprayed with true boxes at x_m 0.8, 40 s); only a boom past the view's far edge is refused."""
     assert load_scenario("spec", ["spray.boom.x_m=0.8"]).spray.boom.x_m == 0.8
+
+
+def test_the_rice_margin_may_widen_never_narrow():
+    assert load_scenario("spec", ["spray.discrimination.rice_margin_m=0.07"]).spray.discrimination.rice_margin_m == 0.07

@@ -946,3 +946,28 @@ def test_veto_causes_sorts_the_rice_boxes_near_found_weeds():
     # without rice boxes nothing is near, and the true rice still is
     c3 = veto_causes(pred_boxes[:4], pred_labels[:4], pred_scores[:4], pred_fp[:4], gt_boxes, gt_labels, gt_fp)
     assert c3["found"] == 2 and c3["near"] == 0 and c3["true_rice_near"] == 1 and c3["cnn_only"] == 0
+
+
+def test_a_score_that_is_not_a_number_is_a_malformed_detection_not_a_crash():
+    """None, a string or a bool as a hypothesis score (another publisher's) reads as NaN, which the frame
+    check refuses like a score outside [0, 1]; it used to raise TypeError out of the callback."""
+    from agrinav.msgs import types as T
+    from agrinav.nodes.spray import detection_hypotheses
+
+    box = T.BoundingBox2D.from_xyxy(8, 8, 12, 12)
+    for bad in (None, "0.9", True):
+        msg = T.Detection2DArray(T.Header(1.0, "camera"), [T.Detection2D(T.Header(1.0, "camera"),
+                                                                           [T.ObjectHypothesisWithPose("2", bad)], box, "")])
+        boxes, hyps = detection_hypotheses(msg)
+        assert math.isnan(hyps[0][0][1])
+        assert "score" in sort_boxes(boxes, hyps, 100, 100).problem
+
+
+def test_the_summary_counts_only_weeds_under_the_boom_as_under_the_boom():
+    """A weed hit beside the swath is not one of the weeds under the boom (the summary printed 11 of 15
+    under the boom while its outcomes added up to 10 sprayed of 15)."""
+    from agrinav.report.spray import sprayed_text
+
+    sp = {"weeds_sprayed": 11, "weeds_under_boom_sprayed": 10, "weeds_under_boom": 15}
+    assert sprayed_text(sp) == "10 of 15 weeds under the boom sprayed (1 more hit beside it)"
+    assert sprayed_text({**sp, "weeds_sprayed": 10}) == "10 of 15 weeds under the boom sprayed"

@@ -78,10 +78,10 @@ def cmd_sim(args) -> int:
     print(f"  gnss: outage detected at {G['outage_detected_s']:.2f} s, re-acquired at {G['reacquired_s']:.2f} s")
     sp = m.get("spray", {})
     if sp.get("enabled"):
-        from agrinav.report.spray import outcome_text
+        from agrinav.report.spray import outcome_text, sprayed_text
 
         print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
-              f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
+              f"{sprayed_text(sp)}, "
               f"{100 * sp['sprayed_fraction']:.1f} % of the swath; detector {sp['detector_ms_median']:.0f} ms/frame")
         outcomes = outcome_text(sp)
         if outcomes:

@@ -565,11 +565,11 @@ def cmd_run(args) -> int:
               + "; real-time factor "
               f"{summary['real_time_factor']:.2f}")
         if "spray" in tr:
-            from agrinav.report.spray import outcome_text
+            from agrinav.report.spray import outcome_text, sprayed_text
 
             sp = tr["spray"]
             print(f"  spray: {sp['rice_plants_sprayed']} of {sp['rice_plants_seen']} rice plants sprayed, "
-                  f"{sp['weeds_sprayed']} of {sp['weeds_under_boom']} weeds under the boom sprayed, "
+                  f"{sprayed_text(sp)}, "
                   f"{sp['commands']} boom commands")
             outcomes = outcome_text(sp)
             if outcomes:

@@ -81,6 +81,10 @@ class Scenario:
                   f"jump time {jump[0]} is outside the run [0, {self.duration_s}]")
         if self.map_datum.strip() not in DATUM_MODES:
             _parse_datum(self.map_datum)
+        check(self.spray.discrimination.rice_margin_m >= MIN_RICE_MARGIN_M, "spray.discrimination.rice_margin_m",
+              f"must be >= {MIN_RICE_MARGIN_M} m: the margin absorbs frame placement, odometry drift and camera "
+              f"calibration between seeing rice and spraying beside it (SPRAYING.md, margin budget); at 0 m a "
+              f"run with true boxes sprayed a rice plant. Configuration may widen it, never narrow it")
         if self.detection.enabled:  # the boom the spray node would refuse when it starts, refused now
             from agrinav.nodes.spray import check_boom_in_view
 
@@ -111,6 +115,7 @@ class Scenario:
                            odom=self.odom, gnss=self.gnss)
 
 
+MIN_RICE_MARGIN_M = 0.05  # m; the smallest rice margin a scenario may set (the Python core takes less, for analysis)
 DATUM_MODES = ("auto", "first_fix", "gnss")  # map_datum's keywords; anything else is "LAT,LON[,ALT]"
 
 

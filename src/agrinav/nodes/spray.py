@@ -117,8 +117,16 @@ def detection_hypotheses(msg: Detection2DArray) -> tuple[np.ndarray, list[list[t
     boxes, hyps = [], []
     for d in msg.detections:
         boxes.append(d.bbox.xyxy())
-        hyps.append([(str(h.class_id), float(h.score)) for h in d.results])
+        hyps.append([(str(h.class_id), _score(h.score)) for h in d.results])
     return np.asarray(boxes, np.float64).reshape(-1, 4), hyps
+
+
+def _score(v) -> float:
+    """A hypothesis score as a float; anything but a real number (None, a string, a bool) is NaN, which
+    the frame check refuses as a malformed detection (no weeds, no observed ground; its rice still vetoes)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return math.nan
+    return float(v)
 
 
 def check_boom_in_view(params: SprayNodeParams, camera: CameraParams) -> np.ndarray:

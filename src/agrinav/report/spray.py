@@ -271,6 +271,15 @@ def outcome_counts(outcomes: dict[str, int]) -> str:
     return ", ".join(f"{n} {k}" for k, n in sorted(outcomes.items(), key=lambda kv: -kv[1]))
 
 
+def sprayed_text(sp: dict) -> str:
+    """'N of M weeds under the boom sprayed' for a run's summary line, with the weeds hit beside the
+    boom's swath (spray reaching a weed whose centre passed outside it) in brackets when there are any."""
+    under = sp.get("weeds_under_boom_sprayed", sp["weeds_sprayed"])
+    extra = sp["weeds_sprayed"] - under
+    return (f"{under} of {sp['weeds_under_boom']} weeds under the boom sprayed"
+            + (f" ({extra} more hit beside it)" if extra > 0 else ""))
+
+
 def outcome_text(spray: dict) -> str:
     """``weed_outcomes`` as one line for a run's summary ("" without them), e.g.
     "weeds under the boom: 9 closed: rice veto, 6 closed: no weed, 2 sprayed"."""
@@ -303,6 +312,7 @@ def spray_metrics(series: dict, footprints: dict, boom) -> dict:
         "rice_plant_ids_sprayed": [int(i) for i in ids[hit & (labels == RICE)]],
         "weeds_under_boom": int((under & weeds).sum()),
         "weeds_sprayed": int((hit & weeds).sum()),
+        "weeds_under_boom_sprayed": int((hit & weeds & under).sum()),
         "weed_hit_rate": float((hit & weeds & under).sum() / max(1, (under & weeds).sum())),
         "sprayed_fraction": float(opened.mean()),
     })
