@@ -96,6 +96,7 @@ def test_scenario_overrides_and_derived_values():
     ("spray.boom.nozzle_count=12", "spray.boom.nozzle_count"),  # wider than the view: refused only at start
     ("spray.discrimination.rice_margin_m=0", "spray.discrimination.rice_margin_m"),  # sprayed rice with true boxes
     ("spray.discrimination.rice_margin_m=0.049", "spray.discrimination.rice_margin_m"),
+    ("spray.ground_map.memory_s=0.5", "spray.ground_map.memory_s"),  # every nozzle unobserved, silently
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as e:

@@ -87,8 +87,19 @@ class Scenario:
               f"run with true boxes sprayed a rice plant. Configuration may widen it, never narrow it")
         if self.detection.enabled:  # the boom the spray node would refuse when it starts, refused now
             from agrinav.nodes.spray import check_boom_in_view
+            from agrinav.spray.boom import nozzle_footprints
 
-            check_boom_in_view(self.spray, self.camera)
+            view = check_boom_in_view(self.spray, self.camera)
+            # the ground a nozzle sprays left the view (its near edge) this long before the nozzle reaches it:
+            # a shorter memory forgets every frame that saw it, and the boom never opens (safe, but silent)
+            gap_m = float(view[:, 0].min()) - float(nozzle_footprints(self.spray.boom)[..., 0].max())
+            speed = self.vehicle.speed_mps
+            if gap_m > 0 and speed > 0:
+                need = gap_m / speed
+                check(self.spray.ground_map.memory_s >= need, "spray.ground_map.memory_s",
+                      f"{self.spray.ground_map.memory_s:g} s is shorter than the {need:.1f} s the ground takes "
+                      f"from the camera's view to the boom at {speed:g} m/s: every nozzle would stay closed as "
+                      f"unobserved")
 
     def map_frame(self, simulator_in_process: bool):
         """The localization node's map frame (:class:`agrinav.geo.LocalFrame`), or None for the first fix.
