@@ -179,3 +179,20 @@ def test_a_rotated_box_from_another_publisher_is_read_as_the_box_around_it():
                                                    bbox=BoundingBox2D(100, 50, math.pi / 2, 40, 4))])
     boxes, hyps = detection_hypotheses(msg)
     assert np.allclose(boxes, [[98, 30, 102, 70]]) and hyps == [[("1", 0.9)]]
+
+
+def test_row_node_logs_a_repeated_detector_warning_once_per_episode(caplog):
+    """Past the end of a field every scan is empty: the detector's warning is logged on the first such
+    scan, counted on the others, and logged again after a good scan ended the episode."""
+    node = RowDetectionNode()
+    rec = Recorder()
+    node.attach(rec)
+    rec.feed(topics.SCAN, _scan(0.1, _corridor_ranges()))
+    with caplog.at_level("WARNING"):
+        for k in range(10):
+            rec.feed(topics.SCAN, _scan(0.2 + 0.1 * k, np.full(1080, np.inf)))
+        rec.feed(topics.SCAN, _scan(1.3, _corridor_ranges()))
+        rec.feed(topics.SCAN, _scan(1.4, np.full(1080, np.inf)))
+    said = [r.getMessage() for r in caplog.records if "no rows detected" in r.getMessage()]
+    assert len(said) == 2
+    assert sum(node.detector_warnings.values()) == 11

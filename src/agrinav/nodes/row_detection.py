@@ -13,7 +13,9 @@ axes are marked unused with variance 1e6). Wheel slip does not affect it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import math
 import time
 
@@ -25,6 +27,30 @@ from agrinav.navigation.lidar_odometry import LidarOdometry, LidarOdometryParams
 from agrinav.navigation.row_tracker import RowTracker, RowTrackerParams
 from agrinav.navigation.rows import RowDetectorParams, detect_rows_from_scan
 from agrinav.runtime.node import Node
+
+
+ROWS_LOGGER = "agrinav.navigation.rows"  # the row detector's logger (a pure core: it logs what each scan lacks)
+
+
+@contextlib.contextmanager
+def _held(name: str):
+    """Hold back the records logger ``name`` emits inside the block (warnings and above) and yield them,
+    for the caller to pass on (single-threaded: the node's callbacks)."""
+    records: list = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record) -> None:
+            records.append(record)
+
+    lg = logging.getLogger(name)
+    h, propagate = _Keep(logging.WARNING), lg.propagate
+    lg.addHandler(h)
+    lg.propagate = False
+    try:
+        yield records
+    finally:
+        lg.removeHandler(h)
+        lg.propagate = propagate
 
 
 class OdometryIncrement:
@@ -76,6 +102,8 @@ class RowDetectionNode(Node):
         self._twist = (0.0, 0.0, 0.0)
         self._last_scan_t = -math.inf
         self.detect_ms: list[float] = []  # wall time of each detect_rows call (benchmark figure)
+        self.detector_warnings: dict[str, int] = {}  # the detector's warnings, by text, with how many scans gave each
+        self._said_last: set[str] = set()  # the warnings of the previous scan (not logged again while they repeat)
         self.last_detection = None
 
     def on_odom(self, msg: Odometry) -> None:
@@ -101,14 +129,27 @@ class RowDetectionNode(Node):
             inc.integrate(t, *self._twist)
         self.tracker.predict(inc.dx, inc.dy, inc.dpsi)
         t0 = time.perf_counter()
-        det = detect_rows_from_scan(scan, self.detector_params, prior=self.tracker.prior(), origin_x_m=self.lidar_x_m)
+        with _held(ROWS_LOGGER) as said:  # the detector's per-scan warnings, passed on once per episode
+            det = detect_rows_from_scan(scan, self.detector_params, prior=self.tracker.prior(),
+                                        origin_x_m=self.lidar_x_m)
         self.detect_ms.append((time.perf_counter() - t0) * 1e3)
+        self._pass_on(said)
         self.last_detection = det
         self.tracker.update(det, t)
         self.pub.publish(self.tracker.crop_row_state(t, "base_link"))
         if self.odometry is not None:
             self._ground_speed(scan, det, inc.dx, inc.dpsi)
         inc.reset(t if inc.t is not None else None)
+
+    def _pass_on(self, records: list) -> None:
+        """Log the detector's warnings of this scan, each once while it repeats scan after scan (past the
+        end of a field every scan says "only 0 usable points"); counted in ``detector_warnings``."""
+        said = [r.getMessage() for r in records]
+        for r, text in zip(records, said):
+            self.detector_warnings[text] = self.detector_warnings.get(text, 0) + 1
+            if text not in self._said_last:
+                logging.getLogger(r.name).handle(r)
+        self._said_last = set(said)
 
     def _ground_speed(self, scan: LaserScan, det, dx: float, dpsi: float) -> None:
         motion = self.odometry.update(scan.header.stamp, det.points, det, dx, dpsi)
