@@ -97,7 +97,8 @@ def test_every_topic_has_its_ros2_dds_type():
             "/cmd_vel": "geometry_msgs::msg::dds_::Twist_", "/weeddet/detections": "vision_msgs::msg::dds_::Detection2DArray_",
             "/spray/command": "agrinav_msgs::msg::dds_::SprayCommand_",
             "/weeddet/label_info": "vision_msgs::msg::dds_::LabelInfo_",
-            "/ground_truth/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"}
+            "/ground_truth/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_",
+            "/rows/reset": "std_msgs::msg::dds_::Empty_"}
     assert set(want) == set(topics.TOPICS)
     for topic, tp in topics.TOPICS.items():
         wt = D.wire_type(D.msgtype_of(tp))
@@ -829,3 +830,22 @@ def test_a_clock_arriving_during_a_delivery_is_delivered_before_what_came_with_i
         assert [t for t, *_ in tr._readers] == [D.CLOCK_TOPIC, topics.LOCAL_ODOM]  # the clock's reader is made first
         tr._deliver()
         assert seen == [(pytest.approx(2.0), pytest.approx(2.0))]
+
+
+def test_reset_rows_reaches_the_row_detection_node(domain, capsys):
+    """`agrinav dds reset-rows`: one /rows/reset, delivered reliably to a row detection node on another
+    participant, which forgets its corridor; with no reader nothing is sent and the exit status is 1."""
+    from agrinav.cli import main
+    from agrinav.nodes.row_detection import RowDetectionNode
+
+    assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "0.3"]) == 1
+    assert "no reader of /rows/reset matched" in capsys.readouterr().err
+    with D.DdsTransport(domain) as tr:
+        node = RowDetectionNode()
+        tr.add_node(node)
+        th = threading.Thread(target=lambda: tr.spin(until=lambda: node.resets > 0, wall_timeout_s=15), daemon=True)
+        th.start()
+        assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "10"]) == 0
+        assert capsys.readouterr().out.strip() == "dds: /rows/reset sent to 1 reader"
+        th.join(15)
+    assert node.resets == 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import signal
 import subprocess
@@ -146,12 +147,40 @@ def test_a_ros_clock_duration_ends_when_the_clock_reaches_it(domain):
 
 
 def test_a_ros_clock_that_goes_quiet_ends_the_spin(domain, caplog):
-    with D.DdsTransport(domain, clock="ros") as tr:
-        tr.clock_quiet_s = 0.2
+    with D.DdsTransport(domain, clock="ros", clock_quiet_s=0.2) as tr:
         _fed(tr, [0.0, 0.5, 1.0], after=lambda: time.sleep(0.01))
         tr.spin(duration_s=60.0, wall_timeout_s=60.0)
         assert tr.now() == 1.0 and tr.stats["clock_quiet"] == 1
         assert any("no /clock for" in r.getMessage() for r in caplog.records)
+
+
+def test_clock_quiet_is_an_option_of_dds_run_and_record(domain, monkeypatch, capsys, tmp_path):
+    """--clock-quiet S reaches the transport of `dds run` and `dds record`; 0, negative or not a number is
+    refused by the parser, and the transport refuses it too."""
+    from agrinav.cli import main
+
+    with pytest.raises(D.DdsError, match="clock_quiet_s must be a number of seconds > 0"):
+        D.DdsTransport(domain, clock="ros", clock_quiet_s=0)
+    for bad in ("0", "-1", "soon"):
+        with pytest.raises(SystemExit):
+            main(["dds", "record", "/scan", "--out", str(tmp_path / "b"), "--clock-quiet", bad])
+        assert "must be a number of seconds > 0" in capsys.readouterr().err
+    got = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(*args, **kw):
+        got.append(kw.get("clock_quiet_s"))
+        raise Stop
+
+    monkeypatch.setattr(D, "DdsTransport", fake)
+    for argv in (["dds", "run", "stack", "--use-sim-time", "--clock-quiet", "inf"],
+                 ["dds", "record", "/scan", "--out", str(tmp_path / "b"), "--use-sim-time", "--clock-quiet", "12"],
+                 ["dds", "record", "/scan", "--out", str(tmp_path / "c")]):
+        with pytest.raises(Stop):
+            main(argv)
+    assert got == [math.inf, 12.0, D.CLOCK_QUIET_S]
 
 
 # ---------------------------------------------------------------- SIGTERM

@@ -160,7 +160,8 @@ def sigterm_stops(transport, what: str):
 def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: float = 1.0,
               duration_s: float | None = None, wall_timeout_s: float | None = None,
               remap: dict | None = None, wait_for: list[str] | None = None, wait_timeout_s: float = 30.0,
-              out: str | Path | None = None, config: str | None = None, node_namespace: str = "/") -> dict:
+              out: str | Path | None = None, config: str | None = None, node_namespace: str = "/",
+              clock_quiet_s: float | None = None) -> dict:
     """Run nodes ``names`` of scenario ``sc`` on DDS domain ``domain_id`` -> a summary dict.
 
     ``clock``: "sim" when the simulator runs here (default then), "ros" (``--use-sim-time``) or "wall"
@@ -168,15 +169,17 @@ def run_nodes(sc, names, domain_id: int = 0, clock: str | None = None, rate: flo
     (the simulator waits for its consumers so that a run does not begin before the stack listens).
     ``out``: write the summary as JSON there. ``node_namespace``: the ROS namespace the nodes announce
     (``ros2 node list``); our topic names are absolute, so it does not change them (remap those).
+    ``clock_quiet_s``: see :class:`~agrinav.runtime.dds.DdsTransport` (default: its default).
     """
-    from agrinav.runtime.dds import DdsTransport
+    from agrinav.runtime.dds import CLOCK_QUIET_S, DdsTransport
     from agrinav.stack import build_nodes
 
     nodes = build_nodes(sc, names)
     has_sim = "simulator" in nodes
     clock = clock or ("sim" if has_sim else "wall")
     tr = DdsTransport(domain_id=domain_id, clock=clock, rate=rate, remap=remap, config=config,
-                      node_namespace=node_namespace)
+                      node_namespace=node_namespace,
+                      clock_quiet_s=CLOCK_QUIET_S if clock_quiet_s is None else clock_quiet_s)
     summary: dict = {"nodes": list(nodes), "domain_id": domain_id, "clock": clock, "rate": rate,
                      "network": tr.config_source}
     with contextlib.ExitStack() as stack:
@@ -269,9 +272,29 @@ def echo(topic: str, domain_id: int = 0, count: int = 0, timeout_s: float | None
     return seen[0]
 
 
+def reset_rows(domain_id: int = 0, timeout_s: float = 10.0, config: str | None = None) -> int:
+    """Publish one ``/rows/reset`` (std_msgs/Empty) once a reader of it has matched, and wait (up to
+    ``timeout_s`` in all) until the readers acknowledge it -> the readers it went to (0: none matched, nothing
+    was sent). Every row detection node that reads it forgets its corridor (docs/ROWS.md)."""
+    from agrinav.msgs import Empty
+    from agrinav.msgs.topics import ROWS_RESET
+    from agrinav.runtime.dds import DdsTransport
+
+    end = time.monotonic() + timeout_s
+    with DdsTransport(domain_id=domain_id, config=config) as tr:
+        tr.advertise(ROWS_RESET, Empty)
+        if wait_for_peers(tr, [ROWS_RESET], timeout_s):
+            return 0
+        time.sleep(0.2)  # let every reader of the graph match, not only the first
+        readers = tr.matched(ROWS_RESET)
+        tr.publish(ROWS_RESET, Empty())
+        tr.wait_for_acks(ROWS_RESET, max(0.1, end - time.monotonic()))
+    return readers
+
+
 def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: float | None = None,
            wall_timeout_s: float | None = None, use_sim_time: bool = False, storage: str = "mcap",
-           config: str | None = None) -> dict:
+           config: str | None = None, clock_quiet_s: float | None = None) -> dict:
     """Record ``topics_`` from a live DDS domain into a ROS 2 bag at ``out`` -> message counts per topic.
 
     Receive times are this process's clock (``use_sim_time``: the graph's ``/clock``); header stamps are
@@ -280,14 +303,15 @@ def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: 
     from agrinav.config import ConfigError
     from agrinav.msgs.topics import TOPICS
     from agrinav.runtime.bag import BagRecorder
-    from agrinav.runtime.dds import DdsTransport
+    from agrinav.runtime.dds import CLOCK_QUIET_S, DdsTransport
 
     unknown = [t for t in topics_ if t not in TOPICS]
     if unknown:
         raise ConfigError("topics", f"unknown topic {unknown[0]!r} (known: {', '.join(sorted(TOPICS))})")
     if Path(out).exists():
         raise ConfigError("--out", f"{out} already exists: the bag directory must be new")
-    with DdsTransport(domain_id=domain_id, clock="ros" if use_sim_time else "wall", config=config) as tr, \
+    with DdsTransport(domain_id=domain_id, clock="ros" if use_sim_time else "wall", config=config,
+                      clock_quiet_s=CLOCK_QUIET_S if clock_quiet_s is None else clock_quiet_s) as tr, \
             sigterm_stops(tr, "the recording"):
         rec = BagRecorder(tr, out, topics_, storage=storage)
         try:
@@ -413,6 +437,22 @@ def _default_domain() -> int:
     return int(v) if v.isdigit() else 0
 
 
+CLOCK_QUIET_HELP = ("with --use-sim-time and --duration: end when no /clock has come for S wall seconds "
+                    "(default 3: the clock's owner stopped; inf: never, e.g. for a bag player you pause)")
+
+
+def _quiet_seconds(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a number of seconds > 0 (inf: never)")
+    return v
+
+
 def register(sub) -> None:
     import argparse
 
@@ -441,6 +481,8 @@ def register(sub) -> None:
     r.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     r.add_argument("--use-sim-time", action="store_true", help="take time from /clock (as ROS 2 use_sim_time)")
+    r.add_argument("--clock-quiet", type=_quiet_seconds, default=None, metavar="S",
+                   help=CLOCK_QUIET_HELP)
     r.add_argument("--namespace", default="/", metavar="/NS", help="ROS namespace of the nodes in `ros2 node list` "
                    "(default /); topic names are absolute and stay as they are (use --remap)")
     r.add_argument("--rate", type=float, default=1.0, help="simulator only: simulated seconds per wall second "
@@ -479,12 +521,29 @@ def register(sub) -> None:
     b.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     b.add_argument("--use-sim-time", action="store_true", help="receive times from /clock")
+    b.add_argument("--clock-quiet", type=_quiet_seconds, default=None, metavar="S",
+                   help=CLOCK_QUIET_HELP)
     b.add_argument("--duration", type=float, default=None, help="seconds of the clock to record (default: until "
                    "Ctrl-C)")
     b.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
     b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap",
                    help="ROS 2 bag storage: mcap (default) or sqlite3 (.db3, rosbag2's older default)")
     b.set_defaults(func=cmd_record)
+    rr = dsub.add_parser("reset-rows", help="make the row detection nodes forget their corridor (after a "
+                         "'rows lost' stop)",
+                         description="Publish one /rows/reset (std_msgs/Empty): every row detection node that reads "
+                         "it forgets the tracked corridor and initialises the rows again from its next scans, as at "
+                         "the start of a run. The way out of a 'rows lost' stop the tracker does not leave by "
+                         "itself (the corridor it dead-reckoned no longer matches the rows it sees, e.g. after the "
+                         "wheels slid in a gap): put the tractor in the corridor it should follow, then reset. "
+                         "Exit status 1 when no reader matched in --timeout seconds (nothing sent).",
+                         epilog="Example: agrinav dds reset-rows\n"
+                         "The same from ROS 2: ros2 topic pub --once /rows/reset std_msgs/msg/Empty {}",
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    rr.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+                    "$ROS_DOMAIN_ID, else 0)")
+    rr.add_argument("--timeout", type=float, default=10.0, help="wall seconds to wait for a reader (default 10)")
+    rr.set_defaults(func=cmd_reset_rows)
     pl = dsub.add_parser("play", help="play a ROS 1 / ROS 2 bag onto the graph, with /clock",
                          description="Play a bag onto the DDS domain in recorded time with /clock, through "
                          "AgriNav's message converters; run the nodes with --use-sim-time. Unlike `ros2 bag play "
@@ -543,7 +602,8 @@ def cmd_run(args) -> int:
                 else default_wait_for(names))
     summary = run_nodes(sc, names, domain_id=args.domain_id, clock=clock, rate=args.rate, duration_s=duration,
                         wall_timeout_s=args.wall_timeout, remap=_remaps(args.remap), wait_for=wait_for,
-                        wait_timeout_s=args.wait_timeout, out=args.out, node_namespace=args.namespace)
+                        wait_timeout_s=args.wait_timeout, out=args.out, node_namespace=args.namespace,
+                        clock_quiet_s=args.clock_quiet)
     print(f"dds: ran {', '.join(summary['nodes'])} on domain {summary['domain_id']} ({summary['clock']} clock, "
           f"network: {summary['network']}) for {summary['wall_s']:.1f} s wall; published "
           f"{sum(summary['messages_published'].values())} messages, received {summary['stats']['received']}"
@@ -583,7 +643,8 @@ def cmd_run(args) -> int:
 
 def cmd_record(args) -> int:
     counts = record(args.topics, args.out, domain_id=args.domain_id, duration_s=args.duration,
-                    wall_timeout_s=args.wall_timeout, use_sim_time=args.use_sim_time, storage=args.storage)
+                    wall_timeout_s=args.wall_timeout, use_sim_time=args.use_sim_time, storage=args.storage,
+                    clock_quiet_s=args.clock_quiet)
     total = sum(counts.values())
     print(f"dds: recorded {total} messages into {args.out}: " + (", ".join(f"{t} {n}" for t, n in sorted(counts.items()))
                                                                or "nothing arrived"))
@@ -601,6 +662,18 @@ def cmd_play(args) -> int:
               start_s=args.start, end_s=args.end, wait_for=wait_for, wait_timeout_s=args.wait_timeout)
     print(f"dds: played {st['delivered']} messages in {st['wall_s']:.1f} s: "
           + ", ".join(f"{t} {n}" for t, n in sorted(st["published"].items())))
+    return 0
+
+
+def cmd_reset_rows(args) -> int:
+    import sys
+
+    n = reset_rows(domain_id=args.domain_id, timeout_s=args.timeout)
+    if not n:
+        print(f"dds: no reader of /rows/reset matched in {args.timeout:g} s (domain {args.domain_id}): nothing "
+              "sent; is the row detection node running (agrinav dds run navigation)?", file=sys.stderr)
+        return 1
+    print(f"dds: /rows/reset sent to {n} reader{'s' if n > 1 else ''}")
     return 0
 
 

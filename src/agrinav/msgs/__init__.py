@@ -16,6 +16,7 @@ from agrinav.msgs.types import (  # noqa: F401
     CropRowState,
     Detection2D,
     Detection2DArray,
+    Empty,
     GnssStatus,
     Header,
     Image,

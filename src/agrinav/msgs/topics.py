@@ -20,6 +20,7 @@ TOPICS: dict[str, type] = {
     "/weeddet/label_info": t.LabelInfo,
     "/spray/command": t.SprayCommand,
     "/ground_truth/pose": t.PoseWithCovarianceStamped,
+    "/rows/reset": t.Empty,
 }
 
 SCAN = "/scan"
@@ -39,3 +40,4 @@ DETECTIONS = "/weeddet/detections"
 LABEL_INFO = "/weeddet/label_info"  # class id -> name, once (vision_msgs convention; DDS: transient local)
 SPRAY_COMMAND = "/spray/command"
 GROUND_TRUTH = "/ground_truth/pose"
+ROWS_RESET = "/rows/reset"  # operator: forget the tracked corridor and start again from the next scans (std_msgs/Empty)

@@ -17,6 +17,11 @@ def _zeros(n: int):
 
 
 @dataclass(slots=True)
+class Empty:
+    """std_msgs/Empty: a trigger without content (``/rows/reset``)."""
+
+
+@dataclass(slots=True)
 class Header:
     """std_msgs/Header. ``stamp`` in seconds (simulated or recorded time)."""
 

@@ -1,6 +1,9 @@
 """lidar_row_detection node: K-means + RANSAC row lines from /scan, tracked by the per-row EKF.
 
-Subscribes ``/scan`` and ``/odom``; publishes ``/crop_row_state`` once per scan. Between scans the
+Subscribes ``/scan`` and ``/odom``; publishes ``/crop_row_state`` once per scan. A message on
+``/rows/reset`` (std_msgs/Empty, an operator's command) makes the tracker forget the corridor: the
+rows are initialised again from the next scans' lines, as at the start of a run (the way out of a
+"rows lost" stop that the tracker does not leave by itself, e.g. after odometry drifted in a gap). Between scans the
 node integrates the wheel odometry twist into the increment [dX, dY, dpsi] (in the body frame of the
 previous scan) that drives the row EKF's prediction; the twist of the last odometry message is held
 up to the scan's stamp. The tracked rows are the detector's prior for the next scan.
@@ -20,7 +23,7 @@ import math
 import time
 
 from agrinav.config import check
-from agrinav.msgs import CropRowState, LaserScan, Odometry
+from agrinav.msgs import CropRowState, Empty, LaserScan, Odometry
 from agrinav.msgs import topics
 from agrinav.msgs import Header
 from agrinav.navigation.lidar_odometry import LidarOdometry, LidarOdometryParams
@@ -98,6 +101,8 @@ class RowDetectionNode(Node):
         self.pub_speed = self.create_publisher(Odometry, topics.LIDAR_ODOM)
         self.create_subscription(LaserScan, topics.SCAN, self.on_scan)
         self.create_subscription(Odometry, topics.ODOM, self.on_odom)
+        self.create_subscription(Empty, topics.ROWS_RESET, self.on_reset)
+        self.resets = 0  # /rows/reset messages obeyed
         self.increment = OdometryIncrement()
         self._twist = (0.0, 0.0, 0.0)
         self._last_scan_t = -math.inf
@@ -117,6 +122,13 @@ class RowDetectionNode(Node):
             return
         self._twist = v
         self.increment.integrate(msg.header.stamp, *v)
+
+    def on_reset(self, _msg: Empty) -> None:
+        was = self.tracker.lost_reason or "corridor tracked"
+        self.tracker.reset()
+        self.resets += 1
+        self.logger.warning("row tracker reset on %s (was: %s): rows are initialised again from the next "
+                            "scans", topics.ROWS_RESET, was)
 
     def on_scan(self, scan: LaserScan) -> None:
         t = scan.header.stamp

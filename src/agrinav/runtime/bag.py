@@ -90,6 +90,7 @@ ROS_TYPE: dict[type, str] = {
     T.RowCenterline: "agrinav_msgs/msg/RowCenterline",
     T.GnssStatus: "agrinav_msgs/msg/GnssStatus",
     T.SprayCommand: "agrinav_msgs/msg/SprayCommand",
+    T.Empty: "std_msgs/msg/Empty",
 }
 
 # Clearpath Husky of robot_localization's test1.bag: base_link -> imu_link rotation
@@ -315,6 +316,7 @@ FROM_ROS: dict[str, Callable[[Any], Any]] = {
     "agrinav_msgs/msg/RowCenterline": _centerline_from,
     "agrinav_msgs/msg/GnssStatus": _gnss_status_from,
     "agrinav_msgs/msg/SprayCommand": _spray_from,
+    "std_msgs/msg/Empty": lambda m: T.Empty(),
 }
 
 
@@ -485,6 +487,9 @@ class _Builder:
         nozzles = np.array([bool(v) for v in m.nozzle_open], dtype=bool)  # bool[] must be a numpy array
         return self.c["agrinav_msgs/msg/SprayCommand"](header=self.header(m.header), nozzle_open=nozzles,
                                                        reasons=[str(s) for s in m.reasons])
+
+    def Empty(self, m: T.Empty):
+        return self.c["std_msgs/msg/Empty"](structure_needs_at_least_one_member=0)
 
 
 def to_ros(msg: Any) -> tuple[Any, str]:

@@ -73,7 +73,8 @@ LATCHED_TOPICS = frozenset({"/weeddet/label_info"})
 # state and command topics (produced by nodes, at low rates): reliable readers, no sample lost; sensor
 # topics keep best-effort readers, which also match drivers that publish with SensorDataQoS
 RELIABLE_READERS = frozenset({"/crop_row_state", "/row_centerline", "/localization/pose", "/odometry/local",
-                              "/odom/lidar", "/gnss/status", "/cmd_vel", "/weeddet/detections", "/spray/command"})
+                              "/odom/lidar", "/gnss/status", "/cmd_vel", "/weeddet/detections", "/spray/command",
+                              "/rows/reset"})
 
 # Cyclone DDS configuration used unless the user configures a network: loopback only.
 _LOOPBACK_XML = (
@@ -306,13 +307,16 @@ class DdsTransport:
     are read best effort. ``ros_graph``: publish ``ros_discovery_info`` (``rmw_dds_common``, Jazzy
     layout) naming the nodes added with :meth:`add_node` and their readers and writers, as
     ``rmw_cyclonedds_cpp`` does, so that ``ros2 node list`` shows them in ``node_namespace``.
+    ``clock_quiet_s``: on the ROS clock, a :meth:`spin` with a duration ends when no ``/clock`` has come for
+    this many wall seconds (default :data:`CLOCK_QUIET_S`; ``inf``: never, e.g. for a bag player paused
+    from its keyboard).
     """
 
     def __init__(self, domain_id: int = 0, clock: str = "wall", config: str | None = None, rate: float = 1.0,
                  t0: float = 0.0, clock_hz: float = 100.0, remap: dict[str, str] | None = None,
                  topic_types: dict[str, type] | None = None, depth: int = 10,
                  reader_depths: dict[str, int] | None = None, reliable_topics=None, ros_graph: bool = True,
-                 node_namespace: str = "/"):
+                 node_namespace: str = "/", clock_quiet_s: float = CLOCK_QUIET_S):
         if clock not in CLOCKS:
             raise DdsError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
         if not 0 <= int(domain_id) <= 232:
@@ -322,6 +326,8 @@ class DdsTransport:
         if not (isinstance(node_namespace, str) and node_namespace.startswith("/")
                 and (node_namespace == "/" or not node_namespace.endswith("/"))):
             raise DdsError(f"node_namespace {node_namespace!r} must be absolute, e.g. / or /tractor")
+        if not (isinstance(clock_quiet_s, (int, float)) and clock_quiet_s > 0):  # inf: never end on a quiet clock
+            raise DdsError(f"clock_quiet_s must be a number of seconds > 0 (inf: never), got {clock_quiet_s!r}")
         from cyclonedds.core import GuardCondition, WaitSet
         from cyclonedds.domain import Domain, DomainParticipant
         from agrinav.msgs.topics import TOPICS
@@ -363,7 +369,7 @@ class DdsTransport:
         self.message_counts: dict[str, int] = {}
         self._ros_t: float | None = None
         self._clock_wall: float | None = None  # monotonic time of the last /clock received
-        self.clock_quiet_s = CLOCK_QUIET_S
+        self.clock_quiet_s = float(clock_quiet_s)
         self._wall0 = time.monotonic()
         self._t0 = float(t0)
         self._sim_t = float(t0)
@@ -734,6 +740,14 @@ class DdsTransport:
             if t == topic:
                 n += len(reader.get_matched_publications())
         return n
+
+    def wait_for_acks(self, topic: str, timeout_s: float) -> bool:
+        """Block until every reliable reader matched by this transport's writer of ``topic`` has acknowledged
+        what it wrote (before :meth:`close` deletes the writer) -> False on timeout."""
+        from cyclonedds.util import duration
+
+        w = self._writers.get(topic)
+        return True if w is None else bool(w[0].wait_for_acks(duration(seconds=timeout_s)))
 
     def close(self) -> None:
         """Delete the participant and with it every reader, writer and condition (idempotent)."""
