@@ -101,6 +101,44 @@ def test_line_not_parallel_to_the_other_row_is_refused():
     assert trk.left.x[1] == pytest.approx(0.0, abs=1e-3)
 
 
+def test_a_stray_line_of_the_lost_row_does_not_cost_the_tracked_row_its_line():
+    """One row tracked, the other lost in a gap: a stray line on the lost side that breaks the pair checks
+    is refused, and the tracked row's own line is still accepted (before, both were refused and the
+    corridor was reported lost after max_prediction_m)."""
+    trk, t = tracking()
+    for k in range(1, 13):  # the right row's plants are gone: right row lost after 1 m / 1 s
+        trk.predict(0.1, 0.0, 0.0)
+        assert trk.update(det(fit(0.36), None), t + 0.1 * k) == (True, False)
+    t += 1.2
+    assert trk.left.tracked and not trk.right.tracked
+    for stray in (fit(-0.55), fit(-0.36, 0.12)):  # the wrong width; not parallel
+        for k in range(1, 13):
+            trk.predict(0.1, 0.0, 0.0)
+            t += 0.1
+            assert trk.update(det(fit(0.36), stray), t) == (True, False)
+        assert not trk.corridor_lost and trk.crop_row_state().left.detected
+    assert trk.refused["right"] == 24 and trk.refused["left"] == 0
+
+
+def test_a_line_that_is_not_numbers_is_left_to_the_row_ekf_not_a_crash(caplog):
+    """d or phi None, a string or NaN: no exception out of the corridor checks; the row EKF rejects the
+    line with its own log line, and the other side's good line is still accepted."""
+    bad_lines = [fit(0.0), fit(0.0), fit(0.0)]
+    bad_lines[0].d, bad_lines[1].phi, bad_lines[2].d = None, "x", math.nan
+    for bad in bad_lines:
+        trk = RowTracker(RowTrackerParams(), RowDetectorParams(expected_row_spacing_m=SPACING))
+        with caplog.at_level(logging.WARNING):
+            assert trk.update(_pair(fit(0.36), bad), 0.1) == (True, False)
+        trk2, t = tracking()
+        trk2.predict(0.03, 0.0, 0.0)
+        assert trk2.update(_pair(bad, fit(-0.36)), t + 0.1) == (False, True)
+    assert any("malformed" in r.getMessage() for r in caplog.records)
+
+
+def _pair(left, right) -> RowDetection:
+    return RowDetection(left=left, right=right, confidence=1.0, row_width=0.72, support_left=1.0, support_right=1.0)
+
+
 def test_a_tiny_segment_does_not_restart_a_lost_row():
     trk, t = tracking()
     for k in range(1, 13):  # 1.2 s without lines: both rows lost
@@ -218,3 +256,34 @@ def test_closed_loop_short_gap_is_bridged_unchanged():
     assert m["rows"]["lost_fraction"] == 0.0
     assert m["rows"]["detection_rate"] > 0.99
     assert m["control"]["cross_track_max_m"] < 0.02
+
+
+# ---------------------------------------------------------------- agrinav bench gaps
+
+
+def test_first_stop_is_the_first_zero_speed_after_the_tractor_moved():
+    from agrinav.bench.gaps import first_stop
+
+    series = {"cmd.t": np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0]), "cmd.v": np.array([0.0, 0.0, 0.3, 0.3, 0.0, 0.3]),
+              "pose.t": np.array([0.0, 5.0]), "truth.x": np.array([0.0, 10.0])}
+    assert first_stop(series) == (4.0, 8.0)  # not the start-up wait at t = 0-1 s
+    series["cmd.v"] = np.array([0.0, 0.3, 0.3, 0.3, 0.3, 0.3])
+    assert all(math.isnan(v) for v in first_stop(series))
+
+
+def test_bench_gaps_writes_its_table(tmp_path):
+    """`agrinav bench gaps --quick`: a 1 m gap bridged, a 5 m gap stopped with the reason named, the worst
+    cross-track maximum against the bound, the JSON beside the Markdown."""
+    import json
+
+    from agrinav.cli import main
+
+    assert main(["bench", "gaps", "--quick", "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "bench_gaps.json").read_text())
+    one, five = r["runs"]
+    assert one["gap_m"] == 1.0 and one["stop_episodes"] == 0 and one["distance_travelled_m"] > 14.0
+    assert five["gap_m"] == 5.0 and five["stop_episodes"] >= 1 and "stop: rows lost" in five["stop_reasons"]
+    assert 6.0 < five["first_stop_x_m"] < 7.0  # within a metre of the gap's start, at 6 m
+    assert r["pass"] and r["cross_track_max_worst_m"] < 0.05
+    md = (tmp_path / "BENCH_GAPS.md").read_text()
+    assert "| 5 m | 0 |" in md and "(rows lost)" in md and "bound 19 cm: met" in md

@@ -4,7 +4,7 @@
     agrinav scenarios                                                     list shipped scenarios
     agrinav config [--scenario NAME] [--set ...]                          print the resolved scenario
     agrinav replay BAG [--mask-fix A:B] [--out DIR]                        replay a recorded bag through the EKF
-    agrinav bench nav|rows|ekf|lidar|detection|spray|all [--out docs]            benchmarks -> docs/
+    agrinav bench nav|gaps|rows|ekf|lidar|detection|spray|dds|all [--out docs]            benchmarks -> docs/
     agrinav train | eval | detect | export                                detection (see each --help)
 """
 
@@ -151,6 +151,7 @@ def _add_bench(sub) -> None:
                        epilog="What each runs (wall time on the 2-core dev machine, with nothing else running):\n"
                        "  nav        every scenario x --seeds, and the NEES run (--nees-seeds): BENCH_NAVIGATION.md, "
                        "2-2.5 min at the defaults\n"
+                       "  gaps       gaps of 1-8 m in the rows x 3 seeds, closed loop: BENCH_GAPS.md (ROWS.md), ~15 s\n"
                        "  rows       row detection on the real TerraSentia scans ($AGRINAV_DATA_DIR) and "
                        "simulated ones: bench_rows.json (ROWS.md), ~12 s\n"
                        "  ekf        the EKF's predict / update cost: bench_ekf.json (LOCALIZATION.md), ~7 s\n"
@@ -162,7 +163,7 @@ def _add_bench(sub) -> None:
                        "~1.5 min\n"
                        "  all        each of the above\n"
                        "Run it from the repository root to update its docs/, or give --out.")
-    p.add_argument("what", choices=["nav", "rows", "ekf", "lidar", "detection", "spray", "dds", "all"], help="which benchmark")
+    p.add_argument("what", choices=["nav", "gaps", "rows", "ekf", "lidar", "detection", "spray", "dds", "all"], help="which benchmark")
     p.add_argument("--out", default="docs", help="directory for the results (default: docs, relative to the current "
                                                  "directory)")
     p.add_argument("--seeds", type=int_at_least(1, "--seeds"), default=20,

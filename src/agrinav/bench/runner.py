@@ -6,6 +6,8 @@
 - ``rows``: row detection speed against a scikit-learn KMeans + RANSACRegressor pipeline, and
   accuracy on the real TerraSentia scans when ``AGRINAV_DATA_DIR`` is set.
 - ``ekf``: our CVTR EKF against filterpy's ExtendedKalmanFilter (same model, same data).
+- ``gaps``: gaps of 1-8 m in the crop rows, closed loop over seeds: bridged or stopped, never out of the
+  corridor (see agrinav.bench.gaps).
 - ``lidar``: LiDAR odometry ground-speed error against the simulator's truth (seeds x slip x curvature).
 - ``detection``: the bundled detector (see agrinav.perception.bench).
 - ``spray``: detector + discrimination + rice veto on synthetic frames: rice plants sprayed, weeds hit
@@ -271,6 +273,10 @@ def run(what: str, out_dir: str = "docs", seeds: int = 20, nees_seeds: int = 50,
     if what in ("nav", "all"):
         r = bench_nav(out, seeds, nees_seeds, quick)
         print(nav_markdown(r))
+    if what in ("gaps", "all"):
+        from agrinav.bench import gaps as bgaps
+
+        print(bgaps.gaps_markdown(bgaps.bench_gaps(out, quick=quick)))
     if what in ("detection", "all"):
         from agrinav.perception import bench as pbench
 

@@ -37,16 +37,19 @@ and ``Q_row = diag(row_noise_d_m^2, row_noise_phi_rad^2) * ds`` is the row's own
 ``R = diag(measurement_sigma_d_m^2, measurement_sigma_phi_rad^2)`` plus the line's own fit
 covariance when ``use_fit_covariance``. After ``max_gated_rejections`` consecutive gated-out
 measurements the row is re-initialised from the measurement (the track had locked onto something
-else). A row with no accepted measurement for more than ``max_prediction_s`` (stamp time) is
-reported lost (``tracked = False``) and the next measurement re-initialises it; in between the
-filter runs prediction-only through occlusions.
+else). A row with no accepted measurement for more than ``max_prediction_s`` (stamp time) or
+``max_prediction_m`` (travelled) is reported lost (``tracked = False``) and the next measurement that
+passes the corridor checks below re-initialises it; in between the filter runs prediction-only
+through occlusions.
 
 **Corridor consistency** (``RowTracker``, before a line reaches its row EKF; docs/ROWS.md "Gaps in
 the rows"): a line is refused - and counts as not detected - when it jumps more than
 ``max_offset_jump_frac`` x the row spacing or ``max_angle_jump_rad`` from its predicted row, when it is
 more than ``max_angle_gap_rad`` from parallel to the other row, when it changes the corridor width by
 more than ``max_width_change_frac`` x the spacing, or when it would (re)start a row from less than
-``min_init_extent_m`` of row. So in a gap the rows are predicted, then lost, instead of the EKF
+``min_init_extent_m`` of row (a lost row keeps its dead-reckoned prediction, so the jump gates hold
+for a restart too). When a pair breaks the pair checks, the line that agrees with the other side's
+tracked row is kept (with one row tracked: that row's line); with no row tracked both are refused. So in a gap the rows are predicted, then lost, instead of the EKF
 re-initialising on the neighbouring corridor. The corridor is also reported lost when its confidence
 stays below ``low_confidence`` for ``max_low_confidence_m`` travelled; ``RowTracker.lost_reason`` (and
 one WARNING) says why.
@@ -354,6 +357,14 @@ class RowEkf:
         )
 
 
+def _finite_line(line) -> bool:
+    """``line.d`` and ``line.phi`` are finite numbers (what the corridor checks can judge)."""
+    try:
+        return math.isfinite(float(line.d)) and math.isfinite(float(line.phi))
+    except (TypeError, ValueError, AttributeError):
+        return False
+
+
 class RowTracker:
     """Left and right :class:`RowEkf` fed by :class:`~agrinav.navigation.rows.RowDetection` s.
 
@@ -424,13 +435,9 @@ class RowTracker:
         """'' when ``line`` is near its row's prediction, else why not (a jump toward another row). A lost
         row keeps its dead-reckoned prediction: a restart far from it is refused too (tried: a wider gate
         for lost rows let a 3 m gap's stray pair steer the tractor 17 cm off its line)."""
-        try:
-            d, phi = float(line.d), float(line.phi)
-        except (TypeError, ValueError):
-            return ""  # malformed: the row EKF rejects and logs it
-        if not ekf.initialized or not (math.isfinite(d) and math.isfinite(phi)):
+        if not ekf.initialized:
             return ""
-        dd, da = d - float(ekf.x[0]), phi - float(ekf.x[1])
+        dd, da = float(line.d) - float(ekf.x[0]), float(line.phi) - float(ekf.x[1])
         if not abs(dd) <= self.offset_gate_m:
             return f"offset jump {dd:+.2f} m > {self.offset_gate_m:.2f} m"
         if not abs(da) <= self.params.max_angle_jump_rad:
@@ -473,22 +480,31 @@ class RowTracker:
         return ""
 
     def _consistent_lines(self, lines: dict, t: float) -> dict:
-        """The lines of one scan that agree with the tracked corridor (see :meth:`update`)."""
+        """The lines of one scan that agree with the tracked corridor (see :meth:`update`). A line whose
+        ``d`` or ``phi`` is not a finite number is passed on unjudged: the row EKF rejects and logs it."""
         ekfs = {"left": self.left, "right": self.right}
-        cand = {}
+        cand, malformed = {}, {}
         for side, line in lines.items():
             if line is None:
+                continue
+            if not _finite_line(line):
+                malformed[side] = line
                 continue
             why = self._jump(ekfs[side], line) or self._short_for_init(ekfs[side], line, t)
             if why:
                 self._refuse(side, why)
             else:
                 cand[side] = line
+        return {**self._pair_checked(cand, ekfs), **malformed}
+
+    def _pair_checked(self, cand: dict, ekfs: dict) -> dict:
+        """``cand`` less the lines that break the corridor's pair checks (parallel rows, width)."""
 
         def against_tracked(side: str) -> tuple[float, str]:
             line, other = cand[side], ekfs["right" if side == "left" else "left"]
             if not other.tracked:
-                return math.nan, ""  # nothing to compare with
+                # nothing to compare with; a line of a tracked row has passed its own jump gates
+                return (0.0 if ekfs[side].tracked else math.nan), ""
             if side == "left":
                 return self._pair_error(line.d, line.phi, other.x[0], other.x[1])
             return self._pair_error(other.x[0], other.x[1], line.d, line.phi)
@@ -667,8 +683,8 @@ class RowTracker:
 
         where width and angle gap are those of the TRACKED lines
         (:func:`~agrinav.navigation.rows.corridor_confidence`, the detector's two-row formula), and
-        0.5 max(...) is the detector's rating of a corridor seen from one side. A line rejected by
-        the row EKF's gate counts as missing: that row is predicted, and its confidence follows its
+        0.5 max(...) is the detector's rating of a corridor seen from one side. A line refused by
+        the corridor checks or rejected by the row EKF's gate counts as missing: that row is predicted, and its confidence follows its
         predicted uncertainty instead of the corridor's halving at once.
         """
         c_l, c_r = self.side_confidence("left"), self.side_confidence("right")
@@ -694,8 +710,8 @@ class RowTracker:
         ``low_confidence`` for more than ``max_low_confidence_m``; :attr:`lost_reason` says which.
         ``left/right.detected``: the row's line of this scan was accepted.
         """
-        cl = self.centerline()
-        lost = cl is None or self.low_confidence_lost
+        cl = self.centerline()  # None iff neither row is tracked (``lost``)
+        lost = self.corridor_lost
         conf = self.confidence() if not lost else 0.0
         st = CropRowState(
             header=Header(stamp=float(self.t_now if stamp is None else stamp), frame_id=frame_id),
