@@ -439,3 +439,18 @@ def test_play_starts_at_the_executor_time(tmp_path):
     assert [round(t, 6) for t, _ in got] == [50.0, 51.0] and not player.done
     player.run(ex)
     assert [round(s, 6) for _, s in got] == [50.0, 51.0, 52.0] and player.done
+
+
+def test_bag_error_cause_leaves_words_that_contain_the_bag_name():
+    """The bag's own folder is left out of a cause, as a whole path only: a bag called `a` or `bag` (as in
+    `agrinav replay bag`) must not turn "rosbag2" into "rosit2" or "data" into "ditit"."""
+    from pathlib import Path
+
+    from agrinav.runtime.bag import _cause
+
+    assert _cause(ValueError("Unable to read data: rosbag2 metadata is invalid"), [Path("a")]) == \
+        "ValueError: Unable to read data: rosbag2 metadata is invalid"
+    assert _cause(ValueError("not a valid rosbag2: bag/bag_0.mcap missing"), [Path("bag")]) == \
+        "ValueError: not a valid rosbag2: bag_0.mcap missing"
+    assert _cause(OSError(f"cannot open {Path('bag').resolve()}/bag_0.mcap in bag"), [Path("bag")]) == \
+        "OSError: cannot open bag_0.mcap in it"

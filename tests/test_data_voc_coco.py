@@ -695,3 +695,37 @@ def test_problems_in_an_archive_name_its_member_not_a_temporary_copy(tmp_path):
     with pytest.raises(DatasetError) as e:
         read_voc(z2).decoded()
     assert e.value.file == f"{z2}:a.png"
+
+
+def test_a_size_error_in_an_archive_names_the_xml_the_user_has(tmp_path):
+    """Two IMG pairs in day1/ and day2/ of a zip (the second is read as day2_IMG): a size mismatch names
+    day2's XML as the member it is, not the renamed copy (day2_IMG.xml) the user never had."""
+    z = tmp_path / "export.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for k, (day, (w, h)) in enumerate((("day1", (100, 80)), ("day2", (80, 100)))):
+            img = tmp_path / f"{day}.png"
+            Image.fromarray(np.full((80, 100, 3), k, np.uint8)).save(img)  # two photos, not copies of one
+            zf.write(img, f"{day}/images/IMG.png")
+            zf.writestr(f"{day}/annotations/IMG.xml", _xml("IMG.png", w, h, [("rice", (1, 1, 20, 20))]))
+    with pytest.raises(DatasetError) as e:
+        read_voc(z)
+    assert e.value.file == f"{z}:day2/images/IMG.png"
+    assert e.value.problem == f"image is 100x80 px but {z}:day2/annotations/IMG.xml says 80x100"
+
+
+
+def test_a_left_out_copy_in_an_archive_is_logged_as_its_member(tmp_path, caplog):
+    """The same photo in two folders of a zip: the copy left out is logged as ARCHIVE:member, not as the
+    temporary folder the archive was unpacked into (gone after the run)."""
+    z = tmp_path / "export.zip"
+    img = tmp_path / "IMG.png"
+    Image.fromarray(np.zeros((80, 100, 3), np.uint8)).save(img)
+    with zipfile.ZipFile(z, "w") as zf:
+        for day in ("day1", "day2"):
+            zf.write(img, f"{day}/images/IMG.png")
+            zf.writestr(f"{day}/annotations/IMG.xml", _xml("IMG.png", 100, 80, [("rice", (1, 1, 20, 20))]))
+    with caplog.at_level("WARNING"):
+        ds = read_voc(z)
+    assert len(ds) == 1
+    said = [r.getMessage() for r in caplog.records if "left out" in r.getMessage()]
+    assert said and all(f"{z}:day2/" in m and "agrinav_voc_" not in m for m in said)

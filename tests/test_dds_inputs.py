@@ -65,7 +65,7 @@ def test_play_refuses_a_map_that_cannot_play(domain, tmp_path, capsys):
     rc, err = _play(capsys, domain, bag, "--map", "/wheel/odom:=/odom")  # a typo'd bag topic
     assert rc == 2 and "/wheel/odom is not in the bag" in err and "/wheel/odometry" in err
     rc, err = _play(capsys, domain, bag, "--map", "/gps:=/fixx")  # a destination nobody reads
-    assert rc == 2 and "/fixx is not one of our topics" in err
+    assert rc == 2 and "/gps:=/fixx: /fixx is not one of our topics" in err  # written as --map takes it
     rc, err = _play(capsys, domain, bag, "--map", "/wheel/odometry:=/fix")  # another type
     assert rc == 2 and "nav_msgs/msg/Odometry" in err and "sensor_msgs/msg/NavSatFix" in err
     rc, err = _play(capsys, domain, bag, "--map", "/wheel/odometry:=/odom", "--map", "/gps:=/odom")

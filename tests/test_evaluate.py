@@ -859,3 +859,24 @@ def test_ap50_by_block_scores_each_block_of_images_alone():
     whole = compute_metrics(gts, preds)["AP50"]
     assert r[1]["AP50"] < whole < r[0]["AP50"]  # the whole set lies between its blocks here
     assert [b["images"] for b in ap50_by_block(gts, preds, block=3)] == [[0, 3], [3, 4]]
+
+
+def test_per_image_csv_names_an_archive_member_not_its_temporary_copy(tiny_model, tmp_path):
+    """`agrinav eval --dataset voc:export.zip`: per_image.csv's file column is the member inside the zip (the
+    temporary copy the images were read from is deleted when the process ends)."""
+    import csv
+    import zipfile
+
+    from agrinav.perception.data import open_dataset, write_voc
+
+    src = tmp_path / "voc"
+    write_voc(open_dataset("synthetic:4:2:96"), src)
+    z = tmp_path / "export.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for f in sorted(src.rglob("*")):
+            if f.is_file():
+                zf.write(f, f"set1/{f.relative_to(src)}")
+    out = tmp_path / "e"
+    assert cli.main(["eval", "--model", str(tiny_model), "--dataset", f"voc:{z}", "--out", str(out), "-q"]) == 0
+    files = [r["file"] for r in csv.DictReader((out / "per_image.csv").open())]
+    assert len(files) == 2 and all(f.startswith(f"{z}:set1/") for f in files)

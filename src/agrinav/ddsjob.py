@@ -348,10 +348,10 @@ def play(bag, topic_map: dict[str, str] | None = None, domain_id: int = 0, rate:
             if src not in bag_topics:
                 raise ConfigError("--map", f"{src}:={topic_map[src]}: {src} is not in the bag (its topics: "
                                            f"{', '.join(sorted(bag_topics)) or 'none'}); the left side is the bag's")
-        check_mapping(topic_map, bag_topics, "--map")
+        check_mapping(topic_map, bag_topics, "--map", sep=":=")
     else:  # every topic of a known type under its own name: one named like ours must carry our type
         check_mapping({t: t for t, (mt, _n) in bag_topics.items() if t in TOPICS and _normalize_type(mt) in CONVERTS_TO},
-                      bag_topics, "--map")
+                      bag_topics, "--map", sep=":=")
     # time base: the player's own (its first delivery time, from header stamps as in `agrinav replay`);
     # a dry start on a throwaway executor finds it, so the live player runs with offset 0 (stamps kept)
     probe = BagPlayer(bag, topic_map, start_s=start_s, end_s=end_s)

@@ -1032,7 +1032,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.data import write_coco
 
     write_coco(ds, Path(out_dir) / "coco" / "ground_truth.json", write_images=False)
-    rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [str(s.path or "") for s in ds.samples])
+    rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
     with open(Path(out_dir) / "per_image.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=PER_IMAGE_COLUMNS)
         w.writeheader()

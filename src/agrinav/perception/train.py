@@ -344,9 +344,7 @@ def _dataset_error_types() -> tuple:
 
 def _sample_file(ds, i: int) -> str:
     s = ds.samples[i]
-    if (getattr(s, "meta", None) or {}).get("archive_member"):  # a file of a zip/tar, as the user knows it
-        return s.meta["archive_member"]
-    return str(s.path) if getattr(s, "path", None) is not None else f"{ds.name}#{s.image_id}"
+    return s.source or f"{ds.name}#{s.image_id}"  # a file of a zip/tar as the user knows it (Sample.source)
 
 
 def check_sample(ds, i: int, decode: bool = True) -> str | None:

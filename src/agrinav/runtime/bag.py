@@ -42,6 +42,7 @@ import heapq
 import itertools
 import logging
 import math
+import re
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -115,7 +116,10 @@ def _cause(e: BaseException, paths=()) -> str:
     """An exception as one short line: ``Type: message`` (the bag's own folder left out of the message)."""
     text = " ".join(str(e).split())
     for p in _as_paths(paths):
-        text = text.replace(f"{p}/", "").replace(str(p), "it")
+        for name in dict.fromkeys((str(p), str(p.resolve()))):  # whole path names only, not inside words
+            q = re.escape(name)
+            text = re.sub(rf"(?<![\w./-]){q}/", "", text)
+            text = re.sub(rf"(?<![\w./-]){q}(?![\w.-])", "it", text)
     if len(text) > 240:
         text = text[:237] + "..."
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
@@ -588,7 +592,7 @@ def _as_paths(paths) -> list[Path]:
 
 
 def check_mapping(topic_map: dict[str, str], bag_topics: dict[str, tuple[str, int]], option: str = "--topic-map",
-                  destinations=None) -> None:
+                  destinations=None, sep: str = "=") -> None:
     """Refuse a bag -> our topic map that cannot play: ConfigError naming ``option`` and the culprit.
 
     * a destination that is not among ``destinations`` (default: every topic of ours);
@@ -597,11 +601,12 @@ def check_mapping(topic_map: dict[str, str], bag_topics: dict[str, tuple[str, in
       topic carries (e.g. nav_msgs/msg/Odometry onto /fix, a sensor_msgs/msg/NavSatFix topic).
 
     ``bag_topics``: :meth:`BagPlayer.topics`. Bag topics the bag does not hold are left to the caller.
+    ``sep``: how the option writes a pair in messages (``--topic-map SRC=DST``; ``dds play --map SRC:=DST``).
     """
     allowed = TOPICS if destinations is None else destinations
     for src, dst in topic_map.items():
         if dst not in allowed:
-            raise ConfigError(option, f"{src}={dst}: {dst} is not one of our topics ({', '.join(sorted(allowed))})")
+            raise ConfigError(option, f"{src}{sep}{dst}: {dst} is not one of our topics ({', '.join(sorted(allowed))})")
     by_dst: dict[str, list[str]] = {}
     for src, dst in topic_map.items():
         by_dst.setdefault(dst, []).append(src)

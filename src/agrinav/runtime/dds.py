@@ -700,8 +700,11 @@ class DdsTransport:
         """Run callbacks until :meth:`stop`, ``until()`` is true, ``duration_s`` of this transport's clock
         passed, or ``wall_timeout_s`` of wall time.
 
-        On the ROS clock the duration is counted from :func:`duration_start` of the first ``/clock`` (0 for
-        a clock that started at 0: the spin ends when the clock reads ``duration_s``), and the spin also
+        On the ROS clock the duration is counted from :func:`duration_start` of the clock when the spin
+        first has one: the first ``/clock`` it delivers, or the latest an earlier spin delivered (0 for a
+        clock that started at 0: the spin ends when the clock reads ``duration_s``; ``/clock`` is read at
+        depth 1, so a clock that ran before the spin began counts from its newest sample, and such a run
+        may end by the quiet rule below, after its owner stops), and the spin also
         ends, with a log line, when no ``/clock`` has arrived for ``clock_quiet_s`` wall seconds after one
         did (the clock's owner stopped before the duration was over)."""
         start = None if self.clock == "ros" else self.now()

@@ -235,6 +235,14 @@ class Sample:
         self.difficult = d
 
     @property
+    def source(self) -> str:
+        """Where the user finds this sample's image: the archive member (``export.zip:images/IMG.jpg``)
+        for one read from a zip or tar (``path`` is then a temporary copy, gone when the process ends),
+        else ``path``; '' for an in-memory image."""
+        member = (self.meta or {}).get("archive_member")
+        return str(member) if member else (str(self.path) if self.path is not None else "")
+
+    @property
     def has_weed(self) -> bool:
         return bool(np.any(self.labels == WEED))
 
@@ -355,7 +363,7 @@ class DetectionDataset:
             return read_image_rgb(s.path, expect_size=(s.width, s.height))
         except DatasetError as e:  # an image read from a zip/tar is named as its member, not its temporary copy
             if s.meta.get("archive_member"):
-                raise DatasetError(s.meta["archive_member"], e.problem) from None
+                raise DatasetError(s.source, e.problem) from None
             raise
 
     def decoded(self, skip_bad: bool = False, progress: bool = False) -> "DetectionDataset":

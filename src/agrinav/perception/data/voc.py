@@ -73,7 +73,10 @@ class ConsolidateReport:
     matched: int = 0
     unmatched_images: list[str] = dataclasses.field(default_factory=list)
     unmatched_annotations: list[str] = dataclasses.field(default_factory=list)
-    duplicates: list[str] = dataclasses.field(default_factory=list)  # same basename seen twice: first kept
+    #: files left out of the pairs: byte-for-byte copies of a kept pair's image (and their XML), and files of a
+    #: basename several folders share where no pair is clear (same basenames in different folders that do
+    #: pair are all kept, the later ones with their folder as an id prefix: ``day2_IMG_0001``)
+    duplicates: list[str] = dataclasses.field(default_factory=list)
     #: each written file -> where it came from (``ARCHIVE:member`` for a file of a zip/tar), so that a
     #: problem found in the written folder can name the file the user has
     origins: dict[str, str] = dataclasses.field(default_factory=dict)
@@ -149,7 +152,7 @@ def _folder_key(image: Path, group: Sequence[Path], stem: str) -> str:
     return "_".join(parts + [stem]) if parts else stem
 
 
-def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
+def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None, name_of=str):
     """Group files by basename: returns (pairs {sample id: (image, xml)}, lone images, lone xmls).
 
     A basename that several images or several XMLs share (``day1/IMG_0001.jpg`` and
@@ -160,7 +163,8 @@ def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
     ``train/`` and ``valid/``) is not a new sample: its pair is left out. Every file left out is
     appended to ``duplicates``. Where no pair is clear (two images equally close to one XML), the files
     stay unpaired (lone): an XML is never put on another folder's image by its basename alone
-    (``read_voc`` still pairs a lone XML through its ``<filename>``)."""
+    (``read_voc`` still pairs a lone XML through its ``<filename>``). ``name_of``: how the log names a
+    file (an archive's file as its member, not its temporary copy)."""
     images: dict[str, list[Path]] = {}
     xmls: dict[str, list[Path]] = {}
     for f in files:
@@ -209,7 +213,7 @@ def _index_pairs(files: Iterable[Path], duplicates: list[str] | None = None):
         used = {f for c in kept for f in c}
         left_out += [f for f in ims + xs if f not in used]
     for f in left_out:
-        log.warning("basename %s is shared by several files: %s left out", f.stem, f)
+        log.warning("basename %s is shared by several files: %s left out", f.stem, name_of(f))
         if duplicates is not None:
             duplicates.append(str(f))
     return pairs, lone_images, lone_xmls
@@ -250,7 +254,7 @@ def consolidate(src_paths: str | Path | Iterable[str | Path], dst_dir: str | Pat
                 files += _walk_files(src)
             else:
                 raise DatasetError(src, "not a folder or a zip/tar archive")
-        pairs, lone_img, lone_xml = _index_pairs(files, report.duplicates)
+        pairs, lone_img, lone_xml = _index_pairs(files, report.duplicates, name_of=origin)
         (dst / "images").mkdir(parents=True, exist_ok=True)
         (dst / "annotations").mkdir(parents=True, exist_ok=True)
         for key, (img, xml) in pairs.items():
@@ -411,7 +415,8 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
         for f in crep.unmatched_annotations:
             report.add(f, "unmatched_annotation", "no image with the same basename (in the archive)")
         for f in crep.duplicates:
-            report.add(f, "duplicate_basename", "same basename seen before in the archive; first kept")
+            report.add(f, "duplicate_basename", "a copy of a kept image, or a basename several of the archive's "
+                                                "folders share with no clear pair; left out")
     skipped: list[tuple[str, str]] = []
     claimed: set[Path] = set()
     for f in lone_xml:
@@ -440,8 +445,9 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
     origins = crep.origins if crep is not None else {}
     try:
         samples, skipped_here = collect_samples(
-            sorted(pairs), lambda stem: _voc_sample(stem, *pairs[stem], class_map, params, report), skip_bad, report,
-            log)
+            sorted(pairs), lambda stem: _voc_sample(stem, *pairs[stem], class_map, params, report,
+                                                    xml_name=origins.get(str(pairs[stem][1]))),
+            skip_bad, report, log)
     except DatasetError as e:  # an archive's file is named as the member it is, not its temporary copy
         raise DatasetError(origins.get(e.file, e.file), e.problem) from None
     if origins:
@@ -460,7 +466,8 @@ def read_voc(root: str | Path, class_map: dict[str, int | None] | None = None, s
 
 
 def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: ReadParams,
-                report: DropReport) -> Sample | None:
+                report: DropReport, xml_name: str | None = None) -> Sample | None:
+    """``xml_name``: how a message names the XML (its archive member; default its file name)."""
     rec = parse_voc_xml(xml_path)
     width, height = rec.width, rec.height
     if params.check_images or width is None:
@@ -470,7 +477,8 @@ def _voc_sample(stem: str, img_path: Path, xml_path: Path, class_map, params: Re
             width, height = iw, ih
         elif (iw, ih) != (width, height) and not ((ih, iw) == (width, height) and exif_turned(img_path)):
             # swapped sides pass only where the EXIF orientation turns the photo (the labeller saw it turned)
-            raise DatasetError(img_path, f"image is {iw}x{ih} px but {xml_path.name} says {width}x{height}")
+            raise DatasetError(img_path, f"image is {iw}x{ih} px but {xml_name or xml_path.name} says "
+                                         f"{width}x{height}")
     labels = []
     keep: list[int] = []
     for k, n in enumerate(rec.names):
@@ -572,8 +580,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Stage 1 of the spec's VOC pipeline: gather the images and Pascal VOC XML files of folders\n"
                     "(searched recursively) and zip/tar archives into OUT/images/ + OUT/annotations/, an image\n"
-                    "and an XML with the same basename forming a pair. Unpaired files and duplicate basenames\n"
-                    "are left out and listed in OUT/consolidate_report.json. Then stage 2 reads the result\n"
+                    "and an XML with the same basename forming a pair (the same basename in several folders:\n"
+                    "paired by folder, the later pairs named with their folder, e.g. day2_IMG_0001). Unpaired\n"
+                    "files and copies of a kept image are left out and listed in OUT/consolidate_report.json.\n"
+                    "Then stage 2 reads the result\n"
                     "(boxes checked, degenerate ones dropped) and writes what it kept and dropped to\n"
                     "OUT/read_report.json.",
         epilog=f"Example: {prog} export1.zip labels_day2/ --out /data/rice; then {prog.rsplit(' ', 1)[0]} "
