@@ -272,16 +272,25 @@ class LoadedDetector:
         ``num_candidates``); ``candidate_limit`` as in :meth:`batch_predictor`."""
         import torch
 
-        h, w = image.shape[:2]
         x = torch.from_numpy(preprocess(image, self.input_size))[None]
         d = self.batch_predictor(score_threshold, max_detections, candidate_limit=candidate_limit)(x)[0]
-        sh, sw = x.shape[-2:]
-        b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([w / sw, h / sh, w / sw, h / sh])
-        b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
-        b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
-        return {"boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
-                "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1),
-                "num_candidates": int(d["num_candidates"])}
+        return to_image_pixels(d, tuple(x.shape[-2:]), image.shape[:2])
+
+
+def to_image_pixels(d: dict, input_hw: tuple[int, int], image_hw: tuple[int, int]) -> dict:
+    """One image's post-processed detections (tensors, in the network input's pixels ``input_hw``) as numpy
+    arrays in the image's own pixels ``image_hw``: boxes scaled, then clipped to the image; ``num_candidates``
+    kept where given."""
+    (ih, iw), (h, w) = input_hw, image_hw
+    sx, sy = float(w) / float(iw), float(h) / float(ih)
+    b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([sx, sy, sx, sy])
+    b[:, [0, 2]] = b[:, [0, 2]].clip(0, float(w))
+    b[:, [1, 3]] = b[:, [1, 3]].clip(0, float(h))
+    out = {"boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
+           "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)}
+    if "num_candidates" in d:
+        out["num_candidates"] = int(d["num_candidates"])
+    return out
 
 
 def _size(v):

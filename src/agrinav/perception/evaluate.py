@@ -730,16 +730,9 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
 
 def _in_original_pixels(d: dict, target: dict, sample, image_id: str, W: int, H: int) -> dict:
     """One image's detections (input pixels, tensors) as a prediction entry in its original pixels."""
-    oh, ow = target.get("orig_size", (sample.height, sample.width))
-    sx, sy = float(ow) / float(W), float(oh) / float(H)
-    b = d["boxes"].detach().cpu().double().numpy().reshape(-1, 4) * np.array([sx, sy, sx, sy])
-    b[:, [0, 2]] = b[:, [0, 2]].clip(0, float(ow))
-    b[:, [1, 3]] = b[:, [1, 3]].clip(0, float(oh))
-    out = {"image_id": image_id, "boxes": b, "scores": d["scores"].detach().cpu().double().numpy().reshape(-1),
-           "labels": d["labels"].detach().cpu().numpy().astype(np.int64).reshape(-1)}
-    if "num_candidates" in d:
-        out["num_candidates"] = int(d["num_candidates"])
-    return out
+    from agrinav.perception.detect import to_image_pixels
+
+    return {"image_id": image_id, **to_image_pixels(d, (H, W), target.get("orig_size", (sample.height, sample.width)))}
 
 
 def torch_predictor(model, device=None, score_threshold: float = 0.01, max_detections: int = 100,
