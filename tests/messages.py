@@ -48,11 +48,13 @@ def sample_messages(t: float, rng) -> dict[str, object]:
     cl = T.RowCenterline(_h(t), -0.03, 0.01, 0.3, 0.93, True)
     gs = T.GnssStatus(_h(t, "map"), T.GnssStatus.OUTAGE, math.inf, True, 4.5, 12, 3)
     spray = T.SprayCommand(_h(t), [True, False, True], ["weed", "rice", "weed"])
+    nav = T.NavigationStatus(_h(t), T.NavigationStatus.STOPPED, "stop: rows lost (no usable row state for 0.62 s)",
+                             t - 0.6, 2)
     labels = T.LabelInfo(_h(t, "camera"), [T.VisionClass(1, "rice"), T.VisionClass(2, "weed")], 0.05)
     return {"/scan": scan, "/imu": imu, "/odom": odom, "/fix": fix, "/camera/image": img,
             "/camera/camera_info": info, "/cmd_vel": twist, "/localization/pose": pose,
             "/weeddet/detections": dets, "/crop_row_state": rows, "/row_centerline": cl, "/gnss/status": gs,
-            "/spray/command": spray, "/weeddet/label_info": labels}
+            "/spray/command": spray, "/weeddet/label_info": labels, "/navigation/status": nav}
 
 
 def assert_same(a, b, path: str = "msg") -> None:

@@ -156,3 +156,43 @@ def test_a_rows_lost_stop_says_why_and_is_logged_once_per_episode(caplog):
     assert rec.last(topics.CMD_VEL).linear.x == 0.0
     assert node.stop_reasons == {"stop: rows lost": 10}
     assert sum("stop: rows lost" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_navigation_status_says_waiting_following_stopped_and_why():
+    """/navigation/status: WAITING before the rows were followed, FOLLOWING, STOPPED with the stop's reason
+    as it began and its start; a new message on each change of state or reason, a heartbeat every second
+    otherwise; each FOLLOWING -> STOPPED counts one stop episode."""
+    from agrinav.msgs import NavigationStatus as S
+
+    node = CenterlineNode(ControllerParams(speed_mps=0.3))
+    rec = Recorder()
+    node.attach(rec)
+
+    def step(t, rows=True, lost=False, pose=True):
+        rec.t = t
+        if pose:
+            rec.feed(topics.LOCALIZATION_POSE, _pose(t))
+        if rows:
+            rec.feed(topics.CROP_ROW_STATE, _rows(t, lost=lost))
+        return rec.published.get(topics.NAVIGATION_STATUS, [])
+
+    out = step(0.5, pose=False)  # rows but no pose yet
+    assert [(m.state, m.reason.split(" (")[0]) for m in out] == [(S.WAITING, "stop: waiting for rows and localization")]
+    out = step(1.0)
+    assert (out[-1].state, out[-1].reason, out[-1].since, out[-1].stop_episodes) == (S.FOLLOWING, "following", 1.0, 0)
+    for k in range(1, 26):  # 2.5 s of following at 10 Hz: one heartbeat a second, nothing else
+        out = step(1.0 + 0.1 * k)
+    assert len(out) == 4 and all(m.state == S.FOLLOWING and m.since == 1.0 for m in out[1:])
+    assert [round(m.header.stamp, 1) for m in out[1:]] == [1.0, 2.0, 3.0]
+    for k in range(10):  # rows lost: stopped after the 0.5 s timeout, one message for the whole episode
+        out = step(3.6 + 0.1 * k, lost=True)
+    stopped = [m for m in out if m.state == S.STOPPED]
+    assert len(stopped) == 1 and stopped[0].reason.startswith("stop: rows lost (no usable row state for")
+    assert stopped[0].since == pytest.approx(4.1) and stopped[0].stop_episodes == 1
+    out = step(4.6)  # rows back: following again, then a second stop counts a second episode
+    assert out[-1].state == S.FOLLOWING and out[-1].stop_episodes == 1
+    rec.t = 6.0
+    for _p, cb in rec.timers:  # the watchdog: no row state for 1.4 s
+        cb()
+    out = rec.published[topics.NAVIGATION_STATUS]
+    assert (out[-1].state, out[-1].stop_episodes) == (S.STOPPED, 2) and out[-1].since == 6.0

@@ -98,7 +98,8 @@ def test_every_topic_has_its_ros2_dds_type():
             "/spray/command": "agrinav_msgs::msg::dds_::SprayCommand_",
             "/weeddet/label_info": "vision_msgs::msg::dds_::LabelInfo_",
             "/ground_truth/pose": "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_",
-            "/rows/reset": "std_msgs::msg::dds_::Empty_"}
+            "/rows/reset": "std_msgs::msg::dds_::Empty_",
+            "/navigation/status": "agrinav_msgs::msg::dds_::NavigationStatus_"}
     assert set(want) == set(topics.TOPICS)
     for topic, tp in topics.TOPICS.items():
         wt = D.wire_type(D.msgtype_of(tp))

@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/CropRowState.msg"
   "msg/RowCenterline.msg"
   "msg/GnssStatus.msg"
+  "msg/NavigationStatus.msg"
   "msg/SprayCommand.msg"
   DEPENDENCIES std_msgs
 )

@@ -3,7 +3,7 @@
 Field names and nesting follow the ROS 2 message definitions (``sensor_msgs``, ``nav_msgs``,
 ``geometry_msgs``, ``vision_msgs``) so that a transport (bag replay, Cyclone DDS) can convert them
 one to one. Our own message types (``CropRowState``, ``RowCenterline``, ``GnssStatus``,
-``SprayCommand``) are defined as ``.msg`` text (package ``agrinav_msgs``) in ``agrinav/msgs/msg/*.msg`` as well.
+``NavigationStatus``, ``SprayCommand``) are defined as ``.msg`` text (package ``agrinav_msgs``) in ``agrinav/msgs/msg/*.msg`` as well.
 
 Conventions (REP-103 / REP-105): x forward, y left, z up; metres, radians, seconds.
 ``Header.stamp`` is the time of measurement in seconds (float), not the time of processing.
@@ -23,6 +23,7 @@ from agrinav.msgs.types import (  # noqa: F401
     Imu,
     LabelInfo,
     NavSatFix,
+    NavigationStatus,
     ObjectHypothesisWithPose,
     Odometry,
     Point,

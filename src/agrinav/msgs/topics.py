@@ -21,6 +21,7 @@ TOPICS: dict[str, type] = {
     "/spray/command": t.SprayCommand,
     "/ground_truth/pose": t.PoseWithCovarianceStamped,
     "/rows/reset": t.Empty,
+    "/navigation/status": t.NavigationStatus,
 }
 
 SCAN = "/scan"
@@ -40,4 +41,5 @@ DETECTIONS = "/weeddet/detections"
 LABEL_INFO = "/weeddet/label_info"  # class id -> name, once (vision_msgs convention; DDS: transient local)
 SPRAY_COMMAND = "/spray/command"
 GROUND_TRUTH = "/ground_truth/pose"
+NAVIGATION_STATUS = "/navigation/status"  # the row follower: WAITING / FOLLOWING / STOPPED and why
 ROWS_RESET = "/rows/reset"  # operator: forget the tracked corridor and start again from the next scans (std_msgs/Empty)

@@ -318,6 +318,22 @@ class GnssStatus:
 
 
 @dataclass(slots=True)
+class NavigationStatus:
+    """agrinav_msgs/NavigationStatus: the row follower's state, and why."""
+
+    WAITING: ClassVar[int] = 0
+    FOLLOWING: ClassVar[int] = 1
+    STOPPED: ClassVar[int] = 2
+    NAMES: ClassVar[tuple[str, ...]] = ("WAITING", "FOLLOWING", "STOPPED")
+
+    header: Header = field(default_factory=Header)
+    state: int = 0
+    reason: str = ""
+    since: float = 0.0  # stamp at which this state and reason began (s)
+    stop_episodes: int = 0
+
+
+@dataclass(slots=True)
 class SprayCommand:
     """agrinav_msgs/SprayCommand: one decision per nozzle, with the reason for each."""
 

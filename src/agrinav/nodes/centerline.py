@@ -4,13 +4,20 @@ Subscribes ``/crop_row_state`` and ``/localization/pose``; publishes ``/row_cent
 ``/cmd_vel`` for every row state, and a watchdog timer publishes a zero ``/cmd_vel`` whenever row
 states stop arriving or the localization becomes invalid (the tractor stops; it never coasts on a
 stale command).
+
+``/navigation/status`` (agrinav_msgs/NavigationStatus) says what the follower does and why: WAITING
+(it has not followed the rows yet), FOLLOWING, or STOPPED with the stop's reason as it began (e.g.
+``stop: rows lost (no usable row state for 0.62 s > 0.5 s; ...)``), since when, and how many times it
+has stopped. Published when the state or the reason (without its details) changes and, as a
+heartbeat, every ``status_period_s`` (1 s): an operator's display or a supervisor reads it instead of
+the log.
 """
 
 from __future__ import annotations
 
 import math
 
-from agrinav.msgs import CropRowState, Header, PoseWithCovarianceStamped, RowCenterline, Twist
+from agrinav.msgs import CropRowState, Header, NavigationStatus, PoseWithCovarianceStamped, RowCenterline, Twist
 from agrinav.msgs import topics
 from agrinav.navigation import control
 from agrinav.navigation.control import ControllerParams
@@ -18,11 +25,16 @@ from agrinav.runtime.node import Node
 
 
 class CenterlineNode(Node):
-    def __init__(self, params: ControllerParams | None = None, watchdog_hz: float = 10.0):
+    def __init__(self, params: ControllerParams | None = None, watchdog_hz: float = 10.0,
+                 status_period_s: float = 1.0):
         super().__init__("row_centerline")
         self.params = params or ControllerParams()
         self.pub_centerline = self.create_publisher(RowCenterline, topics.ROW_CENTERLINE)
         self.pub_cmd = self.create_publisher(Twist, topics.CMD_VEL)
+        self.pub_status = self.create_publisher(NavigationStatus, topics.NAVIGATION_STATUS)
+        self.status_period_s = float(status_period_s)
+        self.status: NavigationStatus | None = None  # the last published (None before the first command)
+        self._status_t = -math.inf  # when it was last published
         self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
         self.create_subscription(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE, self.on_pose)
         self.create_timer(1.0 / watchdog_hz, self.on_watchdog)
@@ -71,7 +83,7 @@ class CenterlineNode(Node):
         loc_ok, loc_reason = self._localization(t)
         cmd = control.follow_row(msg.centerline_offset, msg.centerline_angle, msg.confidence,
                                  t - self.last_rows_ok_t, loc_ok, loc_reason, self.params)
-        self._send(cmd)
+        self._send(cmd, t)
 
     def on_watchdog(self) -> None:
         t = self.now()
@@ -80,9 +92,9 @@ class CenterlineNode(Node):
         if (self.params.require_localization and not loc_ok) or rows_age > self.params.row_lost_timeout_s:
             reason = (f"stop: localization invalid ({loc_reason})" if not loc_ok
                       else control.rows_lost_reason(rows_age, None, self.params))
-            self._send(control.Command(0.0, 0.0, reason))
+            self._send(control.Command(0.0, 0.0, reason), t)
 
-    def _send(self, cmd: control.Command) -> None:
+    def _send(self, cmd: control.Command, t: float) -> None:
         if cmd.reason == "following":
             self.started = True
         elif cmd.v == 0.0 and cmd.w == 0.0:
@@ -94,7 +106,27 @@ class CenterlineNode(Node):
             if self.last_command is None or self.last_command.reason.split(" (")[0] != key:
                 (self.logger.warning if self.started else self.logger.info)("%s", cmd.reason)
         self.last_command = cmd
+        self._update_status(cmd, t)
         tw = Twist()
         tw.linear.x = cmd.v
         tw.angular.z = cmd.w
         self.pub_cmd.publish(tw)
+
+    def _update_status(self, cmd: control.Command, t: float) -> None:
+        """Publish ``/navigation/status`` when the state or the reason (before its details) changes, else
+        every ``status_period_s``."""
+        S = NavigationStatus
+        state = S.FOLLOWING if cmd.reason == "following" else (S.STOPPED if self.started else S.WAITING)
+        st = self.status
+        if st is None or st.state != state or st.reason.split(" (")[0] != cmd.reason.split(" (")[0]:
+            episodes = (st.stop_episodes if st is not None else 0) + (
+                state == S.STOPPED and st is not None and st.state == S.FOLLOWING)
+            self.status = NavigationStatus(Header(t, "base_link"), state, cmd.reason, t, episodes)
+            self._publish_status(self.status, t)
+        elif t - self._status_t >= self.status_period_s:
+            self._publish_status(st, t)
+
+    def _publish_status(self, st: NavigationStatus, t: float) -> None:
+        st.header = Header(t, "base_link")
+        self._status_t = t
+        self.pub_status.publish(NavigationStatus(st.header, st.state, st.reason, st.since, st.stop_episodes))

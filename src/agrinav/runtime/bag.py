@@ -57,7 +57,7 @@ from agrinav.runtime.executor import Executor
 log = logging.getLogger("agrinav.runtime.bag")
 
 MSG_DIR = Path(__file__).resolve().parent.parent / "msgs" / "msg"  # agrinav_msgs .msg text
-AGRINAV_MSGS = ("RowLine", "CropRowState", "RowCenterline", "GnssStatus", "SprayCommand")
+AGRINAV_MSGS = ("RowLine", "CropRowState", "RowCenterline", "GnssStatus", "NavigationStatus", "SprayCommand")
 
 # vision_msgs 4.x (ROS 2 Humble / Jazzy), not in rosbags' type stores: (type name, .msg text)
 VISION_MSGS: tuple[tuple[str, str], ...] = (
@@ -91,6 +91,7 @@ ROS_TYPE: dict[type, str] = {
     T.RowCenterline: "agrinav_msgs/msg/RowCenterline",
     T.GnssStatus: "agrinav_msgs/msg/GnssStatus",
     T.SprayCommand: "agrinav_msgs/msg/SprayCommand",
+    T.NavigationStatus: "agrinav_msgs/msg/NavigationStatus",
     T.Empty: "std_msgs/msg/Empty",
 }
 
@@ -299,6 +300,10 @@ def _gnss_status_from(m) -> T.GnssStatus:
                         float(m.q_inflation), int(m.fixes_accepted), int(m.fixes_rejected))
 
 
+def _navigation_status_from(m) -> T.NavigationStatus:
+    return T.NavigationStatus(_header(m.header), int(m.state), str(m.reason), float(m.since), int(m.stop_episodes))
+
+
 def _spray_from(m) -> T.SprayCommand:
     return T.SprayCommand(_header(m.header), [bool(v) for v in m.nozzle_open], [str(s) for s in m.reasons])
 
@@ -320,6 +325,7 @@ FROM_ROS: dict[str, Callable[[Any], Any]] = {
     "agrinav_msgs/msg/RowCenterline": _centerline_from,
     "agrinav_msgs/msg/GnssStatus": _gnss_status_from,
     "agrinav_msgs/msg/SprayCommand": _spray_from,
+    "agrinav_msgs/msg/NavigationStatus": _navigation_status_from,
     "std_msgs/msg/Empty": lambda m: T.Empty(),
 }
 
@@ -486,6 +492,11 @@ class _Builder:
             header=self.header(m.header), status=int(m.status), time_since_last_fix=float(m.time_since_last_fix),
             dead_reckoning=bool(m.dead_reckoning), q_inflation=float(m.q_inflation),
             fixes_accepted=int(m.fixes_accepted), fixes_rejected=int(m.fixes_rejected))
+
+    def NavigationStatus(self, m: T.NavigationStatus):
+        return self.c["agrinav_msgs/msg/NavigationStatus"](header=self.header(m.header), state=int(m.state),
+                                                           reason=str(m.reason), since=float(m.since),
+                                                           stop_episodes=int(m.stop_episodes))
 
     def SprayCommand(self, m: T.SprayCommand):
         nozzles = np.array([bool(v) for v in m.nozzle_open], dtype=bool)  # bool[] must be a numpy array

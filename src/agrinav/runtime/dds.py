@@ -69,7 +69,7 @@ DISCOVERY_TYPE = "rmw_dds_common/msg/ParticipantEntitiesInfo"
 CLOCKS = ("wall", "ros", "sim")
 READER_DEPTHS = {"/camera/image": 1, CLOCK_TOPIC: 1}  # readers for which only the newest sample matters
 # published once and kept for late joiners (vision_msgs LabelInfo): transient local, reliable, depth 1
-LATCHED_TOPICS = frozenset({"/weeddet/label_info"})
+LATCHED_TOPICS = frozenset({"/weeddet/label_info", "/navigation/status"})
 # state and command topics (produced by nodes, at low rates): reliable readers, no sample lost; sensor
 # topics keep best-effort readers, which also match drivers that publish with SensorDataQoS
 RELIABLE_READERS = frozenset({"/crop_row_state", "/row_centerline", "/localization/pose", "/odometry/local",

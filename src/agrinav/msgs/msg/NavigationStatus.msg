@@ -1,0 +1,18 @@
+# agrinav_msgs/NavigationStatus: the row follower's state (published on /navigation/status when the
+# state or its reason changes, and once a second; transient local, so a late subscriber gets the
+# latest at once).
+
+uint8 WAITING=0
+uint8 FOLLOWING=1
+uint8 STOPPED=2
+
+std_msgs/Header header
+# WAITING (has not followed the rows yet: waiting for rows and localization), FOLLOWING, or STOPPED
+uint8 state
+# what the controller does and why: "following", or the stop with its details when it began, e.g.
+# "stop: rows lost (no usable row state for 0.62 s > 0.5 s; confidence 0.20, usable from 0.3)"
+string reason
+# stamp at which this state and reason began (s)
+float64 since
+# times the row follower went from FOLLOWING to STOPPED
+uint32 stop_episodes
