@@ -287,3 +287,14 @@ def test_bench_gaps_writes_its_table(tmp_path):
     assert r["pass"] and r["cross_track_max_worst_m"] < 0.05
     md = (tmp_path / "BENCH_GAPS.md").read_text()
     assert "| 5 m | 0 |" in md and "(rows lost)" in md and "bound 19 cm: met" in md
+
+
+def test_a_long_gap_run_lists_its_stop_in_the_status_changes():
+    """metrics safety.status_changes: the run waits, follows, and stops (rows lost) within a metre of the
+    5 m gap's start, with the stop's reason as it began."""
+    sc = load_scenario("gap", ["field.gap_length_m=5.0", "detection.enabled=false", "duration_s=40"])
+    ch = run_scenario(sc, out_dir=None, report=False).metrics["safety"]["status_changes"]
+    assert [c["state"] for c in ch[:2]] == ["WAITING", "FOLLOWING"]
+    stops = [c for c in ch if c["state"] == "STOPPED"]
+    assert stops and stops[0]["reason"].startswith("stop: rows lost (no usable row state for")
+    assert 6.0 / 0.3 < stops[0]["t_s"] < 8.0 / 0.3  # the tractor reaches the gap (6 m at 0.3 m/s) first

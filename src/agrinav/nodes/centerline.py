@@ -15,6 +15,7 @@ the log.
 
 from __future__ import annotations
 
+import collections
 import math
 
 from agrinav.msgs import CropRowState, Header, NavigationStatus, PoseWithCovarianceStamped, RowCenterline, Twist
@@ -22,6 +23,9 @@ from agrinav.msgs import topics
 from agrinav.navigation import control
 from agrinav.navigation.control import ControllerParams
 from agrinav.runtime.node import Node
+
+
+STATUS_LOG_LENGTH = 1000
 
 
 class CenterlineNode(Node):
@@ -35,6 +39,8 @@ class CenterlineNode(Node):
         self.status_period_s = float(status_period_s)
         self.status: NavigationStatus | None = None  # the last published (None before the first command)
         self._status_t = -math.inf  # when it was last published
+        # the changes of state or reason: (since, state name, reason), the latest STATUS_LOG_LENGTH
+        self.status_log: collections.deque = collections.deque(maxlen=STATUS_LOG_LENGTH)
         self.create_subscription(CropRowState, topics.CROP_ROW_STATE, self.on_rows)
         self.create_subscription(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE, self.on_pose)
         self.create_timer(1.0 / watchdog_hz, self.on_watchdog)
@@ -122,6 +128,7 @@ class CenterlineNode(Node):
             episodes = (st.stop_episodes if st is not None else 0) + (
                 state == S.STOPPED and st is not None and st.state == S.FOLLOWING)
             self.status = NavigationStatus(Header(t, "base_link"), state, cmd.reason, t, episodes)
+            self.status_log.append((t, S.NAMES[state], cmd.reason))
             self._publish_status(self.status, t)
         elif t - self._status_t >= self.status_period_s:
             self._publish_status(st, t)
