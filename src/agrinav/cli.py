@@ -150,7 +150,7 @@ def _add_bench(sub) -> None:
                        "in the repository's docs/ comes from one of these.",
                        epilog="What each runs (wall time on the 2-core dev machine, with nothing else running):\n"
                        "  nav        every scenario x --seeds, and the NEES run (--nees-seeds): BENCH_NAVIGATION.md, "
-                       "2-2.5 min at the defaults\n"
+                       "2-3.5 min at the defaults\n"
                        "  gaps       gaps of 1-8 m in the rows x 3 seeds, closed loop: BENCH_GAPS.md (ROWS.md), ~15 s\n"
                        "  rows       row detection on the real TerraSentia scans ($AGRINAV_DATA_DIR) and "
                        "simulated ones: bench_rows.json (ROWS.md), ~12 s\n"
