@@ -35,18 +35,24 @@ from agrinav.runtime.node import Node
 ROWS_LOGGER = "agrinav.navigation.rows"  # the row detector's logger (a pure core: it logs what each scan lacks)
 
 
+class _Keep(logging.Handler):
+    """A handler that keeps the records it is given (in ``records``)."""
+
+    def __init__(self, level: int):
+        super().__init__(level)
+        self.records: list = []
+
+    def emit(self, record) -> None:
+        self.records.append(record)
+
+
 @contextlib.contextmanager
 def _held(name: str):
     """Hold back the records logger ``name`` emits inside the block (warnings and above) and yield them,
     for the caller to pass on (single-threaded: the node's callbacks)."""
-    records: list = []
-
-    class _Keep(logging.Handler):
-        def emit(self, record) -> None:
-            records.append(record)
-
     lg = logging.getLogger(name)
     h, propagate = _Keep(logging.WARNING), lg.propagate
+    records = h.records
     lg.addHandler(h)
     lg.propagate = False
     try:
