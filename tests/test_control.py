@@ -196,3 +196,61 @@ def test_navigation_status_says_waiting_following_stopped_and_why():
         cb()
     out = rec.published[topics.NAVIGATION_STATUS]
     assert (out[-1].state, out[-1].stop_episodes) == (S.STOPPED, 2) and out[-1].since == 6.0
+
+
+def _run_status(params, feed):
+    """A centerline node fed by ``feed(rec)``; its /navigation/status messages and the node."""
+    node = CenterlineNode(params)
+    rec = Recorder()
+    node.attach(rec)
+    feed(rec)
+    return rec.published.get(topics.NAVIGATION_STATUS, []), node
+
+
+def test_a_standstill_at_low_confidence_is_a_named_stop_not_following():
+    """Confidence at the controller's floor inside the 0.5 s grace period slows the tractor to 0: that
+    is a stop with its own reason (the status used to say FOLLOWING while /cmd_vel was 0)."""
+    from agrinav.msgs import NavigationStatus as S
+
+    p = ControllerParams(speed_mps=0.3, min_confidence=0.3, slow_down_confidence=0.6)
+    stop = control.follow_row(0.0, 0.0, 0.3, 0.0, True, "ok", p)
+    assert (stop.v, stop.w) == (0.0, 0.0) and stop.reason.startswith("stop: low row confidence (0.30")
+
+    def feed(rec):
+        for k, conf in enumerate([0.95, 0.95, 0.3, 0.3, 0.95]):
+            rec.t = 1.0 + 0.1 * k
+            rec.feed(topics.LOCALIZATION_POSE, _pose(rec.t))
+            rec.feed(topics.CROP_ROW_STATE, _rows(rec.t, conf=conf))
+
+    out, node = _run_status(p, feed)
+    assert [(S.NAMES[m.state], control.reason_key(m.reason)) for m in out] == [
+        ("FOLLOWING", "following"), ("STOPPED", "stop: low row confidence"), ("FOLLOWING", "following")]
+    assert out[1].stop_episodes == 1 and node.stop_reasons == {"stop: low row confidence": 2}
+
+
+def test_waiting_says_which_input_is_missing():
+    def feed(rec):
+        rec.t = 1.0
+        rec.feed(topics.CROP_ROW_STATE, _rows(1.0))  # rows, but no pose ever
+
+    out, _node = _run_status(ControllerParams(speed_mps=0.3), feed)
+    assert out[-1].reason.startswith("stop: waiting for rows and localization (localization invalid (no localization")
+
+
+def test_without_required_localization_a_rows_lost_stop_does_not_flap():
+    """require_localization false: the watchdog names the rows, as the row callback does; the status used
+    to alternate between 'localization invalid' and 'rows lost' every 50 ms."""
+    def feed(rec):
+        for k in range(40):  # no pose at all; rows lost from 2 s; the watchdog between the scans
+            rec.t = 1.0 + 0.05 * k
+            if k % 2 == 0:
+                rec.feed(topics.CROP_ROW_STATE, _rows(rec.t, lost=rec.t >= 2.0))
+            else:
+                for _p, cb in rec.timers:
+                    cb()
+
+    out, node = _run_status(ControllerParams(speed_mps=0.3, require_localization=False), feed)
+    changes = list(node.status_log)
+    assert [(s, control.reason_key(r)) for _t, s, r in changes] == [("FOLLOWING", "following"),
+                                                                   ("STOPPED", "stop: rows lost")]
+    assert "stop: localization invalid" not in node.stop_reasons

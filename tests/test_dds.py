@@ -841,6 +841,8 @@ def test_reset_rows_reaches_the_row_detection_node(domain, capsys):
 
     assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "0.3"]) == 1
     assert "no reader of /rows/reset matched" in capsys.readouterr().err
+    assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "inf"]) == 2
+    assert "--timeout" in capsys.readouterr().err
     with D.DdsTransport(domain) as tr:
         node = RowDetectionNode()
         tr.add_node(node)

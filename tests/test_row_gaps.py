@@ -111,13 +111,42 @@ def test_a_stray_line_of_the_lost_row_does_not_cost_the_tracked_row_its_line():
         assert trk.update(det(fit(0.36), None), t + 0.1 * k) == (True, False)
     t += 1.2
     assert trk.left.tracked and not trk.right.tracked
-    for stray in (fit(-0.55), fit(-0.36, 0.12)):  # the wrong width; not parallel
+    # the wrong width (inside the 0.19 m jump gate of the lost row's prediction, 0.17 m off the tracked
+    # width: the pair check refuses it); not parallel
+    for stray in (fit(-0.53), fit(-0.36, 0.12)):
         for k in range(1, 13):
             trk.predict(0.1, 0.0, 0.0)
             t += 0.1
             assert trk.update(det(fit(0.36), stray), t) == (True, False)
         assert not trk.corridor_lost and trk.crop_row_state().left.detected
     assert trk.refused["right"] == 24 and trk.refused["left"] == 0
+    assert "width" in trk.refused_since["right"] or "parallel" in trk.refused_since["right"]
+
+
+def test_on_a_tie_the_tracked_row_keeps_its_line():
+    """The right row tracked, the left lost; a left line that fits the tracked right row exactly and a
+    right line that breaks the width check: the tracked row's own line is kept (it passed its jump
+    gates), the restart refused - whatever the order of the sides."""
+    trk, t = tracking()
+    for k in range(1, 13):  # the left row's plants are gone: left row lost
+        trk.predict(0.1, 0.0, 0.0)
+        assert trk.update(det(None, fit(-0.36)), t + 0.1 * k) == (False, True)
+    t += 1.2
+    assert trk.right.tracked and not trk.left.tracked
+    trk.predict(0.1, 0.0, 0.0)
+    before = dict(trk.refused)
+    left_ok, _right = trk.update(det(fit(0.36), fit(-0.52)), t + 0.1)  # (the row EKF may still gate it)
+    assert not left_ok and not trk.left.tracked  # not restarted from the disagreeing pair
+    assert trk.refused == {"left": before["left"] + 1, "right": before["right"]}
+
+
+def test_a_line_without_d_is_rejected_not_a_crash():
+    class NoD:
+        phi, inliers, rms, n_points, extent = 0.0, 80, 0.01, 80, (-0.3, 4.0)
+        covariance = np.diag([1e-6, 1e-6])
+
+    trk = RowTracker(RowTrackerParams(), RowDetectorParams(expected_row_spacing_m=SPACING))
+    assert trk.update(_pair(fit(0.36), NoD()), 0.1) == (True, False)
 
 
 def test_a_line_that_is_not_numbers_is_left_to_the_row_ekf_not_a_crash(caplog):
@@ -286,7 +315,8 @@ def test_bench_gaps_writes_its_table(tmp_path):
     assert 6.0 < five["first_stop_x_m"] < 7.0  # within a metre of the gap's start, at 6 m
     assert r["pass"] and r["cross_track_max_worst_m"] < 0.05
     md = (tmp_path / "BENCH_GAPS.md").read_text()
-    assert "| 5 m | 0 |" in md and "(rows lost)" in md and "bound 19 cm: met" in md
+    assert five["stops_in_order"][-1] == "stop: rows lost"
+    assert "| 5 m | 0 |" in md and "rows lost)" in md and "bound 19 cm: met" in md
 
 
 def test_a_long_gap_run_lists_its_stop_in_the_status_changes():
@@ -296,5 +326,7 @@ def test_a_long_gap_run_lists_its_stop_in_the_status_changes():
     ch = run_scenario(sc, out_dir=None, report=False).metrics["safety"]["status_changes"]
     assert [c["state"] for c in ch[:2]] == ["WAITING", "FOLLOWING"]
     stops = [c for c in ch if c["state"] == "STOPPED"]
-    assert stops and stops[0]["reason"].startswith("stop: rows lost (no usable row state for")
+    # the confidence falls to the controller's floor first (a standstill, named), then the rows are lost
+    assert stops and stops[0]["reason"].startswith(("stop: low row confidence (", "stop: rows lost ("))
+    assert stops[-1]["reason"].startswith("stop: rows lost (no usable row state for")
     assert 6.0 / 0.3 < stops[0]["t_s"] < 8.0 / 0.3  # the tractor reaches the gap (6 m at 0.3 m/s) first

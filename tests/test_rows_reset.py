@@ -77,13 +77,23 @@ def test_reset_reinitialises_the_rows_from_the_next_scans(caplog):
     assert st.centerline_offset == pytest.approx(-SLIDE, abs=0.02)
 
 
-def test_reset_while_tracking_keeps_following_the_same_corridor():
+def test_reset_while_tracking_keeps_following_the_same_corridor(caplog):
     run = _Run()
     before = run.scans(10, 0.05)
-    run.rec.feed(topics.ROWS_RESET, Empty())
+    with caplog.at_level(logging.WARNING):
+        run.rec.feed(topics.ROWS_RESET, Empty())
+    assert run.node.resets == 1 and not run.node.tracker.left.initialized  # forgotten
+    assert any("was: corridor tracked" in r.getMessage() for r in caplog.records)
     after = run.scans(5, 0.05)
-    assert not after.lost
+    assert not after.lost and run.node.tracker.left.accepted <= 5  # started again from these scans
     assert after.centerline_offset == pytest.approx(before.centerline_offset, abs=0.01)
+
+
+def test_a_reset_before_any_row_says_so(caplog):
+    run = _Run()
+    with caplog.at_level(logging.WARNING):
+        run.rec.feed(topics.ROWS_RESET, Empty())
+    assert any("was: rows not yet found" in r.getMessage() for r in caplog.records)
 
 
 def test_rows_reset_is_std_msgs_empty_on_bags_and_dds():

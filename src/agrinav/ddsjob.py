@@ -272,24 +272,28 @@ def echo(topic: str, domain_id: int = 0, count: int = 0, timeout_s: float | None
     return seen[0]
 
 
-def reset_rows(domain_id: int = 0, timeout_s: float = 10.0, config: str | None = None) -> int:
+def reset_rows(domain_id: int = 0, timeout_s: float = 10.0, config: str | None = None) -> tuple[int, bool]:
     """Publish one ``/rows/reset`` (std_msgs/Empty) once a reader of it has matched, and wait (up to
-    ``timeout_s`` in all) until the readers acknowledge it -> the readers it went to (0: none matched, nothing
-    was sent). Every row detection node that reads it forgets its corridor (docs/ROWS.md)."""
+    ``timeout_s`` in all) until the readers acknowledge it -> (the readers it went to, whether all of them
+    acknowledged it); (0, False): none matched, nothing was sent. Every row detection node that reads it
+    forgets its corridor (docs/ROWS.md)."""
+    from agrinav.config import ConfigError
     from agrinav.msgs import Empty
     from agrinav.msgs.topics import ROWS_RESET
     from agrinav.runtime.dds import DdsTransport
 
+    if not (math.isfinite(timeout_s) and timeout_s > 0):
+        raise ConfigError("--timeout", f"{timeout_s!r} must be a finite number of seconds > 0")
     end = time.monotonic() + timeout_s
     with DdsTransport(domain_id=domain_id, config=config) as tr:
         tr.advertise(ROWS_RESET, Empty)
         if wait_for_peers(tr, [ROWS_RESET], timeout_s):
-            return 0
-        time.sleep(0.2)  # let every reader of the graph match, not only the first
+            return 0, False
+        time.sleep(min(0.2, max(0.0, end - time.monotonic())))  # let every reader of the graph match
         readers = tr.matched(ROWS_RESET)
         tr.publish(ROWS_RESET, Empty())
-        tr.wait_for_acks(ROWS_RESET, max(0.1, end - time.monotonic()))
-    return readers
+        acked = tr.wait_for_acks(ROWS_RESET, max(0.1, end - time.monotonic()))
+    return readers, acked
 
 
 def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: float | None = None,
@@ -668,12 +672,17 @@ def cmd_play(args) -> int:
 def cmd_reset_rows(args) -> int:
     import sys
 
-    n = reset_rows(domain_id=args.domain_id, timeout_s=args.timeout)
+    n, acked = reset_rows(domain_id=args.domain_id, timeout_s=args.timeout)
     if not n:
         print(f"dds: no reader of /rows/reset matched in {args.timeout:g} s (domain {args.domain_id}): nothing "
               "sent; is the row detection node running (agrinav dds run navigation)?", file=sys.stderr)
         return 1
-    print(f"dds: /rows/reset sent to {n} reader{'s' if n > 1 else ''}")
+    readers = f"{n} reader{'s' if n > 1 else ''}"
+    if not acked:
+        print(f"dds: /rows/reset sent to {readers}, not acknowledged by all within {args.timeout:g} s",
+              file=sys.stderr)
+        return 1
+    print(f"dds: /rows/reset sent to {readers}")
     return 0
 
 

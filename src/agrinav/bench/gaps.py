@@ -6,7 +6,8 @@ gap must not do is steer the tractor out of its corridor: the row line is 0.38 m
 (its plants' face 0.34 m), so ``control.cross_track_max_m`` must stay far below that. A gap the LiDAR
 still sees across is bridged; a longer one must stop the tractor (rows lost) before it drifts. The
 table (docs/ROWS.md, "Gaps in the rows") lists, per run, the cross-track maximum, where the commanded
-speed first became 0 and why, the stop episodes, and the row figures (METRICS.md).
+speed first became 0 and the run's stop reasons in the order they came, the stop episodes, and the
+row figures (METRICS.md).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from agrinav.machine import machine_description
+from agrinav.navigation.control import reason_key
 
 GAP_LENGTHS_M = (1.0, 3.0, 5.0, 8.0)
 SEEDS = 3
@@ -56,11 +58,13 @@ def run_gap(gap_m: float, seed: int, duration_s: float = DURATION_S) -> dict:
     m = res.metrics
     t_stop, x_stop = first_stop(res.series)
     reasons = {k: v for k, v in m["safety"]["stop_reasons"].items() if "waiting" not in k}
+    stops = [reason_key(c["reason"]) for c in m["safety"]["status_changes"] if c["state"] == "STOPPED"]
     return {"gap_m": gap_m, "seed": seed, "gap_start_m": sc.field.gap_start_m,
             "cross_track_max_m": m["control"]["cross_track_max_m"],
             "cross_track_rms_m": m["control"]["cross_track_rms_m"],
             "first_stop_t_s": t_stop, "first_stop_x_m": x_stop,
-            "stop_reasons": reasons, "stop_episodes": m["control"]["stop_episodes"],
+            "stop_reasons": reasons, "stops_in_order": list(dict.fromkeys(stops)),
+            "stop_episodes": m["control"]["stop_episodes"],
             "distance_travelled_m": m["control"]["distance_travelled_m"],
             "lost_fraction": m["rows"]["lost_fraction"], "detection_rate": m["rows"]["detection_rate"]}
 
@@ -89,7 +93,7 @@ def bench_gaps(out_dir: Path, seeds: int = SEEDS, gaps: tuple[float, ...] = GAP_
 def _stop_text(r: dict) -> str:
     if not math.isfinite(r["first_stop_x_m"]):
         return "no stop"
-    why = ", ".join(k.removeprefix("stop: ") for k in r["stop_reasons"]) or "speed 0, no stop reason"
+    why = ", then ".join(k.removeprefix("stop: ") for k in r["stops_in_order"]) or "speed 0, no stop reason"
     return f"x {r['first_stop_x_m']:.2f} m ({why})"
 
 
@@ -100,7 +104,8 @@ def gaps_markdown(r: dict) -> str:
              f"`field.gap_length_m` and `seed` set, `detection.enabled=false`, `duration_s={r['duration_s']:g}`; "
              "closed loop. Cross-track: the true offset from the corridor centreline after the 10 s warm-up "
              "(the row line is 0.38 m away, its plants' face 0.34 m). First stop: where the commanded speed "
-             "first became 0 after the tractor moved, and the stop reasons of the run. See docs/ROWS.md, "
+             "first became 0 after the tractor moved, and the run's stop reasons in the order they came "
+             "(`safety.status_changes`). See docs/ROWS.md, "
              "\"Gaps in the rows\".", "",
              f"Worst cross-track maximum: **{100 * r['cross_track_max_worst_m']:.1f} cm** (bound "
              f"{100 * r['cross_track_bound_m']:.0f} cm: {'met' if r['pass'] else '**NOT MET**'}).", "",

@@ -90,6 +90,12 @@ def localization_valid(pose_age_s: float, position_std_m: float, p: ControllerPa
     return True, "ok"
 
 
+def reason_key(reason: str) -> str:
+    """A command's reason without its details in parentheses: ``stop: rows lost (no usable ...)`` ->
+    ``stop: rows lost`` (what ``safety.stop_reasons`` counts and what a new stop episode is told by)."""
+    return reason.split(" (")[0]
+
+
 def rows_lost_reason(rows_ok_age_s: float, confidence: float | None, p: ControllerParams) -> str:
     """``stop: rows lost (...)``: how long no usable row state came, and the last confidence against
     ``min_confidence`` (the text before " (" is the reason's key in ``safety.stop_reasons``)."""
@@ -124,6 +130,8 @@ def follow_row(
     if confidence < p.slow_down_confidence:
         span = max(p.slow_down_confidence - p.min_confidence, 1e-9)
         v *= max(0.0, min(1.0, (confidence - p.min_confidence) / span))
+    if not v > 0.0:  # slowed to a standstill (within row_lost_timeout_s of the last usable row state)
+        return Command(0.0, 0.0, f"stop: low row confidence ({confidence:.2f}, moving above {p.min_confidence:g})")
     L = lookahead_distance(p.speed_mps, p)
     kappa = pure_pursuit_curvature(centerline_offset, centerline_angle, L)
     w = max(-p.max_yaw_rate_rps, min(p.max_yaw_rate_rps, v * kappa))

@@ -517,7 +517,8 @@ class RowTracker:
             # the pair disagrees: keep the line that agrees best with the other side's tracked row
             errs = {side: against_tracked(side) for side in cand}
             ok = {side: e for side, (e, w) in errs.items() if not w and math.isfinite(e)}
-            keep = min(ok, key=ok.get) if ok else None
+            # on a tie the tracked row's own line wins (it has passed its jump gates)
+            keep = min(ok, key=lambda s: (ok[s], not ekfs[s].tracked)) if ok else None
             for side in list(cand):
                 if side != keep:
                     self._refuse(side, why)
@@ -559,7 +560,7 @@ class RowTracker:
                 ekf.advance_time(tf)
                 out.append(False)
             else:
-                accepted = ekf.update((line.d, line.phi), tf, line=line)
+                accepted = ekf.update((getattr(line, "d", None), getattr(line, "phi", None)), tf, line=line)
                 if not accepted:
                     ekf.advance_time(tf)
                 out.append(accepted)

@@ -95,8 +95,9 @@ class CenterlineNode(Node):
         t = self.now()
         loc_ok, loc_reason = self._localization(t)
         rows_age = t - self.last_rows_ok_t
-        if (self.params.require_localization and not loc_ok) or rows_age > self.params.row_lost_timeout_s:
-            reason = (f"stop: localization invalid ({loc_reason})" if not loc_ok
+        need_loc = self.params.require_localization and not loc_ok
+        if need_loc or rows_age > self.params.row_lost_timeout_s:
+            reason = (f"stop: localization invalid ({loc_reason})" if need_loc
                       else control.rows_lost_reason(rows_age, None, self.params))
             self._send(control.Command(0.0, 0.0, reason), t)
 
@@ -104,12 +105,13 @@ class CenterlineNode(Node):
         if cmd.reason == "following":
             self.started = True
         elif cmd.v == 0.0 and cmd.w == 0.0:
-            if not self.started:  # never followed yet: waiting for inputs is not a fault
-                cmd = control.Command(0.0, 0.0, "stop: waiting for rows and localization")
-            key = cmd.reason.split(" (")[0]
+            if not self.started:  # never followed yet: waiting for inputs is not a fault; the cause as detail
+                cmd = control.Command(0.0, 0.0, "stop: waiting for rows and localization "
+                                                f"({cmd.reason.removeprefix('stop: ')})")
+            key = control.reason_key(cmd.reason)
             self.stop_reasons[key] = self.stop_reasons.get(key, 0) + 1
             # once per stop episode and reason (its details, an age or a std, change with every command)
-            if self.last_command is None or self.last_command.reason.split(" (")[0] != key:
+            if self.last_command is None or control.reason_key(self.last_command.reason) != key:
                 (self.logger.warning if self.started else self.logger.info)("%s", cmd.reason)
         self.last_command = cmd
         self._update_status(cmd, t)
@@ -122,9 +124,10 @@ class CenterlineNode(Node):
         """Publish ``/navigation/status`` when the state or the reason (before its details) changes, else
         every ``status_period_s``."""
         S = NavigationStatus
+        t = max(t, self._status_t)  # row-state stamps and the watchdog's clock: never back in time
         state = S.FOLLOWING if cmd.reason == "following" else (S.STOPPED if self.started else S.WAITING)
         st = self.status
-        if st is None or st.state != state or st.reason.split(" (")[0] != cmd.reason.split(" (")[0]:
+        if st is None or st.state != state or control.reason_key(st.reason) != control.reason_key(cmd.reason):
             episodes = (st.stop_episodes if st is not None else 0) + (
                 state == S.STOPPED and st is not None and st.state == S.FOLLOWING)
             self.status = NavigationStatus(Header(t, "base_link"), state, cmd.reason, t, episodes)

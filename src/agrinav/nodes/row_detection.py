@@ -130,8 +130,9 @@ class RowDetectionNode(Node):
         self.increment.integrate(msg.header.stamp, *v)
 
     def on_reset(self, _msg: Empty) -> None:
-        was = self.tracker.lost_reason or "corridor tracked"
-        self.tracker.reset()
+        trk = self.tracker
+        was = trk.lost_reason or ("rows not yet found" if trk.corridor_lost else "corridor tracked")
+        trk.reset()
         self.resets += 1
         self.logger.warning("row tracker reset on %s (was: %s): rows are initialised again from the next "
                             "scans", topics.ROWS_RESET, was)

@@ -7,7 +7,9 @@ uint8 FOLLOWING=1
 uint8 STOPPED=2
 
 std_msgs/Header header
-# WAITING (has not followed the rows yet: waiting for rows and localization), FOLLOWING, or STOPPED
+# WAITING (has not followed the rows yet: waiting for rows and localization, the missing input in the
+# reason's details), FOLLOWING (moving along the rows), or STOPPED (zero /cmd_vel: rows lost, low row
+# confidence, localization invalid, ...)
 uint8 state
 # what the controller does and why: "following", or the stop with its details when it began, e.g.
 # "stop: rows lost (no usable row state for 0.62 s > 0.5 s; confidence 0.20, usable from 0.3)"
