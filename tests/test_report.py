@@ -279,6 +279,19 @@ def test_report_escapes_html(tmp_path: Path) -> None:
     assert "&lt;i&gt;evil&lt;/i&gt;" in text
 
 
+def test_report_lists_the_followers_state_changes(tmp_path: Path) -> None:
+    """The report's 'Follower state' table: one row per safety.status_changes entry, reasons escaped."""
+    ch = [{"t_s": 0.0, "state": "WAITING", "reason": "stop: waiting for rows and localization (<none>)"},
+          {"t_s": 1.05, "state": "FOLLOWING", "reason": "following"},
+          {"t_s": 21.9, "state": "STOPPED", "reason": "stop: rows lost (no usable row state for 0.60 s > 0.5 s)"}]
+    text = write_report(tmp_path, {"safety": {"status_changes": ch}}, {}, {}, []).read_text(encoding="utf-8")
+    table = text.split('id="status"')[1].split("</table>")[0]
+    assert table.count("<tr><td") == 3 and "<td>STOPPED</td>" in table and "21.9" in table
+    assert "(&lt;none&gt;)" in table
+    empty = write_report(tmp_path / "e", {}, {}, {}, []).read_text(encoding="utf-8")
+    assert "No state changes were recorded" in empty
+
+
 def test_report_without_figures_notes_missing(tmp_path: Path) -> None:
     text = write_report(tmp_path, {}, {}, {}, []).read_text(encoding="utf-8")
     assert "<img" not in text

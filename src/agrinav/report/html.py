@@ -248,6 +248,17 @@ def _figures_section(figures: Mapping[str, Path], out_dir: Path) -> str:
     return "\n".join(parts)
 
 
+def _status_section(metrics: Mapping[str, Any]) -> str:
+    """The row follower's state changes (``safety.status_changes``) as a table: when it waited, followed
+    and stopped, and why."""
+    changes = (metrics.get("safety") or {}).get("status_changes") if isinstance(metrics.get("safety"), Mapping) else None
+    if not changes:
+        return '<p class="missing">No state changes were recorded.</p>'
+    rows = [f'<tr><td class="num">{_e(_seconds(c.get("t_s")))}</td><td>{_e(c.get("state", ""))}</td>'
+            f'<td>{_e(c.get("reason", ""))}</td></tr>' for c in changes if isinstance(c, Mapping)]
+    return ("<table>\n<tr><th>t (s)</th><th>state</th><th>reason</th></tr>\n" + "\n".join(rows) + "\n</table>")
+
+
 def _metrics_table(metrics: Mapping[str, Any]) -> str:
     flat = flatten_metrics(metrics)
     if not flat:
@@ -318,13 +329,15 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any] | None, figures
 <h1>{_e(title)}</h1>
 {verdict}
 <nav><a href="#scenario">Scenario</a><a href="#spec">Measured vs the spec</a><a href="#figures">Figures</a>
-<a href="#metrics">All metrics</a><a href="#provenance">Provenance</a></nav>
+<a href="#status">Follower state</a><a href="#metrics">All metrics</a><a href="#provenance">Provenance</a></nav>
 <h2 id="scenario">Scenario</h2>
 {_kv_table(_scenario_summary(scenario))}
 <h2 id="spec">Measured vs the spec</h2>
 {spec_html}
 <h2 id="figures">Figures</h2>
 {_figures_section(figures, out)}
+<h2 id="status">Follower state (/navigation/status changes)</h2>
+{_status_section(metrics)}
 <h2 id="metrics">All metrics</h2>
 {_metrics_table(metrics)}
 <h2 id="provenance">Provenance</h2>
