@@ -476,7 +476,12 @@ def test_cli_run_and_echo(domain, tmp_path, capsys):
     assert summary["nodes"] == ["row_detection", "localization", "centerline"]
     assert summary["clock"] == "wall" and summary["network"] == "loopback default"
     assert summary["messages_published"].get("/cmd_vel", 0) > 0  # the watchdog's stop commands
-    assert "ran row_detection, localization, centerline" in capsys.readouterr().out
+    # nothing arrived: the follower waits, and says for what
+    assert summary["navigation_status"]["state"] == "WAITING" and summary["status_changes"][0]["state"] == "WAITING"
+    assert summary["navigation_status"]["reason"].startswith("stop: waiting for rows and localization (")
+    printed = capsys.readouterr().out
+    assert "ran row_detection, localization, centerline" in printed
+    assert "navigation at the end: WAITING since" in printed
 
     lines: list[str] = []
     with D.DdsTransport(domain) as pub:

@@ -233,7 +233,15 @@ def _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wai
         summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else math.nan
         summary["truth"] = probe.summary(WARMUP_S, sc)
     if "centerline" in nodes:
-        summary["stop_reasons"] = dict(nodes["centerline"].stop_reasons)
+        cl = nodes["centerline"]
+        summary["stop_reasons"] = dict(cl.stop_reasons)
+        summary["status_changes"] = [{"t_s": t, "state": s, "reason": r} for t, s, r in cl.status_log]
+        st = cl.status
+        if st is not None:
+            from agrinav.msgs import NavigationStatus
+
+            summary["navigation_status"] = {"state": NavigationStatus.NAMES[st.state], "reason": st.reason,
+                                            "since_s": st.since, "stop_episodes": st.stop_episodes}
     if "spray" in nodes:
         summary["spray_commands"] = tr.message_counts.get("/spray/command", 0)
 
@@ -640,6 +648,10 @@ def cmd_run(args) -> int:
                 print(f"  spray: {outcomes}")
     if summary.get("stop_reasons"):
         print(f"  stops: {summary['stop_reasons']}")
+    if summary.get("navigation_status"):
+        ns = summary["navigation_status"]
+        print(f"  navigation at the end: {ns['state']} since {ns['since_s']:.1f} s ({ns['reason']}); "
+              f"{ns['stop_episodes']} stop{'s' if ns['stop_episodes'] != 1 else ''} after following")
     if args.out:
         print(f"  summary: {args.out}")
     return 0
