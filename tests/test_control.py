@@ -254,3 +254,32 @@ def test_without_required_localization_a_rows_lost_stop_does_not_flap():
     assert [(s, control.reason_key(r)) for _t, s, r in changes] == [("FOLLOWING", "following"),
                                                                    ("STOPPED", "stop: rows lost")]
     assert "stop: localization invalid" not in node.stop_reasons
+
+
+def test_a_stop_whose_cause_changes_keeps_its_start_and_the_heartbeat_has_current_details():
+    """Low row confidence, then rows lost: one stop; `since` stays when the tractor stopped, the status_log
+    has both causes, and the once-a-second repeat carries the reason's current details (with the last
+    row state's confidence, also from the watchdog)."""
+    from agrinav.msgs import NavigationStatus as S
+
+    def feed(rec):
+        rec.t = 1.0
+        rec.feed(topics.LOCALIZATION_POSE, _pose(1.0))
+        rec.feed(topics.CROP_ROW_STATE, _rows(1.0))
+        for k in range(1, 31):  # 3 s of lost row states at confidence 0
+            rec.t = 1.0 + 0.1 * k
+            rec.feed(topics.LOCALIZATION_POSE, _pose(rec.t))
+            rec.feed(topics.CROP_ROW_STATE, _rows(rec.t, conf=0.0, lost=True))
+        rec.t = 4.5
+        rec.feed(topics.LOCALIZATION_POSE, _pose(4.5))
+        for _p, cb in rec.timers:  # the watchdog, no row state for 0.5 s
+            cb()
+
+    out, node = _run_status(ControllerParams(speed_mps=0.3), feed)
+    log = [(s, control.reason_key(r)) for _t, s, r in node.status_log]
+    assert log == [("FOLLOWING", "following"), ("STOPPED", "stop: low row confidence"), ("STOPPED", "stop: rows lost")]
+    stopped = [m for m in out if m.state == S.STOPPED]
+    assert all(m.since == pytest.approx(1.1) and m.stop_episodes == 1 for m in stopped)
+    beats = [m for m in stopped if m.reason.startswith("stop: rows lost")]
+    assert len(beats) >= 3 and beats[0].reason != beats[-1].reason  # the age grows in the details
+    assert "confidence 0.00, usable from 0.3" in out[-1].reason  # the watchdog's reason too

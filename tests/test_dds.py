@@ -479,6 +479,7 @@ def test_cli_run_and_echo(domain, tmp_path, capsys):
     # nothing arrived: the follower waits, and says for what
     assert summary["navigation_status"]["state"] == "WAITING" and summary["status_changes"][0]["state"] == "WAITING"
     assert summary["navigation_status"]["reason"].startswith("stop: waiting for rows and localization (")
+    assert summary["rows_resets"] == 0 and summary["rows_lost_reason"] == ""
     printed = capsys.readouterr().out
     assert "ran row_detection, localization, centerline" in printed
     assert "navigation at the end: WAITING since" in printed
@@ -528,9 +529,10 @@ def test_cli_echo_of_a_driver_topic(domain, capsys):
     assert "--type" in capsys.readouterr().err
     assert main(["dds", "echo", "/imu/data", "--type", "sensor_msgs/msg/Foo", "--timeout", "0.1"]) == 2
     assert "sensor_msgs/msg/Imu" in capsys.readouterr().err  # the known types are listed
-    assert main(["dds", "echo", "/scan", "--domain-id", "300", "--timeout", "0.1"]) == 2
+    with pytest.raises(SystemExit):  # refused by the parser, naming the option
+        main(["dds", "echo", "/scan", "--domain-id", "300", "--timeout", "0.1"])
     err = capsys.readouterr().err
-    assert err.startswith("agrinav: error: domain_id 300") and "Traceback" not in err
+    assert "argument --domain-id: '300' must be a DDS domain id in 0..232" in err and "Traceback" not in err
     assert message_class("sensor_msgs/msg/Imu") is T.Imu
 
     lines: list[str] = []
@@ -846,7 +848,8 @@ def test_reset_rows_reaches_the_row_detection_node(domain, capsys):
 
     assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "0.3"]) == 1
     assert "no reader of /rows/reset matched" in capsys.readouterr().err
-    assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "inf"]) == 2
+    with pytest.raises(SystemExit):
+        main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "inf"])
     assert "--timeout" in capsys.readouterr().err
     with D.DdsTransport(domain) as tr:
         node = RowDetectionNode()
@@ -854,6 +857,20 @@ def test_reset_rows_reaches_the_row_detection_node(domain, capsys):
         th = threading.Thread(target=lambda: tr.spin(until=lambda: node.resets > 0, wall_timeout_s=15), daemon=True)
         th.start()
         assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "10"]) == 0
-        assert capsys.readouterr().out.strip() == "dds: /rows/reset sent to 1 reader"
+        out = capsys.readouterr().out.splitlines()
+        assert out[0] == "dds: /rows/reset sent to 1 reader of /rows/reset (acknowledged)"
+        assert "no /navigation/status on the graph" in out[1]  # only the row node runs here
         th.join(15)
     assert node.resets == 1
+    from agrinav.nodes.centerline import CenterlineNode
+
+    with D.DdsTransport(domain) as tr:  # with the row follower: what it says after the reset is printed
+        node = RowDetectionNode()
+        tr.add_node(node)
+        tr.add_node(CenterlineNode())
+        th = threading.Thread(target=lambda: tr.spin(until=lambda: node.resets > 0, wall_timeout_s=15), daemon=True)
+        th.start()
+        assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "10"]) == 0
+        out = capsys.readouterr().out.splitlines()
+        th.join(15)
+    assert out[1].startswith("  navigation now: WAITING since") and "(stop: waiting for rows and localization" in out[1]

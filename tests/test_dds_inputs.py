@@ -253,3 +253,39 @@ def test_a_run_shorter_than_the_warm_up_says_so(domain, capsys):
                  str(domain), "--set", "detection.enabled=false"]) == 0
     out = capsys.readouterr().out
     assert "cross-track RMS n/a" in out and "warm-up" in out and "nan" not in out
+
+
+def test_without_a_duration_a_quiet_clock_is_reported_once_and_waited_for(domain, caplog):
+    with D.DdsTransport(domain, clock="ros", clock_quiet_s=0.1) as tr:
+        feed = _fed(tr, [0.0, 0.5, 1.0], after=lambda: time.sleep(0.01))
+        with caplog.at_level("WARNING"):
+            tr.spin(wall_timeout_s=0.5)  # no duration: it waits the whole half second
+        assert next(feed, None) is None and tr.now() == 1.0
+        said = [r.getMessage() for r in caplog.records if "no /clock for" in r.getMessage()]
+        assert len(said) == 1 and "stands still" in said[0] and tr.stats["clock_quiet"] == 1
+
+
+def test_dds_options_refuse_values_that_cannot_work(capsys):
+    """A zero or negative timeout, a negative count or duration, a domain id out of range: refused by the
+    parser, naming the option, before any DDS participant starts."""
+    from agrinav.cli import main
+
+    for argv, opt in ((["dds", "echo", "/scan", "--timeout", "0"], "--timeout"),
+                      (["dds", "echo", "/scan", "--timeout", "-3"], "--timeout"),
+                      (["dds", "echo", "/scan", "--count", "-1"], "--count"),
+                      (["dds", "run", "navigation", "--duration", "-1"], "--duration"),
+                      (["dds", "run", "navigation", "--wall-timeout", "-1"], "--wall-timeout"),
+                      (["dds", "run", "navigation", "--domain-id", "300"], "--domain-id")):
+        with pytest.raises(SystemExit):
+            main(argv)
+        err = capsys.readouterr().err
+        assert opt in err and "must be" in err, (argv, err)
+
+
+def test_echo_names_an_enumerated_state():
+    from agrinav.ddsjob import _one_line
+
+    line = _one_line("/navigation/status", T.NavigationStatus(T.Header(3.0, "base_link"), T.NavigationStatus.STOPPED,
+                                                               "stop: rows lost (...)", 2.5, 1))
+    assert "state: STOPPED (2)" in line and "reason: 'stop: rows lost (...)'" in line
+    assert "status: OUTAGE (2)" in _one_line("/gnss/status", T.GnssStatus(status=T.GnssStatus.OUTAGE))

@@ -23,6 +23,7 @@ import logging
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -210,7 +211,9 @@ def _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wai
         log.info("waiting up to %.0f s for peers on %s", wait_timeout_s, ", ".join(wait_for))
         missing = wait_for_peers(tr, wait_for, wait_timeout_s, cancelled=lambda: bool(term))
         if missing and not term:
-            log.warning("no peer on %s after %.0f s: starting anyway", ", ".join(missing), wait_timeout_s)
+            hint = (" (the spraying process reads it: `agrinav dds run spraying`; for navigation only, run the "
+                    "simulator with --set detection.enabled=false)" if "/camera/image" in missing else "")
+            log.warning("no peer on %s after %.0f s: starting anyway%s", ", ".join(missing), wait_timeout_s, hint)
     summary["unmatched_at_start"] = missing
     tr.reset_clock()  # simulated time starts now, not when the process started
     wall0 = time.perf_counter()
@@ -232,6 +235,10 @@ def _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wai
         summary["sim_time_s"] = tr.now() - tr.t0
         summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else math.nan
         summary["truth"] = probe.summary(WARMUP_S, sc)
+    if "row_detection" in nodes:
+        rd = nodes["row_detection"]
+        summary["rows_resets"] = rd.resets
+        summary["rows_lost_reason"] = rd.tracker.lost_reason  # why the corridor is lost at the end ("" if not)
     if "centerline" in nodes:
         cl = nodes["centerline"]
         summary["stop_reasons"] = dict(cl.stop_reasons)
@@ -280,28 +287,34 @@ def echo(topic: str, domain_id: int = 0, count: int = 0, timeout_s: float | None
     return seen[0]
 
 
-def reset_rows(domain_id: int = 0, timeout_s: float = 10.0, config: str | None = None) -> tuple[int, bool]:
+def reset_rows(domain_id: int = 0, timeout_s: float = 10.0, config: str | None = None,
+               status_wait_s: float = 1.5) -> tuple[int, bool, Any]:
     """Publish one ``/rows/reset`` (std_msgs/Empty) once a reader of it has matched, and wait (up to
     ``timeout_s`` in all) until the readers acknowledge it -> (the readers it went to, whether all of them
-    acknowledged it); (0, False): none matched, nothing was sent. Every row detection node that reads it
-    forgets its corridor (docs/ROWS.md)."""
+    acknowledged it, the row follower's latest ``/navigation/status`` ``status_wait_s`` after it, or None
+    when none came); (0, False, None): none matched, nothing was sent. Every row detection node that reads
+    it forgets its corridor (docs/ROWS.md); any other reader of the topic (``dds echo``, a recorder)
+    counts as a reader too, which is why the follower's status is reported."""
     from agrinav.config import ConfigError
     from agrinav.msgs import Empty
-    from agrinav.msgs.topics import ROWS_RESET
+    from agrinav.msgs.topics import NAVIGATION_STATUS, ROWS_RESET
     from agrinav.runtime.dds import DdsTransport
 
     if not (math.isfinite(timeout_s) and timeout_s > 0):
         raise ConfigError("--timeout", f"{timeout_s!r} must be a finite number of seconds > 0")
     end = time.monotonic() + timeout_s
+    status: list = []
     with DdsTransport(domain_id=domain_id, config=config) as tr:
         tr.advertise(ROWS_RESET, Empty)
+        tr.subscribe(NAVIGATION_STATUS, status.append)
         if wait_for_peers(tr, [ROWS_RESET], timeout_s):
-            return 0, False
+            return 0, False, None
         time.sleep(min(0.2, max(0.0, end - time.monotonic())))  # let every reader of the graph match
         readers = tr.matched(ROWS_RESET)
         tr.publish(ROWS_RESET, Empty())
         acked = tr.wait_for_acks(ROWS_RESET, max(0.1, end - time.monotonic()))
-    return readers, acked
+        tr.spin(wall_timeout_s=status_wait_s)  # what the row follower says after it
+    return readers, acked, (status[-1] if status else None)
 
 
 def record(topics_: list[str], out: str | Path, domain_id: int = 0, duration_s: float | None = None,
@@ -426,11 +439,18 @@ class _GuardedPublisher:
 def _one_line(topic: str, msg) -> str:
     import dataclasses
 
+    def field(v, name, depth):
+        x = getattr(v, name)
+        names = getattr(type(v), "NAMES", None)  # an enumerated state (NavigationStatus.state, GnssStatus.status)
+        if names and name in ("state", "status") and isinstance(x, int) and 0 <= x < len(names):
+            return f"{names[x]} ({x})"
+        return short(x, depth + 1)
+
     def short(v, depth=0):
         if dataclasses.is_dataclass(v):
             if depth >= 2:
                 return type(v).__name__
-            return "{" + ", ".join(f"{f.name}: {short(getattr(v, f.name), depth + 1)}" for f in dataclasses.fields(v)) + "}"
+            return "{" + ", ".join(f"{f.name}: {field(v, f.name, depth)}" for f in dataclasses.fields(v)) + "}"
         if isinstance(v, np.ndarray):
             return f"array{list(v.shape)}"
         if isinstance(v, (list, tuple)):
@@ -451,6 +471,45 @@ def _default_domain() -> int:
 
 CLOCK_QUIET_HELP = ("with --use-sim-time and --duration: end when no /clock has come for S wall seconds "
                     "(default 3: the clock's owner stopped; inf: never, e.g. for a bag player you pause)")
+
+
+def _positive_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds > 0."""
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number of seconds > 0")
+    return v
+
+
+def _domain_id(text: str) -> int:
+    """argparse type: a DDS domain id, 0..232."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 232:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a DDS domain id in 0..232")
+    return v
+
+
+def _count(text: str) -> int:
+    """argparse type: a count >= 0."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 0")
+    return v
 
 
 def _quiet_seconds(text: str) -> float:
@@ -490,7 +549,7 @@ def register(sub) -> None:
     r.add_argument("--scenario", default="spec", help="scenario giving every node's parameters (default: spec)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key (repeatable), e.g. detection.enabled=false")
-    r.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+    r.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     r.add_argument("--use-sim-time", action="store_true", help="take time from /clock (as ROS 2 use_sim_time)")
     r.add_argument("--clock-quiet", type=_quiet_seconds, default=None, metavar="S",
@@ -499,9 +558,9 @@ def register(sub) -> None:
                    "(default /); topic names are absolute and stay as they are (use --remap)")
     r.add_argument("--rate", type=float, default=1.0, help="simulator only: simulated seconds per wall second "
                    "(default 1.0; 0 = as fast as possible, only sensible with everything in one process)")
-    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds of the node "
+    r.add_argument("--duration", type=_positive_seconds, default=None, help="stop after this many seconds of the node "
                    "clock (default: the scenario's duration_s when the simulator runs here, else until Ctrl-C)")
-    r.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
+    r.add_argument("--wall-timeout", type=_positive_seconds, default=None, help="stop after this many wall seconds")
     r.add_argument("--remap", action="append", default=[], metavar="/OURS:=/THEIRS",
                    help="use another graph topic for one of ours (repeatable)")
     r.add_argument("--wait-for", default=None, metavar="TOPIC,...",
@@ -514,30 +573,33 @@ def register(sub) -> None:
                         description="Print each message of TOPIC on one line (AgriNav topics: see "
                         "agrinav/msgs/topics.py).")
     e.add_argument("topic")
-    e.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+    e.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
-    e.add_argument("--count", type=int, default=0, help="stop after this many messages (default: never)")
-    e.add_argument("--timeout", type=float, default=None, help="stop after this many wall seconds")
+    e.add_argument("--count", type=_count, default=0, help="stop after this many messages (default: never)")
+    e.add_argument("--timeout", type=_positive_seconds, default=None, help="stop after this many wall seconds")
     e.add_argument("--type", default=None, metavar="ROS_TYPE",
                    help="the message type of a topic that is not ours, e.g. sensor_msgs/msg/Imu for a "
                         "driver's /imu/data (default: the type of our topic TOPIC)")
     e.set_defaults(func=cmd_echo)
     b = dsub.add_parser("record", help="record topics of a live graph into a ROS 2 bag (MCAP)",
                         description="Record AgriNav topics from the DDS domain into a ROS 2 bag (MCAP, written "
-                        "with rosbags); replay it with `agrinav replay` (`ros2 bag play` of these bags: not "
-                        "tried, no ROS 2 here). A driver's own topics: record them with `ros2 bag record`.",
+                        "with rosbags). `agrinav replay` runs the localization on its /imu, /odom and /fix; `agrinav "
+                        "dds play` puts any of its topics back on a graph; in Python, rosbags' AnyReader with "
+                        "agrinav.runtime.bag.typestore() and from_ros reads every message (`ros2 bag play` of "
+                        "these bags: not tried, no ROS 2 here). A driver's own topics: record them with "
+                        "`ros2 bag record`.",
                         epilog="Example: agrinav dds record /scan /imu /odom /fix /cmd_vel --out runs/field1 "
                         "--duration 120", formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("topics", nargs="+", help="topics to record (see agrinav/msgs/topics.py)")
     b.add_argument("--out", required=True, help="bag directory to create (must not exist)")
-    b.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+    b.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     b.add_argument("--use-sim-time", action="store_true", help="receive times from /clock")
     b.add_argument("--clock-quiet", type=_quiet_seconds, default=None, metavar="S",
                    help=CLOCK_QUIET_HELP)
-    b.add_argument("--duration", type=float, default=None, help="seconds of the clock to record (default: until "
+    b.add_argument("--duration", type=_positive_seconds, default=None, help="seconds of the clock to record (default: until "
                    "Ctrl-C)")
-    b.add_argument("--wall-timeout", type=float, default=None, help="stop after this many wall seconds")
+    b.add_argument("--wall-timeout", type=_positive_seconds, default=None, help="stop after this many wall seconds")
     b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap",
                    help="ROS 2 bag storage: mcap (default) or sqlite3 (.db3, rosbag2's older default)")
     b.set_defaults(func=cmd_record)
@@ -552,9 +614,9 @@ def register(sub) -> None:
                          epilog="Example: agrinav dds reset-rows\n"
                          "The same from ROS 2: ros2 topic pub --once /rows/reset std_msgs/msg/Empty {}",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
-    rr.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+    rr.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
                     "$ROS_DOMAIN_ID, else 0)")
-    rr.add_argument("--timeout", type=float, default=10.0, help="wall seconds to wait for a reader (default 10)")
+    rr.add_argument("--timeout", type=_positive_seconds, default=10.0, help="wall seconds to wait for a reader (default 10)")
     rr.set_defaults(func=cmd_reset_rows)
     pl = dsub.add_parser("play", help="play a ROS 1 / ROS 2 bag onto the graph, with /clock",
                          description="Play a bag onto the DDS domain in recorded time with /clock, through "
@@ -577,7 +639,7 @@ def register(sub) -> None:
     pl.add_argument("--wait-for", default=None, metavar="TOPIC,...", help="our topics that need a reader first")
     pl.add_argument("--wait-timeout", type=float, default=30.0,
                     help="seconds to wait for the --wait-for readers; then play anyway (default 30)")
-    pl.add_argument("--domain-id", type=int, default=_default_domain(), help="DDS domain (default: "
+    pl.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
                     "$ROS_DOMAIN_ID, else 0)")
     pl.set_defaults(func=cmd_play)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -631,7 +693,9 @@ def cmd_run(args) -> int:
             xte = (f"cross-track RMS n/a (the run, {summary['sim_time_s']:.1f} s simulated, is shorter than "
                    f"the metrics' {WARMUP_S:g} s warm-up)")
         delay = tr["scan_to_rows_delay_ms_median"]
-        print(f"  truth: {xte}, {tr['distance_travelled_m']:.1f} m travelled, "
+        stopped = tr.get("stopped_fraction", math.nan)
+        print(f"  truth: {xte}, {tr['distance_travelled_m']:.1f} m travelled"
+              + (f" (stopped {100 * stopped:.0f} % of the time)" if math.isfinite(stopped) else "") + ", "
               f"{tr['cmd_vel_received']} /cmd_vel received, scan -> rows delay "
               + (f"{delay:.1f} ms median" if math.isfinite(delay) else "n/a (no row state received)")
               + "; real-time factor "
@@ -647,17 +711,25 @@ def cmd_run(args) -> int:
             if outcomes:
                 print(f"  spray: {outcomes}")
     if summary.get("stop_reasons"):
-        print(f"  stops: {summary['stop_reasons']}")
+        print("  zero /cmd_vel commands by reason: " + ", ".join(
+            f"{k.removeprefix('stop: ')} {n}" for k, n in summary["stop_reasons"].items()))
     if summary.get("navigation_status"):
         ns = summary["navigation_status"]
         print(f"  navigation at the end: {ns['state']} since {ns['since_s']:.1f} s ({ns['reason']}); "
               f"{ns['stop_episodes']} stop{'s' if ns['stop_episodes'] != 1 else ''} after following")
+    if summary.get("rows_lost_reason"):
+        print(f"  row tracker: {summary['rows_lost_reason']}")
+    if summary.get("rows_resets"):
+        print(f"  row tracker: reset {summary['rows_resets']} time{'s' if summary['rows_resets'] > 1 else ''} "
+              "on /rows/reset")
     if args.out:
         print(f"  summary: {args.out}")
     return 0
 
 
 def cmd_record(args) -> int:
+    if args.clock_quiet is not None and (args.duration is None or not args.use_sim_time):
+        log.warning("--clock-quiet applies with --use-sim-time and --duration only: ignored")
     counts = record(args.topics, args.out, domain_id=args.domain_id, duration_s=args.duration,
                     wall_timeout_s=args.wall_timeout, use_sim_time=args.use_sim_time, storage=args.storage,
                     clock_quiet_s=args.clock_quiet)
@@ -684,17 +756,24 @@ def cmd_play(args) -> int:
 def cmd_reset_rows(args) -> int:
     import sys
 
-    n, acked = reset_rows(domain_id=args.domain_id, timeout_s=args.timeout)
+    from agrinav.msgs import NavigationStatus
+
+    n, acked, status = reset_rows(domain_id=args.domain_id, timeout_s=args.timeout)
     if not n:
         print(f"dds: no reader of /rows/reset matched in {args.timeout:g} s (domain {args.domain_id}): nothing "
               "sent; is the row detection node running (agrinav dds run navigation)?", file=sys.stderr)
         return 1
-    readers = f"{n} reader{'s' if n > 1 else ''}"
+    readers = f"{n} reader{'s' if n > 1 else ''} of /rows/reset"
     if not acked:
         print(f"dds: /rows/reset sent to {readers}, not acknowledged by all within {args.timeout:g} s",
               file=sys.stderr)
         return 1
-    print(f"dds: /rows/reset sent to {readers}")
+    print(f"dds: /rows/reset sent to {readers} (acknowledged)")
+    if status is None:
+        print("  no /navigation/status on the graph: is the row follower (row_centerline) running?")
+    else:
+        print(f"  navigation now: {NavigationStatus.NAMES[status.state]} since {status.since:.1f} s ({status.reason}); "
+              "the rows start again from the next scans that pass the restart checks")
     return 0
 
 

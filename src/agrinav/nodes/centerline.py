@@ -45,6 +45,7 @@ class CenterlineNode(Node):
         self.create_subscription(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE, self.on_pose)
         self.create_timer(1.0 / watchdog_hz, self.on_watchdog)
         self.last_rows_ok_t = -math.inf  # stamp of the last usable row state
+        self.last_confidence: float | None = None  # of the last row state (for the watchdog's stop reason)
         self.last_rows_t = -math.inf
         self.last_pose_t = -math.inf
         self.position_std = math.inf
@@ -78,6 +79,7 @@ class CenterlineNode(Node):
             self.logger.warning("row state stamp %r not after %.3f: ignored", t, self.last_rows_t)
             return
         self.last_rows_t = t
+        self.last_confidence = msg.confidence
         usable = (not msg.lost) and msg.confidence >= self.params.min_confidence and math.isfinite(
             msg.centerline_offset) and math.isfinite(msg.centerline_angle)
         if usable:
@@ -98,7 +100,7 @@ class CenterlineNode(Node):
         need_loc = self.params.require_localization and not loc_ok
         if need_loc or rows_age > self.params.row_lost_timeout_s:
             reason = (f"stop: localization invalid ({loc_reason})" if need_loc
-                      else control.rows_lost_reason(rows_age, None, self.params))
+                      else control.rows_lost_reason(rows_age, self.last_confidence, self.params))
             self._send(control.Command(0.0, 0.0, reason), t)
 
     def _send(self, cmd: control.Command, t: float) -> None:
@@ -121,20 +123,25 @@ class CenterlineNode(Node):
         self.pub_cmd.publish(tw)
 
     def _update_status(self, cmd: control.Command, t: float) -> None:
-        """Publish ``/navigation/status`` when the state or the reason (before its details) changes, else
-        every ``status_period_s``."""
+        """Publish ``/navigation/status`` at once when the state or the reason (before its details) changes,
+        else every ``status_period_s`` with the reason's current details (``since`` stays when the state
+        began: a stop whose cause changes is still the same stop)."""
         S = NavigationStatus
         t = max(t, self._status_t)  # row-state stamps and the watchdog's clock: never back in time
         state = S.FOLLOWING if cmd.reason == "following" else (S.STOPPED if self.started else S.WAITING)
         st = self.status
         if st is None or st.state != state or control.reason_key(st.reason) != control.reason_key(cmd.reason):
+            same_state = st is not None and st.state == state
             episodes = (st.stop_episodes if st is not None else 0) + (
                 state == S.STOPPED and st is not None and st.state == S.FOLLOWING)
-            self.status = NavigationStatus(Header(t, "base_link"), state, cmd.reason, t, episodes)
+            self.status = NavigationStatus(Header(t, "base_link"), state, cmd.reason,
+                                           st.since if same_state else t, episodes)
             self.status_log.append((t, S.NAMES[state], cmd.reason))
             self._publish_status(self.status, t)
-        elif t - self._status_t >= self.status_period_s:
-            self._publish_status(st, t)
+        else:
+            st.reason = cmd.reason  # the same reason, its details as they are now
+            if t - self._status_t >= self.status_period_s:
+                self._publish_status(st, t)
 
     def _publish_status(self, st: NavigationStatus, t: float) -> None:
         st.header = Header(t, "base_link")

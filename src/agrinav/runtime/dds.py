@@ -370,6 +370,7 @@ class DdsTransport:
         self._ros_t: float | None = None
         self._clock_wall: float | None = None  # monotonic time of the last /clock received
         self.clock_quiet_s = float(clock_quiet_s)
+        self._clock_quiet_warned = False  # a quiet /clock was reported (without a duration the spin waits)
         self._wall0 = time.monotonic()
         self._t0 = float(t0)
         self._sim_t = float(t0)
@@ -581,6 +582,9 @@ class DdsTransport:
             for tm in self._timers:
                 if not tm.once:
                     tm.first, tm.k = t + tm.period, 0
+        if self._clock_quiet_warned:
+            log.info("/clock resumed at %.3f s", t)
+            self._clock_quiet_warned = False
         self._ros_t = t
         self._clock_wall = time.monotonic()
 
@@ -706,7 +710,8 @@ class DdsTransport:
         depth 1, so a clock that ran before the spin began counts from its newest sample, and such a run
         may end by the quiet rule below, after its owner stops), and the spin also
         ends, with a log line, when no ``/clock`` has arrived for ``clock_quiet_s`` wall seconds after one
-        did (the clock's owner stopped before the duration was over)."""
+        did (the clock's owner stopped before the duration was over). Without a duration it waits, and
+        says so once (a WARNING) until the clock resumes."""
         start = None if self.clock == "ros" else self.now()
         wall_end = None if wall_timeout_s is None else time.monotonic() + float(wall_timeout_s)
         while not self._stop.is_set():
@@ -725,6 +730,13 @@ class DdsTransport:
                                 start + duration_s - self.now())
                     self.stats["clock_quiet"] = 1
                     break
+            elif (self.clock == "ros" and self._clock_wall is not None and not self._clock_quiet_warned
+                    and time.monotonic() - self._clock_wall >= self.clock_quiet_s):
+                # no duration: the nodes wait (a paused bag player), but their clock stands still
+                log.warning("no /clock for %.0f s (last %.3f s): its owner has stopped or paused; the nodes' "
+                            "time stands still until it resumes", self.clock_quiet_s, self.now())
+                self._clock_quiet_warned = True
+                self.stats["clock_quiet"] = self.stats.get("clock_quiet", 0) + 1
             if wall_end is not None and time.monotonic() >= wall_end:
                 break
         self._stop.clear()  # a stop() requested before this spin ends it at once; the next spin starts anew

@@ -11,10 +11,11 @@ std_msgs/Header header
 # reason's details), FOLLOWING (moving along the rows), or STOPPED (zero /cmd_vel: rows lost, low row
 # confidence, localization invalid, ...)
 uint8 state
-# what the controller does and why: "following", or the stop with its details when it began, e.g.
+# what the controller does and why: "following", or the stop with its current details, e.g.
 # "stop: rows lost (no usable row state for 0.62 s > 0.5 s; confidence 0.20, usable from 0.3)"
 string reason
-# stamp at which this state and reason began (s)
+# stamp at which this state began (s): a stop whose cause changes (low row confidence, then rows
+# lost) keeps the stamp at which the tractor stopped
 float64 since
 # times the row follower went from FOLLOWING to STOPPED
 uint32 stop_episodes
