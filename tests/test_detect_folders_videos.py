@@ -103,3 +103,20 @@ def test_detect_refuses_a_missing_path_and_every_below_one(tiny_model, tmp_path,
     with pytest.raises(SystemExit) as e:
         cli.main(["detect", str(_png(tmp_path / "a.png")), "--every", "0"])
     assert e.value.code == 2 and "--every must be >= 1" in capsys.readouterr().err
+
+
+def test_exif_orient_turns_a_sideways_phone_photo_before_detecting(tiny_model, tmp_path):
+    """A JPEG stored 80 x 40 with EXIF orientation 6 (shown turned, 40 x 80): by default detected as stored;
+    with --exif-orient as shown, the entry, the annotated image and the VOC copy all 40 x 80."""
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    src = tmp_path / "phone.jpg"
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (40, 80, 3), dtype=np.uint8)).save(src, exif=exif)
+    for flag, size in (([], (80, 40)), (["--exif-orient"], (40, 80))):
+        out = tmp_path / ("turned" if flag else "stored")
+        assert cli.main(["detect", str(src), "--model", str(tiny_model), "--out", str(out), "--voc", "-q", *flag]) == 0
+        e = json.loads((out / "detections.json").read_text())[0]
+        assert (e["width"], e["height"]) == size and e.get("exif_orient", False) == bool(flag)
+        for f in (out / e["outputs"][1], out / "voc" / "images" / "phone.png"):
+            with Image.open(f) as im:
+                assert im.size == size

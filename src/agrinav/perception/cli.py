@@ -254,7 +254,7 @@ def cmd_detect(args) -> int:
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
-                     progress=not args.quiet)
+                     progress=not args.quiet, exif_orient=args.exif_orient)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
@@ -436,6 +436,10 @@ def register(subparsers) -> None:
     p.add_argument("--every", type=int_at_least(1, "--every"), default=1,
                    help="of a video, run on frames 0, N, 2N, ... (default 1: every frame); each is written as "
                         "<video>_f<frame>")
+    p.add_argument("--exif-orient", action="store_true",
+                   help="turn each image file as its EXIF orientation tag says before detecting (phone photos "
+                        "stored sideways); boxes and outputs are then in the turned frame (default: the pixels "
+                        "as stored, as the dataset readers take them)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))

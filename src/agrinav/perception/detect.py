@@ -56,9 +56,11 @@ def preprocess(image: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
     return out.as_subclass(torch.Tensor).numpy().astype(np.float32)
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as HxWx3 uint8 RGB; DetectError naming the file if it cannot be decoded."""
-    from PIL import Image, UnidentifiedImageError
+def read_image(path: str | Path, exif_orient: bool = False) -> np.ndarray:
+    """Read an image file as HxWx3 uint8 RGB; DetectError naming the file if it cannot be decoded.
+    ``exif_orient``: turn it as its EXIF orientation tag says (a phone photo stored sideways comes out as
+    every viewer shows it); by default the pixels are taken as stored, as the dataset readers do."""
+    from PIL import Image, ImageOps, UnidentifiedImageError
 
     from agrinav.perception.data.sample import pil_to_rgb8
 
@@ -70,7 +72,7 @@ def read_image(path: str | Path) -> np.ndarray:
     try:
         with Image.open(p) as im:
             im.load()
-            return pil_to_rgb8(im)
+            return pil_to_rgb8(ImageOps.exif_transpose(im) if exif_orient else im)
     except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError, SyntaxError) as e:
         # DecompressionBombError: over PIL's pixel limit (about 179 MP), e.g. a forged header
         raise DetectError(f"{p}: cannot decode image ({e})") from None
@@ -429,7 +431,8 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
-               skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True) -> list[dict]:
+               skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True,
+               exif_orient: bool = False) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
@@ -449,7 +452,10 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     ``voc``: also write the detections as a Pascal VOC folder ``out_dir/voc`` (``images/<stem>.png`` as
     decoded, ``annotations/<stem>.xml``, the scores as ``box_scores`` in each file's ``<agrinav_meta>``):
     pre-labels to correct in a labelling tool, and a dataset ``voc:OUT/voc`` for ``agrinav eval`` or
-    ``train``; refused when ``out_dir/voc`` already holds files."""
+    ``train``; refused when ``out_dir/voc`` already holds files.
+    ``exif_orient``: turn each image file as its EXIF orientation says before detecting (the boxes, the
+    annotated image and the VOC copy are then in the turned frame; ``exif_orient`` in the entry says so);
+    by default the pixels are used as stored."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
@@ -504,7 +510,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     def frames():
         for p in good:
             if not is_video(p):
-                yield Frame(p), read_image(p)
+                yield Frame(p), read_image(p, exif_orient=exif_orient)
                 continue
             try:
                 yield from video_frames(p, every)
@@ -517,6 +523,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         if fr.index is not None:
             doc["video"], doc["frame"], doc["time_s"] = str(fr.path), fr.index, fr.time_s
         doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
+        if exif_orient and fr.index is None:
+            doc["exif_orient"] = True
         stem = base = fr.stem
         k = 1
         while stem in taken or {(out / f"{stem}.json").resolve(), (out / f"{stem}_det.png").resolve()} & inputs:
@@ -530,8 +538,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         if voc:
             h, w = img.shape[:2]
             boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
-            # the pixels the model saw, as decoded (EXIF orientation is not applied, by any reader here), so
-            # that the boxes fit the written image in any tool, which honours no orientation tag on a PNG;
+            # the pixels the model saw, as decoded (turned by EXIF only with exif_orient), so that the
+            # boxes fit the written image in any tool, which honours no orientation tag on a PNG;
             # box_scores: a per-box list, which the VOC reader keeps in step with the boxes it keeps.
             # Written frame by frame, so that no more than one image is held.
             sample = Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
