@@ -532,7 +532,7 @@ def test_cli_echo_of_a_driver_topic(domain, capsys):
     with pytest.raises(SystemExit):  # refused by the parser, naming the option
         main(["dds", "echo", "/scan", "--domain-id", "300", "--timeout", "0.1"])
     err = capsys.readouterr().err
-    assert "argument --domain-id: '300' must be a DDS domain id in 0..232" in err and "Traceback" not in err
+    assert "argument --domain-id: a DDS domain id must be in 0..232, got 300" in err and "Traceback" not in err
     assert message_class("sensor_msgs/msg/Imu") is T.Imu
 
     lines: list[str] = []

@@ -12,6 +12,7 @@ loader calls ``validate()`` on every nested dataclass and prefixes the key path.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
@@ -35,19 +36,37 @@ def check(condition: bool, key: str, message: str) -> None:
         raise ConfigError(key, message)
 
 
-def int_at_least(lo: int, what: str = "", unit: str = ""):
-    """An ``argparse`` type: an int >= ``lo``, else ``ArgumentTypeError`` saying so (``what`` names the
-    value inside the message, for positional arguments; ``unit`` follows the bound)."""
+def int_at_least(lo: int, what: str = "", unit: str = "", hi: int | None = None):
+    """An ``argparse`` type: an int >= ``lo`` (and <= ``hi`` when given), else ``ArgumentTypeError`` saying
+    so (``what`` names the value inside the message, for positional arguments; ``unit`` follows the bound)."""
     import argparse
 
     def parse(v: str) -> int:
         n = int(v)
-        if n < lo:
-            raise argparse.ArgumentTypeError(f"{what + ' ' if what else ''}must be >= {lo}"
+        if n < lo or (hi is not None and n > hi):
+            bound = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"{what + ' ' if what else ''}must be {bound}"
                                              f"{' ' + unit if unit else ''}, got {n}")
         return n
 
     parse.__name__ = "int"  # argparse's "invalid int value: 'x'" for a non-number
+    return parse
+
+
+def seconds_above_zero(allow_inf: bool = False):
+    """An ``argparse`` type: a number of seconds > 0, finite unless ``allow_inf`` (``inf``: never)."""
+    import argparse
+
+    def parse(v: str) -> float:
+        try:
+            x = float(v)
+        except ValueError:
+            x = math.nan
+        if not (x > 0 and (allow_inf or math.isfinite(x))):
+            raise argparse.ArgumentTypeError(f"{v!r} must be a {'' if allow_inf else 'finite '}number of seconds "
+                                             f"> 0{' (inf: never)' if allow_inf else ''}")
+        return x
+
     return parse
 
 

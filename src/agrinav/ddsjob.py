@@ -473,59 +473,14 @@ CLOCK_QUIET_HELP = ("with --use-sim-time and --duration: end when no /clock has 
                     "(default 3: the clock's owner stopped; inf: never, e.g. for a bag player you pause)")
 
 
-def _positive_seconds(text: str) -> float:
-    """argparse type: a finite number of seconds > 0."""
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number of seconds > 0")
-    return v
-
-
-def _domain_id(text: str) -> int:
-    """argparse type: a DDS domain id, 0..232."""
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        v = -1
-    if not 0 <= v <= 232:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a DDS domain id in 0..232")
-    return v
-
-
-def _count(text: str) -> int:
-    """argparse type: a count >= 0."""
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        v = -1
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 0")
-    return v
-
-
-def _quiet_seconds(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a number of seconds > 0 (inf: never)")
-    return v
-
-
 def register(sub) -> None:
     import argparse
+
+    from agrinav.config import int_at_least, seconds_above_zero
+
+    # argparse types: each refuses a value that cannot work, naming the option
+    _SECONDS, _SECONDS_OR_INF = seconds_above_zero(), seconds_above_zero(allow_inf=True)
+    _DOMAIN_ID, _COUNT = int_at_least(0, "a DDS domain id", hi=232), int_at_least(0)
 
     p = sub.add_parser("dds", help="live DDS with ROS 2 naming: run nodes, echo, record or play a bag",
                        description="Live Cyclone DDS transport with ROS 2 naming (rt/<topic>, "
@@ -549,18 +504,18 @@ def register(sub) -> None:
     r.add_argument("--scenario", default="spec", help="scenario giving every node's parameters (default: spec)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key (repeatable), e.g. detection.enabled=false")
-    r.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
+    r.add_argument("--domain-id", type=_DOMAIN_ID, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     r.add_argument("--use-sim-time", action="store_true", help="take time from /clock (as ROS 2 use_sim_time)")
-    r.add_argument("--clock-quiet", type=_quiet_seconds, default=None, metavar="S",
+    r.add_argument("--clock-quiet", type=_SECONDS_OR_INF, default=None, metavar="S",
                    help=CLOCK_QUIET_HELP)
     r.add_argument("--namespace", default="/", metavar="/NS", help="ROS namespace of the nodes in `ros2 node list` "
                    "(default /); topic names are absolute and stay as they are (use --remap)")
     r.add_argument("--rate", type=float, default=1.0, help="simulator only: simulated seconds per wall second "
                    "(default 1.0; 0 = as fast as possible, only sensible with everything in one process)")
-    r.add_argument("--duration", type=_positive_seconds, default=None, help="stop after this many seconds of the node "
+    r.add_argument("--duration", type=_SECONDS, default=None, help="stop after this many seconds of the node "
                    "clock (default: the scenario's duration_s when the simulator runs here, else until Ctrl-C)")
-    r.add_argument("--wall-timeout", type=_positive_seconds, default=None, help="stop after this many wall seconds")
+    r.add_argument("--wall-timeout", type=_SECONDS, default=None, help="stop after this many wall seconds")
     r.add_argument("--remap", action="append", default=[], metavar="/OURS:=/THEIRS",
                    help="use another graph topic for one of ours (repeatable)")
     r.add_argument("--wait-for", default=None, metavar="TOPIC,...",
@@ -573,10 +528,10 @@ def register(sub) -> None:
                         description="Print each message of TOPIC on one line (AgriNav topics: see "
                         "agrinav/msgs/topics.py).")
     e.add_argument("topic")
-    e.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
+    e.add_argument("--domain-id", type=_DOMAIN_ID, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
-    e.add_argument("--count", type=_count, default=0, help="stop after this many messages (default: never)")
-    e.add_argument("--timeout", type=_positive_seconds, default=None, help="stop after this many wall seconds")
+    e.add_argument("--count", type=_COUNT, default=0, help="stop after this many messages (default: never)")
+    e.add_argument("--timeout", type=_SECONDS, default=None, help="stop after this many wall seconds")
     e.add_argument("--type", default=None, metavar="ROS_TYPE",
                    help="the message type of a topic that is not ours, e.g. sensor_msgs/msg/Imu for a "
                         "driver's /imu/data (default: the type of our topic TOPIC)")
@@ -592,14 +547,14 @@ def register(sub) -> None:
                         "--duration 120", formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("topics", nargs="+", help="topics to record (see agrinav/msgs/topics.py)")
     b.add_argument("--out", required=True, help="bag directory to create (must not exist)")
-    b.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
+    b.add_argument("--domain-id", type=_DOMAIN_ID, default=_default_domain(), help="DDS domain (default: "
                    "$ROS_DOMAIN_ID, else 0)")
     b.add_argument("--use-sim-time", action="store_true", help="receive times from /clock")
-    b.add_argument("--clock-quiet", type=_quiet_seconds, default=None, metavar="S",
+    b.add_argument("--clock-quiet", type=_SECONDS_OR_INF, default=None, metavar="S",
                    help=CLOCK_QUIET_HELP)
-    b.add_argument("--duration", type=_positive_seconds, default=None, help="seconds of the clock to record (default: until "
+    b.add_argument("--duration", type=_SECONDS, default=None, help="seconds of the clock to record (default: until "
                    "Ctrl-C)")
-    b.add_argument("--wall-timeout", type=_positive_seconds, default=None, help="stop after this many wall seconds")
+    b.add_argument("--wall-timeout", type=_SECONDS, default=None, help="stop after this many wall seconds")
     b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap",
                    help="ROS 2 bag storage: mcap (default) or sqlite3 (.db3, rosbag2's older default)")
     b.set_defaults(func=cmd_record)
@@ -614,9 +569,9 @@ def register(sub) -> None:
                          epilog="Example: agrinav dds reset-rows\n"
                          "The same from ROS 2: ros2 topic pub --once /rows/reset std_msgs/msg/Empty {}",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
-    rr.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
+    rr.add_argument("--domain-id", type=_DOMAIN_ID, default=_default_domain(), help="DDS domain (default: "
                     "$ROS_DOMAIN_ID, else 0)")
-    rr.add_argument("--timeout", type=_positive_seconds, default=10.0, help="wall seconds to wait for a reader (default 10)")
+    rr.add_argument("--timeout", type=_SECONDS, default=10.0, help="wall seconds to wait for a reader (default 10)")
     rr.set_defaults(func=cmd_reset_rows)
     pl = dsub.add_parser("play", help="play a ROS 1 / ROS 2 bag onto the graph, with /clock",
                          description="Play a bag onto the DDS domain in recorded time with /clock, through "
@@ -639,7 +594,7 @@ def register(sub) -> None:
     pl.add_argument("--wait-for", default=None, metavar="TOPIC,...", help="our topics that need a reader first")
     pl.add_argument("--wait-timeout", type=float, default=30.0,
                     help="seconds to wait for the --wait-for readers; then play anyway (default 30)")
-    pl.add_argument("--domain-id", type=_domain_id, default=_default_domain(), help="DDS domain (default: "
+    pl.add_argument("--domain-id", type=_DOMAIN_ID, default=_default_domain(), help="DDS domain (default: "
                     "$ROS_DOMAIN_ID, else 0)")
     pl.set_defaults(func=cmd_play)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
