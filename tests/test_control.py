@@ -283,3 +283,17 @@ def test_a_stop_whose_cause_changes_keeps_its_start_and_the_heartbeat_has_curren
     beats = [m for m in stopped if m.reason.startswith("stop: rows lost")]
     assert len(beats) >= 3 and beats[0].reason != beats[-1].reason  # the age grows in the details
     assert "confidence 0.00, usable from 0.3" in out[-1].reason  # the watchdog's reason too
+
+
+def test_the_watchdog_does_not_quote_a_good_confidence_when_row_states_stop_coming():
+    def feed(rec):
+        rec.t = 1.0
+        rec.feed(topics.LOCALIZATION_POSE, _pose(1.0))
+        rec.feed(topics.CROP_ROW_STATE, _rows(1.0, conf=0.95))  # a good one, then nothing
+        rec.t = 2.1
+        rec.feed(topics.LOCALIZATION_POSE, _pose(2.1))
+        for _p, cb in rec.timers:
+            cb()
+
+    out, _node = _run_status(ControllerParams(speed_mps=0.3), feed)
+    assert out[-1].reason.startswith("stop: rows lost (no usable row state for 1.10 s") and "confidence" not in out[-1].reason

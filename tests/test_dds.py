@@ -479,10 +479,11 @@ def test_cli_run_and_echo(domain, tmp_path, capsys):
     # nothing arrived: the follower waits, and says for what
     assert summary["navigation_status"]["state"] == "WAITING" and summary["status_changes"][0]["state"] == "WAITING"
     assert summary["navigation_status"]["reason"].startswith("stop: waiting for rows and localization (")
-    assert summary["rows_resets"] == 0 and summary["rows_lost_reason"] == ""
+    assert summary["rows_resets"] == 0 and summary["rows_lost_reason"] == "rows not yet found"
+    assert 0.0 <= summary["navigation_status"]["for_s"] < 5.0  # a duration, not a wall-clock stamp
     printed = capsys.readouterr().out
     assert "ran row_detection, localization, centerline" in printed
-    assert "navigation at the end: WAITING since" in printed
+    assert "navigation at the end: WAITING for 0." in printed
 
     lines: list[str] = []
     with D.DdsTransport(domain) as pub:
@@ -532,7 +533,8 @@ def test_cli_echo_of_a_driver_topic(domain, capsys):
     with pytest.raises(SystemExit):  # refused by the parser, naming the option
         main(["dds", "echo", "/scan", "--domain-id", "300", "--timeout", "0.1"])
     err = capsys.readouterr().err
-    assert "argument --domain-id: a DDS domain id must be in 0..232, got 300" in err and "Traceback" not in err
+    assert "argument --domain-id: a DDS domain id" in err and "must be in 0..232, got 300" in err
+    assert "Traceback" not in err
     assert message_class("sensor_msgs/msg/Imu") is T.Imu
 
     lines: list[str] = []
@@ -873,4 +875,5 @@ def test_reset_rows_reaches_the_row_detection_node(domain, capsys):
         assert main(["dds", "reset-rows", "--domain-id", str(domain), "--timeout", "10"]) == 0
         out = capsys.readouterr().out.splitlines()
         th.join(15)
-    assert out[1].startswith("  navigation now: WAITING since") and "(stop: waiting for rows and localization" in out[1]
+    assert out[1].startswith("  navigation now: WAITING for ") and "(stop: waiting for rows and localization" in out[1]
+    assert float(out[1].split(" for ")[1].split(" s ")[0]) < 30.0  # how long, not a wall-clock stamp

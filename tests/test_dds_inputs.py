@@ -262,7 +262,13 @@ def test_without_a_duration_a_quiet_clock_is_reported_once_and_waited_for(domain
             tr.spin(wall_timeout_s=0.5)  # no duration: it waits the whole half second
         assert next(feed, None) is None and tr.now() == 1.0
         said = [r.getMessage() for r in caplog.records if "no /clock for" in r.getMessage()]
-        assert len(said) == 1 and "stands still" in said[0] and tr.stats["clock_quiet"] == 1
+        assert len(said) == 1 and "no /clock for 0.1 s" in said[0] and "stands still" in said[0]
+        assert tr.stats["clock_quiet"] == 1
+        _fed(tr, [1.5], after=lambda: time.sleep(0.01))  # it resumes, then stops again: said again
+        with caplog.at_level("INFO"):
+            tr.spin(wall_timeout_s=0.5)
+        msgs = [r.getMessage() for r in caplog.records]
+        assert any("/clock resumed at 1.500 s" in m for m in msgs) and tr.stats["clock_quiet"] == 2
 
 
 def test_dds_options_refuse_values_that_cannot_work(capsys):
@@ -276,6 +282,7 @@ def test_dds_options_refuse_values_that_cannot_work(capsys):
                       (["dds", "run", "navigation", "--duration", "-1"], "--duration"),
                       (["dds", "run", "navigation", "--wall-timeout", "-1"], "--wall-timeout"),
                       (["dds", "run", "navigation", "--domain-id", "300"], "--domain-id")):
+        # (ROS_DOMAIN_ID goes through the same check: see the test below)
         with pytest.raises(SystemExit):
             main(argv)
         err = capsys.readouterr().err
@@ -289,3 +296,16 @@ def test_echo_names_an_enumerated_state():
                                                                "stop: rows lost (...)", 2.5, 1))
     assert "state: STOPPED (2)" in line and "reason: 'stop: rows lost (...)'" in line
     assert "status: OUTAGE (2)" in _one_line("/gnss/status", T.GnssStatus(status=T.GnssStatus.OUTAGE))
+
+
+def test_ros_domain_id_is_checked_as_domain_id_is(monkeypatch, capsys):
+    """$ROS_DOMAIN_ID is the --domain-id default: out of range or not a number, it is refused with the option
+    and the variable named, not taken as domain 0."""
+    from agrinav import cli
+
+    for bad in ("300", "-5", "abc"):
+        monkeypatch.setenv("ROS_DOMAIN_ID", bad)
+        with pytest.raises(SystemExit):
+            cli.main(["dds", "echo", "/scan", "--timeout", "0.1"])
+        err = capsys.readouterr().err
+        assert "--domain-id" in err and "ROS_DOMAIN_ID" in err, err

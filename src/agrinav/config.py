@@ -42,7 +42,12 @@ def int_at_least(lo: int, what: str = "", unit: str = "", hi: int | None = None)
     import argparse
 
     def parse(v: str) -> int:
-        n = int(v)
+        try:
+            n = int(v)
+        except ValueError:
+            if not what:
+                raise  # argparse's own "invalid int value: 'x'"
+            raise argparse.ArgumentTypeError(f"{what} must be a whole number, got {v!r}") from None
         if n < lo or (hi is not None and n > hi):
             bound = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
             raise argparse.ArgumentTypeError(f"{what + ' ' if what else ''}must be {bound}"

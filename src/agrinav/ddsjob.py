@@ -238,7 +238,7 @@ def _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wai
     if "row_detection" in nodes:
         rd = nodes["row_detection"]
         summary["rows_resets"] = rd.resets
-        summary["rows_lost_reason"] = rd.tracker.lost_reason  # why the corridor is lost at the end ("" if not)
+        summary["rows_lost_reason"] = rd.corridor_lost_text()  # why the corridor is lost at the end ("" if not)
     if "centerline" in nodes:
         cl = nodes["centerline"]
         summary["stop_reasons"] = dict(cl.stop_reasons)
@@ -248,7 +248,8 @@ def _run(tr, sc, nodes, summary, term, duration_s, wall_timeout_s, wait_for, wai
             from agrinav.msgs import NavigationStatus
 
             summary["navigation_status"] = {"state": NavigationStatus.NAMES[st.state], "reason": st.reason,
-                                            "since_s": st.since, "stop_episodes": st.stop_episodes}
+                                            "since_s": st.since, "for_s": max(0.0, tr.now() - st.since),
+                                            "stop_episodes": st.stop_episodes}
     if "spray" in nodes:
         summary["spray_commands"] = tr.message_counts.get("/spray/command", 0)
 
@@ -462,15 +463,17 @@ def _one_line(topic: str, msg) -> str:
     return f"{topic} {type(msg).__name__} {short(msg)}"
 
 
-def _default_domain() -> int:
+def _default_domain() -> str:
+    """$ROS_DOMAIN_ID, else "0": a string, so that argparse checks it with --domain-id's type as it would a
+    value given on the command line (an out-of-range or non-numeric variable is refused, not taken as 0)."""
     import os
 
-    v = os.environ.get("ROS_DOMAIN_ID", "").strip()
-    return int(v) if v.isdigit() else 0
+    return os.environ.get("ROS_DOMAIN_ID", "").strip() or "0"
 
 
-CLOCK_QUIET_HELP = ("with --use-sim-time and --duration: end when no /clock has come for S wall seconds "
-                    "(default 3: the clock's owner stopped; inf: never, e.g. for a bag player you pause)")
+CLOCK_QUIET_HELP = ("with --use-sim-time: when no /clock has come for S wall seconds (default 3), end a run with "
+                    "--duration (the clock's owner stopped), or without one say so once and wait; inf: never "
+                    "(e.g. for a bag player you pause)")
 
 
 def register(sub) -> None:
@@ -480,7 +483,10 @@ def register(sub) -> None:
 
     # argparse types: each refuses a value that cannot work, naming the option
     _SECONDS, _SECONDS_OR_INF = seconds_above_zero(), seconds_above_zero(allow_inf=True)
-    _DOMAIN_ID, _COUNT = int_at_least(0, "a DDS domain id", hi=232), int_at_least(0)
+    from agrinav.runtime.dds import MAX_DOMAIN_ID
+
+    _DOMAIN_ID = int_at_least(0, "a DDS domain id (--domain-id, default $ROS_DOMAIN_ID)", hi=MAX_DOMAIN_ID)
+    _COUNT = int_at_least(0)
 
     p = sub.add_parser("dds", help="live DDS with ROS 2 naming: run nodes, echo, record or play a bag",
                        description="Live Cyclone DDS transport with ROS 2 naming (rt/<topic>, "
@@ -670,7 +676,7 @@ def cmd_run(args) -> int:
             f"{k.removeprefix('stop: ')} {n}" for k, n in summary["stop_reasons"].items()))
     if summary.get("navigation_status"):
         ns = summary["navigation_status"]
-        print(f"  navigation at the end: {ns['state']} since {ns['since_s']:.1f} s ({ns['reason']}); "
+        print(f"  navigation at the end: {ns['state']} for {ns['for_s']:.1f} s ({ns['reason']}); "
               f"{ns['stop_episodes']} stop{'s' if ns['stop_episodes'] != 1 else ''} after following")
     if summary.get("rows_lost_reason"):
         print(f"  row tracker: {summary['rows_lost_reason']}")
@@ -683,8 +689,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_record(args) -> int:
-    if args.clock_quiet is not None and (args.duration is None or not args.use_sim_time):
-        log.warning("--clock-quiet applies with --use-sim-time and --duration only: ignored")
+    if args.clock_quiet is not None and not args.use_sim_time:
+        log.warning("--clock-quiet applies with --use-sim-time only (the wall clock never goes quiet): ignored")
     counts = record(args.topics, args.out, domain_id=args.domain_id, duration_s=args.duration,
                     wall_timeout_s=args.wall_timeout, use_sim_time=args.use_sim_time, storage=args.storage,
                     clock_quiet_s=args.clock_quiet)
@@ -727,7 +733,8 @@ def cmd_reset_rows(args) -> int:
     if status is None:
         print("  no /navigation/status on the graph: is the row follower (row_centerline) running?")
     else:
-        print(f"  navigation now: {NavigationStatus.NAMES[status.state]} since {status.since:.1f} s ({status.reason}); "
+        print(f"  navigation now: {NavigationStatus.NAMES[status.state]} for "
+              f"{max(0.0, status.header.stamp - status.since):.1f} s ({status.reason}); "
               "the rows start again from the next scans that pass the restart checks")
     return 0
 

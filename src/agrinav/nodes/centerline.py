@@ -6,11 +6,12 @@ states stop arriving or the localization becomes invalid (the tractor stops; it 
 stale command).
 
 ``/navigation/status`` (agrinav_msgs/NavigationStatus) says what the follower does and why: WAITING
-(it has not followed the rows yet), FOLLOWING, or STOPPED with the stop's reason as it began (e.g.
-``stop: rows lost (no usable row state for 0.62 s > 0.5 s; ...)``), since when, and how many times it
-has stopped. Published when the state or the reason (without its details) changes and, as a
-heartbeat, every ``status_period_s`` (1 s): an operator's display or a supervisor reads it instead of
-the log.
+(it has not followed the rows yet; the missing input in the reason), FOLLOWING, or STOPPED with the
+stop's reason and its current details (e.g. ``stop: rows lost (no usable row state for 0.62 s > 0.5 s;
+...)``), the stamp the state began at (kept when a stop's cause changes), and how many times it has
+stopped. Published at once when the state or the reason (without its details) changes and, as a
+heartbeat with the current details, every ``status_period_s`` (1 s): an operator's display or a
+supervisor reads it instead of the log.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class CenterlineNode(Node):
         self.create_subscription(PoseWithCovarianceStamped, topics.LOCALIZATION_POSE, self.on_pose)
         self.create_timer(1.0 / watchdog_hz, self.on_watchdog)
         self.last_rows_ok_t = -math.inf  # stamp of the last usable row state
-        self.last_confidence: float | None = None  # of the last row state (for the watchdog's stop reason)
+        self.last_confidence: float | None = None  # of the last row state when it was unusable (else None)
         self.last_rows_t = -math.inf
         self.last_pose_t = -math.inf
         self.position_std = math.inf
@@ -79,11 +80,13 @@ class CenterlineNode(Node):
             self.logger.warning("row state stamp %r not after %.3f: ignored", t, self.last_rows_t)
             return
         self.last_rows_t = t
-        self.last_confidence = msg.confidence
         usable = (not msg.lost) and msg.confidence >= self.params.min_confidence and math.isfinite(
             msg.centerline_offset) and math.isfinite(msg.centerline_angle)
         if usable:
             self.last_rows_ok_t = t
+        # the watchdog names the confidence only when the last row state was itself unusable (not when
+        # row states stopped coming after a good one)
+        self.last_confidence = None if usable else msg.confidence
         lateral, heading = control.centerline_errors(msg.centerline_offset, msg.centerline_angle)
         self.pub_centerline.publish(RowCenterline(
             header=Header(t, "base_link"), lateral_offset=lateral, heading_error=heading,

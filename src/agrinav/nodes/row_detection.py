@@ -129,9 +129,15 @@ class RowDetectionNode(Node):
         self._twist = v
         self.increment.integrate(msg.header.stamp, *v)
 
+    def corridor_lost_text(self) -> str:
+        """Why the corridor is lost now ("" while it is tracked): the tracker's reason, or "rows not yet
+        found" before it found any (at the start, after a reset)."""
+        trk = self.tracker
+        return trk.lost_reason or ("rows not yet found" if trk.corridor_lost else "")
+
     def on_reset(self, _msg: Empty) -> None:
         trk = self.tracker
-        was = trk.lost_reason or ("rows not yet found" if trk.corridor_lost else "corridor tracked")
+        was = self.corridor_lost_text() or "corridor tracked"
         trk.reset()
         self.resets += 1
         self.logger.warning("row tracker reset on %s (was: %s): rows are initialised again from the next "

@@ -94,6 +94,7 @@ CLOCK_ORIGIN_WINDOW_S = 1.0
 # wall seconds without a /clock after which a ``spin(duration_s=...)`` on the ROS clock gives up: the clock's
 # owner has stopped (a simulator run for the same duration never publishes a clock past its end)
 CLOCK_QUIET_S = 3.0
+MAX_DOMAIN_ID = 232  # the largest DDS domain id Cyclone accepts with its default port mapping
 
 
 def duration_start(first_clock: float) -> float:
@@ -319,8 +320,8 @@ class DdsTransport:
                  node_namespace: str = "/", clock_quiet_s: float = CLOCK_QUIET_S):
         if clock not in CLOCKS:
             raise DdsError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
-        if not 0 <= int(domain_id) <= 232:
-            raise DdsError(f"domain_id {domain_id} must be in 0..232")
+        if not 0 <= int(domain_id) <= MAX_DOMAIN_ID:
+            raise DdsError(f"domain_id {domain_id} must be in 0..{MAX_DOMAIN_ID}")
         if not (math.isfinite(rate) and rate >= 0 and math.isfinite(clock_hz) and clock_hz > 0):
             raise DdsError(f"rate must be >= 0 and clock_hz > 0 (got rate={rate}, clock_hz={clock_hz})")
         if not (isinstance(node_namespace, str) and node_namespace.startswith("/")
@@ -725,7 +726,7 @@ class DdsTransport:
                     break
                 if (self.clock == "ros" and self._clock_wall is not None
                         and time.monotonic() - self._clock_wall >= self.clock_quiet_s):
-                    log.warning("no /clock for %.0f s (last %.3f s, %.3f s short of the duration): its owner has "
+                    log.warning("no /clock for %g s (last %.3f s, %.3f s short of the duration): its owner has "
                                 "stopped; ending now", self.clock_quiet_s, self.now(),
                                 start + duration_s - self.now())
                     self.stats["clock_quiet"] = 1
@@ -733,7 +734,7 @@ class DdsTransport:
             elif (self.clock == "ros" and self._clock_wall is not None and not self._clock_quiet_warned
                     and time.monotonic() - self._clock_wall >= self.clock_quiet_s):
                 # no duration: the nodes wait (a paused bag player), but their clock stands still
-                log.warning("no /clock for %.0f s (last %.3f s): its owner has stopped or paused; the nodes' "
+                log.warning("no /clock for %g s (last %.3f s): its owner has stopped or paused; the nodes' "
                             "time stands still until it resumes", self.clock_quiet_s, self.now())
                 self._clock_quiet_warned = True
                 self.stats["clock_quiet"] = self.stats.get("clock_quiet", 0) + 1
