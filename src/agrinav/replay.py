@@ -92,7 +92,8 @@ def check_topic_map(topic_map: dict[str, str], bag_topics) -> list[str]:
     missing = [src for src in topic_map if src not in bag_topics]
     if len(missing) == len(topic_map):
         raise config.ConfigError("topic_map", f"none of the mapped topics ({', '.join(topic_map)}) is in the bag; "
-                                              f"its topics: {', '.join(names) or 'none'}. Map them with "
+                                              f"its topics: {', '.join(names) or 'none'}. agrinav replay runs the "
+                                              f"localization on a bag's IMU, wheel odometry and GNSS: map them with "
                                               f"--topic-map BAG_TOPIC=OUR_TOPIC (our topics: /imu, /odom, /fix)")
     return missing
 YAW_MODES = ("absolute", "offset", "rate")
