@@ -4,6 +4,7 @@
     agrinav scenarios                                                     list shipped scenarios
     agrinav config [--scenario NAME] [--set ...]                          print the resolved scenario
     agrinav replay BAG [--mask-fix A:B] [--out DIR]                        replay a recorded bag through the EKF
+    agrinav replay-rows BAG [--topic-map SRC=/scan]                        replay a bag's scans through row detection
     agrinav bench nav|gaps|rows|ekf|lidar|detection|spray|dds|all [--out docs]            benchmarks -> docs/
     agrinav train | eval | detect | export                                detection (see each --help)
 """
@@ -198,9 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_scenarios(sub)
     _add_bench(sub)
-    from agrinav import replay
+    from agrinav import replay, replay_rows
 
     replay.register(sub)
+    replay_rows.register(sub)
     from agrinav import ddsjob
 
     ddsjob.register(sub)
