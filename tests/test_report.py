@@ -408,3 +408,11 @@ def test_the_spray_map_draws_without_matplotlib_overriding_its_limits(tmp_path: 
         figs = make_figures(fake_series(duration=20.0), SCENARIO, tmp_path, strict=True)
     assert "spray_map" in figs
     assert not [r for r in caplog.records if "Ignoring fixed" in r.getMessage()]
+
+
+def test_stop_reasons_read_as_commands_not_stops():
+    from agrinav.report.metrics import stop_reasons_text
+
+    assert stop_reasons_text({"stop: waiting for rows and localization": 1, "stop: rows lost": 333}) == (
+        "zero /cmd_vel commands by reason: waiting for rows and localization 1, rows lost 333")
+    assert stop_reasons_text({}) == "zero /cmd_vel commands by reason: none"

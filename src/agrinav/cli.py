@@ -88,7 +88,9 @@ def cmd_sim(args) -> int:
         if outcomes:
             print(f"  spray: {outcomes}")
     if m["safety"]["stop_reasons"]:
-        print(f"  stops: {m['safety']['stop_reasons']}")
+        from agrinav.report.metrics import stop_reasons_text
+
+        print(f"  {stop_reasons_text(m['safety']['stop_reasons'])}")
     print(f"  outputs: {out}/metrics.json" + ("" if args.no_report else f", {out}/report.html")
           + (f", {out}/bag" if args.record else ""))
     return 0

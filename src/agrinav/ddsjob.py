@@ -672,8 +672,9 @@ def cmd_run(args) -> int:
             if outcomes:
                 print(f"  spray: {outcomes}")
     if summary.get("stop_reasons"):
-        print("  zero /cmd_vel commands by reason: " + ", ".join(
-            f"{k.removeprefix('stop: ')} {n}" for k, n in summary["stop_reasons"].items()))
+        from agrinav.report.metrics import stop_reasons_text
+
+        print(f"  {stop_reasons_text(summary['stop_reasons'])}")
     if summary.get("navigation_status"):
         ns = summary["navigation_status"]
         print(f"  navigation at the end: {ns['state']} for {ns['for_s']:.1f} s ({ns['reason']}); "

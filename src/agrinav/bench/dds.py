@@ -173,15 +173,18 @@ def markdown(r: dict) -> str:
         if rs.get("weed_outcomes") or ls.get("weed_outcomes"):  # why each unsprayed weed was not (METRICS.md)
             lines.append(f"| weed outcomes (`spray.weed_outcomes`) | {_outcomes(rs)} | {_outcomes(ls)} |")
     lines.append(f"| wall time (s) | {r['in_process']['wall_s']:.1f} | {r['dds']['sim'].get('wall_s', math.nan):.1f} |")
+    from agrinav.report.metrics import stop_reasons_text
+
     lines += ["", "Processes:", ""]
     for g, p in r["dds"]["processes"].items():
         if p.get("failed"):
             lines.append(f"- `{g}`: FAILED (exit {p['returncode']}); log tail: `{p['log_tail'][-300:]}`")
             continue
         pub = sum(p.get("messages_published", {}).values())
+        stops = f"{stop_reasons_text(p['stop_reasons'])}; " if "stop_reasons" in p else ""
         lines.append(f"- `{g}`: exit {p['returncode']}, published {pub} messages, received "
                      f"{p['stats']['received']} ({p['stats']['bad']} malformed, {p['stats'].get('callback_errors', 0)} callback "
-                     f"errors); stops: {p.get('stop_reasons', {})}; {sum(p['warnings'].values())} warnings or errors logged")
+                     f"errors); {stops}{sum(p['warnings'].values())} warnings or errors logged")
         for msg, n in list(p["warnings"].items())[:5]:
             lines.append(f"  - {n} x `{msg}`")
     sim = r["dds"]["sim"]

@@ -72,6 +72,13 @@ def localization_metrics(series: dict, scenario: dict, warmup_s: float = WARMUP_
     }
 
 
+def stop_reasons_text(stop_reasons: dict) -> str:
+    """``safety.stop_reasons`` as one line: ``zero /cmd_vel commands by reason: rows lost 333, ...`` (they count
+    commands, ten a second while stopped, not stops; "none" when there were none)."""
+    items = ", ".join(f"{k.removeprefix('stop: ')} {n}" for k, n in stop_reasons.items())
+    return f"zero /cmd_vel commands by reason: {items or 'none'}"
+
+
 def row_metrics(series: dict, warmup_s: float = 1.0) -> dict:
     t = series["rows.t"]
     m = _after(t, warmup_s)
