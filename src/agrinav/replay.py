@@ -413,9 +413,12 @@ def replay_localization(bag_path, out_dir=None, outage: tuple[float, float] | No
             otherwise :data:`HUSKY_TOPIC_MAP`).
         params: :class:`ReplayParams`, or overrides ("localization.gnss_std_m=0.8", ...) as a list of
             ``key=value`` strings or a {dotted key: value} dict.
-    Returns the metrics dict (also written to ``out_dir/metrics.json``).
+    Returns the metrics dict (also written to ``out_dir/metrics.json``; ``out_dir`` is checked before
+    anything plays: ConfigError when a file stands there).
     """
     bag_path = _bag_path(bag_path)
+    if out_dir is not None:
+        config.check_out_folder(out_dir)
     given: set[str] = set()
     if isinstance(params, ReplayParams):
         p = copy.deepcopy(params)  # the caller's object stays as it was

@@ -83,10 +83,7 @@ class Recorder:
                      "gnss.time_since_fix": min(msg.time_since_last_fix, 1e6), "gnss.q_inflation": msg.q_inflation})
 
     def on_rows(self, msg) -> None:
-        self._add(**{"rows.t": msg.header.stamp, "rows.left_d": msg.left.distance, "rows.right_d": msg.right.distance,
-                     "rows.confidence": msg.confidence, "rows.width": msg.row_width,
-                     "rows.left_detected": int(msg.left.detected), "rows.right_detected": int(msg.right.detected),
-                     "rows.lost": int(msg.lost)})
+        self._add(**M.row_state_sample(msg))
 
     def on_centerline(self, msg) -> None:
         self._add(**{"cl.t": msg.header.stamp, "cl.lateral_offset": msg.lateral_offset,

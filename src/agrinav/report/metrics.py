@@ -79,6 +79,15 @@ def stop_reasons_text(stop_reasons: dict) -> str:
     return f"zero /cmd_vel commands by reason: {items or 'none'}"
 
 
+def row_state_sample(msg) -> dict:
+    """One ``/crop_row_state`` as the ``rows.*`` series keys :func:`row_metrics` and the crop-row figure read
+    (the simulator's recorder and ``agrinav replay-rows`` both take their samples from here)."""
+    return {"rows.t": msg.header.stamp, "rows.left_d": msg.left.distance, "rows.right_d": msg.right.distance,
+            "rows.confidence": msg.confidence, "rows.width": msg.row_width,
+            "rows.left_detected": int(msg.left.detected), "rows.right_detected": int(msg.right.detected),
+            "rows.lost": int(msg.lost)}
+
+
 def row_metrics(series: dict, warmup_s: float = 1.0) -> dict:
     t = series["rows.t"]
     m = _after(t, warmup_s)
