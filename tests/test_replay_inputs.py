@@ -141,6 +141,38 @@ def test_a_mask_on_a_bag_without_fixes_is_an_error(tmp_path, capsys):
     assert rc == 2 and "2:5 removes no fix" in line and "plays no /fix" in line
 
 
+def test_the_mask_check_counts_in_the_runs_time_base(tmp_path):
+    """/odom from 0 s, /imu and /fix from 0.5 s (fixes at 0.5, 1.5, ... s of the run's clock, which starts
+    with the first message of any mapped topic): the window 1.2-1.8 s holds one fix. The check used to count
+    on a clock started by /imu and /fix alone (fixes at 0, 1, 2 s there) and refused the window."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from agrinav.replay import calibrate_yaw, load_params
+
+    ts = B.typestore()
+    path = tmp_path / "late_imu"
+    conns: dict = {}
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        for k in range(100):
+            t = 0.05 * k
+            msgs = [("/odom", T.Odometry(T.Header(t, "odom")))]
+            if t >= 0.5:
+                msgs.append(("/imu", T.Imu(T.Header(t, "base_link"))))
+            if t >= 0.5 and k % 20 == 10:
+                msgs.append(("/fix", T.NavSatFix(T.Header(t, "gps"), latitude=35.0, longitude=139.0)))
+            for topic, msg in msgs:
+                ros, name = B.to_ros(msg)
+                if topic not in conns:
+                    conns[topic] = w.add_connection(topic, name, typestore=ts)
+                w.write(conns[topic], int(round(t * 1e9)), ts.serialize_cdr(ros, name))
+    tm = {"/imu": "/imu", "/odom": "/odom", "/fix": "/fix"}
+    cal = calibrate_yaw(path, tm, load_params([])[0], (1.2, 1.8))
+    assert cal["fixes_in_outage"] == 1 and cal["fix_span_s"][0] == pytest.approx(0.5)
+    m = B.BagPlayer(path, tm).mask("/fix", [(1.2, 1.8)])
+    m.run(Executor())
+    assert m.stats["masked"] == {"/fix": 1}  # the run drops exactly that one
+
+
 # ---------------------------------------------------------------- damaged and non-bag inputs
 
 

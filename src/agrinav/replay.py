@@ -205,12 +205,14 @@ def _sha256(path: Path) -> str | None:
 
 
 def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams,
-                  outage: tuple[float, float] | None = None) -> dict:
+                  outage: tuple[float, float] | None = None, probe_s: float = 2.0) -> dict:
     """Pre-pass over /imu and /fix: IMU yaw (in base_link) vs GPS track direction, and the fix interval.
 
     Also how many /fix messages there are (``fix_messages``), their time span (``fix_span_s``, seconds
     after the first message, None without fixes), the played time (``duration_s``) and, with ``outage``,
-    how many of the fixes fall inside it (``fixes_in_outage``: what ``--mask-fix`` would drop)."""
+    how many of the fixes fall inside it (``fixes_in_outage``: what ``--mask-fix`` would drop). Its time
+    base is the run's: t0 from every mapped topic (an /odom that starts before /imu and /fix moves it),
+    so that an outage window means the same seconds here and in :func:`run_localization`."""
     imu_tf = imu_to_base(p.imu_mount)
     ex = Executor()
     yaws: list[tuple[float, float]] = []
@@ -230,7 +232,9 @@ def calibrate_yaw(bag_path, topic_map: dict[str, str], p: ReplayParams,
     ex.tap(topics.IMU, on_imu)
     ex.tap(topics.FIX, lambda m: fixes.append((m.header.stamp, m.latitude, m.longitude, float(m.status))))
     tm = {k: v for k, v in topic_map.items() if v in (topics.IMU, topics.FIX)}
-    player = BagPlayer(bag_path, tm)
+    probe = BagPlayer(bag_path, topic_map, end_s=probe_s)  # the run's t0: its first second, every mapped topic
+    probe.run(Executor())
+    player = BagPlayer(bag_path, tm, t0=probe.t0)
     player.transform(topics.IMU, imu_tf)
     player.run(ex)
     fx = np.array([f for f in fixes if f[3] >= 0 and math.isfinite(f[1]) and math.isfinite(f[2])], float)
