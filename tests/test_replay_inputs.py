@@ -27,36 +27,49 @@ def sim_bag(tmp_path_factory) -> Path:
     return out / "bag"
 
 
-def _small_bag(path: Path, storage: str = "mcap", with_fix: bool = True, pose_stamped: bool = False) -> Path:
-    """/imu and /odom (and /fix) at 20 Hz for 10 s, written with rosbags; a PoseStamped /pose if asked."""
+def _write_bag(path: Path, steps, storage: str = "mcap", extra=None) -> Path:
+    """A ROS 2 bag written with rosbags: ``steps`` is a list of (t, [(topic, our message), ...]), each written
+    at receive time ``t``; ``extra(w, conns, ts, t)`` may write more at each step."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     ts = B.typestore()
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     conns: dict = {}
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        for k in range(200):
-            t = 0.05 * k
-            msgs = [("/imu", T.Imu(T.Header(t, "base_link"))), ("/odom", T.Odometry(T.Header(t, "odom")))]
-            if with_fix:
-                msgs.append(("/fix", T.NavSatFix(T.Header(t, "gps"), latitude=35.0, longitude=139.0)))
+        for t, msgs in steps:
             for topic, msg in msgs:
                 ros, name = B.to_ros(msg)
                 if topic not in conns:
                     conns[topic] = w.add_connection(topic, name, typestore=ts)
                 w.write(conns[topic], int(round(t * 1e9)), ts.serialize_cdr(ros, name))
-            if pose_stamped:
-                name = "geometry_msgs/msg/PoseStamped"
-                c = ts.types
-                ros = c[name](header=c["std_msgs/msg/Header"](stamp=c["builtin_interfaces/msg/Time"](
-                    sec=int(t), nanosec=int(round((t % 1) * 1e9))), frame_id="map"),
-                    pose=c["geometry_msgs/msg/Pose"](position=c["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
-                                                     orientation=c["geometry_msgs/msg/Quaternion"](
-                                                         x=0.0, y=0.0, z=0.0, w=1.0)))
-                if "/pose" not in conns:
-                    conns["/pose"] = w.add_connection("/pose", name, typestore=ts)
-                w.write(conns["/pose"], int(round(t * 1e9)), ts.serialize_cdr(ros, name))
+            if extra is not None:
+                extra(w, conns, ts, t)
     return path
+
+
+def _small_bag(path: Path, storage: str = "mcap", with_fix: bool = True, pose_stamped: bool = False) -> Path:
+    """/imu and /odom (and /fix) at 20 Hz for 10 s, written with rosbags; a PoseStamped /pose if asked."""
+
+    def step(t):
+        msgs = [("/imu", T.Imu(T.Header(t, "base_link"))), ("/odom", T.Odometry(T.Header(t, "odom")))]
+        if with_fix:
+            msgs.append(("/fix", T.NavSatFix(T.Header(t, "gps"), latitude=35.0, longitude=139.0)))
+        return t, msgs
+
+    def pose(w, conns, ts, t):
+        if pose_stamped:
+            name = "geometry_msgs/msg/PoseStamped"
+            c = ts.types
+            ros = c[name](header=c["std_msgs/msg/Header"](stamp=c["builtin_interfaces/msg/Time"](
+                sec=int(t), nanosec=int(round((t % 1) * 1e9))), frame_id="map"),
+                pose=c["geometry_msgs/msg/Pose"](position=c["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                                                 orientation=c["geometry_msgs/msg/Quaternion"](
+                                                     x=0.0, y=0.0, z=0.0, w=1.0)))
+            if "/pose" not in conns:
+                conns["/pose"] = w.add_connection("/pose", name, typestore=ts)
+            w.write(conns["/pose"], int(round(t * 1e9)), ts.serialize_cdr(ros, name))
+
+    return _write_bag(path, [step(0.05 * k) for k in range(200)], storage, extra=pose)
 
 
 def _replay(capsys, *args) -> tuple[int, str, str]:
@@ -145,26 +158,18 @@ def test_the_mask_check_counts_in_the_runs_time_base(tmp_path):
     """/odom from 0 s, /imu and /fix from 0.5 s (fixes at 0.5, 1.5, ... s of the run's clock, which starts
     with the first message of any mapped topic): the window 1.2-1.8 s holds one fix. The check used to count
     on a clock started by /imu and /fix alone (fixes at 0, 1, 2 s there) and refused the window."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
     from agrinav.replay import calibrate_yaw, load_params
 
-    ts = B.typestore()
-    path = tmp_path / "late_imu"
-    conns: dict = {}
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        for k in range(100):
-            t = 0.05 * k
-            msgs = [("/odom", T.Odometry(T.Header(t, "odom")))]
-            if t >= 0.5:
-                msgs.append(("/imu", T.Imu(T.Header(t, "base_link"))))
-            if t >= 0.5 and k % 20 == 10:
-                msgs.append(("/fix", T.NavSatFix(T.Header(t, "gps"), latitude=35.0, longitude=139.0)))
-            for topic, msg in msgs:
-                ros, name = B.to_ros(msg)
-                if topic not in conns:
-                    conns[topic] = w.add_connection(topic, name, typestore=ts)
-                w.write(conns[topic], int(round(t * 1e9)), ts.serialize_cdr(ros, name))
+    def step(k):
+        t = 0.05 * k
+        msgs = [("/odom", T.Odometry(T.Header(t, "odom")))]
+        if t >= 0.5:
+            msgs.append(("/imu", T.Imu(T.Header(t, "base_link"))))
+        if t >= 0.5 and k % 20 == 10:
+            msgs.append(("/fix", T.NavSatFix(T.Header(t, "gps"), latitude=35.0, longitude=139.0)))
+        return t, msgs
+
+    path = _write_bag(tmp_path / "late_imu", [step(k) for k in range(100)])
     tm = {"/imu": "/imu", "/odom": "/odom", "/fix": "/fix"}
     cal = calibrate_yaw(path, tm, load_params([])[0], (1.2, 1.8))
     assert cal["fixes_in_outage"] == 1 and cal["fix_span_s"][0] == pytest.approx(0.5)

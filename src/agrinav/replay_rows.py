@@ -39,7 +39,9 @@ def default_rows_map(bag_topics) -> dict[str, str]:
 
 
 def _laser_scan_topics(bag_topics: dict) -> list[str]:
-    return sorted(t for t, (mt, _n) in bag_topics.items() if mt.replace("/msg/", "/") == "sensor_msgs/LaserScan")
+    from agrinav.runtime.bag import _normalize_type
+
+    return sorted(t for t, (mt, _n) in bag_topics.items() if _normalize_type(mt) == "sensor_msgs/msg/LaserScan")
 
 
 def replay_rows(bag, sc=None, topic_map: dict[str, str] | None = None, out_dir: str | Path | None = None,

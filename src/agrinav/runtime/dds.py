@@ -719,20 +719,20 @@ class DdsTransport:
             self.spin_once()
             if until is not None and until():
                 break
+            quiet = (self.clock == "ros" and self._clock_wall is not None
+                     and time.monotonic() - self._clock_wall >= self.clock_quiet_s)
             if duration_s is not None:
                 if start is None and self._ros_t is not None:
                     start = duration_start(self._ros_t)
                 if start is not None and self.now() - start >= duration_s - 1e-9:
                     break
-                if (self.clock == "ros" and self._clock_wall is not None
-                        and time.monotonic() - self._clock_wall >= self.clock_quiet_s):
+                if quiet:
                     log.warning("no /clock for %g s (last %.3f s, %.3f s short of the duration): its owner has "
                                 "stopped; ending now", self.clock_quiet_s, self.now(),
                                 start + duration_s - self.now())
                     self.stats["clock_quiet"] = 1
                     break
-            elif (self.clock == "ros" and self._clock_wall is not None and not self._clock_quiet_warned
-                    and time.monotonic() - self._clock_wall >= self.clock_quiet_s):
+            elif quiet and not self._clock_quiet_warned:
                 # no duration: the nodes wait (a paused bag player), but their clock stands still
                 log.warning("no /clock for %g s (last %.3f s): its owner has stopped or paused; the nodes' "
                             "time stands still until it resumes", self.clock_quiet_s, self.now())
