@@ -34,6 +34,24 @@ def tiny_model(tmp_path_factory):
     return p
 
 
+@pytest.fixture(scope="session")
+def confident_model(tmp_path_factory):
+    """The tiny untrained detector with its class logits raised so that its boxes pass the deployment
+    thresholds (an untrained model's scores stay near 0.01): what the outcome figures need to see."""
+    import torch
+
+    from agrinav.perception.models import build_model, save_model
+
+    torch.manual_seed(0)
+    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
+                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
+    with torch.no_grad():
+        m.head.cls_out.bias.fill_(0.0)  # sigmoid 0.5 before the features move it
+    p = tmp_path_factory.mktemp("conf") / "confident.pt"
+    save_model(m, p, {"input_size": 96, "recipe": "test"})
+    return p
+
+
 @pytest.fixture(autouse=True)
 def _restore_logging():
     """Undo what a CLI call did to logging: ``agrinav`` installs a root handler on the ``sys.stderr`` of

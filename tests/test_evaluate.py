@@ -375,24 +375,6 @@ def test_eval_outcomes_option_names_the_call_it_describes(tiny_model, tmp_path, 
     assert e.value.code == 2 and "invalid choice: 'loose'" in capsys.readouterr().err
 
 
-@pytest.fixture(scope="module")
-def confident_model(tmp_path_factory):
-    """The tiny untrained detector with its class logits raised so that its boxes pass the deployment
-    thresholds (an untrained model's scores stay near 0.01): what the outcome figures need to see."""
-    import torch
-
-    from agrinav.perception.models import build_model, save_model
-
-    torch.manual_seed(0)
-    m = build_model("lightweight_ds", input_size=96, channels=[8, 8, 16, 16, 32], convs_per_stage=1,
-                    separable=False, fpn_channels=16, head_channels=16, head_convs=1, head_norm="bn")
-    with torch.no_grad():
-        m.head.cls_out.bias.fill_(0.0)  # sigmoid 0.5 before the features move it
-    p = tmp_path_factory.mktemp("conf") / "confident.pt"
-    save_model(m, p, {"input_size": 96, "recipe": "test"})
-    return p
-
-
 def test_one_forward_pass_gives_each_call_what_its_own_pass_gives(confident_model):
     """``multi_predictor`` runs the network once and post-processes per call: the evaluation's and the
     spraying call's detections equal those of two separate passes; ``path_predictions(also=...)`` uses it."""

@@ -195,7 +195,7 @@ def cmd_eval(args) -> int:
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
                  pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou,
-                 outcomes=args.outcomes)
+                 outcomes=args.outcomes, draw=args.draw)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -244,6 +244,8 @@ def cmd_eval(args) -> int:
                   f"on the other class {pct(v['other_class'])}, loose {pct(v['loose'])}, loose on the other class "
                   f"{pct(v['loose_other_class'])}, background {pct(v['background'])}"
                   + (f", on a difficult box {pct(v['on_difficult'])}" if v["on_difficult"] else ""))
+    if m.get("worst_images"):
+        print(f"drawn: the {len(m['worst_images'])} images with the most errors -> {Path(args.out) / 'worst'}")
     return 0
 
 
@@ -367,6 +369,8 @@ def register(subparsers) -> None:
                "                   duplicate, on the other class, loose, background) for the --outcomes call\n"
                "  errors.png       those two tables as bars; pr_curves.png; per_image.csv (per image, to find the\n"
                "                   frames a model fails on); predictions.json\n"
+               "  worst/           NN_<image>.png: the --draw images with the most errors, drawn (the legend under\n"
+               "                   each says how to read it)\n"
                "  coco/            ground_truth.json + detections.json: the same boxes as COCO files (pycocotools\n"
                "                   gives the same AP)\n"
                "Difficult boxes (VOC <difficult>1, COCO iscrowd, the synthetic generator's plants with their base "
@@ -403,6 +407,9 @@ def register(subparsers) -> None:
     p.add_argument("--skip-bad", action="store_true", help="skip bad samples (counted, listed in metrics.json)")
     p.add_argument("--every-box", action="store_true",
                    help="count difficult boxes as ordinary ground truth (default: ignore them, VOC / COCO protocol)")
+    p.add_argument("--draw", type=int_at_least(0), default=8, metavar="N",
+                   help="draw the N images with the most errors of the --outcomes call into worst/ (ground truth "
+                        "dashed and coloured by what became of it, detections solid; 0: none; default 8)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("eval", cmd_eval, a))

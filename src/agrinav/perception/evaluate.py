@@ -495,6 +495,30 @@ def error_shares(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Se
             for k, c in counts.items()}
 
 
+def box_outcomes(g: dict, p: dict | None, min_score: float | dict[int, float] = SCORE_THRESHOLDS,
+                 iou: float = 0.5) -> np.ndarray:
+    """What became of each ground-truth box of one image (pure): ``right_class``, ``other_class_only``,
+    ``loose_only`` or ``missed``, one string per box of ``g`` in its order, by the rules of
+    :func:`error_shares` (difficult boxes get an outcome too; that function counts them in a row of their
+    own). ``p``: the image's prediction entry, None for no detections."""
+    gl = np.asarray(g["labels"]).reshape(-1)
+    gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+    pl, _, pb = _detections_above(p, min_score)
+    m = box_iou(gb, pb)  # [K, D]
+    out = np.empty(len(gl), dtype=object)
+    for i, lab in enumerate(gl):
+        same, other = m[i][pl == lab], m[i][pl != lab]
+        if same.size and same.max() >= iou:
+            out[i] = "right_class"
+        elif other.size and other.max() >= iou:
+            out[i] = "other_class_only"
+        elif m.shape[1] == 0 or m[i].max() < min(0.25, iou):
+            out[i] = "missed"
+        else:
+            out[i] = "loose_only"
+    return out
+
+
 def _error_counts(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[Sequence] | None,
                   min_score: float | dict[int, float], iou: float, class_names: dict[int, str] | None) -> dict:
     """:func:`error_shares` as counts: ``{group: {boxes, right_class, other_class_only, loose_only, missed,
@@ -504,25 +528,16 @@ def _error_counts(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[S
     rows: dict = {}
     for k, g in enumerate(gts):
         gl = np.asarray(g["labels"]).reshape(-1)
-        gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
         hard = _difficult(g)
         names = (groups[k] if groups is not None else
                  [DIFFICULT_ROW if hard[i] else class_names.get(int(lab), str(lab)) for i, lab in enumerate(gl)])
-        pl, _, pb = _detections_above(pmap.get(g["image_id"]), min_score)
-        m = box_iou(gb, pb)  # [K, D]
-        for i, (lab, name) in enumerate(zip(gl, names)):
-            r = rows.setdefault(name, [0, 0, 0, 0, 0, 0])
-            same, other = m[i][pl == lab], m[i][pl != lab]
-            hit = bool(same.size and same.max() >= iou)
-            wrong = not hit and bool(other.size and other.max() >= iou)
-            missed = not hit and not wrong and (m.shape[1] == 0 or m[i].max() < min(0.25, iou))
-            r[0] += 1
-            r[1] += int(hit)
-            r[2] += int(wrong)
-            r[3] += int(not hit and not wrong and not missed)
-            r[4] += int(missed)
-            r[5] += int(hard[i])
-    return {k: dict(zip(("boxes",) + ERROR_OUTCOMES, r)) for k, r in sorted(rows.items())}
+        outcome = box_outcomes(g, pmap.get(g["image_id"]), min_score, iou)
+        for i, name in zip(range(len(gl)), names):
+            r = rows.setdefault(name, dict.fromkeys(("boxes",) + ERROR_OUTCOMES, 0))
+            r["boxes"] += 1
+            r[outcome[i]] += 1
+            r["difficult"] += int(hard[i])
+    return dict(sorted(rows.items()))
 
 
 def _best_iou(boxes: np.ndarray, others: np.ndarray) -> np.ndarray:
@@ -564,6 +579,27 @@ def detection_shares(gts: Sequence[dict], preds: Sequence[dict],
     return out
 
 
+def detection_kinds(g: dict, p: dict | None, min_score: float | dict[int, float] = SCORE_THRESHOLDS,
+                    iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What each detection of one image at or above ``min_score`` is (pure): (labels, scores, boxes, kinds)
+    of the kept detections in their given order, ``kinds`` one of :data:`DETECTION_KINDS` each, by the
+    rules of :func:`detection_shares`. ``p``: the image's prediction entry, None for no detections."""
+    pl, ps, pb = _detections_above(p, min_score)
+    gl = np.asarray(g["labels"]).reshape(-1)
+    gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+    hard = _difficult(g)
+    kinds = np.empty(len(pl), dtype=object)
+    for c in np.unique(pl):
+        idx = np.flatnonzero(pl == c)
+        same, other = gl == c, gl != c
+        tp, ign, _n, order = _greedy_match(gb[same], pb[idx], ps[idx], iou, hard[same])
+        b = pb[idx][order]
+        ordinary, any_same, best_other = (_best_iou(b, gb[m]) for m in (same & ~hard, same, other))
+        kinds[idx[order]] = np.select([tp, ordinary >= iou, ign, best_other >= iou, any_same >= 0.25,
+                                       best_other >= 0.25], list(DETECTION_KINDS[:6]), default="background")
+    return pl, ps, pb, kinds
+
+
 def _detection_counts(gts: Sequence[dict], preds: Sequence[dict], min_score: float | dict[int, float], iou: float,
                       class_names: dict[int, str] | None) -> dict:
     """:func:`detection_shares` as counts: ``{class name: {<kind>: count}}``, classes sorted."""
@@ -574,22 +610,11 @@ def _detection_counts(gts: Sequence[dict], preds: Sequence[dict], min_score: flo
         g = gmap.get(p["image_id"])
         if g is None:
             continue
-        pl, ps, pb = _detections_above(p, min_score)
-        gl = np.asarray(g["labels"]).reshape(-1)
-        gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
-        hard = _difficult(g)
+        pl, _, _, kinds = detection_kinds(g, p, min_score, iou)
         for c in np.unique(pl):
-            mine = pl == c
-            b, sc = pb[mine], ps[mine]
-            same, other = gl == c, gl != c
-            tp, ign, _n, order = _greedy_match(gb[same], b, sc, iou, hard[same])
-            b = b[order]
-            ordinary, any_same, best_other = (_best_iou(b, gb[m]) for m in (same & ~hard, same, other))
-            kind = np.select([tp, ordinary >= iou, ign, best_other >= iou, any_same >= 0.25, best_other >= 0.25],
-                             list(DETECTION_KINDS[:6]), default="background")
             row = counts.setdefault(class_names.get(int(c), str(int(c))), dict.fromkeys(DETECTION_KINDS, 0))
-            for k in DETECTION_KINDS:
-                row[k] += int((kind == k).sum())
+            for k in kinds[pl == c]:
+                row[k] += 1
     return dict(sorted(counts.items()))
 
 
@@ -957,7 +982,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
              pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None,
-             outcomes: str = "spec") -> dict:
+             outcomes: str = "spec", draw: int = 8) -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
     ``outcomes``: the deployment call whose detections ``errors`` and ``detections`` describe, a name of
@@ -969,7 +994,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     ``every_box``: score difficult boxes as ordinary ones (clear ``Sample.difficult``); ``pre_nms_top_k``:
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
     weights' saved value, the spec's 0.45); ``class_map``: ``{name: value}`` or
-    ``["NAME=rice|weed|ignore", ...]`` for the dataset's unknown class names."""
+    ``["NAME=rice|weed|ignore", ...]`` for the dataset's unknown class names; ``draw``: how many of the
+    images with the most errors to draw into ``worst/`` (:mod:`agrinav.perception.review`; 0: none)."""
     from agrinav.config import check_out_folder
     from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import load_detector
@@ -1019,13 +1045,21 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
              "outcomes": outcomes, "outcomes_input_size": det.input_size}
+    rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
+    worst = Path(out_dir) / "worst"
+    for old in worst.glob("[0-9][0-9]_*.png") if worst.is_dir() else ():  # not mixed with an earlier run's
+        old.unlink()
+    if draw:
+        from agrinav.perception.review import save_worst
+
+        drawn = save_worst(ds, gts, path_preds, rows, worst, draw, DETECTION_PATHS[outcomes][0], outcomes)
+        extra["worst_images"] = [q.relative_to(out_dir).as_posix() for q in drawn]
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     # the same ground truth and detections as COCO files, for pycocotools or any COCO tool (DETECTION.md)
     from agrinav.perception.data import write_coco
 
     write_coco(ds, Path(out_dir) / "coco" / "ground_truth.json", write_images=False)
-    rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
     with open(Path(out_dir) / "per_image.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=PER_IMAGE_COLUMNS)
         w.writeheader()
