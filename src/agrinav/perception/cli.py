@@ -318,7 +318,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "data", formatter_class=fmt,
         help="prepare detection data: consolidate VOC archives, the statistics table, seeded splits, synthetic "
-             "images",
+             "images, near-duplicate and box checks",
         description="Prepare detection data (docs/DATASETS.md). Each command has its own --help "
                     "(agrinav data split --help):\n" + data_usage.replace(PROG, "agrinav data").replace("``", ""))
     p.add_argument("command", choices=COMMANDS, help="the data command")

@@ -2,9 +2,10 @@
 
   consolidate SRC [SRC ...] --out DST [--skip-bad]   VOC Stage 1 (+ a Stage-2 check), reports written to DST
   stats SPEC [SPEC ...] [--split 0.8,0.1,0.1] [--out DIR]   the spec's statistics table (text, JSON, Markdown)
-  split SPEC --out DST [--fractions 0.8,0.1,0.1] [--seed 0] [--format voc|coco]   write train/ val/ test/ folders
+  split SPEC --out DST [--fractions 0.8,0.1,0.1] [--seed 0] [--format voc|coco] [--group near-duplicates|folder]   write train/ val/ test/ folders
   synth SEED COUNT --out DST [--size 256] [--view mixed] [--format voc|coco] [--mosaic PNG]   export synthetic images
   measure --out OUT [--count 1000] [--mosaic PNG]    reproduce the numbers in docs/DATASETS.md
+  check SPEC [SPEC ...] [--out DIR] [--strict]   near-duplicate images within and across sets, conflicting boxes
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def _synth(argv: list[str], prog: str | None = None) -> int:
 
 
 PROG = "python -m agrinav.perception.data"
-COMMANDS = ("consolidate", "stats", "split", "synth", "measure")
+COMMANDS = ("consolidate", "stats", "split", "synth", "measure", "check")
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
@@ -68,6 +69,8 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         from .splits import main as run
     elif cmd == "measure":
         from .measure import main as run
+    elif cmd == "check":
+        from .check import main as run
     elif cmd == "synth":
         run = _synth
     else:

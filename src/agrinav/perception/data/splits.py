@@ -5,6 +5,12 @@ Each image falls in one stratum by which classes it contains: (rice only), (weed
 the remaining ``n - sum floor`` go to the splits with the largest fractional remainders
 (largest-remainder / Hamilton apportionment, ties to the earlier split), so every stratum - and so
 the weed:rice image mix - is divided in the requested proportions up to one image per stratum.
+
+With ``groups`` (one group id per image: ``--group near-duplicates`` gives near-duplicate frames one id,
+``--group folder`` the images of one folder) a group's images go to one split together. A group falls
+in the stratum of all its images together; within a stratum the groups are shuffled and each goes to
+the split furthest below its share of the stratum's images (ties to the earlier split), so the parts
+keep their fractions up to about one group per stratum.
 """
 
 from __future__ import annotations
@@ -30,12 +36,16 @@ def _apportion(n: int, fractions: np.ndarray) -> list[int]:
     return counts
 
 
-def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: int = 0) -> list[list[int]]:
-    """Index lists, one per fraction (see module docstring)."""
+def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: int = 0,
+                  groups=None) -> list[list[int]]:
+    """Index lists, one per fraction (see module docstring); ``groups``: None, or a group id per image
+    whose images must share a split."""
     f = np.asarray(fractions, dtype=np.float64)
     if f.ndim != 1 or len(f) < 1 or np.any(f < 0) or abs(f.sum() - 1.0) > 1e-6:
         raise DatasetError(dataset.name, f"split fractions must be >= 0 and sum to 1, got {tuple(fractions)}")
     rng = np.random.default_rng(seed)
+    if groups is not None:
+        return _split_groups(dataset, f, rng, list(groups))
     groups: dict[tuple[bool, bool], list[int]] = {}
     for i, s in enumerate(dataset.samples):
         groups.setdefault(stratum(s), []).append(i)
@@ -48,6 +58,49 @@ def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
             out[k].extend(int(v) for v in idx[start:start + c])
             start += c
     return [sorted(o) for o in out]
+
+
+def _split_groups(dataset: DetectionDataset, f: np.ndarray, rng, groups: list) -> list[list[int]]:
+    if len(groups) != len(dataset):
+        raise DatasetError(dataset.name, f"{len(groups)} group ids for {len(dataset)} images")
+    members: dict = {}
+    for i, g in enumerate(groups):
+        members.setdefault(g, []).append(i)
+    strata: dict[tuple[bool, bool], list] = {}
+    for g, idx in members.items():
+        key = (any(dataset.samples[i].has_rice for i in idx), any(dataset.samples[i].has_weed for i in idx))
+        strata.setdefault(key, []).append(idx)
+    out: list[list[int]] = [[] for _ in f]
+    for key in sorted(strata):
+        units = sorted(strata[key])  # by first index: the shuffle below depends on the seed alone
+        quota = f * sum(len(u) for u in units)
+        counts = np.zeros(len(f))
+        for u in rng.permutation(len(units)):
+            deficit = np.where(f > 0, quota - counts, -np.inf)
+            k = int(np.argmax(deficit))
+            counts[k] += len(units[u])
+            out[k].extend(units[u])
+    return [sorted(o) for o in out]
+
+
+def image_groups(dataset: DetectionDataset, how: str, max_distance: int | None = None,
+                 progress: bool = False) -> list | None:
+    """A group id per image for :func:`split_indices`: ``how`` "none" (None: every image alone),
+    "near-duplicates" (the connected components of near-duplicate pairs, :mod:`.check`) or "folder"
+    (the folder of each image's file or archive member; an in-memory image is its own group)."""
+    from pathlib import PurePosixPath
+
+    if how == "none":
+        return None
+    if how == "near-duplicates":
+        from .check import MAX_DISTANCE, dataset_hashes, groups_of, near_pairs
+
+        d = MAX_DISTANCE if max_distance is None else max_distance
+        return [int(v) for v in groups_of(len(dataset), near_pairs(dataset_hashes(dataset, progress), max_distance=d))]
+    if how == "folder":
+        return [str(PurePosixPath(s.source.replace("\\", "/")).parent) if s.source else f"#{i}"
+                for i, s in enumerate(dataset.samples)]
+    raise ValueError(f"group {how!r}: must be none, near-duplicates or folder")
 
 
 def parse_fractions(text: str) -> tuple[float, ...]:
@@ -67,9 +120,10 @@ def parse_fractions(text: str) -> tuple[float, ...]:
 
 
 def split_dataset(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: int = 0,
-                  names=("train", "val", "test")) -> tuple[DetectionDataset, ...]:
-    """Seeded stratified split -> one :class:`DetectionDataset` per fraction (default train/val/test)."""
-    parts = split_indices(dataset, fractions, seed)
+                  names=("train", "val", "test"), groups=None) -> tuple[DetectionDataset, ...]:
+    """Seeded stratified split -> one :class:`DetectionDataset` per fraction (default train/val/test);
+    ``groups`` as in :func:`split_indices`."""
+    parts = split_indices(dataset, fractions, seed, groups)
     labels = list(names) + [f"part{k}" for k in range(len(names), len(parts))]
     # "NAME [train]": not "NAME:train", which for cwfid: reads as the upstream split spec
     return tuple(dataset.subset(p, name=f"{dataset.name} [{labels[k]}]") for k, p in enumerate(parts))
@@ -87,7 +141,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     import json
     import re
     import shutil
+    from collections import Counter
     from pathlib import Path
+
+    from agrinav.config import int_at_least
 
     from . import open_dataset, parse_class_map
     from .coco import write_coco
@@ -114,7 +171,16 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="keep images without a valid box (by default they are excluded, as the spec's stage 2 "
                          "does for training)")
     ap.add_argument("--skip-bad", action="store_true", help="skip bad files (counted and listed) instead of stopping")
+    ap.add_argument("--group", choices=("none", "near-duplicates", "folder"), default="none",
+                    help="keep images together in one part: 'near-duplicates' (frames whose perceptual hashes "
+                         "differ in at most --max-distance bits, and chains of them: a video's frames; agrinav data "
+                         "check finds them), 'folder' (the images of one folder: one field, one day), or 'none' "
+                         "(default: every image on its own)")
+    ap.add_argument("--max-distance", type=int_at_least(0, "--max-distance", hi=64), default=None, metavar="BITS",
+                    help="for --group near-duplicates: hash bits two near-duplicates may differ in (default 8)")
     a = ap.parse_args(argv)
+    if a.max_distance is not None and a.group != "near-duplicates":
+        ap.error("--max-distance applies to --group near-duplicates only")
     try:
         fractions = parse_fractions(a.fractions)
     except ValueError as e:
@@ -142,7 +208,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                                        f"and {getattr(s, 'path', None) or '?'}): rename one")
         seen[safe] = s
         s.image_id = safe
-    parts = split_dataset(ds, fractions, seed=a.seed, names=names)
+    groups = image_groups(ds, a.group, a.max_distance, progress=True)
+    if groups is not None and len(set(groups)) < len(names):
+        raise DatasetError(a.spec, f"--group {a.group} puts its {len(ds)} images in {len(set(groups))} group(s), "
+                                   f"fewer than the {len(names)} parts"
+                           + (" (a consolidated folder holds every image in one folder: group by near-duplicates)"
+                              if a.group == "folder" else ""))
+    parts = split_dataset(ds, fractions, seed=a.seed, names=names, groups=groups)
+    together = 0 if groups is None else sum(1 for n in Counter(groups).values() if n > 1)
     empty = [n for n, p in zip(names, parts) if len(p) == 0]
     if empty:
         raise DatasetError(a.spec, f"the {empty[0]} part would be empty ({len(ds)} images, split per class-presence "
@@ -163,9 +236,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     tmp.rmdir()
     (dst / "split.json").write_text(json.dumps({
         "source": a.spec, "fractions": dict(zip(names, fractions)), "seed": a.seed, "format": a.format,
+        "group": a.group, "groups_kept_together": together,
         "counts": {n: len(p) for n, p in zip(names, parts)}, "dropped": ds.report.to_dict() if ds.report else {},
         "images": assignment}, indent=1))
     table = save_stats({f"{a.spec} [{n}]": p for n, p in zip(names, parts)}, dst)
     print(table)
+    if groups is not None:
+        print(f"--group {a.group}: {together} groups of several images, each kept in one part")
     print(f"wrote {', '.join(f'{n}/ ({len(p)} images)' for n, p in zip(names, parts))} and split.json to {dst}")
     return 0

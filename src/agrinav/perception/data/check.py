@@ -1,0 +1,325 @@
+"""Dataset checks before training: near-duplicate images and conflicting boxes.
+
+``agrinav data check SPEC [SPEC ...] [--out DIR]`` looks for two faults of field datasets that no
+reader can see in one file:
+
+- **Near-duplicate images**: consecutive video frames, or one photo exported twice, resized or
+  recompressed. Split between train and test they leak: the test set then measures memory, not
+  detection. Within one set they make a random split leak; ``agrinav data split --group
+  near-duplicates`` keeps each group of them in one part.
+- **Conflicting boxes**: two boxes on one plant (IoU >= ``conflict_iou``, default 0.9), of one class (a
+  double annotation: a detector can match only one of them, so the other counts as a miss) or of the
+  two classes (a label conflict: rice and weed on the same plant).
+
+Near-duplicates are found by a perceptual hash (pHash, after C. Zauner, "Implementation and
+benchmarking of perceptual image hash functions", 2010): the image in grey (ITU-R 601 luma), shrunk to
+32 x 32 px by area averaging, its 2-D DCT (orthonormal, ``cv2.dct``); bit ``8u + v`` is 1 where the
+coefficient ``(u, v)`` of the 8 x 8 lowest frequencies exceeds their median: 64 bits. Two images are
+near-duplicates when their hashes differ in at most ``max_distance`` bits (Hamming distance; default 8
+of 64). The hash ignores size, compression and brightness; it does not see a mirrored copy, and a
+strongly cropped one only partly. ``--copies N`` measures both on your own images (DATASETS.md has the
+figures for CWFID and the synthetic generator; a difference hash, tried first, separated them less
+well). Near-duplicate groups are the connected components of the near-duplicate pairs (a video's
+frames chain into one group even when its first and last frames differ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .sample import CLASS_NAMES, DetectionDataset
+
+#: bits (of 64) by which two dHashes may differ for their images to count as near-duplicates
+MAX_DISTANCE = 8
+#: IoU at or above which two boxes of one image are taken to lie on one plant
+CONFLICT_IOU = 0.9
+#: examples of each kind printed (all of them are in check.json)
+SHOWN = 10
+
+
+def phash(image: np.ndarray) -> int:
+    """The 64-bit perceptual hash of an H x W x 3 uint8 RGB (or H x W grey) image (module docstring)."""
+    import cv2
+
+    a = np.asarray(image)
+    grey = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY) if a.ndim == 3 else a
+    small = cv2.resize(grey.astype(np.float32), (32, 32), interpolation=cv2.INTER_AREA)
+    low = cv2.dct(small)[:8, :8].reshape(-1)
+    bits = low > np.median(low)
+    return int(sum(1 << k for k, b in enumerate(bits) if b))
+
+
+def dataset_hashes(dataset: DetectionDataset, progress: bool = False) -> np.ndarray:
+    """(N,) uint64: :func:`phash` of each image of ``dataset``, in its order (each image decoded once)."""
+    from agrinav.progress import bar
+
+    return np.array([phash(dataset.load_image(i)) for i in bar(range(len(dataset)), f"hashing {dataset.name}",
+                                                                 progress)], dtype=np.uint64)
+
+
+def near_pairs(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = MAX_DISTANCE,
+               block: int = 2048) -> list[tuple[int, int, int]]:
+    """``(i, j, distance)`` of every pair of hashes at Hamming distance <= ``max_distance``: within ``a``
+    (i < j) when ``b`` is None, else between ``a[i]`` and ``b[j]``. Sorted by (i, j)."""
+    a = np.asarray(a, dtype=np.uint64).reshape(-1)
+    within = b is None
+    b = a if within else np.asarray(b, dtype=np.uint64).reshape(-1)
+    out: list[tuple[int, int, int]] = []
+    for s in range(0, len(a), block):
+        d = np.bitwise_count(a[s:s + block, None] ^ b[None, :])  # [block, M]
+        ii, jj = np.nonzero(d <= max_distance)
+        for i, j in zip(ii + s, jj):
+            if not within or i < j:
+                out.append((int(i), int(j), int(d[i - s, j])))
+    return sorted(out)
+
+
+def nearest_distance(a: np.ndarray, b: np.ndarray | None = None, block: int = 2048) -> int | None:
+    """The smallest Hamming distance between two hashes: within ``a`` (distinct indices) when ``b`` is
+    None, else between ``a`` and ``b``; None when there is no pair. How far the closest two images are
+    from being called near-duplicates."""
+    a = np.asarray(a, dtype=np.uint64).reshape(-1)
+    within = b is None
+    b = a if within else np.asarray(b, dtype=np.uint64).reshape(-1)
+    best = None
+    for s in range(0, len(a), block):
+        d = np.bitwise_count(a[s:s + block, None] ^ b[None, :]).astype(np.int64)
+        if within:
+            d[np.arange(len(d)), np.arange(s, s + len(d))] = 65  # not an image with itself
+        if d.size:
+            m = int(d.min())
+            best = m if best is None else min(best, m)
+    return None if best is None or best > 64 else best
+
+
+def groups_of(n: int, pairs: Sequence[tuple[int, int, int]]) -> np.ndarray:
+    """(n,) int: a group id per item, the smallest index of its connected component under ``pairs``
+    (union-find); an item in no pair is its own group."""
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j, _ in pairs:
+        ri, rj = root(i), root(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    return np.array([root(i) for i in range(n)], dtype=np.int64)
+
+
+def box_conflicts(sample, iou: float = CONFLICT_IOU) -> list[dict]:
+    """Pairs of boxes of one sample at IoU >= ``iou``: ``{"boxes": [i, j], "labels", "iou", "kind"}`` with
+    kind ``same_class`` (a double annotation) or ``class_conflict`` (one plant, both classes)."""
+    import torch
+    from torchvision.ops import box_iou
+
+    boxes = np.asarray(sample.boxes, np.float64).reshape(-1, 4)
+    if len(boxes) < 2:
+        return []
+    m = box_iou(torch.from_numpy(boxes), torch.from_numpy(boxes)).numpy()
+    labels = np.asarray(sample.labels).reshape(-1)
+    out = []
+    for i, j in zip(*np.nonzero(np.triu(m, 1) >= iou)):
+        li, lj = int(labels[i]), int(labels[j])
+        out.append({"boxes": [int(i), int(j)], "labels": [CLASS_NAMES.get(li, str(li)), CLASS_NAMES.get(lj, str(lj))],
+                    "iou": round(float(m[i, j]), 4), "kind": "same_class" if li == lj else "class_conflict"})
+    return out
+
+
+#: the copies :func:`copy_distances` makes of each image: name -> what it does
+COPIES = {
+    "half size, JPEG 50": "shrunk to half size (area) and saved as JPEG at quality 50",
+    "brightness x1.15": "every pixel value times 1.15, clipped",
+    "shift 1 %": "cropped by 1 % of its width at the left (a camera moving between frames)",
+    "shift 3 %": "cropped by 3 % of its width at the left",
+    "shift 5 %": "cropped by 5 % of its width at the left",
+    "mirrored": "flipped left to right (not a near-duplicate for the hash)",
+}
+
+
+def _copy(image: np.ndarray, name: str) -> np.ndarray:
+    import io
+
+    import cv2
+    from PIL import Image
+
+    h, w = image.shape[:2]
+    if name == "half size, JPEG 50":
+        small = cv2.resize(image, (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA)
+        buf = io.BytesIO()
+        Image.fromarray(small).save(buf, "JPEG", quality=50)
+        return np.asarray(Image.open(buf).convert("RGB"))
+    if name == "brightness x1.15":
+        return np.clip(image.astype(np.float64) * 1.15, 0, 255).astype(np.uint8)
+    if name.startswith("shift"):
+        return image[:, int(w * float(name.split()[1]) / 100):]
+    if name == "mirrored":
+        return image[:, ::-1]
+    raise ValueError(f"copy {name!r}: must be one of {', '.join(COPIES)}")
+
+
+def copy_distances(dataset: DetectionDataset, limit: int = 100, max_distance: int = MAX_DISTANCE,
+                   progress: bool = False) -> dict:
+    """How many hash bits each kind of copy of :data:`COPIES` moves an image, over the first ``limit``
+    images of ``dataset``: ``{copy: {"median", "max", "caught"}}`` with ``caught`` the share within
+    ``max_distance`` bits. Set beside the closest two distinct images of your data (``nearest_bits``
+    of :func:`check_datasets`), it shows which ``--max-distance`` separates copies from other frames."""
+    from agrinav.progress import bar
+
+    n = min(len(dataset), int(limit))
+    bits: dict[str, list[int]] = {k: [] for k in COPIES}
+    for i in bar(range(n), f"copies of {dataset.name}", progress):
+        image = dataset.load_image(i)
+        h = phash(image)
+        for k in COPIES:
+            bits[k].append(bin(h ^ phash(_copy(image, k))).count("1"))
+    return {k: {"median": float(np.median(v)), "max": int(max(v)),
+                "caught": float(np.mean(np.asarray(v) <= max_distance))} if v else None for k, v in bits.items()}
+
+
+def _where(sample) -> str:
+    """How a report names an image: its file (or archive member), else its id."""
+    return sample.source or str(sample.image_id)
+
+
+def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MAX_DISTANCE,
+                   conflict_iou: float = CONFLICT_IOU, progress: bool = False) -> dict:
+    """The report of ``agrinav data check`` for ``{name: dataset}`` (JSON-ready): per set its images,
+    near-duplicate pairs and groups and box conflicts; ``within`` (each set's near-duplicate pairs),
+    ``across`` (pairs between two sets: a leak when they are train and test) and ``conflicts``."""
+    hashes = {name: dataset_hashes(ds, progress) for name, ds in datasets.items()}
+    names = list(datasets)
+    report: dict = {"parameters": {"max_distance": int(max_distance), "conflict_iou": float(conflict_iou)},
+                    "sets": {}, "within": {}, "across": [], "conflicts": []}
+    for name in names:
+        ds = datasets[name]
+        pairs = near_pairs(hashes[name], max_distance=max_distance)
+        groups = groups_of(len(ds), pairs)
+        sizes = np.bincount(groups, minlength=len(ds)) if len(ds) else np.zeros(0, np.int64)
+        conflicts = [{"set": name, "image": _where(s), **c} for s in ds.samples for c in box_conflicts(s, conflict_iou)]
+        report["conflicts"].extend(conflicts)
+        report["within"][name] = [{"a": _where(ds.samples[i]), "b": _where(ds.samples[j]), "distance": d}
+                                  for i, j, d in pairs]
+        report["sets"][name] = {
+            "images": len(ds), "near_duplicate_pairs": len(pairs), "nearest_bits": nearest_distance(hashes[name]),
+            "near_duplicate_groups": int((sizes >= 2).sum()), "images_in_groups": int(sizes[sizes >= 2].sum()),
+            "box_conflicts": {k: sum(1 for c in conflicts if c["kind"] == k) for k in ("same_class", "class_conflict")}}
+    report["nearest_bits_across"] = {}
+    for x, first in enumerate(names):
+        for second in names[x + 1:]:
+            report["nearest_bits_across"][f"{first} | {second}"] = nearest_distance(hashes[first], hashes[second])
+            for i, j, d in near_pairs(hashes[first], hashes[second], max_distance):
+                report["across"].append({"set_a": first, "a": _where(datasets[first].samples[i]),
+                                         "set_b": second, "b": _where(datasets[second].samples[j]), "distance": d})
+    return report
+
+
+def report_text(report: dict, shown: int = SHOWN) -> str:
+    """The printed summary of :func:`check_datasets`: a line per set, then the first ``shown`` examples
+    of each finding."""
+    lines = []
+    for name, s in report["sets"].items():
+        bc = s["box_conflicts"]
+        near = "" if s["nearest_bits"] is None else f" (the closest two {s['nearest_bits']} bits apart)"
+        lines.append(f"{name}: {s['images']} images{near}; {s['near_duplicate_pairs']} near-duplicate pairs in "
+                     f"{s['near_duplicate_groups']} groups ({s['images_in_groups']} images); box conflicts: "
+                     f"{bc['same_class']} double annotations, {bc['class_conflict']} rice-and-weed on one plant")
+    across = report["across"]
+    if len(report["sets"]) > 1:
+        closest = [v for v in report["nearest_bits_across"].values() if v is not None]
+        lines.append(f"across sets: {len(across)} near-duplicate pairs"
+                     + (f" (the closest two images {min(closest)} bits apart)" if closest else "")
+                     + (" - an image of one set is (nearly) an image of another: if they are train and test, the "
+                        "test set leaks" if across else ""))
+    for p in across[:shown]:
+        lines.append(f"  {p['set_a']} {p['a']}  ~  {p['set_b']} {p['b']}  ({p['distance']} bits)")
+    for name, pairs in report["within"].items():
+        for p in pairs[:shown]:
+            lines.append(f"  within {name}: {p['a']}  ~  {p['b']}  ({p['distance']} bits)")
+    for c in report["conflicts"][:shown]:
+        what = "double annotation" if c["kind"] == "same_class" else "rice and weed on one plant"
+        lines.append(f"  {c['set']} {c['image']}: boxes {c['boxes'][0]} and {c['boxes'][1]} "
+                     f"({c['labels'][0]}, {c['labels'][1]}) at IoU {c['iou']:.2f}: {what}")
+    more = (len(across) > shown or any(len(v) > shown for v in report["within"].values())
+            or len(report["conflicts"]) > shown)
+    if more:
+        lines.append(f"  (the first {shown} of each; all of them in check.json with --out)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """``agrinav data check SPEC [SPEC ...]``: near-duplicate images within and across the sets, and
+    conflicting boxes; with ``--out DIR`` also ``DIR/check.json``. Exit 1 with ``--strict`` when a
+    near-duplicate spans two sets or a box conflict is found."""
+    from agrinav.config import int_at_least
+
+    from . import open_dataset, parse_class_map
+
+    prog = prog or "python -m agrinav.perception.data check"
+    ap = argparse.ArgumentParser(
+        prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Check detection datasets before training: near-duplicate images within each set and across "
+                    "the sets (a train image that is nearly a test image makes the test measure memory), and two "
+                    "boxes on one plant (a double annotation, or rice and weed on the same plant).",
+        epilog="Near-duplicates: a 64-bit perceptual hash (pHash: the lowest 8 x 8 DCT frequencies of the image "
+               "at 32 x 32 px, each above or below their median) per image; pairs differing in at most "
+               "--max-distance bits. It sees resized, recompressed and brightened copies and frames shifted "
+               "by a few per cent, not mirrored ones; --copies measures that on your images. "
+               "docs/DATASETS.md (\"Checking a dataset\").\n"
+               f"Example: {prog} voc:/data/rice_split/train voc:/data/rice_split/test --out runs/check\n"
+               f"Keep near-duplicates in one part when splitting: agrinav data split voc:/data/rice --group "
+               "near-duplicates --out /data/rice_split")
+    ap.add_argument("specs", nargs="+", metavar="SPEC",
+                    help="dataset specs: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT")
+    ap.add_argument("--out", default=None, help="also write check.json into this folder")
+    ap.add_argument("--max-distance", type=int_at_least(0, "--max-distance", hi=64), default=MAX_DISTANCE,
+                    metavar="BITS", help=f"hash bits two near-duplicates may differ in, 0-64 (default {MAX_DISTANCE})")
+    ap.add_argument("--conflict-iou", type=float, default=CONFLICT_IOU, metavar="IOU",
+                    help=f"IoU from which two boxes count as one plant, in (0, 1] (default {CONFLICT_IOU})")
+    ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                    help="map an unknown class name to rice, weed or ignore (repeatable)")
+    ap.add_argument("--skip-bad", action="store_true", help="skip bad files (counted) instead of stopping")
+    ap.add_argument("--strict", action="store_true",
+                    help="exit 1 when a near-duplicate spans two sets or a box conflict is found")
+    ap.add_argument("--copies", type=int_at_least(0, "--copies"), default=0, metavar="N",
+                    help="also measure, on the first N images of each set, how many bits a resized and "
+                         "recompressed, a brighter, a shifted and a mirrored copy of an image are from it: what "
+                         "--max-distance separates on your data (default 0: not measured)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    a = ap.parse_args(argv)
+    if not 0.0 < a.conflict_iou <= 1.0:
+        ap.error(f"--conflict-iou {a.conflict_iou}: must be in (0, 1]")
+    if a.out and Path(a.out).exists() and not Path(a.out).is_dir():
+        ap.error(f"--out {a.out}: exists and is not a folder")
+    cmap = parse_class_map(a.class_map, "--class-map") or None
+    datasets: dict[str, DetectionDataset] = {}
+    for spec in a.specs:
+        if spec in datasets:
+            ap.error(f"{spec} is given twice")
+        datasets[spec] = open_dataset(spec, skip_bad=a.skip_bad, class_map=cmap).decoded(skip_bad=a.skip_bad,
+                                                                                        progress=not a.quiet)
+    report = check_datasets(datasets, a.max_distance, a.conflict_iou, progress=not a.quiet)
+    print(report_text(report))
+    if a.copies:
+        report["copies"] = {name: copy_distances(ds, a.copies, a.max_distance, not a.quiet) for name, ds in datasets.items()}
+        for name, table in report["copies"].items():
+            print(f"copies of the first {min(a.copies, len(datasets[name]))} images of {name} (hash bits from the "
+                  f"original: median, max; share within --max-distance {a.max_distance}):")
+            for k, v in table.items():
+                if v:
+                    print(f"  {k:<20} {v['median']:5.1f} {v['max']:3d}  {100 * v['caught']:5.1f} %")
+    if a.out:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "check.json").write_text(json.dumps(report, indent=1))
+        print(f"wrote {out / 'check.json'}")
+    found = bool(report["across"] or report["conflicts"])
+    return 1 if a.strict and found else 0

@@ -1,0 +1,180 @@
+"""``agrinav data check`` (near-duplicate images, conflicting boxes) and ``data split --group``."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+from agrinav.perception.data import DetectionDataset, Sample, open_dataset
+from agrinav.perception.data.__main__ import main as data_main
+from agrinav.perception.data.check import (MAX_DISTANCE, box_conflicts, check_datasets, copy_distances, phash,
+                                           groups_of, near_pairs, nearest_distance)
+from agrinav.perception.data.splits import image_groups, split_indices
+from agrinav.perception.data.voc import write_voc
+
+
+def bits(a: int, b: int) -> int:
+    return bin(a ^ b).count("1")
+
+
+def jpeg_half(image: np.ndarray) -> np.ndarray:
+    """What a re-export does to a frame: half size, JPEG quality 60."""
+    from PIL import Image
+
+    small = Image.fromarray(image).resize((image.shape[1] // 2, image.shape[0] // 2), Image.BILINEAR)
+    buf = io.BytesIO()
+    small.save(buf, "JPEG", quality=60)
+    return np.asarray(Image.open(buf).convert("RGB"))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return open_dataset("synthetic:41:12:128")
+
+
+def test_phash_follows_its_definition():
+    # a flat image has only its DC coefficient: the one bit above the median (0) is bit 0
+    assert phash(np.full((40, 60, 3), 90, np.uint8)) == 1
+    # any image: the same bits as the definition written with scipy's DCT
+    import cv2
+    from scipy.fft import dctn
+
+    img = np.random.default_rng(3).integers(0, 256, (70, 90, 3), dtype=np.uint8)
+    grey = cv2.resize(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32), (32, 32), interpolation=cv2.INTER_AREA)
+    low = dctn(grey.astype(np.float64), norm="ortho")[:8, :8].reshape(-1)
+    assert phash(img) == sum(1 << k for k in range(64) if low[k] > np.median(low))
+
+
+def test_a_re_exported_frame_is_a_near_duplicate_and_other_frames_are_not(frames):
+    hashes = [phash(frames.load_image(i)) for i in range(len(frames))]
+    for i in range(len(frames)):
+        assert bits(hashes[i], phash(jpeg_half(frames.load_image(i)))) <= MAX_DISTANCE
+    others = [bits(hashes[i], hashes[j]) for i in range(len(frames)) for j in range(i + 1, len(frames))]
+    assert min(others) > MAX_DISTANCE
+    h = np.array(hashes, np.uint64)
+    assert nearest_distance(h) == min(others) and nearest_distance(h[:1]) is None
+
+
+def test_near_pairs_within_and_across_and_their_groups():
+    h = np.array([0b0, 0b1, 0b11, 0xFFFF, 0xFFFF0000], np.uint64)
+    # 0~1 (1 bit), 0~3 (2), 1~3 (1); 0xFFFF is 14 bits from 3
+    assert near_pairs(h, max_distance=2) == [(0, 1, 1), (0, 2, 2), (1, 2, 1)]
+    assert near_pairs(h, max_distance=1) == [(0, 1, 1), (1, 2, 1)]
+    # the chain 0-1-2 is one group although 0 and 2 are 2 bits apart
+    assert list(groups_of(5, near_pairs(h, max_distance=1))) == [0, 0, 0, 3, 4]
+    assert near_pairs(h[:2], np.array([0b1, 0xFFFF], np.uint64), max_distance=0) == [(1, 0, 0)]
+    assert near_pairs(h, max_distance=1, block=2) == near_pairs(h, max_distance=1)
+
+
+def test_box_conflicts_name_double_annotations_and_label_conflicts():
+    s = Sample("x", None, np.zeros((50, 50, 3), np.uint8), 50, 50,
+               np.array([[0, 0, 20, 20], [0, 0, 20, 19.5], [30, 30, 45, 45], [30, 30, 45, 45], [0, 30, 10, 40]]),
+               np.array([1, 1, 1, 2, 2]))
+    c = box_conflicts(s)
+    assert [(x["boxes"], x["kind"]) for x in c] == [([0, 1], "same_class"), ([2, 3], "class_conflict")]
+    assert c[1]["labels"] == ["rice", "weed"] and c[0]["iou"] == pytest.approx(0.975)
+    assert [x["boxes"] for x in box_conflicts(s, iou=0.99)] == [[2, 3]]
+
+
+def _with_copies(frames, copies: dict[int, int]) -> DetectionDataset:
+    """``frames`` plus, for each {source: n}, n re-exported copies of image ``source``."""
+    samples = [Sample(s.image_id, None, frames.load_image(i), s.width, s.height, s.boxes, s.labels)
+               for i, s in enumerate(frames.samples)]
+    for src, n in copies.items():
+        s = frames.samples[src]
+        for k in range(n):
+            img = jpeg_half(frames.load_image(src))
+            samples.append(Sample(f"{s.image_id}_copy{k}", None, img, img.shape[1], img.shape[0], s.boxes / 2,
+                                  s.labels))
+    return DetectionDataset(samples, name="with copies")
+
+
+def test_check_datasets_finds_the_copy_across_sets(frames):
+    train = DetectionDataset(frames.samples[:8], name="train")
+    test = _with_copies(DetectionDataset(frames.samples[8:], name="test"), {0: 1})  # a copy of frames[8] in test
+    test.samples.append(Sample("leak", None, jpeg_half(frames.load_image(2)), 64, 64, frames.samples[2].boxes / 2,
+                               frames.samples[2].labels))
+    r = check_datasets({"train": train, "test": test})
+    assert r["sets"]["test"]["near_duplicate_pairs"] == 1 and r["sets"]["test"]["images_in_groups"] == 2
+    assert r["sets"]["train"]["near_duplicate_pairs"] == 0
+    assert [(p["a"], p["b"]) for p in r["across"]] == [(frames.samples[2].image_id, "leak")]
+    assert r["nearest_bits_across"]["train | test"] <= MAX_DISTANCE
+
+
+def test_copy_distances_show_what_the_hash_sees(frames):
+    d = copy_distances(frames, limit=6)
+    assert d["half size, JPEG 50"]["caught"] == 1.0 and d["brightness x1.15"]["max"] <= MAX_DISTANCE
+    assert d["mirrored"]["caught"] == 0.0 and d["mirrored"]["median"] > 20
+
+
+def test_split_group_near_duplicates_keeps_copies_in_one_part(frames):
+    ds = _with_copies(frames, {0: 3, 1: 3, 2: 3, 3: 3})  # 12 + 12 images, four groups of four
+    groups = image_groups(ds, "near-duplicates")
+    assert len(set(groups)) == 12
+    for seed in range(5):
+        parts = split_indices(ds, (0.5, 0.25, 0.25), seed=seed, groups=groups)
+        where = {i: k for k, part in enumerate(parts) for i in part}
+        assert sorted(where) == list(range(len(ds)))
+        for g in set(groups):
+            assert len({where[i] for i in range(len(ds)) if groups[i] == g}) == 1
+        assert abs(len(parts[0]) - 12) <= 4  # a part misses its share by a group at most
+    # without groups some copy lands in another part than its original: the leak the option prevents
+    split_apart = 0
+    for seed in range(5):
+        where = {i: k for k, part in enumerate(split_indices(ds, (0.5, 0.25, 0.25), seed=seed)) for i in part}
+        split_apart += any(len({where[i] for i in range(len(ds)) if groups[i] == g}) > 1 for g in set(groups))
+    assert split_apart >= 4
+
+
+def test_split_group_folder(tmp_path):
+    samples = []
+    for k, folder in enumerate(["day1", "day1", "day2", "day2", "day3", "day3"]):
+        samples.append(Sample(f"i{k}", tmp_path / folder / f"i{k}.jpg", None, 8, 8, np.array([[0, 0, 4, 4]]),
+                              np.array([1])))
+    ds = DetectionDataset(samples, name="days")
+    groups = image_groups(ds, "folder")
+    assert groups[0] == groups[1] != groups[2] == groups[3]
+    parts = split_indices(ds, (0.34, 0.33, 0.33), seed=0, groups=groups)
+    assert sorted(len(p) for p in parts) == [2, 2, 2] and all(p[0] // 2 == p[1] // 2 for p in parts)
+    with pytest.raises(ValueError, match="near-duplicates or folder"):
+        image_groups(ds, "field")
+
+
+def test_check_and_split_commands(frames, tmp_path, capsys):
+    write_voc(DetectionDataset(frames.samples[:6], name="a"), tmp_path / "train")
+    write_voc(_with_copies(DetectionDataset(frames.samples[6:], name="b"), {}), tmp_path / "test")
+    # a re-export of a train image, slipped into test
+    from PIL import Image
+
+    Image.fromarray(frames.load_image(1)).save(tmp_path / "test" / "images" / "slipped.jpg", quality=70)
+    xml = (tmp_path / "train" / "annotations" / f"{frames.samples[1].image_id}.xml").read_text()
+    (tmp_path / "test" / "annotations" / "slipped.xml").write_text(
+        xml.replace(f"{frames.samples[1].image_id}.png", "slipped.jpg"))
+    specs = [f"voc:{tmp_path / 'train'}", f"voc:{tmp_path / 'test'}"]
+    assert data_main(["check", *specs, "--out", str(tmp_path / "chk"), "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "across sets: 1 near-duplicate pairs" in out and "slipped.jpg" in out and "test set leaks" in out
+    report = json.loads((tmp_path / "chk" / "check.json").read_text())
+    assert report["across"][0]["b"].endswith("slipped.jpg")
+    assert data_main(["check", *specs, "--strict", "-q"]) == 1
+    assert data_main(["check", specs[0], "--strict", "-q"]) == 0
+    with pytest.raises(SystemExit):
+        data_main(["check", specs[0], "--max-distance", "65"])
+    # split with the copies grouped: every copy in its original's part
+    ds = _with_copies(frames, {0: 2, 5: 2})
+    write_voc(ds, tmp_path / "all")
+    assert data_main(["split", f"voc:{tmp_path / 'all'}", "--out", str(tmp_path / "sp"), "--group",
+                      "near-duplicates", "--fractions", "0.5,0.25,0.25"]) == 0
+    assert "2 groups of several images, each kept in one part" in capsys.readouterr().out
+    assignment = json.loads((tmp_path / "sp" / "split.json").read_text())
+    where = assignment["images"]
+    for src in (0, 5):
+        sid = frames.samples[src].image_id
+        assert where[f"{sid}_copy0"] == where[f"{sid}_copy1"] == where[sid]
+    assert assignment["group"] == "near-duplicates" and assignment["groups_kept_together"] == 2
+    # a consolidated folder holds one folder: --group folder cannot split it, and says why
+    assert data_main(["split", f"voc:{tmp_path / 'all'}", "--out", str(tmp_path / "sp2"), "--group", "folder"]) == 2
+    assert "every image in one folder" in capsys.readouterr().err
