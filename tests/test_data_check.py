@@ -75,6 +75,7 @@ def test_box_conflicts_name_double_annotations_and_label_conflicts():
                np.array([1, 1, 1, 2, 2]))
     c = box_conflicts(s)
     assert [(x["boxes"], x["kind"]) for x in c] == [([0, 1], "same_class"), ([2, 3], "class_conflict")]
+    assert c[0]["xyxy"] == [[0.0, 0.0, 20.0, 20.0], [0.0, 0.0, 20.0, 19.5]]
     assert c[1]["labels"] == ["rice", "weed"] and c[0]["iou"] == pytest.approx(0.975)
     assert [x["boxes"] for x in box_conflicts(s, iou=0.99)] == [[2, 3]]
 
@@ -129,6 +130,46 @@ def test_split_group_near_duplicates_keeps_copies_in_one_part(frames):
     assert split_apart >= 4
 
 
+def _grouped(spec) -> tuple[DetectionDataset, list[int]]:
+    """A dataset of groups: per (images, rice boxes, weed boxes) one group of that many images."""
+    samples, groups = [], []
+    for g, (n, rice, weed) in enumerate(spec):
+        for k in range(n):
+            labels = [1] * rice + [2] * weed
+            samples.append(Sample(f"g{g}_{k}", None, np.zeros((8, 8, 3), np.uint8), 8, 8,
+                                  np.array([[0, 0, 4, 4]] * len(labels), np.float32).reshape(-1, 4), np.array(labels)))
+            groups.append(g)
+    return DetectionDataset(samples, name="groups"), groups
+
+
+def test_grouped_split_counts_all_strata_together():
+    """Nine groups of five, three per stratum: each stratum alone would give all its groups to train, so
+    val and test would stay empty; counted over all images the parts get 35 / 5 / 5 on every seed."""
+    ds, groups = _grouped([(5, 1, 0)] * 3 + [(5, 0, 1)] * 3 + [(5, 1, 1)] * 3)
+    for seed in range(20):
+        parts = split_indices(ds, (0.8, 0.1, 0.1), seed=seed, groups=groups)
+        assert [len(p) for p in parts] == [35, 5, 5]
+    # a zero fraction gets nothing
+    assert len(split_indices(ds, (0.5, 0.5, 0.0), seed=0, groups=groups)[2]) == 0
+
+
+def test_grouped_split_places_a_large_group_first():
+    """One group of 30 and 20 single images: the group goes to train on every seed, and the singles
+    fill the parts to their shares exactly (before, 13 of 200 seeds gave 48 / 1 / 1)."""
+    ds, groups = _grouped([(30, 1, 0)] + [(1, 1, 0)] * 20)
+    for seed in range(50):
+        parts = split_indices(ds, (0.8, 0.1, 0.1), seed=seed, groups=groups)
+        assert [len(p) for p in parts] == [40, 5, 5] and set(range(30)) <= set(parts[0])
+
+
+def test_grouped_split_of_single_images_keeps_the_weed_share():
+    ds, groups = _grouped([(1, 1, 0)] * 160 + [(1, 1, 1)] * 40)
+    for seed in range(5):
+        parts = split_indices(ds, (0.8, 0.1, 0.1), seed=seed, groups=groups)
+        assert [len(p) for p in parts] == [160, 20, 20]
+        assert [sum(1 for i in p if i >= 160) for p in parts] == [32, 4, 4]
+
+
 def test_split_group_folder(tmp_path):
     samples = []
     for k, folder in enumerate(["day1", "day1", "day2", "day2", "day3", "day3"]):
@@ -177,4 +218,17 @@ def test_check_and_split_commands(frames, tmp_path, capsys):
     assert assignment["group"] == "near-duplicates" and assignment["groups_kept_together"] == 2
     # a consolidated folder holds one folder: --group folder cannot split it, and says why
     assert data_main(["split", f"voc:{tmp_path / 'all'}", "--out", str(tmp_path / "sp2"), "--group", "folder"]) == 2
-    assert "every image in one folder" in capsys.readouterr().err
+    assert "every image is in one folder" in capsys.readouterr().err
+
+
+def test_check_says_what_the_reader_left_out_and_keep_empty_checks_it(frames, tmp_path, capsys):
+    empty = Sample("bare_mud", None, frames.load_image(0)[:, ::-1].copy(), frames.samples[0].width,
+                   frames.samples[0].height, np.zeros((0, 4)), np.zeros(0, np.int64))
+    write_voc(DetectionDataset(frames.samples[:3] + [empty], name="e"), tmp_path / "v")
+    assert data_main(["check", f"voc:{tmp_path / 'v'}", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "not checked, as the reader dropped them: no_valid_box=1" in out and "--keep-empty" in out
+    assert ": 3 images" in out
+    assert data_main(["check", f"voc:{tmp_path / 'v'}", "-q", "--keep-empty"]) == 0
+    out = capsys.readouterr().out
+    assert ": 4 images" in out and "not checked" not in out

@@ -9,7 +9,7 @@ import pytest
 
 from agrinav.perception import cli
 from agrinav.perception.evaluate import box_outcomes, detection_kinds, error_shares
-from agrinav.perception.review import GT_STYLE, draw_review, error_count, worst_rows
+from agrinav.perception.review import GT_STYLE, _wrapped, count_lines, draw_review, error_count, worst_rows
 
 
 def image_case():
@@ -34,7 +34,7 @@ def image_case():
     return g, p
 
 
-def test_box_outcomes_name_each_plants_fate_and_agree_with_error_shares():
+def test_box_outcomes_name_each_plants_fate_and_error_shares_counts_them():
     g, p = image_case()
     out = box_outcomes(g, p)  # the deployment floors: rice 0.25, weed 0.15
     assert list(out) == ["right_class", "other_class_only", "loose_only", "missed", "right_class"]
@@ -109,13 +109,51 @@ def test_eval_draws_the_worst_images_and_lists_them(confident_model, tmp_path, c
     import csv
 
     rows = list(csv.DictReader((out / "per_image.csv").open()))
-    worst = max(rows, key=error_count)
+    worst = rows[worst_rows(rows, 1)[0]]
     assert files[0] == "01_" + worst["image_id"].split(":", 1)[1] + ".png"
+    # an earlier run's drawing ranked past 99 goes too, and a file of the user's stays
+    (out / "worst" / "100_old.png").write_bytes(b"x")
+    (out / "worst" / "notes.txt").write_text("mine")
     # a rerun with --draw 0 leaves no drawing of the earlier run behind
     assert cli.main(["eval", "--model", str(confident_model), "--dataset", "synthetic:5:3:96", "--out", str(out),
                      "-q", "--draw", "0"]) == 0
-    assert not list((out / "worst").iterdir()) and "worst_images" not in json.loads((out / "metrics.json").read_text())
+    assert [q.name for q in (out / "worst").iterdir()] == ["notes.txt"]
+    assert "worst_images" not in json.loads((out / "metrics.json").read_text())
     with pytest.raises(SystemExit) as e:
         cli.main(["eval", "--model", str(confident_model), "--dataset", "synthetic:5:3:96", "--out", str(out),
                   "--draw", "-1"])
     assert e.value.code == 2
+    # a file where worst/ would go is refused before any work, and names the option
+    blocked = tmp_path / "b"
+    blocked.mkdir()
+    (blocked / "worst").write_text("x")
+    capsys.readouterr()
+    assert cli.main(["eval", "--model", str(confident_model), "--dataset", "synthetic:5:3:96", "--out", str(blocked),
+                     "-q"]) != 0
+    assert "--draw" in capsys.readouterr().err and not (blocked / "metrics.json").exists()
+
+
+def test_the_legend_counts_as_per_image_csv_does():
+    """Detections on a difficult box are neither true nor errors, in the legend as in per_image.csv."""
+    from agrinav.perception.evaluate import _difficult, per_image_rows
+
+    g, p = image_case()
+    g["difficult"] = np.array([False, False, False, False, True])  # the weed: its two boxes now sit on it
+    kinds = detection_kinds(g, p)[3]
+    lines = count_lines(box_outcomes(g, p), _difficult(g), kinds)
+    assert lines == ["plants 4: 1 found; 1 only as the other class, 1 only loose, 1 missed; 1 difficult",
+                     "detections 6: 1 true, 2 on a difficult box, 3 not"]
+    row = per_image_rows([g], [p])[0]
+    assert row["false_detections"] == 3 and error_count(row) == 3 + 3
+
+
+def test_legend_lines_wrap_to_the_image_width():
+    long = "#1 " + "/very/long/path" * 12 + " 45 errors at the spec call's floors"
+    lines = _wrapped([long, "short"], 400, 0.4)
+    assert len(lines) >= 3 and lines[-1] == "short"
+    import cv2
+
+    # every wrapped line fits, except a single word longer than the width, which keeps a line of its own
+    for text in lines:
+        fits = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0] <= 400 - 12
+        assert fits or " " not in text.strip()

@@ -246,6 +246,8 @@ def cmd_eval(args) -> int:
                   + (f", on a difficult box {pct(v['on_difficult'])}" if v["on_difficult"] else ""))
     if m.get("worst_images"):
         print(f"drawn: the {len(m['worst_images'])} images with the most errors -> {Path(args.out) / 'worst'}")
+    elif args.draw:
+        print(f"drawn: none (no image has an error at the {m['outcomes']} call's floors)")
     return 0
 
 

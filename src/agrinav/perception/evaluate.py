@@ -1002,6 +1002,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.perception.train import open_checked, resolve_device
 
     check_out_folder(out_dir)  # before the work, not after it
+    if draw:
+        check_out_folder(Path(out_dir) / "worst", "--draw")
     if outcomes not in DETECTION_PATHS:
         raise ValueError(f"outcomes {outcomes!r}: must be one of {', '.join(DETECTION_PATHS)}")
     dev = resolve_device(device)
@@ -1046,14 +1048,6 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
              "outcomes": outcomes, "outcomes_input_size": det.input_size}
     rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
-    worst = Path(out_dir) / "worst"
-    for old in worst.glob("[0-9][0-9]_*.png") if worst.is_dir() else ():  # not mixed with an earlier run's
-        old.unlink()
-    if draw:
-        from agrinav.perception.review import save_worst
-
-        drawn = save_worst(ds, gts, path_preds, rows, worst, draw, DETECTION_PATHS[outcomes][0], outcomes)
-        extra["worst_images"] = [q.relative_to(out_dir).as_posix() for q in drawn]
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     # the same ground truth and detections as COCO files, for pycocotools or any COCO tool (DETECTION.md)
@@ -1065,4 +1059,13 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
         w.writeheader()
         w.writerows(rows)
     (Path(out_dir) / "coco" / "detections.json").write_text(json.dumps(coco_detections(gts, preds)))
+    # the drawings last: everything above is written even if one of them fails
+    from agrinav.perception.review import clear_worst, save_worst
+
+    worst = Path(out_dir) / "worst"
+    clear_worst(worst)  # not mixed with an earlier run's
+    if draw:
+        drawn = save_worst(ds, gts, path_preds, rows, worst, draw, DETECTION_PATHS[outcomes][0], outcomes)
+        extra["worst_images"] = [q.relative_to(out_dir).as_posix() for q in drawn]
+        (Path(out_dir) / "metrics.json").write_text(json.dumps(_jsonable({**metrics, **extra}), indent=2))
     return {**metrics, **extra}

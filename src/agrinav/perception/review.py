@@ -90,15 +90,50 @@ def _tag(img, text: str, x: int, y: int, colour, scale: float) -> None:
     cv2.putText(img, text, (x + 1, y - 1), font, scale, colour, 1, cv2.LINE_AA)
 
 
+def _wrapped(lines: Sequence[str], width: int, scale: float) -> list[str]:
+    """``lines`` broken at spaces so that each fits ``width`` px in the legend's font (a word longer than
+    the width, e.g. a long path, keeps a line of its own)."""
+    import cv2
+
+    out = []
+    for text in lines:
+        words, line = text.split(" "), ""
+        for w in words:
+            trial = f"{line} {w}" if line else w
+            if line and cv2.getTextSize(trial, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width - 12:
+                out.append(line)
+                line = "  " + w
+            else:
+                line = trial
+        out.append(line)
+    return out
+
+
 def _legend(width: int, lines: Sequence[str], scale: float):
     import cv2
 
+    lines = _wrapped(lines, width, scale)
     line_h = int(round(22 * scale / 0.5))
     band = np.zeros((line_h * len(lines) + 8, width, 3), np.uint8)
     for k, text in enumerate(lines):
         cv2.putText(band, text, (6, line_h * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, (235, 235, 235), 1,
                     cv2.LINE_AA)
     return band
+
+
+def count_lines(outcome: Sequence[str], hard: np.ndarray, kinds: Sequence[str]) -> list[str]:
+    """The legend's two count lines for one image: its ordinary plants by outcome (:func:`box_outcomes`
+    with the difficult flags ``hard``) and its detections by kind (:func:`detection_kinds`), counted as
+    ``per_image.csv`` counts them: a detection on a difficult box is neither true nor an error."""
+    hard = np.asarray(hard, bool).reshape(-1)
+    ordinary = [o for o, h in zip(outcome, hard) if not h]
+    true, on_hard = list(kinds).count("true"), list(kinds).count("on_difficult")
+    return [f"plants {len(ordinary)}: {ordinary.count('right_class')} found; "
+            + ", ".join(f"{ordinary.count(k)} {t}" for k, t in (("other_class_only", "only as the other class"),
+                                                               ("loose_only", "only loose"), ("missed", "missed")))
+            + (f"; {int(hard.sum())} difficult" if hard.any() else ""),
+            f"detections {len(kinds)}: {true} true, " + (f"{on_hard} on a difficult box, " if on_hard else "")
+            + f"{len(kinds) - true - on_hard} not"]
 
 
 def draw_review(image: np.ndarray, g: dict, p: dict | None, min_score, iou: float = 0.5,
@@ -134,29 +169,21 @@ def draw_review(image: np.ndarray, g: dict, p: dict | None, min_score, iou: floa
     outcome = box_outcomes(g, p, min_score, iou)
     hard = _difficult(g)
     gl = np.asarray(g["labels"]).reshape(-1)
-    for i, b in enumerate(np.asarray(g["boxes"], np.float64).reshape(-1, 4)):
-        key = "difficult" if hard[i] else outcome[i]
-        c, fmt = GT_STYLE[key]
-        x1, y1, x2, y2 = px(b)
-        _dashed_rect(out, (x1, y1), (x2, y2), c, 2 if key in ("missed", "other_class_only") else 1, 5)
-        _tag(out, fmt.format(name=names.get(int(gl[i]), str(gl[i])), other=other(gl[i]).upper()), x1, y2 + 12,
-             c, text)
-    for lab, s, b, kind in zip(labels, scores, boxes, kinds):  # the false detections' tags on top
+    gt = [("difficult" if hard[i] else outcome[i], px(b))
+          for i, b in enumerate(np.asarray(g["boxes"], np.float64).reshape(-1, 4))]
+    for key, (x1, y1, x2, y2) in gt:  # the ground truth over the detections
+        _dashed_rect(out, (x1, y1), (x2, y2), GT_STYLE[key][0], 2 if key in ("missed", "other_class_only") else 1, 5)
+    for lab, s, b, kind in zip(labels, scores, boxes, kinds):  # tags over every line: the false detections'
         if kind == "true":
             continue
         x1, y1, _, _ = px(b)
         _tag(out, f"{names.get(int(lab), lab)} {s:.2f} {KIND_TAGS[kind].format(other=other(lab))}", x1, y1 - 2,
              COLORS_RGB.get(int(lab), (255, 255, 0)), text)
-    found = int(sum(1 for i, o in enumerate(outcome) if o == "right_class" and not hard[i]))
-    ordinary = int((~hard).sum())
-    true = int(sum(1 for k in kinds if k == "true"))
-    lines = [title,
-             f"plants {ordinary}: {found} found; "
-             + ", ".join(f"{sum(1 for i, o in enumerate(outcome) if o == k and not hard[i])} {t}"
-                         for k, t in (("other_class_only", "only as the other class"), ("loose_only", "only loose"),
-                                      ("missed", "missed")))
-             + (f"; {int(hard.sum())} difficult" if hard.any() else ""),
-             f"detections {len(kinds)}: {true} true, {len(kinds) - true} not",
+    for i, (key, (x1, y1, x2, y2)) in enumerate(gt):  # then the plants', on top: a missed one stays legible
+        c, fmt = GT_STYLE[key]
+        _tag(out, fmt.format(name=names.get(int(gl[i]), str(gl[i])), other=other(gl[i]).upper()), x1, y2 + 12,
+             c, text)
+    lines = [title, *count_lines(outcome, hard, kinds),
              "ground truth dashed: white found, orange only as the other class, yellow only loose, magenta missed, "
              "grey difficult",
              "detections solid (rice green, weed red): thick true; thin tagged dup / diff / on <other class> / loose / bg"]
@@ -164,11 +191,22 @@ def draw_review(image: np.ndarray, g: dict, p: dict | None, min_score, iou: floa
     return np.concatenate([out, legend], axis=0)
 
 
+def clear_worst(folder: str | Path) -> None:
+    """Remove an earlier run's drawings (``<rank>_<image>.png``) from ``folder``; other files stay."""
+    import re
+
+    folder = Path(folder)
+    if folder.is_dir():
+        for old in folder.iterdir():
+            if old.is_file() and re.fullmatch(r"\d+_.*\.png", old.name):
+                old.unlink()
+
+
 def save_worst(dataset, gts: Sequence[dict], preds: Sequence[dict], rows: Sequence[dict], out_dir: str | Path,
                n: int, min_score, call: str = "") -> list[Path]:
     """Draw the ``n`` images of ``rows`` (``per_image.csv``'s, in the order of ``gts`` and of
     ``dataset.samples``) with the most errors (:func:`worst_rows`) into ``out_dir`` as
-    ``NN_<image id>.png`` (NN the rank, 01 the worst); ``preds`` are the detections the rows count (the
+    ``NN_<image id>.png`` (NN the rank, 01 the worst, zero-padded to sort as the ranks do); ``preds`` are the detections the rows count (the
     ``--outcomes`` call's), ``min_score`` its floors. Returns the files written (none when ``n`` is 0 or
     no image has an error)."""
     from PIL import Image
@@ -182,6 +220,7 @@ def save_worst(dataset, gts: Sequence[dict], preds: Sequence[dict], rows: Sequen
     out_dir.mkdir(parents=True, exist_ok=True)
     pmap = {p["image_id"]: p for p in per_image(gts, preds)}
     written = []
+    digits = max(2, len(str(len(picks))))
     for rank, i in enumerate(picks, 1):
         g, row = gts[i], rows[i]
         sample = dataset.samples[i]
@@ -189,7 +228,7 @@ def save_worst(dataset, gts: Sequence[dict], preds: Sequence[dict], rows: Sequen
                  + (f" at the {call} call's floors" if call else ""))
         img = draw_review(dataset.load_image(i), g, pmap.get(g["image_id"]), min_score, title=title)
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in str(sample.image_id))[:80]
-        path = out_dir / f"{rank:02d}_{safe}.png"
+        path = out_dir / f"{rank:0{digits}d}_{safe}.png"
         Image.fromarray(img).save(path)
         written.append(path)
     return written

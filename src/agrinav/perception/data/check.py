@@ -14,9 +14,10 @@ reader can see in one file:
 Near-duplicates are found by a perceptual hash (pHash, after C. Zauner, "Implementation and
 benchmarking of perceptual image hash functions", 2010): the image in grey (ITU-R 601 luma), shrunk to
 32 x 32 px by area averaging, its 2-D DCT (orthonormal, ``cv2.dct``); bit ``8u + v`` is 1 where the
-coefficient ``(u, v)`` of the 8 x 8 lowest frequencies exceeds their median: 64 bits. Two images are
-near-duplicates when their hashes differ in at most ``max_distance`` bits (Hamming distance; default 8
-of 64). The hash ignores size, compression and brightness; it does not see a mirrored copy, and a
+coefficient ``(u, v)`` of the 8 x 8 lowest frequencies exceeds their median: 64 bits, 32 of them 1
+(so two hashes always differ in an even number of bits: ``--max-distance 7`` acts as 6; the DC bit
+is nearly always 1). Two images are near-duplicates when their hashes differ in at most
+``max_distance`` bits (Hamming distance; default 8 of 64). The hash ignores size, compression and brightness; it does not see a mirrored copy, and a
 strongly cropped one only partly. ``--copies N`` measures both on your own images (DATASETS.md has the
 figures for CWFID and the synthetic generator; a difference hash, tried first, separated them less
 well). Near-duplicate groups are the connected components of the near-duplicate pairs (a video's
@@ -34,7 +35,7 @@ import numpy as np
 
 from .sample import CLASS_NAMES, DetectionDataset
 
-#: bits (of 64) by which two dHashes may differ for their images to count as near-duplicates
+#: bits (of 64) by which two perceptual hashes may differ for their images to count as near-duplicates
 MAX_DISTANCE = 8
 #: IoU at or above which two boxes of one image are taken to lie on one plant
 CONFLICT_IOU = 0.9
@@ -55,21 +56,30 @@ def phash(image: np.ndarray) -> int:
 
 
 def dataset_hashes(dataset: DetectionDataset, progress: bool = False) -> np.ndarray:
-    """(N,) uint64: :func:`phash` of each image of ``dataset``, in its order (each image decoded once)."""
+    """(N,) uint64: :func:`phash` of each image of ``dataset``, in its order (each image read once here)."""
     from agrinav.progress import bar
 
     return np.array([phash(dataset.load_image(i)) for i in bar(range(len(dataset)), f"hashing {dataset.name}",
                                                                  progress)], dtype=np.uint64)
 
 
+#: hash comparisons per block of :func:`near_pairs` / :func:`nearest_distance` (about 144 MB of work arrays)
+BLOCK_CELLS = 1 << 24
+
+
+def _rows_per_block(m: int, block: int | None) -> int:
+    return block if block is not None else max(1, BLOCK_CELLS // max(1, m))
+
+
 def near_pairs(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = MAX_DISTANCE,
-               block: int = 2048) -> list[tuple[int, int, int]]:
+               block: int | None = None) -> list[tuple[int, int, int]]:
     """``(i, j, distance)`` of every pair of hashes at Hamming distance <= ``max_distance``: within ``a``
     (i < j) when ``b`` is None, else between ``a[i]`` and ``b[j]``. Sorted by (i, j)."""
     a = np.asarray(a, dtype=np.uint64).reshape(-1)
     within = b is None
     b = a if within else np.asarray(b, dtype=np.uint64).reshape(-1)
     out: list[tuple[int, int, int]] = []
+    block = _rows_per_block(len(b), block)
     for s in range(0, len(a), block):
         d = np.bitwise_count(a[s:s + block, None] ^ b[None, :])  # [block, M]
         ii, jj = np.nonzero(d <= max_distance)
@@ -79,7 +89,7 @@ def near_pairs(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = M
     return sorted(out)
 
 
-def nearest_distance(a: np.ndarray, b: np.ndarray | None = None, block: int = 2048) -> int | None:
+def nearest_distance(a: np.ndarray, b: np.ndarray | None = None, block: int | None = None) -> int | None:
     """The smallest Hamming distance between two hashes: within ``a`` (distinct indices) when ``b`` is
     None, else between ``a`` and ``b``; None when there is no pair. How far the closest two images are
     from being called near-duplicates."""
@@ -87,8 +97,9 @@ def nearest_distance(a: np.ndarray, b: np.ndarray | None = None, block: int = 20
     within = b is None
     b = a if within else np.asarray(b, dtype=np.uint64).reshape(-1)
     best = None
+    block = _rows_per_block(len(b), block)
     for s in range(0, len(a), block):
-        d = np.bitwise_count(a[s:s + block, None] ^ b[None, :]).astype(np.int64)
+        d = np.bitwise_count(a[s:s + block, None] ^ b[None, :])  # uint8
         if within:
             d[np.arange(len(d)), np.arange(s, s + len(d))] = 65  # not an image with itself
         if d.size:
@@ -116,8 +127,10 @@ def groups_of(n: int, pairs: Sequence[tuple[int, int, int]]) -> np.ndarray:
 
 
 def box_conflicts(sample, iou: float = CONFLICT_IOU) -> list[dict]:
-    """Pairs of boxes of one sample at IoU >= ``iou``: ``{"boxes": [i, j], "labels", "iou", "kind"}`` with
-    kind ``same_class`` (a double annotation) or ``class_conflict`` (one plant, both classes)."""
+    """Pairs of boxes of one sample at IoU >= ``iou``: ``{"boxes": [i, j], "labels", "xyxy", "iou", "kind"}``
+    with kind ``same_class`` (a double annotation) or ``class_conflict`` (one plant, both classes).
+    ``boxes`` number the boxes the reader kept (a file's dropped boxes, e.g. degenerate ones, are not
+    counted: ``xyxy``, as read, finds them in the file)."""
     import torch
     from torchvision.ops import box_iou
 
@@ -130,6 +143,7 @@ def box_conflicts(sample, iou: float = CONFLICT_IOU) -> list[dict]:
     for i, j in zip(*np.nonzero(np.triu(m, 1) >= iou)):
         li, lj = int(labels[i]), int(labels[j])
         out.append({"boxes": [int(i), int(j)], "labels": [CLASS_NAMES.get(li, str(li)), CLASS_NAMES.get(lj, str(lj))],
+                    "xyxy": [[round(float(v), 1) for v in boxes[i]], [round(float(v), 1) for v in boxes[j]]],
                     "iou": round(float(m[i, j]), 4), "kind": "same_class" if li == lj else "class_conflict"})
     return out
 
@@ -246,8 +260,8 @@ def report_text(report: dict, shown: int = SHOWN) -> str:
             lines.append(f"  within {name}: {p['a']}  ~  {p['b']}  ({p['distance']} bits)")
     for c in report["conflicts"][:shown]:
         what = "double annotation" if c["kind"] == "same_class" else "rice and weed on one plant"
-        lines.append(f"  {c['set']} {c['image']}: boxes {c['boxes'][0]} and {c['boxes'][1]} "
-                     f"({c['labels'][0]}, {c['labels'][1]}) at IoU {c['iou']:.2f}: {what}")
+        lines.append(f"  {c['set']} {c['image']}: {c['labels'][0]} {c['xyxy'][0]} and {c['labels'][1]} "
+                     f"{c['xyxy'][1]} at IoU {c['iou']:.2f}: {what}")
     more = (len(across) > shown or any(len(v) > shown for v in report["within"].values())
             or len(report["conflicts"]) > shown)
     if more:
@@ -262,13 +276,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from agrinav.config import int_at_least
 
     from . import open_dataset, parse_class_map
+    from .voc import ReadParams
 
     prog = prog or "python -m agrinav.perception.data check"
+    import textwrap
+
     ap = argparse.ArgumentParser(
         prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Check detection datasets before training: near-duplicate images within each set and across "
-                    "the sets (a train image that is nearly a test image makes the test measure memory), and two "
-                    "boxes on one plant (a double annotation, or rice and weed on the same plant).",
+        description=textwrap.fill(
+            "Check detection datasets before training: near-duplicate images within each set and across the sets "
+            "(a train image that is nearly a test image makes the test measure memory), and two boxes on one plant "
+            "(a double annotation, or rice and weed on the same plant).", 100),
         epilog="Near-duplicates: a 64-bit perceptual hash (pHash: the lowest 8 x 8 DCT frequencies of the image "
                "at 32 x 32 px, each above or below their median) per image; pairs differing in at most "
                "--max-distance bits. It sees resized, recompressed and brightened copies and frames shifted "
@@ -287,6 +305,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
                     help="map an unknown class name to rice, weed or ignore (repeatable)")
     ap.add_argument("--skip-bad", action="store_true", help="skip bad files (counted) instead of stopping")
+    ap.add_argument("--keep-empty", action="store_true",
+                    help="also check the images without a valid box (left out by default, as training leaves them "
+                         "out; data split --keep-empty keeps them)")
     ap.add_argument("--strict", action="store_true",
                     help="exit 1 when a near-duplicate spans two sets or a box conflict is found")
     ap.add_argument("--copies", type=int_at_least(0, "--copies"), default=0, metavar="N",
@@ -304,9 +325,16 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     for spec in a.specs:
         if spec in datasets:
             ap.error(f"{spec} is given twice")
-        datasets[spec] = open_dataset(spec, skip_bad=a.skip_bad, class_map=cmap).decoded(skip_bad=a.skip_bad,
-                                                                                        progress=not a.quiet)
+        ds = open_dataset(spec, skip_bad=a.skip_bad, class_map=cmap,
+                          params=ReadParams(keep_empty=True) if a.keep_empty else None)
+        datasets[spec] = ds.decoded(skip_bad=a.skip_bad, progress=not a.quiet)
     report = check_datasets(datasets, a.max_distance, a.conflict_iou, progress=not a.quiet)
+    report["dropped"] = {name: ds.report.to_dict() if ds.report else {} for name, ds in datasets.items()}
+    for name, ds in datasets.items():  # what the readers left out is not checked: say so
+        if ds.report and ds.report.counts:
+            print(f"{name}: not checked, as the reader dropped them: {ds.report.summary()}"
+                  + ("" if a.keep_empty else " (--keep-empty checks the images without a box too)"
+                     if ds.report.counts.get("no_valid_box") else ""))
     print(report_text(report))
     if a.copies:
         report["copies"] = {name: copy_distances(ds, a.copies, a.max_distance, not a.quiet) for name, ds in datasets.items()}

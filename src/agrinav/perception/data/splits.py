@@ -8,9 +8,13 @@ the weed:rice image mix - is divided in the requested proportions up to one imag
 
 With ``groups`` (one group id per image: ``--group near-duplicates`` gives near-duplicate frames one id,
 ``--group folder`` the images of one folder) a group's images go to one split together. A group falls
-in the stratum of all its images together; within a stratum the groups are shuffled and each goes to
-the split furthest below its share of the stratum's images (ties to the earlier split), so the parts
-keep their fractions up to about one group per stratum.
+in the stratum of all its images together. The groups are placed largest first (equal sizes in the
+seed's order). A group may go to each split whose shortfall of its share of all images is at least
+half the group's size (placing it there brings the split closer to its share); of those it goes to the
+split its stratum is furthest below its share in (then the larger overall shortfall, then the earlier
+split); where none is, to the split with the largest overall shortfall. So the parts keep their
+fractions as closely as the groups allow (a group larger than a part's share goes to a larger part),
+and the weed-image share as closely as the groups of each stratum allow.
 """
 
 from __future__ import annotations
@@ -66,20 +70,26 @@ def _split_groups(dataset: DetectionDataset, f: np.ndarray, rng, groups: list) -
     members: dict = {}
     for i, g in enumerate(groups):
         members.setdefault(g, []).append(i)
-    strata: dict[tuple[bool, bool], list] = {}
-    for g, idx in members.items():
-        key = (any(dataset.samples[i].has_rice for i in idx), any(dataset.samples[i].has_weed for i in idx))
-        strata.setdefault(key, []).append(idx)
+    units = sorted(members.values())  # by first index: the order below depends on the seed alone
+    strata = [(any(dataset.samples[i].has_rice for i in u), any(dataset.samples[i].has_weed for i in u)) for u in units]
+    keys = sorted(set(strata))
+    size = {k: sum(len(u) for u, s in zip(units, strata) if s == k) for k in keys}
+    total_quota, total = f * len(dataset), np.zeros(len(f))
+    quota = {k: f * size[k] for k in keys}
+    count = {k: np.zeros(len(f)) for k in keys}
     out: list[list[int]] = [[] for _ in f]
-    for key in sorted(strata):
-        units = sorted(strata[key])  # by first index: the shuffle below depends on the seed alone
-        quota = f * sum(len(u) for u in units)
-        counts = np.zeros(len(f))
-        for u in rng.permutation(len(units)):
-            deficit = np.where(f > 0, quota - counts, -np.inf)
-            k = int(np.argmax(deficit))
-            counts[k] += len(units[u])
-            out[k].extend(units[u])
+    shuffle = rng.permutation(len(units))
+    for u in sorted(range(len(units)), key=lambda u: (-len(units[u]), shuffle[u])):  # the largest groups first
+        k, n = strata[u], len(units[u])
+        short = np.where(f > 0, total_quota - total, -np.inf)  # each part's shortfall of all images
+        fits = short >= n / 2  # placing the group there brings that part closer to its share
+        if fits.any():  # among those, the part its stratum is shortest of (then the larger shortfall)
+            part = max(np.flatnonzero(fits), key=lambda j: (quota[k][j] - count[k][j], short[j], -j))
+        else:
+            part = int(np.argmax(short))
+        total[part] += len(units[u])
+        count[k][part] += len(units[u])
+        out[part].extend(units[u])
     return [sorted(o) for o in out]
 
 
@@ -212,8 +222,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if groups is not None and len(set(groups)) < len(names):
         raise DatasetError(a.spec, f"--group {a.group} puts its {len(ds)} images in {len(set(groups))} group(s), "
                                    f"fewer than the {len(names)} parts"
-                           + (" (a consolidated folder holds every image in one folder: group by near-duplicates)"
-                              if a.group == "folder" else ""))
+                           + (" (every image is in one folder, as in a consolidated folder: group by "
+                              "near-duplicates)" if a.group == "folder" and len(set(groups)) == 1 else ""))
     parts = split_dataset(ds, fractions, seed=a.seed, names=names, groups=groups)
     together = 0 if groups is None else sum(1 for n in Counter(groups).values() if n > 1)
     empty = [n for n, p in zip(names, parts) if len(p) == 0]
