@@ -782,7 +782,9 @@ def test_per_image_rows_count_what_became_of_each_frames_plants():
               "labels": np.array([2])}]
     a, b = per_image_rows(gts, preds, files=["x/a.png", "x/b.png"])
     assert a == {"image_id": "a", "file": "x/a.png", "boxes": 3, "found": 1, "other_class_only": 1, "loose_only": 0,
-                 "missed": 1, "rice_only_as_weed": 1, "detections": 3, "false_detections": 2}
+                 "missed": 1, "rice_only_as_weed": 1, "detections": 3, "false_detections": 2,
+                 "uncertainty": pytest.approx(sum(-(s * np.log2(s) + (1 - s) * np.log2(1 - s)) for s in (0.9, 0.8, 0.7)),
+                                              abs=1e-4)}
     assert (b["boxes"], b["detections"], b["false_detections"], b["rice_only_as_weed"]) == (0, 1, 1, 0)
 
 

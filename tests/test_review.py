@@ -109,6 +109,7 @@ def test_eval_draws_the_worst_images_and_lists_them(confident_model, tmp_path, c
     import csv
 
     rows = list(csv.DictReader((out / "per_image.csv").open()))
+    assert all(float(r["uncertainty"]) >= 0 for r in rows) and m["labelling_rank"] is None  # 3 frames: too few
     worst = rows[worst_rows(rows, 1)[0]]
     assert files[0] == "01_" + worst["image_id"].split(":", 1)[1] + ".png"
     # an earlier run's drawing ranked past 99 goes too, and a file of the user's stays

@@ -244,6 +244,12 @@ def cmd_eval(args) -> int:
                   f"on the other class {pct(v['other_class'])}, loose {pct(v['loose'])}, loose on the other class "
                   f"{pct(v['loose_other_class'])}, background {pct(v['background'])}"
                   + (f", on a difficult box {pct(v['on_difficult'])}" if v["on_difficult"] else ""))
+    lr = m.get("labelling_rank")
+    if lr:
+        print(f"labelling rank (agrinav detect --rank, no labels needed): uncertainty vs errors per frame, Spearman "
+              f"{f(lr['spearman'])}; the {100 * lr['top']:.0f} % most uncertain frames hold "
+              f"{100 * lr['errors_in_top']:.1f} % of the errors (by the number of detections alone: "
+              f"{f(lr['by_detections']['spearman'])}, {100 * lr['by_detections']['errors_in_top']:.1f} %)")
     if m.get("worst_images"):
         print(f"drawn: the {len(m['worst_images'])} images with the most errors -> {Path(args.out) / 'worst'}")
     elif args.draw:
@@ -258,7 +264,7 @@ def cmd_detect(args) -> int:
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
-                     progress=not args.quiet, exif_orient=args.exif_orient)
+                     progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
@@ -266,6 +272,13 @@ def cmd_detect(args) -> int:
     print(f"-> {args.out}" + (f"; skipped {len(skipped)} unreadable images (see {Path(args.out) / 'skipped.json'})"
                               if skipped else "")
           + (f"; as Pascal VOC: {Path(args.out) / 'voc'} (voc:{Path(args.out) / 'voc'})" if args.voc else ""))
+    if args.rank:
+        from agrinav.perception.uncertainty import rank_rows
+
+        print(f"to label first (all of them, most uncertain first: {Path(args.out) / 'rank.csv'}):")
+        for t in rank_rows(res)[:5]:
+            print(f"  {t['rank']}. {t['image']}{'' if t['frame'] == '' else ' frame ' + str(t['frame'])}: "
+                  f"{t['uncertainty']:.1f} bits, {t['unsure']} boxes under 0.5, {t['conflicts']} rice-weed conflicts")
     return 0
 
 
@@ -426,6 +439,8 @@ def register(subparsers) -> None:
                "A video's frames are written as <video>_f<frame>.json / _det.png, with frame and time_s.\n"
                "Example: agrinav detect field.jpg --model bundled --out runs/detect\n"
                "Video: agrinav detect row3.mp4 --every 15 --out runs/row3 (2 frames a second of a 30 fps video)\n"
+               "Labelling next: agrinav detect frames/ --rank --voc --out runs/next, then label the frames at "
+               "the top of runs/next/rank.csv first\n"
                "Pre-labelling: agrinav detect frames/*.jpg --voc --out runs/prelabel, correct "
                "runs/prelabel/voc in a VOC labelling tool, then train on voc:runs/prelabel/voc")
     p.add_argument("images", nargs="+",
@@ -445,6 +460,10 @@ def register(subparsers) -> None:
     p.add_argument("--every", type=int_at_least(1, "--every"), default=1,
                    help="of a video, run on frames 0, N, 2N, ... (default 1: every frame); each is written as "
                         "<video>_f<frame>")
+    p.add_argument("--rank", action="store_true",
+                   help="rank the frames for labelling: rank.csv lists them most uncertain first (the sum of the "
+                        "binary entropy of their detections' scores, with the low-score boxes and the rice-weed "
+                        "conflicts counted beside it); label the top of it first (docs/DETECTION.md)")
     p.add_argument("--exif-orient", action="store_true",
                    help="turn each image file as its EXIF orientation tag says before detecting (phone photos "
                         "stored sideways); boxes and outputs are then in the turned frame (default: the pixels "

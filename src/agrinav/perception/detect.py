@@ -432,7 +432,7 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
                skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True,
-               exif_orient: bool = False) -> list[dict]:
+               exif_orient: bool = False, rank: bool = False) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
@@ -455,12 +455,16 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     ``train``; refused when ``out_dir/voc`` already holds files.
     ``exif_orient``: turn each image file as its EXIF orientation says before detecting (the boxes, the
     annotated image and the VOC copy are then in the turned frame; ``exif_orient`` in the entry says so);
-    by default the pixels are used as stored."""
+    by default the pixels are used as stored.
+    ``rank``: give each entry an ``uncertainty`` block and write ``rank.csv``, the frames most worth
+    labelling first (:mod:`agrinav.perception.uncertainty`); without it an earlier run's ``rank.csv`` is
+    removed."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
     from agrinav.perception.data import DetectionDataset, write_voc
     from agrinav.perception.data.sample import Sample
+    from agrinav.perception.uncertainty import RANK_COLUMNS, frame_uncertainty, rank_rows
     from agrinav.progress import bar
 
     if every < 1:
@@ -503,7 +507,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     results = []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
     # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
-    taken: set[str] = {"detections", "skipped"}
+    taken: set[str] = {"detections", "skipped", "rank"}
     # with --out the input folder, no input is overwritten (an unreadable one skipped either)
     inputs = {p.resolve() for p in good} | {Path(b["image"]).resolve() for b in bad}
 
@@ -525,6 +529,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
         if exif_orient and fr.index is None:
             doc["exif_orient"] = True
+        if rank:
+            doc["uncertainty"] = frame_uncertainty(d["boxes"], d["scores"], d["labels"])
         stem = base = fr.stem
         k = 1
         while stem in taken or {(out / f"{stem}.json").resolve(), (out / f"{stem}_det.png").resolve()} & inputs:
@@ -548,4 +554,16 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
                                   "box_scores": [round(float(v), 5) for v in d["scores"]]})
             write(lambda: write_voc(DetectionDataset([sample], name="agrinav detect", class_names=names), out / "voc"))
     write(lambda: (out / "detections.json").write_text(json.dumps(results, indent=2)))
+    if rank:
+        import csv
+
+        def rank_csv():
+            with open(out / "rank.csv", "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=RANK_COLUMNS)
+                w.writeheader()
+                w.writerows(rank_rows(results))
+
+        write(rank_csv)
+    elif (out / "rank.csv").is_file():  # an earlier run's ranking would describe this one wrongly
+        write((out / "rank.csv").unlink)
     return results

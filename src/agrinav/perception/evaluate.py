@@ -78,6 +78,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from agrinav.labels import CLASS_NAMES, RICE, WEED
+from agrinav.perception.uncertainty import frame_uncertainty
 from agrinav.perception.thresholds import (NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
                                            SPRAY_SCORE_THRESHOLDS, detection_problem)
 
@@ -619,15 +620,16 @@ def _detection_counts(gts: Sequence[dict], preds: Sequence[dict], min_score: flo
 
 
 PER_IMAGE_COLUMNS = ("image_id", "file", "boxes", "found", "other_class_only", "loose_only", "missed",
-                     "rice_only_as_weed", "detections", "false_detections")
+                     "rice_only_as_weed", "detections", "false_detections", "uncertainty")
 
 
 def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float | dict[int, float] = SCORE_THRESHOLDS,
                    files: Sequence[str] | None = None) -> list[dict]:
     """One row per ground-truth image (``PER_IMAGE_COLUMNS``): its ordinary boxes and what became of them
     (:func:`error_shares`, counted), how many of its rice plants carry only a weed box, its detections at
-    ``min_score`` and how many of them are not true (:func:`detection_shares`). For finding the frames a
-    model fails on; ``files``: each image's file, in the order of ``gts``."""
+    ``min_score`` and how many of them are not true (:func:`detection_shares`), and the ``uncertainty`` of
+    those detections that ``agrinav detect --rank`` ranks frames by (:mod:`agrinav.perception.uncertainty`).
+    For finding the frames a model fails on; ``files``: each image's file, in the order of ``gts``."""
     pmap = {p["image_id"]: p for p in per_image(gts, preds)}
     rows = []
     for k, g in enumerate(gts):
@@ -639,13 +641,45 @@ def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float 
                  for key in ("boxes", "right_class", "other_class_only", "loose_only", "missed")}
         rice = e.get(CLASS_NAMES[RICE])
         dets = sum(sum(v.values()) for v in d.values())
+        kept = _detections_above(p, min_score)  # (labels, scores, boxes)
         rows.append({"image_id": g["image_id"], "file": files[k] if files else "", "boxes": count["boxes"],
                      "found": count["right_class"], "other_class_only": count["other_class_only"],
                      "loose_only": count["loose_only"], "missed": count["missed"],
                      "rice_only_as_weed": rice["other_class_only"] if rice else 0,
                      "detections": dets,
-                     "false_detections": dets - sum(v["true"] + v["on_difficult"] for v in d.values())})
+                     "false_detections": dets - sum(v["true"] + v["on_difficult"] for v in d.values()),
+                     "uncertainty": frame_uncertainty(kept[2], kept[1], kept[0])["uncertainty"]})
     return rows
+
+
+def labelling_rank(rows: Sequence[dict], top: float = 0.1) -> dict | None:
+    """How well ``agrinav detect --rank``'s uncertainty (no ground truth needed) finds the frames with
+    errors, on a labelled set: ``spearman`` (rank correlation of each frame's ``uncertainty`` with its
+    error count, :func:`~agrinav.perception.review.error_count`; scipy), ``errors_in_top`` (the share of
+    all errors in the ``top`` fraction of frames ranked most uncertain, against ``top`` for a random
+    order) and ``frames``; ``by_detections``: the same two for a ranking by the number of detections
+    alone, the baseline the uncertainty has to beat (crowded frames hold more of both). None below 10
+    frames or without an error."""
+    from scipy.stats import spearmanr
+
+    from agrinav.perception.review import error_count
+
+    if len(rows) < 10:
+        return None
+    errs = np.array([error_count(r) for r in rows], np.float64)
+    unc = np.array([float(r["uncertainty"]) for r in rows])
+    if errs.sum() == 0 or np.ptp(unc) == 0 or np.ptp(errs) == 0:
+        return None
+    k = max(1, int(round(top * len(rows))))
+
+    def score(v: np.ndarray) -> dict:
+        order = np.argsort(-v, kind="stable")
+        rho = spearmanr(v, errs).statistic if np.ptp(v) else float("nan")
+        return {"spearman": None if not np.isfinite(rho) else round(float(rho), 4),
+                "errors_in_top": round(float(errs[order[:k]].sum() / errs.sum()), 4)}
+
+    dets = np.array([float(r["detections"]) for r in rows])
+    return {**score(unc), "top": top, "frames": len(rows), "by_detections": score(dets)}
 
 
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,
@@ -1048,6 +1082,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
              "outcomes": outcomes, "outcomes_input_size": det.input_size}
     rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
+    metrics["labelling_rank"] = labelling_rank(rows)
     write_outputs(out_dir, metrics, gts, preds, extra)
     (Path(out_dir) / "data_report.json").write_text(json.dumps(ds.report.to_dict(), indent=2))
     # the same ground truth and detections as COCO files, for pycocotools or any COCO tool (DETECTION.md)

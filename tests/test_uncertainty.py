@@ -1,0 +1,82 @@
+"""Ranking frames for labelling: ``agrinav detect --rank`` and ``labelling_rank`` in ``agrinav eval``."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from agrinav.perception import cli
+from agrinav.perception.evaluate import labelling_rank
+from agrinav.perception.uncertainty import binary_entropy, frame_uncertainty, rank_rows
+
+
+def test_binary_entropy_in_bits():
+    h = binary_entropy([0.0, 0.5, 0.99, 1.0, 0.25])
+    assert h[0] == 0.0 and h[1] == pytest.approx(1.0) and h[3] == 0.0
+    assert h[2] == pytest.approx(-(0.99 * np.log2(0.99) + 0.01 * np.log2(0.01)))  # 0.081
+    assert h[4] == pytest.approx(binary_entropy([0.75])[0])  # symmetric
+
+
+def test_frame_uncertainty_counts_unsure_boxes_and_rice_weed_conflicts():
+    boxes = [[0, 0, 10, 10], [0, 0, 10, 9], [20, 20, 30, 30], [50, 50, 60, 60]]
+    u = frame_uncertainty(boxes, [0.9, 0.3, 0.5, 0.2], [1, 2, 2, 1])
+    assert u["conflicts"] == 1  # the rice and the weed box on the first plant; the others stand alone
+    assert u["unsure"] == 2 and u["detections"] == 4
+    assert u["uncertainty"] == pytest.approx(round(float(binary_entropy([0.9, 0.3, 0.5, 0.2]).sum()), 4))
+    assert frame_uncertainty(np.zeros((0, 4)), [], []) == {"uncertainty": 0.0, "unsure": 0, "conflicts": 0,
+                                                         "detections": 0}
+
+
+def test_rank_rows_most_uncertain_first_then_conflicts():
+    docs = [{"image": f"f{i}.png", "outputs": [f"f{i}.json", f"f{i}_det.png"],
+             "uncertainty": {"uncertainty": u, "unsure": 0, "conflicts": c, "detections": 1}}
+            for i, (u, c) in enumerate([(1.0, 0), (3.0, 0), (1.0, 2), (0.0, 0)])]
+    docs.append({"image": "row3.mp4", "video": "row3.mp4", "frame": 30, "outputs": ["row3_f30.json", "x"],
+                 "uncertainty": {"uncertainty": 2.0, "unsure": 1, "conflicts": 0, "detections": 2}})
+    rows = rank_rows(docs)
+    assert [r["json"] for r in rows] == ["f1.json", "row3_f30.json", "f2.json", "f0.json", "f3.json"]
+    assert [r["rank"] for r in rows] == [1, 2, 3, 4, 5] and rows[1]["frame"] == 30 and rows[1]["image"] == "row3.mp4"
+
+
+def test_labelling_rank_against_a_known_order():
+    # errors grow with uncertainty: Spearman 1; the top 10 % (1 of 10 frames) hold 9 of the 45 errors
+    rows = [{"other_class_only": 0, "loose_only": 0, "missed": 0, "false_detections": e, "uncertainty": e / 2,
+             "detections": 5} for e in range(10)]
+    r = labelling_rank(rows)
+    assert r["spearman"] == pytest.approx(1.0) and r["errors_in_top"] == pytest.approx(9 / 45)
+    # every frame has the same number of detections: that baseline cannot rank them (no correlation),
+    # and its stable order takes the first frame, which has no error
+    assert r["by_detections"]["spearman"] is None and r["by_detections"]["errors_in_top"] == 0.0
+    rows.reverse()
+    for row, u in zip(rows, range(10)):
+        row["uncertainty"] = u  # now the most uncertain frames hold the fewest errors
+    assert labelling_rank(rows)["spearman"] == pytest.approx(-1.0)
+    assert labelling_rank(rows[:9]) is None  # too few frames to say
+
+
+def test_detect_rank_writes_rank_csv_and_a_rerun_without_it_removes_it(confident_model, tmp_path, capsys):
+    from PIL import Image
+
+    from agrinav.perception.data import open_dataset
+
+    ds = open_dataset("synthetic:6:3:96")
+    for i in range(3):
+        Image.fromarray(ds.load_image(i)).save(tmp_path / f"f{i}.png")
+    out = tmp_path / "out"
+    assert cli.main(["detect", str(tmp_path / "f0.png"), str(tmp_path / "f1.png"), str(tmp_path / "f2.png"),
+                     "--model", str(confident_model), "--out", str(out), "--rank", "-q"]) == 0
+    assert "to label first" in capsys.readouterr().out
+    rows = list(csv.DictReader((out / "rank.csv").open()))
+    assert len(rows) == 3 and [int(r["rank"]) for r in rows] == [1, 2, 3]
+    u = [float(r["uncertainty"]) for r in rows]
+    assert u == sorted(u, reverse=True)
+    for r in rows:  # each frame's JSON holds the figures its row shows
+        doc = json.loads((out / r["json"]).read_text())
+        assert doc["uncertainty"]["uncertainty"] == pytest.approx(float(r["uncertainty"]))
+        assert doc["uncertainty"]["detections"] == len(doc["scores"]) == int(r["detections"])
+    assert cli.main(["detect", str(tmp_path / "f0.png"), "--model", str(confident_model), "--out", str(out),
+                     "-q"]) == 0
+    assert not (out / "rank.csv").exists() and "uncertainty" not in json.loads((out / "f0.json").read_text())
