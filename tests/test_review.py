@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from agrinav.perception import cli
-from agrinav.perception.evaluate import box_outcomes, detection_kinds, error_shares
-from agrinav.perception.review import GT_STYLE, _wrapped, count_lines, draw_review, error_count, worst_rows
+from agrinav.perception.evaluate import box_outcomes, detection_kinds, error_count, error_shares
+from agrinav.perception.review import GT_STYLE, _wrapped, count_lines, draw_review, worst_rows
 
 
 def image_case():

@@ -652,17 +652,21 @@ def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float 
     return rows
 
 
+def error_count(row: dict) -> int:
+    """A frame's errors in a ``per_image.csv`` row: its plants not found with the right class plus its
+    detections that are not true."""
+    return sum(int(row[k]) for k in ("other_class_only", "loose_only", "missed", "false_detections"))
+
+
 def labelling_rank(rows: Sequence[dict], top: float = 0.1) -> dict | None:
     """How well ``agrinav detect --rank``'s uncertainty (no ground truth needed) finds the frames with
     errors, on a labelled set: ``spearman`` (rank correlation of each frame's ``uncertainty`` with its
-    error count, :func:`~agrinav.perception.review.error_count`; scipy), ``errors_in_top`` (the share of
+    error count, :func:`error_count`; scipy), ``errors_in_top`` (the share of
     all errors in the ``top`` fraction of frames ranked most uncertain, against ``top`` for a random
     order) and ``frames``; ``by_detections``: the same two for a ranking by the number of detections
     alone, the baseline the uncertainty has to beat (crowded frames hold more of both). None below 10
     frames or without an error."""
     from scipy.stats import spearmanr
-
-    from agrinav.perception.review import error_count
 
     if len(rows) < 10:
         return None

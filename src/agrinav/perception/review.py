@@ -27,6 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from agrinav.perception.data.sample import CLASS_NAMES
+from agrinav.perception.evaluate import _difficult, box_outcomes, detection_kinds, error_count, per_image
 
 #: ground-truth outcome -> (RGB, tag format; ``{other}`` is the other class's name, ``{name}`` its own)
 GT_STYLE = {
@@ -41,12 +42,6 @@ KIND_TAGS = {"true": "", "duplicate": "dup", "on_difficult": "diff", "other_clas
              "loose": "loose", "loose_other_class": "loose on {other}", "background": "bg"}
 #: the long side of a drawn image: small frames are enlarged to it, large ones shrunk to it
 MIN_SIDE, MAX_SIDE = 768, 1600
-
-
-def error_count(row: dict) -> int:
-    """An image's errors in a ``per_image.csv`` row: its plants not found with the right class plus its
-    detections that are not true."""
-    return sum(int(row[k]) for k in ("other_class_only", "loose_only", "missed", "false_detections"))
 
 
 def worst_rows(rows: Sequence[dict], n: int) -> list[int]:
@@ -144,7 +139,6 @@ def draw_review(image: np.ndarray, g: dict, p: dict | None, min_score, iou: floa
     import cv2
 
     from agrinav.perception.detect import COLORS_RGB
-    from agrinav.perception.evaluate import _difficult, box_outcomes, detection_kinds
 
     names = dict(class_names or CLASS_NAMES)
 
@@ -210,8 +204,6 @@ def save_worst(dataset, gts: Sequence[dict], preds: Sequence[dict], rows: Sequen
     ``--outcomes`` call's), ``min_score`` its floors. Returns the files written (none when ``n`` is 0 or
     no image has an error)."""
     from PIL import Image
-
-    from agrinav.perception.evaluate import per_image
 
     picks = worst_rows(rows, n)
     if not picks:
