@@ -246,10 +246,14 @@ def cmd_eval(args) -> int:
                   + (f", on a difficult box {pct(v['on_difficult'])}" if v["on_difficult"] else ""))
     lr = m.get("labelling_rank")
     if lr:
-        print(f"labelling rank (agrinav detect --rank, no labels needed): uncertainty vs errors per frame, Spearman "
-              f"{f(lr['spearman'])}; the {100 * lr['top']:.0f} % most uncertain frames hold "
-              f"{100 * lr['errors_in_top']:.1f} % of the errors (by the number of detections alone: "
-              f"{f(lr['by_detections']['spearman'])}, {100 * lr['by_detections']['errors_in_top']:.1f} %)")
+        def share(v):
+            return "n/a" if v is None else f"{100 * v:.1f} %"
+
+        print(f"labelling rank (as agrinav detect --rank ranks frames, of the {m['outcomes']} call's detections): "
+              f"uncertainty vs errors per frame, Spearman {f(lr['spearman'])}; the {lr['top_frames']} most uncertain "
+              f"of {lr['frames']} frames hold {share(lr['errors_in_top'])} of the errors (at most "
+              f"{share(lr['best'])}; by the number of detections alone: {f(lr['by_detections']['spearman'])}, "
+              f"{share(lr['by_detections']['errors_in_top'])})")
     if m.get("worst_images"):
         print(f"drawn: the {len(m['worst_images'])} images with the most errors -> {Path(args.out) / 'worst'}")
     elif args.draw:
@@ -278,7 +282,7 @@ def cmd_detect(args) -> int:
         print(f"to label first (all of them, most uncertain first: {Path(args.out) / 'rank.csv'}):")
         for t in rank_rows(res)[:5]:
             print(f"  {t['rank']}. {t['image']}{'' if t['frame'] == '' else ' frame ' + str(t['frame'])}: "
-                  f"{t['uncertainty']:.1f} bits, {t['unsure']} boxes under 0.5, {t['conflicts']} rice-weed conflicts")
+                  f"{t['uncertainty']:.1f} bits, {t['unsure']} boxes under 0.5, {t['twins']} weed boxes with a rice twin")
     return 0
 
 
@@ -462,8 +466,8 @@ def register(subparsers) -> None:
                         "<video>_f<frame>")
     p.add_argument("--rank", action="store_true",
                    help="rank the frames for labelling: rank.csv lists them most uncertain first (the sum of the "
-                        "binary entropy of their detections' scores, with the low-score boxes and the rice-weed "
-                        "conflicts counted beside it); label the top of it first (docs/DETECTION.md)")
+                        "binary entropy of their detections' scores, with the boxes under 0.5 and the weed boxes "
+                        "that have a rice twin counted beside it); label the top of it first (docs/DETECTION.md)")
     p.add_argument("--exif-orient", action="store_true",
                    help="turn each image file as its EXIF orientation tag says before detecting (phone photos "
                         "stored sideways); boxes and outputs are then in the turned frame (default: the pixels "

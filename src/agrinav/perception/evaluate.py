@@ -660,30 +660,37 @@ def error_count(row: dict) -> int:
 
 def labelling_rank(rows: Sequence[dict], top: float = 0.1) -> dict | None:
     """How well ``agrinav detect --rank``'s uncertainty (no ground truth needed) finds the frames with
-    errors, on a labelled set: ``spearman`` (rank correlation of each frame's ``uncertainty`` with its
-    error count, :func:`error_count`; scipy), ``errors_in_top`` (the share of
-    all errors in the ``top`` fraction of frames ranked most uncertain, against ``top`` for a random
-    order) and ``frames``; ``by_detections``: the same two for a ranking by the number of detections
-    alone, the baseline the uncertainty has to beat (crowded frames hold more of both). None below 10
-    frames or without an error."""
+    errors, on a labelled set (``per_image.csv``'s rows).
+
+    ``spearman``: the rank correlation of each frame's ``uncertainty`` with its :func:`error_count`
+    (scipy; None where either is the same in every frame). ``errors_in_top``: the share of all errors
+    in the ``top_frames`` frames ranked most uncertain, ``top`` (about 10 %) of the ``frames``; a random
+    order takes ``top`` of them, and ``best``, the share in the frames with the most errors, is the
+    most any order takes. ``by_detections``: the same two for a ranking by the number of detections
+    alone, the baseline the uncertainty has to beat (crowded frames hold more of both). A ranking that
+    is the same for every frame (a model that detects nothing scores 0 everywhere) ranks nothing: its
+    two figures are None. Returns None below 10 frames or without any error."""
     from scipy.stats import spearmanr
 
     if len(rows) < 10:
         return None
     errs = np.array([error_count(r) for r in rows], np.float64)
-    unc = np.array([float(r["uncertainty"]) for r in rows])
-    if errs.sum() == 0 or np.ptp(unc) == 0 or np.ptp(errs) == 0:
+    if errs.sum() == 0:
         return None
-    k = max(1, int(round(top * len(rows))))
+    k = max(1, int(top * len(rows) + 0.5))
 
     def score(v: np.ndarray) -> dict:
+        if np.ptp(v) == 0:
+            return {"spearman": None, "errors_in_top": None}
         order = np.argsort(-v, kind="stable")
-        rho = spearmanr(v, errs).statistic if np.ptp(v) else float("nan")
-        return {"spearman": None if not np.isfinite(rho) else round(float(rho), 4),
+        rho = spearmanr(v, errs).statistic if np.ptp(errs) else None
+        return {"spearman": None if rho is None or not np.isfinite(rho) else round(float(rho), 4),
                 "errors_in_top": round(float(errs[order[:k]].sum() / errs.sum()), 4)}
 
+    unc = np.array([float(r["uncertainty"]) for r in rows])
     dets = np.array([float(r["detections"]) for r in rows])
-    return {**score(unc), "top": top, "frames": len(rows), "by_detections": score(dets)}
+    return {**score(unc), "top_frames": k, "top": round(k / len(rows), 4), "frames": len(rows),
+            "best": round(float(np.sort(errs)[::-1][:k].sum() / errs.sum()), 4), "by_detections": score(dets)}
 
 
 def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[int, str] | None = None,

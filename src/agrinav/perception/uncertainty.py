@@ -13,8 +13,9 @@ Per frame, from the detections the call returned (``agrinav detect``'s: the depl
   :math:`H(s) = -s \\log_2 s - (1 - s) \\log_2 (1 - s)`: 1 for a score of 0.5, 0.08 for 0.99, 0 for 0 or
   1. A frame full of boxes near 0.5 ranks first; a frame of confident boxes, or an empty one, last.
 - ``unsure``: its detections scored below 0.5;
-- ``conflicts``: pairs of a rice and a weed box at IoU >= 0.5 (one plant, both classes): where the
-  rice veto has to decide, and what a labeller should settle first.
+- ``twins``: its weed boxes that have a rice box on the same plant (IoU >= 0.5; each weed box counted
+  once, however many rice boxes lie on it): where the rice veto has to decide, and what a labeller
+  should settle first.
 
 A frame the detector sees nothing in scores 0, so a field the model misses entirely does not rank:
 look at those frames too (``agrinav detect`` writes an annotated image of each).
@@ -28,11 +29,11 @@ import numpy as np
 
 from agrinav.labels import RICE, WEED
 
-#: IoU at or above which a rice and a weed box are taken to lie on one plant
-CONFLICT_IOU = 0.5
+#: IoU at or above which a rice box is a weed box's twin (one plant, both classes)
+TWIN_IOU = 0.5
 #: a detection scored below this is counted as ``unsure``
 UNSURE_BELOW = 0.5
-RANK_COLUMNS = ("rank", "image", "frame", "json", "uncertainty", "unsure", "conflicts", "detections")
+RANK_COLUMNS = ("rank", "image", "frame", "json", "uncertainty", "unsure", "twins", "detections")
 
 
 def binary_entropy(scores) -> np.ndarray:
@@ -44,7 +45,7 @@ def binary_entropy(scores) -> np.ndarray:
 
 
 def frame_uncertainty(boxes, scores, labels) -> dict:
-    """``{"uncertainty", "unsure", "conflicts", "detections"}`` of one frame's detections (module docstring)."""
+    """``{"uncertainty", "unsure", "twins", "detections"}`` of one frame's detections (module docstring)."""
     import torch
     from torchvision.ops import box_iou
 
@@ -52,22 +53,22 @@ def frame_uncertainty(boxes, scores, labels) -> dict:
     s = np.asarray(scores, np.float64).reshape(-1)
     lab = np.asarray(labels).reshape(-1)
     rice, weed = b[lab == RICE], b[lab == WEED]
-    conflicts = 0
+    twins = 0
     if len(rice) and len(weed):
-        conflicts = int((box_iou(torch.from_numpy(rice), torch.from_numpy(weed)) >= CONFLICT_IOU).sum())
+        twins = int((box_iou(torch.from_numpy(weed), torch.from_numpy(rice)) >= TWIN_IOU).any(dim=1).sum())
     return {"uncertainty": round(float(binary_entropy(s).sum()), 4), "unsure": int((s < UNSURE_BELOW).sum()),
-            "conflicts": conflicts, "detections": int(len(s))}
+            "twins": twins, "detections": int(len(s))}
 
 
 def rank_rows(docs: Sequence[dict]) -> list[dict]:
     """``rank.csv``'s rows (:data:`RANK_COLUMNS`) for ``agrinav detect``'s per-frame entries (each with its
-    ``uncertainty`` block): the most uncertain first; on a tie more conflicts first, then the order given."""
+    ``uncertainty`` block): the most uncertain first; on a tie more twins first, then the order given."""
     order = sorted(range(len(docs)), key=lambda i: (-docs[i]["uncertainty"]["uncertainty"],
-                                                    -docs[i]["uncertainty"]["conflicts"], i))
+                                                    -docs[i]["uncertainty"]["twins"], i))
     rows = []
     for rank, i in enumerate(order, 1):
         d, u = docs[i], docs[i]["uncertainty"]
         rows.append({"rank": rank, "image": d.get("video") or d["image"], "frame": d.get("frame", ""),
                      "json": d["outputs"][0], "uncertainty": u["uncertainty"], "unsure": u["unsure"],
-                     "conflicts": u["conflicts"], "detections": u["detections"]})
+                     "twins": u["twins"], "detections": u["detections"]})
     return rows

@@ -12,9 +12,10 @@ in the stratum of all its images together. The groups are placed largest first (
 seed's order). A group may go to each split whose shortfall of its share of all images is at least
 half the group's size (placing it there brings the split closer to its share); of those it goes to the
 split its stratum is furthest below its share in (then the larger overall shortfall, then the earlier
-split); where none is, to the split with the largest overall shortfall. So the parts keep their
-fractions as closely as the groups allow (a group larger than a part's share goes to a larger part),
-and the weed-image share as closely as the groups of each stratum allow.
+split); where none is, to the split with the largest overall shortfall. A greedy rule: the parts keep
+their fractions within about one group (a group larger than a part's share goes to a larger part),
+but not always as closely as the best assignment would (groups 3, 3, 2, 2, 2 split 0.5 / 0.5 give 7 / 5
+where 6 / 6 exists).
 """
 
 from __future__ import annotations
@@ -227,6 +228,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parts = split_dataset(ds, fractions, seed=a.seed, names=names, groups=groups)
     together = 0 if groups is None else sum(1 for n in Counter(groups).values() if n > 1)
     empty = [n for n, p in zip(names, parts) if len(p) == 0]
+    if empty and groups is not None:
+        sizes = sorted(Counter(groups).values(), reverse=True)
+        raise DatasetError(a.spec, f"the {empty[0]} part would be empty: --group {a.group} gives {len(sizes)} groups "
+                                   f"(the largest {', '.join(map(str, sizes[:3]))} images), too coarse for --fractions "
+                                   f"{a.fractions}: use a larger fraction for it, or a finer grouping (a smaller "
+                                   f"--max-distance, or none)")
     if empty:
         raise DatasetError(a.spec, f"the {empty[0]} part would be empty ({len(ds)} images, split per class-presence "
                                    f"group by --fractions {a.fractions}): use larger fractions for it")
