@@ -232,3 +232,16 @@ def test_check_says_what_the_reader_left_out_and_keep_empty_checks_it(frames, tm
     assert data_main(["check", f"voc:{tmp_path / 'v'}", "-q", "--keep-empty"]) == 0
     out = capsys.readouterr().out
     assert ": 4 images" in out and "not checked" not in out
+
+
+def test_cwfid_train_and_test_hold_no_near_duplicates():
+    """The real field images: no two distinct ones within the default distance, train and test apart (the
+    figures DATASETS.md quotes: the closest two 16 bits apart within train and across the split)."""
+    from conftest import real_data
+
+    root = real_data("cwfid", "the CWFID near-duplicate check")
+    train, test = open_dataset(f"cwfid:{root}:train"), open_dataset(f"cwfid:{root}:test")
+    r = check_datasets({"train": train, "test": test})
+    assert r["across"] == [] and r["sets"]["train"]["near_duplicate_pairs"] == 0
+    assert r["nearest_bits_across"]["train | test"] == 16 and r["sets"]["train"]["nearest_bits"] == 16
+    assert r["sets"]["test"]["nearest_bits"] == 18
