@@ -551,3 +551,31 @@ def test_a_run_refused_before_it_wrote_anything_leaves_no_empty_folder(tmp_path)
     with pytest.raises(TrainInputError, match="no such VOC folder"):
         train(tiny_cfg(epochs=1, data=bad), tmp_path / "kept")
     assert (tmp_path / "kept").is_dir()
+
+
+def test_val_group_keeps_near_duplicate_frames_on_one_side(tmp_path):
+    """data.val_group near-duplicates: a held-out validation split never scores a frame whose twin was
+    trained on; without it, some twins straddle the split."""
+    from agrinav.perception.data import open_dataset, write_voc
+    from agrinav.perception.data.check import dataset_hashes, near_pairs
+    from agrinav.perception.train import prepare_data
+
+    ds = open_dataset("synthetic:41:10:128")
+    ds.samples = ds.samples + [type(s)(f"{s.image_id}_copy", None, ds.load_image(i).copy(), s.width, s.height,
+                                       s.boxes, s.labels) for i, s in enumerate(ds.samples)]
+    write_voc(ds, tmp_path / "voc")
+
+    def straddling(group: str, seed: int) -> int:
+        p = prepare_data(tiny_cfg(seed=seed, data={"train": [f"voc:{tmp_path / 'voc'}"], "val_fraction": 0.3,
+                                                    "val_group": group, "augment_params": {"hue": 0.0}}))
+        train_ids = {s.image_id for d in p.train_sets for s in d.samples}
+        val_ids = {s.image_id for d in p.val_sets for s in d.samples}
+        assert len(train_ids) + len(val_ids) == 20 and val_ids
+        return sum(1 for s in ds.samples[:10] if (s.image_id in train_ids) != (f"{s.image_id}_copy" in train_ids))
+
+    assert all(straddling("near-duplicates", seed) == 0 for seed in range(3))
+    assert sum(straddling("none", seed) for seed in range(3)) > 0
+    # the copies are the near-duplicates the grouping sees
+    assert len(near_pairs(dataset_hashes(open_dataset(f"voc:{tmp_path / 'voc'}")))) >= 10
+    with pytest.raises(ConfigError, match="val_group"):
+        tiny_cfg(data={"val_group": "video"})

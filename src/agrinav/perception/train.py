@@ -129,6 +129,10 @@ class DataParams:
     train_weights: list[float] = field(default_factory=list)  # sampling weight per train spec (empty = all 1)
     val: list[str] = field(default_factory=list)  # validation specs; empty = split val_fraction off each train set
     val_fraction: float = 0.1  # fraction of each training set held out for validation when val is empty
+    # what that held-out split keeps together: none (each image alone), near-duplicates (frames whose
+    # perceptual hashes are within 8 bits, and chains of them: a video's frames, so that validation does not
+    # score frames the model trained on a twin of), folder (the images of one folder: one field, one day)
+    val_group: str = "none"
     weed_oversample: float = 5.0  # sampling weight of weed-containing images (1 = no oversampling)
     augment: bool = True  # training augmentation of the data layer (flip, shift, brightness, blur, CLAHE ...)
     augment_params: dict = field(default_factory=dict)  # AugmentParams overrides, e.g. {hue: 0.0, blur_p: 0.1}
@@ -172,6 +176,8 @@ class DataParams:
             # the converted values ("1e-2", which YAML 1.1 reads as a string, becomes 0.01)
             self.augment_params = {k: getattr(ap, k) for k in self.augment_params}
         check(0.0 <= self.val_fraction < 1.0, "val_fraction", "must be in [0, 1)")
+        check(self.val_group in ("none", "near-duplicates", "folder"), "val_group",
+              f"must be none, near-duplicates or folder, got {self.val_group!r}")
         check(1.0 <= self.weed_oversample < math.inf, "weed_oversample", "must be finite and >= 1 (1 = off)")
         check(self.num_workers >= 0, "num_workers", "must be >= 0")
         check(self.cache_max_side == 0 or self.cache_max_side >= 32, "cache_max_side", "must be 0 (off) or >= 32 px")
@@ -488,8 +494,12 @@ def expand_spec(spec: str, key: str = "data") -> str:
 
 
 def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
-    """Open the train / val datasets of ``cfg`` (splitting val off train when no val spec is given)."""
+    """Open the train / val datasets of ``cfg`` (splitting val off train when no val spec is given, keeping
+    the groups of ``data.val_group`` on one side)."""
+    from collections import Counter
+
     from agrinav.perception import data as dl
+    from agrinav.perception.data.splits import image_groups
 
     train_sets, val_sets, skipped, reports = [], [], [], {}
     split_off = not cfg.data.val and cfg.data.val_fraction > 0
@@ -504,7 +514,12 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
         tr, va = ds, None
         if split_off and len(ds) >= 2:
             vf = cfg.data.val_fraction
-            parts = dl.split_dataset(ds, fractions=(1.0 - vf, vf, 0.0), seed=cfg.seed)
+            groups = image_groups(ds, cfg.data.val_group, progress=cfg.progress)
+            parts = dl.split_dataset(ds, fractions=(1.0 - vf, vf, 0.0), seed=cfg.seed, groups=groups)
+            if groups is not None:
+                log.info("data.train[%d]: validation split with data.val_group %s: %d groups of several images, "
+                         "each kept on one side", k, cfg.data.val_group,
+                         sum(1 for n in Counter(groups).values() if n > 1))
             if len(parts[0]) and len(parts[1]):
                 tr, va = parts[0], parts[1]
         if split_off:
