@@ -245,3 +245,14 @@ def test_cwfid_train_and_test_hold_no_near_duplicates():
     assert r["across"] == [] and r["sets"]["train"]["near_duplicate_pairs"] == 0
     assert r["nearest_bits_across"]["train | test"] == 16 and r["sets"]["train"]["nearest_bits"] == 16
     assert r["sets"]["test"]["nearest_bits"] == 18
+
+
+def test_bit_count_without_numpy_2(monkeypatch):
+    """numpy before 2.0 has no bitwise_count: the byte-wise count gives the same bits."""
+    from agrinav.perception.data.check import bit_count
+
+    x = np.random.default_rng(0).integers(0, 2 ** 63, (5, 7), dtype=np.uint64) | np.uint64(2 ** 63)
+    want = np.array([[bin(int(v)).count("1") for v in row] for row in x])
+    assert (bit_count(x) == want).all()
+    monkeypatch.delattr(np, "bitwise_count", raising=False)
+    assert (bit_count(x) == want).all() and bit_count(x).shape == (5, 7)

@@ -136,12 +136,12 @@ def test_eval_draws_the_worst_images_and_lists_them(confident_model, tmp_path, c
 
 def test_the_legend_counts_as_per_image_csv_does():
     """Detections on a difficult box are neither true nor errors, in the legend as in per_image.csv."""
-    from agrinav.perception.evaluate import _difficult, per_image_rows
+    from agrinav.perception.evaluate import difficult_flags, per_image_rows
 
     g, p = image_case()
     g["difficult"] = np.array([False, False, False, False, True])  # the weed: its two boxes now sit on it
     kinds = detection_kinds(g, p)[3]
-    lines = count_lines(box_outcomes(g, p), _difficult(g), kinds)
+    lines = count_lines(box_outcomes(g, p), difficult_flags(g), kinds)
     assert lines == ["plants 4: 1 found; 1 only as the other class, 1 only loose, 1 missed; 1 difficult",
                      "detections 6: 1 true, 2 on a difficult box, 3 not"]
     row = per_image_rows([g], [p])[0]

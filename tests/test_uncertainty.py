@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,26 +83,31 @@ def test_eval_prints_the_labelling_rank(tmp_path, capsys):
     assert f"the 1 most uncertain of 10 frames hold {100 * lr['errors_in_top']:.1f} %" in capsys.readouterr().out
 
 
-def test_detect_rank_writes_rank_csv_and_a_rerun_without_it_removes_it(confident_model, tmp_path, capsys):
+def test_detect_rank_writes_rank_csv_and_a_rerun_without_it_removes_it(tmp_path, capsys):
+    """The bundled model on three synthetic frames of different crowding: rank.csv orders them by their
+    uncertainty, and each row carries what the frame's JSON says."""
     from PIL import Image
 
     from agrinav.perception.data import open_dataset
 
-    ds = open_dataset("synthetic:6:3:96")
+    ds = open_dataset("synthetic:999:3:128")
     for i in range(3):
         Image.fromarray(ds.load_image(i)).save(tmp_path / f"f{i}.png")
     out = tmp_path / "out"
-    assert cli.main(["detect", str(tmp_path / "f0.png"), str(tmp_path / "f1.png"), str(tmp_path / "f2.png"),
-                     "--model", str(confident_model), "--out", str(out), "--rank", "-q"]) == 0
+    frames = [str(tmp_path / f"f{i}.png") for i in range(3)]
+    assert cli.main(["detect", *frames, "--model", "bundled", "--out", str(out), "--rank", "-q"]) == 0
     assert "to label first" in capsys.readouterr().out
     rows = list(csv.DictReader((out / "rank.csv").open()))
     assert len(rows) == 3 and [int(r["rank"]) for r in rows] == [1, 2, 3]
-    u = [float(r["uncertainty"]) for r in rows]
-    assert u == sorted(u, reverse=True)
+    by_frame = {Path(r["image"]).name: float(r["uncertainty"]) for r in rows}
+    assert len(set(by_frame.values())) == 3  # three different frames, three different figures
+    docs = {Path(d["image"]).name: d for d in json.loads((out / "detections.json").read_text())}
+    expected = sorted(docs, key=lambda n: -docs[n]["uncertainty"]["uncertainty"])
+    assert [Path(r["image"]).name for r in rows] == expected
     for r in rows:  # each frame's JSON holds the figures its row shows
         doc = json.loads((out / r["json"]).read_text())
         assert doc["uncertainty"]["uncertainty"] == pytest.approx(float(r["uncertainty"]))
+        assert doc["uncertainty"]["uncertainty"] == pytest.approx(float(binary_entropy(doc["scores"]).sum()), abs=1e-3)
         assert doc["uncertainty"]["detections"] == len(doc["scores"]) == int(r["detections"])
-    assert cli.main(["detect", str(tmp_path / "f0.png"), "--model", str(confident_model), "--out", str(out),
-                     "-q"]) == 0
+    assert cli.main(["detect", frames[0], "--model", "bundled", "--out", str(out), "-q"]) == 0
     assert not (out / "rank.csv").exists() and "uncertainty" not in json.loads((out / "f0.json").read_text())

@@ -436,7 +436,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
-    name already used, ``detections``, ``skipped`` and ``rank`` included, and one whose output would overwrite an
+    name already used, ``detections`` and ``skipped`` included, and one whose output would overwrite an
     input image) so that none overwrites another. An ``out_dir`` that cannot be a folder is refused
     before the model loads.
 
@@ -506,9 +506,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         write((out / "skipped.json").unlink)
     results = []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
-    # the combined files' names: an image called detections.*, skipped.* or rank.* becomes detections_2,
-    # skipped_2 or rank_2
-    taken: set[str] = {"detections", "skipped", "rank"}
+    # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
+    taken: set[str] = {"detections", "skipped"}
     # with --out the input folder, no input is overwritten (an unreadable one skipped either)
     inputs = {p.resolve() for p in good} | {Path(b["image"]).resolve() for b in bad}
 

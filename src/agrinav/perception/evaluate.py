@@ -59,6 +59,10 @@ Metrics (all in [0, 1]; ``None`` where a class has no ground truth):
 - ``detections.<name>`` = :func:`detection_shares` of the same detections: the shares of each class's
   detections that are true, duplicates, on a difficult box, on a plant of the other class, loose, loose
   on the other class, or on background (the precision side of ``errors``).
+- ``labelling_rank`` = :func:`labelling_rank` of :func:`per_image_rows`: how well the uncertainty that
+  ``agrinav detect --rank`` ranks unlabelled frames by finds the frames with errors (Spearman, share of
+  the errors in the 10 % most uncertain frames, the best share any order reaches, and the same for a
+  ranking by detection count).
 
 ``AP25`` is what a relaxed evaluation looks like as a ranking metric; ``fraction_pred_iou25`` is the
 spec's number. They answer different questions: the first penalises duplicates and misses, the second
@@ -78,7 +82,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from agrinav.labels import CLASS_NAMES, RICE, WEED
-from agrinav.perception.uncertainty import frame_uncertainty
+from agrinav.perception.uncertainty import frame_entropy
 from agrinav.perception.thresholds import (NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
                                            SPRAY_SCORE_THRESHOLDS, detection_problem)
 
@@ -114,7 +118,7 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
-def _difficult(g: dict) -> np.ndarray:
+def difficult_flags(g: dict) -> np.ndarray:
     """A ground-truth entry's difficult flags (all False when it has none)."""
     n = len(np.asarray(g["labels"]).reshape(-1))
     return np.asarray(g.get("difficult", np.zeros(n, bool)), bool).reshape(-1)
@@ -197,7 +201,7 @@ def voc_pr(gts: Sequence[dict], preds: Sequence[dict], label: int, iou_thr: floa
     for g in gts:
         gl = np.asarray(g["labels"]).reshape(-1)
         gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)[gl == label]
-        gd = _difficult(g)[gl == label]
+        gd = difficult_flags(g)[gl == label]
         p = pmap.get(g["image_id"])
         if p is not None and len(p["labels"]):
             pl = np.asarray(p["labels"]).reshape(-1)
@@ -234,7 +238,7 @@ def _coco_eval(gts, preds, class_names, max_detections: int):
         images.append({"id": i + 1, "width": int(g["width"]), "height": int(g["height"]),
                        "file_name": str(g["image_id"])})
         labels = np.asarray(g["labels"]).reshape(-1)
-        for b, lab, d in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), labels, _difficult(g)):
+        for b, lab, d in zip(np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4), labels, difficult_flags(g)):
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
             # a difficult box is a COCO crowd region: not counted, detections on it ignored
             anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": int(lab),
@@ -399,7 +403,7 @@ def _count_size(gts: Sequence[dict], label: int, size: str) -> int:
     n = 0
     for g in gts:
         b = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
-        keep = (np.asarray(g["labels"]).reshape(-1) == label) & ~_difficult(g)
+        keep = (np.asarray(g["labels"]).reshape(-1) == label) & ~difficult_flags(g)
         n += sum(_in_range(float(a), size) for a in ((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]))[keep])
     return int(n)
 
@@ -420,7 +424,7 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
     found = {c: 0 for c in cats}
     found_any = {c: 0 for c in cats}
     for g in gts:
-        gl = np.asarray(g["labels"]).reshape(-1)[~_difficult(g)]
+        gl = np.asarray(g["labels"]).reshape(-1)[~difficult_flags(g)]
         for c in cats:
             n_gt[c] += int((gl == c).sum())
     cut = []
@@ -439,7 +443,7 @@ def ranking_bound(gts: Sequence[dict], preds: Sequence[dict], class_names: dict[
         pl, ps, pb = p["labels"], p["scores"], p["boxes"]
         good = np.zeros(len(pl), bool)
         if g is not None and len(pl):
-            hard = _difficult(g)
+            hard = difficult_flags(g)
             gl = np.asarray(g["labels"]).reshape(-1)
             gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
             for c in cats:
@@ -529,11 +533,11 @@ def _error_counts(gts: Sequence[dict], preds: Sequence[dict], groups: Sequence[S
     rows: dict = {}
     for k, g in enumerate(gts):
         gl = np.asarray(g["labels"]).reshape(-1)
-        hard = _difficult(g)
+        hard = difficult_flags(g)
         names = (groups[k] if groups is not None else
                  [DIFFICULT_ROW if hard[i] else class_names.get(int(lab), str(lab)) for i, lab in enumerate(gl)])
         outcome = box_outcomes(g, pmap.get(g["image_id"]), min_score, iou)
-        for i, name in zip(range(len(gl)), names):
+        for i, name in enumerate(names):
             r = rows.setdefault(name, dict.fromkeys(("boxes",) + ERROR_OUTCOMES, 0))
             r["boxes"] += 1
             r[outcome[i]] += 1
@@ -588,7 +592,7 @@ def detection_kinds(g: dict, p: dict | None, min_score: float | dict[int, float]
     pl, ps, pb = _detections_above(p, min_score)
     gl = np.asarray(g["labels"]).reshape(-1)
     gb = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
-    hard = _difficult(g)
+    hard = difficult_flags(g)
     kinds = np.empty(len(pl), dtype=object)
     for c in np.unique(pl):
         idx = np.flatnonzero(pl == c)
@@ -641,14 +645,14 @@ def per_image_rows(gts: Sequence[dict], preds: Sequence[dict], min_score: float 
                  for key in ("boxes", "right_class", "other_class_only", "loose_only", "missed")}
         rice = e.get(CLASS_NAMES[RICE])
         dets = sum(sum(v.values()) for v in d.values())
-        kept = _detections_above(p, min_score)  # (labels, scores, boxes)
+        _, kept_scores, _ = _detections_above(p, min_score)
         rows.append({"image_id": g["image_id"], "file": files[k] if files else "", "boxes": count["boxes"],
                      "found": count["right_class"], "other_class_only": count["other_class_only"],
                      "loose_only": count["loose_only"], "missed": count["missed"],
                      "rice_only_as_weed": rice["other_class_only"] if rice else 0,
                      "detections": dets,
                      "false_detections": dets - sum(v["true"] + v["on_difficult"] for v in d.values()),
-                     "uncertainty": frame_uncertainty(kept[2], kept[1], kept[0])["uncertainty"]})
+                     "uncertainty": frame_entropy(kept_scores)})
     return rows
 
 
@@ -720,7 +724,7 @@ def compute_metrics(gts: Sequence[dict], preds: Sequence[dict], class_names: dic
             "AP25": _ap(prec[t25, :, k]) if n_gt else None,
             "AP50_voc": voc_ap(rec, pr) if n_gt else None,
             "num_gt": int(n_gt),
-            "num_difficult": sum(int((np.asarray(g["labels"]).reshape(-1)[_difficult(g)] == c).sum()) for g in gts),
+            "num_difficult": sum(int((np.asarray(g["labels"]).reshape(-1)[difficult_flags(g)] == c).sum()) for g in gts),
             "num_pred": int(n_pred),
             "by_size": {z: {"AP50": _ap(prec_a[t50, :, k, 1 + j]), "num_gt": _count_size(gts, c, z)}
                         for j, z in enumerate(SIZES)},
@@ -1003,6 +1007,13 @@ def coco_detections(gts: Sequence[dict], preds: Sequence[dict]) -> list[dict]:
     return out
 
 
+def write_metrics(out_dir: str | Path, doc: dict) -> Path:
+    """``out_dir/metrics.json`` from a metrics dict (numpy values made plain)."""
+    path = Path(out_dir) / "metrics.json"
+    path.write_text(json.dumps(_jsonable(doc), indent=2))
+    return path
+
+
 def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | None = None) -> Path:
     """metrics.json, pr_curves.png, errors.png and predictions.json under ``out_dir``; returns the metrics
     path."""
@@ -1011,7 +1022,7 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
     doc = dict(metrics)
     if extra:
         doc.update(extra)
-    (out / "metrics.json").write_text(json.dumps(_jsonable(doc), indent=2))
+    write_metrics(out, doc)
     plot_pr_curves(gts, preds, out / "pr_curves.png")
     if metrics.get("errors"):
         plot_errors(metrics["errors"], out / "errors.png", metrics.get("detections"), (extra or {}).get("outcomes", ""))
@@ -1113,5 +1124,5 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     if draw:
         drawn = save_worst(ds, gts, path_preds, rows, worst, draw, DETECTION_PATHS[outcomes][0], outcomes)
         extra["worst_images"] = [q.relative_to(out_dir).as_posix() for q in drawn]
-        (Path(out_dir) / "metrics.json").write_text(json.dumps(_jsonable({**metrics, **extra}), indent=2))
+        write_metrics(out_dir, {**metrics, **extra})
     return {**metrics, **extra}

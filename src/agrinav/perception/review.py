@@ -10,7 +10,7 @@ How to read one (the legend is drawn under each image too):
 
 - **Ground truth: dashed.** White: found with the right class. Orange, tagged ``AS <other>``: only a
   detection of the other class lies on it (rice only as weed is the plant a rice veto would not see).
-  Yellow, ``LOOSE``: only a loose box (IoU 0.25 to 0.5). Magenta, ``MISSED``: nothing on it. Grey:
+  Yellow, ``LOOSE <class>``: only a loose box (IoU 0.25 to 0.5). Magenta, ``MISSED <class>``: nothing on it. Grey:
   difficult (ignored by the metrics unless ``--every-box``).
 - **Detections: solid**, in ``agrinav detect``'s colours (rice green, weed red); thick and untagged when
   true, thin otherwise and tagged with their class, score and what they are: ``dup`` (a second box on a
@@ -27,7 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from agrinav.perception.data.sample import CLASS_NAMES
-from agrinav.perception.evaluate import _difficult, box_outcomes, detection_kinds, error_count, per_image
+from agrinav.perception.evaluate import box_outcomes, detection_kinds, difficult_flags, error_count, per_image
 
 #: ground-truth outcome -> (RGB, tag format; ``{other}`` is the other class's name, ``{name}`` its own)
 GT_STYLE = {
@@ -161,7 +161,7 @@ def draw_review(image: np.ndarray, g: dict, p: dict | None, min_score, iou: floa
         c = COLORS_RGB.get(int(lab), (255, 255, 0))
         cv2.rectangle(out, (x1, y1), (x2, y2), c, 2 if kind == "true" else 1)
     outcome = box_outcomes(g, p, min_score, iou)
-    hard = _difficult(g)
+    hard = difficult_flags(g)
     gl = np.asarray(g["labels"]).reshape(-1)
     gt = [("difficult" if hard[i] else outcome[i], px(b))
           for i, b in enumerate(np.asarray(g["boxes"], np.float64).reshape(-1, 4))]

@@ -130,8 +130,9 @@ class DataParams:
     val: list[str] = field(default_factory=list)  # validation specs; empty = split val_fraction off each train set
     val_fraction: float = 0.1  # fraction of each training set held out for validation when val is empty
     # what that held-out split keeps together: none (each image alone), near-duplicates (frames whose
-    # perceptual hashes are within 8 bits, and chains of them: a video's frames, so that validation does not
-    # score frames the model trained on a twin of), folder (the images of one folder: one field, one day)
+    # perceptual hashes are within data.check.MAX_DISTANCE bits, and chains of them: a video's frames, so
+    # that validation does not score frames the model trained on a twin of), folder (the images of one
+    # folder: one field, one day)
     val_group: str = "none"
     weed_oversample: float = 5.0  # sampling weight of weed-containing images (1 = no oversampling)
     augment: bool = True  # training augmentation of the data layer (flip, shift, brightness, blur, CLAHE ...)

@@ -44,6 +44,11 @@ def binary_entropy(scores) -> np.ndarray:
     return np.nan_to_num(h, nan=0.0)
 
 
+def frame_entropy(scores) -> float:
+    """A frame's ``uncertainty``: the sum of its detection scores' binary entropies, bits (4 decimals)."""
+    return round(float(binary_entropy(np.asarray(scores, np.float64).reshape(-1)).sum()), 4)
+
+
 def frame_uncertainty(boxes, scores, labels) -> dict:
     """``{"uncertainty", "unsure", "twins", "detections"}`` of one frame's detections (module docstring)."""
     import torch
@@ -56,7 +61,7 @@ def frame_uncertainty(boxes, scores, labels) -> dict:
     twins = 0
     if len(rice) and len(weed):
         twins = int((box_iou(torch.from_numpy(weed), torch.from_numpy(rice)) >= TWIN_IOU).any(dim=1).sum())
-    return {"uncertainty": round(float(binary_entropy(s).sum()), 4), "unsure": int((s < UNSURE_BELOW).sum()),
+    return {"uncertainty": frame_entropy(s), "unsure": int((s < UNSURE_BELOW).sum()),
             "twins": twins, "detections": int(len(s))}
 
 

@@ -5,7 +5,7 @@
   split SPEC --out DST [--fractions 0.8,0.1,0.1] [--seed 0] [--format voc|coco] [--group near-duplicates|folder]   write train/ val/ test/ folders
   synth SEED COUNT --out DST [--size 256] [--view mixed] [--format voc|coco] [--mosaic PNG]   export synthetic images
   measure --out OUT [--count 1000] [--mosaic PNG]    reproduce the numbers in docs/DATASETS.md
-  check SPEC [SPEC ...] [--out DIR] [--strict]   near-duplicate images within and across sets, conflicting boxes
+  check SPEC [SPEC ...] [--out DIR] [--max-distance 8] [--copies N] [--keep-empty] [--strict]   near-duplicate images within and across sets, conflicting boxes
 """
 
 from __future__ import annotations

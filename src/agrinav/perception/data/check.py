@@ -14,9 +14,9 @@ reader can see in one file:
 Near-duplicates are found by a perceptual hash (pHash, after C. Zauner, "Implementation and
 benchmarking of perceptual image hash functions", 2010): the image in grey (ITU-R 601 luma), shrunk to
 32 x 32 px by area averaging, its 2-D DCT (orthonormal, ``cv2.dct``); bit ``8u + v`` is 1 where the
-coefficient ``(u, v)`` of the 8 x 8 lowest frequencies exceeds their median: 64 bits, 32 of them 1
-(so two hashes always differ in an even number of bits: ``--max-distance 7`` acts as 6; the DC bit
-is nearly always 1). Two images are near-duplicates when their hashes differ in at most
+coefficient ``(u, v)`` of the 8 x 8 lowest frequencies exceeds their median: 64 bits. For an image with
+texture (no two coefficients tied) 32 of them are 1, so two such hashes differ in an even number of
+bits (``--max-distance 7`` acts as 6); the DC bit is nearly always 1. A flat frame hashes to 1 or 0. Two images are near-duplicates when their hashes differ in at most
 ``max_distance`` bits (Hamming distance; default 8 of 64). The hash ignores size, compression and brightness; it does not see a mirrored copy, and a
 strongly cropped one only partly. ``--copies N`` measures both on your own images (DATASETS.md has the
 figures for CWFID and the synthetic generator; a difference hash, tried first, separated them less
@@ -67,6 +67,14 @@ def dataset_hashes(dataset: DetectionDataset, progress: bool = False) -> np.ndar
 BLOCK_CELLS = 1 << 24
 
 
+def bit_count(x: np.ndarray) -> np.ndarray:
+    """The number of 1 bits of each uint64 (uint8): ``np.bitwise_count`` (numpy >= 2), else by bytes."""
+    x = np.asarray(x, dtype=np.uint64)
+    if hasattr(np, "bitwise_count"):
+        return np.bitwise_count(x)
+    return np.unpackbits(x[..., None].view(np.uint8), axis=-1).sum(axis=-1, dtype=np.uint8)
+
+
 def _rows_per_block(m: int, block: int | None) -> int:
     return block if block is not None else max(1, BLOCK_CELLS // max(1, m))
 
@@ -81,7 +89,7 @@ def near_pairs(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = M
     out: list[tuple[int, int, int]] = []
     block = _rows_per_block(len(b), block)
     for s in range(0, len(a), block):
-        d = np.bitwise_count(a[s:s + block, None] ^ b[None, :])  # [block, M]
+        d = bit_count(a[s:s + block, None] ^ b[None, :])  # [block, M]
         ii, jj = np.nonzero(d <= max_distance)
         for i, j in zip(ii + s, jj):
             if not within or i < j:
@@ -99,7 +107,7 @@ def nearest_distance(a: np.ndarray, b: np.ndarray | None = None, block: int | No
     best = None
     block = _rows_per_block(len(b), block)
     for s in range(0, len(a), block):
-        d = np.bitwise_count(a[s:s + block, None] ^ b[None, :])  # uint8
+        d = bit_count(a[s:s + block, None] ^ b[None, :])  # uint8
         if within:
             d[np.arange(len(d)), np.arange(s, s + len(d))] = 65  # not an image with itself
         if d.size:

@@ -51,12 +51,12 @@ def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
     rng = np.random.default_rng(seed)
     if groups is not None:
         return _split_groups(dataset, f, rng, list(groups))
-    groups: dict[tuple[bool, bool], list[int]] = {}
+    strata: dict[tuple[bool, bool], list[int]] = {}
     for i, s in enumerate(dataset.samples):
-        groups.setdefault(stratum(s), []).append(i)
+        strata.setdefault(stratum(s), []).append(i)
     out: list[list[int]] = [[] for _ in f]
-    for key in sorted(groups):
-        idx = np.asarray(groups[key])
+    for key in sorted(strata):
+        idx = np.asarray(strata[key])
         idx = idx[rng.permutation(len(idx))]
         start = 0
         for k, c in enumerate(_apportion(len(idx), f)):
@@ -145,7 +145,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
     DST gets one folder per split (``train/``, ``val/``, ``test/``; each a consolidated VOC folder, or
     ``annotations.json`` + images with ``--format coco``), ``split.json`` (which image went where, the
-    fractions, the seed and the source spec) and the spec's statistics table (``stats.md``, ``stats.json``).
+    fractions, the seed, the source spec, the ``group`` mode and ``groups_kept_together``) and the spec's
+    statistics table (``stats.md``, ``stats.json``).
     Train with ``data.train=["voc:DST/train"]``, ``data.val=["voc:DST/val"]``; evaluate on ``voc:DST/test``.
     """
     import argparse
@@ -158,6 +159,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from agrinav.config import int_at_least
 
     from . import open_dataset, parse_class_map
+    from .check import MAX_DISTANCE
     from .coco import write_coco
     from .stats import save_stats
     from .voc import ReadParams, write_voc
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--out", required=True, help="destination folder (its train/ val/ test/ must not exist yet)")
     ap.add_argument("--fractions", default="0.8,0.1,0.1", help="train,val,test fractions, summing to 1 "
                                                                "(default 0.8,0.1,0.1)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the shuffle within each stratum (default 0)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the shuffle within each stratum (with --group: of the "
+                                                        "order of equal-sized groups) (default 0)")
     ap.add_argument("--format", choices=("voc", "coco"), default="voc", help="layout of each part (default voc)")
     ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
                     help="map an unknown class name to rice, weed or ignore (repeatable)")
@@ -188,7 +191,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                          "check finds them), 'folder' (the images of one folder: one field, one day), or 'none' "
                          "(default: every image on its own)")
     ap.add_argument("--max-distance", type=int_at_least(0, "--max-distance", hi=64), default=None, metavar="BITS",
-                    help="for --group near-duplicates: hash bits two near-duplicates may differ in (default 8)")
+                    help=f"for --group near-duplicates: hash bits two near-duplicates may differ in (default "
+                         f"{MAX_DISTANCE})")
     a = ap.parse_args(argv)
     if a.max_distance is not None and a.group != "near-duplicates":
         ap.error("--max-distance applies to --group near-duplicates only")
