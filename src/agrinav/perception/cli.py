@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from agrinav.config import int_at_least
+from agrinav.perception.detect import MODEL_HELP
 
 log = logging.getLogger("agrinav.perception.cli")
 
@@ -23,8 +24,6 @@ DATASET_HELP = ("dataset spec: voc:PATH, coco:PATH (annotations json or folder),
                 "synthetic:SEED:COUNT[:SIZE]")
 CLASS_MAP_HELP = ("map a class name of the dataset's files that the defaults do not know to rice, weed or ignore "
                   "(its boxes dropped and counted), e.g. --class-map 'plant_A=rice' --class-map stone=ignore (repeatable)")
-MODEL_HELP = ("weights file (best.pt / model.pt / last.pt), an exported .onnx, or a bundled model: 'bundled' "
-              "(fast) or 'bundled-accurate' (docs/MODEL_CARD.md)")
 WEIGHTS_HELP = ("weights file (best.pt / model.pt / last.pt) or a bundled model: 'bundled' (fast) or "
                 "'bundled-accurate' (docs/MODEL_CARD.md); not an .onnx (its weights are what is exported)")
 

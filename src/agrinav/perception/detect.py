@@ -26,6 +26,9 @@ from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 log = logging.getLogger("agrinav.perception.detect")
 
 COLORS_RGB = {RICE: (40, 200, 40), WEED: (230, 40, 40)}
+#: what a model spec can be, for every command's --model help
+MODEL_HELP = ("weights file (best.pt / model.pt / last.pt), an exported .onnx, or a bundled model: 'bundled' "
+              "(fast) or 'bundled-accurate' (docs/MODEL_CARD.md)")
 
 
 class DetectError(ValueError):

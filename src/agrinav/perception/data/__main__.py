@@ -6,6 +6,7 @@
   synth SEED COUNT --out DST [--size 256] [--view mixed] [--format voc|coco] [--mosaic PNG]   export synthetic images
   measure --out OUT [--count 1000] [--mosaic PNG]    reproduce the numbers in docs/DATASETS.md
   check SPEC [SPEC ...] [--out DIR] [--max-distance 8] [--copies N] [--keep-empty] [--strict]   near-duplicate images within and across sets, conflicting boxes
+  fit SPEC [SPEC ...] [--model bundled] [--size S] [--out DIR]   do the boxes fit the model's anchors at its input size?
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def _synth(argv: list[str], prog: str | None = None) -> int:
 
 
 PROG = "python -m agrinav.perception.data"
-COMMANDS = ("consolidate", "stats", "split", "synth", "measure", "check")
+COMMANDS = ("consolidate", "stats", "split", "synth", "measure", "check", "fit")
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
@@ -71,6 +72,8 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         from .measure import main as run
     elif cmd == "check":
         from .check import main as run
+    elif cmd == "fit":  # needs a model: the module lives beside the models, not in the data layer
+        from agrinav.perception.anchor_fit import main as run
     elif cmd == "synth":
         run = _synth
     else:

@@ -1,0 +1,222 @@
+"""Do a dataset's plants fit a detector's anchors at its input size?
+
+``agrinav data fit SPEC [SPEC ...] --model M [--size S]`` (or ``--config RECIPE``: a training recipe's
+model before any training) answers the first question to ask of your own
+data before training or evaluating (YOLOv5 users know it as the anchor check's "best possible
+recall"). Each box is scaled as the data layer resizes its image to the network input (no letterbox:
+``S / W`` across, ``S / H`` down), and then:
+
+- its **side** at the input, :math:`\\sqrt{w h}` px, binned as the detection benchmark bins them;
+- its **best anchor IoU**: the highest IoU of the box with any of the model's anchors at that input
+  size. A box whose best IoU is below the matcher's positive threshold (``fg_iou_threshold``, the
+  spec's 0.5) gets no ordinary positive anchor: only the matcher's low-quality rule gives it its single
+  best anchor, and such boxes are the ones a detector learns worst (the spec's 0 % weed AP at 192 px,
+  docs/MODELS.md). ``covered`` is the share of boxes with an anchor at or above the threshold.
+
+The figures come from :func:`agrinav.perception.models.anchors.anchor_coverage` and the model's own
+:class:`~agrinav.perception.models.anchors.AnchorGenerator`; ``fit.png`` draws the sides per class with
+each pyramid level's anchor sizes. Plants far below the smallest anchor want a larger input (``--size``
+here, ``model.input_size`` in training) or their images cut into tiles before training; plants far
+above the largest, a smaller input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from agrinav.labels import CLASS_NAMES
+from agrinav.perception.data.stats import side_bin_range, side_bins
+
+#: px; edges of the box-side bins at the network input
+FIT_BINS_PX = (8.0, 16.0, 32.0, 64.0, 128.0, 256.0)
+
+
+def scaled_boxes(dataset, size) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each sample's boxes at a ``size`` input (S, or (h, w)), as the data layer resizes without letterbox,
+    and its labels."""
+    h_in, w_in = (size, size) if isinstance(size, (int, float)) else (size[0], size[1])
+    boxes, labels = [], []
+    for s in dataset.samples:
+        b = np.asarray(s.boxes, np.float64).reshape(-1, 4).copy()
+        b[:, 0::2] *= w_in / float(s.width)
+        b[:, 1::2] *= h_in / float(s.height)
+        boxes.append(b)
+        labels.append(np.asarray(s.labels, np.int64).reshape(-1))
+    return boxes, labels
+
+
+def box_fit(dataset, model, size=None, edges: Sequence[float] = FIT_BINS_PX) -> dict:
+    """How the boxes of ``dataset`` fit the anchors of ``model`` (a dense detector of ours: it has an
+    ``anchor_generator``) at input ``size`` (default the model's). Returns ``{"input_size", "threshold",
+    "anchor_sizes" (px per level), "boxes", "covered", "median_best_iou", "per_class": {name: {"boxes",
+    "covered", "median_side_px", "sides_px" (percentiles 5, 25, 50, 75, 95)}}, "by_side": [{"side_px",
+    "boxes", "covered"}]}``; the per-box figures are computed once, with the model's matcher threshold."""
+    import torch
+
+    from agrinav.perception.models.anchors import anchor_coverage, best_anchor_iou
+
+    gen = getattr(model, "anchor_generator", None)
+    if gen is None or not hasattr(gen, "for_image_size"):
+        raise ValueError(f"{type(model).__name__} has no anchor generator of AgriNav's (torchvision's RetinaNet "
+                         f"baseline is not covered)")
+    size = size or getattr(model, "config", {}).get("input_size", 512)
+    h_in, w_in = (size, size) if isinstance(size, (int, float)) else (size[0], size[1])
+    thr = float(getattr(getattr(model, "params", None), "fg_iou_threshold", 0.5))
+    anchors = gen.for_image_size(int(h_in), int(w_in))
+    boxes, labels = scaled_boxes(dataset, (h_in, w_in))
+    tb = [torch.as_tensor(b, dtype=torch.float32) for b in boxes]
+    cov = anchor_coverage(tb, anchors, [torch.as_tensor(lab) for lab in labels], thr)
+    all_b = np.concatenate(boxes) if boxes else np.zeros((0, 4))
+    all_l = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+    best = best_anchor_iou(torch.as_tensor(all_b, dtype=torch.float32), anchors).numpy() if len(all_b) else np.zeros(0)
+    side = np.sqrt(np.clip(all_b[:, 2] - all_b[:, 0], 0, None) * np.clip(all_b[:, 3] - all_b[:, 1], 0, None))
+    per_class = {}
+    for lab, name in CLASS_NAMES.items():
+        m = all_l == lab
+        per_class[name] = {"boxes": int(m.sum()),
+                           "covered": float((best[m] >= thr).mean()) if m.any() else None,
+                           "median_side_px": float(np.median(side[m])) if m.any() else None,
+                           "sides_px": [round(float(v), 1) for v in np.percentile(side[m], (5, 25, 50, 75, 95))]
+                           if m.any() else None}
+    bins = side_bins(all_b, edges)
+    by_side = [{"side_px": side_bin_range(k, edges), "boxes": int((bins == k).sum()),
+                "covered": float((best[bins == k] >= thr).mean()) if (bins == k).any() else None}
+               for k in range(len(edges) + 1)]
+    return {"input_size": size, "threshold": thr,
+            "anchor_sizes": [[round(float(x), 1) for x in lvl] for lvl in gen.params.level_sizes()],
+            "boxes": cov["n"], "covered": None if not cov["n"] else cov["covered"],
+            "median_best_iou": None if not cov["n"] else cov["median_best_iou"],
+            "per_class": per_class, "by_side": by_side, "sides": side.tolist(), "labels": all_l.tolist(),
+            "best_iou": best.tolist()}
+
+
+def fit_text(name: str, r: dict) -> str:
+    """The printed summary of one :func:`box_fit` report, with advice where the fit is poor."""
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.1f} %"
+
+    smallest = min(min(lvl) for lvl in r["anchor_sizes"])
+    largest = max(max(lvl) for lvl in r["anchor_sizes"])
+    lines = [f"{name}: {r['boxes']} boxes at a {r['input_size']} px input: {pct(r['covered'])} have an anchor at "
+             f"IoU >= {r['threshold']:g} (anchors {smallest:g}-{largest:g} px)"]
+    for cname, c in r["per_class"].items():
+        if c["boxes"]:
+            p5, _, p50, _, p95 = c["sides_px"]
+            lines.append(f"  {cname}: {c['boxes']} boxes, side {p50:g} px median ({p5:g}-{p95:g} px for 90 %), "
+                         f"{pct(c['covered'])} covered")
+    lines.append("  by side at the input: " + ", ".join(
+        (f"{lo:g}-{hi:g} px" if hi is not None else f"{lo:g}+ px") + f" {b['boxes']} ({pct(b['covered'])})"
+        for b in r["by_side"] if b["boxes"] for lo, hi in [b["side_px"]]))
+    sides = np.asarray(r["sides"])
+    if len(sides):
+        small = float((sides < smallest / 2).mean())
+        big = float((sides > largest * 2).mean())
+        if small > 0.1:
+            lines.append(f"  {pct(small)} of the boxes are under half the smallest anchor ({smallest / 2:g} px): a "
+                         f"larger input (--size; model.input_size in training) or tiles of the images would give "
+                         f"them anchors")
+        if big > 0.1:
+            lines.append(f"  {pct(big)} of the boxes are over twice the largest anchor ({2 * largest:g} px): a "
+                         f"smaller input would fit them")
+    return "\n".join(lines)
+
+
+def plot_fit(reports: dict[str, dict], path: str | Path) -> Path:
+    """``fit.png``: per dataset, a histogram of box sides at the input per class (log scale), with each
+    pyramid level's anchor sizes shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(reports)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.8 * n), squeeze=False)
+    for ax, (name, r) in zip(axes[:, 0], reports.items()):
+        sides, labels = np.asarray(r["sides"]), np.asarray(r["labels"])
+        pos = sides[sides > 0]
+        if len(pos):
+            bins = np.geomspace(max(1.0, pos.min() * 0.9), pos.max() * 1.1, 40)
+            for lab, cname in CLASS_NAMES.items():
+                m = (labels == lab) & (sides > 0)
+                if m.any():
+                    ax.hist(sides[m], bins=bins, alpha=0.6, label=f"{cname} ({int(m.sum())})")
+        for k, lvl in enumerate(r["anchor_sizes"]):
+            ax.axvspan(min(lvl), max(lvl), color=f"C{k + 2}", alpha=0.15, label=f"P{k + 3} anchors")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"box side at the {r['input_size']} px input, px (sqrt of w x h)")
+        ax.set_ylabel("boxes")
+        covered = "n/a" if r["covered"] is None else f"{100 * r['covered']:.1f} %"
+        ax.set_title(f"{name}: {covered} covered at IoU >= {r['threshold']:g}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """``agrinav data fit SPEC [SPEC ...] --model M``: the boxes' fit to the model's anchors (module
+    docstring); ``--out DIR`` writes ``fit.json`` and ``fit.png``."""
+    from agrinav.config import int_at_least
+    from agrinav.perception.data import open_dataset, parse_class_map
+    from agrinav.perception.detect import MODEL_HELP, load_detector
+
+    prog = prog or "python -m agrinav.perception.data fit"
+    ap = argparse.ArgumentParser(
+        prog=prog,
+        description="How the boxes of one or more datasets fit a detector's anchors at its input size: each "
+                    "box's side at the input and whether some anchor overlaps it at the matcher's positive "
+                    "IoU (0.5), the share a detector can learn as ordinary positives.",
+        epilog=f"Example: {prog} voc:/data/rice --model bundled --out runs/fit; then try --size 768. "
+               "docs/DATASETS.md (\"Do the plants fit the anchors?\").")
+    ap.add_argument("specs", nargs="+", metavar="SPEC",
+                    help="dataset specs: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--model", default=None, help=MODEL_HELP + " (default bundled)")
+    which.add_argument("--config", default=None, metavar="RECIPE",
+                       help="instead of weights, a training recipe (a YAML file or a shipped name such as "
+                            "train_lightweight): its model's anchors at its CPU input size, before any training")
+    ap.add_argument("--size", type=int_at_least(32, "--size", unit="px"), default=None,
+                    help="network input size, px (default: the model's)")
+    ap.add_argument("--out", default=None, help="also write fit.json and fit.png into this folder")
+    ap.add_argument("--class-map", action="append", metavar="NAME=LABEL", default=[],
+                    help="map an unknown class name to rice, weed or ignore (repeatable)")
+    ap.add_argument("--skip-bad", action="store_true", help="skip bad files (counted) instead of stopping")
+    a = ap.parse_args(argv)
+    if a.out and Path(a.out).exists() and not Path(a.out).is_dir():
+        ap.error(f"--out {a.out}: exists and is not a folder")
+    if a.config:
+        from agrinav.perception.train import build_from_config, load_config, shipped_config
+
+        path = a.config if Path(a.config).is_file() or len(Path(a.config).parts) > 1 else shipped_config(a.config)
+        cfg = load_config(path)
+        model, model_size, what = build_from_config(cfg, cfg.model.input_size, init=False), cfg.model.input_size, \
+            f"--config {a.config}"
+    else:
+        det = load_detector(a.model or "bundled")
+        model, model_size, what = det.model, det.input_size, f"--model {a.model or 'bundled'}"
+    cmap = parse_class_map(a.class_map, "--class-map") or None
+    reports = {}
+    for spec in a.specs:
+        ds = open_dataset(spec, skip_bad=a.skip_bad, class_map=cmap)
+        try:
+            reports[spec] = box_fit(ds, model, a.size or model_size)
+        except ValueError as e:
+            ap.error(f"{what}: {e}")
+        print(fit_text(spec, reports[spec]))
+    if a.out:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        slim = {k: {kk: vv for kk, vv in r.items() if kk not in ("sides", "labels", "best_iou")}
+                for k, r in reports.items()}
+        (out / "fit.json").write_text(json.dumps({"model": what.split(" ", 1)[1], "sets": slim}, indent=1))
+        plot_fit(reports, out / "fit.png")
+        print(f"wrote {out / 'fit.json'} and {out / 'fit.png'}")
+    return 0
