@@ -6,7 +6,7 @@
   synth SEED COUNT --out DST [--size 256] [--view mixed] [--format voc|coco] [--mosaic PNG]   export synthetic images
   measure --out OUT [--count 1000] [--mosaic PNG]    reproduce the numbers in docs/DATASETS.md
   check SPEC [SPEC ...] [--out DIR] [--max-distance 8] [--copies N] [--keep-empty] [--strict]   near-duplicate images within and across sets, conflicting boxes
-  fit SPEC [SPEC ...] [--model bundled] [--size S] [--out DIR]   do the boxes fit the model's anchors at its input size?
+  fit SPEC [SPEC ...] [--model bundled | --config RECIPE] [--size S] [--out DIR]   do the boxes fit the model's anchors at its input size?
 """
 
 from __future__ import annotations
