@@ -579,3 +579,18 @@ def test_val_group_keeps_near_duplicate_frames_on_one_side(tmp_path):
     assert len(near_pairs(dataset_hashes(open_dataset(f"voc:{tmp_path / 'voc'}")))) >= 10
     with pytest.raises(ConfigError, match="val_group"):
         tiny_cfg(data={"val_group": "video"})
+
+
+def test_val_group_too_coarse_for_a_validation_part_says_so(tmp_path, caplog):
+    """One folder holds every image: grouping by folder leaves nothing to hold out, and the run says so."""
+    import logging
+
+    from agrinav.perception.data import open_dataset, write_voc
+    from agrinav.perception.train import prepare_data
+
+    write_voc(open_dataset("synthetic:41:6:96"), tmp_path / "voc")
+    with caplog.at_level(logging.WARNING, logger="agrinav.perception.train"):
+        p = prepare_data(tiny_cfg(data={"train": [f"voc:{tmp_path / 'voc'}"], "val_fraction": 0.3,
+                                        "val_group": "folder", "augment_params": {"hue": 0.0}}))
+    assert p.val_sets == [] and sum(len(d) for d in p.train_sets) == 6
+    assert "too few groups" in caplog.text and "data.val_group folder" in caplog.text

@@ -82,9 +82,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from agrinav.labels import CLASS_NAMES, RICE, WEED
-from agrinav.perception.uncertainty import frame_entropy
 from agrinav.perception.thresholds import (NMS_IOU, SCORE_THRESHOLDS, SPRAY_MAX_CANDIDATES, SPRAY_MAX_DETECTIONS,
                                            SPRAY_SCORE_THRESHOLDS, detection_problem)
+from agrinav.perception.uncertainty import frame_entropy
 
 log = logging.getLogger("agrinav.perception.evaluate")
 

@@ -10,13 +10,12 @@ How to read one (the legend is drawn under each image too):
 
 - **Ground truth: dashed.** White: found with the right class. Orange, tagged ``AS <other>``: only a
   detection of the other class lies on it (rice only as weed is the plant a rice veto would not see).
-  Yellow, ``LOOSE <class>``: only a loose box (IoU 0.25 to 0.5). Magenta, ``MISSED <class>``: nothing on it. Grey:
-  difficult (ignored by the metrics unless ``--every-box``).
+  Yellow, ``LOOSE <class>``: only a loose box (IoU 0.25 to 0.5). Magenta, ``MISSED <class>``: nothing
+  on it. Grey: difficult (ignored by the metrics unless ``--every-box``).
 - **Detections: solid**, in ``agrinav detect``'s colours (rice green, weed red); thick and untagged when
   true, thin otherwise and tagged with their class, score and what they are: ``dup`` (a second box on a
-  found plant),
-  ``diff`` (on a difficult box), ``on <other>`` (on a plant of the other class), ``loose``,
-  ``loose on <other>``, ``bg`` (background).
+  found plant), ``diff`` (on a difficult box), ``on <other>`` (on a plant of the other class),
+  ``loose``, ``loose on <other>``, ``bg`` (background). The plants' tags are drawn last, over all else.
 """
 
 from __future__ import annotations

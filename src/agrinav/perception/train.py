@@ -523,6 +523,10 @@ def prepare_data(cfg: TrainConfig, skip_bad: bool = False) -> PreparedData:
                          sum(1 for n in Counter(groups).values() if n > 1))
             if len(parts[0]) and len(parts[1]):
                 tr, va = parts[0], parts[1]
+            elif groups is not None:
+                log.warning("data.train[%d]: with data.val_group %s its %d images form too few groups to hold out "
+                            "%g of them: no validation images from it (give data.val, or a finer grouping)",
+                            k, cfg.data.val_group, len(ds), vf)
         if split_off:
             tr = _without_empty_images(tr, spec)
         train_sets.append(tr)
