@@ -864,3 +864,33 @@ def test_per_image_csv_names_an_archive_member_not_its_temporary_copy(tiny_model
     assert cli.main(["eval", "--model", str(tiny_model), "--dataset", f"voc:{z}", "--out", str(out), "-q"]) == 0
     files = [r["file"] for r in csv.DictReader((out / "per_image.csv").open())]
     assert len(files) == 2 and all(f.startswith(f"{z}:set1/") for f in files)
+
+
+def test_detect_coco_writes_prelabels_the_coco_reader_reads_back(tiny_model, tmp_path, capsys):
+    """--coco: the frames as decoded (PNG) and annotations.json, read back by the COCO reader with the
+    boxes, labels and scores of each frame's JSON; a second run into the same folder is refused."""
+    from PIL import Image
+
+    from agrinav.perception.data import ReadParams, open_dataset
+
+    ds = open_dataset("synthetic:3:2:96")
+    paths = []
+    for i in range(2):
+        p = tmp_path / f"img{i}.png"
+        Image.fromarray(ds.load_image(i)).save(p)
+        paths.append(str(p))
+    out = tmp_path / "det"
+    assert cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out), "--score-threshold", "0.0",
+                     "--coco"]) == 0
+    assert "as COCO" in capsys.readouterr().out and not (out / "voc").exists()
+    back = {s.image_id: s for s in open_dataset(f"coco:{out / 'coco'}", params=ReadParams(keep_empty=True))}
+    assert set(back) == {"img0", "img1"}
+    for stem in ("img0", "img1"):
+        d = json.loads((out / f"{stem}.json").read_text())
+        b = back[stem]
+        keep = [i for i, x in enumerate(d["xyxy"]) if x[2] - x[0] > 1 and x[3] - x[1] > 1]  # the readers drop <= 1 px
+        assert keep and b.labels.tolist() == [d["labels"][i] for i in keep]
+        assert np.allclose(b.boxes, [d["xyxy"][i] for i in keep], atol=0.011)
+        assert (out / "coco" / "images" / f"{stem}.png").is_file() and b.width == 96
+    assert cli.main(["detect", paths[0], "--model", str(tiny_model), "--out", str(out), "--coco"]) == 2
+    assert "already holds a COCO folder" in capsys.readouterr().err

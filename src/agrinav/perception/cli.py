@@ -267,14 +267,15 @@ def cmd_detect(args) -> int:
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
-                     progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank)
+                     progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank, coco=args.coco)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
         print(f"{r['image']}: {n_r} rice, {n_w} weed")
     print(f"-> {args.out}" + (f"; skipped {len(skipped)} unreadable images (see {Path(args.out) / 'skipped.json'})"
                               if skipped else "")
-          + (f"; as Pascal VOC: {Path(args.out) / 'voc'} (voc:{Path(args.out) / 'voc'})" if args.voc else ""))
+          + (f"; as Pascal VOC: {Path(args.out) / 'voc'} (voc:{Path(args.out) / 'voc'})" if args.voc else "")
+          + (f"; as COCO: {Path(args.out) / 'coco'} (coco:{Path(args.out) / 'coco'})" if args.coco else ""))
     if args.rank:
         from agrinav.perception.uncertainty import rank_rows
 
@@ -440,7 +441,7 @@ def register(subparsers) -> None:
                     "0.45). The spray node's rice veto uses a lower rice threshold (detection.rice_threshold, "
                     "0.05): it sees more rice than these boxes show.",
         epilog="Writes <image>.json ({labels, names, scores, xyxy} in image pixels), <image>_det.png and "
-               "detections.json under --out (with --voc also voc/images and voc/annotations).\n"
+               "detections.json under --out (with --voc also voc/images and voc/annotations, with --coco coco/images and coco/annotations.json).\n"
                "A video's frames are written as <video>_f<frame>.json / _det.png, with frame and time_s.\n"
                "Example: agrinav detect field.jpg --model bundled --out runs/detect\n"
                "Video: agrinav detect row3.mp4 --every 15 --out runs/row3 (2 frames a second of a 30 fps video)\n"
@@ -462,6 +463,10 @@ def register(subparsers) -> None:
                    help="also write the detections as a Pascal VOC folder under --out/voc (each image as "
                         "decoded, as PNG; one XML per image, scores in <agrinav_meta>): pre-labels for a labelling "
                         "tool, readable as voc:OUT/voc; refused if --out/voc already holds files")
+    p.add_argument("--coco", action="store_true",
+                   help="also write the detections as a COCO folder under --out/coco (images/ as decoded, PNG; "
+                        "annotations.json, scores in each image's agrinav_meta): pre-labels for the labelling tools "
+                        "that import COCO, readable as coco:OUT/coco; refused if --out/coco already holds files")
     p.add_argument("--every", type=int_at_least(1, "--every"), default=1,
                    help="of a video, run on frames 0, N, 2N, ... (default 1: every frame); each is written as "
                         "<video>_f<frame>")

@@ -435,7 +435,7 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
                skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True,
-               exif_orient: bool = False, rank: bool = False) -> list[dict]:
+               exif_orient: bool = False, rank: bool = False, coco: bool = False) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
@@ -456,6 +456,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     decoded, ``annotations/<stem>.xml``, the scores as ``box_scores`` in each file's ``<agrinav_meta>``):
     pre-labels to correct in a labelling tool, and a dataset ``voc:OUT/voc`` for ``agrinav eval`` or
     ``train``; refused when ``out_dir/voc`` already holds files.
+    ``coco``: the same pre-labels as a COCO folder ``out_dir/coco`` (``images/<stem>.png``,
+    ``annotations.json`` written at the end, the scores in each image's ``agrinav_meta``), for the
+    labelling tools that import COCO; a dataset ``coco:OUT/coco``; refused when it already holds files.
     ``exif_orient``: turn each image file as its EXIF orientation says before detecting (the boxes, the
     annotated image and the VOC copy are then in the turned frame; ``exif_orient`` in the entry says so);
     by default the pixels are used as stored.
@@ -473,6 +476,12 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     if every < 1:
         raise DetectError(f"--every {every}: must be >= 1")
     out = check_out_folder(out_dir)
+    if coco and (out / "coco").exists() and not (out / "coco").is_dir():
+        raise DetectError(f"--coco: {out / 'coco'} is a file, where the COCO folder goes; move it or give another "
+                          f"--out")
+    if coco and (out / "coco").is_dir() and any((out / "coco").iterdir()):
+        raise DetectError(f"--coco: {out / 'coco'} already holds a COCO folder (an earlier run's pre-labels would "
+                          f"mix with these); remove it or give another --out")
     if voc and (out / "voc").exists() and not (out / "voc").is_dir():
         raise DetectError(f"--voc: {out / 'voc'} is a file, where the VOC folder goes; move it or give another --out")
     if voc and (out / "voc").is_dir() and any((out / "voc").iterdir()):
@@ -507,7 +516,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         write(lambda: (out / "skipped.json").write_text(json.dumps(bad, indent=2)))
     elif (out / "skipped.json").is_file():  # an earlier run's list would describe this one wrongly
         write((out / "skipped.json").unlink)
-    results = []
+    results, coco_samples = [], []
     names = {int(k): v for k, v in det.meta.get("class_names", CLASS_NAMES).items()}
     # the combined files' names: an image called detections.* or skipped.* becomes detections_2 / skipped_2
     taken: set[str] = {"detections", "skipped"}
@@ -544,19 +553,31 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         write(lambda: (out / f"{stem}.json").write_text(json.dumps(doc, indent=2)))
         write(lambda: Image.fromarray(annotate(img, d, names)).save(out / f"{stem}_det.png"))
         results.append(doc)
-        if voc:
+        if voc or coco:
             h, w = img.shape[:2]
             boxes = np.clip(np.asarray(d["boxes"], np.float64).reshape(-1, 4), 0, [w, h, w, h])
             # the pixels the model saw, as decoded (turned by EXIF only with exif_orient), so that the
             # boxes fit the written image in any tool, which honours no orientation tag on a PNG;
-            # box_scores: a per-box list, which the VOC reader keeps in step with the boxes it keeps.
+            # box_scores: a per-box list, which the readers keep in step with the boxes they keep.
             # Written frame by frame, so that no more than one image is held.
             sample = Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
                             boxes=boxes, labels=np.asarray(d["labels"], np.int64),
                             meta={"source": f"agrinav detect --model {model_spec}",
                                   "box_scores": [round(float(v), 5) for v in d["scores"]]})
+        if voc:
             write(lambda: write_voc(DetectionDataset([sample], name="agrinav detect", class_names=names), out / "voc"))
+        if coco:  # the image now; the annotations, which reference it, once every frame is in
+            png = out / "coco" / "images" / f"{stem}.png"
+            write(lambda: png.parent.mkdir(parents=True, exist_ok=True))
+            write(lambda: Image.fromarray(img).save(png))
+            sample.path, sample.image = png, None
+            coco_samples.append(sample)
     write(lambda: (out / "detections.json").write_text(json.dumps(results, indent=2)))
+    if coco:
+        from agrinav.perception.data import write_coco
+
+        write(lambda: write_coco(DetectionDataset(coco_samples, name="agrinav detect", class_names=names),
+                                 out / "coco" / "annotations.json", copy_images=False))
     if rank:
         import csv
 
