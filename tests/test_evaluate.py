@@ -502,17 +502,25 @@ def test_eval_bad_model_and_dataset_are_one_line_errors(tiny_model, tmp_path, ca
     assert rc == 2 and len(err) == 1 and "junk.pt" in err[0]
 
 
-def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, capsys):
+def frames_as_png(spec: str, folder: Path) -> list[str]:
+    """The images of a (synthetic) dataset spec saved as ``img<i>.png`` in ``folder``: their paths."""
     from PIL import Image
 
     from agrinav.perception.data import open_dataset
 
-    ds = open_dataset("synthetic:7:2:96")
+    ds = open_dataset(spec)
     paths = []
-    for i in range(2):
-        p = tmp_path / f"img{i}.png"
+    for i in range(len(ds)):
+        p = folder / f"img{i}.png"
         Image.fromarray(ds.load_image(i)).save(p)
         paths.append(str(p))
+    return paths
+
+
+def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, capsys):
+    from PIL import Image
+
+    paths = frames_as_png("synthetic:7:2:96", tmp_path)
     out = tmp_path / "det"
     rc = cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out), "--score-threshold", "0.0"])
     assert rc == 0, capsys.readouterr().err
@@ -528,7 +536,7 @@ def test_detect_command_writes_json_and_annotated_images(tiny_model, tmp_path, c
     rc = cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out), "--score-threshold", "0.0",
                    "--voc"])
     assert rc == 0 and "as Pascal VOC" in capsys.readouterr().out
-    from agrinav.perception.data import ReadParams
+    from agrinav.perception.data import ReadParams, open_dataset
 
     back = {s.image_id: s for s in open_dataset(f"voc:{out / 'voc'}", params=ReadParams(keep_empty=True))}
     for stem in ("img0", "img1"):
@@ -869,16 +877,9 @@ def test_per_image_csv_names_an_archive_member_not_its_temporary_copy(tiny_model
 def test_detect_coco_writes_prelabels_the_coco_reader_reads_back(tiny_model, tmp_path, capsys):
     """--coco: the frames as decoded (PNG) and annotations.json, read back by the COCO reader with the
     boxes, labels and scores of each frame's JSON; a second run into the same folder is refused."""
-    from PIL import Image
-
     from agrinav.perception.data import ReadParams, open_dataset
 
-    ds = open_dataset("synthetic:3:2:96")
-    paths = []
-    for i in range(2):
-        p = tmp_path / f"img{i}.png"
-        Image.fromarray(ds.load_image(i)).save(p)
-        paths.append(str(p))
+    paths = frames_as_png("synthetic:3:2:96", tmp_path)
     out = tmp_path / "det"
     assert cli.main(["detect", *paths, "--model", str(tiny_model), "--out", str(out), "--score-threshold", "0.0",
                      "--coco"]) == 0
