@@ -79,41 +79,41 @@ def _rows_per_block(m: int, block: int | None) -> int:
     return block if block is not None else max(1, BLOCK_CELLS // max(1, m))
 
 
-def near_pairs(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = MAX_DISTANCE,
-               block: int | None = None) -> list[tuple[int, int, int]]:
-    """``(i, j, distance)`` of every pair of hashes at Hamming distance <= ``max_distance``: within ``a``
-    (i < j) when ``b`` is None, else between ``a[i]`` and ``b[j]``. Sorted by (i, j)."""
+def compare_hashes(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = MAX_DISTANCE,
+                   block: int | None = None) -> tuple[list[tuple[int, int, int]], int | None]:
+    """One pass over every pair of hashes: within ``a`` (i < j) when ``b`` is None, else between ``a[i]``
+    and ``b[j]``. Returns (the ``(i, j, distance)`` of the pairs at Hamming distance <= ``max_distance``,
+    sorted by (i, j); the smallest distance of any pair, None when there is no pair)."""
     a = np.asarray(a, dtype=np.uint64).reshape(-1)
     within = b is None
     b = a if within else np.asarray(b, dtype=np.uint64).reshape(-1)
     out: list[tuple[int, int, int]] = []
+    best = None
     block = _rows_per_block(len(b), block)
     for s in range(0, len(a), block):
-        d = bit_count(a[s:s + block, None] ^ b[None, :])  # [block, M]
+        d = bit_count(a[s:s + block, None] ^ b[None, :])  # [block, M] uint8
+        if within:  # each pair once, and not an image with itself
+            d[np.tril_indices(len(d), k=s, m=d.shape[1])] = 65
         ii, jj = np.nonzero(d <= max_distance)
-        for i, j in zip(ii + s, jj):
-            if not within or i < j:
-                out.append((int(i), int(j), int(d[i - s, j])))
-    return sorted(out)
+        out.extend((int(i + s), int(j), int(d[i, j])) for i, j in zip(ii, jj))
+        if d.size:
+            m = int(d.min())
+            best = m if best is None else min(best, m)
+    return sorted(out), (None if best is None or best > 64 else best)
+
+
+def near_pairs(a: np.ndarray, b: np.ndarray | None = None, max_distance: int = MAX_DISTANCE,
+               block: int | None = None) -> list[tuple[int, int, int]]:
+    """``(i, j, distance)`` of every pair of hashes at Hamming distance <= ``max_distance``: within ``a``
+    (i < j) when ``b`` is None, else between ``a[i]`` and ``b[j]``. Sorted by (i, j)."""
+    return compare_hashes(a, b, max_distance, block)[0]
 
 
 def nearest_distance(a: np.ndarray, b: np.ndarray | None = None, block: int | None = None) -> int | None:
     """The smallest Hamming distance between two hashes: within ``a`` (distinct indices) when ``b`` is
     None, else between ``a`` and ``b``; None when there is no pair. How far the closest two images are
     from being called near-duplicates."""
-    a = np.asarray(a, dtype=np.uint64).reshape(-1)
-    within = b is None
-    b = a if within else np.asarray(b, dtype=np.uint64).reshape(-1)
-    best = None
-    block = _rows_per_block(len(b), block)
-    for s in range(0, len(a), block):
-        d = bit_count(a[s:s + block, None] ^ b[None, :])  # uint8
-        if within:
-            d[np.arange(len(d)), np.arange(s, s + len(d))] = 65  # not an image with itself
-        if d.size:
-            m = int(d.min())
-            best = m if best is None else min(best, m)
-    return None if best is None or best > 64 else best
+    return compare_hashes(a, b, -1, block)[1]
 
 
 def groups_of(n: int, pairs: Sequence[tuple[int, int, int]]) -> np.ndarray:
@@ -213,17 +213,22 @@ def _where(sample) -> str:
 
 
 def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MAX_DISTANCE,
-                   conflict_iou: float = CONFLICT_IOU, progress: bool = False) -> dict:
+                   conflict_iou: float = CONFLICT_IOU, progress: bool = False,
+                   hashes: dict[str, np.ndarray] | None = None) -> dict:
     """The report of ``agrinav data check`` for ``{name: dataset}`` (JSON-ready): per set its images,
     near-duplicate pairs and groups and box conflicts; ``within`` (each set's near-duplicate pairs),
-    ``across`` (pairs between two sets: a leak when they are train and test) and ``conflicts``."""
-    hashes = {name: dataset_hashes(ds, progress) for name, ds in datasets.items()}
+    ``across`` (pairs between two sets: a leak when they are train and test) and ``conflicts``.
+    ``hashes``: each set's :func:`dataset_hashes` where already computed (e.g. while decoding)."""
+    hashes = dict(hashes or {})
+    for name, ds in datasets.items():
+        if name not in hashes:
+            hashes[name] = dataset_hashes(ds, progress)
     names = list(datasets)
     report: dict = {"parameters": {"max_distance": int(max_distance), "conflict_iou": float(conflict_iou)},
                     "sets": {}, "within": {}, "across": [], "conflicts": []}
     for name in names:
         ds = datasets[name]
-        pairs = near_pairs(hashes[name], max_distance=max_distance)
+        pairs, nearest = compare_hashes(hashes[name], max_distance=max_distance)
         groups = groups_of(len(ds), pairs)
         sizes = np.bincount(groups, minlength=len(ds)) if len(ds) else np.zeros(0, np.int64)
         conflicts = [{"set": name, "image": _where(s), **c} for s in ds.samples for c in box_conflicts(s, conflict_iou)]
@@ -231,14 +236,15 @@ def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MA
         report["within"][name] = [{"a": _where(ds.samples[i]), "b": _where(ds.samples[j]), "distance": d}
                                   for i, j, d in pairs]
         report["sets"][name] = {
-            "images": len(ds), "near_duplicate_pairs": len(pairs), "nearest_bits": nearest_distance(hashes[name]),
+            "images": len(ds), "near_duplicate_pairs": len(pairs), "nearest_bits": nearest,
             "near_duplicate_groups": int((sizes >= 2).sum()), "images_in_groups": int(sizes[sizes >= 2].sum()),
             "box_conflicts": {k: sum(1 for c in conflicts if c["kind"] == k) for k in ("same_class", "class_conflict")}}
     report["nearest_bits_across"] = {}
     for x, first in enumerate(names):
         for second in names[x + 1:]:
-            report["nearest_bits_across"][f"{first} | {second}"] = nearest_distance(hashes[first], hashes[second])
-            for i, j, d in near_pairs(hashes[first], hashes[second], max_distance):
+            pairs, nearest = compare_hashes(hashes[first], hashes[second], max_distance)
+            report["nearest_bits_across"][f"{first} | {second}"] = nearest
+            for i, j, d in pairs:
                 report["across"].append({"set_a": first, "a": _where(datasets[first].samples[i]),
                                          "set_b": second, "b": _where(datasets[second].samples[j]), "distance": d})
     return report
@@ -330,13 +336,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         ap.error(f"--out {a.out}: exists and is not a folder")
     cmap = parse_class_map(a.class_map, "--class-map") or None
     datasets: dict[str, DetectionDataset] = {}
+    hashes: dict[str, np.ndarray] = {}
     for spec in a.specs:
         if spec in datasets:
             ap.error(f"{spec} is given twice")
         ds = open_dataset(spec, skip_bad=a.skip_bad, class_map=cmap,
                           params=ReadParams(keep_empty=True) if a.keep_empty else None)
-        datasets[spec] = ds.decoded(skip_bad=a.skip_bad, progress=not a.quiet)
-    report = check_datasets(datasets, a.max_distance, a.conflict_iou, progress=not a.quiet)
+        hashed: dict[int, int] = {}  # each image hashed in the decoding pass, not decoded a second time
+        datasets[spec] = ds.decoded(skip_bad=a.skip_bad, progress=not a.quiet,
+                                    each=lambda sample, image: hashed.__setitem__(id(sample), phash(image)))
+        hashes[spec] = np.array([hashed[id(x)] for x in datasets[spec].samples], dtype=np.uint64)
+    report = check_datasets(datasets, a.max_distance, a.conflict_iou, progress=not a.quiet, hashes=hashes)
     report["dropped"] = {name: ds.report.to_dict() if ds.report else {} for name, ds in datasets.items()}
     for name, ds in datasets.items():  # what the readers left out is not checked: say so
         if ds.report and ds.report.counts:

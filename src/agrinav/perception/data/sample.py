@@ -366,18 +366,22 @@ class DetectionDataset:
                 raise DatasetError(s.source, e.problem) from None
             raise
 
-    def decoded(self, skip_bad: bool = False, progress: bool = False) -> "DetectionDataset":
+    def decoded(self, skip_bad: bool = False, progress: bool = False, each=None) -> "DetectionDataset":
         """This dataset after decoding every file-backed image once (the indexing read only headers, so a
         truncated JPEG or an image whose pixels do not match its annotation's size shows only now).
         A bad image raises :class:`DatasetError` naming it, or with ``skip_bad`` leaves the dataset, listed
-        in ``skipped`` and counted as ``skipped_bad``. Returns ``self`` when nothing was left out."""
+        in ``skipped`` and counted as ``skipped_bad``. Returns ``self`` when nothing was left out.
+        ``each(sample, image)``: called with every image kept (in-memory ones too), so that a caller
+        that needs the pixels (a hash) does not decode them a second time."""
         from agrinav.progress import bar
 
         keep, log = [], logging.getLogger("agrinav.perception.data")
         for i in bar(range(len(self.samples)), f"decoding {self.name}", progress):
             try:
-                if self.samples[i].image is None:
-                    self.load_image(i)
+                if self.samples[i].image is None or each is not None:
+                    image = self.load_image(i)
+                    if each is not None:
+                        each(self.samples[i], image)
                 keep.append(i)
             except DatasetError as e:
                 if not skip_bad:

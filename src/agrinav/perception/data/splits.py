@@ -95,10 +95,11 @@ def _split_groups(dataset: DetectionDataset, f: np.ndarray, rng, groups: list) -
 
 
 def image_groups(dataset: DetectionDataset, how: str, max_distance: int | None = None,
-                 progress: bool = False) -> list | None:
+                 progress: bool = False, hashes=None) -> list | None:
     """A group id per image for :func:`split_indices`: ``how`` "none" (None: every image alone),
-    "near-duplicates" (the connected components of near-duplicate pairs, :mod:`.check`) or "folder"
-    (the folder of each image's file or archive member; an in-memory image is its own group)."""
+    "near-duplicates" (the connected components of near-duplicate pairs, :mod:`.check`; ``hashes``:
+    the images' perceptual hashes where already computed) or "folder" (the folder of each image's file
+    or archive member; an in-memory image is its own group)."""
     from pathlib import PurePosixPath
 
     if how == "none":
@@ -107,7 +108,8 @@ def image_groups(dataset: DetectionDataset, how: str, max_distance: int | None =
         from .check import MAX_DISTANCE, dataset_hashes, groups_of, near_pairs
 
         d = MAX_DISTANCE if max_distance is None else max_distance
-        return [int(v) for v in groups_of(len(dataset), near_pairs(dataset_hashes(dataset, progress), max_distance=d))]
+        h = dataset_hashes(dataset, progress) if hashes is None else hashes
+        return [int(v) for v in groups_of(len(dataset), near_pairs(h, max_distance=d))]
     if how == "folder":
         return [str(PurePosixPath(s.source.replace("\\", "/")).parent) if s.source else f"#{i}"
                 for i, s in enumerate(dataset.samples)]
@@ -159,7 +161,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from agrinav.config import int_at_least
 
     from . import open_dataset, parse_class_map
-    from .check import MAX_DISTANCE
+    from .check import MAX_DISTANCE, phash
     from .coco import write_coco
     from .stats import save_stats
     from .voc import ReadParams, write_voc
@@ -211,7 +213,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                       params=ReadParams(keep_empty=True) if a.keep_empty else None)
     # every image decoded before any is written: a truncated file is named now (or left out with
     # --skip-bad), not copied into a part to fail in training
-    ds = ds.decoded(skip_bad=a.skip_bad, progress=True)
+    hashed: dict[int, int] = {}  # with --group near-duplicates each image is hashed in this pass
+    ds = ds.decoded(skip_bad=a.skip_bad, progress=True,
+                    each=(lambda sample, image: hashed.__setitem__(id(sample), phash(image)))
+                    if a.group == "near-duplicates" else None)
     if len(ds) == 0:
         raise DatasetError(a.spec, "holds no usable image")
     # every image is written under its id: ids must be unique and usable as file names
@@ -223,7 +228,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                                        f"and {getattr(s, 'path', None) or '?'}): rename one")
         seen[safe] = s
         s.image_id = safe
-    groups = image_groups(ds, a.group, a.max_distance, progress=True)
+    groups = image_groups(ds, a.group, a.max_distance, progress=True,
+                          hashes=np.array([hashed[id(x)] for x in ds.samples], np.uint64) if hashed else None)
     if groups is not None and len(set(groups)) < len(names):
         raise DatasetError(a.spec, f"--group {a.group} puts its {len(ds)} images in {len(set(groups))} group(s), "
                                    f"fewer than the {len(names)} parts"
