@@ -115,6 +115,7 @@ def test_difficult_boxes_are_counted_apart_and_the_advice_names_both_ends(tiny):
     ds.samples[0].difficult = np.array([True, False, False, False])
     r = box_fit(ds, tiny, 96)
     assert r["difficult"] == 1 and r["boxes"] == 4
+    assert sum(b["difficult"] for b in r["by_side"]) == 1 and r["by_side"][0]["difficult"] == 1  # the 2-px speck
     assert r["covered_ordinary"] == pytest.approx(float(np.mean(np.asarray(r["best_iou"][1:]) >= 0.5)))
     text = fit_text("one", r)
     assert "without the 1 difficult boxes" in text

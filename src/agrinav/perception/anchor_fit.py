@@ -65,7 +65,8 @@ def box_fit(dataset, model, size=None, edges: Sequence[float] = FIT_BINS_PX) -> 
     "assigner", "strides", "anchor_sizes" (px per level), "boxes", "covered", "difficult",
     "covered_ordinary" (difficult boxes left out), "median_best_iou", "per_class": {name: {"boxes",
     "covered", "median_side_px", "sides_px" (percentiles 5, 25, 50, 75, 95)}}, "by_side": [{"side_px",
-    "boxes", "covered"}]}``; the per-box figures are computed once, with the model's matcher threshold."""
+    "boxes", "difficult", "covered"}]}``; the per-box figures are computed once, with the model's
+    matcher threshold."""
     import torch
 
     from agrinav.perception.models.anchors import anchor_coverage, best_anchor_iou
@@ -99,6 +100,7 @@ def box_fit(dataset, model, size=None, edges: Sequence[float] = FIT_BINS_PX) -> 
                            if m.any() else None}
     bins = side_bins(all_b, edges)
     by_side = [{"side_px": side_bin_range(k, edges), "boxes": int((bins == k).sum()),
+                "difficult": int((hard & (bins == k)).sum()),
                 "covered": float((best[bins == k] >= thr).mean()) if (bins == k).any() else None}
                for k in range(len(edges) + 1)]
     ordinary = ~hard
@@ -136,7 +138,8 @@ def fit_text(name: str, r: dict) -> str:
             lines.append(f"  {cname}: {c['boxes']} boxes, side {p50:g} px median ({p5:g}-{p95:g} px for 90 %), "
                          f"{pct(c['covered'])} covered")
     lines.append("  by side at the input: " + ", ".join(
-        (f"{lo:g}-{hi:g} px" if hi is not None else f"{lo:g}+ px") + f" {b['boxes']} ({pct(b['covered'])})"
+        (f"{lo:g}-{hi:g} px" if hi is not None else f"{lo:g}+ px") + f" {b['boxes']}"
+        + (f" ({b['difficult']} difficult)" if b["difficult"] else "") + f" {pct(b['covered'])} covered"
         for b in r["by_side"] if b["boxes"] for lo, hi in [b["side_px"]]))
     sides, best = np.asarray(r["sides"]), np.asarray(r["best_iou"])
     uncovered = (best < r["threshold"]) & (sides > 0)
