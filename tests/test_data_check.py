@@ -256,3 +256,10 @@ def test_bit_count_without_numpy_2(monkeypatch):
     assert (bit_count(x) == want).all()
     monkeypatch.delattr(np, "bitwise_count", raising=False)
     assert (bit_count(x) == want).all() and bit_count(x).shape == (5, 7)
+
+
+def test_grouped_split_is_greedy_as_documented():
+    """DATASETS.md's example of what the greedy rule misses: groups 3, 3, 2, 2, 2 split 0.5 / 0.5 give
+    7 / 5 where 6 / 6 exists (a better placement would change this figure and the docs with it)."""
+    ds, groups = _grouped([(3, 1, 0), (3, 1, 0), (2, 1, 0), (2, 1, 0), (2, 1, 0)])
+    assert sorted(len(p) for p in split_indices(ds, (0.5, 0.5), seed=0, groups=groups)) == [5, 7]
