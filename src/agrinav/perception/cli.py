@@ -21,7 +21,23 @@ from agrinav.perception.detect import MODEL_HELP
 log = logging.getLogger("agrinav.perception.cli")
 
 DATASET_HELP = ("dataset spec: voc:PATH, coco:PATH (annotations json or folder), cwfid:PATH[:train|test], "
-                "synthetic:SEED:COUNT[:SIZE]")
+                "synthetic:SEED:COUNT[:SIZE], or tiles:GRID:SPEC (the overlapping tiles of SPEC's images, each "
+                "its own image; GRID 2x2, 3x2@0.25, 640px)")
+TILES_HELP = ("run the model on the overlapping tiles of each image and merge their boxes onto it (class-wise NMS; "
+              "a tile's box cut by an inner tile edge left to the neighbour): GRID as COLSxROWS or SIZEpx, "
+              "optionally @OVERLAP (default 0.2), e.g. 2x2, 3x2@0.25, 640px; for large photos whose plants "
+              "the resize to the network's input makes too small; use a model trained on such tiles "
+              "(data.train tiles:GRID:SPEC; docs/DETECTION.md, 'Large images: tiles')")
+
+
+def _tile_grid(text: str) -> str:
+    from agrinav.perception.data.tiles import parse_tiles
+
+    try:
+        parse_tiles(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
 CLASS_MAP_HELP = ("map a class name of the dataset's files that the defaults do not know to rice, weed or ignore "
                   "(its boxes dropped and counted), e.g. --class-map 'plant_A=rice' --class-map stone=ignore (repeatable)")
 WEIGHTS_HELP = ("weights file (best.pt / model.pt / last.pt) or a bundled model: 'bundled' (fast) or "
@@ -194,7 +210,7 @@ def cmd_eval(args) -> int:
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
                  pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou,
-                 outcomes=args.outcomes, draw=args.draw)
+                 outcomes=args.outcomes, draw=args.draw, tiles=args.tiles, whole_frame=not args.no_whole_frame)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -202,7 +218,9 @@ def cmd_eval(args) -> int:
     pc = m["per_class"]
     print(f"AP {f(m['AP'])}  AP50 {f(m['AP50'])}  AP75 {f(m['AP75'])}  AP25 {f(m['AP25'])}  "
           f"rice AP50 {f(pc['rice']['AP50'])}  weed AP50 {f(pc['weed']['AP50'])}  "
-          f"(VOC mAP50 {f(m['mAP50_voc'])}; {m['num_images']} images; {m['protocol']}) -> "
+          f"(VOC mAP50 {f(m['mAP50_voc'])}; {m['num_images']} images; {m['protocol']}"
+          + (f"; tiles {m['tiles']['grid']}{'' if m['tiles']['whole_frame'] else ', no whole frame'}" if m.get("tiles")
+             else "") + ") -> "
           f"{Path(args.out) / 'metrics.json'}"
           + (f"; skipped {len(m['skipped'])} bad samples" if m.get("skipped") else ""))
     rb = m.get("ranking_bound")
@@ -267,7 +285,8 @@ def cmd_detect(args) -> int:
     skipped: list = []
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
-                     progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank, coco=args.coco)
+                     progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank, coco=args.coco,
+                     tiles=args.tiles, whole_frame=not args.no_whole_frame)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
@@ -431,6 +450,12 @@ def register(subparsers) -> None:
     p.add_argument("--draw", type=int_at_least(0), default=8, metavar="N",
                    help="draw the N images with the most errors of the --outcomes call into worst/ (ground truth "
                         "dashed and coloured by what became of it, detections solid; 0: none; default 8)")
+    p.add_argument("--tiles", type=_tile_grid, default=None, metavar="GRID",
+                   help=TILES_HELP + "; every call runs tiled, so not with --outcomes spray (the spraying path's "
+                        "node runs on whole frames)")
+    p.add_argument("--no-whole-frame", action="store_true",
+                   help="with --tiles: merge the tiles' boxes only (default: the whole frame's join them, for "
+                        "plants larger than a tile)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("eval", cmd_eval, a))
@@ -478,6 +503,10 @@ def register(subparsers) -> None:
                    help="turn each image file as its EXIF orientation tag says before detecting (phone photos "
                         "stored sideways); boxes and outputs are then in the turned frame (default: the pixels "
                         "as stored, as the dataset readers take them)")
+    p.add_argument("--tiles", type=_tile_grid, default=None, metavar="GRID", help=TILES_HELP)
+    p.add_argument("--no-whole-frame", action="store_true",
+                   help="with --tiles: merge the tiles' boxes only (default: the whole frame's join them, for "
+                        "plants larger than a tile)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))

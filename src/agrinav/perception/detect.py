@@ -435,7 +435,8 @@ def detections_json(path: str, det: dict, class_names: dict[int, str] | None = N
 def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_dir: str | Path = "runs/detect",
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
                skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True,
-               exif_orient: bool = False, rank: bool = False, coco: bool = False) -> list[dict]:
+               exif_orient: bool = False, rank: bool = False, coco: bool = False, tiles: str | None = None,
+               whole_frame: bool = True) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
@@ -464,7 +465,10 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     by default the pixels are used as stored.
     ``rank``: give each entry an ``uncertainty`` block and write ``rank.csv``, the frames most worth
     labelling first (:mod:`agrinav.perception.uncertainty`); without it an earlier run's ``rank.csv`` is
-    removed."""
+    removed.
+    ``tiles``: a tile grid (``"2x2"``, ``"640px@0.25"``): the model runs on each frame's overlapping tiles
+    (and on the whole frame with ``whole_frame``) and their boxes are merged onto the frame
+    (:func:`agrinav.perception.tiling.predict_tiled`); ``tiles`` in each entry says so."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
@@ -487,6 +491,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     if voc and (out / "voc").is_dir() and any((out / "voc").iterdir()):
         raise DetectError(f"--voc: {out / 'voc'} already holds a VOC folder (an earlier run's pre-labels would mix "
                           f"with these); remove it or give another --out")
+    from agrinav.perception.tiling import predict_tiled, tiles_option
+
+    grid = tiles_option(tiles)
     files = expand_inputs(images)
     det = load_detector(model_spec, device=device)
     good, bad = [], []
@@ -534,8 +541,13 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
                 log.warning("%s; its frames up to there are kept", e)
 
     for fr, img in bar(frames(), "detecting", progress, unit="frame"):
-        d = det.predict(img, score_threshold=score_threshold)
+        if grid is None:
+            d = det.predict(img, score_threshold=score_threshold)
+        else:
+            d = predict_tiled(det, img, grid, score_threshold=score_threshold, whole_frame=whole_frame)
         doc = detections_json(fr.name, d, names)
+        if grid is not None:
+            doc["tiles"] = {"grid": str(grid), "whole_frame": bool(whole_frame)}
         if fr.index is not None:
             doc["video"], doc["frame"], doc["time_s"] = str(fr.path), fr.index, fr.time_s
         doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])

@@ -766,13 +766,21 @@ def ground_truth(datasets: Sequence) -> list[dict]:
 
 
 def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int = 4,
-                     progress: bool = False, desc: str = "eval") -> list[dict]:
+                     progress: bool = False, desc: str = "eval", tiles=None, merges: Sequence | None = None,
+                     whole_frame: bool = True) -> list[dict]:
     """Run ``predictor(images[B,3,H,W]) -> list[{"boxes","scores","labels"}]`` (input pixels) over datasets.
 
     Boxes are scaled back to each image's original pixels (the data layer resizes without letterboxing).
     A predictor that returns a tuple of such lists (``Detector.multi_predictor``) gives a tuple of
     prediction lists, one per call.
+
+    ``tiles`` (a :class:`~agrinav.perception.data.tiles.TileGrid`): the predictor runs on each image's
+    tiles (and on the whole image with ``whole_frame``) and each image's boxes are merged
+    (:mod:`agrinav.perception.tiling`); ``merges``: one ``(nms_iou, max_detections)`` per call.
     """
+    if tiles is not None:
+        return _predict_tiled_datasets(predictor, datasets, size, batch_size, progress, desc, tiles, merges,
+                                       whole_frame)
     import torch
     from torch.utils.data import DataLoader
 
@@ -800,6 +808,28 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
             n += len(calls[0])
     outs = outs if outs is not None else [[]]
     return tuple(outs) if multi else outs[0]
+
+
+def _predict_tiled_datasets(predictor, datasets, size, batch_size, progress, desc, tiles, merges, whole_frame):
+    from agrinav.perception.tiling import merge_predictions, tiled_dataset_for
+
+    if not merges:
+        raise ValueError("tiled prediction needs (nms_iou, max_detections) for each call")
+    outs = None
+    for k, ds in enumerate(datasets):
+        tds = tiled_dataset_for(ds, tiles)
+        on_tiles = predict_datasets(predictor, [tds], size, batch_size, progress, f"{desc} (tiles {tiles})")
+        whole = predict_datasets(predictor, [ds], size, batch_size, progress, desc) if whole_frame else None
+        calls = on_tiles if isinstance(on_tiles, tuple) else (on_tiles,)
+        wholes = (whole if isinstance(whole, tuple) else (whole,)) if whole is not None else (None,) * len(calls)
+        if len(merges) != len(calls):
+            raise ValueError(f"{len(merges)} merge settings for {len(calls)} calls")
+        if outs is None:
+            outs = [[] for _ in calls]
+        for out, t, w, (iou, cap) in zip(outs, calls, wholes, merges):
+            out.extend(merge_predictions(t, tds, w, ds, str(k), iou, cap))
+    outs = outs if outs is not None else [[] for _ in merges]
+    return tuple(outs) if len(outs) > 1 else outs[0]
 
 
 def _in_original_pixels(d: dict, target: dict, sample, image_id: str, W: int, H: int) -> dict:
@@ -849,7 +879,8 @@ def evaluate_model(model, datasets, size: int | None = None, device=None, batch_
 
 
 def path_predictions(det, datasets: Sequence, path: str = "spec", size: int | None = None, batch_size: int = 4,
-                     progress: bool = False, also: dict | None = None, also_size: int | None = None):
+                     progress: bool = False, also: dict | None = None, also_size: int | None = None,
+                     tiles=None, whole_frame: bool = True):
     """The detections of ``det`` (a :class:`~agrinav.perception.detect.Detector`) on ``datasets`` as the
     deployment call named ``path`` returns them (:data:`DETECTION_PATHS`): its score floors, its cap after
     NMS, its candidate limit, the model's NMS overlap. Not the evaluation's: AP needs detections down to
@@ -857,19 +888,31 @@ def path_predictions(det, datasets: Sequence, path: str = "spec", size: int | No
 
     ``also``: a second call (a dict of ``Detector.batch_predictor``'s arguments, e.g. the evaluation's) at
     ``also_size``; then returns (its detections, the path's), from one forward pass per batch when both
-    run at the same input size."""
+    run at the same input size.
+
+    ``tiles``, ``whole_frame``: each call runs tiled (:func:`predict_datasets`), merged at its own NMS
+    overlap and cap."""
     size = size or det.input_size
     floors, cap, candidates = DETECTION_PATHS[path]
     call = {"score_threshold": floors, "max_detections": cap, "candidate_limit": candidates}
+
+    def tiled(*calls):  # what a tiled call's merge needs: its NMS overlap and its cap
+        if tiles is None:
+            return {}
+        merges = [(float(det.meta.get("nms_iou", NMS_IOU)) if c.get("nms_iou") is None else float(c["nms_iou"]),
+                   int(c.get("max_detections", 100))) for c in calls]
+        return {"tiles": tiles, "whole_frame": whole_frame, "merges": merges}
+
     if also is None:
         return predict_datasets(det.batch_predictor(**call), datasets, size, batch_size, progress,
-                                desc=f"detecting as the {path} call")
+                                desc=f"detecting as the {path} call", **tiled(call))
     if (also_size or size) == size:
-        both = predict_datasets(det.multi_predictor(also, call), datasets, size, batch_size, progress)
+        both = predict_datasets(det.multi_predictor(also, call), datasets, size, batch_size, progress,
+                                **tiled(also, call))
         return both if isinstance(both, tuple) else ([], [])  # no image at all: nothing ran
-    return (predict_datasets(det.batch_predictor(**also), datasets, also_size, batch_size, progress),
+    return (predict_datasets(det.batch_predictor(**also), datasets, also_size, batch_size, progress, **tiled(also)),
             predict_datasets(det.batch_predictor(**call), datasets, size, batch_size, progress,
-                             desc=f"detecting as the {path} call"))
+                             desc=f"detecting as the {path} call", **tiled(call)))
 
 
 def path_outcomes(gts: Sequence[dict], preds: Sequence[dict], path: str = "spec") -> dict:
@@ -1038,7 +1081,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
              pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None,
-             outcomes: str = "spec", draw: int = 8) -> dict:
+             outcomes: str = "spec", draw: int = 8, tiles: str | None = None, whole_frame: bool = True) -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
     ``outcomes``: the deployment call whose detections ``errors`` and ``detections`` describe, a name of
@@ -1051,10 +1094,14 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     candidates kept before NMS per image (None: the model's default); ``nms_iou``: NMS overlap (None: the
     weights' saved value, the spec's 0.45); ``class_map``: ``{name: value}`` or
     ``["NAME=rice|weed|ignore", ...]`` for the dataset's unknown class names; ``draw``: how many of the
-    images with the most errors to draw into ``worst/`` (:mod:`agrinav.perception.review`; 0: none)."""
+    images with the most errors to draw into ``worst/`` (:mod:`agrinav.perception.review`; 0: none);
+    ``tiles``: a tile grid (``"2x2"``, ``"640px@0.25"``; :mod:`agrinav.perception.data.tiles`): every call
+    runs on each image's tiles (and on the whole image with ``whole_frame``), merged per image
+    (:mod:`agrinav.perception.tiling`), as ``agrinav detect --tiles`` runs; not with ``outcomes`` "spray":
+    the spraying path's detection node does not tile."""
     from agrinav.config import check_out_folder
     from agrinav.perception.data import parse_class_map
-    from agrinav.perception.detect import load_detector
+    from agrinav.perception.detect import DetectError, load_detector
     from agrinav.perception.train import open_checked, resolve_device
 
     check_out_folder(out_dir)  # before the work, not after it
@@ -1062,6 +1109,12 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
         check_out_folder(Path(out_dir) / "worst", "--draw")
     if outcomes not in DETECTION_PATHS:
         raise ValueError(f"outcomes {outcomes!r}: must be one of {', '.join(DETECTION_PATHS)}")
+    from agrinav.perception.tiling import tiles_option
+
+    grid = tiles_option(tiles)
+    if grid is not None and outcomes == "spray":
+        raise DetectError("--tiles with --outcomes spray: the spraying path's detection node runs on whole "
+                          "frames, so tiled figures would not describe it")
     dev = resolve_device(device)
     det = load_detector(model_spec, device=dev)  # a bad model file is named before the data is read
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
@@ -1078,7 +1131,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     preds, path_preds = path_predictions(
         det, [ds], outcomes, None, batch_size, progress, also_size=size,
         also={"score_threshold": score_threshold, "max_detections": max_detections, "nms_iou": nms_iou,
-              "candidate_limit": pre_nms_top_k})
+              "candidate_limit": pre_nms_top_k}, tiles=grid, whole_frame=whole_frame)
     gts = ground_truth([ds])
     metrics = compute_metrics(gts, preds, CLASS_NAMES, max_detections, with_ranking_bound=True)
     outs = path_outcomes(gts, path_preds, outcomes)
@@ -1102,7 +1155,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "num_images_without_box": sum(1 for s in ds.samples if len(s.labels) == 0),
              "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
-             "outcomes": outcomes, "outcomes_input_size": det.input_size}
+             "outcomes": outcomes, "outcomes_input_size": det.input_size,
+             "tiles": None if grid is None else {"grid": str(grid), "whole_frame": bool(whole_frame)}}
     rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
     metrics["labelling_rank"] = labelling_rank(rows)
     write_outputs(out_dir, metrics, gts, preds, extra)

@@ -9,6 +9,8 @@ Contract (see also docs/DATASETS.md): labels 1 = rice (protected crop), 2 = weed
   ``cwfid:PATH[:train|test]``       CWFID (image 28 in test only: 39 train / 21 test); ``cwfid:`` or
                                     ``cwfid::test``: the copy in ``$AGRINAV_DATA_DIR/cwfid``
   ``synthetic:SEED:COUNT[:SIZE[:VIEW]]``  synthetic paddy images (VIEW top|oblique|mixed)
+  ``tiles:GRID:SPEC``               the overlapping tiles of SPEC's images (GRID ``2x2``, ``3x2@0.25``,
+                                    ``640px``; :mod:`.tiles`)
 
 Environment variables in PATH (``$AGRINAV_DATA_DIR/...``, quoted so the shell leaves it) are expanded.
 """
@@ -43,9 +45,16 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
     ``progress``: a bar on stderr while a synthetic set renders."""
     if not isinstance(spec, str) or ":" not in spec:
         raise DatasetError(None, f"dataset spec {spec!r} must look like voc:PATH, coco:PATH, "
-                                 f"cwfid:PATH[:train|test] or synthetic:SEED:COUNT[:SIZE]")
+                                 f"cwfid:PATH[:train|test], synthetic:SEED:COUNT[:SIZE] or tiles:GRID:SPEC")
     kind, rest = spec.split(":", 1)
     kind = kind.strip().lower()
+    if kind == "tiles":
+        from .tiles import split_tiles_spec, tile_dataset
+
+        grid, inner = split_tiles_spec(spec)
+        return tile_dataset(open_dataset(inner, skip_bad=skip_bad, class_map=class_map, params=params,
+                                         progress=progress), grid, name=spec,
+                            keep_empty=(params or ReadParams()).keep_empty)
     if kind in ("voc", "coco"):
         rest = os.path.expandvars(rest)  # a quoted '$AGRINAV_DATA_DIR/...' works as in train configs
     if kind == "voc":
@@ -90,7 +99,7 @@ def open_dataset(spec: str, skip_bad: bool = False, class_map: dict | None = Non
         ds = generate(seed, count, size=size, view=view, progress=progress)
         ds.name = spec
         return ds
-    raise DatasetError(None, f"unknown dataset kind {kind!r} in {spec!r} (voc, coco, cwfid, synthetic)")
+    raise DatasetError(None, f"unknown dataset kind {kind!r} in {spec!r} (voc, coco, cwfid, synthetic, tiles)")
 
 
 def __getattr__(name):  # torch-dependent parts load lazily (importing torch costs ~1 s)

@@ -288,7 +288,7 @@ def write_coco(dataset: DetectionDataset, path: str | Path, copy_images: bool = 
                image_format: str = "png", images_dir: str = "images", write_images: bool = True) -> Path:
     """Write ``path`` (a .json file) with images under ``path.parent/images_dir``.
 
-    In-memory images are written (as ``image_format``); file-backed images are copied when
+    In-memory images and tiles (``tiles:`` specs) are written (as ``image_format``); file-backed images are copied when
     ``copy_images`` else referenced by a path relative to the json's folder. ``write_images=False``
     writes the annotations only (in-memory images keep their would-be file names, file-backed ones are
     referenced): enough for pycocotools' evaluation, which reads no pixel. Image ids are 1, 2, ... in the
@@ -306,11 +306,11 @@ def write_coco(dataset: DetectionDataset, path: str | Path, copy_images: bool = 
     agcontexts = []
     ann_id = 1
     for i, s in enumerate(dataset.samples, start=1):
-        if s.image is not None:
+        if s.image is not None or s.window is not None:  # in memory, or a tile: its own pixels
             fname = f"{images_dir}/{s.image_id}.{image_format}"
             if write_images:
                 idir.mkdir(parents=True, exist_ok=True)
-                Image.fromarray(s.image).save(jpath.parent / fname)
+                Image.fromarray(dataset.load_image(i - 1)).save(jpath.parent / fname)
         elif copy_images and write_images:
             idir.mkdir(parents=True, exist_ok=True)
             fname = f"{images_dir}/{s.image_id}{Path(s.path).suffix}"

@@ -238,9 +238,19 @@ class Sample:
     def source(self) -> str:
         """Where the user finds this sample's image: the archive member (``export.zip:images/IMG.jpg``)
         for one read from a zip or tar (``path`` is then a temporary copy, gone when the process ends),
-        else ``path``; '' for an in-memory image."""
+        else ``path``; '' for an in-memory image. A tile (:mod:`.tiles`) adds its window:
+        ``field/a.jpg [tile 576,0-1296,537]``."""
         member = (self.meta or {}).get("archive_member")
-        return str(member) if member else (str(self.path) if self.path is not None else "")
+        where = str(member) if member else (str(self.path) if self.path is not None else "")
+        w = self.window
+        return f"{where} [tile {w[0]},{w[1]}-{w[2]},{w[3]}]" if where and w is not None else where
+
+    @property
+    def window(self) -> tuple[int, int, int, int] | None:
+        """``(x0, y0, x1, y1)``: the pixels of the file at ``path`` this sample is (a tile,
+        :mod:`.tiles`), or None for the whole file."""
+        t = (self.meta or {}).get("tile")
+        return tuple(int(v) for v in t["window"]) if t else None
 
     @property
     def has_weed(self) -> bool:
@@ -360,6 +370,13 @@ class DetectionDataset:
         if s.path is None:
             raise DatasetError(s.image_id, "sample has neither an in-memory image nor a path")
         try:
+            if s.window is not None:  # a tile: its window of the whole file, which its neighbours share
+                x0, y0, x1, y1 = s.window
+                last = getattr(self, "_last_file", None)  # the tiles of one file come one after another
+                if last is None or last[0] != s.path:
+                    last = (s.path, read_image_rgb(s.path, expect_size=tuple(s.meta["tile"]["image_size"])))
+                    self._last_file = last
+                return np.ascontiguousarray(last[1][y0:y1, x0:x1])
             return read_image_rgb(s.path, expect_size=(s.width, s.height))
         except DatasetError as e:  # an image read from a zip/tar is named as its member, not its temporary copy
             if s.meta.get("archive_member"):

@@ -16,6 +16,9 @@ split); where none is, to the split with the largest overall shortfall. A greedy
 their fractions within about one group (a group larger than a part's share goes to a larger part),
 but not always as closely as the best assignment would (groups 3, 3, 2, 2, 2 split 0.5 / 0.5 give 7 / 5
 where 6 / 6 exists).
+
+The tiles of one image (``tiles:`` specs) always share a split, with or without ``groups``
+(:func:`with_tile_groups`).
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
     if f.ndim != 1 or len(f) < 1 or np.any(f < 0) or abs(f.sum() - 1.0) > 1e-6:
         raise DatasetError(dataset.name, f"split fractions must be >= 0 and sum to 1, got {tuple(fractions)}")
     rng = np.random.default_rng(seed)
+    groups = with_tile_groups(dataset, groups)
     if groups is not None:
         return _split_groups(dataset, f, rng, list(groups))
     strata: dict[tuple[bool, bool], list[int]] = {}
@@ -63,6 +67,33 @@ def split_indices(dataset: DetectionDataset, fractions=(0.8, 0.1, 0.1), seed: in
             out[k].extend(int(v) for v in idx[start:start + c])
             start += c
     return [sorted(o) for o in out]
+
+
+def with_tile_groups(dataset: DetectionDataset, groups=None) -> list | None:
+    """``groups`` (None or a group id per image) joined so that the tiles of one image (``tiles:`` specs,
+    :mod:`.tiles`) share a group: its tiles overlap, so one in training and its neighbour in validation
+    would show the validation the training's pixels. Unchanged (``groups``) when no image is a tile."""
+    from .tiles import tile_source
+
+    sources = [tile_source(s) for s in dataset.samples]
+    if all(v is None for v in sources):
+        return groups
+    if groups is not None and len(groups) != len(dataset):
+        raise DatasetError(dataset.name, f"{len(groups)} group ids for {len(dataset)} images")
+    parent = list(range(len(dataset)))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    first: dict = {}
+    for i, key in enumerate(sources):
+        for k in ([("tile", key)] if key is not None else []) + ([("group", groups[i])] if groups is not None else []):
+            j = first.setdefault(k, i)
+            parent[root(i)] = root(j)
+    return [root(i) for i in range(len(dataset))]
 
 
 def _split_groups(dataset: DetectionDataset, f: np.ndarray, rng, groups: list) -> list[list[int]]:

@@ -524,7 +524,8 @@ def _fmt(v: float) -> str:
 def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str = "png") -> Path:
     """Write ``dst_dir/images/<id>.<ext>`` + ``dst_dir/annotations/<id>.xml`` (consolidated layout).
 
-    In-memory images are encoded as ``image_format`` (png or jpg); file-backed images are copied.
+    In-memory images and tiles (``tiles:`` specs) are encoded as ``image_format`` (png or jpg); file-backed
+    images are copied.
     Box coordinates are written as floats with up to two decimals; ``meta`` goes into an
     ``<agrinav_meta>`` JSON element that other VOC readers ignore.
     """
@@ -535,9 +536,9 @@ def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str 
     (dst / "annotations").mkdir(parents=True, exist_ok=True)
     names = dataset.class_names
     for i, s in enumerate(dataset.samples):
-        if s.image is not None:
+        if s.image is not None or s.window is not None:  # in memory, or a tile: its own pixels
             fname = f"{s.image_id}.{image_format}"
-            Image.fromarray(s.image).save(dst / "images" / fname)
+            Image.fromarray(dataset.load_image(i)).save(dst / "images" / fname)
         else:
             fname = f"{s.image_id}{Path(s.path).suffix}"
             shutil.copy2(s.path, dst / "images" / fname)

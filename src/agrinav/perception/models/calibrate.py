@@ -117,14 +117,15 @@ def dataset_batches(specs: list[str], size, batch_size: int = 8, limit: int | No
     import numpy as np
 
     from agrinav.perception.data import open_dataset
-    from agrinav.perception.detect import preprocess, read_image
+    from agrinav.perception.detect import preprocess
 
     buf, seen = [], 0
     for spec in specs:
-        for s in open_dataset(spec, class_map=class_map or None).samples:
+        ds = open_dataset(spec, class_map=class_map or None)
+        for i in range(len(ds)):
             if limit is not None and seen >= limit:
                 break
-            img = s.image if s.image is not None else read_image(s.path)
+            img = ds.load_image(i)
             buf.append(preprocess(np.asarray(img), size))
             seen += 1
             if len(buf) == batch_size:

@@ -1,0 +1,141 @@
+"""Tiled inference: a detector run on the overlapping tiles of an image, its boxes merged onto the image.
+
+The tiles are those of :mod:`agrinav.perception.data.tiles` (``2x2``, ``640px@0.25``, ...). Each tile is
+resized to the network's input like any image, so its plants reach the network larger than in the
+whole frame (SAHI, Akyon et al. 2022). The merge (:func:`merge_tile_detections`):
+
+1. each tile's boxes move by the tile's offset onto the image;
+2. a tile's box that comes within ``edge_px`` (2 px) of one of its tile's edges that is not an edge of
+   the image is left out where another part (the next tile, when the overlap is wider than the plant, or
+   the whole frame) holds that box clear of its own inner edges: that part sees the plant whole, and a
+   cut piece would stand beside the whole box as a second, smaller detection that NMS does not always
+   remove. Where no part holds it clear (a plant larger than the overlap, without the whole frame) the
+   pieces stay;
+3. with ``whole_frame`` the image's own detections join them (boxes larger than a tile);
+4. class-wise NMS (``torchvision.ops.batched_nms``) at the model's overlap (0.45), then the
+   ``max_detections`` highest scores.
+
+A model trained on whole frames learnt its plants at one scale: on the CWFID test images the bundled
+model gives mAP50 0.614 on whole frames and 0.607 on 2 x 2 tiles, a CWFID fine-tune trained on tiles
+(``tiles:GRID:SPEC`` in ``data.train``) 0.672 on tiles. Train on tiles before detecting on them
+(DETECTION.md, "Large images: tiles", where the commands are).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_source, tile_windows
+
+#: A tile's box this close (px) to an inner tile edge is a cut plant: left to the neighbour or the whole frame.
+EDGE_PX = 2.0
+
+
+def tiles_option(text: str | None, option: str = "--tiles") -> TileGrid | None:
+    """A command's tile grid option (None: no tiles); a DetectError naming ``option`` if it does not parse."""
+    from agrinav.perception.detect import DetectError
+
+    if text is None:
+        return None
+    try:
+        return parse_tiles(text)
+    except ValueError as e:
+        raise DetectError(f"{option}: {e}") from None
+
+
+def inner_edge_boxes(boxes: np.ndarray, window: Sequence[int], width: int, height: int,
+                     edge_px: float = EDGE_PX) -> np.ndarray:
+    """(N,) bool: the boxes (image pixels) that come within ``edge_px`` of an edge of ``window`` that is
+    not an edge of the ``width`` x ``height`` image."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    x0, y0, x1, y1 = (float(v) for v in window)
+    cut = np.zeros(len(b), bool)
+    if x0 > 0:
+        cut |= b[:, 0] <= x0 + edge_px
+    if y0 > 0:
+        cut |= b[:, 1] <= y0 + edge_px
+    if x1 < width:
+        cut |= b[:, 2] >= x1 - edge_px
+    if y1 < height:
+        cut |= b[:, 3] >= y1 - edge_px
+    return cut
+
+
+def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: int, height: int,
+                          nms_iou: float, max_detections: int, edge_px: float = EDGE_PX) -> dict:
+    """One image's detections from its parts: ``(detections, window)`` pairs, each detection dict
+    (``boxes`` in the window's own pixels, ``scores``, ``labels``; numpy) from a tile at ``window``
+    (x0, y0, x1, y1) or from the whole image at (0, 0, width, height). Steps 1, 2 and 4 of the module
+    docstring (step 2 against every other part given). ``num_candidates``: the most any part had (each part is one forward pass)."""
+    import torch
+    from torchvision.ops import batched_nms
+
+    boxes, scores, labels, candidates = [], [], [], []
+    for k, (d, window) in enumerate(parts):
+        b = np.asarray(d["boxes"], np.float64).reshape(-1, 4) + np.array([window[0], window[1]] * 2, np.float64)
+        cut = inner_edge_boxes(b, window, width, height, edge_px)
+        clear_elsewhere = np.zeros(len(b), bool)
+        for j, (_, other) in enumerate(parts):
+            if j != k and cut.any():
+                inside = ((b[:, 0] >= other[0]) & (b[:, 1] >= other[1]) & (b[:, 2] <= other[2]) & (b[:, 3] <= other[3]))
+                clear_elsewhere |= inside & ~inner_edge_boxes(b, other, width, height, edge_px)
+        keep = ~(cut & clear_elsewhere)
+        boxes.append(b[keep])
+        scores.append(np.asarray(d["scores"], np.float64).reshape(-1)[keep])
+        labels.append(np.asarray(d["labels"], np.int64).reshape(-1)[keep])
+        if "num_candidates" in d:
+            candidates.append(int(d["num_candidates"]))
+    b = np.concatenate(boxes) if boxes else np.zeros((0, 4))
+    s = np.concatenate(scores) if scores else np.zeros(0)
+    lab = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+    kept = batched_nms(torch.from_numpy(b), torch.from_numpy(s), torch.from_numpy(lab), float(nms_iou))
+    kept = kept[:max_detections].numpy()  # batched_nms returns the kept boxes by decreasing score
+    out = {"boxes": b[kept], "scores": s[kept], "labels": lab[kept]}
+    if candidates:
+        out["num_candidates"] = max(candidates)
+    return out
+
+
+def merge_predictions(tile_preds: Sequence[dict], tiles, whole_preds: Sequence[dict] | None, dataset,
+                      prefix: str, nms_iou: float, max_detections: int, edge_px: float = EDGE_PX) -> list[dict]:
+    """Prediction entries (``image_id`` ``prefix:<id>``, boxes in the image's pixels) of ``dataset``'s
+    images from the predictions on its tiles (``tiles``: the tile dataset, in the order of
+    ``tile_preds``) and, where given, on the whole images (``whole_preds``, in ``dataset``'s order)."""
+    by_source: dict[str, list] = {}
+    for p, t in zip(tile_preds, tiles.samples):
+        by_source.setdefault(tile_source(t), []).append((p, t.meta["tile"]["window"]))
+    out = []
+    for i, s in enumerate(dataset.samples):
+        parts = list(by_source.get(s.image_id, []))
+        if whole_preds is not None:
+            parts.append((whole_preds[i], (0, 0, s.width, s.height)))
+        m = merge_tile_detections(parts, s.width, s.height, nms_iou, max_detections, edge_px)
+        out.append({"image_id": f"{prefix}:{s.image_id}", **m})
+    return out
+
+
+def tiled_dataset_for(dataset, grid: TileGrid):
+    """The tiles of every image of ``dataset`` (empty tiles too: their detections are part of the image's)."""
+    return tile_dataset(dataset, grid, keep_empty=True, name=f"tiles:{grid}:{dataset.name}")
+
+
+def predict_tiled(det, image: np.ndarray, grid: TileGrid, score_threshold=None, max_detections: int = 100,
+                  whole_frame: bool = True, candidate_limit: int | None = None, nms_iou: float | None = None,
+                  edge_px: float = EDGE_PX) -> dict:
+    """Detections of one H x W x 3 uint8 image (its own pixels) by ``det`` (a
+    :class:`~agrinav.perception.detect.LoadedDetector`) run on the tiles of ``grid`` (and on the whole
+    image with ``whole_frame``), merged as the module docstring says; the arguments as in
+    :meth:`LoadedDetector.predict`."""
+    from agrinav.perception.thresholds import NMS_IOU
+
+    h, w = image.shape[:2]
+    windows = tile_windows(w, h, grid)
+    parts = [(det.predict(np.ascontiguousarray(image[y0:y1, x0:x1]), score_threshold, max_detections,
+                          candidate_limit=candidate_limit), (x0, y0, x1, y1)) for x0, y0, x1, y1 in windows]
+    if whole_frame and len(windows) > 1:
+        parts.append((det.predict(image, score_threshold, max_detections, candidate_limit=candidate_limit),
+                      (0, 0, w, h)))
+    iou = float(det.meta.get("nms_iou", NMS_IOU)) if nms_iou is None else float(nms_iou)
+    return merge_tile_detections(parts, w, h, iou, max_detections, edge_px)

@@ -1,0 +1,243 @@
+"""Tiles of large images: the ``tiles:GRID:SPEC`` datasets, and tiled inference merged onto the image."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agrinav.perception.data import DatasetError, DetectionDataset, Sample, open_dataset, write_voc
+from agrinav.perception.data.splits import split_indices, with_tile_groups
+from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_sample, tile_source, tile_windows
+from agrinav.perception.tiling import inner_edge_boxes, merge_predictions, merge_tile_detections
+
+
+def test_parse_tiles_forms_and_errors():
+    assert parse_tiles("2x2") == TileGrid(cols=2, rows=2, overlap=0.2)
+    assert parse_tiles("3X2@0.25") == TileGrid(cols=3, rows=2, overlap=0.25)
+    assert parse_tiles("640px") == TileGrid(size=640, overlap=0.2)
+    assert str(parse_tiles("640px@0.3")) == "640px@0.3" and str(parse_tiles("2x2")) == "2x2"
+    for bad, why in [("2", "COLSxROWS"), ("2x2@x", "not a number"), ("2x2@0.95", "[0, 0.9]"),
+                     ("0x2", "1..64"), ("16px", "too small")]:
+        with pytest.raises(ValueError, match=why.replace("[", r"\[").replace("]", r"\]")):
+            parse_tiles(bad)
+
+
+@pytest.mark.parametrize("w,h,grid", [(1296, 966, "2x2"), (1296, 966, "3x2@0.25"), (1296, 966, "640px"),
+                                      (100, 50, "3x1@0"), (300, 200, "512px"), (257, 255, "2x3@0.5")])
+def test_tile_windows_cover_the_image_with_the_overlap(w, h, grid):
+    g = parse_tiles(grid)
+    win = tile_windows(w, h, g)
+    xs = sorted({(a, c) for a, _, c, _ in win})
+    ys = sorted({(b, d) for _, b, _, d in win})
+    assert xs[0][0] == 0 and xs[-1][1] == w and ys[0][0] == 0 and ys[-1][1] == h
+    for spans, side in ((xs, w), (ys, h)):
+        for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+            assert b0 <= a1, "a gap between tiles"
+            assert a1 - b0 >= int(g.overlap * (a1 - a0)) - 1, "less overlap than asked"
+        if g.size:
+            assert all(b - a == min(g.size, side) for a, b in spans)
+    if g.cols:
+        assert len(xs) == g.cols and len(ys) == g.rows and len(win) == g.cols * g.rows
+    mask = np.zeros((h, w), bool)
+    for x0, y0, x1, y1 in win:
+        mask[y0:y1, x0:x1] = True
+    assert mask.all()
+
+
+def _sample(image=None, boxes=((10, 10, 30, 30),), labels=(2,), w=200, h=100, **kw):
+    return Sample(image_id="img", path=None, image=image, width=w, height=h, boxes=np.array(boxes, np.float32),
+                  labels=np.array(labels), **kw)
+
+
+def test_tile_sample_clips_shifts_and_marks_cut_boxes_difficult():
+    img = np.random.default_rng(0).integers(0, 255, (100, 200, 3), np.uint8)
+    boxes = [(110, 10, 130, 30),   # wholly inside the tile (100, 0, 200, 100)
+             (90, 40, 110, 60),    # half inside: an ordinary box (visible 0.5)
+             (94, 40, 104, 50),    # 40 % inside: difficult
+             (99.5, 70, 120, 90),  # all but half a pixel inside
+             (40, 10, 100.5, 30),  # a 0.5-px sliver inside: dropped
+             (0, 0, 50, 50)]       # outside
+    s = _sample(img, boxes, [2, 1, 2, 1, 2, 1], meta={"box_kinds": list("abcdef"), "box_truncation": [0.0] * 6})
+    t = tile_sample(s, (100, 0, 200, 100))
+    np.testing.assert_allclose(t.boxes, [[10, 10, 30, 30], [0, 40, 10, 60], [0, 40, 4, 50], [0, 70, 20, 90]])
+    assert list(t.labels) == [2, 1, 2, 1] and list(t.difficult) == [False, False, True, False]
+    assert t.meta["box_kinds"] == list("abcd")
+    assert t.meta["box_truncation"] == [0.0, 0.5, 0.6, 0.024]  # 0.5 of its 20.5 px left outside
+    assert (t.width, t.height) == (100, 100) and np.array_equal(t.image, img[:, 100:])
+    assert t.meta["tile"] == {"of": "img", "window": [100, 0, 200, 100], "image_size": [200, 100]}
+    assert tile_source(t) == "img" and tile_source(s) is None and t.image_id == "img_x100_y0"
+
+
+def test_a_difficult_box_stays_difficult_in_its_tile():
+    s = _sample(np.zeros((100, 200, 3), np.uint8), difficult=np.array([True]))
+    assert list(tile_sample(s, (0, 0, 100, 100)).difficult) == [True]
+
+
+def test_tiles_spec_reads_files_lazily_as_their_windows(tmp_path):
+    syn = open_dataset("synthetic:3:2:128")
+    write_voc(syn, tmp_path / "voc")
+    whole = open_dataset(f"voc:{tmp_path / 'voc'}")
+    tiles = open_dataset(f"tiles:2x2@0.25:voc:{tmp_path / 'voc'}")
+    assert tiles.name == f"tiles:2x2@0.25:voc:{tmp_path / 'voc'}"
+    assert all(s.image is None and s.path is not None for s in tiles.samples)  # nothing decoded yet
+    by_id = {s.image_id: i for i, s in enumerate(whole.samples)}
+    for i, t in enumerate(tiles.samples):
+        x0, y0, x1, y1 = t.window
+        full = whole.load_image(by_id[tile_source(t)])
+        assert np.array_equal(tiles.load_image(i), full[y0:y1, x0:x1])
+        assert t.source == f"{t.path} [tile {x0},{y0}-{x1},{y1}]"  # what per-image reports name
+    # written out, a tile is its own pixels, and it reads back as an image of the tile's size
+    write_voc(tiles, tmp_path / "tiles_voc")
+    back = open_dataset(f"voc:{tmp_path / 'tiles_voc'}")
+    assert sorted((s.width, s.height) for s in back.samples) == sorted((t.width, t.height) for t in tiles.samples
+                                                                        if len(t.boxes))
+    first = tiles.samples[0]
+    assert first.path != tiles.samples[-1].path  # the file read last stays decoded for its next tile
+    first.path.unlink()  # a file gone since the set was opened: reading its tile names it
+    with pytest.raises(DatasetError, match="image file not found") as e:
+        tiles.load_image(0)
+    assert e.value.file == str(first.path)
+
+
+def test_tiles_spec_errors_name_the_spec():
+    for spec, why in [("tiles:2x2", "tiles:GRID:SPEC"), ("tiles:2y2:synthetic:1:2", "tiles:2y2:synthetic:1:2"),
+                      ("tiles:2x2:nope:x", "unknown dataset kind")]:
+        with pytest.raises(DatasetError, match=why):
+            open_dataset(spec)
+
+
+def test_empty_tiles_are_left_out_unless_kept_as_the_readers_do():
+    s = _sample(np.zeros((100, 200, 3), np.uint8), boxes=[(10, 10, 30, 30)])
+    ds = DetectionDataset([s])
+    assert len(tile_dataset(ds, parse_tiles("2x1@0"))) == 2
+    kept = tile_dataset(ds, parse_tiles("2x1@0"), keep_empty=False)
+    assert [t.image_id for t in kept.samples] == ["img_x0_y0"] and ds.report.counts["no_valid_box"] == 1
+
+
+def test_the_tiles_of_one_image_share_a_split():
+    ds = tile_dataset(open_dataset("synthetic:4:12:96"), parse_tiles("2x2"))
+    for groups in (None, [i % 3 for i in range(len(ds))]):
+        parts = split_indices(ds, (0.5, 0.25, 0.25), seed=1, groups=groups)
+        sources = [{tile_source(ds.samples[i]) for i in p} for p in parts]
+        assert not (sources[0] & sources[1]) and not (sources[0] & sources[2]) and not (sources[1] & sources[2])
+        assert sum(len(p) for p in parts) == len(ds)
+    # the given groups are joined to the tile groups, not replaced: one group holds the last tile of image 0
+    # and the first of image 1, so all eight of their tiles share a group, and image 2's do not
+    given = list(range(len(ds)))
+    given[4] = given[3]
+    g = with_tile_groups(ds, given)
+    assert len({g[i] for i in range(8)}) == 1 and g[8] != g[0] and len({g[i] for i in range(8, 12)}) == 1
+    assert with_tile_groups(open_dataset("synthetic:4:3:96"), None) is None
+
+
+def test_inner_edges_only():
+    boxes = np.array([[0, 0, 10, 10], [49, 5, 60, 15], [90, 90, 100, 100], [20, 20, 30, 30]], float)
+    # window (0, 0, 50, 100) of a 100 x 100 image: only its right edge (x = 50) is inner
+    assert list(inner_edge_boxes(boxes, (0, 0, 50, 100), 100, 100)) == [False, True, True, False]
+    assert not inner_edge_boxes(boxes, (0, 0, 100, 100), 100, 100).any()
+
+
+def test_merge_moves_drops_cut_boxes_and_suppresses_duplicates():
+    # a 100 x 60 image in two tiles (0-60, 40-100); a plant at x 45-55 lies whole in both; a plant at 55-70
+    # is cut by the first tile's inner edge (x = 60); a third lies at 80-95 in the second tile only
+    left = {"boxes": [[45, 10, 55, 20], [55, 30, 60, 40]], "scores": [0.9, 0.8], "labels": [2, 1], "num_candidates": 7}
+    right = {"boxes": [[5, 10, 15, 20], [15, 30, 30, 40], [40, 5, 55, 25]], "scores": [0.7, 0.6, 0.5],
+             "labels": [2, 1, 2], "num_candidates": 9}
+    m = merge_tile_detections([(left, (0, 0, 60, 60)), (right, (40, 0, 100, 60))], 100, 60, 0.45, 100)
+    np.testing.assert_allclose(m["boxes"], [[45, 10, 55, 20], [55, 30, 70, 40], [80, 5, 95, 25]])
+    assert list(m["scores"]) == [0.9, 0.6, 0.5] and list(m["labels"]) == [2, 1, 2] and m["num_candidates"] == 9
+    # the cap keeps the highest scores; NMS is class-wise: a rice box on the weed box stays
+    whole = {"boxes": [[45, 10, 55, 20]], "scores": [0.95], "labels": [1]}
+    m = merge_tile_detections([(left, (0, 0, 60, 60)), (right, (40, 0, 100, 60)), (whole, (0, 0, 100, 60))],
+                              100, 60, 0.45, 2)
+    assert list(m["scores"]) == [0.95, 0.9] and list(m["labels"]) == [1, 2]
+    empty = merge_tile_detections([], 10, 10, 0.45, 100)
+    assert empty["boxes"].shape == (0, 4) and "num_candidates" not in empty
+
+
+def _square_finder(images):
+    """A 'detector' for tests: every bright blob of the (normalised) input as a weed box, score 0.9."""
+    import torch
+    from scipy import ndimage
+
+    out = []
+    for im in images:
+        lab, n = ndimage.label(im[0].numpy() > 1.0)
+        sl = ndimage.find_objects(lab)
+        b = [[s[1].start, s[0].start, s[1].stop, s[0].stop] for s in sl]
+        out.append({"boxes": torch.tensor(b, dtype=torch.float32).reshape(-1, 4),
+                    "scores": torch.full((n,), 0.9), "labels": torch.full((n,), 2, dtype=torch.int64)})
+    return out
+
+
+def test_tiled_prediction_puts_every_plant_back_once_where_it_is():
+    from agrinav.perception.evaluate import predict_datasets
+
+    img = np.zeros((120, 200, 3), np.uint8)
+    plants = [(10, 10, 30, 25), (90, 50, 112, 70), (150, 90, 190, 115), (96, 5, 104, 15)]
+    for x0, y0, x1, y1 in plants:
+        img[y0:y1, x0:x1] = 255
+    ds = DetectionDataset([_sample(img, plants, [2] * 4, w=200, h=120)])
+    for whole in (True, False):
+        preds = predict_datasets(_square_finder, [ds], (120, 200), tiles=parse_tiles("2x2@0.3"),
+                                 merges=[(0.45, 100)], whole_frame=whole)
+        assert [p["image_id"] for p in preds] == ["0:img"]
+        got = sorted(map(tuple, np.round(preds[0]["boxes"]).astype(int).tolist()))
+        assert got == sorted(plants)
+
+
+def test_merge_predictions_matches_tiles_to_their_images():
+    a = _sample(np.zeros((50, 100, 3), np.uint8), boxes=[], labels=[], w=100, h=50)
+    b = Sample(image_id="other", path=None, image=np.zeros((50, 100, 3), np.uint8), width=100, height=50,
+               boxes=np.zeros((0, 4)), labels=np.zeros(0))
+    ds = DetectionDataset([a, b])
+    tiles = tile_dataset(ds, parse_tiles("2x1@0"))
+    preds = [{"boxes": [[10 + k, 10, 20 + k, 20]], "scores": [0.5], "labels": [2]} for k in range(4)]
+    out = merge_predictions(preds, tiles, None, ds, "3", 0.45, 100)
+    assert [p["image_id"] for p in out] == ["3:img", "3:other"]
+    assert sorted(out[1]["boxes"].tolist()) == [[12, 10, 22, 20], [63, 10, 73, 20]]  # tiles 3 and 4, moved
+    assert sorted(out[0]["boxes"].tolist()) == [[10, 10, 20, 20], [61, 10, 71, 20]]
+
+
+def test_eval_and_detect_with_tiles(tmp_path, confident_model, capsys):
+    from PIL import Image
+
+    from agrinav.cli import main
+
+    out = tmp_path / "ev"
+    assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
+                 "--tiles", "2x2", "-q", "--draw", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["tiles"] == {"grid": "2x2", "whole_frame": True} and m["num_images"] == 3
+    assert "tiles 2x2" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
+              "--tiles", "2y2"])
+    assert "COLSxROWS" in capsys.readouterr().err
+    assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
+                 "--tiles", "2x2", "--outcomes", "spray", "-q"]) == 2
+    assert "runs on whole frames" in capsys.readouterr().err
+    img = tmp_path / "f.png"
+    Image.fromarray(open_dataset("synthetic:2:1:128").load_image(0)).save(img)
+    assert main(["detect", str(img), "--model", str(confident_model), "--out", str(tmp_path / "det"),
+                 "--tiles", "2x1", "-q"]) == 0
+    doc = json.loads((tmp_path / "det" / "f.json").read_text())
+    assert doc["tiles"] == {"grid": "2x1", "whole_frame": True}
+
+
+def test_the_tile_recipe_and_its_control_differ_only_in_data_and_epochs():
+    import dataclasses
+
+    from agrinav.perception.train import load_config, shipped_config
+
+    tiles, whole = (dataclasses.asdict(load_config(shipped_config(n))) for n in ("train_cwfid_tiles", "train_cwfid_whole"))
+    assert tiles["data"]["train"] == ["tiles:2x2:cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
+    assert whole["data"]["train"] == ["cwfid:${AGRINAV_DATA_DIR}/cwfid:train"]
+    assert tiles["data"]["ignore_difficult"] and not whole["data"]["ignore_difficult"]
+    # the same number of draws: 4 tiles a photo, a quarter of the epochs
+    assert (tiles["epochs"], whole["epochs"]) == (10, 40)
+    for d in (tiles, whole):
+        d["data"].pop("train"), d["data"].pop("ignore_difficult"), d.pop("epochs"), d["eval"].pop("every")
+    assert tiles == whole
