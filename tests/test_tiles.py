@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from agrinav.perception.data import DatasetError, DetectionDataset, Sample, open_dataset, write_voc
+from agrinav.perception.data import DatasetError, DetectionDataset, Sample, open_dataset, write_coco, write_voc
 from agrinav.perception.data.splits import split_indices, with_tile_groups
 from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_sample, tile_source, tile_windows
-from agrinav.perception.tiling import inner_edge_boxes, merge_predictions, merge_tile_detections
+from agrinav.perception.tiling import inner_edge_boxes, merge_predictions, merge_tile_detections, tiled_images
 
 
 def test_parse_tiles_forms_and_errors():
@@ -59,14 +59,18 @@ def test_tile_sample_clips_shifts_and_marks_cut_boxes_difficult():
              (99.5, 70, 120, 90),  # all but half a pixel inside
              (40, 10, 100.5, 30),  # a 0.5-px sliver inside: dropped
              (0, 0, 50, 50)]       # outside
-    s = _sample(img, boxes, [2, 1, 2, 1, 2, 1], meta={"box_kinds": list("abcdef"), "box_truncation": [0.0] * 6})
+    s = _sample(img, boxes, [2, 1, 2, 1, 2, 1], meta={"box_kinds": list("abcdef"),
+                                                      "box_truncation": [0.0, 0.3, 0.0, 0.0, 0.0, 0.0],
+                                                      "rows_px": [[[100.0, 0.0], [150.0, 100.0]]]})
     t = tile_sample(s, (100, 0, 200, 100))
     np.testing.assert_allclose(t.boxes, [[10, 10, 30, 30], [0, 40, 10, 60], [0, 40, 4, 50], [0, 70, 20, 90]])
     assert list(t.labels) == [2, 1, 2, 1] and list(t.difficult) == [False, False, True, False]
     assert t.meta["box_kinds"] == list("abcd")
-    assert t.meta["box_truncation"] == [0.0, 0.5, 0.6, 0.024]  # 0.5 of its 20.5 px left outside
+    # the share of the plant out of view compounds: 0.3 out of the photo, then half of the rest out of the tile
+    assert t.meta["box_truncation"] == [0.0, 0.65, 0.6, 0.024]  # the last: 0.5 of its 20.5 px left outside
+    assert t.meta["rows_px"] == [[[0.0, 0.0], [50.0, 100.0]]]  # the crop-row line in the tile's pixels
     assert (t.width, t.height) == (100, 100) and np.array_equal(t.image, img[:, 100:])
-    assert t.meta["tile"] == {"of": "img", "window": [100, 0, 200, 100], "image_size": [200, 100]}
+    assert t.meta["tile"] == {"of": "img"}  # in memory: its pixels are its own, no window of a file
     assert tile_source(t) == "img" and tile_source(s) is None and t.image_id == "img_x100_y0"
 
 
@@ -90,9 +94,14 @@ def test_tiles_spec_reads_files_lazily_as_their_windows(tmp_path):
         assert t.source == f"{t.path} [tile {x0},{y0}-{x1},{y1}]"  # what per-image reports name
     # written out, a tile is its own pixels, and it reads back as an image of the tile's size
     write_voc(tiles, tmp_path / "tiles_voc")
-    back = open_dataset(f"voc:{tmp_path / 'tiles_voc'}")
-    assert sorted((s.width, s.height) for s in back.samples) == sorted((t.width, t.height) for t in tiles.samples
-                                                                        if len(t.boxes))
+    write_coco(tiles, tmp_path / "tiles_coco" / "annotations.json")
+    by_tile = {t.image_id: i for i, t in enumerate(tiles.samples)}
+    for spec in (f"voc:{tmp_path / 'tiles_voc'}", f"coco:{tmp_path / 'tiles_coco'}"):
+        back = open_dataset(spec)
+        assert len(back) == sum(1 for t in tiles.samples if len(t.boxes))
+        for i, b in enumerate(back.samples):
+            assert b.window is None and tile_source(b) == tile_source(tiles.samples[by_tile[b.image_id]])
+            assert np.array_equal(back.load_image(i), tiles.load_image(by_tile[b.image_id]))
     first = tiles.samples[0]
     assert first.path != tiles.samples[-1].path  # the file read last stays decoded for its next tile
     first.path.unlink()  # a file gone since the set was opened: reading its tile names it
@@ -157,46 +166,72 @@ def test_merge_moves_drops_cut_boxes_and_suppresses_duplicates():
     assert empty["boxes"].shape == (0, 4) and "num_candidates" not in empty
 
 
-def _square_finder(images):
-    """A 'detector' for tests: every bright blob of the (normalised) input as a weed box, score 0.9."""
+def _square_finder(images, min_area: int = 0):
+    """A 'detector' for tests: every bright blob of the (normalised) input of at least ``min_area`` input
+    pixels as a weed box, score 0.9 (a small plant is missed in the whole frame, found in an enlarged tile)."""
     import torch
     from scipy import ndimage
 
     out = []
     for im in images:
         lab, n = ndimage.label(im[0].numpy() > 1.0)
-        sl = ndimage.find_objects(lab)
-        b = [[s[1].start, s[0].start, s[1].stop, s[0].stop] for s in sl]
+        b = [[s[1].start, s[0].start, s[1].stop, s[0].stop] for s in ndimage.find_objects(lab)]
+        b = [x for x in b if (x[2] - x[0]) * (x[3] - x[1]) >= min_area]
         out.append({"boxes": torch.tensor(b, dtype=torch.float32).reshape(-1, 4),
-                    "scores": torch.full((n,), 0.9), "labels": torch.full((n,), 2, dtype=torch.int64)})
+                    "scores": torch.full((len(b),), 0.9), "labels": torch.full((len(b),), 2, dtype=torch.int64)})
     return out
 
 
-def test_tiled_prediction_puts_every_plant_back_once_where_it_is():
+def _tiled_boxes(plants, grid, whole, min_area=0, size=(120, 200)):
     from agrinav.perception.evaluate import predict_datasets
 
-    img = np.zeros((120, 200, 3), np.uint8)
-    plants = [(10, 10, 30, 25), (90, 50, 112, 70), (150, 90, 190, 115), (96, 5, 104, 15)]
+    img = np.zeros((*size, 3), np.uint8)
     for x0, y0, x1, y1 in plants:
         img[y0:y1, x0:x1] = 255
-    ds = DetectionDataset([_sample(img, plants, [2] * 4, w=200, h=120)])
+    ds = DetectionDataset([_sample(img, plants, [2] * len(plants), w=size[1], h=size[0])])
+    preds = predict_datasets(lambda x: _square_finder(x, min_area), [ds], size, tiles=parse_tiles(grid),
+                             merges=[(0.45, 100)], whole_frame=whole)
+    assert [p["image_id"] for p in preds] == ["0:img"]
+    return sorted(map(tuple, np.round(preds[0]["boxes"]).astype(int).tolist()))
+
+
+def test_tiled_prediction_puts_a_plant_cut_by_a_tile_edge_back_once():
+    # 2x2@0.3 on 200 x 120: tiles x (0, 118) and (82, 200), y (0, 71) and (49, 120)
+    across = (105, 30, 125, 40)  # cut by the left tiles' edge x = 118, whole in the right tiles
+    larger = (70, 85, 130, 100)  # wider than the 36-px overlap: cut in every tile
+    assert _tiled_boxes([across, larger], "2x2@0.3", whole=True) == sorted([across, larger])
+    # without the whole frame the wide plant stays as its pieces (NMS keeps one of the two, IoU 0.6)
+    got = _tiled_boxes([across, larger], "2x2@0.3", whole=False)
+    assert across in got and len(got) == 2 and larger not in got
+
+
+def test_a_piece_stays_when_no_other_part_saw_the_plant_whole():
+    # a small plant across the seam x = 100 of a 2x2@0 grid (tiles of 100 x 60, enlarged 2x): too small
+    # for the 'detector' in the whole frame (40 px < 50) but found in each enlarged half (80 px): both
+    # pieces stay, none is dropped for a whole box nobody detected
+    plant = (95, 20, 105, 24)
+    assert _tiled_boxes([plant], "2x2@0", whole=True, min_area=50) == [(95, 20, 100, 24), (100, 20, 105, 24)]
+    # found whole in the whole frame as well: that box replaces the pieces
+    assert _tiled_boxes([plant], "2x2@0", whole=True) == [plant]
+
+
+def test_tiled_prediction_puts_every_plant_back_once_where_it_is():
+    # (90, 50, 112, 70) lies in the overlap of all four tiles, within 2 px of an inner edge in each
+    plants = [(10, 10, 30, 25), (90, 50, 112, 70), (150, 90, 190, 115), (96, 5, 104, 15)]
     for whole in (True, False):
-        preds = predict_datasets(_square_finder, [ds], (120, 200), tiles=parse_tiles("2x2@0.3"),
-                                 merges=[(0.45, 100)], whole_frame=whole)
-        assert [p["image_id"] for p in preds] == ["0:img"]
-        got = sorted(map(tuple, np.round(preds[0]["boxes"]).astype(int).tolist()))
-        assert got == sorted(plants)
+        assert _tiled_boxes(plants, "2x2@0.3", whole) == sorted(plants)
 
 
 def test_merge_predictions_matches_tiles_to_their_images():
     a = _sample(np.zeros((50, 100, 3), np.uint8), boxes=[], labels=[], w=100, h=50)
-    b = Sample(image_id="other", path=None, image=np.zeros((50, 100, 3), np.uint8), width=100, height=50,
-               boxes=np.zeros((0, 4)), labels=np.zeros(0))
+    b = Sample(image_id="img", path=None, image=np.zeros((50, 100, 3), np.uint8), width=100, height=50,
+               boxes=np.zeros((0, 4)), labels=np.zeros(0))  # the same id: matched by position, not by id
     ds = DetectionDataset([a, b])
-    tiles = tile_dataset(ds, parse_tiles("2x1@0"))
+    tiled = tiled_images(ds, parse_tiles("2x1@0"))
+    assert tiled.image_index == [0, 0, 1, 1] and tiled.windows == [(0, 0, 50, 50), (50, 0, 100, 50)] * 2
     preds = [{"boxes": [[10 + k, 10, 20 + k, 20]], "scores": [0.5], "labels": [2]} for k in range(4)]
-    out = merge_predictions(preds, tiles, None, ds, "3", 0.45, 100)
-    assert [p["image_id"] for p in out] == ["3:img", "3:other"]
+    out = merge_predictions(preds, tiled, None, "3", 0.45, 100)
+    assert [p["image_id"] for p in out] == ["3:img", "3:img"]
     assert sorted(out[1]["boxes"].tolist()) == [[12, 10, 22, 20], [63, 10, 73, 20]]  # tiles 3 and 4, moved
     assert sorted(out[0]["boxes"].tolist()) == [[10, 10, 20, 20], [61, 10, 71, 20]]
 
@@ -241,3 +276,53 @@ def test_the_tile_recipe_and_its_control_differ_only_in_data_and_epochs():
     for d in (tiles, whole):
         d["data"].pop("train"), d["data"].pop("ignore_difficult"), d.pop("epochs"), d["eval"].pop("every")
     assert tiles == whole
+
+
+def test_a_grid_too_fine_for_the_image_is_refused_naming_it():
+    with pytest.raises(ValueError, match="tiles of 1 x 1 px"):
+        tile_windows(10, 3, parse_tiles("64x3@0"))
+    ds = DetectionDataset([_sample(np.zeros((20, 40, 3), np.uint8), w=40, h=20)])
+    with pytest.raises(DatasetError, match="img: grid 4x1@0 on its 40 x 20 px gives tiles of 10 x 20 px"):
+        tile_dataset(ds, parse_tiles("4x1@0"))
+    assert tile_windows(20, 20, parse_tiles("640px")) == [(0, 0, 20, 20)]  # a small image is its one tile
+    w = tile_windows(17, 16, parse_tiles("2x1@0.9"))
+    assert len(w) == len(set(w)) == 2
+
+
+def test_tiles_of_cached_and_of_tiled_samples():
+    from agrinav.perception.train import cache_images
+
+    syn = open_dataset("synthetic:5:1:128")
+    tiles = tile_dataset(syn, parse_tiles("2x2@0"))  # in memory: 64 x 64 tiles, no window
+    cached = cache_images(tiles, 32)  # downscaled copies, as training caches them
+    assert cached.samples[3].meta["tile"] == {"of": syn.samples[0].image_id} and cached.samples[3].window is None
+    again = tile_dataset(cached, parse_tiles("2x1@0"))
+    assert np.array_equal(again.load_image(1), cached.load_image(0)[:, 16:])
+    assert tile_source(again.samples[1]) == syn.samples[0].image_id
+
+
+def test_one_decode_per_file_for_its_consecutive_tiles(tmp_path, monkeypatch):
+    from agrinav.perception.data import sample as sample_mod
+
+    write_voc(open_dataset("synthetic:3:2:128"), tmp_path / "voc")
+    tiles = open_dataset(f"tiles:2x2:voc:{tmp_path / 'voc'}")
+    calls = []
+    real = sample_mod.read_image_rgb
+    monkeypatch.setattr(sample_mod, "read_image_rgb", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    first = tiles.load_image(0)
+    first[:] = 0  # the caller's copy: the next tile of the file is not touched
+    for i in range(1, len(tiles)):
+        tiles.load_image(i)
+    assert len(calls) == 2 and tiles.load_image(0).any()
+
+
+def test_eval_of_a_tiles_dataset_with_tiles_merges_onto_each_tile(tmp_path):
+    from agrinav.perception.evaluate import predict_datasets
+
+    img = np.zeros((120, 200, 3), np.uint8)
+    img[10:30, 10:30] = 255
+    ds = tile_dataset(DetectionDataset([_sample(img, [(10, 10, 30, 30)], [2], w=200, h=120)]), parse_tiles("2x1@0"))
+    preds = predict_datasets(_square_finder, [ds], (60, 100), tiles=parse_tiles("2x2@0"), merges=[(0.45, 100)],
+                             whole_frame=False)
+    assert [p["image_id"] for p in preds] == ["0:img_x0_y0", "0:img_x100_y0"]
+    assert np.round(preds[0]["boxes"]).astype(int).tolist() == [[10, 10, 30, 30]] and len(preds[1]["boxes"]) == 0

@@ -30,6 +30,15 @@ TILES_HELP = ("run the model on the overlapping tiles of each image and merge th
               "(data.train tiles:GRID:SPEC; docs/DETECTION.md, 'Large images: tiles')")
 
 
+def _whole_frame(args) -> bool:
+    """``not --no-whole-frame``; the option alone, without ``--tiles``, is refused (it would do nothing)."""
+    if args.no_whole_frame and args.tiles is None:
+        from agrinav.perception.detect import DetectError
+
+        raise DetectError("--no-whole-frame only applies with --tiles GRID")
+    return not args.no_whole_frame
+
+
 def _tile_grid(text: str) -> str:
     from agrinav.perception.data.tiles import parse_tiles
 
@@ -210,7 +219,7 @@ def cmd_eval(args) -> int:
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
                  pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou,
-                 outcomes=args.outcomes, draw=args.draw, tiles=args.tiles, whole_frame=not args.no_whole_frame)
+                 outcomes=args.outcomes, draw=args.draw, tiles=args.tiles, whole_frame=_whole_frame(args))
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -286,7 +295,7 @@ def cmd_detect(args) -> int:
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
                      progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank, coco=args.coco,
-                     tiles=args.tiles, whole_frame=not args.no_whole_frame)
+                     tiles=args.tiles, whole_frame=_whole_frame(args))
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)

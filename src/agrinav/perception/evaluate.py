@@ -811,14 +811,14 @@ def predict_datasets(predictor, datasets: Sequence, size: int, batch_size: int =
 
 
 def _predict_tiled_datasets(predictor, datasets, size, batch_size, progress, desc, tiles, merges, whole_frame):
-    from agrinav.perception.tiling import merge_predictions, tiled_dataset_for
+    from agrinav.perception.tiling import merge_predictions, tiled_images
 
     if not merges:
         raise ValueError("tiled prediction needs (nms_iou, max_detections) for each call")
     outs = None
     for k, ds in enumerate(datasets):
-        tds = tiled_dataset_for(ds, tiles)
-        on_tiles = predict_datasets(predictor, [tds], size, batch_size, progress, f"{desc} (tiles {tiles})")
+        tiled = tiled_images(ds, tiles)
+        on_tiles = predict_datasets(predictor, [tiled.tiles], size, batch_size, progress, f"{desc} (tiles {tiles})")
         whole = predict_datasets(predictor, [ds], size, batch_size, progress, desc) if whole_frame else None
         calls = on_tiles if isinstance(on_tiles, tuple) else (on_tiles,)
         wholes = (whole if isinstance(whole, tuple) else (whole,)) if whole is not None else (None,) * len(calls)
@@ -827,7 +827,7 @@ def _predict_tiled_datasets(predictor, datasets, size, batch_size, progress, des
         if outs is None:
             outs = [[] for _ in calls]
         for out, t, w, (iou, cap) in zip(outs, calls, wholes, merges):
-            out.extend(merge_predictions(t, tds, w, ds, str(k), iou, cap))
+            out.extend(merge_predictions(t, tiled, w, str(k), iou, cap))
     outs = outs if outs is not None else [[] for _ in merges]
     return tuple(outs) if len(outs) > 1 else outs[0]
 

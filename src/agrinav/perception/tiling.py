@@ -6,11 +6,12 @@ whole frame (SAHI, Akyon et al. 2022). The merge (:func:`merge_tile_detections`)
 
 1. each tile's boxes move by the tile's offset onto the image;
 2. a tile's box that comes within ``edge_px`` (2 px) of one of its tile's edges that is not an edge of
-   the image is left out where another part (the next tile, when the overlap is wider than the plant, or
-   the whole frame) holds that box clear of its own inner edges: that part sees the plant whole, and a
-   cut piece would stand beside the whole box as a second, smaller detection that NMS does not always
-   remove. Where no part holds it clear (a plant larger than the overlap, without the whole frame) the
-   pieces stay;
+   the image may be a cut piece of a plant. It is left out where another part (the next tile, when the
+   overlap is wider than the plant, or the whole frame) has a box of the same class, not cut itself,
+   that covers at least ``COVER`` (0.6) of it: that part saw the plant whole, and the piece would stand
+   beside its box as a second, smaller detection that NMS does not always remove. Otherwise the piece
+   stays (no other part found that plant; a plant larger than the overlap, without the whole frame,
+   stays as its pieces);
 3. with ``whole_frame`` the image's own detections join them (boxes larger than a tile);
 4. class-wise NMS (``torchvision.ops.batched_nms``) at the model's overlap (0.45), then the
    ``max_detections`` highest scores.
@@ -23,14 +24,17 @@ model gives mAP50 0.614 on whole frames and 0.607 on 2 x 2 tiles, a CWFID fine-t
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import numpy as np
 
-from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_source, tile_windows
+from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_windows
 
-#: A tile's box this close (px) to an inner tile edge is a cut plant: left to the neighbour or the whole frame.
+#: A tile's box this close (px) to an inner tile edge may be a cut piece of a plant.
 EDGE_PX = 2.0
+#: A cut piece is left out when another part's uncut box of its class covers this share of its area.
+COVER = 0.6
 
 
 def tiles_option(text: str | None, option: str = "--tiles") -> TileGrid | None:
@@ -72,21 +76,26 @@ def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: in
     import torch
     from torchvision.ops import batched_nms
 
-    boxes, scores, labels, candidates = [], [], [], []
-    for k, (d, window) in enumerate(parts):
+    moved, cuts, candidates = [], [], []
+    for d, window in parts:  # step 1, and which boxes may be cut pieces
         b = np.asarray(d["boxes"], np.float64).reshape(-1, 4) + np.array([window[0], window[1]] * 2, np.float64)
-        cut = inner_edge_boxes(b, window, width, height, edge_px)
-        clear_elsewhere = np.zeros(len(b), bool)
-        for j, (_, other) in enumerate(parts):
-            if j != k and cut.any():
-                inside = ((b[:, 0] >= other[0]) & (b[:, 1] >= other[1]) & (b[:, 2] <= other[2]) & (b[:, 3] <= other[3]))
-                clear_elsewhere |= inside & ~inner_edge_boxes(b, other, width, height, edge_px)
-        keep = ~(cut & clear_elsewhere)
-        boxes.append(b[keep])
-        scores.append(np.asarray(d["scores"], np.float64).reshape(-1)[keep])
-        labels.append(np.asarray(d["labels"], np.int64).reshape(-1)[keep])
+        moved.append((b, np.asarray(d["scores"], np.float64).reshape(-1), np.asarray(d["labels"], np.int64).reshape(-1)))
+        cuts.append(inner_edge_boxes(b, window, width, height, edge_px))
         if "num_candidates" in d:
             candidates.append(int(d["num_candidates"]))
+    boxes, scores, labels = [], [], []
+    for k, ((b, sc, lab), cut) in enumerate(zip(moved, cuts)):  # step 2
+        covered = np.zeros(len(b), bool)
+        for j, ((ob, _, olab), ocut) in enumerate(zip(moved, cuts)):
+            if j == k or not cut.any() or not (~ocut).any():
+                continue
+            whole_b, whole_lab = ob[~ocut], olab[~ocut]
+            share = _covered_share(b, whole_b) * (lab[:, None] == whole_lab[None, :])
+            covered |= (share >= COVER).any(axis=1)
+        keep = ~(cut & covered)
+        boxes.append(b[keep])
+        scores.append(sc[keep])
+        labels.append(lab[keep])
     b = np.concatenate(boxes) if boxes else np.zeros((0, 4))
     s = np.concatenate(scores) if scores else np.zeros(0)
     lab = np.concatenate(labels) if labels else np.zeros(0, np.int64)
@@ -98,27 +107,54 @@ def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: in
     return out
 
 
-def merge_predictions(tile_preds: Sequence[dict], tiles, whole_preds: Sequence[dict] | None, dataset,
-                      prefix: str, nms_iou: float, max_detections: int, edge_px: float = EDGE_PX) -> list[dict]:
-    """Prediction entries (``image_id`` ``prefix:<id>``, boxes in the image's pixels) of ``dataset``'s
-    images from the predictions on its tiles (``tiles``: the tile dataset, in the order of
-    ``tile_preds``) and, where given, on the whole images (``whole_preds``, in ``dataset``'s order)."""
-    by_source: dict[str, list] = {}
-    for p, t in zip(tile_preds, tiles.samples):
-        by_source.setdefault(tile_source(t), []).append((p, t.meta["tile"]["window"]))
-    out = []
+def _covered_share(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)): the share of each box of ``a`` that each box of ``b`` covers (intersection / area of a)."""
+    iw = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    ih = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    area = np.maximum((a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]), 1e-9)
+    return np.clip(iw, 0, None) * np.clip(ih, 0, None) / area[:, None]
+
+
+@dataclasses.dataclass
+class TiledImages:
+    """The tiles of a dataset's images for inference: ``tiles`` (a dataset, empty tiles too: their
+    detections are part of the image's), and per tile the index of its image in ``dataset`` and its
+    window in that image's own pixels."""
+
+    dataset: object
+    tiles: object
+    image_index: list
+    windows: list
+
+
+def tiled_images(dataset, grid: TileGrid) -> TiledImages:
+    """:class:`TiledImages` of every image of ``dataset`` (itself perhaps a tile set: the windows are in
+    each of its images' own pixels, whatever those were cut from)."""
+    index, windows = [], []
     for i, s in enumerate(dataset.samples):
-        parts = list(by_source.get(s.image_id, []))
-        if whole_preds is not None:
+        for w in tile_windows(s.width, s.height, grid):
+            index.append(i)
+            windows.append(w)
+    tiles = tile_dataset(dataset, grid, keep_empty=True, name=f"tiles:{grid}:{dataset.name}")
+    return TiledImages(dataset, tiles, index, windows)
+
+
+def merge_predictions(tile_preds: Sequence[dict], tiled: TiledImages, whole_preds: Sequence[dict] | None,
+                      prefix: str, nms_iou: float, max_detections: int, edge_px: float = EDGE_PX) -> list[dict]:
+    """Prediction entries (``image_id`` ``prefix:<id>``, boxes in the image's pixels), one per image of
+    ``tiled.dataset`` in its order, from the predictions on its tiles (in the order of ``tiled.tiles``)
+    and, where given, on the whole images (``whole_preds``, in the dataset's order)."""
+    by_image: dict[int, list] = {}
+    for p, i, w in zip(tile_preds, tiled.image_index, tiled.windows):
+        by_image.setdefault(i, []).append((p, w))
+    out = []
+    for i, s in enumerate(tiled.dataset.samples):
+        parts = list(by_image.get(i, []))
+        if whole_preds is not None and len(parts) > 1:  # one tile is the whole image already
             parts.append((whole_preds[i], (0, 0, s.width, s.height)))
         m = merge_tile_detections(parts, s.width, s.height, nms_iou, max_detections, edge_px)
         out.append({"image_id": f"{prefix}:{s.image_id}", **m})
     return out
-
-
-def tiled_dataset_for(dataset, grid: TileGrid):
-    """The tiles of every image of ``dataset`` (empty tiles too: their detections are part of the image's)."""
-    return tile_dataset(dataset, grid, keep_empty=True, name=f"tiles:{grid}:{dataset.name}")
 
 
 def predict_tiled(det, image: np.ndarray, grid: TileGrid, score_threshold=None, max_detections: int = 100,

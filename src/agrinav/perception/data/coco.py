@@ -23,6 +23,7 @@ import numpy as np
 
 from .sample import (CLASS_NAMES, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
                      exif_turned, image_size, map_class, per_box_meta, to_jsonable)
+from .tiles import written_meta
 from .voc import ReadParams
 
 log = logging.getLogger("agrinav.perception.data.coco")
@@ -326,7 +327,7 @@ def write_coco(dataset: DetectionDataset, path: str | Path, copy_images: bool = 
             agcontexts.append({"id": len(agcontexts), **to_jsonable(ctx)})
         images.append({"id": i, "file_name": fname, "width": int(s.width), "height": int(s.height),
                        "agcontext_id": contexts[key], "agrinav_image_id": s.image_id,
-                       "agrinav_meta": to_jsonable({k: v for k, v in s.meta.items() if k != "agcontext"})})
+                       "agrinav_meta": to_jsonable(written_meta({k: v for k, v in s.meta.items() if k != "agcontext"}))})
         for b, lab, hard in zip(s.boxes.astype(float), s.labels, s.difficult):
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
             annotations.append({"id": ann_id, "image_id": i, "category_id": int(lab),

@@ -250,7 +250,7 @@ class Sample:
         """``(x0, y0, x1, y1)``: the pixels of the file at ``path`` this sample is (a tile,
         :mod:`.tiles`), or None for the whole file."""
         t = (self.meta or {}).get("tile")
-        return tuple(int(v) for v in t["window"]) if t else None
+        return tuple(int(v) for v in t["window"]) if isinstance(t, dict) and "window" in t else None
 
     @property
     def has_weed(self) -> bool:
@@ -376,7 +376,7 @@ class DetectionDataset:
                 if last is None or last[0] != s.path:
                     last = (s.path, read_image_rgb(s.path, expect_size=tuple(s.meta["tile"]["image_size"])))
                     self._last_file = last
-                return np.ascontiguousarray(last[1][y0:y1, x0:x1])
+                return np.array(last[1][y0:y1, x0:x1])  # a copy: a caller may write into it
             return read_image_rgb(s.path, expect_size=(s.width, s.height))
         except DatasetError as e:  # an image read from a zip/tar is named as its member, not its temporary copy
             if s.meta.get("archive_member"):

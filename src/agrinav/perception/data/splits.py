@@ -194,6 +194,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from . import open_dataset, parse_class_map
     from .check import MAX_DISTANCE, phash
     from .coco import write_coco
+    from .tiles import tile_source
     from .stats import save_stats
     from .voc import ReadParams, write_voc
 
@@ -205,7 +206,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         epilog=f"Example: {prog} voc:/data/rice --out /data/rice_split; then "
                "agrinav train ... --set 'data.train=[\"voc:/data/rice_split/train\"]' "
                "--set 'data.val=[\"voc:/data/rice_split/val\"]'")
-    ap.add_argument("spec", help="dataset spec: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT")
+    ap.add_argument("spec", help="dataset spec: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT, "
+                                 "tiles:GRID:SPEC (each photo's tiles kept in one part)")
     ap.add_argument("--out", required=True, help="destination folder (its train/ val/ test/ must not exist yet)")
     ap.add_argument("--fractions", default="0.8,0.1,0.1", help="train,val,test fractions, summing to 1 "
                                                                "(default 0.8,0.1,0.1)")
@@ -261,8 +263,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         s.image_id = safe
     groups = image_groups(ds, a.group, a.max_distance, progress=True,
                           hashes=np.array([hashed[id(x)] for x in ds.samples], np.uint64) if hashed else None)
+    tiled = any(tile_source(x) is not None for x in ds.samples)
+    groups = with_tile_groups(ds, groups)  # one photo's tiles in one part, as split_indices keeps them
+    grouping = (f"--group {a.group}" if not tiled else "the tiles of each photo" if a.group == "none"
+                else f"--group {a.group} with the tiles of each photo")
     if groups is not None and len(set(groups)) < len(names):
-        raise DatasetError(a.spec, f"--group {a.group} puts its {len(ds)} images in {len(set(groups))} group(s), "
+        raise DatasetError(a.spec, f"{grouping} puts its {len(ds)} images in {len(set(groups))} group(s), "
                                    f"fewer than the {len(names)} parts"
                            + (" (every image is in one folder, as in a consolidated folder: group by "
                               "near-duplicates)" if a.group == "folder" and len(set(groups)) == 1 else ""))
@@ -271,7 +277,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     empty = [n for n, p in zip(names, parts) if len(p) == 0]
     if empty and groups is not None:
         sizes = sorted(Counter(groups).values(), reverse=True)
-        raise DatasetError(a.spec, f"the {empty[0]} part would be empty: --group {a.group} gives {len(sizes)} groups "
+        raise DatasetError(a.spec, f"the {empty[0]} part would be empty: {grouping} gives {len(sizes)} groups "
                                    f"(the largest {', '.join(map(str, sizes[:3]))} images), too coarse for --fractions "
                                    f"{a.fractions}: use a larger fraction for it, or a finer grouping (a smaller "
                                    f"--max-distance, or none)")
@@ -294,12 +300,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     tmp.rmdir()
     (dst / "split.json").write_text(json.dumps({
         "source": a.spec, "fractions": dict(zip(names, fractions)), "seed": a.seed, "format": a.format,
-        "group": a.group, "groups_kept_together": together,
+        "group": a.group, "tiles_kept_together": tiled, "groups_kept_together": together,
         "counts": {n: len(p) for n, p in zip(names, parts)}, "dropped": ds.report.to_dict() if ds.report else {},
         "images": assignment}, indent=1))
     table = save_stats({f"{a.spec} [{n}]": p for n, p in zip(names, parts)}, dst)
     print(table)
     if groups is not None:
-        print(f"--group {a.group}: {together} groups of several images, each kept in one part")
+        print(f"{grouping}: {together} groups of several images, each kept in one part")
     print(f"wrote {', '.join(f'{n}/ ({len(p)} images)' for n, p in zip(names, parts))} and split.json to {dst}")
     return 0

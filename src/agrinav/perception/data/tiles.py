@@ -32,6 +32,8 @@ from .sample import DatasetError, DetectionDataset, Sample, per_box_meta
 DEFAULT_OVERLAP = 0.2
 #: An ordinary box keeps at least this share of its area in the tile; a smaller piece is difficult.
 MIN_VISIBLE = 0.5
+#: The smallest tile side, px, short of a side the tile spans whole (a network sees nothing in less).
+MIN_TILE_PX = 16
 
 _GRID = re.compile(r"^\s*(?:(?P<cols>\d+)\s*x\s*(?P<rows>\d+)|(?P<size>\d+)\s*px)\s*(?:@\s*(?P<overlap>[^\s]+))?\s*$",
                    re.IGNORECASE)
@@ -87,7 +89,7 @@ def _spans(length: int, count: int | None, size: int | None, overlap: float) -> 
         t = min(length, int(math.ceil(length / (count - (count - 1) * overlap))))
     if count <= 1:
         return [(0, length)]
-    starts = [int(round(k * (length - t) / (count - 1))) for k in range(count)]
+    starts = dict.fromkeys(int(round(k * (length - t) / (count - 1))) for k in range(count))  # rounding may repeat one
     return [(a, a + t) for a in starts]
 
 
@@ -95,17 +97,23 @@ def tile_windows(width: int, height: int, grid: TileGrid) -> list[tuple[int, int
     """The tiles of a ``width`` x ``height`` image as ``(x0, y0, x1, y1)`` pixel windows (x1, y1
     exclusive), row by row from the top-left. Neighbours overlap by at least ``grid.overlap`` of a tile
     (by more where whole pixels round up); the first tile of each row and column starts at the image
-    edge and the last ends at the opposite one."""
+    edge and the last ends at the opposite one. On a side too short for the grid, windows that whole
+    pixels would repeat are given once."""
     xs = _spans(int(width), grid.cols, grid.size, grid.overlap)
     ys = _spans(int(height), grid.rows, grid.size, grid.overlap)
+    tw, th = xs[0][1] - xs[0][0], ys[0][1] - ys[0][0]
+    if (tw < MIN_TILE_PX and tw < width) or (th < MIN_TILE_PX and th < height):
+        raise ValueError(f"grid {grid} on {width} x {height} px gives tiles of {tw} x {th} px (at least "
+                         f"{MIN_TILE_PX} px a side, unless the tile is the whole side): use fewer tiles")
     return [(x0, y0, x1, y1) for y0, y1 in ys for x0, x1 in xs]
 
 
 def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float = MIN_VISIBLE) -> Sample:
     """The part of sample ``s`` inside ``window``: boxes clipped and shifted, cut boxes as described in
-    the module docstring, the pixels cropped from an in-memory image now and from a file when read
-    (``meta["tile"]``: the source image's id, the window and the source size; see
-    :attr:`Sample.window`)."""
+    the module docstring, the pixels cropped from an in-memory image now and from a file when read.
+    ``meta["tile"]``: ``of``, the id of the image it was cut from, and for a file-backed tile ``window``
+    and ``image_size`` in the file's pixels (:attr:`Sample.window`); an in-memory tile's pixels are its
+    own, so it carries no window."""
     x0, y0, x1, y1 = (int(v) for v in window)
     b = np.asarray(s.boxes, np.float64).reshape(-1, 4)
     c = np.stack([b[:, 0].clip(x0, x1), b[:, 1].clip(y0, y1), b[:, 2].clip(x0, x1), b[:, 3].clip(y0, y1)], axis=1)
@@ -117,13 +125,17 @@ def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float
     meta = per_box_meta(dict(s.meta), len(b), len(keep), kept=[int(k) for k in keep])
     if isinstance(meta.get("box_base_px"), list):
         meta["box_base_px"] = [[float(u) - x0, float(v) - y0] for u, v in meta["box_base_px"]]
-    if isinstance(meta.get("box_truncation"), list):
-        meta["box_truncation"] = [round(max(float(t), 1.0 - float(visible[k])), 3)
+    if isinstance(meta.get("rows_px"), list):  # the synthetic crop-row lines, as point lists
+        meta["rows_px"] = [[[float(u) - x0, float(v) - y0] for u, v in line] for line in meta["rows_px"]]
+    if isinstance(meta.get("box_truncation"), list):  # the share of the plant out of view, compounded
+        meta["box_truncation"] = [round(1.0 - (1.0 - float(t)) * float(visible[k]), 3)
                                   for t, k in zip(meta["box_truncation"], keep)]
-    source = s.meta.get("tile", {})  # a tile of a tile: windows compose onto the file's pixels
-    ox, oy = (source["window"][0], source["window"][1]) if source else (0, 0)
-    meta["tile"] = {"of": source.get("of", s.image_id), "window": [x0 + ox, y0 + oy, x1 + ox, y1 + oy],
-                    "image_size": source.get("image_size", [int(s.width), int(s.height)])}
+    source = s.meta.get("tile") or {}
+    meta["tile"] = {"of": source.get("of", s.image_id)}
+    if s.image is None:  # the pixels are read from the file: the window in its pixels (a tile of a tile composes)
+        ox, oy = source.get("window", (0, 0))[:2]
+        meta["tile"].update(window=[x0 + ox, y0 + oy, x1 + ox, y1 + oy],
+                            image_size=source.get("image_size", [int(s.width), int(s.height)]))
     image = None if s.image is None else np.ascontiguousarray(s.image[y0:y1, x0:x1])
     boxes = (c[keep] - np.array([x0, y0, x0, y0], np.float64)).astype(np.float32)
     return Sample(image_id=f"{s.image_id}_x{x0}_y{y0}", path=s.path, image=image, width=x1 - x0, height=y1 - y0,
@@ -140,7 +152,12 @@ def tile_dataset(ds: DetectionDataset, grid: TileGrid, min_visible: float = MIN_
         raise ValueError(f"min_visible must lie in (0, 1], got {min_visible}")
     out = []
     for s in ds.samples:
-        for w in tile_windows(s.width, s.height, grid):
+        try:
+            windows = tile_windows(s.width, s.height, grid)
+        except ValueError as e:
+            raise DatasetError(s.source or s.image_id, str(e).replace(f"on {s.width} x {s.height} px",
+                                                                     f"on its {s.width} x {s.height} px")) from None
+        for w in windows:
             t = tile_sample(s, w, min_visible)
             if len(t.boxes) or keep_empty:
                 out.append(t)
@@ -151,9 +168,20 @@ def tile_dataset(ds: DetectionDataset, grid: TileGrid, min_visible: float = MIN_
 
 
 def tile_source(s: Sample) -> str | None:
-    """The id of the image a tile was cut from (None for an image that is no tile)."""
-    t = s.meta.get("tile")
-    return str(t["of"]) if t else None
+    """The id of the image a tile was cut from (None for an image that is no tile), also for a tile
+    written out and read back (``meta["tiled_from"]``, :func:`written_meta`)."""
+    t = s.meta.get("tile") or s.meta.get("tiled_from")
+    return str(t["of"]) if isinstance(t, dict) and "of" in t else None
+
+
+def written_meta(meta: dict) -> dict:
+    """``meta`` as a writer stores it with a tile's own pixels: ``tile`` becomes ``tiled_from``, so that the
+    file read back is an image of its own (not a window of the photo) that still names its photo."""
+    if "tile" not in meta:
+        return meta
+    out = {k: v for k, v in meta.items() if k != "tile"}
+    out["tiled_from"] = meta["tile"]
+    return out
 
 
 def split_tiles_spec(spec: str) -> tuple[TileGrid, str]:

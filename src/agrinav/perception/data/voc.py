@@ -42,6 +42,7 @@ from agrinav.config import check
 
 from .sample import (IMAGE_EXTENSIONS, DatasetError, DetectionDataset, DropReport, Sample, clean_boxes, collect_samples,
                      exif_turned, image_size, map_class, per_box_meta, to_jsonable, CLASS_NAMES)
+from .tiles import written_meta
 
 log = logging.getLogger("agrinav.perception.data.voc")
 
@@ -563,7 +564,7 @@ def write_voc(dataset: DetectionDataset, dst_dir: str | Path, image_format: str 
             bb = ET.SubElement(o, "bndbox")
             for tag, v in zip(("xmin", "ymin", "xmax", "ymax"), b):
                 ET.SubElement(bb, tag).text = _fmt(v)
-        meta = {k: v for k, v in s.meta.items() if k not in ("annotation",)}
+        meta = written_meta({k: v for k, v in s.meta.items() if k not in ("annotation",)})
         if meta:
             ET.SubElement(root, "agrinav_meta").text = json.dumps(to_jsonable(meta))
         ET.indent(root)
