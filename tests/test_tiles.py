@@ -10,7 +10,8 @@ import pytest
 from agrinav.perception.data import DatasetError, DetectionDataset, Sample, open_dataset, write_coco, write_voc
 from agrinav.perception.data.splits import split_indices, with_tile_groups
 from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_sample, tile_source, tile_windows
-from agrinav.perception.tiling import inner_edge_boxes, merge_predictions, merge_tile_detections, tiled_images
+from agrinav.perception.tiling import (edge_margin, inner_edge_boxes, merge_predictions, merge_tile_detections,
+                                      tiled_images)
 
 
 def test_parse_tiles_forms_and_errors():
@@ -148,6 +149,30 @@ def test_inner_edges_only():
     assert not inner_edge_boxes(boxes, (0, 0, 100, 100), 100, 100).any()
 
 
+def test_the_edge_margin_is_in_pixels_of_the_network_input():
+    assert edge_margin((0, 0, 2048, 1024), 512) == pytest.approx(8.0)  # 2 input px = 8 tile px
+    assert edge_margin((0, 0, 2048, 1024), (256, 1024)) == pytest.approx(8.0)  # (h, w): the larger downscale
+    assert edge_margin((0, 0, 100, 100), 512) == 2.0 and edge_margin((0, 0, 4000, 4000), None) == 2.0
+    # a piece ending 5 px short of the inner edge x = 2048 of a 2048-px tile: cut at a 512-px input,
+    # where the tile's 5 px are 1.25 input px; the next tile's whole box covers it, so it goes
+    piece = {"boxes": [[1900, 100, 2043, 300]], "scores": [0.9], "labels": [2]}
+    whole = {"boxes": [[1900 - 1500, 100, 2200 - 1500, 300]], "scores": [0.8], "labels": [2]}
+    parts = [(piece, (0, 0, 2048, 2048)), (whole, (1500, 0, 3548, 2048))]
+    # a margin of 2 image px keeps the piece, and its higher score then suppresses the whole box (IoU 0.48)
+    assert merge_tile_detections(parts, 3548, 2048, 0.45, 100)["boxes"].tolist() == [[1900, 100, 2043, 300]]
+    m = merge_tile_detections(parts, 3548, 2048, 0.45, 100, input_size=512)
+    assert m["boxes"].tolist() == [[1900, 100, 2200, 300]]
+
+
+def test_cut_pieces_are_written_as_truncated(tmp_path):
+    s = _sample(np.zeros((100, 200, 3), np.uint8), boxes=[(90, 40, 110, 60), (120, 10, 130, 20)], labels=[2, 1])
+    t = tile_sample(s, (100, 0, 200, 100))
+    assert t.meta["box_truncation"] == [0.5, 0.0]
+    write_voc(DetectionDataset([t]), tmp_path / "v")
+    xml = (tmp_path / "v" / "annotations" / f"{t.image_id}.xml").read_text()
+    assert xml.count("<truncated>1</truncated>") == 1 and xml.count("<truncated>0</truncated>") == 1
+
+
 def test_merge_moves_drops_cut_boxes_and_suppresses_duplicates():
     # a 100 x 60 image in two tiles (0-60, 40-100); a plant at x 45-55 lies whole in both; a plant at 55-70
     # is cut by the first tile's inner edge (x = 60); a third lies at 80-95 in the second tile only
@@ -260,6 +285,14 @@ def test_eval_and_detect_with_tiles(tmp_path, confident_model, capsys):
                  "--tiles", "2x1", "-q"]) == 0
     doc = json.loads((tmp_path / "det" / "f.json").read_text())
     assert doc["tiles"] == {"grid": "2x1", "whole_frame": True}
+    assert main(["detect", str(img), "--model", str(confident_model), "--out", str(tmp_path / "det2"),
+                 "--tiles", "2x1", "--no-whole-frame", "--voc", "-q"]) == 0
+    pre = open_dataset(f"voc:{tmp_path / 'det2' / 'voc'}", params=__import__("agrinav.perception.data", fromlist=[
+        "ReadParams"]).ReadParams(keep_empty=True))
+    assert pre.samples[0].meta["source"].endswith("--tiles 2x1 --no-whole-frame")  # the pre-labels say how
+    assert main(["detect", str(img), "--model", str(confident_model), "--out", str(tmp_path / "det3"),
+                 "--no-whole-frame", "-q"]) == 2
+    assert "only applies with --tiles" in capsys.readouterr().err
 
 
 def test_the_tile_recipe_and_its_control_differ_only_in_data_and_epochs():
@@ -285,19 +318,20 @@ def test_a_grid_too_fine_for_the_image_is_refused_naming_it():
     with pytest.raises(DatasetError, match="img: grid 4x1@0 on its 40 x 20 px gives tiles of 10 x 20 px"):
         tile_dataset(ds, parse_tiles("4x1@0"))
     assert tile_windows(20, 20, parse_tiles("640px")) == [(0, 0, 20, 20)]  # a small image is its one tile
-    w = tile_windows(17, 16, parse_tiles("2x1@0.9"))
-    assert len(w) == len(set(w)) == 2
+    assert tile_windows(64, 20, parse_tiles("2x1@0")) == [(0, 0, 32, 20), (32, 0, 64, 20)]  # 20: the whole side
+    with pytest.raises(ValueError, match="tiles of 31 x 20 px"):
+        tile_windows(62, 20, parse_tiles("2x1@0"))
 
 
 def test_tiles_of_cached_and_of_tiled_samples():
     from agrinav.perception.train import cache_images
 
-    syn = open_dataset("synthetic:5:1:128")
-    tiles = tile_dataset(syn, parse_tiles("2x2@0"))  # in memory: 64 x 64 tiles, no window
-    cached = cache_images(tiles, 32)  # downscaled copies, as training caches them
+    syn = open_dataset("synthetic:5:1:256")
+    tiles = tile_dataset(syn, parse_tiles("2x2@0"))  # in memory: 128 x 128 tiles, no window
+    cached = cache_images(tiles, 64)  # downscaled copies, as training caches them
     assert cached.samples[3].meta["tile"] == {"of": syn.samples[0].image_id} and cached.samples[3].window is None
     again = tile_dataset(cached, parse_tiles("2x1@0"))
-    assert np.array_equal(again.load_image(1), cached.load_image(0)[:, 16:])
+    assert np.array_equal(again.load_image(1), cached.load_image(0)[:, 32:])
     assert tile_source(again.samples[1]) == syn.samples[0].image_id
 
 

@@ -218,7 +218,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                "train_bundled --size 768 shows the fit of a model you would train at 768 px. "
                "docs/DATASETS.md (\"Do the plants fit the anchors?\").")
     ap.add_argument("specs", nargs="+", metavar="SPEC",
-                    help="dataset specs: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT[:SIZE]")
+                    help="dataset specs: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT[:SIZE], "
+                         "tiles:GRID:SPEC (does a grid bring the plants into the anchors?)")
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--model", default=None, help=MODEL_HELP + " (default bundled)")
     which.add_argument("--config", default=None, metavar="RECIPE",

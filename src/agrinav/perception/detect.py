@@ -574,7 +574,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
             # Written frame by frame, so that no more than one image is held.
             sample = Sample(image_id=stem, path=None, image=img, width=int(w), height=int(h),
                             boxes=boxes, labels=np.asarray(d["labels"], np.int64),
-                            meta={"source": f"agrinav detect --model {model_spec}",
+                            meta={"source": f"agrinav detect --model {model_spec}"
+                                            + (f" --tiles {grid}" + ("" if whole_frame else " --no-whole-frame")
+                                               if grid is not None else ""),
                                   "box_scores": [round(float(v), 5) for v in d["scores"]]})
         if voc:
             write(lambda: write_voc(DetectionDataset([sample], name="agrinav detect", class_names=names), out / "voc"))

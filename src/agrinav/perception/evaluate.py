@@ -827,7 +827,7 @@ def _predict_tiled_datasets(predictor, datasets, size, batch_size, progress, des
         if outs is None:
             outs = [[] for _ in calls]
         for out, t, w, (iou, cap) in zip(outs, calls, wholes, merges):
-            out.extend(merge_predictions(t, tiled, w, str(k), iou, cap))
+            out.extend(merge_predictions(t, tiled, w, str(k), iou, cap, input_size=size))
     outs = outs if outs is not None else [[] for _ in merges]
     return tuple(outs) if len(outs) > 1 else outs[0]
 

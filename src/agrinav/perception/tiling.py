@@ -5,8 +5,9 @@ resized to the network's input like any image, so its plants reach the network l
 whole frame (SAHI, Akyon et al. 2022). The merge (:func:`merge_tile_detections`):
 
 1. each tile's boxes move by the tile's offset onto the image;
-2. a tile's box that comes within ``edge_px`` (2 px) of one of its tile's edges that is not an edge of
-   the image may be a cut piece of a plant. It is left out where another part (the next tile, when the
+2. a tile's box that comes within ``edge_px`` (2 px of the network's input, so that many tile pixels
+   times the tile's downscale: 8.7 px for a 2223-px tile at 512) of one of its tile's edges that is not
+   an edge of the image may be a cut piece of a plant. It is left out where another part (the next tile, when the
    overlap is wider than the plant, or the whole frame) has a box of the same class, not cut itself,
    that covers at least ``COVER`` (0.6) of it: that part saw the plant whole, and the piece would stand
    beside its box as a second, smaller detection that NMS does not always remove. Otherwise the piece
@@ -31,7 +32,7 @@ import numpy as np
 
 from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_windows
 
-#: A tile's box this close (px) to an inner tile edge may be a cut piece of a plant.
+#: A tile's box this close to an inner tile edge (px of the network's input) may be a cut piece of a plant.
 EDGE_PX = 2.0
 #: A cut piece is left out when another part's uncut box of its class covers this share of its area.
 COVER = 0.6
@@ -67,12 +68,23 @@ def inner_edge_boxes(boxes: np.ndarray, window: Sequence[int], width: int, heigh
     return cut
 
 
+def edge_margin(window: Sequence[int], input_size, edge_px: float = EDGE_PX) -> float:
+    """``edge_px`` pixels of the network's input (``input_size``: S or (h, w); None: of the image itself) in
+    the pixels of the tile at ``window``, which the data layer resized to the input."""
+    if input_size is None:
+        return float(edge_px)
+    ih, iw = (input_size, input_size) if isinstance(input_size, int) else tuple(input_size)
+    return float(edge_px) * max(1.0, (window[2] - window[0]) / iw, (window[3] - window[1]) / ih)
+
+
 def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: int, height: int,
-                          nms_iou: float, max_detections: int, edge_px: float = EDGE_PX) -> dict:
+                          nms_iou: float, max_detections: int, edge_px: float = EDGE_PX, input_size=None) -> dict:
     """One image's detections from its parts: ``(detections, window)`` pairs, each detection dict
     (``boxes`` in the window's own pixels, ``scores``, ``labels``; numpy) from a tile at ``window``
     (x0, y0, x1, y1) or from the whole image at (0, 0, width, height). Steps 1, 2 and 4 of the module
-    docstring (step 2 against every other part given). ``num_candidates``: the most any part had (each part is one forward pass)."""
+    docstring (step 2 against every other part given; ``edge_px`` in pixels of the network's
+    ``input_size``, :func:`edge_margin`). ``num_candidates``: the most any part had (each part is one
+    forward pass)."""
     import torch
     from torchvision.ops import batched_nms
 
@@ -80,7 +92,7 @@ def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: in
     for d, window in parts:  # step 1, and which boxes may be cut pieces
         b = np.asarray(d["boxes"], np.float64).reshape(-1, 4) + np.array([window[0], window[1]] * 2, np.float64)
         moved.append((b, np.asarray(d["scores"], np.float64).reshape(-1), np.asarray(d["labels"], np.int64).reshape(-1)))
-        cuts.append(inner_edge_boxes(b, window, width, height, edge_px))
+        cuts.append(inner_edge_boxes(b, window, width, height, edge_margin(window, input_size, edge_px)))
         if "num_candidates" in d:
             candidates.append(int(d["num_candidates"]))
     boxes, scores, labels = [], [], []
@@ -140,7 +152,8 @@ def tiled_images(dataset, grid: TileGrid) -> TiledImages:
 
 
 def merge_predictions(tile_preds: Sequence[dict], tiled: TiledImages, whole_preds: Sequence[dict] | None,
-                      prefix: str, nms_iou: float, max_detections: int, edge_px: float = EDGE_PX) -> list[dict]:
+                      prefix: str, nms_iou: float, max_detections: int, edge_px: float = EDGE_PX,
+                      input_size=None) -> list[dict]:
     """Prediction entries (``image_id`` ``prefix:<id>``, boxes in the image's pixels), one per image of
     ``tiled.dataset`` in its order, from the predictions on its tiles (in the order of ``tiled.tiles``)
     and, where given, on the whole images (``whole_preds``, in the dataset's order)."""
@@ -152,7 +165,7 @@ def merge_predictions(tile_preds: Sequence[dict], tiled: TiledImages, whole_pred
         parts = list(by_image.get(i, []))
         if whole_preds is not None and len(parts) > 1:  # one tile is the whole image already
             parts.append((whole_preds[i], (0, 0, s.width, s.height)))
-        m = merge_tile_detections(parts, s.width, s.height, nms_iou, max_detections, edge_px)
+        m = merge_tile_detections(parts, s.width, s.height, nms_iou, max_detections, edge_px, input_size)
         out.append({"image_id": f"{prefix}:{s.image_id}", **m})
     return out
 
@@ -174,4 +187,4 @@ def predict_tiled(det, image: np.ndarray, grid: TileGrid, score_threshold=None, 
         parts.append((det.predict(image, score_threshold, max_detections, candidate_limit=candidate_limit),
                       (0, 0, w, h)))
     iou = float(det.meta.get("nms_iou", NMS_IOU)) if nms_iou is None else float(nms_iou)
-    return merge_tile_detections(parts, w, h, iou, max_detections, edge_px)
+    return merge_tile_detections(parts, w, h, iou, max_detections, edge_px, det.input_size)

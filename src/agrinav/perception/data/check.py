@@ -310,7 +310,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                f"Keep near-duplicates in one part when splitting: agrinav data split voc:/data/rice --group "
                "near-duplicates --out /data/rice_split")
     ap.add_argument("specs", nargs="+", metavar="SPEC",
-                    help="dataset specs: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT")
+                    help="dataset specs: voc:PATH, coco:PATH, cwfid:PATH[:train|test], synthetic:SEED:COUNT, tiles:GRID:SPEC")
     ap.add_argument("--out", default=None, help="also write check.json into this folder")
     ap.add_argument("--max-distance", type=int_at_least(0, "--max-distance", hi=64), default=MAX_DISTANCE,
                     metavar="BITS", help=f"hash bits two near-duplicates may differ in, 0-64 (default {MAX_DISTANCE})")

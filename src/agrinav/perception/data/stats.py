@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     "per split) of one or more datasets, and what their readers dropped and why.",
         epilog=f"Example: {prog} voc:/data/rice --split 0.8,0.1,0.1 --out runs/rice_stats")
     ap.add_argument("specs", nargs="+", help="dataset specs (voc:PATH, coco:PATH, cwfid:PATH[:train|test], "
-                                             "synthetic:SEED:COUNT[:SIZE])")
+                                             "synthetic:SEED:COUNT[:SIZE], tiles:GRID:SPEC)")
     ap.add_argument("--split", default=None,
                     help="also split each dataset by these fractions, e.g. 0.8,0.1,0.1 (stratified by class "
                          "presence, as the split command does) and give one row per part")

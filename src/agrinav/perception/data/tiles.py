@@ -32,8 +32,8 @@ from .sample import DatasetError, DetectionDataset, Sample, per_box_meta
 DEFAULT_OVERLAP = 0.2
 #: An ordinary box keeps at least this share of its area in the tile; a smaller piece is difficult.
 MIN_VISIBLE = 0.5
-#: The smallest tile side, px, short of a side the tile spans whole (a network sees nothing in less).
-MIN_TILE_PX = 16
+#: The smallest tile side, px, short of a side the tile spans whole (for ``Npx`` grids and ``CxR`` alike).
+MIN_TILE_PX = 32
 
 _GRID = re.compile(r"^\s*(?:(?P<cols>\d+)\s*x\s*(?P<rows>\d+)|(?P<size>\d+)\s*px)\s*(?:@\s*(?P<overlap>[^\s]+))?\s*$",
                    re.IGNORECASE)
@@ -68,8 +68,8 @@ def parse_tiles(text: str) -> TileGrid:
         raise ValueError(f"tile grid {text!r}: overlap must lie in [0, 0.9], got {overlap:g}")
     if m["size"] is not None:
         size = int(m["size"])
-        if size < 32:
-            raise ValueError(f"tile grid {text!r}: tiles of {size} px are too small (at least 32)")
+        if size < MIN_TILE_PX:
+            raise ValueError(f"tile grid {text!r}: tiles of {size} px are too small (at least {MIN_TILE_PX})")
         return TileGrid(size=size, overlap=overlap)
     cols, rows = int(m["cols"]), int(m["rows"])
     if not (1 <= cols <= 64 and 1 <= rows <= 64):
@@ -89,7 +89,7 @@ def _spans(length: int, count: int | None, size: int | None, overlap: float) -> 
         t = min(length, int(math.ceil(length / (count - (count - 1) * overlap))))
     if count <= 1:
         return [(0, length)]
-    starts = dict.fromkeys(int(round(k * (length - t) / (count - 1))) for k in range(count))  # rounding may repeat one
+    starts = [int(round(k * (length - t) / (count - 1))) for k in range(count)]
     return [(a, a + t) for a in starts]
 
 
@@ -97,8 +97,8 @@ def tile_windows(width: int, height: int, grid: TileGrid) -> list[tuple[int, int
     """The tiles of a ``width`` x ``height`` image as ``(x0, y0, x1, y1)`` pixel windows (x1, y1
     exclusive), row by row from the top-left. Neighbours overlap by at least ``grid.overlap`` of a tile
     (by more where whole pixels round up); the first tile of each row and column starts at the image
-    edge and the last ends at the opposite one. On a side too short for the grid, windows that whole
-    pixels would repeat are given once."""
+    edge and the last ends at the opposite one. A grid whose tiles would be under ``MIN_TILE_PX`` a side
+    (short of a side a tile spans whole) is a ValueError; above it no two windows coincide."""
     xs = _spans(int(width), grid.cols, grid.size, grid.overlap)
     ys = _spans(int(height), grid.rows, grid.size, grid.overlap)
     tw, th = xs[0][1] - xs[0][0], ys[0][1] - ys[0][0]
@@ -127,9 +127,9 @@ def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float
         meta["box_base_px"] = [[float(u) - x0, float(v) - y0] for u, v in meta["box_base_px"]]
     if isinstance(meta.get("rows_px"), list):  # the synthetic crop-row lines, as point lists
         meta["rows_px"] = [[[float(u) - x0, float(v) - y0] for u, v in line] for line in meta["rows_px"]]
-    if isinstance(meta.get("box_truncation"), list):  # the share of the plant out of view, compounded
-        meta["box_truncation"] = [round(1.0 - (1.0 - float(t)) * float(visible[k]), 3)
-                                  for t, k in zip(meta["box_truncation"], keep)]
+    # the share of each plant out of view, compounded (VOC's <truncated> is written from it)
+    before = meta["box_truncation"] if isinstance(meta.get("box_truncation"), list) else [0.0] * len(keep)
+    meta["box_truncation"] = [round(1.0 - (1.0 - float(t)) * float(visible[k]), 3) for t, k in zip(before, keep)]
     source = s.meta.get("tile") or {}
     meta["tile"] = {"of": source.get("of", s.image_id)}
     if s.image is None:  # the pixels are read from the file: the window in its pixels (a tile of a tile composes)
