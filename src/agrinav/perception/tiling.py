@@ -18,8 +18,8 @@ whole frame (SAHI, Akyon et al. 2022). The merge (:func:`merge_tile_detections`)
    ``max_detections`` highest scores.
 
 A model trained on whole frames learnt its plants at one scale: on the CWFID test images the bundled
-model gives mAP50 0.614 on whole frames and 0.607 on 2 x 2 tiles, a CWFID fine-tune trained on tiles
-(``tiles:GRID:SPEC`` in ``data.train``) 0.672 on tiles. Train on tiles before detecting on them
+model gives mAP50 0.614 on whole frames and 0.606 on 2 x 2 tiles, a CWFID fine-tune trained on tiles
+(``tiles:GRID:SPEC`` in ``data.train``) 0.677 on tiles. Train on tiles before detecting on them
 (DETECTION.md, "Large images: tiles", where the commands are).
 """
 
