@@ -293,6 +293,13 @@ def test_eval_and_detect_with_tiles(tmp_path, confident_model, capsys):
     assert main(["detect", str(img), "--model", str(confident_model), "--out", str(tmp_path / "det3"),
                  "--no-whole-frame", "-q"]) == 2
     assert "only applies with --tiles" in capsys.readouterr().err
+    # a grid too fine for the image: one line naming the image, for detect and for eval
+    assert main(["detect", str(img), "--model", str(confident_model), "--out", str(tmp_path / "det4"),
+                 "--tiles", "8x8", "-q"]) == 2
+    assert "f.png: --tiles: grid 8x8 on 128 x 128 px gives tiles of" in capsys.readouterr().err
+    assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
+                 "--tiles", "8x8", "-q", "--draw", "0"]) == 2
+    assert "synth_2_00000: grid 8x8 on its 128 x 128 px" in capsys.readouterr().err
 
 
 def test_the_tile_recipe_and_its_control_differ_only_in_data_and_epochs():

@@ -544,7 +544,10 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         if grid is None:
             d = det.predict(img, score_threshold=score_threshold)
         else:
-            d = predict_tiled(det, img, grid, score_threshold=score_threshold, whole_frame=whole_frame)
+            try:
+                d = predict_tiled(det, img, grid, score_threshold=score_threshold, whole_frame=whole_frame)
+            except DetectError as e:  # a frame too small for the grid: name it
+                raise DetectError(f"{fr.name}: {e}") from None
         doc = detections_json(fr.name, d, names)
         if grid is not None:
             doc["tiles"] = {"grid": str(grid), "whole_frame": bool(whole_frame)}

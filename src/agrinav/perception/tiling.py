@@ -142,12 +142,12 @@ class TiledImages:
 def tiled_images(dataset, grid: TileGrid) -> TiledImages:
     """:class:`TiledImages` of every image of ``dataset`` (itself perhaps a tile set: the windows are in
     each of its images' own pixels, whatever those were cut from)."""
+    tiles = tile_dataset(dataset, grid, keep_empty=True, name=f"tiles:{grid}:{dataset.name}")  # names a bad image
     index, windows = [], []
     for i, s in enumerate(dataset.samples):
         for w in tile_windows(s.width, s.height, grid):
             index.append(i)
             windows.append(w)
-    tiles = tile_dataset(dataset, grid, keep_empty=True, name=f"tiles:{grid}:{dataset.name}")
     return TiledImages(dataset, tiles, index, windows)
 
 
@@ -176,11 +176,15 @@ def predict_tiled(det, image: np.ndarray, grid: TileGrid, score_threshold=None, 
     """Detections of one H x W x 3 uint8 image (its own pixels) by ``det`` (a
     :class:`~agrinav.perception.detect.LoadedDetector`) run on the tiles of ``grid`` (and on the whole
     image with ``whole_frame``), merged as the module docstring says; the arguments as in
-    :meth:`LoadedDetector.predict`."""
+    :meth:`LoadedDetector.predict`. A grid too fine for the image is a DetectError."""
+    from agrinav.perception.detect import DetectError
     from agrinav.perception.thresholds import NMS_IOU
 
     h, w = image.shape[:2]
-    windows = tile_windows(w, h, grid)
+    try:
+        windows = tile_windows(w, h, grid)
+    except ValueError as e:
+        raise DetectError(f"--tiles: {e}") from None
     parts = [(det.predict(np.ascontiguousarray(image[y0:y1, x0:x1]), score_threshold, max_detections,
                           candidate_limit=candidate_limit), (x0, y0, x1, y1)) for x0, y0, x1, y1 in windows]
     if whole_frame and len(windows) > 1:
