@@ -662,8 +662,14 @@ def test_spray_bench_structure_and_oracle_safety(tmp_path):
     r = bspray.bench_spray(dataset="synthetic:5:3", progress=False)
     assert r["frames"] == 3 and len(r["rows"]) == len(bspray.RICE_THRESHOLDS) * len(bspray.WEED_GATES) * len(
         bspray.MARGINS)
-    for o in r["oracle"]:
+    for o in r["oracle"] + r["oracle_by_pitch"]:
         assert o["rice_plants_sprayed"] == 0  # true boxes: the veto never lets rice be sprayed
+    # the 0.1 m pitch is the default cells' oracle at the default margin; each finer grid splits the cells
+    # of the coarser one, and a cell the veto opens opens every part of it: finer nozzles free at least as much
+    default = next(o for o in r["oracle"] if o["rice_margin_m"] == bspray.VETO_MARGIN_M)
+    pitches = {o["pitch_m"]: o for o in r["oracle_by_pitch"]}
+    assert pitches[0.1]["weeds_hit"] == default["weeds_hit"] and pitches[0.1]["rice_plants"] == default["rice_plants"]
+    assert pitches[0.1]["weeds_hit"] <= pitches[0.05]["weeds_hit"] <= pitches[0.025]["weeds_hit"]
     strict = [row for row in r["rows"] if row["rice_threshold"] == 0.05 and row["rice_margin_m"] == 0.05]
     loose = [row for row in r["rows"] if row["rice_threshold"] == 0.25 and row["rice_margin_m"] == 0.0]
     for a, b in zip(strict, loose):  # same weed gate: a stricter veto never sprays more
@@ -672,6 +678,7 @@ def test_spray_bench_structure_and_oracle_safety(tmp_path):
     assert tw[f"twin_rice_score_at_least_{min(bspray.RICE_THRESHOLDS)}"] == tw["with_rice_box_iou_0.5"]
     bspray.write(r, tmp_path)
     assert "rice plants sprayed" in (tmp_path / "BENCH_SPRAY.md").read_text()
+    assert "| 0.025 | 0 / " in (tmp_path / "BENCH_SPRAY.md").read_text()
 
 
 def test_spray_bench_twin_score_summary():

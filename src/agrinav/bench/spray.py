@@ -9,7 +9,9 @@ boxes projected onto the ground. The ground truth's boxes, projected the same wa
   spec asks for "the acceptable false-spray-on-rice rate" and never states one),
 - ``weeds_hit``: weeds whose footprint touches an opened cell,
 - ``sprayed_fraction``: opened cells / seen cells (herbicide relative to broadcast spraying),
-- the same for the *oracle* (the ground-truth boxes as detections): the most the veto geometry allows.
+- the same for the *oracle* (the ground-truth boxes as detections): the most the veto geometry allows,
+  also by nozzle pitch (``ORACLE_PITCHES``: the cells as 0.1, 0.05 and 0.025 m squares, at the
+  default 0.05 m margin): what a finer boom would free with a perfect detector.
 
 Swept: the detector's rice threshold (what the veto gets to see: 0.25 is the spec's deployment
 threshold), the weed gate (0.5 spec) and the veto margin.
@@ -31,6 +33,8 @@ RICE_THRESHOLDS = (0.25, 0.1, 0.05)
 VETO_MARGIN_M, VETO_GATE = 0.05, 0.5  # the default boom's margin and weed gate, for the veto-cause analysis
 WEED_GATES = (0.15, 0.3, 0.5)
 MARGINS = (0.0, 0.05)
+#: nozzle pitches (m; each nozzle's swath and patch length) of the oracle-by-pitch table, at the default margin
+ORACLE_PITCHES = (0.1, 0.05, 0.025)
 
 
 def frame_camera(meta: dict, width: int, height: int):
@@ -98,6 +102,7 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     configs = list(itertools.product(RICE_THRESHOLDS, WEED_GATES, MARGINS))
     accs = {c: {} for c in configs}
     oracle = {m: {} for m in MARGINS}
+    by_pitch = {c: {} for c in ORACLE_PITCHES}  # the oracle at the default margin, by nozzle pitch
     resolved = {}  # analysis only: rice boxes beaten by a weed box on the same plant ignored (not in the node)
     frames = 0
     twins = {"weed_detections_above_0.5": 0, "with_rice_box_iou_0.5": 0}  # class confusion on the same plant
@@ -133,10 +138,15 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
         twin_scores.extend(twin_best[confident & iou.any(axis=0)].tolist())
         _add(causes, veto_causes(pred["boxes"], pred["labels"], pred["scores"], p_fp, np.asarray(s.boxes, np.float64),
                                  gt_labels, gt_fp, margin_m=VETO_MARGIN_M, gate=VETO_GATE))
+        truth = GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels)))
         for m in MARGINS:
-            opened, _ = spray_command(cells, view[None], GroundDetections(gt_fp, gt_labels, np.ones(len(gt_labels))),
-                                      DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
+            opened, _ = spray_command(cells, view[None], truth, DiscriminationParams(weed_gate=0.5, rice_margin_m=m))
             _add(oracle[m], _score(cells, opened, gt_fp, gt_labels))
+        for c in ORACLE_PITCHES:
+            fine = ground_cells(view, c, max_range_m)
+            opened, _ = spray_command(fine, view[None], truth, DiscriminationParams(weed_gate=0.5,
+                                                                                    rice_margin_m=VETO_MARGIN_M))
+            _add(by_pitch[c], _score(fine, opened, gt_fp, gt_labels))
         # analysis: what per-plant resolution (a rice box with IoU >= 0.5 to a higher-scoring weed box is that
         # plant's losing hypothesis) would do to the default setting; the node does NOT do this
         keep_r = rmask.copy()
@@ -157,7 +167,9 @@ def bench_spray(model: str = "bundled", dataset: str = "synthetic:999:200", cell
     return {"machine": machine_description(), "model": model, "dataset": dataset, "cell_m": cell_m,
             "max_range_m": max_range_m, "frames": frames, "rows": rows, "rice_twins": twins, "veto_causes": causes,
             "per_plant_resolution": _rates(resolved, frames) if resolved else None,
-            "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS]}
+            "oracle": [{"rice_margin_m": m, **_rates(oracle[m], frames)} for m in MARGINS],
+            "oracle_by_pitch": [{"pitch_m": c, "rice_margin_m": VETO_MARGIN_M, **_rates(by_pitch[c], frames)}
+                                for c in ORACLE_PITCHES]}
 
 
 def _twin_score_summary(scores: list) -> dict:
@@ -216,6 +228,14 @@ def spray_markdown(r: dict) -> str:
         lines.append(f"| {row['rice_margin_m']} | {row['rice_plants_sprayed']} / {row['rice_plants']} | "
                      f"{row['weeds_hit']} / {row['weeds']} ({pct(row['weed_hit_rate'])}) | "
                      f"{pct(row['sprayed_fraction'])} |")
+    if r.get("oracle_by_pitch"):
+        lines += ["", f"Oracle by nozzle pitch (each nozzle's swath and patch as a square of that side; veto margin "
+                      f"{VETO_MARGIN_M} m): what a finer boom would free with a perfect detector.", "",
+                  "| nozzle pitch m | rice plants sprayed | weeds hit | area sprayed |", "|---|---|---|---|"]
+        for row in r["oracle_by_pitch"]:
+            lines.append(f"| {row['pitch_m']} | {row['rice_plants_sprayed']} / {row['rice_plants']} | "
+                         f"{row['weeds_hit']} / {row['weeds']} ({pct(row['weed_hit_rate'])}) | "
+                         f"{pct(row['sprayed_fraction'])} |")
     return "\n".join(lines) + "\n"
 
 
