@@ -122,6 +122,7 @@ def test_difficult_boxes_are_counted_apart_and_the_advice_names_both_ends(tiny):
     smallest = min(min(lvl) for lvl in r["anchor_sizes"])
     largest = max(max(lvl) for lvl in r["anchor_sizes"])
     assert smallest > 2 and "smaller than the smallest anchor" in text  # the two specks
+    assert "train and detect on tiles (tiles:GRID:SPEC" in text  # the other way to make small plants larger
     if largest < 96 / 1.2:  # the whole-frame box is far beyond the largest anchor of this tiny layout
         assert "larger than the largest anchor" in text
 
@@ -135,3 +136,11 @@ def test_onnx_model_takes_no_other_size(tiny_model, tmp_path):
     with pytest.raises(SystemExit) as e:
         data_main(["fit", "synthetic:5:2:96", "--model", str(onnx), "--size", "128"])
     assert e.value.code == 2
+
+
+def test_plants_beyond_the_largest_anchor_on_tiles_get_tile_advice(tiny):
+    r = box_fit(one_image([[0, 0, 96, 96], [2, 2, 94, 94]], [1, 2]), tiny, 960)  # 900+ px at the input
+    largest = max(max(lvl) for lvl in r["anchor_sizes"])
+    assert largest < 900 and r["covered"] == 0.0
+    assert "larger than the largest anchor" in fit_text("one", r) and "coarser grid" not in fit_text("one", r)
+    assert "a coarser grid (larger tiles)" in fit_text("tiles:2x2:voc:/data/field", r)

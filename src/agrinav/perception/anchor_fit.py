@@ -149,10 +149,15 @@ def fit_text(name: str, r: dict) -> str:
         lines.append(f"  {pct(small)} of the boxes are smaller than the smallest anchor ({smallest:g} px) and have no "
                      f"anchor at IoU >= {r['threshold']:g}: train at a larger input (model.input_size; --size "
                      f"shows the fit there) or with smaller anchors (model.options.anchor_base_scale or "
-                     f"anchor_sizes; train_bundled_p2 adds a stride-4 level)")
+                     f"anchor_sizes; train_bundled_p2 adds a stride-4 level), or, for photos larger than the "
+                     f"input, train and detect on tiles (tiles:GRID:SPEC and --tiles GRID; check a grid with "
+                     f"agrinav data fit tiles:GRID:SPEC)")
     if big > 0.05:
         lines.append(f"  {pct(big)} of the boxes are larger than the largest anchor ({largest:g} px) and have no "
-                     f"anchor at IoU >= {r['threshold']:g}: train at a smaller input or with larger anchors")
+                     f"anchor at IoU >= {r['threshold']:g}: train at a smaller input or with larger anchors"
+                     + ("; for tiles, a coarser grid (larger tiles), and detect with the whole frame in the merge "
+                        "(detect / eval --tiles keep it unless --no-whole-frame), which sees these plants whole"
+                        if str(name).startswith("tiles:") else ""))
     return "\n".join(lines)
 
 
