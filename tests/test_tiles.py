@@ -367,3 +367,19 @@ def test_eval_of_a_tiles_dataset_with_tiles_merges_onto_each_tile(tmp_path):
                              whole_frame=False)
     assert [p["image_id"] for p in preds] == ["0:img_x0_y0", "0:img_x100_y0"]
     assert np.round(preds[0]["boxes"]).astype(int).tolist() == [[10, 10, 30, 30]] and len(preds[1]["boxes"]) == 0
+
+
+def test_a_tile_at_its_cap_marks_the_image_at_the_limit():
+    from agrinav.perception.evaluate import path_outcomes
+
+    full = {"boxes": [[10 * k, 0, 10 * k + 8, 8] for k in range(3)], "scores": [0.9, 0.8, 0.7], "labels": [2] * 3}
+    m = merge_tile_detections([(full, (0, 0, 50, 50)), ({"boxes": [], "scores": [], "labels": []}, (50, 0, 100, 50))],
+                              100, 50, 0.45, 3)
+    assert m["parts_at_cap"] == 1 and len(m["boxes"]) == 3
+    m2 = merge_tile_detections([(full, (0, 0, 50, 50))], 100, 50, 0.45, 5)
+    assert m2["parts_at_cap"] == 0
+    gts = [{"image_id": f"0:{k}", "width": 100, "height": 50, "boxes": np.zeros((0, 4)),
+            "labels": np.zeros(0, np.int64), "difficult": np.zeros(0, bool)} for k in "ab"]
+    preds = [{"image_id": "0:a", **merge_tile_detections([(full, (0, 0, 50, 50))], 100, 50, 0.45, 100)},
+             {"image_id": "0:b", **{**m2, "parts_at_cap": 1}}]
+    assert path_outcomes(gts, preds, "spec")["frames_at_limit"] == 1  # under the spec call's cap of 100 but one tile at it

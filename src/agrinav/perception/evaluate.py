@@ -920,9 +920,10 @@ def path_outcomes(gts: Sequence[dict], preds: Sequence[dict], path: str = "spec"
     of :func:`path_predictions` at the floors of ``path``. ``frames_at_limit``: images whose output the
     call's limits cut or, for "spray", that the detection node's rule
     (:func:`~agrinav.perception.thresholds.detection_problem`) refuses, so that no nozzle opens in them:
-    their figures describe boxes that path would not act on."""
+    their figures describe boxes that path would not act on. A tiled image counts where one of its parts
+    reached the cap (``parts_at_cap``, :func:`agrinav.perception.tiling.merge_tile_detections`)."""
     floors, cap, candidates = DETECTION_PATHS[path]
-    at_limit = sum(1 for p in preds if detection_problem(p, cap, candidates) is not None)
+    at_limit = sum(1 for p in preds if detection_problem(p, cap, candidates) is not None or p.get("parts_at_cap"))
     return {"errors": error_shares(gts, preds, min_score=floors), "detections": detection_shares(gts, preds, floors),
             "frames_at_limit": at_limit}
 

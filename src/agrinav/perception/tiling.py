@@ -84,13 +84,15 @@ def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: in
     (x0, y0, x1, y1) or from the whole image at (0, 0, width, height). Steps 1, 2 and 4 of the module
     docstring (step 2 against every other part given; ``edge_px`` in pixels of the network's
     ``input_size``, :func:`edge_margin`). ``num_candidates``: the most any part had (each part is one
-    forward pass)."""
+    forward pass); ``parts_at_cap``: how many parts returned ``max_detections`` boxes (their cap may have
+    cut boxes that the merged output, under the cap, does not show missing)."""
     import torch
     from torchvision.ops import batched_nms
 
-    moved, cuts, candidates = [], [], []
+    moved, cuts, candidates, at_cap = [], [], [], 0
     for d, window in parts:  # step 1, and which boxes may be cut pieces
         b = np.asarray(d["boxes"], np.float64).reshape(-1, 4) + np.array([window[0], window[1]] * 2, np.float64)
+        at_cap += int(len(b) >= max_detections)
         moved.append((b, np.asarray(d["scores"], np.float64).reshape(-1), np.asarray(d["labels"], np.int64).reshape(-1)))
         cuts.append(inner_edge_boxes(b, window, width, height, edge_margin(window, input_size, edge_px)))
         if "num_candidates" in d:
@@ -113,7 +115,7 @@ def merge_tile_detections(parts: Sequence[tuple[dict, Sequence[int]]], width: in
     lab = np.concatenate(labels) if labels else np.zeros(0, np.int64)
     kept = batched_nms(torch.from_numpy(b), torch.from_numpy(s), torch.from_numpy(lab), float(nms_iou))
     kept = kept[:max_detections].numpy()  # batched_nms returns the kept boxes by decreasing score
-    out = {"boxes": b[kept], "scores": s[kept], "labels": lab[kept]}
+    out = {"boxes": b[kept], "scores": s[kept], "labels": lab[kept], "parts_at_cap": at_cap}
     if candidates:
         out["num_candidates"] = max(candidates)
     return out
