@@ -383,3 +383,17 @@ def test_a_tile_at_its_cap_marks_the_image_at_the_limit():
     preds = [{"image_id": "0:a", **merge_tile_detections([(full, (0, 0, 50, 50))], 100, 50, 0.45, 100)},
              {"image_id": "0:b", **{**m2, "parts_at_cap": 1}}]
     assert path_outcomes(gts, preds, "spec")["frames_at_limit"] == 1  # under the spec call's cap of 100 but one tile at it
+
+
+def test_tiles_of_written_tiles_keep_their_photo():
+    t = tile_sample(_sample(np.zeros((100, 200, 3), np.uint8)), (0, 0, 100, 100))
+    from agrinav.perception.data.tiles import written_meta
+
+    back = Sample(image_id=t.image_id, path=None, image=t.image, width=100, height=100, boxes=t.boxes,
+                  labels=t.labels, meta=written_meta(t.meta))  # as a reader gives a written tile back
+    assert back.window is None and tile_source(back) == "img"
+    assert {tile_source(x) for x in tile_dataset(DetectionDataset([back]), parse_tiles("2x2")).samples} == {"img"}
+
+
+def test_a_side_too_short_for_its_columns_is_one_tile():
+    assert tile_windows(5, 40, parse_tiles("2x1@0.9")) == [(0, 0, 5, 40)]  # not (0, 5) twice

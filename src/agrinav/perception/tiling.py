@@ -73,7 +73,7 @@ def edge_margin(window: Sequence[int], input_size, edge_px: float = EDGE_PX) -> 
     the pixels of the tile at ``window``, which the data layer resized to the input."""
     if input_size is None:
         return float(edge_px)
-    ih, iw = (input_size, input_size) if isinstance(input_size, int) else tuple(input_size)
+    ih, iw = (input_size, input_size) if np.ndim(input_size) == 0 else tuple(input_size)
     return float(edge_px) * max(1.0, (window[2] - window[0]) / iw, (window[3] - window[1]) / ih)
 
 

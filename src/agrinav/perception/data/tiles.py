@@ -87,7 +87,7 @@ def _spans(length: int, count: int | None, size: int | None, overlap: float) -> 
     else:
         # count tiles of length t overlapping by overlap * t cover t * (count - (count - 1) * overlap)
         t = min(length, int(math.ceil(length / (count - (count - 1) * overlap))))
-    if count <= 1:
+    if count <= 1 or t >= length:
         return [(0, length)]
     starts = [int(round(k * (length - t) / (count - 1))) for k in range(count)]
     return [(a, a + t) for a in starts]
@@ -131,7 +131,8 @@ def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float
     before = meta["box_truncation"] if isinstance(meta.get("box_truncation"), list) else [0.0] * len(keep)
     meta["box_truncation"] = [round(1.0 - (1.0 - float(t)) * float(visible[k]), 3) for t, k in zip(before, keep)]
     source = s.meta.get("tile") or {}
-    meta["tile"] = {"of": source.get("of", s.image_id)}
+    written = s.meta.get("tiled_from") if isinstance(s.meta.get("tiled_from"), dict) else {}  # a tile read back
+    meta["tile"] = {"of": source.get("of", written.get("of", s.image_id))}
     if s.image is None:  # the pixels are read from the file: the window in its pixels (a tile of a tile composes)
         ox, oy = source.get("window", (0, 0))[:2]
         meta["tile"].update(window=[x0 + ox, y0 + oy, x1 + ox, y1 + oy],
