@@ -297,6 +297,14 @@ def test_eval_and_detect_with_tiles(tmp_path, confident_model, capsys):
     assert main(["detect", str(img), "--model", str(confident_model), "--out", str(tmp_path / "det4"),
                  "--tiles", "8x8", "-q"]) == 2
     assert "f.png: --tiles: grid 8x8 on 128 x 128 px gives tiles of" in capsys.readouterr().err
+    big = tmp_path / "big.png"  # with --skip-bad the small frame is left out and listed, the large one detected
+    Image.fromarray(np.zeros((600, 600, 3), np.uint8)).save(big)
+    assert main(["detect", str(img), str(big), "--model", str(confident_model), "--out", str(tmp_path / "det5"),
+                 "--tiles", "8x8", "--skip-bad", "-q"]) == 0
+    listed = json.loads((tmp_path / "det5" / "skipped.json").read_text())
+    assert [x["image"] for x in listed] == [str(img)] and "gives tiles of 20 x 20 px" in listed[0]["problem"]
+    assert [d["image"] for d in json.loads((tmp_path / "det5" / "detections.json").read_text())] == [str(big)]
+    assert "skipped 1 unreadable" in capsys.readouterr().out
     assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
                  "--tiles", "8x8", "-q", "--draw", "0"]) == 2
     assert "synth_2_00000: grid 8x8 on its 128 x 128 px" in capsys.readouterr().err

@@ -300,7 +300,7 @@ def cmd_detect(args) -> int:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
         print(f"{r['image']}: {n_r} rice, {n_w} weed")
-    print(f"-> {args.out}" + (f"; skipped {len(skipped)} unreadable images (see {Path(args.out) / 'skipped.json'})"
+    print(f"-> {args.out}" + (f"; skipped {len(skipped)} unreadable images (or too small for --tiles; see {Path(args.out) / 'skipped.json'})"
                               if skipped else "")
           + (f"; as Pascal VOC: {Path(args.out) / 'voc'} (voc:{Path(args.out) / 'voc'})" if args.voc else "")
           + (f"; as COCO: {Path(args.out) / 'coco'} (coco:{Path(args.out) / 'coco'})" if args.coco else ""))
@@ -491,8 +491,8 @@ def register(subparsers) -> None:
     p.add_argument("--score-threshold", type=_unit_float, default=None,
                    help="one threshold in [0, 1] for both classes instead of rice 0.25 / weed 0.15")
     p.add_argument("--skip-bad", action="store_true",
-                   help="skip unreadable images (counted, listed in skipped.json) instead of stopping at the "
-                        "first")
+                   help="skip unreadable images, and with --tiles frames too small for the grid (counted, listed in "
+                        "skipped.json) instead of stopping at the first")
     p.add_argument("--voc", action="store_true",
                    help="also write the detections as a Pascal VOC folder under --out/voc (each image as "
                         "decoded, as PNG; one XML per image, scores in <agrinav_meta>): pre-labels for a labelling "

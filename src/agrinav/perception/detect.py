@@ -468,7 +468,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     removed.
     ``tiles``: a tile grid (``"2x2"``, ``"640px@0.25"``): the model runs on each frame's overlapping tiles
     (and on the whole frame with ``whole_frame``) and their boxes are merged onto the frame
-    (:func:`agrinav.perception.tiling.predict_tiled`); ``tiles`` in each entry says so."""
+    (:func:`agrinav.perception.tiling.predict_tiled`); ``tiles`` in each entry says so. A frame too small
+    for the grid stops the command, naming it, or with ``skip_bad`` is left out and listed as above."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
@@ -546,8 +547,15 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         else:
             try:
                 d = predict_tiled(det, img, grid, score_threshold=score_threshold, whole_frame=whole_frame)
-            except DetectError as e:  # a frame too small for the grid: name it
-                raise DetectError(f"{fr.name}: {e}") from None
+            except DetectError as e:  # a frame too small for the grid: name it, or with skip_bad leave it out
+                if not skip_bad:
+                    raise DetectError(f"{fr.name}: {e}") from None
+                log.warning("skipped %s: %s", fr.name, e)
+                bad.append({"image": fr.name, "problem": str(e)})
+                if skipped is not None:
+                    skipped.append(bad[-1])
+                write(lambda: (out / "skipped.json").write_text(json.dumps(bad, indent=2)))
+                continue
         doc = detections_json(fr.name, d, names)
         if grid is not None:
             doc["tiles"] = {"grid": str(grid), "whole_frame": bool(whole_frame)}
