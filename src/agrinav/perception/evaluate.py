@@ -819,7 +819,9 @@ def _predict_tiled_datasets(predictor, datasets, size, batch_size, progress, des
     for k, ds in enumerate(datasets):
         tiled = tiled_images(ds, tiles)
         on_tiles = predict_datasets(predictor, [tiled.tiles], size, batch_size, progress, f"{desc} (tiles {tiles})")
-        whole = predict_datasets(predictor, [ds], size, batch_size, progress, desc) if whole_frame else None
+        # the whole frames join only images cut into several tiles (one tile is the whole image already)
+        several = len(tiled.tiles) > len(ds)
+        whole = predict_datasets(predictor, [ds], size, batch_size, progress, desc) if whole_frame and several else None
         calls = on_tiles if isinstance(on_tiles, tuple) else (on_tiles,)
         wholes = (whole if isinstance(whole, tuple) else (whole,)) if whole is not None else (None,) * len(calls)
         if len(merges) != len(calls):
@@ -1103,6 +1105,7 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     from agrinav.config import check_out_folder
     from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import DetectError, load_detector
+    from agrinav.perception.tiling import tiles_option
     from agrinav.perception.train import open_checked, resolve_device
 
     check_out_folder(out_dir)  # before the work, not after it
@@ -1110,8 +1113,6 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
         check_out_folder(Path(out_dir) / "worst", "--draw")
     if outcomes not in DETECTION_PATHS:
         raise ValueError(f"outcomes {outcomes!r}: must be one of {', '.join(DETECTION_PATHS)}")
-    from agrinav.perception.tiling import tiles_option
-
     grid = tiles_option(tiles)
     if grid is not None and outcomes == "spray":
         raise DetectError("--tiles with --outcomes spray: the spraying path's detection node runs on whole "
