@@ -263,3 +263,51 @@ def test_grouped_split_is_greedy_as_documented():
     7 / 5 where 6 / 6 exists (a better placement would change this figure and the docs with it)."""
     ds, groups = _grouped([(3, 1, 0), (3, 1, 0), (2, 1, 0), (2, 1, 0), (2, 1, 0)])
     assert sorted(len(p) for p in split_indices(ds, (0.5, 0.5), seed=0, groups=groups)) == [5, 7]
+
+
+def test_a_tile_of_a_test_image_is_a_leak_and_a_namesake_is_not(frames):
+    from agrinav.perception.data.tiles import parse_tiles, tile_dataset
+
+    train = tile_dataset(DetectionDataset(frames.samples[:6], name="photos"), parse_tiles("2x2"), name="train tiles")
+    test = DetectionDataset(frames.samples[4:], name="test")
+    r = check_datasets({"train": train, "test": test})
+    assert r["across"] == []  # a crop is no near-duplicate of its photo: the hash alone misses the leak
+    leaks = r["tiles_across"]
+    assert sorted((p["kind"], p["photo"], p["set_a"], p["set_b"]) for p in leaks) == sorted(
+        ("tile_of_image", frames.samples[k].image_id, "train", "test") for k in (4, 5) for _ in range(4))
+    assert all(p["distance"] <= MAX_DISTANCE for p in leaks)
+    # the same ids on other photos (COCO's numeric ids in two exports): the pixels say no
+    namesakes = DetectionDataset([Sample(s.image_id, None, frames.load_image(k), s.width, s.height, s.boxes, s.labels)
+                                  for s, k in zip(frames.samples[4:6], (9, 10))], name="namesakes")
+    assert check_datasets({"train": train, "other": namesakes})["tiles_across"] == []
+    # another aspect ratio under the same id is not that photo either
+    wide = DetectionDataset([Sample(frames.samples[4].image_id, None, np.zeros((128, 256, 3), np.uint8), 256, 128,
+                                    frames.samples[4].boxes, frames.samples[4].labels)], name="wide")
+    assert check_datasets({"train": train, "wide": wide})["tiles_across"] == []
+
+
+def test_tiles_of_one_photo_on_both_sides_leak_where_they_share_pixels(frames):
+    from agrinav.perception.data.tiles import parse_tiles, tile_dataset
+
+    photo = DetectionDataset(frames.samples[:1], name="photo")
+    for grid, pairs in (("2x2@0.5", 4), ("2x2@0", 0)):  # without overlap no pixels to compare
+        tiles = tile_dataset(photo, parse_tiles(grid))
+        top, bottom = tiles.subset([0, 1], name="top"), tiles.subset([2, 3], name="bottom")
+        found = check_datasets({"top": top, "bottom": bottom})["tiles_across"]
+        assert len(found) == pairs and all(p["kind"] == "tiles_of_one_photo" for p in found)
+    other = tile_dataset(DetectionDataset(frames.samples[1:2], name="other"), parse_tiles("2x2@0.5"))
+    assert check_datasets({"top": top, "other": other})["tiles_across"] == []
+
+
+def test_check_command_reports_tiles_across_sets(frames, tmp_path, capsys):
+    write_voc(DetectionDataset(frames.samples[:3], name="a"), tmp_path / "a")
+    write_voc(DetectionDataset(frames.samples[2:5], name="b"), tmp_path / "b")
+    specs = [f"tiles:2x2:voc:{tmp_path / 'a'}", f"voc:{tmp_path / 'b'}"]
+    assert data_main(["check", *specs, "--out", str(tmp_path / "chk"), "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "across sets: 0 near-duplicate pairs" in out
+    assert "across sets: 4 tiles cut from an image of another set, 0 pairs of tiles" in out and "is cut from" in out
+    report = json.loads((tmp_path / "chk" / "check.json").read_text())
+    assert {p["photo"] for p in report["tiles_across"]} == {frames.samples[2].image_id}
+    assert all("[tile " in p["a"] and p["b"].endswith(".png") for p in report["tiles_across"])
+    assert data_main(["check", *specs, "--strict", "-q"]) == 1

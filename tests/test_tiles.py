@@ -9,7 +9,8 @@ import pytest
 
 from agrinav.perception.data import DatasetError, DetectionDataset, Sample, open_dataset, write_coco, write_voc
 from agrinav.perception.data.splits import split_indices, with_tile_groups
-from agrinav.perception.data.tiles import TileGrid, parse_tiles, tile_dataset, tile_sample, tile_source, tile_windows
+from agrinav.perception.data.tiles import (TileGrid, parse_tiles, tile_dataset, tile_origin, tile_sample, tile_source,
+                                          tile_windows)
 from agrinav.perception.tiling import (edge_margin, inner_edge_boxes, merge_predictions, merge_tile_detections,
                                       tiled_images)
 
@@ -71,7 +72,7 @@ def test_tile_sample_clips_shifts_and_marks_cut_boxes_difficult():
     assert t.meta["box_truncation"] == [0.0, 0.65, 0.6, 0.024]  # the last: 0.5 of its 20.5 px left outside
     assert t.meta["rows_px"] == [[[0.0, 0.0], [50.0, 100.0]]]  # the crop-row line in the tile's pixels
     assert (t.width, t.height) == (100, 100) and np.array_equal(t.image, img[:, 100:])
-    assert t.meta["tile"] == {"of": "img"}  # in memory: its pixels are its own, no window of a file
+    assert t.meta["tile"] == {"of": "img", "cut": [100, 0, 200, 100], "photo_size": [200, 100]}  # no window to read
     assert tile_source(t) == "img" and tile_source(s) is None and t.image_id == "img_x100_y0"
 
 
@@ -344,10 +345,35 @@ def test_tiles_of_cached_and_of_tiled_samples():
     syn = open_dataset("synthetic:5:1:256")
     tiles = tile_dataset(syn, parse_tiles("2x2@0"))  # in memory: 128 x 128 tiles, no window
     cached = cache_images(tiles, 64)  # downscaled copies, as training caches them
-    assert cached.samples[3].meta["tile"] == {"of": syn.samples[0].image_id} and cached.samples[3].window is None
+    # downscaled, a tile keeps where it lies in its photo (in the photo's pixels), not a window to read
+    assert cached.samples[3].meta["tile"] == {"of": syn.samples[0].image_id, "cut": [128, 128, 256, 256],
+                                              "photo_size": [256, 256]} and cached.samples[3].window is None
     again = tile_dataset(cached, parse_tiles("2x1@0"))
     assert np.array_equal(again.load_image(1), cached.load_image(0)[:, 32:])
     assert tile_source(again.samples[1]) == syn.samples[0].image_id
+    # a tile of a downscaled tile: its place in the photo composes through the scale
+    assert tile_origin(again.samples[3]) == (syn.samples[0].image_id, (192, 0, 256, 128), (256, 256))
+    assert tile_origin(syn.samples[0]) is None
+
+
+def test_tile_origin_of_file_tiles_tiles_of_tiles_and_written_tiles(tmp_path):
+    syn = open_dataset("synthetic:3:1:128")
+    write_voc(syn, tmp_path / "voc")
+    tiles = open_dataset(f"tiles:2x2@0:voc:{tmp_path / 'voc'}")
+    photo = syn.samples[0].image_id
+    assert [tile_origin(t) for t in tiles.samples] == [(photo, w, (128, 128)) for w in tile_windows(128, 128, parse_tiles("2x2@0"))]
+    inner = tile_dataset(tiles, parse_tiles("2x2@0"))  # a tile of a file tile: its window is in the file
+    assert tile_origin(inner.samples[7]) == (photo, (96, 32, 128, 64), (128, 128)) == (photo, inner.samples[7].window,
+                                                                                      (128, 128))
+    write_voc(tiles, tmp_path / "tiles_voc")
+    back = open_dataset(f"voc:{tmp_path / 'tiles_voc'}")
+    by_id = {t.image_id: tile_origin(t) for t in tiles.samples}
+    assert back.samples and all(tile_origin(b) == by_id[b.image_id] for b in back.samples)
+    # a tile written before `cut` was kept: its file window says where it lies
+    old = Sample(image_id="t", path=None, image=np.zeros((8, 8, 3), np.uint8), width=8, height=8,
+                 boxes=np.zeros((0, 4), np.float32), labels=np.zeros(0, np.int64),
+                 meta={"tiled_from": {"of": "p", "window": [8, 0, 16, 8], "image_size": [16, 8]}})
+    assert tile_origin(old) == ("p", (8, 0, 16, 8), (16, 8))
 
 
 def test_one_decode_per_file_for_its_consecutive_tiles(tmp_path, monkeypatch):

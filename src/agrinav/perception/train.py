@@ -446,15 +446,15 @@ def open_checked(spec: str, skip_bad: bool, preflight: bool = True, role: str = 
 
 def _scaled_meta(meta: dict | None, sx: float, sy: float) -> dict:
     """A sample's meta after resizing its image by (sx, sy): pixel points (per box, the synthetic crop-row
-    lines) scaled too; a tile keeps the id of its photo but not its window in the file (its pixels are now
-    in memory, rescaled)."""
+    lines) scaled too; a tile keeps its photo and where it lies in it, but not its window in the file (its
+    pixels are now in memory, rescaled)."""
     out = {**dict(meta or {}), "cache_scale": [sx, sy]}
     if isinstance(out.get("box_base_px"), list):
         out["box_base_px"] = [[float(u) * sx, float(v) * sy] for u, v in out["box_base_px"]]
     if isinstance(out.get("rows_px"), list):
         out["rows_px"] = [[[float(u) * sx, float(v) * sy] for u, v in line] for line in out["rows_px"]]
-    if isinstance(out.get("tile"), dict):
-        out["tile"] = {"of": out["tile"].get("of")}
+    if isinstance(out.get("tile"), dict):  # where it lies in its photo stays (the photo's pixels)
+        out["tile"] = {k: v for k, v in out["tile"].items() if k in ("of", "cut", "photo_size")}
     return out
 
 

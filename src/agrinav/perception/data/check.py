@@ -1,12 +1,16 @@
-"""Dataset checks before training: near-duplicate images and conflicting boxes.
+"""Dataset checks before training: near-duplicate images, tiles across sets and conflicting boxes.
 
-``agrinav data check SPEC [SPEC ...] [--out DIR]`` looks for two faults of field datasets that no
+``agrinav data check SPEC [SPEC ...] [--out DIR]`` looks for three faults of field datasets that no
 reader can see in one file:
 
 - **Near-duplicate images**: consecutive video frames, or one photo exported twice, resized or
   recompressed. Split between train and test they leak: the test set then measures memory, not
   detection. Within one set they make a random split leak; ``agrinav data split --group
   near-duplicates`` keeps each group of them in one part.
+- **Tiles of one set cut from an image of another** (``tiles:GRID:SPEC``, or tiles written out and
+  read back): a crop is no near-duplicate of its photo, so each tile is compared with the pixels under
+  it of the photo it names, and with the other sets' tiles of that photo where they overlap
+  (:func:`tile_leaks`).
 - **Conflicting boxes**: two boxes on one plant (IoU >= ``conflict_iou``, default 0.9), of one class (a
   double annotation: a detector can match only one of them, so the other counts as a miss) or of the
   two classes (a label conflict: rice and weed on the same plant).
@@ -207,6 +211,96 @@ def copy_distances(dataset: DetectionDataset, limit: int = 100, max_distance: in
                 "caught": float(np.mean(np.asarray(v) <= max_distance))} if v else None for k, v in bits.items()}
 
 
+#: the smallest side, px, of the pixels two tiles of one photo share that :func:`tile_leaks` compares
+MIN_SHARED_PX = 16
+
+
+def _crop(image: np.ndarray, region, extent: tuple[int, int]) -> np.ndarray | None:
+    """The pixels of ``image`` under ``region`` = (x0, y0, x1, y1), given in a frame of ``extent`` =
+    (width, height) units that spans the whole image (the image may be rescaled); None when the crop is
+    under ``MIN_SHARED_PX`` a side."""
+    sx, sy = image.shape[1] / extent[0], image.shape[0] / extent[1]
+    x0, y0 = max(int(round(region[0] * sx)), 0), max(int(round(region[1] * sy)), 0)
+    x1, y1 = min(int(round(region[2] * sx)), image.shape[1]), min(int(round(region[3] * sy)), image.shape[0])
+    return image[y0:y1, x0:x1] if x1 - x0 >= MIN_SHARED_PX and y1 - y0 >= MIN_SHARED_PX else None
+
+
+def _bits(a: int, b: int) -> int:
+    return bin(int(a) ^ int(b)).count("1")
+
+
+def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarray],
+               max_distance: int = MAX_DISTANCE) -> list[dict]:
+    """Tiles (``tiles:GRID:SPEC``, or tiles written out and read back) of one set cut from an image of
+    another set, which the whole-image hashes cannot see (a tile is a crop, not a copy). Per pair of sets:
+
+    - ``tile_of_image``: a tile of one set whose photo (:func:`~.tiles.tile_origin`: its id, where the
+      tile lies in it and its size) is an image of the other set with that id and aspect: the image's
+      pixels under the tile are hashed and compared with the tile's hash;
+    - ``tiles_of_one_photo``: a tile of each set cut from one photo (same id and size) where the two
+      overlap: the pixels they share (at least ``MIN_SHARED_PX`` a side in each) are hashed in both.
+
+    The id proposes, the pixels decide: a pair is reported when the two hashes differ in at most
+    ``max_distance`` bits, so two photos that only share a name (COCO's numeric ids) are not. Tiles of
+    one photo that share no pixels (a grid ``@0``) are not compared. ``hashes``: each set's
+    :func:`dataset_hashes` (a tile's is its own pixels'). Returns ``{"kind", "set_a", "a", "set_b", "b",
+    "photo", "distance"}`` per pair, ``a`` the tile (for ``tile_of_image``) and ``set_a`` before
+    ``set_b`` in ``datasets`` otherwise."""
+    from .tiles import tile_origin
+
+    origins = {name: [tile_origin(s) for s in ds.samples] for name, ds in datasets.items()}
+    names = list(datasets)
+    found: list[dict] = []
+
+    def pair(kind, set_a, i, set_b, j, photo, d):
+        found.append({"kind": kind, "set_a": set_a, "a": _where(datasets[set_a].samples[i]), "set_b": set_b,
+                      "b": _where(datasets[set_b].samples[j]), "photo": photo, "distance": d})
+
+    for u, first in enumerate(names):
+        for second in names[u + 1:]:
+            for tiles_in, images_in in ((first, second), (second, first)):
+                whole: dict[str, list[int]] = {}
+                for j, s in enumerate(datasets[images_in].samples):
+                    if origins[images_in][j] is None:
+                        whole.setdefault(str(s.image_id), []).append(j)
+                wanted: dict[int, list[int]] = {}  # image j -> the tiles i that name it (each image read once)
+                for i, o in enumerate(origins[tiles_in]):
+                    for j in whole.get(o[0], []) if o is not None else []:
+                        wanted.setdefault(j, []).append(i)
+                for j, tiles in wanted.items():
+                    b = datasets[images_in].samples[j]
+                    image = None
+                    for i in tiles:
+                        _, cut, (pw, ph) = origins[tiles_in][i]
+                        if abs(b.width * ph - b.height * pw) > 0.02 * b.width * ph:
+                            continue  # another aspect ratio: not that photo
+                        image = datasets[images_in].load_image(j) if image is None else image
+                        crop = _crop(image, cut, (pw, ph))
+                        d = None if crop is None else _bits(phash(crop), hashes[tiles_in][i])
+                        if d is not None and d <= max_distance:
+                            pair("tile_of_image", tiles_in, i, images_in, j, origins[tiles_in][i][0], d)
+            by_photo: dict[tuple, list[int]] = {}
+            for j, o in enumerate(origins[second]):
+                if o is not None:
+                    by_photo.setdefault((o[0], o[2]), []).append(j)
+            for i, o in enumerate(origins[first]):
+                for j in by_photo.get((o[0], o[2]), []) if o is not None else []:
+                    p = origins[second][j]
+                    shared = (max(o[1][0], p[1][0]), max(o[1][1], p[1][1]), min(o[1][2], p[1][2]), min(o[1][3], p[1][3]))
+                    if shared[2] <= shared[0] or shared[3] <= shared[1]:
+                        continue
+                    crops = []
+                    for name, k, (x0, y0, x1, y1) in ((first, i, o[1]), (second, j, p[1])):
+                        region = (shared[0] - x0, shared[1] - y0, shared[2] - x0, shared[3] - y0)
+                        crops.append(_crop(datasets[name].load_image(k), region, (x1 - x0, y1 - y0)))
+                    if crops[0] is None or crops[1] is None:
+                        continue
+                    d = _bits(phash(crops[0]), phash(crops[1]))
+                    if d <= max_distance:
+                        pair("tiles_of_one_photo", first, i, second, j, o[0], d)
+    return found
+
+
 def _where(sample) -> str:
     """How a report names an image: its file (or archive member), else its id."""
     return sample.source or str(sample.image_id)
@@ -217,7 +311,9 @@ def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MA
                    hashes: dict[str, np.ndarray] | None = None) -> dict:
     """The report of ``agrinav data check`` for ``{name: dataset}`` (JSON-ready): per set its images,
     near-duplicate pairs and groups and box conflicts; ``within`` (each set's near-duplicate pairs),
-    ``across`` (pairs between two sets: a leak when they are train and test) and ``conflicts``.
+    ``across`` (pairs between two sets: a leak when they are train and test), ``tiles_across`` (a tile
+    of one set cut from an image, or sharing pixels with a tile, of another: :func:`tile_leaks`) and
+    ``conflicts``.
     ``hashes``: each set's :func:`dataset_hashes` where already computed (e.g. while decoding)."""
     hashes = dict(hashes or {})
     for name, ds in datasets.items():
@@ -247,6 +343,7 @@ def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MA
             for i, j, d in pairs:
                 report["across"].append({"set_a": first, "a": _where(datasets[first].samples[i]),
                                          "set_b": second, "b": _where(datasets[second].samples[j]), "distance": d})
+    report["tiles_across"] = tile_leaks(datasets, hashes, max_distance) if len(names) > 1 else []
     return report
 
 
@@ -269,6 +366,14 @@ def report_text(report: dict, shown: int = SHOWN) -> str:
                         "test set leaks" if across else ""))
     for p in across[:shown]:
         lines.append(f"  {p['set_a']} {p['a']}  ~  {p['set_b']} {p['b']}  ({p['distance']} bits)")
+    tiled = report.get("tiles_across", [])
+    if tiled:
+        of_image = sum(1 for p in tiled if p["kind"] == "tile_of_image")
+        lines.append(f"across sets: {of_image} tiles cut from an image of another set, {len(tiled) - of_image} pairs of "
+                     f"tiles of one photo sharing pixels - if they are train and test, the test set leaks")
+    for p in tiled[:shown]:
+        what = "is cut from" if p["kind"] == "tile_of_image" else f"shares pixels of {p['photo']} with"
+        lines.append(f"  {p['set_a']} {p['a']}  {what}  {p['set_b']} {p['b']}  ({p['distance']} bits)")
     for name, pairs in report["within"].items():
         for p in pairs[:shown]:
             lines.append(f"  within {name}: {p['a']}  ~  {p['b']}  ({p['distance']} bits)")
@@ -276,7 +381,7 @@ def report_text(report: dict, shown: int = SHOWN) -> str:
         what = "double annotation" if c["kind"] == "same_class" else "rice and weed on one plant"
         lines.append(f"  {c['set']} {c['image']}: {c['labels'][0]} {c['xyxy'][0]} and {c['labels'][1]} "
                      f"{c['xyxy'][1]} at IoU {c['iou']:.2f}: {what}")
-    more = (len(across) > shown or any(len(v) > shown for v in report["within"].values())
+    more = (len(across) > shown or len(tiled) > shown or any(len(v) > shown for v in report["within"].values())
             or len(report["conflicts"]) > shown)
     if more:
         lines.append(f"  (the first {shown} of each; all of them in check.json with --out)")
@@ -286,7 +391,7 @@ def report_text(report: dict, shown: int = SHOWN) -> str:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``agrinav data check SPEC [SPEC ...]``: near-duplicate images within and across the sets, and
     conflicting boxes; with ``--out DIR`` also ``DIR/check.json``. Exit 1 with ``--strict`` when a
-    near-duplicate spans two sets or a box conflict is found."""
+    near-duplicate or a tile spans two sets or a box conflict is found."""
     from agrinav.config import int_at_least
 
     from . import open_dataset, parse_class_map
@@ -299,12 +404,15 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.fill(
             "Check detection datasets before training: near-duplicate images within each set and across the sets "
-            "(a train image that is nearly a test image makes the test measure memory), and two boxes on one plant "
+            "(a train image that is nearly a test image makes the test measure memory), tiles of one set cut from "
+            "an image of another, and two boxes on one plant "
             "(a double annotation, or rice and weed on the same plant).", 100),
         epilog="Near-duplicates: a 64-bit perceptual hash (pHash: the lowest 8 x 8 DCT frequencies of the image "
                "at 32 x 32 px, each above or below their median) per image; pairs differing in at most "
                "--max-distance bits. It sees resized, recompressed and brightened copies and frames shifted "
-               "by a few per cent, not mirrored ones; --copies measures that on your images. "
+               "by a few per cent, not mirrored ones; --copies measures that on your images. A tile "
+               "(tiles:GRID:SPEC, or tiles written by data split) is also compared with the pixels under it of "
+               "the photo it names in the other sets, and with their tiles of that photo. "
                "docs/DATASETS.md (\"Checking a dataset\").\n"
                f"Example: {prog} voc:/data/rice_split/train voc:/data/rice_split/test --out runs/check\n"
                f"Keep near-duplicates in one part when splitting: agrinav data split voc:/data/rice --group "
@@ -323,7 +431,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="also check the images without a valid box (left out by default, as training leaves them "
                          "out; data split --keep-empty keeps them)")
     ap.add_argument("--strict", action="store_true",
-                    help="exit 1 when a near-duplicate spans two sets or a box conflict is found")
+                    help="exit 1 when a near-duplicate or a tile spans two sets or a box conflict is found")
     ap.add_argument("--copies", type=int_at_least(0, "--copies"), default=0, metavar="N",
                     help="also measure, on the first N images of each set, how many bits a resized and "
                          "recompressed, a brighter, a shifted and a mirrored copy of an image are from it: what "
@@ -367,5 +475,5 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "check.json").write_text(json.dumps(report, indent=1))
         print(f"wrote {out / 'check.json'}")
-    found = bool(report["across"] or report["conflicts"])
+    found = bool(report["across"] or report["tiles_across"] or report["conflicts"])
     return 1 if a.strict and found else 0

@@ -111,9 +111,10 @@ def tile_windows(width: int, height: int, grid: TileGrid) -> list[tuple[int, int
 def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float = MIN_VISIBLE) -> Sample:
     """The part of sample ``s`` inside ``window``: boxes clipped and shifted, cut boxes as described in
     the module docstring, the pixels cropped from an in-memory image now and from a file when read.
-    ``meta["tile"]``: ``of``, the id of the image it was cut from, and for a file-backed tile ``window``
-    and ``image_size`` in the file's pixels (:attr:`Sample.window`); an in-memory tile's pixels are its
-    own, so it carries no window."""
+    ``meta["tile"]``: ``of``, the id of the image it was cut from, ``cut`` and ``photo_size``, where in
+    that image it lies (:func:`tile_origin`), and for a file-backed tile ``window`` and ``image_size`` in
+    the file's pixels (:attr:`Sample.window`, what is read); an in-memory tile's pixels are its own, so
+    it carries no window."""
     x0, y0, x1, y1 = (int(v) for v in window)
     b = np.asarray(s.boxes, np.float64).reshape(-1, 4)
     c = np.stack([b[:, 0].clip(x0, x1), b[:, 1].clip(y0, y1), b[:, 2].clip(x0, x1), b[:, 3].clip(y0, y1)], axis=1)
@@ -133,6 +134,14 @@ def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float
     source = s.meta.get("tile") or {}
     written = s.meta.get("tiled_from") if isinstance(s.meta.get("tiled_from"), dict) else {}  # a tile read back
     meta["tile"] = {"of": source.get("of", written.get("of", s.image_id))}
+    origin = tile_origin(s)  # where this tile lies in its photo, in the photo's pixels (a tile of a tile composes)
+    if origin is None:
+        cut, photo_size = [x0, y0, x1, y1], [int(s.width), int(s.height)]
+    else:
+        (cx0, cy0, cx1, cy1), photo_size = origin[1], list(origin[2])
+        sx, sy = (cx1 - cx0) / max(int(s.width), 1), (cy1 - cy0) / max(int(s.height), 1)  # photo px per px
+        cut = [round(cx0 + x0 * sx), round(cy0 + y0 * sy), round(cx0 + x1 * sx), round(cy0 + y1 * sy)]
+    meta["tile"].update(cut=cut, photo_size=photo_size)
     if s.image is None:  # the pixels are read from the file: the window in its pixels (a tile of a tile composes)
         ox, oy = source.get("window", (0, 0))[:2]
         meta["tile"].update(window=[x0 + ox, y0 + oy, x1 + ox, y1 + oy],
@@ -173,6 +182,23 @@ def tile_source(s: Sample) -> str | None:
     written out and read back (``meta["tiled_from"]``, :func:`written_meta`)."""
     t = s.meta.get("tile") or s.meta.get("tiled_from")
     return str(t["of"]) if isinstance(t, dict) and "of" in t else None
+
+
+def tile_origin(s: Sample) -> tuple[str, tuple[int, int, int, int], tuple[int, int]] | None:
+    """Where a tile was cut: ``(of, cut, photo_size)``, the id of its photo, its ``(x0, y0, x1, y1)``
+    in that photo's pixels and the photo's ``(width, height)``; None for an image that is no tile, or a
+    tile that does not say where it lies. It survives rescaling (a cached tile), writing and reading
+    back (``meta["tiled_from"]``); tiles written before ``cut`` was kept give their file ``window``."""
+    t = s.meta.get("tile") or s.meta.get("tiled_from")
+    if not isinstance(t, dict) or "of" not in t:
+        return None
+    cut, size = t.get("cut", t.get("window")), t.get("photo_size", t.get("image_size"))
+    try:
+        x0, y0, x1, y1 = (int(v) for v in cut)
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        return None
+    return (str(t["of"]), (x0, y0, x1, y1), (w, h)) if x1 > x0 and y1 > y0 and w > 0 and h > 0 else None
 
 
 def written_meta(meta: dict) -> dict:
