@@ -308,7 +308,15 @@ def test_eval_and_detect_with_tiles(tmp_path, confident_model, capsys):
     assert "skipped 1 unreadable" in capsys.readouterr().out
     assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
                  "--tiles", "8x8", "-q", "--draw", "0"]) == 2
-    assert "synth_2_00000: grid 8x8 on its 128 x 128 px" in capsys.readouterr().err
+    assert "synth_2_00000: grid 8x8 on 128 x 128 px" in capsys.readouterr().err
+    # eval --skip-bad: the image too small for the grid is left out and listed, the large one evaluated
+    mixed = DetectionDataset(open_dataset("synthetic:2:1:128").samples + open_dataset("synthetic:3:1:512").samples)
+    write_voc(mixed, tmp_path / "mixed")
+    assert main(["eval", "--model", str(confident_model), "--dataset", f"voc:{tmp_path / 'mixed'}", "--out",
+                 str(tmp_path / "ev2"), "--tiles", "8x8", "-q", "--draw", "0", "--skip-bad"]) == 0
+    m = json.loads((tmp_path / "ev2" / "metrics.json").read_text())
+    assert m["num_images"] == 1 and len(m["skipped"]) == 1 and m["skipped"][0]["file"].endswith("synth_2_00000.png")
+    assert "gives tiles of 20 x 20 px" in m["skipped"][0]["reason"]
 
 
 def test_the_tile_recipe_and_its_control_differ_only_in_data_and_epochs():

@@ -1080,6 +1080,29 @@ def write_outputs(out_dir: str | Path, metrics: dict, gts, preds, extra: dict | 
     return out / "metrics.json"
 
 
+def _images_for_grid(ds, grid, skip_bad: bool, spec: str):
+    """``(ds, skipped)``: ``ds`` without the images too small to cut into ``grid``'s tiles, each listed as
+    ``{"file", "reason"}``; without ``skip_bad`` the first one is a TrainInputError naming it."""
+    from agrinav.perception.data.tiles import tile_windows
+    from agrinav.perception.train import TrainInputError
+
+    keep, skipped = [], []
+    for i, s in enumerate(ds.samples):
+        try:
+            tile_windows(s.width, s.height, grid)
+            keep.append(i)
+        except ValueError as e:
+            where = s.source or str(s.image_id)
+            if not skip_bad:
+                raise TrainInputError(f"eval dataset {spec!r}: {where}: {e} (--skip-bad leaves such images out)") from None
+            log.warning("skipping %s: %s", where, e)
+            skipped.append({"file": where, "reason": str(e)})
+    if skipped and not keep:
+        raise TrainInputError(f"eval dataset {spec!r}: no image is large enough for the tile grid {grid} "
+                              f"({len(skipped)} skipped)")
+    return (ds if not skipped else ds.subset(keep, name=ds.name)), skipped
+
+
 def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int | None = None,
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
@@ -1121,6 +1144,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     det = load_detector(model_spec, device=dev)  # a bad model file is named before the data is read
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
                                class_map=parse_class_map(class_map, "--class-map"), progress=progress)
+    if grid is not None:  # an image too small for the grid: named here, or with skip_bad left out and listed
+        ds, too_small = _images_for_grid(ds, grid, skip_bad, dataset_spec)
+        skipped = skipped + too_small
     if every_box:
         for s in ds.samples:
             s.difficult = np.zeros(len(s.labels), bool)
