@@ -28,6 +28,11 @@ TILES_HELP = ("run the model on the overlapping tiles of each image and merge th
               "optionally @OVERLAP (default 0.2), e.g. 2x2, 3x2@0.25, 640px; for large photos whose plants "
               "the resize to the network's input makes too small; use a model trained on such tiles "
               "(data.train tiles:GRID:SPEC; docs/DETECTION.md, 'Large images: tiles')")
+TTA_CHOICES = ("none", "hflip", "flips")  # agrinav.perception.models.tta.FLIP_MODES (a test keeps them equal)
+TTA_HELP = ("flip test-time augmentation: also run the model on the mirrored image (hflip: 2 passes a frame) or on "
+            "its three mirror images (flips: 4 passes) and average each anchor's scores and boxes before NMS; "
+            "+2.4 points of AP50 on synthetic:999:200 at 4x the time (docs/DETECTION.md, 'Test-time augmentation'); "
+            "for offline evaluation and pre-labels, not the spraying path (default none)")
 
 
 def _whole_frame(args) -> bool:
@@ -219,7 +224,8 @@ def cmd_eval(args) -> int:
                  batch_size=args.batch_size, score_threshold=args.score_threshold,
                  max_detections=args.max_detections, progress=not args.quiet, every_box=args.every_box,
                  pre_nms_top_k=args.pre_nms_top_k, class_map=args.class_map, nms_iou=args.nms_iou,
-                 outcomes=args.outcomes, draw=args.draw, tiles=args.tiles, whole_frame=_whole_frame(args))
+                 outcomes=args.outcomes, draw=args.draw, tiles=args.tiles, whole_frame=_whole_frame(args),
+                 tta=args.tta)
 
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
@@ -229,7 +235,7 @@ def cmd_eval(args) -> int:
           f"rice AP50 {f(pc['rice']['AP50'])}  weed AP50 {f(pc['weed']['AP50'])}  "
           f"(VOC mAP50 {f(m['mAP50_voc'])}; {m['num_images']} images; {m['protocol']}"
           + (f"; tiles {m['tiles']['grid']}{'' if m['tiles']['whole_frame'] else ', no whole frame'}" if m.get("tiles")
-             else "") + ") -> "
+             else "") + (f"; tta {m['tta']}" if m.get("tta", "none") != "none" else "") + ") -> "
           f"{Path(args.out) / 'metrics.json'}"
           + (f"; skipped {len(m['skipped'])} bad samples" if m.get("skipped") else ""))
     rb = m.get("ranking_bound")
@@ -295,7 +301,7 @@ def cmd_detect(args) -> int:
     res = run_detect(args.images, args.model, args.out, score_threshold=args.score_threshold,
                      skip_bad=args.skip_bad, skipped=skipped, voc=args.voc, every=args.every,
                      progress=not args.quiet, exif_orient=args.exif_orient, rank=args.rank, coco=args.coco,
-                     tiles=args.tiles, whole_frame=_whole_frame(args))
+                     tiles=args.tiles, whole_frame=_whole_frame(args), tta=args.tta)
     for r in res:
         n_r = sum(1 for v in r["labels"] if v == 1)
         n_w = sum(1 for v in r["labels"] if v == 2)
@@ -465,6 +471,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-whole-frame", action="store_true",
                    help="with --tiles: merge the tiles' boxes only (default: the whole frame's join them, for "
                         "plants larger than a tile)")
+    p.add_argument("--tta", choices=TTA_CHOICES, default="none",
+                   help=TTA_HELP + "; not with --outcomes spray (the spraying path's node runs one pass a frame)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("eval", cmd_eval, a))
@@ -516,6 +524,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-whole-frame", action="store_true",
                    help="with --tiles: merge the tiles' boxes only (default: the whole frame's join them, for "
                         "plants larger than a tile)")
+    p.add_argument("--tta", choices=TTA_CHOICES, default="none", help=TTA_HELP)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=lambda a: _guard("detect", cmd_detect, a))

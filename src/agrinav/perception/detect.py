@@ -180,6 +180,25 @@ class LoadedDetector:
     session: Any = None  # onnxruntime.InferenceSession when the model is an ONNX file
     output_names: list[str] = field(default_factory=list)
     device: Any = None
+    tta: str = "none"  # flip test-time augmentation (agrinav.perception.models.tta.FLIP_MODES); see use_tta
+
+    def use_tta(self, mode: str | None) -> "LoadedDetector":
+        """Run every pass as flip TTA ``mode`` ("none", "hflip": 2 passes, "flips": 4;
+        :mod:`agrinav.perception.models.tta`) from now on; DetectError naming the model where its
+        anchors or input size cannot be mirrored. Returns self."""
+        from agrinav.perception.models.tta import FLIP_MODES, TTAError, tta_layout
+
+        mode = mode or "none"
+        if mode not in FLIP_MODES:
+            raise DetectError(f"--tta {mode!r}: must be one of {', '.join(FLIP_MODES)}")
+        if mode != "none":
+            try:
+                s = self.input_size
+                tta_layout(self.model, *((int(s[0]), int(s[1])) if isinstance(s, (tuple, list)) else (int(s), int(s))))
+            except TTAError as e:
+                raise DetectError(f"{self.source}: --tta {mode}: {e}") from None
+        self.tta = mode
+        return self
 
     def torch_model(self, purpose: str):
         """The PyTorch model with its trained weights; for an ONNX file (whose twin only decodes, its weights
@@ -189,7 +208,19 @@ class LoadedDetector:
         return self.model
 
     def raw_outputs(self, images):
-        """Raw head outputs dict for a [B,3,S,S] float tensor (PyTorch or onnxruntime)."""
+        """Raw head outputs dict for a [B,3,S,S] float tensor (PyTorch or onnxruntime), averaged over the
+        flips of :attr:`tta` where set (:meth:`use_tta`)."""
+        if self.tta == "none":
+            return self._one_pass(images)
+        from agrinav.perception.models.tta import TTAError, flip_tta
+
+        try:
+            return flip_tta(self._one_pass, images, self.model, self.tta)
+        except TTAError as e:  # e.g. an input size (--size) whose cells the flip does not map onto themselves
+            raise DetectError(f"{self.source}: --tta {self.tta}: {e}") from None
+
+    def _one_pass(self, images):
+        """One pass of the network on a batch: the PyTorch model, or the ONNX session."""
         import torch
 
         if self.session is None:
@@ -326,8 +357,9 @@ def onnx_refused(spec: str | Path, purpose: str) -> DetectError:
                        f"(a .pt file or a bundled model's name)")
 
 
-def load_detector(spec: str | Path, device=None) -> LoadedDetector:
-    """Load ``spec`` (weights path, checkpoint, a bundled model's name or .onnx) as a :class:`LoadedDetector`."""
+def load_detector(spec: str | Path, device=None, tta: str | None = None) -> LoadedDetector:
+    """Load ``spec`` (weights path, checkpoint, a bundled model's name or .onnx) as a :class:`LoadedDetector`;
+    ``tta``: a flip test-time augmentation mode (:meth:`LoadedDetector.use_tta`; None: none)."""
     import torch
 
     from agrinav.perception import models
@@ -335,7 +367,7 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
     dev = torch.device(device) if device is not None else torch.device("cpu")
     spec_s = str(spec)
     if spec_s.lower().endswith(".onnx"):
-        return load_onnx_detector(spec_s)
+        return load_onnx_detector(spec_s).use_tta(tta)
     bundled = spec_s in models.BUNDLED_MODELS
     if not bundled and Path(spec_s).is_dir():
         raise DetectError(f"{spec_s}: is a directory, not a model file")
@@ -359,7 +391,7 @@ def load_detector(spec: str | Path, device=None) -> LoadedDetector:
     size = _size(meta.get("input_size") or getattr(model, "config", {}).get("input_size", 512))
     # NHWC weights and inputs: about 1.4-1.7x faster convolutions on CPU (same numbers to float rounding)
     model.to(dev, memory_format=torch.channels_last).eval()
-    return LoadedDetector(model=model, meta=meta, input_size=size, source=spec_s, device=dev)
+    return LoadedDetector(model=model, meta=meta, input_size=size, source=spec_s, device=dev).use_tta(tta)
 
 
 def load_onnx_detector(path: str | Path, threads: int = 0) -> LoadedDetector:
@@ -436,7 +468,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
                score_threshold: float | None = None, device=None, skip_bad: bool = False,
                skipped: list | None = None, voc: bool = False, every: int = 1, progress: bool = True,
                exif_orient: bool = False, rank: bool = False, coco: bool = False, tiles: str | None = None,
-               whole_frame: bool = True) -> list[dict]:
+               whole_frame: bool = True, tta: str | None = None) -> list[dict]:
     """The ``detect`` command: per image ``<stem>.json`` and ``<stem>_det.png`` under ``out_dir``, plus
     ``detections.json`` with all of them (each entry's ``outputs`` names its two files). Two images with
     the same stem (``a/x.jpg``, ``b/x.jpg``) get ``x``, ``x_2``, ... (in the order given, skipping a
@@ -469,7 +501,9 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
     ``tiles``: a tile grid (``"2x2"``, ``"640px@0.25"``): the model runs on each frame's overlapping tiles
     (and on the whole frame with ``whole_frame``) and their boxes are merged onto the frame
     (:func:`agrinav.perception.tiling.predict_tiled`); ``tiles`` in each entry says so. A frame too small
-    for the grid stops the command, naming it, or with ``skip_bad`` is left out and listed as above."""
+    for the grid stops the command, naming it, or with ``skip_bad`` is left out and listed as above.
+    ``tta``: flip test-time augmentation ("hflip": 2 passes a frame, "flips": 4;
+    :mod:`agrinav.perception.models.tta`); ``tta`` in each entry says so."""
     from PIL import Image
 
     from agrinav.config import check_out_folder
@@ -496,7 +530,7 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
 
     grid = tiles_option(tiles)
     files = expand_inputs(images)
-    det = load_detector(model_spec, device=device)
+    det = load_detector(model_spec, device=device, tta=tta)
     good, bad = [], []
     for p in bar(files, "checking inputs", progress):  # fail before writing anything
         try:
@@ -559,6 +593,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
         doc = detections_json(fr.name, d, names)
         if grid is not None:
             doc["tiles"] = {"grid": str(grid), "whole_frame": bool(whole_frame)}
+        if det.tta != "none":
+            doc["tta"] = det.tta
         if fr.index is not None:
             doc["video"], doc["frame"], doc["time_s"] = str(fr.path), fr.index, fr.time_s
         doc["width"], doc["height"] = int(img.shape[1]), int(img.shape[0])
@@ -587,7 +623,8 @@ def run_detect(images: Sequence[str | Path], model_spec: str = "bundled", out_di
                             boxes=boxes, labels=np.asarray(d["labels"], np.int64),
                             meta={"source": f"agrinav detect --model {model_spec}"
                                             + (f" --tiles {grid}" + ("" if whole_frame else " --no-whole-frame")
-                                               if grid is not None else ""),
+                                               if grid is not None else "")
+                                            + (f" --tta {det.tta}" if det.tta != "none" else ""),
                                   "box_scores": [round(float(v), 5) for v in d["scores"]]})
         if voc:
             write(lambda: write_voc(DetectionDataset([sample], name="agrinav detect", class_names=names), out / "voc"))

@@ -1107,7 +1107,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              device: str = "auto", skip_bad: bool = False, batch_size: int = 4, score_threshold: float = 0.01,
              max_detections: int = 100, progress: bool = True, every_box: bool = False,
              pre_nms_top_k: int | None = None, class_map=None, nms_iou: float | None = None,
-             outcomes: str = "spec", draw: int = 8, tiles: str | None = None, whole_frame: bool = True) -> dict:
+             outcomes: str = "spec", draw: int = 8, tiles: str | None = None, whole_frame: bool = True,
+             tta: str | None = None) -> dict:
     """The ``eval`` command: load a model (path, "bundled" or an .onnx file) and a dataset, write outputs.
 
     ``outcomes``: the deployment call whose detections ``errors`` and ``detections`` describe, a name of
@@ -1124,7 +1125,9 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     ``tiles``: a tile grid (``"2x2"``, ``"640px@0.25"``; :mod:`agrinav.perception.data.tiles`): every call
     runs on each image's tiles (and on the whole image with ``whole_frame``), merged per image
     (:mod:`agrinav.perception.tiling`), as ``agrinav detect --tiles`` runs; not with ``outcomes`` "spray":
-    the spraying path's detection node does not tile."""
+    the spraying path's detection node does not tile. ``tta``: flip test-time augmentation ("hflip", "flips";
+    :mod:`agrinav.perception.models.tta`) for every call, as ``agrinav detect --tta`` runs; not with
+    ``outcomes`` "spray" either (the node runs one pass a frame)."""
     from agrinav.config import check_out_folder
     from agrinav.perception.data import parse_class_map
     from agrinav.perception.detect import DetectError, load_detector
@@ -1140,8 +1143,11 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
     if grid is not None and outcomes == "spray":
         raise DetectError("--tiles with --outcomes spray: the spraying path's detection node runs on whole "
                           "frames, so tiled figures would not describe it")
+    if tta not in (None, "none") and outcomes == "spray":
+        raise DetectError("--tta with --outcomes spray: the spraying path's detection node runs one pass a frame, "
+                          "so figures with test-time augmentation would not describe it")
     dev = resolve_device(device)
-    det = load_detector(model_spec, device=dev)  # a bad model file is named before the data is read
+    det = load_detector(model_spec, device=dev, tta=tta)  # a bad model file is named before the data is read
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
                                class_map=parse_class_map(class_map, "--class-map"), progress=progress)
     if grid is not None:  # an image too small for the grid: named here, or with skip_bad left out and listed
@@ -1184,7 +1190,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
              "dropped": dict(ds.report.counts),
              "protocol": "every box counts" if every_box else "difficult boxes ignored",
              "outcomes": outcomes, "outcomes_input_size": det.input_size,
-             "tiles": None if grid is None else {"grid": str(grid), "whole_frame": bool(whole_frame)}}
+             "tiles": None if grid is None else {"grid": str(grid), "whole_frame": bool(whole_frame)},
+             "tta": det.tta}
     rows = per_image_rows(gts, path_preds, DETECTION_PATHS[outcomes][0], [s.source for s in ds.samples])
     metrics["labelling_rank"] = labelling_rank(rows)
     write_outputs(out_dir, metrics, gts, preds, extra)
