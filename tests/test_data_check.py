@@ -306,8 +306,31 @@ def test_check_command_reports_tiles_across_sets(frames, tmp_path, capsys):
     assert data_main(["check", *specs, "--out", str(tmp_path / "chk"), "-q"]) == 0
     out = capsys.readouterr().out
     assert "across sets: 0 near-duplicate pairs" in out
-    assert "across sets: 4 tiles cut from an image of another set, 0 pairs of tiles" in out and "is cut from" in out
+    assert "across sets: 4 pairs of a tile and the image of another set it was cut from, 0 pairs of tiles" in out
+    assert "is cut from" in out
     report = json.loads((tmp_path / "chk" / "check.json").read_text())
     assert {p["photo"] for p in report["tiles_across"]} == {frames.samples[2].image_id}
     assert all("[tile " in p["a"] and p["b"].endswith(".png") for p in report["tiles_across"])
     assert data_main(["check", *specs, "--strict", "-q"]) == 1
+
+
+def test_featureless_crops_of_namesakes_are_no_leak_and_resolutions_do_not_hide_one(frames):
+    from agrinav.perception.data.tiles import parse_tiles, tile_dataset
+
+    def with_white_sky(k):  # another photo under one name, its top half blown out
+        img = frames.load_image(k).copy()
+        img[:64] = 255
+        s = frames.samples[0]
+        return Sample("IMG_0001", None, img, s.width, s.height, s.boxes, s.labels)
+
+    a = tile_dataset(DetectionDataset([with_white_sky(0)], name="a"), parse_tiles("2x2@0.5"))
+    b = tile_dataset(DetectionDataset([with_white_sky(1)], name="b"), parse_tiles("2x2@0.5"))
+    assert check_datasets({"a": a, "b": b})["tiles_across"] == []  # the white crops would hash alike
+    photo = DetectionDataset([with_white_sky(0)], name="photo")
+    assert check_datasets({"a": a, "photo2": DetectionDataset([with_white_sky(1)], name="p2")})["tiles_across"] == []
+    # the same photo at half size, tiled: its tiles still meet the full-size ones
+    half = photo.samples[0]
+    small = Sample(half.image_id, None, jpeg_half(half.image), 64, 64, half.boxes / 2, half.labels)
+    c = tile_dataset(DetectionDataset([small], name="small"), parse_tiles("2x2@0.5"))
+    found = check_datasets({"a": a, "c": c})["tiles_across"]
+    assert found and all(p["kind"] == "tiles_of_one_photo" for p in found)

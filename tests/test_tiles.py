@@ -439,3 +439,15 @@ def test_tiles_of_written_tiles_keep_their_photo():
 
 def test_a_side_too_short_for_its_columns_is_one_tile():
     assert tile_windows(5, 40, parse_tiles("2x1@0.9")) == [(0, 0, 5, 40)]  # not (0, 5) twice
+
+
+def test_a_tile_of_a_tile_that_does_not_say_where_it_lies_does_not_guess():
+    from agrinav.perception.data.tiles import written_meta
+
+    t = tile_sample(_sample(np.zeros((100, 200, 3), np.uint8)), (100, 0, 200, 100))
+    old = dict(written_meta(t.meta))
+    old["tiled_from"] = {"of": "img"}  # as written before `cut` was kept, from an in-memory photo
+    back = Sample(image_id=t.image_id, path=None, image=t.image, width=100, height=100, boxes=t.boxes,
+                  labels=t.labels, meta=old)
+    inner = tile_sample(back, (0, 0, 50, 50))
+    assert tile_source(inner) == "img" and tile_origin(inner) is None  # not (0, 0, 50, 50) of the photo

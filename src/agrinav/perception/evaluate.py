@@ -1148,6 +1148,14 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                           "so figures with test-time augmentation would not describe it")
     dev = resolve_device(device)
     det = load_detector(model_spec, device=dev, tta=tta)  # a bad model file is named before the data is read
+    if det.tta != "none" and size:  # an input the flips cannot mirror, named before the data is read too
+        from agrinav.perception.models.tta import TTAError, tta_layout
+        from agrinav.perception.train import size_hw
+
+        try:
+            tta_layout(det.model, *size_hw(size))
+        except TTAError as e:
+            raise DetectError(f"{model_spec}: --tta {det.tta} at --size {size}: {e}") from None
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
                                class_map=parse_class_map(class_map, "--class-map"), progress=progress)
     if grid is not None:  # an image too small for the grid: named here, or with skip_bad left out and listed

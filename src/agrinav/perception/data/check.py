@@ -213,9 +213,12 @@ def copy_distances(dataset: DetectionDataset, limit: int = 100, max_distance: in
 
 #: the smallest side, px, of the pixels two tiles of one photo share that :func:`tile_leaks` compares
 MIN_SHARED_PX = 16
+#: grey-level spread (standard deviation, 0-255) under which a crop is featureless: blown-out sky, a black
+#: border, saturated water hash alike in any photo, so :func:`tile_leaks` does not compare such a crop
+MIN_TEXTURE = 4.0
 
 
-def _crop(image: np.ndarray, region, extent: tuple[int, int]) -> np.ndarray | None:
+def _crop(image: np.ndarray, region, extent: tuple[float, float]) -> np.ndarray | None:
     """The pixels of ``image`` under ``region`` = (x0, y0, x1, y1), given in a frame of ``extent`` =
     (width, height) units that spans the whole image (the image may be rescaled); None when the crop is
     under ``MIN_SHARED_PX`` a side."""
@@ -225,8 +228,22 @@ def _crop(image: np.ndarray, region, extent: tuple[int, int]) -> np.ndarray | No
     return image[y0:y1, x0:x1] if x1 - x0 >= MIN_SHARED_PX and y1 - y0 >= MIN_SHARED_PX else None
 
 
+def _textured(crop: np.ndarray | None) -> bool:
+    """Whether ``crop`` has the texture a hash can tell apart from another photo's (``MIN_TEXTURE``)."""
+    if crop is None:
+        return False
+    a = np.asarray(crop, np.float32)
+    grey = a @ np.array([0.299, 0.587, 0.114], np.float32) if a.ndim == 3 else a
+    return float(grey.std()) >= MIN_TEXTURE
+
+
 def _bits(a: int, b: int) -> int:
     return bin(int(a) ^ int(b)).count("1")
+
+
+def _same_aspect(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Two (width, height) of one photo at any resolution: equal aspect ratios, within 2 %."""
+    return abs(a[0] * b[1] - a[1] * b[0]) <= 0.02 * a[0] * b[1]
 
 
 def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarray],
@@ -235,17 +252,19 @@ def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarr
     another set, which the whole-image hashes cannot see (a tile is a crop, not a copy). Per pair of sets:
 
     - ``tile_of_image``: a tile of one set whose photo (:func:`~.tiles.tile_origin`: its id, where the
-      tile lies in it and its size) is an image of the other set with that id and aspect: the image's
-      pixels under the tile are hashed and compared with the tile's hash;
-    - ``tiles_of_one_photo``: a tile of each set cut from one photo (same id and size) where the two
-      overlap: the pixels they share (at least ``MIN_SHARED_PX`` a side in each) are hashed in both.
+      tile lies in it and its size) is an image of the other set with that id and aspect ratio: the
+      image's pixels under the tile are hashed and compared with the tile's hash;
+    - ``tiles_of_one_photo``: a tile of each set cut from one photo (same id and aspect ratio, at any
+      resolution) where the two overlap: the pixels they share (at least ``MIN_SHARED_PX`` a side in
+      each) are hashed in both.
 
     The id proposes, the pixels decide: a pair is reported when the two hashes differ in at most
-    ``max_distance`` bits, so two photos that only share a name (COCO's numeric ids) are not. Tiles of
-    one photo that share no pixels (a grid ``@0``) are not compared. ``hashes``: each set's
-    :func:`dataset_hashes` (a tile's is its own pixels'). Returns ``{"kind", "set_a", "a", "set_b", "b",
-    "photo", "distance"}`` per pair, ``a`` the tile (for ``tile_of_image``) and ``set_a`` before
-    ``set_b`` in ``datasets`` otherwise."""
+    ``max_distance`` bits, so two photos that only share a name (COCO's numeric ids) are not, unless
+    the crops compared are featureless (under ``MIN_TEXTURE``: not compared, as any two such crops hash
+    alike). Tiles of one photo that share no pixels (a grid ``@0``) are not compared. ``hashes``: each
+    set's :func:`dataset_hashes` (a tile's is its own pixels'). Each image is read once per photo it is
+    compared for. Returns ``{"kind", "set_a", "a", "set_b", "b", "photo", "distance"}`` per pair, ``a``
+    the tile (for ``tile_of_image``) and ``set_a`` before ``set_b`` in ``datasets`` otherwise."""
     from .tiles import tile_origin
 
     origins = {name: [tile_origin(s) for s in ds.samples] for name, ds in datasets.items()}
@@ -271,33 +290,52 @@ def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarr
                     b = datasets[images_in].samples[j]
                     image = None
                     for i in tiles:
-                        _, cut, (pw, ph) = origins[tiles_in][i]
-                        if abs(b.width * ph - b.height * pw) > 0.02 * b.width * ph:
+                        _, cut, photo_size = origins[tiles_in][i]
+                        if not _same_aspect((b.width, b.height), photo_size):
                             continue  # another aspect ratio: not that photo
                         image = datasets[images_in].load_image(j) if image is None else image
-                        crop = _crop(image, cut, (pw, ph))
-                        d = None if crop is None else _bits(phash(crop), hashes[tiles_in][i])
-                        if d is not None and d <= max_distance:
+                        crop = _crop(image, cut, photo_size)
+                        if not _textured(crop):
+                            continue
+                        d = _bits(phash(crop), hashes[tiles_in][i])
+                        if d <= max_distance:
                             pair("tile_of_image", tiles_in, i, images_in, j, origins[tiles_in][i][0], d)
-            by_photo: dict[tuple, list[int]] = {}
-            for j, o in enumerate(origins[second]):
-                if o is not None:
-                    by_photo.setdefault((o[0], o[2]), []).append(j)
-            for i, o in enumerate(origins[first]):
-                for j in by_photo.get((o[0], o[2]), []) if o is not None else []:
-                    p = origins[second][j]
-                    shared = (max(o[1][0], p[1][0]), max(o[1][1], p[1][1]), min(o[1][2], p[1][2]), min(o[1][3], p[1][3]))
-                    if shared[2] <= shared[0] or shared[3] <= shared[1]:
+            # tiles of one photo on both sides: grouped by the photo's id, each tile read once per photo
+            by_photo: dict[str, tuple[list[int], list[int]]] = {}
+            for side, name in enumerate((first, second)):
+                for k, o in enumerate(origins[name]):
+                    if o is not None:
+                        by_photo.setdefault(o[0], ([], []))[side].append(k)
+            for photo, (a_idx, b_idx) in by_photo.items():
+                if not a_idx or not b_idx:
+                    continue
+                a_cuts = np.array([[v / s for v, s in zip(origins[first][i][1], origins[first][i][2] * 2)]
+                                   for i in a_idx])  # in units of the photo's width and height
+                b_cuts = np.array([[v / s for v, s in zip(origins[second][j][1], origins[second][j][2] * 2)]
+                                   for j in b_idx])
+                lo = np.maximum(a_cuts[:, None, :2], b_cuts[None, :, :2])
+                hi = np.minimum(a_cuts[:, None, 2:], b_cuts[None, :, 2:])
+                overlapping = np.argwhere(np.all(hi > lo, axis=-1))
+                images: dict[tuple[str, int], np.ndarray] = {}
+
+                def image_of(name, k):
+                    if (name, k) not in images:
+                        images[(name, k)] = datasets[name].load_image(k)
+                    return images[(name, k)]
+
+                for x, y in overlapping:
+                    i, j = a_idx[x], b_idx[y]
+                    if not _same_aspect(origins[first][i][2], origins[second][j][2]):
                         continue
                     crops = []
-                    for name, k, (x0, y0, x1, y1) in ((first, i, o[1]), (second, j, p[1])):
-                        region = (shared[0] - x0, shared[1] - y0, shared[2] - x0, shared[3] - y0)
-                        crops.append(_crop(datasets[name].load_image(k), region, (x1 - x0, y1 - y0)))
-                    if crops[0] is None or crops[1] is None:
+                    for name, k, cut in ((first, i, a_cuts[x]), (second, j, b_cuts[y])):
+                        region = (lo[x, y, 0] - cut[0], lo[x, y, 1] - cut[1], hi[x, y, 0] - cut[0], hi[x, y, 1] - cut[1])
+                        crops.append(_crop(image_of(name, k), region, (cut[2] - cut[0], cut[3] - cut[1])))
+                    if not (_textured(crops[0]) and _textured(crops[1])):
                         continue
                     d = _bits(phash(crops[0]), phash(crops[1]))
                     if d <= max_distance:
-                        pair("tiles_of_one_photo", first, i, second, j, o[0], d)
+                        pair("tiles_of_one_photo", first, i, second, j, photo, d)
     return found
 
 
@@ -369,8 +407,9 @@ def report_text(report: dict, shown: int = SHOWN) -> str:
     tiled = report.get("tiles_across", [])
     if tiled:
         of_image = sum(1 for p in tiled if p["kind"] == "tile_of_image")
-        lines.append(f"across sets: {of_image} tiles cut from an image of another set, {len(tiled) - of_image} pairs of "
-                     f"tiles of one photo sharing pixels - if they are train and test, the test set leaks")
+        lines.append(f"across sets: {of_image} pairs of a tile and the image of another set it was cut from, "
+                     f"{len(tiled) - of_image} pairs of tiles of one photo sharing pixels - if they are train and "
+                     f"test, the test set leaks")
     for p in tiled[:shown]:
         what = "is cut from" if p["kind"] == "tile_of_image" else f"shares pixels of {p['photo']} with"
         lines.append(f"  {p['set_a']} {p['a']}  {what}  {p['set_b']} {p['b']}  ({p['distance']} bits)")

@@ -135,13 +135,14 @@ def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float
     written = s.meta.get("tiled_from") if isinstance(s.meta.get("tiled_from"), dict) else {}  # a tile read back
     meta["tile"] = {"of": source.get("of", written.get("of", s.image_id))}
     origin = tile_origin(s)  # where this tile lies in its photo, in the photo's pixels (a tile of a tile composes)
-    if origin is None:
-        cut, photo_size = [x0, y0, x1, y1], [int(s.width), int(s.height)]
-    else:
+    if origin is not None:
         (cx0, cy0, cx1, cy1), photo_size = origin[1], list(origin[2])
         sx, sy = (cx1 - cx0) / max(int(s.width), 1), (cy1 - cy0) / max(int(s.height), 1)  # photo px per px
-        cut = [round(cx0 + x0 * sx), round(cy0 + y0 * sy), round(cx0 + x1 * sx), round(cy0 + y1 * sy)]
-    meta["tile"].update(cut=cut, photo_size=photo_size)
+        meta["tile"].update(cut=[round(cx0 + x0 * sx), round(cy0 + y0 * sy), round(cx0 + x1 * sx), round(cy0 + y1 * sy)],
+                            photo_size=photo_size)
+    elif tile_source(s) is None:  # s is the photo itself
+        meta["tile"].update(cut=[x0, y0, x1, y1], photo_size=[int(s.width), int(s.height)])
+    # else: a tile that does not say where it lies (written before `cut` was kept): neither does this one
     if s.image is None:  # the pixels are read from the file: the window in its pixels (a tile of a tile composes)
         ox, oy = source.get("window", (0, 0))[:2]
         meta["tile"].update(window=[x0 + ox, y0 + oy, x1 + ox, y1 + oy],
