@@ -31,7 +31,8 @@ TILES_HELP = ("run the model on the overlapping tiles of each image and merge th
 TTA_CHOICES = ("none", "hflip", "flips")  # agrinav.perception.models.tta.FLIP_MODES (a test keeps them equal)
 TTA_HELP = ("flip test-time augmentation: also run the model on the mirrored image (hflip: 2 passes a frame) or on "
             "its three mirror images (flips: 4 passes) and average each anchor's scores and boxes before NMS; "
-            "+2.4 points of AP50 on synthetic:999:200 at 4x the time (docs/DETECTION.md, 'Test-time augmentation'); "
+            "flips adds 1.9 points of AP50 to bundled on synthetic:999:1000 and 6.6 on the CWFID test photos, at about "
+            "4x the time (docs/DETECTION.md, 'Test-time augmentation'); "
             "for offline evaluation and pre-labels, not the spraying path (default none)")
 
 
