@@ -108,6 +108,11 @@ def test_eval_and_detect_with_tta(tmp_path, confident_model, capsys):
     assert json.loads((out / "metrics.json").read_text())["tta"] == "flips"
     assert "tta flips" in capsys.readouterr().out
     assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
+                 "--tta", "hflip", "--tiles", "2x2", "-q", "--draw", "0"]) == 0  # every tile's pass flipped too
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["tta"] == "hflip" and m["tiles"]["grid"] == "2x2"
+    capsys.readouterr()
+    assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
                  "--tta", "flips", "--outcomes", "spray", "-q"]) == 2
     assert "runs one pass a frame" in capsys.readouterr().err
     assert main(["eval", "--model", str(confident_model), "--dataset", "synthetic:2:3:128", "--out", str(out),
