@@ -309,6 +309,8 @@ def test_check_command_reports_tiles_across_sets(frames, tmp_path, capsys):
     assert "across sets: 4 pairs of a tile and the image of another set it was cut from, 0 pairs of tiles" in out
     assert "is cut from" in out
     report = json.loads((tmp_path / "chk" / "check.json").read_text())
+    assert report["tiles"] == {specs[0]: {"tiles": 12, "photo_elsewhere": 4}}  # photo 2's tiles only
+    assert f"{specs[0]}: 12 tiles, 4 of them naming a photo another set holds" in out
     assert {p["photo"] for p in report["tiles_across"]} == {frames.samples[2].image_id}
     assert all("[tile " in p["a"] and p["b"].endswith(".png") for p in report["tiles_across"])
     assert data_main(["check", *specs, "--strict", "-q"]) == 1

@@ -382,7 +382,27 @@ def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MA
                 report["across"].append({"set_a": first, "a": _where(datasets[first].samples[i]),
                                          "set_b": second, "b": _where(datasets[second].samples[j]), "distance": d})
     report["tiles_across"] = tile_leaks(datasets, hashes, max_distance) if len(names) > 1 else []
+    report["tiles"] = tile_counts(datasets)
     return report
+
+
+def tile_counts(datasets: dict[str, DetectionDataset]) -> dict:
+    """Per set holding tiles: ``{"tiles": n, "photo_elsewhere": m}``, its tiles that say where they lie
+    in their photo, and how many of those name a photo that another set holds (as an image of that id,
+    or as tiles of it): the ones :func:`tile_leaks` can compare. A photo present under another name is
+    not found; a report that says so tells "compared and clean" from "never compared"."""
+    from .tiles import tile_origin
+
+    origins = {name: [tile_origin(s) for s in ds.samples] for name, ds in datasets.items()}
+    ids = {name: {str(s.image_id) for s, o in zip(ds.samples, origins[name]) if o is None}
+           | {o[0] for o in origins[name] if o is not None} for name, ds in datasets.items()}
+    out = {}
+    for name in datasets:
+        tiles = [o for o in origins[name] if o is not None]
+        if tiles:
+            elsewhere = set().union(*(ids[m] for m in datasets if m != name))
+            out[name] = {"tiles": len(tiles), "photo_elsewhere": sum(1 for o in tiles if o[0] in elsewhere)}
+    return out
 
 
 def report_text(report: dict, shown: int = SHOWN) -> str:
@@ -405,6 +425,10 @@ def report_text(report: dict, shown: int = SHOWN) -> str:
     for p in across[:shown]:
         lines.append(f"  {p['set_a']} {p['a']}  ~  {p['set_b']} {p['b']}  ({p['distance']} bits)")
     tiled = report.get("tiles_across", [])
+    if len(report["sets"]) > 1:
+        for name, c in report.get("tiles", {}).items():
+            lines.append(f"{name}: {c['tiles']} tiles, {c['photo_elsewhere']} of them naming a photo another set "
+                         f"holds (compared by pixels; a photo under another name is not found)")
     if tiled:
         of_image = sum(1 for p in tiled if p["kind"] == "tile_of_image")
         lines.append(f"across sets: {of_image} pairs of a tile and the image of another set it was cut from, "

@@ -58,8 +58,11 @@ def tta_layout(model, height: int, width: int) -> tuple[list[tuple[int, int]], i
         raise TTAError(f"flip TTA needs anchors at the cells' centres (center_offset 0.5, got {p.center_offset})")
     bad = [s for s in p.strides if height % s or width % s]
     if bad:
+        m = max(p.strides)
+        near = sorted({max(m, v // m * m) for v in (width, height)} | {(v // m + 1) * m for v in (width, height)})
         raise TTAError(f"flip TTA needs an input whose sides divide by every stride ({', '.join(map(str, p.strides))}); "
-                       f"{width} x {height} px does not divide by {bad[0]}")
+                       f"{width} x {height} px does not divide by {bad[0]}: use multiples of {m} "
+                       f"(e.g. {' or '.join(map(str, near[:2]))})")
     return [(height // s, width // s) for s in p.strides], gen.num_anchors_per_location
 
 
