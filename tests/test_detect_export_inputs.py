@@ -290,3 +290,17 @@ def test_export_decodes_its_calibration_images_before_exporting(tiny_model, tmp_
     assert not list(tmp_path.glob("m*"))
     assert cli.main(argv + ["--skip-bad"]) == 0
     assert (tmp_path / "m_int8.onnx").is_file() and (tmp_path / "m.onnx.json").is_file()
+
+
+def test_eval_of_a_fixed_size_onnx_graph_at_another_size_is_one_line(tiny_model, tmp_path, capsys):
+    import onnxruntime as ort
+
+    p = _onnx_with_meta(tmp_path, tiny_model, "e.onnx", lambda v: v)
+    side = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).get_inputs()[0].shape[-1]
+    if not isinstance(side, int):
+        pytest.skip("this exporter wrote a size-free graph: every size is taken")
+    assert cli.main(["eval", "--model", str(p), "--dataset", "synthetic:1:2:64", "--out", str(tmp_path / "ev"),
+                     "--size", str(side + 32), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"--size {side + 32}: {p} is an ONNX graph for {side} x {side} px inputs" in err
+    assert "onnxruntime failed" not in err  # refused before the data is read, not by the runtime
