@@ -186,19 +186,34 @@ class LoadedDetector:
         """Run every pass as flip TTA ``mode`` ("none", "hflip": 2 passes, "flips": 4;
         :mod:`agrinav.perception.models.tta`) from now on; DetectError naming the model where its
         anchors or input size cannot be mirrored. Returns self."""
-        from agrinav.perception.models.tta import FLIP_MODES, TTAError, tta_layout
+        from agrinav.perception.models.tta import FLIP_MODES
 
         mode = mode or "none"
         if mode not in FLIP_MODES:
             raise DetectError(f"--tta {mode!r}: must be one of {', '.join(FLIP_MODES)}")
-        if mode != "none":
-            try:
-                s = self.input_size
-                tta_layout(self.model, *((int(s[0]), int(s[1])) if isinstance(s, (tuple, list)) else (int(s), int(s))))
-            except TTAError as e:
-                raise DetectError(f"{self.source}: --tta {mode}: {e}") from None
+        self.check_size(self.input_size, tta=mode)
         self.tta = mode
         return self
+
+    def check_size(self, size, tta: str | None = None) -> None:
+        """DetectError where this detector cannot run at the input ``size`` (S or (h, w)): another size
+        than a fixed-size ONNX graph takes, or, with flip TTA (``tta``, default :attr:`tta`), a size whose
+        anchor grid the flips cannot mirror. Called before any data is read."""
+        h, w = (int(size[0]), int(size[1])) if isinstance(size, (list, tuple)) else (int(size), int(size))
+        if self.session is not None:
+            graph_hw = list(self.session.get_inputs()[0].shape)[-2:]
+            if all(isinstance(v, int) for v in graph_hw) and graph_hw != [h, w]:
+                raise DetectError(f"--size {size}: {self.source} is an ONNX graph for {graph_hw[0]} x {graph_hw[1]} "
+                                  f"px inputs; leave --size out, or export the weights at that size "
+                                  f"(agrinav export --size)")
+        tta = self.tta if tta is None else tta
+        if tta != "none":
+            from agrinav.perception.models.tta import TTAError, tta_layout
+
+            try:
+                tta_layout(self.model, h, w)
+            except TTAError as e:
+                raise DetectError(f"{self.source}: --tta {tta}: {e}") from None
 
     def torch_model(self, purpose: str):
         """The PyTorch model with its trained weights; for an ONNX file (whose twin only decodes, its weights

@@ -1148,21 +1148,8 @@ def run_eval(model_spec: str, dataset_spec: str, out_dir: str | Path, size: int 
                           "so figures with test-time augmentation would not describe it")
     dev = resolve_device(device)
     det = load_detector(model_spec, device=dev, tta=tta)  # a bad model file is named before the data is read
-    if det.session is not None and size:  # a fixed-size ONNX graph takes no other input, named before the data
-        graph_hw = list(det.session.get_inputs()[0].shape)[-2:]
-        want = [int(size[0]), int(size[1])] if isinstance(size, (list, tuple)) else [int(size), int(size)]
-        if all(isinstance(v, int) for v in graph_hw) and graph_hw != want:
-            raise DetectError(f"--size {size}: {model_spec} is an ONNX graph for {graph_hw[0]} x {graph_hw[1]} px "
-                              f"inputs; leave --size out, or export the weights at that size "
-                              f"(agrinav export --size)")
-    if det.tta != "none" and size:  # an input the flips cannot mirror, named before the data is read too
-        from agrinav.perception.models.tta import TTAError, tta_layout
-        from agrinav.perception.train import size_hw
-
-        try:
-            tta_layout(det.model, *size_hw(size))
-        except TTAError as e:
-            raise DetectError(f"{model_spec}: --tta {det.tta} at --size {size}: {e}") from None
+    if size:  # a size the model cannot take (a fixed ONNX graph's other sizes; one --tta cannot mirror), before the data
+        det.check_size(size)
     ds, skipped = open_checked(dataset_spec, skip_bad, preflight=True, role="eval", keep_empty=True,
                                class_map=parse_class_map(class_map, "--class-map"), progress=progress)
     if grid is not None:  # an image too small for the grid: named here, or with skip_bad left out and listed

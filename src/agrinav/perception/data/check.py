@@ -246,8 +246,15 @@ def _same_aspect(a: tuple[float, float], b: tuple[float, float]) -> bool:
     return abs(a[0] * b[1] - a[1] * b[0]) <= 0.02 * a[0] * b[1]
 
 
+def tile_origins(datasets: dict[str, DetectionDataset]) -> dict[str, list]:
+    """Per set, :func:`~.tiles.tile_origin` of each of its images (None for an image that is no tile)."""
+    from .tiles import tile_origin
+
+    return {name: [tile_origin(s) for s in ds.samples] for name, ds in datasets.items()}
+
+
 def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarray],
-               max_distance: int = MAX_DISTANCE) -> list[dict]:
+               max_distance: int = MAX_DISTANCE, origins: dict[str, list] | None = None) -> list[dict]:
     """Tiles (``tiles:GRID:SPEC``, or tiles written out and read back) of one set cut from an image of
     another set, which the whole-image hashes cannot see (a tile is a crop, not a copy). Per pair of sets:
 
@@ -264,10 +271,9 @@ def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarr
     alike). Tiles of one photo that share no pixels (a grid ``@0``) are not compared. ``hashes``: each
     set's :func:`dataset_hashes` (a tile's is its own pixels'). Each image is read once per photo it is
     compared for. Returns ``{"kind", "set_a", "a", "set_b", "b", "photo", "distance"}`` per pair, ``a``
-    the tile (for ``tile_of_image``) and ``set_a`` before ``set_b`` in ``datasets`` otherwise."""
-    from .tiles import tile_origin
-
-    origins = {name: [tile_origin(s) for s in ds.samples] for name, ds in datasets.items()}
+    the tile (for ``tile_of_image``) and ``set_a`` before ``set_b`` in ``datasets`` otherwise.
+    ``origins``: :func:`tile_origins` where already computed."""
+    origins = origins or tile_origins(datasets)
     names = list(datasets)
     found: list[dict] = []
 
@@ -381,19 +387,19 @@ def check_datasets(datasets: dict[str, DetectionDataset], max_distance: int = MA
             for i, j, d in pairs:
                 report["across"].append({"set_a": first, "a": _where(datasets[first].samples[i]),
                                          "set_b": second, "b": _where(datasets[second].samples[j]), "distance": d})
-    report["tiles_across"] = tile_leaks(datasets, hashes, max_distance) if len(names) > 1 else []
-    report["tiles"] = tile_counts(datasets)
+    origins = tile_origins(datasets)
+    report["tiles_across"] = tile_leaks(datasets, hashes, max_distance, origins) if len(names) > 1 else []
+    report["tiles"] = tile_counts(datasets, origins)
     return report
 
 
-def tile_counts(datasets: dict[str, DetectionDataset]) -> dict:
+def tile_counts(datasets: dict[str, DetectionDataset], origins: dict[str, list] | None = None) -> dict:
     """Per set holding tiles: ``{"tiles": n, "photo_elsewhere": m}``, its tiles that say where they lie
     in their photo, and how many of those name a photo that another set holds (as an image of that id,
     or as tiles of it): the ones :func:`tile_leaks` can compare. A photo present under another name is
-    not found; a report that says so tells "compared and clean" from "never compared"."""
-    from .tiles import tile_origin
-
-    origins = {name: [tile_origin(s) for s in ds.samples] for name, ds in datasets.items()}
+    not found; a report that says so tells "compared and clean" from "never compared". ``origins``:
+    :func:`tile_origins` where already computed."""
+    origins = origins or tile_origins(datasets)
     ids = {name: {str(s.image_id) for s, o in zip(ds.samples, origins[name]) if o is None}
            | {o[0] for o in origins[name] if o is not None} for name, ds in datasets.items()}
     out = {}

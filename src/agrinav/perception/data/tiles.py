@@ -132,8 +132,7 @@ def tile_sample(s: Sample, window: tuple[int, int, int, int], min_visible: float
     before = meta["box_truncation"] if isinstance(meta.get("box_truncation"), list) else [0.0] * len(keep)
     meta["box_truncation"] = [round(1.0 - (1.0 - float(t)) * float(visible[k]), 3) for t, k in zip(before, keep)]
     source = s.meta.get("tile") or {}
-    written = s.meta.get("tiled_from") if isinstance(s.meta.get("tiled_from"), dict) else {}  # a tile read back
-    meta["tile"] = {"of": source.get("of", written.get("of", s.image_id))}
+    meta["tile"] = {"of": tile_source(s) or s.image_id}  # a tile's photo, also for a tile read back (tiled_from)
     origin = tile_origin(s)  # where this tile lies in its photo, in the photo's pixels (a tile of a tile composes)
     if origin is not None:
         (cx0, cy0, cx1, cy1), photo_size = origin[1], list(origin[2])
