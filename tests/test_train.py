@@ -97,7 +97,8 @@ def test_shipped_recipes_load_and_match_the_spec():
 
 def test_every_shipped_recipe_loads_and_builds_its_model(monkeypatch):
     """Each ``train_*.yaml`` parses, and its model options build the model it names; the bundled stages
-    that warm-start name their init by run path (none by "bundled", whose file changes between stages)."""
+    that warm-start name their init (and a teacher) by run path (none by "bundled", whose file changes between
+    stages)."""
     from agrinav.perception.models import build_model
     from agrinav.perception.train import shipped_configs
 
@@ -108,6 +109,8 @@ def test_every_shipped_recipe_loads_and_builds_its_model(monkeypatch):
         cfg = load_config(shipped_config(name))
         if name.startswith("train_bundled") and cfg.model.init is not None:
             assert cfg.model.init.startswith("runs/"), (name, cfg.model.init)
+        if cfg.distill.teacher is not None:  # a teacher too: "bundled-accurate" names another file later
+            assert cfg.distill.teacher.startswith("runs/"), (name, cfg.distill.teacher)
         if cfg.model.name.startswith("lightweight"):
             build_model(cfg.model.name, input_size=cfg.model.input_size, **cfg.model.options)
     acc = load_config(shipped_config("train_bundled_accurate")).model

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from agrinav.config import int_at_least
-from agrinav.perception.detect import MODEL_HELP
+from agrinav.perception.detect import MODEL_HELP, TTA_MODES
 
 log = logging.getLogger("agrinav.perception.cli")
 
@@ -28,7 +28,7 @@ TILES_HELP = ("run the model on the overlapping tiles of each image and merge th
               "optionally @OVERLAP (default 0.2), e.g. 2x2, 3x2@0.25, 640px; for large photos whose plants "
               "the resize to the network's input makes too small; use a model trained on such tiles "
               "(data.train tiles:GRID:SPEC; docs/DETECTION.md, 'Large images: tiles')")
-TTA_CHOICES = ("none", "hflip", "flips")  # agrinav.perception.models.tta.FLIP_MODES (a test keeps them equal)
+TTA_CHOICES = TTA_MODES
 TTA_HELP = ("flip test-time augmentation: also run the model on the mirrored image (hflip: 2 passes a frame) or on "
             "its three mirror images (flips: 4 passes) and average each anchor's scores and boxes before NMS; "
             "flips adds 1.9 points of AP50 to bundled on synthetic:999:1000 and 6.6 on the CWFID test photos, at about "

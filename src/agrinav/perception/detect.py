@@ -27,6 +27,7 @@ log = logging.getLogger("agrinav.perception.detect")
 
 COLORS_RGB = {RICE: (40, 200, 40), WEED: (230, 40, 40)}
 #: what a model spec can be, for every command's --model help
+TTA_MODES = ("none", "hflip", "flips")  # agrinav.perception.models.tta.FLIP_MODES (a test keeps them equal)
 MODEL_HELP = ("weights file (best.pt / model.pt / last.pt), an exported .onnx, or a bundled model: 'bundled' "
               "(fast) or 'bundled-accurate' (docs/MODEL_CARD.md)")
 

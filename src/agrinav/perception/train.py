@@ -38,6 +38,11 @@ statistics) as well as the parameters (``torch.optim.swa_utils.AveragedModel`` w
 1.8 %). Validation, ``best.pt`` and ``model.pt`` use the average; ``last.pt`` holds the trained weights
 and the average, so a resumed run continues both.
 
+Knowledge distillation (``distill.teacher`` set): a frozen teacher detector on the same anchors scores
+each training batch as the student sees it (its flip-TTA average with ``distill.tta``), and
+``models/distill.py``'s terms join the loss, ``loss + weight (distill_cls + box_weight distill_box)``;
+validation loss stays the ground-truth loss.
+
 Early stopping ("stop when validation loss diverges from training loss"): after every epoch the
 validation loss is compared with its best so far; when it has not improved by ``min_delta`` for
 ``patience`` consecutive epochs the run stops (``patience = 0`` disables it).
@@ -66,6 +71,7 @@ from agrinav import config as cfglib
 from agrinav.config import ConfigError, check
 from agrinav.labels import CLASS_NAMES
 from agrinav.progress import bar
+from agrinav.perception.detect import TTA_MODES
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.train")
@@ -232,6 +238,27 @@ class EmaParams:
 
 
 @dataclass
+class DistillParams:
+    """Knowledge distillation from a teacher detector (``models/distill.py`` has the loss; DETECTION.md)."""
+
+    teacher: str | None = None  # path, bundled or bundled-accurate: the teacher's weights (None = off)
+    weight: float = 1.0  # 1; lambda, the distillation terms' weight beside the ground-truth loss
+    box_weight: float = 1.0  # 1; mu, the box term's weight within the distillation
+    gamma: float = 2.0  # 1; exponent of |p - q| in the classification term (0: plain soft BCE)
+    box_min_score: float = 0.1  # 1; the box term only where the teacher's best class score reaches this
+    tta: str = "none"  # none | hflip | flips: the teacher's flip TTA (2 or 4 teacher passes a step)
+
+    def validate(self) -> None:
+        check(self.teacher is None or (isinstance(self.teacher, str) and self.teacher.strip() != ""), "teacher",
+              "must be a weights path, bundled or bundled-accurate (or null: off)")
+        for k in ("weight", "box_weight", "gamma"):
+            v = getattr(self, k)
+            check(isinstance(v, (int, float)) and 0 <= v < math.inf, k, "must be finite and >= 0")
+        check(0.0 <= self.box_min_score <= 1.0, "box_min_score", "must be a score in [0, 1]")
+        check(self.tta in TTA_MODES, "tta", f"must be one of {', '.join(TTA_MODES)}")
+
+
+@dataclass
 class EarlyStopParams:
     patience: int = 3  # epochs without a val-loss improvement before stopping (0 = never stop early)
     min_delta: float = 0.0  # improvement smaller than this does not count (loss units)
@@ -264,6 +291,7 @@ class TrainConfig:
     optim: OptimParams = field(default_factory=OptimParams)
     schedule: ScheduleParams = field(default_factory=ScheduleParams)
     ema: EmaParams = field(default_factory=EmaParams)
+    distill: DistillParams = field(default_factory=DistillParams)
     early_stop: EarlyStopParams = field(default_factory=EarlyStopParams)
     eval: EvalParams = field(default_factory=EvalParams)
     epochs: int = 12  # training epochs (one epoch = len(train set) oversampled draws)
@@ -827,6 +855,78 @@ def build_from_config(cfg: TrainConfig, input_size: int, init: bool = True):
     return model
 
 
+def load_teacher(cfg: TrainConfig, student, input_size):
+    """The frozen teacher of ``cfg.distill`` (None when off), checked against ``student`` at ``input_size``:
+    both dense detectors on the same anchors and classes, and mirrorable there if ``distill.tta`` is set
+    (ConfigError naming the key otherwise)."""
+    if not cfg.distill.teacher:
+        return None
+    import torch
+
+    from agrinav.perception import models
+    from agrinav.perception.models.detector import DenseDetector
+    from agrinav.perception.models.distill import DistillError, check_compatible
+    from agrinav.perception.models.tta import TTAError, tta_layout
+
+    spec = cfg.distill.teacher
+    try:
+        teacher, _ = models.load_model(spec)
+    except models.ModelError as e:
+        raise ConfigError("distill.teacher", str(e)) from None
+    for role, m in (("teacher", teacher), ("student", student)):
+        if not isinstance(m, DenseDetector):
+            raise ConfigError("distill.teacher", f"distillation needs dense detectors (weeddet, lightweight, "
+                                                 f"lightweight_ds) on both sides; the {role} is {m.name}")
+    teacher.eval()
+    teacher.requires_grad_(False)
+    h, w = size_hw(input_size)
+    if cfg.distill.tta != "none":
+        try:
+            tta_layout(teacher, h, w)
+        except TTAError as e:
+            raise ConfigError("distill.tta", str(e)) from None
+    was = student.training
+    student.eval()
+    try:
+        with torch.no_grad():
+            x = torch.zeros(1, 3, h, w)
+            check_compatible(student(x), teacher(x))
+    except DistillError as e:
+        raise ConfigError("distill.teacher", f"{spec}: {e}") from None
+    finally:
+        student.train(was)
+    log.info("distilling from %s (%s%s): weight %g, box weight %g", spec, teacher.name,
+             f", teacher TTA {cfg.distill.tta}" if cfg.distill.tta != "none" else "", cfg.distill.weight,
+             cfg.distill.box_weight)
+    return teacher
+
+
+def teacher_outputs(teacher, images, tta: str = "none") -> dict:
+    """The frozen teacher's raw outputs on a training batch (its flip-TTA average when ``tta`` is set)."""
+    import torch
+
+    from agrinav.perception.models.tta import flip_tta
+
+    with torch.no_grad():
+        return flip_tta(teacher, images, teacher, tta) if tta != "none" else teacher(images)
+
+
+def with_distillation(losses: dict, outputs: dict, teacher_out: dict, student, p: DistillParams) -> dict:
+    """``losses`` (the student's ground-truth loss) with the distillation terms added to ``loss``
+    (``loss + weight (distill_cls + box_weight distill_box)``) and reported as ``distill_cls`` and
+    ``distill_box`` (detached, like the other components)."""
+    import torch
+
+    from agrinav.perception.models.distill import distill_loss
+
+    lp = student.loss_params
+    kd = distill_loss(outputs, teacher_out, losses["num_pos"], p.gamma, p.box_min_score,
+                      torch.tensor(lp.class_weights), lp.smooth_l1_beta)
+    total = losses["loss"] + p.weight * (kd["distill_cls"] + p.box_weight * kd["distill_box"])
+    return {**losses, "loss": total, "distill_cls": kd["distill_cls"].detach(),
+            "distill_box": kd["distill_box"].detach()}
+
+
 def weights_meta(cfg: TrainConfig, input_size: int, extra: dict | None = None) -> dict:
     from agrinav.perception import data as dl
 
@@ -1072,6 +1172,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
 
     # the model first: a bad model option or init is named before minutes of reading data
     model = build_from_config(cfg, size, init=not resume)
+    teacher = load_teacher(cfg, model, size)  # as the model: a teacher that cannot teach it is named first
     prepared = prepare_data(cfg, skip_bad=skip_bad or False)
     seed_everything(cfg.seed)  # the random state the model left, whatever reading the data drew
     if prepared.skipped:
@@ -1096,6 +1197,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     model = model.to(dev)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
+    if teacher is not None:
+        teacher = teacher.to(dev)
+        if cfg.channels_last:
+            teacher = teacher.to(memory_format=torch.channels_last)
     opt = make_optimizer(model.parameters(), cfg.optim)
     sched = make_scheduler(opt, cfg.schedule, cfg.epochs, iters)
     ema = make_ema(model, cfg.ema.decay)
@@ -1203,8 +1308,12 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         for it, (images, targets) in enumerate(epoch_bar):
             if it >= iters:
                 break
-            outputs = model(_to_device(images, dev, cfg.channels_last))
+            x = _to_device(images, dev, cfg.channels_last)
+            outputs = model(x)
             losses = model.loss(outputs, _targets_to(targets, dev))
+            if teacher is not None:
+                losses = with_distillation(losses, outputs, teacher_outputs(teacher, x, cfg.distill.tta), model,
+                                           cfg.distill)
             loss = losses["loss"]
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):
