@@ -336,3 +336,16 @@ def test_featureless_crops_of_namesakes_are_no_leak_and_resolutions_do_not_hide_
     c = tile_dataset(DetectionDataset([small], name="small"), parse_tiles("2x2@0.5"))
     found = check_datasets({"a": a, "c": c})["tiles_across"]
     assert found and all(p["kind"] == "tiles_of_one_photo" for p in found)
+
+
+def test_one_set_under_two_spellings_is_refused_and_its_tiles_are_not(frames, tmp_path, capsys):
+    write_voc(DetectionDataset(frames.samples[:3], name="a"), tmp_path / "a")
+    with pytest.raises(SystemExit):
+        data_main(["check", f"voc:{tmp_path / 'a'}", f"voc:{tmp_path / 'a'}/", "-q"])
+    assert "are the same 3 images (the same files): give each set once" in capsys.readouterr().err
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(SystemExit):  # a path through another folder is the same files too
+        data_main(["check", f"voc:{tmp_path / 'a'}", f"voc:{tmp_path / 'sub'}/../a", "-q"])
+    # the set and its own tiles are different images: checked, and the tiles found in it
+    assert data_main(["check", f"voc:{tmp_path / 'a'}", f"tiles:2x2:voc:{tmp_path / 'a'}", "-q"]) == 0
+    assert "12 pairs of a tile and the image of another set it was cut from" in capsys.readouterr().out

@@ -345,6 +345,18 @@ def tile_leaks(datasets: dict[str, DetectionDataset], hashes: dict[str, np.ndarr
     return found
 
 
+def image_files(dataset: DetectionDataset) -> frozenset | None:
+    """What the set's images are on disk: each sample's resolved file and, for a tile, where in it it lies
+    (None for a set with a sample that has no file, e.g. synthetic images)."""
+    keys = set()
+    for s in dataset.samples:
+        if s.path is None:
+            return None
+        tile = s.meta.get("tile") if s.meta else None
+        keys.add((str(Path(s.path).resolve()), json.dumps(tile, sort_keys=True, default=str) if tile else None))
+    return frozenset(keys)
+
+
 def _where(sample) -> str:
     """How a report names an image: its file (or archive member), else its id."""
     return sample.source or str(sample.image_id)
@@ -514,11 +526,16 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     cmap = parse_class_map(a.class_map, "--class-map") or None
     datasets: dict[str, DetectionDataset] = {}
     hashes: dict[str, np.ndarray] = {}
+    files: dict[str, frozenset | None] = {}
     for spec in a.specs:
         if spec in datasets:
             ap.error(f"{spec} is given twice")
         ds = open_dataset(spec, skip_bad=a.skip_bad, class_map=cmap,
                           params=ReadParams(keep_empty=True) if a.keep_empty else None)
+        files[spec] = image_files(ds)
+        same = next((other for other, f in files.items() if other != spec and f and f == files[spec]), None)
+        if same:  # voc:A and voc:A/ would be checked against each other, every image a "leak"
+            ap.error(f"{spec} and {same} are the same {len(files[spec])} images (the same files): give each set once")
         hashed: dict[int, int] = {}  # each image hashed in the decoding pass, not decoded a second time
         datasets[spec] = ds.decoded(skip_bad=a.skip_bad, progress=not a.quiet,
                                     each=lambda sample, image: hashed.__setitem__(id(sample), phash(image)))
