@@ -342,7 +342,7 @@ def test_one_set_under_two_spellings_is_refused_and_its_tiles_are_not(frames, tm
     write_voc(DetectionDataset(frames.samples[:3], name="a"), tmp_path / "a")
     with pytest.raises(SystemExit):
         data_main(["check", f"voc:{tmp_path / 'a'}", f"voc:{tmp_path / 'a'}/", "-q"])
-    assert "are the same 3 images (the same files): give each set once" in capsys.readouterr().err
+    assert "hold the same 3 image files: each image would be its own leak; give each set once" in capsys.readouterr().err
     (tmp_path / "sub").mkdir()
     with pytest.raises(SystemExit):  # a path through another folder is the same files too
         data_main(["check", f"voc:{tmp_path / 'a'}", f"voc:{tmp_path / 'sub'}/../a", "-q"])

@@ -92,7 +92,7 @@ def _tiny_teacher(tmp_path, **options) -> Path:
 
 def test_load_teacher_refuses_what_cannot_teach_naming_the_key(tmp_path):
     student = build_from_config(tiny_cfg(), 96)
-    assert load_teacher(tiny_cfg(), student, 96) is None  # off by default
+    assert load_teacher(tiny_cfg(), student, 96) == (None, None)  # off by default
     with pytest.raises(ConfigError, match="distill.teacher.*no such checkpoint"):
         load_teacher(tiny_cfg(distill={"teacher": str(tmp_path / "none.pt")}), student, 96)
     other = _tiny_teacher(tmp_path, anchor_base_scale=5.0)
@@ -100,22 +100,52 @@ def test_load_teacher_refuses_what_cannot_teach_naming_the_key(tmp_path):
         load_teacher(tiny_cfg(distill={"teacher": str(other)}), student, 96)
     (tmp_path / "teacher.pt").unlink()
     ok = _tiny_teacher(tmp_path)
-    teacher = load_teacher(tiny_cfg(distill={"teacher": str(ok), "tta": "flips"}), student, 96)
+    teacher, _ = load_teacher(tiny_cfg(distill={"teacher": str(ok), "tta": "flips"}), student, 96)
     assert not teacher.training and not any(p.requires_grad for p in teacher.parameters())
     assert student.training  # the check leaves the student as it was
     s80 = build_from_config(tiny_cfg(), 80)
     with pytest.raises(ConfigError, match="distill.tta.*divide by every stride"):
         load_teacher(tiny_cfg(distill={"teacher": str(ok), "tta": "hflip"}), s80, 80)
-    with pytest.raises(ConfigError, match="distill.teacher.*dense detectors.*the teacher is retinanet"):
-        from agrinav.perception import models
+    from agrinav.perception import models
 
-        rn = models.build_model("retinanet", num_classes=2)
-        models.save_model(rn, tmp_path / "rn.pt", {"input_size": 96})
+    rn = models.build_model("retinanet", num_classes=2)
+    models.save_model(rn, tmp_path / "rn.pt", {"input_size": 96})
+    with pytest.raises(ConfigError, match="distill.teacher.*dense teacher.*is retinanet"):
         load_teacher(tiny_cfg(distill={"teacher": str(tmp_path / "rn.pt")}), student, 96)
+    with pytest.raises(ConfigError, match="model.name.*dense student.*not retinanet"):
+        load_teacher(tiny_cfg(distill={"teacher": str(ok)}), rn, 96)
+    (tmp_path / "teacher.pt").unlink()
+    coded = _tiny_teacher(tmp_path, box_coder_weights=[10.0, 10.0, 5.0, 5.0])  # same anchors, other deltas
+    with pytest.raises(ConfigError, match="distill.teacher.*box_coder_weights \\(10.0, 10.0, 5.0, 5.0\\)"):
+        load_teacher(tiny_cfg(distill={"teacher": str(coded)}), student, 96)
+
+
+def test_loading_the_teacher_leaves_the_random_state_and_the_student_as_they_were(tmp_path):
+    ok = _tiny_teacher(tmp_path)
+    student = build_from_config(tiny_cfg(), 96)
+    before = {k: v.clone() for k, v in student.state_dict().items()}
+    torch.manual_seed(5)
+    state = torch.random.get_rng_state()
+    _, sha = load_teacher(tiny_cfg(distill={"teacher": str(ok)}), student, 96)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert all(torch.equal(before[k], v) for k, v in student.state_dict().items())
+    import hashlib
+
+    assert sha == hashlib.sha256(ok.read_bytes()).hexdigest()
+
+
+def test_gamma_one_or_more_keeps_gradients_finite_where_the_two_agree():
+    z = torch.tensor([[[0.3, 20.0]]], requires_grad=True)
+    t = {"cls_logits": torch.tensor([[[0.3, 20.0]]]), "bbox_regression": torch.zeros(1, 1, 4)}
+    for gamma in (0.0, 1.0, 2.0):
+        z.grad = None
+        distill_loss({"cls_logits": z, "bbox_regression": torch.zeros(1, 1, 4)}, t, 1.0, gamma)["distill_cls"].backward()
+        assert torch.isfinite(z.grad).all(), gamma
 
 
 def test_distill_config_values_are_checked():
     for bad, key in (({"tta": "rot90"}, "distill.tta"), ({"weight": -1.0}, "distill.weight"),
+                     ({"gamma": 0.5}, "distill.gamma"),
                      ({"box_min_score": 1.5}, "distill.box_min_score"), ({"teacher": " "}, "distill.teacher")):
         with pytest.raises(ConfigError, match=key.replace(".", "\\.")):
             tiny_cfg(distill=bad)
@@ -169,5 +199,36 @@ def test_a_run_with_a_teacher_logs_the_distillation_terms(tmp_path):
 
     _, meta = models.load_model(tmp_path / "run" / "model.pt")
     assert meta["training"]["distill"]["teacher"] == str(teacher)  # the weights say who taught them
+    assert meta["teacher_sha256"] == __import__("hashlib").sha256(teacher.read_bytes()).hexdigest()
     plain = train(tiny_cfg(epochs=1), tmp_path / "plain")
     assert "train_distill_cls" not in plain["history"][0]
+
+
+def test_a_run_with_a_teacher_resumes_exactly_and_not_with_another_teacher(tmp_path):
+    from test_train import assert_same_weights, state
+
+    teacher = _tiny_teacher(tmp_path)
+    cfg = dict(epochs=2, distill={"teacher": str(teacher), "tta": "hflip", "weight": 2.0})
+    train(tiny_cfg(**cfg), tmp_path / "full")
+    train(tiny_cfg(**cfg), tmp_path / "part", stop_after_epoch=1)
+    train(tiny_cfg(**cfg), tmp_path / "part", resume=True)
+    assert_same_weights(state(tmp_path / "full" / "last.pt"), state(tmp_path / "part" / "last.pt"))
+    train(tiny_cfg(**cfg), tmp_path / "again", stop_after_epoch=1)
+    (tmp_path / "teacher.pt").unlink()
+    _tiny_teacher(tmp_path, fpn_channels=16, head_channels=8)  # another model in the same file
+    from agrinav.perception.train import TrainInputError
+
+    with pytest.raises(TrainInputError, match="taught by a teacher file with sha256 .* resume with the same teacher"):
+        train(tiny_cfg(**cfg), tmp_path / "again", resume=True)
+
+
+def test_resuming_a_run_from_before_distillation_reports_no_change():
+    from agrinav import config as cfglib
+    from agrinav.perception.train import TrainConfig, _changed_keys, _with_defaults
+
+    now = cfglib.to_dict(tiny_cfg())
+    saved = {k: v for k, v in now.items() if k != "distill"}  # a checkpoint written before the block existed
+    assert "distill" in _changed_keys(saved, now)  # the false warning it gave
+    assert _changed_keys(_with_defaults(saved, cfglib.to_dict(TrainConfig())), now) == []
+    taught = cfglib.to_dict(tiny_cfg(distill={"teacher": "t.pt"}))
+    assert _changed_keys(_with_defaults(saved, cfglib.to_dict(TrainConfig())), taught) == ["distill.teacher"]

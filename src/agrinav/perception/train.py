@@ -254,6 +254,9 @@ class DistillParams:
         for k in ("weight", "box_weight", "gamma"):
             v = getattr(self, k)
             check(isinstance(v, (int, float)) and 0 <= v < math.inf, k, "must be finite and >= 0")
+        # |p - q|^gamma has an infinite slope at p = q for 0 < gamma < 1: NaN gradients wherever they agree
+        check(self.gamma == 0 or self.gamma >= 1, "gamma", "must be 0 or >= 1 (between, its gradient is NaN "
+                                                            "where student and teacher agree)")
         check(0.0 <= self.box_min_score <= 1.0, "box_min_score", "must be a score in [0, 1]")
         check(self.tta in TTA_MODES, "tta", f"must be one of {', '.join(TTA_MODES)}")
 
@@ -856,11 +859,14 @@ def build_from_config(cfg: TrainConfig, input_size: int, init: bool = True):
 
 
 def load_teacher(cfg: TrainConfig, student, input_size):
-    """The frozen teacher of ``cfg.distill`` (None when off), checked against ``student`` at ``input_size``:
-    both dense detectors on the same anchors and classes, and mirrorable there if ``distill.tta`` is set
-    (ConfigError naming the key otherwise)."""
+    """``(teacher, sha256 of its file)`` of ``cfg.distill`` (``(None, None)`` when off): frozen, and checked
+    against ``student`` at ``input_size``: both dense detectors on the same anchors, box coding and
+    classes, and mirrorable there if ``distill.tta`` is set (ConfigError naming the key otherwise). The
+    global random state is left as it was."""
     if not cfg.distill.teacher:
-        return None
+        return None, None
+    import hashlib
+
     import torch
 
     from agrinav.perception import models
@@ -869,14 +875,21 @@ def load_teacher(cfg: TrainConfig, student, input_size):
     from agrinav.perception.models.tta import TTAError, tta_layout
 
     spec = cfg.distill.teacher
-    try:
-        teacher, _ = models.load_model(spec)
-    except models.ModelError as e:
-        raise ConfigError("distill.teacher", str(e)) from None
-    for role, m in (("teacher", teacher), ("student", student)):
-        if not isinstance(m, DenseDetector):
-            raise ConfigError("distill.teacher", f"distillation needs dense detectors (weeddet, lightweight, "
-                                                 f"lightweight_ds) on both sides; the {role} is {m.name}")
+    if not isinstance(student, DenseDetector):
+        raise ConfigError("model.name", f"distillation needs a dense student (weeddet, lightweight, lightweight_ds), "
+                                        f"not {student.name}")
+    with torch.random.fork_rng(devices=[]):  # building the teacher draws its (overwritten) random init
+        try:
+            teacher, _ = models.load_model(spec)
+        except models.ModelError as e:
+            raise ConfigError("distill.teacher", str(e)) from None
+    if not isinstance(teacher, DenseDetector):
+        raise ConfigError("distill.teacher", f"distillation needs a dense teacher (weeddet, lightweight, "
+                                             f"lightweight_ds) on the student's anchors; {spec} is {teacher.name}")
+    sw, tw = tuple(student.box_coder.params.weights), tuple(teacher.box_coder.params.weights)
+    if sw != tw:
+        raise ConfigError("distill.teacher", f"{spec}: the teacher encodes boxes with box_coder_weights {tw}, the "
+                                             f"student with {sw}: their box deltas cannot be compared")
     teacher.eval()
     teacher.requires_grad_(False)
     h, w = size_hw(input_size)
@@ -890,15 +903,23 @@ def load_teacher(cfg: TrainConfig, student, input_size):
     try:
         with torch.no_grad():
             x = torch.zeros(1, 3, h, w)
-            check_compatible(student(x), teacher(x))
+            s_out = student(x)
+            try:
+                t_out = teacher(x)
+            except (RuntimeError, ValueError) as e:
+                raise ConfigError("distill.teacher", f"{spec}: the teacher fails on a {w} x {h} px input "
+                                                     f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+            check_compatible(s_out, t_out)
     except DistillError as e:
         raise ConfigError("distill.teacher", f"{spec}: {e}") from None
     finally:
         student.train(was)
-    log.info("distilling from %s (%s%s): weight %g, box weight %g", spec, teacher.name,
+    path = models.bundled_file(spec) if spec in models.BUNDLED_MODELS else Path(spec)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    log.info("distilling from %s (%s, sha256 %s%s): weight %g, box weight %g", spec, teacher.name, digest[:12],
              f", teacher TTA {cfg.distill.tta}" if cfg.distill.tta != "none" else "", cfg.distill.weight,
              cfg.distill.box_weight)
-    return teacher
+    return teacher, digest
 
 
 def teacher_outputs(teacher, images, tta: str = "none") -> dict:
@@ -1125,6 +1146,17 @@ _SCHEDULE_KEYS = {"cosine": ("min_lr",), "cosine_restarts": ("restart_epochs", "
 _WARMUP_KEYS = ("warmup_iters", "warmup_factor")
 
 
+def _with_defaults(saved: dict, defaults: dict) -> dict:
+    """``saved`` with the keys it lacks taken from ``defaults`` (recursively)."""
+    out = dict(saved)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(out[k], dict) and isinstance(v, dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
+
+
 def _changed_keys(saved: dict, now: dict, prefix: str = "") -> list[str]:
     """The dotted keys whose values differ between two config dicts (sorted)."""
     out = []
@@ -1172,7 +1204,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
 
     # the model first: a bad model option or init is named before minutes of reading data
     model = build_from_config(cfg, size, init=not resume)
-    teacher = load_teacher(cfg, model, size)  # as the model: a teacher that cannot teach it is named first
+    teacher, teacher_sha = load_teacher(cfg, model, size)  # as the model: a teacher that cannot teach it is named first
     prepared = prepare_data(cfg, skip_bad=skip_bad or False)
     seed_everything(cfg.seed)  # the random state the model left, whatever reading the data drew
     if prepared.skipped:
@@ -1223,7 +1255,14 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
             raise TrainInputError(f"--resume: {ckpt_path}: not a training checkpoint (it lacks "
                                   f"{', '.join(lacking) or 'a config'}; a weights file such as model.pt cannot be "
                                   f"resumed)")
-        diff = _changed_keys(ck["config"], cfg_dict)
+        # a key the checkpoint lacks came later (ema, distill): its run had the default, which is what it did
+        diff = _changed_keys(_with_defaults(ck["config"], cfglib.to_dict(TrainConfig())), cfg_dict)
+        saved_sha = ck.get("teacher_sha256")
+        if saved_sha and teacher_sha and saved_sha != teacher_sha:
+            raise TrainInputError(f"--resume: {ckpt_path}: the run was taught by a teacher file with sha256 "
+                                  f"{saved_sha[:12]}..., but distill.teacher {cfg.distill.teacher} now holds "
+                                  f"{teacher_sha[:12]}...: resume with the same teacher file, or train on from the "
+                                  f"run's weights in a new run")
         was = (ck["config"].get("optim") or {}).get("name")
         if was != cfg.optim.name:
             raise TrainInputError(f"--resume: {ckpt_path} was trained with optim.name={was}; resume it with that "
@@ -1284,6 +1323,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
     atomic_write_text(out / "config.yaml", _yaml_dump(cfg_dict))
     meta_base = {"train_sets": [d.name for d in prepared.train_sets], "val_sets": [d.name for d in prepared.val_sets],
                  "train_images": n_train, "device": str(dev)}
+    if teacher_sha:
+        meta_base["teacher_sha256"] = teacher_sha  # which file taught the weights, beside distill.teacher's path
     log.info("training %s (%s) on %s: %d train images (%d val), %d x %d px, batch %d, %d iters/epoch, %d epochs",
              cfg.recipe, cfg.model.name, dev, n_train, len(val_view) if val_view else 0, *size_hw(size)[::-1], batch,
              iters, cfg.epochs)
@@ -1392,7 +1433,8 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
                            "ema": ema.state_dict() if ema is not None else None, "epoch": epoch,
                            "history": history, "best": best, "early_stop": es,
                            "stop_reason": stop_reason, "rng": rng_states(), "config": cfg_dict,
-                           "model_name": cfg.model.name, "input_size": size, "iters_per_epoch": iters}, ckpt_path)
+                           "model_name": cfg.model.name, "input_size": size, "iters_per_epoch": iters,
+                           "teacher_sha256": teacher_sha}, ckpt_path)
         _write_csv(history, out / "train_log.csv")
         try:
             _plot(history, out / "train_curves.png")

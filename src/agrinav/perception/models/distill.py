@@ -34,7 +34,10 @@ from torch import Tensor
 
 
 class DistillError(ValueError):
-    """A teacher whose outputs cannot teach this student (another anchor layout or class count)."""
+    """A teacher whose outputs cannot teach this student (another anchor layout or class count).
+
+    The box coding must match too (``box_coder_weights``): ``agrinav.perception.train.load_teacher``
+    compares the two models' coders, which their outputs do not carry."""
 
 
 def check_compatible(student_out: dict, teacher_out: dict) -> None:
@@ -59,9 +62,12 @@ def distill_loss(student_out: dict, teacher_out: dict, normalizer: Tensor | floa
 
     ``teacher_out``: the teacher's ``cls_logits`` [B, N, C] and ``bbox_regression`` [B, N, 4] on the
     student's input (detached here); ``normalizer``: the ground-truth positives N of the batch;
-    ``gamma``, ``box_min_score``: the docstring's gamma and s_min; ``class_weights``: w_c, one per column.
+    ``gamma``, ``box_min_score``: the docstring's gamma (0 or >= 1: between, the slope of |p - q|^gamma is
+    infinite where the two agree) and s_min; ``class_weights``: w_c, one per column.
     """
     z = student_out["cls_logits"]
+    if z.dtype in (torch.float16, torch.bfloat16):  # sums over ~10^5 anchors: in fp32
+        z = z.float()
     q = torch.sigmoid(teacher_out["cls_logits"].detach().to(z.dtype))
     p = torch.sigmoid(z)
     cls = F.binary_cross_entropy_with_logits(z, q, reduction="none")
@@ -72,6 +78,7 @@ def distill_loss(student_out: dict, teacher_out: dict, normalizer: Tensor | floa
     norm = torch.as_tensor(normalizer, dtype=z.dtype, device=z.device).clamp(min=1.0)
     conf = q.max(dim=-1).values  # [B, N]
     w = torch.where(conf >= box_min_score, conf, torch.zeros_like(conf))
-    t, tau = student_out["bbox_regression"], teacher_out["bbox_regression"].detach().to(z.dtype)
+    t = student_out["bbox_regression"].to(z.dtype)
+    tau = teacher_out["bbox_regression"].detach().to(z.dtype)
     box = F.smooth_l1_loss(t, tau, beta=smooth_l1_beta, reduction="none").sum(-1) * w
     return {"distill_cls": cls.sum() / norm, "distill_box": box.sum() / norm}
