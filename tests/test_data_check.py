@@ -346,6 +346,11 @@ def test_one_set_under_two_spellings_is_refused_and_its_tiles_are_not(frames, tm
     (tmp_path / "sub").mkdir()
     with pytest.raises(SystemExit):  # a path through another folder is the same files too
         data_main(["check", f"voc:{tmp_path / 'a'}", f"voc:{tmp_path / 'sub'}/../a", "-q"])
+    import shutil
+
+    shutil.make_archive(str(tmp_path / "a"), "zip", tmp_path / "a")  # a zip is read into a fresh copy each time
+    with pytest.raises(SystemExit):
+        data_main(["check", f"voc:{tmp_path / 'a.zip'}", f"voc:{tmp_path / 'sub'}/../a.zip", "-q"])
     # the set and its own tiles are different images: checked, and the tiles found in it
     assert data_main(["check", f"voc:{tmp_path / 'a'}", f"tiles:2x2:voc:{tmp_path / 'a'}", "-q"]) == 0
     assert "12 pairs of a tile and the image of another set it was cut from" in capsys.readouterr().out

@@ -353,8 +353,20 @@ def image_files(dataset: DetectionDataset) -> frozenset | None:
         if s.path is None:
             return None
         tile = s.meta.get("tile") if s.meta else None
-        keys.add((str(Path(s.path).resolve()), json.dumps(tile, sort_keys=True, default=str) if tile else None))
+        member = (s.meta or {}).get("archive_member")  # ARCHIVE:member; path is a fresh temporary copy
+        where = _member_file(str(member)) if member else str(Path(s.path).resolve())
+        keys.add((where, json.dumps(tile, sort_keys=True, default=str) if tile else None))
     return frozenset(keys)
+
+
+def _member_file(member: str) -> str:
+    """``ARCHIVE:member`` with the archive's path resolved (the archive is the first prefix that is a file)."""
+    i = member.find(":")
+    while i > 0:
+        if Path(member[:i]).is_file():
+            return f"{Path(member[:i]).resolve()}:{member[i + 1:]}"
+        i = member.find(":", i + 1)
+    return member
 
 
 def _where(sample) -> str:
