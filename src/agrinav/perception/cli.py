@@ -388,7 +388,10 @@ def register(subparsers) -> None:
         epilog="Writes config.yaml, last.pt (resumable checkpoint), best.pt, model.pt, train_log.csv, "
                "train_curves.png, summary.json under --out.\n"
                "Example: agrinav train --config train_lightweight --set epochs=2 "
-               "--set data.train=[synthetic:0:64]")
+               "--set data.train=[synthetic:0:64]\n"
+               "Distillation: --set distill.teacher=PATH (a larger model on the same anchors, e.g. bundled-accurate "
+               "for a bundled-shaped student) adds its scores and boxes to the labels (docs/DETECTION.md, "
+               "'Knowledge distillation')")
     p.add_argument("--config", required=True,
                    help="recipe YAML (TrainConfig; unknown keys are refused), or a shipped recipe's name "
                         "(train_weeddet, train_baseline, train_lightweight, train_bundled, ...)")
