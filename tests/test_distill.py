@@ -96,8 +96,11 @@ def test_load_teacher_refuses_what_cannot_teach_naming_the_key(tmp_path):
     with pytest.raises(ConfigError, match="distill.teacher.*no such checkpoint"):
         load_teacher(tiny_cfg(distill={"teacher": str(tmp_path / "none.pt")}), student, 96)
     other = _tiny_teacher(tmp_path, anchor_base_scale=5.0)
-    with pytest.raises(ConfigError, match="distill.teacher.*anchors differ"):
+    with pytest.raises(ConfigError, match="distill.teacher.*anchors differ.*The teacher's anchors: .*anchor_base_scale 5"
+                                          ".*the student's: .*anchor_base_scale 3"):
         load_teacher(tiny_cfg(distill={"teacher": str(other)}), student, 96)
+    with pytest.raises(ConfigError, match="a folder, not a weights file: give the file, e.g. .*model.pt"):
+        load_teacher(tiny_cfg(distill={"teacher": str(tmp_path)}), student, 96)
     (tmp_path / "teacher.pt").unlink()
     ok = _tiny_teacher(tmp_path)
     teacher, _ = load_teacher(tiny_cfg(distill={"teacher": str(ok), "tta": "flips"}), student, 96)
@@ -214,12 +217,22 @@ def test_a_run_with_a_teacher_resumes_exactly_and_not_with_another_teacher(tmp_p
     train(tiny_cfg(**cfg), tmp_path / "part", resume=True)
     assert_same_weights(state(tmp_path / "full" / "last.pt"), state(tmp_path / "part" / "last.pt"))
     train(tiny_cfg(**cfg), tmp_path / "again", stop_after_epoch=1)
+    taught_by = teacher.read_bytes()
     (tmp_path / "teacher.pt").unlink()
     _tiny_teacher(tmp_path, fpn_channels=16, head_channels=8)  # another model in the same file
     from agrinav.perception.train import TrainInputError
 
     with pytest.raises(TrainInputError, match="taught by a teacher file with sha256 .* resume with the same teacher"):
         train(tiny_cfg(**cfg), tmp_path / "again", resume=True)
+    # the teacher may not be dropped, added or re-weighted on resume: the run's record would be wrong
+    teacher.write_bytes(taught_by)
+    with pytest.raises(TrainInputError, match="taught by distill.teacher=.*resume it with that teacher.*model.init="):
+        train(tiny_cfg(epochs=2), tmp_path / "again", resume=True)
+    with pytest.raises(TrainInputError, match="distill.weight \\(2.0 -> 1.0\\)"):
+        train(tiny_cfg(**{**cfg, "distill": {**cfg["distill"], "weight": 1.0}}), tmp_path / "again", resume=True)
+    train(tiny_cfg(epochs=2), tmp_path / "untaught", stop_after_epoch=1)
+    with pytest.raises(TrainInputError, match="trained without a teacher; resume it without distill.teacher"):
+        train(tiny_cfg(**cfg), tmp_path / "untaught", resume=True)
 
 
 def test_resuming_a_run_from_before_distillation_reports_no_change():

@@ -911,7 +911,16 @@ def load_teacher(cfg: TrainConfig, student, input_size):
                                                      f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
             check_compatible(s_out, t_out)
     except DistillError as e:
-        raise ConfigError("distill.teacher", f"{spec}: {e}") from None
+        sa, ta = student.anchor_generator.params, teacher.anchor_generator.params
+        layouts = ""
+        if sa != ta:
+            def layout(p):
+                size = f"anchor_sizes {list(p.sizes)}" if p.sizes is not None else f"anchor_base_scale {p.base_scale:g}"
+                return (f"strides {list(p.strides)}, {size}, anchor_ratios {list(p.ratios)}, anchor_center_offset "
+                        f"{p.center_offset:g}")
+            layouts = (f". The teacher's anchors: {layout(ta)}; the student's: {layout(sa)}. Give the student the "
+                       f"teacher's in model.options (the strides come with the architecture)")
+        raise ConfigError("distill.teacher", f"{spec}: {e}{layouts}") from None
     finally:
         student.train(was)
     path = models.bundled_file(spec) if spec in models.BUNDLED_MODELS else Path(spec)
@@ -1140,10 +1149,17 @@ def _pid_alive(pid: int) -> bool:
 # scheduler's its length and the keys its schedule reads (they would be overridden without a word); the
 # epochs before the resume were selected by eval.select and averaged by ema.decay (a change would compare
 # one metric with another, or mix averaged and plain weights).
-_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay", "eval.select", "ema.decay")
+_RESTORED_ON_RESUME = ("epochs", "optim.lr", "optim.momentum", "optim.weight_decay", "eval.select", "ema.decay",
+                       "distill.weight", "distill.box_weight", "distill.gamma", "distill.box_min_score", "distill.tta")
 _SCHEDULE_KEYS = {"cosine": ("min_lr",), "cosine_restarts": ("restart_epochs", "restart_mult", "min_lr"),
                   "step": ("step_epochs", "gamma"), "constant": ()}
 _WARMUP_KEYS = ("warmup_iters", "warmup_factor")
+
+
+def _init_hint(out: Path) -> str:
+    """``--set model.init=...``: the weights of the run in ``out`` to train on from in a new run."""
+    weights = next((f for f in (out / "model.pt", out / "best.pt") if f.is_file()), None)
+    return f"--set model.init={weights if weights else str(out / 'best.pt') + ', once an epoch has ended'}"
 
 
 def _with_defaults(saved: dict, defaults: dict) -> dict:
@@ -1258,11 +1274,19 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         # a key the checkpoint lacks came later (ema, distill): its run had the default, which is what it did
         diff = _changed_keys(_with_defaults(ck["config"], cfglib.to_dict(TrainConfig())), cfg_dict)
         saved_sha = ck.get("teacher_sha256")
+        saved_teacher = (ck["config"].get("distill") or {}).get("teacher")
+        if saved_teacher and not cfg.distill.teacher:  # the rest of the run would learn from the labels alone
+            raise TrainInputError(f"--resume: {ckpt_path}: the run was taught by distill.teacher={saved_teacher}; "
+                                  f"resume it with that teacher, or train on from its weights in a new run "
+                                  f"({_init_hint(out)})")
+        if cfg.distill.teacher and not saved_teacher:
+            raise TrainInputError(f"--resume: {ckpt_path}: the run was trained without a teacher; resume it without "
+                                  f"distill.teacher, or teach its weights in a new run ({_init_hint(out)})")
         if saved_sha and teacher_sha and saved_sha != teacher_sha:
             raise TrainInputError(f"--resume: {ckpt_path}: the run was taught by a teacher file with sha256 "
                                   f"{saved_sha[:12]}..., but distill.teacher {cfg.distill.teacher} now holds "
                                   f"{teacher_sha[:12]}...: resume with the same teacher file, or train on from the "
-                                  f"run's weights in a new run")
+                                  f"run's weights in a new run ({_init_hint(out)})")
         was = (ck["config"].get("optim") or {}).get("name")
         if was != cfg.optim.name:
             raise TrainInputError(f"--resume: {ckpt_path} was trained with optim.name={was}; resume it with that "
@@ -1282,12 +1306,10 @@ def _train(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool, device: s
         if saved_size is not None and plain_size(saved_size) != plain_size(size):
             fixed.append(f"input size ({saved_size} -> {size}: model.input_size{'_gpu' if on_gpu else ''})")
         if fixed:  # the checkpoint's optimizer and schedule states would silently override these
-            weights = next((f for f in (out / "model.pt", out / "best.pt") if f.is_file()), None)
             raise TrainInputError(f"--resume: {ckpt_path}: the learning-rate schedule, optimizer settings, steps, "
-                                  f"epoch selection and weight average are saved with the run and cannot change "
-                                  f"on resume, but this config changes {'; '.join(fixed)}. Resume with the run's "
-                                  f"values, or train on from its weights in a new run (--set model.init="
-                                  f"{weights if weights else str(out / 'best.pt') + ', once an epoch has ended'})")
+                                  f"epoch selection, weight average and distillation are saved with the run and "
+                                  f"cannot change on resume, but this config changes {'; '.join(fixed)}. Resume with "
+                                  f"the run's values, or train on from its weights in a new run ({_init_hint(out)})")
         if diff:  # what is left may change (data, augmentation, logging ...), but not without a word
             log.warning("resuming with a config that differs from the checkpoint's in %s; the result will not "
                         "equal an uninterrupted run", ", ".join(diff))

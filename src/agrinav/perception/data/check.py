@@ -547,7 +547,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         files[spec] = image_files(ds)
         same = next((other for other, f in files.items() if other != spec and f and f == files[spec]), None)
         if same:  # voc:A and voc:A/ would be checked against each other, every image a "leak"
-            ap.error(f"{spec} and {same} hold the same {len(files[spec])} image files: each image would be its own "
+            ap.error(f"{same} and {spec} hold the same {len(files[spec])} image files: each image would be its own "
                      f"leak; give each set once")
         hashed: dict[int, int] = {}  # each image hashed in the decoding pass, not decoded a second time
         datasets[spec] = ds.decoded(skip_bad=a.skip_bad, progress=not a.quiet,

@@ -130,8 +130,12 @@ def load_model(path: str | Path = "bundled", map_location: str | torch.device = 
                              f"(the training command writes it), or pass a checkpoint path instead of {str(path)!r}")
     else:
         p = Path(path)
+        if p.is_dir():
+            raise ModelError(f"{p}: a folder, not a weights file: give the file, e.g. {p / 'model.pt'} for a run's "
+                             f"final weights")
         if not p.is_file():
-            raise ModelError(f"{p}: no such checkpoint file")
+            raise ModelError(f"{p}: no such checkpoint file (the bundled models are named "
+                             f"{', '.join(sorted(BUNDLED_MODELS))})")
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # corrupt, truncated, or not made by save_model
