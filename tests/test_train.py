@@ -597,3 +597,15 @@ def test_val_group_too_coarse_for_a_validation_part_says_so(tmp_path, caplog):
                                         "val_group": "folder", "augment_params": {"hue": 0.0}}))
     assert p.val_sets == [] and sum(len(d) for d in p.train_sets) == 6
     assert "too few groups" in caplog.text and "data.val_group folder" in caplog.text
+
+
+def test_an_interrupted_train_says_how_to_resume(tmp_path, monkeypatch, capsys):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_train", interrupted)
+    rc = cli.main(["train", "--config", str(write_tiny(tmp_path / "c.yaml")), "--out", str(tmp_path / "run")])
+    assert rc == 130
+    err = capsys.readouterr().err
+    assert "interrupted; the last finished epoch is kept: continue with the same command and --resume" in err
+    assert f"(--out {tmp_path / 'run'})" in err

@@ -87,7 +87,10 @@ def _guard(cmd: str, fn, args) -> int:
     except _input_errors() as e:
         return _fail(cmd, e, 2)
     except KeyboardInterrupt:
-        return _fail(cmd, "interrupted", 130)
+        out = getattr(args, "out", None) if cmd == "train" else None
+        resume = (f"; the last finished epoch is kept: continue with the same command and --resume"
+                  f"{f' (--out {out})' if out else ''}") if cmd == "train" else ""
+        return _fail(cmd, f"interrupted{resume}", 130)
     except Exception as e:
         from agrinav.perception.export import ExportError
 
