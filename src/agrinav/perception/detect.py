@@ -27,9 +27,17 @@ log = logging.getLogger("agrinav.perception.detect")
 
 COLORS_RGB = {RICE: (40, 200, 40), WEED: (230, 40, 40)}
 #: what a model spec can be, for every command's --model help
-TTA_MODES = ("none", "hflip", "flips")  # agrinav.perception.models.tta.FLIP_MODES (a test keeps them equal)
 MODEL_HELP = ("weights file (best.pt / model.pt / last.pt), an exported .onnx, or a bundled model: 'bundled' "
               "(fast) or 'bundled-accurate' (docs/MODEL_CARD.md)")
+#: the flip TTA modes (agrinav.perception.models.tta.FLIP_MODES, which imports torch; a test keeps them equal)
+TTA_MODES = ("none", "hflip", "flips")
+
+
+def size_hw(size) -> tuple[int, int]:
+    """A network input size, S or [h, w], as (h, w)."""
+    if isinstance(size, (list, tuple)):
+        return int(size[0]), int(size[1])
+    return int(size), int(size)
 
 
 class DetectError(ValueError):
@@ -187,11 +195,9 @@ class LoadedDetector:
         """Run every pass as flip TTA ``mode`` ("none", "hflip": 2 passes, "flips": 4;
         :mod:`agrinav.perception.models.tta`) from now on; DetectError naming the model where its
         anchors or input size cannot be mirrored. Returns self."""
-        from agrinav.perception.models.tta import FLIP_MODES
-
         mode = mode or "none"
-        if mode not in FLIP_MODES:
-            raise DetectError(f"--tta {mode!r}: must be one of {', '.join(FLIP_MODES)}")
+        if mode not in TTA_MODES:
+            raise DetectError(f"--tta {mode!r}: must be one of {', '.join(TTA_MODES)}")
         self.check_size(self.input_size, tta=mode)
         self.tta = mode
         return self
@@ -200,7 +206,7 @@ class LoadedDetector:
         """DetectError where this detector cannot run at the input ``size`` (S or (h, w)): another size
         than a fixed-size ONNX graph takes, or, with flip TTA (``tta``, default :attr:`tta`), a size whose
         anchor grid the flips cannot mirror. Called before any data is read."""
-        h, w = (int(size[0]), int(size[1])) if isinstance(size, (list, tuple)) else (int(size), int(size))
+        h, w = size_hw(size)
         if self.session is not None:
             graph_hw = list(self.session.get_inputs()[0].shape)[-2:]
             if all(isinstance(v, int) for v in graph_hw) and graph_hw != [h, w]:

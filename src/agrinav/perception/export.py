@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from agrinav.labels import CLASS_NAMES
+from agrinav.perception.detect import size_hw
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.export")
@@ -64,14 +65,8 @@ def _wrapper(model, keys: list[str]):
     return Flat(model).eval()
 
 
-def _hw(size) -> tuple[int, int]:
-    if isinstance(size, (list, tuple)):
-        return int(size[0]), int(size[1])
-    return int(size), int(size)
-
-
 def _plain(size):
-    h, w = _hw(size)
+    h, w = size_hw(size)
     return h if h == w else [h, w]
 
 
@@ -80,7 +75,7 @@ def tensor_output_keys(model, size) -> list[str]:
     import torch
 
     with torch.no_grad():
-        out = model.eval()(torch.zeros(1, 3, *_hw(size)))
+        out = model.eval()(torch.zeros(1, 3, *size_hw(size)))
     return [k for k, v in out.items() if isinstance(v, torch.Tensor) and k != "anchors" and v.dim() >= 1]
 
 
@@ -109,7 +104,7 @@ def export_onnx(model, path: str | Path, size: int, meta: dict | None = None, op
         raise ExportError(f"{path}: cannot create its folder ({e})") from None
     model = model.cpu().eval()
     keys = tensor_output_keys(model, size)
-    x = torch.zeros(1, 3, *_hw(size))
+    x = torch.zeros(1, 3, *size_hw(size))
     with torch.no_grad():
         ref = model(x)
     dyn = {"images": {0: "batch"}, **{k: {0: "batch"} for k in keys}}
@@ -146,7 +141,7 @@ def _check_inputs(size: int, n_random: int = 2, n_synthetic: int = 2, seed: int 
     from agrinav.perception.detect import preprocess
 
     rng = np.random.default_rng(seed)
-    xs = [rng.standard_normal((1, 3, *_hw(size))).astype(np.float32) for _ in range(n_random)]
+    xs = [rng.standard_normal((1, 3, *size_hw(size))).astype(np.float32) for _ in range(n_random)]
     if n_synthetic:
         try:
             from agrinav.perception import data as dl
@@ -280,7 +275,7 @@ def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    x = np.random.default_rng(0).standard_normal((batch, 3, *_hw(size))).astype(np.float32)
+    x = np.random.default_rng(0).standard_normal((batch, 3, *size_hw(size))).astype(np.float32)
     name = sess.get_inputs()[0].name
     for _ in range(warmup):
         sess.run(None, {name: x})
@@ -291,7 +286,7 @@ def onnx_fps(path: str | Path, size: int = 512, threads: int = 2, runs: int = 50
         ts.append(time.perf_counter() - t)
     ts = np.asarray(ts)
     return {"fps": float(batch / ts.mean()), "ms_mean": float(ts.mean() * 1e3), "ms_p50": float(np.median(ts) * 1e3),
-            "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, *_hw(size)]}
+            "ms_p90": float(np.percentile(ts, 90) * 1e3), "threads": threads, "runs": runs, "input": [batch, 3, *size_hw(size)]}
 
 
 def ap50_of(model_spec: str, dataset_spec, size: int | None = None, class_map: dict | None = None) -> dict:
@@ -377,7 +372,7 @@ def run_export(model_spec: str, out: str | Path | None = None, fmt: str = "onnx"
     model = det.torch_model("export")
     size = size or det.input_size
     out = out or _checked_out(Path("runs/export") / (
-        (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*_hw(size))))
+        (model_spec if model_spec in BUNDLED_MODELS else Path(model_spec).stem) + "_{}x{}.onnx".format(*size_hw(size))))
     report = Path(str(out) + ".json")
     if report.is_file():
         try:

@@ -71,7 +71,7 @@ from agrinav import config as cfglib
 from agrinav.config import ConfigError, check
 from agrinav.labels import CLASS_NAMES
 from agrinav.progress import bar
-from agrinav.perception.detect import TTA_MODES
+from agrinav.perception.detect import TTA_MODES, size_hw
 from agrinav.perception.thresholds import NMS_IOU, SCORE_THRESHOLDS
 
 log = logging.getLogger("agrinav.perception.train")
@@ -102,13 +102,6 @@ def plain_size(size):
         h, w = int(size[0]), int(size[1])
         return h if h == w else [h, w]
     return int(size)
-
-
-def size_hw(size) -> tuple[int, int]:
-    """S or [h, w] -> (h, w)."""
-    if isinstance(size, (list, tuple)):
-        return int(size[0]), int(size[1])
-    return int(size), int(size)
 
 
 @dataclass

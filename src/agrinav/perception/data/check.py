@@ -352,8 +352,9 @@ def image_files(dataset: DetectionDataset) -> frozenset | None:
     for s in dataset.samples:
         if s.path is None:
             return None
-        tile = s.meta.get("tile") if s.meta else None
-        member = (s.meta or {}).get("archive_member")  # ARCHIVE:member; path is a fresh temporary copy
+        meta = s.meta or {}
+        tile = meta.get("tile")
+        member = meta.get("archive_member")  # ARCHIVE:member; path is a fresh temporary copy
         where = _member_file(str(member)) if member else str(Path(s.path).resolve())
         keys.add((where, json.dumps(tile, sort_keys=True, default=str) if tile else None))
     return frozenset(keys)
